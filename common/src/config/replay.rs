@@ -1,0 +1,83 @@
+//! Config of the prioritized replay server (DESIGN §5–6).
+
+use serde::{Deserialize, Serialize};
+
+use super::Checker;
+
+/// The replay server: table size, prioritization, rate limiting, transport and stats.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Transitions held before FIFO eviction (the authors' code: 1.2 M; paper preset sized to memory).
+    pub capacity: u64,
+    /// Transitions stored before the first sample is served (paper: 200 episodes × 100 steps).
+    pub min_size: u64,
+    /// Sampled transitions per inserted transition the rate limiter enforces (paper: batch 16 per
+    /// environment step = 16). 0 disables the ratio (only `min_size` applies).
+    pub samples_per_insert: f64,
+    /// Slack of the samples-per-insert ratio, in samples, before a side blocks.
+    pub error_buffer: f64,
+    /// Prioritized sampling (false: uniform).
+    pub prioritized: bool,
+    /// Priority exponent α (Rainbow: 0.5).
+    pub priority_exponent: f64,
+    /// Importance-sampling exponent β at the start (Rainbow: 0.4), annealed to `is_beta_end`.
+    pub is_beta_start: f64,
+    /// Importance-sampling exponent β at the end of training (1).
+    pub is_beta_end: f64,
+    /// Priority given to a transition that arrives without one (actors normally send their own).
+    pub default_priority: f64,
+    /// Deadline of every blocking call (insert, sample), in milliseconds.
+    pub deadline_ms: u64,
+    /// Write a snapshot of the contents to the run directory on shutdown.
+    pub snapshot_on_shutdown: bool,
+    /// On restore, reset the rate limiter's counters to the min-size rule (the safe default).
+    pub reset_rate_limiter_on_restore: bool,
+    /// TCP port of the Prometheus `/metrics` endpoint on 127.0.0.1 (0: pick a free port).
+    pub metrics_port: u16,
+    /// Prefix of the iceoryx2 service names; the run name is appended so two runs do not collide.
+    pub service_prefix: String,
+}
+
+impl ReplayConfig {
+    pub(super) fn new(paper: bool) -> Self {
+        ReplayConfig {
+            capacity: if paper { 1_200_000 } else { 50_000 },
+            min_size: if paper { 20_000 } else { 1_000 },
+            samples_per_insert: if paper { 16.0 } else { 8.0 },
+            error_buffer: if paper { 2_000.0 } else { 1_000.0 },
+            prioritized: true,
+            priority_exponent: 0.5,
+            is_beta_start: 0.4,
+            is_beta_end: 1.0,
+            default_priority: 1.0,
+            deadline_ms: 5_000,
+            snapshot_on_shutdown: true,
+            reset_rate_limiter_on_restore: true,
+            metrics_port: 0,
+            service_prefix: "pointseek".into(),
+        }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.at_least("replay.capacity", self.capacity, 1);
+        c.at_least("replay.min_size", self.min_size, 1);
+        c.non_negative("replay.samples_per_insert", self.samples_per_insert);
+        c.non_negative("replay.error_buffer", self.error_buffer);
+        c.within("replay.priority_exponent", self.priority_exponent, 0.0, 1.0);
+        c.within("replay.is_beta_start", self.is_beta_start, 0.0, 1.0);
+        c.within("replay.is_beta_end", self.is_beta_end, 0.0, 1.0);
+        c.positive("replay.default_priority", self.default_priority);
+        c.at_least("replay.deadline_ms", self.deadline_ms, 1);
+        c.check(
+            !self.service_prefix.is_empty() && self.service_prefix.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_'),
+            "replay.service_prefix",
+            format!("must be non-empty ASCII letters, digits, '-' or '_', got '{}'", self.service_prefix),
+        );
+    }
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}

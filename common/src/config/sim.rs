@@ -1,0 +1,205 @@
+//! Config of the simulator: scenario, sensor, point cloud, reward, episodes (paper §3, DESIGN §3).
+
+use serde::{Deserialize, Serialize};
+
+use super::Checker;
+
+/// Which scene the agent searches.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScenarioConfig {
+    /// A built-in scenario (`three-rooms`: the paper's 14×14 scene with three pyramids;
+    /// `one-room`: the earlier paper's 12×12 room with two cylinders) or a path to a scenario TOML file.
+    pub name: String,
+}
+
+impl ScenarioConfig {
+    pub(super) fn new(_paper: bool) -> Self {
+        ScenarioConfig { name: "three-rooms".into() }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.check(!self.name.trim().is_empty(), "scenario.name", "must name a built-in scenario or a file");
+    }
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}
+
+/// The Kinect-like depth camera, ray cast against the scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    /// Rays per row (paper: 640; cpu: 32).
+    pub width: u32,
+    /// Rows of rays (paper: 380; cpu: 24).
+    pub height: u32,
+    /// Horizontal field of view in degrees (the authors' code: 80).
+    pub fov_h_deg: f32,
+    /// Vertical field of view in degrees; when absent it follows from the aspect ratio
+    /// (`2·atan(tan(fov_h/2)·height/width)`).
+    pub fov_v_deg: Option<f32>,
+    /// Closest return, in cells (paper: 0.2).
+    pub range_min: f32,
+    /// Farthest return, in cells (paper: 5).
+    pub range_max: f32,
+    /// Sensor elevation above the floor, in cells (paper: 1).
+    pub mount_height: f32,
+}
+
+impl SensorConfig {
+    pub(super) fn new(paper: bool) -> Self {
+        let (width, height) = if paper { (640, 380) } else { (32, 24) };
+        SensorConfig { width, height, fov_h_deg: 80.0, fov_v_deg: None, range_min: 0.2, range_max: 5.0, mount_height: 1.0 }
+    }
+    /// The vertical field of view in degrees, given or derived from the aspect ratio.
+    pub fn fov_v(&self) -> f32 {
+        self.fov_v_deg.unwrap_or_else(|| {
+            let half = (self.fov_h_deg.to_radians() / 2.0).tan() * self.height as f32 / self.width as f32;
+            2.0 * half.atan().to_degrees()
+        })
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.at_least("sensor.width", self.width as u64, 1);
+        c.at_least("sensor.height", self.height as u64, 1);
+        c.check(self.fov_h_deg > 0.0 && self.fov_h_deg < 180.0, "sensor.fov_h_deg", format!("must be in (0, 180), got {}", self.fov_h_deg));
+        if let Some(v) = self.fov_v_deg {
+            c.check(v > 0.0 && v < 180.0, "sensor.fov_v_deg", format!("must be in (0, 180), got {v}"));
+        }
+        c.non_negative("sensor.range_min", self.range_min as f64);
+        c.check(
+            self.range_max.is_finite() && self.range_max > self.range_min,
+            "sensor.range_max",
+            format!("must be > sensor.range_min = {}, got {}", self.range_min, self.range_max),
+        );
+        c.positive("sensor.mount_height", self.mount_height as f64);
+    }
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}
+
+/// What to do when the voxel-filtered cloud holds more points than the network takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OverflowPolicy {
+    /// End the episode (what the authors' code did); counted as an overflow.
+    EndEpisode,
+    /// Keep the `max_points` points nearest to the agent; the overflow is counted.
+    KeepNearest,
+    /// Keep a uniform random subset of `max_points` points (seeded); the overflow is counted.
+    Subsample,
+}
+
+/// Point-cloud accumulation and the network's input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CloudConfig {
+    /// Voxel leaf size for background points, in cells (paper: 0.24; the authors' code used 0.86).
+    pub voxel_background: f32,
+    /// Voxel leaf size for target points, in cells (paper: 0.24).
+    pub voxel_target: f32,
+    /// Points given to the network, zero-padded up to exactly this many (paper: 1620).
+    pub max_points: usize,
+    /// What happens past `max_points`.
+    pub overflow: OverflowPolicy,
+}
+
+impl CloudConfig {
+    pub(super) fn new(paper: bool) -> Self {
+        if paper {
+            CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
+        } else {
+            CloudConfig { voxel_background: 0.5, voxel_target: 0.25, max_points: 512, overflow: OverflowPolicy::KeepNearest }
+        }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.positive("cloud.voxel_background", self.voxel_background as f64);
+        c.positive("cloud.voxel_target", self.voxel_target as f64);
+        c.at_least("cloud.max_points", self.max_points as u64, 1);
+    }
+}
+
+impl Default for CloudConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}
+
+/// Who labels points as target or background when the reward is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LabelSource {
+    /// Ground-truth labels from the simulator.
+    Oracle,
+    /// The trained discriminator network (EncDec-CSS+Segm).
+    Discriminator,
+}
+
+/// The reward of eq. (1): `max(0, wT·ΔT̂ + wB·ΔB̂)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// Weight of each newly found target point (paper: 1.25).
+    pub target_weight: f32,
+    /// Weight of each newly found background point (paper: 0.25).
+    pub background_weight: f32,
+    /// Clamp negative rewards to zero, as eq. (1) does.
+    pub clamp_negative: bool,
+    /// Who labels points.
+    pub labels: LabelSource,
+    /// Path to discriminator weights (safetensors), used when `labels = "discriminator"`.
+    pub discriminator: Option<String>,
+}
+
+impl RewardConfig {
+    pub(super) fn new(_paper: bool) -> Self {
+        RewardConfig { target_weight: 1.25, background_weight: 0.25, clamp_negative: true, labels: LabelSource::Oracle, discriminator: None }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.non_negative("reward.target_weight", self.target_weight as f64);
+        c.non_negative("reward.background_weight", self.background_weight as f64);
+        c.check(
+            self.labels != LabelSource::Discriminator || self.discriminator.is_some(),
+            "reward.discriminator",
+            "must name a weights file when reward.labels = \"discriminator\"",
+        );
+    }
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}
+
+/// Episodes and transitions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// Steps per episode (paper: 100).
+    pub episode_steps: u32,
+    /// Collision-free exploration: store the colliding transition as terminal and continue the
+    /// trajectory with another action (paper §4).
+    pub collision_free: bool,
+}
+
+impl EnvConfig {
+    pub(super) fn new(_paper: bool) -> Self {
+        EnvConfig { episode_steps: 100, collision_free: true }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.at_least("env.episode_steps", self.episode_steps as u64, 1);
+    }
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}

@@ -1,0 +1,244 @@
+//! Config of training: Rainbow, actors, learner, run directory (paper §5, DESIGN §5–6).
+
+use serde::{Deserialize, Serialize};
+
+use super::Checker;
+
+/// The distributional loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossKind {
+    /// Squared error between the predicted and the projected target distribution (the paper's wording).
+    L2,
+    /// Cross-entropy of the projected target distribution (Rainbow / C51).
+    CrossEntropy,
+}
+
+/// Rainbow hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RainbowConfig {
+    /// Training episodes in total (paper: 10 000).
+    pub episodes: u64,
+    /// ε at the start of the linear schedule (paper: 1).
+    pub epsilon_start: f64,
+    /// ε at the end of the linear schedule (paper: 0).
+    pub epsilon_end: f64,
+    /// Episodes over which ε decays linearly (paper: 3000).
+    pub epsilon_decay_episodes: u64,
+    /// Episodes collected before training starts (paper: 200).
+    pub learning_starts_episodes: u64,
+    /// Transitions per learner update (paper: 16).
+    pub batch_size: usize,
+    /// Adam learning rate (paper: 1e-6).
+    pub lr: f64,
+    /// Adam epsilon (paper: 1e-4).
+    pub adam_eps: f64,
+    /// Gradient-norm clipping threshold (paper: 1.5).
+    pub grad_clip: f64,
+    /// Multi-step return length n (Rainbow: 3; the authors' code: 1).
+    pub n_step: usize,
+    /// Discount γ (Rainbow: 0.99).
+    pub gamma: f64,
+    /// Learner updates between target-network copies (the authors' code: 8000).
+    pub target_update_every: u64,
+    /// Double-Q targets (online network picks the action, target network evaluates it).
+    pub double_q: bool,
+    /// The distributional loss (paper: L2).
+    pub loss: LossKind,
+}
+
+impl RainbowConfig {
+    pub(super) fn new(paper: bool) -> Self {
+        if paper {
+            RainbowConfig {
+                episodes: 10_000,
+                epsilon_start: 1.0,
+                epsilon_end: 0.0,
+                epsilon_decay_episodes: 3_000,
+                learning_starts_episodes: 200,
+                batch_size: 16,
+                lr: 1e-6,
+                adam_eps: 1e-4,
+                grad_clip: 1.5,
+                n_step: 3,
+                gamma: 0.99,
+                target_update_every: 8_000,
+                double_q: true,
+                loss: LossKind::L2,
+            }
+        } else {
+            RainbowConfig {
+                episodes: 3_000,
+                epsilon_start: 1.0,
+                epsilon_end: 0.05,
+                epsilon_decay_episodes: 600,
+                learning_starts_episodes: 10,
+                batch_size: 32,
+                lr: 2.5e-4,
+                adam_eps: 1e-4,
+                grad_clip: 10.0,
+                n_step: 3,
+                gamma: 0.99,
+                target_update_every: 500,
+                double_q: true,
+                loss: LossKind::CrossEntropy,
+            }
+        }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.at_least("rainbow.episodes", self.episodes, 1);
+        c.within("rainbow.epsilon_start", self.epsilon_start, 0.0, 1.0);
+        c.within("rainbow.epsilon_end", self.epsilon_end, 0.0, 1.0);
+        c.at_least("rainbow.batch_size", self.batch_size as u64, 1);
+        c.positive("rainbow.lr", self.lr);
+        c.positive("rainbow.adam_eps", self.adam_eps);
+        c.positive("rainbow.grad_clip", self.grad_clip);
+        c.at_least("rainbow.n_step", self.n_step as u64, 1);
+        c.check(self.gamma > 0.0 && self.gamma <= 1.0, "rainbow.gamma", format!("must be in (0, 1], got {}", self.gamma));
+        c.at_least("rainbow.target_update_every", self.target_update_every, 1);
+    }
+
+    /// ε of the global linear schedule after `episodes` finished episodes.
+    pub fn epsilon_at(&self, episodes: u64) -> f64 {
+        if self.epsilon_decay_episodes == 0 {
+            return self.epsilon_end;
+        }
+        let f = (episodes as f64 / self.epsilon_decay_episodes as f64).min(1.0);
+        self.epsilon_start + (self.epsilon_end - self.epsilon_start) * f
+    }
+}
+
+impl Default for RainbowConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}
+
+/// How actors explore.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EpsilonMode {
+    /// The paper's global linear schedule; ε comes with the weights.
+    Global,
+    /// Ape-X: actor i of N uses ε_i = 0.4^(1 + 7·i/(N−1)).
+    ApeX,
+}
+
+/// The actor processes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorsConfig {
+    /// Actor processes (`launch.sh --actors` overrides it).
+    pub count: usize,
+    /// How ε is chosen.
+    pub epsilon_mode: EpsilonMode,
+    /// Environment steps between checks for newer weights (never blocks).
+    pub weight_poll_steps: u64,
+    /// libtorch intra-op threads per actor (1: one CPU thread per actor).
+    pub torch_threads: usize,
+}
+
+impl ActorsConfig {
+    pub(super) fn new(_paper: bool) -> Self {
+        ActorsConfig { count: 8, epsilon_mode: EpsilonMode::Global, weight_poll_steps: 100, torch_threads: 1 }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.at_least("actors.count", self.count as u64, 1);
+        c.at_least("actors.weight_poll_steps", self.weight_poll_steps, 1);
+        c.at_least("actors.torch_threads", self.torch_threads as u64, 1);
+    }
+}
+
+impl Default for ActorsConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}
+
+/// Where the learner computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Device {
+    /// CUDA when available, CPU otherwise.
+    Auto,
+    /// Always the CPU.
+    Cpu,
+    /// CUDA device 0; an error when none is usable.
+    Cuda,
+}
+
+/// The learner process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Compute device.
+    pub device: Device,
+    /// Updates between weight broadcasts to the actors.
+    pub publish_every: u64,
+    /// Minutes between checkpoints (one is also written at shutdown).
+    pub checkpoint_minutes: f64,
+    /// Checkpoints kept; older ones are deleted.
+    pub keep_checkpoints: usize,
+    /// Updates between metric rows in `metrics/learner.csv`.
+    pub log_every: u64,
+    /// libtorch intra-op threads of the learner (0: libtorch's default).
+    pub torch_threads: usize,
+}
+
+impl LearnerConfig {
+    pub(super) fn new(paper: bool) -> Self {
+        LearnerConfig {
+            device: Device::Auto,
+            publish_every: if paper { 100 } else { 20 },
+            checkpoint_minutes: if paper { 30.0 } else { 5.0 },
+            keep_checkpoints: 3,
+            log_every: if paper { 500 } else { 50 },
+            torch_threads: if paper { 0 } else { 1 },
+        }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.at_least("learner.publish_every", self.publish_every, 1);
+        c.positive("learner.checkpoint_minutes", self.checkpoint_minutes);
+        c.at_least("learner.keep_checkpoints", self.keep_checkpoints as u64, 1);
+        c.at_least("learner.log_every", self.log_every, 1);
+    }
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}
+
+/// Run directory, naming and the master seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Directory under which run directories are created (`runs/<name>/`).
+    pub root: String,
+    /// Run name; empty: a timestamp.
+    pub name: String,
+    /// Master seed; every actor, the learner and the replay server derive their streams from it.
+    pub seed: u64,
+}
+
+impl RunConfig {
+    pub(super) fn new(_paper: bool) -> Self {
+        RunConfig { root: "runs".into(), name: String::new(), seed: 1 }
+    }
+    pub(super) fn check(&self, c: &mut Checker) {
+        c.check(!self.root.is_empty(), "run.root", "must not be empty");
+        c.check(
+            self.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch)),
+            "run.name",
+            format!("may hold only ASCII letters, digits, '-', '_' and '.', got '{}'", self.name),
+        );
+    }
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self::new(false)
+    }
+}

@@ -1,0 +1,16 @@
+//! The shared vocabulary of pointseek: what every process agrees on.
+//!
+//! - [`config`]: the one [`config::Config`] of a run (presets `cpu` and `paper`, TOML files,
+//!   `--set key=value` overrides, validation naming the field and its origin);
+//! - [`logging`]: tracing set-up shared by every binary (human-readable or JSON).
+//!
+//! This crate must not depend on libtorch, iceoryx2 or the simulator: the replay server links it,
+//! and it is where the formats shared by processes are defined.
+//!
+//! ```
+//! let cfg = common::config::Config::default();
+//! assert_eq!(cfg.env.episode_steps, 100);
+//! ```
+
+pub mod config;
+pub mod logging;

@@ -1,0 +1,112 @@
+#!/usr/bin/env bash
+# Installs libtorch (PyTorch 2.15.0, the version tch 0.27 / torch-sys pins) into a cache directory
+# outside the repository, shared by every clone, and prints the environment to build against it.
+#
+#   deploy/bootstrap.sh [--cuda|--cpu] [--print-env] [--quiet]
+#
+# Environment:
+#   POINTSEEK_CACHE   cache root (default: ${XDG_CACHE_HOME:-$HOME/.cache}/pointseek)
+#   POINTSEEK_TORCH   explicit libtorch directory to use instead (must contain lib/libtorch_cpu.so)
+#
+# The CPU flavour (default unless an NVIDIA GPU is visible) installs the torch wheel with --no-deps
+# plus the two CUDA runtime wheels libtorch_cpu.so links against (about 550 MB download). The CUDA
+# flavour installs the full wheel with its dependencies (about 3 GB). Each install goes to a staging
+# directory that is renamed into place only after it has been verified, so an interrupted download
+# is never used: the next run finds no finished install and starts again.
+set -euo pipefail
+
+TORCH_VERSION=2.15.0
+CUDA_RT=13.2.86
+flavour=""
+print_env=0
+quiet=0
+for arg in "$@"; do
+  case "$arg" in
+    --cuda) flavour=cuda ;;
+    --cpu) flavour=cpu ;;
+    --print-env) print_env=1 ;;
+    --quiet) quiet=1 ;;
+    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    *) echo "bootstrap.sh: unknown argument '$arg' (see --help)" >&2; exit 2 ;;
+  esac
+done
+log() { [ "$quiet" = 1 ] || echo "bootstrap: $*" >&2; }
+die() { echo "bootstrap: error: $*" >&2; exit 1; }
+
+if [ -z "$flavour" ]; then
+  if [ -n "${POINTSEEK_FLAVOUR:-}" ]; then flavour=$POINTSEEK_FLAVOUR
+  elif command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then flavour=cuda
+  else flavour=cpu; fi
+fi
+case "$flavour" in cpu|cuda) ;; *) die "POINTSEEK_FLAVOUR must be cpu or cuda, not '$flavour'";; esac
+
+cache=${POINTSEEK_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointseek}
+dest="$cache/torch-$TORCH_VERSION-$flavour"
+
+# verify DIR: a complete, loadable libtorch of the pinned version
+verify() {
+  local t="$1/torch"
+  [ -f "$t/lib/libtorch_cpu.so" ] || { echo "missing $t/lib/libtorch_cpu.so"; return 1; }
+  [ -f "$t/include/torch/csrc/api/include/torch/torch.h" ] || { echo "missing C++ headers"; return 1; }
+  local v
+  v=$(cat "$t/version.py" 2>/dev/null | sed -n "s/^__version__ = '\(.*\)'/\1/p")
+  case "$v" in "$TORCH_VERSION"|"$TORCH_VERSION"+*) ;; *) echo "version is '$v', need $TORCH_VERSION"; return 1;; esac
+  if command -v ldd >/dev/null 2>&1; then
+    local missing
+    missing=$(ldd "$t/lib/libtorch_cpu.so" 2>/dev/null | grep 'not found' || true)
+    [ -z "$missing" ] || { echo "unresolved libraries: $missing"; return 1; }
+  fi
+  if [ "$1" != "${POINTSEEK_TORCH:-}" ] && [ ! -f "$1/.complete" ]; then echo "no .complete marker"; return 1; fi
+  return 0
+}
+
+emit_env() {
+  local t="$1/torch"
+  echo "export LIBTORCH='$t'"
+  echo "export POINTSEEK_LIBTORCH_FLAVOUR='$flavour'"
+}
+
+if [ -n "${POINTSEEK_TORCH:-}" ]; then
+  root=$(dirname "$POINTSEEK_TORCH")
+  if ! why=$(verify "$root"); then die "POINTSEEK_TORCH=$POINTSEEK_TORCH is not usable: $why"; fi
+  [ "$print_env" = 1 ] && emit_env "$root"
+  exit 0
+fi
+
+if why=$(verify "$dest"); then
+  log "libtorch $TORCH_VERSION ($flavour) ready in $dest"
+else
+  if [ -d "$dest" ]; then log "existing install in $dest is unusable ($why): reinstalling"; rm -rf "$dest"; fi
+  command -v python3 >/dev/null 2>&1 || die "python3 with pip is needed to fetch the torch wheel"
+  mkdir -p "$cache"
+  # One installer at a time per cache (two clones bootstrapping together).
+  exec 9>"$cache/.lock"
+  if command -v flock >/dev/null 2>&1; then flock 9; fi
+  if why=$(verify "$dest"); then
+    log "another bootstrap finished the install meanwhile"
+  else
+    stage="$cache/.staging-$flavour-$$"
+    rm -rf "$cache"/.staging-"$flavour"-* 2>/dev/null || true
+    mkdir -p "$stage"
+    log "installing PyTorch $TORCH_VERSION ($flavour) into $dest (one time; ~550 MB for cpu, ~3 GB for cuda)"
+    if [ "$flavour" = cpu ]; then
+      pkgs=(torch=="$TORCH_VERSION" nvidia-cuda-runtime=="$CUDA_RT" nvidia-cuda-cupti=="$CUDA_RT")
+      deps=(--no-deps)
+    else
+      pkgs=(torch=="$TORCH_VERSION")
+      deps=()
+    fi
+    if ! python3 -m pip install --disable-pip-version-check --no-input --no-compile --target "$stage" "${deps[@]}" "${pkgs[@]}" >&2; then
+      rm -rf "$stage"
+      die "pip could not install ${pkgs[*]} (is the package index reachable?)"
+    fi
+    if ! why=$(verify_stage() { touch "$stage/.complete"; verify "$stage"; }; verify_stage); then
+      rm -rf "$stage"
+      die "the installed libtorch failed verification: $why"
+    fi
+    mv "$stage" "$dest"
+    log "libtorch $TORCH_VERSION ($flavour) installed in $dest"
+  fi
+fi
+[ "$print_env" = 1 ] && emit_env "$dest"
+exit 0

@@ -1,0 +1,15 @@
+//! Build script shared by every crate that links libtorch (`build = "../deploy/torch-rpath.rs"`).
+//!
+//! torch-sys tells its direct dependents where libtorch lives (`DEP_TCH_LIBTORCH_LIB`); we bake that
+//! directory into the binaries' rpath so that they run without `LD_LIBRARY_PATH`. When the libtorch
+//! in use has CUDA support, `libtorch_cuda.so` is linked with `--no-as-needed`: otherwise the linker
+//! drops it (nothing references it by symbol) and `tch::Cuda::is_available()` is false on a GPU box.
+fn main() {
+    println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
+    if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
+        if std::path::Path::new(&lib).join("libtorch_cuda.so").exists() {
+            println!("cargo:rustc-link-arg=-Wl,--no-as-needed,-ltorch_cuda,-ltorch,--as-needed");
+        }
+    }
+}
