@@ -8,7 +8,10 @@ fn main() {
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
-        if std::path::Path::new(&lib).join("libtorch_cuda.so").exists() {
+        let lib_dir = std::path::Path::new(&lib);
+        let cuda_libs = lib_dir.join("../../nvidia/cusparse");
+        println!("cargo:rerun-if-changed={}", cuda_libs.display());
+        if lib_dir.join("libtorch_cuda.so").exists() && cuda_libs.exists() {
             println!("cargo:rustc-link-arg=-Wl,--no-as-needed,-ltorch_cuda,-ltorch,--as-needed");
         }
     }

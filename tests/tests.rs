@@ -1,1 +1,9 @@
+//! pointseek's one integration-test binary (one binary, so libtorch is linked once).
+//! Each area of the system has its own module; tests that start real processes live here.
 
+mod util;
+
+mod config;
+mod nets;
+mod replay;
+mod sim;

@@ -2,6 +2,8 @@
 //!
 //! - [`config`]: the one [`config::Config`] of a run (presets `cpu` and `paper`, TOML files,
 //!   `--set key=value` overrides, validation naming the field and its origin);
+//! - [`cloud`]: point-cloud operations on plain arrays (voxel filter, agent frame, padding);
+//! - [`wire`]: the types processes exchange (transitions, batches, priorities, weights);
 //! - [`logging`]: tracing set-up shared by every binary (human-readable or JSON).
 //!
 //! This crate must not depend on libtorch, iceoryx2 or the simulator: the replay server links it,
@@ -14,3 +16,5 @@
 
 pub mod config;
 pub mod logging;
+pub mod cloud;
+pub mod wire;

@@ -1,1 +1,59 @@
-//! learner
+//! The pointseek learner: Rainbow updates on batches from the replay server, the target network,
+//! checkpoints and the weight broadcast to the actors.
+//!
+//! It runs as one process, on CUDA when available and on the CPU otherwise. It must not own replay
+//! data (the replay server does) nor run the simulator (the actors do).
+//!
+//! ```no_run
+//! let info = learner::TorchInfo::probe();
+//! println!("{info}");
+//! ```
+
+use serde::Serialize;
+
+/// Version line of every pointseek binary that links libtorch: crate, tch and libtorch versions.
+pub const VERSION_LINE: &str = concat!(env!("CARGO_PKG_VERSION"), " (tch 0.27, libtorch 2.15.0)");
+
+/// What libtorch this process runs on.
+#[derive(Debug, Clone, Serialize)]
+pub struct TorchInfo {
+    /// pointseek's version.
+    pub pointseek: &'static str,
+    /// The tch crate's version.
+    pub tch: &'static str,
+    /// The libtorch version torch-sys was built against.
+    pub libtorch: &'static str,
+    /// Whether a CUDA device is usable.
+    pub cuda_available: bool,
+    /// CUDA devices visible.
+    pub cuda_devices: i64,
+    /// Whether cuDNN is usable.
+    pub cudnn_available: bool,
+    /// libtorch intra-op threads.
+    pub threads: i32,
+}
+
+impl TorchInfo {
+    /// Asks libtorch.
+    pub fn probe() -> TorchInfo {
+        TorchInfo {
+            pointseek: env!("CARGO_PKG_VERSION"),
+            tch: "0.27.0",
+            libtorch: "2.15.0",
+            cuda_available: tch::Cuda::is_available(),
+            cuda_devices: tch::Cuda::device_count(),
+            cudnn_available: tch::Cuda::cudnn_is_available(),
+            threads: tch::get_num_threads(),
+        }
+    }
+}
+
+impl std::fmt::Display for TorchInfo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "pointseek {}", self.pointseek)?;
+        writeln!(f, "tch       {}", self.tch)?;
+        writeln!(f, "libtorch  {}", self.libtorch)?;
+        writeln!(f, "cuda      {} ({} device(s), cudnn {})", self.cuda_available, self.cuda_devices, self.cudnn_available)?;
+        write!(f, "threads   {}", self.threads)
+    }
+}

@@ -295,11 +295,16 @@ impl Config {
                 .unwrap_or(Origin::Preset(preset))
         };
         let mut cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
-            let field = e.path().to_string();
-            let message = e.inner().to_string();
-            // An unknown key is reported at its parent: find the key named in the message.
-            let full = unknown_key(&message).map(|k| if field == "." { k.clone() } else { format!("{field}.{k}") });
-            let field = full.unwrap_or(field);
+            let mut field = e.path().to_string();
+            let message = e.inner().to_string().lines().next().unwrap_or_default().trim().to_string();
+            // Depending on the deserializer, an unknown key is reported at its parent: add the key.
+            if let Some(k) = unknown_key(&message) {
+                if field == "." {
+                    field = k;
+                } else if !field.ends_with(&format!(".{k}")) && field != k {
+                    field = format!("{field}.{k}");
+                }
+            }
             ConfigError::Field { origin: origin_of(&field), field, message }
         })?;
         cfg.preset = preset;
@@ -440,4 +445,25 @@ fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()
         };
     }
     unreachable!("split yields at least one part")
+}
+
+/// The config flags every binary takes: `--preset`, `--config FILE`, `--set key=value`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConfigArgs {
+    /// Preset the config starts from: cpu (default) or paper.
+    #[arg(long, default_value = "cpu")]
+    pub preset: Preset,
+    /// TOML file overriding any subset of the preset's fields.
+    #[arg(long = "config", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override one field, e.g. `--set rainbow.lr=1e-4` (repeatable; applied after the file).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl ConfigArgs {
+    /// Resolves and validates the config these flags describe.
+    pub fn resolve(&self) -> Result<Config, ConfigError> {
+        Config::resolve(self.preset, self.config.as_deref(), &self.set)
+    }
 }

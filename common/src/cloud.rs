@@ -1,0 +1,1 @@
+//! Point-cloud operations shared by the simulator and the learner (voxel filter, agent frame, padding).

@@ -1,0 +1,1 @@
+//! Wire types exchanged between processes (transitions, batches, priority updates, weights).
