@@ -4,6 +4,10 @@
 #
 #   deploy/bootstrap.sh [--cuda|--cpu] [--print-env] [--quiet]
 #
+# It also points the repository's `.libtorch` link (git-ignored) at the install, which
+# `.cargo/config.toml` hands to torch-sys as LIBTORCH, so a plain `cargo build` works afterwards.
+# When the link changes (e.g. cpu -> cuda), torch-sys is cleaned so that it relinks.
+#
 # Environment:
 #   POINTSEEK_CACHE   cache root (default: ${XDG_CACHE_HOME:-$HOME/.cache}/pointseek)
 #   POINTSEEK_TORCH   explicit libtorch directory to use instead (must contain lib/libtorch_cpu.so)
@@ -26,7 +30,7 @@ for arg in "$@"; do
     --cpu) flavour=cpu ;;
     --print-env) print_env=1 ;;
     --quiet) quiet=1 ;;
-    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "bootstrap.sh: unknown argument '$arg' (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -66,9 +70,25 @@ emit_env() {
   echo "export POINTSEEK_LIBTORCH_FLAVOUR='$flavour'"
 }
 
+link_repo() {
+  local target="$1/torch" repo
+  repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+  local link="$repo/.libtorch"
+  local old=""
+  [ -L "$link" ] && old=$(readlink "$link")
+  if [ "$old" != "$target" ]; then
+    ln -sfn "$target" "$link"
+    if [ -n "$old" ] && [ -d "$repo/target" ] && command -v cargo >/dev/null 2>&1; then
+      log "libtorch changed ($old -> $target): cleaning torch-sys so it relinks"
+      (cd "$repo" && cargo clean -p torch-sys >/dev/null 2>&1) || true
+    fi
+  fi
+}
+
 if [ -n "${POINTSEEK_TORCH:-}" ]; then
   root=$(dirname "$POINTSEEK_TORCH")
   if ! why=$(verify "$root"); then die "POINTSEEK_TORCH=$POINTSEEK_TORCH is not usable: $why"; fi
+  link_repo "$root"
   [ "$print_env" = 1 ] && emit_env "$root"
   exit 0
 fi
@@ -108,5 +128,6 @@ else
     log "libtorch $TORCH_VERSION ($flavour) installed in $dest"
   fi
 fi
+link_repo "$dest"
 [ "$print_env" = 1 ] && emit_env "$dest"
 exit 0

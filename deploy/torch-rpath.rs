@@ -7,8 +7,10 @@
 fn main() {
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
-        println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
-        let lib_dir = std::path::Path::new(&lib);
+        // Resolve the repository's `.libtorch` link so binaries keep working if it is re-pointed.
+        let lib_dir = std::fs::canonicalize(&lib).unwrap_or_else(|_| std::path::PathBuf::from(&lib));
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
+        let lib_dir = lib_dir.as_path();
         let cuda_libs = lib_dir.join("../../nvidia/cusparse");
         println!("cargo:rerun-if-changed={}", cuda_libs.display());
         if lib_dir.join("libtorch_cuda.so").exists() && cuda_libs.exists() {

@@ -1,1 +1,227 @@
-//! Integration tests: config.
+//! Integration tests: config resolution (preset → file → --set), round trips and every rejection rule.
+
+use std::process::Command;
+
+use common::config::{Config, ConfigError, Origin, Preset};
+
+fn set(args: &[&str]) -> Result<Config, ConfigError> {
+    let sets: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+    Config::resolve(Preset::Cpu, None, &sets)
+}
+
+fn write(dir: &tempfile::TempDir, name: &str, text: &str) -> std::path::PathBuf {
+    let p = dir.path().join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn presets_validate_and_round_trip_through_toml() {
+    let dir = tempfile::tempdir().unwrap();
+    for preset in Preset::ALL {
+        let cfg = Config::resolve(preset, None, &[]).expect("preset validates");
+        assert_eq!(cfg, Config::preset(preset), "resolve without overrides is the preset");
+        let path = write(&dir, &format!("{preset}.toml"), &cfg.to_toml());
+        let back = Config::from_toml_file(&path).unwrap();
+        assert_eq!(back, cfg, "{preset} round trip");
+        // A full config file fed back as an override changes nothing.
+        assert_eq!(Config::resolve(preset, Some(&path), &[]).unwrap(), cfg);
+    }
+}
+
+#[test]
+fn paper_preset_has_the_papers_values() {
+    let c = Config::preset(Preset::Paper);
+    assert_eq!((c.sensor.width, c.sensor.height), (640, 380));
+    assert_eq!((c.sensor.range_min, c.sensor.range_max, c.sensor.mount_height), (0.2, 5.0, 1.0));
+    assert_eq!(c.cloud.max_points, 1620);
+    assert_eq!((c.cloud.voxel_background, c.cloud.voxel_target), (0.24, 0.24));
+    assert_eq!((c.reward.target_weight, c.reward.background_weight), (1.25, 0.25));
+    assert_eq!(c.env.episode_steps, 100);
+    assert_eq!(c.network.name.to_string(), "encdec-css-rl");
+    assert_eq!(c.network.features, 256);
+    assert_eq!(c.network.stage_points, vec![1620, 400, 100]);
+    assert_eq!(c.network.knn, 32);
+    assert_eq!(c.network.transformers_per_stage, 4);
+    assert_eq!(c.network.atoms, 51);
+    assert_eq!((c.network.v_min, c.network.v_max), (0.0, 530.0));
+    let r = &c.rainbow;
+    assert_eq!((r.episodes, r.epsilon_decay_episodes, r.learning_starts_episodes), (10_000, 3_000, 200));
+    assert_eq!((r.epsilon_start, r.epsilon_end), (1.0, 0.0));
+    assert_eq!((r.batch_size, r.lr, r.adam_eps, r.grad_clip), (16, 1e-6, 1e-4, 1.5));
+    assert_eq!((r.n_step, r.gamma), (3, 0.99));
+    assert_eq!(r.loss, common::config::LossKind::L2);
+    assert_eq!(c.replay.samples_per_insert, 16.0);
+    assert_eq!((c.replay.priority_exponent, c.replay.is_beta_start, c.replay.is_beta_end), (0.5, 0.4, 1.0));
+}
+
+#[test]
+fn file_overrides_preset_and_set_overrides_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write(&dir, "o.toml", "[rainbow]\nlr = 0.5\ngamma = 0.9\n[sensor]\nwidth = 99\n");
+    let cfg = Config::resolve(Preset::Paper, Some(&path), &["rainbow.lr=0.25".into()]).unwrap();
+    assert_eq!(cfg.rainbow.lr, 0.25, "--set wins over the file");
+    assert_eq!(cfg.rainbow.gamma, 0.9, "file wins over the preset");
+    assert_eq!(cfg.sensor.width, 99);
+    assert_eq!(cfg.sensor.height, 380, "untouched fields keep the preset's value");
+    assert_eq!(cfg.preset, Preset::Paper);
+    // Strings, enums, lists and options through --set.
+    let cfg = set(&[
+        "network.name=segm-rl",
+        "rainbow.loss=l2",
+        "network.stage_points=[512, 256, 64]",
+        "sensor.fov_v_deg=45",
+        "run.name=abc",
+    ])
+    .unwrap();
+    assert_eq!(cfg.network.name.to_string(), "segm-rl");
+    assert_eq!(cfg.network.stage_points, vec![512, 256, 64]);
+    assert_eq!(cfg.sensor.fov_v_deg, Some(45.0));
+    assert_eq!(cfg.run.name, "abc");
+}
+
+#[test]
+fn a_typo_in_a_file_key_names_the_field_and_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write(&dir, "typo.toml", "[sensor]\nwidht = 64\n");
+    let err = Config::resolve(Preset::Cpu, Some(&path), &[]).unwrap_err();
+    match &err {
+        ConfigError::Field { field, origin, message } => {
+            assert_eq!(field, "sensor.widht");
+            assert_eq!(origin, &Origin::File(path.clone()));
+            assert!(message.contains("width"), "suggests the known fields: {message}");
+        }
+        other => panic!("expected a field error, got {other}"),
+    }
+    let text = err.to_string();
+    assert!(text.contains("sensor.widht") && text.contains("typo.toml"), "{text}");
+    // An unknown section, too.
+    let path = write(&dir, "sec.toml", "[sensr]\nwidth = 64\n");
+    let err = Config::resolve(Preset::Cpu, Some(&path), &[]).unwrap_err();
+    assert!(err.to_string().contains("sensr"), "{err}");
+}
+
+#[test]
+fn wrong_types_are_rejected_with_the_field() {
+    for (arg, field) in [
+        ("sensor.width=\"wide\"", "sensor.width"),
+        ("rainbow.lr=fast", "rainbow.lr"),
+        ("rainbow.loss=l3", "rainbow.loss"),
+        ("network.name=encdec-xyz-rl", "network.name"),
+        ("env.collision_free=3", "env.collision_free"),
+    ] {
+        let err = set(&[arg]).unwrap_err();
+        assert_eq!(err.fields(), vec![field.to_string()], "{arg}: {err}");
+        assert!(err.to_string().contains(&format!("--set {arg}")), "names the origin: {err}");
+    }
+}
+
+#[test]
+fn every_range_rule_rejects_and_names_its_field() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["scenario.name="], "scenario.name"),
+        (&["sensor.width=0"], "sensor.width"),
+        (&["sensor.height=0"], "sensor.height"),
+        (&["sensor.fov_h_deg=180"], "sensor.fov_h_deg"),
+        (&["sensor.fov_v_deg=0"], "sensor.fov_v_deg"),
+        (&["sensor.range_min=-1"], "sensor.range_min"),
+        (&["sensor.range_max=0.1"], "sensor.range_max"),
+        (&["sensor.mount_height=0"], "sensor.mount_height"),
+        (&["cloud.voxel_background=0"], "cloud.voxel_background"),
+        (&["cloud.voxel_target=-0.1"], "cloud.voxel_target"),
+        (&["cloud.max_points=0"], "cloud.max_points"),
+        (&["reward.target_weight=-1"], "reward.target_weight"),
+        (&["reward.background_weight=nan"], "reward.background_weight"),
+        (&["reward.labels=discriminator"], "reward.discriminator"),
+        (&["env.episode_steps=0"], "env.episode_steps"),
+        (&["network.features=3"], "network.features"),
+        (&["network.stage_points=[]"], "network.stage_points"),
+        (&["network.stage_points=[512, 600, 32]"], "network.stage_points"),
+        (&["cloud.max_points=600"], "network.stage_points"),
+        (&["network.knn=2"], "network.knn"),
+        (&["network.transformers_per_stage=0"], "network.transformers_per_stage"),
+        (&["network.atoms=1"], "network.atoms"),
+        (&["network.v_min=10", "network.v_max=10"], "network.v_max"),
+        (&["network.v_min=530", "network.v_max=0"], "network.v_max"),
+        (&["network.dropout=1"], "network.dropout"),
+        (&["rainbow.episodes=0"], "rainbow.episodes"),
+        (&["rainbow.epsilon_start=1.5"], "rainbow.epsilon_start"),
+        (&["rainbow.epsilon_end=-0.1"], "rainbow.epsilon_end"),
+        (&["rainbow.batch_size=0"], "rainbow.batch_size"),
+        (&["rainbow.lr=-1e-4"], "rainbow.lr"),
+        (&["rainbow.lr=0"], "rainbow.lr"),
+        (&["rainbow.adam_eps=0"], "rainbow.adam_eps"),
+        (&["rainbow.grad_clip=-1"], "rainbow.grad_clip"),
+        (&["rainbow.n_step=0"], "rainbow.n_step"),
+        (&["rainbow.gamma=0"], "rainbow.gamma"),
+        (&["rainbow.gamma=1.01"], "rainbow.gamma"),
+        (&["rainbow.target_update_every=0"], "rainbow.target_update_every"),
+        (&["replay.capacity=10", "replay.min_size=20"], "replay.min_size"),
+        (&["replay.min_size=0"], "replay.min_size"),
+        (&["replay.samples_per_insert=-1"], "replay.samples_per_insert"),
+        (&["replay.priority_exponent=1.5"], "replay.priority_exponent"),
+        (&["replay.is_beta_start=-0.1"], "replay.is_beta_start"),
+        (&["replay.deadline_ms=0"], "replay.deadline_ms"),
+        (&["replay.service_prefix=a/b"], "replay.service_prefix"),
+        (&["actors.count=0"], "actors.count"),
+        (&["actors.weight_poll_steps=0"], "actors.weight_poll_steps"),
+        (&["learner.publish_every=0"], "learner.publish_every"),
+        (&["learner.checkpoint_minutes=0"], "learner.checkpoint_minutes"),
+        (&["learner.keep_checkpoints=0"], "learner.keep_checkpoints"),
+        (&["run.root="], "run.root"),
+        (&["run.name=a b"], "run.name"),
+    ];
+    for (args, field) in cases {
+        match set(args) {
+            Err(ConfigError::Invalid(problems)) => {
+                let p = problems
+                    .iter()
+                    .find(|p| p.field == *field)
+                    .unwrap_or_else(|| panic!("{args:?}: no problem for {field} in {problems:?}"));
+                assert!(matches!(p.origin, Origin::Set(_)), "{args:?}: origin {:?}", p.origin);
+            }
+            Err(other) => panic!("{args:?}: expected a range error for {field}, got {other}"),
+            Ok(_) => panic!("{args:?}: accepted, expected a range error for {field}"),
+        }
+    }
+}
+
+#[test]
+fn unreadable_files_and_bad_set_syntax_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.toml");
+    let err = Config::resolve(Preset::Cpu, Some(&missing), &[]).unwrap_err();
+    assert!(matches!(err, ConfigError::Read { .. }) && err.to_string().contains("nope.toml"), "{err}");
+    let bad = write(&dir, "bad.toml", "[sensor\nwidth = 3\n");
+    let err = Config::resolve(Preset::Cpu, Some(&bad), &[]).unwrap_err();
+    assert!(matches!(err, ConfigError::Syntax { .. }) && err.to_string().contains("bad.toml"), "{err}");
+    for arg in ["rainbow.lr", "=3", "rainbow..lr=3", "rainbow.lr.x=3"] {
+        assert!(set(&[arg]).is_err(), "{arg} accepted");
+    }
+}
+
+#[test]
+fn learner_config_cli_prints_the_resolved_config_and_rejects_typos() {
+    let out = Command::new(crate::util::bin("learner"))
+        .args(["config", "--preset", "paper", "--print", "--set", "rainbow.gamma=0.95"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let dir = tempfile::tempdir().unwrap();
+    let path = write(&dir, "printed.toml", &String::from_utf8(out.stdout).unwrap());
+    let printed = Config::from_toml_file(&path).unwrap();
+    let mut expected = Config::preset(Preset::Paper);
+    expected.rainbow.gamma = 0.95;
+    assert_eq!(printed, expected);
+
+    let typo = write(&dir, "typo.toml", "[rainbow]\nlearning_rate = 1e-3\n");
+    let out = Command::new(crate::util::bin("learner"))
+        .args(["config", "--config"])
+        .arg(&typo)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("rainbow.learning_rate") && err.contains("typo.toml"), "{err}");
+}

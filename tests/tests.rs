@@ -7,3 +7,4 @@ mod config;
 mod nets;
 mod replay;
 mod sim;
+mod torch;

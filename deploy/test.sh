@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Runs pointseek's whole test suite on a fresh machine: installs libtorch into the shared cache when
+# needed (deploy/bootstrap.sh), builds every binary the process tests start, then runs all tests.
+#
+#   deploy/test.sh [extra cargo test arguments, e.g. -- sim::]
+#
+# Environment: POINTSEEK_CACHE (libtorch cache root), CARGO_TARGET_DIR (as cargo).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+start=$(date +%s)
+command -v cargo >/dev/null 2>&1 || { echo "test.sh: cargo is not installed (https://rustup.rs)" >&2; exit 1; }
+deploy/bootstrap.sh --cpu
+# The process tests start the real binaries; build them (same profile as the tests) first.
+cargo build --workspace --bins --locked
+cargo test --workspace --locked "$@"
+echo "test.sh: all tests passed in $(( $(date +%s) - start )) s"
