@@ -9,6 +9,9 @@
 //! println!("{info}");
 //! ```
 
+pub mod adam;
+pub mod rainbow;
+
 use serde::Serialize;
 
 /// Version line of every pointseek binary that links libtorch: crate, tch and libtorch versions.

@@ -1,0 +1,184 @@
+//! Adam with gradient-norm clipping, whose state (moments and step count) is plain tensors, so that a
+//! checkpoint holds it and a resume continues bit for bit. (tch's `nn::Adam` keeps its state inside
+//! libtorch, out of reach of our checkpoints.)
+
+use tch::{Kind, Tensor, nn::VarStore};
+
+/// Adam's hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamConfig {
+    /// Learning rate.
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator epsilon (paper: 1e-4).
+    pub eps: f64,
+    /// Clip the global gradient norm to this value before the step (paper: 1.5); None: no clipping.
+    pub clip_norm: Option<f64>,
+}
+
+/// Adam over the trainable variables of a [`VarStore`], in the store's (sorted) name order.
+pub struct Adam {
+    cfg: AdamConfig,
+    names: Vec<String>,
+    params: Vec<Tensor>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    step: i64,
+}
+
+impl Adam {
+    /// An optimizer for every trainable variable of `vs`, with zeroed moments.
+    pub fn new(vs: &VarStore, cfg: AdamConfig) -> Adam {
+        let mut vars: Vec<(String, Tensor)> =
+            vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let (names, params): (Vec<_>, Vec<_>) = vars.into_iter().unzip();
+        let m = params.iter().map(|p| p.zeros_like()).collect();
+        let v = params.iter().map(|p| p.zeros_like()).collect();
+        Adam { cfg, names, params, m, v, step: 0 }
+    }
+
+    /// Updates taken so far.
+    pub fn steps(&self) -> i64 {
+        self.step
+    }
+
+    /// Zeroes the gradients of every parameter.
+    pub fn zero_grad(&mut self) {
+        for p in &mut self.params {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.detach_().zero_();
+            }
+        }
+    }
+
+    /// Clips the gradients and takes one Adam step; returns the gradient norm before clipping.
+    pub fn step(&mut self) -> f64 {
+        let _guard = tch::no_grad_guard();
+        let grads: Vec<Tensor> =
+            self.params.iter().map(|p| { let g = p.grad(); if g.defined() { g } else { p.zeros_like() } }).collect();
+        let norm = grads
+            .iter()
+            .map(|g| g.to_kind(Kind::Float).square().sum(Kind::Float))
+            .fold(Tensor::from(0f32).to_device(self.params.first().map(|p| p.device()).unwrap_or(tch::Device::Cpu)), |a, b| a + b)
+            .sqrt()
+            .double_value(&[]);
+        let scale = match self.cfg.clip_norm {
+            Some(c) if norm > c => c / (norm + 1e-6),
+            _ => 1.0,
+        };
+        self.step += 1;
+        let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        for i in 0..self.params.len() {
+            let g = &grads[i] * scale;
+            let _ = self.m[i].g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
+            let _ = self.v[i].g_mul_scalar_(b2).g_add_(&(g.square() * (1.0 - b2)));
+            let denom = (&self.v[i] / bc2).sqrt() + self.cfg.eps;
+            let update = (&self.m[i] / bc1) / denom * self.cfg.lr;
+            let _ = self.params[i].g_sub_(&update);
+        }
+        norm
+    }
+
+    /// The state as named tensors (`m.<var>`, `v.<var>`, `step`), for checkpoints.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.names.len() + 1);
+        for (i, n) in self.names.iter().enumerate() {
+            out.push((format!("m.{n}"), self.m[i].shallow_clone()));
+            out.push((format!("v.{n}"), self.v[i].shallow_clone()));
+        }
+        out.push(("step".into(), Tensor::from(self.step)));
+        out
+    }
+
+    /// Restores a state written by [`Adam::state`]; every moment must be present with its shape.
+    pub fn load_state(&mut self, state: &[(String, Tensor)]) -> Result<(), String> {
+        let find = |k: &str| state.iter().find(|(n, _)| n == k).map(|(_, t)| t);
+        let _guard = tch::no_grad_guard();
+        for (i, n) in self.names.iter().enumerate() {
+            for (slot, key) in [(&mut self.m[i], format!("m.{n}")), (&mut self.v[i], format!("v.{n}"))] {
+                let t = find(&key).ok_or_else(|| format!("optimizer state lacks {key}"))?;
+                if t.size() != slot.size() {
+                    return Err(format!("optimizer state {key} has shape {:?}, expected {:?}", t.size(), slot.size()));
+                }
+                slot.copy_(t);
+            }
+        }
+        self.step = find("step").ok_or("optimizer state lacks step")?.int64_value(&[]);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, nn, nn::Module};
+
+    #[test]
+    fn matches_torch_adam_on_a_quadratic_and_clips() {
+        // One parameter vector, loss = Σ (x - 3)²; compare with the closed-form first Adam step.
+        let vs = VarStore::new(Device::Cpu);
+        let x = vs.root().zeros("x", &[4]);
+        let mut opt = Adam::new(&vs, AdamConfig { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: None });
+        let loss = (&x - 3.0).square().sum(Kind::Float);
+        opt.zero_grad();
+        loss.backward();
+        let norm = opt.step();
+        assert!((norm - 12.0).abs() < 1e-4, "grad = -6 per element, norm 12, got {norm}");
+        // First Adam step moves each coordinate by lr·sign(g).
+        let v: Vec<f32> = Vec::try_from(&x).unwrap();
+        assert!(v.iter().all(|e| (e - 0.1).abs() < 1e-5), "{v:?}");
+
+        // With clipping the gradient is rescaled, but the first step still moves by lr (Adam is
+        // scale-invariant); the reported norm is the unclipped one.
+        let vs = VarStore::new(Device::Cpu);
+        let net = nn::linear(vs.root() / "l", 3, 1, Default::default());
+        let mut opt = Adam::new(&vs, AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: Some(0.5) });
+        let xs = Tensor::ones([8, 3], (Kind::Float, Device::Cpu)) * 100.0;
+        for _ in 0..3 {
+            opt.zero_grad();
+            net.forward(&xs).square().mean(Kind::Float).backward();
+            assert!(opt.step() > 0.5);
+        }
+        assert_eq!(opt.steps(), 3);
+    }
+
+    #[test]
+    fn state_round_trip_continues_identically() {
+        let cfg = AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.999, eps: 1e-4, clip_norm: Some(1.5) };
+        let xs = Tensor::arange(24, (Kind::Float, Device::Cpu)).view([8, 3]) / 10.0;
+        let train = |net: &nn::Linear, opt: &mut Adam, steps: usize| {
+            for _ in 0..steps {
+                opt.zero_grad();
+                net.forward(&xs).square().mean(Kind::Float).backward();
+                opt.step();
+            }
+        };
+        tch::manual_seed(7);
+        let vs = VarStore::new(Device::Cpu);
+        let net = nn::linear(vs.root() / "l", 3, 2, Default::default());
+        let mut opt = Adam::new(&vs, cfg);
+        train(&net, &mut opt, 4);
+        // Resume: a fresh store and optimizer, loaded from copies of the saved tensors.
+        let state: Vec<(String, Tensor)> = opt.state().into_iter().map(|(k, t)| (k, t.copy())).collect();
+        let mut vs2 = VarStore::new(Device::Cpu);
+        let net2 = nn::linear(vs2.root() / "l", 3, 2, Default::default());
+        vs2.copy(&vs).unwrap();
+        let mut opt2 = Adam::new(&vs2, cfg);
+        opt2.load_state(&state).unwrap();
+        assert_eq!(opt2.steps(), 4);
+        train(&net, &mut opt, 6);
+        train(&net2, &mut opt2, 6);
+        let a: Vec<f32> = Vec::try_from(net.ws.view([-1])).unwrap();
+        let b: Vec<f32> = Vec::try_from(net2.ws.view([-1])).unwrap();
+        assert_eq!(a, b, "the resumed run continues bit for bit");
+        // A state with a missing or misshapen moment is refused.
+        assert!(opt2.load_state(&state[1..]).is_err());
+    }
+}
