@@ -10,6 +10,7 @@
 //! ```
 
 pub mod adam;
+pub mod checkpoint;
 pub mod rainbow;
 
 use serde::Serialize;

@@ -1,0 +1,339 @@
+//! Checkpoints: atomic, self-checking, keep-the-last-K, with fallback to the newest good one.
+//!
+//! A checkpoint is a directory `checkpoints/ckpt-<updates, 12 digits>/` holding one safetensors file
+//! per tensor group (`online`, `target`, `optimizer`, …) and a `manifest.json` that lists every file
+//! with its size and CRC-32, the training state (counters, ε position, RNG seeds: any JSON the caller
+//! gives), a fingerprint of what makes a checkpoint compatible (the network's config), and the name
+//! of the replay snapshot taken with it. It is written into a temporary directory, flushed, and
+//! renamed into place, so a crash mid-write leaves no half checkpoint under a real name; old
+//! checkpoints beyond `keep` are deleted only after the new one is in place.
+//!
+//! On load, checkpoints are tried newest first; one whose manifest is unreadable, whose files are
+//! missing or fail their checksum, or whose fingerprint differs is reported and skipped, and the
+//! next older good one is used.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+/// Format version of `manifest.json`.
+pub const MANIFEST_FORMAT: u32 = 1;
+
+/// One file of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileEntry {
+    /// File name inside the checkpoint directory.
+    pub name: String,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// CRC-32 of the contents.
+    pub crc32: u32,
+}
+
+/// The manifest of one checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// [`MANIFEST_FORMAT`].
+    pub format: u32,
+    /// Learner updates at the time of the checkpoint (also in the directory name).
+    pub updates: u64,
+    /// Seconds since the Unix epoch when it was written.
+    pub created_unix: u64,
+    /// What must match for a resume (e.g. the network config as TOML), as key → value.
+    pub fingerprint: BTreeMap<String, String>,
+    /// The caller's training state (counters, ε position, RNG seeds).
+    pub state: serde_json::Value,
+    /// The replay snapshot written with this checkpoint, relative to the run directory.
+    pub replay_snapshot: Option<String>,
+    /// Tensor groups → their file.
+    pub files: Vec<FileEntry>,
+}
+
+/// A checkpoint in memory.
+#[derive(Debug)]
+pub struct Checkpoint {
+    /// Learner updates.
+    pub updates: u64,
+    /// Tensor groups (`online`, `target`, `optimizer`), each a list of named tensors.
+    pub groups: Vec<(String, Vec<(String, Tensor)>)>,
+    /// What must match on resume.
+    pub fingerprint: BTreeMap<String, String>,
+    /// Training state.
+    pub state: serde_json::Value,
+    /// Replay snapshot path relative to the run directory, if one was taken.
+    pub replay_snapshot: Option<String>,
+}
+
+/// Why a checkpoint could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum SaveError {
+    /// File-system error.
+    #[error("writing checkpoint in {dir}: {source}")]
+    Io {
+        /// The checkpoint directory.
+        dir: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// libtorch could not serialize a tensor group.
+    #[error("writing tensor group {group} in {dir}: {message}")]
+    Tensor {
+        /// The checkpoint directory.
+        dir: PathBuf,
+        /// The group.
+        group: String,
+        /// libtorch's message.
+        message: String,
+    },
+}
+
+/// Why one checkpoint was refused on load.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// No checkpoint directory exists.
+    #[error("no checkpoints in {0}")]
+    None(PathBuf),
+    /// The manifest is missing or not valid JSON of the expected format.
+    #[error("checkpoint {dir}: bad manifest: {message}")]
+    Manifest {
+        /// The checkpoint.
+        dir: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A file is missing, truncated or fails its checksum.
+    #[error("checkpoint {dir}: file {file} is corrupt: {message}")]
+    Corrupt {
+        /// The checkpoint.
+        dir: PathBuf,
+        /// The file.
+        file: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// The checkpoint was written by an incompatible config.
+    #[error("checkpoint {dir} is incompatible with this config:\n{diff}")]
+    Incompatible {
+        /// The checkpoint.
+        dir: PathBuf,
+        /// `key: checkpoint value != current value` lines.
+        diff: String,
+    },
+    /// Every checkpoint was refused.
+    #[error("no usable checkpoint in {dir}:\n{reasons}")]
+    NoneUsable {
+        /// The checkpoints directory.
+        dir: PathBuf,
+        /// Why each was refused.
+        reasons: String,
+    },
+}
+
+/// The checkpoints of one run directory.
+#[derive(Debug, Clone)]
+pub struct CheckpointStore {
+    dir: PathBuf,
+    keep: usize,
+}
+
+impl CheckpointStore {
+    /// Checkpoints under `run_dir/checkpoints`, keeping the newest `keep` (at least 1).
+    pub fn new(run_dir: &Path, keep: usize) -> CheckpointStore {
+        CheckpointStore { dir: run_dir.join("checkpoints"), keep: keep.max(1) }
+    }
+
+    /// The checkpoints directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Checkpoint directories, newest first.
+    pub fn list(&self) -> Vec<PathBuf> {
+        let mut v: Vec<(u64, PathBuf)> = fs::read_dir(&self.dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| {
+                let name = e.file_name().into_string().ok()?;
+                let n = name.strip_prefix("ckpt-")?.parse::<u64>().ok()?;
+                e.path().is_dir().then(|| (n, e.path()))
+            })
+            .collect();
+        v.sort_by(|a, b| b.0.cmp(&a.0));
+        v.into_iter().map(|(_, p)| p).collect()
+    }
+
+    /// Writes `ckpt` atomically and prunes old checkpoints; returns its directory.
+    pub fn save(&self, ckpt: &Checkpoint) -> Result<PathBuf, SaveError> {
+        let io = |dir: &Path| { let dir = dir.to_path_buf(); move |source| SaveError::Io { dir, source } };
+        fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
+        let final_dir = self.dir.join(format!("ckpt-{:012}", ckpt.updates));
+        let tmp = self.dir.join(format!(".tmp-ckpt-{:012}-{}", ckpt.updates, std::process::id()));
+        let _ = fs::remove_dir_all(&tmp);
+        fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+        let mut files = Vec::new();
+        for (group, tensors) in &ckpt.groups {
+            let name = format!("{group}.safetensors");
+            let path = tmp.join(&name);
+            let named: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
+            Tensor::write_safetensors(&named, &path).map_err(|e| SaveError::Tensor {
+                dir: tmp.clone(),
+                group: group.clone(),
+                message: e.to_string(),
+            })?;
+            let bytes = fs::read(&path).map_err(io(&path))?;
+            fs::File::open(&path).and_then(|f| f.sync_all()).map_err(io(&path))?;
+            files.push(FileEntry { name, bytes: bytes.len() as u64, crc32: crc32fast::hash(&bytes) });
+        }
+        let manifest = Manifest {
+            format: MANIFEST_FORMAT,
+            updates: ckpt.updates,
+            created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
+            fingerprint: ckpt.fingerprint.clone(),
+            state: ckpt.state.clone(),
+            replay_snapshot: ckpt.replay_snapshot.clone(),
+            files,
+        };
+        let mpath = tmp.join("manifest.json");
+        let mut f = fs::File::create(&mpath).map_err(io(&mpath))?;
+        f.write_all(serde_json::to_string_pretty(&manifest).expect("manifest serializes").as_bytes()).map_err(io(&mpath))?;
+        f.sync_all().map_err(io(&mpath))?;
+        if final_dir.exists() {
+            // Same update count written twice (e.g. a final checkpoint right after a periodic one).
+            fs::remove_dir_all(&final_dir).map_err(io(&final_dir))?;
+        }
+        fs::rename(&tmp, &final_dir).map_err(io(&final_dir))?;
+        if let Ok(d) = fs::File::open(&self.dir) {
+            let _ = d.sync_all();
+        }
+        for old in self.list().into_iter().skip(self.keep) {
+            let _ = fs::remove_dir_all(old);
+        }
+        Ok(final_dir)
+    }
+
+    /// Reads and verifies the checkpoint in `dir` against `fingerprint`.
+    pub fn load_dir(dir: &Path, fingerprint: &BTreeMap<String, String>) -> Result<Checkpoint, LoadError> {
+        let bad = |message: String| LoadError::Manifest { dir: dir.to_path_buf(), message };
+        let text = fs::read_to_string(dir.join("manifest.json")).map_err(|e| bad(e.to_string()))?;
+        let m: Manifest = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        if m.format != MANIFEST_FORMAT {
+            return Err(bad(format!("format {} (this build reads {MANIFEST_FORMAT})", m.format)));
+        }
+        let mut diff = String::new();
+        let keys: std::collections::BTreeSet<&String> = m.fingerprint.keys().chain(fingerprint.keys()).collect();
+        for k in keys {
+            let (a, b) = (m.fingerprint.get(k), fingerprint.get(k));
+            if a != b {
+                diff.push_str(&format!(
+                    "  {k}: checkpoint {} != current {}\n",
+                    a.map(String::as_str).unwrap_or("<absent>"),
+                    b.map(String::as_str).unwrap_or("<absent>")
+                ));
+            }
+        }
+        if !diff.is_empty() {
+            return Err(LoadError::Incompatible { dir: dir.to_path_buf(), diff });
+        }
+        let mut groups = Vec::new();
+        for f in &m.files {
+            let corrupt = |message: String| LoadError::Corrupt { dir: dir.to_path_buf(), file: f.name.clone(), message };
+            let path = dir.join(&f.name);
+            let bytes = fs::read(&path).map_err(|e| corrupt(e.to_string()))?;
+            if bytes.len() as u64 != f.bytes {
+                return Err(corrupt(format!("{} bytes, manifest says {}", bytes.len(), f.bytes)));
+            }
+            if crc32fast::hash(&bytes) != f.crc32 {
+                return Err(corrupt("checksum mismatch".into()));
+            }
+            let tensors = Tensor::read_safetensors(&path).map_err(|e| corrupt(e.to_string()))?;
+            let group = f.name.strip_suffix(".safetensors").unwrap_or(&f.name).to_string();
+            groups.push((group, tensors));
+        }
+        Ok(Checkpoint { updates: m.updates, groups, fingerprint: m.fingerprint, state: m.state, replay_snapshot: m.replay_snapshot })
+    }
+
+    /// The newest checkpoint that loads and matches `fingerprint`, with the reasons older-than-it
+    /// (newer) ones were skipped. `Err(None)` when there are no checkpoints at all.
+    pub fn load_latest(&self, fingerprint: &BTreeMap<String, String>) -> Result<(Checkpoint, Vec<LoadError>), LoadError> {
+        let list = self.list();
+        if list.is_empty() {
+            return Err(LoadError::None(self.dir.clone()));
+        }
+        let mut skipped = Vec::new();
+        for dir in list {
+            match Self::load_dir(&dir, fingerprint) {
+                Ok(c) => return Ok((c, skipped)),
+                Err(e) => {
+                    tracing::warn!("skipping checkpoint: {e}");
+                    skipped.push(e);
+                }
+            }
+        }
+        let reasons = skipped.iter().map(|e| format!("  - {e}")).collect::<Vec<_>>().join("\n");
+        Err(LoadError::NoneUsable { dir: self.dir.clone(), reasons })
+    }
+}
+
+impl Checkpoint {
+    /// The tensors of `group`, if present.
+    pub fn group(&self, group: &str) -> Option<&[(String, Tensor)]> {
+        self.groups.iter().find(|(g, _)| g == group).map(|(_, t)| t.as_slice())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    fn ckpt(updates: u64, fp: &str) -> Checkpoint {
+        let t = Tensor::arange(6, (Kind::Float, Device::Cpu)).view([2, 3]) * updates as f64;
+        Checkpoint {
+            updates,
+            groups: vec![("online".into(), vec![("w".into(), t.copy())]), ("optimizer".into(), vec![("step".into(), Tensor::from(updates as i64))])],
+            fingerprint: BTreeMap::from([("network".to_string(), fp.to_string())]),
+            state: serde_json::json!({ "episodes": updates * 2 }),
+            replay_snapshot: None,
+        }
+    }
+
+    #[test]
+    fn save_load_keep_and_fall_back_past_corruption() {
+        let run = tempfile::tempdir().unwrap();
+        let store = CheckpointStore::new(run.path(), 2);
+        let fp = BTreeMap::from([("network".to_string(), "a".to_string())]);
+        for u in [10, 20, 30] {
+            store.save(&ckpt(u, "a")).unwrap();
+        }
+        assert_eq!(store.list().len(), 2, "keeps the last 2");
+        let (c, skipped) = store.load_latest(&fp).unwrap();
+        assert_eq!((c.updates, skipped.len()), (30, 0));
+        assert_eq!(c.state["episodes"], 60);
+        let w = &c.group("online").unwrap()[0].1;
+        assert_eq!(w.double_value(&[1, 2]), 150.0);
+        // Corrupt the newest: flip a byte → the previous good one is used and the reason reported.
+        let newest = store.list()[0].join("online.safetensors");
+        let mut bytes = fs::read(&newest).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 0xff;
+        fs::write(&newest, bytes).unwrap();
+        let (c, skipped) = store.load_latest(&fp).unwrap();
+        assert_eq!(c.updates, 20);
+        assert!(matches!(skipped[0], LoadError::Corrupt { .. }), "{}", skipped[0]);
+        // An incompatible fingerprint is refused with a diff.
+        let other = BTreeMap::from([("network".to_string(), "b".to_string())]);
+        let err = store.load_latest(&other).unwrap_err();
+        assert!(err.to_string().contains("network: checkpoint a != current b"), "{err}");
+        // A leftover temporary directory (crash mid-write) is never taken for a checkpoint.
+        fs::create_dir_all(store.dir().join(".tmp-ckpt-000000000040-1")).unwrap();
+        assert_eq!(store.load_latest(&fp).unwrap().0.updates, 20);
+        // Truncated manifest.
+        fs::write(store.list()[1].join("manifest.json"), "{").unwrap();
+        assert!(matches!(store.load_latest(&fp), Err(LoadError::NoneUsable { .. })));
+    }
+}
