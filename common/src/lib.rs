@@ -4,6 +4,7 @@
 //!   `--set key=value` overrides, validation naming the field and its origin);
 //! - [`cloud`]: point-cloud operations on plain arrays (voxel filter, agent frame, padding);
 //! - [`wire`]: the types processes exchange (transitions, batches, priorities, weights);
+//! - [`metrics`]: CSV and TensorBoard event files of a run directory;
 //! - [`logging`]: tracing set-up shared by every binary (human-readable or JSON).
 //!
 //! This crate must not depend on libtorch, iceoryx2 or the simulator: the replay server links it,
@@ -16,5 +17,6 @@
 
 pub mod config;
 pub mod logging;
+pub mod metrics;
 pub mod cloud;
 pub mod wire;

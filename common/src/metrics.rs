@@ -1,0 +1,282 @@
+//! Metrics files of a run directory: CSV tables and TensorBoard event files.
+//!
+//! [`CsvLog`] appends rows to a CSV file with a fixed header; each row is written with one `write`
+//! on a file opened with `O_APPEND`, so several processes (the actors) can append to the same file
+//! without interleaving lines. [`EventWriter`] writes scalars in TensorBoard's `tfevents` format
+//! (TFRecord framing with masked CRC-32C, hand-encoded `Event`/`Summary` protobufs), readable by
+//! TensorBoard and `tensorboard.backend.event_processing`.
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+
+/// Appends rows to a CSV file, writing the header when the file is new or empty.
+#[derive(Debug)]
+pub struct CsvLog {
+    file: File,
+    columns: usize,
+    path: PathBuf,
+}
+
+impl CsvLog {
+    /// Opens (creating as needed) `path` for appending rows with `header`'s columns. An existing file
+    /// with a different header is an error (rows would no longer line up).
+    pub fn open(path: &Path, header: &[&str]) -> io::Result<CsvLog> {
+        if let Some(dir) = path.parent() {
+            fs::create_dir_all(dir)?;
+        }
+        let mut file = OpenOptions::new().create(true).append(true).read(true).open(path)?;
+        let head = header.join(",");
+        let existing = fs::read_to_string(path)?;
+        match existing.lines().next() {
+            None => file.write_all(format!("{head}\n").as_bytes())?,
+            Some(first) if first == head => {}
+            Some(first) => {
+                return Err(io::Error::new(
+                    io::ErrorKind::InvalidData,
+                    format!("{} has header '{first}', expected '{head}'", path.display()),
+                ));
+            }
+        }
+        Ok(CsvLog { file, columns: header.len(), path: path.to_path_buf() })
+    }
+
+    /// Appends one row (values already formatted; commas are not allowed in them).
+    pub fn row(&mut self, values: &[String]) -> io::Result<()> {
+        if values.len() != self.columns || values.iter().any(|v| v.contains(',') || v.contains('\n')) {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidInput,
+                format!("{}: row {values:?} does not fit {} columns", self.path.display(), self.columns),
+            ));
+        }
+        let mut line = values.join(",");
+        line.push('\n');
+        self.file.write_all(line.as_bytes())
+    }
+}
+
+/// Writes TensorBoard scalar events to `dir/events.out.tfevents.<time>.<host>.<tag>`.
+#[derive(Debug)]
+pub struct EventWriter {
+    file: File,
+}
+
+impl EventWriter {
+    /// Creates a new event file in `dir`; `suffix` tells processes apart (e.g. `learner`, `actor-3`).
+    pub fn create(dir: &Path, suffix: &str) -> io::Result<EventWriter> {
+        fs::create_dir_all(dir)?;
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+        let path = dir.join(format!("events.out.tfevents.{}.pointseek.{suffix}", now.as_secs()));
+        let file = OpenOptions::new().create(true).append(true).open(path)?;
+        let mut w = EventWriter { file };
+        // The first event of a file carries the file version.
+        let mut ev = Vec::new();
+        put_double(&mut ev, 1, now.as_secs_f64());
+        put_bytes(&mut ev, 3, b"brain.Event:2");
+        w.record(&ev)?;
+        Ok(w)
+    }
+
+    /// Writes one scalar `value` under `tag` at `step`.
+    pub fn scalar(&mut self, tag: &str, step: i64, value: f32) -> io::Result<()> {
+        let wall = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64();
+        let mut val = Vec::new();
+        put_bytes(&mut val, 1, tag.as_bytes());
+        put_fixed32(&mut val, 2, value.to_bits());
+        let mut summary = Vec::new();
+        put_bytes(&mut summary, 1, &val);
+        let mut ev = Vec::new();
+        put_double(&mut ev, 1, wall);
+        put_varint_field(&mut ev, 2, step as u64);
+        put_bytes(&mut ev, 5, &summary);
+        self.record(&ev)
+    }
+
+    /// Flushes to disk.
+    pub fn flush(&mut self) -> io::Result<()> {
+        self.file.flush()
+    }
+
+    fn record(&mut self, data: &[u8]) -> io::Result<()> {
+        let len = (data.len() as u64).to_le_bytes();
+        let mut buf = Vec::with_capacity(data.len() + 16);
+        buf.extend_from_slice(&len);
+        buf.extend_from_slice(&masked_crc(&len).to_le_bytes());
+        buf.extend_from_slice(data);
+        buf.extend_from_slice(&masked_crc(data).to_le_bytes());
+        self.file.write_all(&buf)
+    }
+}
+
+fn masked_crc(data: &[u8]) -> u32 {
+    let c = crc32c::crc32c(data);
+    c.rotate_right(15).wrapping_add(0xa282_ead8)
+}
+
+fn put_varint(buf: &mut Vec<u8>, mut v: u64) {
+    while v >= 0x80 {
+        buf.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    buf.push(v as u8);
+}
+
+fn put_varint_field(buf: &mut Vec<u8>, field: u32, v: u64) {
+    put_varint(buf, (field as u64) << 3);
+    put_varint(buf, v);
+}
+
+fn put_double(buf: &mut Vec<u8>, field: u32, v: f64) {
+    put_varint(buf, ((field as u64) << 3) | 1);
+    buf.extend_from_slice(&v.to_le_bytes());
+}
+
+fn put_fixed32(buf: &mut Vec<u8>, field: u32, v: u32) {
+    put_varint(buf, ((field as u64) << 3) | 5);
+    buf.extend_from_slice(&v.to_le_bytes());
+}
+
+fn put_bytes(buf: &mut Vec<u8>, field: u32, data: &[u8]) {
+    put_varint(buf, ((field as u64) << 3) | 2);
+    put_varint(buf, data.len() as u64);
+    buf.extend_from_slice(data);
+}
+
+/// Reads back the scalars of an event file as (tag, step, value), checking every CRC. For tests and
+/// for tools that plot a run without TensorBoard.
+pub fn read_scalars(path: &Path) -> io::Result<Vec<(String, i64, f32)>> {
+    let bytes = fs::read(path)?;
+    let bad = |m: &str| io::Error::new(io::ErrorKind::InvalidData, format!("{}: {m}", path.display()));
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < bytes.len() {
+        if i + 12 > bytes.len() {
+            return Err(bad("truncated record header"));
+        }
+        let len_bytes = &bytes[i..i + 8];
+        let len = u64::from_le_bytes(len_bytes.try_into().unwrap()) as usize;
+        if u32::from_le_bytes(bytes[i + 8..i + 12].try_into().unwrap()) != masked_crc(len_bytes) {
+            return Err(bad("length CRC mismatch"));
+        }
+        let start = i + 12;
+        if start + len + 4 > bytes.len() {
+            return Err(bad("truncated record"));
+        }
+        let data = &bytes[start..start + len];
+        if u32::from_le_bytes(bytes[start + len..start + len + 4].try_into().unwrap()) != masked_crc(data) {
+            return Err(bad("data CRC mismatch"));
+        }
+        let ev = parse(data).ok_or_else(|| bad("bad protobuf"))?;
+        let step = ev.iter().find(|(f, _)| *f == 2).and_then(|(_, v)| v.as_int()).unwrap_or(0) as i64;
+        for (_, s) in ev.iter().filter(|(f, _)| *f == 5) {
+            let summary = parse(s.as_bytes().ok_or_else(|| bad("summary"))?).ok_or_else(|| bad("summary"))?;
+            for (_, v) in summary.iter().filter(|(f, _)| *f == 1) {
+                let val = parse(v.as_bytes().ok_or_else(|| bad("value"))?).ok_or_else(|| bad("value"))?;
+                let tag = val.iter().find(|(f, _)| *f == 1).and_then(|(_, v)| v.as_bytes()).unwrap_or_default();
+                let x = val.iter().find(|(f, _)| *f == 2).and_then(|(_, v)| v.as_f32()).unwrap_or(f32::NAN);
+                out.push((String::from_utf8_lossy(tag).into_owned(), step, x));
+            }
+        }
+        i = start + len + 4;
+    }
+    Ok(out)
+}
+
+enum Wire<'a> {
+    Int(u64),
+    Fixed64,
+    Bytes(&'a [u8]),
+    Fixed32(u32),
+}
+
+impl Wire<'_> {
+    fn as_int(&self) -> Option<u64> {
+        if let Wire::Int(v) = self { Some(*v) } else { None }
+    }
+    fn as_bytes(&self) -> Option<&[u8]> {
+        if let Wire::Bytes(b) = self { Some(b) } else { None }
+    }
+    fn as_f32(&self) -> Option<f32> {
+        if let Wire::Fixed32(v) = self { Some(f32::from_bits(*v)) } else { None }
+    }
+}
+
+fn parse(mut d: &[u8]) -> Option<Vec<(u32, Wire<'_>)>> {
+    fn varint(d: &mut &[u8]) -> Option<u64> {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let (&b, rest) = d.split_first()?;
+            *d = rest;
+            v |= ((b & 0x7f) as u64) << shift;
+            if b & 0x80 == 0 {
+                return Some(v);
+            }
+        }
+        None
+    }
+    let mut out = Vec::new();
+    while !d.is_empty() {
+        let key = varint(&mut d)?;
+        let field = (key >> 3) as u32;
+        let w = match key & 7 {
+            0 => Wire::Int(varint(&mut d)?),
+            1 => {
+                let (_, rest) = d.split_at_checked(8)?;
+                d = rest;
+                Wire::Fixed64
+            }
+            2 => {
+                let n = varint(&mut d)? as usize;
+                let (a, rest) = d.split_at_checked(n)?;
+                d = rest;
+                Wire::Bytes(a)
+            }
+            5 => {
+                let (a, rest) = d.split_at_checked(4)?;
+                d = rest;
+                Wire::Fixed32(u32::from_le_bytes(a.try_into().ok()?))
+            }
+            _ => return None,
+        };
+        out.push((field, w));
+    }
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_appends_rows_under_one_header_and_refuses_another() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m/episodes.csv");
+        let mut a = CsvLog::open(&p, &["episode", "return"]).unwrap();
+        a.row(&["0".into(), "1.5".into()]).unwrap();
+        let mut b = CsvLog::open(&p, &["episode", "return"]).unwrap();
+        b.row(&["1".into(), "2.5".into()]).unwrap();
+        assert_eq!(fs::read_to_string(&p).unwrap(), "episode,return\n0,1.5\n1,2.5\n");
+        assert!(a.row(&["x".into()]).is_err());
+        assert!(CsvLog::open(&p, &["episode", "loss"]).is_err());
+    }
+
+    #[test]
+    fn event_file_round_trips_and_detects_corruption() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = EventWriter::create(dir.path(), "test").unwrap();
+        w.scalar("loss", 1, 0.5).unwrap();
+        w.scalar("loss", 2, 0.25).unwrap();
+        w.scalar("return/mean", 2, 40.0).unwrap();
+        w.flush().unwrap();
+        let path = fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+        let s = read_scalars(&path).unwrap();
+        assert_eq!(s, vec![("loss".into(), 1, 0.5), ("loss".into(), 2, 0.25), ("return/mean".into(), 2, 40.0)]);
+        // Known value: TFRecord's masked CRC of the empty string.
+        assert_eq!(masked_crc(b""), 0xa282_ead8);
+        let mut bytes = fs::read(&path).unwrap();
+        let n = bytes.len();
+        bytes[n - 6] ^= 1;
+        fs::write(&path, bytes).unwrap();
+        assert!(read_scalars(&path).is_err());
+    }
+}
