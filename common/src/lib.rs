@@ -5,6 +5,7 @@
 //! - [`cloud`]: point-cloud operations on plain arrays (voxel filter, agent frame, padding);
 //! - [`wire`]: the types processes exchange (transitions, batches, priorities, weights);
 //! - [`metrics`]: CSV and TensorBoard event files of a run directory;
+//! - [`run`]: the run directory layout, ready markers, atomic writes;
 //! - [`logging`]: tracing set-up shared by every binary (human-readable or JSON).
 //!
 //! This crate must not depend on libtorch, iceoryx2 or the simulator: the replay server links it,
@@ -18,5 +19,6 @@
 pub mod config;
 pub mod logging;
 pub mod metrics;
+pub mod run;
 pub mod cloud;
 pub mod wire;

@@ -1,0 +1,165 @@
+//! The run directory: where every process of one training run keeps its files.
+//!
+//! ```text
+//! runs/<name>/
+//!   config.toml        the resolved config (written once by the launcher; every process reads it)
+//!   checkpoints/       learner checkpoints (see learner::checkpoint)
+//!   replay/            replay snapshots
+//!   metrics/           episodes.csv, learner.csv, TensorBoard event files
+//!   logs/              one log file per process
+//!   figures/           plots
+//!   ready/             `<process>` marker files, written when a process is ready to serve
+//! ```
+
+use std::fs;
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+
+use crate::config::{Config, ConfigError};
+
+/// Errors opening or creating a run directory.
+#[derive(Debug, thiserror::Error)]
+pub enum RunDirError {
+    /// File-system error.
+    #[error("run directory {path}: {source}")]
+    Io {
+        /// The path involved.
+        path: PathBuf,
+        /// The error.
+        source: io::Error,
+    },
+    /// The run directory's config.toml is unreadable or invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// `create` was asked for a directory that already holds a run.
+    #[error("{0} already holds a run (config.toml exists): resume it with --resume, or pick another --run-dir")]
+    Exists(PathBuf),
+}
+
+/// Paths of one run directory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunDir {
+    root: PathBuf,
+}
+
+impl RunDir {
+    /// Creates a new run directory at `root` and writes `cfg` into it (atomically).
+    pub fn create(root: &Path, cfg: &Config) -> Result<RunDir, RunDirError> {
+        let dir = RunDir { root: root.to_path_buf() };
+        if dir.config_path().exists() {
+            return Err(RunDirError::Exists(root.to_path_buf()));
+        }
+        for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready"] {
+            let p = root.join(sub);
+            fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
+        }
+        write_atomic(&dir.config_path(), cfg.to_toml().as_bytes())
+            .map_err(|source| RunDirError::Io { path: dir.config_path(), source })?;
+        Ok(dir)
+    }
+
+    /// Opens an existing run directory (its config must be readable and valid).
+    pub fn open(root: &Path) -> Result<(RunDir, Config), RunDirError> {
+        let dir = RunDir { root: root.to_path_buf() };
+        let cfg = Config::from_toml_file(&dir.config_path())?;
+        for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready"] {
+            let p = root.join(sub);
+            fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
+        }
+        Ok((dir, cfg))
+    }
+
+    /// The directory itself.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+    /// `config.toml`.
+    pub fn config_path(&self) -> PathBuf {
+        self.root.join("config.toml")
+    }
+    /// `checkpoints/`.
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join("checkpoints")
+    }
+    /// `replay/` (snapshots).
+    pub fn replay(&self) -> PathBuf {
+        self.root.join("replay")
+    }
+    /// `metrics/`.
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join("metrics")
+    }
+    /// `logs/`.
+    pub fn logs(&self) -> PathBuf {
+        self.root.join("logs")
+    }
+    /// `figures/`.
+    pub fn figures(&self) -> PathBuf {
+        self.root.join("figures")
+    }
+    /// The ready marker of process `name`.
+    pub fn ready_path(&self, name: &str) -> PathBuf {
+        self.root.join("ready").join(name)
+    }
+    /// Marks process `name` ready (atomically; contents: its pid).
+    pub fn mark_ready(&self, name: &str) -> io::Result<()> {
+        write_atomic(&self.ready_path(name), format!("{}\n", std::process::id()).as_bytes())
+    }
+    /// Removes the ready marker of `name` (at shutdown).
+    pub fn clear_ready(&self, name: &str) {
+        let _ = fs::remove_file(self.ready_path(name));
+    }
+    /// The iceoryx2 service prefix of this run: the configured prefix plus the run's directory name
+    /// (sanitized), so that two runs on one machine never share services.
+    pub fn service_prefix(&self, cfg: &Config) -> String {
+        let name: String = self
+            .root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+            .collect();
+        format!("{}-{}", cfg.replay.service_prefix, name)
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so readers
+/// see the old or the new contents, never a mix.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        std::process::id()
+    ));
+    {
+        let mut f = fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    fs::rename(&tmp, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn create_open_and_refuse_to_overwrite() {
+        let t = tempfile::tempdir().unwrap();
+        let root = t.path().join("r1");
+        let cfg = Config::default();
+        let dir = RunDir::create(&root, &cfg).unwrap();
+        assert!(dir.checkpoints().is_dir() && dir.metrics().is_dir());
+        assert!(matches!(RunDir::create(&root, &cfg), Err(RunDirError::Exists(_))));
+        let (dir2, cfg2) = RunDir::open(&root).unwrap();
+        assert_eq!((dir2, cfg2), (dir.clone(), cfg.clone()));
+        dir.mark_ready("replay").unwrap();
+        assert!(dir.ready_path("replay").exists());
+        assert_eq!(dir.service_prefix(&cfg), "pointseek-r1");
+        fs::write(dir.config_path(), "[rainbow]\nlr = -1\n").unwrap();
+        assert!(RunDir::open(&root).is_err());
+    }
+}
