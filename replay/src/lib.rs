@@ -1,1 +1,56 @@
-//! replay
+//! pointseek's prioritized replay server (DESIGN §5–6).
+//!
+//! The server owns the experience: actors write transitions into it, the learner samples batches
+//! from it and sends priority updates back, and the learner's weights are broadcast through the
+//! same transport. Parts:
+//!
+//! - [`table`]: fixed-capacity FIFO table, deduplicated f16 observation store, validation;
+//! - [`sumtree`]: proportional sampling (priority^α) and IS weights with β annealing;
+//! - [`limiter`]: min-size + samples-per-insert rate limiter with an error buffer;
+//! - [`transport`]: the [`transport::Transport`] trait, an in-process implementation
+//!   ([`transport::InProc`]) and the iceoryx2 shared-memory one ([`transport::Ipc`]);
+//! - [`server`]: the serving loop ([`Server::spawn`] in-process, or the `replay` binary), with
+//!   deadlines on both sides and time-blocked accounting; [`stats`] and the `/metrics` endpoint;
+//! - [`client`]: [`client::ActorClient`] and [`client::LearnerClient`], what actors and the learner
+//!   code against;
+//! - [`snapshot`]: atomic safetensors snapshots of contents, priorities, keys and counters.
+//!
+//! What it must not do: lose or corrupt data silently (every transition received is stored or
+//! counted as rejected; every stale priority update is counted), block without a deadline, or
+//! trust a message — a misbehaving actor cannot crash the server. It does not depend on libtorch.
+//!
+//! ```
+//! use common::config::Config;
+//! use common::wire::Cloud;
+//! use replay::{client::{ActorClient, LearnerClient, Transition}, transport::InProc, Server};
+//! use std::time::Duration;
+//!
+//! let mut cfg = Config::default();
+//! cfg.replay.min_size = 2;
+//! cfg.replay.samples_per_insert = 0.0;
+//! let transport = InProc::new(&cfg.replay);
+//! let server = Server::spawn(&cfg, transport.clone(), None).unwrap();
+//! let mut actor = ActorClient::new(&transport, &cfg, 0).unwrap();
+//! let n = cfg.cloud.max_points;
+//! let (a, b) = (Cloud::from_points(&[[1.0, 0.0, 0.5]], n), Cloud::from_points(&[[2.0, 0.0, 0.5]], n));
+//! for _ in 0..2 {
+//!     actor.send(&Transition { obs: &a, next_obs: &b, action: 1, n_step_return: 0.5,
+//!         discount: 0.97, done: false, policy_version: 0, priority: None }).unwrap();
+//! }
+//! let mut learner = LearnerClient::new(&transport, &cfg).unwrap();
+//! let batch = learner.sample(2, Duration::from_secs(5)).unwrap();
+//! assert_eq!(batch.len(), 2);
+//! learner.update_priorities(&batch.keys, &[0.1, 2.0]).unwrap();
+//! server.stop().unwrap();
+//! ```
+
+pub mod client;
+pub mod limiter;
+pub mod server;
+pub mod snapshot;
+pub mod stats;
+pub mod sumtree;
+pub mod table;
+pub mod transport;
+
+pub use server::{Server, ServerError};

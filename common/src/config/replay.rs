@@ -37,6 +37,17 @@ pub struct ReplayConfig {
     pub metrics_port: u16,
     /// Prefix of the iceoryx2 service names; the run name is appended so two runs do not collide.
     pub service_prefix: String,
+    /// Inserts over which β is annealed from `is_beta_start` to `is_beta_end`; 0: the training
+    /// length, `rainbow.episodes × env.episode_steps`.
+    pub beta_anneal_inserts: u64,
+    /// Largest |coordinate| accepted, in cells. Points are stored as f16, whose spacing is at most
+    /// 2^-6 = 0.0156 cells below 32 (0.0078 below 16), under 1/15 of the smallest voxel (0.24):
+    /// storing them loses nothing that matters at the voxel size. Larger values are rejected.
+    pub max_abs_coord: f32,
+    /// Largest batch a request may ask for.
+    pub max_batch_size: u32,
+    /// Messages buffered per transport queue (iceoryx2 subscriber buffer) before senders block.
+    pub queue_depth: u32,
 }
 
 impl ReplayConfig {
@@ -56,6 +67,10 @@ impl ReplayConfig {
             reset_rate_limiter_on_restore: true,
             metrics_port: 0,
             service_prefix: "pointseek".into(),
+            beta_anneal_inserts: 0,
+            max_abs_coord: 32.0,
+            max_batch_size: 1024,
+            queue_depth: 256,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
@@ -68,6 +83,14 @@ impl ReplayConfig {
         c.within("replay.is_beta_end", self.is_beta_end, 0.0, 1.0);
         c.positive("replay.default_priority", self.default_priority);
         c.at_least("replay.deadline_ms", self.deadline_ms, 1);
+        c.within("replay.max_abs_coord", self.max_abs_coord as f64, 0.001, 32.0);
+        c.at_least("replay.max_batch_size", self.max_batch_size as u64, 1);
+        c.within("replay.queue_depth", self.queue_depth as f64, 2.0, 65536.0);
+        c.check(
+            self.capacity <= u32::MAX as u64 / 2,
+            "replay.capacity",
+            format!("must be <= {}, got {}", u32::MAX / 2, self.capacity),
+        );
         c.check(
             !self.service_prefix.is_empty() && self.service_prefix.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_'),
             "replay.service_prefix",

@@ -1,0 +1,298 @@
+//! Clients of the replay server: [`ActorClient`] (send transitions, read the newest weights) and
+//! [`LearnerClient`] (sample batches, update priorities, publish weights), over any
+//! [`Transport`].
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use common::config::Config;
+use common::wire::{self, Batch, BatchRequest, BatchStatus, CLIENT_OBS_WINDOW, Cloud, ItemKey, PriorityUpdate, TransitionHeader, Weights, WireError};
+
+use crate::transport::{ActorEnd, LearnerEnd, Transport, TransportError};
+
+/// One n-step transition as the actor has it.
+#[derive(Debug, Clone, Copy)]
+pub struct Transition<'a> {
+    /// Observation at t (padded to `cloud.max_points`).
+    pub obs: &'a Cloud,
+    /// Observation at t + n (or the terminal one).
+    pub next_obs: &'a Cloud,
+    /// Action taken at t.
+    pub action: u32,
+    /// n-step discounted return.
+    pub n_step_return: f32,
+    /// Bootstrap discount γ^n.
+    pub discount: f32,
+    /// Episode ended within the n steps.
+    pub done: bool,
+    /// Policy version that chose the action.
+    pub policy_version: u64,
+    /// Initial priority (None: the server's default).
+    pub priority: Option<f32>,
+}
+
+/// Why [`ActorClient::send`] failed. The transition was not delivered; sending again is safe.
+#[derive(Debug, thiserror::Error)]
+pub enum SendError {
+    /// A cloud does not have `cloud.max_points` slots.
+    #[error("cloud has {got} point slots, the run uses cloud.max_points = {want}")]
+    Shape {
+        /// Slots in the cloud.
+        got: usize,
+        /// Configured.
+        want: usize,
+    },
+    /// The server did not take it before the deadline (rate limiter holding actors back, or no server).
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+}
+
+fn same(a: &Cloud, b: &Cloud) -> bool {
+    a.num_points == b.num_points && a.real() == b.real()
+}
+
+/// The number of `c` if recently sent or already queued in `new`; else a new number (queued).
+fn resolve<'c>(recent: &VecDeque<(u64, Cloud)>, new: &mut Vec<(u64, &'c Cloud)>, next: &mut u64, c: &'c Cloud) -> u64 {
+    if let Some((s, _)) = recent.iter().rev().find(|(_, r)| same(r, c)) {
+        return *s;
+    }
+    if let Some((s, _)) = new.iter().find(|(_, r)| same(r, c)) {
+        return *s;
+    }
+    let s = *next;
+    *next += 1;
+    new.push((s, c));
+    s
+}
+
+/// Why reading weights failed.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    /// Transport failure.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The message is corrupt or of another wire version.
+    #[error("weights message: {0}")]
+    Wire(#[from] WireError),
+}
+
+/// An actor's connection: sends each observation once (dedup over its last
+/// [`CLIENT_OBS_WINDOW`] observations), numbers its transitions, stamps its incarnation.
+pub struct ActorClient<T: Transport> {
+    end: T::Actor,
+    actor_id: u32,
+    incarnation: u64,
+    seq: u64,
+    next_obs_seq: u64,
+    recent: VecDeque<(u64, Cloud)>,
+    max_points: usize,
+    deadline: Duration,
+    weights_version: Option<u64>,
+}
+
+impl<T: Transport> ActorClient<T> {
+    /// Connects actor `actor_id` (a fresh random incarnation each time: a restarted actor opens a
+    /// new stream). Sends wait at most `replay.deadline_ms`.
+    pub fn new(transport: &T, cfg: &Config, actor_id: u32) -> Result<Self, TransportError> {
+        Ok(ActorClient {
+            end: transport.actor_end()?,
+            actor_id,
+            incarnation: rand::random::<u64>() | 1,
+            seq: 0,
+            next_obs_seq: 0,
+            recent: VecDeque::new(),
+            max_points: cfg.cloud.max_points,
+            deadline: Duration::from_millis(cfg.replay.deadline_ms),
+            weights_version: None,
+        })
+    }
+
+    /// Overrides the send deadline.
+    pub fn set_deadline(&mut self, d: Duration) {
+        self.deadline = d;
+    }
+
+    /// Transitions delivered so far by this client.
+    pub fn sent(&self) -> u64 {
+        self.seq
+    }
+
+    /// This client's incarnation.
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
+    }
+
+
+    /// Sends one transition, waiting at most the deadline for room. Observations already sent
+    /// recently are referenced, not resent.
+    pub fn send(&mut self, t: &Transition<'_>) -> Result<(), SendError> {
+        self.send_raw(t, None)
+    }
+
+    /// [`ActorClient::send`] with a header hook (tests use it to forge bad messages).
+    #[doc(hidden)]
+    pub fn send_raw(&mut self, t: &Transition<'_>, tweak: Option<&dyn Fn(&mut TransitionHeader)>) -> Result<(), SendError> {
+        for c in [t.obs, t.next_obs] {
+            if c.max_points() != self.max_points {
+                return Err(SendError::Shape { got: c.max_points(), want: self.max_points });
+            }
+        }
+        let mut next = self.next_obs_seq;
+        let mut new: Vec<(u64, &Cloud)> = Vec::new();
+        let o = resolve(&self.recent, &mut new, &mut next, t.obs);
+        let no = resolve(&self.recent, &mut new, &mut next, t.next_obs);
+        let mut h = TransitionHeader::new(
+            self.actor_id,
+            self.incarnation,
+            self.seq,
+            o,
+            no,
+            t.action,
+            t.n_step_return,
+            t.discount,
+            t.done,
+            t.policy_version,
+            t.priority,
+            self.max_points as u32,
+        );
+        if let Some(f) = tweak {
+            f(&mut h);
+        }
+        let ks: Vec<u32> = new.iter().map(|(_, c)| c.num_points).collect();
+        let len = wire::transition_len(&ks);
+        match self.end.send_transition(len, &mut |b| wire::write_transition(b, &h, &new), self.deadline) {
+            Ok(()) => {
+                self.seq += 1;
+                self.next_obs_seq = next;
+                for (s, c) in new {
+                    self.recent.push_back((s, c.clone()));
+                    while self.recent.len() > CLIENT_OBS_WINDOW {
+                        self.recent.pop_front();
+                    }
+                }
+                Ok(())
+            }
+            // Not delivered: the new observations are not on the server; their numbers are reused.
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// The newest weights if newer than the last ones returned (never blocks).
+    pub fn newest_weights(&mut self) -> Result<Option<Weights>, WeightsError> {
+        let mut out = None;
+        self.end.newest_weights(&mut |m| out = Some(wire::decode_weights(m)))?;
+        match out {
+            Some(w) => {
+                let w = w?;
+                if self.weights_version.is_some_and(|v| v >= w.version) {
+                    return Ok(None);
+                }
+                self.weights_version = Some(w.version);
+                Ok(Some(w))
+            }
+            None => Ok(None),
+        }
+    }
+}
+
+/// Why [`LearnerClient::sample`] returned no batch.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerSampleError {
+    /// Sending the request or receiving the response failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The rate limiter did not allow sampling before the deadline (actors are behind).
+    #[error("the server's rate limiter did not allow a batch within the deadline")]
+    RateLimited,
+    /// No response arrived within the deadline (server gone?).
+    #[error("no response within {0:?}")]
+    NoResponse(Duration),
+    /// The server refused the request (batch size 0 or above `replay.max_batch_size`).
+    #[error("the server refused the request (bad batch size)")]
+    BadRequest,
+    /// The server is shutting down.
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    /// The response is corrupt.
+    #[error("batch response: {0}")]
+    Wire(#[from] WireError),
+}
+
+/// The learner's connection.
+pub struct LearnerClient<T: Transport> {
+    end: T::Learner,
+    next_id: u64,
+    version: u64,
+    deadline: Duration,
+}
+
+impl<T: Transport> LearnerClient<T> {
+    /// Connects the learner.
+    pub fn new(transport: &T, cfg: &Config) -> Result<Self, TransportError> {
+        Ok(LearnerClient {
+            end: transport.learner_end()?,
+            next_id: 1,
+            version: 0,
+            deadline: Duration::from_millis(cfg.replay.deadline_ms),
+        })
+    }
+
+    /// Requests a batch; the server may wait up to `wait` for its rate limiter.
+    pub fn sample(&mut self, batch_size: usize, wait: Duration) -> Result<Batch, LearnerSampleError> {
+        let id = self.next_id;
+        self.next_id += 1;
+        let req = BatchRequest::new(id, batch_size as u32, wait.as_millis().min(u32::MAX as u128) as u32, self.version);
+        self.end.send_request(bytemuck::bytes_of(&req), self.deadline)?;
+        let limit = wait + self.deadline;
+        let start = Instant::now();
+        let mut spins = 0u32;
+        loop {
+            let mut out = None;
+            self.end.recv_response(&mut |m| out = Some(wire::decode_batch_response(m)))?;
+            if let Some(r) = out {
+                let (rid, status, batch) = r?;
+                if rid == id {
+                    return match status {
+                        BatchStatus::Ok => Ok(batch),
+                        BatchStatus::TimedOut => Err(LearnerSampleError::RateLimited),
+                        BatchStatus::BadRequest => Err(LearnerSampleError::BadRequest),
+                        BatchStatus::ShuttingDown => Err(LearnerSampleError::ShuttingDown),
+                    };
+                }
+                continue; // a late answer to an abandoned request
+            }
+            if start.elapsed() >= limit {
+                return Err(LearnerSampleError::NoResponse(limit));
+            }
+            spins += 1;
+            if spins < 1000 {
+                std::hint::spin_loop();
+            } else if spins < 2000 {
+                std::thread::yield_now();
+            } else {
+                std::thread::sleep(Duration::from_micros(20));
+            }
+        }
+    }
+
+    /// Sends new raw priorities (before α) for sampled keys; updates for items evicted meanwhile
+    /// are dropped and counted by the server.
+    pub fn update_priorities(&mut self, keys: &[ItemKey], priorities: &[f64]) -> Result<(), TransportError> {
+        assert_eq!(keys.len(), priorities.len(), "one priority per key");
+        let u: Vec<PriorityUpdate> = keys.iter().zip(priorities).map(|(&key, &priority)| PriorityUpdate { key, priority }).collect();
+        for chunk in u.chunks(1024) {
+            self.end.send_priorities(&wire::encode_priorities(chunk), self.deadline)?;
+        }
+        Ok(())
+    }
+
+    /// Publishes weights (newest only); actors stamp transitions with `w.version`, which the
+    /// server then accepts.
+    pub fn publish_weights(&mut self, w: &Weights) -> Result<(), TransportError> {
+        self.end.publish_weights(wire::weights_len(w.blob.len()), &mut |b| {
+            wire::write_weights(b, w.version, w.learner_step, w.epsilon, &w.blob)
+        })?;
+        self.version = self.version.max(w.version);
+        Ok(())
+    }
+}

@@ -1,0 +1,430 @@
+//! The serving loop: one thread owns the table and polls the transport's queues.
+//!
+//! Order of work in each round: priority updates, batch requests (a request the rate limiter
+//! cannot serve yet is held until it can or its deadline passes, then answered `TimedOut`),
+//! transitions (read only while the rate limiter allows inserts: the transport's bounded queue
+//! then pushes back on the actors, whose sends time out at their deadline). Time spent blocked
+//! is accumulated for both sides.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use common::config::Config;
+use common::wire::{self, BatchRequest, BatchStatus};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::limiter::RateLimiter;
+use crate::snapshot::{self, SnapshotError};
+use crate::stats::{ActorStats, Stats};
+use crate::table::{RejectReason, Table, TableConfig};
+use crate::transport::{ServerEnd, Transport, TransportError};
+
+/// Why the server could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Transport(#[from] TransportError),
+    /// Restoring or writing a snapshot failed.
+    #[error("snapshot: {0}")]
+    Snapshot(#[from] SnapshotError),
+    /// The server thread panicked.
+    #[error("server thread panicked")]
+    Panicked,
+}
+
+/// Where snapshots go and whether to restore from one at start.
+#[derive(Debug, Clone, Default)]
+pub struct SnapshotOptions {
+    /// Snapshot file (`<run dir>/replay/snapshot.safetensors`).
+    pub path: PathBuf,
+    /// Restore from `path` at start (an error if it is missing, corrupt or incompatible).
+    pub restore: bool,
+    /// Write a snapshot when the server stops.
+    pub on_shutdown: bool,
+}
+
+/// The table, rate limiter, RNG and counters: everything a snapshot holds.
+#[derive(Debug, Clone)]
+pub struct Core {
+    /// The table.
+    pub table: Table,
+    /// The rate limiter.
+    pub limiter: RateLimiter,
+    /// The sampling RNG.
+    pub rng: ChaCha8Rng,
+    /// Seconds inserts were held back.
+    pub insert_blocked_s: f64,
+    /// Seconds requests waited.
+    pub sample_blocked_s: f64,
+    /// Requests answered TimedOut.
+    pub sample_timeouts: u64,
+}
+
+impl Core {
+    /// An empty core for `cfg` (RNG seeded from `run.seed`).
+    pub fn new(cfg: &Config) -> Self {
+        let r = &cfg.replay;
+        Core {
+            table: Table::new(TableConfig::from_config(cfg)),
+            limiter: RateLimiter::new(r.samples_per_insert, r.min_size, r.error_buffer),
+            rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ 0x7265_706c_6179),
+            insert_blocked_s: 0.0,
+            sample_blocked_s: 0.0,
+            sample_timeouts: 0,
+        }
+    }
+
+    /// Inserts one message if the rate limiter allows (the caller checks `can_insert` first).
+    pub fn insert(&mut self, msg: &[u8]) -> Result<wire::ItemKey, RejectReason> {
+        let r = self.table.insert_message(msg, now_ms());
+        if r.is_ok() {
+            self.limiter.on_insert(1);
+        }
+        r
+    }
+
+    /// Stats as of now.
+    pub fn stats(&self, transport: &str, uptime_s: f64) -> Stats {
+        let t = &self.table;
+        let c = t.counters();
+        let (sum, min, max) = t.priority_stats();
+        let now = now_ms();
+        Stats {
+            transport: transport.to_string(),
+            uptime_s,
+            size: t.len(),
+            capacity: t.config().capacity,
+            observations: t.observations() as u64,
+            point_bytes: t.point_bytes() as u64,
+            inserts_total: c.inserts,
+            sampled_total: c.sampled,
+            batches_total: c.batches,
+            inserts_per_s: 0.0,
+            samples_per_s: 0.0,
+            target_samples_per_insert: self.limiter.samples_per_insert,
+            achieved_samples_per_insert: self.limiter.achieved_ratio(),
+            insert_blocked_s: self.insert_blocked_s,
+            sample_blocked_s: self.sample_blocked_s,
+            sample_timeouts: self.sample_timeouts,
+            priority_sum: sum,
+            priority_min: min,
+            priority_max: max,
+            beta: t.beta(),
+            mean_item_age: t.mean_age(),
+            policy_version: t.known_version(),
+            policy_version_lag: t.mean_version_lag(),
+            rejected: RejectReason::ALL.iter().map(|r| (r.name().to_string(), c.rejected[r.index()])).collect(),
+            updates_applied: c.updates_applied,
+            updates_dropped: c.updates_dropped,
+            updates_invalid: c.updates_invalid,
+            actors: c
+                .actors
+                .iter()
+                .map(|(&id, a)| {
+                    (
+                        id,
+                        ActorStats {
+                            inserts: a.inserts,
+                            rejected: a.rejected,
+                            gaps: a.gaps,
+                            missing: a.missing,
+                            restarts: a.restarts,
+                            last_seen_s_ago: now.saturating_sub(a.last_seen_ms) as f64 / 1000.0,
+                            received_this_incarnation: a.received_this_incarnation,
+                        },
+                    )
+                })
+                .collect(),
+            last_snapshot: None,
+        }
+    }
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
+/// State shared between the serving thread and its handle (stats, snapshot requests).
+#[derive(Debug, Default)]
+pub struct Shared {
+    stop: AtomicBool,
+    stats: Mutex<Stats>,
+    snapshot_request: Mutex<Option<std::sync::mpsc::Sender<Result<PathBuf, String>>>>,
+}
+
+impl Shared {
+    /// The latest stats (refreshed every 100 ms by the serving thread).
+    pub fn stats(&self) -> Stats {
+        self.stats.lock().expect("stats lock").clone()
+    }
+    /// Asks the serving thread for a snapshot and waits up to `deadline` for it.
+    pub fn request_snapshot(&self, deadline: Duration) -> Result<PathBuf, String> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        *self.snapshot_request.lock().expect("lock") = Some(tx);
+        rx.recv_timeout(deadline).map_err(|_| format!("no snapshot within {deadline:?}"))?
+    }
+    /// Asks the serving thread to stop.
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
+/// A running server (its own thread).
+#[derive(Debug)]
+pub struct Server {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<Result<Core, ServerError>>>,
+}
+
+struct Pending {
+    req: BatchRequest,
+    since: Instant,
+}
+
+impl Server {
+    /// Starts serving `transport` on a new thread. With `snapshot.restore`, the contents come from
+    /// the snapshot (refused if incompatible with `cfg`). Returns once the transport's server end
+    /// exists (so clients made afterwards find it).
+    pub fn spawn<T: Transport>(cfg: &Config, transport: T, snapshot: Option<SnapshotOptions>) -> Result<Server, ServerError> {
+        let mut core = Core::new(cfg);
+        if let Some(s) = snapshot.as_ref().filter(|s| s.restore) {
+            core = snapshot::restore(&s.path, cfg)?;
+            if cfg.replay.reset_rate_limiter_on_restore {
+                let size = core.table.len();
+                core.limiter.reset(size);
+            }
+            tracing::info!(path = %s.path.display(), size = core.table.len(), "restored replay snapshot");
+        }
+        let shared = Arc::new(Shared::default());
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let sh = shared.clone();
+        let cfg = cfg.clone();
+        let thread = std::thread::Builder::new()
+            .name("replay-server".into())
+            .spawn(move || {
+                let end = match transport.server_end() {
+                    Ok(e) => {
+                        let _ = ready_tx.send(Ok(()));
+                        e
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e.clone()));
+                        return Err(ServerError::Transport(e));
+                    }
+                };
+                serve(core, end, &cfg, &transport.describe(), &sh, snapshot)
+            })
+            .expect("spawn server thread");
+        match ready_rx.recv() {
+            Ok(Ok(())) => Ok(Server { shared, thread: Some(thread) }),
+            Ok(Err(e)) => {
+                let _ = thread.join();
+                Err(ServerError::Transport(e))
+            }
+            Err(_) => Err(ServerError::Panicked),
+        }
+    }
+
+    /// The shared state (stats, snapshot requests).
+    pub fn shared(&self) -> Arc<Shared> {
+        self.shared.clone()
+    }
+
+    /// The latest stats.
+    pub fn stats(&self) -> Stats {
+        self.shared.stats()
+    }
+
+    /// Stops the server (writing the shutdown snapshot if configured) and returns its core.
+    pub fn stop(mut self) -> Result<Core, ServerError> {
+        self.shared.request_stop();
+        self.thread.take().expect("thread").join().map_err(|_| ServerError::Panicked)?
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Some(t) = self.thread.take() {
+            self.shared.request_stop();
+            let _ = t.join();
+        }
+    }
+}
+
+fn respond(end: &mut dyn ServerEnd, id: u64, status: BatchStatus, batch: &wire::Batch, deadline: Duration) {
+    let len = if status == BatchStatus::Ok {
+        wire::batch_response_len(batch.len(), batch.max_points)
+    } else {
+        size_of::<wire::BatchResponseHeader>()
+    };
+    if let Err(e) = end.send_response(len, &mut |b| wire::write_batch_response(b, id, status, batch), deadline) {
+        tracing::warn!(error = %e, "could not deliver a batch response");
+    }
+}
+
+/// Serves until `shared` is told to stop; returns the core.
+pub fn serve<E: ServerEnd>(
+    mut core: Core,
+    mut end: E,
+    cfg: &Config,
+    transport: &str,
+    shared: &Shared,
+    snapshot: Option<SnapshotOptions>,
+) -> Result<Core, ServerError> {
+    let start = Instant::now();
+    let deadline = Duration::from_millis(cfg.replay.deadline_ms);
+    let mut pending: Option<Pending> = None;
+    let mut last_stats = Instant::now() - Duration::from_secs(1);
+    let mut last_counts = (Instant::now(), 0u64, 0u64);
+    let mut rates = (0.0, 0.0);
+    let mut last_snapshot: Option<String> = None;
+    let mut last_round = Instant::now();
+    let mut spins = 0u32;
+    while !shared.stop.load(Ordering::SeqCst) {
+        let mut busy = false;
+        let now = Instant::now();
+        let dt = now.duration_since(last_round).as_secs_f64();
+        last_round = now;
+        if let Some(v) = end.newest_weights_version()? {
+            core.table.set_known_version(v);
+        }
+        // Priority updates.
+        for _ in 0..64 {
+            let mut got = false;
+            end.recv_priorities(&mut |m| {
+                got = true;
+                match wire::decode_priorities(m) {
+                    Ok(u) => {
+                        core.table.update_priorities(&u);
+                    }
+                    Err(e) => tracing::warn!(error = %e, "malformed priority update message ignored"),
+                }
+            })?;
+            if !got {
+                break;
+            }
+            busy = true;
+        }
+        // Batch requests.
+        if pending.is_none() {
+            if let Some(m) = end.recv_request()? {
+                busy = true;
+                match BatchRequest::decode(&m) {
+                    Ok(req) => {
+                        core.table.set_known_version(req.learner_version);
+                        if req.batch_size == 0 || req.batch_size > cfg.replay.max_batch_size {
+                            respond(&mut end, req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline);
+                        } else {
+                            pending = Some(Pending { req, since: Instant::now() });
+                        }
+                    }
+                    Err(e) => tracing::warn!(error = %e, "malformed batch request ignored"),
+                }
+            }
+        }
+        if let Some(p) = &pending {
+            let b = p.req.batch_size as u64;
+            if core.limiter.can_sample(b, core.table.len()) {
+                match core.table.sample(b as usize, &mut core.rng) {
+                    Ok(batch) => {
+                        core.limiter.on_sample(b);
+                        respond(&mut end, p.req.request_id, BatchStatus::Ok, &batch, deadline);
+                    }
+                    Err(_) => respond(&mut end, p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline),
+                }
+                pending = None;
+                busy = true;
+            } else if p.since.elapsed() >= Duration::from_millis(p.req.deadline_ms as u64) {
+                core.sample_timeouts += 1;
+                respond(&mut end, p.req.request_id, BatchStatus::TimedOut, &wire::Batch::default(), deadline);
+                pending = None;
+                busy = true;
+            } else {
+                core.sample_blocked_s += dt;
+            }
+        }
+        // Transitions.
+        let mut inserted = 0;
+        while inserted < 256 {
+            if !core.limiter.can_insert(1) {
+                if end.has_transition() {
+                    core.insert_blocked_s += dt;
+                }
+                break;
+            }
+            let mut deferred: Option<Vec<u8>> = None;
+            let got = end.recv_transition(&mut |m| {
+                if core.table.unknown_version(m).is_some() {
+                    deferred = Some(m.to_vec()); // rare: look at the newest weights first
+                } else {
+                    let _ = core.insert(m);
+                }
+            })?;
+            if let Some(m) = deferred {
+                // The weights may have been published after this round's look: refresh, then judge.
+                if let Some(v) = end.newest_weights_version()? {
+                    core.table.set_known_version(v);
+                }
+                let _ = core.insert(&m);
+            }
+            if !got {
+                break;
+            }
+            inserted += 1;
+            busy = true;
+        }
+        // Snapshot requests.
+        let req = shared.snapshot_request.lock().expect("lock").take();
+        if let Some(tx) = req {
+            let r = match &snapshot {
+                Some(s) => snapshot::write(&core, cfg, &s.path).map(|()| s.path.clone()).map_err(|e| e.to_string()),
+                None => Err("this server has no snapshot path".to_string()),
+            };
+            if let Ok(p) = &r {
+                last_snapshot = Some(p.display().to_string());
+            }
+            let _ = tx.send(r);
+        }
+        if last_stats.elapsed() >= Duration::from_millis(100) {
+            last_stats = Instant::now();
+            let c = core.table.counters();
+            let el = last_counts.0.elapsed().as_secs_f64();
+            if el >= 1.0 {
+                rates = ((c.inserts - last_counts.1) as f64 / el, (c.sampled - last_counts.2) as f64 / el);
+                last_counts = (Instant::now(), c.inserts, c.sampled);
+            }
+            let mut s = core.stats(transport, start.elapsed().as_secs_f64());
+            s.inserts_per_s = rates.0;
+            s.samples_per_s = rates.1;
+            s.last_snapshot = last_snapshot.clone();
+            *shared.stats.lock().expect("stats lock") = s;
+        }
+        if busy {
+            spins = 0;
+        } else {
+            spins += 1;
+            if spins < 200 {
+                std::thread::yield_now();
+            } else {
+                std::thread::sleep(Duration::from_micros(20));
+            }
+        }
+    }
+    if let Some(p) = pending {
+        respond(&mut end, p.req.request_id, BatchStatus::ShuttingDown, &wire::Batch::default(), deadline);
+    }
+    if let Some(s) = snapshot.as_ref().filter(|s| s.on_shutdown) {
+        snapshot::write(&core, cfg, &s.path)?;
+        tracing::info!(path = %s.path.display(), size = core.table.len(), "wrote replay snapshot on shutdown");
+    }
+    let mut s = core.stats(transport, start.elapsed().as_secs_f64());
+    s.last_snapshot = last_snapshot;
+    *shared.stats.lock().expect("stats lock") = s;
+    Ok(core)
+}

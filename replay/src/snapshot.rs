@@ -1,0 +1,320 @@
+//! Snapshots: the table's contents, priorities, keys, counters, rate limiter and RNG in one
+//! safetensors file (tensors readable from Python; small state as JSON in the metadata).
+//!
+//! Writing is atomic: the file is written next to the target under a temporary name, read back
+//! and checksummed, fsynced, then renamed over the target — a failed or corrupt write never
+//! replaces a good snapshot. Restoring checks the format, the checksum and that the snapshot's
+//! shape-defining config (capacity, `cloud.max_points`, actions, wire version) matches the run's,
+//! and otherwise refuses with a list of what differs.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use common::config::Config;
+use half::f16;
+use rand_chacha::ChaCha8Rng;
+use rand::SeedableRng;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::limiter::RateLimiter;
+use crate::server::Core;
+use crate::table::{Item, Table, TableConfig, TableCounters};
+
+const FORMAT: &str = "pointseek-replay-snapshot-v1";
+
+/// Why a snapshot could not be written or restored.
+#[derive(Debug, thiserror::Error)]
+pub enum SnapshotError {
+    /// File system error.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The file is not a valid snapshot (not safetensors, missing tensor, bad checksum).
+    #[error("{path} is not a valid replay snapshot: {message}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The snapshot was made with a config whose shapes differ from this run's.
+    #[error("{path} was written with an incompatible config:\n{}", .diff.join("\n"))]
+    Incompatible {
+        /// The file.
+        path: PathBuf,
+        /// One line per differing field: `field: snapshot X, config Y`.
+        diff: Vec<String>,
+    },
+}
+
+/// The config fields that define a snapshot's shapes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Compat {
+    #[serde(rename = "replay.capacity")]
+    capacity: u64,
+    #[serde(rename = "cloud.max_points")]
+    max_points: usize,
+    num_actions: u32,
+    wire_version: u32,
+}
+
+impl Compat {
+    fn of(cfg: &Config) -> Self {
+        Compat {
+            capacity: cfg.replay.capacity,
+            max_points: cfg.cloud.max_points,
+            num_actions: common::wire::NUM_ACTIONS,
+            wire_version: common::wire::WIRE_VERSION,
+        }
+    }
+    fn diff(&self, other: &Compat) -> Vec<String> {
+        let a = serde_json::to_value(self).expect("json");
+        let b = serde_json::to_value(other).expect("json");
+        let (a, b) = (a.as_object().expect("object"), b.as_object().expect("object"));
+        a.iter().filter(|(k, v)| b.get(*k) != Some(v)).map(|(k, v)| format!("  {k}: snapshot {v}, config {}", b[k])).collect()
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct State {
+    counters: TableCounters,
+    limiter: RateLimiter,
+    known_version: u64,
+    size: u64,
+    rng_seed: Vec<u8>,
+    rng_stream: u64,
+    rng_word_pos: String,
+    insert_blocked_s: f64,
+    sample_blocked_s: f64,
+    sample_timeouts: u64,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SnapshotError + '_ {
+    move |source| SnapshotError::Io { path: path.to_path_buf(), source }
+}
+
+fn corrupt(path: &Path, message: impl std::fmt::Display) -> SnapshotError {
+    SnapshotError::Corrupt { path: path.to_path_buf(), message: message.to_string() }
+}
+
+/// Writes `core` to `path` atomically.
+pub fn write(core: &Core, cfg: &Config, path: &Path) -> Result<(), SnapshotError> {
+    let t = &core.table;
+    let cap = t.cfg.capacity as usize;
+    let mut occ = vec![0u8; cap];
+    let mut generation = vec![0u64; cap];
+    let mut obs = vec![0u32; cap];
+    let mut next_obs = vec![0u32; cap];
+    let mut action = vec![0u32; cap];
+    let mut done = vec![0u8; cap];
+    let mut ret = vec![0f32; cap];
+    let mut disc = vec![0f32; cap];
+    let mut version = vec![0u64; cap];
+    let mut actor = vec![0u32; cap];
+    let mut priority = vec![0f64; cap];
+    for (i, it) in t.items.iter().enumerate() {
+        if let Some(it) = it {
+            occ[i] = 1;
+            generation[i] = it.generation;
+            obs[i] = it.obs;
+            next_obs[i] = it.next_obs;
+            action[i] = it.action;
+            done[i] = it.done as u8;
+            ret[i] = it.n_step_return;
+            disc[i] = it.discount;
+            version[i] = it.policy_version;
+            actor[i] = it.actor_id;
+            priority[i] = it.priority;
+        }
+    }
+    let slots = t.obs.num_points.len();
+    let n = t.obs.n;
+    let points: &[u8] = bytemuck::cast_slice(&t.obs.points);
+    let tensors: Vec<(&str, Dtype, Vec<usize>, &[u8])> = vec![
+        ("points", Dtype::F16, vec![slots, n, 3], points),
+        ("obs_num_points", Dtype::U32, vec![slots], bytemuck::cast_slice(&t.obs.num_points)),
+        ("occupied", Dtype::U8, vec![cap], &occ),
+        ("generation", Dtype::U64, vec![cap], bytemuck::cast_slice(&generation)),
+        ("obs", Dtype::U32, vec![cap], bytemuck::cast_slice(&obs)),
+        ("next_obs", Dtype::U32, vec![cap], bytemuck::cast_slice(&next_obs)),
+        ("action", Dtype::U32, vec![cap], bytemuck::cast_slice(&action)),
+        ("done", Dtype::U8, vec![cap], &done),
+        ("n_step_return", Dtype::F32, vec![cap], bytemuck::cast_slice(&ret)),
+        ("discount", Dtype::F32, vec![cap], bytemuck::cast_slice(&disc)),
+        ("policy_version", Dtype::U64, vec![cap], bytemuck::cast_slice(&version)),
+        ("actor_id", Dtype::U32, vec![cap], bytemuck::cast_slice(&actor)),
+        ("priority", Dtype::F64, vec![cap], bytemuck::cast_slice(&priority)),
+    ];
+    let mut crc = crc32fast::Hasher::new();
+    let mut views = Vec::new();
+    for (name, dt, shape, data) in &tensors {
+        crc.update(name.as_bytes());
+        crc.update(data);
+        views.push((name.to_string(), TensorView::new(*dt, shape.clone(), data).map_err(|e| corrupt(path, format!("{name}: {e}")))?));
+    }
+    let state = State {
+        counters: t.counters.clone(),
+        limiter: core.limiter.clone(),
+        known_version: t.known_version,
+        size: t.size,
+        rng_seed: core.rng.get_seed().to_vec(),
+        rng_stream: core.rng.get_stream(),
+        rng_word_pos: core.rng.get_word_pos().to_string(),
+        insert_blocked_s: core.insert_blocked_s,
+        sample_blocked_s: core.sample_blocked_s,
+        sample_timeouts: core.sample_timeouts,
+    };
+    let meta: HashMap<String, String> = [
+        ("format".to_string(), FORMAT.to_string()),
+        ("compat".to_string(), serde_json::to_string(&Compat::of(cfg)).expect("json")),
+        ("table_config".to_string(), serde_json::to_string(&t.cfg).expect("json")),
+        ("state".to_string(), serde_json::to_string(&state).expect("json")),
+        ("crc32".to_string(), crc.finalize().to_string()),
+    ]
+    .into_iter()
+    .collect();
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
+        std::process::id()
+    ));
+    let bytes = safetensors::tensor::serialize(views, Some(meta)).map_err(|e| corrupt(path, e))?;
+    drop(tensors);
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
+        f.write_all(&bytes).map_err(io(&tmp))?;
+        f.sync_all().map_err(io(&tmp))?;
+    }
+    // Read back and verify before replacing the previous snapshot.
+    let check = std::fs::read(&tmp).map_err(io(&tmp)).and_then(|b| verify(&b, &tmp).map(|_| ()));
+    if let Err(e) = check {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+fn verify<'a>(bytes: &'a [u8], path: &Path) -> Result<SafeTensors<'a>, SnapshotError> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| corrupt(path, e))?;
+    let (_, md) = SafeTensors::read_metadata(bytes).map_err(|e| corrupt(path, e))?;
+    let meta = md.metadata().clone().unwrap_or_default();
+    if meta.get("format").map(String::as_str) != Some(FORMAT) {
+        return Err(corrupt(path, format!("format is {:?}, expected {FORMAT}", meta.get("format"))));
+    }
+    let want: u32 = meta.get("crc32").and_then(|s| s.parse().ok()).ok_or_else(|| corrupt(path, "no crc32 in metadata"))?;
+    let mut crc = crc32fast::Hasher::new();
+    for name in ["points", "obs_num_points", "occupied", "generation", "obs", "next_obs", "action", "done", "n_step_return", "discount", "policy_version", "actor_id", "priority"] {
+        let t = st.tensor(name).map_err(|e| corrupt(path, format!("tensor {name}: {e}")))?;
+        crc.update(name.as_bytes());
+        crc.update(t.data());
+    }
+    if crc.finalize() != want {
+        return Err(corrupt(path, "checksum mismatch"));
+    }
+    Ok(st)
+}
+
+fn vec_of<T: bytemuck::Pod>(st: &SafeTensors<'_>, name: &str, len: usize, path: &Path) -> Result<Vec<T>, SnapshotError> {
+    let t = st.tensor(name).map_err(|e| corrupt(path, format!("tensor {name}: {e}")))?;
+    let d = t.data();
+    if d.len() != len * size_of::<T>() {
+        return Err(corrupt(path, format!("tensor {name} has {} bytes, expected {}", d.len(), len * size_of::<T>())));
+    }
+    let mut v = vec![T::zeroed(); len];
+    bytemuck::cast_slice_mut::<T, u8>(&mut v).copy_from_slice(d);
+    Ok(v)
+}
+
+/// Restores a core from `path`, refusing a snapshot from an incompatible config. Sampling
+/// parameters (α, β schedule, prioritized) come from `cfg`; the rate limiter's counters from the
+/// snapshot (the server resets them unless configured otherwise).
+pub fn restore(path: &Path, cfg: &Config) -> Result<Core, SnapshotError> {
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    let st = verify(&bytes, path)?;
+    let (_, md) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(path, e))?;
+    let meta = md.metadata().clone().unwrap_or_default();
+    let get = |k: &str| meta.get(k).ok_or_else(|| corrupt(path, format!("metadata {k} missing")));
+    let compat: Compat = serde_json::from_str(get("compat")?).map_err(|e| corrupt(path, format!("compat: {e}")))?;
+    let diff = compat.diff(&Compat::of(cfg));
+    if !diff.is_empty() {
+        return Err(SnapshotError::Incompatible { path: path.to_path_buf(), diff });
+    }
+    let state: State = serde_json::from_str(get("state")?).map_err(|e| corrupt(path, format!("state: {e}")))?;
+    let tcfg = TableConfig::from_config(cfg);
+    let cap = tcfg.capacity as usize;
+    let n = tcfg.max_points;
+    let mut core = Core::new(cfg);
+    let mut table = Table::new(tcfg);
+    let npts = st.tensor("obs_num_points").map_err(|e| corrupt(path, e))?.shape().first().copied().unwrap_or(0);
+    let points: Vec<u16> = vec_of(&st, "points", npts * n * 3, path)?;
+    table.obs.points = points.into_iter().map(f16::from_bits).collect();
+    table.obs.num_points = vec_of(&st, "obs_num_points", npts, path)?;
+    table.obs.refs = vec![0; npts];
+    let occ: Vec<u8> = vec_of(&st, "occupied", cap, path)?;
+    let generation: Vec<u64> = vec_of(&st, "generation", cap, path)?;
+    let obs: Vec<u32> = vec_of(&st, "obs", cap, path)?;
+    let next_obs: Vec<u32> = vec_of(&st, "next_obs", cap, path)?;
+    let action: Vec<u32> = vec_of(&st, "action", cap, path)?;
+    let done: Vec<u8> = vec_of(&st, "done", cap, path)?;
+    let ret: Vec<f32> = vec_of(&st, "n_step_return", cap, path)?;
+    let disc: Vec<f32> = vec_of(&st, "discount", cap, path)?;
+    let version: Vec<u64> = vec_of(&st, "policy_version", cap, path)?;
+    let actor: Vec<u32> = vec_of(&st, "actor_id", cap, path)?;
+    let priority: Vec<f64> = vec_of(&st, "priority", cap, path)?;
+    // Re-insert in generation order so every derived structure is rebuilt exactly.
+    let mut order: Vec<usize> = (0..cap).filter(|&i| occ[i] == 1).collect();
+    order.sort_by_key(|&i| generation[i]);
+    for i in order {
+        if obs[i] as usize >= npts || next_obs[i] as usize >= npts || generation[i] as usize % cap != i {
+            return Err(corrupt(path, format!("item in slot {i} references missing data")));
+        }
+        if !priority[i].is_finite() || priority[i] < 0.0 {
+            return Err(corrupt(path, format!("item in slot {i} has priority {}", priority[i])));
+        }
+        table.obs.refs[obs[i] as usize] += 1;
+        table.obs.refs[next_obs[i] as usize] += 1;
+        table.put(Item {
+            generation: generation[i],
+            obs: obs[i],
+            next_obs: next_obs[i],
+            action: action[i],
+            done: done[i] != 0,
+            n_step_return: ret[i],
+            discount: disc[i],
+            policy_version: version[i],
+            actor_id: actor[i],
+            priority: priority[i],
+        });
+    }
+    // `put` counted evictions of nothing and inserts as generations: restore the true counters.
+    table.obs.free = (0..npts as u32).rev().filter(|&s| table.obs.refs[s as usize] == 0).collect();
+    table.counters = state.counters;
+    table.known_version = state.known_version;
+    table.streams = HashMap::new();
+    if table.size != state.size {
+        return Err(corrupt(path, format!("{} items present, state says {}", table.size, state.size)));
+    }
+    let seed: [u8; 32] = state.rng_seed.as_slice().try_into().map_err(|_| corrupt(path, "rng seed length"))?;
+    let mut rng = ChaCha8Rng::from_seed(seed);
+    rng.set_stream(state.rng_stream);
+    rng.set_word_pos(state.rng_word_pos.parse().map_err(|_| corrupt(path, "rng word position"))?);
+    core.table = table;
+    core.limiter = RateLimiter { samples_per_insert: cfg.replay.samples_per_insert, min_size: cfg.replay.min_size, error_buffer: cfg.replay.error_buffer, ..state.limiter };
+    core.rng = rng;
+    core.insert_blocked_s = state.insert_blocked_s;
+    core.sample_blocked_s = state.sample_blocked_s;
+    core.sample_timeouts = state.sample_timeouts;
+    Ok(core)
+}

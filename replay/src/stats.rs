@@ -1,0 +1,160 @@
+//! What the server reports: the stats snapshot, rendered as text, JSON or Prometheus.
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+
+use serde::{Deserialize, Serialize};
+
+/// Per-actor view.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorStats {
+    /// Transitions stored.
+    pub inserts: u64,
+    /// Transitions rejected.
+    pub rejected: u64,
+    /// Gaps in the transition numbering (lost messages).
+    pub gaps: u64,
+    /// Transitions missing in gaps.
+    pub missing: u64,
+    /// Restarts (new incarnations).
+    pub restarts: u64,
+    /// Seconds since the last message.
+    pub last_seen_s_ago: f64,
+    /// Messages received from the current incarnation.
+    pub received_this_incarnation: u64,
+}
+
+/// One stats snapshot (what `replay stats --json` prints).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    /// Transport in use.
+    pub transport: String,
+    /// Seconds since the server started.
+    pub uptime_s: f64,
+    /// Items held.
+    pub size: u64,
+    /// Capacity.
+    pub capacity: u64,
+    /// Observations held (deduplicated).
+    pub observations: u64,
+    /// Bytes of point storage.
+    pub point_bytes: u64,
+    /// Inserts ever.
+    pub inserts_total: u64,
+    /// Sampled items ever.
+    pub sampled_total: u64,
+    /// Batches served.
+    pub batches_total: u64,
+    /// Inserts per second (last interval).
+    pub inserts_per_s: f64,
+    /// Sampled items per second (last interval).
+    pub samples_per_s: f64,
+    /// Target samples per insert.
+    pub target_samples_per_insert: f64,
+    /// Achieved samples per insert since the rate limiter's last reset.
+    pub achieved_samples_per_insert: f64,
+    /// Seconds inserts were held back by the rate limiter.
+    pub insert_blocked_s: f64,
+    /// Seconds batch requests waited for the rate limiter.
+    pub sample_blocked_s: f64,
+    /// Batch requests answered TimedOut.
+    pub sample_timeouts: u64,
+    /// Sum of priorities (after α).
+    pub priority_sum: f64,
+    /// Min priority (after α).
+    pub priority_min: f64,
+    /// Max priority (after α).
+    pub priority_max: f64,
+    /// Current IS exponent β.
+    pub beta: f64,
+    /// Mean item age, in inserts.
+    pub mean_item_age: f64,
+    /// Newest known policy version.
+    pub policy_version: u64,
+    /// Known version minus mean stored version.
+    pub policy_version_lag: f64,
+    /// Rejected transitions by reason.
+    pub rejected: BTreeMap<String, u64>,
+    /// Priority updates applied.
+    pub updates_applied: u64,
+    /// Priority updates dropped (item evicted).
+    pub updates_dropped: u64,
+    /// Priority updates invalid.
+    pub updates_invalid: u64,
+    /// Per actor id.
+    pub actors: BTreeMap<u32, ActorStats>,
+    /// Last snapshot written (path), if any.
+    pub last_snapshot: Option<String>,
+}
+
+impl Stats {
+    /// Total rejected.
+    pub fn rejected_total(&self) -> u64 {
+        self.rejected.values().sum()
+    }
+
+    /// Human-readable table.
+    pub fn render_text(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(s, "replay server ({}), up {:.0} s", self.transport, self.uptime_s);
+        let _ = writeln!(s, "  size               {} / {} ({} observations, {:.1} MiB points)", self.size, self.capacity, self.observations, self.point_bytes as f64 / 1048576.0);
+        let _ = writeln!(s, "  inserts/s          {:.1}   (total {})", self.inserts_per_s, self.inserts_total);
+        let _ = writeln!(s, "  samples/s          {:.1}   (total {}, {} batches)", self.samples_per_s, self.sampled_total, self.batches_total);
+        let _ = writeln!(s, "  samples/insert     {:.3} achieved, {:.3} target", self.achieved_samples_per_insert, self.target_samples_per_insert);
+        let _ = writeln!(s, "  blocked            insert {:.2} s, sample {:.2} s ({} timeouts)", self.insert_blocked_s, self.sample_blocked_s, self.sample_timeouts);
+        let _ = writeln!(s, "  priority (^α)      sum {:.4} min {:.4} max {:.4}, β {:.3}", self.priority_sum, self.priority_min, self.priority_max, self.beta);
+        let _ = writeln!(s, "  item age           {:.1} inserts; policy v{} lag {:.2}", self.mean_item_age, self.policy_version, self.policy_version_lag);
+        let _ = writeln!(s, "  rejected           {} {:?}", self.rejected_total(), self.rejected.iter().filter(|(_, v)| **v > 0).collect::<BTreeMap<_, _>>());
+        let _ = writeln!(s, "  priority updates   {} applied, {} dropped (evicted), {} invalid", self.updates_applied, self.updates_dropped, self.updates_invalid);
+        for (id, a) in &self.actors {
+            let _ = writeln!(
+                s,
+                "  actor {id:<4} inserts {:<9} rejected {:<6} gaps {} (missing {}) restarts {} last seen {:.1} s ago",
+                a.inserts, a.rejected, a.gaps, a.missing, a.restarts, a.last_seen_s_ago
+            );
+        }
+        if let Some(p) = &self.last_snapshot {
+            let _ = writeln!(s, "  last snapshot      {p}");
+        }
+        s
+    }
+
+    /// Prometheus text exposition format.
+    pub fn render_prometheus(&self) -> String {
+        let mut s = String::new();
+        let mut g = |name: &str, help: &str, v: f64| {
+            let _ = writeln!(s, "# HELP pointseek_replay_{name} {help}\n# TYPE pointseek_replay_{name} gauge\npointseek_replay_{name} {v}");
+        };
+        g("size", "Items held", self.size as f64);
+        g("capacity", "Capacity", self.capacity as f64);
+        g("observations", "Observations held", self.observations as f64);
+        g("inserts_total", "Inserts ever", self.inserts_total as f64);
+        g("sampled_total", "Sampled items ever", self.sampled_total as f64);
+        g("inserts_per_second", "Inserts per second", self.inserts_per_s);
+        g("samples_per_second", "Sampled items per second", self.samples_per_s);
+        g("samples_per_insert_target", "Target samples per insert", self.target_samples_per_insert);
+        g("samples_per_insert_achieved", "Achieved samples per insert", self.achieved_samples_per_insert);
+        g("insert_blocked_seconds", "Seconds inserts were held back", self.insert_blocked_s);
+        g("sample_blocked_seconds", "Seconds batch requests waited", self.sample_blocked_s);
+        g("priority_sum", "Sum of priorities after alpha", self.priority_sum);
+        g("priority_min", "Min priority after alpha", self.priority_min);
+        g("priority_max", "Max priority after alpha", self.priority_max);
+        g("mean_item_age", "Mean item age in inserts", self.mean_item_age);
+        g("policy_version_lag", "Known policy version minus mean stored version", self.policy_version_lag);
+        g("priority_updates_dropped", "Priority updates for evicted items", self.updates_dropped as f64);
+        g("priority_updates_applied", "Priority updates applied", self.updates_applied as f64);
+        let _ = writeln!(s, "# HELP pointseek_replay_rejected Rejected transitions by reason\n# TYPE pointseek_replay_rejected counter");
+        for (r, v) in &self.rejected {
+            let _ = writeln!(s, "pointseek_replay_rejected{{reason=\"{r}\"}} {v}");
+        }
+        let _ = writeln!(s, "# HELP pointseek_replay_actor_inserts Inserts per actor\n# TYPE pointseek_replay_actor_inserts counter");
+        for (id, a) in &self.actors {
+            let _ = writeln!(s, "pointseek_replay_actor_inserts{{actor=\"{id}\"}} {}", a.inserts);
+        }
+        let _ = writeln!(s, "# HELP pointseek_replay_actor_last_seen_seconds Seconds since the actor's last message\n# TYPE pointseek_replay_actor_last_seen_seconds gauge");
+        for (id, a) in &self.actors {
+            let _ = writeln!(s, "pointseek_replay_actor_last_seen_seconds{{actor=\"{id}\"}} {}", a.last_seen_s_ago);
+        }
+        s
+    }
+}

@@ -1,0 +1,115 @@
+//! Sum-tree (with min and max) over a fixed number of leaves, for proportional sampling.
+//!
+//! Every internal node is recomputed from its two children after a leaf changes, so the tree's
+//! contents are a pure function of the leaves: a restored table samples exactly like the original.
+
+/// Sum, min and max over `capacity` non-negative leaves. Empty leaves hold 0 and are ignored by
+/// min/max (they hold +inf / -inf there).
+#[derive(Debug, Clone)]
+pub struct SumTree {
+    size: usize,
+    sum: Vec<f64>,
+    min: Vec<f64>,
+    max: Vec<f64>,
+}
+
+impl SumTree {
+    /// A tree of `capacity` empty leaves.
+    pub fn new(capacity: usize) -> Self {
+        let size = capacity.max(1).next_power_of_two();
+        SumTree {
+            size,
+            sum: vec![0.0; 2 * size],
+            min: vec![f64::INFINITY; 2 * size],
+            max: vec![f64::NEG_INFINITY; 2 * size],
+        }
+    }
+
+    /// Sets leaf `i` (`None`: empty).
+    pub fn set(&mut self, i: usize, value: Option<f64>) {
+        let mut n = self.size + i;
+        match value {
+            Some(v) => {
+                debug_assert!(v.is_finite() && v >= 0.0);
+                self.sum[n] = v;
+                self.min[n] = v;
+                self.max[n] = v;
+            }
+            None => {
+                self.sum[n] = 0.0;
+                self.min[n] = f64::INFINITY;
+                self.max[n] = f64::NEG_INFINITY;
+            }
+        }
+        while n > 1 {
+            n /= 2;
+            self.sum[n] = self.sum[2 * n] + self.sum[2 * n + 1];
+            self.min[n] = self.min[2 * n].min(self.min[2 * n + 1]);
+            self.max[n] = self.max[2 * n].max(self.max[2 * n + 1]);
+        }
+    }
+
+    /// Leaf `i`'s value (0 when empty).
+    pub fn get(&self, i: usize) -> f64 {
+        self.sum[self.size + i]
+    }
+
+    /// Sum of all leaves.
+    pub fn total(&self) -> f64 {
+        self.sum[1]
+    }
+
+    /// Smallest non-empty leaf (+inf when empty).
+    pub fn min(&self) -> f64 {
+        self.min[1]
+    }
+
+    /// Largest non-empty leaf (-inf when empty).
+    pub fn max(&self) -> f64 {
+        self.max[1]
+    }
+
+    /// The leaf where the prefix sum crosses `mass` (`0 <= mass < total`); never an empty leaf
+    /// when the total is positive.
+    pub fn find(&self, mut mass: f64) -> usize {
+        let mut n = 1;
+        while n < self.size {
+            let left = self.sum[2 * n];
+            if mass < left || self.sum[2 * n + 1] <= 0.0 {
+                n *= 2;
+                if mass >= left {
+                    // Rounding put us past the left subtree while the right one is empty.
+                    mass = left * (1.0 - f64::EPSILON);
+                }
+            } else {
+                mass -= left;
+                n = 2 * n + 1;
+            }
+        }
+        n - self.size
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sums_and_finds() {
+        let mut t = SumTree::new(5);
+        for (i, v) in [1.0, 2.0, 0.0, 3.0].iter().enumerate() {
+            t.set(i, Some(*v));
+        }
+        assert_eq!(t.total(), 6.0);
+        assert_eq!(t.min(), 0.0);
+        assert_eq!(t.max(), 3.0);
+        assert_eq!(t.find(0.5), 0);
+        assert_eq!(t.find(1.5), 1);
+        assert_eq!(t.find(3.5), 3);
+        assert_eq!(t.find(5.999), 3);
+        t.set(3, None);
+        assert_eq!(t.total(), 3.0);
+        assert_eq!(t.max(), 2.0);
+        assert_eq!(t.find(2.9999999), 1);
+    }
+}

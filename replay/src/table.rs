@@ -1,0 +1,617 @@
+//! The table: fixed-capacity FIFO storage of transitions, deduplicated observation store,
+//! validation, prioritized (sum-tree) or uniform sampling, and priority updates by key+generation.
+
+use std::collections::{HashMap, VecDeque};
+
+use common::config::Config;
+use common::wire::{
+    self, Batch, ItemKey, NUM_ACTIONS, OBS_WINDOW, ObsView, PriorityUpdate, TransitionHeader, WireError,
+};
+use half::f16;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::sumtree::SumTree;
+
+/// What the table needs from the run's config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TableConfig {
+    /// Items held before FIFO eviction.
+    pub capacity: u64,
+    /// Point slots per cloud.
+    pub max_points: usize,
+    /// Proportional sampling (false: uniform).
+    pub prioritized: bool,
+    /// Priority exponent α.
+    pub priority_exponent: f64,
+    /// β at the start of training.
+    pub is_beta_start: f64,
+    /// β at the end of training.
+    pub is_beta_end: f64,
+    /// Inserts over which β is annealed.
+    pub beta_anneal_inserts: u64,
+    /// Priority of a transition sent without one.
+    pub default_priority: f64,
+    /// Largest |coordinate| accepted.
+    pub max_abs_coord: f32,
+    /// Largest batch.
+    pub max_batch_size: u32,
+}
+
+impl TableConfig {
+    /// Derived from the full config (β annealing uses `rainbow.episodes × env.episode_steps`
+    /// unless `replay.beta_anneal_inserts` is set).
+    pub fn from_config(cfg: &Config) -> Self {
+        let r = &cfg.replay;
+        TableConfig {
+            capacity: r.capacity,
+            max_points: cfg.cloud.max_points,
+            prioritized: r.prioritized,
+            priority_exponent: r.priority_exponent,
+            is_beta_start: r.is_beta_start,
+            is_beta_end: r.is_beta_end,
+            beta_anneal_inserts: if r.beta_anneal_inserts > 0 {
+                r.beta_anneal_inserts
+            } else {
+                (cfg.rainbow.episodes * cfg.env.episode_steps as u64).max(1)
+            },
+            default_priority: r.default_priority,
+            max_abs_coord: r.max_abs_coord,
+            max_batch_size: r.max_batch_size,
+        }
+    }
+}
+
+/// Why a transition was rejected (each is counted separately).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, thiserror::Error)]
+pub enum RejectReason {
+    /// The message could not be decoded (truncated, wrong magic, bad counts).
+    #[error("malformed message")]
+    Malformed,
+    /// The message was written by another wire version.
+    #[error("unknown wire version")]
+    WireVersion,
+    /// `max_points` differs from the server's `cloud.max_points`.
+    #[error("wrong cloud shape")]
+    Shape,
+    /// A NaN or infinite value (coordinates, return, discount, priority).
+    #[error("NaN or infinite value")]
+    NonFinite,
+    /// A coordinate beyond `replay.max_abs_coord`.
+    #[error("coordinate out of range")]
+    CoordinateRange,
+    /// Action index ≥ the number of actions.
+    #[error("action out of range")]
+    ActionRange,
+    /// Discount outside [0, 1].
+    #[error("discount out of range")]
+    DiscountRange,
+    /// Negative-zero/NaN-free but otherwise invalid flags (done not 0/1).
+    #[error("invalid done flag")]
+    BadFlag,
+    /// A policy version newer than any the learner has published.
+    #[error("unknown policy version")]
+    UnknownPolicyVersion,
+    /// The transition references an observation the server does not hold for this stream
+    /// (never sent, rejected, or older than the observation window).
+    #[error("unknown observation")]
+    UnknownObservation,
+    /// A transition number at or below one already seen on this stream (replayed message).
+    #[error("out-of-order or duplicate transition")]
+    OutOfOrder,
+}
+
+impl RejectReason {
+    /// Every reason, in the order of [`RejectReason::index`].
+    pub const ALL: [RejectReason; 11] = [
+        RejectReason::Malformed,
+        RejectReason::WireVersion,
+        RejectReason::Shape,
+        RejectReason::NonFinite,
+        RejectReason::CoordinateRange,
+        RejectReason::ActionRange,
+        RejectReason::DiscountRange,
+        RejectReason::BadFlag,
+        RejectReason::UnknownPolicyVersion,
+        RejectReason::UnknownObservation,
+        RejectReason::OutOfOrder,
+    ];
+    /// Position in [`RejectReason::ALL`].
+    pub fn index(self) -> usize {
+        RejectReason::ALL.iter().position(|&r| r == self).expect("listed")
+    }
+    /// snake_case name (stats keys, Prometheus labels).
+    pub fn name(self) -> &'static str {
+        match self {
+            RejectReason::Malformed => "malformed",
+            RejectReason::WireVersion => "wire_version",
+            RejectReason::Shape => "shape",
+            RejectReason::NonFinite => "non_finite",
+            RejectReason::CoordinateRange => "coordinate_range",
+            RejectReason::ActionRange => "action_range",
+            RejectReason::DiscountRange => "discount_range",
+            RejectReason::BadFlag => "bad_flag",
+            RejectReason::UnknownPolicyVersion => "unknown_policy_version",
+            RejectReason::UnknownObservation => "unknown_observation",
+            RejectReason::OutOfOrder => "out_of_order",
+        }
+    }
+}
+
+/// Why a sample could not be drawn.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SampleError {
+    /// The table is empty.
+    #[error("table is empty")]
+    Empty,
+    /// Batch size 0 or above `replay.max_batch_size`.
+    #[error("batch size {0} not in 1..={1}")]
+    BatchSize(usize, u32),
+}
+
+/// Point-cloud storage shared by transitions: f16 points, reference counted.
+#[derive(Debug, Clone)]
+pub(crate) struct ObsStore {
+    pub(crate) n: usize,
+    pub(crate) points: Vec<f16>,
+    pub(crate) num_points: Vec<u32>,
+    pub(crate) refs: Vec<u32>,
+    pub(crate) free: Vec<u32>,
+}
+
+impl ObsStore {
+    fn new(n: usize) -> Self {
+        ObsStore { n, points: Vec::new(), num_points: Vec::new(), refs: Vec::new(), free: Vec::new() }
+    }
+    fn alloc(&mut self, obs: &ObsView<'_>) -> u32 {
+        let slot = match self.free.pop() {
+            Some(s) => s,
+            None => {
+                self.points.resize(self.points.len() + self.n * 3, f16::ZERO);
+                self.num_points.push(0);
+                self.refs.push(0);
+                (self.refs.len() - 1) as u32
+            }
+        };
+        let s = slot as usize;
+        let dst = &mut self.points[s * self.n * 3..(s + 1) * self.n * 3];
+        let k = obs.num_points as usize * 3;
+        for (d, v) in dst[..k].iter_mut().zip(obs.coords()) {
+            *d = f16::from_f32(v);
+        }
+        dst[k..].fill(f16::ZERO);
+        self.num_points[s] = obs.num_points;
+        self.refs[s] = 1;
+        slot
+    }
+    fn incref(&mut self, s: u32) {
+        self.refs[s as usize] += 1;
+    }
+    fn decref(&mut self, s: u32) {
+        let r = &mut self.refs[s as usize];
+        *r -= 1;
+        if *r == 0 {
+            self.free.push(s);
+        }
+    }
+    /// Observations currently held.
+    pub(crate) fn live(&self) -> usize {
+        self.refs.len() - self.free.len()
+    }
+    fn write_f32(&self, s: u32, out: &mut [f32]) {
+        let s = s as usize;
+        for (o, v) in out.iter_mut().zip(&self.points[s * self.n * 3..(s + 1) * self.n * 3]) {
+            *o = v.to_f32();
+        }
+    }
+}
+
+/// A stored transition (observations by slot in the [`ObsStore`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Item {
+    pub(crate) generation: u64,
+    pub(crate) obs: u32,
+    pub(crate) next_obs: u32,
+    pub(crate) action: u32,
+    pub(crate) done: bool,
+    pub(crate) n_step_return: f32,
+    pub(crate) discount: f32,
+    pub(crate) policy_version: u64,
+    pub(crate) actor_id: u32,
+    pub(crate) priority: f64,
+}
+
+/// One actor's observation stream (one per actor id; a new incarnation replaces it).
+#[derive(Debug, Clone)]
+pub(crate) struct Stream {
+    pub(crate) incarnation: u64,
+    pub(crate) next_seq: u64,
+    pub(crate) window: VecDeque<(u64, u32)>,
+}
+
+/// Per-actor counters.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorCounters {
+    /// Transitions stored.
+    pub inserts: u64,
+    /// Transitions rejected.
+    pub rejected: u64,
+    /// Gaps in the transition numbering (lost messages, e.g. a publisher killed mid-send).
+    pub gaps: u64,
+    /// Transitions missing in those gaps.
+    pub missing: u64,
+    /// Restarts seen (new incarnations).
+    pub restarts: u64,
+    /// Last message, milliseconds since the Unix epoch.
+    pub last_seen_ms: u64,
+    /// Current incarnation.
+    pub incarnation: u64,
+    /// Messages received on the current incarnation (stored or rejected).
+    pub received_this_incarnation: u64,
+}
+
+/// Counters of the table (persisted in snapshots).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TableCounters {
+    /// Transitions stored, ever (= next generation).
+    pub inserts: u64,
+    /// Transitions rejected, by [`RejectReason::index`].
+    pub rejected: Vec<u64>,
+    /// Items sampled, ever.
+    pub sampled: u64,
+    /// Batches served.
+    pub batches: u64,
+    /// Priority updates applied.
+    pub updates_applied: u64,
+    /// Priority updates dropped because their item was evicted (generation mismatch).
+    pub updates_dropped: u64,
+    /// Priority updates refused as invalid (NaN, negative, slot out of range).
+    pub updates_invalid: u64,
+    /// Items evicted (FIFO).
+    pub evicted: u64,
+    /// Per actor id.
+    pub actors: HashMap<u32, ActorCounters>,
+}
+
+/// The replay table. Not thread-safe by itself: the server owns it on one thread.
+#[derive(Debug, Clone)]
+pub struct Table {
+    pub(crate) cfg: TableConfig,
+    pub(crate) items: Vec<Option<Item>>,
+    pub(crate) tree: SumTree,
+    pub(crate) obs: ObsStore,
+    pub(crate) streams: HashMap<u32, Stream>,
+    pub(crate) size: u64,
+    pub(crate) counters: TableCounters,
+    pub(crate) known_version: u64,
+    pub(crate) sum_generation: u128,
+    pub(crate) sum_version: u128,
+}
+
+impl Table {
+    /// An empty table.
+    pub fn new(cfg: TableConfig) -> Self {
+        let cap = cfg.capacity as usize;
+        Table {
+            items: vec![None; cap],
+            tree: SumTree::new(cap),
+            obs: ObsStore::new(cfg.max_points),
+            streams: HashMap::new(),
+            size: 0,
+            counters: TableCounters { rejected: vec![0; RejectReason::ALL.len()], ..Default::default() },
+            known_version: 0,
+            sum_generation: 0,
+            sum_version: 0,
+            cfg,
+        }
+    }
+
+    /// The config.
+    pub fn config(&self) -> &TableConfig {
+        &self.cfg
+    }
+    /// Items held.
+    pub fn len(&self) -> u64 {
+        self.size
+    }
+    /// Whether the table is empty.
+    pub fn is_empty(&self) -> bool {
+        self.size == 0
+    }
+    /// Counters.
+    pub fn counters(&self) -> &TableCounters {
+        &self.counters
+    }
+    /// Observations held (deduplicated).
+    pub fn observations(&self) -> usize {
+        self.obs.live()
+    }
+    /// Bytes held by point storage (allocated slots, f16).
+    pub fn point_bytes(&self) -> usize {
+        self.obs.points.len() * 2
+    }
+    /// Newest policy version known to exist.
+    pub fn known_version(&self) -> u64 {
+        self.known_version
+    }
+    /// Raises the newest known policy version (from the learner's weights or requests).
+    pub fn set_known_version(&mut self, v: u64) {
+        self.known_version = self.known_version.max(v);
+    }
+    /// Total rejected.
+    pub fn rejected_total(&self) -> u64 {
+        self.counters.rejected.iter().sum()
+    }
+
+    /// The policy version of a transition message if it is newer than the known version (the
+    /// server then refreshes its known version before inserting).
+    pub fn unknown_version(&self, msg: &[u8]) -> Option<u64> {
+        if msg.len() < size_of::<TransitionHeader>() {
+            return None;
+        }
+        let h: TransitionHeader = bytemuck::pod_read_unaligned(&msg[..size_of::<TransitionHeader>()]);
+        (h.policy_version > self.known_version).then_some(h.policy_version)
+    }
+
+    /// β after `inserts` inserts.
+    pub fn beta(&self) -> f64 {
+        let c = &self.cfg;
+        let f = (self.counters.inserts as f64 / c.beta_anneal_inserts as f64).min(1.0);
+        c.is_beta_start + (c.is_beta_end - c.is_beta_start) * f
+    }
+
+    fn leaf(&self, priority: f64) -> f64 {
+        priority.max(1e-8).powf(self.cfg.priority_exponent)
+    }
+
+    fn reject(&mut self, actor: Option<u32>, r: RejectReason) -> RejectReason {
+        self.counters.rejected[r.index()] += 1;
+        if let Some(a) = actor {
+            self.counters.actors.entry(a).or_default().rejected += 1;
+        }
+        r
+    }
+
+    /// Validates and stores one transition message; `now_ms` stamps the actor's last-seen time.
+    pub fn insert_message(&mut self, msg: &[u8], now_ms: u64) -> Result<ItemKey, RejectReason> {
+        let (h, obs) = match wire::decode_transition(msg) {
+            Ok(x) => x,
+            Err(WireError::Version { .. }) => return Err(self.reject(None, RejectReason::WireVersion)),
+            Err(_) => return Err(self.reject(None, RejectReason::Malformed)),
+        };
+        let actor = h.actor_id;
+        // Stream bookkeeping first: every decodable message consumes its number.
+        {
+            let counters = self.counters.actors.entry(actor).or_default();
+            counters.last_seen_ms = now_ms;
+            if !self.streams.contains_key(&actor) {
+                self.streams.insert(actor, Stream { incarnation: h.incarnation, next_seq: 0, window: VecDeque::new() });
+                if counters.incarnation != h.incarnation && counters.received_this_incarnation > 0 {
+                    counters.restarts += 1; // restored counters from a snapshot: a new process
+                }
+                counters.incarnation = h.incarnation;
+                counters.received_this_incarnation = 0;
+            }
+            let stream = self.streams.get_mut(&actor).expect("stream");
+            if stream.incarnation != h.incarnation {
+                counters.restarts += 1;
+                for (_, s) in stream.window.drain(..) {
+                    self.obs.decref(s);
+                }
+                stream.incarnation = h.incarnation;
+                stream.next_seq = 0;
+                counters.incarnation = h.incarnation;
+                counters.received_this_incarnation = 0;
+            }
+            counters.received_this_incarnation += 1;
+            if h.seq < stream.next_seq {
+                return Err(self.reject(Some(actor), RejectReason::OutOfOrder));
+            }
+            if h.seq > stream.next_seq {
+                counters.gaps += 1;
+                counters.missing += h.seq - stream.next_seq;
+            }
+            stream.next_seq = h.seq + 1;
+        }
+        if h.max_points as usize != self.cfg.max_points {
+            return Err(self.reject(Some(actor), RejectReason::Shape));
+        }
+        // Observations: stored when valid, even if the transition itself is rejected below.
+        let mut obs_problem = None;
+        for o in &obs {
+            let stream = self.streams.get_mut(&actor).expect("stream");
+            if stream.window.iter().any(|&(s, _)| s == o.seq) {
+                continue;
+            }
+            if let Some(r) = check_coords(o, self.cfg.max_abs_coord) {
+                obs_problem.get_or_insert(r);
+                continue;
+            }
+            let slot = self.obs.alloc(o);
+            let pos = stream.window.partition_point(|&(s, _)| s < o.seq);
+            stream.window.insert(pos, (o.seq, slot));
+            let newest = stream.window.back().expect("non-empty").0;
+            while stream.window.front().is_some_and(|&(s, _)| s + OBS_WINDOW <= newest) {
+                let (_, old) = stream.window.pop_front().expect("non-empty");
+                self.obs.decref(old);
+            }
+        }
+        if let Some(r) = obs_problem {
+            return Err(self.reject(Some(actor), r));
+        }
+        let finite = h.n_step_return.is_finite() && h.discount.is_finite() && h.priority.is_finite();
+        let reason = if !finite {
+            Some(RejectReason::NonFinite)
+        } else if h.action >= NUM_ACTIONS {
+            Some(RejectReason::ActionRange)
+        } else if !(0.0..=1.0).contains(&h.discount) {
+            Some(RejectReason::DiscountRange)
+        } else if h.done > 1 {
+            Some(RejectReason::BadFlag)
+        } else if h.policy_version > self.known_version {
+            Some(RejectReason::UnknownPolicyVersion)
+        } else {
+            None
+        };
+        if let Some(r) = reason {
+            return Err(self.reject(Some(actor), r));
+        }
+        let stream = &self.streams[&actor];
+        let find = |seq: u64| stream.window.iter().find(|&&(s, _)| s == seq).map(|&(_, slot)| slot);
+        let (Some(o), Some(no)) = (find(h.obs_seq), find(h.next_obs_seq)) else {
+            return Err(self.reject(Some(actor), RejectReason::UnknownObservation));
+        };
+        let priority = if h.priority < 0.0 { self.cfg.default_priority } else { h.priority as f64 };
+        self.obs.incref(o);
+        self.obs.incref(no);
+        let item = Item {
+            generation: self.counters.inserts,
+            obs: o,
+            next_obs: no,
+            action: h.action,
+            done: h.done == 1,
+            n_step_return: h.n_step_return,
+            discount: h.discount,
+            policy_version: h.policy_version,
+            actor_id: actor,
+            priority,
+        };
+        self.counters.actors.get_mut(&actor).expect("actor").inserts += 1;
+        Ok(self.put(item))
+    }
+
+    /// Stores an item in the next FIFO slot, evicting the oldest.
+    pub(crate) fn put(&mut self, item: Item) -> ItemKey {
+        let slot = (item.generation % self.cfg.capacity) as usize;
+        if let Some(old) = self.items[slot].take() {
+            self.obs.decref(old.obs);
+            self.obs.decref(old.next_obs);
+            self.size -= 1;
+            self.counters.evicted += 1;
+            self.sum_generation -= old.generation as u128;
+            self.sum_version -= old.policy_version as u128;
+        }
+        let leaf = self.leaf(item.priority);
+        self.tree.set(slot, Some(leaf));
+        self.sum_generation += item.generation as u128;
+        self.sum_version += item.policy_version as u128;
+        self.items[slot] = Some(item);
+        self.size += 1;
+        self.counters.inserts = item.generation + 1;
+        ItemKey { generation: item.generation, slot: slot as u32, _pad: 0 }
+    }
+
+    /// Draws `batch_size` items (with replacement): proportional to priority^α, or uniform.
+    pub fn sample(&mut self, batch_size: usize, rng: &mut impl Rng) -> Result<Batch, SampleError> {
+        if batch_size == 0 || batch_size > self.cfg.max_batch_size as usize {
+            return Err(SampleError::BatchSize(batch_size, self.cfg.max_batch_size));
+        }
+        if self.size == 0 {
+            return Err(SampleError::Empty);
+        }
+        let n = self.cfg.max_points;
+        let beta = self.beta();
+        let size = self.size as f64;
+        let total = self.tree.total();
+        let mut b = Batch {
+            max_points: n,
+            beta: beta as f32,
+            table_size: self.size,
+            obs: vec![0.0; batch_size * n * 3],
+            next_obs: vec![0.0; batch_size * n * 3],
+            ..Batch::default()
+        };
+        let max_w = if self.cfg.prioritized { (size * self.tree.min() / total).powf(-beta) } else { 1.0 };
+        for i in 0..batch_size {
+            let (slot, p) = if self.cfg.prioritized {
+                let slot = self.tree.find(rng.random::<f64>() * total);
+                (slot, self.tree.get(slot) / total)
+            } else {
+                (rng.random_range(0..self.size as usize), 1.0 / size)
+            };
+            let it = self.items[slot].expect("sampled slot is occupied");
+            let w = if self.cfg.prioritized { (size * p).powf(-beta) / max_w } else { 1.0 };
+            b.keys.push(ItemKey { generation: it.generation, slot: slot as u32, _pad: 0 });
+            b.weights.push(w as f32);
+            b.probabilities.push(p as f32);
+            b.actions.push(it.action);
+            b.returns.push(it.n_step_return);
+            b.discounts.push(it.discount);
+            b.dones.push(it.done);
+            b.policy_versions.push(it.policy_version);
+            b.actor_ids.push(it.actor_id);
+            b.obs_num_points.push(self.obs.num_points[it.obs as usize]);
+            b.next_num_points.push(self.obs.num_points[it.next_obs as usize]);
+            self.obs.write_f32(it.obs, &mut b.obs[i * n * 3..(i + 1) * n * 3]);
+            self.obs.write_f32(it.next_obs, &mut b.next_obs[i * n * 3..(i + 1) * n * 3]);
+        }
+        self.counters.sampled += batch_size as u64;
+        self.counters.batches += 1;
+        Ok(b)
+    }
+
+    /// Applies priority updates; returns (applied, dropped as stale, invalid).
+    pub fn update_priorities(&mut self, updates: &[PriorityUpdate]) -> (u64, u64, u64) {
+        let (mut applied, mut dropped, mut invalid) = (0, 0, 0);
+        for u in updates {
+            let slot = u.key.slot as usize;
+            if slot >= self.items.len() || !u.priority.is_finite() || u.priority < 0.0 {
+                invalid += 1;
+                continue;
+            }
+            match &mut self.items[slot] {
+                Some(it) if it.generation == u.key.generation => {
+                    it.priority = u.priority;
+                    let leaf = self.leaf(u.priority);
+                    self.tree.set(slot, Some(leaf));
+                    applied += 1;
+                }
+                _ => dropped += 1,
+            }
+        }
+        self.counters.updates_applied += applied;
+        self.counters.updates_dropped += dropped;
+        self.counters.updates_invalid += invalid;
+        (applied, dropped, invalid)
+    }
+
+    /// Raw priority of a key's item, if it is still stored.
+    pub fn priority(&self, key: ItemKey) -> Option<f64> {
+        self.items.get(key.slot as usize)?.filter(|it| it.generation == key.generation).map(|it| it.priority)
+    }
+
+    /// Sum, min and max of the priorities after α (0s when empty).
+    pub fn priority_stats(&self) -> (f64, f64, f64) {
+        if self.size == 0 {
+            return (0.0, 0.0, 0.0);
+        }
+        (self.tree.total(), self.tree.min(), self.tree.max())
+    }
+
+    /// Mean item age in inserts (newest item: 0).
+    pub fn mean_age(&self) -> f64 {
+        if self.size == 0 {
+            return 0.0;
+        }
+        (self.counters.inserts - 1) as f64 - (self.sum_generation as f64 / self.size as f64)
+    }
+
+    /// Known policy version minus the mean policy version of stored items.
+    pub fn mean_version_lag(&self) -> f64 {
+        if self.size == 0 {
+            return 0.0;
+        }
+        self.known_version as f64 - self.sum_version as f64 / self.size as f64
+    }
+}
+
+fn check_coords(o: &ObsView<'_>, max_abs: f32) -> Option<RejectReason> {
+    let mut range = false;
+    for v in o.coords() {
+        if !v.is_finite() {
+            return Some(RejectReason::NonFinite);
+        }
+        range |= v.abs() > max_abs;
+    }
+    range.then_some(RejectReason::CoordinateRange)
+}
