@@ -39,14 +39,19 @@ command -v cargo >/dev/null 2>&1 || { echo "launch.sh: cargo is not installed (h
 echo "launch.sh: building release binaries (first time: several minutes)" >&2
 cargo build --release --locked --workspace --bins
 
-cfg_args=(--preset "$preset")
-[ -n "$config" ] && cfg_args+=(--config "$config")
-[ -n "$actors" ] && cfg_args+=(--set "actors.count=$actors")
-cfg_args+=("${sets[@]}")
-target/release/learner config "${cfg_args[@]}"
-
-if ! target/release/learner --help | grep -q '^  train'; then
-  echo "launch.sh: the distributed trainer (learner train, actor run, replay serve) is not built yet;" >&2
-  echo "launch.sh: available now: 'actor simulate', 'actor bench-sim', 'learner params', 'learner bench-net', 'replay bench'." >&2
-  exit 3
+args=()
+if [ -n "$resume" ]; then
+  if [ -n "$config" ] || [ ${#sets[@]} -gt 0 ] || [ "$preset" != cpu ]; then
+    echo "launch.sh: --resume uses the run directory's config.toml; drop --preset/--config/--set" >&2; exit 2
+  fi
+  args+=(--resume "$resume")
+else
+  args+=(--preset "$preset")
+  [ -n "$config" ] && args+=(--config "$config")
+  args+=("${sets[@]}")
+  [ -n "$run_dir" ] && args+=(--run-dir "$run_dir")
 fi
+[ -n "$actors" ] && args+=(--actors "$actors")
+[ -n "$duration" ] && args+=(--duration "$duration")
+[ -n "$max_episodes" ] && args+=(--max-episodes "$max_episodes")
+exec target/release/supervise "${args[@]}"

@@ -1,0 +1,403 @@
+//! The launcher behind `deploy/launch.sh`: starts the replay server, the learner and N actors of one
+//! run as child processes, waits until each is ready, restarts a crashed actor with the same id, and
+//! on Ctrl-C/SIGTERM (or when `--duration`/`--max-episodes` is reached) stops them in order — actors
+//! first, then the learner (final checkpoint), then the replay server (snapshot) — and removes what
+//! they left in shared memory.
+//!
+//! It owns no training state: everything lives in the run directory ([`common::run::RunDir`]), so a
+//! stopped run resumes with `--resume DIR`. It must not link libtorch.
+//!
+//! ```no_run
+//! use supervisor::{Options, Supervisor};
+//! let opts = Options { actors: 2, ..Options::default() };
+//! let code = Supervisor::start(opts).and_then(|s| s.run()).unwrap();
+//! std::process::exit(code);
+//! ```
+
+pub mod progress;
+
+use std::fs::OpenOptions;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use common::config::{Config, ConfigArgs};
+use common::run::RunDir;
+
+/// What to launch.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Actor processes.
+    pub actors: usize,
+    /// Config flags (ignored on resume, where the run directory's config is used).
+    pub config: ConfigArgs,
+    /// Run directory of a new run (default: `<run.root>/<run.name or a timestamp>`).
+    pub run_dir: Option<PathBuf>,
+    /// Run directory to resume.
+    pub resume: Option<PathBuf>,
+    /// Stop after this long.
+    pub duration: Option<Duration>,
+    /// Stop after this many episodes in total (counted over the run, resumes included).
+    pub max_episodes: Option<u64>,
+    /// Directory holding the `replay`, `learner` and `actor` binaries (default: beside this one).
+    pub bin_dir: Option<PathBuf>,
+    /// Show a progress line.
+    pub progress: bool,
+    /// Deadline for each process to become ready.
+    pub ready_timeout: Duration,
+    /// Deadline for each process to exit after SIGTERM before it is killed.
+    pub stop_timeout: Duration,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            actors: 8,
+            config: ConfigArgs::default(),
+            run_dir: None,
+            resume: None,
+            duration: None,
+            max_episodes: None,
+            bin_dir: None,
+            progress: true,
+            ready_timeout: Duration::from_secs(180),
+            stop_timeout: Duration::from_secs(120),
+        }
+    }
+}
+
+/// Why a launch failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    /// The config or the run directory is unusable.
+    #[error(transparent)]
+    RunDir(#[from] common::run::RunDirError),
+    /// The config could not be resolved.
+    #[error(transparent)]
+    Config(#[from] common::config::ConfigError),
+    /// A binary is missing.
+    #[error("binary {0} not found (build with `cargo build --release --workspace`)")]
+    MissingBinary(PathBuf),
+    /// A process could not be started.
+    #[error("starting {name}: {source}")]
+    Spawn {
+        /// The process.
+        name: String,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// A process exited or timed out before it was ready.
+    #[error("{name} did not become ready: {why} (see {log})")]
+    NotReady {
+        /// The process.
+        name: String,
+        /// What happened.
+        why: String,
+        /// Its log file.
+        log: PathBuf,
+    },
+}
+
+/// A supervised child.
+struct Proc {
+    name: String,
+    args: Vec<String>,
+    bin: PathBuf,
+    child: Child,
+    restarts: Vec<Instant>,
+}
+
+/// A running launch.
+pub struct Supervisor {
+    opts: Options,
+    dir: RunDir,
+    cfg: Config,
+    bins: PathBuf,
+    replay: Option<Proc>,
+    learner: Option<Proc>,
+    actors: Vec<Proc>,
+    stop: Arc<AtomicBool>,
+    started: Instant,
+}
+
+impl Supervisor {
+    /// Creates (or opens, on resume) the run directory and starts every process.
+    pub fn start(opts: Options) -> Result<Supervisor, LaunchError> {
+        let stop = Arc::new(AtomicBool::new(false));
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(sig, Arc::clone(&stop)).expect("register signal handler");
+        }
+        let (dir, cfg, resuming) = match &opts.resume {
+            Some(root) => {
+                let (dir, cfg) = RunDir::open(root)?;
+                (dir, cfg, true)
+            }
+            None => {
+                let mut cfg = opts.config.resolve()?;
+                cfg.actors.count = opts.actors;
+                let root = match &opts.run_dir {
+                    Some(r) => r.clone(),
+                    None => {
+                        let name = if cfg.run.name.is_empty() { timestamp_name() } else { cfg.run.name.clone() };
+                        Path::new(&cfg.run.root).join(name)
+                    }
+                };
+                (RunDir::create(&root, &cfg)?, cfg, false)
+            }
+        };
+        let bins = match &opts.bin_dir {
+            Some(b) => b.clone(),
+            None => std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).unwrap_or_default(),
+        };
+        for b in ["replay", "learner", "actor"] {
+            if !bins.join(b).exists() {
+                return Err(LaunchError::MissingBinary(bins.join(b)));
+            }
+        }
+        // Leftovers of a crashed earlier run (dead iceoryx2 nodes) are removed before we start.
+        let _ = replay::transport::cleanup_dead_nodes();
+        for name in ["replay", "learner"] {
+            dir.clear_ready(name);
+        }
+        let run_dir = dir.root().display().to_string();
+        let mut sup = Supervisor {
+            opts,
+            dir,
+            cfg,
+            bins,
+            replay: None,
+            learner: None,
+            actors: Vec::new(),
+            stop,
+            started: Instant::now(),
+        };
+        tracing::info!("run directory: {run_dir}");
+        let mut replay_args = vec!["serve".to_string(), "--run-dir".into(), run_dir.clone()];
+        let mut learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
+        if resuming {
+            replay_args.push("--restore".into());
+            learner_args.push("--resume".into());
+        }
+        let replay = sup.spawn("replay", "replay", replay_args)?;
+        sup.replay = Some(replay);
+        sup.wait_ready("replay")?;
+        let learner = sup.spawn("learner", "learner", learner_args)?;
+        sup.learner = Some(learner);
+        sup.wait_ready("learner")?;
+        for i in 0..sup.opts.actors {
+            let a = sup.spawn(&format!("actor-{i}"), "actor", vec![
+                "run".into(),
+                "--run-dir".into(),
+                run_dir.clone(),
+                "--id".into(),
+                i.to_string(),
+            ])?;
+            sup.actors.push(a);
+        }
+        Ok(sup)
+    }
+
+    /// The run directory.
+    pub fn run_dir(&self) -> &RunDir {
+        &self.dir
+    }
+
+    fn spawn(&self, name: &str, bin: &str, args: Vec<String>) -> Result<Proc, LaunchError> {
+        let bin = self.bins.join(bin);
+        let child = spawn_child(&bin, &args, &self.dir.logs().join(format!("{name}.log")))
+            .map_err(|source| LaunchError::Spawn { name: name.into(), source })?;
+        tracing::info!("started {name} (pid {})", child.id());
+        Ok(Proc { name: name.into(), args, bin, child, restarts: Vec::new() })
+    }
+
+    fn wait_ready(&mut self, name: &str) -> Result<(), LaunchError> {
+        let deadline = Instant::now() + self.opts.ready_timeout;
+        let log = self.dir.logs().join(format!("{name}.log"));
+        loop {
+            let proc = if name == "replay" { self.replay.as_mut() } else { self.learner.as_mut() }.expect("spawned");
+            if let Ok(Some(status)) = proc.child.try_wait() {
+                self.shutdown();
+                return Err(LaunchError::NotReady { name: name.into(), why: format!("exited with {status}"), log });
+            }
+            if self.dir.ready_path(name).exists() {
+                tracing::info!("{name} is ready");
+                return Ok(());
+            }
+            if Instant::now() > deadline || self.stop.load(Ordering::Relaxed) {
+                self.shutdown();
+                let why = if Instant::now() > deadline { format!("no ready marker after {:?}", self.opts.ready_timeout) } else { "interrupted".into() };
+                return Err(LaunchError::NotReady { name: name.into(), why, log });
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// Watches the processes until a stop is asked for or due; returns the exit code.
+    pub fn run(mut self) -> Result<i32, LaunchError> {
+        let mut progress = progress::Progress::new(&self.dir, &self.cfg, self.opts.progress);
+        let mut code = 0;
+        loop {
+            if self.stop.load(Ordering::Relaxed) {
+                tracing::info!("stop requested");
+                break;
+            }
+            if let Some(d) = self.opts.duration {
+                if self.started.elapsed() >= d {
+                    tracing::info!("duration of {d:?} reached");
+                    break;
+                }
+            }
+            let p = progress.tick();
+            if let Some(max) = self.opts.max_episodes {
+                if p.episodes >= max {
+                    tracing::info!("{max} episodes reached");
+                    break;
+                }
+            }
+            // The learner ending by itself means training is complete (or it failed).
+            for name in ["replay", "learner"] {
+                let proc = if name == "replay" { self.replay.as_mut() } else { self.learner.as_mut() };
+                if let Some(proc) = proc {
+                    if let Ok(Some(status)) = proc.child.try_wait() {
+                        if status.success() && name == "learner" {
+                            tracing::info!("learner finished training");
+                        } else {
+                            tracing::error!("{name} exited with {status}: stopping the run (see {})", self.dir.logs().join(format!("{name}.log")).display());
+                            code = 1;
+                        }
+                        if name == "replay" {
+                            self.replay = None;
+                        } else {
+                            self.learner = None;
+                        }
+                    }
+                }
+            }
+            if code != 0 || self.learner.is_none() {
+                break;
+            }
+            for i in 0..self.actors.len() {
+                if let Ok(Some(status)) = self.actors[i].child.try_wait() {
+                    let log = self.dir.logs().join(format!("{}.log", self.actors[i].name));
+                    let now = Instant::now();
+                    self.actors[i].restarts.retain(|t| now.duration_since(*t) < Duration::from_secs(60));
+                    if self.actors[i].restarts.len() >= 5 {
+                        tracing::error!("{} crashed 5 times within a minute ({status}); not restarting it (see {})", self.actors[i].name, log.display());
+                        code = 1;
+                        break;
+                    }
+                    tracing::warn!("{} exited with {status}: restarting it with the same id", self.actors[i].name);
+                    match spawn_child(&self.actors[i].bin, &self.actors[i].args, &log) {
+                        Ok(child) => {
+                            self.actors[i].child = child;
+                            self.actors[i].restarts.push(now);
+                        }
+                        Err(e) => {
+                            tracing::error!("restarting {}: {e}", self.actors[i].name);
+                            code = 1;
+                        }
+                    }
+                }
+            }
+            if code != 0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        progress.finish();
+        self.shutdown();
+        let root = self.dir.root().display().to_string();
+        eprintln!("run directory: {root}");
+        eprintln!("resume with:   deploy/launch.sh --resume {root} --actors {}", self.opts.actors);
+        Ok(code)
+    }
+
+    /// Stops every child in order: actors, learner (final checkpoint), replay (snapshot); then removes
+    /// what dead processes left in shared memory.
+    fn shutdown(&mut self) {
+        let t = self.opts.stop_timeout;
+        let mut actors = std::mem::take(&mut self.actors);
+        stop_all(&mut actors, Duration::from_secs(20).min(t));
+        if let Some(mut l) = self.learner.take() {
+            stop_all(std::slice::from_mut(&mut l), t);
+        }
+        if let Some(mut r) = self.replay.take() {
+            stop_all(std::slice::from_mut(&mut r), t);
+        }
+        match replay::transport::cleanup_dead_nodes() {
+            Ok((cleaned, failed)) if cleaned + failed > 0 => {
+                tracing::info!("cleaned {cleaned} dead iceoryx2 node(s), {failed} failed")
+            }
+            Ok(_) => {}
+            Err(e) => tracing::warn!("shared-memory cleanup: {e}"),
+        }
+        for name in ["replay", "learner"] {
+            self.dir.clear_ready(name);
+        }
+    }
+}
+
+fn stop_all(procs: &mut [Proc], timeout: Duration) {
+    for p in procs.iter_mut() {
+        if let Ok(None) = p.child.try_wait() {
+            unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+        }
+    }
+    let deadline = Instant::now() + timeout;
+    for p in procs.iter_mut() {
+        loop {
+            match p.child.try_wait() {
+                Ok(Some(status)) => {
+                    tracing::info!("{} stopped ({status})", p.name);
+                    break;
+                }
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                _ => {
+                    tracing::warn!("{} did not stop within {timeout:?}: killing it", p.name);
+                    let _ = p.child.kill();
+                    let _ = p.child.wait();
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// Starts `bin args` with stdout and stderr appended to `log`, in its own process group (so a
+/// terminal's Ctrl-C reaches only the supervisor, which stops children in order), and with a
+/// parent-death signal, so children never outlive a supervisor that was killed.
+pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<Child> {
+    let out = OpenOptions::new().create(true).append(true).open(log)?;
+    let err = out.try_clone()?;
+    let mut cmd = Command::new(bin);
+    cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err).process_group(0);
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn()
+}
+
+fn timestamp_name() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    // UTC date-time from the epoch seconds (civil-from-days), e.g. 20261214-201503.
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
+    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, (rem % 3600) / 60, rem % 60)
+}

@@ -1,0 +1,178 @@
+//! The progress line of a run, read from its metrics files (`metrics/episodes.csv` and
+//! `metrics/learner.csv`): episodes, updates, ε, mean return of the last 100 episodes, updates/s,
+//! env steps/s and the achieved samples-per-insert. On a terminal it is an indicatif bar; otherwise
+//! a log line every 30 s.
+
+use std::collections::VecDeque;
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use common::config::Config;
+use common::run::RunDir;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// The latest figures of a run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Snapshot {
+    /// Episodes finished (all actors, all incarnations).
+    pub episodes: u64,
+    /// Mean return of the last 100 episodes.
+    pub mean_return: f64,
+    /// ε of the newest episode.
+    pub epsilon: f64,
+    /// Learner updates.
+    pub updates: u64,
+    /// Learner loss of the newest interval.
+    pub loss: f64,
+    /// Learner updates per second.
+    pub updates_per_second: f64,
+    /// Environment steps per second (all actors).
+    pub env_steps_per_second: f64,
+    /// Achieved samples per insert.
+    pub samples_per_insert: f64,
+}
+
+/// Tails a CSV file: returns complete new lines since the last call.
+#[derive(Debug)]
+pub struct Tail {
+    path: PathBuf,
+    offset: u64,
+    partial: String,
+    header: Option<Vec<String>>,
+}
+
+impl Tail {
+    /// Tails `path` from its start.
+    pub fn new(path: PathBuf) -> Tail {
+        Tail { path, offset: 0, partial: String::new(), header: None }
+    }
+
+    /// New rows, as column-name → value lookups.
+    pub fn rows(&mut self) -> Vec<Vec<(String, String)>> {
+        let Ok(mut f) = File::open(&self.path) else { return Vec::new() };
+        if f.seek(SeekFrom::Start(self.offset)).is_err() {
+            return Vec::new();
+        }
+        let mut buf = String::new();
+        let Ok(n) = f.read_to_string(&mut buf) else { return Vec::new() };
+        self.offset += n as u64;
+        self.partial.push_str(&buf);
+        let mut out = Vec::new();
+        while let Some(i) = self.partial.find('\n') {
+            let line: String = self.partial.drain(..=i).collect();
+            let cells: Vec<String> = line.trim_end().split(',').map(str::to_string).collect();
+            match &self.header {
+                None => self.header = Some(cells),
+                Some(h) => out.push(h.iter().cloned().zip(cells).collect()),
+            }
+        }
+        out
+    }
+}
+
+fn get(row: &[(String, String)], col: &str) -> Option<f64> {
+    row.iter().find(|(k, _)| k == col).and_then(|(_, v)| v.parse().ok())
+}
+
+/// Reads a run's metrics and shows them.
+pub struct Progress {
+    episodes: Tail,
+    learner: Tail,
+    returns: VecDeque<f64>,
+    snap: Snapshot,
+    bar: ProgressBar,
+    tty: bool,
+    last_log: Instant,
+}
+
+impl Progress {
+    /// Progress of the run in `dir`; `show` false draws nothing.
+    pub fn new(dir: &RunDir, cfg: &Config, show: bool) -> Progress {
+        let total = cfg.rainbow.episodes;
+        let bar = ProgressBar::with_draw_target(Some(total), if show { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
+        bar.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")
+                .expect("template")
+                .progress_chars("=> "),
+        );
+        let tty = show && !bar.is_hidden();
+        Progress {
+            episodes: Tail::new(dir.metrics().join("episodes.csv")),
+            learner: Tail::new(dir.metrics().join("learner.csv")),
+            returns: VecDeque::new(),
+            snap: Snapshot::default(),
+            bar,
+            tty,
+            last_log: Instant::now(),
+        }
+    }
+
+    /// Reads what is new and redraws; returns the latest figures.
+    pub fn tick(&mut self) -> Snapshot {
+        for row in self.episodes.rows() {
+            self.snap.episodes += 1;
+            if let Some(r) = get(&row, "return") {
+                self.returns.push_back(r);
+                if self.returns.len() > 100 {
+                    self.returns.pop_front();
+                }
+            }
+            if let Some(e) = get(&row, "epsilon") {
+                self.snap.epsilon = e;
+            }
+        }
+        if !self.returns.is_empty() {
+            self.snap.mean_return = self.returns.iter().sum::<f64>() / self.returns.len() as f64;
+        }
+        if let Some(row) = self.learner.rows().pop() {
+            let s = &mut self.snap;
+            s.updates = get(&row, "update").unwrap_or(s.updates as f64) as u64;
+            s.loss = get(&row, "loss").unwrap_or(s.loss);
+            s.updates_per_second = get(&row, "updates_per_second").unwrap_or(s.updates_per_second);
+            s.env_steps_per_second = get(&row, "env_steps_per_second").unwrap_or(s.env_steps_per_second);
+            s.samples_per_insert = get(&row, "samples_per_insert").unwrap_or(s.samples_per_insert);
+        }
+        let s = &self.snap;
+        let msg = format!(
+            "ε {:.3}  return {:.1}  updates {}  loss {:.4}  {:.1} upd/s  {:.0} steps/s  spi {:.1}",
+            s.epsilon, s.mean_return, s.updates, s.loss, s.updates_per_second, s.env_steps_per_second, s.samples_per_insert
+        );
+        self.bar.set_position(s.episodes);
+        self.bar.set_message(msg.clone());
+        if !self.tty && self.last_log.elapsed() >= Duration::from_secs(30) {
+            self.last_log = Instant::now();
+            tracing::info!("episodes {}  {msg}", s.episodes);
+        }
+        self.snap.clone()
+    }
+
+    /// Leaves the last line on screen.
+    pub fn finish(&self) {
+        self.bar.abandon();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    #[test]
+    fn tail_reads_only_complete_new_rows() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("e.csv");
+        let mut f = File::create(&p).unwrap();
+        write!(f, "episode,return\n0,1.5\n1,2").unwrap();
+        let mut t = Tail::new(p.clone());
+        let rows = t.rows();
+        assert_eq!(rows.len(), 1);
+        assert_eq!(get(&rows[0], "return"), Some(1.5));
+        write!(f, ".5\n").unwrap();
+        let rows = t.rows();
+        assert_eq!(rows.len(), 1);
+        assert_eq!(get(&rows[0], "return"), Some(2.5));
+        assert!(t.rows().is_empty());
+    }
+}
