@@ -30,6 +30,33 @@ enum Cmd {
         #[arg(long)]
         print: bool,
     },
+    /// Build a network with the resolved config's sizes and print its parameter count and size.
+    Params {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// The network (`Core-Repres+Tail`, e.g. encdec-css-rl, segm-rl); default: the config's.
+        #[arg(long)]
+        net: Option<common::config::NetworkName>,
+        /// Print one JSON object with the fields net, params and mib.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Time forward and forward+backward of each RL variant (cpu and paper presets, batch 16 and 1)
+    /// and FPS vs CSS at the paper's sizes, on this machine's CPU.
+    BenchNet {
+        /// Repetitions per measurement with the cpu preset (after one warm-up).
+        #[arg(long, default_value_t = 10)]
+        reps: usize,
+        /// Repetitions per measurement with the paper preset.
+        #[arg(long, default_value_t = 2)]
+        paper_reps: usize,
+        /// Skip the paper-preset networks (they need several GB of memory and minutes).
+        #[arg(long)]
+        no_paper: bool,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> Result<()> {
@@ -50,6 +77,34 @@ fn main() -> Result<()> {
                 print!("{}", cfg.to_toml());
             } else {
                 println!("config ok (preset {}, network {})", cfg.preset, cfg.network.name);
+            }
+        }
+        Cmd::Params { config, net, json } => {
+            let cfg = config.resolve()?;
+            let name = net.unwrap_or(cfg.network.name);
+            let (report, count) = nets::bench::params(&cfg.network, name)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "{}: {} parameters ({:.1} M), {:.1} MiB with {} buffer elements (preset {})",
+                    report.net,
+                    report.params,
+                    report.params as f64 / 1e6,
+                    report.mib,
+                    count.elements - count.params,
+                    cfg.preset.name()
+                );
+            }
+        }
+        Cmd::BenchNet { reps, paper_reps, no_paper, json } => {
+            let report = nets::bench::run(reps, paper_reps, !no_paper, |line| {
+                if !json {
+                    println!("{line}");
+                }
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
             }
         }
     }

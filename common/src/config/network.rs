@@ -152,15 +152,24 @@ pub struct NetworkConfig {
     pub knn: usize,
     /// Transformers per decoder stage (paper: 4).
     pub transformers_per_stage: usize,
-    /// Width of the RL and supervised tails' hidden layers (calibrated to Table 1 in the paper preset).
+    /// Hidden width of the first fully connected layer of the RL tail's value and advantage streams,
+    /// for the EncDec and Classif cores. These layers read the flattened per-point output of the core
+    /// (points × features), so they hold almost all parameters; the paper preset's value is calibrated
+    /// so that EncDec-CSS+RL has Table 1's 161.4 M parameters (see `nets` crate docs).
     pub tail_hidden: usize,
+    /// The same width for the Segm core (calibrated to Table 1's 144.2 M parameters of Segm+RL).
+    pub tail_hidden_segm: usize,
+    /// Widths of the supervised tail's first two linear layers (PCT: 512, 256).
+    pub supervised_hidden: [usize; 2],
+    /// Number of actions of the RL tail (paper: 6).
+    pub actions: usize,
     /// Atoms of the return distribution (paper: 51).
     pub atoms: usize,
     /// Lower end of the return support (paper: 0).
     pub v_min: f32,
     /// Upper end of the return support (paper: 530).
     pub v_max: f32,
-    /// Dropout probability in the decoder and the supervised tail.
+    /// Dropout probability in the decoder and the supervised tail (PCT: 0.5).
     pub dropout: f64,
     /// Classes of the classification tail (ModelNet40: 40).
     pub classes: usize,
@@ -178,7 +187,10 @@ impl NetworkConfig {
                 stage_points: vec![1620, 400, 100],
                 knn: 32,
                 transformers_per_stage: 4,
-                tail_hidden: 512,
+                tail_hidden: 191,
+                tail_hidden_segm: 172,
+                supervised_hidden: [512, 256],
+                actions: 6,
                 atoms: 51,
                 v_min: 0.0,
                 v_max: 530.0,
@@ -189,11 +201,14 @@ impl NetworkConfig {
         } else {
             NetworkConfig {
                 name,
-                features: 64,
+                features: 32,
                 stage_points: vec![512, 128, 32],
-                knn: 16,
+                knn: 8,
                 transformers_per_stage: 2,
-                tail_hidden: 128,
+                tail_hidden: 64,
+                tail_hidden_segm: 64,
+                supervised_hidden: [64, 32],
+                actions: 6,
                 atoms: 51,
                 v_min: 0.0,
                 v_max: 200.0,
@@ -219,6 +234,9 @@ impl NetworkConfig {
         }
         c.at_least("network.transformers_per_stage", self.transformers_per_stage as u64, 1);
         c.at_least("network.tail_hidden", self.tail_hidden as u64, 1);
+        c.at_least("network.tail_hidden_segm", self.tail_hidden_segm as u64, 1);
+        c.at_least("network.supervised_hidden", self.supervised_hidden.iter().copied().min().unwrap_or(0) as u64, 1);
+        c.at_least("network.actions", self.actions as u64, 2);
         c.at_least("network.atoms", self.atoms as u64, 2);
         c.check(
             self.v_min.is_finite() && self.v_max.is_finite() && self.v_min < self.v_max,

@@ -1,0 +1,487 @@
+//! The network family `Core-Repres+Tail` (paper §4): input embedding, encoder stages, hierarchical
+//! decoder, the three cores and the three tails.
+//!
+//! # Shapes chosen where the paper leaves them open
+//!
+//! Notation: `n = stage_points[0]`, `u = features`, `v_s = stage_points[s]`, `K = knn`, `T` =
+//! `transformers_per_stage`, `A = actions`, `Z = atoms`.
+//!
+//! * **Embedding**: `P0 [B, n, 3]` → Lbr(3→u) → Lbr(u→u) → `F0 [B, n, u]` (Lbr = linear, batch norm,
+//!   ReLU; batch norm statistics skip padded points).
+//! * **Encoder stage** `b`: representatives `ρ_b` (none: all rows; FPS on positions; CSS on features),
+//!   K-NN of each representative among the real points of `P_b` by position, centred features
+//!   `F_{b,j} − F_{b,i}` `[B, v_{b+1}, K, u]` (concatenate-and-halve cores: `[F_{b,j} − F_{b,i}, F_{b,i}]`,
+//!   `2u`, halved back to `u` by the first linear layer), Lbr → Lbr → max over K → `F_{b+1} [B, v_{b+1}, u]`.
+//! * **EncDec core**: stage 0 keeps all points, stage s ≥ 1 samples `v_s` of the `v_{s−1}` points, so
+//!   `B = len(stage_points)` stages: with the paper's `1620, 400, 100`, `F_1` has 1620 points, `F_2` 400,
+//!   `F_3` 100. Decoder stage `b = B … 1`: the first transformer takes query `F_b` and key/value
+//!   `Y_{b+1}` (`F_B` itself at stage B), transformers 2…T are self attention on the previous one's
+//!   output; the T outputs and `F_b` are concatenated (`[B, v_b, (T+1)·u]`); the **max-pool is taken over
+//!   these T+1 blocks, per point** (pooling over points would leave `Y_b` a single vector, and a single
+//!   key/value makes the next stage's attention constant); then Lbr → Lbr → dropout → `Y_b [B, v_b, u]`.
+//!   The core's output is `Y_1` over all `n` input points.
+//! * **Classif core**: concatenate-and-halve stages; stage 0 samples too, so `B = len(stage_points) − 1`
+//!   stages `n → v_1 → … → v_{B}`; only the last decoder stage (self attention on `F_B`), without the
+//!   concatenation with `F_B` (max over the T transformer blocks). Output `[B, v_B, u]`.
+//! * **Segm core**: two concatenate-and-halve stages that keep all `n` points (K-NN of every point),
+//!   one decoder stage on `F_2` (query, key and value), built like the EncDec stages. Output `[B, n, u]`.
+//! * **RL tail**: the core output (padded points zeroed) is flattened to `[B, v_out·u]`; value stream
+//!   SnLinear(v_out·u → h) → ReLU → Linear(h → Z); advantage stream SnLinear(v_out·u → h) → ReLU →
+//!   Linear(h → A·Z); atom logits `V + A − mean_a A` → softmax over the Z atoms on `[Vmin, Vmax]`.
+//!   `h = tail_hidden` (`tail_hidden_segm` for the Segm core). No batch norm, no dropout.
+//! * **Supervised tail** (batch norm as usual): classification: masked max over points → Lbr(u→s1) →
+//!   dropout → Lbr(s1→s2) → Linear(s2→classes); segmentation, per point: the same with `part_types`
+//!   outputs. A core whose output has fewer points than the input (Classif) gives each input point the
+//!   features of its nearest output point.
+//!
+//! # Parameter count (Table 1 calibration)
+//!
+//! Almost all parameters sit in the two first tail layers, `2·(n·u + 1)·h`. For the paper preset
+//! (`n = 1620`, `u = 256`, so `n·u = 414 720`) the rest of EncDec-CSS is about 3.0 M and of Segm about
+//! 1.0 M, so `h = (161.4 M − 3.0 M − ≈0.07 M)/(2·414 721) ≈ 191` and `h_segm = (144.2 M − 1.0 M)/(2·414 721)
+//! ≈ 172`. `learner params` prints the count of the built VarStore.
+
+use std::sync::Mutex;
+
+use common::config::{Core, NetworkConfig, NetworkName, Repres, Tail};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tch::{Kind, Tensor, nn};
+
+use crate::NetError;
+use crate::layers::{Lbr, SnLinear, Transformer};
+use crate::ops::{self, Selection};
+
+/// How an encoder stage picks its representatives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sampling {
+    /// Keep every row.
+    All,
+    /// Farthest point sampling on positions.
+    Fps,
+    /// Cosine similarity sampling on features.
+    Css,
+}
+
+/// One encoder stage.
+#[derive(Debug)]
+pub struct EncoderStage {
+    sampling: Sampling,
+    out_points: i64,
+    knn: i64,
+    concat: bool,
+    lin0: Lbr,
+    lin1: Lbr,
+}
+
+/// Points, features and mask of one encoder level.
+#[derive(Debug)]
+pub struct Level {
+    /// `[B, v, 3]`.
+    pub points: Tensor,
+    /// `[B, v, u]`.
+    pub features: Tensor,
+    /// `[B, v]` f32.
+    pub mask: Tensor,
+}
+
+impl EncoderStage {
+    fn new(p: &nn::Path, u: i64, sampling: Sampling, out_points: i64, knn: i64, concat: bool) -> Self {
+        let inp = if concat { 2 * u } else { u };
+        EncoderStage { sampling, out_points, knn, concat, lin0: Lbr::new(&(p / "lin0"), inp, u), lin1: Lbr::new(&(p / "lin1"), u, u) }
+    }
+
+    fn forward(&self, lv: &Level, train: bool, rng: &Mutex<ChaCha8Rng>) -> Result<Level, NetError> {
+        let (b, v, _) = lv.points.size3()?;
+        let sel = match self.sampling {
+            Sampling::All => Selection {
+                idx: Tensor::arange(v, (Kind::Int64, lv.points.device())).unsqueeze(0).expand([b, v], false),
+                mask: lv.mask.shallow_clone(),
+            },
+            Sampling::Fps => {
+                let mut r = rng.lock().map_err(|_| NetError::Poisoned)?;
+                ops::fps(&lv.points, &lv.mask, self.out_points, &mut *r)?
+            }
+            Sampling::Css => ops::css(&lv.features, &lv.mask, self.out_points)?,
+        };
+        let q = ops::gather_rows(&lv.points, &sel.idx);
+        let nb = ops::knn(&q, &lv.points, &lv.mask, &sel.idx, self.knn);
+        let k = nb.size()[2];
+        let fi = ops::gather_rows(&lv.features, &sel.idx); // [B, m, u]
+        let fj = ops::gather_neighbours(&lv.features, &nb); // [B, m, K, u]
+        let mut x = &fj - fi.unsqueeze(2);
+        if self.concat {
+            x = Tensor::cat(&[x, fi.unsqueeze(2).expand_as(&fj)], -1);
+        }
+        let m = sel.idx.size()[1];
+        let km = sel.mask.unsqueeze(-1).expand([b, m, k], false);
+        let x = self.lin1.forward(&self.lin0.forward(&x, &km, train), &km, train);
+        let f = x.amax(2, false) * sel.mask.unsqueeze(-1);
+        Ok(Level { points: q, features: f, mask: sel.mask })
+    }
+}
+
+/// One decoder stage: a stack of transformers, concatenation, max over blocks, two Lbr, dropout.
+#[derive(Debug)]
+pub struct DecoderStage {
+    transformers: Vec<Transformer>,
+    concat_input: bool,
+    lin0: Lbr,
+    lin1: Lbr,
+    dropout: f64,
+}
+
+impl DecoderStage {
+    fn new(p: &nn::Path, u: i64, t: usize, concat_input: bool, dropout: f64) -> Self {
+        DecoderStage {
+            transformers: (0..t).map(|i| Transformer::new(&(p / format!("t{i}")), u)).collect(),
+            concat_input,
+            lin0: Lbr::new(&(p / "lin0"), u, u),
+            lin1: Lbr::new(&(p / "lin1"), u, u),
+            dropout,
+        }
+    }
+
+    /// Query `f [B, m, u]` (mask `fm`), key/value `kv [B, v, u]` (mask `kvm`) → `Y [B, m, u]`.
+    fn forward(&self, f: &Tensor, fm: &Tensor, kv: &Tensor, kvm: &Tensor, train: bool) -> Tensor {
+        let mut outs = Vec::with_capacity(self.transformers.len() + 1);
+        let mut x = self.transformers[0].forward(f, fm, kv, kvm, train);
+        for t in &self.transformers[1..] {
+            let y = t.forward(&x, fm, &x, fm, train);
+            outs.push(x);
+            x = y;
+        }
+        outs.push(x);
+        if self.concat_input {
+            outs.push(f.shallow_clone());
+        }
+        let pooled = Tensor::stack(&outs, 2).amax(2, false);
+        let y = self.lin1.forward(&self.lin0.forward(&pooled, fm, train), fm, train);
+        y.dropout(self.dropout, train) * fm.unsqueeze(-1)
+    }
+}
+
+/// The RL tail: dueling + distributional.
+#[derive(Debug)]
+pub struct RlTail {
+    v0: SnLinear,
+    v1: nn::Linear,
+    a0: SnLinear,
+    a1: nn::Linear,
+    actions: i64,
+    atoms: i64,
+    support: Tensor,
+}
+
+/// What the RL network returns.
+#[derive(Debug)]
+pub struct RlOutput {
+    /// `[B, A, Z]` log-probabilities of the atoms per action.
+    pub log_probs: Tensor,
+    /// `[B, A]` Q-values `Σ_z p_z·z`.
+    pub q: Tensor,
+    /// `[B, 1, Z]` value-stream logits.
+    pub value: Tensor,
+    /// `[B, A, Z]` advantage-stream logits with the mean over actions subtracted.
+    pub advantage: Tensor,
+}
+
+impl RlOutput {
+    /// `[B, A, Z]` atom probabilities.
+    pub fn probs(&self) -> Tensor {
+        self.log_probs.exp()
+    }
+}
+
+impl RlTail {
+    fn new(p: &nn::Path, inp: i64, hidden: i64, actions: i64, atoms: i64, v_min: f64, v_max: f64) -> Self {
+        RlTail {
+            v0: SnLinear::new(&(p / "value0"), inp, hidden),
+            v1: nn::linear(p / "value1", hidden, atoms, Default::default()),
+            a0: SnLinear::new(&(p / "advantage0"), inp, hidden),
+            a1: nn::linear(p / "advantage1", hidden, actions * atoms, Default::default()),
+            actions,
+            atoms,
+            support: Tensor::linspace(v_min, v_max, atoms, (Kind::Float, p.device())),
+        }
+    }
+
+    fn forward(&self, y: &Tensor, mask: &Tensor, train: bool) -> RlOutput {
+        let b = y.size()[0];
+        let x = (y * mask.unsqueeze(-1)).reshape([b, -1]);
+        let value = self.v0.forward(&x, train).relu().apply(&self.v1).reshape([b, 1, self.atoms]);
+        let adv = self.a0.forward(&x, train).relu().apply(&self.a1).reshape([b, self.actions, self.atoms]);
+        let advantage = &adv - adv.mean_dim(1, true, Kind::Float);
+        let log_probs = (&value + &advantage).log_softmax(-1, Kind::Float);
+        let q = (log_probs.exp() * &self.support).sum_dim_intlist(-1, false, Kind::Float);
+        RlOutput { log_probs, q, value, advantage }
+    }
+}
+
+/// The supervised tail (classification or per-point segmentation).
+#[derive(Debug)]
+pub struct SupervisedTail {
+    per_point: bool,
+    lin0: Lbr,
+    lin1: Lbr,
+    out: nn::Linear,
+    dropout: f64,
+}
+
+impl SupervisedTail {
+    fn new(p: &nn::Path, u: i64, hidden: [usize; 2], outputs: i64, per_point: bool, dropout: f64) -> Self {
+        let (s1, s2) = (hidden[0] as i64, hidden[1] as i64);
+        SupervisedTail {
+            per_point,
+            lin0: Lbr::new(&(p / "lin0"), u, s1),
+            lin1: Lbr::new(&(p / "lin1"), s1, s2),
+            out: nn::linear(p / "out", s2, outputs, Default::default()),
+            dropout,
+        }
+    }
+
+    /// Per point: `y [B, n, u]`, mask `[B, n]` → `[B, n, outputs]`; otherwise → `[B, outputs]`.
+    fn forward(&self, y: &Tensor, mask: &Tensor, train: bool) -> Tensor {
+        let (x, m) = if self.per_point {
+            (y.shallow_clone(), mask.shallow_clone())
+        } else {
+            let pooled = y.masked_fill(&mask.unsqueeze(-1).eq(0.0), -1e9).amax(1, false);
+            let any = mask.amax(1, true);
+            (pooled * &any, any.squeeze_dim(1))
+        };
+        let h = self.lin0.forward(&x, &m, train).dropout(self.dropout, train);
+        self.lin1.forward(&h, &m, train).apply(&self.out)
+    }
+}
+
+/// The network's input: a batch of zero-padded clouds in the agent's frame.
+#[derive(Debug)]
+pub struct Input {
+    /// `[B, n, 3]` f32 points.
+    pub points: Tensor,
+    /// `[B, n]` f32, 1 for real points.
+    pub mask: Tensor,
+}
+
+impl Input {
+    /// An input from points and the number of real points of each cloud (real points first).
+    pub fn from_counts(points: Tensor, counts: &[i64]) -> Result<Self, NetError> {
+        let (b, n, _) = points.size3()?;
+        if counts.len() as i64 != b {
+            return Err(NetError::Shape(format!("{} counts for a batch of {b}", counts.len())));
+        }
+        if let Some(c) = counts.iter().find(|c| **c < 0 || **c > n) {
+            return Err(NetError::Shape(format!("count {c} outside [0, {n}]")));
+        }
+        let mask = ops::mask_from_counts(counts, n, points.device());
+        Ok(Input { points, mask })
+    }
+}
+
+/// The output of a forward pass, by tail.
+#[derive(Debug)]
+pub enum Output {
+    /// RL tail.
+    Rl(RlOutput),
+    /// Classification logits `[B, classes]`.
+    Classif(Tensor),
+    /// Per-point segmentation logits `[B, n, part_types]`.
+    Segm(Tensor),
+}
+
+enum TailImpl {
+    Rl(RlTail),
+    Sup(SupervisedTail),
+}
+
+/// A network of the family, its variables living in the `nn::Path` it was built on.
+pub struct Network {
+    name: NetworkName,
+    n: i64,
+    embed0: Lbr,
+    embed1: Lbr,
+    stages: Vec<EncoderStage>,
+    /// Decoder stages from the last (coarsest) to the first.
+    decoder: Vec<DecoderStage>,
+    tail: TailImpl,
+    rng: Mutex<ChaCha8Rng>,
+}
+
+impl std::fmt::Debug for Network {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Network").field("name", &self.name).field("points", &self.n).finish_non_exhaustive()
+    }
+}
+
+impl Network {
+    /// Builds `cfg.name` with `cfg`'s sizes under `p` (variables `embed/…`, `encoder/stage{b}/…`,
+    /// `decoder/stage{b}/…`, `tail/…`). `seed` seeds the FPS start points.
+    pub fn new(p: &nn::Path, cfg: &NetworkConfig, seed: u64) -> Result<Self, NetError> {
+        Self::with_name(p, cfg, cfg.name, seed)
+    }
+
+    /// Builds `name` (overriding `cfg.name`) with `cfg`'s sizes.
+    pub fn with_name(p: &nn::Path, cfg: &NetworkConfig, name: NetworkName, seed: u64) -> Result<Self, NetError> {
+        let sp: Vec<i64> = cfg.stage_points.iter().map(|&x| x as i64).collect();
+        if sp.is_empty() || (name.core != Core::Segm && sp.len() < 2) {
+            return Err(NetError::Config(format!("{name} needs at least two stage_points, got {:?}", cfg.stage_points)));
+        }
+        let u = cfg.features as i64;
+        let k = cfg.knn as i64;
+        let n = sp[0];
+        let t = cfg.transformers_per_stage.max(1);
+        let repres = match name.repres {
+            Some(Repres::Fps) => Sampling::Fps,
+            Some(Repres::Css) => Sampling::Css,
+            None => Sampling::All,
+        };
+        let embed = p / "embed";
+        let enc = p / "encoder";
+        let dec = p / "decoder";
+        let mut stages = Vec::new();
+        let mut decoder = Vec::new();
+        // Point count of each encoder level: levels[0] = input.
+        let out_points;
+        match name.core {
+            Core::EncDec => {
+                stages.push(EncoderStage::new(&(&enc / "stage0"), u, Sampling::All, n, k, false));
+                for (s, &m) in sp.iter().enumerate().skip(1) {
+                    stages.push(EncoderStage::new(&(&enc / format!("stage{s}")), u, repres, m, k, false));
+                }
+                let bs = stages.len();
+                for b in (1..=bs).rev() {
+                    decoder.push(DecoderStage::new(&(&dec / format!("stage{b}")), u, t, true, cfg.dropout));
+                }
+                out_points = n;
+            }
+            Core::Classif => {
+                for (s, &m) in sp.iter().enumerate().skip(1) {
+                    stages.push(EncoderStage::new(&(&enc / format!("stage{}", s - 1)), u, repres, m, k, true));
+                }
+                let bs = stages.len();
+                decoder.push(DecoderStage::new(&(&dec / format!("stage{bs}")), u, t, false, cfg.dropout));
+                out_points = *sp.last().expect("non-empty");
+            }
+            Core::Segm => {
+                for s in 0..2 {
+                    stages.push(EncoderStage::new(&(&enc / format!("stage{s}")), u, Sampling::All, n, k, true));
+                }
+                decoder.push(DecoderStage::new(&(&dec / "stage1"), u, t, true, cfg.dropout));
+                out_points = n;
+            }
+        }
+        let tp = p / "tail";
+        let tail = match name.tail {
+            Tail::Rl => {
+                let h = if name.core == Core::Segm { cfg.tail_hidden_segm } else { cfg.tail_hidden } as i64;
+                TailImpl::Rl(RlTail::new(&tp, out_points * u, h, cfg.actions as i64, cfg.atoms as i64, cfg.v_min as f64, cfg.v_max as f64))
+            }
+            Tail::Classif => TailImpl::Sup(SupervisedTail::new(&tp, u, cfg.supervised_hidden, cfg.classes as i64, false, cfg.dropout)),
+            Tail::Segm => TailImpl::Sup(SupervisedTail::new(&tp, u, cfg.supervised_hidden, cfg.part_types as i64, true, cfg.dropout)),
+        };
+        Ok(Network {
+            name,
+            n,
+            embed0: Lbr::new(&(&embed / "lin0"), 3, u),
+            embed1: Lbr::new(&(&embed / "lin1"), u, u),
+            stages,
+            decoder,
+            tail,
+            rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
+        })
+    }
+
+    /// The network's name.
+    pub fn name(&self) -> NetworkName {
+        self.name
+    }
+
+    /// Points per cloud the network expects (`stage_points[0]`).
+    pub fn points(&self) -> i64 {
+        self.n
+    }
+
+    /// Reseeds the FPS start-point generator.
+    pub fn reseed(&self, seed: u64) {
+        if let Ok(mut r) = self.rng.lock() {
+            *r = ChaCha8Rng::seed_from_u64(seed);
+        }
+    }
+
+    /// The core: `(features [B, v_out, u], mask [B, v_out], positions [B, v_out, 3])`.
+    fn core(&self, input: &Input, train: bool) -> Result<(Tensor, Tensor, Tensor), NetError> {
+        let (b, n, c) = input.points.size3()?;
+        ops::check_dim("points", c, 3)?;
+        if n != self.n {
+            return Err(NetError::Shape(format!("{}: clouds of {n} points, the network expects {}", self.name, self.n)));
+        }
+        ops::check_shape("mask", &input.mask.size(), &[b, n])?;
+        let mask = input.mask.f_to_kind(Kind::Float)?;
+        let pts = input.points.f_to_kind(Kind::Float)? * mask.unsqueeze(-1);
+        let f0 = self.embed1.forward(&self.embed0.forward(&pts, &mask, train), &mask, train) * mask.unsqueeze(-1);
+        let mut levels = vec![Level { points: pts, features: f0, mask }];
+        for s in &self.stages {
+            let next = s.forward(levels.last().expect("non-empty"), train, &self.rng)?;
+            levels.push(next);
+        }
+        match self.name.core {
+            Core::EncDec => {
+                // levels[b] is the input of encoder stage b, i.e. F_b; levels[B] = F_B.
+                let bs = self.stages.len();
+                let top = &levels[bs];
+                let mut y = self.decoder[0].forward(&top.features, &top.mask, &top.features, &top.mask, train);
+                let mut ym = top.mask.shallow_clone();
+                for (i, b) in (1..bs).rev().enumerate() {
+                    let lv = &levels[b];
+                    y = self.decoder[i + 1].forward(&lv.features, &lv.mask, &y, &ym, train);
+                    ym = lv.mask.shallow_clone();
+                }
+                let lv = &levels[1];
+                Ok((y, ym, lv.points.shallow_clone()))
+            }
+            Core::Classif | Core::Segm => {
+                let top = levels.last().expect("non-empty");
+                let y = self.decoder[0].forward(&top.features, &top.mask, &top.features, &top.mask, train);
+                Ok((y, top.mask.shallow_clone(), top.points.shallow_clone()))
+            }
+        }
+    }
+
+    /// Forward pass (`train` selects batch statistics, dropout and spectral-norm power iterations).
+    pub fn forward_t(&self, input: &Input, train: bool) -> Result<Output, NetError> {
+        let (y, m, pos) = self.core(input, train)?;
+        Ok(match (&self.tail, self.name.tail) {
+            (TailImpl::Rl(t), _) => Output::Rl(t.forward(&y, &m, train)),
+            (TailImpl::Sup(t), Tail::Classif) => Output::Classif(t.forward(&y, &m, train)),
+            (TailImpl::Sup(t), _) => {
+                let (y, m) = if y.size()[1] == self.n {
+                    (y, m)
+                } else {
+                    // Each input point takes the features of its nearest real output point.
+                    let (b, n) = (input.points.size()[0], self.n);
+                    let self_idx = Tensor::zeros([b, n], (Kind::Int64, y.device()));
+                    let nn1 = ops::knn(&input.points.to_kind(Kind::Float), &pos, &m, &self_idx, 1).squeeze_dim(-1);
+                    (ops::gather_rows(&y, &nn1), input.mask.to_kind(Kind::Float))
+                };
+                Output::Segm(t.forward(&y, &m, train) * m.unsqueeze(-1))
+            }
+        })
+    }
+
+    /// Forward pass of an RL network.
+    pub fn forward_rl(&self, input: &Input, train: bool) -> Result<RlOutput, NetError> {
+        match self.forward_t(input, train)? {
+            Output::Rl(o) => Ok(o),
+            _ => Err(NetError::WrongTail { net: self.name.to_string(), wanted: "rl" }),
+        }
+    }
+
+    /// Forward pass of a supervised network: classification `[B, classes]` or segmentation
+    /// `[B, n, part_types]` logits.
+    pub fn forward_supervised(&self, input: &Input, train: bool) -> Result<Tensor, NetError> {
+        match self.forward_t(input, train)? {
+            Output::Classif(t) | Output::Segm(t) => Ok(t),
+            Output::Rl(_) => Err(NetError::WrongTail { net: self.name.to_string(), wanted: "a supervised tail" }),
+        }
+    }
+}

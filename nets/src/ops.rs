@@ -1,0 +1,160 @@
+//! Point-cloud ops on batched tensors: masks, row gathers, K-NN, farthest point sampling (FPS) and
+//! cosine similarity sampling (CSS), paper §4.1.
+//!
+//! Conventions: points `[B, v, 3]`, features `[B, v, u]`, masks `[B, v]` as f32 (1 = real point,
+//! 0 = zero padding), indices i64. Padding never becomes a representative: when a cloud has fewer
+//! real points than requested, the spare slots repeat a real point and are marked invalid in the
+//! returned mask, so later layers ignore them.
+
+use rand::Rng;
+use tch::{Device, Kind, Tensor};
+
+use crate::NetError;
+
+/// A selection of representative points: indices into the input rows and the validity of each slot.
+#[derive(Debug)]
+pub struct Selection {
+    /// `[B, m]` i64 indices into the `v` input rows; always point at real rows when the cloud has one.
+    pub idx: Tensor,
+    /// `[B, m]` f32, 1 where the slot holds a distinct real point, 0 for spare slots.
+    pub mask: Tensor,
+}
+
+/// `[B, n]` f32 mask with the first `counts[b]` points of cloud `b` marked real.
+pub fn mask_from_counts(counts: &[i64], n: i64, device: Device) -> Tensor {
+    let c = Tensor::from_slice(counts).to_device(device).unsqueeze(1);
+    Tensor::arange(n, (Kind::Int64, device)).unsqueeze(0).lt_tensor(&c).to_kind(Kind::Float)
+}
+
+/// Gathers rows: `x [B, v, c]`, `idx [B, m]` → `[B, m, c]`.
+pub fn gather_rows(x: &Tensor, idx: &Tensor) -> Tensor {
+    let (b, m) = idx.size2().expect("idx must be [B, m]");
+    let c = *x.size().last().expect("x must be [B, v, c]");
+    x.gather(1, &idx.unsqueeze(-1).expand([b, m, c], false), false)
+}
+
+/// Gathers neighbour rows: `x [B, v, c]`, `idx [B, m, k]` → `[B, m, k, c]`.
+pub fn gather_neighbours(x: &Tensor, idx: &Tensor) -> Tensor {
+    let (b, m, k) = idx.size3().expect("idx must be [B, m, k]");
+    let c = *x.size().last().expect("x must be [B, v, c]");
+    gather_rows(x, &idx.reshape([b, m * k])).reshape([b, m, k, c])
+}
+
+/// Gathers entries of a `[B, v]` tensor: `idx [B, m]` → `[B, m]`.
+pub fn gather_mask(mask: &Tensor, idx: &Tensor) -> Tensor {
+    mask.gather(1, idx, false)
+}
+
+/// Squared Euclidean distances `[B, m, v]` between `q [B, m, 3]` and `p [B, v, 3]`.
+pub fn sq_dists(q: &Tensor, p: &Tensor) -> Tensor {
+    let qq = q.square().sum_dim_intlist(-1, true, Kind::Float);
+    let pp = p.square().sum_dim_intlist(-1, false, Kind::Float).unsqueeze(1);
+    (qq + pp - q.matmul(&p.transpose(1, 2)) * 2.0).clamp_min(0.0)
+}
+
+/// K nearest real neighbours (in `p`, by position) of each query point.
+///
+/// `q [B, m, 3]`, `p [B, v, 3]`, `mask [B, v]`, `self_idx [B, m]` (the row of each query in `p`, used
+/// to fill neighbour slots when the cloud has fewer than `k` real points; a filler neighbour centred on
+/// itself contributes zero features). `k` is clamped to `v`. Returns `[B, m, min(k, v)]` i64, nearest first.
+pub fn knn(q: &Tensor, p: &Tensor, mask: &Tensor, self_idx: &Tensor, k: i64) -> Tensor {
+    let v = p.size()[1];
+    let k = k.min(v);
+    let d = sq_dists(q, p).masked_fill(&mask.unsqueeze(1).eq(0.0), f64::INFINITY);
+    let (vals, idx) = d.topk(k, -1, false, true);
+    idx.where_self(&vals.isinf().logical_not(), &self_idx.unsqueeze(-1))
+}
+
+/// Picks a uniformly random real row of each cloud (row 0 for a cloud without real points): the FPS start.
+pub fn random_real_start<R: Rng + ?Sized>(mask: &Tensor, rng: &mut R) -> Tensor {
+    let (b, v) = mask.size2().expect("mask must be [B, v]");
+    let host: Vec<f32> = Vec::<f32>::try_from(mask.to_device(Device::Cpu).to_kind(Kind::Float).reshape([-1])).expect("mask to host");
+    let starts: Vec<i64> = (0..b as usize)
+        .map(|bi| {
+            let row = &host[bi * v as usize..(bi + 1) * v as usize];
+            let real: Vec<i64> = row.iter().enumerate().filter(|(_, x)| **x > 0.5).map(|(i, _)| i as i64).collect();
+            if real.is_empty() { 0 } else { real[rng.random_range(0..real.len())] }
+        })
+        .collect();
+    Tensor::from_slice(&starts).to_device(mask.device())
+}
+
+/// Farthest point sampling of `m` rows of `points [B, v, 3]` among the real rows of `mask`, starting
+/// at `start [B]` (see [`random_real_start`]). Ties in the argmax go to the lowest index, on every
+/// device. Selected slots past the number of real points repeat the start point and are masked out.
+pub fn fps_from(points: &Tensor, mask: &Tensor, m: i64, start: &Tensor) -> Result<Selection, NetError> {
+    let (b, v, c) = points.size3()?;
+    check_dim("points", c, 3)?;
+    check_shape("mask", &mask.size(), &[b, v])?;
+    check_shape("start", &start.size(), &[b])?;
+    if m < 1 || m > v {
+        return Err(NetError::Shape(format!("FPS asked for {m} of {v} points")));
+    }
+    let dev = points.device();
+    tch::no_grad(|| {
+        let real = mask.gt(0.5);
+        // Working distance: +inf for unselected real points, −1 for padding (never a maximum while a
+        // real point is left), −0.5 once selected (below any unselected real point, even a duplicate).
+        let mut dist = Tensor::full([b, v], f64::INFINITY, (Kind::Float, dev)).masked_fill(&real.logical_not(), -1.0);
+        let ar = Tensor::arange(v, (Kind::Int64, dev)).unsqueeze(0).expand([b, v], false);
+        let mut cur = start.to_kind(Kind::Int64);
+        let mut picks = Vec::with_capacity(m as usize);
+        for _ in 0..m {
+            picks.push(cur.shallow_clone());
+            let pc = gather_rows(points, &cur.unsqueeze(1)); // [B, 1, 3]
+            let d = (points - pc).square().sum_dim_intlist(-1, false, Kind::Float); // [B, v]
+            dist = dist.minimum(&d.masked_fill(&real.logical_not(), -1.0));
+            dist = dist.scatter_value(1, &cur.unsqueeze(1), -0.5);
+            let mx = dist.amax(-1, true);
+            let cand = ar.where_self(&dist.eq_tensor(&mx), &Tensor::full([b, v], v, (Kind::Int64, dev)));
+            cur = cand.amin(-1, false);
+        }
+        let idx = Tensor::stack(&picks, 1);
+        let count = real.sum_dim_intlist(-1, true, Kind::Int64);
+        let slot = Tensor::arange(m, (Kind::Int64, dev)).unsqueeze(0);
+        let valid = slot.lt_tensor(&count);
+        let first = idx.narrow(1, 0, 1).expand([b, m], false);
+        let idx = idx.where_self(&valid, &first);
+        Ok(Selection { idx, mask: valid.to_kind(Kind::Float) })
+    })
+}
+
+/// FPS with a random real start drawn from `rng`.
+pub fn fps<R: Rng + ?Sized>(points: &Tensor, mask: &Tensor, m: i64, rng: &mut R) -> Result<Selection, NetError> {
+    let start = random_real_start(mask, rng);
+    fps_from(points, mask, m, &start)
+}
+
+/// Cumulative cosine similarity `C_i = Σ_j c_ij` over real `j`, `+inf` for padded `i`: `[B, v]`.
+pub fn css_scores(features: &Tensor, mask: &Tensor) -> Tensor {
+    let norm = features.square().sum_dim_intlist(-1, true, Kind::Float).sqrt().clamp_min(1e-12);
+    let f = features / norm * mask.unsqueeze(-1);
+    let s = f.matmul(&f.transpose(1, 2));
+    s.sum_dim_intlist(-1, false, Kind::Float).masked_fill(&mask.eq(0.0), f64::INFINITY)
+}
+
+/// Cosine similarity sampling: the `m` real rows of `features [B, v, u]` with the smallest cumulative
+/// cosine similarity to all real rows, in ascending order of that sum. Spare slots (fewer real points
+/// than `m`) repeat the first pick and are masked out. No gradient flows through the selection.
+pub fn css(features: &Tensor, mask: &Tensor, m: i64) -> Result<Selection, NetError> {
+    let (b, v, _) = features.size3()?;
+    check_shape("mask", &mask.size(), &[b, v])?;
+    if m < 1 || m > v {
+        return Err(NetError::Shape(format!("CSS asked for {m} of {v} points")));
+    }
+    tch::no_grad(|| {
+        let c = css_scores(features, mask);
+        let (vals, idx) = c.f_topk(m, -1, false, true)?;
+        let valid = vals.isinf().logical_not();
+        let first = idx.narrow(1, 0, 1).expand([b, m], false);
+        Ok(Selection { idx: idx.where_self(&valid, &first), mask: valid.to_kind(Kind::Float) })
+    })
+}
+
+pub(crate) fn check_dim(what: &str, got: i64, want: i64) -> Result<(), NetError> {
+    if got == want { Ok(()) } else { Err(NetError::Shape(format!("{what}: last dimension is {got}, expected {want}"))) }
+}
+
+pub(crate) fn check_shape(what: &str, got: &[i64], want: &[i64]) -> Result<(), NetError> {
+    if got == want { Ok(()) } else { Err(NetError::Shape(format!("{what}: shape {got:?}, expected {want:?}"))) }
+}
