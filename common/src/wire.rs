@@ -47,6 +47,8 @@ pub const MAGIC_REQUEST: u32 = u32::from_le_bytes(*b"PSBQ");
 pub const MAGIC_RESPONSE: u32 = u32::from_le_bytes(*b"PSBR");
 /// Magic number of a priority update message (`PSPU`).
 pub const MAGIC_PRIORITY: u32 = u32::from_le_bytes(*b"PSPU");
+/// Magic number of an acknowledgement message (`PSAK`).
+pub const MAGIC_ACKS: u32 = u32::from_le_bytes(*b"PSAK");
 /// Magic number of a weights message (`PSWT`).
 pub const MAGIC_WEIGHTS: u32 = u32::from_le_bytes(*b"PSWT");
 
@@ -609,6 +611,40 @@ pub fn decode_weights(msg: &[u8]) -> Result<Weights, WireError> {
         return Err(WireError::Checksum);
     }
     Ok(Weights { version: h.version, learner_step: h.learner_step, epsilon: h.epsilon, blob: body.to_vec() })
+}
+
+/// The server's acknowledgement of one actor stream: every transition numbered below
+/// `next_seq` of this incarnation has been received (stored or rejected, never lost).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Pod, Zeroable)]
+#[repr(C)]
+pub struct Ack {
+    /// Actor id.
+    pub actor_id: u32,
+    /// Zero.
+    pub _pad: u32,
+    /// The stream's incarnation.
+    pub incarnation: u64,
+    /// One past the highest transition number received.
+    pub next_seq: u64,
+}
+
+/// Encodes acknowledgements (the server publishes them newest-only).
+pub fn encode_acks(acks: &[Ack]) -> Vec<u8> {
+    let h = PriorityHeader { magic: MAGIC_ACKS, wire_version: WIRE_VERSION, count: acks.len() as u32, _pad: 0 };
+    let mut v = Vec::with_capacity(16 + 24 * acks.len());
+    v.extend_from_slice(bytemuck::bytes_of(&h));
+    v.extend_from_slice(bytemuck::cast_slice(acks));
+    v
+}
+
+/// Decodes acknowledgements.
+pub fn decode_acks(msg: &[u8]) -> Result<Vec<Ack>, WireError> {
+    let mut r = Reader { buf: msg, at: 0 };
+    let h: PriorityHeader = r.pod("acks header")?;
+    check_magic(h.magic, MAGIC_ACKS, h.wire_version)?;
+    let a = r.array("acks", h.count as usize)?;
+    r.finish()?;
+    Ok(a)
 }
 
 fn check_magic(found: u32, expected: u32, version: u32) -> Result<(), WireError> {

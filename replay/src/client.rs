@@ -88,9 +88,63 @@ pub struct ActorClient<T: Transport> {
     max_points: usize,
     deadline: Duration,
     weights_version: Option<u64>,
+    acked: u64,
+}
+
+/// Why [`ActorClient::flush`] failed.
+#[derive(Debug, thiserror::Error)]
+pub enum FlushError {
+    /// Transport failure.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The server had not acknowledged every sent transition by the deadline.
+    #[error("server acknowledged {acked} of {sent} transitions within {deadline:?}")]
+    Timeout {
+        /// Acknowledged.
+        acked: u64,
+        /// Sent.
+        sent: u64,
+        /// The deadline.
+        deadline: Duration,
+    },
+}
+
+impl<T: Transport> Drop for ActorClient<T> {
+    fn drop(&mut self) {
+        if self.acked < self.seq {
+            if let Err(e) = self.flush(self.deadline) {
+                tracing::warn!(actor = self.actor_id, error = %e, "actor client dropped before the server acknowledged everything");
+            }
+        }
+    }
 }
 
 impl<T: Transport> ActorClient<T> {
+    /// Transitions the server has acknowledged as received (stored or rejected).
+    pub fn acked(&mut self) -> Result<u64, TransportError> {
+        let mut acks = None;
+        self.end.newest_acks(&mut |m| acks = wire::decode_acks(m).ok())?;
+        if let Some(a) = acks.and_then(|a| a.into_iter().find(|a| a.actor_id == self.actor_id && a.incarnation == self.incarnation)) {
+            self.acked = self.acked.max(a.next_seq);
+        }
+        Ok(self.acked)
+    }
+
+    /// Waits until the server has received every transition sent so far (call before exiting:
+    /// iceoryx2 discards the samples of a publisher that is gone before the server connected).
+    pub fn flush(&mut self, deadline: Duration) -> Result<(), FlushError> {
+        let start = Instant::now();
+        loop {
+            if self.acked()? >= self.seq {
+                return Ok(());
+            }
+            if start.elapsed() >= deadline {
+                return Err(FlushError::Timeout { acked: self.acked, sent: self.seq, deadline });
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+
     /// Connects actor `actor_id` (a fresh random incarnation each time: a restarted actor opens a
     /// new stream). Sends wait at most `replay.deadline_ms`.
     pub fn new(transport: &T, cfg: &Config, actor_id: u32) -> Result<Self, TransportError> {
@@ -104,6 +158,7 @@ impl<T: Transport> ActorClient<T> {
             max_points: cfg.cloud.max_points,
             deadline: Duration::from_millis(cfg.replay.deadline_ms),
             weights_version: None,
+            acked: 0,
         })
     }
 

@@ -54,3 +54,6 @@ pub mod table;
 pub mod transport;
 
 pub use server::{Server, ServerError};
+
+#[cfg(test)]
+mod tests;

@@ -268,6 +268,26 @@ fn respond(end: &mut dyn ServerEnd, id: u64, status: BatchStatus, batch: &wire::
     }
 }
 
+/// Takes one transition, if any, and stores or rejects it.
+fn pump_one<E: ServerEnd>(core: &mut Core, end: &mut E) -> Result<bool, ServerError> {
+    let mut deferred: Option<Vec<u8>> = None;
+    let got = end.recv_transition(&mut |m| {
+        if core.table.unknown_version(m).is_some() {
+            deferred = Some(m.to_vec()); // rare: look at the newest weights first
+        } else {
+            let _ = core.insert(m);
+        }
+    })?;
+    if let Some(m) = deferred {
+        // The weights may have been published after this round's look: refresh, then judge.
+        if let Some(v) = end.newest_weights_version()? {
+            core.table.set_known_version(v);
+        }
+        let _ = core.insert(&m);
+    }
+    Ok(got)
+}
+
 /// Serves until `shared` is told to stop; returns the core.
 pub fn serve<E: ServerEnd>(
     mut core: Core,
@@ -286,6 +306,8 @@ pub fn serve<E: ServerEnd>(
     let mut last_snapshot: Option<String> = None;
     let mut last_round = Instant::now();
     let mut spins = 0u32;
+    let mut acks_dirty = false;
+    let mut last_acks = Instant::now();
     while !shared.stop.load(Ordering::SeqCst) {
         let mut busy = false;
         let now = Instant::now();
@@ -358,26 +380,18 @@ pub fn serve<E: ServerEnd>(
                 }
                 break;
             }
-            let mut deferred: Option<Vec<u8>> = None;
-            let got = end.recv_transition(&mut |m| {
-                if core.table.unknown_version(m).is_some() {
-                    deferred = Some(m.to_vec()); // rare: look at the newest weights first
-                } else {
-                    let _ = core.insert(m);
-                }
-            })?;
-            if let Some(m) = deferred {
-                // The weights may have been published after this round's look: refresh, then judge.
-                if let Some(v) = end.newest_weights_version()? {
-                    core.table.set_known_version(v);
-                }
-                let _ = core.insert(&m);
-            }
+            let got = pump_one(&mut core, &mut end)?;
             if !got {
                 break;
             }
             inserted += 1;
             busy = true;
+            acks_dirty = true;
+        }
+        if acks_dirty && last_acks.elapsed() >= Duration::from_millis(1) {
+            end.publish_acks(&wire::encode_acks(&core.table.acks()))?;
+            acks_dirty = false;
+            last_acks = Instant::now();
         }
         // Snapshot requests.
         let req = shared.snapshot_request.lock().expect("lock").take();
@@ -416,6 +430,17 @@ pub fn serve<E: ServerEnd>(
             }
         }
     }
+    // Drain what actors already delivered (shutdown ignores the rate limiter: nothing is lost).
+    let drain_until = Instant::now() + deadline;
+    while Instant::now() < drain_until && pump_one(&mut core, &mut end)? {}
+    end.publish_acks(&wire::encode_acks(&core.table.acks()))?;
+    while Instant::now() < drain_until
+        && end.recv_priorities(&mut |m| {
+            if let Ok(u) = wire::decode_priorities(m) {
+                core.table.update_priorities(&u);
+            }
+        })?
+    {}
     if let Some(p) = pending {
         respond(&mut end, p.req.request_id, BatchStatus::ShuttingDown, &wire::Batch::default(), deadline);
     }

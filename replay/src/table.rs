@@ -338,6 +338,17 @@ impl Table {
     pub fn set_known_version(&mut self, v: u64) {
         self.known_version = self.known_version.max(v);
     }
+    /// How far each actor stream has been received.
+    pub fn acks(&self) -> Vec<wire::Ack> {
+        let mut v: Vec<wire::Ack> = self
+            .streams
+            .iter()
+            .map(|(&actor_id, s)| wire::Ack { actor_id, _pad: 0, incarnation: s.incarnation, next_seq: s.next_seq })
+            .collect();
+        v.sort_by_key(|a| a.actor_id);
+        v
+    }
+
     /// Total rejected.
     pub fn rejected_total(&self) -> u64 {
         self.counters.rejected.iter().sum()

@@ -11,7 +11,9 @@
 //!   `<replay.service_prefix>/<run name>/`: `transitions` (many publishers → server, lossless,
 //!   no safe overflow, senders retry until the deadline), `batch_request` and `batch_response`
 //!   (a pub/sub pair: learner ↔ server), `priorities` (learner → server, lossless), `weights`
-//!   (learner → everyone, history 1, safe overflow: newest only).
+//!   (learner → everyone, history 1, safe overflow: newest only), `acks` (server → actors,
+//!   newest only: how far each actor stream has been received, so an actor can flush before it
+//!   exits — iceoryx2 discards samples of a publisher that is gone before the subscriber connected).
 //!
 //! No message is silently dropped: a lossless send either reaches a connected receiver's queue or
 //! returns [`TransportError::Timeout`] after its deadline. In particular a publisher whose
@@ -64,6 +66,8 @@ pub trait ServerEnd {
     fn recv_priorities(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
     /// The newest weights message's header bytes, if one was published since the last call.
     fn newest_weights_version(&mut self) -> Result<Option<u64>, TransportError>;
+    /// Publishes the acknowledgement table (newest only).
+    fn publish_acks(&mut self, msg: &[u8]) -> Result<(), TransportError>;
 }
 
 /// An actor's end.
@@ -73,6 +77,8 @@ pub trait ActorEnd {
     fn send_transition(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8]), deadline: Duration) -> Result<(), TransportError>;
     /// Calls `f` with the newest weights message if one arrived since the last call (never blocks).
     fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
+    /// Calls `f` with the newest acknowledgement table, if one arrived since the last call.
+    fn newest_acks(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
 }
 
 /// The learner's end.
@@ -159,6 +165,7 @@ struct InProcInner {
     responses: Queue,
     priorities: Queue,
     weights: Mutex<(u64, Option<Arc<Vec<u8>>>)>,
+    acks: Mutex<(u64, Option<Arc<Vec<u8>>>)>,
 }
 
 /// In-process transport: bounded queues shared by all ends (same semantics as [`Ipc`]).
@@ -179,6 +186,7 @@ impl InProc {
 pub struct InProcEnd {
     inner: Arc<InProcInner>,
     weights_seen: u64,
+    acks_seen: u64,
 }
 
 impl Transport for InProc {
@@ -186,7 +194,7 @@ impl Transport for InProc {
     type Actor = InProcEnd;
     type Learner = InProcEnd;
     fn server_end(&self) -> Result<InProcEnd, TransportError> {
-        Ok(InProcEnd { inner: self.inner.clone(), weights_seen: 0 })
+        Ok(InProcEnd { inner: self.inner.clone(), weights_seen: 0, acks_seen: 0 })
     }
     fn actor_end(&self) -> Result<InProcEnd, TransportError> {
         self.server_end()
@@ -236,6 +244,12 @@ impl ServerEnd for InProcEnd {
     fn newest_weights_version(&mut self) -> Result<Option<u64>, TransportError> {
         Ok(self.newest().and_then(|w| common::wire::decode_weights_header(&w).ok()).map(|h| h.version))
     }
+    fn publish_acks(&mut self, msg: &[u8]) -> Result<(), TransportError> {
+        let mut a = self.inner.acks.lock().expect("acks lock");
+        a.0 += 1;
+        a.1 = Some(Arc::new(msg.to_vec()));
+        Ok(())
+    }
 }
 
 impl ActorEnd for InProcEnd {
@@ -244,6 +258,18 @@ impl ActorEnd for InProcEnd {
     }
     fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
         Ok(self.newest().map(|w| f(&w)).is_some())
+    }
+    fn newest_acks(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+        let a = {
+            let a = self.inner.acks.lock().expect("acks lock");
+            if a.0 > self.acks_seen {
+                self.acks_seen = a.0;
+                a.1.clone()
+            } else {
+                None
+            }
+        };
+        Ok(a.map(|m| f(&m)).is_some())
     }
 }
 
@@ -322,7 +348,7 @@ mod ipc_impl {
             let sn: ServiceName = name.as_str().try_into().map_err(|e| err("service name", &name, e))?;
             let b = node.service_builder(&sn).publish_subscribe::<[u8]>();
             let b = match what {
-                "weights" => b.history_size(1).subscriber_max_buffer_size(1).enable_safe_overflow(true),
+                "weights" | "acks" => b.history_size(1).subscriber_max_buffer_size(1).enable_safe_overflow(true),
                 "batch_request" | "batch_response" => {
                     b.history_size(0).subscriber_max_buffer_size(16).enable_safe_overflow(false)
                 }
@@ -425,13 +451,14 @@ mod ipc_impl {
     /// The server's iceoryx2 end.
     pub struct IpcServer {
         _node: Node<ipc::Service>,
-        names: [String; 5],
+        names: [String; 6],
         transitions: Sub,
         requests: Sub,
         responses: Pub,
         responses_f: Factory,
         priorities: Sub,
         weights: Sub,
+        acks: Pub,
         _factories: Vec<Factory>,
     }
 
@@ -444,11 +471,13 @@ mod ipc_impl {
     /// An actor's iceoryx2 end.
     pub struct IpcActor {
         _node: Node<ipc::Service>,
-        names: [String; 2],
+        names: [String; 3],
         transitions: Pub,
         transitions_f: Factory,
         weights: Sub,
         _weights_f: Factory,
+        acks: Sub,
+        _acks_f: Factory,
     }
 
     /// The learner's iceoryx2 end.
@@ -476,15 +505,17 @@ mod ipc_impl {
             let (rf, rn) = self.service(&node, "batch_response")?;
             let (pf, pn) = self.service(&node, "priorities")?;
             let (wf, wn) = self.service(&node, "weights")?;
+            let (af, an) = self.service(&node, "acks")?;
             Ok(IpcServer {
+                acks: self.publisher(&af, &an, 4096, false)?,
                 transitions: self.subscriber(&tf, &tn, self.depth)?,
                 requests: self.subscriber(&qf, &qn, 16)?,
                 responses: self.publisher(&rf, &rn, self.initial_response, true)?,
                 priorities: self.subscriber(&pf, &pn, self.depth)?,
                 weights: self.subscriber(&wf, &wn, 1)?,
                 responses_f: rf,
-                _factories: vec![tf, qf, pf, wf],
-                names: [tn, qn, rn, pn, wn],
+                _factories: vec![tf, qf, pf, wf, af],
+                names: [tn, qn, rn, pn, wn, an],
                 _node: node,
             })
         }
@@ -492,12 +523,15 @@ mod ipc_impl {
             let node = self.node()?;
             let (tf, tn) = self.service(&node, "transitions")?;
             let (wf, wn) = self.service(&node, "weights")?;
+            let (af, an) = self.service(&node, "acks")?;
             Ok(IpcActor {
                 transitions: self.publisher(&tf, &tn, self.max_transition, true)?,
                 weights: self.subscriber(&wf, &wn, 1)?,
+                acks: self.subscriber(&af, &an, 1)?,
                 transitions_f: tf,
                 _weights_f: wf,
-                names: [tn, wn],
+                _acks_f: af,
+                names: [tn, wn, an],
                 _node: node,
             })
         }
@@ -552,6 +586,12 @@ mod ipc_impl {
             })? {}
             Ok(v)
         }
+        fn publish_acks(&mut self, msg: &[u8]) -> Result<(), TransportError> {
+            let s = self.acks.loan_slice_uninit(msg.len()).map_err(|e| err("loan", &self.names[5], e))?;
+            let s = s.write_from_slice(msg);
+            s.send().map_err(|e| err("send", &self.names[5], e))?;
+            Ok(())
+        }
     }
 
     impl ActorEnd for IpcActor {
@@ -564,6 +604,13 @@ mod ipc_impl {
         fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
             let mut last = None;
             while let Some(s) = self.weights.receive().map_err(|e| err("receive", &self.names[1], e))? {
+                last = Some(s);
+            }
+            Ok(last.map(|s| f(s.payload())).is_some())
+        }
+        fn newest_acks(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+            let mut last = None;
+            while let Some(s) = self.acks.receive().map_err(|e| err("receive", &self.names[2], e))? {
                 last = Some(s);
             }
             Ok(last.map(|s| f(s.payload())).is_some())

@@ -1,0 +1,421 @@
+//! Unit tests of the table and, generic over the transport, of the server and clients.
+
+use std::time::{Duration, Instant};
+
+use common::config::Config;
+use common::wire::{self, Cloud, ItemKey, PriorityUpdate, TransitionHeader, Weights};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::client::{ActorClient, LearnerClient, LearnerSampleError, SendError, Transition};
+use crate::server::{Core, Server, SnapshotOptions};
+use crate::table::{RejectReason, Table, TableConfig};
+use crate::transport::{ActorEnd, InProc, Ipc, Transport, TransportError};
+
+const N: usize = 8;
+
+fn cfg(capacity: u64) -> Config {
+    let mut c = Config::default();
+    c.cloud.max_points = N;
+    c.network.stage_points[0] = N;
+    c.replay.capacity = capacity;
+    c.replay.min_size = 1;
+    c.replay.samples_per_insert = 0.0;
+    c.replay.error_buffer = 100.0;
+    c.replay.deadline_ms = 2_000;
+    c.replay.max_batch_size = 512;
+    c.replay.queue_depth = 64;
+    c
+}
+
+fn cloud(i: usize) -> Cloud {
+    let pts: Vec<[f32; 3]> = (0..(i % N) + 1).map(|j| [i as f32 * 0.01, j as f32 * 0.5, 1.0]).collect();
+    Cloud::from_points(&pts, N)
+}
+
+/// What f16 storage gives back; within 2^-11 relative, i.e. < 0.008 cells below 16.
+fn f16_rounded(c: &Cloud) -> Vec<f32> {
+    let r: Vec<f32> = c.points.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect();
+    assert!(r.iter().zip(&c.points).all(|(a, b)| (a - b).abs() <= b.abs() / 2048.0));
+    r
+}
+
+fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> Transition<'a> {
+    Transition { obs: o, next_obs: no, action: 2, n_step_return: 1.5, discount: 0.97, done: false, policy_version: 0, priority: p }
+}
+
+/// Fills a table directly (no transport) with `k` transitions of priorities `prio(i)`.
+fn filled_table(c: &Config, k: usize, prio: impl Fn(usize) -> f32) -> Table {
+    let mut t = Table::new(TableConfig::from_config(c));
+    let clouds: Vec<Cloud> = (0..=k).map(cloud).collect();
+    for i in 0..k {
+        let h = TransitionHeader::new(0, 1, i as u64, i as u64, i as u64 + 1, 1, 0.0, 0.9, false, 0, Some(prio(i)), N as u32);
+        let new: Vec<(u64, &Cloud)> =
+            if i == 0 { vec![(0, &clouds[0]), (1, &clouds[1])] } else { vec![(i as u64 + 1, &clouds[i + 1])] };
+        t.insert_message(&wire::encode_transition(&h, &new), 0).expect("valid");
+    }
+    t
+}
+
+#[test]
+fn sampling_frequencies_match_priorities_chi_square() {
+    let mut c = cfg(16);
+    c.replay.priority_exponent = 0.5;
+    let prios = [1.0f32, 4.0, 9.0, 16.0, 0.25, 2.25, 36.0, 1.0];
+    let mut t = filled_table(&c, prios.len(), |i| prios[i]);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let draws = 200_000usize;
+    let mut counts = vec![0usize; prios.len()];
+    for _ in 0..draws / 500 {
+        for k in t.sample(500, &mut rng).unwrap().keys {
+            counts[k.slot as usize] += 1;
+        }
+    }
+    let w: Vec<f64> = prios.iter().map(|&p| (p as f64).sqrt()).collect();
+    let total: f64 = w.iter().sum();
+    let chi2: f64 = counts
+        .iter()
+        .zip(&w)
+        .map(|(&o, &wi)| {
+            let e = draws as f64 * wi / total;
+            (o as f64 - e).powi(2) / e
+        })
+        .sum();
+    // 7 degrees of freedom: P(chi2 > 24.3) = 0.001.
+    assert!(chi2 < 24.3, "chi-square {chi2} too large: counts {counts:?}");
+    // And uniform sampling really is uniform.
+    c.replay.prioritized = false;
+    let mut u = filled_table(&c, prios.len(), |i| prios[i]);
+    let mut counts = vec![0usize; prios.len()];
+    for _ in 0..draws / 500 {
+        for k in u.sample(500, &mut rng).unwrap().keys {
+            counts[k.slot as usize] += 1;
+        }
+    }
+    let e = draws as f64 / prios.len() as f64;
+    let chi2: f64 = counts.iter().map(|&o| (o as f64 - e).powi(2) / e).sum();
+    assert!(chi2 < 24.3, "uniform chi-square {chi2}: {counts:?}");
+}
+
+#[test]
+fn importance_weights_are_correct() {
+    let mut c = cfg(8);
+    c.replay.priority_exponent = 1.0;
+    c.replay.is_beta_start = 0.5;
+    c.replay.is_beta_end = 1.0;
+    c.replay.beta_anneal_inserts = 8; // 4 inserts: β = 0.75
+    let prios = [1.0f32, 2.0, 3.0, 4.0];
+    let mut t = filled_table(&c, 4, |i| prios[i]);
+    assert!((t.beta() - 0.75).abs() < 1e-12);
+    let b = t.sample(64, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+    for (k, (&w, &p)) in b.keys.iter().zip(b.weights.iter().zip(&b.probabilities)) {
+        let pi = prios[k.slot as usize] as f64 / 10.0;
+        assert!((p as f64 - pi).abs() < 1e-6);
+        let max_w = (4.0 * 0.1f64).powf(-0.75);
+        let want = (4.0 * pi).powf(-0.75) / max_w;
+        assert!((w as f64 - want).abs() < 1e-5, "slot {} weight {w} want {want}", k.slot);
+    }
+    assert!(b.weights.iter().all(|&w| w <= 1.0 + 1e-6));
+    // Annealed to the end value and capped there.
+    let t2 = filled_table(&c, 8, |_| 1.0);
+    assert_eq!(t2.beta(), 1.0);
+}
+
+#[test]
+fn stale_priority_updates_are_dropped_and_counted() {
+    let c = cfg(4);
+    let mut t = filled_table(&c, 4, |_| 1.0);
+    let b = t.sample(4, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let old: ItemKey = b.keys[0];
+    // Evict everything by inserting 4 more (a new table of 8 inserts into capacity 4).
+    let mut t = filled_table(&c, 8, |_| 1.0);
+    let slot_occupant = ItemKey { generation: old.generation + 4, slot: old.slot, _pad: 0 };
+    let before = t.priority(slot_occupant).unwrap();
+    let (applied, dropped, invalid) = t.update_priorities(&[
+        PriorityUpdate { key: old, priority: 100.0 },
+        PriorityUpdate { key: slot_occupant, priority: 5.0 },
+        PriorityUpdate { key: ItemKey { generation: 0, slot: 99, _pad: 0 }, priority: 1.0 },
+        PriorityUpdate { key: slot_occupant, priority: f64::NAN },
+    ]);
+    assert_eq!((applied, dropped, invalid), (1, 1, 2));
+    assert_eq!(before, 1.0);
+    assert_eq!(t.priority(slot_occupant), Some(5.0));
+    assert_eq!(t.priority(old), None);
+    assert_eq!(t.counters().updates_dropped, 1);
+}
+
+#[test]
+fn observations_are_stored_once_and_freed_on_eviction() {
+    let c = cfg(4);
+    let t = filled_table(&c, 4, |_| 1.0);
+    // 4 chained transitions share 5 observations (plus none pending beyond the window).
+    assert_eq!(t.observations(), 5);
+    let t = filled_table(&c, 40, |_| 1.0);
+    // Capacity 4: 4 items referencing 5 observations, plus the stream's window (16 newest).
+    assert!(t.observations() <= 5 + wire::OBS_WINDOW as usize, "{}", t.observations());
+    assert_eq!(t.len(), 4);
+    assert_eq!(t.counters().evicted, 36);
+}
+
+#[test]
+fn snapshot_restore_gives_identical_sampling() {
+    let mut c = cfg(32);
+    c.replay.samples_per_insert = 2.0;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("replay/snapshot.safetensors");
+    let mut core = Core::new(&c);
+    core.table = filled_table(&c, 50, |i| (i % 7) as f32 + 0.5);
+    core.table.update_priorities(&[PriorityUpdate { key: ItemKey { generation: 45, slot: 45 % 32, _pad: 0 }, priority: 9.0 }]);
+    core.limiter.on_insert(50);
+    crate::snapshot::write(&core, &c, &path).unwrap();
+    let mut back = crate::snapshot::restore(&path, &c).unwrap();
+    assert_eq!(back.table.len(), core.table.len());
+    assert_eq!(back.table.counters(), core.table.counters());
+    assert_eq!(back.limiter, core.limiter);
+    for _ in 0..5 {
+        let a = core.table.sample(16, &mut core.rng).unwrap();
+        let b = back.table.sample(16, &mut back.rng).unwrap();
+        assert_eq!(a, b);
+    }
+    // Incompatible config: refused with a diff naming the field.
+    let mut other = c.clone();
+    other.replay.capacity = 64;
+    let e = crate::snapshot::restore(&path, &other).unwrap_err().to_string();
+    assert!(e.contains("replay.capacity: snapshot 32, config 64"), "{e}");
+    // A corrupt file is refused, and a failed write leaves the good snapshot in place.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let good = bytes.clone();
+    let last = bytes.len() - 3;
+    bytes[last] ^= 0xff;
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, &bytes).unwrap();
+    assert!(crate::snapshot::restore(&bad, &c).unwrap_err().to_string().contains("checksum"));
+    std::fs::write(&bad, b"not a snapshot").unwrap();
+    assert!(crate::snapshot::restore(&bad, &c).is_err());
+    assert_eq!(std::fs::read(&path).unwrap(), good);
+}
+
+// ---- the same suite over both transports ---------------------------------------------------
+
+fn ipc(c: &Config) -> Ipc {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static K: AtomicU64 = AtomicU64::new(0);
+    Ipc::new(&format!("pointseek-test/{}-{}", std::process::id(), K.fetch_add(1, Ordering::Relaxed)), &c.replay, N)
+}
+
+fn roundtrip<T: Transport>(t: T, c: &Config) {
+    let server = Server::spawn(c, t.clone(), None).unwrap();
+    let mut actor = ActorClient::new(&t, c, 3).unwrap();
+    let clouds: Vec<Cloud> = (0..30).map(cloud).collect();
+    for i in 0..20 {
+        actor.send(&tr(&clouds[i], &clouds[i + 3], Some(1.0 + i as f32))).unwrap();
+    }
+    let mut learner = LearnerClient::new(&t, c).unwrap();
+    let b = learner.sample(16, Duration::from_secs(5)).unwrap();
+    assert_eq!(b.len(), 16);
+    for i in 0..16 {
+        let g = b.keys[i].generation as usize;
+        let n = N * 3;
+        assert_eq!(&b.obs[i * n..(i + 1) * n], &f16_rounded(&clouds[g]), "obs of item {g}");
+        assert_eq!(&b.next_obs[i * n..(i + 1) * n], &f16_rounded(&clouds[g + 3]));
+        assert_eq!(b.obs_num_points[i], clouds[g].num_points);
+        assert_eq!(b.actions[i], 2);
+        assert_eq!(b.actor_ids[i], 3);
+    }
+    learner.update_priorities(&b.keys, &vec![0.5; 16]).unwrap();
+    // Weights: newest only, and the new version becomes acceptable.
+    learner.publish_weights(&Weights { version: 1, learner_step: 1, epsilon: 0.3, blob: vec![1, 2, 3] }).unwrap();
+    learner.publish_weights(&Weights { version: 2, learner_step: 2, epsilon: 0.2, blob: vec![4; 100] }).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let w = loop {
+        if let Some(w) = actor.newest_weights().unwrap() {
+            if w.version == 2 {
+                break w;
+            }
+        }
+        assert!(Instant::now() < deadline, "no weights");
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    assert_eq!(w.blob, vec![4; 100]);
+    assert!(actor.newest_weights().unwrap().is_none());
+    let mut t2 = tr(&clouds[20], &clouds[23], None);
+    t2.policy_version = 2;
+    actor.send(&t2).unwrap();
+    let core = server.stop().unwrap();
+    assert_eq!(core.table.len(), 21);
+    assert_eq!(core.table.rejected_total(), 0);
+    // 20 transitions over 23 + 1 observations, each sent once.
+    assert_eq!(core.table.observations(), 24);
+    assert_eq!(core.table.counters().updates_applied, 16);
+    assert_eq!(core.table.counters().actors[&3].inserts, 21);
+}
+
+fn validation<T: Transport>(t: T, c: &Config) {
+    let server = Server::spawn(c, t.clone(), None).unwrap();
+    let mut actor = ActorClient::new(&t, c, 1).unwrap();
+    let good = cloud(1);
+    let good2 = cloud(2);
+    let mut nan = cloud(3);
+    nan.points[0] = f32::NAN;
+    let mut far = cloud(4);
+    far.points[1] = 1e4;
+    let mut inf = cloud(5);
+    inf.points[2] = f32::INFINITY;
+    actor.send(&tr(&good, &good2, None)).unwrap();
+    let bad: Vec<(RejectReason, Box<dyn Fn(&mut TransitionHeader)>)> = vec![
+        (RejectReason::ActionRange, Box::new(|h| h.action = 6)),
+        (RejectReason::NonFinite, Box::new(|h| h.n_step_return = f32::NAN)),
+        (RejectReason::NonFinite, Box::new(|h| h.priority = f32::INFINITY)),
+        (RejectReason::DiscountRange, Box::new(|h| h.discount = 1.5)),
+        (RejectReason::BadFlag, Box::new(|h| h.done = 7)),
+        (RejectReason::UnknownPolicyVersion, Box::new(|h| h.policy_version = 99)),
+        (RejectReason::Shape, Box::new(|h| h.max_points = N as u32 + 1)),
+        (RejectReason::UnknownObservation, Box::new(|h| h.next_obs_seq = 1000)),
+        (RejectReason::WireVersion, Box::new(|h| h.wire_version = 99)),
+        (RejectReason::Malformed, Box::new(|h| h.magic = 1)),
+    ];
+    for (_, f) in &bad {
+        actor.send_raw(&tr(&good, &good2, None), Some(f.as_ref())).unwrap();
+    }
+    actor.send(&tr(&nan, &good, None)).unwrap();
+    actor.send(&tr(&good, &far, None)).unwrap();
+    actor.send(&tr(&inf, &good, None)).unwrap();
+    // Raw garbage straight onto the transport: must not crash the server.
+    let mut end = t.actor_end().unwrap();
+    end.send_transition(3, &mut |b| b.copy_from_slice(&[1, 2, 3]), Duration::from_secs(2)).unwrap();
+    end.send_transition(0, &mut |_| {}, Duration::from_secs(2)).unwrap();
+    // A valid message cut short, and one claiming more inline observations than it carries.
+    let h = TransitionHeader::new(1, actor.incarnation(), 99, 0, 1, 0, 0.0, 0.9, false, 0, None, N as u32);
+    let full = wire::encode_transition(&h, &[(50, &good)]);
+    end.send_transition(full.len() - 4, &mut |b| b.copy_from_slice(&full[..full.len() - 4]), Duration::from_secs(2)).unwrap();
+    let mut lying = wire::encode_transition(&h, &[]);
+    lying[12] = 2;
+    end.send_transition(lying.len(), &mut |b| b.copy_from_slice(&lying), Duration::from_secs(2)).unwrap();
+    // Client-side shape check.
+    let small = Cloud::from_points(&[[0.0; 3]], N - 1);
+    assert!(matches!(actor.send(&tr(&small, &good, None)), Err(SendError::Shape { .. })));
+    actor.send(&tr(&good2, &good, None)).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while server.stats().inserts_total < 2 {
+        assert!(Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let core = server.stop().unwrap();
+    assert_eq!(core.table.len(), 2, "only the two good transitions are stored");
+    let r = &core.table.counters().rejected;
+    let mut want = vec![0u64; RejectReason::ALL.len()];
+    for (reason, _) in &bad {
+        want[reason.index()] += 1;
+    }
+    want[RejectReason::NonFinite.index()] += 2; // nan and inf clouds
+    want[RejectReason::CoordinateRange.index()] += 1;
+    want[RejectReason::Malformed.index()] += 4; // raw garbage, truncated, lying count
+    // The wire-version and bad-magic forgeries still carry stream numbers the server never
+    // parsed, so no gap is invented from them.
+    assert_eq!(r, &want, "rejected by reason ({:?})", RejectReason::ALL);
+}
+
+fn rate_limited<T: Transport>(t: T, c: &Config) {
+    let mut c = c.clone();
+    c.replay.min_size = 10;
+    c.replay.samples_per_insert = 4.0;
+    c.replay.error_buffer = 20.0;
+    let server = Server::spawn(&c, t.clone(), None).unwrap();
+    let mut actor = ActorClient::new(&t, &c, 0).unwrap();
+    actor.set_deadline(Duration::from_millis(300));
+    let mut learner = LearnerClient::new(&t, &c).unwrap();
+    // Before min_size: sampling times out (rather than hanging).
+    let t0 = Instant::now();
+    assert!(matches!(learner.sample(4, Duration::from_millis(200)), Err(LearnerSampleError::RateLimited)));
+    assert!(t0.elapsed() < Duration::from_secs(3));
+    let clouds: Vec<Cloud> = (0..200).map(cloud).collect();
+    // Insert until the limiter holds the actor back: the send times out at its deadline.
+    let mut sent = 0;
+    let err = loop {
+        match actor.send(&tr(&clouds[sent % 190], &clouds[sent % 190 + 1], None)) {
+            Ok(()) => sent += 1,
+            Err(e) => break e,
+        }
+        assert!(sent < 10_000, "never blocked");
+    };
+    assert!(matches!(err, SendError::Transport(TransportError::Timeout(_))), "{err}");
+    std::thread::sleep(Duration::from_millis(250));
+    let s = server.stats();
+    let diff = s.inserts_total as f64 * 4.0 - s.sampled_total as f64;
+    assert!(diff <= 4.0 * 10.0 + 20.0, "ratio outside its buffer: diff {diff}");
+    assert!(s.insert_blocked_s > 0.0);
+    // Sample as much as allowed: the limiter stops us within the buffer.
+    let mut sampled = 0u64;
+    while learner.sample(4, Duration::from_millis(100)).is_ok() {
+        sampled += 4;
+        assert!(sampled < 10_000);
+    }
+    std::thread::sleep(Duration::from_millis(250)); // stats are refreshed every 100 ms
+    let s = server.stats();
+    let diff = s.inserts_total as f64 * 4.0 - s.sampled_total as f64;
+    assert!(diff >= 40.0 - 20.0 && diff < 40.0 - 20.0 + 4.0, "diff {diff}");
+    assert!(s.sample_timeouts >= 2);
+    server.stop().unwrap();
+}
+
+fn restart_is_a_new_stream<T: Transport>(t: T, c: &Config) {
+    let server = Server::spawn(c, t.clone(), None).unwrap();
+    let clouds: Vec<Cloud> = (0..10).map(cloud).collect();
+    {
+        let mut a = ActorClient::new(&t, c, 5).unwrap();
+        for i in 0..4 {
+            a.send(&tr(&clouds[i], &clouds[i + 1], None)).unwrap();
+        }
+    }
+    let mut a = ActorClient::new(&t, c, 5).unwrap();
+    for i in 0..3 {
+        a.send(&tr(&clouds[i], &clouds[i + 1], None)).unwrap();
+    }
+    let core = server.stop().unwrap();
+    let ac = &core.table.counters().actors[&5];
+    assert_eq!((ac.inserts, ac.restarts, ac.gaps, ac.rejected), (7, 1, 0, 0));
+}
+
+macro_rules! over_both {
+    ($($name:ident),*) => {
+        mod inproc {
+            use super::*;
+            $( #[test] fn $name() { let c = cfg(64); super::$name(InProc::new(&c.replay), &c); } )*
+        }
+        mod iceoryx2 {
+            use super::*;
+            $( #[test] fn $name() { let c = cfg(64); super::$name(ipc(&c), &c); } )*
+        }
+    };
+}
+
+over_both!(roundtrip, validation, rate_limited, restart_is_a_new_stream);
+
+#[test]
+fn shutdown_snapshot_and_restore_through_the_server() {
+    let mut c = cfg(64);
+    c.replay.min_size = 5;
+    let dir = tempfile::tempdir().unwrap();
+    let snap = SnapshotOptions { path: dir.path().join("s.safetensors"), restore: false, on_shutdown: true };
+    let t = InProc::new(&c.replay);
+    let server = Server::spawn(&c, t.clone(), Some(snap.clone())).unwrap();
+    let mut a = ActorClient::new(&t, &c, 0).unwrap();
+    let clouds: Vec<Cloud> = (0..12).map(cloud).collect();
+    for i in 0..10 {
+        a.send(&tr(&clouds[i], &clouds[i + 1], None)).unwrap();
+    }
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while server.stats().inserts_total < 10 {
+        assert!(Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let p = server.shared().request_snapshot(Duration::from_secs(5)).unwrap();
+    assert_eq!(p, snap.path);
+    server.stop().unwrap();
+    let t = InProc::new(&c.replay);
+    let server = Server::spawn(&c, t.clone(), Some(SnapshotOptions { restore: true, ..snap })).unwrap();
+    let mut l = LearnerClient::new(&t, &c).unwrap();
+    let b = l.sample(8, Duration::from_secs(2)).unwrap();
+    assert_eq!(b.table_size, 10);
+    server.stop().unwrap();
+}
