@@ -1,1 +1,421 @@
-//! Integration tests: sim.
+//! Integration tests: the simulator (actor crate) and its `actor simulate` CLI.
+
+use std::process::Command;
+
+use actor::env::{Action, Env, Observation};
+use actor::policy::{GreedyPolicy, Policy, RandomPolicy};
+use actor::scenario::{Scenario, ScenarioError};
+use common::cloud::{AgentFrame, LABEL_BACKGROUND, LABEL_TARGET, VoxelCloud, voxel_filter, voxel_key};
+use common::config::{Config, OverflowPolicy, Preset};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::util;
+
+fn cpu() -> Config {
+    Config::preset(Preset::Cpu)
+}
+
+fn three_rooms(cfg: &Config) -> Env {
+    Env::new(Scenario::builtin("three-rooms").unwrap(), cfg).unwrap()
+}
+
+const BASE: &str = r#"
+name = "t"
+size = [8, 8]
+[[walls]]
+from = [0.0, 0.0]
+to = [8.0, 1.0]
+[[walls]]
+from = [0.0, 7.0]
+to = [8.0, 8.0]
+[[walls]]
+from = [0.0, 1.0]
+to = [1.0, 7.0]
+[[walls]]
+from = [7.0, 1.0]
+to = [8.0, 7.0]
+"#;
+
+fn parse(extra: &str) -> Result<Scenario, ScenarioError> {
+    Scenario::parse(&format!("{BASE}{extra}"), "test.toml")
+}
+
+#[test]
+fn builtin_scenarios_load_and_have_the_papers_dimensions() {
+    let s = Scenario::builtin("three-rooms").unwrap();
+    assert_eq!(s.size, [14, 14]);
+    assert_eq!(s.free_cells().len(), 144, "12×12 free interior");
+    assert_eq!(s.target_count(), 3);
+    let o = Scenario::builtin("one-room").unwrap();
+    assert_eq!(o.target_count(), 2);
+    assert!(matches!(Scenario::load("no-such-scene"), Err(ScenarioError::UnknownBuiltin(_))));
+}
+
+#[test]
+fn scenario_validation_errors_name_the_problem() {
+    parse("").expect("the base scene is valid");
+    // Overlapping fixed targets.
+    let e = parse("[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\nat = [[2, 2], [3, 3]]\n").unwrap_err();
+    assert!(matches!(e, ScenarioError::TargetsOverlap { .. }), "{e}");
+    assert!(e.to_string().contains("targets[0].at[0]") && e.to_string().contains("targets[0].at[1]"), "{e}");
+    // A target on a wall.
+    let e = parse("[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\nat = [[0, 3]]\n").unwrap_err();
+    assert!(matches!(e, ScenarioError::TargetOutside { ref field, .. } if field == "targets[0].at[0]"), "{e}");
+    // A target leaving the scene.
+    let e = parse("[[targets]]\nshape = \"cylinder\"\nwidth = 0.8\nheight = 1.5\nat = [[8, 3]]\n").unwrap_err();
+    assert!(matches!(e, ScenarioError::TargetOutside { .. }), "{e}");
+    // A random range that leaves the scene.
+    let e = parse("[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\ncount = 1\ncells = [[2, 7], [2, 4]]\n").unwrap_err();
+    assert!(e.to_string().contains("targets[0].cells"), "{e}");
+    // A wall without a doorway: unreachable room.
+    let e = parse("[[walls]]\nfrom = [3.95, 1.0]\nto = [4.05, 7.0]\n").unwrap_err();
+    assert!(matches!(e, ScenarioError::Unreachable { regions: 2, with_targets: false, .. }), "{e}");
+    // With a doorway it is fine.
+    parse("[[walls]]\nfrom = [3.95, 1.0]\nto = [4.05, 5.0]\n").unwrap();
+    // ... unless a fixed target blocks the doorway.
+    let e = parse("[[walls]]\nfrom = [3.95, 1.0]\nto = [4.05, 5.0]\n[[targets]]\nshape = \"cylinder\"\nwidth = 0.8\nheight = 1.5\nat = [[4, 5], [4, 6]]\n").unwrap_err();
+    assert!(matches!(e, ScenarioError::Unreachable { with_targets: true, .. }), "{e}");
+    // Unknown field and wrong type name the field and the file.
+    let e = parse("[[walls]]\nfrom = [1.0, 1.0]\nto = [2.0, 2.0]\nheigth = 3.0\n").unwrap_err();
+    assert!(e.to_string().contains("test.toml") && e.to_string().contains("heigth"), "{e}");
+    let e = Scenario::parse("name = \"x\"\nsize = \"big\"\n", "bad.toml").unwrap_err();
+    assert!(e.to_string().contains("bad.toml") && e.to_string().contains("size"), "{e}");
+    // Degenerate wall.
+    let e = parse("[[walls]]\nfrom = [3.0, 3.0]\nto = [2.0, 4.0]\n").unwrap_err();
+    assert!(e.to_string().contains("walls[4].to"), "{e}");
+    // Missing file names the file.
+    let e = Scenario::from_file(std::path::Path::new("does/not/exist.toml")).unwrap_err();
+    assert!(e.to_string().contains("does/not/exist.toml"), "{e}");
+}
+
+fn random_cloud(rng: &mut ChaCha8Rng, n: usize) -> (Vec<[f32; 3]>, Vec<u8>) {
+    let pts = (0..n).map(|_| [rng.random_range(-3.0..3.0f32), rng.random_range(-3.0..3.0f32), rng.random_range(0.0..2.0f32)]).collect();
+    let labels = (0..n).map(|_| rng.random_range(0..2u8)).collect();
+    (pts, labels)
+}
+
+fn as_set(p: &[[f32; 3]], l: &[u8]) -> Vec<(u8, [u32; 3])> {
+    let mut v: Vec<_> = p.iter().zip(l).map(|(p, &l)| (l, [p[0].to_bits(), p[1].to_bits(), p[2].to_bits()])).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn voxel_filter_one_point_per_voxel_idempotent_order_independent() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let leaves = [0.5, 0.24];
+    let (pts, labels) = random_cloud(&mut rng, 5000);
+    let (fp, fl) = voxel_filter(&pts, &labels, leaves);
+    assert!(fp.len() < pts.len() && !fp.is_empty());
+    let mut keys: Vec<u64> = fp.iter().zip(&fl).map(|(p, &l)| voxel_key(*p, l, leaves[l as usize])).collect();
+    let n = keys.len();
+    keys.sort_unstable();
+    keys.dedup();
+    assert_eq!(keys.len(), n, "two points in one voxel");
+    // Every input voxel is represented.
+    let mut in_keys: Vec<u64> = pts.iter().zip(&labels).map(|(p, &l)| voxel_key(*p, l, leaves[l as usize])).collect();
+    in_keys.sort_unstable();
+    in_keys.dedup();
+    assert_eq!(in_keys, keys);
+    // Idempotent.
+    let (gp, gl) = voxel_filter(&fp, &fl, leaves);
+    assert_eq!(as_set(&gp, &gl), as_set(&fp, &fl));
+    // Order-independent (ties are broken by coordinates, so exactly).
+    let mut idx: Vec<usize> = (0..pts.len()).collect();
+    idx.shuffle(&mut rng);
+    let sp: Vec<_> = idx.iter().map(|&i| pts[i]).collect();
+    let sl: Vec<_> = idx.iter().map(|&i| labels[i]).collect();
+    let (hp, hl) = voxel_filter(&sp, &sl, leaves);
+    assert_eq!(as_set(&hp, &hl), as_set(&fp, &fl));
+    // Incremental = batch: inserting in two halves gives the same cloud.
+    let mut c = VoxelCloud::new(leaves[0], leaves[1]);
+    c.extend(&pts[..2500], &labels[..2500]);
+    c.extend(&pts[2500..], &labels[2500..]);
+    assert_eq!(as_set(c.points(), c.labels()), as_set(&fp, &fl));
+    assert_eq!(c.count(LABEL_TARGET) + c.count(LABEL_BACKGROUND), c.len());
+    // Per-label leaves: the same location holds one point per label.
+    let (p2, _) = voxel_filter(&[[0.1, 0.1, 0.1], [0.12, 0.1, 0.1], [0.1, 0.1, 0.1]], &[0, 0, 1], leaves);
+    assert_eq!(p2.len(), 2);
+}
+
+#[test]
+fn agent_frame_round_trip_and_agent_at_origin_facing_x() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    for k in 0..4 {
+        let f = AgentFrame::from_quarter_turns([3.5, 4.5, 1.0], k);
+        for _ in 0..100 {
+            let p = [rng.random_range(0.0..14.0f32), rng.random_range(0.0..14.0f32), rng.random_range(0.0..2.0f32)];
+            let q = f.to_world(f.to_agent(p));
+            for a in 0..3 {
+                assert!((q[a] - p[a]).abs() < 1e-5, "round trip {p:?} -> {q:?}");
+            }
+        }
+        assert_eq!(f.to_agent(f.origin), [0.0, 0.0, 0.0]);
+        // One cell along the yaw is +x in the agent frame.
+        let (dx, dy) = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][k as usize];
+        assert_eq!(f.to_agent([3.5 + dx, 4.5 + dy, 1.0]), [1.0, 0.0, 0.0]);
+    }
+    let f = AgentFrame::from_yaw([1.0, 2.0, 0.5], 0.7);
+    let p = [4.0, -1.0, 2.0];
+    let q = f.to_world(f.to_agent(p));
+    assert!((q[0] - p[0]).abs() < 1e-5 && (q[1] - p[1]).abs() < 1e-5 && (q[2] - p[2]).abs() < 1e-6);
+
+    // In the environment: the observation is the cloud in the frame of the current pose, and the
+    // sensor looks along +x (every point of the first scan is in front of the agent).
+    let cfg = cpu();
+    let mut env = three_rooms(&cfg);
+    for seed in 0..5 {
+        env.reset(seed);
+        let obs = env.observation();
+        assert!(obs.len > 0);
+        for i in 0..obs.len {
+            assert!(obs.points[i * 3] > 0.0, "first-scan point behind the agent");
+        }
+        let frame = env.frame();
+        let world = env.cloud().points();
+        for i in 0..obs.len {
+            let q = frame.to_agent(world[i]);
+            assert_eq!(&obs.points[i * 3..i * 3 + 3], &q);
+        }
+    }
+}
+
+#[test]
+fn collisions_never_move_the_agent() {
+    let cfg = cpu();
+    let mut env = three_rooms(&cfg);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut collisions = 0;
+    for ep in 0..5 {
+        env.reset(ep);
+        while !env.is_over() {
+            let a = Action::ALL[rng.random_range(0..6)];
+            let (pose, n, ret) = (env.pose(), env.cloud().len(), env.stats().episode_return);
+            let legal = env.is_legal(a);
+            assert_eq!(env.collision_transition(a).is_some(), !legal);
+            let t = env.step(a);
+            if !legal {
+                collisions += 1;
+                assert!(t.collided && t.done && !t.episode_over, "collision-free exploration continues");
+                assert_eq!(t.reward, cfg.env.collision_reward);
+                assert_eq!(env.pose(), pose);
+                assert_eq!(env.cloud().len(), n);
+                assert_eq!(env.stats().episode_return, ret);
+            } else {
+                assert!(!t.collided);
+                assert!(env.scene().standable(env.pose().cell[0] as i64, env.pose().cell[1] as i64));
+            }
+        }
+        assert_eq!(env.stats().steps, cfg.env.episode_steps);
+    }
+    assert!(collisions > 0 && env.stats().collisions > 0);
+    // Without collision-free exploration, a collision ends the episode.
+    let mut cfg2 = cpu();
+    cfg2.env.collision_free = false;
+    let mut env = three_rooms(&cfg2);
+    let mut ended = false;
+    for _ in 0..1000 {
+        let illegal = Action::ALL.into_iter().find(|&a| !env.is_legal(a));
+        if let Some(a) = illegal {
+            let t = env.step(a);
+            assert!(t.episode_over && env.is_over());
+            ended = true;
+            break;
+        }
+        env.step(Action::Forward); // legal here: no action was illegal
+    }
+    assert!(ended, "walking forward must eventually face a wall");
+}
+
+fn rollout(env: &mut Env, seed: u64) -> (Vec<f32>, Vec<Observation>) {
+    env.reset(seed);
+    let mut p = RandomPolicy::new(seed);
+    let mut rewards = Vec::new();
+    let mut obs = vec![env.observation()];
+    while !env.is_over() {
+        rewards.push(p.step(env).reward);
+        obs.push(env.observation());
+    }
+    (rewards, obs)
+}
+
+#[test]
+fn same_seed_same_episode_bit_for_bit() {
+    let cfg = cpu();
+    let mut a = three_rooms(&cfg);
+    let mut b = three_rooms(&cfg);
+    b.reset(99); // a different history must not matter
+    let (ra, oa) = rollout(&mut a, 42);
+    let (rb, ob) = rollout(&mut b, 42);
+    assert_eq!(ra.iter().map(|r| r.to_bits()).collect::<Vec<_>>(), rb.iter().map(|r| r.to_bits()).collect::<Vec<_>>());
+    assert_eq!(oa.len(), ob.len());
+    for (x, y) in oa.iter().zip(&ob) {
+        assert_eq!(x.len, y.len);
+        assert!(x.points.iter().zip(&y.points).all(|(p, q)| p.to_bits() == q.to_bits()));
+        assert_eq!(x.labels, y.labels);
+    }
+    assert_eq!(a.scene().targets, b.scene().targets);
+    let (rc, _) = rollout(&mut b, 43);
+    assert_ne!(ra, rc, "another seed gives another episode");
+    // A clone continues identically.
+    a.reset(5);
+    let mut c = a.clone();
+    for act in [Action::RotateCcw, Action::Forward, Action::RotateCw, Action::Left] {
+        assert_eq!(a.step(act), c.step(act));
+    }
+    assert_eq!(a.observation(), c.observation());
+}
+
+#[test]
+fn greedy_reward_is_at_least_every_other_legal_action() {
+    let cfg = cpu();
+    let mut env = three_rooms(&cfg);
+    let mut g = GreedyPolicy::new(1);
+    for seed in 0..3 {
+        env.reset(seed);
+        while !env.is_over() {
+            let others: Vec<f32> = Action::ALL
+                .into_iter()
+                .filter(|&a| env.is_legal(a))
+                .map(|a| {
+                    let mut c = env.clone();
+                    c.step(a).reward
+                })
+                .collect();
+            let t = g.step(&mut env);
+            assert!(!t.collided);
+            for r in &others {
+                assert!(t.reward >= *r, "greedy took {} but another action gives {r}", t.reward);
+            }
+        }
+    }
+}
+
+#[test]
+fn greedy_beats_random() {
+    let cfg = cpu();
+    let mut env = three_rooms(&cfg);
+    let mean = |p: &mut dyn Policy, env: &mut Env| {
+        let s = actor::simulate::run(env, p, 6, 11, |_, _| Ok(())).unwrap();
+        s.mean_return
+    };
+    let g = mean(&mut GreedyPolicy::new(11), &mut env);
+    let r = mean(&mut RandomPolicy::new(11), &mut env);
+    assert!(g > 1.3 * r, "greedy {g} vs random {r}");
+}
+
+#[test]
+fn reward_is_eq1_and_coverage_grows() {
+    let cfg = cpu();
+    let mut env = three_rooms(&cfg);
+    env.reset(8);
+    let mut p = RandomPolicy::new(8);
+    let mut last_cov = env.coverage();
+    while !env.is_over() {
+        let before = env.counts();
+        let t = p.step(&mut env);
+        let after = env.counts();
+        let raw = 1.25 * (after.targets as f32 - before.targets as f32) + 0.25 * (after.background as f32 - before.background as f32);
+        assert_eq!(t.reward, raw.max(0.0));
+        assert_eq!(after.targets, env.target_points());
+        let cov = env.coverage();
+        assert!((0.0..=1.0).contains(&cov) && cov >= last_cov);
+        last_cov = cov;
+    }
+    assert!(last_cov > 0.0 || env.target_points() == 0);
+}
+
+#[test]
+fn observation_is_capped_padded_and_overflow_counted() {
+    let mut cfg = cpu();
+    cfg.cloud.max_points = 64;
+    for policy in [OverflowPolicy::KeepNearest, OverflowPolicy::Subsample, OverflowPolicy::EndEpisode] {
+        cfg.cloud.overflow = policy;
+        let mut env = three_rooms(&cfg);
+        env.reset(4);
+        let mut p = GreedyPolicy::new(4);
+        let mut last = None;
+        while !env.is_over() {
+            last = Some(p.step(&mut env));
+        }
+        let t = last.unwrap();
+        let obs = env.observation();
+        assert_eq!(obs.points.len(), 64 * 3);
+        assert_eq!(obs.len, 64.min(env.cloud().len()));
+        assert!(obs.points[obs.len * 3..].iter().all(|&v| v == 0.0));
+        assert!(env.stats().overflow_steps > 0, "{policy:?}: 64 points must overflow");
+        if policy == OverflowPolicy::EndEpisode {
+            assert!(t.done && t.overflowed && env.stats().overflow_steps == 1);
+            assert!(env.stats().steps < cfg.env.episode_steps);
+        } else {
+            assert!(t.truncated && !t.done);
+        }
+        // Labels of the observation are the ground truth of the chosen points.
+        let frame = env.frame();
+        for i in 0..obs.len {
+            let q = [obs.points[i * 3], obs.points[i * 3 + 1], obs.points[i * 3 + 2]];
+            let w = frame.to_world(q);
+            let j = env.cloud().points().iter().position(|p| (0..3).all(|a| (p[a] - w[a]).abs() < 1e-4)).expect("observed point in cloud");
+            assert_eq!(obs.labels[i], env.cloud().labels()[j]);
+        }
+    }
+}
+
+#[test]
+fn one_room_runs() {
+    let cfg = cpu();
+    let mut env = Env::new(Scenario::builtin("one-room").unwrap(), &cfg).unwrap();
+    let s = actor::simulate::run(&mut env, &mut GreedyPolicy::new(0), 2, 0, |_, _| Ok(())).unwrap();
+    assert!(s.mean_final_target_points > 0.0);
+}
+
+/// Regression: seed 2024 with the cpu preset on three-rooms, random policy seeded 2024. If the
+/// simulator changes on purpose, update these numbers and say why in the commit.
+#[test]
+fn regression_fixed_seed_point_count_and_return() {
+    let cfg = cpu();
+    let mut env = three_rooms(&cfg);
+    let (rewards, _) = rollout(&mut env, 2024);
+    let ret: f64 = rewards.iter().map(|&r| r as f64).sum();
+    eprintln!("regression: points {} targets {} return {ret}", env.cloud().len(), env.target_points());
+    assert_eq!((env.cloud().len(), env.target_points()), REGRESSION_POINTS);
+    assert!((ret - REGRESSION_RETURN).abs() < 1e-9, "return {ret}");
+}
+const REGRESSION_POINTS: (usize, usize) = (271, 97);
+const REGRESSION_RETURN: f64 = 147.0;
+
+#[test]
+fn cli_simulate_json_and_bad_scenario() {
+    let out = Command::new(util::bin("actor"))
+        .args(["simulate", "--policy", "random", "--episodes", "2", "--seed", "1", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in ["mean_return", "std_return", "mean_final_target_points", "mean_final_coverage", "steps_per_second"] {
+        assert!(v[k].is_number(), "{k} missing in {v}");
+    }
+    assert_eq!(v["episodes"], 2);
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "name = \"b\"\nsize = [4, 4]\nwals = []\n").unwrap();
+    let out = Command::new(util::bin("actor")).args(["simulate", "--scenario", bad.to_str().unwrap(), "--episodes", "1"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml") && err.contains("wals"), "{err}");
+    // PLY and PNG outputs.
+    let out = Command::new(util::bin("actor"))
+        .args(["simulate", "--policy", "greedy", "--episodes", "1", "--save-ply"])
+        .arg(dir.path())
+        .arg("--save-png")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let ply = std::fs::read_to_string(dir.path().join("episode-0000.ply")).unwrap();
+    assert!(ply.starts_with("ply\n") && ply.contains("end_header"));
+    let png = std::fs::read(dir.path().join("episode-0000.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+}

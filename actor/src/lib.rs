@@ -1,1 +1,36 @@
-//! actor
+//! `actor`: pointseek's simulator of active target search and coverage (paper §3, DESIGN §3), its
+//! baselines, and (later) the rollout actors built on it.
+//!
+//! - [`scenario`]: scenes as data (TOML: walls, floor, targets with randomisation ranges), validated;
+//!   built-ins `three-rooms` (the paper's) and `one-room` (the earlier paper's two cylinders);
+//! - [`scene`]: one episode's geometry as a parry3d compound, movement table, coverage reference;
+//! - [`sensor`]: the horizontal depth camera, ray cast with parry3d, returns labelled by ground truth;
+//! - [`env`]: the MDP: 6 agent-frame actions, collisions, voxel-filtered cloud, agent-frame
+//!   observation capped and zero-padded to `n`, reward eq. (1) through a [`env::Labeler`];
+//! - [`policy`]: the random and greedy baselines; [`simulate`]: running episodes, summaries, PLY/PNG;
+//!   [`bench`]: the sensor/ray-casting/voxel/step benchmark.
+//!
+//! This crate must not depend on libtorch: the discriminator plugs in through [`env::Labeler`].
+//! Lengths are in cells.
+//!
+//! ```
+//! use actor::env::{Action, Env};
+//! use actor::policy::{GreedyPolicy, Policy};
+//! let cfg = common::config::Config::default(); // cpu preset, three-room scene, oracle labels
+//! let mut env = Env::from_config(&cfg).unwrap();
+//! env.reset(7);
+//! let obs = env.observation();
+//! assert_eq!(obs.points.len(), cfg.cloud.max_points * 3);
+//! let mut greedy = GreedyPolicy::new(7);
+//! let t = greedy.step(&mut env);
+//! assert!(t.reward >= 0.0 && !t.collided);
+//! assert!(env.legal_mask()[Action::RotateCcw.index()]); // rotations never collide
+//! ```
+
+pub mod bench;
+pub mod env;
+pub mod policy;
+pub mod scenario;
+pub mod scene;
+pub mod sensor;
+pub mod simulate;

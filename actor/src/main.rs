@@ -1,1 +1,146 @@
-fn main() {}
+//! `actor`: pointseek's simulator tools (baseline episodes, benchmark) and, later, rollout actors.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use common::config::ConfigArgs;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use actor::env::Env;
+use actor::policy::{GreedyPolicy, Policy, RandomPolicy};
+use actor::scenario::Scenario;
+use actor::simulate;
+
+#[derive(Parser)]
+#[command(name = "actor", version, about = "pointseek actor: the active search and coverage simulator and its baselines")]
+struct Cli {
+    /// Log format: text (default) or json.
+    #[arg(long, global = true)]
+    log_format: Option<common::logging::LogFormat>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PolicyName {
+    /// Uniformly random over the legal actions.
+    Random,
+    /// One-step oracle lookahead over the legal actions.
+    Greedy,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run episodes with a baseline policy and print per-episode returns (or one JSON summary).
+    Simulate {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Scenario: three-rooms, one-room or a scenario TOML file (default: the config's).
+        #[arg(long)]
+        scenario: Option<String>,
+        /// Policy.
+        #[arg(long, value_enum, default_value = "greedy")]
+        policy: PolicyName,
+        /// Number of episodes.
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+        /// Run seed (episode seeds derive from it).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object (summary with per-episode results) instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Write each episode's final cloud as PLY into this folder.
+        #[arg(long, value_name = "DIR")]
+        save_ply: Option<PathBuf>,
+        /// Write a top-down PNG of each episode (scene, trajectory, cloud by height) into this folder.
+        #[arg(long, value_name = "DIR")]
+        save_png: Option<PathBuf>,
+    },
+    /// Benchmark the sensor against bare parry3d ray casting, the voxel filter and whole steps.
+    BenchSim {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Scenario: three-rooms, one-room or a scenario TOML file (default: the config's).
+        #[arg(long)]
+        scenario: Option<String>,
+        /// Poses of a random walk scanned per timing round.
+        #[arg(long, default_value_t = 24)]
+        poses: usize,
+        /// Alternating timing rounds (the fastest of each is kept).
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        /// Print a JSON list of rows.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    common::logging::init(cli.log_format);
+    match cli.cmd {
+        Cmd::Simulate { config, scenario, policy, episodes, seed, json, save_ply, save_png } => {
+            let mut cfg = config.resolve()?;
+            if let Some(s) = scenario {
+                cfg.scenario.name = s;
+            }
+            let sc = Scenario::load(&cfg.scenario.name).with_context(|| format!("--scenario {}", cfg.scenario.name))?;
+            let mut env = Env::new(sc, &cfg)?;
+            let mut pol: Box<dyn Policy> = match policy {
+                PolicyName::Random => Box::new(RandomPolicy::new(seed)),
+                PolicyName::Greedy => Box::new(GreedyPolicy::new(seed)),
+            };
+            tracing::info!(scenario = %cfg.scenario.name, policy = pol.name(), episodes, seed, rays = cfg.sensor.width * cfg.sensor.height, "simulating");
+            let bar = ProgressBar::new(episodes);
+            if json || !std::io::stderr().is_terminal() {
+                bar.set_draw_target(ProgressDrawTarget::hidden());
+            }
+            bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})  {msg}").expect("template"));
+            let summary = simulate::run(&mut env, pol.as_mut(), episodes, seed, |env, r| {
+                if let Some(dir) = &save_ply {
+                    simulate::save_ply(env, dir, r.episode)?;
+                }
+                if let Some(dir) = &save_png {
+                    simulate::save_png(env, dir, r.episode)?;
+                }
+                if !json {
+                    bar.suspend(|| {
+                        println!(
+                            "episode {:>4}  return {:>8.2}  steps {:>3}  collisions {:>3}  target points {:>5}  points {:>5}  coverage {:.3}  end {}",
+                            r.episode, r.episode_return, r.steps, r.collisions, r.final_target_points, r.final_points, r.final_coverage, r.end
+                        )
+                    });
+                }
+                bar.inc(1);
+                Ok(())
+            })?;
+            bar.finish_and_clear();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                println!(
+                    "{} on {}: {} episodes, mean return {:.2} ± {:.2} (std), mean final target points {:.1}, mean coverage {:.3}, {:.1} steps/s",
+                    summary.policy, summary.scenario, summary.episodes, summary.mean_return, summary.std_return, summary.mean_final_target_points, summary.mean_final_coverage, summary.steps_per_second
+                );
+            }
+        }
+        Cmd::BenchSim { config, scenario, poses, rounds, json } => {
+            let mut cfg = config.resolve()?;
+            if let Some(s) = scenario {
+                cfg.scenario.name = s;
+            }
+            anyhow::ensure!(poses >= 1 && rounds >= 1, "--poses and --rounds must be >= 1");
+            let sc = Scenario::load(&cfg.scenario.name).with_context(|| format!("--scenario {}", cfg.scenario.name))?;
+            let rows = actor::bench::bench(&sc, &cfg, &actor::bench::RESOLUTIONS, poses, rounds)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                print!("{}", actor::bench::table(&rows));
+            }
+        }
+    }
+    Ok(())
+}

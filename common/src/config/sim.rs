@@ -33,6 +33,11 @@ impl Default for ScenarioConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct SensorConfig {
     /// Rays per row (paper: 640; cpu: 32).
+    ///
+    /// The cpu preset's 32×24 rays (80° × 64°) cost ~0.1 ms per scan, so simulation is never the
+    /// bottleneck of a CPU training run; at 5 cells neighbouring rays are 0.22 cells apart, finer
+    /// than the cpu preset's 0.4-cell target voxels, so every visible target voxel in range still
+    /// gets a ray and the reward keeps its meaning.
     pub width: u32,
     /// Rows of rays (paper: 380; cpu: 24).
     pub height: u32,
@@ -70,6 +75,11 @@ impl SensorConfig {
         }
         c.non_negative("sensor.range_min", self.range_min as f64);
         c.check(
+            (self.width as u64) * (self.height as u64) <= 16_000_000,
+            "sensor.width",
+            format!("width × height must be at most 16 M rays, got {}", self.width as u64 * self.height as u64),
+        );
+        c.check(
             self.range_max.is_finite() && self.range_max > self.range_min,
             "sensor.range_max",
             format!("must be > sensor.range_min = {}, got {}", self.range_min, self.range_max),
@@ -88,7 +98,8 @@ impl Default for SensorConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum OverflowPolicy {
-    /// End the episode (what the authors' code did); counted as an overflow.
+    /// End the episode (what the authors' code did): the step whose cloud exceeds the cap is
+    /// terminal (`done`), its observation holds the nearest `max_points`; counted as an overflow.
     EndEpisode,
     /// Keep the `max_points` points nearest to the agent; the overflow is counted.
     KeepNearest,
@@ -101,10 +112,20 @@ pub enum OverflowPolicy {
 #[serde(deny_unknown_fields, default)]
 pub struct CloudConfig {
     /// Voxel leaf size for background points, in cells (paper: 0.24; the authors' code used 0.86).
+    ///
+    /// cpu: 1.0. Background points only pay for exploration (weight 0.25 in eq. 1); at 1 cell the
+    /// fully seen three-room scene (floor and walls) has ~300 background voxels, so a whole
+    /// episode's cloud stays under the cpu preset's 512-point cap while floor voxels still measure
+    /// the explored area cell by cell.
     pub voxel_background: f32,
     /// Voxel leaf size for target points, in cells (paper: 0.24).
+    ///
+    /// cpu: 0.4, which puts ~150–200 voxels on the three pyramids' visible faces: enough that
+    /// scanning a pyramid from each side is rewarded separately, few enough to fit the cap.
     pub voxel_target: f32,
-    /// Points given to the network, zero-padded up to exactly this many (paper: 1620).
+    /// Points given to the network, zero-padded up to exactly this many (paper: 1620; cpu: 512,
+    /// which must equal `network.stage_points[0]`). The cpu preset's voxel sizes are chosen so that
+    /// a complete scan of the three-room scene stays near this size, so the cap rarely bites.
     pub max_points: usize,
     /// What happens past `max_points`.
     pub overflow: OverflowPolicy,
@@ -115,13 +136,18 @@ impl CloudConfig {
         if paper {
             CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
         } else {
-            CloudConfig { voxel_background: 0.5, voxel_target: 0.25, max_points: 512, overflow: OverflowPolicy::KeepNearest }
+            CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 512, overflow: OverflowPolicy::KeepNearest }
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
         c.positive("cloud.voxel_background", self.voxel_background as f64);
         c.positive("cloud.voxel_target", self.voxel_target as f64);
         c.at_least("cloud.max_points", self.max_points as u64, 1);
+        c.check(
+            self.voxel_background.max(self.voxel_target) <= 1e4 && self.voxel_background.min(self.voxel_target) >= 1e-3,
+            "cloud.voxel_background",
+            "voxel leaf sizes must lie in [0.001, 10000] cells (voxel keys hold ±2^20 voxels per axis)",
+        );
     }
 }
 
@@ -185,16 +211,20 @@ pub struct EnvConfig {
     /// Steps per episode (paper: 100).
     pub episode_steps: u32,
     /// Collision-free exploration: store the colliding transition as terminal and continue the
-    /// trajectory with another action (paper §4).
+    /// trajectory with another action (paper §4). When false, a collision ends the episode.
     pub collision_free: bool,
+    /// Reward of a colliding (illegal, terminal) transition. The sensor does not move, so eq. (1)
+    /// gives 0 (the default): a collision is bad only because it ends the return.
+    pub collision_reward: f32,
 }
 
 impl EnvConfig {
     pub(super) fn new(_paper: bool) -> Self {
-        EnvConfig { episode_steps: 100, collision_free: true }
+        EnvConfig { episode_steps: 100, collision_free: true, collision_reward: 0.0 }
     }
     pub(super) fn check(&self, c: &mut Checker) {
         c.at_least("env.episode_steps", self.episode_steps as u64, 1);
+        c.check(self.collision_reward.is_finite(), "env.collision_reward", format!("must be finite, got {}", self.collision_reward));
     }
 }
 

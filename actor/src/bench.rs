@@ -1,0 +1,176 @@
+//! `actor bench-sim`: the sensor's cost per ray against the ray-casting ceiling measured in the same
+//! run, the voxel filter's cost per scan, and whole environment steps per second, on one core.
+//!
+//! The ceiling casts exactly the sensor's rays (same origins, directions, range and scene) with
+//! parry3d's composite-shape ray cast and nothing else (the rays are precomputed, the results only
+//! summed). The sensor and the ceiling are timed alternately over several rounds and the fastest
+//! round of each is kept, so both see the same machine state.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use common::cloud::VoxelCloud;
+use common::config::Config;
+use parry3d::math::Vec3;
+use parry3d::query::Ray;
+use parry3d::shape::CompositeShapeRef;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::env::{Env, EnvError, Pose};
+use crate::scenario::Scenario;
+use crate::sensor::DepthSensor;
+
+/// One resolution's figures.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BenchRow {
+    /// Resolution as `WxH`.
+    pub rays: String,
+    /// Rays per scan.
+    pub rays_per_scan: usize,
+    /// Sensor scan cost per ray (ns).
+    pub sensor_ns_per_ray: f64,
+    /// Bare parry3d ray casting of the same rays, per ray (ns).
+    pub raycast_ceiling_ns_per_ray: f64,
+    /// sensor / ceiling.
+    pub sensor_over_ceiling: f64,
+    /// Voxel-filtering one scan into the accumulated cloud (µs).
+    pub voxel_filter_us: f64,
+    /// Mean returns per scan.
+    pub returns_per_scan: f64,
+    /// Whole `Env::step` calls per second (random legal actions, resets included).
+    pub env_steps_per_second: f64,
+}
+
+/// The resolutions the issue asks for.
+pub const RESOLUTIONS: [(u32, u32); 3] = [(640, 380), (160, 120), (64, 48)];
+
+/// Benchmarks `scenario` with `cfg`'s settings at each resolution. `poses` is how many poses of a
+/// random walk are scanned per round, `rounds` how many alternating rounds are timed.
+pub fn bench(scenario: &Scenario, cfg: &Config, resolutions: &[(u32, u32)], poses: usize, rounds: usize) -> Result<Vec<BenchRow>, EnvError> {
+    let mut rows = Vec::new();
+    for &(w, h) in resolutions {
+        let mut cfg = cfg.clone();
+        cfg.sensor.width = w;
+        cfg.sensor.height = h;
+        let mut env = Env::new(scenario.clone(), &cfg)?;
+        env.reset(12345);
+        // A random walk of poses in one episode.
+        let mut rng = ChaCha8Rng::seed_from_u64(99);
+        let mut walk: Vec<Pose> = vec![env.pose()];
+        let mut walker = env.clone();
+        while walk.len() < poses {
+            if walker.is_over() {
+                break;
+            }
+            let legal = walker.legal_actions();
+            walker.step(legal[rng.random_range(0..legal.len())]);
+            walk.push(walker.pose());
+        }
+        let sensor = DepthSensor::new(&cfg.sensor);
+        let scene = env.scene().clone();
+        let mh = cfg.sensor.mount_height;
+        // Precomputed world rays for the ceiling.
+        let rays: Vec<Vec<Ray>> = walk
+            .iter()
+            .map(|p| {
+                let o = Vec3::from_array(p.sensor_position(mh));
+                sensor.directions().iter().map(|&d| Ray::new(o, DepthSensor::rotate(d, p.yaw))).collect()
+            })
+            .collect();
+        let rmax = cfg.sensor.range_max;
+        let mut pts = Vec::new();
+        let mut labels = Vec::new();
+        let total_rays = (walk.len() * sensor.rays()) as f64;
+        let (mut best_sensor, mut best_ceiling) = (f64::INFINITY, f64::INFINITY);
+        let mut returns = 0usize;
+        for _ in 0..rounds {
+            let t = Instant::now();
+            let mut n = 0;
+            for p in &walk {
+                pts.clear();
+                labels.clear();
+                n += sensor.scan(&scene, Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut pts, &mut labels);
+                black_box(&pts);
+            }
+            best_sensor = best_sensor.min(t.elapsed().as_secs_f64());
+            returns = n;
+            let t = Instant::now();
+            let shape = CompositeShapeRef(&scene.compound);
+            let mut acc = 0.0f32;
+            for rs in &rays {
+                for r in rs {
+                    if let Some((_, toi)) = shape.cast_local_ray(r, rmax, true) {
+                        acc += toi;
+                    }
+                }
+            }
+            black_box(acc);
+            best_ceiling = best_ceiling.min(t.elapsed().as_secs_f64());
+        }
+        // Voxel filter: accumulate the walk's scans into one cloud, as an episode does.
+        let scans: Vec<(Vec<[f32; 3]>, Vec<u8>)> = walk
+            .iter()
+            .map(|p| {
+                let (mut a, mut b) = (Vec::new(), Vec::new());
+                sensor.scan(&scene, Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut a, &mut b);
+                (a, b)
+            })
+            .collect();
+        let mut best_voxel = f64::INFINITY;
+        for _ in 0..rounds {
+            let mut cloud = VoxelCloud::new(cfg.cloud.voxel_background, cfg.cloud.voxel_target);
+            let t = Instant::now();
+            for (a, b) in &scans {
+                cloud.extend(a, b);
+            }
+            black_box(cloud.len());
+            best_voxel = best_voxel.min(t.elapsed().as_secs_f64());
+        }
+        // Whole steps.
+        let target_secs = 0.5;
+        let mut steps = 0u64;
+        let mut seed = 0u64;
+        let t = Instant::now();
+        env.reset(seed);
+        while t.elapsed().as_secs_f64() < target_secs || steps < 20 {
+            if env.is_over() {
+                seed += 1;
+                env.reset(seed);
+            }
+            let legal = env.legal_actions();
+            black_box(env.step(legal[rng.random_range(0..legal.len())]));
+            steps += 1;
+        }
+        let steps_per_second = steps as f64 / t.elapsed().as_secs_f64();
+        let sensor_ns = best_sensor * 1e9 / total_rays;
+        let ceiling_ns = best_ceiling * 1e9 / total_rays;
+        rows.push(BenchRow {
+            rays: format!("{w}x{h}"),
+            rays_per_scan: sensor.rays(),
+            sensor_ns_per_ray: sensor_ns,
+            raycast_ceiling_ns_per_ray: ceiling_ns,
+            sensor_over_ceiling: sensor_ns / ceiling_ns,
+            voxel_filter_us: best_voxel * 1e6 / walk.len() as f64,
+            returns_per_scan: returns as f64 / walk.len() as f64,
+            env_steps_per_second: steps_per_second,
+        });
+    }
+    Ok(rows)
+}
+
+/// The rows as an aligned text table.
+pub fn table(rows: &[BenchRow]) -> String {
+    let mut s = format!(
+        "{:>9} {:>8} {:>12} {:>13} {:>8} {:>12} {:>9} {:>12}\n",
+        "rays", "per-scan", "sensor ns/r", "ceiling ns/r", "ratio", "voxel us/sc", "returns", "env steps/s"
+    );
+    for r in rows {
+        s += &format!(
+            "{:>9} {:>8} {:>12.1} {:>13.1} {:>8.3} {:>12.1} {:>9.0} {:>12.1}\n",
+            r.rays, r.rays_per_scan, r.sensor_ns_per_ray, r.raycast_ceiling_ns_per_ray, r.sensor_over_ceiling, r.voxel_filter_us, r.returns_per_scan, r.env_steps_per_second
+        );
+    }
+    s
+}

@@ -1,0 +1,562 @@
+//! The environment: pose, actions, collisions, the accumulated cloud and the reward of eq. (1).
+//!
+//! One [`Env`] is one episode at a time of the active search and coverage MDP (paper §3.2):
+//!
+//! - **Pose**: a free cell (the agent stands at its centre) and a yaw in quarter turns; the sensor
+//!   sits `sensor.mount_height` above the floor.
+//! - **Actions** ([`Action`]): move one cell forward/backward/left/right in the agent's frame, or
+//!   rotate 90° counter-clockwise/clockwise. Moving into a wall, a target or out of the scene is a
+//!   collision: an illegal, terminal transition that never moves the agent.
+//! - **Collision-free exploration** (paper §4, `env.collision_free`): stepping an illegal action
+//!   returns its terminal transition (reward `env.collision_reward`, `done = true`) for the replay
+//!   buffer, counts it, and leaves the episode running so the caller continues with another action.
+//!   [`Env::legal_mask`] and [`Env::collision_transition`] let the caller ask first.
+//! - **Cloud**: after each legal action the sensor scans; the returns are voxel-filtered into the
+//!   cloud so far ([`VoxelCloud`]). The observation is that cloud in the agent's frame, capped at
+//!   `cloud.max_points` (the `cloud.overflow` policy decides which points past the cap) and
+//!   zero-padded ([`Env::observe`]), with ground-truth labels for discriminator training.
+//! - **Reward** (eq. 1): `max(0, wT·(|T̂'|−|T̂|) + wB·(|B̂'|−|B̂|))`, with T̂/B̂ counted by a
+//!   [`Labeler`] on the whole voxel-filtered cloud: [`Oracle`] (ground truth) or, later, the
+//!   discriminator.
+//! - **Episodes**: `env.episode_steps` legal steps (a time limit: `truncated`, not `done`); the
+//!   start pose is drawn uniformly from the free start cells and the four yaws. The initial
+//!   observation already holds the scan from the start pose; that scan earns no reward.
+//! - **Determinism**: everything random (targets, start pose, subsampling) comes from a ChaCha8
+//!   stream seeded by [`Env::reset`]'s seed, so the same seed gives the same episode bit for bit.
+//! - **Clone** is cheap: the scenario geometry, the episode's scene and the sensor's ray table are
+//!   shared (`Arc`); a clone copies only the pose, counters, RNG and the cloud.
+
+use std::fmt;
+use std::sync::Arc;
+
+use common::cloud::{AgentFrame, LABEL_BACKGROUND, LABEL_TARGET, VoxelCloud, fill_observation, nearest_indices};
+use common::config::{Config, LabelSource, OverflowPolicy};
+use parry3d::math::Vec3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::scenario::{DIRS, Scenario, ScenarioError};
+use crate::scene::{Scene, StaticScene};
+use crate::sensor::DepthSensor;
+
+/// The six actions, in the agent's frame (paper §3.2). The discriminant is the network's action
+/// index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum Action {
+    /// One cell along the viewing direction (+x of the agent).
+    Forward = 0,
+    /// One cell backwards.
+    Backward = 1,
+    /// One cell to the agent's left (+y of the agent).
+    Left = 2,
+    /// One cell to the agent's right.
+    Right = 3,
+    /// Rotate 90° counter-clockwise (seen from above).
+    RotateCcw = 4,
+    /// Rotate 90° clockwise.
+    RotateCw = 5,
+}
+
+impl Action {
+    /// Number of actions.
+    pub const COUNT: usize = 6;
+    /// All actions in index order.
+    pub const ALL: [Action; 6] = [Action::Forward, Action::Backward, Action::Left, Action::Right, Action::RotateCcw, Action::RotateCw];
+
+    /// The action with network index `i`.
+    pub fn from_index(i: usize) -> Option<Action> {
+        Action::ALL.get(i).copied()
+    }
+
+    /// The network index.
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    /// For moves, the direction in quarter turns relative to the agent's yaw.
+    fn move_offset(self) -> Option<u8> {
+        match self {
+            Action::Forward => Some(0),
+            Action::Left => Some(1),
+            Action::Backward => Some(2),
+            Action::Right => Some(3),
+            _ => None,
+        }
+    }
+}
+
+impl fmt::Display for Action {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Action::Forward => "forward",
+            Action::Backward => "backward",
+            Action::Left => "left",
+            Action::Right => "right",
+            Action::RotateCcw => "rotate-ccw",
+            Action::RotateCw => "rotate-cw",
+        })
+    }
+}
+
+/// The agent's pose: a cell and a yaw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Pose {
+    /// The cell (x, y); the agent stands at its centre.
+    pub cell: [u32; 2],
+    /// Yaw in quarter turns counter-clockwise from +x (0..4).
+    pub yaw: u8,
+}
+
+impl Pose {
+    /// The sensor's world position.
+    pub fn sensor_position(&self, mount_height: f32) -> [f32; 3] {
+        [self.cell[0] as f32 + 0.5, self.cell[1] as f32 + 0.5, mount_height]
+    }
+
+    /// The agent frame at this pose (origin at the sensor, +x forward).
+    pub fn frame(&self, mount_height: f32) -> AgentFrame {
+        AgentFrame::from_quarter_turns(self.sensor_position(mount_height), self.yaw as i32)
+    }
+}
+
+/// Target and background point counts, as a labeler sees them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LabelCounts {
+    /// |T̂|.
+    pub targets: usize,
+    /// |B̂|.
+    pub background: usize,
+}
+
+/// Counts target and background points for the reward (T̂ and B̂ in eq. 1).
+///
+/// Called once per legal step with the whole voxel-filtered cloud (world frame, ground-truth
+/// labels) and the agent frame; a discriminator implementation transforms the points into the
+/// agent frame and segments them, ignoring the labels. Implementations must be deterministic for
+/// reproducible episodes.
+pub trait Labeler: Send + Sync + fmt::Debug {
+    /// The counts for this cloud.
+    fn count(&self, cloud: &VoxelCloud, frame: &AgentFrame) -> LabelCounts;
+    /// Short name for logs.
+    fn name(&self) -> &'static str;
+}
+
+/// Ground-truth labels (`reward.labels = "oracle"`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Oracle;
+
+impl Labeler for Oracle {
+    fn count(&self, cloud: &VoxelCloud, _frame: &AgentFrame) -> LabelCounts {
+        LabelCounts { targets: cloud.count(LABEL_TARGET), background: cloud.count(LABEL_BACKGROUND) }
+    }
+    fn name(&self) -> &'static str {
+        "oracle"
+    }
+}
+
+/// The outcome of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition {
+    /// The action taken.
+    pub action: Action,
+    /// Reward r_{t+1}.
+    pub reward: f32,
+    /// Terminal for the MDP (a collision, or an overflow under `overflow = "end-episode"`): no
+    /// bootstrapping from the next state.
+    pub done: bool,
+    /// The time limit was reached (not terminal for the MDP: bootstrap from the next state).
+    pub truncated: bool,
+    /// The action was illegal; the agent did not move.
+    pub collided: bool,
+    /// The cloud now holds more than `cloud.max_points` points.
+    pub overflowed: bool,
+    /// The episode is over: call [`Env::reset`] before stepping again. A collision under
+    /// collision-free exploration is `done` but does not end the episode.
+    pub episode_over: bool,
+}
+
+/// Why an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EndReason {
+    /// Still running.
+    Running,
+    /// `env.episode_steps` steps taken.
+    TimeLimit,
+    /// A collision, with collision-free exploration off.
+    Collision,
+    /// The cloud passed `cloud.max_points` with `overflow = "end-episode"`.
+    Overflow,
+}
+
+/// Running statistics of the current episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeStats {
+    /// Sum of the rewards of legal steps (colliding transitions are stored, not followed).
+    pub episode_return: f64,
+    /// Legal steps taken.
+    pub steps: u32,
+    /// Illegal actions attempted.
+    pub collisions: u32,
+    /// Steps after which the cloud held more than `max_points` points.
+    pub overflow_steps: u32,
+    /// Largest cloud size seen.
+    pub max_cloud_points: usize,
+    /// Why the episode ended.
+    pub end: EndReason,
+}
+
+/// Why an environment could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    /// The scenario did not load.
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    /// The config asks for discriminator labels but no discriminator labeler was given.
+    #[error("reward.labels = \"discriminator\" needs a discriminator labeler (Env::with_labeler); use reward.labels = \"oracle\" until one is trained")]
+    NeedsDiscriminator,
+}
+
+/// The settings an environment reads from the run config.
+#[derive(Debug, Clone, PartialEq)]
+struct Settings {
+    max_points: usize,
+    overflow: OverflowPolicy,
+    voxel: [f32; 2],
+    target_weight: f32,
+    background_weight: f32,
+    clamp_negative: bool,
+    episode_steps: u32,
+    collision_free: bool,
+    collision_reward: f32,
+}
+
+/// The agent-frame observation handed to the network.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// `n × 3` agent-frame coordinates, row-major, zero past `len`.
+    pub points: Vec<f32>,
+    /// `n` ground-truth labels (0 background, 1 target), zero past `len`.
+    pub labels: Vec<u8>,
+    /// Number of real points.
+    pub len: usize,
+}
+
+impl Observation {
+    /// An empty observation for `n` points.
+    pub fn new(n: usize) -> Observation {
+        Observation { points: vec![0.0; n * 3], labels: vec![0; n], len: 0 }
+    }
+}
+
+/// The simulator of one agent; see the module docs.
+#[derive(Debug, Clone)]
+pub struct Env {
+    settings: Arc<Settings>,
+    statics: Arc<StaticScene>,
+    scene: Arc<Scene>,
+    sensor: DepthSensor,
+    labeler: Arc<dyn Labeler>,
+    rng: ChaCha8Rng,
+    seed: u64,
+    pose: Pose,
+    cloud: VoxelCloud,
+    counts: LabelCounts,
+    stats: EpisodeStats,
+    trajectory: Vec<Pose>,
+    over: bool,
+    // Scratch buffers for a scan; always empty between steps, so clones allocate nothing for them.
+    scan_points: Vec<[f32; 3]>,
+    scan_labels: Vec<u8>,
+}
+
+impl Env {
+    /// An environment for the config's scenario (`scenario.name`: built-in or file), reset with
+    /// seed 0. With `reward.labels = "discriminator"`, use [`Env::with_labeler`].
+    pub fn from_config(cfg: &Config) -> Result<Env, EnvError> {
+        let scenario = Scenario::load(&cfg.scenario.name)?;
+        Env::new(scenario, cfg)
+    }
+
+    /// An environment for `scenario` with the config's sensor, cloud, reward and episode settings,
+    /// oracle labels, reset with seed 0.
+    pub fn new(scenario: Scenario, cfg: &Config) -> Result<Env, EnvError> {
+        if cfg.reward.labels == LabelSource::Discriminator {
+            return Err(EnvError::NeedsDiscriminator);
+        }
+        Ok(Env::with_labeler(scenario, cfg, Arc::new(Oracle)))
+    }
+
+    /// An environment whose reward counts T̂/B̂ with `labeler`.
+    pub fn with_labeler(scenario: Scenario, cfg: &Config, labeler: Arc<dyn Labeler>) -> Env {
+        let settings = Settings {
+            max_points: cfg.cloud.max_points,
+            overflow: cfg.cloud.overflow,
+            voxel: [cfg.cloud.voxel_background, cfg.cloud.voxel_target],
+            target_weight: cfg.reward.target_weight,
+            background_weight: cfg.reward.background_weight,
+            clamp_negative: cfg.reward.clamp_negative,
+            episode_steps: cfg.env.episode_steps,
+            collision_free: cfg.env.collision_free,
+            collision_reward: cfg.env.collision_reward,
+        };
+        let statics = StaticScene::new(scenario);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let scene = Arc::new(statics.episode(&mut rng, settings.voxel[1]));
+        let mut env = Env {
+            cloud: VoxelCloud::new(settings.voxel[0], settings.voxel[1]),
+            settings: Arc::new(settings),
+            statics,
+            scene,
+            sensor: DepthSensor::new(&cfg.sensor),
+            labeler,
+            rng,
+            seed: 0,
+            pose: Pose { cell: [0, 0], yaw: 0 },
+            counts: LabelCounts::default(),
+            stats: EpisodeStats { episode_return: 0.0, steps: 0, collisions: 0, overflow_steps: 0, max_cloud_points: 0, end: EndReason::Running },
+            trajectory: Vec::new(),
+            over: false,
+            scan_points: Vec::new(),
+            scan_labels: Vec::new(),
+        };
+        env.reset(0);
+        env
+    }
+
+    /// Starts a new episode: targets and start pose drawn from `seed`, the first scan taken.
+    pub fn reset(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.seed = seed;
+        self.scene = Arc::new(self.statics.episode(&mut self.rng, self.settings.voxel[1]));
+        let starts = self.scene.start_cells();
+        let cell = starts[self.rng.random_range(0..starts.len())];
+        let yaw = self.rng.random_range(0..4u8);
+        self.pose = Pose { cell, yaw };
+        self.cloud.clear();
+        self.stats = EpisodeStats { episode_return: 0.0, steps: 0, collisions: 0, overflow_steps: 0, max_cloud_points: 0, end: EndReason::Running };
+        self.trajectory.clear();
+        self.trajectory.push(self.pose);
+        self.over = false;
+        self.scan();
+        self.counts = self.labeler.count(&self.cloud, &self.frame());
+        self.stats.max_cloud_points = self.cloud.len();
+    }
+
+    fn scan(&mut self) {
+        let o = self.pose.sensor_position(self.sensor.mount_height());
+        self.sensor.scan(&self.scene, Vec3::from_array(o), self.pose.yaw, &mut self.scan_points, &mut self.scan_labels);
+        self.cloud.extend(&self.scan_points, &self.scan_labels);
+        self.scan_points.clear();
+        self.scan_labels.clear();
+    }
+
+    /// The pose `action` would lead to, or None when it collides.
+    pub fn next_pose(&self, action: Action) -> Option<Pose> {
+        let Pose { cell, yaw } = self.pose;
+        match action {
+            Action::RotateCcw => Some(Pose { cell, yaw: (yaw + 1) & 3 }),
+            Action::RotateCw => Some(Pose { cell, yaw: (yaw + 3) & 3 }),
+            _ => {
+                let dir = ((yaw + action.move_offset().expect("a move")) & 3) as usize;
+                if self.scene.move_blocked(cell[0], cell[1], dir) {
+                    None
+                } else {
+                    let d = DIRS[dir];
+                    Some(Pose { cell: [(cell[0] as i32 + d[0]) as u32, (cell[1] as i32 + d[1]) as u32], yaw })
+                }
+            }
+        }
+    }
+
+    /// Whether `action` is legal (does not collide) from the current pose.
+    pub fn is_legal(&self, action: Action) -> bool {
+        self.next_pose(action).is_some()
+    }
+
+    /// Legality of each action, by index.
+    pub fn legal_mask(&self) -> [bool; Action::COUNT] {
+        Action::ALL.map(|a| self.is_legal(a))
+    }
+
+    /// The legal actions, in index order.
+    pub fn legal_actions(&self) -> Vec<Action> {
+        Action::ALL.into_iter().filter(|&a| self.is_legal(a)).collect()
+    }
+
+    /// The colliding transition `action` would produce (reward, `done = true`), or None when it is
+    /// legal. Changes nothing.
+    pub fn collision_transition(&self, action: Action) -> Option<Transition> {
+        if self.is_legal(action) {
+            return None;
+        }
+        let episode_over = !self.settings.collision_free;
+        Some(Transition {
+            action,
+            reward: self.settings.collision_reward,
+            done: true,
+            truncated: false,
+            collided: true,
+            overflowed: self.cloud.len() > self.settings.max_points,
+            episode_over,
+        })
+    }
+
+    /// Takes `action`. An illegal action returns its colliding transition without moving (and
+    /// ends the episode only when collision-free exploration is off).
+    ///
+    /// # Panics
+    /// When the episode is over (see [`Transition::episode_over`]); call [`Env::reset`].
+    pub fn step(&mut self, action: Action) -> Transition {
+        assert!(!self.over, "Env::step after the episode ended; call reset first");
+        let Some(pose) = self.next_pose(action) else {
+            let t = self.collision_transition(action).expect("illegal action");
+            self.stats.collisions += 1;
+            if t.episode_over {
+                self.over = true;
+                self.stats.end = EndReason::Collision;
+            }
+            return t;
+        };
+        self.pose = pose;
+        self.trajectory.push(pose);
+        self.scan();
+        let counts = self.labeler.count(&self.cloud, &self.frame());
+        let s = &self.settings;
+        let dt = counts.targets as f32 - self.counts.targets as f32;
+        let db = counts.background as f32 - self.counts.background as f32;
+        let mut reward = s.target_weight * dt + s.background_weight * db;
+        if s.clamp_negative {
+            reward = reward.max(0.0);
+        }
+        self.counts = counts;
+        self.stats.steps += 1;
+        self.stats.episode_return += reward as f64;
+        self.stats.max_cloud_points = self.stats.max_cloud_points.max(self.cloud.len());
+        let overflowed = self.cloud.len() > s.max_points;
+        let mut done = false;
+        if overflowed {
+            self.stats.overflow_steps += 1;
+            if s.overflow == OverflowPolicy::EndEpisode {
+                done = true;
+                self.stats.end = EndReason::Overflow;
+            }
+        }
+        let truncated = !done && self.stats.steps >= s.episode_steps;
+        if truncated {
+            self.stats.end = EndReason::TimeLimit;
+        }
+        self.over = done || truncated;
+        Transition { action, reward, done, truncated, collided: false, overflowed, episode_over: self.over }
+    }
+
+    /// Writes the current observation into `obs` (sized for `cloud.max_points`).
+    pub fn observe(&self, obs: &mut Observation) {
+        let n = self.settings.max_points;
+        if obs.labels.len() != n {
+            *obs = Observation::new(n);
+        }
+        let frame = self.frame();
+        let pts = self.cloud.points();
+        let select: Option<Vec<u32>> = if pts.len() > n {
+            Some(match self.settings.overflow {
+                OverflowPolicy::Subsample => {
+                    // A subset drawn from a stream keyed by (episode seed, step): deterministic and
+                    // independent of how often the observation is read.
+                    let mut r = ChaCha8Rng::seed_from_u64(self.seed ^ 0x5eed_0b5e);
+                    r.set_stream(self.stats.steps as u64 + 1);
+                    let mut v: Vec<u32> = rand::seq::index::sample(&mut r, pts.len(), n).into_iter().map(|i| i as u32).collect();
+                    v.sort_unstable();
+                    v
+                }
+                OverflowPolicy::KeepNearest | OverflowPolicy::EndEpisode => nearest_indices(frame.origin, pts, n),
+            })
+        } else {
+            None
+        };
+        obs.len = fill_observation(&frame, pts, self.cloud.labels(), n, select.as_deref(), &mut obs.points, &mut obs.labels);
+    }
+
+    /// The current observation, freshly allocated.
+    pub fn observation(&self) -> Observation {
+        let mut o = Observation::new(self.settings.max_points);
+        self.observe(&mut o);
+        o
+    }
+
+    /// The agent frame at the current pose.
+    pub fn frame(&self) -> AgentFrame {
+        self.pose.frame(self.sensor.mount_height())
+    }
+
+    /// The current pose.
+    pub fn pose(&self) -> Pose {
+        self.pose
+    }
+
+    /// Poses visited this episode, starting with the start pose.
+    pub fn trajectory(&self) -> &[Pose] {
+        &self.trajectory
+    }
+
+    /// The whole voxel-filtered cloud (world frame, ground-truth labels).
+    pub fn cloud(&self) -> &VoxelCloud {
+        &self.cloud
+    }
+
+    /// T̂/B̂ as the labeler last counted them.
+    pub fn counts(&self) -> LabelCounts {
+        self.counts
+    }
+
+    /// This episode's scene.
+    pub fn scene(&self) -> &Arc<Scene> {
+        &self.scene
+    }
+
+    /// The sensor.
+    pub fn sensor(&self) -> &DepthSensor {
+        &self.sensor
+    }
+
+    /// The labeler in use.
+    pub fn labeler(&self) -> &Arc<dyn Labeler> {
+        &self.labeler
+    }
+
+    /// Whether the episode is over.
+    pub fn is_over(&self) -> bool {
+        self.over
+    }
+
+    /// The seed of the current episode.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Points per observation (`cloud.max_points`).
+    pub fn max_points(&self) -> usize {
+        self.settings.max_points
+    }
+
+    /// Statistics of the current episode.
+    pub fn stats(&self) -> EpisodeStats {
+        self.stats
+    }
+
+    /// Ground-truth target points in the cloud.
+    pub fn target_points(&self) -> usize {
+        self.cloud.count(LABEL_TARGET)
+    }
+
+    /// Fraction of the targets' visible surface voxels (target grid) that hold a cloud point.
+    pub fn coverage(&self) -> f64 {
+        let surf = &self.scene.surface_voxels;
+        if surf.is_empty() {
+            return 0.0;
+        }
+        let labels = self.cloud.labels();
+        let hit = (0..self.cloud.len()).filter(|&i| labels[i] == LABEL_TARGET && surf.contains_key(&self.cloud.key_of(i))).count();
+        hit as f64 / surf.len() as f64
+    }
+}

@@ -1,0 +1,292 @@
+//! Running episodes with a baseline policy, their summary, and the PLY / PNG outputs.
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use common::cloud::LABEL_TARGET;
+use plotters::prelude::*;
+use serde::Serialize;
+
+use crate::env::{EndReason, Env};
+use crate::policy::Policy;
+use crate::scenario::TargetShape;
+
+/// The seed of episode `i` of a run seeded with `seed` (SplitMix64 of both, so neighbouring run
+/// seeds do not share episodes).
+pub fn episode_seed(seed: u64, i: u64) -> u64 {
+    let mut z = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15).wrapping_add(i).wrapping_add(0x632b_e59b_d9b4_e019);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The outcome of one episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeResult {
+    /// Episode index.
+    pub episode: u64,
+    /// The episode's seed.
+    pub seed: u64,
+    /// Return (sum of rewards).
+    pub episode_return: f64,
+    /// Legal steps taken.
+    pub steps: u32,
+    /// Illegal actions attempted.
+    pub collisions: u32,
+    /// Target points in the final cloud.
+    pub final_target_points: usize,
+    /// All points in the final cloud.
+    pub final_points: usize,
+    /// Fraction of the targets' surface voxels seen.
+    pub final_coverage: f64,
+    /// Steps after which the cloud was over the cap.
+    pub overflow_steps: u32,
+    /// Why it ended: time-limit, collision or overflow.
+    pub end: String,
+}
+
+/// Summary over episodes (what `actor simulate --json` prints).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// Scenario name.
+    pub scenario: String,
+    /// Policy name.
+    pub policy: String,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Run seed.
+    pub seed: u64,
+    /// Mean return.
+    pub mean_return: f64,
+    /// Sample standard deviation of the return.
+    pub std_return: f64,
+    /// Mean target points in the final cloud.
+    pub mean_final_target_points: f64,
+    /// Mean final point count.
+    pub mean_final_points: f64,
+    /// Mean fraction of the targets' surface voxels seen at the end.
+    pub mean_final_coverage: f64,
+    /// Mean collisions attempted per episode.
+    pub mean_collisions: f64,
+    /// Mean overflow steps per episode.
+    pub mean_overflow_steps: f64,
+    /// Environment steps per second of wall time (for greedy, each step includes its six lookaheads).
+    pub steps_per_second: f64,
+    /// Per-episode results.
+    pub per_episode: Vec<EpisodeResult>,
+}
+
+/// Why writing an output failed.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// File-system error.
+    #[error("cannot write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The plotting library failed.
+    #[error("cannot draw {path}: {message}")]
+    Draw {
+        /// The file.
+        path: PathBuf,
+        /// Its message.
+        message: String,
+    },
+}
+
+/// Runs one episode of `policy` from `seed`; `on_end` sees the final environment (for outputs).
+pub fn run_episode(env: &mut Env, policy: &mut dyn Policy, episode: u64, seed: u64) -> EpisodeResult {
+    env.reset(seed);
+    while !env.is_over() {
+        policy.step(env);
+    }
+    let s = env.stats();
+    EpisodeResult {
+        episode,
+        seed,
+        episode_return: s.episode_return,
+        steps: s.steps,
+        collisions: s.collisions,
+        final_target_points: env.target_points(),
+        final_points: env.cloud().len(),
+        final_coverage: env.coverage(),
+        overflow_steps: s.overflow_steps,
+        end: match s.end {
+            EndReason::Running => "running",
+            EndReason::TimeLimit => "time-limit",
+            EndReason::Collision => "collision",
+            EndReason::Overflow => "overflow",
+        }
+        .into(),
+    }
+}
+
+/// Summarises episode results; `seconds` is the wall time they took.
+pub fn summarise(scenario: &str, policy: &str, seed: u64, results: Vec<EpisodeResult>, seconds: f64) -> Summary {
+    let n = results.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&EpisodeResult) -> f64| results.iter().map(f).sum::<f64>() / n;
+    let mean_return = mean(&|r| r.episode_return);
+    let var = if results.len() > 1 {
+        results.iter().map(|r| (r.episode_return - mean_return).powi(2)).sum::<f64>() / (results.len() - 1) as f64
+    } else {
+        0.0
+    };
+    let steps: u64 = results.iter().map(|r| r.steps as u64).sum();
+    Summary {
+        scenario: scenario.to_string(),
+        policy: policy.to_string(),
+        episodes: results.len(),
+        seed,
+        mean_return,
+        std_return: var.sqrt(),
+        mean_final_target_points: mean(&|r| r.final_target_points as f64),
+        mean_final_points: mean(&|r| r.final_points as f64),
+        mean_final_coverage: mean(&|r| r.final_coverage),
+        mean_collisions: mean(&|r| r.collisions as f64),
+        mean_overflow_steps: mean(&|r| r.overflow_steps as f64),
+        steps_per_second: if seconds > 0.0 { steps as f64 / seconds } else { 0.0 },
+        per_episode: results,
+    }
+}
+
+/// Runs `episodes` episodes; `after` is called with each finished environment and its result.
+pub fn run(env: &mut Env, policy: &mut dyn Policy, episodes: u64, seed: u64, mut after: impl FnMut(&Env, &EpisodeResult) -> Result<(), OutputError>) -> Result<Summary, OutputError> {
+    let t0 = Instant::now();
+    let mut results = Vec::with_capacity(episodes as usize);
+    for i in 0..episodes {
+        let r = run_episode(env, policy, i, episode_seed(seed, i));
+        after(env, &r)?;
+        results.push(r);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let scenario = env.scene().statics.scenario.name.clone();
+    Ok(summarise(&scenario, policy.name(), seed, results, secs))
+}
+
+/// Writes `bytes` to `path` atomically (a temporary file in the same folder, then a rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OutputError> {
+    let io = |source| OutputError::Io { path: path.to_path_buf(), source };
+    let tmp = tmp_path(path);
+    let mut f = std::fs::File::create(&tmp).map_err(io)?;
+    f.write_all(bytes).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    // Keep the extension last: plotters picks the image format from it.
+    path.with_file_name(format!(".tmp-{}-{name}", std::process::id()))
+}
+
+/// The final cloud as ASCII PLY (world frame), targets red and background grey.
+pub fn ply(env: &Env) -> String {
+    let cloud = env.cloud();
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        "ply\nformat ascii 1.0\ncomment pointseek final cloud, scenario {}, seed {}, world frame, cells\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar label\nend_header\n",
+        env.scene().statics.scenario.name,
+        env.seed(),
+        cloud.len()
+    );
+    for (p, &l) in cloud.points().iter().zip(cloud.labels()) {
+        let (r, g, b) = if l == LABEL_TARGET { (230, 40, 40) } else { (160, 160, 160) };
+        let _ = writeln!(s, "{} {} {} {r} {g} {b} {l}", p[0], p[1], p[2]);
+    }
+    s
+}
+
+/// Writes the final cloud of `env` as `DIR/episode-NNNN.ply`.
+pub fn save_ply(env: &Env, dir: &Path, episode: u64) -> Result<PathBuf, OutputError> {
+    std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+    let path = dir.join(format!("episode-{episode:04}.ply"));
+    write_atomic(&path, ply(env).as_bytes())?;
+    Ok(path)
+}
+
+/// A colour for a height in [0, top]: blue (low) through green to red (high).
+fn height_colour(z: f32, top: f32) -> RGBColor {
+    let t = (z / top).clamp(0.0, 1.0) as f64;
+    let hue = (1.0 - t) * 0.66;
+    let c = HSLColor(hue, 0.9, 0.45).to_rgba();
+    RGBColor(c.0, c.1, c.2)
+}
+
+/// Draws a top-down picture of `env`'s scene, its trajectory and its cloud coloured by height
+/// (blue low → red high); target points are drawn larger. No text (no font backend).
+pub fn save_png(env: &Env, dir: &Path, episode: u64) -> Result<PathBuf, OutputError> {
+    std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+    let path = dir.join(format!("episode-{episode:04}.png"));
+    let tmp = tmp_path(&path);
+    draw_png(env, &tmp).map_err(|message| OutputError::Draw { path: path.clone(), message })?;
+    std::fs::rename(&tmp, &path).map_err(|source| OutputError::Io { path: path.clone(), source })?;
+    Ok(path)
+}
+
+fn draw_png(env: &Env, path: &Path) -> Result<(), String> {
+    const PX: f32 = 48.0;
+    let scene = env.scene();
+    let [sx, sy] = scene.size();
+    let (w, h) = ((sx as f32 * PX) as u32, (sy as f32 * PX) as u32);
+    // World (x, y) → pixel, y up.
+    let px = |x: f32, y: f32| -> (i32, i32) { ((x * PX) as i32, (h as f32 - y * PX) as i32) };
+    let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+    root.fill(&RGBColor(250, 250, 250)).map_err(e)?;
+    // Cell grid.
+    for i in 0..=sx {
+        root.draw(&PathElement::new(vec![px(i as f32, 0.0), px(i as f32, sy as f32)], RGBColor(225, 225, 225))).map_err(e)?;
+    }
+    for j in 0..=sy {
+        root.draw(&PathElement::new(vec![px(0.0, j as f32), px(sx as f32, j as f32)], RGBColor(225, 225, 225))).map_err(e)?;
+    }
+    for wall in &scene.statics.scenario.walls {
+        root.draw(&Rectangle::new([px(wall.from[0], wall.to[1]), px(wall.to[0], wall.from[1])], RGBColor(70, 70, 80).filled())).map_err(e)?;
+    }
+    // Targets: footprint and edges to the apex.
+    for t in &scene.targets {
+        let [cx, cy] = t.centre();
+        let r = t.width / 2.0;
+        match t.shape {
+            TargetShape::Pyramid => {
+                let c = [(cx - r, cy - r), (cx + r, cy - r), (cx + r, cy + r), (cx - r, cy + r)];
+                root.draw(&Polygon::new(c.iter().map(|&(x, y)| px(x, y)).collect::<Vec<_>>(), RGBColor(255, 220, 180).filled())).map_err(e)?;
+                for &(x, y) in &c {
+                    root.draw(&PathElement::new(vec![px(x, y), px(cx, cy)], RGBColor(200, 120, 60))).map_err(e)?;
+                }
+            }
+            TargetShape::Cylinder => {
+                root.draw(&Circle::new(px(cx, cy), (r * PX) as i32, RGBColor(255, 220, 180).filled())).map_err(e)?;
+            }
+        }
+    }
+    // Cloud, low points first so high ones stay visible; targets larger.
+    let cloud = env.cloud();
+    let top = scene.statics.scenario.walls.iter().map(|w| w.height).fold(2.0f32, f32::max);
+    let mut order: Vec<usize> = (0..cloud.len()).collect();
+    order.sort_by(|&a, &b| cloud.points()[a][2].total_cmp(&cloud.points()[b][2]));
+    for i in order {
+        let p = cloud.points()[i];
+        let size = if cloud.labels()[i] == LABEL_TARGET { 4 } else { 3 };
+        root.draw(&Circle::new(px(p[0], p[1]), size, height_colour(p[2], top).filled())).map_err(e)?;
+    }
+    // Trajectory: a polyline through cell centres, start (green) and end (red) marked, yaw ticks.
+    let traj: Vec<(i32, i32)> = env.trajectory().iter().map(|q| px(q.cell[0] as f32 + 0.5, q.cell[1] as f32 + 0.5)).collect();
+    root.draw(&PathElement::new(traj.clone(), ShapeStyle::from(&BLACK).stroke_width(3))).map_err(e)?;
+    if let (Some(first), Some(last)) = (env.trajectory().first(), env.trajectory().last()) {
+        for (q, colour) in [(first, RGBColor(0, 170, 0)), (last, RGBColor(220, 0, 0))] {
+            let (x, y) = (q.cell[0] as f32 + 0.5, q.cell[1] as f32 + 0.5);
+            let (dx, dy) = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][q.yaw as usize];
+            root.draw(&Circle::new(px(x, y), 9, colour.filled())).map_err(e)?;
+            root.draw(&PathElement::new(vec![px(x, y), px(x + 0.45 * dx, y + 0.45 * dy)], ShapeStyle::from(&colour).stroke_width(4))).map_err(e)?;
+        }
+    }
+    root.present().map_err(e)?;
+    Ok(())
+}
