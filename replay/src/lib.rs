@@ -46,6 +46,7 @@
 
 pub mod client;
 pub mod limiter;
+pub mod metrics;
 pub mod server;
 pub mod snapshot;
 pub mod stats;

@@ -192,7 +192,16 @@ impl Server {
     /// the snapshot (refused if incompatible with `cfg`). Returns once the transport's server end
     /// exists (so clients made afterwards find it).
     pub fn spawn<T: Transport>(cfg: &Config, transport: T, snapshot: Option<SnapshotOptions>) -> Result<Server, ServerError> {
-        let mut core = Core::new(cfg);
+        Self::spawn_with_core(cfg, transport, Core::new(cfg), snapshot)
+    }
+
+    /// [`Server::spawn`] starting from a given core (benchmarks fill one directly).
+    pub fn spawn_with_core<T: Transport>(
+        cfg: &Config,
+        transport: T,
+        mut core: Core,
+        snapshot: Option<SnapshotOptions>,
+    ) -> Result<Server, ServerError> {
         if let Some(s) = snapshot.as_ref().filter(|s| s.restore) {
             core = snapshot::restore(&s.path, cfg)?;
             if cfg.replay.reset_rate_limiter_on_restore {
@@ -301,7 +310,7 @@ pub fn serve<E: ServerEnd>(
     let deadline = Duration::from_millis(cfg.replay.deadline_ms);
     let mut pending: Option<Pending> = None;
     let mut last_stats = Instant::now() - Duration::from_secs(1);
-    let mut last_counts = (Instant::now(), 0u64, 0u64);
+    let mut last_counts = (Instant::now(), core.table.counters().inserts, core.table.counters().sampled);
     let mut rates = (0.0, 0.0);
     let mut last_snapshot: Option<String> = None;
     let mut last_round = Instant::now();

@@ -491,6 +491,30 @@ impl Table {
         Ok(self.put(item))
     }
 
+    /// Fills the table with `count` synthetic items cycling over `distinct` observations (for
+    /// benchmarks of sampling at large sizes without gigabytes of distinct clouds).
+    #[doc(hidden)]
+    pub fn fill_synthetic(&mut self, count: u64, distinct: usize, rng: &mut impl Rng) {
+        let n = self.cfg.max_points;
+        let mut slots = Vec::new();
+        for d in 0..distinct {
+            let coords: Vec<u8> = (0..n * 3).flat_map(|i| ((i % 31) as f32 * 0.25 + d as f32 * 0.001).to_le_bytes()).collect();
+            let view = ObsView { seq: d as u64, num_points: n as u32, bytes: &coords };
+            slots.push(self.obs.alloc(&view));
+        }
+        for _ in 0..count {
+            let g = self.counters.inserts;
+            let (o, no) = (slots[g as usize % distinct], slots[(g as usize + 3) % distinct]);
+            self.obs.incref(o);
+            self.obs.incref(no);
+            let priority = rng.random::<f64>() * 2.0 + 0.01;
+            self.put(Item { generation: g, obs: o, next_obs: no, action: (g % 6) as u32, done: false, n_step_return: 1.0, discount: 0.97, policy_version: 0, actor_id: 0, priority });
+        }
+        for s in slots {
+            self.obs.decref(s);
+        }
+    }
+
     /// Stores an item in the next FIFO slot, evicting the oldest.
     pub(crate) fn put(&mut self, item: Item) -> ItemKey {
         let slot = (item.generation % self.cfg.capacity) as usize;

@@ -335,6 +335,9 @@ mod ipc_impl {
             &self.prefix
         }
         fn node(&self) -> Result<Node<ipc::Service>, TransportError> {
+            // iceoryx2 warns on stderr that it runs without a config file: expected here.
+            static QUIET: std::sync::Once = std::sync::Once::new();
+            QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
             let node = NodeBuilder::new()
                 .signal_handling_mode(SignalHandlingMode::Disabled)
                 .create::<ipc::Service>()
