@@ -12,6 +12,7 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod rainbow;
+pub mod train;
 
 use serde::Serialize;
 

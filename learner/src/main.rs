@@ -41,6 +41,19 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Train: sample batches from the run's replay server, update, publish weights, checkpoint.
+    /// Stops on SIGTERM/SIGINT with a final checkpoint.
+    Train {
+        /// The run directory (its config.toml is used).
+        #[arg(long)]
+        run_dir: std::path::PathBuf,
+        /// Continue from the newest good checkpoint in the run directory.
+        #[arg(long)]
+        resume: bool,
+        /// Stop after this many updates in total.
+        #[arg(long)]
+        max_updates: Option<u64>,
+    },
     /// Time forward and forward+backward of each RL variant (cpu and paper presets, batch 16 and 1)
     /// and FPS vs CSS at the paper's sizes, on this machine's CPU.
     BenchNet {
@@ -96,6 +109,18 @@ fn main() -> Result<()> {
                     cfg.preset.name()
                 );
             }
+        }
+        Cmd::Train { run_dir, resume, max_updates } => {
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                signal_hook::flag::register(sig, std::sync::Arc::clone(&stop))?;
+            }
+            let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
+            let mut learner = learner::train::open(&dir, &cfg, resume)?;
+            let transport = replay::transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+            let mut client = replay::client::LearnerClient::new(&transport, &cfg)?;
+            let limits = learner::train::RunLimits { max_updates };
+            learner::train::run(&mut learner, &mut client, &dir, &stop, &limits)?;
         }
         Cmd::BenchNet { reps, paper_reps, no_paper, json } => {
             let report = nets::bench::run(reps, paper_reps, !no_paper, |line| {

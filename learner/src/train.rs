@@ -1,0 +1,467 @@
+//! The Rainbow learner (paper §4–5, DESIGN §5): distributional C51 with the categorical projection,
+//! dueling, double-Q targets from a target network, n-step returns (assembled by the actors),
+//! importance-sampling weights and priorities from the replay server, the paper's L2 loss or the
+//! cross-entropy, Adam with gradient-norm clipping, target copies every N updates.
+//!
+//! [`Learner`] holds the networks and the optimizer and performs one update on a [`Batch`];
+//! [`run`] drives it against a replay server through a [`LearnerClient`]: sample, update, send
+//! priorities, publish versioned weights (with the global ε) every `learner.publish_every`
+//! updates, write metrics, checkpoint every `learner.checkpoint_minutes` and at shutdown.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn::VarStore};
+
+use common::config::{self, Config, EpsilonMode};
+use common::metrics::{CsvLog, EventWriter};
+use common::run::RunDir;
+use common::wire::{Batch, Weights};
+use nets::{Input, Network};
+use replay::client::{LearnerClient, LearnerSampleError};
+use replay::transport::Transport;
+
+use crate::adam::{Adam, AdamConfig};
+use crate::checkpoint::{Checkpoint, CheckpointStore, LoadError};
+use crate::rainbow::{self, Support};
+
+/// Columns of `metrics/learner.csv`.
+pub const LEARNER_COLUMNS: &[&str] = &[
+    "update",
+    "loss",
+    "mean_q",
+    "grad_norm",
+    "updates_per_second",
+    "env_steps_per_second",
+    "samples_per_insert",
+    "epsilon",
+    "episodes",
+    "policy_version",
+    "wall_seconds",
+];
+
+/// Why training stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A network could not be built or run.
+    #[error(transparent)]
+    Net(#[from] nets::NetError),
+    /// libtorch failed.
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+    /// The replay transport failed.
+    #[error("replay transport: {0}")]
+    Transport(String),
+    /// The batch does not fit the network.
+    #[error("bad batch: {0}")]
+    Batch(String),
+    /// A checkpoint could not be written.
+    #[error(transparent)]
+    Save(#[from] crate::checkpoint::SaveError),
+    /// `--resume` found no usable checkpoint.
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    /// A checkpoint does not fit the networks.
+    #[error("checkpoint {0}")]
+    Restore(String),
+    /// Run-directory or metrics I/O.
+    #[error("{0}")]
+    Io(String),
+    /// CUDA was asked for and is not usable.
+    #[error("learner.device = \"cuda\" but CUDA is not available (learner info tells more)")]
+    NoCuda,
+}
+
+/// Counters that a resume continues.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Learner updates done.
+    pub updates: u64,
+    /// Newest published policy version.
+    pub policy_version: u64,
+    /// Episodes finished by all actors (the ε schedule's position).
+    pub episodes: u64,
+    /// Environment steps by all actors.
+    pub env_steps: u64,
+    /// Transitions sent by all actors.
+    pub transitions: u64,
+    /// Seconds trained over all sessions of the run.
+    pub wall_seconds: f64,
+    /// Master seed.
+    pub seed: u64,
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UpdateStats {
+    /// Batch loss (IS-weighted mean).
+    pub loss: f64,
+    /// Mean Q of the taken actions.
+    pub mean_q: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// New priorities of the batch's items.
+    pub priorities: Vec<f64>,
+}
+
+/// The compute device for `cfg`.
+pub fn device(cfg: &Config) -> Result<Device, TrainError> {
+    match cfg.learner.device {
+        config::Device::Cpu => Ok(Device::Cpu),
+        config::Device::Auto => Ok(Device::cuda_if_available()),
+        config::Device::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        config::Device::Cuda => Err(TrainError::NoCuda),
+    }
+}
+
+/// What must match between a checkpoint and the config resuming it.
+pub fn fingerprint(cfg: &Config) -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("network".to_string(), toml::to_string(&cfg.network).unwrap_or_default()),
+        ("cloud.max_points".to_string(), cfg.cloud.max_points.to_string()),
+    ])
+}
+
+/// Online and target networks, the optimizer and the counters.
+pub struct Learner {
+    cfg: Config,
+    device: Device,
+    online_vs: VarStore,
+    online: Network,
+    target_vs: VarStore,
+    target: Network,
+    opt: Adam,
+    support: Support,
+    /// Counters a resume continues.
+    pub counters: Counters,
+}
+
+impl Learner {
+    /// Fresh networks (target = online) for `cfg` on `device`.
+    pub fn new(cfg: &Config, device: Device) -> Result<Learner, TrainError> {
+        tch::manual_seed(cfg.run.seed as i64);
+        let online_vs = VarStore::new(device);
+        let online = Network::new(&(online_vs.root() / "net"), &cfg.network, cfg.run.seed)?;
+        let mut target_vs = VarStore::new(device);
+        let target = Network::new(&(target_vs.root() / "net"), &cfg.network, cfg.run.seed ^ 0x9e37)?;
+        target_vs.copy(&online_vs)?;
+        let opt = Adam::new(
+            &online_vs,
+            AdamConfig { lr: cfg.rainbow.lr, beta1: 0.9, beta2: 0.999, eps: cfg.rainbow.adam_eps, clip_norm: Some(cfg.rainbow.grad_clip) },
+        );
+        let support = Support::new(cfg.network.v_min as f64, cfg.network.v_max as f64, cfg.network.atoms as i64, device);
+        Ok(Learner {
+            cfg: cfg.clone(),
+            device,
+            online_vs,
+            online,
+            target_vs,
+            target,
+            opt,
+            support,
+            counters: Counters { seed: cfg.run.seed, ..Counters::default() },
+        })
+    }
+
+    /// The online network's variables.
+    pub fn online_vars(&self) -> &VarStore {
+        &self.online_vs
+    }
+
+    /// The target network's variables.
+    pub fn target_vars(&self) -> &VarStore {
+        &self.target_vs
+    }
+
+    fn inputs(&self, points: &[f32], counts: &[u32], b: usize) -> Result<Input, TrainError> {
+        let n = self.cfg.cloud.max_points;
+        if points.len() != b * n * 3 || counts.len() != b {
+            return Err(TrainError::Batch(format!(
+                "{} coordinates and {} counts for {b} clouds of {n} points",
+                points.len(),
+                counts.len()
+            )));
+        }
+        let t = Tensor::from_slice(points).view([b as i64, n as i64, 3]).to_device(self.device);
+        let counts: Vec<i64> = counts.iter().map(|&c| c as i64).collect();
+        Ok(Input::from_counts(t, &counts)?)
+    }
+
+    /// One Rainbow update on `batch`; copies the target network when due.
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, TrainError> {
+        let b = batch.len();
+        if b == 0 {
+            return Err(TrainError::Batch("empty batch".into()));
+        }
+        let dev = self.device;
+        let obs = self.inputs(&batch.obs, &batch.obs_num_points, b)?;
+        let next = self.inputs(&batch.next_obs, &batch.next_num_points, b)?;
+        let actions = Tensor::from_slice(&batch.actions.iter().map(|&a| a as i64).collect::<Vec<_>>()).to_device(dev);
+        let rewards = Tensor::from_slice(&batch.returns).to_device(dev);
+        let not_done: Vec<f32> = batch.dones.iter().map(|&d| if d { 0.0 } else { 1.0 }).collect();
+        let discounts = Tensor::from_slice(&batch.discounts).to_device(dev) * Tensor::from_slice(&not_done).to_device(dev);
+        let is_w = Tensor::from_slice(&batch.weights).to_device(dev);
+
+        // Target distribution, no gradient.
+        let target_dist = tch::no_grad(|| -> Result<Tensor, TrainError> {
+            let online_next = self.online.forward_rl(&next, false)?.probs();
+            let target_next = self.target.forward_rl(&next, false)?.probs();
+            let a_next = rainbow::next_actions(&self.support, &online_next, &target_next, self.cfg.rainbow.double_q);
+            let p_next = rainbow::gather_action(&target_next, &a_next);
+            Ok(self.support.project(&p_next, &rewards, &discounts))
+        })?;
+
+        let out = self.online.forward_rl(&obs, true)?;
+        let log_p = rainbow::gather_action(&out.log_probs, &actions);
+        let per_item = rainbow::distributional_loss(self.cfg.rainbow.loss, &log_p, &target_dist);
+        let loss = rainbow::weighted_mean(&per_item, &is_w);
+        self.opt.zero_grad();
+        loss.backward();
+        let grad_norm = self.opt.step();
+        let mean_q = tch::no_grad(|| out.q.gather(1, &actions.unsqueeze(1), false).mean(Kind::Float).double_value(&[]));
+        self.counters.updates += 1;
+        if self.counters.updates % self.cfg.rainbow.target_update_every == 0 {
+            self.target_vs.copy(&self.online_vs)?;
+        }
+        Ok(UpdateStats { loss: loss.double_value(&[]), mean_q, grad_norm, priorities: rainbow::priorities(&per_item) })
+    }
+
+    /// The global ε at the current episode count (negative for Ape-X per-actor ε).
+    pub fn epsilon(&self) -> f32 {
+        match self.cfg.actors.epsilon_mode {
+            EpsilonMode::Global => self.cfg.rainbow.epsilon_at(self.counters.episodes) as f32,
+            EpsilonMode::ApeX => -1.0,
+        }
+    }
+
+    /// A new policy version of the online weights.
+    pub fn weights(&mut self) -> Result<Weights, TrainError> {
+        self.counters.policy_version += 1;
+        Ok(Weights {
+            version: self.counters.policy_version,
+            learner_step: self.counters.updates,
+            epsilon: self.epsilon(),
+            blob: nets::export_blob(&self.online_vs)?,
+        })
+    }
+
+    /// Everything a resume needs.
+    pub fn checkpoint(&self, replay_snapshot: Option<String>) -> Checkpoint {
+        let vars = |vs: &VarStore| {
+            let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let opt = self.opt.state().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
+        Checkpoint {
+            updates: self.counters.updates,
+            groups: vec![("online".into(), vars(&self.online_vs)), ("target".into(), vars(&self.target_vs)), ("optimizer".into(), opt)],
+            fingerprint: fingerprint(&self.cfg),
+            state: serde_json::to_value(&self.counters).expect("counters serialize"),
+            replay_snapshot,
+        }
+    }
+
+    /// Restores networks, optimizer and counters from `ckpt`.
+    pub fn restore(&mut self, ckpt: &Checkpoint) -> Result<(), TrainError> {
+        let load = |vs: &VarStore, group: &str| -> Result<(), TrainError> {
+            let saved = ckpt.group(group).ok_or_else(|| TrainError::Restore(format!("lacks the {group} group")))?;
+            let vars = vs.variables();
+            if vars.len() != saved.len() {
+                return Err(TrainError::Restore(format!("{group}: {} tensors, the network has {}", saved.len(), vars.len())));
+            }
+            let _g = tch::no_grad_guard();
+            for (name, t) in saved {
+                let mut v = vars.get(name).ok_or_else(|| TrainError::Restore(format!("{group}: unknown variable {name}")))?.shallow_clone();
+                if v.size() != t.size() {
+                    return Err(TrainError::Restore(format!("{group}: {name} has shape {:?}, expected {:?}", t.size(), v.size())));
+                }
+                v.copy_(t);
+            }
+            Ok(())
+        };
+        load(&self.online_vs, "online")?;
+        load(&self.target_vs, "target")?;
+        let opt = ckpt.group("optimizer").ok_or_else(|| TrainError::Restore("lacks the optimizer group".into()))?;
+        let opt: Vec<(String, Tensor)> = opt.iter().map(|(k, t)| (k.clone(), t.to_device(self.device))).collect();
+        self.opt.load_state(&opt).map_err(TrainError::Restore)?;
+        self.counters = serde_json::from_value(ckpt.state.clone()).map_err(|e| TrainError::Restore(format!("state: {e}")))?;
+        // Dropout continues from a stream determined by the run's seed and the update count.
+        tch::manual_seed((self.counters.seed ^ self.counters.updates.wrapping_mul(0x9e37_79b9)) as i64);
+        Ok(())
+    }
+}
+
+/// Limits of a [`run`].
+#[derive(Debug, Clone, Default)]
+pub struct RunLimits {
+    /// Stop after this many updates in total.
+    pub max_updates: Option<u64>,
+}
+
+/// Sums what the actors report in `actors/actor-<id>.json` (episodes, env steps, transitions).
+pub fn actor_totals(dir: &RunDir) -> (u64, u64, u64) {
+    let mut t = (0, 0, 0);
+    for e in std::fs::read_dir(dir.root().join("actors")).into_iter().flatten().flatten() {
+        if let Ok(v) = std::fs::read_to_string(e.path()).map(|s| serde_json::from_str::<serde_json::Value>(&s)) {
+            if let Ok(v) = v {
+                t.0 += v["episodes"].as_u64().unwrap_or(0);
+                t.1 += v["env_steps"].as_u64().unwrap_or(0);
+                t.2 += v["transitions"].as_u64().unwrap_or(0);
+            }
+        }
+    }
+    t
+}
+
+/// Trains until `stop` is set, `limits` are reached or `rainbow.episodes` are done; checkpoints at
+/// the end. Marks the learner ready in the run directory once the first weights are published.
+pub fn run<T: Transport>(
+    learner: &mut Learner,
+    client: &mut LearnerClient<T>,
+    dir: &RunDir,
+    stop: &Arc<AtomicBool>,
+    limits: &RunLimits,
+) -> Result<(), TrainError> {
+    let cfg = learner.cfg.clone();
+    let io = |e: std::io::Error| TrainError::Io(e.to_string());
+    let mut csv = CsvLog::open(&dir.metrics().join("learner.csv"), LEARNER_COLUMNS).map_err(io)?;
+    let mut events = EventWriter::create(&dir.metrics(), "learner").map_err(io)?;
+    let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
+    let publish = |learner: &mut Learner, client: &mut LearnerClient<T>| -> Result<(), TrainError> {
+        let (e, s, t) = actor_totals(dir);
+        learner.counters.episodes = learner.counters.episodes.max(e);
+        learner.counters.env_steps = learner.counters.env_steps.max(s);
+        learner.counters.transitions = learner.counters.transitions.max(t);
+        let w = learner.weights()?;
+        client.publish_weights(&w).map_err(|e| TrainError::Transport(e.to_string()))
+    };
+    publish(learner, client)?;
+    dir.mark_ready("learner").map_err(io)?;
+    tracing::info!(updates = learner.counters.updates, version = learner.counters.policy_version, "learner ready");
+
+    let session_start = Instant::now();
+    let wall_before = learner.counters.wall_seconds;
+    let mut last_ckpt = Instant::now();
+    let mut interval = (Instant::now(), learner.counters.updates, learner.counters.env_steps);
+    let (mut loss_sum, mut q_sum, mut g_sum, mut n) = (0.0, 0.0, 0.0, 0u64);
+    let wait = Duration::from_millis(cfg.replay.deadline_ms.min(1000));
+    let total_episodes = cfg.rainbow.episodes;
+    while !stop.load(Ordering::Relaxed) {
+        if limits.max_updates.is_some_and(|m| learner.counters.updates >= m) {
+            tracing::info!("reached {} updates", learner.counters.updates);
+            break;
+        }
+        if learner.counters.episodes >= total_episodes {
+            tracing::info!("reached rainbow.episodes = {total_episodes}: training complete");
+            break;
+        }
+        let batch = match client.sample(cfg.rainbow.batch_size, wait) {
+            Ok(b) => b,
+            Err(LearnerSampleError::RateLimited) | Err(LearnerSampleError::NoResponse(_)) => {
+                // Not enough data yet or the ratio holds us back: keep the weights and ε fresh.
+                if learner.counters.updates % cfg.learner.publish_every == 0 {
+                    publish(learner, client)?;
+                }
+                continue;
+            }
+            Err(LearnerSampleError::ShuttingDown) => {
+                tracing::info!("replay server is shutting down");
+                break;
+            }
+            Err(e) => return Err(TrainError::Transport(e.to_string())),
+        };
+        let s = learner.update(&batch)?;
+        if let Err(e) = client.update_priorities(&batch.keys, &s.priorities) {
+            tracing::warn!("priority update not delivered: {e}");
+        }
+        loss_sum += s.loss;
+        q_sum += s.mean_q;
+        g_sum += s.grad_norm;
+        n += 1;
+        let u = learner.counters.updates;
+        if u % cfg.learner.publish_every == 0 {
+            publish(learner, client)?;
+        }
+        if u % cfg.learner.log_every == 0 && n > 0 {
+            let dt = interval.0.elapsed().as_secs_f64().max(1e-9);
+            let ups = (u - interval.1) as f64 / dt;
+            let sps = learner.counters.env_steps.saturating_sub(interval.2) as f64 / dt;
+            let spi = (u * cfg.rainbow.batch_size as u64) as f64 / learner.counters.transitions.max(1) as f64;
+            let wall = wall_before + session_start.elapsed().as_secs_f64();
+            let (loss, q, g) = (loss_sum / n as f64, q_sum / n as f64, g_sum / n as f64);
+            csv.row(&[
+                u.to_string(),
+                format!("{loss:.6}"),
+                format!("{q:.4}"),
+                format!("{g:.4}"),
+                format!("{ups:.2}"),
+                format!("{sps:.1}"),
+                format!("{spi:.3}"),
+                format!("{:.4}", learner.epsilon().max(0.0)),
+                learner.counters.episodes.to_string(),
+                learner.counters.policy_version.to_string(),
+                format!("{wall:.1}"),
+            ])
+            .map_err(io)?;
+            for (tag, v) in [("loss", loss), ("mean_q", q), ("grad_norm", g), ("updates_per_second", ups), ("env_steps_per_second", sps), ("samples_per_insert", spi)] {
+                events.scalar(&format!("learner/{tag}"), u as i64, v as f32).map_err(io)?;
+            }
+            events.flush().map_err(io)?;
+            tracing::debug!(update = u, loss, mean_q = q, ups, "learner interval");
+            interval = (Instant::now(), u, learner.counters.env_steps);
+            (loss_sum, q_sum, g_sum, n) = (0.0, 0.0, 0.0, 0);
+        }
+        if last_ckpt.elapsed() >= Duration::from_secs_f64(cfg.learner.checkpoint_minutes * 60.0) {
+            learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
+            let p = store.save(&learner.checkpoint(None))?;
+            tracing::info!("checkpoint {}", p.display());
+            last_ckpt = Instant::now();
+        }
+    }
+    let (e, s, t) = actor_totals(dir);
+    learner.counters.episodes = learner.counters.episodes.max(e);
+    learner.counters.env_steps = learner.counters.env_steps.max(s);
+    learner.counters.transitions = learner.counters.transitions.max(t);
+    learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
+    let snapshot = cfg.replay.snapshot_on_shutdown.then(|| "replay".to_string());
+    let p = store.save(&learner.checkpoint(snapshot))?;
+    tracing::info!(updates = learner.counters.updates, "final checkpoint {}", p.display());
+    dir.clear_ready("learner");
+    Ok(())
+}
+
+/// Builds a learner for the run in `dir`, restoring its newest good checkpoint when `resume`.
+pub fn open(dir: &RunDir, cfg: &Config, resume: bool) -> Result<Learner, TrainError> {
+    let dev = device(cfg)?;
+    if cfg.learner.torch_threads > 0 {
+        tch::set_num_threads(cfg.learner.torch_threads as i32);
+    }
+    let mut learner = Learner::new(cfg, dev)?;
+    if resume {
+        let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
+        match store.load_latest(&fingerprint(cfg)) {
+            Ok((ckpt, skipped)) => {
+                for s in &skipped {
+                    tracing::warn!("refused checkpoint: {s}");
+                }
+                learner.restore(&ckpt)?;
+                tracing::info!(updates = learner.counters.updates, episodes = learner.counters.episodes, "resumed");
+            }
+            Err(LoadError::None(_)) => tracing::warn!("--resume: no checkpoint yet in {}, starting fresh", store.dir().display()),
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(learner)
+}
+
+/// Convenience for tests and tools: the saved online weights of the newest checkpoint in `run_dir`.
+pub fn latest_online_weights(run_dir: &Path, cfg: &Config) -> Result<Vec<(String, Tensor)>, TrainError> {
+    let store = CheckpointStore::new(run_dir, cfg.learner.keep_checkpoints);
+    let (c, _) = store.load_latest(&fingerprint(cfg))?;
+    Ok(c.group("online").map(|g| g.iter().map(|(k, t)| (k.clone(), t.shallow_clone())).collect()).unwrap_or_default())
+}
