@@ -9,6 +9,7 @@
 //!   logs/              one log file per process
 //!   figures/           plots
 //!   ready/             `<process>` marker files, written when a process is ready to serve
+//!   actors/            `actor-<id>.json`: each actor's progress, kept across restarts
 //! ```
 
 use std::fs;
@@ -49,7 +50,7 @@ impl RunDir {
         if dir.config_path().exists() {
             return Err(RunDirError::Exists(root.to_path_buf()));
         }
-        for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready"] {
+        for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready", "actors"] {
             let p = root.join(sub);
             fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
         }
@@ -62,7 +63,7 @@ impl RunDir {
     pub fn open(root: &Path) -> Result<(RunDir, Config), RunDirError> {
         let dir = RunDir { root: root.to_path_buf() };
         let cfg = Config::from_toml_file(&dir.config_path())?;
-        for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready"] {
+        for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready", "actors"] {
             let p = root.join(sub);
             fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
         }
@@ -109,6 +110,22 @@ impl RunDir {
     pub fn clear_ready(&self, name: &str) {
         let _ = fs::remove_file(self.ready_path(name));
     }
+    /// `actors/actor-<id>.json`: the progress an actor keeps across restarts.
+    pub fn actor_state_path(&self, id: u32) -> PathBuf {
+        self.root.join("actors").join(format!("actor-{id}.json"))
+    }
+    /// Sums the progress of every actor (`actors/*.json`: episodes, env steps, transitions).
+    pub fn actor_totals(&self) -> ActorTotals {
+        let mut t = ActorTotals::default();
+        for e in fs::read_dir(self.root.join("actors")).into_iter().flatten().flatten() {
+            let Ok(text) = fs::read_to_string(e.path()) else { continue };
+            let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
+            t.episodes += v["episodes"].as_u64().unwrap_or(0);
+            t.env_steps += v["env_steps"].as_u64().unwrap_or(0);
+            t.transitions += v["transitions"].as_u64().unwrap_or(0);
+        }
+        t
+    }
     /// The iceoryx2 service prefix of this run: the configured prefix plus the run's directory name
     /// (sanitized), so that two runs on one machine never share services.
     pub fn service_prefix(&self, cfg: &Config) -> String {
@@ -122,6 +139,17 @@ impl RunDir {
             .collect();
         format!("{}-{}", cfg.replay.service_prefix, name)
     }
+}
+
+/// Progress of all actors of a run, summed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ActorTotals {
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Legal environment steps.
+    pub env_steps: u64,
+    /// Transitions delivered to replay.
+    pub transitions: u64,
 }
 
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so readers

@@ -238,6 +238,15 @@ impl Learner {
         }
     }
 
+    /// Takes the actors' progress (episodes: the ε schedule's position; steps; transitions).
+    pub fn observe_actors(&mut self, dir: &RunDir) {
+        let t = dir.actor_totals();
+        let c = &mut self.counters;
+        c.episodes = c.episodes.max(t.episodes);
+        c.env_steps = c.env_steps.max(t.env_steps);
+        c.transitions = c.transitions.max(t.transitions);
+    }
+
     /// A new policy version of the online weights.
     pub fn weights(&mut self) -> Result<Weights, TrainError> {
         self.counters.policy_version += 1;
@@ -303,21 +312,6 @@ pub struct RunLimits {
     pub max_updates: Option<u64>,
 }
 
-/// Sums what the actors report in `actors/actor-<id>.json` (episodes, env steps, transitions).
-pub fn actor_totals(dir: &RunDir) -> (u64, u64, u64) {
-    let mut t = (0, 0, 0);
-    for e in std::fs::read_dir(dir.root().join("actors")).into_iter().flatten().flatten() {
-        if let Ok(v) = std::fs::read_to_string(e.path()).map(|s| serde_json::from_str::<serde_json::Value>(&s)) {
-            if let Ok(v) = v {
-                t.0 += v["episodes"].as_u64().unwrap_or(0);
-                t.1 += v["env_steps"].as_u64().unwrap_or(0);
-                t.2 += v["transitions"].as_u64().unwrap_or(0);
-            }
-        }
-    }
-    t
-}
-
 /// Trains until `stop` is set, `limits` are reached or `rainbow.episodes` are done; checkpoints at
 /// the end. Marks the learner ready in the run directory once the first weights are published.
 pub fn run<T: Transport>(
@@ -333,10 +327,7 @@ pub fn run<T: Transport>(
     let mut events = EventWriter::create(&dir.metrics(), "learner").map_err(io)?;
     let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
     let publish = |learner: &mut Learner, client: &mut LearnerClient<T>| -> Result<(), TrainError> {
-        let (e, s, t) = actor_totals(dir);
-        learner.counters.episodes = learner.counters.episodes.max(e);
-        learner.counters.env_steps = learner.counters.env_steps.max(s);
-        learner.counters.transitions = learner.counters.transitions.max(t);
+        learner.observe_actors(dir);
         let w = learner.weights()?;
         client.publish_weights(&w).map_err(|e| TrainError::Transport(e.to_string()))
     };
@@ -423,10 +414,7 @@ pub fn run<T: Transport>(
             last_ckpt = Instant::now();
         }
     }
-    let (e, s, t) = actor_totals(dir);
-    learner.counters.episodes = learner.counters.episodes.max(e);
-    learner.counters.env_steps = learner.counters.env_steps.max(s);
-    learner.counters.transitions = learner.counters.transitions.max(t);
+    learner.observe_actors(dir);
     learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
     let snapshot = cfg.replay.snapshot_on_shutdown.then(|| "replay".to_string());
     let p = store.save(&learner.checkpoint(snapshot))?;
