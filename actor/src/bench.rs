@@ -3,11 +3,11 @@
 //!
 //! The ceiling casts exactly the sensor's rays (same origins, directions, range and scene) with
 //! parry3d's composite-shape ray cast and nothing else (the rays are precomputed, the results only
-//! summed). The sensor and the ceiling are timed alternately over several rounds and the fastest
-//! round of each is kept, so both see the same machine state.
+//! summed). For each pose of a random walk the sensor and the ceiling are timed back to back, in
+//! thread CPU time, over several rounds; the fastest timing per pose and side is kept, so both
+//! sides see the same machine state and bursts of load on a shared machine hit neither alone.
 
 use std::hint::black_box;
-use std::time::Instant;
 
 use common::cloud::VoxelCloud;
 use common::config::Config;
@@ -21,6 +21,16 @@ use serde::Serialize;
 use crate::env::{Env, EnvError, Pose};
 use crate::scenario::Scenario;
 use crate::sensor::DepthSensor;
+
+/// CPU time consumed by the calling thread, in seconds (immune to time spent descheduled, which on
+/// a shared machine otherwise dominates the noise).
+pub fn thread_cpu_seconds() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes into the valid timespec we pass.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID) failed");
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
 
 /// One resolution's figures.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -39,7 +49,7 @@ pub struct BenchRow {
     pub voxel_filter_us: f64,
     /// Mean returns per scan.
     pub returns_per_scan: f64,
-    /// Whole `Env::step` calls per second (random legal actions, resets included).
+    /// Whole `Env::step` calls per second on one core (random legal actions; resets not timed).
     pub env_steps_per_second: f64,
 }
 
@@ -83,32 +93,34 @@ pub fn bench(scenario: &Scenario, cfg: &Config, resolutions: &[(u32, u32)], pose
         let mut pts = Vec::new();
         let mut labels = Vec::new();
         let total_rays = (walk.len() * sensor.rays()) as f64;
-        let (mut best_sensor, mut best_ceiling) = (f64::INFINITY, f64::INFINITY);
+        // Per pose, the fastest of `rounds` interleaved sensor/ceiling timings (thread CPU time),
+        // so that bursts of load from other processes hit neither side alone.
+        let mut best_sensor = vec![f64::INFINITY; walk.len()];
+        let mut best_ceiling = vec![f64::INFINITY; walk.len()];
+        let shape = CompositeShapeRef(&scene.compound);
         let mut returns = 0usize;
         for _ in 0..rounds {
-            let t = Instant::now();
-            let mut n = 0;
-            for p in &walk {
+            returns = 0;
+            for (i, p) in walk.iter().enumerate() {
                 pts.clear();
                 labels.clear();
-                n += sensor.scan(&scene, Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut pts, &mut labels);
+                let t = thread_cpu_seconds();
+                returns += sensor.scan(&scene, Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut pts, &mut labels);
                 black_box(&pts);
-            }
-            best_sensor = best_sensor.min(t.elapsed().as_secs_f64());
-            returns = n;
-            let t = Instant::now();
-            let shape = CompositeShapeRef(&scene.compound);
-            let mut acc = 0.0f32;
-            for rs in &rays {
-                for r in rs {
+                best_sensor[i] = best_sensor[i].min(thread_cpu_seconds() - t);
+                let t = thread_cpu_seconds();
+                let mut acc = 0.0f32;
+                for r in &rays[i] {
                     if let Some((_, toi)) = shape.cast_local_ray(r, rmax, true) {
                         acc += toi;
                     }
                 }
+                black_box(acc);
+                best_ceiling[i] = best_ceiling[i].min(thread_cpu_seconds() - t);
             }
-            black_box(acc);
-            best_ceiling = best_ceiling.min(t.elapsed().as_secs_f64());
         }
+        let best_sensor: f64 = best_sensor.iter().sum();
+        let best_ceiling: f64 = best_ceiling.iter().sum();
         // Voxel filter: accumulate the walk's scans into one cloud, as an episode does.
         let scans: Vec<(Vec<[f32; 3]>, Vec<u8>)> = walk
             .iter()
@@ -121,29 +133,31 @@ pub fn bench(scenario: &Scenario, cfg: &Config, resolutions: &[(u32, u32)], pose
         let mut best_voxel = f64::INFINITY;
         for _ in 0..rounds {
             let mut cloud = VoxelCloud::new(cfg.cloud.voxel_background, cfg.cloud.voxel_target);
-            let t = Instant::now();
+            let t = thread_cpu_seconds();
             for (a, b) in &scans {
                 cloud.extend(a, b);
             }
             black_box(cloud.len());
-            best_voxel = best_voxel.min(t.elapsed().as_secs_f64());
+            best_voxel = best_voxel.min(thread_cpu_seconds() - t);
         }
-        // Whole steps.
-        let target_secs = 0.5;
+        // Whole steps (resets, one per `env.episode_steps` steps, are not timed).
         let mut steps = 0u64;
         let mut seed = 0u64;
-        let t = Instant::now();
+        let mut timed = 0.0f64;
         env.reset(seed);
-        while t.elapsed().as_secs_f64() < target_secs || steps < 20 {
+        while timed < 0.5 || steps < 30 {
             if env.is_over() {
                 seed += 1;
                 env.reset(seed);
             }
             let legal = env.legal_actions();
-            black_box(env.step(legal[rng.random_range(0..legal.len())]));
+            let a = legal[rng.random_range(0..legal.len())];
+            let t = thread_cpu_seconds();
+            black_box(env.step(a));
+            timed += thread_cpu_seconds() - t;
             steps += 1;
         }
-        let steps_per_second = steps as f64 / t.elapsed().as_secs_f64();
+        let steps_per_second = steps as f64 / timed;
         let sensor_ns = best_sensor * 1e9 / total_rays;
         let ceiling_ns = best_ceiling * 1e9 / total_rays;
         rows.push(BenchRow {

@@ -74,7 +74,7 @@ impl DepthSensor {
     }
 
     /// The world-frame direction of ray `d` for a sensor yawed by `quarter_turns · 90°`.
-    #[inline]
+    #[inline(always)]
     pub fn rotate(d: Vec3, quarter_turns: u8) -> Vec3 {
         match quarter_turns & 3 {
             0 => d,
@@ -88,22 +88,44 @@ impl DepthSensor {
     /// and appends the returns' world points and labels to `points` / `labels`; returns how many
     /// were appended.
     pub fn scan(&self, scene: &Scene, origin: Vec3, quarter_turns: u8, points: &mut Vec<[f32; 3]>, labels: &mut Vec<u8>) -> usize {
+        // One monomorphised loop per yaw, so the rotation is a fixed swizzle inside the loop.
+        match quarter_turns & 3 {
+            0 => self.scan_yaw::<0>(scene, origin, points, labels),
+            1 => self.scan_yaw::<1>(scene, origin, points, labels),
+            2 => self.scan_yaw::<2>(scene, origin, points, labels),
+            _ => self.scan_yaw::<3>(scene, origin, points, labels),
+        }
+    }
+
+    #[inline(always)]
+    fn scan_yaw<const Q: u8>(&self, scene: &Scene, origin: Vec3, points: &mut Vec<[f32; 3]>, labels: &mut Vec<u8>) -> usize {
         let before = points.len();
-        points.reserve(self.dirs.len());
-        labels.reserve(self.dirs.len());
+        let n = self.dirs.len();
+        points.reserve(n);
+        labels.reserve(n);
         let shape = CompositeShapeRef(&scene.compound);
         let part_labels = &scene.part_labels[..];
         let (rmin, rmax) = (self.range_min, self.range_max);
+        // Write returns straight into the reserved tails (no per-push capacity checks).
+        let pts_tail = &mut points.spare_capacity_mut()[..n];
+        let lab_tail = &mut labels.spare_capacity_mut()[..n];
+        let mut k = 0;
         for &d in self.dirs.iter() {
-            let dir = Self::rotate(d, quarter_turns);
+            let dir = Self::rotate(d, Q);
             let ray = Ray::new(origin, dir);
             if let Some((part, toi)) = shape.cast_local_ray(&ray, rmax, true) {
                 if toi >= rmin {
                     let p = origin + dir * toi;
-                    points.push([p.x, p.y, p.z]);
-                    labels.push(part_labels[part as usize]);
+                    pts_tail[k].write([p.x, p.y, p.z]);
+                    lab_tail[k].write(part_labels[part as usize]);
+                    k += 1;
                 }
             }
+        }
+        // SAFETY: the first `k` slots of both tails were initialised above, and k <= n <= spare capacity.
+        unsafe {
+            points.set_len(before + k);
+            labels.set_len(before + k);
         }
         points.len() - before
     }

@@ -277,8 +277,15 @@ fn draw_png(env: &Env, path: &Path) -> Result<(), String> {
         root.draw(&Circle::new(px(p[0], p[1]), size, height_colour(p[2], top).filled())).map_err(e)?;
     }
     // Trajectory: a polyline through cell centres, start (green) and end (red) marked, yaw ticks.
-    let traj: Vec<(i32, i32)> = env.trajectory().iter().map(|q| px(q.cell[0] as f32 + 0.5, q.cell[1] as f32 + 0.5)).collect();
-    root.draw(&PathElement::new(traj.clone(), ShapeStyle::from(&BLACK).stroke_width(3))).map_err(e)?;
+    // Moves are axis-aligned, so each segment is a thin filled rectangle (plotters' wide strokes
+    // render unevenly).
+    const HALF: f32 = 0.04;
+    for w in env.trajectory().windows(2) {
+        let (a, b) = (w[0].cell, w[1].cell);
+        let (x0, x1) = (a[0].min(b[0]) as f32 + 0.5 - HALF, a[0].max(b[0]) as f32 + 0.5 + HALF);
+        let (y0, y1) = (a[1].min(b[1]) as f32 + 0.5 - HALF, a[1].max(b[1]) as f32 + 0.5 + HALF);
+        root.draw(&Rectangle::new([px(x0, y1), px(x1, y0)], BLACK.filled())).map_err(e)?;
+    }
     if let (Some(first), Some(last)) = (env.trajectory().first(), env.trajectory().last()) {
         for (q, colour) in [(first, RGBColor(0, 170, 0)), (last, RGBColor(220, 0, 0))] {
             let (x, y) = (q.cell[0] as f32 + 0.5, q.cell[1] as f32 + 0.5);

@@ -111,7 +111,14 @@ pub enum OverflowPolicy {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CloudConfig {
-    /// Voxel leaf size for background points, in cells (paper: 0.24; the authors' code used 0.86).
+    /// Voxel leaf size for background points, in cells (paper preset: 0.86, the authors' code;
+    /// the paper's text gives 0.24 for the filter as a whole).
+    ///
+    /// Why the paper preset takes 0.86: measured in this simulator (three rooms, floor returns,
+    /// 640×380 rays), with 0.24 for background too a *random* policy's return is already ~570 and
+    /// its cloud passes the 1620-point cap within 16–86 steps, which contradicts the paper's
+    /// largest return of 515 (its V_max = 530) over full 100-step episodes; with 0.86 a random
+    /// policy returns ~340 over 100 steps and stays under the cap. Set 0.24 to follow the text.
     ///
     /// cpu: 1.0. Background points only pay for exploration (weight 0.25 in eq. 1); at 1 cell the
     /// fully seen three-room scene (floor and walls) has ~300 background voxels, so a whole
@@ -134,7 +141,7 @@ pub struct CloudConfig {
 impl CloudConfig {
     pub(super) fn new(paper: bool) -> Self {
         if paper {
-            CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
+            CloudConfig { voxel_background: 0.86, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
         } else {
             CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 512, overflow: OverflowPolicy::KeepNearest }
         }

@@ -1,0 +1,365 @@
+//! The rollout actor of the distributed system (DESIGN §6): one process per actor, running the
+//! simulator on one CPU thread with the network in inference mode, ε-greedy with the paper's
+//! global schedule (ε comes with the weights) or Ape-X per-actor ε, collision-free exploration,
+//! n-step assembly, and episode statistics.
+//!
+//! - **Collision-free exploration** (paper §4; the authors' code): actions are ranked — by Q-value
+//!   when exploiting, in a random order when exploring — and the best legal one is taken; every
+//!   illegal action ranked above it is sent to replay as its colliding transition (its reward,
+//!   `done = true`, next observation = the current one) without moving the agent.
+//! - **n-step returns**: `R = Σ_{k<n} γ^k r_{t+k}`, next observation `s_{t+n}`, discount `γ^n`; at the
+//!   end of an episode the remaining transitions are flushed with the shorter horizon `k` (discount
+//!   `γ^k`), terminal when the episode ended in a terminal state, bootstrapped when it hit the time
+//!   limit.
+//! - **Initial priorities**: none is sent, so the replay server gives new items its configured
+//!   default priority (as Rainbow inserts at the maximum priority seen).
+//! - **Weights**: the newest are taken every `actors.weight_poll_steps` steps without blocking; until
+//!   the first arrive the actor acts uniformly at random (ε = 1). Every transition carries the
+//!   version it was acted with.
+//! - **Restarts**: the actor's progress (episodes, steps, transitions) is kept in
+//!   `actors/actor-<id>.json` in the run directory, written atomically after every episode. Episode
+//!   `e` of actor `i` is seeded from `(run.seed, i, e)`, so a restarted actor continues its RNG stream
+//!   with the episode it had not finished.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor, nn::VarStore};
+
+use common::config::{Config, EpsilonMode};
+use common::metrics::CsvLog;
+use common::run::{RunDir, write_atomic};
+use common::wire::Cloud;
+use replay::client::{ActorClient, SendError, Transition as WireTransition};
+use replay::transport::Transport;
+
+use crate::env::{Action, Env, Observation};
+
+/// Columns of `metrics/episodes.csv`.
+pub const EPISODE_COLUMNS: &[&str] = &[
+    "episode",
+    "actor",
+    "actor_episode",
+    "return",
+    "length",
+    "collisions",
+    "epsilon",
+    "policy_version",
+    "target_points",
+    "coverage",
+    "overflow_steps",
+];
+
+/// Why an actor stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    /// The environment could not be built.
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+    /// The network could not be built or run, or new weights did not fit it.
+    #[error(transparent)]
+    Net(#[from] nets::NetError),
+    /// The replay transport failed.
+    #[error("replay transport: {0}")]
+    Transport(String),
+    /// Run-directory I/O.
+    #[error("{0}")]
+    Io(String),
+}
+
+/// An actor's progress, persisted in the run directory.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorState {
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Legal environment steps taken.
+    pub env_steps: u64,
+    /// Transitions delivered to replay (colliding ones included).
+    pub transitions: u64,
+    /// Times this actor process was started.
+    pub starts: u64,
+}
+
+/// Statistics of one finished episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeSummary {
+    /// Return.
+    pub episode_return: f64,
+    /// Legal steps.
+    pub length: u32,
+    /// Illegal actions tried (and sent as colliding transitions).
+    pub collisions: u32,
+    /// ε used.
+    pub epsilon: f32,
+    /// Newest policy version used.
+    pub policy_version: u64,
+}
+
+/// The seed of episode `episode` of actor `id` in a run seeded `seed` (SplitMix64 of the triple).
+pub fn episode_seed(seed: u64, id: u32, episode: u64) -> u64 {
+    let mut z = seed ^ (id as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ episode.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Ape-X's ε_i = 0.4^(1 + 7·i/(N−1)) for actor `i` of `n`.
+pub fn apex_epsilon(i: u32, n: usize) -> f32 {
+    if n <= 1 {
+        return 0.4;
+    }
+    0.4f64.powf(1.0 + 7.0 * i as f64 / (n - 1) as f64) as f32
+}
+
+struct Pending {
+    obs: Cloud,
+    action: u32,
+    reward: f32,
+}
+
+/// One rollout actor.
+pub struct RolloutActor<T: Transport> {
+    cfg: Config,
+    id: u32,
+    env: Env,
+    client: ActorClient<T>,
+    vs: VarStore,
+    net: nets::Network,
+    version: u64,
+    epsilon: f32,
+    have_weights: bool,
+    /// Progress (persisted by [`RolloutActor::run`]).
+    pub state: ActorState,
+}
+
+impl<T: Transport> RolloutActor<T> {
+    /// An actor `id` for `cfg`, connected through `transport`, resuming `state`.
+    pub fn new(cfg: &Config, id: u32, transport: &T, state: ActorState) -> Result<Self, RolloutError> {
+        tch::set_num_threads(cfg.actors.torch_threads as i32);
+        let env = Env::from_config(cfg)?;
+        let client = ActorClient::new(transport, cfg, id).map_err(|e| RolloutError::Transport(e.to_string()))?;
+        let vs = VarStore::new(Device::Cpu);
+        let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, episode_seed(cfg.run.seed, id, u64::MAX))?;
+        Ok(RolloutActor { cfg: cfg.clone(), id, env, client, vs, net, version: 0, epsilon: 1.0, have_weights: false, state })
+    }
+
+    /// The policy version in use (0 before the first weights).
+    pub fn policy_version(&self) -> u64 {
+        self.version
+    }
+
+    fn poll_weights(&mut self) -> Result<(), RolloutError> {
+        match self.client.newest_weights() {
+            Ok(Some(w)) => {
+                nets::import_blob(&self.vs, &w.blob)?;
+                self.version = w.version;
+                self.have_weights = true;
+                self.epsilon = match self.cfg.actors.epsilon_mode {
+                    EpsilonMode::ApeX => apex_epsilon(self.id, self.cfg.actors.count),
+                    EpsilonMode::Global => w.epsilon.clamp(0.0, 1.0),
+                };
+            }
+            Ok(None) => {}
+            Err(e) => tracing::warn!("reading weights: {e}"),
+        }
+        Ok(())
+    }
+
+    fn q_values(&self, obs: &Observation) -> Result<Vec<f32>, RolloutError> {
+        let n = self.cfg.cloud.max_points as i64;
+        let points = Tensor::from_slice(&obs.points).view([1, n, 3]);
+        let input = nets::Input::from_counts(points, &[obs.len as i64])?;
+        let out = tch::no_grad(|| self.net.forward_rl(&input, false))?;
+        Ok(Vec::<f32>::try_from(out.q.view([-1])).map_err(|e| nets::NetError::Torch(e))?)
+    }
+
+    /// Sends `t`, retrying while the server applies backpressure, until `stop`.
+    fn send(&mut self, t: &WireTransition<'_>, stop: &AtomicBool) -> Result<bool, RolloutError> {
+        loop {
+            match self.client.send(t) {
+                Ok(()) => {
+                    self.state.transitions += 1;
+                    return Ok(true);
+                }
+                Err(SendError::Timeout(_)) if !stop.load(Ordering::Relaxed) => continue,
+                Err(SendError::Timeout(_)) => return Ok(false),
+                Err(e) => return Err(RolloutError::Transport(e.to_string())),
+            }
+        }
+    }
+
+    /// Plays one episode (the next of this actor's stream), sending its transitions. Returns None
+    /// when `stop` interrupted it.
+    pub fn episode(&mut self, stop: &AtomicBool) -> Result<Option<EpisodeSummary>, RolloutError> {
+        let seed = episode_seed(self.cfg.run.seed, self.id, self.state.episodes);
+        self.env.reset(seed);
+        self.net.reseed(seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        let gamma = self.cfg.rainbow.gamma as f32;
+        let n_step = self.cfg.rainbow.n_step;
+        let cloud = |o: &Observation| Cloud { points: o.points.clone(), num_points: o.len as u32 };
+        let mut obs = self.env.observation();
+        let mut cur = cloud(&obs);
+        let mut pending: VecDeque<Pending> = VecDeque::new();
+        let mut steps_since_poll = self.cfg.actors.weight_poll_steps; // poll before the first step
+        let (mut collisions, mut length) = (0u32, 0u32);
+        let mut ret = 0.0f64;
+        let eps_used = if self.have_weights { self.epsilon } else { 1.0 };
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
+            if steps_since_poll >= self.cfg.actors.weight_poll_steps {
+                self.poll_weights()?;
+                steps_since_poll = 0;
+            }
+            let eps = if self.have_weights { self.epsilon } else { 1.0 };
+            let mut ranking: Vec<usize> = (0..Action::COUNT).collect();
+            if rng.random::<f32>() < eps {
+                ranking.shuffle(&mut rng);
+            } else {
+                let q = self.q_values(&obs)?;
+                ranking.sort_by(|&a, &b| q[b].total_cmp(&q[a]));
+            }
+            let mut chosen = None;
+            for a in ranking {
+                let action = Action::from_index(a).expect("index < 6");
+                if self.cfg.env.collision_free {
+                    if let Some(c) = self.env.collision_transition(action) {
+                        collisions += 1;
+                        let t = WireTransition {
+                            obs: &cur,
+                            next_obs: &cur,
+                            action: a as u32,
+                            n_step_return: c.reward,
+                            discount: 0.0,
+                            done: true,
+                            policy_version: self.version,
+                            priority: None,
+                        };
+                        if !self.send(&t, stop)? {
+                            return Ok(None);
+                        }
+                        continue;
+                    }
+                }
+                chosen = Some(action);
+                break;
+            }
+            let Some(action) = chosen else {
+                // No legal action at all: the scenario left the agent boxed in; end the episode.
+                tracing::warn!("actor {}: no legal action at {:?}", self.id, self.env.pose());
+                break;
+            };
+            let t = self.env.step(action);
+            steps_since_poll += 1;
+            if t.collided {
+                collisions += 1; // collision-free exploration off: a terminal collision
+            } else {
+                length += 1;
+                self.state.env_steps += 1;
+            }
+            ret += t.reward as f64;
+            pending.push_back(Pending { obs: cur.clone(), action: action.index() as u32, reward: t.reward });
+            self.env.observe(&mut obs);
+            cur = cloud(&obs);
+            if pending.len() == n_step && !t.episode_over {
+                let p = pending.pop_front().expect("n pending");
+                let r: f32 = std::iter::once(p.reward)
+                    .chain(pending.iter().map(|q| q.reward))
+                    .enumerate()
+                    .map(|(k, r)| gamma.powi(k as i32) * r)
+                    .sum();
+                let wt = WireTransition {
+                    obs: &p.obs,
+                    next_obs: &cur,
+                    action: p.action,
+                    n_step_return: r,
+                    discount: gamma.powi(n_step as i32),
+                    done: false,
+                    policy_version: self.version,
+                    priority: None,
+                };
+                if !self.send(&wt, stop)? {
+                    return Ok(None);
+                }
+            }
+            if t.episode_over {
+                // Flush with the shorter horizons; terminal unless the time limit ended it.
+                while let Some(p) = pending.pop_front() {
+                    let r: f32 = std::iter::once(p.reward)
+                        .chain(pending.iter().map(|q| q.reward))
+                        .enumerate()
+                        .map(|(k, r)| gamma.powi(k as i32) * r)
+                        .sum();
+                    let k = pending.len() + 1;
+                    let wt = WireTransition {
+                        obs: &p.obs,
+                        next_obs: &cur,
+                        action: p.action,
+                        n_step_return: r,
+                        discount: if t.done { 0.0 } else { gamma.powi(k as i32) },
+                        done: t.done,
+                        policy_version: self.version,
+                        priority: None,
+                    };
+                    if !self.send(&wt, stop)? {
+                        return Ok(None);
+                    }
+                }
+                break;
+            }
+        }
+        self.state.episodes += 1;
+        Ok(Some(EpisodeSummary { episode_return: ret, length, collisions, epsilon: eps_used, policy_version: self.version }))
+    }
+
+    /// Runs episodes until `stop`, appending to `metrics/episodes.csv` and persisting the progress.
+    pub fn run(&mut self, dir: &RunDir, stop: &Arc<AtomicBool>) -> Result<(), RolloutError> {
+        let io = |e: std::io::Error| RolloutError::Io(e.to_string());
+        let mut csv = CsvLog::open(&dir.metrics().join("episodes.csv"), EPISODE_COLUMNS).map_err(io)?;
+        let state_path = state_path(dir, self.id);
+        while !stop.load(Ordering::Relaxed) {
+            let Some(s) = self.episode(stop)? else { break };
+            let stats = self.env.stats();
+            write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes()).map_err(io)?;
+            // The run-wide episode number: episodes finished by all actors, this one included.
+            let episode = dir.actor_totals().episodes.saturating_sub(1);
+            csv.row(&[
+                episode.to_string(),
+                self.id.to_string(),
+                (self.state.episodes - 1).to_string(),
+                format!("{:.3}", s.episode_return),
+                s.length.to_string(),
+                s.collisions.to_string(),
+                format!("{:.4}", s.epsilon),
+                s.policy_version.to_string(),
+                self.env.target_points().to_string(),
+                format!("{:.4}", self.env.coverage()),
+                stats.overflow_steps.to_string(),
+            ])
+            .map_err(io)?;
+        }
+        Ok(())
+    }
+}
+
+/// `actors/actor-<id>.json` of a run directory.
+pub fn state_path(dir: &RunDir, id: u32) -> std::path::PathBuf {
+    dir.actor_state_path(id)
+}
+
+/// Reads an actor's persisted progress (default when absent).
+pub fn load_state(dir: &RunDir, id: u32) -> Result<ActorState, RolloutError> {
+    let p = state_path(dir, id);
+    match std::fs::read_to_string(&p) {
+        Ok(s) => serde_json::from_str(&s).map_err(|e| RolloutError::Io(format!("{}: {e}", p.display()))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(ActorState::default()),
+        Err(e) => Err(RolloutError::Io(format!("{}: {e}", p.display()))),
+    }
+}
