@@ -1,1 +1,231 @@
-//! Integration tests: replay.
+//! Integration tests: replay. Real processes through iceoryx2: the `replay` server, two publisher
+//! processes (one SIGKILLed midway and restarted) and a sampler, 10^5 transitions, every one
+//! accounted for.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
+
+use crate::util::{bin, unique};
+
+/// Children killed on drop (test failure included).
+struct Procs(Vec<Child>);
+
+impl Drop for Procs {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Starts `replay <args>` with piped stdout; returns the child's index and a line receiver.
+fn start(procs: &mut Procs, args: &[String]) -> (usize, Receiver<String>) {
+    let mut c = Command::new(bin("replay"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn replay");
+    let out = c.stdout.take().expect("stdout");
+    let (tx, rx) = channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(out).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    procs.0.push(c);
+    (procs.0.len() - 1, rx)
+}
+
+/// Waits for a line starting with `prefix`; returns it.
+fn wait_line(rx: &Receiver<String>, prefix: &str, within: Duration) -> String {
+    let end = Instant::now() + within;
+    loop {
+        let left = end.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(l) if l.starts_with(prefix) => return l,
+            Ok(_) => {}
+            Err(e) => panic!("no line starting with '{prefix}' within {within:?}: {e}"),
+        }
+    }
+}
+
+fn wait_exit(procs: &mut Procs, i: usize, within: Duration) -> std::process::ExitStatus {
+    let end = Instant::now() + within;
+    loop {
+        if let Some(s) = procs.0[i].try_wait().expect("wait") {
+            return s;
+        }
+        assert!(Instant::now() < end, "process {i} did not exit within {within:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn field(line: &str, key: &str) -> u64 {
+    line.split_whitespace()
+        .find_map(|w| w.strip_prefix(&format!("{key}=")))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no {key}= in '{line}'"))
+}
+
+#[test]
+fn multi_process_sigkill_every_transition_accounted_for() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let run_dir = tmp.path().join(unique("replay-mp"));
+    let rd = run_dir.to_string_lossy().to_string();
+    let prefix = unique("ps-test").replace('.', "_");
+    let mut procs = Procs(Vec::new());
+    let sets = [
+        "cloud.max_points=64".to_string(),
+        "network.stage_points=[64, 16, 4]".into(),
+        "replay.capacity=20000".into(),
+        "replay.min_size=64".into(),
+        "replay.samples_per_insert=0".into(),
+        "replay.deadline_ms=5000".into(),
+        format!("replay.service_prefix=\"{prefix}\""),
+    ];
+    let mut args = vec!["serve".to_string(), "--run-dir".into(), rd.clone()];
+    for s in &sets {
+        args.push("--set".into());
+        args.push(s.clone());
+    }
+    let (server, server_out) = start(&mut procs, &args);
+    wait_line(&server_out, "replay: ready", Duration::from_secs(30));
+    let run = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+        v.insert(1, "--run-dir".into());
+        v.insert(2, rd.clone());
+        v
+    };
+    const PER: u64 = 50_000;
+    // Publisher A: actor 0, 50 000 transitions, every 1000th has a NaN return (rejected).
+    let (a, a_out) = start(&mut procs, &run(&["publish", "--actor-id", "0", "--count", "50000", "--bad-every", "1000", "--progress-every", "5000", "--pace-us", "20", "--deadline-s", "90"]));
+    // Publisher B: actor 1, paced so it is still running when it is killed.
+    let (b1, b1_out) = start(&mut procs, &run(&["publish", "--actor-id", "1", "--count", "50000", "--progress-every", "1000", "--pace-us", "20", "--deadline-s", "90"]));
+    // The sampler: batches of 32 with priority updates while the publishers run.
+    let (smp, smp_out) = start(&mut procs, &run(&["sample", "--batch", "32", "--batches", "300", "--deadline-s", "90"]));
+    // Kill B with SIGKILL once it has sent 10 000 (and keep the last count it reported).
+    let mut reported = 0u64;
+    while reported < 10_000 {
+        let l = wait_line(&b1_out, "sent ", Duration::from_secs(60));
+        reported = l["sent ".len()..].parse().expect("count");
+    }
+    // SAFETY: sending a signal to our own child.
+    unsafe { libc::kill(procs.0[b1].id() as i32, libc::SIGKILL) };
+    let st = wait_exit(&mut procs, b1, Duration::from_secs(10));
+    assert!(!st.success());
+    // Any count it printed after the one we read is a lower bound too.
+    while let Ok(l) = b1_out.try_recv() {
+        if let Some(n) = l.strip_prefix("sent ") {
+            reported = n.parse().expect("count");
+        }
+    }
+    // Restart actor 1 (same id, new process) for the rest.
+    let rest = PER - reported;
+    let (b2, b2_out) = start(&mut procs, &run(&["publish", "--actor-id", "1", "--count", &rest.to_string(), "--progress-every", "0", "--deadline-s", "90"]));
+    let a_done = wait_line(&a_out, "done", Duration::from_secs(90));
+    let b2_done = wait_line(&b2_out, "done", Duration::from_secs(90));
+    let s_done = wait_line(&smp_out, "done", Duration::from_secs(90));
+    for i in [a, b2, smp] {
+        assert!(wait_exit(&mut procs, i, Duration::from_secs(30)).success(), "process {i} failed");
+    }
+    assert_eq!(field(&a_done, "sent"), PER);
+    assert_eq!(field(&a_done, "bad"), 50);
+    assert_eq!(field(&b2_done, "sent"), rest);
+    assert_eq!(field(&s_done, "batches"), 300);
+
+    // Ask the running server (another process, as a user would from another terminal).
+    let out = Command::new(bin("replay")).args(["stats", "--json", "--run-dir", &rd]).output().expect("stats");
+    assert!(out.status.success(), "stats failed: {}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stats json");
+    let a0 = &s["actors"]["0"];
+    let a1 = &s["actors"]["1"];
+    let num = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a number: {v}"));
+    // Actor 0: every transition stored or counted as rejected, nothing lost, nothing invented.
+    assert_eq!(num(&a0["inserts"]) + num(&a0["rejected"]), PER);
+    assert_eq!(num(&a0["rejected"]), 50);
+    assert_eq!((num(&a0["gaps"]), num(&a0["restarts"])), (0, 0));
+    // Actor 1: the killed process's transitions up to its last report all arrived (no hole
+    // inside a stream), the restart is a new stream, and everything after it arrived.
+    assert_eq!(num(&a1["restarts"]), 1);
+    assert_eq!(num(&a1["gaps"]), 0);
+    assert_eq!(num(&a1["rejected"]), 0);
+    assert_eq!(num(&a1["received_this_incarnation"]), rest);
+    let from_killed = num(&a1["inserts"]) - rest;
+    assert!(from_killed >= reported && from_killed <= PER, "killed publisher: {from_killed} received, {reported} reported");
+    // Server-wide: stored + rejected = everything received.
+    let rejected: u64 = s["rejected"].as_object().expect("rejected").values().map(num).sum();
+    assert_eq!(rejected, 50);
+    assert_eq!(num(&s["inserts_total"]), num(&a0["inserts"]) + num(&a1["inserts"]));
+    assert_eq!(num(&s["size"]), 20_000, "capacity reached, FIFO eviction");
+    assert!(num(&s["sampled_total"]) >= 300 * 32);
+    assert!(num(&s["updates_applied"]) + num(&s["updates_dropped"]) >= 299 * 32);
+
+    // Metrics endpoint and clean shutdown (SIGTERM: snapshot, exit 0).
+    let addr = std::fs::read_to_string(run_dir.join("replay/endpoint")).expect("endpoint");
+    let metrics = {
+        use std::io::{Read, Write};
+        let mut c = std::net::TcpStream::connect(addr.trim()).expect("connect metrics");
+        c.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        c.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        let mut m = String::new();
+        c.read_to_string(&mut m).unwrap();
+        m
+    };
+    assert!(metrics.contains("pointseek_replay_size 20000"), "{metrics}");
+    assert!(metrics.contains("pointseek_replay_rejected{reason=\"non_finite\"} 50"));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(procs.0[server].id() as i32, libc::SIGTERM) };
+    let stopped = wait_line(&server_out, "replay: stopped", Duration::from_secs(30));
+    assert!(wait_exit(&mut procs, server, Duration::from_secs(30)).success());
+    assert_eq!(field(&stopped, "size"), 20_000);
+    assert!(run_dir.join("replay/snapshot.safetensors").exists());
+    assert!(!run_dir.join("replay/endpoint").exists());
+    // The SIGKILLed publisher's iceoryx2 resources: removed when later nodes were created.
+    let (_, failed) = replay::transport::cleanup_dead_nodes().expect("cleanup");
+    assert_eq!(failed, 0);
+}
+
+#[test]
+fn snapshot_from_another_config_is_refused_with_a_diff() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let run_dir = tmp.path().join(unique("replay-snap"));
+    let rd = run_dir.to_string_lossy().to_string();
+    let prefix = unique("ps-snap");
+    let mut procs = Procs(Vec::new());
+    let base = |cap: &str| {
+        vec![
+            "serve".to_string(),
+            "--run-dir".into(),
+            rd.clone(),
+            "--set".into(),
+            format!("replay.capacity={cap}"),
+            "--set".into(),
+            format!("replay.service_prefix=\"{prefix}\""),
+            "--set".into(),
+            "replay.samples_per_insert=0".into(),
+        ]
+    };
+    let (srv, out) = start(&mut procs, &base("5000"));
+    wait_line(&out, "replay: ready", Duration::from_secs(30));
+    let (p, p_out) = start(&mut procs, &["publish".into(), "--run-dir".into(), rd.clone(), "--actor-id".into(), "0".into(), "--count".into(), "1500".into(), "--progress-every".into(), "0".into()]);
+    wait_line(&p_out, "done", Duration::from_secs(60));
+    assert!(wait_exit(&mut procs, p, Duration::from_secs(10)).success());
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(procs.0[srv].id() as i32, libc::SIGTERM) };
+    assert!(wait_exit(&mut procs, srv, Duration::from_secs(30)).success());
+    // Change the capacity in the run's config and try to restore: refused, naming the field.
+    let cfg_path = run_dir.join("config.toml");
+    let text = std::fs::read_to_string(&cfg_path).unwrap().replace("capacity = 5000", "capacity = 6000");
+    std::fs::write(&cfg_path, text).unwrap();
+    let o = Command::new(bin("replay")).args(["serve", "--restore", "--run-dir", &rd]).env("RUST_BACKTRACE", "0").output().expect("serve");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("replay.capacity: snapshot 5000, config 6000"), "{err}");
+}

@@ -392,6 +392,7 @@ mod ipc_impl {
     /// Removes the iceoryx2 resources of dead processes (what a new node also does); returns
     /// (cleaned, failed).
     pub fn cleanup_dead_nodes() -> Result<(u64, u64), TransportError> {
+        set_log_level_from_env_or(LogLevel::Error);
         let node = NodeBuilder::new()
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
