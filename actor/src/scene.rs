@@ -181,16 +181,17 @@ impl Scene {
             let [cx, cy] = t.centre();
             match t.shape {
                 TargetShape::Pyramid => {
+                    // The four side faces as triangles: ray-triangle tests are analytic, whereas
+                    // a convex polyhedron is ray cast by GJK at several times the cost. The base
+                    // stands on the floor and can never be seen, so it is left out.
                     let h = t.width / 2.0;
-                    let pts = [
-                        Vec3::new(-h, -h, 0.0),
-                        Vec3::new(h, -h, 0.0),
-                        Vec3::new(h, h, 0.0),
-                        Vec3::new(-h, h, 0.0),
-                        Vec3::new(0.0, 0.0, t.height),
-                    ];
-                    let shape = SharedShape::convex_hull(&pts).expect("a pyramid is a valid convex hull");
-                    parts.push((Pose::from_translation(Vec3::new(cx, cy, 0.0)), shape));
+                    let c = [Vec3::new(-h, -h, 0.0), Vec3::new(h, -h, 0.0), Vec3::new(h, h, 0.0), Vec3::new(-h, h, 0.0)];
+                    let apex = Vec3::new(0.0, 0.0, t.height);
+                    for k in 0..4 {
+                        parts.push((Pose::from_translation(Vec3::new(cx, cy, 0.0)), SharedShape::triangle(c[k], c[(k + 1) % 4], apex)));
+                        part_labels.push(LABEL_TARGET);
+                    }
+                    continue;
                 }
                 TargetShape::Cylinder => {
                     // parry's cylinder runs along its local y axis: stand it up.
