@@ -115,10 +115,13 @@ pub struct CloudConfig {
     /// the paper's text gives 0.24 for the filter as a whole).
     ///
     /// Why the paper preset takes 0.86: measured in this simulator (three rooms, floor returns,
-    /// 640×380 rays), with 0.24 for background too a *random* policy's return is already ~570 and
-    /// its cloud passes the 1620-point cap within 16–86 steps, which contradicts the paper's
-    /// largest return of 515 (its V_max = 530) over full 100-step episodes; with 0.86 a random
-    /// policy returns ~340 over 100 steps and stays under the cap. Set 0.24 to follow the text.
+    /// 640×380 rays, 1620-point cap), with 0.24 for background too the cloud passes the cap within
+    /// 16–86 steps even for a random policy, so the episodes could not be the paper's 100 steps
+    /// long, and a random policy's return (~570) already exceeds the paper's largest return (515,
+    /// hence V_max = 530). With 0.86 episodes run their 100 steps under the cap; a random policy
+    /// returns ~340 and the greedy oracle ~650 (more than the paper's 515: the paper's Gazebo
+    /// returns are not reproduced exactly, so V_max should be re-derived from these returns). Set
+    /// 0.24 to follow the text literally.
     ///
     /// cpu: 1.0. Background points only pay for exploration (weight 0.25 in eq. 1); at 1 cell the
     /// fully seen three-room scene (floor and walls) has ~300 background voxels, so a whole
@@ -127,7 +130,7 @@ pub struct CloudConfig {
     pub voxel_background: f32,
     /// Voxel leaf size for target points, in cells (paper: 0.24).
     ///
-    /// cpu: 0.4, which puts ~150–200 voxels on the three pyramids' visible faces: enough that
+    /// cpu: 0.4, which puts ~220 voxels on the three pyramids' side faces: enough that
     /// scanning a pyramid from each side is rewarded separately, few enough to fit the cap.
     pub voxel_target: f32,
     /// Points given to the network, zero-padded up to exactly this many (paper: 1620; cpu: 512,
