@@ -14,6 +14,7 @@
 //! std::process::exit(code);
 //! ```
 
+pub mod curve;
 pub mod progress;
 
 use std::fs::OpenOptions;
