@@ -48,7 +48,7 @@ fn config(points: usize, capacity: u64) -> Result<Config> {
         format!("cloud.max_points={points}"),
         format!("network.stage_points=[{points}, {}, {}]", (points / 4).max(1), (points / 16).max(1)),
         format!("replay.capacity={capacity}"),
-        "replay.min_size=16".into(),
+        "replay.min_size=512".into(),
         "replay.samples_per_insert=0".into(),
         "replay.max_batch_size=512".into(),
         "replay.queue_depth=256".into(),

@@ -51,17 +51,28 @@ fn same(a: &Cloud, b: &Cloud) -> bool {
     a.num_points == b.num_points && a.real() == b.real()
 }
 
+fn digest(c: &Cloud) -> u32 {
+    crc32fast::hash(bytemuck::cast_slice(c.real())) ^ c.num_points
+}
+
 /// The number of `c` if recently sent or already queued in `new`; else a new number (queued).
-fn resolve<'c>(recent: &VecDeque<(u64, Cloud)>, new: &mut Vec<(u64, &'c Cloud)>, next: &mut u64, c: &'c Cloud) -> u64 {
-    if let Some((s, _)) = recent.iter().rev().find(|(_, r)| same(r, c)) {
+/// A checksum is compared first, the points only when it matches.
+fn resolve<'c>(
+    recent: &VecDeque<(u64, u32, Cloud)>,
+    new: &mut Vec<(u64, u32, &'c Cloud)>,
+    next: &mut u64,
+    c: &'c Cloud,
+) -> u64 {
+    let d = digest(c);
+    if let Some((s, _, _)) = recent.iter().rev().find(|(_, rd, r)| *rd == d && same(r, c)) {
         return *s;
     }
-    if let Some((s, _)) = new.iter().find(|(_, r)| same(r, c)) {
+    if let Some((s, _, _)) = new.iter().find(|(_, rd, r)| *rd == d && same(r, c)) {
         return *s;
     }
     let s = *next;
     *next += 1;
-    new.push((s, c));
+    new.push((s, d, c));
     s
 }
 
@@ -84,7 +95,7 @@ pub struct ActorClient<T: Transport> {
     incarnation: u64,
     seq: u64,
     next_obs_seq: u64,
-    recent: VecDeque<(u64, Cloud)>,
+    recent: VecDeque<(u64, u32, Cloud)>,
     max_points: usize,
     deadline: Duration,
     weights_version: Option<u64>,
@@ -193,9 +204,10 @@ impl<T: Transport> ActorClient<T> {
             }
         }
         let mut next = self.next_obs_seq;
-        let mut new: Vec<(u64, &Cloud)> = Vec::new();
+        let mut new: Vec<(u64, u32, &Cloud)> = Vec::new();
         let o = resolve(&self.recent, &mut new, &mut next, t.obs);
         let no = resolve(&self.recent, &mut new, &mut next, t.next_obs);
+        let inline: Vec<(u64, &Cloud)> = new.iter().map(|&(s, _, c)| (s, c)).collect();
         let mut h = TransitionHeader::new(
             self.actor_id,
             self.incarnation,
@@ -213,14 +225,14 @@ impl<T: Transport> ActorClient<T> {
         if let Some(f) = tweak {
             f(&mut h);
         }
-        let ks: Vec<u32> = new.iter().map(|(_, c)| c.num_points).collect();
+        let ks: Vec<u32> = inline.iter().map(|(_, c)| c.num_points).collect();
         let len = wire::transition_len(&ks);
-        match self.end.send_transition(len, &mut |b| wire::write_transition(b, &h, &new), self.deadline) {
+        match self.end.send_transition(len, &mut |b| wire::write_transition(b, &h, &inline), self.deadline) {
             Ok(()) => {
                 self.seq += 1;
                 self.next_obs_seq = next;
-                for (s, c) in new {
-                    self.recent.push_back((s, c.clone()));
+                for (s, d, c) in new {
+                    self.recent.push_back((s, d, c.clone()));
                     while self.recent.len() > CLIENT_OBS_WINDOW {
                         self.recent.pop_front();
                     }

@@ -8,6 +8,11 @@ use common::wire::{
     self, Batch, ItemKey, NUM_ACTIONS, OBS_WINDOW, ObsView, PriorityUpdate, TransitionHeader, WireError,
 };
 use half::f16;
+use half::slice::HalfFloatSliceExt;
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -176,9 +181,13 @@ impl ObsStore {
         let s = slot as usize;
         let dst = &mut self.points[s * self.n * 3..(s + 1) * self.n * 3];
         let k = obs.num_points as usize * 3;
-        for (d, v) in dst[..k].iter_mut().zip(obs.coords()) {
-            *d = f16::from_f32(v);
-        }
+        // Through an aligned f32 scratch buffer: `half`'s slice conversion uses F16C when present.
+        SCRATCH.with(|sc| {
+            let mut sc = sc.borrow_mut();
+            sc.clear();
+            sc.extend(obs.coords());
+            dst[..k].convert_from_f32_slice(&sc[..k]);
+        });
         dst[k..].fill(f16::ZERO);
         self.num_points[s] = obs.num_points;
         self.refs[s] = 1;
@@ -200,9 +209,7 @@ impl ObsStore {
     }
     fn write_f32(&self, s: u32, out: &mut [f32]) {
         let s = s as usize;
-        for (o, v) in out.iter_mut().zip(&self.points[s * self.n * 3..(s + 1) * self.n * 3]) {
-            *o = v.to_f32();
-        }
+        self.points[s * self.n * 3..(s + 1) * self.n * 3].convert_to_f32_slice(out);
     }
 }
 
