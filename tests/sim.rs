@@ -419,3 +419,32 @@ fn cli_simulate_json_and_bad_scenario() {
     let png = std::fs::read(dir.path().join("episode-0000.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
 }
+
+#[test]
+fn thin_walls_block_moves_except_through_doorways() {
+    let cfg = cpu();
+    let env = three_rooms(&cfg);
+    let s = env.scene();
+    // West/east wall on x = 7 with a doorway for y in [3, 5]: cells 3 and 4 pass.
+    for y in 1..13u32 {
+        let blocked_wall = !(3..5).contains(&y);
+        let through = s.statics.scenario.wall_between(6, y, 0);
+        assert_eq!(through, blocked_wall, "x=6→7 at y={y}");
+    }
+    // East rooms split on y = 7 with a doorway for x in [9, 11]: cells 9 and 10 pass.
+    for x in 7..13u32 {
+        assert_eq!(s.statics.scenario.wall_between(x, 6, 1), !(9..11).contains(&x), "y=6→7 at x={x}");
+    }
+    // The outer walls: leaving the interior is always blocked.
+    for i in 1..13u32 {
+        assert!(s.move_blocked(1, i, 2) && s.move_blocked(12, i, 0) && s.move_blocked(i, 1, 3) && s.move_blocked(i, 12, 1));
+    }
+    // Target footprints are not standable.
+    for t in &s.targets {
+        for dy in 0..t.footprint {
+            for dx in 0..t.footprint {
+                assert!(!s.standable((t.cell[0] + dx) as i64, (t.cell[1] + dy) as i64));
+            }
+        }
+    }
+}

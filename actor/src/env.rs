@@ -24,7 +24,8 @@
 //! - **Determinism**: everything random (targets, start pose, subsampling) comes from a ChaCha8
 //!   stream seeded by [`Env::reset`]'s seed, so the same seed gives the same episode bit for bit.
 //! - **Clone** is cheap: the scenario geometry, the episode's scene and the sensor's ray table are
-//!   shared (`Arc`); a clone copies only the pose, counters, RNG and the cloud.
+//!   shared (`Arc`) and scan buffers are per thread; a clone copies only the pose, counters, RNG,
+//!   trajectory and the cloud.
 
 use std::fmt;
 use std::sync::Arc;
@@ -265,9 +266,12 @@ pub struct Env {
     stats: EpisodeStats,
     trajectory: Vec<Pose>,
     over: bool,
-    // Scratch buffers for a scan; always empty between steps, so clones allocate nothing for them.
-    scan_points: Vec<[f32; 3]>,
-    scan_labels: Vec<u8>,
+}
+
+thread_local! {
+    /// Scan buffers shared by every environment (and clone) on this thread: a 640×380 scan is
+    /// ~3 MB, which the greedy baseline's six clones per step would otherwise allocate afresh.
+    static SCAN_SCRATCH: std::cell::RefCell<(Vec<[f32; 3]>, Vec<u8>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 impl Env {
@@ -317,8 +321,6 @@ impl Env {
             stats: EpisodeStats { episode_return: 0.0, steps: 0, collisions: 0, overflow_steps: 0, max_cloud_points: 0, end: EndReason::Running },
             trajectory: Vec::new(),
             over: false,
-            scan_points: Vec::new(),
-            scan_labels: Vec::new(),
         };
         env.reset(0);
         env
@@ -345,10 +347,13 @@ impl Env {
 
     fn scan(&mut self) {
         let o = self.pose.sensor_position(self.sensor.mount_height());
-        self.sensor.scan(&self.scene, Vec3::from_array(o), self.pose.yaw, &mut self.scan_points, &mut self.scan_labels);
-        self.cloud.extend(&self.scan_points, &self.scan_labels);
-        self.scan_points.clear();
-        self.scan_labels.clear();
+        SCAN_SCRATCH.with(|s| {
+            let (points, labels) = &mut *s.borrow_mut();
+            points.clear();
+            labels.clear();
+            self.sensor.scan(&self.scene, Vec3::from_array(o), self.pose.yaw, points, labels);
+            self.cloud.extend(points, labels);
+        });
     }
 
     /// The pose `action` would lead to, or None when it collides.

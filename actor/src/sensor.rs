@@ -113,13 +113,13 @@ impl DepthSensor {
         for &d in self.dirs.iter() {
             let dir = Self::rotate(d, Q);
             let ray = Ray::new(origin, dir);
-            if let Some((part, toi)) = shape.cast_local_ray(&ray, rmax, true) {
-                if toi >= rmin {
-                    let p = origin + dir * toi;
-                    pts_tail[k].write([p.x, p.y, p.z]);
-                    lab_tail[k].write(part_labels[part as usize]);
-                    k += 1;
-                }
+            if let Some((part, toi)) = shape.cast_local_ray(&ray, rmax, true)
+                && toi >= rmin
+            {
+                let p = origin + dir * toi;
+                pts_tail[k].write([p.x, p.y, p.z]);
+                lab_tail[k].write(part_labels[part as usize]);
+                k += 1;
             }
         }
         // SAFETY: the first `k` slots of both tails were initialised above, and k <= n <= spare capacity.
