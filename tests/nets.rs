@@ -127,6 +127,11 @@ fn css_picks_exactly_the_brute_force_points() {
         let mask = ops::mask_from_counts(&counts, v, Device::Cpu);
         // Padding holds garbage features: the mask alone must keep them out.
         let sel = ops::css(&f, &mask, m).unwrap();
+        let pair = ops::css_pairwise(&f, &mask, m).unwrap();
+        let (fast, slow) = (ops::css_scores(&f, &mask), ops::css_scores_pairwise(&f, &mask));
+        let finite = fast.isfinite();
+        assert!(max_abs_diff(&fast.masked_select(&finite), &slow.masked_select(&finite)) < 1e-4);
+        assert_eq!(to_vec_i(&pair.idx.sort(-1, false).0), to_vec_i(&sel.idx.sort(-1, false).0));
         let fh = to_vec_f(&f);
         let mh = to_vec_f(&mask);
         let idx = to_vec_i(&sel.idx);

@@ -64,10 +64,14 @@ pub struct SamplingTiming {
     pub batch: i64,
     /// Median seconds of FPS.
     pub fps_s: f64,
-    /// Median seconds of CSS.
+    /// Median seconds of CSS as the network runs it (`C_i = f̂_i · Σ_j f̂_j`, linear in the points).
     pub css_s: f64,
+    /// Median seconds of CSS with the full pairwise similarity matrix, as the paper writes it.
+    pub css_pairwise_s: f64,
     /// `css_s / fps_s` (below 1: CSS is cheaper).
     pub css_over_fps_time: f64,
+    /// `css_pairwise_s / fps_s`.
+    pub css_pairwise_over_fps_time: f64,
 }
 
 /// Everything `learner bench-net` prints.
@@ -131,7 +135,18 @@ pub fn time_sampling(from: i64, to: i64, features: i64, batch: i64, reps: usize)
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let fps_s = time(reps, || ops::fps(&pts, &mask, to, &mut rng).map(|_| ()))?;
     let css_s = time(reps, || ops::css(&feats, &mask, to).map(|_| ()))?;
-    Ok(SamplingTiming { from, to, features, batch, fps_s, css_s, css_over_fps_time: css_s / fps_s })
+    let css_pairwise_s = time(reps, || ops::css_pairwise(&feats, &mask, to).map(|_| ()))?;
+    Ok(SamplingTiming {
+        from,
+        to,
+        features,
+        batch,
+        fps_s,
+        css_s,
+        css_pairwise_s,
+        css_over_fps_time: css_s / fps_s,
+        css_pairwise_over_fps_time: css_pairwise_s / fps_s,
+    })
 }
 
 /// The RL variants `bench-net` times.
@@ -170,10 +185,12 @@ pub fn run(reps: usize, paper_reps: usize, paper: bool, mut progress: impl FnMut
     for (from, to) in [(1620, 400), (400, 100)] {
         let s = time_sampling(from, to, 256, 16, reps.max(3))?;
         progress(format!(
-            "sampling {from}->{to} (256 features, batch 16): FPS {:.2} ms, CSS {:.2} ms, CSS/FPS time {:.3}",
+            "sampling {from}->{to} (256 features, batch 16): FPS {:.2} ms, CSS {:.2} ms (pairwise {:.2} ms), CSS/FPS time {:.3} (pairwise {:.3})",
             s.fps_s * 1e3,
             s.css_s * 1e3,
-            s.css_over_fps_time
+            s.css_pairwise_s * 1e3,
+            s.css_over_fps_time,
+            s.css_pairwise_over_fps_time
         ));
         sampling.push(s);
     }

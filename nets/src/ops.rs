@@ -60,10 +60,16 @@ pub fn sq_dists(q: &Tensor, p: &Tensor) -> Tensor {
 pub fn knn(q: &Tensor, p: &Tensor, mask: &Tensor, self_idx: &Tensor, k: i64) -> Tensor {
     let v = p.size()[1];
     let k = k.min(v);
-    let d = sq_dists(q, p).masked_fill(&mask.unsqueeze(1).eq(0.0), f64::INFINITY);
+    // |q|² is constant per query row and does not change the ranking: rank by |p|² − 2 q·p, with a
+    // huge penalty on padded columns, in one batched matmul.
+    let pen = (mask.ones_like() - mask) * PAD_PENALTY;
+    let pp = (p.square().sum_dim_intlist(-1, false, Kind::Float) + pen).unsqueeze(1);
+    let d = pp.baddbmm(q, &p.transpose(1, 2), 1.0, -2.0);
     let (vals, idx) = d.topk(k, -1, false, true);
-    idx.where_self(&vals.isinf().logical_not(), &self_idx.unsqueeze(-1))
+    idx.where_self(&vals.lt(PAD_PENALTY / 2.0), &self_idx.unsqueeze(-1))
 }
+
+const PAD_PENALTY: f64 = 1e30;
 
 /// Picks a uniformly random real row of each cloud (row 0 for a cloud without real points): the FPS start.
 pub fn random_real_start<R: Rng + ?Sized>(mask: &Tensor, rng: &mut R) -> Tensor {
@@ -96,18 +102,16 @@ pub fn fps_from(points: &Tensor, mask: &Tensor, m: i64, start: &Tensor) -> Resul
         // Working distance: +inf for unselected real points, −1 for padding (never a maximum while a
         // real point is left), −0.5 once selected (below any unselected real point, even a duplicate).
         let mut dist = Tensor::full([b, v], f64::INFINITY, (Kind::Float, dev)).masked_fill(&real.logical_not(), -1.0);
-        let ar = Tensor::arange(v, (Kind::Int64, dev)).unsqueeze(0).expand([b, v], false);
         let mut cur = start.to_kind(Kind::Int64);
         let mut picks = Vec::with_capacity(m as usize);
         for _ in 0..m {
             picks.push(cur.shallow_clone());
             let pc = gather_rows(points, &cur.unsqueeze(1)); // [B, 1, 3]
             let d = (points - pc).square().sum_dim_intlist(-1, false, Kind::Float); // [B, v]
-            dist = dist.minimum(&d.masked_fill(&real.logical_not(), -1.0));
-            dist = dist.scatter_value(1, &cur.unsqueeze(1), -0.5);
-            let mx = dist.amax(-1, true);
-            let cand = ar.where_self(&dist.eq_tensor(&mx), &Tensor::full([b, v], v, (Kind::Int64, dev)));
-            cur = cand.amin(-1, false);
+            // Padding stays at −1 and selected points at −0.5 under the running minimum.
+            dist = dist.minimum(&d).scatter_value(1, &cur.unsqueeze(1), -0.5);
+            // argmax returns the first maximal index (documented by PyTorch): ties → lowest index.
+            cur = dist.argmax(-1, false);
         }
         let idx = Tensor::stack(&picks, 1);
         let count = real.sum_dim_intlist(-1, true, Kind::Int64);
@@ -126,24 +130,48 @@ pub fn fps<R: Rng + ?Sized>(points: &Tensor, mask: &Tensor, m: i64, rng: &mut R)
 }
 
 /// Cumulative cosine similarity `C_i = Σ_j c_ij` over real `j`, `+inf` for padded `i`: `[B, v]`.
+///
+/// Computed as `C_i = f̂_i · Σ_j f̂_j` with `f̂` the unit-length features: the same sum as the pairwise
+/// form ([`css_scores_pairwise`]) by linearity of the dot product, in O(v·u) instead of O(v²·u).
 pub fn css_scores(features: &Tensor, mask: &Tensor) -> Tensor {
-    let norm = features.square().sum_dim_intlist(-1, true, Kind::Float).sqrt().clamp_min(1e-12);
-    let f = features / norm * mask.unsqueeze(-1);
+    let f = unit_rows(features, mask);
+    let total = f.sum_dim_intlist(1, true, Kind::Float); // [B, 1, u]
+    (f * total).sum_dim_intlist(-1, false, Kind::Float).masked_fill(&mask.eq(0.0), f64::INFINITY)
+}
+
+/// The pairwise form of [`css_scores`] as the paper writes it: the full `[B, v, v]` cosine-similarity
+/// matrix, summed over rows. Quadratic in `v`; kept for the benchmark.
+pub fn css_scores_pairwise(features: &Tensor, mask: &Tensor) -> Tensor {
+    let f = unit_rows(features, mask);
     let s = f.matmul(&f.transpose(1, 2));
     s.sum_dim_intlist(-1, false, Kind::Float).masked_fill(&mask.eq(0.0), f64::INFINITY)
+}
+
+fn unit_rows(features: &Tensor, mask: &Tensor) -> Tensor {
+    let norm = features.square().sum_dim_intlist(-1, true, Kind::Float).sqrt().clamp_min(1e-12);
+    features / norm * mask.unsqueeze(-1)
 }
 
 /// Cosine similarity sampling: the `m` real rows of `features [B, v, u]` with the smallest cumulative
 /// cosine similarity to all real rows, in ascending order of that sum. Spare slots (fewer real points
 /// than `m`) repeat the first pick and are masked out. No gradient flows through the selection.
 pub fn css(features: &Tensor, mask: &Tensor, m: i64) -> Result<Selection, NetError> {
+    css_with(features, mask, m, css_scores)
+}
+
+/// CSS ranking by the pairwise scores (see [`css_scores_pairwise`]).
+pub fn css_pairwise(features: &Tensor, mask: &Tensor, m: i64) -> Result<Selection, NetError> {
+    css_with(features, mask, m, css_scores_pairwise)
+}
+
+fn css_with(features: &Tensor, mask: &Tensor, m: i64, scores: fn(&Tensor, &Tensor) -> Tensor) -> Result<Selection, NetError> {
     let (b, v, _) = features.size3()?;
     check_shape("mask", &mask.size(), &[b, v])?;
     if m < 1 || m > v {
         return Err(NetError::Shape(format!("CSS asked for {m} of {v} points")));
     }
     tch::no_grad(|| {
-        let c = css_scores(features, mask);
+        let c = scores(features, mask);
         let (vals, idx) = c.f_topk(m, -1, false, true)?;
         let valid = vals.isinf().logical_not();
         let first = idx.narrow(1, 0, 1).expand([b, m], false);
