@@ -111,17 +111,16 @@ pub enum OverflowPolicy {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CloudConfig {
-    /// Voxel leaf size for background points, in cells (paper preset: 0.86, the authors' code;
-    /// the paper's text gives 0.24 for the filter as a whole).
+    /// Voxel leaf size for background points, in cells (paper: 0.24, the filter's one size in the
+    /// text; the authors' code used 0.86).
     ///
-    /// Why the paper preset takes 0.86: measured in this simulator (three rooms, floor returns,
-    /// 640×380 rays, 1620-point cap), with 0.24 for background too the cloud passes the cap within
-    /// 16–86 steps even for a random policy, so the episodes could not be the paper's 100 steps
-    /// long, and a random policy's return (~570) already exceeds the paper's largest return (515,
-    /// hence V_max = 530). With 0.86 episodes run their 100 steps under the cap; a random policy
-    /// returns ~340 and the greedy oracle ~650 (more than the paper's 515: the paper's Gazebo
-    /// returns are not reproduced exactly, so V_max should be re-derived from these returns). Set
-    /// 0.24 to follow the text literally.
+    /// Measured in this simulator (three rooms, floor returns, 640×380 rays, 1620-point cap):
+    /// with 0.24 the cloud passes the cap within 16–86 steps even for a random policy (so with
+    /// `overflow = "end-episode"` episodes end early), and a random policy's return (~570)
+    /// already exceeds the paper's largest return (515, hence V_max = 530). With 0.86
+    /// (`--set cloud.voxel_background=0.86`) episodes run their 100 steps under the cap; a random
+    /// policy returns ~340 and the greedy oracle ~650. Neither reproduces the paper's return scale
+    /// exactly, so V_max should be re-derived from the returns of the setting used.
     ///
     /// cpu: 1.0. Background points only pay for exploration (weight 0.25 in eq. 1); at 1 cell the
     /// fully seen three-room scene (floor and walls) has ~300 background voxels, so a whole
@@ -144,7 +143,7 @@ pub struct CloudConfig {
 impl CloudConfig {
     pub(super) fn new(paper: bool) -> Self {
         if paper {
-            CloudConfig { voxel_background: 0.86, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
+            CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
         } else {
             CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 512, overflow: OverflowPolicy::KeepNearest }
         }
