@@ -66,6 +66,13 @@ enum Cmd {
         /// Skip the paper-preset networks (they need several GB of memory and minutes).
         #[arg(long)]
         no_paper: bool,
+        /// Time only these RL networks (repeatable); default: encdec-css-rl, encdec-fps-rl, segm-rl,
+        /// classif-css-rl, classif-fps-rl.
+        #[arg(long = "net")]
+        nets: Vec<common::config::NetworkName>,
+        /// libtorch CPU threads (default: libtorch's choice).
+        #[arg(long)]
+        threads: Option<i32>,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -122,8 +129,11 @@ fn main() -> Result<()> {
             let limits = learner::train::RunLimits { max_updates };
             learner::train::run(&mut learner, &mut client, &dir, &stop, &limits)?;
         }
-        Cmd::BenchNet { reps, paper_reps, no_paper, json } => {
-            let report = nets::bench::run(reps, paper_reps, !no_paper, |line| {
+        Cmd::BenchNet { reps, paper_reps, no_paper, nets: only, threads, json } => {
+            if let Some(t) = threads {
+                tch::set_num_threads(t);
+            }
+            let report = nets::bench::run(reps, paper_reps, !no_paper, &only, |line| {
                 if !json {
                     println!("{line}");
                 }

@@ -159,8 +159,8 @@ pub fn rl_variants() -> Vec<NetworkName> {
 
 /// Runs the whole benchmark: every RL variant with the cpu preset's sizes (and the paper's when
 /// `paper`), batch 16 and 1, then FPS vs CSS at 1620→400 and 400→100 points, 256 features, batch 16.
-/// `progress` receives one human-readable line per measurement.
-pub fn run(reps: usize, paper_reps: usize, paper: bool, mut progress: impl FnMut(String)) -> Result<BenchReport, NetError> {
+/// `only`, when not empty, limits the networks. `progress` receives one human-readable line per measurement.
+pub fn run(reps: usize, paper_reps: usize, paper: bool, only: &[NetworkName], mut progress: impl FnMut(String)) -> Result<BenchReport, NetError> {
     use common::config::{Config, Preset};
     let mut presets = vec![(Preset::Cpu, reps.max(1))];
     if paper {
@@ -170,7 +170,7 @@ pub fn run(reps: usize, paper_reps: usize, paper: bool, mut progress: impl FnMut
     progress(format!("{:<6} {:<15} {:>5} {:>12} {:>11} {:>12}", "preset", "net", "batch", "params", "forward ms", "fwd+bwd ms"));
     for (preset, reps) in presets {
         let cfg = Config::preset(preset).network;
-        for name in rl_variants() {
+        for name in rl_variants().into_iter().filter(|n| only.is_empty() || only.contains(n)) {
             for batch in [16, 1] {
                 let t = time_net(preset.name(), &cfg, name, batch, reps)?;
                 progress(format!(

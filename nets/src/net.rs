@@ -36,10 +36,16 @@
 //!
 //! # Parameter count (Table 1 calibration)
 //!
-//! Almost all parameters sit in the two first tail layers, `2·(n·u + 1)·h`. For the paper preset
-//! (`n = 1620`, `u = 256`, so `n·u = 414 720`) the rest of EncDec-CSS is about 3.0 M and of Segm about
-//! 1.0 M, so `h = (161.4 M − 3.0 M − ≈0.07 M)/(2·414 721) ≈ 191` and `h_segm = (144.2 M − 1.0 M)/(2·414 721)
-//! ≈ 172`. `learner params` prints the count of the built VarStore.
+//! Almost all parameters sit in the two first tail layers, `2·(n·u + 1)·h` (the spectrally normalised
+//! value and advantage layers over the flattened per-point output). Everything else is small: with the
+//! paper preset (`n = 1620`, `u = 256`, so `n·u = 414 720`, T = 4, three stages) the EncDec-CSS core
+//! holds ≈ 2.84 M parameters (embedding 0.07 M, three encoder stages 0.40 M, three decoder stages of
+//! four transformers 2.37 M) and the Segm core ≈ 1.26 M; the second tail layers hold `h·(1 + A)·Z + (1 + A)·Z`
+//! (≈ 0.07 M). Solving `core + 2·414 721·h + 357·h ≈ Table 1`:
+//! `h = (161.4 M − 2.84 M − 0.0004 M)/(829 799) ≈ 191.1 → 191` and
+//! `h_segm = (144.2 M − 1.26 M)/(829 799) ≈ 172.3 → 172`, giving 161.33 M (−0.04 %) and 143.98 M
+//! (−0.15 %); with buffers (batch-norm statistics, spectral-norm vectors) 618.7 MiB and 552.4 MiB
+//! against Table 1's 617.5 MiB and 552.6 MiB. `learner params` prints the count of the built VarStore. `learner params` prints the count of the built VarStore.
 
 use std::sync::Mutex;
 

@@ -201,10 +201,17 @@ impl NetworkConfig {
         } else {
             NetworkConfig {
                 name,
+                // cpu preset (2-core CPU): the point count is fixed by cloud.max_points = 512, and
+                // E0's K-NN and D1's attention over all 512 points dominate, so features, K and
+                // transformers are cut: 32 features, K = 4 (K·v_1 = 512 = v_0, the smallest K that
+                // keeps every point represented), one transformer per decoder stage. Measured with
+                // `learner bench-net` on the shared 2-core dev machine under load ≈ 5: batch 32
+                // forward ≈ 0.1 s, forward+backward ≈ 0.27 s; ~2.1 M parameters, almost all in the
+                // tail's first layers (2 · 512·32 · 64).
                 features: 32,
                 stage_points: vec![512, 128, 32],
-                knn: 8,
-                transformers_per_stage: 2,
+                knn: 4,
+                transformers_per_stage: 1,
                 tail_hidden: 64,
                 tail_hidden_segm: 64,
                 supervised_hidden: [64, 32],
