@@ -140,10 +140,24 @@ fn multi_process_sigkill_every_transition_accounted_for() {
     assert_eq!(field(&b2_done, "sent"), rest);
     assert_eq!(field(&s_done, "batches"), 300);
 
-    // Ask the running server (another process, as a user would from another terminal).
-    let out = Command::new(bin("replay")).args(["stats", "--json", "--run-dir", &rd]).output().expect("stats");
-    assert!(out.status.success(), "stats failed: {}", String::from_utf8_lossy(&out.stderr));
-    let s: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stats json");
+    // Ask the running server (another process, as a user would from another terminal). Its stats
+    // are refreshed every 100 ms: wait until they include the flushed publishers' last messages.
+    let stats = || -> serde_json::Value {
+        let out = Command::new(bin("replay")).args(["stats", "--json", "--run-dir", &rd]).output().expect("stats");
+        assert!(out.status.success(), "stats failed: {}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).expect("stats json")
+    };
+    let settle = Instant::now() + Duration::from_secs(10);
+    let mut s = stats();
+    while s["actors"]["1"]["received_this_incarnation"].as_u64() != Some(rest)
+        || s["actors"]["0"]["inserts"].as_u64().unwrap_or(0) + s["actors"]["0"]["rejected"].as_u64().unwrap_or(0) < PER
+    {
+        if Instant::now() > settle {
+            break; // the assertions below report what is missing
+        }
+        std::thread::sleep(Duration::from_millis(50));
+        s = stats();
+    }
     let a0 = &s["actors"]["0"];
     let a1 = &s["actors"]["1"];
     let num = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a number: {v}"));

@@ -688,7 +688,7 @@ impl<'a> Reader<'a> {
         Ok(bytemuck::pod_read_unaligned(self.take(what, size_of::<T>())?))
     }
     fn array<T: Pod>(&mut self, what: &'static str, n: usize) -> Result<Vec<T>, WireError> {
-        let bytes = self.take(what, n.checked_mul(size_of::<T>()).unwrap_or(usize::MAX))?;
+        let bytes = self.take(what, n.saturating_mul(size_of::<T>()))?;
         let mut v = vec![T::zeroed(); n];
         bytemuck::cast_slice_mut::<T, u8>(&mut v).copy_from_slice(bytes);
         Ok(v)

@@ -122,10 +122,10 @@ pub enum FlushError {
 
 impl<T: Transport> Drop for ActorClient<T> {
     fn drop(&mut self) {
-        if self.acked < self.seq {
-            if let Err(e) = self.flush(self.deadline) {
-                tracing::warn!(actor = self.actor_id, error = %e, "actor client dropped before the server acknowledged everything");
-            }
+        if self.acked < self.seq
+            && let Err(e) = self.flush(self.deadline)
+        {
+            tracing::warn!(actor = self.actor_id, error = %e, "actor client dropped before the server acknowledged everything");
         }
     }
 }

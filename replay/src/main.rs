@@ -299,7 +299,7 @@ fn publish(
             Ok(()) => {
                 sent += 1;
                 rejected_planned += bad as u64;
-                if progress_every > 0 && sent % progress_every == 0 {
+                if progress_every > 0 && sent.is_multiple_of(progress_every) {
                     println!("sent {sent}");
                 }
             }

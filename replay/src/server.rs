@@ -343,20 +343,20 @@ pub fn serve<E: ServerEnd>(
             busy = true;
         }
         // Batch requests.
-        if pending.is_none() {
-            if let Some(m) = end.recv_request()? {
-                busy = true;
-                match BatchRequest::decode(&m) {
-                    Ok(req) => {
-                        core.table.set_known_version(req.learner_version);
-                        if req.batch_size == 0 || req.batch_size > cfg.replay.max_batch_size {
-                            respond(&mut end, req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline);
-                        } else {
-                            pending = Some(Pending { req, since: Instant::now() });
-                        }
+        if pending.is_none()
+            && let Some(m) = end.recv_request()?
+        {
+            busy = true;
+            match BatchRequest::decode(&m) {
+                Ok(req) => {
+                    core.table.set_known_version(req.learner_version);
+                    if req.batch_size == 0 || req.batch_size > cfg.replay.max_batch_size {
+                        respond(&mut end, req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline);
+                    } else {
+                        pending = Some(Pending { req, since: Instant::now() });
                     }
-                    Err(e) => tracing::warn!(error = %e, "malformed batch request ignored"),
                 }
+                Err(e) => tracing::warn!(error = %e, "malformed batch request ignored"),
             }
         }
         if let Some(p) = &pending {

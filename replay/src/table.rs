@@ -402,8 +402,8 @@ impl Table {
         {
             let counters = self.counters.actors.entry(actor).or_default();
             counters.last_seen_ms = now_ms;
-            if !self.streams.contains_key(&actor) {
-                self.streams.insert(actor, Stream { incarnation: h.incarnation, next_seq: 0, window: VecDeque::new() });
+            if let std::collections::hash_map::Entry::Vacant(e) = self.streams.entry(actor) {
+                e.insert(Stream { incarnation: h.incarnation, next_seq: 0, window: VecDeque::new() });
                 if counters.incarnation != h.incarnation && counters.received_this_incarnation > 0 {
                     counters.restarts += 1; // restored counters from a snapshot: a new process
                 }

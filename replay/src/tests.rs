@@ -222,16 +222,16 @@ fn roundtrip<T: Transport>(t: T, c: &Config) {
         assert_eq!(b.actions[i], 2);
         assert_eq!(b.actor_ids[i], 3);
     }
-    learner.update_priorities(&b.keys, &vec![0.5; 16]).unwrap();
+    learner.update_priorities(&b.keys, &[0.5; 16]).unwrap();
     // Weights: newest only, and the new version becomes acceptable.
     learner.publish_weights(&Weights { version: 1, learner_step: 1, epsilon: 0.3, blob: vec![1, 2, 3] }).unwrap();
     learner.publish_weights(&Weights { version: 2, learner_step: 2, epsilon: 0.2, blob: vec![4; 100] }).unwrap();
     let deadline = Instant::now() + Duration::from_secs(5);
     let w = loop {
-        if let Some(w) = actor.newest_weights().unwrap() {
-            if w.version == 2 {
-                break w;
-            }
+        if let Some(w) = actor.newest_weights().unwrap()
+            && w.version == 2
+        {
+            break w;
         }
         assert!(Instant::now() < deadline, "no weights");
         std::thread::sleep(Duration::from_millis(1));
@@ -262,7 +262,8 @@ fn validation<T: Transport>(t: T, c: &Config) {
     let mut inf = cloud(5);
     inf.points[2] = f32::INFINITY;
     actor.send(&tr(&good, &good2, None)).unwrap();
-    let bad: Vec<(RejectReason, Box<dyn Fn(&mut TransitionHeader)>)> = vec![
+    type Forge = Box<dyn Fn(&mut TransitionHeader)>;
+    let bad: Vec<(RejectReason, Forge)> = vec![
         (RejectReason::ActionRange, Box::new(|h| h.action = 6)),
         (RejectReason::NonFinite, Box::new(|h| h.n_step_return = f32::NAN)),
         (RejectReason::NonFinite, Box::new(|h| h.priority = f32::INFINITY)),
@@ -353,7 +354,7 @@ fn rate_limited<T: Transport>(t: T, c: &Config) {
     std::thread::sleep(Duration::from_millis(250)); // stats are refreshed every 100 ms
     let s = server.stats();
     let diff = s.inserts_total as f64 * 4.0 - s.sampled_total as f64;
-    assert!(diff >= 40.0 - 20.0 && diff < 40.0 - 20.0 + 4.0, "diff {diff}");
+    assert!((20.0..24.0).contains(&diff), "diff {diff} outside [40 - 20, 40 - 20 + batch)");
     assert!(s.sample_timeouts >= 2);
     server.stop().unwrap();
 }

@@ -86,6 +86,17 @@ impl ReplayConfig {
         c.within("replay.max_abs_coord", self.max_abs_coord as f64, 0.001, 32.0);
         c.at_least("replay.max_batch_size", self.max_batch_size as u64, 1);
         c.within("replay.queue_depth", self.queue_depth as f64, 2.0, 65536.0);
+        // The ratio band must fit a whole batch, or neither side could ever proceed.
+        c.check(
+            self.samples_per_insert == 0.0
+                || 2.0 * self.error_buffer >= self.samples_per_insert + self.max_batch_size as f64,
+            "replay.error_buffer",
+            format!(
+                "must be >= (samples_per_insert + max_batch_size) / 2 = {} so that a batch of max_batch_size can always be sampled, got {}",
+                (self.samples_per_insert + self.max_batch_size as f64) / 2.0,
+                self.error_buffer
+            ),
+        );
         c.check(
             self.capacity <= u32::MAX as u64 / 2,
             "replay.capacity",
