@@ -8,3 +8,4 @@ mod nets;
 mod replay;
 mod sim;
 mod torch;
+mod train;

@@ -8,9 +8,12 @@
 //! - [`env`]: the MDP: 6 agent-frame actions, collisions, voxel-filtered cloud, agent-frame
 //!   observation capped and zero-padded to `n`, reward eq. (1) through a [`env::Labeler`];
 //! - [`policy`]: the random and greedy baselines; [`simulate`]: running episodes, summaries, PLY/PNG;
-//!   [`bench`]: the sensor/ray-casting/voxel/step benchmark.
+//!   [`bench`]: the sensor/ray-casting/voxel/step benchmark;
+//! - [`rollout`]: the distributed system's rollout actor (ε-greedy with the network, collision-free
+//!   exploration, n-step transitions to the replay server, episode metrics, restartable).
 //!
-//! This crate must not depend on libtorch: the discriminator plugs in through [`env::Labeler`].
+//! The simulator modules use no libtorch (only [`rollout`] runs the network, through `nets`); the
+//! discriminator plugs into the reward through [`env::Labeler`].
 //! Lengths are in cells.
 //!
 //! ```
@@ -30,6 +33,7 @@
 pub mod bench;
 pub mod env;
 pub mod policy;
+pub mod rollout;
 pub mod scenario;
 pub mod scene;
 pub mod sensor;

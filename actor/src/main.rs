@@ -59,6 +59,16 @@ enum Cmd {
         #[arg(long, value_name = "DIR")]
         save_png: Option<PathBuf>,
     },
+    /// Run as rollout actor `--id` of the run in `--run-dir` (started by the supervisor): play
+    /// episodes with the newest weights, send transitions to the replay server, until SIGTERM.
+    Run {
+        /// The run directory (its config.toml is used).
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Actor id (kept across restarts; selects the RNG stream and, with Ape-X, ε).
+        #[arg(long)]
+        id: u32,
+    },
     /// Benchmark the sensor against bare parry3d ray casting, the voxel filter and whole steps.
     BenchSim {
         #[command(flatten)]
@@ -126,6 +136,25 @@ fn main() -> Result<()> {
                     summary.policy, summary.scenario, summary.episodes, summary.mean_return, summary.std_return, summary.mean_final_target_points, summary.mean_final_coverage, summary.steps_per_second
                 );
             }
+        }
+        Cmd::Run { run_dir, id } => {
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                signal_hook::flag::register(sig, std::sync::Arc::clone(&stop))?;
+            }
+            let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
+            anyhow::ensure!((id as usize) < cfg.actors.count.max(id as usize + 1), "actor id {id} out of range");
+            let mut state = actor::rollout::load_state(&dir, id)?;
+            state.starts += 1;
+            let transport = replay::transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+            let mut a = actor::rollout::RolloutActor::new(&cfg, id, &transport, state)?;
+            let name = format!("actor-{id}");
+            dir.mark_ready(&name)?;
+            tracing::info!(id, episodes = a.state.episodes, "actor running");
+            let r = a.run(&dir, &stop);
+            dir.clear_ready(&name);
+            r?;
+            tracing::info!(id, episodes = a.state.episodes, "actor stopped");
         }
         Cmd::BenchSim { config, scenario, poses, rounds, json } => {
             let mut cfg = config.resolve()?;

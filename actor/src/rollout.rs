@@ -36,7 +36,7 @@ use common::metrics::CsvLog;
 use common::run::{RunDir, write_atomic};
 use common::wire::Cloud;
 use replay::client::{ActorClient, SendError, Transition as WireTransition};
-use replay::transport::Transport;
+use replay::transport::{Transport, TransportError};
 
 use crate::env::{Action, Env, Observation};
 
@@ -186,8 +186,13 @@ impl<T: Transport> RolloutActor<T> {
                     self.state.transitions += 1;
                     return Ok(true);
                 }
-                Err(SendError::Timeout(_)) if !stop.load(Ordering::Relaxed) => continue,
-                Err(SendError::Timeout(_)) => return Ok(false),
+                Err(SendError::Transport(TransportError::Timeout(_))) if !stop.load(Ordering::Relaxed) => continue,
+                Err(SendError::Transport(TransportError::Timeout(_))) => return Ok(false),
+                // A stop was requested while sending: the transport may already be going down.
+                Err(e) if stop.load(Ordering::Relaxed) => {
+                    tracing::debug!("actor {}: send during shutdown: {e}", self.id);
+                    return Ok(false);
+                }
                 Err(e) => return Err(RolloutError::Transport(e.to_string())),
             }
         }
@@ -344,6 +349,10 @@ impl<T: Transport> RolloutActor<T> {
                 stats.overflow_steps.to_string(),
             ])
             .map_err(io)?;
+        }
+        // Let the server acknowledge what was sent before the process goes away.
+        if let Err(e) = self.client.flush(std::time::Duration::from_secs(5)) {
+            tracing::warn!("actor {}: {e}", self.id);
         }
         Ok(())
     }

@@ -1,0 +1,220 @@
+//! Integration tests: distributed training end to end — replay server, learner and two actors as
+//! real processes under the supervisor, an actor killed with SIGKILL and restarted, a clean SIGTERM
+//! stop with a final checkpoint, an exact resume, and no shared memory left behind.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::config::{Config, Preset};
+
+/// A problem small enough to train 200+ updates in well under a minute on 2 cores.
+pub const TINY: &[&str] = &[
+    "sensor.width=16",
+    "sensor.height=12",
+    "cloud.max_points=64",
+    "cloud.voxel_background=0.6",
+    "cloud.voxel_target=0.4",
+    "network.features=16",
+    "network.stage_points=[64,16,4]",
+    "network.knn=8",
+    "network.transformers_per_stage=1",
+    "network.tail_hidden=16",
+    "network.atoms=11",
+    "network.v_max=60",
+    "env.episode_steps=20",
+    "rainbow.batch_size=8",
+    "rainbow.n_step=2",
+    "rainbow.target_update_every=50",
+    "rainbow.epsilon_decay_episodes=20",
+    "replay.capacity=4000",
+    "replay.min_size=64",
+    "replay.samples_per_insert=4",
+    "replay.error_buffer=1000",
+    "learner.publish_every=10",
+    "learner.log_every=10",
+    "learner.checkpoint_minutes=10",
+    "actors.weight_poll_steps=5",
+];
+
+/// Kills the child on drop (a failing test never leaves processes behind).
+struct Guard(Option<Child>);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Some(c) = self.0.as_mut() {
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            let deadline = Instant::now() + Duration::from_secs(30);
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = c.try_wait() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn supervise(args: &[String]) -> Guard {
+    let child = Command::new(crate::util::bin("supervise"))
+        .args(args)
+        .args(["--no-progress", "--ready-timeout", "120", "--stop-timeout", "60"])
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("start supervise");
+    Guard(Some(child))
+}
+
+fn last_update(run: &Path) -> u64 {
+    std::fs::read_to_string(run.join("metrics/learner.csv"))
+        .ok()
+        .and_then(|s| s.lines().last().and_then(|l| l.split(',').next()?.parse().ok()))
+        .unwrap_or(0)
+}
+
+fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if f() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    panic!("timed out after {timeout:?} waiting for {what}");
+}
+
+fn pid_of(run: &Path, name: &str) -> Option<i32> {
+    std::fs::read_to_string(run.join("ready").join(name)).ok()?.trim().parse().ok()
+}
+
+fn stop(mut g: Guard) -> std::process::ExitStatus {
+    let mut c = g.0.take().unwrap();
+    unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        if let Some(s) = c.try_wait().unwrap() {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "supervise did not stop within 120 s of SIGTERM");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn manifest(run: &Path) -> (PathBuf, serde_json::Value) {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("ckpt-"))
+        .collect();
+    dirs.sort();
+    let d = dirs.pop().expect("a checkpoint");
+    let m = serde_json::from_str(&std::fs::read_to_string(d.join("manifest.json")).unwrap()).unwrap();
+    (d, m)
+}
+
+#[test]
+fn train_kill_an_actor_stop_and_resume_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join(crate::util::unique("train"));
+    let mut args: Vec<String> = vec!["--actors".into(), "2".into(), "--run-dir".into(), run.display().to_string()];
+    for s in TINY {
+        args.push("--set".into());
+        args.push(s.to_string());
+    }
+    let g = supervise(&args);
+    wait_for("both actors ready", Duration::from_secs(120), || pid_of(&run, "actor-0").is_some() && pid_of(&run, "actor-1").is_some());
+    wait_for("100 learner updates", Duration::from_secs(240), || last_update(&run) >= 100);
+    // SIGKILL an actor: the supervisor restarts it with the same id (a new pid writes the marker).
+    let victim = pid_of(&run, "actor-1").unwrap();
+    unsafe { libc::kill(victim, libc::SIGKILL) };
+    wait_for("actor-1 restarted", Duration::from_secs(60), || pid_of(&run, "actor-1").is_some_and(|p| p != victim));
+    wait_for("200 learner updates", Duration::from_secs(240), || last_update(&run) >= 200);
+    let status = stop(g);
+    assert!(status.success(), "supervise exited with {status}");
+
+    // The final checkpoint holds ≥ 200 updates and the counters.
+    let (ckpt, m) = manifest(&run);
+    let updates = m["updates"].as_u64().unwrap();
+    assert!(updates >= 200, "final checkpoint at {updates} updates");
+    let episodes = m["state"]["episodes"].as_u64().unwrap();
+    assert!(episodes > 0, "episodes counted: {m}");
+    // Episodes were written by both actors; the restarted one continued its own numbering.
+    let eps = std::fs::read_to_string(run.join("metrics/episodes.csv")).unwrap();
+    let header = eps.lines().next().unwrap();
+    for col in ["episode", "actor", "return", "length", "collisions", "epsilon", "policy_version"] {
+        assert!(header.split(',').any(|c| c == col), "episodes.csv lacks {col}: {header}");
+    }
+    let lh = std::fs::read_to_string(run.join("metrics/learner.csv")).unwrap();
+    for col in ["update", "loss", "updates_per_second", "env_steps_per_second", "samples_per_insert"] {
+        assert!(lh.lines().next().unwrap().split(',').any(|c| c == col), "learner.csv lacks {col}");
+    }
+    assert!(std::fs::read_dir(run.join("metrics")).unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents")));
+
+    // The saved weights restore exactly into a fresh learner.
+    let (_, cfg) = common::run::RunDir::open(&run).unwrap();
+    let saved = learner::train::latest_online_weights(&run, &cfg).unwrap();
+    let store = learner::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
+    let (c, skipped) = store.load_latest(&learner::train::fingerprint(&cfg)).unwrap();
+    assert!(skipped.is_empty());
+    let mut l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    l.restore(&c).unwrap();
+    assert_eq!(l.counters.updates, updates);
+    let vars = l.online_vars().variables();
+    for (name, t) in &saved {
+        assert!(vars[name].equal(t), "{name} differs after restore");
+    }
+    assert!(ckpt.exists());
+
+    // Resume: counters continue from the checkpoint.
+    let g = supervise(&["--resume".into(), run.display().to_string(), "--actors".into(), "2".into()]);
+    wait_for("updates past the checkpoint", Duration::from_secs(240), || last_update(&run) > updates + 20);
+    let status = stop(g);
+    assert!(status.success(), "resumed supervise exited with {status}");
+    let (_, m2) = manifest(&run);
+    assert!(m2["updates"].as_u64().unwrap() > updates + 20);
+    assert!(m2["state"]["episodes"].as_u64().unwrap() >= episodes);
+    assert!(m2["state"]["policy_version"].as_u64().unwrap() > m["state"]["policy_version"].as_u64().unwrap());
+    // The first learner row after the resume continues the update count (no restart from 0).
+    let rows: Vec<u64> = std::fs::read_to_string(run.join("metrics/learner.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next()?.parse().ok())
+        .collect();
+    assert!(rows.windows(2).all(|w| w[1] > w[0]), "update column is increasing across the resume: {rows:?}");
+
+    // Nothing is left in shared memory: no iceoryx2 service of this run exists any more.
+    let prefix = dir_prefix(&run);
+    let leftover = services_with_prefix(&prefix);
+    assert!(leftover.is_empty(), "iceoryx2 services left: {leftover:?}");
+}
+
+fn services_with_prefix(prefix: &str) -> Vec<String> {
+    use iceoryx2::prelude::*;
+    use iceoryx2::service::Service as _;
+    let mut names = Vec::new();
+    ipc::Service::list(iceoryx2::config::Config::global_config(), |d| {
+        let n = d.static_details.name().to_string();
+        if n.starts_with(prefix) {
+            names.push(n);
+        }
+        CallbackProgression::Continue
+    })
+    .expect("list iceoryx2 services");
+    names
+}
+
+fn dir_prefix(run: &Path) -> String {
+    let (dir, cfg) = common::run::RunDir::open(run).unwrap();
+    dir.service_prefix(&cfg)
+}
+
+#[test]
+fn tiny_config_is_valid() {
+    let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    Config::resolve(Preset::Cpu, None, &sets).unwrap();
+}
