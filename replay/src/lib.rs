@@ -15,6 +15,18 @@
 //!   code against;
 //! - [`snapshot`]: atomic safetensors snapshots of contents, priorities, keys and counters.
 //!
+//! Starting it: in-process, [`Server::spawn`]`(&cfg, transport, snapshot_options)` (tests,
+//! single-process runs); as a process, `replay serve --run-dir DIR [--restore]`, which serves the
+//! iceoryx2 services named `<replay.service_prefix>-<run dir name>/{transitions, batch_request,
+//! batch_response, priorities, weights, acks}` (see [`common::run::RunDir::service_prefix`]) and
+//! prints `replay: ready …` once clients may connect. Clients make the same
+//! [`transport::Ipc`]`::new(&run_dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points)`.
+//!
+//! Memory: each item costs about 110 bytes (item, three trees); each distinct observation
+//! `6 · cloud.max_points` bytes (f16 points). Consecutive n-step transitions of one actor share
+//! observations, so a full table holds about `capacity · (1 + n_step / episode_steps)`
+//! observations plus 16 per actor (the reference window). Storage grows as items arrive.
+//!
 //! What it must not do: lose or corrupt data silently (every transition received is stored or
 //! counted as rejected; every stale priority update is counted), block without a deadline, or
 //! trust a message — a misbehaving actor cannot crash the server. It does not depend on libtorch.

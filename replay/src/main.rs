@@ -229,7 +229,14 @@ fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
     let metrics = replay::metrics::serve(cfg.replay.metrics_port, server.shared())?;
     common::run::write_atomic(&endpoint_path(dir.root()), format!("{}\n", metrics.addr).as_bytes())?;
     dir.mark_ready("replay")?;
-    tracing::info!(transport = %t.prefix(), metrics = %metrics.addr, capacity = cfg.replay.capacity, "replay server ready");
+    let est_gib = cfg.replay.capacity as f64 * (110.0 + 6.0 * cfg.cloud.max_points as f64) / (1u64 << 30) as f64;
+    tracing::info!(
+        transport = %t.prefix(),
+        metrics = %metrics.addr,
+        capacity = cfg.replay.capacity,
+        full_table_gib = format!("{est_gib:.2}"),
+        "replay server ready"
+    );
     println!("replay: ready services={} metrics=http://{}/metrics", t.prefix(), metrics.addr);
     while !STOP.load(Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(20));
