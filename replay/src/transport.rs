@@ -376,7 +376,7 @@ mod ipc_impl {
                     },
                 )
             } else {
-                b.backpressure_strategy(BackpressureStrategy::DiscardData).override_sample_preallocation(|v| v.min(8))
+                b.backpressure_strategy(BackpressureStrategy::DiscardData).override_sample_preallocation(|v| v.min(4))
             };
             b.create().map_err(|e| err("create publisher", name, e))
         }
