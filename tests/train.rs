@@ -218,3 +218,48 @@ fn tiny_config_is_valid() {
     let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
     Config::resolve(Preset::Cpu, None, &sets).unwrap();
 }
+
+#[test]
+fn learner_overfits_a_fixed_tiny_replay() {
+    let mut sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    sets.push("rainbow.lr=1e-3".into());
+    sets.push("network.dropout=0".into());
+    let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
+    let mut l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    // A fixed batch of 8 random transitions: clouds of 10..64 real points, fixed actions/returns.
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let (b, n) = (8usize, cfg.cloud.max_points);
+    let mut batch = common::wire::Batch { max_points: n, ..Default::default() };
+    for i in 0..b {
+        let k = rng.random_range(10..=n as u32);
+        let cloud = |rng: &mut rand_chacha::ChaCha8Rng| {
+            let mut v = vec![0f32; n * 3];
+            for x in v.iter_mut().take(k as usize * 3) {
+                *x = rng.random_range(-5.0..5.0);
+            }
+            v
+        };
+        batch.obs.extend(cloud(&mut rng));
+        batch.next_obs.extend(cloud(&mut rng));
+        batch.obs_num_points.push(k);
+        batch.next_num_points.push(k);
+        batch.keys.push(common::wire::ItemKey { generation: i as u64, slot: i as u32, _pad: 0 });
+        batch.weights.push(1.0);
+        batch.probabilities.push(1.0 / b as f32);
+        batch.actions.push((i % 6) as u32);
+        batch.returns.push(6.0 * i as f32); // exact atoms (Δz = 6): one-hot targets, zero entropy floor
+        batch.discounts.push(0.0);
+        batch.dones.push(true);
+        batch.policy_versions.push(0);
+        batch.actor_ids.push(0);
+    }
+    let losses: Vec<f64> = (0..300).map(|_| l.update(&batch).unwrap().loss).collect();
+    let first: f64 = losses[..20].iter().sum::<f64>() / 20.0;
+    let last: f64 = losses[280..].iter().sum::<f64>() / 20.0;
+    assert!(last < first * 0.3, "loss {first:.4} -> {last:.4}");
+    // It falls steadily: each 50-update window's mean is below the previous one's.
+    let means: Vec<f64> = losses.chunks(50).map(|c| c.iter().sum::<f64>() / c.len() as f64).collect();
+    assert!(means.windows(2).all(|w| w[1] < w[0]), "window means {means:?}");
+    assert_eq!(l.counters.updates, 300);
+}
