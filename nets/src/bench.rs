@@ -127,15 +127,30 @@ pub fn time_net(preset: &str, cfg: &NetworkConfig, name: NetworkName, batch: i64
     Ok(NetTiming { preset: preset.into(), net: name.to_string(), batch, params: param_count(&vs).params, forward_s, forward_backward_s, reps })
 }
 
-/// Times FPS (on positions) against CSS (on `features`-long features) for `from → to` points.
+/// Times FPS (on positions) against CSS (on `features`-long features, both the linear-time form the
+/// network uses and the pairwise form) for `from → to` points; medians of `reps` interleaved runs.
 pub fn time_sampling(from: i64, to: i64, features: i64, batch: i64, reps: usize) -> Result<SamplingTiming, NetError> {
     let pts = Tensor::randn([batch, from, 3], (Kind::Float, Device::Cpu));
     let feats = Tensor::randn([batch, from, features], (Kind::Float, Device::Cpu));
     let mask = Tensor::ones([batch, from], (Kind::Float, Device::Cpu));
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let fps_s = time(reps, || ops::fps(&pts, &mask, to, &mut rng).map(|_| ()))?;
-    let css_s = time(reps, || ops::css(&feats, &mask, to).map(|_| ()))?;
-    let css_pairwise_s = time(reps, || ops::css_pairwise(&feats, &mask, to).map(|_| ()))?;
+    // Interleaved repetitions, so that load from other processes hits the three methods alike.
+    let (mut f, mut c, mut cp) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..=reps {
+        let t = Instant::now();
+        ops::fps(&pts, &mask, to, &mut rng)?;
+        let t1 = Instant::now();
+        ops::css(&feats, &mask, to)?;
+        let t2 = Instant::now();
+        ops::css_pairwise(&feats, &mask, to)?;
+        let t3 = Instant::now();
+        if r > 0 {
+            f.push((t1 - t).as_secs_f64());
+            c.push((t2 - t1).as_secs_f64());
+            cp.push((t3 - t2).as_secs_f64());
+        }
+    }
+    let (fps_s, css_s, css_pairwise_s) = (median(f), median(c), median(cp));
     Ok(SamplingTiming {
         from,
         to,
@@ -183,7 +198,7 @@ pub fn run(reps: usize, paper_reps: usize, paper: bool, only: &[NetworkName], mu
     }
     let mut sampling = Vec::new();
     for (from, to) in [(1620, 400), (400, 100)] {
-        let s = time_sampling(from, to, 256, 16, reps.max(3))?;
+        let s = time_sampling(from, to, 256, 16, reps.max(20))?;
         progress(format!(
             "sampling {from}->{to} (256 features, batch 16): FPS {:.2} ms, CSS {:.2} ms (pairwise {:.2} ms), CSS/FPS time {:.3} (pairwise {:.3})",
             s.fps_s * 1e3,

@@ -113,7 +113,8 @@ impl SnLinear {
             });
         }
         let sigma = self.u.dot(&self.weight.mv(&self.v));
-        x.matmul(&(&self.weight / sigma).tr()) + &self.bias
+        // (x·Wᵀ)/σ rather than x·(W/σ)ᵀ: the same value and gradient without a copy of W.
+        x.matmul(&self.weight.tr()) / sigma + &self.bias
     }
 }
 
