@@ -47,6 +47,10 @@ pub struct NetTiming {
     pub forward_s: f64,
     /// Median seconds of a train-mode forward + backward.
     pub forward_backward_s: f64,
+    /// Fastest eval-mode forward (less sensitive to load from other processes than the median).
+    pub forward_min_s: f64,
+    /// Fastest forward + backward.
+    pub forward_backward_min_s: f64,
     /// Repetitions measured (after one warm-up).
     pub reps: usize,
 }
@@ -72,6 +76,12 @@ pub struct SamplingTiming {
     pub css_over_fps_time: f64,
     /// `css_pairwise_s / fps_s`.
     pub css_pairwise_over_fps_time: f64,
+    /// Fastest FPS run.
+    pub fps_min_s: f64,
+    /// Fastest CSS run.
+    pub css_min_s: f64,
+    /// Fastest pairwise CSS run.
+    pub css_pairwise_min_s: f64,
 }
 
 /// Everything `learner bench-net` prints.
@@ -90,7 +100,12 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn time<F: FnMut() -> Result<(), NetError>>(reps: usize, mut f: F) -> Result<f64, NetError> {
+fn min(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::INFINITY, f64::min)
+}
+
+/// `(median, minimum)` seconds of `reps` runs after one warm-up.
+fn time<F: FnMut() -> Result<(), NetError>>(reps: usize, mut f: F) -> Result<(f64, f64), NetError> {
     f()?;
     let mut ts = Vec::with_capacity(reps);
     for _ in 0..reps {
@@ -98,7 +113,7 @@ fn time<F: FnMut() -> Result<(), NetError>>(reps: usize, mut f: F) -> Result<f64
         f()?;
         ts.push(t.elapsed().as_secs_f64());
     }
-    Ok(median(ts))
+    Ok((median(ts.clone()), min(&ts)))
 }
 
 /// Times forward and forward+backward of `name` with `cfg`'s sizes at `batch` (random clouds, 3/4 real).
@@ -108,11 +123,11 @@ pub fn time_net(preset: &str, cfg: &NetworkConfig, name: NetworkName, batch: i64
     let n = net.points();
     let pts = Tensor::randn([batch, n, 3], (Kind::Float, Device::Cpu));
     let input = Input::from_counts(pts, &vec![(3 * n / 4).max(1); batch as usize])?;
-    let forward_s = time(reps, || {
+    let (forward_s, forward_min_s) = time(reps, || {
         tch::no_grad(|| net.forward_t(&input, false))?;
         Ok(())
     })?;
-    let forward_backward_s = time(reps, || {
+    let (forward_backward_s, forward_backward_min_s) = time(reps, || {
         let out = net.forward_rl(&input, true)?;
         let loss = out.log_probs.mean(Kind::Float).neg() + out.q.mean(Kind::Float) * 1e-3;
         loss.f_backward()?;
@@ -124,7 +139,17 @@ pub fn time_net(preset: &str, cfg: &NetworkConfig, name: NetworkName, batch: i64
         });
         Ok(())
     })?;
-    Ok(NetTiming { preset: preset.into(), net: name.to_string(), batch, params: param_count(&vs).params, forward_s, forward_backward_s, reps })
+    Ok(NetTiming {
+        preset: preset.into(),
+        net: name.to_string(),
+        batch,
+        params: param_count(&vs).params,
+        forward_s,
+        forward_backward_s,
+        forward_min_s,
+        forward_backward_min_s,
+        reps,
+    })
 }
 
 /// Times FPS (on positions) against CSS (on `features`-long features, both the linear-time form the
@@ -150,6 +175,7 @@ pub fn time_sampling(from: i64, to: i64, features: i64, batch: i64, reps: usize)
             cp.push((t3 - t2).as_secs_f64());
         }
     }
+    let (fps_min_s, css_min_s, css_pairwise_min_s) = (min(&f), min(&c), min(&cp));
     let (fps_s, css_s, css_pairwise_s) = (median(f), median(c), median(cp));
     Ok(SamplingTiming {
         from,
@@ -161,6 +187,9 @@ pub fn time_sampling(from: i64, to: i64, features: i64, batch: i64, reps: usize)
         css_pairwise_s,
         css_over_fps_time: css_s / fps_s,
         css_pairwise_over_fps_time: css_pairwise_s / fps_s,
+        fps_min_s,
+        css_min_s,
+        css_pairwise_min_s,
     })
 }
 
@@ -182,15 +211,25 @@ pub fn run(reps: usize, paper_reps: usize, paper: bool, only: &[NetworkName], mu
         presets.push((Preset::Paper, paper_reps.max(1)));
     }
     let mut nets = Vec::new();
-    progress(format!("{:<6} {:<15} {:>5} {:>12} {:>11} {:>12}", "preset", "net", "batch", "params", "forward ms", "fwd+bwd ms"));
+    progress(format!(
+        "{:<6} {:<15} {:>5} {:>12} {:>11} {:>12} {:>11} {:>12}",
+        "preset", "net", "batch", "params", "forward ms", "fwd+bwd ms", "fwd min ms", "f+b min ms"
+    ));
     for (preset, reps) in presets {
         let cfg = Config::preset(preset).network;
         for name in rl_variants().into_iter().filter(|n| only.is_empty() || only.contains(n)) {
             for batch in [16, 1] {
                 let t = time_net(preset.name(), &cfg, name, batch, reps)?;
                 progress(format!(
-                    "{:<6} {:<15} {:>5} {:>12} {:>11.2} {:>12.2}",
-                    t.preset, t.net, t.batch, t.params, t.forward_s * 1e3, t.forward_backward_s * 1e3
+                    "{:<6} {:<15} {:>5} {:>12} {:>11.2} {:>12.2} {:>11.2} {:>12.2}",
+                    t.preset,
+                    t.net,
+                    t.batch,
+                    t.params,
+                    t.forward_s * 1e3,
+                    t.forward_backward_s * 1e3,
+                    t.forward_min_s * 1e3,
+                    t.forward_backward_min_s * 1e3
                 ));
                 nets.push(t);
             }
@@ -200,10 +239,13 @@ pub fn run(reps: usize, paper_reps: usize, paper: bool, only: &[NetworkName], mu
     for (from, to) in [(1620, 400), (400, 100)] {
         let s = time_sampling(from, to, 256, 16, reps.max(20))?;
         progress(format!(
-            "sampling {from}->{to} (256 features, batch 16): FPS {:.2} ms, CSS {:.2} ms (pairwise {:.2} ms), CSS/FPS time {:.3} (pairwise {:.3})",
+            "sampling {from}->{to} (256 features, batch 16), median (min): FPS {:.2} ({:.2}) ms, CSS {:.2} ({:.2}) ms, pairwise CSS {:.2} ({:.2}) ms; CSS/FPS time {:.3}, pairwise CSS/FPS {:.3}",
             s.fps_s * 1e3,
+            s.fps_min_s * 1e3,
             s.css_s * 1e3,
+            s.css_min_s * 1e3,
             s.css_pairwise_s * 1e3,
+            s.css_pairwise_min_s * 1e3,
             s.css_over_fps_time,
             s.css_pairwise_over_fps_time
         ));
