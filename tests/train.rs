@@ -128,6 +128,17 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     let g = supervise(&args);
     wait_for("both actors ready", Duration::from_secs(120), || pid_of(&run, "actor-0").is_some() && pid_of(&run, "actor-1").is_some());
     wait_for("100 learner updates", Duration::from_secs(240), || last_update(&run) >= 100);
+    // Weight sync is visible in `replay stats`: both actors act with recent versions.
+    let out = Command::new(crate::util::bin("replay")).args(["stats", "--json", "--run-dir"]).arg(&run).output().unwrap();
+    assert!(out.status.success(), "replay stats: {}", String::from_utf8_lossy(&out.stderr));
+    let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(stats["policy_version"].as_u64().unwrap() > 1, "{stats}");
+    for id in ["0", "1"] {
+        let a = &stats["actors"][id];
+        assert!(a["inserts"].as_u64().unwrap() > 0, "actor {id}: {a}");
+        assert!(a["policy_version"].as_u64().unwrap() > 0, "actor {id} never took weights: {a}");
+        assert!(a["policy_version_lag"].as_u64().unwrap() <= replay::stats::STALE_VERSIONS, "actor {id}: {a}");
+    }
     // SIGKILL an actor: the supervisor restarts it with the same id (a new pid writes the marker).
     let victim = pid_of(&run, "actor-1").unwrap();
     unsafe { libc::kill(victim, libc::SIGKILL) };

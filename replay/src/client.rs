@@ -100,6 +100,7 @@ pub struct ActorClient<T: Transport> {
     deadline: Duration,
     weights_version: Option<u64>,
     acked: u64,
+    max_in_flight: u64,
 }
 
 /// Why [`ActorClient::flush`] failed.
@@ -170,6 +171,7 @@ impl<T: Transport> ActorClient<T> {
             deadline: Duration::from_millis(cfg.replay.deadline_ms),
             weights_version: None,
             acked: 0,
+            max_in_flight: cfg.replay.max_in_flight as u64,
         })
     }
 
@@ -224,6 +226,17 @@ impl<T: Transport> ActorClient<T> {
         );
         if let Some(f) = tweak {
             f(&mut h);
+        }
+        // Wait, within the deadline, until fewer than `replay.max_in_flight` transitions are
+        // unacknowledged: actors then take turns when the rate limiter holds inserts back.
+        if self.max_in_flight > 0 && self.seq - self.acked >= self.max_in_flight {
+            let start = Instant::now();
+            while self.seq - self.acked()? >= self.max_in_flight {
+                if start.elapsed() >= self.deadline {
+                    return Err(SendError::Transport(TransportError::Timeout(self.deadline)));
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
         }
         let ks: Vec<u32> = inline.iter().map(|(_, c)| c.num_points).collect();
         let len = wire::transition_len(&ks);

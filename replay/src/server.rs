@@ -136,6 +136,8 @@ impl Core {
                             restarts: a.restarts,
                             last_seen_s_ago: now.saturating_sub(a.last_seen_ms) as f64 / 1000.0,
                             received_this_incarnation: a.received_this_incarnation,
+                            policy_version: a.policy_version,
+                            policy_version_lag: t.known_version().saturating_sub(a.policy_version),
                         },
                     )
                 })
@@ -278,23 +280,51 @@ fn respond(end: &mut dyn ServerEnd, id: u64, status: BatchStatus, batch: &wire::
 }
 
 /// Takes one transition, if any, and stores or rejects it.
-fn pump_one<E: ServerEnd>(core: &mut Core, end: &mut E) -> Result<bool, ServerError> {
-    let mut deferred: Option<Vec<u8>> = None;
-    let got = end.recv_transition(&mut |m| {
-        if core.table.unknown_version(m).is_some() {
-            deferred = Some(m.to_vec()); // rare: look at the newest weights first
-        } else {
-            let _ = core.insert(m);
-        }
-    })?;
-    if let Some(m) = deferred {
-        // The weights may have been published after this round's look: refresh, then judge.
+/// Inserts one received message; one from an unknown (newer) policy version is judged again after
+/// a look at the newest weights, which may have been published after this round's look.
+fn insert_message<E: ServerEnd>(core: &mut Core, end: &mut E, m: &[u8]) -> Result<(), ServerError> {
+    if core.table.unknown_version(m).is_some() {
         if let Some(v) = end.newest_weights_version()? {
             core.table.set_known_version(v);
         }
-        let _ = core.insert(&m);
     }
-    Ok(got)
+    let _ = core.insert(m);
+    Ok(())
+}
+
+/// Transitions received but not yet inserted, one queue per actor, served round-robin.
+///
+/// iceoryx2's subscriber serves its publishers in a fixed order, so while the rate limiter holds
+/// inserts back, taking messages straight from it would let the first-connected actor fill the
+/// table and starve the others. The server therefore drains the transport into these queues and
+/// inserts from them in turn. They stay small because each actor keeps at most
+/// `replay.max_in_flight` transitions unacknowledged (acknowledged = inserted or rejected); the
+/// `cap` bounds them against a client that ignores its window.
+#[derive(Debug, Default)]
+struct Inbox {
+    queues: std::collections::BTreeMap<u32, std::collections::VecDeque<Vec<u8>>>,
+    len: usize,
+    next_actor: u32,
+}
+
+impl Inbox {
+    fn push(&mut self, actor: u32, m: Vec<u8>) {
+        self.queues.entry(actor).or_default().push_back(m);
+        self.len += 1;
+    }
+    /// The next message in round-robin order over actors.
+    fn pop(&mut self) -> Option<Vec<u8>> {
+        let actor = self
+            .queues
+            .range(self.next_actor..)
+            .chain(self.queues.range(..self.next_actor))
+            .find(|(_, q)| !q.is_empty())
+            .map(|(&a, _)| a)?;
+        let m = self.queues.get_mut(&actor)?.pop_front()?;
+        self.len -= 1;
+        self.next_actor = actor.wrapping_add(1);
+        Some(m)
+    }
 }
 
 /// Serves until `shared` is told to stop; returns the core.
@@ -317,6 +347,7 @@ pub fn serve<E: ServerEnd>(
     let mut spins = 0u32;
     let mut acks_dirty = false;
     let mut last_acks = Instant::now();
+    let mut inbox = Inbox::default();
     while !shared.stop.load(Ordering::SeqCst) {
         let mut busy = false;
         let now = Instant::now();
@@ -380,19 +411,29 @@ pub fn serve<E: ServerEnd>(
                 core.sample_blocked_s += dt;
             }
         }
-        // Transitions.
+        // Transitions: drain the transport into per-actor queues, then insert round-robin.
+        let cap = (cfg.replay.queue_depth as usize * 4).max(1024);
+        while inbox.len < cap {
+            let mut msg = None;
+            if !end.recv_transition(&mut |m| msg = Some(m.to_vec()))? {
+                break;
+            }
+            let m = msg.expect("received");
+            match wire::decode_transition(&m) {
+                Ok((h, _)) => inbox.push(h.actor_id, m),
+                // Undecodable: rejected and counted now (no rate limit applies to a rejection).
+                Err(_) => insert_message(&mut core, &mut end, &m)?,
+            }
+            busy = true;
+        }
         let mut inserted = 0;
-        while inserted < 256 {
+        while inserted < 256 && inbox.len > 0 {
             if !core.limiter.can_insert(1) {
-                if end.has_transition() {
-                    core.insert_blocked_s += dt;
-                }
+                core.insert_blocked_s += dt;
                 break;
             }
-            let got = pump_one(&mut core, &mut end)?;
-            if !got {
-                break;
-            }
+            let m = inbox.pop().expect("inbox not empty");
+            insert_message(&mut core, &mut end, &m)?;
             inserted += 1;
             busy = true;
             acks_dirty = true;
@@ -441,7 +482,16 @@ pub fn serve<E: ServerEnd>(
     }
     // Drain what actors already delivered (shutdown ignores the rate limiter: nothing is lost).
     let drain_until = Instant::now() + deadline;
-    while Instant::now() < drain_until && pump_one(&mut core, &mut end)? {}
+    while let Some(m) = inbox.pop() {
+        insert_message(&mut core, &mut end, &m)?;
+    }
+    while Instant::now() < drain_until {
+        let mut msg = None;
+        if !end.recv_transition(&mut |m| msg = Some(m.to_vec()))? {
+            break;
+        }
+        insert_message(&mut core, &mut end, &msg.expect("received"))?;
+    }
     end.publish_acks(&wire::encode_acks(&core.table.acks()))?;
     while Instant::now() < drain_until
         && end.recv_priorities(&mut |m| {

@@ -5,6 +5,11 @@ use std::fmt::Write;
 
 use serde::{Deserialize, Serialize};
 
+/// A per-actor policy-version lag above this many versions is flagged `STALE WEIGHTS` by
+/// `replay stats` (actors take new weights every `actors.weight_poll_steps` steps, so a healthy
+/// lag stays within a few versions).
+pub const STALE_VERSIONS: u64 = 20;
+
 /// Per-actor view.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ActorStats {
@@ -22,6 +27,13 @@ pub struct ActorStats {
     pub last_seen_s_ago: f64,
     /// Messages received from the current incarnation.
     pub received_this_incarnation: u64,
+    /// Policy version of the actor's newest stored transition.
+    #[serde(default)]
+    pub policy_version: u64,
+    /// Newest published version minus `policy_version`: an actor whose weight sync silently
+    /// failed shows a lag that keeps growing.
+    #[serde(default)]
+    pub policy_version_lag: u64,
 }
 
 /// One stats snapshot (what `replay stats --json` prints).
@@ -109,8 +121,16 @@ impl Stats {
         for (id, a) in &self.actors {
             let _ = writeln!(
                 s,
-                "  actor {id:<4} inserts {:<9} rejected {:<6} gaps {} (missing {}) restarts {} last seen {:.1} s ago",
-                a.inserts, a.rejected, a.gaps, a.missing, a.restarts, a.last_seen_s_ago
+                "  actor {id:<4} inserts {:<9} rejected {:<6} gaps {} (missing {}) restarts {} last seen {:.1} s ago, policy v{} (lag {}){}",
+                a.inserts,
+                a.rejected,
+                a.gaps,
+                a.missing,
+                a.restarts,
+                a.last_seen_s_ago,
+                a.policy_version,
+                a.policy_version_lag,
+                if a.policy_version_lag > STALE_VERSIONS { "  STALE WEIGHTS" } else { "" }
             );
         }
         if let Some(p) = &self.last_snapshot {
@@ -150,6 +170,10 @@ impl Stats {
         let _ = writeln!(s, "# HELP pointseek_replay_actor_inserts Inserts per actor\n# TYPE pointseek_replay_actor_inserts counter");
         for (id, a) in &self.actors {
             let _ = writeln!(s, "pointseek_replay_actor_inserts{{actor=\"{id}\"}} {}", a.inserts);
+        }
+        let _ = writeln!(s, "# HELP pointseek_replay_actor_policy_version_lag Newest published policy version minus the actor's newest stored one\n# TYPE pointseek_replay_actor_policy_version_lag gauge");
+        for (id, a) in &self.actors {
+            let _ = writeln!(s, "pointseek_replay_actor_policy_version_lag{{actor=\"{id}\"}} {}", a.policy_version_lag);
         }
         let _ = writeln!(s, "# HELP pointseek_replay_actor_last_seen_seconds Seconds since the actor's last message\n# TYPE pointseek_replay_actor_last_seen_seconds gauge");
         for (id, a) in &self.actors {

@@ -255,6 +255,10 @@ pub struct ActorCounters {
     pub incarnation: u64,
     /// Messages received on the current incarnation (stored or rejected).
     pub received_this_incarnation: u64,
+    /// Policy version of the actor's newest stored transition (an actor stuck on an old version
+    /// shows here as a growing lag behind the newest published version).
+    #[serde(default)]
+    pub policy_version: u64,
 }
 
 /// Counters of the table (persisted in snapshots).
@@ -494,7 +498,9 @@ impl Table {
             actor_id: actor,
             priority,
         };
-        self.counters.actors.get_mut(&actor).expect("actor").inserts += 1;
+        let a = self.counters.actors.get_mut(&actor).expect("actor");
+        a.inserts += 1;
+        a.policy_version = h.policy_version;
         Ok(self.put(item))
     }
 

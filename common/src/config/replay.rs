@@ -48,6 +48,11 @@ pub struct ReplayConfig {
     pub max_batch_size: u32,
     /// Messages buffered per transport queue (iceoryx2 subscriber buffer) before senders block.
     pub queue_depth: u32,
+    /// Transitions an actor may have sent but not yet seen acknowledged before its next send
+    /// waits. The server drains its publishers in a fixed order, so without this window one actor
+    /// could fill the table while the rate limiter holds the others back; with it, actors take
+    /// turns in chunks of at most this many transitions. 0 disables the window.
+    pub max_in_flight: u32,
 }
 
 impl ReplayConfig {
@@ -71,6 +76,7 @@ impl ReplayConfig {
             max_abs_coord: 32.0,
             max_batch_size: 1024,
             queue_depth: 256,
+            max_in_flight: 32,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
@@ -86,6 +92,11 @@ impl ReplayConfig {
         c.within("replay.max_abs_coord", self.max_abs_coord as f64, 0.001, 32.0);
         c.at_least("replay.max_batch_size", self.max_batch_size as u64, 1);
         c.within("replay.queue_depth", self.queue_depth as f64, 2.0, 65536.0);
+        c.check(
+            self.max_in_flight <= self.queue_depth,
+            "replay.max_in_flight",
+            format!("must be <= replay.queue_depth = {}, got {}", self.queue_depth, self.max_in_flight),
+        );
         // The ratio band must fit a whole batch, or neither side could ever proceed.
         c.check(
             self.samples_per_insert == 0.0
