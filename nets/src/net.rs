@@ -346,9 +346,8 @@ impl Network {
         let dec = p / "decoder";
         let mut stages = Vec::new();
         let mut decoder = Vec::new();
-        // Point count of each encoder level: levels[0] = input.
-        let out_points;
-        match name.core {
+        // Points of the core's output.
+        let out_points = match name.core {
             Core::EncDec => {
                 stages.push(EncoderStage::new(&(&enc / "stage0"), u, Sampling::All, n, k, false));
                 for (s, &m) in sp.iter().enumerate().skip(1) {
@@ -358,7 +357,7 @@ impl Network {
                 for b in (1..=bs).rev() {
                     decoder.push(DecoderStage::new(&(&dec / format!("stage{b}")), u, t, true, cfg.dropout));
                 }
-                out_points = n;
+                n
             }
             Core::Classif => {
                 for (s, &m) in sp.iter().enumerate().skip(1) {
@@ -366,16 +365,16 @@ impl Network {
                 }
                 let bs = stages.len();
                 decoder.push(DecoderStage::new(&(&dec / format!("stage{bs}")), u, t, false, cfg.dropout));
-                out_points = *sp.last().expect("non-empty");
+                *sp.last().expect("non-empty")
             }
             Core::Segm => {
                 for s in 0..2 {
                     stages.push(EncoderStage::new(&(&enc / format!("stage{s}")), u, Sampling::All, n, k, true));
                 }
                 decoder.push(DecoderStage::new(&(&dec / "stage1"), u, t, true, cfg.dropout));
-                out_points = n;
+                n
             }
-        }
+        };
         let tp = p / "tail";
         let tail = match name.tail {
             Tail::Rl => {

@@ -227,7 +227,7 @@ impl NetworkConfig {
     }
     pub(super) fn check(&self, c: &mut Checker) {
         c.at_least("network.features", self.features as u64, 2);
-        c.check(self.features % 2 == 0, "network.features", format!("must be even (features are halved after concatenation), got {}", self.features));
+        c.check(self.features.is_multiple_of(2), "network.features", format!("must be even (features are halved after concatenation), got {}", self.features));
         c.check(!self.stage_points.is_empty(), "network.stage_points", "must list at least v0");
         c.at_least("network.knn", self.knn as u64, 1);
         for (b, w) in self.stage_points.windows(2).enumerate() {
