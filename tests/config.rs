@@ -69,13 +69,13 @@ fn file_overrides_preset_and_set_overrides_file() {
     let cfg = set(&[
         "network.name=segm-rl",
         "rainbow.loss=l2",
-        "network.stage_points=[512, 256, 64]",
+        "network.stage_points=[256, 128, 64]",
         "sensor.fov_v_deg=45",
         "run.name=abc",
     ])
     .unwrap();
     assert_eq!(cfg.network.name.to_string(), "segm-rl");
-    assert_eq!(cfg.network.stage_points, vec![512, 256, 64]);
+    assert_eq!(cfg.network.stage_points, vec![256, 128, 64]);
     assert_eq!(cfg.sensor.fov_v_deg, Some(45.0));
     assert_eq!(cfg.run.name, "abc");
 }
@@ -136,7 +136,7 @@ fn every_range_rule_rejects_and_names_its_field() {
         (&["env.episode_steps=0"], "env.episode_steps"),
         (&["network.features=3"], "network.features"),
         (&["network.stage_points=[]"], "network.stage_points"),
-        (&["network.stage_points=[512, 600, 32]"], "network.stage_points"),
+        (&["network.stage_points=[256, 300, 16]"], "network.stage_points"),
         (&["cloud.max_points=600"], "network.stage_points"),
         (&["network.knn=2"], "network.knn"),
         (&["network.transformers_per_stage=0"], "network.transformers_per_stage"),

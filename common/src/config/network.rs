@@ -201,15 +201,16 @@ impl NetworkConfig {
         } else {
             NetworkConfig {
                 name,
-                // cpu preset (2-core CPU): the point count is fixed by cloud.max_points = 512, and
-                // E0's K-NN and D1's attention over all 512 points dominate, so features, K and
-                // transformers are cut: 32 features, K = 4 (K·v_1 = 512 = v_0, the smallest K that
-                // keeps every point represented), one transformer per decoder stage. Measured with
-                // `learner bench-net` on the shared 2-core dev machine under load ≈ 5: batch 32
-                // forward ≈ 0.1 s, forward+backward ≈ 0.27 s; ~2.1 M parameters, almost all in the
-                // tail's first layers (2 · 512·32 · 64).
+                // cpu preset (2-core CPU): the point count is cloud.max_points = 256, and E0's
+                // K-NN and D1's attention over all points dominate, so features, K and
+                // transformers are cut: 32 features, K = 4 (K·v_1 = 256 = v_0, the smallest K that
+                // keeps every point represented), one transformer per decoder stage, the paper's
+                // ratio 0.25 between stages (256 → 64 → 16). At 512 points `learner bench-net`
+                // measured batch-16 forward+backward ≈ 145–240 ms on the shared 2-core machine;
+                // 256 points about halves it. ~1 M parameters, almost all in the tail's first
+                // layers (2 · 256·32 · 64).
                 features: 32,
-                stage_points: vec![512, 128, 32],
+                stage_points: vec![256, 64, 16],
                 knn: 4,
                 transformers_per_stage: 1,
                 tail_hidden: 64,

@@ -123,18 +123,19 @@ pub struct CloudConfig {
     /// exactly, so V_max should be re-derived from the returns of the setting used.
     ///
     /// cpu: 1.0. Background points only pay for exploration (weight 0.25 in eq. 1); at 1 cell the
-    /// fully seen three-room scene (floor and walls) has ~300 background voxels, so a whole
-    /// episode's cloud stays under the cpu preset's 512-point cap while floor voxels still measure
-    /// the explored area cell by cell.
+    /// fully seen three-room scene (floor and walls) has ~300 background voxels, and floor voxels
+    /// still measure the explored area cell by cell.
     pub voxel_background: f32,
     /// Voxel leaf size for target points, in cells (paper: 0.24).
     ///
     /// cpu: 0.4, which puts ~220 voxels on the three pyramids' side faces: enough that
-    /// scanning a pyramid from each side is rewarded separately, few enough to fit the cap.
+    /// scanning a pyramid from each side is rewarded separately.
     pub voxel_target: f32,
-    /// Points given to the network, zero-padded up to exactly this many (paper: 1620; cpu: 512,
-    /// which must equal `network.stage_points[0]`). The cpu preset's voxel sizes are chosen so that
-    /// a complete scan of the three-room scene stays near this size, so the cap rarely bites.
+    /// Points given to the network, zero-padded up to exactly this many (paper: 1620; cpu: 256;
+    /// must equal `network.stage_points[0]`). cpu: a greedy episode ends with ~360 points and a
+    /// random one with ~180, so late in good episodes the network sees the 256 points nearest to
+    /// the agent (`overflow = "keep-nearest"`); the reward still counts the whole cloud. 256 rather
+    /// than 512 halves the network's cost, which is what bounds training speed on 2 cores.
     pub max_points: usize,
     /// What happens past `max_points`.
     pub overflow: OverflowPolicy,
@@ -145,7 +146,7 @@ impl CloudConfig {
         if paper {
             CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
         } else {
-            CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 512, overflow: OverflowPolicy::KeepNearest }
+            CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 256, overflow: OverflowPolicy::KeepNearest }
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
