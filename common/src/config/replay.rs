@@ -60,7 +60,9 @@ impl ReplayConfig {
         ReplayConfig {
             capacity: if paper { 1_200_000 } else { 50_000 },
             min_size: if paper { 20_000 } else { 1_000 },
-            samples_per_insert: if paper { 16.0 } else { 8.0 },
+            // cpu: each transition is sampled 4 times on average; the learner (≈ 7–10 batch-16
+            // updates/s on 2 shared cores) then lets the actors insert ≈ 30–40 transitions/s.
+            samples_per_insert: if paper { 16.0 } else { 4.0 },
             error_buffer: if paper { 2_000.0 } else { 1_000.0 },
             prioritized: true,
             priority_exponent: 0.5,
