@@ -138,10 +138,7 @@ fn main() -> Result<()> {
             }
         }
         Cmd::Run { run_dir, id } => {
-            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-                signal_hook::flag::register(sig, std::sync::Arc::clone(&stop))?;
-            }
+            let stop = common::run::stop_flag()?;
             let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
             anyhow::ensure!((id as usize) < cfg.actors.count.max(id as usize + 1), "actor id {id} out of range");
             let mut state = actor::rollout::load_state(&dir, id)?;

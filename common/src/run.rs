@@ -141,6 +141,16 @@ impl RunDir {
     }
 }
 
+/// A flag set by SIGINT or SIGTERM: every process of a run polls it and stops cleanly (final
+/// checkpoint, snapshot, flushed transitions) instead of dying mid-write.
+pub fn stop_flag() -> io::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, std::sync::Arc::clone(&stop))?;
+    }
+    Ok(stop)
+}
+
 /// Progress of all actors of a run, summed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct ActorTotals {

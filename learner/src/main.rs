@@ -118,10 +118,7 @@ fn main() -> Result<()> {
             }
         }
         Cmd::Train { run_dir, resume, max_updates } => {
-            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-                signal_hook::flag::register(sig, std::sync::Arc::clone(&stop))?;
-            }
+            let stop = common::run::stop_flag()?;
             let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
             let mut learner = learner::train::open(&dir, &cfg, resume)?;
             let transport = replay::transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);

@@ -127,10 +127,7 @@ pub struct Supervisor {
 impl Supervisor {
     /// Creates (or opens, on resume) the run directory and starts every process.
     pub fn start(opts: Options) -> Result<Supervisor, LaunchError> {
-        let stop = Arc::new(AtomicBool::new(false));
-        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register(sig, Arc::clone(&stop)).expect("register signal handler");
-        }
+        let stop = common::run::stop_flag().expect("register SIGINT/SIGTERM handlers");
         let (dir, cfg, resuming) = match &opts.resume {
             Some(root) => {
                 let (dir, cfg) = RunDir::open(root)?;
