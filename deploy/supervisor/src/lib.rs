@@ -173,6 +173,9 @@ impl Supervisor {
             started: Instant::now(),
         };
         tracing::info!("run directory: {run_dir}");
+        eprintln!("run directory: {run_dir}");
+        eprintln!("watch it with: target/release/replay stats --run-dir {run_dir} --watch");
+        eprintln!("               tensorboard --logdir {run_dir}/metrics   (or target/release/plot --run-dir {run_dir})");
         let mut replay_args = vec!["serve".to_string(), "--run-dir".into(), run_dir.clone()];
         let mut learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
         if resuming {
