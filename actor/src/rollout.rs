@@ -116,6 +116,11 @@ pub fn apex_epsilon(i: u32, n: usize) -> f32 {
     0.4f64.powf(1.0 + 7.0 * i as f64 / (n - 1) as f64) as f32
 }
 
+/// `first + γ·r_1 + γ²·r_2 + …` over the rewards still pending after `first`.
+fn discounted(first: f32, rest: &VecDeque<Pending>, gamma: f32) -> f32 {
+    std::iter::once(first).chain(rest.iter().map(|q| q.reward)).enumerate().map(|(k, r)| gamma.powi(k as i32) * r).sum()
+}
+
 struct Pending {
     obs: Cloud,
     action: u32,
@@ -275,11 +280,7 @@ impl<T: Transport> RolloutActor<T> {
             cur = cloud(&obs);
             if pending.len() == n_step && !t.episode_over {
                 let p = pending.pop_front().expect("n pending");
-                let r: f32 = std::iter::once(p.reward)
-                    .chain(pending.iter().map(|q| q.reward))
-                    .enumerate()
-                    .map(|(k, r)| gamma.powi(k as i32) * r)
-                    .sum();
+                let r = discounted(p.reward, &pending, gamma);
                 let wt = WireTransition {
                     obs: &p.obs,
                     next_obs: &cur,
@@ -297,11 +298,7 @@ impl<T: Transport> RolloutActor<T> {
             if t.episode_over {
                 // Flush with the shorter horizons; terminal unless the time limit ended it.
                 while let Some(p) = pending.pop_front() {
-                    let r: f32 = std::iter::once(p.reward)
-                        .chain(pending.iter().map(|q| q.reward))
-                        .enumerate()
-                        .map(|(k, r)| gamma.powi(k as i32) * r)
-                        .sum();
+                    let r = discounted(p.reward, &pending, gamma);
                     let k = pending.len() + 1;
                     let wt = WireTransition {
                         obs: &p.obs,
@@ -370,5 +367,24 @@ pub fn load_state(dir: &RunDir, id: u32) -> Result<ActorState, RolloutError> {
         Ok(s) => serde_json::from_str(&s).map_err(|e| RolloutError::Io(format!("{}: {e}", p.display()))),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(ActorState::default()),
         Err(e) => Err(RolloutError::Io(format!("{}: {e}", p.display()))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn n_step_return_and_seeds() {
+        let p = |r: f32| Pending { obs: Cloud::default(), action: 0, reward: r };
+        let rest: VecDeque<Pending> = [p(2.0), p(3.0)].into_iter().collect();
+        assert_eq!(discounted(1.0, &rest, 0.5), 1.0 + 0.5 * 2.0 + 0.25 * 3.0);
+        assert_eq!(discounted(4.0, &VecDeque::new(), 0.9), 4.0);
+        // Streams differ by actor and episode, and are stable.
+        assert_ne!(episode_seed(1, 0, 0), episode_seed(1, 1, 0));
+        assert_ne!(episode_seed(1, 0, 0), episode_seed(1, 0, 1));
+        assert_eq!(episode_seed(7, 3, 9), episode_seed(7, 3, 9));
+        assert!((apex_epsilon(0, 8) - 0.4).abs() < 1e-6);
+        assert!((apex_epsilon(7, 8) - 0.4f32.powi(8)).abs() < 1e-6);
     }
 }
