@@ -206,7 +206,6 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
 
 fn services_with_prefix(prefix: &str) -> Vec<String> {
     use iceoryx2::prelude::*;
-    use iceoryx2::service::Service as _;
     let mut names = Vec::new();
     ipc::Service::list(iceoryx2::config::Config::global_config(), |d| {
         let n = d.static_details.name().to_string();
