@@ -10,7 +10,8 @@
 //! - [`policy`]: the random and greedy baselines; [`simulate`]: running episodes, summaries, PLY/PNG;
 //!   [`bench`]: the sensor/ray-casting/voxel/step benchmark;
 //! - [`rollout`]: the distributed system's rollout actor (ε-greedy with the network, collision-free
-//!   exploration, n-step transitions to the replay server, episode metrics, restartable).
+//!   exploration, n-step transitions to the replay server, episode metrics, restartable);
+//!   [`evaluate`]: a checkpoint's greedy policy, its returns and action frequencies.
 //!
 //! The simulator modules use no libtorch (only [`rollout`] runs the network, through `nets`); the
 //! discriminator plugs into the reward through [`env::Labeler`].
@@ -32,6 +33,7 @@
 
 pub mod bench;
 pub mod env;
+pub mod evaluate;
 pub mod policy;
 pub mod rollout;
 pub mod scenario;

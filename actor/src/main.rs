@@ -69,6 +69,18 @@ enum Cmd {
         #[arg(long)]
         id: u32,
     },
+    /// Evaluate the newest checkpoint of a run greedily (ε = 0): returns, coverage, action mix.
+    Evaluate {
+        /// The run directory.
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Episodes.
+        #[arg(long, default_value_t = 20)]
+        episodes: u64,
+        /// Seed of the first episode.
+        #[arg(long, default_value_t = 1_000_000)]
+        seed: u64,
+    },
     /// Benchmark the sensor against bare parry3d ray casting, the voxel filter and whole steps.
     BenchSim {
         #[command(flatten)]
@@ -152,6 +164,12 @@ fn main() -> Result<()> {
             dir.clear_ready(&name);
             r?;
             tracing::info!(id, episodes = a.state.episodes, "actor stopped");
+        }
+        Cmd::Evaluate { run_dir, episodes, seed } => {
+            let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
+            let ckpt = actor::evaluate::newest_checkpoint(&dir).context("the run has no checkpoint yet")?;
+            let e = actor::evaluate::evaluate(&cfg, &ckpt, episodes, seed)?;
+            println!("{}", serde_json::to_string_pretty(&e)?);
         }
         Cmd::BenchSim { config, scenario, poses, rounds, json } => {
             let mut cfg = config.resolve()?;
