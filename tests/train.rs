@@ -104,14 +104,7 @@ fn stop(mut g: Guard) -> std::process::ExitStatus {
 }
 
 fn manifest(run: &Path) -> (PathBuf, serde_json::Value) {
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("ckpt-"))
-        .collect();
-    dirs.sort();
-    let d = dirs.pop().expect("a checkpoint");
+    let d = learner::checkpoint::CheckpointStore::new(run, 1).list().into_iter().next().expect("a checkpoint");
     let m = serde_json::from_str(&std::fs::read_to_string(d.join("manifest.json")).unwrap()).unwrap();
     (d, m)
 }

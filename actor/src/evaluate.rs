@@ -2,12 +2,12 @@
 //! (ε = 0, collision-free: the best legal action by Q-value), with per-episode returns, coverage
 //! and how often each action was chosen — the quickest way to see a policy that loops.
 
-use std::path::Path;
-
 use tch::{Device, Tensor, nn::VarStore};
 
 use common::config::Config;
 use common::run::RunDir;
+
+use learner::checkpoint::CheckpointStore;
 
 use crate::env::{Action, Env};
 use crate::rollout::RolloutError;
@@ -27,25 +27,24 @@ pub struct Evaluation {
     pub action_fractions: [f64; Action::COUNT],
 }
 
-/// The newest `checkpoints/ckpt-*` directory of a run.
-pub fn newest_checkpoint(dir: &RunDir) -> Option<std::path::PathBuf> {
-    let mut v: Vec<_> = std::fs::read_dir(dir.checkpoints())
-        .ok()?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("ckpt-")))
-        .collect();
-    v.sort();
-    v.pop()
-}
-
-/// Plays `episodes` greedy episodes (seeds `seed`, `seed + 1`, …) with the online weights in
-/// `checkpoint/online.safetensors`.
-pub fn evaluate(cfg: &Config, checkpoint: &Path, episodes: u64, seed: u64) -> Result<Evaluation, RolloutError> {
+/// Plays `episodes` greedy episodes (seeds `seed`, `seed + 1`, …) with the online weights of the
+/// run's newest good checkpoint (verified and chosen by the learner's [`CheckpointStore`]).
+pub fn evaluate(cfg: &Config, dir: &RunDir, episodes: u64, seed: u64) -> Result<Evaluation, RolloutError> {
+    let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
+    let (ckpt, _) = store
+        .load_latest(&learner::train::fingerprint(cfg))
+        .map_err(|e| RolloutError::Io(e.to_string()))?;
     let vs = VarStore::new(Device::Cpu);
     let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, seed)?;
-    let file = checkpoint.join("online.safetensors");
-    tch::no_grad(|| vs.read_safetensors(&file)).map_err(|e| RolloutError::Io(format!("{}: {e}", file.display())))?;
+    let online = ckpt.group("online").ok_or_else(|| RolloutError::Io("checkpoint lacks the online group".into()))?;
+    let vars = vs.variables();
+    tch::no_grad(|| -> Result<(), RolloutError> {
+        for (name, t) in online {
+            let mut v = vars.get(name).ok_or_else(|| RolloutError::Io(format!("checkpoint variable {name} is not in the network")))?.shallow_clone();
+            v.f_copy_(t).map_err(nets::NetError::Torch)?;
+        }
+        Ok(())
+    })?;
     let mut env = Env::from_config(cfg)?;
     let n = cfg.cloud.max_points as i64;
     let mut counts = [0u64; Action::COUNT];
@@ -69,7 +68,7 @@ pub fn evaluate(cfg: &Config, checkpoint: &Path, episodes: u64, seed: u64) -> Re
     let total = counts.iter().sum::<u64>().max(1) as f64;
     let k = returns.len().max(1) as f64;
     Ok(Evaluation {
-        checkpoint: checkpoint.display().to_string(),
+        checkpoint: store.dir().join(format!("ckpt-{:012}", ckpt.updates)).display().to_string(),
         mean_return: returns.iter().sum::<f64>() / k,
         mean_coverage: coverage / k,
         returns,

@@ -167,8 +167,7 @@ fn main() -> Result<()> {
         }
         Cmd::Evaluate { run_dir, episodes, seed } => {
             let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
-            let ckpt = actor::evaluate::newest_checkpoint(&dir).context("the run has no checkpoint yet")?;
-            let e = actor::evaluate::evaluate(&cfg, &ckpt, episodes, seed)?;
+            let e = actor::evaluate::evaluate(&cfg, &dir, episodes, seed)?;
             println!("{}", serde_json::to_string_pretty(&e)?);
         }
         Cmd::BenchSim { config, scenario, poses, rounds, json } => {
