@@ -427,3 +427,39 @@ fn presets_build_and_cpu_preset_runs() {
     let o = tch::no_grad(|| net.forward_rl(&clouds(&[n, 40], n, 1), false)).unwrap();
     assert_eq!(o.log_probs.size(), vec![2, cfg.network.actions as i64, cfg.network.atoms as i64]);
 }
+
+#[test]
+fn pooled_tail_ignores_point_order_and_flattened_encdec_tail_does_not() {
+    use common::config::TailInput;
+    let (b, n, real) = (2i64, 32i64, [32i64, 20]);
+    let input = clouds(&real, n, 11);
+    // The same clouds with their real points in reversed order (padding stays at the end).
+    let mut pts = to_vec_f(&input.points);
+    for (i, &k) in real.iter().enumerate() {
+        let base = i * n as usize * 3;
+        let rows: Vec<[f32; 3]> = (0..k as usize).map(|j| [pts[base + 3 * j], pts[base + 3 * j + 1], pts[base + 3 * j + 2]]).collect();
+        for (j, r) in rows.iter().rev().enumerate() {
+            pts[base + 3 * j..base + 3 * j + 3].copy_from_slice(r);
+        }
+    }
+    let reversed = Input::from_counts(Tensor::from_slice(&pts).view([b, n, 3]), &real).unwrap();
+    for name in ["encdec-css-rl", "classif-css-rl"] {
+        for (tail, positions) in [(TailInput::Pool, true), (TailInput::Pool, false), (TailInput::Flatten, true), (TailInput::Flatten, false)] {
+            let mut cfg = tiny(name);
+            cfg.tail_input = tail;
+            cfg.tail_positions = positions;
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = Network::new(&(vs.root() / "net"), &cfg, 3).unwrap();
+            let q = |x: &Input| tch::no_grad(|| net.forward_rl(x, false).unwrap().q);
+            let d = max_abs_diff(&q(&input), &q(&reversed));
+            // EncDec's output has a row per input point, in input order, so a flattened tail sees
+            // the order; Classif's rows are the CSS representatives in CSS rank order, so even
+            // its flattened tail does not.
+            if tail == TailInput::Flatten && name.starts_with("encdec") {
+                assert!(d > 1e-4, "{name} {tail:?} positions={positions}: Q did not depend on the order ({d})");
+            } else {
+                assert!(d < 1e-4, "{name} {tail:?} positions={positions}: Q changed by {d} with the point order");
+            }
+        }
+    }
+}

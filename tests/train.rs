@@ -274,3 +274,19 @@ fn learner_overfits_a_fixed_tiny_replay() {
     assert!(means.windows(2).all(|w| w[1] < w[0]), "window means {means:?}");
     assert_eq!(l.counters.updates, 300);
 }
+
+#[test]
+fn probe_sees_blocked_moves_in_the_agent_frame_and_trains() {
+    // The observation must show what blocks a move where the agent frame says it is: a point
+    // less than 1.5 cells ahead in the move's direction fires for nearly every blocked move
+    // and for few free ones (a wrong frame convention or a mirrored axis breaks this).
+    let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
+    let r = actor::probe::probe(&cfg, 400, 20, 10, 3, 10.0, |_| {}).unwrap();
+    assert!(r.blocked_fraction > 0.05 && r.blocked_fraction < 0.6, "{r:?}");
+    assert!(r.rule_fires_blocked > 0.8, "{r:?}");
+    assert!(r.rule_fires_free < 0.5 * r.rule_fires_blocked, "{r:?}");
+    assert_eq!(r.points.len(), 2);
+    assert!(r.points.iter().all(|p| p.loss.is_finite() && p.q_blocked.is_finite() && p.q_legal.is_finite()), "{r:?}");
+    assert!(r.chance_agreement > 0.0 && r.chance_agreement <= 1.0);
+}

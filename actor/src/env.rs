@@ -31,7 +31,7 @@ use std::fmt;
 use std::sync::Arc;
 
 use common::cloud::{AgentFrame, LABEL_BACKGROUND, LABEL_TARGET, VoxelCloud, fill_observation, nearest_indices};
-use common::config::{Config, LabelSource, OverflowPolicy};
+use common::config::{Config, LabelSource, OverflowPolicy, PointOrder};
 use parry3d::math::Vec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -223,6 +223,7 @@ pub enum EnvError {
 struct Settings {
     max_points: usize,
     overflow: OverflowPolicy,
+    order: PointOrder,
     voxel: [f32; 2],
     target_weight: f32,
     background_weight: f32,
@@ -296,6 +297,7 @@ impl Env {
         let settings = Settings {
             max_points: cfg.cloud.max_points,
             overflow: cfg.cloud.overflow,
+            order: cfg.cloud.order,
             voxel: [cfg.cloud.voxel_background, cfg.cloud.voxel_target],
             target_weight: cfg.reward.target_weight,
             background_weight: cfg.reward.background_weight,
@@ -479,7 +481,7 @@ impl Env {
         } else {
             None
         };
-        obs.len = fill_observation(&frame, pts, self.cloud.labels(), n, select.as_deref(), &mut obs.points, &mut obs.labels);
+        obs.len = fill_observation(&frame, pts, self.cloud.labels(), n, select.as_deref(), self.settings.order, &mut obs.points, &mut obs.labels);
     }
 
     /// The current observation, freshly allocated.

@@ -11,7 +11,8 @@
 //!   [`bench`]: the sensor/ray-casting/voxel/step benchmark;
 //! - [`rollout`]: the distributed system's rollout actor (ε-greedy with the network, collision-free
 //!   exploration, n-step transitions to the replay server, episode metrics, restartable);
-//!   [`evaluate`]: a checkpoint's greedy policy, its returns and action frequencies.
+//!   [`evaluate`]: a checkpoint's greedy policy, its returns and action frequencies;
+//!   [`probe`]: whether the network can learn blocked moves and immediate rewards, supervised.
 //!
 //! The simulator modules use no libtorch (only [`rollout`] runs the network, through `nets`); the
 //! discriminator plugs into the reward through [`env::Labeler`].
@@ -35,6 +36,7 @@ pub mod bench;
 pub mod env;
 pub mod evaluate;
 pub mod policy;
+pub mod probe;
 pub mod rollout;
 pub mod scenario;
 pub mod scene;

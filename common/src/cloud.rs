@@ -26,6 +26,8 @@
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 
+use crate::config::PointOrder;
+
 /// Ground-truth label of a background point (walls, floor).
 pub const LABEL_BACKGROUND: u8 = 0;
 /// Ground-truth label of a target point.
@@ -301,42 +303,39 @@ impl AgentFrame {
 /// Writes the cloud in the agent's frame into `out_points` (`n × 3`, row-major) and the labels into
 /// `out_labels` (`n`), zero-padding past the real points; returns the number of real points
 /// (`min(len, n)`). When the cloud holds more than `n` points, `select` chooses which: `None` keeps
-/// the `n` nearest the agent, `Some(indices)` takes those indices.
+/// the `n` nearest the agent, `Some(indices)` takes those indices. `order` decides the order of
+/// the real points (nearest-first sorts by distance from the frame's origin, ties by index).
 pub fn fill_observation(
     frame: &AgentFrame,
     points: &[[f32; 3]],
     labels: &[u8],
     n: usize,
     select: Option<&[u32]>,
+    order: PointOrder,
     out_points: &mut [f32],
     out_labels: &mut [u8],
 ) -> usize {
     assert_eq!(points.len(), labels.len(), "one label per point");
     assert_eq!(out_points.len(), n * 3, "out_points must hold n × 3 values");
     assert_eq!(out_labels.len(), n, "out_labels must hold n labels");
-    let mut write = |slot: usize, i: usize| {
-        let q = frame.to_agent(points[i]);
-        out_points[slot * 3..slot * 3 + 3].copy_from_slice(&q);
-        out_labels[slot] = labels[i];
-    };
-    let real = if points.len() <= n {
-        for i in 0..points.len() {
-            write(i, i);
-        }
-        points.len()
+    let idx: Vec<u32> = if points.len() <= n {
+        (0..points.len() as u32).collect()
     } else if let Some(idx) = select {
-        let m = idx.len().min(n);
-        for (slot, &i) in idx[..m].iter().enumerate() {
-            write(slot, i as usize);
-        }
-        m
+        idx[..idx.len().min(n)].to_vec()
     } else {
-        let idx = nearest_indices(frame.origin, points, n);
-        for (slot, &i) in idx.iter().enumerate() {
-            write(slot, i as usize);
-        }
-        n
+        nearest_indices(frame.origin, points, n)
     };
+    let agent: Vec<[f32; 3]> = idx.iter().map(|&i| frame.to_agent(points[i as usize])).collect();
+    let mut slots: Vec<usize> = (0..idx.len()).collect();
+    if order == PointOrder::NearestFirst {
+        let d2 = |q: &[f32; 3]| q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
+        slots.sort_by(|&a, &b| d2(&agent[a]).total_cmp(&d2(&agent[b])).then(idx[a].cmp(&idx[b])));
+    }
+    for (slot, &k) in slots.iter().enumerate() {
+        out_points[slot * 3..slot * 3 + 3].copy_from_slice(&agent[k]);
+        out_labels[slot] = labels[idx[k] as usize];
+    }
+    let real = slots.len();
     out_points[real * 3..].fill(0.0);
     out_labels[real..].fill(0);
     real
@@ -369,6 +368,28 @@ mod tests {
         let b = pack_key(0, [1, 0, 0]);
         let c = pack_key(1, [-1, 0, 0]);
         assert!(a != b && a != c && b != c);
+    }
+
+    #[test]
+    fn observation_order_is_nearest_first_or_insertion() {
+        let frame = AgentFrame::from_quarter_turns([0.0, 0.0, 0.0], 0);
+        let pts = [[3.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        let labels = [0, 1, 0, 1];
+        let (mut out, mut lab) = (vec![9.0; 5 * 3], vec![9u8; 5]);
+        let k = fill_observation(&frame, &pts, &labels, 5, None, PointOrder::NearestFirst, &mut out, &mut lab);
+        assert_eq!(k, 4);
+        // Distances 3, 1, 2, 1: the two at 1 by insertion, then 2, then 3; padding zeroed.
+        assert_eq!(&out[..12], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, -2.0, 0.0, 0.0, 3.0, 0.0, 0.0]);
+        assert_eq!(lab, vec![1, 1, 0, 0, 0]);
+        assert_eq!(&out[12..], &[0.0; 3]);
+        let k = fill_observation(&frame, &pts, &labels, 5, None, PointOrder::Insertion, &mut out, &mut lab);
+        assert_eq!(k, 4);
+        assert_eq!(&out[..3], &[3.0, 0.0, 0.0]);
+        assert_eq!(lab, vec![0, 1, 0, 1, 0]);
+        // Over the cap: the nearest 2, still nearest first.
+        let (mut out2, mut lab2) = (vec![0.0; 6], vec![0u8; 2]);
+        fill_observation(&frame, &pts, &labels, 2, None, PointOrder::NearestFirst, &mut out2, &mut lab2);
+        assert_eq!(out2, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
     }
 
     #[test]

@@ -10,6 +10,7 @@
 //! ```
 
 pub mod adam;
+pub mod bench;
 pub mod checkpoint;
 pub mod rainbow;
 pub mod train;

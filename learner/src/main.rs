@@ -54,6 +54,22 @@ enum Cmd {
         #[arg(long)]
         max_updates: Option<u64>,
     },
+    /// Time one whole Rainbow update (3 forwards, 1 backward, Adam) for the resolved config on
+    /// synthetic full clouds, at each thread count; prints a table (or JSON) with speedups over
+    /// the first thread count.
+    BenchUpdate {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// libtorch CPU thread counts to time (repeatable; the first is the baseline).
+        #[arg(long = "threads", default_values_t = [1, 2])]
+        threads: Vec<i32>,
+        /// Timed updates per thread count (after two warm-up updates).
+        #[arg(long, default_value_t = 20)]
+        reps: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Time forward and forward+backward of each RL variant (cpu and paper presets, batch 16 and 1)
     /// and FPS vs CSS at the paper's sizes, on this machine's CPU.
     BenchNet {
@@ -125,6 +141,19 @@ fn main() -> Result<()> {
             let mut client = replay::client::LearnerClient::new(&transport, &cfg)?;
             let limits = learner::train::RunLimits { max_updates };
             learner::train::run(&mut learner, &mut client, &dir, &stop, &limits)?;
+        }
+        Cmd::BenchUpdate { config, threads, reps, json } => {
+            let cfg = config.resolve()?;
+            let r = learner::bench::bench_update(&cfg, &threads, reps)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{} ({} params), batch {}, {} points per cloud", r.net, r.params, r.batch_size, r.max_points);
+                println!("{:>8} {:>10} {:>10} {:>10} {:>8}", "threads", "median ms", "min ms", "updates/s", "speedup");
+                for row in &r.rows {
+                    println!("{:>8} {:>10.1} {:>10.1} {:>10.2} {:>8.2}", row.threads, row.median_ms, row.min_ms, row.updates_per_second, row.speedup);
+                }
+            }
         }
         Cmd::BenchNet { reps, paper_reps, no_paper, nets: only, threads, json } => {
             if let Some(t) = threads {

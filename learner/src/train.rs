@@ -42,6 +42,8 @@ pub const LEARNER_COLUMNS: &[&str] = &[
     "episodes",
     "policy_version",
     "wall_seconds",
+    "sample_ms",
+    "update_ms",
 ];
 
 /// Why training stopped with an error.
@@ -120,10 +122,14 @@ pub fn device(cfg: &Config) -> Result<Device, TrainError> {
 
 /// What must match between a checkpoint and the config resuming it.
 pub fn fingerprint(cfg: &Config) -> BTreeMap<String, String> {
-    BTreeMap::from([
-        ("network".to_string(), toml::to_string(&cfg.network).unwrap_or_default()),
-        ("cloud.max_points".to_string(), cfg.cloud.max_points.to_string()),
-    ])
+    // One entry per network field, so that a refusal names the fields that differ.
+    let mut f: BTreeMap<String, String> = match toml::Value::try_from(&cfg.network) {
+        Ok(toml::Value::Table(t)) => t.into_iter().map(|(k, v)| (format!("network.{k}"), v.to_string())).collect(),
+        _ => BTreeMap::from([("network".to_string(), format!("{:?}", cfg.network))]),
+    };
+    f.insert("cloud.max_points".to_string(), cfg.cloud.max_points.to_string());
+    f.insert("cloud.order".to_string(), format!("{:?}", cfg.cloud.order));
+    f
 }
 
 /// Online and target networks, the optimizer and the counters.
@@ -189,6 +195,12 @@ impl Learner {
         let t = Tensor::from_slice(points).view([b as i64, n as i64, 3]).to_device(self.device);
         let counts: Vec<i64> = counts.iter().map(|&c| c as i64).collect();
         Ok(Input::from_counts(t, &counts)?)
+    }
+
+    /// The online network's Q-values `[B, A]` for `input` (inference mode, no gradient).
+    pub fn q_values(&self, input: &Input) -> Result<Tensor, TrainError> {
+        let input = Input { points: input.points.to_device(self.device), mask: input.mask.to_device(self.device) };
+        Ok(tch::no_grad(|| self.online.forward_rl(&input, false))?.q.to_device(Device::Cpu))
     }
 
     /// One Rainbow update on `batch`; copies the target network when due.
@@ -340,6 +352,8 @@ pub fn run<T: Transport>(
     let mut last_ckpt = Instant::now();
     let mut interval = (Instant::now(), learner.counters.updates, learner.counters.env_steps);
     let (mut loss_sum, mut q_sum, mut g_sum, mut n) = (0.0, 0.0, 0.0, 0u64);
+    // Seconds spent waiting for batches (including rate-limited waits) and updating.
+    let (mut sample_s, mut update_s) = (0.0f64, 0.0f64);
     let wait = Duration::from_millis(cfg.replay.deadline_ms.min(1000));
     let total_episodes = cfg.rainbow.episodes;
     while !stop.load(Ordering::Relaxed) {
@@ -351,7 +365,10 @@ pub fn run<T: Transport>(
             tracing::info!("reached rainbow.episodes = {total_episodes}: training complete");
             break;
         }
-        let batch = match client.sample(cfg.rainbow.batch_size, wait) {
+        let t_sample = Instant::now();
+        let sampled = client.sample(cfg.rainbow.batch_size, wait);
+        sample_s += t_sample.elapsed().as_secs_f64();
+        let batch = match sampled {
             Ok(b) => b,
             Err(LearnerSampleError::RateLimited) | Err(LearnerSampleError::NoResponse(_)) => {
                 // Not enough data yet or the ratio holds us back: keep the weights and ε fresh.
@@ -366,10 +383,12 @@ pub fn run<T: Transport>(
             }
             Err(e) => return Err(TrainError::Transport(e.to_string())),
         };
+        let t_update = Instant::now();
         let s = learner.update(&batch)?;
         if let Err(e) = client.update_priorities(&batch.keys, &s.priorities) {
             tracing::warn!("priority update not delivered: {e}");
         }
+        update_s += t_update.elapsed().as_secs_f64();
         loss_sum += s.loss;
         q_sum += s.mean_q;
         g_sum += s.grad_norm;
@@ -397,6 +416,8 @@ pub fn run<T: Transport>(
                 learner.counters.episodes.to_string(),
                 learner.counters.policy_version.to_string(),
                 format!("{wall:.1}"),
+                format!("{:.2}", 1e3 * sample_s / n as f64),
+                format!("{:.2}", 1e3 * update_s / n as f64),
             ])
             .map_err(io)?;
             for (tag, v) in [("loss", loss), ("mean_q", q), ("grad_norm", g), ("updates_per_second", ups), ("env_steps_per_second", sps), ("samples_per_insert", spi)] {
@@ -406,6 +427,7 @@ pub fn run<T: Transport>(
             tracing::debug!(update = u, loss, mean_q = q, ups, "learner interval");
             interval = (Instant::now(), u, learner.counters.env_steps);
             (loss_sum, q_sum, g_sum, n) = (0.0, 0.0, 0.0, 0);
+            (sample_s, update_s) = (0.0, 0.0);
         }
         if last_ckpt.elapsed() >= Duration::from_secs_f64(cfg.learner.checkpoint_minutes * 60.0) {
             learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();

@@ -25,7 +25,10 @@
 //!   concatenation with `F_B` (max over the T transformer blocks). Output `[B, v_B, u]`.
 //! * **Segm core**: two concatenate-and-halve stages that keep all `n` points (K-NN of every point),
 //!   one decoder stage on `F_2` (query, key and value), built like the EncDec stages. Output `[B, n, u]`.
-//! * **RL tail**: the core output (padded points zeroed) is flattened to `[B, v_out·u]`; value stream
+//! * **RL tail**: the core output (padded points zeroed) is flattened to `[B, v_out·u]` (or, with
+//!   `network.tail_input = "pool"`, a per-point Linear(u→u) + ReLU reduced to its masked max and mean over
+//!   points, `[B, 2u]`; with `network.tail_positions` each point's agent-frame position joins its
+//!   features first, `u + 3`); value stream
 //!   SnLinear(v_out·u → h) → ReLU → Linear(h → Z); advantage stream SnLinear(v_out·u → h) → ReLU →
 //!   Linear(h → A·Z); atom logits `V + A − mean_a A` → softmax over the Z atoms on `[Vmin, Vmax]`.
 //!   `h = tail_hidden` (`tail_hidden_segm` for the Segm core). No batch norm, no dropout.
@@ -49,7 +52,7 @@
 
 use std::sync::Mutex;
 
-use common::config::{Core, NetworkConfig, NetworkName, Repres, Tail};
+use common::config::{Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor, nn};
@@ -170,6 +173,9 @@ impl DecoderStage {
 /// The RL tail: dueling + distributional.
 #[derive(Debug)]
 pub struct RlTail {
+    /// With [`TailInput::Pool`]: the per-point layer before pooling.
+    pool: Option<nn::Linear>,
+    positions: bool,
     v0: SnLinear,
     v1: nn::Linear,
     a0: SnLinear,
@@ -200,8 +206,16 @@ impl RlOutput {
 }
 
 impl RlTail {
-    fn new(p: &nn::Path, inp: i64, hidden: i64, actions: i64, atoms: i64, v_min: f64, v_max: f64) -> Self {
+    #[allow(clippy::too_many_arguments)]
+    fn new(p: &nn::Path, input: TailInput, positions: bool, points: i64, u: i64, hidden: i64, actions: i64, atoms: i64, v_min: f64, v_max: f64) -> Self {
+        let per_point = u + if positions { 3 } else { 0 };
+        let (pool, inp) = match input {
+            TailInput::Flatten => (None, points * per_point),
+            TailInput::Pool => (Some(nn::linear(p / "point0", per_point, u, Default::default())), 2 * u),
+        };
         RlTail {
+            pool,
+            positions,
             v0: SnLinear::new(&(p / "value0"), inp, hidden),
             v1: nn::linear(p / "value1", hidden, atoms, Default::default()),
             a0: SnLinear::new(&(p / "advantage0"), inp, hidden),
@@ -212,9 +226,21 @@ impl RlTail {
         }
     }
 
-    fn forward(&self, y: &Tensor, mask: &Tensor, train: bool) -> RlOutput {
+    fn forward(&self, y: &Tensor, mask: &Tensor, pos: &Tensor, train: bool) -> RlOutput {
         let b = y.size()[0];
-        let x = (y * mask.unsqueeze(-1)).reshape([b, -1]);
+        let m = mask.unsqueeze(-1);
+        let y = if self.positions { Tensor::cat(&[y, &pos.to_kind(Kind::Float)], -1) } else { y.shallow_clone() };
+        let x = match &self.pool {
+            Some(point0) => {
+                // Masked max and mean over the real points (a cloud without points gives -1e4 maxima).
+                let h = y.apply(point0).relu();
+                let real = m.sum_dim_intlist(1, false, Kind::Float).clamp_min(1.0);
+                let mean = (&h * &m).sum_dim_intlist(1, false, Kind::Float) / real;
+                let max = h.masked_fill(&m.eq(0.0), f64::NEG_INFINITY).amax(1, false).clamp_min(-1e4);
+                Tensor::cat(&[max, mean], 1)
+            }
+            None => (y * &m).reshape([b, -1]),
+        };
         let value = self.v0.forward(&x, train).relu().apply(&self.v1).reshape([b, 1, self.atoms]);
         let adv = self.a0.forward(&x, train).relu().apply(&self.a1).reshape([b, self.actions, self.atoms]);
         let advantage = &adv - adv.mean_dim(1, true, Kind::Float);
@@ -379,7 +405,7 @@ impl Network {
         let tail = match name.tail {
             Tail::Rl => {
                 let h = if name.core == Core::Segm { cfg.tail_hidden_segm } else { cfg.tail_hidden } as i64;
-                TailImpl::Rl(RlTail::new(&tp, out_points * u, h, cfg.actions as i64, cfg.atoms as i64, cfg.v_min as f64, cfg.v_max as f64))
+                TailImpl::Rl(RlTail::new(&tp, cfg.tail_input, cfg.tail_positions, out_points, u, h, cfg.actions as i64, cfg.atoms as i64, cfg.v_min as f64, cfg.v_max as f64))
             }
             Tail::Classif => TailImpl::Sup(SupervisedTail::new(&tp, u, cfg.supervised_hidden, cfg.classes as i64, false, cfg.dropout)),
             Tail::Segm => TailImpl::Sup(SupervisedTail::new(&tp, u, cfg.supervised_hidden, cfg.part_types as i64, true, cfg.dropout)),
@@ -456,7 +482,7 @@ impl Network {
     pub fn forward_t(&self, input: &Input, train: bool) -> Result<Output, NetError> {
         let (y, m, pos) = self.core(input, train)?;
         Ok(match (&self.tail, self.name.tail) {
-            (TailImpl::Rl(t), _) => Output::Rl(t.forward(&y, &m, train)),
+            (TailImpl::Rl(t), _) => Output::Rl(t.forward(&y, &m, &pos, train)),
             (TailImpl::Sup(t), Tail::Classif) => Output::Classif(t.forward(&y, &m, train)),
             (TailImpl::Sup(t), _) => {
                 let (y, m) = if y.size()[1] == self.n {

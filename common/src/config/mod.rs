@@ -28,9 +28,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use network::{NetworkConfig, NetworkName, Core, Repres, Tail};
+pub use network::{Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
 pub use replay::ReplayConfig;
-pub use sim::{CloudConfig, EnvConfig, LabelSource, OverflowPolicy, RewardConfig, ScenarioConfig, SensorConfig};
+pub use sim::{CloudConfig, EnvConfig, LabelSource, OverflowPolicy, PointOrder, RewardConfig, ScenarioConfig, SensorConfig};
 pub use training::{ActorsConfig, Device, EpsilonMode, LearnerConfig, LossKind, RainbowConfig, RunConfig};
 
 /// A named set of defaults for every field.

@@ -138,6 +138,20 @@ impl<'de> Deserialize<'de> for NetworkName {
     }
 }
 
+/// What the RL tail's first layers read from the core's per-point output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TailInput {
+    /// The per-point features flattened, points × features (paper §4; this is where Table 1's
+    /// parameters sit). Each input slot has its own weights, so what a slot means must stay put
+    /// from one observation to the next (`cloud.order = "nearest-first"`).
+    Flatten,
+    /// A per-point linear layer and ReLU (`features` wide), then its masked max and mean over
+    /// the real points, concatenated (`2 · features`): invariant to the points' order and the
+    /// cloud's size, with far fewer parameters to fit (PointNet's global feature).
+    Pool,
+}
+
 /// Sizes of the network family.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -159,6 +173,13 @@ pub struct NetworkConfig {
     pub tail_hidden: usize,
     /// The same width for the Segm core (calibrated to Table 1's 144.2 M parameters of Segm+RL).
     pub tail_hidden_segm: usize,
+    /// What the RL tail reads from the core (paper: flatten).
+    pub tail_input: TailInput,
+    /// Whether the RL tail also reads each core output point's agent-frame position (paper: no).
+    /// The EncDec encoder works on centred neighbour features (`F_j − F_i`), so its per-point
+    /// output describes local shape but not where the point lies; a blocked move or a promising
+    /// direction is about where. Measured with `actor probe` (cpu preset): see the README.
+    pub tail_positions: bool,
     /// Widths of the supervised tail's first two linear layers (PCT: 512, 256).
     pub supervised_hidden: [usize; 2],
     /// Number of actions of the RL tail (paper: 6).
@@ -189,6 +210,8 @@ impl NetworkConfig {
                 transformers_per_stage: 4,
                 tail_hidden: 191,
                 tail_hidden_segm: 172,
+                tail_input: TailInput::Flatten,
+                tail_positions: false,
                 supervised_hidden: [512, 256],
                 actions: 6,
                 atoms: 51,
@@ -205,16 +228,16 @@ impl NetworkConfig {
                 // K-NN and D1's attention over all points dominate, so features, K and
                 // transformers are cut: 32 features, K = 4 (K·v_1 = 256 = v_0, the smallest K that
                 // keeps every point represented), one transformer per decoder stage, the paper's
-                // ratio 0.25 between stages (256 → 64 → 16). At 512 points `learner bench-net`
-                // measured batch-16 forward+backward ≈ 145–240 ms on the shared 2-core machine;
-                // 256 points about halves it. ~1 M parameters, almost all in the tail's first
-                // layers (2 · 256·32 · 64).
+                // ratio 0.25 between stages (256 → 64 → 16). ~1 M parameters, almost all in the
+                // tail's first layers (2 · 256·32 · 64).
                 features: 32,
                 stage_points: vec![256, 64, 16],
                 knn: 4,
                 transformers_per_stage: 1,
                 tail_hidden: 64,
                 tail_hidden_segm: 64,
+                tail_input: TailInput::Flatten,
+                tail_positions: false,
                 supervised_hidden: [64, 32],
                 actions: 6,
                 atoms: 51,

@@ -107,6 +107,20 @@ pub enum OverflowPolicy {
     Subsample,
 }
 
+/// The order of the real points in the network's input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PointOrder {
+    /// By increasing distance from the sensor (ties by insertion): slot `i` of the input is the
+    /// `i`-th nearest point, so the RL tail, which flattens per-point features (paper §4), sees
+    /// the agent's surroundings in the same slots from one step to the next.
+    NearestFirst,
+    /// In the order the voxel filter first saw the points: a slot's meaning changes with the
+    /// trajectory. Measured with the cpu preset: the Q-values of blocked and free moves stayed
+    /// equal after 8 900 updates, and the greedy policy collapsed into turning in place.
+    Insertion,
+}
+
 /// Point-cloud accumulation and the network's input.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -139,14 +153,17 @@ pub struct CloudConfig {
     pub max_points: usize,
     /// What happens past `max_points`.
     pub overflow: OverflowPolicy,
+    /// The order of the real points in the network's input (both presets: nearest-first; the
+    /// paper does not say).
+    pub order: PointOrder,
 }
 
 impl CloudConfig {
     pub(super) fn new(paper: bool) -> Self {
         if paper {
-            CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode }
+            CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode, order: PointOrder::NearestFirst }
         } else {
-            CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 256, overflow: OverflowPolicy::KeepNearest }
+            CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 256, overflow: OverflowPolicy::KeepNearest, order: PointOrder::NearestFirst }
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
