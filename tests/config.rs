@@ -225,3 +225,18 @@ fn learner_config_cli_prints_the_resolved_config_and_rejects_typos() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("rainbow.learning_rate") && err.contains("typo.toml"), "{err}");
 }
+
+#[test]
+fn learning_rate_schedule_is_linear_then_flat() {
+    let mut r = Config::preset(Preset::Cpu).rainbow;
+    (r.lr, r.lr_end, r.lr_decay_updates) = (1e-3, 1e-4, 1000);
+    assert_eq!(r.lr_at(0), 1e-3);
+    assert!((r.lr_at(500) - 5.5e-4).abs() < 1e-12);
+    assert!((r.lr_at(1000) - 1e-4).abs() < 1e-12);
+    assert!((r.lr_at(10_000) - 1e-4).abs() < 1e-12);
+    let p = Config::preset(Preset::Paper).rainbow;
+    assert_eq!(p.lr_decay_updates, 0, "the paper's rate is constant");
+    assert_eq!(p.lr_at(1_000_000), 1e-6);
+    let e = Config::resolve(Preset::Cpu, None, &["rainbow.lr_end=0".into()]).unwrap_err().to_string();
+    assert!(e.contains("rainbow.lr_end"), "{e}");
+}

@@ -41,6 +41,11 @@ impl Adam {
         Adam { cfg, names, params, m, v, step: 0 }
     }
 
+    /// Sets the learning rate of the next steps (a schedule's current value).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.cfg.lr = lr;
+    }
+
     /// Updates taken so far.
     pub fn steps(&self) -> i64 {
         self.step

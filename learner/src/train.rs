@@ -44,6 +44,7 @@ pub const LEARNER_COLUMNS: &[&str] = &[
     "wall_seconds",
     "sample_ms",
     "update_ms",
+    "lr",
 ];
 
 /// Why training stopped with an error.
@@ -231,6 +232,7 @@ impl Learner {
         let log_p = rainbow::gather_action(&out.log_probs, &actions);
         let per_item = rainbow::distributional_loss(self.cfg.rainbow.loss, &log_p, &target_dist);
         let loss = rainbow::weighted_mean(&per_item, &is_w);
+        self.opt.set_lr(self.cfg.rainbow.lr_at(self.counters.updates));
         self.opt.zero_grad();
         loss.backward();
         let grad_norm = self.opt.step();
@@ -418,6 +420,7 @@ pub fn run<T: Transport>(
                 format!("{wall:.1}"),
                 format!("{:.2}", 1e3 * sample_s / n as f64),
                 format!("{:.2}", 1e3 * update_s / n as f64),
+                format!("{:.3e}", cfg.rainbow.lr_at(u)),
             ])
             .map_err(io)?;
             for (tag, v) in [("loss", loss), ("mean_q", q), ("grad_norm", g), ("updates_per_second", ups), ("env_steps_per_second", sps), ("samples_per_insert", spi)] {

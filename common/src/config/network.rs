@@ -223,27 +223,30 @@ impl NetworkConfig {
             }
         } else {
             NetworkConfig {
-                name,
-                // cpu preset (2-core CPU): the point count is cloud.max_points = 256, and E0's
-                // K-NN and D1's attention over all points dominate, so features, K and
-                // transformers are cut: 32 features, K = 4 (K·v_1 = 256 = v_0, the smallest K that
-                // keeps every point represented), one transformer per decoder stage, the paper's
-                // ratio 0.25 between stages (256 → 64 → 16). ~1 M parameters, almost all in the
-                // tail's first layers (2 · 256·32 · 64).
+                // cpu preset (2-core CPU). Classif-CSS+RL (one of the paper's five RL variants,
+                // Table 1) rather than EncDec-CSS+RL: a whole Rainbow update costs ~25 ms
+                // against ~100 ms (`learner bench-update`), and on this budget updates are what
+                // learning is bought with. The tail pools over points and reads their positions
+                // (`tail_input = "pool"`, `tail_positions = true`): with the paper's flattened
+                // tail the Q-values of blocked and free moves stayed equal after 8 900 updates
+                // and the greedy policy turned in place (README, "What to expect"). 256 points, 32
+                // features, K = 4 (K·v_1 = 256 = v_0), one transformer per decoder stage, the
+                // paper's ratio 0.25 between stages (256 → 64 → 16).
+                name: NetworkName { core: Core::Classif, repres: Some(Repres::Css), tail: Tail::Rl },
                 features: 32,
                 stage_points: vec![256, 64, 16],
                 knn: 4,
                 transformers_per_stage: 1,
                 tail_hidden: 64,
                 tail_hidden_segm: 64,
-                tail_input: TailInput::Flatten,
-                tail_positions: false,
+                tail_input: TailInput::Pool,
+                tail_positions: true,
                 supervised_hidden: [64, 32],
                 actions: 6,
                 atoms: 51,
                 v_min: 0.0,
-                v_max: 200.0,
-                dropout: 0.1,
+                v_max: 100.0,
+                dropout: 0.0,
                 classes: 40,
                 part_types: 2,
             }

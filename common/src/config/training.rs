@@ -30,8 +30,13 @@ pub struct RainbowConfig {
     pub learning_starts_episodes: u64,
     /// Transitions per learner update (paper: 16).
     pub batch_size: usize,
-    /// Adam learning rate (paper: 1e-6).
+    /// Adam learning rate (paper: 1e-6), at the start of the linear schedule.
     pub lr: f64,
+    /// Learning rate at the end of the linear schedule (reached after `lr_decay_updates`).
+    pub lr_end: f64,
+    /// Updates over which the learning rate decays linearly from `lr` to `lr_end`; 0 keeps `lr`
+    /// (paper: 0, a constant rate).
+    pub lr_decay_updates: u64,
     /// Adam epsilon (paper: 1e-4).
     pub adam_eps: f64,
     /// Gradient-norm clipping threshold (paper: 1.5).
@@ -59,6 +64,8 @@ impl RainbowConfig {
                 learning_starts_episodes: 200,
                 batch_size: 16,
                 lr: 1e-6,
+                lr_end: 1e-6,
+                lr_decay_updates: 0,
                 adam_eps: 1e-4,
                 grad_clip: 1.5,
                 n_step: 3,
@@ -68,18 +75,28 @@ impl RainbowConfig {
                 loss: LossKind::L2,
             }
         } else {
+            // cpu preset, tuned with `deploy/launch.sh --actors 2` on a 2-core machine (README,
+            // "What to expect"): the learner makes ~40 updates/s, so 1.5 episodes/s of data at
+            // samples-per-insert 4; ε reaches its floor after ~2.5 minutes. γ = 0.9 rather than
+            // 0.99: the reward is front-loaded (the one-step greedy oracle doubles the random
+            // return), and a 10-step horizon bootstraps far faster than a 100-step one — with
+            // 0.99 the Q-values were still 70 when the policy earned 45. lr 1e-3, decaying to
+            // 1e-4 over 60 000 updates (~27 minutes): at a constant 1e-3 the return rose for 15
+            // minutes and then stayed at ~130.
             RainbowConfig {
-                episodes: 3_000,
+                episodes: 20_000,
                 epsilon_start: 1.0,
                 epsilon_end: 0.05,
-                epsilon_decay_episodes: 300,
+                epsilon_decay_episodes: 200,
                 learning_starts_episodes: 10,
                 batch_size: 16,
-                lr: 2.5e-4,
+                lr: 1e-3,
+                lr_end: 1e-4,
+                lr_decay_updates: 60_000,
                 adam_eps: 1e-4,
                 grad_clip: 10.0,
                 n_step: 3,
-                gamma: 0.99,
+                gamma: 0.9,
                 target_update_every: 500,
                 double_q: true,
                 loss: LossKind::CrossEntropy,
@@ -92,11 +109,21 @@ impl RainbowConfig {
         c.within("rainbow.epsilon_end", self.epsilon_end, 0.0, 1.0);
         c.at_least("rainbow.batch_size", self.batch_size as u64, 1);
         c.positive("rainbow.lr", self.lr);
+        c.positive("rainbow.lr_end", self.lr_end);
         c.positive("rainbow.adam_eps", self.adam_eps);
         c.positive("rainbow.grad_clip", self.grad_clip);
         c.at_least("rainbow.n_step", self.n_step as u64, 1);
         c.check(self.gamma > 0.0 && self.gamma <= 1.0, "rainbow.gamma", format!("must be in (0, 1], got {}", self.gamma));
         c.at_least("rainbow.target_update_every", self.target_update_every, 1);
+    }
+
+    /// The learning rate after `updates` updates (linear from `lr` to `lr_end`).
+    pub fn lr_at(&self, updates: u64) -> f64 {
+        if self.lr_decay_updates == 0 {
+            return self.lr;
+        }
+        let f = (updates as f64 / self.lr_decay_updates as f64).min(1.0);
+        self.lr + (self.lr_end - self.lr) * f
     }
 
     /// ε of the global linear schedule after `episodes` finished episodes.
