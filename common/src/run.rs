@@ -118,6 +118,14 @@ impl RunDir {
     pub fn actor_totals(&self) -> ActorTotals {
         let mut t = ActorTotals::default();
         for e in fs::read_dir(self.root.join("actors")).into_iter().flatten().flatten() {
+            // Only `actor-<id>.json`: an actor's temporary file (`.actor-<id>.json.tmp-<pid>`,
+            // complete before its rename) would count that actor twice.
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            let is_state = name.strip_prefix("actor-").and_then(|r| r.strip_suffix(".json")).is_some_and(|id| !id.is_empty() && id.bytes().all(|b| b.is_ascii_digit()));
+            if !is_state {
+                continue;
+            }
             let Ok(text) = fs::read_to_string(e.path()) else { continue };
             let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
             t.episodes += v["episodes"].as_u64().unwrap_or(0);
@@ -183,6 +191,23 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn actor_totals_count_state_files_only() {
+        let t = tempfile::tempdir().unwrap();
+        let dir = RunDir::create(&t.path().join("r"), &Config::default()).unwrap();
+        let actors = t.path().join("r").join("actors");
+        fs::create_dir_all(&actors).unwrap();
+        let state = r#"{"episodes": 10, "env_steps": 1000, "transitions": 1200, "starts": 1}"#;
+        fs::write(actors.join("actor-0.json"), state).unwrap();
+        fs::write(actors.join("actor-1.json"), state).unwrap();
+        // A complete temporary file of an atomic write in progress, and strays.
+        fs::write(actors.join(".actor-1.json.tmp-4242"), state).unwrap();
+        fs::write(actors.join("actor-x.json"), state).unwrap();
+        fs::write(actors.join("notes.json"), state).unwrap();
+        let totals = dir.actor_totals();
+        assert_eq!((totals.episodes, totals.env_steps, totals.transitions), (20, 2000, 2400));
+    }
 
     #[test]
     fn create_open_and_refuse_to_overwrite() {

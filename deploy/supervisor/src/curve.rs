@@ -10,13 +10,16 @@ use plotters::prelude::*;
 /// One episode of a run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Episode {
-    /// Run-wide episode number.
+    /// Run-wide episode number: the row's position among the valid rows, i.e. the order the
+    /// episodes finished in (actors append their rows when an episode ends).
     pub episode: u64,
     /// Return.
     pub ret: f64,
 }
 
-/// Reads `episodes.csv` (columns `episode` and `return`), sorted by episode.
+/// Reads `episodes.csv` (columns `episode` and `return`), numbering episodes by row order. The
+/// `episode` column (the actors' run-wide count when the row was written) must parse, but its
+/// value is not used: two actors finishing at once can write the same count.
 pub fn read_episodes(path: &Path) -> std::io::Result<Vec<Episode>> {
     let text = std::fs::read_to_string(path)?;
     let mut lines = text.lines();
@@ -27,14 +30,12 @@ pub fn read_episodes(path: &Path) -> std::io::Result<Vec<Episode>> {
         })
     };
     let (ie, ir) = (col("episode")?, col("return")?);
-    let mut v: Vec<Episode> = lines
-        .filter_map(|l| {
-            let c: Vec<&str> = l.split(',').collect();
-            Some(Episode { episode: c.get(ie)?.parse().ok()?, ret: c.get(ir)?.parse().ok()? })
-        })
-        .collect();
-    v.sort_by_key(|e| e.episode);
-    Ok(v)
+    let rows = lines.filter_map(|l| {
+        let c: Vec<&str> = l.split(',').collect();
+        c.get(ie)?.parse::<u64>().ok()?;
+        c.get(ir)?.parse::<f64>().ok()
+    });
+    Ok(rows.enumerate().map(|(i, ret)| Episode { episode: i as u64, ret }).collect())
 }
 
 /// The paper's exponential smoothing with factor `alpha` (0.99), started at the first return.
@@ -132,7 +133,7 @@ mod tests {
         let csv = d.path().join("e.csv");
         std::fs::write(&csv, "episode,actor,return\n1,0,5\n0,1,3\nbad\n").unwrap();
         let eps = read_episodes(&csv).unwrap();
-        assert_eq!(eps, vec![Episode { episode: 0, ret: 3.0 }, Episode { episode: 1, ret: 5.0 }]);
+        assert_eq!(eps, vec![Episode { episode: 0, ret: 5.0 }, Episode { episode: 1, ret: 3.0 }], "row order, bad rows skipped");
         let out = d.path().join("c.svg");
         plot(&eps, &[Baseline { label: "greedy".into(), mean: 4.0 }], "t", &out).unwrap();
         let svg = std::fs::read_to_string(&out).unwrap();
