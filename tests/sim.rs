@@ -173,12 +173,18 @@ fn agent_frame_round_trip_and_agent_at_origin_facing_x() {
         for i in 0..obs.len {
             assert!(obs.points[i * 3] > 0.0, "first-scan point behind the agent");
         }
+        // The same points as the cloud (under the cap here), in the agent frame, nearest first.
         let frame = env.frame();
         let world = env.cloud().points();
-        for i in 0..obs.len {
-            let q = frame.to_agent(world[i]);
-            assert_eq!(&obs.points[i * 3..i * 3 + 3], &q);
-        }
+        assert_eq!(obs.len, world.len());
+        let key = |q: &[f32]| (q[0].to_bits(), q[1].to_bits(), q[2].to_bits());
+        let mut expect: Vec<_> = world.iter().map(|&p| frame.to_agent(p)).map(|q| key(&q)).collect();
+        let mut got: Vec<_> = obs.points[..obs.len * 3].chunks(3).map(key).collect();
+        expect.sort_unstable();
+        got.sort_unstable();
+        assert_eq!(got, expect);
+        let d: Vec<f32> = obs.points[..obs.len * 3].chunks(3).map(|q| q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).collect();
+        assert!(d.windows(2).all(|w| w[0] <= w[1]), "observation not nearest-first");
     }
 }
 
