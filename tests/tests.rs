@@ -4,6 +4,7 @@
 mod util;
 
 mod config;
+mod eval;
 mod nets;
 mod replay;
 mod sim;

@@ -174,11 +174,12 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     assert!(ckpt.exists());
 
     // The checkpoint's greedy policy can be evaluated.
-    let out = Command::new(crate::util::bin("actor")).args(["evaluate", "--episodes", "2", "--run-dir"]).arg(&run).output().unwrap();
+    let out = Command::new(crate::util::bin("actor")).args(["evaluate", "--trials", "2", "--processes", "1", "--json", "--run-dir"]).arg(&run).output().unwrap();
     assert!(out.status.success(), "actor evaluate: {}", String::from_utf8_lossy(&out.stderr));
     let ev: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(ev["returns"].as_array().unwrap().len(), 2);
-    let total: f64 = ev["action_fractions"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).sum();
+    assert_eq!(ev["policies"]["rl"]["returns"].as_array().unwrap().len(), 2);
+    assert_eq!(ev["updates"].as_u64().unwrap(), updates, "the newest checkpoint is evaluated");
+    let total: f64 = ev["diagnostics"]["action_fractions"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).sum();
     assert!((total - 1.0).abs() < 1e-9, "{ev}");
 
     // Resume: counters continue from the checkpoint.

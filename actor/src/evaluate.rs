@@ -1,143 +1,777 @@
-//! Evaluation of a trained policy: the newest checkpoint's online network acting greedily
-//! (ε = 0, collision-free: the best legal action by Q-value), with per-episode returns, coverage
-//! and how often each action was chosen — the quickest way to see a policy that loops.
+//! The paired evaluation of a checkpoint (paper §5, Fig. 3 right): its greedy policy against the
+//! one-step greedy oracle and the random policy over the same trials, with confidence intervals and
+//! paired significance tests — the instrument every claim about learning is measured with.
 //!
-//! It also reports what the Q-values say, to tell a learning problem from a plumbing one:
-//! the mean Q of legal and of blocked moves (blocked moves are stored as terminal transitions, so a
-//! network that cannot tell them apart drags every move's Q down), how often the chosen action is
-//! the one-step oracle's best (the greedy baseline's choice, ties included), and the mean Q of the
-//! first action against the discounted return that episode actually earned.
+//! - **Checkpoints**: a checkpoint directory carries the resolved config it was trained with
+//!   (`config.toml`, CRC-checked like its tensors), so a copied-out checkpoint evaluates exactly as
+//!   trained. [`Source::checkpoint`] opens one; [`Source::run_dir`] takes a run's newest good one
+//!   (falling back past corrupt ones; checkpoints from before the config travelled with them use the
+//!   run's `config.toml`). The network is loaded only when every variable is present with its shape.
+//! - **Paired trials**: trial `i` of every policy starts from the same scene, targets and start pose:
+//!   the environment is reset with [`trial_seed`]`(seed, i)`. The greedy oracle's tie-breaks and the
+//!   random policy draw from streams seeded by that trial seed alone, so a trial's result depends on
+//!   `--seed` and `i` only, never on how trials are spread over processes.
+//! - **One episode loop**: every policy runs through [`crate::simulate::run_episode_with`], the loop
+//!   of the baselines; the checkpoint acts through [`QPolicy`] (the legal action of largest Q).
+//! - **Processes**: [`run_parallel`] spreads trials over worker processes (`actor evaluate-worker`,
+//!   trial `i` to worker `i mod P`), each printing one JSON line per finished trial.
+//! - **Statistics** ([`common::stats`]): per policy the mean return with its 95 % CI, best and worst,
+//!   mean coverage and collisions, and per step the mean cumulative reward with its CI, best and
+//!   worst; per pair (`rl_vs_greedy`, `rl_vs_random`) the mean difference, its CI, the paired
+//!   t-test, the Wilcoxon signed-rank test and the verdict, plus the variance ratio with the
+//!   Pitman–Morgan test for paired variances (the paper claims RL has lower variance than greedy).
 
-use tch::{Device, Tensor, nn::VarStore};
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Write as _};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Instant;
 
-use common::config::Config;
-use common::run::RunDir;
+use serde::{Deserialize, Serialize};
+use tch::{Device, nn::VarStore};
 
-use learner::checkpoint::CheckpointStore;
+use common::config::{Config, ConfigError};
+use common::stats;
+use learner::checkpoint::{CONFIG_FILE, CheckpointStore, LoadError};
 
-use crate::env::{Action, Env};
-use crate::policy::GreedyPolicy;
-use crate::rollout::RolloutError;
+use crate::env::{Action, Env, EnvError};
+use crate::policy::{GreedyPolicy, Policy, QDiagnostics, QPolicy, RandomPolicy};
+use crate::simulate::{self, episode_seed};
 
-/// What [`evaluate`] measured.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Evaluation {
-    /// The checkpoint evaluated.
-    pub checkpoint: String,
-    /// Return of each episode.
-    pub returns: Vec<f64>,
+/// The policies an evaluation can run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyKind {
+    /// The checkpoint's network, greedy in Q (ε = 0), collision-free.
+    Rl,
+    /// The one-step oracle: the legal action of largest immediate reward (it sees the next
+    /// observation in advance, so no real policy can be built like it).
+    Greedy,
+    /// Uniformly random over the legal actions.
+    Random,
+}
+
+impl PolicyKind {
+    /// All policies, in report order.
+    pub const ALL: [PolicyKind; 3] = [PolicyKind::Rl, PolicyKind::Greedy, PolicyKind::Random];
+
+    /// The lowercase name used in JSON, CSV and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Rl => "rl",
+            PolicyKind::Greedy => "greedy",
+            PolicyKind::Random => "random",
+        }
+    }
+
+    /// The seed of this policy's own random stream in a trial seeded `trial_seed`.
+    pub fn stream_seed(self, trial_seed: u64) -> u64 {
+        episode_seed(trial_seed, 1 + self as u64)
+    }
+}
+
+/// The environment seed of trial `i` of an evaluation seeded `seed`.
+pub fn trial_seed(seed: u64, i: u64) -> u64 {
+    episode_seed(seed, i)
+}
+
+/// Why an evaluation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// A checkpoint was refused (missing, corrupt, incompatible).
+    #[error(transparent)]
+    Checkpoint(#[from] LoadError),
+    /// A config (the checkpoint's or the run's) did not parse or validate.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// A checkpoint directory has no config and no run config was given.
+    #[error("checkpoint {0} carries no {CONFIG_FILE} (written before checkpoints kept their config): evaluate it with --run-dir of its run")]
+    NoConfig(PathBuf),
+    /// The checkpoint's tensors do not fit the network its config describes.
+    #[error("checkpoint {dir}: file online.safetensors does not fit network {network}: {message}")]
+    Mismatch {
+        /// The checkpoint.
+        dir: PathBuf,
+        /// The network name of the config.
+        network: String,
+        /// What differs.
+        message: String,
+    },
+    /// The environment could not be built.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// The network failed.
+    #[error(transparent)]
+    Net(#[from] nets::NetError),
+    /// A worker process failed.
+    #[error("evaluation worker {worker}: {message}")]
+    Worker {
+        /// Worker index.
+        worker: usize,
+        /// What went wrong (its stderr's tail).
+        message: String,
+    },
+    /// Bad arguments.
+    #[error("{0}")]
+    Usage(String),
+    /// Writing an output failed.
+    #[error("cannot write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
+/// What is evaluated: a checkpoint directory and the config it was trained with.
+#[derive(Debug, Clone)]
+pub struct Source {
+    /// The checkpoint directory.
+    pub checkpoint: PathBuf,
+    /// Its config.
+    pub cfg: Config,
+    /// Where the config came from: the checkpoint's own `config.toml`, or the run's.
+    pub config_path: PathBuf,
+    /// Learner updates at the checkpoint.
+    pub updates: u64,
+}
+
+impl Source {
+    /// The checkpoint in `dir`, with the config it carries; verified (every file's CRC, the
+    /// fingerprint against the config).
+    pub fn checkpoint(dir: &Path) -> Result<Source, EvalError> {
+        Self::checkpoint_with(dir, None)
+    }
+
+    /// The checkpoint in `dir`, with its own config or, when it carries none, `fallback`.
+    pub fn checkpoint_with(dir: &Path, fallback: Option<&Path>) -> Result<Source, EvalError> {
+        if !dir.join("manifest.json").exists() {
+            return Err(LoadError::Manifest { dir: dir.to_path_buf(), message: "no manifest.json: not a checkpoint directory".into() }.into());
+        }
+        let (cfg, config_path) = match CheckpointStore::read_attachment(dir, CONFIG_FILE)? {
+            Some(bytes) => {
+                let path = dir.join(CONFIG_FILE);
+                let text = String::from_utf8(bytes).map_err(|e| LoadError::Corrupt { dir: dir.to_path_buf(), file: CONFIG_FILE.into(), message: e.to_string() })?;
+                (Config::from_toml_str(&text, &path)?, path)
+            }
+            None => match fallback {
+                Some(p) => (Config::from_toml_file(p)?, p.to_path_buf()),
+                None => return Err(EvalError::NoConfig(dir.to_path_buf())),
+            },
+        };
+        let m = CheckpointStore::read_manifest(dir)?;
+        Ok(Source { checkpoint: dir.to_path_buf(), cfg, config_path, updates: m.updates })
+    }
+
+    /// The newest checkpoint of the run in `run_dir` that is intact and fits its config; the ones
+    /// skipped on the way are logged.
+    pub fn run_dir(run_dir: &Path) -> Result<Source, EvalError> {
+        let run_cfg = run_dir.join("config.toml");
+        let store = CheckpointStore::new(run_dir, 1);
+        let list = store.list();
+        if list.is_empty() {
+            return Err(LoadError::None(store.dir().to_path_buf()).into());
+        }
+        let mut reasons = Vec::new();
+        for dir in list {
+            match Self::checkpoint_with(&dir, Some(&run_cfg)).and_then(|s| s.verify().map(|_| s)) {
+                Ok(s) => return Ok(s),
+                Err(e) => {
+                    tracing::warn!("skipping checkpoint: {e}");
+                    reasons.push(format!("  - {e}"));
+                }
+            }
+        }
+        Err(LoadError::NoneUsable { dir: store.dir().to_path_buf(), reasons: reasons.join("\n") }.into())
+    }
+
+    /// Checks every file's CRC and the fingerprint without building the network.
+    pub fn verify(&self) -> Result<(), EvalError> {
+        CheckpointStore::load_dir(&self.checkpoint, &learner::train::fingerprint(&self.cfg))?;
+        Ok(())
+    }
+
+    /// Loads the online network: every variable of the network the config describes must be in
+    /// the checkpoint with its shape, and nothing else, before any is copied.
+    pub fn load(&self) -> Result<(VarStore, nets::Network), EvalError> {
+        let ckpt = CheckpointStore::load_dir(&self.checkpoint, &learner::train::fingerprint(&self.cfg))?;
+        let mismatch = |message: String| EvalError::Mismatch { dir: self.checkpoint.clone(), network: self.cfg.network.name.to_string(), message };
+        let vs = VarStore::new(Device::Cpu);
+        let net = nets::Network::new(&(vs.root() / "net"), &self.cfg.network, self.cfg.run.seed)?;
+        let online = ckpt.group("online").ok_or_else(|| mismatch("the checkpoint has no online group".into()))?;
+        let vars = vs.variables();
+        let saved: BTreeMap<&str, &tch::Tensor> = online.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        let mut problems = Vec::new();
+        for (name, v) in &vars {
+            match saved.get(name.as_str()) {
+                None => problems.push(format!("variable {name} is missing")),
+                Some(t) if t.size() != v.size() => problems.push(format!("variable {name} has shape {:?}, the network's is {:?}", t.size(), v.size())),
+                Some(_) => {}
+            }
+        }
+        for name in saved.keys() {
+            if !vars.contains_key(*name) {
+                problems.push(format!("variable {name} is not in the network"));
+            }
+        }
+        if !problems.is_empty() {
+            let more = if problems.len() > 5 { format!(" (and {} more)", problems.len() - 5) } else { String::new() };
+            return Err(mismatch(format!("{}{more}", problems[..problems.len().min(5)].join("; "))));
+        }
+        tch::no_grad(|| -> Result<(), EvalError> {
+            for (name, v) in &vars {
+                v.shallow_clone().f_copy_(saved[name.as_str()]).map_err(nets::NetError::Torch)?;
+            }
+            Ok(())
+        })?;
+        Ok((vs, net))
+    }
+}
+
+/// Where trial `i` started (what makes trials paired).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Start {
+    /// The start cell.
+    pub cell: [u32; 2],
+    /// The start yaw in quarter turns.
+    pub yaw: u8,
+    /// The targets' footprint centres.
+    pub targets: Vec<[f32; 2]>,
+    /// Points in the first observation.
+    pub initial_points: usize,
+}
+
+/// One policy's trial.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialResult {
+    /// The policy.
+    pub policy: PolicyKind,
+    /// Trial index.
+    pub trial: u64,
+    /// The trial's environment seed.
+    pub seed: u64,
+    /// Return.
+    pub episode_return: f64,
+    /// Fraction of the targets' surface voxels seen at the end.
+    pub coverage: f64,
+    /// Illegal actions the policy chose: for `rl`, steps whose highest-Q action was blocked (the
+    /// collision-free rule then took the best legal one); the baselines choose among legal actions.
+    pub collisions: u32,
+    /// Legal steps taken.
+    pub steps: u32,
+    /// Target points in the final cloud.
+    pub target_points: usize,
+    /// The start state.
+    pub start: Start,
+    /// Cumulative reward after each step `1..=env.episode_steps` (the last value repeated when an
+    /// episode ends early).
+    pub cumulative: Vec<f64>,
+    /// What the Q-values said (for `rl`).
+    pub diagnostics: Option<QDiagnostics>,
+}
+
+/// Runs trial `trial` of `policy` (the network for `rl`).
+pub fn run_trial(env: &mut Env, cfg: &Config, policy: PolicyKind, net: Option<&nets::Network>, seed: u64, trial: u64, lookahead: bool) -> Result<TrialResult, EvalError> {
+    let ts = trial_seed(seed, trial);
+    let steps = cfg.env.episode_steps as usize;
+    let mut cumulative = Vec::with_capacity(steps);
+    let mut record = |env: &Env| cumulative.push(env.stats().episode_return);
+    let (r, diagnostics, collisions) = match policy {
+        PolicyKind::Rl => {
+            let net = net.ok_or_else(|| EvalError::Usage("the rl policy needs a checkpoint".into()))?;
+            let mut q = QPolicy::new(net, cfg.cloud.max_points, cfg.rainbow.gamma, lookahead);
+            let r = simulate::run_episode_with(env, &mut q, trial, ts, |env, _| record(env));
+            if let Some(e) = q.error.take() {
+                return Err(e.into());
+            }
+            let blocked = q.blocked_choices;
+            (r, Some(q.diagnostics), blocked)
+        }
+        PolicyKind::Greedy => {
+            let mut p = GreedyPolicy::new(policy.stream_seed(ts));
+            (simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env)), None, 0)
+        }
+        PolicyKind::Random => {
+            let mut p = RandomPolicy::new(policy.stream_seed(ts));
+            (simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env)), None, 0)
+        }
+    };
+    // The start pose is the trajectory's first; the first observation's size comes from a fresh
+    // reset (the episode has moved on since).
+    let p = env.trajectory()[0];
+    let mut fresh = env.clone();
+    fresh.reset(ts);
+    let start = Start { cell: p.cell, yaw: p.yaw, targets: env.scene().targets.iter().map(|t| t.centre()).collect(), initial_points: fresh.cloud().len() };
+    let last = cumulative.last().copied().unwrap_or(0.0);
+    cumulative.resize(steps, last);
+    Ok(TrialResult {
+        policy,
+        trial,
+        seed: ts,
+        episode_return: r.episode_return,
+        coverage: r.final_coverage,
+        collisions: collisions + r.collisions,
+        steps: r.steps,
+        target_points: r.final_target_points,
+        start,
+        cumulative,
+        diagnostics,
+    })
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// Number of trials per policy.
+    pub trials: u64,
+    /// The evaluation seed (trial seeds derive from it).
+    pub seed: u64,
+    /// Which policies.
+    pub policies: Vec<PolicyKind>,
+    /// Record oracle agreement for `rl` (one scan per legal action per step).
+    pub lookahead: bool,
+}
+
+/// Runs the trials `trials` of every policy of `plan` in this process, calling `done` after each.
+pub fn run_trials(source: Option<&Source>, cfg: &Config, plan: &Plan, trials: &[u64], mut done: impl FnMut(&TrialResult)) -> Result<Vec<TrialResult>, EvalError> {
+    let loaded = match (plan.policies.contains(&PolicyKind::Rl), source) {
+        (true, Some(s)) => Some(s.load()?),
+        (true, None) => return Err(EvalError::Usage("the rl policy needs a checkpoint".into())),
+        (false, _) => None,
+    };
+    let net = loaded.as_ref().map(|(_, n)| n);
+    let mut env = Env::from_config(cfg)?;
+    let mut out = Vec::new();
+    for &i in trials {
+        for &p in &plan.policies {
+            let r = run_trial(&mut env, cfg, p, net, plan.seed, i, plan.lookahead)?;
+            done(&r);
+            out.push(r);
+        }
+    }
+    Ok(out)
+}
+
+/// Runs every trial of `plan` over `processes` worker processes of the `actor` binary `exe`
+/// (`actor evaluate-worker`); `processes <= 1` runs them here. `done` sees each finished trial.
+pub fn run_parallel(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Plan, processes: usize, mut done: impl FnMut(&TrialResult)) -> Result<Vec<TrialResult>, EvalError> {
+    let all: Vec<u64> = (0..plan.trials).collect();
+    if processes <= 1 || plan.trials <= 1 {
+        if source.is_some() && plan.policies.contains(&PolicyKind::Rl) {
+            tch::set_num_threads(1);
+        }
+        return run_trials(source, cfg, plan, &all, done);
+    }
+    let p = processes.min(plan.trials as usize);
+    let policies = plan.policies.iter().map(|p| p.name()).collect::<Vec<_>>().join(",");
+    let mut children = Vec::new();
+    for w in 0..p {
+        let mine: Vec<String> = all.iter().filter(|&&i| i as usize % p == w).map(|i| i.to_string()).collect();
+        let mut cmd = Command::new(exe);
+        cmd.arg("evaluate-worker").args(["--seed", &plan.seed.to_string(), "--policies", &policies, "--trials", &mine.join(",")]);
+        match source {
+            Some(s) => {
+                cmd.arg("--checkpoint").arg(&s.checkpoint).arg("--config-file").arg(&s.config_path);
+            }
+            None => {
+                cmd.arg("--config-toml").arg(cfg.to_toml());
+            }
+        }
+        if !plan.lookahead {
+            cmd.arg("--no-lookahead");
+        }
+        cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
+        let child = cmd.spawn().map_err(|e| EvalError::Worker { worker: w, message: format!("cannot start {}: {e}", exe.display()) })?;
+        children.push(child);
+    }
+    // Read every worker's lines as they come (one reader thread each, results over a channel).
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<TrialResult, String>)>();
+    let mut readers = Vec::new();
+    let mut stderrs = Vec::new();
+    for (w, c) in children.iter_mut().enumerate() {
+        let out = c.stdout.take().expect("piped");
+        let tx = tx.clone();
+        readers.push(std::thread::spawn(move || {
+            for line in BufReader::new(out).lines() {
+                let msg = match line {
+                    Ok(l) => serde_json::from_str::<TrialResult>(&l).map_err(|e| format!("unreadable result line ({e}): {l}")),
+                    Err(e) => Err(e.to_string()),
+                };
+                let bad = msg.is_err();
+                if tx.send((w, msg)).is_err() || bad {
+                    break;
+                }
+            }
+        }));
+        let err = c.stderr.take().expect("piped");
+        stderrs.push(std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = std::io::Read::read_to_string(&mut BufReader::new(err), &mut s);
+            s
+        }));
+    }
+    drop(tx);
+    let mut results = Vec::new();
+    let mut failure = None;
+    for (w, msg) in rx {
+        match msg {
+            Ok(r) => {
+                done(&r);
+                results.push(r);
+            }
+            Err(m) => {
+                failure.get_or_insert(EvalError::Worker { worker: w, message: m });
+            }
+        }
+    }
+    for (w, (mut c, e)) in children.into_iter().zip(stderrs).enumerate() {
+        let status = c.wait().map_err(|e| EvalError::Worker { worker: w, message: e.to_string() })?;
+        let err = e.join().unwrap_or_default();
+        if !status.success() && failure.is_none() {
+            let tail: Vec<&str> = err.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect();
+            failure = Some(EvalError::Worker { worker: w, message: format!("{status}: {}", tail.join(" | ")) });
+        }
+    }
+    for r in readers {
+        let _ = r.join();
+    }
+    if let Some(f) = failure {
+        return Err(f);
+    }
+    let expected = plan.trials as usize * plan.policies.len();
+    if results.len() != expected {
+        return Err(EvalError::Worker { worker: 0, message: format!("{} results for {expected} trials", results.len()) });
+    }
+    results.sort_by_key(|r| (r.policy, r.trial));
+    Ok(results)
+}
+
+/// One policy's summary (`policies.<name>` in the JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicySummary {
+    /// Trials.
+    pub trials: usize,
     /// Mean return.
     pub mean_return: f64,
+    /// Sample standard deviation of the return.
+    pub std_return: f64,
+    /// Lower bound of the mean's 95 % confidence interval.
+    pub ci95_low: f64,
+    /// Upper bound of the mean's 95 % confidence interval.
+    pub ci95_high: f64,
+    /// Best trial's return.
+    pub best_return: f64,
+    /// Worst trial's return.
+    pub worst_return: f64,
     /// Mean final coverage.
     pub mean_coverage: f64,
+    /// Mean illegal choices per trial (see [`TrialResult::collisions`]).
+    pub mean_collisions: f64,
+    /// Mean final target points.
+    pub mean_target_points: f64,
+    /// Per step `1..=T`: mean cumulative reward.
+    pub per_step_mean: Vec<f64>,
+    /// Per step: lower bound of its 95 % CI.
+    pub per_step_ci95_low: Vec<f64>,
+    /// Per step: upper bound of its 95 % CI.
+    pub per_step_ci95_high: Vec<f64>,
+    /// Per step: the best trial's cumulative reward.
+    pub per_step_best: Vec<f64>,
+    /// Per step: the worst trial's cumulative reward.
+    pub per_step_worst: Vec<f64>,
+    /// Every trial's return, in trial order.
+    pub returns: Vec<f64>,
+}
+
+/// A paired comparison (`paired.<a>_vs_<b>` in the JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedSummary {
+    /// Mean of `a − b` over trials.
+    pub mean_difference: f64,
+    /// Lower bound of its 95 % CI.
+    pub ci95_low: f64,
+    /// Upper bound of its 95 % CI.
+    pub ci95_high: f64,
+    /// Paired t statistic.
+    pub t_statistic: f64,
+    /// Two-sided p-value of the paired t-test.
+    pub t_test_p: f64,
+    /// Wilcoxon signed-rank statistic.
+    pub wilcoxon_statistic: f64,
+    /// Two-sided p-value of the Wilcoxon signed-rank test.
+    pub wilcoxon_p: f64,
+    /// Whether the Wilcoxon p-value is exact.
+    pub wilcoxon_exact: bool,
+    /// Both p-values below 0.05.
+    pub significant: bool,
+    /// `significant` or `not significant`.
+    pub verdict: String,
+    /// Variance of `a`'s returns over variance of `b`'s.
+    pub variance_ratio: f64,
+    /// Two-sided p-value of the Pitman–Morgan test of equal variances for paired samples.
+    pub variance_p: f64,
+}
+
+/// The Q-value diagnostics of the `rl` policy, as means.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Diagnostics {
     /// Fraction of steps each action (forward, backward, left, right, rotate-ccw, rotate-cw) was taken.
     pub action_fractions: [f64; Action::COUNT],
-    /// Mean Q over the legal moves (forward/backward/left/right) of every step.
+    /// Mean Q over the legal moves of every step.
     pub mean_q_legal_moves: f64,
-    /// Mean Q over the blocked moves of every step (NaN when none was blocked).
+    /// Mean Q over the blocked moves of every step (NaN → null when none was blocked).
     pub mean_q_blocked_moves: f64,
     /// Mean Q over the rotations of every step.
     pub mean_q_rotations: f64,
-    /// Fraction of steps whose chosen action earned the largest immediate reward among the legal
-    /// actions (what the one-step oracle would have done, ties counted as agreement).
+    /// Fraction of steps whose action earned the largest immediate reward among the legal ones.
     pub oracle_agreement: f64,
     /// Fraction of steps where the oracle's best immediate reward was > 0 and the chosen action
     /// earned nothing.
     pub missed_reward: f64,
-    /// Mean Q of the first chosen action of each episode.
+    /// Mean Q of the first chosen action of each trial.
     pub first_q: f64,
-    /// Mean discounted return (`rainbow.gamma`) each episode earned from its first step.
+    /// Mean discounted return (`rainbow.gamma`) each trial earned from its first step.
     pub first_discounted_return: f64,
 }
 
-/// Plays `episodes` greedy episodes (seeds `seed`, `seed + 1`, …) with the online weights of the
-/// run's newest good checkpoint (verified and chosen by the learner's [`CheckpointStore`]).
-pub fn evaluate(cfg: &Config, dir: &RunDir, episodes: u64, seed: u64) -> Result<Evaluation, RolloutError> {
-    let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
-    let (ckpt, _) = store
-        .load_latest(&learner::train::fingerprint(cfg))
-        .map_err(|e| RolloutError::Io(e.to_string()))?;
-    let vs = VarStore::new(Device::Cpu);
-    let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, seed)?;
-    let online = ckpt.group("online").ok_or_else(|| RolloutError::Io("checkpoint lacks the online group".into()))?;
-    let vars = vs.variables();
-    tch::no_grad(|| -> Result<(), RolloutError> {
-        for (name, t) in online {
-            let mut v = vars.get(name).ok_or_else(|| RolloutError::Io(format!("checkpoint variable {name} is not in the network")))?.shallow_clone();
-            v.f_copy_(t).map_err(nets::NetError::Torch)?;
-        }
-        Ok(())
-    })?;
-    let mut env = Env::from_config(cfg)?;
-    let n = cfg.cloud.max_points as i64;
-    let gamma = cfg.rainbow.gamma;
-    let mut counts = [0u64; Action::COUNT];
-    let (mut returns, mut coverage) = (Vec::new(), 0.0);
-    let mut q_sums = [Mean::default(); 3]; // legal moves, blocked moves, rotations
-    let (mut agree, mut missed, mut first_q, mut first_g) = (Mean::default(), Mean::default(), Mean::default(), Mean::default());
-    for e in 0..episodes {
-        env.reset(seed + e);
-        let mut obs = env.observation();
-        let (mut g, mut discount) = (0.0, 1.0);
-        while !env.is_over() {
-            let input = nets::Input::from_counts(Tensor::from_slice(&obs.points).view([1, n, 3]), &[obs.len as i64])?;
-            let q: Vec<f32> = Vec::try_from(tch::no_grad(|| net.forward_rl(&input, false))?.q.view([-1])).map_err(nets::NetError::Torch)?;
-            let legal = env.legal_mask();
-            for (i, a) in Action::ALL.into_iter().enumerate() {
-                let group = if matches!(a, Action::RotateCcw | Action::RotateCw) { 2 } else if legal[i] { 0 } else { 1 };
-                q_sums[group].add(q[i] as f64);
-            }
-            let mut ranking: Vec<usize> = (0..Action::COUNT).collect();
-            ranking.sort_by(|&a, &b| q[b].total_cmp(&q[a]));
-            let Some(a) = ranking.into_iter().map(|i| Action::from_index(i).expect("< 6")).find(|&a| env.is_legal(a)) else { break };
-            if env.stats().steps == 0 {
-                first_q.add(q[a.index()] as f64);
-            }
-            let look = GreedyPolicy::lookahead(&env);
-            let best = look.iter().flatten().map(|(t, _)| t.reward).fold(f32::NEG_INFINITY, f32::max);
-            counts[a.index()] += 1;
-            let t = env.step(a);
-            agree.add(if t.reward >= best { 1.0 } else { 0.0 });
-            missed.add(if best > 0.0 && t.reward <= 0.0 { 1.0 } else { 0.0 });
-            g += discount * t.reward as f64;
-            discount *= gamma;
-            env.observe(&mut obs);
-        }
-        first_g.add(g);
-        returns.push(env.stats().episode_return);
-        coverage += env.coverage();
+/// A whole evaluation (what `actor evaluate --json` prints).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    /// Trials per policy.
+    pub trials: u64,
+    /// The evaluation seed.
+    pub seed: u64,
+    /// The checkpoint directory evaluated (absent for baselines only).
+    pub checkpoint: Option<String>,
+    /// Its learner updates.
+    pub updates: Option<u64>,
+    /// The network's name.
+    pub network: String,
+    /// CRC-32 of the resolved config's TOML (`crc32:xxxxxxxx`): two evaluations of the same
+    /// fingerprint ran the same problem and network.
+    pub config_fingerprint: String,
+    /// Steps per trial.
+    pub episode_steps: u32,
+    /// Worker processes used.
+    pub processes: usize,
+    /// Wall time.
+    pub seconds: f64,
+    /// Per policy.
+    pub policies: BTreeMap<String, PolicySummary>,
+    /// Paired comparisons of `rl` against the others (and greedy against random).
+    pub paired: BTreeMap<String, PairedSummary>,
+    /// The `rl` policy's Q diagnostics.
+    pub diagnostics: Option<Diagnostics>,
+}
+
+/// The fingerprint of a config as [`Evaluation::config_fingerprint`] writes it.
+pub fn config_fingerprint(cfg: &Config) -> String {
+    format!("crc32:{:08x}", crc32fast::hash(cfg.to_toml().as_bytes()))
+}
+
+/// Summarises one policy's trials (in trial order).
+pub fn summarise_policy(trials: &[&TrialResult]) -> PolicySummary {
+    let returns: Vec<f64> = trials.iter().map(|t| t.episode_return).collect();
+    let ci = stats::mean_ci95(&returns);
+    let steps = trials.first().map(|t| t.cumulative.len()).unwrap_or(0);
+    let (mut m, mut lo, mut hi, mut best, mut worst) = (vec![], vec![], vec![], vec![], vec![]);
+    for k in 0..steps {
+        let col: Vec<f64> = trials.iter().map(|t| t.cumulative[k]).collect();
+        let c = stats::mean_ci95(&col);
+        m.push(c.mean);
+        lo.push(c.low);
+        hi.push(c.high);
+        best.push(col.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+        worst.push(col.iter().copied().fold(f64::INFINITY, f64::min));
     }
-    let total = counts.iter().sum::<u64>().max(1) as f64;
-    let k = returns.len().max(1) as f64;
-    Ok(Evaluation {
-        checkpoint: store.dir().join(format!("ckpt-{:012}", ckpt.updates)).display().to_string(),
-        mean_return: returns.iter().sum::<f64>() / k,
-        mean_coverage: coverage / k,
+    let mean = |f: &dyn Fn(&TrialResult) -> f64| stats::mean(&trials.iter().map(|t| f(t)).collect::<Vec<_>>());
+    PolicySummary {
+        trials: trials.len(),
+        mean_return: ci.mean,
+        std_return: ci.std,
+        ci95_low: ci.low,
+        ci95_high: ci.high,
+        best_return: returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        worst_return: returns.iter().copied().fold(f64::INFINITY, f64::min),
+        mean_coverage: mean(&|t| t.coverage),
+        mean_collisions: mean(&|t| t.collisions as f64),
+        mean_target_points: mean(&|t| t.target_points as f64),
+        per_step_mean: m,
+        per_step_ci95_low: lo,
+        per_step_ci95_high: hi,
+        per_step_best: best,
+        per_step_worst: worst,
         returns,
-        action_fractions: counts.map(|c| c as f64 / total),
-        mean_q_legal_moves: q_sums[0].get(),
-        mean_q_blocked_moves: q_sums[1].get(),
-        mean_q_rotations: q_sums[2].get(),
-        oracle_agreement: agree.get(),
-        missed_reward: missed.get(),
-        first_q: first_q.get(),
-        first_discounted_return: first_g.get(),
+    }
+}
+
+/// Compares two policies' returns trial by trial.
+pub fn compare(a: &PolicySummary, b: &PolicySummary) -> Option<PairedSummary> {
+    let p = stats::paired(&a.returns, &b.returns).ok()?;
+    let (ratio, vp) = stats::pitman_morgan(&a.returns, &b.returns);
+    Some(PairedSummary {
+        mean_difference: p.difference.mean,
+        ci95_low: p.difference.low,
+        ci95_high: p.difference.high,
+        t_statistic: p.t,
+        t_test_p: p.t_test_p,
+        wilcoxon_statistic: p.wilcoxon_t,
+        wilcoxon_p: p.wilcoxon_p,
+        wilcoxon_exact: p.wilcoxon_exact,
+        significant: p.significant,
+        verdict: if p.significant { "significant" } else { "not significant" }.into(),
+        variance_ratio: ratio,
+        variance_p: vp,
     })
 }
 
-/// A running mean (NaN when empty).
-#[derive(Debug, Clone, Copy, Default)]
-struct Mean {
-    sum: f64,
-    n: u64,
+/// Builds the [`Evaluation`] of `results`.
+pub fn summarise(source: Option<&Source>, cfg: &Config, plan: &Plan, results: &[TrialResult], processes: usize, seconds: f64) -> Evaluation {
+    let mut policies = BTreeMap::new();
+    for &p in &plan.policies {
+        let mut mine: Vec<&TrialResult> = results.iter().filter(|r| r.policy == p).collect();
+        mine.sort_by_key(|r| r.trial);
+        policies.insert(p.name().to_string(), summarise_policy(&mine));
+    }
+    let mut paired = BTreeMap::new();
+    for (a, b) in [(PolicyKind::Rl, PolicyKind::Greedy), (PolicyKind::Rl, PolicyKind::Random), (PolicyKind::Greedy, PolicyKind::Random)] {
+        if let (Some(x), Some(y)) = (policies.get(a.name()), policies.get(b.name())) {
+            if let Some(c) = compare(x, y) {
+                paired.insert(format!("{}_vs_{}", a.name(), b.name()), c);
+            }
+        }
+    }
+    let diagnostics = plan.policies.contains(&PolicyKind::Rl).then(|| {
+        let mut d = QDiagnostics::default();
+        for r in results.iter().filter(|r| r.policy == PolicyKind::Rl) {
+            if let Some(x) = &r.diagnostics {
+                d.merge(x);
+            }
+        }
+        Diagnostics {
+            action_fractions: d.action_fractions(),
+            mean_q_legal_moves: QDiagnostics::mean(d.q_sums[0]),
+            mean_q_blocked_moves: QDiagnostics::mean(d.q_sums[1]),
+            mean_q_rotations: QDiagnostics::mean(d.q_sums[2]),
+            oracle_agreement: QDiagnostics::mean(d.oracle_agreement),
+            missed_reward: QDiagnostics::mean(d.missed_reward),
+            first_q: QDiagnostics::mean(d.first_q),
+            first_discounted_return: QDiagnostics::mean(d.first_discounted_return),
+        }
+    });
+    Evaluation {
+        trials: plan.trials,
+        seed: plan.seed,
+        checkpoint: source.map(|s| s.checkpoint.display().to_string()),
+        updates: source.map(|s| s.updates),
+        network: cfg.network.name.to_string(),
+        config_fingerprint: config_fingerprint(cfg),
+        episode_steps: cfg.env.episode_steps,
+        processes,
+        seconds,
+        policies,
+        paired,
+        diagnostics,
+    }
 }
 
-impl Mean {
-    fn add(&mut self, x: f64) {
-        self.sum += x;
-        self.n += 1;
+/// Writes `DIR/trials.csv` (one row per policy and trial: return, coverage, collisions, then the
+/// cumulative reward after each step) and `DIR/evaluation.json`.
+pub fn write_outputs(dir: &Path, eval: &Evaluation, results: &[TrialResult]) -> Result<(), EvalError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| EvalError::Io { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let steps = eval.episode_steps as usize;
+    let mut csv = String::from("policy,trial,seed,return,coverage,collisions,steps,target_points");
+    for k in 1..=steps {
+        csv.push_str(&format!(",step_{k}"));
     }
-    fn get(&self) -> f64 {
-        if self.n == 0 { f64::NAN } else { self.sum / self.n as f64 }
+    csv.push('\n');
+    let mut sorted: Vec<&TrialResult> = results.iter().collect();
+    sorted.sort_by_key(|r| (r.policy, r.trial));
+    for r in sorted {
+        csv.push_str(&format!("{},{},{},{},{},{},{},{}", r.policy.name(), r.trial, r.seed, r.episode_return, r.coverage, r.collisions, r.steps, r.target_points));
+        for c in &r.cumulative {
+            csv.push_str(&format!(",{c}"));
+        }
+        csv.push('\n');
     }
+    let p = dir.join("trials.csv");
+    common::run::write_atomic(&p, csv.as_bytes()).map_err(io(&p))?;
+    let p = dir.join("evaluation.json");
+    let json = serde_json::to_string_pretty(eval).expect("evaluation serializes");
+    common::run::write_atomic(&p, json.as_bytes()).map_err(io(&p))?;
+    Ok(())
+}
+
+/// The evaluation as a human-readable table.
+pub fn table(eval: &Evaluation) -> String {
+    let mut s = String::new();
+    if let Some(c) = &eval.checkpoint {
+        s.push_str(&format!("checkpoint {c} ({} updates), network {}, config {}\n", eval.updates.unwrap_or(0), eval.network, eval.config_fingerprint));
+    }
+    s.push_str(&format!("{} paired trials, seed {}, {} steps each, {} processes, {:.1} s\n\n", eval.trials, eval.seed, eval.episode_steps, eval.processes, eval.seconds));
+    s.push_str(&format!("{:<8} {:>9} {:>8} {:>21} {:>8} {:>8} {:>9} {:>10}\n", "policy", "mean", "std", "95% CI of the mean", "best", "worst", "coverage", "collisions"));
+    for p in PolicyKind::ALL {
+        if let Some(x) = eval.policies.get(p.name()) {
+            s.push_str(&format!(
+                "{:<8} {:>9.2} {:>8.2} {:>21} {:>8.2} {:>8.2} {:>9.3} {:>10.2}\n",
+                p.name(),
+                x.mean_return,
+                x.std_return,
+                format!("[{:.2}, {:.2}]", x.ci95_low, x.ci95_high),
+                x.best_return,
+                x.worst_return,
+                x.mean_coverage,
+                x.mean_collisions
+            ));
+        }
+    }
+    if !eval.paired.is_empty() {
+        s.push('\n');
+        for (k, c) in &eval.paired {
+            s.push_str(&format!(
+                "{k}: difference {:+.2} [{:.2}, {:.2}], t-test p = {:.3e}, Wilcoxon p = {:.3e}: {}; variance ratio {:.2} (p = {:.3e})\n",
+                c.mean_difference, c.ci95_low, c.ci95_high, c.t_test_p, c.wilcoxon_p, c.verdict, c.variance_ratio, c.variance_p
+            ));
+        }
+    }
+    if let Some(d) = &eval.diagnostics {
+        let a = d.action_fractions;
+        s.push_str(&format!(
+            "\nrl actions: forward {:.3} backward {:.3} left {:.3} right {:.3} rotate-ccw {:.3} rotate-cw {:.3}\n",
+            a[0], a[1], a[2], a[3], a[4], a[5]
+        ));
+        s.push_str(&format!(
+            "rl Q: legal moves {:.2}, blocked moves {:.2}, rotations {:.2}; oracle agreement {:.3}, missed reward {:.3}; first Q {:.2} vs discounted return {:.2}\n",
+            d.mean_q_legal_moves, d.mean_q_blocked_moves, d.mean_q_rotations, d.oracle_agreement, d.missed_reward, d.first_q, d.first_discounted_return
+        ));
+    }
+    s
+}
+
+/// Writes one trial result as a JSON line (the worker protocol).
+pub fn write_line(out: &mut impl std::io::Write, r: &TrialResult) -> std::io::Result<()> {
+    let mut line = serde_json::to_string(r).expect("trial serializes");
+    line.push('\n');
+    out.write_all(line.as_bytes())?;
+    out.flush()
+}
+
+/// Times a whole evaluation: runs it (see [`run_parallel`]) and summarises it.
+pub fn evaluate(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Plan, processes: usize, done: impl FnMut(&TrialResult)) -> Result<(Evaluation, Vec<TrialResult>), EvalError> {
+    if plan.trials < 2 {
+        return Err(EvalError::Usage(format!("--trials must be at least 2 for confidence intervals, got {}", plan.trials)));
+    }
+    if plan.policies.is_empty() {
+        return Err(EvalError::Usage("--policies is empty".into()));
+    }
+    let t0 = Instant::now();
+    let results = run_parallel(exe, source, cfg, plan, processes, done)?;
+    let eval = summarise(source, cfg, plan, &results, processes.max(1).min(plan.trials as usize), t0.elapsed().as_secs_f64());
+    let _ = std::io::stderr().flush();
+    Ok((eval, results))
 }

@@ -1,5 +1,5 @@
-//! `actor`: pointseek's simulator of active target search and coverage (paper §3, DESIGN §3), its
-//! baselines, and (later) the rollout actors built on it.
+//! `actor`: pointseek's simulator of active target search and coverage (paper §3), its baselines,
+//! the rollout actors built on it, and the evaluation of what they learned.
 //!
 //! - [`scenario`]: scenes as data (TOML: walls, floor, targets with randomisation ranges), validated;
 //!   built-ins `three-rooms` (the paper's) and `one-room` (the earlier paper's two cylinders);
@@ -11,7 +11,9 @@
 //!   [`bench`]: the sensor/ray-casting/voxel/step benchmark;
 //! - [`rollout`]: the distributed system's rollout actor (ε-greedy with the network, collision-free
 //!   exploration, n-step transitions to the replay server, episode metrics, restartable);
-//!   [`evaluate`]: a checkpoint's greedy policy, its returns and action frequencies;
+//!   [`evaluate`]: the paired evaluation of a checkpoint against the greedy oracle and random
+//!   (confidence intervals, paired tests, Q diagnostics); [`report`] and [`figures`]: the paper's
+//!   figures (Fig. 3–5), Table 1 and a Markdown summary;
 //!   [`probe`]: whether the network can learn blocked moves and immediate rewards, supervised.
 //!
 //! The simulator modules use no libtorch (only [`rollout`] runs the network, through `nets`); the
@@ -35,8 +37,10 @@
 pub mod bench;
 pub mod env;
 pub mod evaluate;
+pub mod figures;
 pub mod policy;
 pub mod probe;
+pub mod report;
 pub mod rollout;
 pub mod scenario;
 pub mod scene;

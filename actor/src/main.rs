@@ -1,4 +1,5 @@
-//! `actor`: pointseek's simulator tools (baseline episodes, benchmark) and, later, rollout actors.
+//! `actor`: pointseek's simulator tools (baseline episodes, benchmark), the rollout actor, and the
+//! paired evaluation of checkpoints.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -94,17 +95,78 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Evaluate the newest checkpoint of a run greedily (ε = 0): returns, coverage, action mix.
+    /// Paired evaluation of a checkpoint's greedy policy (ε = 0, collision-free) against the greedy
+    /// oracle and the random policy: per-policy means with 95 % CIs, per-step curves, paired t and
+    /// Wilcoxon tests, and the Q-value diagnostics (action mix, Q of free/blocked moves, oracle
+    /// agreement).
     Evaluate {
-        /// The run directory.
+        /// A checkpoint directory (it carries the config it was trained with).
+        #[arg(long, conflicts_with = "run_dir", required_unless_present_any = ["run_dir", "config_only"])]
+        checkpoint: Option<PathBuf>,
+        /// A run directory: its newest good checkpoint.
         #[arg(long)]
-        run_dir: PathBuf,
-        /// Episodes.
-        #[arg(long, default_value_t = 20)]
-        episodes: u64,
-        /// Seed of the first episode.
+        run_dir: Option<PathBuf>,
+        /// Evaluate only the baselines under this config (no checkpoint; `--policies greedy,random`).
+        #[arg(long, value_name = "FILE")]
+        config_only: Option<PathBuf>,
+        /// Paired trials per policy.
+        #[arg(long, alias = "episodes", default_value_t = 100)]
+        trials: u64,
+        /// Evaluation seed: trial i starts from the environment seeded by (seed, i) for every policy.
         #[arg(long, default_value_t = 1_000_000)]
         seed: u64,
+        /// Policies, comma-separated.
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "rl,greedy,random")]
+        policies: Vec<actor::evaluate::PolicyKind>,
+        /// Worker processes (default: the number of cores).
+        #[arg(long)]
+        processes: Option<usize>,
+        /// Skip the rl policy's one-step lookahead (oracle agreement), which costs one scan per legal action.
+        #[arg(long)]
+        no_lookahead: bool,
+        /// Print the evaluation as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Write trials.csv (every trial's per-step cumulative reward) and evaluation.json here.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
+    /// One worker of `actor evaluate --processes P` (started by it): runs the given trials and
+    /// prints one JSON line per finished trial.
+    #[command(hide = true)]
+    EvaluateWorker {
+        /// The checkpoint directory.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// The config to use when the checkpoint carries none (or with no checkpoint).
+        #[arg(long)]
+        config_file: Option<PathBuf>,
+        /// A whole config as TOML text (baselines only).
+        #[arg(long)]
+        config_toml: Option<String>,
+        /// Evaluation seed.
+        #[arg(long)]
+        seed: u64,
+        /// Policies.
+        #[arg(long, value_enum, value_delimiter = ',')]
+        policies: Vec<actor::evaluate::PolicyKind>,
+        /// Trial indices, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        trials: Vec<u64>,
+        /// See `evaluate --no-lookahead`.
+        #[arg(long)]
+        no_lookahead: bool,
+    },
+    /// Table 1's complexity of a config's network: parameters, their bytes, and the peak memory of
+    /// one training forward+backward at the given batch (run in its own process, as `report` does).
+    #[command(hide = true)]
+    NetMemory {
+        /// A full config (e.g. a checkpoint's config.toml).
+        #[arg(long)]
+        config_file: PathBuf,
+        /// Batch size.
+        #[arg(long)]
+        batch: i64,
     },
     /// Benchmark the sensor against bare parry3d ray casting, the voxel filter and whole steps.
     BenchSim {
@@ -215,10 +277,79 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Cmd::Evaluate { run_dir, episodes, seed } => {
-            let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
-            let e = actor::evaluate::evaluate(&cfg, &dir, episodes, seed)?;
-            println!("{}", serde_json::to_string_pretty(&e)?);
+        Cmd::Evaluate { checkpoint, run_dir, config_only, trials, seed, policies, processes, no_lookahead, json, out } => {
+            use actor::evaluate::{self, Plan, PolicyKind, Source};
+            let source = match (&checkpoint, &run_dir) {
+                (Some(c), _) => Some(Source::checkpoint(c)?),
+                (None, Some(r)) => Some(Source::run_dir(r)?),
+                (None, None) => None,
+            };
+            let cfg = match (&source, &config_only) {
+                (Some(s), _) => s.cfg.clone(),
+                (None, Some(f)) => common::config::Config::from_toml_file(f)?,
+                (None, None) => anyhow::bail!("give --checkpoint DIR, --run-dir DIR or --config-only FILE"),
+            };
+            if source.is_none() && policies.contains(&PolicyKind::Rl) {
+                anyhow::bail!("--policies rl needs --checkpoint or --run-dir (with --config-only use --policies greedy,random)");
+            }
+            let plan = Plan { trials, seed, policies, lookahead: !no_lookahead };
+            let processes = processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            anyhow::ensure!(processes >= 1, "--processes must be at least 1");
+            if let Some(s) = &source {
+                tracing::info!(checkpoint = %s.checkpoint.display(), updates = s.updates, network = %s.cfg.network.name, trials, processes, "evaluating");
+            }
+            let bar = ProgressBar::new(trials * plan.policies.len() as u64);
+            if !std::io::stderr().is_terminal() {
+                bar.set_draw_target(ProgressDrawTarget::hidden());
+            }
+            bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} trials  {elapsed} (eta {eta})  {msg}").expect("template"));
+            let exe = std::env::current_exe().context("locating the actor binary")?;
+            let (eval, results) = evaluate::evaluate(&exe, source.as_ref(), &cfg, &plan, processes, |r| {
+                bar.set_message(format!("{} trial {} return {:.1}", r.policy.name(), r.trial, r.episode_return));
+                bar.inc(1);
+            })?;
+            bar.finish_and_clear();
+            if let Some(dir) = &out {
+                evaluate::write_outputs(dir, &eval, &results)?;
+                tracing::info!(dir = %dir.display(), "wrote trials.csv and evaluation.json");
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&eval)?);
+            } else {
+                print!("{}", evaluate::table(&eval));
+            }
+        }
+        Cmd::EvaluateWorker { checkpoint, config_file, config_toml, seed, policies, trials, no_lookahead } => {
+            use actor::evaluate::{self, Plan, Source};
+            tch::set_num_threads(1);
+            let source = match &checkpoint {
+                Some(c) => Some(Source::checkpoint_with(c, config_file.as_deref())?),
+                None => None,
+            };
+            let cfg = match (&source, &config_file, &config_toml) {
+                (Some(s), _, _) => s.cfg.clone(),
+                (None, Some(f), _) => common::config::Config::from_toml_file(f)?,
+                (None, None, Some(t)) => common::config::Config::from_toml_str(t, std::path::Path::new("--config-toml"))?,
+                (None, None, None) => anyhow::bail!("evaluate-worker needs --checkpoint, --config-file or --config-toml"),
+            };
+            let plan = Plan { trials: trials.len() as u64, seed, policies, lookahead: !no_lookahead };
+            let mut stdout = std::io::stdout().lock();
+            let mut err = None;
+            evaluate::run_trials(source.as_ref(), &cfg, &plan, &trials, |r| {
+                if let Err(e) = evaluate::write_line(&mut stdout, r) {
+                    err.get_or_insert(e);
+                }
+            })?;
+            if let Some(e) = err {
+                return Err(e).context("writing results to stdout");
+            }
+        }
+        Cmd::NetMemory { config_file, batch } => {
+            let cfg = common::config::Config::from_toml_file(&config_file)?;
+            anyhow::ensure!(batch >= 1, "--batch must be at least 1, got {batch}");
+            tch::set_num_threads(1);
+            let c = nets::bench::complexity(&cfg.network, batch)?;
+            println!("{}", serde_json::to_string(&c)?);
         }
         Cmd::BenchSim { config, scenario, poses, rounds, json } => {
             let mut cfg = config.resolve()?;

@@ -84,3 +84,151 @@ impl Policy for GreedyPolicy {
         "greedy"
     }
 }
+
+/// A trained network acting greedily (ε = 0) with collision-free action selection: the legal
+/// action of largest Q. This is how `actor evaluate` runs a checkpoint; the rollout actor ranks
+/// actions the same way when it exploits.
+///
+/// It records, per step, what the Q-values say ([`QDiagnostics`]); with `lookahead` on also how
+/// often it agrees with the one-step oracle, which costs one scan per legal action.
+pub struct QPolicy<'a> {
+    net: &'a nets::Network,
+    obs: crate::env::Observation,
+    gamma: f64,
+    discount: f64,
+    lookahead: bool,
+    /// What the Q-values said so far.
+    pub diagnostics: QDiagnostics,
+    /// Steps whose highest-Q action was illegal (the collision-free rule took the next legal one).
+    pub blocked_choices: u32,
+    /// Error of the last forward, if one failed (the step then takes the first legal action).
+    pub error: Option<nets::NetError>,
+}
+
+/// Sums over the steps of Q-policy episodes, mergeable across trials and processes.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct QDiagnostics {
+    /// Times each action (forward, backward, left, right, rotate-ccw, rotate-cw) was taken.
+    pub action_counts: [u64; Action::COUNT],
+    /// (sum, count) of Q over legal moves, blocked moves and rotations.
+    pub q_sums: [(f64, u64); 3],
+    /// (sum, count) of steps whose action earned the largest immediate reward among legal actions
+    /// (empty without lookahead).
+    pub oracle_agreement: (f64, u64),
+    /// (sum, count) of steps where the oracle's best immediate reward was > 0 and the chosen action
+    /// earned nothing.
+    pub missed_reward: (f64, u64),
+    /// (sum, count) of the first chosen action's Q per episode.
+    pub first_q: (f64, u64),
+    /// (sum, count) of the discounted return each episode earned from its first step.
+    pub first_discounted_return: (f64, u64),
+}
+
+impl QDiagnostics {
+    /// Adds `other`'s sums to these.
+    pub fn merge(&mut self, other: &QDiagnostics) {
+        for i in 0..Action::COUNT {
+            self.action_counts[i] += other.action_counts[i];
+        }
+        for i in 0..3 {
+            self.q_sums[i].0 += other.q_sums[i].0;
+            self.q_sums[i].1 += other.q_sums[i].1;
+        }
+        for (a, b) in [
+            (&mut self.oracle_agreement, &other.oracle_agreement),
+            (&mut self.missed_reward, &other.missed_reward),
+            (&mut self.first_q, &other.first_q),
+            (&mut self.first_discounted_return, &other.first_discounted_return),
+        ] {
+            a.0 += b.0;
+            a.1 += b.1;
+        }
+    }
+
+    /// Mean of a (sum, count) pair (NaN when empty).
+    pub fn mean((sum, n): (f64, u64)) -> f64 {
+        if n == 0 { f64::NAN } else { sum / n as f64 }
+    }
+
+    /// Fraction of steps each action was taken.
+    pub fn action_fractions(&self) -> [f64; Action::COUNT] {
+        let total = self.action_counts.iter().sum::<u64>().max(1) as f64;
+        self.action_counts.map(|c| c as f64 / total)
+    }
+}
+
+impl<'a> QPolicy<'a> {
+    /// The greedy policy of `net` for observations of `max_points` points; `gamma` discounts the
+    /// diagnostics' first return.
+    pub fn new(net: &'a nets::Network, max_points: usize, gamma: f64, lookahead: bool) -> Self {
+        QPolicy {
+            net,
+            obs: crate::env::Observation::new(max_points),
+            gamma,
+            discount: 1.0,
+            lookahead,
+            diagnostics: QDiagnostics::default(),
+            blocked_choices: 0,
+            error: None,
+        }
+    }
+
+    /// Ranks the actions by `q`, highest first.
+    pub fn ranking(q: &[f32]) -> Vec<usize> {
+        let mut ranking: Vec<usize> = (0..q.len()).collect();
+        ranking.sort_by(|&a, &b| q[b].total_cmp(&q[a]));
+        ranking
+    }
+}
+
+impl Policy for QPolicy<'_> {
+    fn step(&mut self, env: &mut Env) -> Transition {
+        env.observe(&mut self.obs);
+        let q = match self.net.q_values(&self.obs.points, self.obs.len) {
+            Ok(q) => q,
+            Err(e) => {
+                self.error = Some(e);
+                vec![0.0; Action::COUNT]
+            }
+        };
+        let ranking = Self::ranking(&q);
+        if !env.is_legal(Action::from_index(ranking[0]).expect("< 6")) {
+            self.blocked_choices += 1;
+        }
+        let a = ranking.into_iter().map(|i| Action::from_index(i).expect("< 6")).find(|&a| env.is_legal(a)).expect("rotations are always legal");
+        let d = &mut self.diagnostics;
+        let legal = env.legal_mask();
+        for (i, b) in Action::ALL.into_iter().enumerate() {
+            let group = if matches!(b, Action::RotateCcw | Action::RotateCw) { 2 } else if legal[i] { 0 } else { 1 };
+            d.q_sums[group].0 += q[i] as f64;
+            d.q_sums[group].1 += 1;
+        }
+        if env.stats().steps == 0 {
+            d.first_q.0 += q[a.index()] as f64;
+            d.first_q.1 += 1;
+            d.first_discounted_return.1 += 1;
+            self.discount = 1.0;
+        }
+        d.action_counts[a.index()] += 1;
+        let t = if self.lookahead {
+            let mut look = GreedyPolicy::lookahead(env);
+            let best = look.iter().flatten().map(|(t, _)| t.reward).fold(f32::NEG_INFINITY, f32::max);
+            // Adopt the clone that already took the action (the simulator is deterministic).
+            let (t, next) = look[a.index()].take().expect("a legal action");
+            *env = next;
+            d.oracle_agreement.0 += if t.reward >= best { 1.0 } else { 0.0 };
+            d.oracle_agreement.1 += 1;
+            d.missed_reward.0 += if best > 0.0 && t.reward <= 0.0 { 1.0 } else { 0.0 };
+            d.missed_reward.1 += 1;
+            t
+        } else {
+            env.step(a)
+        };
+        d.first_discounted_return.0 += self.discount * t.reward as f64;
+        self.discount *= self.gamma;
+        t
+    }
+    fn name(&self) -> &'static str {
+        "rl"
+    }
+}

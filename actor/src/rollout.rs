@@ -29,7 +29,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::{Device, Tensor, nn::VarStore};
+use tch::{Device, nn::VarStore};
 
 use common::config::{Config, EpsilonMode};
 use common::metrics::CsvLog;
@@ -176,11 +176,7 @@ impl<T: Transport> RolloutActor<T> {
     }
 
     fn q_values(&self, obs: &Observation) -> Result<Vec<f32>, RolloutError> {
-        let n = self.cfg.cloud.max_points as i64;
-        let points = Tensor::from_slice(&obs.points).view([1, n, 3]);
-        let input = nets::Input::from_counts(points, &[obs.len as i64])?;
-        let out = tch::no_grad(|| self.net.forward_rl(&input, false))?;
-        Ok(Vec::<f32>::try_from(out.q.view([-1])).map_err(|e| nets::NetError::Torch(e))?)
+        Ok(self.net.q_values(&obs.points, obs.len)?)
     }
 
     /// Sends `t`, retrying while the server applies backpressure, until `stop`.

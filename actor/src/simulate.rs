@@ -9,7 +9,7 @@ use common::cloud::LABEL_TARGET;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use crate::env::{EndReason, Env};
+use crate::env::{EndReason, Env, Transition};
 use crate::policy::Policy;
 use crate::scenario::TargetShape;
 
@@ -99,11 +99,18 @@ pub enum OutputError {
     },
 }
 
-/// Runs one episode of `policy` from `seed`; `on_end` sees the final environment (for outputs).
+/// Runs one episode of `policy` from `seed`.
 pub fn run_episode(env: &mut Env, policy: &mut dyn Policy, episode: u64, seed: u64) -> EpisodeResult {
+    run_episode_with(env, policy, episode, seed, |_, _| {})
+}
+
+/// Runs one episode of `policy` from `seed`, calling `on_step` with the environment after each
+/// step and that step's transition: the one episode loop of the baselines and of evaluation.
+pub fn run_episode_with(env: &mut Env, policy: &mut dyn Policy, episode: u64, seed: u64, mut on_step: impl FnMut(&Env, &Transition)) -> EpisodeResult {
     env.reset(seed);
     while !env.is_over() {
-        policy.step(env);
+        let t = policy.step(env);
+        on_step(env, &t);
     }
     let s = env.stats();
     EpisodeResult {

@@ -6,6 +6,7 @@
 //! - [`wire`]: the types processes exchange (transitions, batches, priorities, weights);
 //! - [`metrics`]: CSV and TensorBoard event files of a run directory;
 //! - [`run`]: the run directory layout, ready markers, atomic writes;
+//! - [`stats`]: confidence intervals, the paired t-test and the Wilcoxon signed-rank test;
 //! - [`logging`]: tracing set-up shared by every binary (human-readable or JSON).
 //!
 //! This crate must not depend on libtorch, iceoryx2 or the simulator: the replay server links it,
@@ -20,5 +21,6 @@ pub mod config;
 pub mod logging;
 pub mod metrics;
 pub mod run;
+pub mod stats;
 pub mod cloud;
 pub mod wire;

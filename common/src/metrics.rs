@@ -55,6 +55,19 @@ impl CsvLog {
     }
 }
 
+/// Reads the column `column` of a CSV table written by [`CsvLog`], in row order; rows whose value
+/// does not parse (a line cut short by a crash) are skipped.
+pub fn read_column(path: &Path, column: &str) -> io::Result<Vec<f64>> {
+    let text = fs::read_to_string(path)?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let i = header
+        .iter()
+        .position(|c| *c == column)
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, format!("{}: no column {column}", path.display())))?;
+    Ok(lines.filter(|l| l.split(',').count() == header.len()).filter_map(|l| l.split(',').nth(i)?.parse().ok()).collect())
+}
+
 /// Writes TensorBoard scalar events to `dir/events.out.tfevents.<time>.<host>.<tag>`.
 #[derive(Debug)]
 pub struct EventWriter {

@@ -4,7 +4,8 @@
 //! per tensor group (`online`, `target`, `optimizer`, …) and a `manifest.json` that lists every file
 //! with its size and CRC-32, the training state (counters, ε position, RNG seeds: any JSON the caller
 //! gives), a fingerprint of what makes a checkpoint compatible (the network's config), and the name
-//! of the replay snapshot taken with it. It is written into a temporary directory, flushed, and
+//! of the replay snapshot taken with it, and any attached files (the run's resolved `config.toml`, so
+//! that a checkpoint copied out of its run still says how it was trained). It is written into a temporary directory, flushed, and
 //! renamed into place, so a crash mid-write leaves no half checkpoint under a real name; old
 //! checkpoints beyond `keep` are deleted only after the new one is in place.
 //!
@@ -66,7 +67,13 @@ pub struct Checkpoint {
     pub state: serde_json::Value,
     /// Replay snapshot path relative to the run directory, if one was taken.
     pub replay_snapshot: Option<String>,
+    /// Other files kept in the checkpoint directory, checked like the tensor groups: name → bytes
+    /// (the learner attaches [`CONFIG_FILE`]).
+    pub attachments: Vec<(String, Vec<u8>)>,
 }
+
+/// The attachment holding the resolved config the checkpoint was trained with (TOML).
+pub const CONFIG_FILE: &str = "config.toml";
 
 /// Why a checkpoint could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -189,6 +196,13 @@ impl CheckpointStore {
             fs::File::open(&path).and_then(|f| f.sync_all()).map_err(io(&path))?;
             files.push(FileEntry { name, bytes: bytes.len() as u64, crc32: crc32fast::hash(&bytes) });
         }
+        for (name, bytes) in &ckpt.attachments {
+            let path = tmp.join(name);
+            let mut f = fs::File::create(&path).map_err(io(&path))?;
+            f.write_all(bytes).map_err(io(&path))?;
+            f.sync_all().map_err(io(&path))?;
+            files.push(FileEntry { name: name.clone(), bytes: bytes.len() as u64, crc32: crc32fast::hash(bytes) });
+        }
         let manifest = Manifest {
             format: MANIFEST_FORMAT,
             updates: ckpt.updates,
@@ -218,12 +232,7 @@ impl CheckpointStore {
 
     /// Reads and verifies the checkpoint in `dir` against `fingerprint`.
     pub fn load_dir(dir: &Path, fingerprint: &BTreeMap<String, String>) -> Result<Checkpoint, LoadError> {
-        let bad = |message: String| LoadError::Manifest { dir: dir.to_path_buf(), message };
-        let text = fs::read_to_string(dir.join("manifest.json")).map_err(|e| bad(e.to_string()))?;
-        let m: Manifest = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        if m.format != MANIFEST_FORMAT {
-            return Err(bad(format!("format {} (this build reads {MANIFEST_FORMAT})", m.format)));
-        }
+        let m = Self::read_manifest(dir)?;
         let mut diff = String::new();
         let keys: std::collections::BTreeSet<&String> = m.fingerprint.keys().chain(fingerprint.keys()).collect();
         for k in keys {
@@ -240,21 +249,54 @@ impl CheckpointStore {
             return Err(LoadError::Incompatible { dir: dir.to_path_buf(), diff });
         }
         let mut groups = Vec::new();
+        let mut attachments = Vec::new();
         for f in &m.files {
-            let corrupt = |message: String| LoadError::Corrupt { dir: dir.to_path_buf(), file: f.name.clone(), message };
-            let path = dir.join(&f.name);
-            let bytes = fs::read(&path).map_err(|e| corrupt(e.to_string()))?;
-            if bytes.len() as u64 != f.bytes {
-                return Err(corrupt(format!("{} bytes, manifest says {}", bytes.len(), f.bytes)));
+            let bytes = Self::read_verified(dir, f)?;
+            match f.name.strip_suffix(".safetensors") {
+                Some(group) => {
+                    let corrupt = |message: String| LoadError::Corrupt { dir: dir.to_path_buf(), file: f.name.clone(), message };
+                    let tensors = Tensor::read_safetensors(dir.join(&f.name)).map_err(|e| corrupt(e.to_string()))?;
+                    groups.push((group.to_string(), tensors));
+                }
+                None => attachments.push((f.name.clone(), bytes)),
             }
-            if crc32fast::hash(&bytes) != f.crc32 {
-                return Err(corrupt("checksum mismatch".into()));
-            }
-            let tensors = Tensor::read_safetensors(&path).map_err(|e| corrupt(e.to_string()))?;
-            let group = f.name.strip_suffix(".safetensors").unwrap_or(&f.name).to_string();
-            groups.push((group, tensors));
         }
-        Ok(Checkpoint { updates: m.updates, groups, fingerprint: m.fingerprint, state: m.state, replay_snapshot: m.replay_snapshot })
+        Ok(Checkpoint { updates: m.updates, groups, fingerprint: m.fingerprint, state: m.state, replay_snapshot: m.replay_snapshot, attachments })
+    }
+
+    /// The manifest of the checkpoint in `dir`, checked for its format only.
+    pub fn read_manifest(dir: &Path) -> Result<Manifest, LoadError> {
+        let bad = |message: String| LoadError::Manifest { dir: dir.to_path_buf(), message };
+        let path = dir.join("manifest.json");
+        let text = fs::read_to_string(&path).map_err(|e| bad(format!("{}: {e}", path.display())))?;
+        let m: Manifest = serde_json::from_str(&text).map_err(|e| bad(format!("{}: {e}", path.display())))?;
+        if m.format != MANIFEST_FORMAT {
+            return Err(bad(format!("format {} (this build reads {MANIFEST_FORMAT})", m.format)));
+        }
+        Ok(m)
+    }
+
+    /// One attachment of the checkpoint in `dir` (e.g. [`CONFIG_FILE`]), verified against its
+    /// manifest entry; `Ok(None)` when the checkpoint has none of that name.
+    pub fn read_attachment(dir: &Path, name: &str) -> Result<Option<Vec<u8>>, LoadError> {
+        let m = Self::read_manifest(dir)?;
+        match m.files.iter().find(|f| f.name == name) {
+            Some(f) => Self::read_verified(dir, f).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    /// The bytes of `f`, checked for size and CRC-32.
+    fn read_verified(dir: &Path, f: &FileEntry) -> Result<Vec<u8>, LoadError> {
+        let corrupt = |message: String| LoadError::Corrupt { dir: dir.to_path_buf(), file: f.name.clone(), message };
+        let bytes = fs::read(dir.join(&f.name)).map_err(|e| corrupt(e.to_string()))?;
+        if bytes.len() as u64 != f.bytes {
+            return Err(corrupt(format!("{} bytes, manifest says {}", bytes.len(), f.bytes)));
+        }
+        if crc32fast::hash(&bytes) != f.crc32 {
+            return Err(corrupt("checksum mismatch".into()));
+        }
+        Ok(bytes)
     }
 
     /// The newest checkpoint that loads and matches `fingerprint`, with the reasons older-than-it
@@ -299,6 +341,7 @@ mod tests {
             fingerprint: BTreeMap::from([("network".to_string(), fp.to_string())]),
             state: serde_json::json!({ "episodes": updates * 2 }),
             replay_snapshot: None,
+            attachments: vec![(CONFIG_FILE.to_string(), format!("# updates {updates}\n").into_bytes())],
         }
     }
 
@@ -313,6 +356,9 @@ mod tests {
         assert_eq!(store.list().len(), 2, "keeps the last 2");
         let (c, skipped) = store.load_latest(&fp).unwrap();
         assert_eq!((c.updates, skipped.len()), (30, 0));
+        assert_eq!(c.attachments, vec![(CONFIG_FILE.to_string(), b"# updates 30\n".to_vec())]);
+        assert_eq!(CheckpointStore::read_attachment(&store.list()[0], CONFIG_FILE).unwrap().unwrap(), b"# updates 30\n");
+        assert_eq!(CheckpointStore::read_attachment(&store.list()[0], "absent.toml").unwrap(), None);
         assert_eq!(c.state["episodes"], 60);
         let w = &c.group("online").unwrap()[0].1;
         assert_eq!(w.double_value(&[1, 2]), 150.0);

@@ -286,6 +286,7 @@ impl Learner {
             fingerprint: fingerprint(&self.cfg),
             state: serde_json::to_value(&self.counters).expect("counters serialize"),
             replay_snapshot,
+            attachments: vec![(crate::checkpoint::CONFIG_FILE.to_string(), self.cfg.to_toml().into_bytes())],
         }
     }
 

@@ -1,6 +1,6 @@
-//! Parameter counts and micro-benchmarks (`learner params`, `learner bench-net`). Timings are
-//! medians of repeated runs in one process, so ratios between rows are meaningful; absolute values
-//! depend on the machine and its load.
+//! Parameter counts, Table 1's complexity and micro-benchmarks (`learner params`, `learner bench-net`,
+//! `actor net-memory`). Timings are medians of repeated runs in one process, so ratios between rows are
+//! meaningful; absolute values depend on the machine and its load.
 
 use std::time::Instant;
 
@@ -252,4 +252,55 @@ pub fn run(reps: usize, paper_reps: usize, paper: bool, only: &[NetworkName], mu
         sampling.push(s);
     }
     Ok(BenchReport { threads: tch::get_num_threads() as i64, nets, sampling })
+}
+
+/// Table 1's complexity of one network: its parameters and what one training forward/backward
+/// costs in memory.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Complexity {
+    /// The network.
+    pub network: String,
+    /// Trainable parameters (the paper's "Params").
+    pub params: u64,
+    /// Bytes of all variables (the paper's "Network size").
+    pub param_bytes: u64,
+    /// Batch size of the measured forward/backward.
+    pub batch: i64,
+    /// Peak resident memory of one forward + backward at `batch` above the memory held before it
+    /// (activations, gradients, libtorch's workspace): the CPU counterpart of the paper's "GPU
+    /// Memory" less the parameters. Measured with Linux's peak-RSS counter (`VmHWM`, reset through
+    /// `/proc/self/clear_refs`); `None` where that is not available.
+    pub forward_backward_peak_bytes: Option<u64>,
+}
+
+fn read_status_kib(field: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Measures [`Complexity`] of `cfg`'s network at `batch` on the CPU with clouds of random real
+/// points. Run it in a fresh process: memory freed by earlier work is reused by the allocator and
+/// would hide part of the peak.
+pub fn complexity(cfg: &NetworkConfig, batch: i64) -> Result<Complexity, NetError> {
+    tch::manual_seed(0);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = crate::Network::new(&(vs.root() / "net"), cfg, 0)?;
+    let count = crate::param_count(&vs);
+    let n = net.points();
+    let input = crate::Input::from_counts(Tensor::rand([batch, n, 3], (Kind::Float, Device::Cpu)) * 10.0 - 5.0, &vec![n; batch as usize])?;
+    let before = read_status_kib("VmRSS:");
+    let reset = std::fs::write("/proc/self/clear_refs", "5").is_ok();
+    let out = net.forward_t(&input, true)?;
+    let loss = match out {
+        crate::Output::Rl(o) => o.q.f_sum(Kind::Float)?,
+        crate::Output::Classif(t) | crate::Output::Segm(t) => t.f_sum(Kind::Float)?,
+    };
+    loss.f_backward()?;
+    let peak = read_status_kib("VmHWM:");
+    let forward_backward_peak_bytes = match (reset, before, peak) {
+        (true, Some(b), Some(p)) => Some(p.saturating_sub(b) * 1024),
+        _ => None,
+    };
+    Ok(Complexity { network: net.name().to_string(), params: count.params, param_bytes: count.bytes, batch, forward_backward_peak_bytes })
 }

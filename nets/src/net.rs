@@ -101,8 +101,14 @@ impl EncoderStage {
     }
 
     fn forward(&self, lv: &Level, train: bool, rng: &Mutex<ChaCha8Rng>) -> Result<Level, NetError> {
+        self.forward_with(lv, train, rng, self.sampling)
+    }
+
+    /// [`EncoderStage::forward`] with the representatives picked by `sampling` instead of the
+    /// stage's own (for comparing FPS and CSS on the same weights and cloud).
+    fn forward_with(&self, lv: &Level, train: bool, rng: &Mutex<ChaCha8Rng>, sampling: Sampling) -> Result<Level, NetError> {
         let (b, v, _) = lv.points.size3()?;
-        let sel = match self.sampling {
+        let sel = match sampling {
             Sampling::All => Selection {
                 idx: Tensor::arange(v, (Kind::Int64, lv.points.device())).unsqueeze(0).expand([b, v], false),
                 mask: lv.mask.shallow_clone(),
@@ -439,6 +445,29 @@ impl Network {
         }
     }
 
+    /// The representative points each sampling stage of the encoder keeps (paper Fig. 5), stage by
+    /// stage: `(points [B, m, 3], mask [B, m])`. `sampling` overrides the stages' own selection (e.g.
+    /// FPS on a CSS network: the same cloud and weights, the other rule); stages that keep every
+    /// point are left out. Inference mode, no gradient.
+    pub fn representatives(&self, input: &Input, sampling: Option<Sampling>) -> Result<Vec<(Tensor, Tensor)>, NetError> {
+        tch::no_grad(|| {
+            let mask = input.mask.f_to_kind(Kind::Float)?;
+            let pts = input.points.f_to_kind(Kind::Float)? * mask.unsqueeze(-1);
+            let f0 = self.embed1.forward(&self.embed0.forward(&pts, &mask, false), &mask, false) * mask.unsqueeze(-1);
+            let mut lv = Level { points: pts, features: f0, mask };
+            let mut out = Vec::new();
+            for s in &self.stages {
+                if s.sampling == Sampling::All {
+                    lv = s.forward(&lv, false, &self.rng)?;
+                    continue;
+                }
+                lv = s.forward_with(&lv, false, &self.rng, sampling.unwrap_or(s.sampling))?;
+                out.push((lv.points.shallow_clone(), lv.mask.shallow_clone()));
+            }
+            Ok(out)
+        })
+    }
+
     /// The core: `(features [B, v_out, u], mask [B, v_out], positions [B, v_out, 3])`.
     fn core(&self, input: &Input, train: bool) -> Result<(Tensor, Tensor, Tensor), NetError> {
         let (b, n, c) = input.points.size3()?;
@@ -505,6 +534,19 @@ impl Network {
             Output::Rl(o) => Ok(o),
             _ => Err(NetError::WrongTail { net: self.name.to_string(), wanted: "rl" }),
         }
+    }
+
+    /// The expected Q-value of every action for one padded cloud: `points` holds `n × 3`
+    /// agent-frame coordinates (row-major, zero past `len`), as the simulator's observation and the
+    /// wire's cloud do. Inference mode, no gradient. The one place a single observation becomes Q.
+    pub fn q_values(&self, points: &[f32], len: usize) -> Result<Vec<f32>, NetError> {
+        let n = self.n;
+        if points.len() as i64 != n * 3 || len as i64 > n {
+            return Err(NetError::Shape(format!("{}: an observation of {} floats holding {len} points, the network takes {n} points", self.name, points.len())));
+        }
+        let input = Input::from_counts(Tensor::from_slice(points).view([1, n, 3]), &[len as i64])?;
+        let out = tch::no_grad(|| self.forward_rl(&input, false))?;
+        Ok(Vec::<f32>::try_from(out.q.view([-1]))?)
     }
 
     /// Forward pass of a supervised network: classification `[B, classes]` or segmentation

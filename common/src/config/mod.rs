@@ -389,7 +389,13 @@ impl Config {
     pub fn from_toml_file(path: &Path) -> Result<Config, ConfigError> {
         let text =
             std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
-        let de = toml::Deserializer::parse(&text)
+        Config::from_toml_str(&text, path)
+    }
+
+    /// Parses and validates a full config written by [`Config::to_toml`]; `path` names where the
+    /// text came from in errors (e.g. a checkpoint's `config.toml`).
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let de = toml::Deserializer::parse(text)
             .map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.to_string() })?;
         let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| ConfigError::Field {
             field: e.path().to_string(),

@@ -15,6 +15,7 @@
 //! ```
 
 pub mod curve;
+pub mod episode_events;
 pub mod progress;
 
 use std::fs::OpenOptions;

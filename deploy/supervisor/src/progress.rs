@@ -1,7 +1,7 @@
 //! The progress line of a run, read from its metrics files (`metrics/episodes.csv` and
 //! `metrics/learner.csv`): episodes, updates, ε, mean return of the last 100 episodes, updates/s,
 //! env steps/s and the achieved samples-per-insert. On a terminal it is an indicatif bar; otherwise
-//! a log line every 30 s.
+//! a log line every 30 s. The episode rows it reads also go to TensorBoard ([`crate::episode_events`]).
 
 use std::collections::VecDeque;
 use std::fs::File;
@@ -85,6 +85,7 @@ pub struct Progress {
     bar: ProgressBar,
     tty: bool,
     last_log: Instant,
+    events: Option<crate::episode_events::EpisodeEvents>,
 }
 
 impl Progress {
@@ -98,6 +99,9 @@ impl Progress {
                 .progress_chars("=> "),
         );
         let tty = show && !bar.is_hidden();
+        let events = crate::episode_events::EpisodeEvents::open(dir)
+            .map_err(|e| tracing::warn!("episode metrics will not reach TensorBoard: {}: {e}", dir.metrics().display()))
+            .ok();
         Progress {
             episodes: Tail::new(dir.metrics().join("episodes.csv")),
             learner: Tail::new(dir.metrics().join("learner.csv")),
@@ -106,12 +110,20 @@ impl Progress {
             bar,
             tty,
             last_log: Instant::now(),
+            events,
         }
     }
 
     /// Reads what is new and redraws; returns the latest figures.
     pub fn tick(&mut self) -> Snapshot {
-        for row in self.episodes.rows() {
+        let rows = self.episodes.rows();
+        if let Some(ev) = self.events.as_mut().filter(|_| !rows.is_empty())
+            && let Err(e) = rows.iter().try_for_each(|r| ev.row(r)).and_then(|_| ev.flush())
+        {
+            tracing::warn!("writing episode events: {e}; TensorBoard will miss the episodes from here on");
+            self.events = None;
+        }
+        for row in rows {
             self.snap.episodes += 1;
             if let Some(r) = get(&row, "return") {
                 self.returns.push_back(r);

@@ -1,0 +1,55 @@
+//! `report`: the paper's figures and a Markdown summary of one or more runs (see
+//! [`actor::report`]).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+
+#[derive(Parser)]
+#[command(name = "report", version, about = "Write a run's report: paired evaluation, Fig. 3 left/right, Fig. 4, Fig. 5, Table 1 and report.md")]
+struct Cli {
+    /// The main run directory (its newest good checkpoint is evaluated and drawn).
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Further runs for the learning curves and the tables (repeatable).
+    #[arg(long)]
+    compare: Vec<PathBuf>,
+    /// Paired trials per policy.
+    #[arg(long, default_value_t = 100)]
+    trials: u64,
+    /// Evaluation seed.
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Worker processes per evaluation (default: the number of cores).
+    #[arg(long)]
+    processes: Option<usize>,
+    /// Output directory (default: RUN_DIR/report).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Directory of the actor binary (default: beside this one).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// Log format: text (default) or json.
+    #[arg(long)]
+    log_format: Option<common::logging::LogFormat>,
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    common::logging::init(cli.log_format);
+    let bin_dir = match cli.bin_dir {
+        Some(d) => d,
+        None => std::env::current_exe().context("locating this binary")?.parent().map(Into::into).unwrap_or_default(),
+    };
+    let processes = cli.processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let req = actor::report::Request { run_dir: cli.run_dir, compare: cli.compare, trials: cli.trials, seed: cli.seed, processes, out: cli.out, bin_dir };
+    let (dir, summary) = actor::report::report(&req)?;
+    for r in &summary.runs {
+        if let Some(c) = r.evaluation.paired.get("rl_vs_greedy") {
+            println!("{}: {}", r.name, actor::report::verdict("rl", "greedy", c));
+        }
+    }
+    println!("report: {}", dir.join("report.md").display());
+    Ok(())
+}

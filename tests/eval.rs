@@ -1,0 +1,243 @@
+//! Integration tests: the paired evaluation (`actor evaluate`) and the report (`report`) on a small
+//! fixture run — paired trials start identically, results do not depend on the number of worker
+//! processes, bad checkpoints are refused by name, and the Markdown's numbers are the JSON's.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use actor::evaluate::{self, Plan, PolicyKind, Source};
+use common::config::{Config, Preset};
+use common::metrics::CsvLog;
+
+/// A run directory with the tiny config, one checkpoint of a freshly initialised (seeded) learner,
+/// and an episodes.csv of `episodes` rows with returns rising from 10 (a fixture: the numbers only
+/// need to be known).
+fn fixture(name: &str, episodes: usize, sets: &[&str]) -> (tempfile::TempDir, PathBuf, Config) {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join(name);
+    let mut all: Vec<String> = crate::train::TINY.iter().map(|s| s.to_string()).collect();
+    all.push("run.seed=3".into());
+    all.extend(sets.iter().map(|s| s.to_string()));
+    let cfg = Config::resolve(Preset::Cpu, None, &all).unwrap();
+    let dir = common::run::RunDir::create(&run, &cfg).unwrap();
+    let l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    learner::checkpoint::CheckpointStore::new(&run, 3).save(&l.checkpoint(None)).unwrap();
+    let mut csv = CsvLog::open(&dir.metrics().join("episodes.csv"), actor::rollout::EPISODE_COLUMNS).unwrap();
+    for e in 0..episodes {
+        let r = 10.0 + e as f64 * 0.5;
+        let row = [e.to_string(), "0".into(), e.to_string(), format!("{r}"), "20".into(), "0".into(), "1".into(), "1".into(), "3".into(), "0.1".into(), "0".into()];
+        csv.row(&row).unwrap();
+    }
+    (tmp, run, cfg)
+}
+
+fn checkpoint_dir(run: &Path) -> PathBuf {
+    learner::checkpoint::CheckpointStore::new(run, 1).list().into_iter().next().expect("a checkpoint")
+}
+
+fn evaluate_json(args: &[&str], extra: &[&Path]) -> Result<serde_json::Value, String> {
+    let out = Command::new(crate::util::bin("actor")).arg("evaluate").args(args).args(extra).output().unwrap();
+    if !out.status.success() {
+        return Err(String::from_utf8_lossy(&out.stderr).into_owned());
+    }
+    Ok(serde_json::from_slice(&out.stdout).unwrap())
+}
+
+#[test]
+fn paired_trials_start_identically_for_every_policy() {
+    let (_tmp, run, cfg) = fixture("fixture-run", 5, &[]);
+    let source = Source::checkpoint(&checkpoint_dir(&run)).unwrap();
+    assert_eq!(source.cfg, cfg, "the checkpoint carries the run's config");
+    let plan = Plan { trials: 4, seed: 77, policies: PolicyKind::ALL.to_vec(), lookahead: true };
+    let results = evaluate::run_trials(Some(&source), &cfg, &plan, &[0, 1, 2, 3], |_| {}).unwrap();
+    assert_eq!(results.len(), 12);
+    let mut env = actor::env::Env::from_config(&cfg).unwrap();
+    for i in 0..4u64 {
+        let of: Vec<_> = results.iter().filter(|r| r.trial == i).collect();
+        assert_eq!(of.len(), 3);
+        for r in &of {
+            assert_eq!(r.start, of[0].start, "trial {i}: {:?} starts elsewhere than {:?}", r.policy, of[0].policy);
+            assert_eq!(r.seed, evaluate::trial_seed(77, i));
+            assert_eq!(r.cumulative.len(), cfg.env.episode_steps as usize);
+        }
+        // And it is the environment's own start for that seed.
+        env.reset(evaluate::trial_seed(77, i));
+        assert_eq!(of[0].start.cell, env.pose().cell);
+        assert_eq!(of[0].start.yaw, env.pose().yaw);
+        assert_eq!(of[0].start.initial_points, env.cloud().len());
+    }
+    let starts: std::collections::BTreeSet<String> = results.iter().map(|r| format!("{:?}", r.start)).collect();
+    assert!(starts.len() > 1, "different trials start differently");
+    // The oracle earns the largest first reward of all legal actions, so its first step is never
+    // below the random policy's first step on the same start.
+    for i in 0..4u64 {
+        let first = |p: PolicyKind| results.iter().find(|r| r.trial == i && r.policy == p).unwrap().cumulative[0];
+        assert!(first(PolicyKind::Greedy) >= first(PolicyKind::Random), "trial {i}");
+    }
+}
+
+#[test]
+fn results_depend_on_the_seed_only_not_on_processes() {
+    let (tmp, run, _cfg) = fixture("fixture-run", 5, &[]);
+    let ckpt = checkpoint_dir(&run);
+    let d1 = tmp.path().join("p1");
+    let d2 = tmp.path().join("p2");
+    let a = evaluate_json(&["--trials", "5", "--seed", "9", "--processes", "1", "--json", "--checkpoint"], &[&ckpt, Path::new("--out"), &d1]).unwrap();
+    let b = evaluate_json(&["--trials", "5", "--seed", "9", "--processes", "2", "--json", "--checkpoint"], &[&ckpt, Path::new("--out"), &d2]).unwrap();
+    assert_eq!(a["policies"], b["policies"], "per-policy results differ between 1 and 2 processes");
+    assert_eq!(a["paired"], b["paired"]);
+    assert_eq!(a["diagnostics"], b["diagnostics"]);
+    assert_eq!(std::fs::read_to_string(d1.join("trials.csv")).unwrap(), std::fs::read_to_string(d2.join("trials.csv")).unwrap());
+    for key in ["trials", "seed", "checkpoint"] {
+        assert!(!a[key].is_null(), "{key} missing");
+    }
+    assert_eq!(a["trials"], 5);
+    for p in ["rl", "greedy", "random"] {
+        let s = &a["policies"][p];
+        for k in ["mean_return", "std_return", "ci95_low", "ci95_high", "best_return", "worst_return", "mean_coverage"] {
+            assert!(s[k].is_number(), "policies.{p}.{k}: {}", s[k]);
+        }
+        for k in ["per_step_mean", "per_step_ci95_low", "per_step_ci95_high", "per_step_best", "per_step_worst"] {
+            assert_eq!(s[k].as_array().unwrap().len(), 20, "policies.{p}.{k}");
+        }
+        let (lo, m, hi) = (s["ci95_low"].as_f64().unwrap(), s["mean_return"].as_f64().unwrap(), s["ci95_high"].as_f64().unwrap());
+        assert!(lo <= m && m <= hi);
+        // The last per-step mean is the mean return.
+        let last = s["per_step_mean"].as_array().unwrap().last().unwrap().as_f64().unwrap();
+        assert!((last - m).abs() < 1e-9, "{p}: {last} vs {m}");
+    }
+    for k in ["rl_vs_greedy", "rl_vs_random"] {
+        let c = &a["paired"][k];
+        for f in ["mean_difference", "ci95_low", "ci95_high", "t_test_p", "wilcoxon_p"] {
+            assert!(c[f].is_number(), "paired.{k}.{f}");
+        }
+        assert!(c["significant"].is_boolean());
+    }
+    // The CSV has one row per policy and trial, with the per-step cumulative reward.
+    let csv = std::fs::read_to_string(d1.join("trials.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next().unwrap().split(',').count(), 8 + 20);
+    assert_eq!(lines.count(), 15);
+    // Another seed gives other trials.
+    let c = evaluate_json(&["--trials", "5", "--seed", "10", "--processes", "1", "--json", "--checkpoint"], &[&ckpt]).unwrap();
+    assert_ne!(a["policies"]["random"]["returns"], c["policies"]["random"]["returns"]);
+}
+
+#[test]
+fn bad_checkpoints_are_refused_by_name() {
+    let (tmp, run, cfg) = fixture("fixture-run", 5, &[]);
+    let good = checkpoint_dir(&run);
+    // Copied out of its run, it still evaluates (the config travels with it).
+    let copy = tmp.path().join("copied-ckpt");
+    std::fs::create_dir_all(&copy).unwrap();
+    for e in std::fs::read_dir(&good).unwrap().flatten() {
+        std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
+    }
+    let ok = evaluate_json(&["--trials", "2", "--processes", "1", "--policies", "rl", "--json", "--checkpoint"], &[&copy]).unwrap();
+    assert_eq!(ok["network"], cfg.network.name.to_string());
+    // Missing.
+    let e = evaluate_json(&["--trials", "2", "--checkpoint"], &[&tmp.path().join("nope")]).unwrap_err();
+    assert!(e.contains("nope") && e.contains("manifest.json"), "{e}");
+    // Corrupt: one flipped byte in the weights.
+    let bad = tmp.path().join("corrupt-ckpt");
+    std::fs::create_dir_all(&bad).unwrap();
+    for e in std::fs::read_dir(&good).unwrap().flatten() {
+        std::fs::copy(e.path(), bad.join(e.file_name())).unwrap();
+    }
+    let w = bad.join("online.safetensors");
+    let mut bytes = std::fs::read(&w).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(&w, bytes).unwrap();
+    let e = evaluate_json(&["--trials", "2", "--processes", "1", "--checkpoint"], &[&bad]).unwrap_err();
+    assert!(e.contains("corrupt-ckpt") && e.contains("online.safetensors") && e.contains("checksum"), "{e}");
+    // Built for another network: the tensors of 16 features under a config that says 8 (with a
+    // valid manifest and CRCs) are refused, naming the field that differs.
+    let other = Config::resolve(Preset::Cpu, None, &crate::train::TINY.iter().map(|s| s.to_string()).chain(["network.features=8".to_string()]).collect::<Vec<_>>()).unwrap();
+    let l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    let mut c = l.checkpoint(None);
+    c.attachments = vec![(learner::checkpoint::CONFIG_FILE.into(), other.to_toml().into_bytes())];
+    let store_dir = tmp.path().join("mismatch");
+    let saved = learner::checkpoint::CheckpointStore::new(&store_dir, 1).save(&c).unwrap();
+    let e = evaluate_json(&["--trials", "2", "--processes", "1", "--checkpoint"], &[&saved]).unwrap_err();
+    assert!(e.contains("network.features") && e.contains("incompatible"), "{e}");
+    // And when even the fingerprint agrees but a tensor has another shape, nothing is loaded.
+    c.fingerprint = learner::train::fingerprint(&other);
+    let saved = learner::checkpoint::CheckpointStore::new(&tmp.path().join("mismatch2"), 1).save(&c).unwrap();
+    let err = Source::checkpoint(&saved).unwrap().load().unwrap_err().to_string();
+    assert!(err.contains("online.safetensors") && err.contains("shape"), "{err}");
+}
+
+/// Parses `| name | a | b | …` rows of a Markdown table into cells.
+fn table_rows<'a>(md: &'a str, first: &str) -> Vec<Vec<&'a str>> {
+    md.lines().filter(|l| l.starts_with(&format!("| {first} "))).map(|l| l.trim_matches('|').split('|').map(str::trim).collect()).collect()
+}
+
+#[test]
+fn report_writes_every_figure_and_its_numbers_are_the_jsons() {
+    let (tmp, run, _cfg) = fixture("fixture-run", 150, &[]);
+    let (_tmp2, run2, _) = fixture("segm-run", 120, &["network.name=segm-rl", "network.stage_points=[64]", "run.seed=4"]);
+    let out = tmp.path().join("report");
+    let st = Command::new(crate::util::bin("report"))
+        .args(["--trials", "6", "--processes", "1", "--seed", "5", "--run-dir"])
+        .arg(&run)
+        .arg("--compare")
+        .arg(&run2)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "report: {}", String::from_utf8_lossy(&st.stderr));
+    for f in ["fig3_left_learning_curves", "fig3_right_per_step", "fig4_trajectory", "fig5_representatives"] {
+        for ext in ["png", "svg"] {
+            let p = out.join(format!("{f}.{ext}"));
+            let len = std::fs::metadata(&p).unwrap_or_else(|_| panic!("{} missing", p.display())).len();
+            assert!(len > 1000, "{} is only {len} bytes", p.display());
+        }
+    }
+    let png = std::fs::read(out.join("fig4_trajectory.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let svg = std::fs::read_to_string(out.join("fig3_left_learning_curves.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("episode"), "axis label in the SVG");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("evaluation/fixture-run/evaluation.json")).unwrap()).unwrap();
+    assert_eq!(json["runs"][0]["evaluation"], eval, "report.json holds the evaluation it wrote beside it");
+    assert!(md.contains("**6 trials**") && md.contains("evaluation seed **5**"), "{md}");
+    assert!(md.contains(eval["config_fingerprint"].as_str().unwrap()));
+    assert!(md.contains(eval["checkpoint"].as_str().unwrap()));
+    // Per-policy rows: the first table after the main run's heading.
+    let close = |cell: &str, v: &serde_json::Value| {
+        let x: f64 = cell.parse().unwrap_or_else(|_| panic!("cell {cell:?} is not a number"));
+        (x - v.as_f64().unwrap()).abs() <= 0.005 + 1e-9
+    };
+    for p in ["rl", "greedy", "random"] {
+        let rows = table_rows(&md, p);
+        assert_eq!(rows.len(), 2, "one row per run for {p}: {rows:?}");
+        let s = &eval["policies"][p];
+        let r = &rows[0];
+        assert!(close(r[1], &s["mean_return"]) && close(r[2], &s["std_return"]), "{p}: {r:?} vs {s}");
+        let ci: Vec<&str> = r[3].trim_matches(|c| c == '[' || c == ']').split(", ").collect();
+        assert!(close(ci[0], &s["ci95_low"]) && close(ci[1], &s["ci95_high"]), "{p}: {r:?}");
+        assert!(close(r[4], &s["best_return"]) && close(r[5], &s["worst_return"]) && close(r[6], &s["mean_coverage"]));
+    }
+    // The verdict sentence carries the paired numbers.
+    let c = &eval["paired"]["rl_vs_greedy"];
+    let line = md.lines().find(|l| l.contains("**fixture-run**") && l.contains("greedy") && l.contains("beats")).expect("verdict line");
+    let d = c["mean_difference"].as_f64().unwrap().abs();
+    assert!(line.contains(&actor::report::num(d)), "{line}");
+    assert!(line.contains(&format!("[{}, {}]", actor::report::num(c["ci95_low"].as_f64().unwrap()), actor::report::num(c["ci95_high"].as_f64().unwrap()))), "{line}");
+    assert!(line.contains(&actor::report::pval(c["t_test_p"].as_f64().unwrap())) && line.contains(&actor::report::pval(c["wilcoxon_p"].as_f64().unwrap())));
+    assert!(line.ends_with(&format!("{}.", c["verdict"].as_str().unwrap())), "{line}");
+    // Learning-curve table: the smoothed value by hand (returns 10 + 0.5·e).
+    let returns: Vec<f64> = (0..150).map(|e| 10.0 + e as f64 * 0.5).collect();
+    let smoothed = common::stats::smooth(&returns, 0.99);
+    let row = table_rows(&md, "fixture-run").into_iter().find(|r| r.len() == 6).expect("learning row");
+    assert!(close(row[4], &serde_json::json!(smoothed[149])), "{row:?}");
+    assert!(close(row[5], &serde_json::json!(common::stats::mean(&returns[50..]))), "{row:?}");
+    // Table 1 has both networks.
+    assert_eq!(json["table1"].as_array().unwrap().len(), 2);
+    for t in json["table1"].as_array().unwrap() {
+        assert!(md.contains(&format!("| {} | {} |", t["network"].as_str().unwrap(), t["params"])), "{t}");
+    }
+}
