@@ -258,7 +258,7 @@ impl Figure for PerStep<'_> {
 }
 
 /// Draws a scene top-down on `chart`: walls, targets' footprints.
-fn draw_scene<DB: DrawingBackend>(chart: &mut ChartContext<'_, DB, Cartesian2d<plotters::coord::types::RangedCoordf32, plotters::coord::types::RangedCoordf32>>, env: &Env) -> Result<(), String> {
+fn draw_scene<DB: DrawingBackend>(chart: &mut SceneChart<'_, DB>, env: &Env) -> Result<(), String> {
     let scene = env.scene();
     for w in &scene.statics.scenario.walls {
         chart.draw_series(std::iter::once(Rectangle::new([(w.from[0], w.from[1]), (w.to[0], w.to[1])], RGBColor(70, 70, 80).filled()))).map_err(err)?;
@@ -274,7 +274,7 @@ fn draw_scene<DB: DrawingBackend>(chart: &mut ChartContext<'_, DB, Cartesian2d<p
     Ok(())
 }
 
-fn scene_chart<'a, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>, env: &Env, caption: &str) -> Result<ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf32, plotters::coord::types::RangedCoordf32>>, String> {
+fn scene_chart<'a, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>, env: &Env, caption: &str) -> Result<SceneChart<'a, DB>, String> {
     let [sx, sy] = env.scene().size();
     let mut chart = ChartBuilder::on(area)
         .caption(caption, (FONT, 22))
@@ -294,6 +294,27 @@ fn scene_chart<'a, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>, env: &E
         .map_err(err)?;
     draw_scene(&mut chart, env)?;
     Ok(chart)
+}
+
+type SceneChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf32, plotters::coord::types::RangedCoordf32>>;
+
+/// A legend of coloured dots in the upper right of a scene panel.
+fn point_legend<'a, DB: DrawingBackend + 'a>(chart: &mut SceneChart<'a, DB>, items: &[(&str, RGBColor)]) -> Result<(), String> {
+    for &(label, c) in items {
+        chart
+            .draw_series(std::iter::empty::<Circle<(f32, f32), i32>>())
+            .map_err(err)?
+            .label(label)
+            .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)
 }
 
 /// Fig. 4: the trained agent's trajectory at four moments of one episode: the cloud so far
@@ -338,28 +359,14 @@ impl Figure for Trajectory {
             }
             chart.draw_series(std::iter::once(Circle::new((cx, cy), 7, BLUE.filled()))).map_err(err)?;
             if i == 0 {
-                let legend: [(&str, RGBColor); 5] = [
+                let legend = [
                     ("target points", RGBColor(225, 30, 30)),
                     ("background points", RGBColor(150, 150, 150)),
                     ("start", RGBColor(0, 160, 0)),
                     ("agent now", BLUE),
                     ("field of view", RGBColor(255, 210, 0)),
                 ];
-                for (label, c) in legend {
-                    chart
-                        .draw_series(std::iter::empty::<Circle<(f32, f32), i32>>())
-                        .map_err(err)?
-                        .label(label)
-                        .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
-                }
-                chart
-                    .configure_series_labels()
-                    .position(SeriesLabelPosition::UpperRight)
-                    .label_font((FONT, 14))
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(BLACK)
-                    .draw()
-                    .map_err(err)?;
+                point_legend(&mut chart, &legend)?;
             }
         }
         Ok(())
@@ -400,23 +407,8 @@ impl Figure for Sampling {
             chart.draw_series(p.kept.iter().filter(|k| !k.2).map(|k| Circle::new((k.0, k.1), 5, RGBColor(40, 90, 200).filled()))).map_err(err)?;
             chart.draw_series(p.kept.iter().filter(|k| k.2).map(|k| Circle::new((k.0, k.1), 6, RGBColor(0, 170, 60).filled()))).map_err(err)?;
             if i == 0 {
-                let legend: [(&str, RGBColor); 3] =
-                    [("kept, on a target", RGBColor(0, 170, 60)), ("kept, background", RGBColor(40, 90, 200)), ("network input", RGBColor(185, 185, 185))];
-                for (label, c) in legend {
-                    chart
-                        .draw_series(std::iter::empty::<Circle<(f32, f32), i32>>())
-                        .map_err(err)?
-                        .label(label)
-                        .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
-                }
-                chart
-                    .configure_series_labels()
-                    .position(SeriesLabelPosition::UpperRight)
-                    .label_font((FONT, 14))
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(BLACK)
-                    .draw()
-                    .map_err(err)?;
+                let legend = [("kept, on a target", RGBColor(0, 170, 60)), ("kept, background", RGBColor(40, 90, 200)), ("network input", RGBColor(185, 185, 185))];
+                point_legend(&mut chart, &legend)?;
             }
         }
         Ok(())

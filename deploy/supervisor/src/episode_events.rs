@@ -91,3 +91,59 @@ impl EpisodeEvents {
         common::run::write_atomic(&self.state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tags of every scalar record in the event files of `dir` (TFRecord framing: u64 length,
+    /// u32 CRC, data, u32 CRC; the tag is the first string of the summary value).
+    fn tags(dir: &std::path::Path) -> Vec<String> {
+        let mut out = Vec::new();
+        let mut files: Vec<_> = std::fs::read_dir(dir).unwrap().flatten().map(|e| e.path()).filter(|p| p.to_string_lossy().contains("tfevents")).collect();
+        files.sort();
+        for f in files {
+            let b = std::fs::read(f).unwrap();
+            let mut i = 0;
+            while i + 12 <= b.len() {
+                let len = u64::from_le_bytes(b[i..i + 8].try_into().unwrap()) as usize;
+                let data = &b[i + 12..i + 12 + len];
+                let text = String::from_utf8_lossy(data);
+                if let Some(start) = text.find("episode") {
+                    out.push(text[start..].chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '/' || *c == '_').collect());
+                }
+                i += 12 + len + 4;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_row_once_across_a_restart() {
+        let d = tempfile::tempdir().unwrap();
+        let run = d.path().join("run");
+        let dir = RunDir::create(&run, &common::config::Config::default()).unwrap();
+        let row = |r: f64| vec![("return".to_string(), r.to_string()), ("coverage".to_string(), "0.5".to_string()), ("length".into(), "100".into()), ("collisions".into(), "1".into()), ("epsilon".into(), "0.3".into())];
+        let mut ev = EpisodeEvents::open(&dir).unwrap();
+        for r in [1.0, 2.0, 3.0] {
+            ev.row(&row(r)).unwrap();
+        }
+        ev.flush().unwrap();
+        drop(ev);
+        std::thread::sleep(std::time::Duration::from_millis(1100)); // a new event file name
+        // A restarted supervisor reads episodes.csv from its first row again.
+        let mut ev = EpisodeEvents::open(&dir).unwrap();
+        for r in [1.0, 2.0, 3.0, 4.0, 5.0] {
+            ev.row(&row(r)).unwrap();
+        }
+        ev.flush().unwrap();
+        let t = tags(&dir.metrics());
+        assert_eq!(t.iter().filter(|t| *t == "episode/return").count(), 5, "{t:?}");
+        assert_eq!(t.iter().filter(|t| *t == "episode/return_mean100").count(), 5);
+        for tag in ["episode/coverage", "episode/length", "episode/collisions", "episode/epsilon", "episode_by_seconds/return_mean100"] {
+            assert_eq!(t.iter().filter(|x| *x == tag).count(), 5, "{tag}: {t:?}");
+        }
+        // The trailing mean continues across the restart: after 1..5 it is 3.
+        assert_eq!(ev.recent.iter().sum::<f64>() / ev.recent.len() as f64, 3.0);
+    }
+}
