@@ -11,8 +11,9 @@
 //!   end of an episode the remaining transitions are flushed with the shorter horizon `k` (discount
 //!   `γ^k`), terminal when the episode ended in a terminal state, bootstrapped when it hit the time
 //!   limit.
-//! - **Initial priorities**: none is sent, so the replay server gives new items its configured
-//!   default priority (as Rainbow inserts at the maximum priority seen).
+//! - **Initial priorities**: none is sent, so the replay server gives new items the running
+//!   maximum priority seen so far (as PER, Rainbow and the authors' code do), starting from
+//!   `replay.default_priority`.
 //! - **Weights**: the newest are taken every `actors.weight_poll_steps` steps without blocking; until
 //!   the first arrive the actor acts uniformly at random (ε = 1). Every transition carries the
 //!   version it was acted with.

@@ -35,7 +35,8 @@ pub struct TableConfig {
     pub is_beta_end: f64,
     /// Inserts over which β is annealed.
     pub beta_anneal_inserts: u64,
-    /// Priority of a transition sent without one.
+    /// Initial value of the running maximum priority: a transition sent without a priority
+    /// enters at `max(default_priority, largest priority ever set)`.
     pub default_priority: f64,
     /// Largest |coordinate| accepted.
     pub max_abs_coord: f32,
@@ -282,6 +283,12 @@ pub struct TableCounters {
     pub evicted: u64,
     /// Per actor id.
     pub actors: HashMap<u32, ActorCounters>,
+    /// Largest raw priority ever set (by a priority update or sent with a transition); 0 before
+    /// any. A transition sent without a priority enters at the max of this and
+    /// `replay.default_priority` (PER/Rainbow: new data at the maximum priority seen so far).
+    /// Persisted in snapshots so a restored table keeps inserting at the same level.
+    #[serde(default)]
+    pub max_priority: f64,
 }
 
 /// The replay table. Not thread-safe by itself: the server owns it on one thread.
@@ -483,7 +490,13 @@ impl Table {
         let (Some(o), Some(no)) = (find(h.obs_seq), find(h.next_obs_seq)) else {
             return Err(self.reject(Some(actor), RejectReason::UnknownObservation));
         };
-        let priority = if h.priority < 0.0 { self.cfg.default_priority } else { h.priority as f64 };
+        let priority = if h.priority < 0.0 {
+            self.insert_priority()
+        } else {
+            let p = h.priority as f64;
+            self.counters.max_priority = self.counters.max_priority.max(p);
+            p
+        };
         self.obs.incref(o);
         self.obs.incref(no);
         let item = Item {
@@ -610,6 +623,7 @@ impl Table {
             match &mut self.items[slot] {
                 Some(it) if it.generation == u.key.generation => {
                     it.priority = u.priority;
+                    self.counters.max_priority = self.counters.max_priority.max(u.priority);
                     let leaf = self.leaf(u.priority);
                     self.tree.set(slot, Some(leaf));
                     applied += 1;
@@ -621,6 +635,13 @@ impl Table {
         self.counters.updates_dropped += dropped;
         self.counters.updates_invalid += invalid;
         (applied, dropped, invalid)
+    }
+
+    /// The raw priority a transition sent without one enters at: the running maximum of every
+    /// priority set so far, starting from `replay.default_priority` (PER, Schaul et al. 2016,
+    /// Alg. 1: p_t = max_{i<t} p_i; Rainbow and the paper's authors insert the same way).
+    pub fn insert_priority(&self) -> f64 {
+        self.cfg.default_priority.max(self.counters.max_priority)
     }
 
     /// Raw priority of a key's item, if it is still stored.

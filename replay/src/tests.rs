@@ -47,14 +47,60 @@ fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> Transition<'a> {
 /// Fills a table directly (no transport) with `k` transitions of priorities `prio(i)`.
 fn filled_table(c: &Config, k: usize, prio: impl Fn(usize) -> f32) -> Table {
     let mut t = Table::new(TableConfig::from_config(c));
-    let clouds: Vec<Cloud> = (0..=k).map(cloud).collect();
     for i in 0..k {
-        let h = TransitionHeader::new(0, 1, i as u64, i as u64, i as u64 + 1, 1, 0.0, 0.9, false, 0, Some(prio(i)), N as u32);
-        let new: Vec<(u64, &Cloud)> =
-            if i == 0 { vec![(0, &clouds[0]), (1, &clouds[1])] } else { vec![(i as u64 + 1, &clouds[i + 1])] };
-        t.insert_message(&wire::encode_transition(&h, &new), 0).expect("valid");
+        push(&mut t, i, Some(prio(i)));
     }
     t
+}
+
+/// Inserts transition `i` of actor 0's chained stream (obs i → i + 1), with `prio` or none.
+fn push(t: &mut Table, i: usize, prio: Option<f32>) -> ItemKey {
+    push_obs(t, i, prio, i == 0)
+}
+
+/// [`push`], sending observation i too when `both` (the first message, or after a restore: a
+/// snapshot keeps stored items, not the streams' pending observations).
+fn push_obs(t: &mut Table, i: usize, prio: Option<f32>, both: bool) -> ItemKey {
+    let h = TransitionHeader::new(0, 1, i as u64, i as u64, i as u64 + 1, 1, 0.0, 0.9, false, 0, prio, N as u32);
+    let (c0, c1) = (cloud(i), cloud(i + 1));
+    let new: Vec<(u64, &Cloud)> =
+        if both { vec![(i as u64, &c0), (i as u64 + 1, &c1)] } else { vec![(i as u64 + 1, &c1)] };
+    t.insert_message(&wire::encode_transition(&h, &new), 0).expect("valid")
+}
+
+#[test]
+fn new_transitions_enter_at_the_running_max_priority_and_it_survives_a_snapshot() {
+    let mut c = cfg(16);
+    c.replay.default_priority = 1.0;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("replay/snapshot.safetensors");
+    let mut core = Core::new(&c);
+    // Before any update: the configured initial maximum.
+    let k0 = push(&mut core.table, 0, None);
+    let k1 = push(&mut core.table, 1, None);
+    assert_eq!(core.table.priority(k0), Some(1.0));
+    assert_eq!(core.table.insert_priority(), 1.0);
+    // The learner raises one priority to 3.5 and lowers another: fresh data now enters at 3.5.
+    core.table.update_priorities(&[PriorityUpdate { key: k0, priority: 3.5 }, PriorityUpdate { key: k1, priority: 0.2 }]);
+    let k2 = push(&mut core.table, 2, None);
+    assert_eq!(core.table.priority(k2), Some(3.5));
+    // Lowering every priority again does not lower the running maximum (PER: max over all i < t).
+    core.table.update_priorities(&[PriorityUpdate { key: k0, priority: 0.5 }, PriorityUpdate { key: k2, priority: 0.5 }]);
+    let k3 = push(&mut core.table, 3, None);
+    assert_eq!(core.table.priority(k3), Some(3.5));
+    // An explicit priority is kept as sent, and counts towards the maximum.
+    let k4 = push(&mut core.table, 4, Some(6.0));
+    assert_eq!(core.table.priority(k4), Some(6.0));
+    let k5 = push(&mut core.table, 5, None);
+    assert_eq!(core.table.priority(k5), Some(6.0));
+    // The maximum is part of the snapshot: a restored table inserts at the same level.
+    crate::snapshot::write(&core, &c, &path).unwrap();
+    let mut back = crate::snapshot::restore(&path, &c).unwrap();
+    assert_eq!(back.table.insert_priority(), 6.0);
+    let k6 = push_obs(&mut back.table, 6, None, true);
+    assert_eq!(back.table.priority(k6), Some(6.0));
+    let (_, _, max_leaf) = back.table.priority_stats();
+    assert!((max_leaf - 6.0f64.powf(c.replay.priority_exponent)).abs() < 1e-9);
 }
 
 #[test]

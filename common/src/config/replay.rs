@@ -25,7 +25,11 @@ pub struct ReplayConfig {
     pub is_beta_start: f64,
     /// Importance-sampling exponent β at the end of training (1).
     pub is_beta_end: f64,
-    /// Priority given to a transition that arrives without one (actors normally send their own).
+    /// Initial value of the running maximum priority. Actors send no priority, so every new
+    /// transition enters at the largest priority set so far (by the learner's updates), never
+    /// below this value, as in PER (Schaul et al. 2016, Alg. 1), Rainbow and the paper's
+    /// authors' code. Before the first priority update new data enters at exactly this value.
+    /// The running maximum is kept in replay snapshots.
     pub default_priority: f64,
     /// Deadline of every blocking call (insert, sample), in milliseconds.
     pub deadline_ms: u64,
