@@ -290,3 +290,76 @@ fn probe_sees_blocked_moves_in_the_agent_frame_and_trains() {
     assert!(r.points.iter().all(|p| p.loss.is_finite() && p.q_blocked.is_finite() && p.q_legal.is_finite()), "{r:?}");
     assert!(r.chance_agreement > 0.0 && r.chance_agreement <= 1.0);
 }
+
+/// Writes an actor's progress file as `actor run` does (the learner reads the episode totals).
+fn write_actor_state(run: &Path, id: u32, episodes: u64) {
+    let dir = run.join("actors");
+    std::fs::create_dir_all(&dir).unwrap();
+    let state = serde_json::json!({ "episodes": episodes, "env_steps": episodes * 20, "transitions": episodes * 20, "starts": 1 });
+    std::fs::write(dir.join(format!("actor-{id}.json")), state.to_string()).unwrap();
+}
+
+#[test]
+fn learning_waits_for_learning_starts_episodes() {
+    use replay::client::{ActorClient, LearnerClient, Transition};
+    use replay::transport::InProc;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let mut sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    sets.push("rainbow.learning_starts_episodes=7".into());
+    sets.push("replay.min_size=16".into());
+    let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let dir = common::run::RunDir::create(&run, &cfg).unwrap();
+    let t = InProc::new(&cfg.replay);
+    let server = replay::Server::spawn(&cfg, t.clone(), None).unwrap();
+    // Far more than replay.min_size transitions, but only 3 + 3 of the 7 episodes.
+    let mut actor = ActorClient::new(&t, &cfg, 0).unwrap();
+    let n = cfg.cloud.max_points;
+    let clouds: Vec<common::wire::Cloud> =
+        (0..41).map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, i as f32 * 0.05]], n)).collect();
+    for i in 0..40 {
+        let tr = Transition { obs: &clouds[i], next_obs: &clouds[i + 1], action: (i % 6) as u32, n_step_return: 1.0, discount: 0.81, done: false, policy_version: 0, priority: None };
+        actor.send(&tr).unwrap();
+    }
+    write_actor_state(&run, 0, 3);
+    write_actor_state(&run, 1, 3);
+    tch::manual_seed(0);
+    let mut learner = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    let mut client = LearnerClient::new(&t, &cfg).unwrap();
+    let limits = learner::train::RunLimits { max_updates: Some(3) };
+    // 6 < 7 episodes: no update however long it runs (and the actor is never blocked).
+    let stop = Arc::new(AtomicBool::new(false));
+    let stopper = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(1500));
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    learner::train::run(&mut learner, &mut client, &dir, &stop, &limits).unwrap();
+    stopper.join().unwrap();
+    assert_eq!(learner.counters.updates, 0, "learned before rainbow.learning_starts_episodes");
+    assert_eq!(learner.counters.episodes, 6);
+    // The seventh episode finishes (the actors go on inserting): learning starts and runs to the
+    // update limit.
+    for i in 0..40 {
+        let tr = Transition { obs: &clouds[i + 1], next_obs: &clouds[i], action: (i % 6) as u32, n_step_return: 0.5, discount: 0.81, done: false, policy_version: 0, priority: None };
+        actor.send(&tr).unwrap();
+    }
+    write_actor_state(&run, 1, 4);
+    let stop = Arc::new(AtomicBool::new(false));
+    let deadline = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_secs(60));
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    learner::train::run(&mut learner, &mut client, &dir, &stop, &limits).unwrap();
+    assert_eq!(learner.counters.updates, 3);
+    assert_eq!(learner.counters.episodes, 7);
+    drop(deadline); // detached; it only sets a flag nobody reads any more
+    server.stop().unwrap();
+}

@@ -358,6 +358,20 @@ pub fn run<T: Transport>(
     let (mut sample_s, mut update_s) = (0.0f64, 0.0f64);
     let wait = Duration::from_millis(cfg.replay.deadline_ms.min(1000));
     let total_episodes = cfg.rainbow.episodes;
+    // Learning starts once `rainbow.learning_starts_episodes` episodes are done (the paper: 200)
+    // and the replay holds `replay.min_size` transitions (the server's floor). A resumed run that
+    // already updated has started.
+    let starts = cfg.rainbow.learning_starts_episodes;
+    let mut started = learner.counters.updates > 0;
+    let mut last_observed = Instant::now();
+    if !started {
+        learner.observe_actors(dir);
+        tracing::info!(
+            episodes = learner.counters.episodes,
+            "learning starts after {starts} episodes (rainbow.learning_starts_episodes) and {} stored transitions (replay.min_size)",
+            cfg.replay.min_size
+        );
+    }
     while !stop.load(Ordering::Relaxed) {
         if limits.max_updates.is_some_and(|m| learner.counters.updates >= m) {
             tracing::info!("reached {} updates", learner.counters.updates);
@@ -366,6 +380,32 @@ pub fn run<T: Transport>(
         if learner.counters.episodes >= total_episodes {
             tracing::info!("reached rainbow.episodes = {total_episodes}: training complete");
             break;
+        }
+        if !started && learner.counters.episodes < starts {
+            // Waiting for episodes: keep ε and the weights fresh. With a samples-per-insert ratio
+            // the learner still draws (and discards) batches, as the paper's agent collects its
+            // first 200 episodes without updating, so that the rate limiter never holds the
+            // actors back before learning can start; without one it just waits.
+            if last_observed.elapsed() >= Duration::from_millis(250) {
+                publish(learner, client)?;
+                last_observed = Instant::now();
+                if learner.counters.episodes >= starts {
+                    continue;
+                }
+            }
+            if cfg.replay.samples_per_insert > 0.0 {
+                match client.sample(cfg.rainbow.batch_size, wait) {
+                    Ok(_) | Err(LearnerSampleError::RateLimited) | Err(LearnerSampleError::NoResponse(_)) => {}
+                    Err(LearnerSampleError::ShuttingDown) => {
+                        tracing::info!("replay server is shutting down");
+                        break;
+                    }
+                    Err(e) => return Err(TrainError::Transport(e.to_string())),
+                }
+            } else {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            continue;
         }
         let t_sample = Instant::now();
         let sampled = client.sample(cfg.rainbow.batch_size, wait);
@@ -385,6 +425,17 @@ pub fn run<T: Transport>(
             }
             Err(e) => return Err(TrainError::Transport(e.to_string())),
         };
+        if !started {
+            started = true;
+            tracing::info!(
+                episodes = learner.counters.episodes,
+                table_size = batch.table_size,
+                "learning starts: {} episodes done (rainbow.learning_starts_episodes = {starts}), {} transitions stored (replay.min_size = {})",
+                learner.counters.episodes,
+                batch.table_size,
+                cfg.replay.min_size
+            );
+        }
         let t_update = Instant::now();
         let s = learner.update(&batch)?;
         if let Err(e) = client.update_priorities(&batch.keys, &s.priorities) {

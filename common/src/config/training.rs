@@ -26,7 +26,11 @@ pub struct RainbowConfig {
     pub epsilon_end: f64,
     /// Episodes over which ε decays linearly (paper: 3000).
     pub epsilon_decay_episodes: u64,
-    /// Episodes collected before training starts (paper: 200).
+    /// Episodes the actors finish (all together, from their `actors/actor-<id>.json` totals)
+    /// before the learner's first update (paper: 200). `replay.min_size` stays a floor: learning
+    /// starts when both hold. While it waits the learner draws and discards batches when
+    /// `replay.samples_per_insert` > 0, so the rate limiter never stalls the actors; it logs when
+    /// learning starts. 0: only `replay.min_size` applies.
     pub learning_starts_episodes: u64,
     /// Transitions per learner update (paper: 16).
     pub batch_size: usize,
