@@ -184,4 +184,36 @@ mod tests {
         let pr = priorities(&t(&[0.0, 2.0]));
         assert!(pr[0] > 0.0 && (pr[1] - 2.0).abs() < 1e-5);
     }
+
+    /// Gradients with respect to the logits, by hand: cross-entropy p − m; L2 2·p ⊙ (d − p·d),
+    /// d = p − m. With p uniform over 51 atoms and a one-hot m the norm ratio is 51/2.
+    #[test]
+    fn loss_gradients_match_hand_computed_values() {
+        let grad = |kind: LossKind, logits: &[f32], m: &[f32]| -> Vec<f64> {
+            let z = t(logits).view([1, -1]).set_requires_grad(true);
+            let loss = distributional_loss(kind, &z.log_softmax(-1, Kind::Float), &t(m).view([1, -1])).sum(Kind::Float);
+            loss.backward();
+            Vec::<f64>::try_from(z.grad().view([-1]).to_kind(Kind::Double)).unwrap()
+        };
+        // p = softmax(ln [0.2, 0.5, 0.3]) = [0.2, 0.5, 0.3]; m = [0.1, 0.65, 0.25].
+        let logits = [0.2f32.ln(), 0.5f32.ln(), 0.3f32.ln()];
+        let m = [0.1f32, 0.65, 0.25];
+        let (p, mm) = ([0.2f64, 0.5, 0.3], [0.1f64, 0.65, 0.25]);
+        let ce = grad(LossKind::CrossEntropy, &logits, &m);
+        for i in 0..3 {
+            assert!((ce[i] - (p[i] - mm[i])).abs() < 1e-6, "{ce:?}");
+        }
+        // d = [0.1, −0.15, 0.05]; p·d = 0.02 − 0.075 + 0.015 = −0.04.
+        let l2 = grad(LossKind::L2, &logits, &m);
+        let expect = [2.0 * 0.2 * (0.1 + 0.04), 2.0 * 0.5 * (-0.15 + 0.04), 2.0 * 0.3 * (0.05 + 0.04)];
+        for i in 0..3 {
+            assert!((l2[i] - expect[i]).abs() < 1e-6, "{l2:?} vs {expect:?}");
+        }
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let mut onehot = vec![0f32; 51];
+        onehot[17] = 1.0;
+        let uniform = vec![0f32; 51];
+        let ratio = norm(&grad(LossKind::CrossEntropy, &uniform, &onehot)) / norm(&grad(LossKind::L2, &uniform, &onehot));
+        assert!((ratio - 25.5).abs() < 1e-3, "{ratio}");
+    }
 }

@@ -8,9 +8,11 @@ use super::Checker;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LossKind {
-    /// Squared error between the predicted and the projected target distribution (the paper's wording).
+    /// Squared error Σ_i (p_i − m_i)² between the predicted and the projected target
+    /// distribution (a literal reading of the paper's "L2"; kept as an option).
     L2,
-    /// Cross-entropy of the projected target distribution (Rainbow / C51).
+    /// Cross-entropy −Σ_i m_i log p_i of the projected target distribution (C51, Rainbow and
+    /// the paper's authors' code).
     CrossEntropy,
 }
 
@@ -53,7 +55,16 @@ pub struct RainbowConfig {
     pub target_update_every: u64,
     /// Double-Q targets (online network picks the action, target network evaluates it).
     pub double_q: bool,
-    /// The distributional loss (paper: L2).
+    /// The distributional loss (both presets: `cross-entropy`). The paper's text says "L2", but
+    /// the authors' code trains with the C51/Rainbow cross-entropy; their "L2" is the projection
+    /// onto the support and the gradient-norm clipping. `l2` (the squared distance between the
+    /// distributions) is kept as an option, but its gradient is far weaker: with respect to the
+    /// logits z, cross-entropy gives p − m, while L2 gives 2·p ⊙ (d − p·d) with d = p − m, i.e.
+    /// each component is scaled by ≈ 2·p_i. For a prediction spread evenly over the 51 atoms
+    /// and a one-hot target the ratio of the norms is exactly N/2 = 25.5 (more when the
+    /// prediction is spread wider, ~2/p_max in general), which at the paper's lr 1e-6 with
+    /// Adam ε 1e-4 leaves many steps inside ε and learning stalled. Priorities are the
+    /// per-transition loss either way.
     pub loss: LossKind,
 }
 
@@ -76,7 +87,7 @@ impl RainbowConfig {
                 gamma: 0.99,
                 target_update_every: 8_000,
                 double_q: true,
-                loss: LossKind::L2,
+                loss: LossKind::CrossEntropy,
             }
         } else {
             // cpu preset, tuned with `deploy/launch.sh --actors 2` on a 2-core machine (README,
