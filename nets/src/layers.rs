@@ -122,44 +122,184 @@ fn normalize(x: &Tensor) -> Tensor {
     x / x.norm().clamp_min(1e-12)
 }
 
-/// One decoder transformer: offset attention after PCT (Guo et al. 2021), generalised to cross
-/// attention. Query rows come from `xq [B, m, u]`, keys and values from `kv [B, v, u]`:
-/// `A = softmax_j(q_i·k_j / √a)` over real keys `j`, `r = A·V`, output `xq + ReLU(BN(W_t (xq − r)))`,
-/// which has the query's shape. Variables: `q.weight`, `k.weight` (u → u/4, no bias),
-/// `v.weight`, `v.bias`, `trans.lin.*`, `trans.bn.*`.
+/// One decoder transformer: PCT's offset attention (Guo et al. 2021), generalised to cross
+/// attention. Query rows come from `xq [B, m, u]`, keys and values from `kv [B, v, u]` (the same
+/// tensor in self attention); the output `xq + ReLU(BN(W_t (xq − r)))` has the query's shape, with
+/// `r` the attention's result by [`Attention`]:
+///
+/// - [`Attention::Offset`] (PCT): one shared query/key projection `W_qk` (u → u/4, no bias),
+///   energy `E[i, j] = k_i · q_j` (unscaled) between key/value row i and query row j, softmax over
+///   the queries j, then L1 normalisation over the keys i, `A[i, j] = S[i, j] / (1e-9 + Σ_i S[i, j])`,
+///   and `r_j = Σ_i A[i, j] v_i` (PCT: `x_r = V·A`). In self attention this is exactly PCT's
+///   `softmax(dim = -1)` then `att / (1e-9 + att.sum(dim = 1))`. In cross attention the
+///   softmax runs over the decoder's query points (they compete for each key point, as in Slot
+///   Attention, Locatello et al. 2020) and every query's weights over the key points sum to one.
+///   Padding: padded queries get −∞ energy before the softmax (they take no share of a key's
+///   mass), padded keys' rows are zeroed before the L1 sum (they never receive weight nor enter
+///   a column's normaliser). Variables: `qk.weight`, `v.*`, `trans.*`.
+/// - [`Attention::ScaledDot`]: `A = softmax_j(q_i · k_j / √a)` over real keys, `r = A·V`, separate
+///   query and key projections. Variables: `q.weight`, `k.weight`, `v.*`, `trans.*`.
 #[derive(Debug)]
 pub struct Transformer {
     q: nn::Linear,
-    k: nn::Linear,
+    k: Option<nn::Linear>,
     v: nn::Linear,
     trans: Lbr,
     scale: f64,
+    kind: Attention,
 }
+
+/// Which attention the transformers use (`network.attention`).
+pub use common::config::Attention;
 
 impl Transformer {
     /// A transformer over `u` features under `p`.
-    pub fn new(p: &nn::Path, u: i64) -> Self {
+    pub fn new(p: &nn::Path, u: i64, kind: Attention) -> Self {
         let a = (u / 4).max(1);
         let nobias = nn::LinearConfig { bias: false, ..Default::default() };
+        let (q, k) = match kind {
+            Attention::Offset => (nn::linear(p / "qk", u, a, nobias), None),
+            Attention::ScaledDot => (nn::linear(p / "q", u, a, nobias), Some(nn::linear(p / "k", u, a, nobias))),
+        };
         Transformer {
-            q: nn::linear(p / "q", u, a, nobias),
-            k: nn::linear(p / "k", u, a, nobias),
+            q,
+            k,
             v: nn::linear(p / "v", u, u, Default::default()),
             trans: Lbr::new(&(p / "trans"), u, u),
             scale: 1.0 / (a as f64).sqrt(),
+            kind,
         }
     }
 
     /// `xq [B, m, u]` with `qmask [B, m]`, `kv [B, v, u]` with `kvmask [B, v]` → `[B, m, u]`.
     pub fn forward(&self, xq: &Tensor, qmask: &Tensor, kv: &Tensor, kvmask: &Tensor, train: bool) -> Tensor {
-        let q = xq.apply(&self.q);
-        let k = kv.apply(&self.k);
         let v = kv.apply(&self.v);
-        let energy = q.matmul(&k.transpose(1, 2)) * self.scale;
-        let energy = energy.masked_fill(&kvmask.unsqueeze(1).eq(0.0), -1e9);
-        let att = energy.softmax(-1, Kind::Float);
-        let r = att.matmul(&v);
+        let r = match &self.k {
+            None => {
+                // [B, v, m]: rows key/value points i, columns query points j.
+                let energy = kv.apply(&self.q).matmul(&xq.apply(&self.q).transpose(1, 2));
+                offset_attention(&energy, kvmask, qmask).transpose(1, 2).matmul(&v)
+            }
+            Some(k) => {
+                let energy = xq.apply(&self.q).matmul(&kv.apply(k).transpose(1, 2)) * self.scale;
+                let energy = energy.masked_fill(&kvmask.unsqueeze(1).eq(0.0), -1e9);
+                energy.softmax(-1, Kind::Float).matmul(&v)
+            }
+        };
         let off = self.trans.forward(&(xq - r), qmask, train);
         (xq + off) * qmask.unsqueeze(-1)
+    }
+
+    /// Which attention this transformer uses.
+    pub fn attention(&self) -> Attention {
+        self.kind
+    }
+}
+
+/// PCT's double normalisation of `energy [B, n_i, n_j]`: softmax over j (the last axis; columns
+/// with `jmask` 0 get no mass), then L1 normalisation over i (rows with `imask` 0 are zeroed
+/// first, so they neither receive weight nor enter the sums): `A / (1e-9 + Σ_i A)`.
+pub fn offset_attention(energy: &Tensor, imask: &Tensor, jmask: &Tensor) -> Tensor {
+    let att = energy.masked_fill(&jmask.unsqueeze(1).eq(0.0), -1e9).softmax(-1, Kind::Float);
+    let att = att * imask.unsqueeze(-1).to_kind(Kind::Float);
+    &att / (att.sum_dim_intlist(1, true, Kind::Float) + 1e-9)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(t: &Tensor) -> Vec<Vec<f64>> {
+        let n = t.size()[2];
+        let v: Vec<f64> = Vec::try_from(t.to_kind(Kind::Double).view([-1])).unwrap();
+        v.chunks(n as usize).map(|r| r.to_vec()).collect()
+    }
+
+    /// PCT's normalisation by hand: S = row softmax of E, then A[i][j] = S[i][j] / (1e-9 + Σ_i S[i][j]).
+    fn by_hand(e: &[Vec<f64>]) -> Vec<Vec<f64>> {
+        let n = e.len();
+        let s: Vec<Vec<f64>> = e
+            .iter()
+            .map(|r| {
+                let z: f64 = r.iter().map(|x| x.exp()).sum();
+                r.iter().map(|x| x.exp() / z).collect()
+            })
+            .collect();
+        let col: Vec<f64> = (0..n).map(|j| (0..n).map(|i| s[i][j]).sum()).collect();
+        (0..n).map(|i| (0..n).map(|j| s[i][j] / (1e-9 + col[j])).collect()).collect()
+    }
+
+    fn assert_close(a: &[Vec<f64>], b: &[Vec<f64>]) {
+        for (ra, rb) in a.iter().zip(b) {
+            for (x, y) in ra.iter().zip(rb) {
+                assert!((x - y).abs() < 1e-6, "{a:?} vs {b:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn offset_attention_normalisation_matches_a_hand_computation_3x3() {
+        let e = vec![vec![0.0, 1.0, 2.0], vec![1.0, 0.0, 1.0], vec![2.0, 1.0, 0.5]];
+        let flat: Vec<f32> = e.iter().flatten().map(|&x| x as f32).collect();
+        let energy = Tensor::from_slice(&flat).view([1, 3, 3]);
+        let ones = Tensor::ones([1, 3], (Kind::Float, tch::Device::Cpu));
+        let got = rows(&offset_attention(&energy, &ones, &ones));
+        let want = by_hand(&e);
+        assert_close(&got, &want);
+        // The numbers themselves (first row): e^0, e^1, e^2 over their sum, then column sums.
+        assert!((got[0][0] - 0.078_913_196).abs() < 1e-6 && (got[0][2] - 0.541_813_580).abs() < 1e-6, "{got:?}");
+        // Every column sums to one (over i); rows need not.
+        for j in 0..3 {
+            assert!(((0..3).map(|i| got[i][j]).sum::<f64>() - 1.0).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn offset_attention_masks_padding_in_both_normalisations() {
+        // Point 2 is padding: with i and j both masked, the result is the 2×2 problem, zero-padded.
+        let e = [0.0f32, 1.0, 2.0, 1.0, 0.0, 1.0, 2.0, 1.0, 0.5];
+        let energy = Tensor::from_slice(&e).view([1, 3, 3]);
+        let mask = Tensor::from_slice(&[1.0f32, 1.0, 0.0]).view([1, 3]);
+        let got = rows(&offset_attention(&energy, &mask, &mask));
+        let small = by_hand(&[vec![0.0, 1.0], vec![1.0, 0.0]]);
+        let want = vec![vec![small[0][0], small[0][1], 0.0], vec![small[1][0], small[1][1], 0.0], vec![0.0, 0.0, 0.0]];
+        assert_close(&got, &want);
+        // Huge energies on the padded entries change nothing.
+        let wild = energy.copy();
+        let _ = wild.narrow(1, 2, 1).fill_(50.0);
+        let _ = wild.narrow(2, 2, 1).fill_(80.0);
+        assert_close(&rows(&offset_attention(&wild, &mask, &mask)), &want);
+    }
+
+    /// Padded rows (garbage in them) never change the real rows' output, for both attentions,
+    /// in self and cross attention: the result equals the transformer's on the real rows alone.
+    #[test]
+    fn transformer_output_ignores_padding_for_both_attentions() {
+        for kind in [Attention::Offset, Attention::ScaledDot] {
+            tch::manual_seed(7);
+            let vs = nn::VarStore::new(tch::Device::Cpu);
+            let t = Transformer::new(&vs.root(), 8, kind);
+            let (m, v) = (3i64, 4i64);
+            let xq = Tensor::randn([1, m + 2, 8], (Kind::Float, tch::Device::Cpu));
+            let kv = Tensor::randn([1, v + 3, 8], (Kind::Float, tch::Device::Cpu)) * 3.0;
+            let mask = |real: i64, pad: i64| Tensor::cat(&[Tensor::ones([1, real], (Kind::Float, tch::Device::Cpu)), Tensor::zeros([1, pad], (Kind::Float, tch::Device::Cpu))], 1);
+            let (qm, km) = (mask(m, 2), mask(v, 3));
+            let (q0, k0) = (xq.narrow(1, 0, m), kv.narrow(1, 0, v));
+            let (q1, k1) = (Tensor::ones([1, m], (Kind::Float, tch::Device::Cpu)), Tensor::ones([1, v], (Kind::Float, tch::Device::Cpu)));
+            let padded = t.forward(&xq, &qm, &kv, &km, false);
+            let alone = t.forward(&q0, &q1, &k0, &k1, false);
+            let diff = (padded.narrow(1, 0, m) - &alone).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "{kind:?} cross attention: {diff}");
+            assert_eq!(padded.narrow(1, m, 2).abs().max().double_value(&[]), 0.0, "{kind:?}: padded rows are zero");
+            let padded = t.forward(&xq, &qm, &xq, &qm, false);
+            let alone = t.forward(&q0, &q1, &q0, &q1, false);
+            let diff = (padded.narrow(1, 0, m) - &alone).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "{kind:?} self attention: {diff}");
+            // Train mode too (the masked batch norm uses the real rows' statistics only).
+            let padded = t.forward(&xq, &qm, &kv, &km, true);
+            let alone = t.forward(&q0, &q1, &k0, &k1, true);
+            let diff = (padded.narrow(1, 0, m) - &alone).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "{kind:?} cross attention in training: {diff}");
+        }
     }
 }

@@ -52,7 +52,7 @@
 
 use std::sync::Mutex;
 
-use common::config::{Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
+use common::config::{Attention, Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor, nn};
@@ -141,9 +141,9 @@ pub struct DecoderStage {
 }
 
 impl DecoderStage {
-    fn new(p: &nn::Path, u: i64, t: usize, concat_input: bool, dropout: f64) -> Self {
+    fn new(p: &nn::Path, u: i64, t: usize, concat_input: bool, dropout: f64, attention: Attention) -> Self {
         DecoderStage {
-            transformers: (0..t).map(|i| Transformer::new(&(p / format!("t{i}")), u)).collect(),
+            transformers: (0..t).map(|i| Transformer::new(&(p / format!("t{i}")), u, attention)).collect(),
             concat_input,
             lin0: Lbr::new(&(p / "lin0"), u, u),
             lin1: Lbr::new(&(p / "lin1"), u, u),
@@ -381,7 +381,7 @@ impl Network {
                 }
                 let bs = stages.len();
                 for b in (1..=bs).rev() {
-                    decoder.push(DecoderStage::new(&(&dec / format!("stage{b}")), u, t, true, cfg.dropout));
+                    decoder.push(DecoderStage::new(&(&dec / format!("stage{b}")), u, t, true, cfg.dropout, cfg.attention));
                 }
                 n
             }
@@ -390,14 +390,14 @@ impl Network {
                     stages.push(EncoderStage::new(&(&enc / format!("stage{}", s - 1)), u, repres, m, k, true));
                 }
                 let bs = stages.len();
-                decoder.push(DecoderStage::new(&(&dec / format!("stage{bs}")), u, t, false, cfg.dropout));
+                decoder.push(DecoderStage::new(&(&dec / format!("stage{bs}")), u, t, false, cfg.dropout, cfg.attention));
                 *sp.last().expect("non-empty")
             }
             Core::Segm => {
                 for s in 0..2 {
                     stages.push(EncoderStage::new(&(&enc / format!("stage{s}")), u, Sampling::All, n, k, true));
                 }
-                decoder.push(DecoderStage::new(&(&dec / "stage1"), u, t, true, cfg.dropout));
+                decoder.push(DecoderStage::new(&(&dec / "stage1"), u, t, true, cfg.dropout, cfg.attention));
                 n
             }
         };

@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use network::{Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
+pub use network::{Attention, Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
 pub use replay::ReplayConfig;
 pub use sim::{CloudConfig, EnvConfig, LabelSource, OverflowPolicy, PointOrder, RewardConfig, ScenarioConfig, SensorConfig};
 pub use training::{ActorsConfig, Device, EpsilonMode, LearnerConfig, LossKind, RainbowConfig, RunConfig};

@@ -152,6 +152,21 @@ pub enum TailInput {
     Pool,
 }
 
+/// The attention of the decoder's transformers (`network.attention`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Attention {
+    /// PCT's offset attention (Guo et al. 2021, §3.3), which the paper's transformers follow:
+    /// shared query/key weights, unscaled energy, softmax over one axis and L1 normalisation over
+    /// the other. In the decoder's cross attention (query F_b, key/value Y_{b+1}) the softmax runs
+    /// over the query points and the L1 normalisation over the key points, so that each query's
+    /// weights sum to one (see `nets::layers::Transformer`).
+    Offset,
+    /// Scaled dot-product attention (Vaswani et al. 2017): separate query and key weights,
+    /// softmax over the keys of q·k/√a; the offset and Linear–BN–ReLU as in PCT.
+    ScaledDot,
+}
+
 /// Sizes of the network family.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -180,6 +195,10 @@ pub struct NetworkConfig {
     /// output describes local shape but not where the point lies; a blocked move or a promising
     /// direction is about where. Measured with `actor probe` (cpu preset): see the README.
     pub tail_positions: bool,
+    /// The transformers' attention (both presets: `offset`, PCT's, which the paper builds on;
+    /// `scaled-dot` is the plain scaled dot-product attention). Part of the checkpoint
+    /// fingerprint: the two have different variables.
+    pub attention: Attention,
     /// Widths of the supervised tail's first two linear layers (PCT: 512, 256).
     pub supervised_hidden: [usize; 2],
     /// Number of actions of the RL tail (paper: 6).
@@ -212,6 +231,7 @@ impl NetworkConfig {
                 tail_hidden_segm: 172,
                 tail_input: TailInput::Flatten,
                 tail_positions: false,
+                attention: Attention::Offset,
                 supervised_hidden: [512, 256],
                 actions: 6,
                 atoms: 51,
@@ -241,6 +261,7 @@ impl NetworkConfig {
                 tail_hidden_segm: 64,
                 tail_input: TailInput::Pool,
                 tail_positions: true,
+                attention: Attention::Offset,
                 supervised_hidden: [64, 32],
                 actions: 6,
                 atoms: 51,
