@@ -381,7 +381,10 @@ fn one_room_runs() {
 /// simulator changes on purpose, update these numbers and say why in the commit.
 #[test]
 fn regression_fixed_seed_point_count_and_return() {
-    let cfg = cpu();
+    // Pinned to the 1-cell background voxels these numbers were recorded with (the cpu preset
+    // moved to 1.5): this test guards the simulator, not the preset.
+    let mut cfg = cpu();
+    cfg.cloud.voxel_background = 1.0;
     let mut env = three_rooms(&cfg);
     let (rewards, _) = rollout(&mut env, 2024);
     let ret: f64 = rewards.iter().map(|&r| r as f64).sum();

@@ -136,9 +136,15 @@ pub struct CloudConfig {
     /// policy returns ~340 and the greedy oracle ~650. Neither reproduces the paper's return scale
     /// exactly, so V_max should be re-derived from the returns of the setting used.
     ///
-    /// cpu: 1.0. Background points only pay for exploration (weight 0.25 in eq. 1); at 1 cell the
-    /// fully seen three-room scene (floor and walls) has ~300 background voxels, and floor voxels
-    /// still measure the explored area cell by cell.
+    /// cpu: 1.5. Background points only pay for exploration (weight 0.25 in eq. 1). At 1 cell a
+    /// greedy episode's cloud passed the 256-point cap on ~64 of its 100 steps (so the network saw
+    /// only the nearest 256 points); at 1.5 the whole cloud fits on ≥ 97 % of steps for the greedy
+    /// oracle and on every step for a random policy, at the same network cost. Measured with
+    /// `actor simulate --episodes 20 --seed 0 --json` (greedy / random): 1.0: return 197.0 / 91.4,
+    /// final points 341 / 178, overflow steps 63.9 / 2.8 per episode; 1.25: 170.3 / 82.3, 256 / 139,
+    /// 31.9 / 0; 1.5: 158.6 / 77.6, 209 / 116, 2.75 / 0; 2.0 with 0.5-cell targets: 82.1 / 48.3,
+    /// 97 / 62, 0 / 0. The greedy/random ratio stays ~2; returns shrink by ~18 %, well inside
+    /// `network.v_max` = 100 (a γ = 0.9 return).
     pub voxel_background: f32,
     /// Voxel leaf size for target points, in cells (paper: 0.24).
     ///
@@ -146,9 +152,10 @@ pub struct CloudConfig {
     /// scanning a pyramid from each side is rewarded separately.
     pub voxel_target: f32,
     /// Points given to the network, zero-padded up to exactly this many (paper: 1620; cpu: 256;
-    /// must equal `network.stage_points[0]`). cpu: a greedy episode ends with ~360 points and a
-    /// random one with ~180, so late in good episodes the network sees the 256 points nearest to
-    /// the agent (`overflow = "keep-nearest"`); the reward still counts the whole cloud. 256 rather
+    /// must equal `network.stage_points[0]`). cpu: with 1.5-cell background voxels a greedy episode
+    /// ends with ~210 points and a random one with ~120, so the whole cloud fits on ≥ 97 % of
+    /// steps; past the cap the network sees the 256 points nearest to the agent
+    /// (`overflow = "keep-nearest"`); the reward always counts the whole cloud. 256 rather
     /// than 512 halves the network's cost, which is what bounds training speed on 2 cores.
     pub max_points: usize,
     /// What happens past `max_points`.
@@ -163,7 +170,7 @@ impl CloudConfig {
         if paper {
             CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode, order: PointOrder::NearestFirst }
         } else {
-            CloudConfig { voxel_background: 1.0, voxel_target: 0.4, max_points: 256, overflow: OverflowPolicy::KeepNearest, order: PointOrder::NearestFirst }
+            CloudConfig { voxel_background: 1.5, voxel_target: 0.4, max_points: 256, overflow: OverflowPolicy::KeepNearest, order: PointOrder::NearestFirst }
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
