@@ -239,7 +239,7 @@ mod tests {
 
     #[test]
     fn offset_attention_normalisation_matches_a_hand_computation_3x3() {
-        let e = vec![vec![0.0, 1.0, 2.0], vec![1.0, 0.0, 1.0], vec![2.0, 1.0, 0.5]];
+        let e = [vec![0.0, 1.0, 2.0], vec![1.0, 0.0, 1.0], vec![2.0, 1.0, 0.5]];
         let flat: Vec<f32> = e.iter().flatten().map(|&x| x as f32).collect();
         let energy = Tensor::from_slice(&flat).view([1, 3, 3]);
         let ones = Tensor::ones([1, 3], (Kind::Float, tch::Device::Cpu));
@@ -262,7 +262,7 @@ mod tests {
         let mask = Tensor::from_slice(&[1.0f32, 1.0, 0.0]).view([1, 3]);
         let got = rows(&offset_attention(&energy, &mask, &mask));
         let small = by_hand(&[vec![0.0, 1.0], vec![1.0, 0.0]]);
-        let want = vec![vec![small[0][0], small[0][1], 0.0], vec![small[1][0], small[1][1], 0.0], vec![0.0, 0.0, 0.0]];
+        let want = [vec![small[0][0], small[0][1], 0.0], vec![small[1][0], small[1][1], 0.0], vec![0.0, 0.0, 0.0]];
         assert_close(&got, &want);
         // Huge energies on the padded entries change nothing.
         let wild = energy.copy();
