@@ -50,7 +50,8 @@ fn paper_preset_has_the_papers_values() {
     assert_eq!((r.epsilon_start, r.epsilon_end), (1.0, 0.0));
     assert_eq!((r.batch_size, r.lr, r.adam_eps, r.grad_clip), (16, 1e-6, 1e-4, 1.5));
     assert_eq!((r.n_step, r.gamma), (3, 0.99));
-    assert_eq!(r.loss, common::config::LossKind::L2);
+    // Cross-entropy, as in the authors' code (the paper's "L2" is their projection and clipping).
+    assert_eq!(r.loss, common::config::LossKind::CrossEntropy);
     assert_eq!(c.replay.samples_per_insert, 16.0);
     assert_eq!((c.replay.priority_exponent, c.replay.is_beta_start, c.replay.is_beta_end), (0.5, 0.4, 1.0));
 }
