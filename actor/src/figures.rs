@@ -137,7 +137,7 @@ impl Figure for LearningCurves {
         let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
         let (lo, hi) = if lo.is_finite() { (lo.min(0.0), hi * 1.08 + 1.0) } else { (0.0, 1.0) };
         let mut chart = ChartBuilder::on(root)
-            .caption("Learning curves (smoothed: C̄ ← 0.99·C̄ + 0.01·C)", (FONT, 26))
+            .caption("Learning curves, smoothed as in the paper: S ← 0.99·S + 0.01·return", (FONT, 26))
             .margin(18)
             .x_label_area_size(60)
             .y_label_area_size(80)

@@ -10,7 +10,7 @@
 //! - `fig3_right_per_step.{png,svg}`: the paired evaluation of DIR's checkpoint per step;
 //! - `fig4_trajectory.{png,svg}`: the trained agent on trial 0 at four moments of the episode;
 //! - `fig5_representatives.{png,svg}`: the points FPS and CSS keep at each encoder stage on the same
-//!   cloud (trial 0, half-way through the episode);
+//!   cloud (the greedy oracle's, half-way through trial 0, so that it holds targets);
 //! - `evaluation/<run>/{evaluation.json,trials.csv}`: each run's paired evaluation.
 //!
 //! Table 1's memory column is measured in a fresh `actor net-memory` process per network.
@@ -215,16 +215,12 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
     let steps = cfg.env.episode_steps;
     let marks: Vec<u32> = (1..=4).map(|k| (steps * k / 4).max(1)).collect();
     let mut moments = Vec::new();
-    let mut half = None;
     let mut policy = QPolicy::new(&net, cfg.cloud.max_points, cfg.rainbow.gamma, false);
     let trial_seed = evaluate::trial_seed(req.seed, 0);
     let r = simulate::run_episode_with(&mut env, &mut policy, 0, trial_seed, |env, _| {
         let s = env.stats().steps;
         if marks.contains(&s) {
             moments.push((format!("step {s}: return {:.1}, coverage {:.2}", env.stats().episode_return, env.coverage()), env.clone()));
-        }
-        if s == (steps / 2).max(1) {
-            half = Some(env.clone());
         }
     });
     if moments.last().map(|(_, e)| e.stats().steps) != Some(r.steps) {
@@ -234,7 +230,16 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
     for p in figures::save(&traj, &out.join("fig4_trajectory"))? {
         figs.push(rel(&p));
     }
-    let half = half.unwrap_or(env);
+    // Fig. 5 needs a cloud with targets in it: the greedy oracle's at mid-episode of trial 0 (the
+    // same cloud for every checkpoint; the CSS features are the trained network's).
+    let mut greedy = crate::policy::GreedyPolicy::new(PolicyKind::Greedy.stream_seed(trial_seed));
+    let mut mid = None;
+    simulate::run_episode_with(&mut env, &mut greedy, 0, trial_seed, |env, _| {
+        if env.stats().steps == (steps / 2).max(1) {
+            mid = Some(env.clone());
+        }
+    });
+    let half = mid.unwrap_or(env);
     let (panels, counts) = representatives(&net, &half)?;
     if !panels.is_empty() {
         let obs = half.observation();
@@ -459,7 +464,7 @@ pub fn markdown(s: &Summary, req: &Request) -> String {
     ));
     m.push_str("## A trajectory (Fig. 4)\n\n![Fig. 4](fig4_trajectory.png)\n\nTrial 0, the trained agent acting greedily: the cloud so far (targets red), the path from the start (green) to the agent (blue) and the sensor's field of view at four moments.\n\n");
     if !s.representatives.is_empty() {
-        m.push_str("## Representative points (Fig. 5)\n\n![Fig. 5](fig5_representatives.png)\n\nOn the same cloud (trial 0, half-way), the points each encoder stage keeps with FPS and with CSS, with the trained weights:\n\n| panel | kept | on targets |\n|---|---|---|\n");
+        m.push_str("## Representative points (Fig. 5)\n\n![Fig. 5](fig5_representatives.png)\n\nOn the same cloud (the greedy oracle's, half-way through trial 0, so that it holds targets), the points each encoder stage keeps with FPS and with CSS, with the trained weights:\n\n| panel | kept | on targets |\n|---|---|---|\n");
         for (c, k, on) in &s.representatives {
             m.push_str(&format!("| {c} | {k} | {on} |\n"));
         }

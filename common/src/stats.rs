@@ -201,7 +201,7 @@ pub fn wilcoxon(d: &[f64]) -> Wilcoxon {
         tie_term += t * t * t - t;
         i = j;
     }
-    let w_plus: f64 = nz.iter().zip(&ranks).filter(|(v, _)| **v > 0.0).map(|(_, r)| r).sum();
+    let w_plus: f64 = nz.iter().zip(&ranks).filter(|(v, _)| **v > 0.0).fold(0.0, |s, (_, r)| s + r); // not sum(): an empty f64 sum is −0.0
     let total = (n * (n + 1)) as f64 / 2.0;
     let w_minus = total - w_plus;
     let statistic = w_plus.min(w_minus);
