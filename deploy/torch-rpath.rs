@@ -12,7 +12,13 @@ fn main() {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
         let lib_dir = lib_dir.as_path();
         let cuda_libs = lib_dir.join("../../nvidia/cusparse");
-        println!("cargo:rerun-if-changed={}", cuda_libs.display());
+        // Watch only a path that exists: cargo reruns a build script whose watched path is missing
+        // on every build, which recompiled every libtorch crate at each `deploy/launch.sh`.
+        if cuda_libs.exists() {
+            println!("cargo:rerun-if-changed={}", cuda_libs.display());
+        } else {
+            println!("cargo:rerun-if-changed={}", lib_dir.display());
+        }
         if lib_dir.join("libtorch_cuda.so").exists() && cuda_libs.exists() {
             println!("cargo:rustc-link-arg=-Wl,--no-as-needed,-ltorch_cuda,-ltorch,--as-needed");
         }
