@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # Installs libtorch (PyTorch 2.15.0, the version tch 0.27 / torch-sys pins) into a cache directory
 # outside the repository, shared by every clone, and prints the environment to build against it.
+# It also makes sure the HDF5 C library is there (the learner's ModelNet40 / ShapeNet Parts
+# loaders link it): when no HDF5 is found, Debian's libhdf5-dev is installed with apt-get (as
+# root, idempotent: nothing is done once it is installed).
 #
 #   deploy/bootstrap.sh [--cuda|--cpu] [--print-env] [--quiet]
 #
@@ -11,6 +14,7 @@
 # Environment:
 #   POINTSEEK_CACHE   cache root (default: ${XDG_CACHE_HOME:-$HOME/.cache}/pointseek)
 #   POINTSEEK_TORCH   explicit libtorch directory to use instead (must contain lib/libtorch_cpu.so)
+#   HDF5_DIR          an HDF5 (1.10 or newer) install to build against instead of the system one
 #
 # The CPU flavour (default unless an NVIDIA GPU is visible) installs the torch wheel with --no-deps
 # plus the two CUDA runtime wheels libtorch_cpu.so links against (about 550 MB download). The CUDA
@@ -43,6 +47,25 @@ if [ -z "$flavour" ]; then
   else flavour=cpu; fi
 fi
 case "$flavour" in cpu|cuda) ;; *) die "POINTSEEK_FLAVOUR must be cpu or cuda, not '$flavour'";; esac
+
+# HDF5: the hdf5-metno crate links the system library (found by pkg-config, or HDF5_DIR).
+ensure_hdf5() {
+  if [ -n "${HDF5_DIR:-}" ]; then
+    [ -d "$HDF5_DIR/include" ] || die "HDF5_DIR=$HDF5_DIR has no include/ directory"
+    return 0
+  fi
+  if command -v pkg-config >/dev/null 2>&1 && pkg-config --exists hdf5 2>/dev/null; then return 0; fi
+  [ -f /usr/include/hdf5/serial/hdf5.h ] && return 0
+  command -v apt-get >/dev/null 2>&1 || die "the HDF5 library is missing: install it (e.g. libhdf5-dev) or set HDF5_DIR"
+  [ "$(id -u)" = 0 ] || die "the HDF5 library is missing: run 'apt-get install libhdf5-dev pkg-config' as root (or set HDF5_DIR)"
+  log "installing libhdf5-dev (HDF5 for the supervised datasets' loaders)"
+  local pkgs=(libhdf5-dev pkg-config)
+  if ! DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${pkgs[@]}" >&2; then
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq >&2 || die "apt-get update failed"
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${pkgs[@]}" >&2 || die "apt-get could not install ${pkgs[*]}"
+  fi
+}
+ensure_hdf5
 
 cache=${POINTSEEK_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointseek}
 dest="$cache/torch-$TORCH_VERSION-$flavour"

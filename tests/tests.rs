@@ -7,5 +7,6 @@ mod config;
 mod nets;
 mod replay;
 mod sim;
+mod supervised;
 mod torch;
 mod train;

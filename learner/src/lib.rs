@@ -1,5 +1,6 @@
 //! The pointseek learner: Rainbow updates on batches from the replay server, the target network,
-//! checkpoints and the weight broadcast to the actors.
+//! checkpoints and the weight broadcast to the actors; and the supervised benchmarks
+//! ([`supervised`], on the shared epoch loop of [`fit`]).
 //!
 //! It runs as one process, on CUDA when available and on the CPU otherwise. It must not own replay
 //! data (the replay server does) nor run the simulator (the actors do).
@@ -12,7 +13,9 @@
 pub mod adam;
 pub mod bench;
 pub mod checkpoint;
+pub mod fit;
 pub mod rainbow;
+pub mod supervised;
 pub mod train;
 
 use serde::Serialize;

@@ -93,6 +93,99 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Write the procedural dataset (primitive shapes; part labels for segmentation) in the
+    /// official ModelNet40 / ShapeNet Parts HDF5 layout: ply_data_{train,test}<k>.h5,
+    /// train_files.txt, test_files.txt, shape_names.txt. Deterministic for a seed.
+    GenDataset {
+        /// classification (8 primitive classes) or segmentation (6 objects, 14 part types).
+        #[arg(long, value_enum)]
+        task: learner::supervised::data::Task,
+        /// Output directory (created; files of the same names are replaced atomically).
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Training clouds per class.
+        #[arg(long, default_value_t = 100)]
+        per_class: usize,
+        /// Test clouds per class (default: a quarter of --per-class, at least 1).
+        #[arg(long)]
+        test_per_class: Option<usize>,
+        /// Points per cloud (the official files: 2048).
+        #[arg(long, default_value_t = 2048)]
+        points: usize,
+        /// Seed of every random choice.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object describing what was written.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Train a network with the supervised tail (classification: *-classif; segmentation: *-segm)
+    /// on a dataset in the ModelNet40 / ShapeNet Parts HDF5 layout; test metrics per epoch,
+    /// TensorBoard scalars, best checkpoint, exact resume (SIGINT/SIGTERM write a checkpoint;
+    /// rerun with --resume). The network's sizes come from the config (`network.*`; its point
+    /// count is network.stage_points[0] = cloud.max_points).
+    TrainSupervised {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// classification or segmentation.
+        #[arg(long, value_enum)]
+        task: learner::supervised::data::Task,
+        /// The network, e.g. classif-css-classif, classif-fps-classif, encdec-css-classif, encdec-css-segm.
+        #[arg(long)]
+        net: common::config::NetworkName,
+        /// The dataset directory (train_files.txt, test_files.txt and the .h5 files they list).
+        #[arg(long)]
+        data: std::path::PathBuf,
+        /// The run directory (checkpoints, best/, metrics/epochs.csv, tensorboard/, result.json,
+        /// table.md); default: runs/supervised-<task>-<net>.
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+        /// Epochs in total (a resumed run continues up to this number).
+        #[arg(long, default_value_t = 20)]
+        epochs: usize,
+        /// Clouds per training batch.
+        #[arg(long, default_value_t = 16)]
+        batch_size: usize,
+        /// Clouds per evaluation batch.
+        #[arg(long, default_value_t = 32)]
+        eval_batch: usize,
+        /// Adam's learning rate at the start of the cosine schedule.
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// The learning rate at the end of the last epoch.
+        #[arg(long, default_value_t = 1e-5)]
+        lr_end: f64,
+        /// Seed of the initialisation, shuffles, augmentations and FPS.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Train without augmentations (scale, translation, jitter).
+        #[arg(long)]
+        no_augment: bool,
+        /// Continue the run in --out from its newest good checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Checkpoints kept (besides the best one).
+        #[arg(long, default_value_t = 2)]
+        keep: usize,
+        /// libtorch intra-op threads (default: the config's learner.torch_threads; 0: libtorch's choice).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Print one JSON object at the end (task, net, epochs, seconds_per_epoch and the test metrics).
+        #[arg(long)]
+        json: bool,
+        /// Stop as on SIGTERM after this many training steps (for tests).
+        #[arg(long, hide = true)]
+        stop_after_steps: Option<u64>,
+    },
+    /// Print the paper's supervised table (Markdown) from train-supervised result.json files.
+    SupervisedTable {
+        /// result.json files (or run directories holding one).
+        #[arg(required = true)]
+        results: Vec<std::path::PathBuf>,
+        /// Also write the table to this file.
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -166,6 +259,116 @@ fn main() -> Result<()> {
             })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+        }
+        Cmd::GenDataset { task, out, per_class, test_per_class, points, seed, json } => {
+            let cfg = learner::supervised::synthetic::GenConfig { task, per_class, test_per_class: test_per_class.unwrap_or((per_class / 4).max(1)), points, seed };
+            let bar = indicatif::ProgressBar::new(0);
+            bar.set_style(indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} clouds ({elapsed} < {eta})")?.progress_chars("=> "));
+            bar.set_prefix(format!("gen-dataset {task}"));
+            let summary = learner::supervised::synthetic::generate(&out, &cfg, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!(
+                    "{}: {} train + {} test clouds of {} points, {} classes{} in {}",
+                    task,
+                    summary.train_clouds,
+                    summary.test_clouds,
+                    summary.points,
+                    summary.classes.len(),
+                    if summary.part_types > 0 { format!(", {} part types", summary.part_types) } else { String::new() },
+                    out.display()
+                );
+            }
+        }
+        Cmd::TrainSupervised {
+            config,
+            task,
+            net,
+            data,
+            out,
+            epochs,
+            batch_size,
+            eval_batch,
+            lr,
+            lr_end,
+            seed,
+            no_augment,
+            resume,
+            keep,
+            threads,
+            json,
+            stop_after_steps,
+        } => {
+            let stop = common::run::stop_flag()?;
+            let cfg = config.resolve()?;
+            let threads = threads.unwrap_or(cfg.learner.torch_threads);
+            if threads > 0 {
+                tch::set_num_threads(threads as i32);
+            }
+            let out = out.unwrap_or_else(|| std::path::PathBuf::from("runs").join(format!("supervised-{task}-{net}")));
+            let opts = learner::supervised::train::SupervisedOptions {
+                task,
+                net,
+                data,
+                out: out.clone(),
+                epochs,
+                batch_size,
+                eval_batch,
+                lr,
+                lr_end,
+                seed,
+                augment: (!no_augment).then(learner::supervised::data::Augment::default),
+                resume,
+                keep,
+                progress: true,
+                stop_after_steps,
+            };
+            let mut print_epoch = |r: &learner::fit::EpochRecord, best: bool| {
+                let metrics: Vec<String> = r.metrics.iter().map(|(k, v)| format!("{k} {:.2} %", 100.0 * v)).collect();
+                let line = format!(
+                    "epoch {}/{}: loss {:.4}, {}, train {:.1} s, eval {:.1} s{}",
+                    r.epoch,
+                    epochs,
+                    r.train_loss,
+                    metrics.join(", "),
+                    r.train_seconds,
+                    r.eval_seconds,
+                    if best { " (best)" } else { "" }
+                );
+                if json {
+                    tracing::info!("{line}");
+                } else {
+                    println!("{line}");
+                }
+            };
+            match learner::supervised::train::run(&cfg, &opts, &stop, &mut print_epoch)? {
+                Some(result) => {
+                    if json {
+                        println!("{}", serde_json::to_string(&result)?);
+                    } else {
+                        print!("{}", learner::supervised::table::markdown(std::slice::from_ref(&result)));
+                        println!("results in {}", out.display());
+                    }
+                }
+                None => eprintln!("stopped with a checkpoint in {}: rerun with --resume to continue", out.display()),
+            }
+        }
+        Cmd::SupervisedTable { results, out } => {
+            let mut rs = Vec::new();
+            for p in results {
+                let p = if p.is_dir() { p.join("result.json") } else { p };
+                rs.push(learner::supervised::train::read_result(&p).map_err(anyhow::Error::msg)?);
+            }
+            let md = learner::supervised::table::markdown(&rs);
+            print!("{md}");
+            if let Some(o) = out {
+                common::run::write_atomic(&o, md.as_bytes()).map_err(|e| anyhow::anyhow!("writing {}: {e}", o.display()))?;
             }
         }
     }
