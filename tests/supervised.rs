@@ -22,7 +22,7 @@ fn write_official(path: &Path, data: &[f32], n: usize, p: usize, label: &[u8], p
 }
 
 fn values(n: usize, p: usize, k: f32) -> Vec<f32> {
-    (0..n * p * 3).map(|i| ((i as f32 * 0.37 + k).sin())).collect()
+    (0..n * p * 3).map(|i| (i as f32 * 0.37 + k).sin()).collect()
 }
 
 #[test]
@@ -90,7 +90,7 @@ fn run_ok(cmd: &mut Command) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
-fn gen(task: &str, out: &Path, per_class: usize, seed: u64) {
+fn generate(task: &str, out: &Path, per_class: usize, seed: u64) {
     run_ok(Command::new(bin("learner")).args(["gen-dataset", "--task", task, "--per-class", &per_class.to_string(), "--test-per-class", "2", "--points", "96", "--seed", &seed.to_string(), "--out"]).arg(out));
 }
 
@@ -99,17 +99,17 @@ fn gen_dataset_is_deterministic_for_a_seed_and_loads() {
     let t = tempfile::tempdir().unwrap();
     for (task, classes, tk) in [("classification", 8, Task::Classification), ("segmentation", 6, Task::Segmentation)] {
         let (a, b, c) = (t.path().join(format!("{task}-a")), t.path().join(format!("{task}-b")), t.path().join(format!("{task}-c")));
-        gen(task, &a, 3, 5);
-        gen(task, &b, 3, 5);
-        gen(task, &c, 3, 6);
+        generate(task, &a, 3, 5);
+        generate(task, &b, 3, 5);
+        generate(task, &c, 3, 6);
         for f in ["ply_data_train0.h5", "ply_data_test0.h5", "train_files.txt", "test_files.txt", "shape_names.txt"] {
             assert!(a.join(f).is_file(), "{task}: {f}");
         }
         let (da, db, dc) = (Dataset::load(&a, tk).unwrap(), Dataset::load(&b, tk).unwrap(), Dataset::load(&c, tk).unwrap());
         assert_eq!((da.train.clouds, da.test.clouds, da.train.points, da.classes), (3 * classes, 2 * classes, 96, classes));
-        assert_eq!((&da.train, &da.test.labels), (&db.train, &db.test.labels), "{task}: same seed, same clouds");
-        assert_eq!(da.test.data, db.test.data);
-        assert_ne!(da.train.data, dc.train.data, "{task}: another seed, other clouds");
+        let same = |x: &Dataset, y: &Dataset| x.train.data == y.train.data && x.train.labels == y.train.labels && x.train.parts == y.train.parts && x.test.data == y.test.data && x.test.labels == y.test.labels && x.test.parts == y.test.parts;
+        assert!(same(&da, &db), "{task}: same seed, same clouds");
+        assert!(da.train.data != dc.train.data, "{task}: another seed, other clouds");
         assert_eq!(da.class_names.as_ref().map(|v| v.len()), Some(classes));
         if tk == Task::Segmentation {
             assert_eq!(da.part_types, 14);
@@ -162,7 +162,7 @@ fn strip_times(mut v: serde_json::Value) -> serde_json::Value {
 fn train_supervised_reports_and_resumes_exactly() {
     let t = tempfile::tempdir().unwrap();
     let data = t.path().join("data");
-    gen("classification", &data, 4, 1);
+    generate("classification", &data, 4, 1);
 
     // Uninterrupted: 3 epochs of 5 batches (32 clouds, batch 6).
     let full = t.path().join("full");
@@ -227,7 +227,7 @@ fn train_supervised_reports_and_resumes_exactly() {
 fn train_supervised_segments_with_encdec() {
     let t = tempfile::tempdir().unwrap();
     let data = t.path().join("seg");
-    gen("segmentation", &data, 2, 2);
+    generate("segmentation", &data, 2, 2);
     let run = t.path().join("run");
     let out = run_ok(&mut train(&data, &run, "encdec-css-segm", "segmentation", 1, &[]));
     let json: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
