@@ -9,7 +9,7 @@
 //! * [`table`]: the paper's supervised table in Markdown (`learner supervised-table`).
 
 pub mod data;
-pub mod synthetic;
 pub mod metrics;
+pub mod synthetic;
 pub mod table;
 pub mod train;

@@ -143,8 +143,13 @@ struct SupTask<'a> {
 
 impl SupTask<'_> {
     fn input(&self, b: &Batch) -> Result<nets::Input, FitError> {
-        let pts = Tensor::f_from_slice(&b.data)?.f_reshape([b.size as i64, b.points as i64, 3])?.f_to_device(self.device)?;
-        Ok(nets::Input::from_counts(pts, &vec![b.points as i64; b.size])?)
+        let pts = Tensor::f_from_slice(&b.data)?
+            .f_reshape([b.size as i64, b.points as i64, 3])?
+            .f_to_device(self.device)?;
+        Ok(nets::Input::from_counts(
+            pts,
+            &vec![b.points as i64; b.size],
+        )?)
     }
 
     fn labels(&self, v: &[i64]) -> Result<Tensor, FitError> {
@@ -158,14 +163,34 @@ impl Trainable for SupTask<'_> {
     }
 
     fn train_loss(&mut self, idx: &[usize], rng: &mut ChaCha8Rng) -> Result<Tensor, FitError> {
-        let b = make_batch(&self.data.train, idx, self.points, self.augment.as_ref(), rng, None);
+        let b = make_batch(
+            &self.data.train,
+            idx,
+            self.points,
+            self.augment.as_ref(),
+            rng,
+            None,
+        );
         let logits = self.net.forward_supervised(&self.input(&b)?, true)?;
         Ok(match self.task {
-            Task::Classification => logits.f_cross_entropy_loss(&self.labels(&b.labels)?, None::<Tensor>, Reduction::Mean, -100, 0.0)?,
+            Task::Classification => logits.f_cross_entropy_loss(
+                &self.labels(&b.labels)?,
+                None::<Tensor>,
+                Reduction::Mean,
+                -100,
+                0.0,
+            )?,
             Task::Segmentation => {
                 let p = *logits.size().last().expect("logits have a last dim");
-                let parts = self.labels(b.parts.as_ref().expect("segmentation batches have parts"))?;
-                logits.f_reshape([-1, p])?.f_cross_entropy_loss(&parts.f_reshape([-1])?, None::<Tensor>, Reduction::Mean, -100, 0.0)?
+                let parts =
+                    self.labels(b.parts.as_ref().expect("segmentation batches have parts"))?;
+                logits.f_reshape([-1, p])?.f_cross_entropy_loss(
+                    &parts.f_reshape([-1])?,
+                    None::<Tensor>,
+                    Reduction::Mean,
+                    -100,
+                    0.0,
+                )?
             }
         })
     }
@@ -178,17 +203,34 @@ impl Trainable for SupTask<'_> {
         let _g = tch::no_grad_guard();
         let all: Vec<usize> = (0..test.clouds).collect();
         for chunk in all.chunks(self.eval_batch) {
-            let b = make_batch(test, chunk, self.points, None, &mut unused, Some(self.eval_seed));
+            let b = make_batch(
+                test,
+                chunk,
+                self.points,
+                None,
+                &mut unused,
+                Some(self.eval_seed),
+            );
             let logits = self.net.forward_supervised(&self.input(&b)?, false)?;
             match self.task {
                 Task::Classification => {
-                    let pred = Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?;
+                    let pred = Vec::<i64>::try_from(
+                        logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?,
+                    )?;
                     classif.add(&pred, &b.labels);
                 }
                 Task::Segmentation => {
-                    let mask = self.part_mask.as_ref().expect("segmentation has a part mask");
-                    let allowed = mask.f_index_select(0, &self.labels(&b.labels)?)?.f_unsqueeze(1)?;
-                    let pred = (logits + allowed).f_argmax(-1, false)?.f_to_device(Device::Cpu)?.f_reshape([-1])?;
+                    let mask = self
+                        .part_mask
+                        .as_ref()
+                        .expect("segmentation has a part mask");
+                    let allowed = mask
+                        .f_index_select(0, &self.labels(&b.labels)?)?
+                        .f_unsqueeze(1)?;
+                    let pred = (logits + allowed)
+                        .f_argmax(-1, false)?
+                        .f_to_device(Device::Cpu)?
+                        .f_reshape([-1])?;
                     let pred = Vec::<i64>::try_from(pred)?;
                     let truth = b.parts.as_ref().expect("segmentation batches have parts");
                     for k in 0..b.size {
@@ -224,7 +266,10 @@ impl Trainable for SupTask<'_> {
 /// the task and data, and the training hyper-parameters.
 fn fingerprint(cfg: &Config, opts: &SupervisedOptions, data: &Dataset) -> BTreeMap<String, String> {
     let mut f: BTreeMap<String, String> = match toml::Value::try_from(&cfg.network) {
-        Ok(toml::Value::Table(t)) => t.into_iter().map(|(k, v)| (format!("network.{k}"), v.to_string())).collect(),
+        Ok(toml::Value::Table(t)) => t
+            .into_iter()
+            .map(|(k, v)| (format!("network.{k}"), v.to_string()))
+            .collect(),
         _ => BTreeMap::new(),
     };
     f.insert("task".into(), opts.task.to_string());
@@ -241,20 +286,31 @@ fn fingerprint(cfg: &Config, opts: &SupervisedOptions, data: &Dataset) -> BTreeM
 
 /// Runs (or resumes) a supervised training: returns the result when every epoch ran, None when it
 /// was stopped (a checkpoint to resume from is in `opts.out`). `on_epoch` sees each finished epoch.
-pub fn run(cfg: &Config, opts: &SupervisedOptions, stop: &AtomicBool, on_epoch: &mut dyn FnMut(&EpochRecord, bool)) -> Result<Option<SupervisedResult>, SupervisedError> {
+pub fn run(
+    cfg: &Config,
+    opts: &SupervisedOptions,
+    stop: &AtomicBool,
+    on_epoch: &mut dyn FnMut(&EpochRecord, bool),
+) -> Result<Option<SupervisedResult>, SupervisedError> {
     let wanted = match opts.task {
         Task::Classification => Tail::Classif,
         Task::Segmentation => Tail::Segm,
     };
     if opts.net.tail != wanted {
-        let suffix = if wanted == Tail::Classif { "classif" } else { "segm" };
+        let suffix = if wanted == Tail::Classif {
+            "classif"
+        } else {
+            "segm"
+        };
         return Err(SupervisedError::Config(format!(
             "--net {}: {} needs a network with the {suffix} tail (e.g. classif-css-{suffix}, encdec-css-{suffix})",
             opts.net, opts.task
         )));
     }
     if opts.eval_batch == 0 {
-        return Err(SupervisedError::Config("--eval-batch must be at least 1".into()));
+        return Err(SupervisedError::Config(
+            "--eval-batch must be at least 1".into(),
+        ));
     }
     let data = Dataset::load(&opts.data, opts.task)?;
     tracing::info!("dataset {}: {}", opts.data.display(), data.describe());
@@ -268,7 +324,8 @@ pub fn run(cfg: &Config, opts: &SupervisedOptions, stop: &AtomicBool, on_epoch: 
     let points = cfg.network.stage_points.first().copied().unwrap_or(0);
     let vs = nn::VarStore::new(device);
     tch::manual_seed(opts.seed as i64);
-    let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, opts.seed).map_err(|e| SupervisedError::Config(format!("network {}: {e}", opts.net)))?;
+    let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, opts.seed)
+        .map_err(|e| SupervisedError::Config(format!("network {}: {e}", opts.net)))?;
     let params = nets::param_count(&vs).params;
     let part_mask = (opts.task == Task::Segmentation).then(|| {
         let mut m = vec![-1e9f32; data.classes * data.part_types];
@@ -277,11 +334,21 @@ pub fn run(cfg: &Config, opts: &SupervisedOptions, stop: &AtomicBool, on_epoch: 
                 m[c * data.part_types + p as usize] = 0.0;
             }
         }
-        Tensor::from_slice(&m).reshape([data.classes as i64, data.part_types as i64]).to_device(device)
+        Tensor::from_slice(&m)
+            .reshape([data.classes as i64, data.part_types as i64])
+            .to_device(device)
     });
-    std::fs::create_dir_all(&opts.out).map_err(|source| SupervisedError::Io { path: opts.out.clone(), source })?;
+    std::fs::create_dir_all(&opts.out).map_err(|source| SupervisedError::Io {
+        path: opts.out.clone(),
+        source,
+    })?;
     let cfg_path = opts.out.join("config.toml");
-    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes()).map_err(|source| SupervisedError::Io { path: cfg_path, source })?;
+    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes()).map_err(|source| {
+        SupervisedError::Io {
+            path: cfg_path,
+            source,
+        }
+    })?;
     let mut task = SupTask {
         net,
         data: &data,
@@ -296,7 +363,13 @@ pub fn run(cfg: &Config, opts: &SupervisedOptions, stop: &AtomicBool, on_epoch: 
     let fcfg = FitConfig {
         epochs: opts.epochs,
         batch_size: opts.batch_size,
-        adam: AdamConfig { lr: opts.lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: None },
+        adam: AdamConfig {
+            lr: opts.lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            clip_norm: None,
+        },
         lr_end: opts.lr_end,
         seed: opts.seed,
         keep: opts.keep,
@@ -304,15 +377,34 @@ pub fn run(cfg: &Config, opts: &SupervisedOptions, stop: &AtomicBool, on_epoch: 
         stop_after_steps: opts.stop_after_steps,
     };
     let fp = fingerprint(&cfg, opts, &data);
-    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.resume, stop, on_epoch)?;
+    let outcome = fit::fit(
+        &mut task,
+        &vs,
+        &fcfg,
+        &opts.out,
+        &fp,
+        opts.resume,
+        stop,
+        on_epoch,
+    )?;
     if !outcome.completed {
         return Ok(None);
     }
     let h = &outcome.state.history;
     let last = h.last().map(|r| r.metrics.clone()).unwrap_or_default();
-    let mean = |f: &dyn Fn(&EpochRecord) -> f64| if h.is_empty() { 0.0 } else { h.iter().map(f).sum::<f64>() / h.len() as f64 };
+    let mean = |f: &dyn Fn(&EpochRecord) -> f64| {
+        if h.is_empty() {
+            0.0
+        } else {
+            h.iter().map(f).sum::<f64>() / h.len() as f64
+        }
+    };
     let best_epoch = outcome.state.best.map(|b| b.0).unwrap_or(0);
-    let best = h.iter().find(|r| r.epoch == best_epoch).map(|r| r.metrics.clone()).unwrap_or_default();
+    let best = h
+        .iter()
+        .find(|r| r.epoch == best_epoch)
+        .map(|r| r.metrics.clone())
+        .unwrap_or_default();
     let classif = opts.task == Task::Classification;
     let result = SupervisedResult {
         task: opts.task,
@@ -321,8 +413,12 @@ pub fn run(cfg: &Config, opts: &SupervisedOptions, stop: &AtomicBool, on_epoch: 
         seconds_per_epoch: mean(&|r| r.train_seconds),
         test_oa: classif.then(|| last.get("oa").copied()).flatten(),
         test_macc: classif.then(|| last.get("macc").copied()).flatten(),
-        test_instance_miou: (!classif).then(|| last.get("instance_miou").copied()).flatten(),
-        test_class_miou: (!classif).then(|| last.get("class_miou").copied()).flatten(),
+        test_instance_miou: (!classif)
+            .then(|| last.get("instance_miou").copied())
+            .flatten(),
+        test_class_miou: (!classif)
+            .then(|| last.get("class_miou").copied())
+            .flatten(),
         best_epoch,
         best,
         eval_seconds_per_epoch: mean(&|r| r.eval_seconds),
@@ -335,15 +431,24 @@ pub fn run(cfg: &Config, opts: &SupervisedOptions, stop: &AtomicBool, on_epoch: 
     };
     let path = opts.out.join("result.json");
     let json = serde_json::to_string_pretty(&result).expect("result serializes");
-    common::run::write_atomic(&path, json.as_bytes()).map_err(|source| SupervisedError::Io { path: path.clone(), source })?;
+    common::run::write_atomic(&path, json.as_bytes()).map_err(|source| SupervisedError::Io {
+        path: path.clone(),
+        source,
+    })?;
     let md = super::table::markdown(std::slice::from_ref(&result));
     let path = opts.out.join("table.md");
-    common::run::write_atomic(&path, md.as_bytes()).map_err(|source| SupervisedError::Io { path, source })?;
+    common::run::write_atomic(&path, md.as_bytes())
+        .map_err(|source| SupervisedError::Io { path, source })?;
     Ok(Some(result))
 }
 
 /// Reads a `result.json` written by [`run`].
 pub fn read_result(path: &Path) -> Result<SupervisedResult, String> {
     let s = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    serde_json::from_str(&s).map_err(|e| format!("{}: not a train-supervised result.json: {e}", path.display()))
+    serde_json::from_str(&s).map_err(|e| {
+        format!(
+            "{}: not a train-supervised result.json: {e}",
+            path.display()
+        )
+    })
 }
