@@ -302,6 +302,7 @@ fn write_csv(path: &Path, names: &[String], history: &[EpochRecord]) -> Result<(
 /// newest good checkpoint there (whose fingerprint must equal `fingerprint`); without it a run
 /// directory that already holds checkpoints is refused. `stop` is polled between batches.
 /// `on_epoch` sees every finished epoch (for printing).
+#[allow(clippy::too_many_arguments)]
 pub fn fit(
     task: &mut dyn Trainable,
     vs: &VarStore,

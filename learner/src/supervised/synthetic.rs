@@ -803,9 +803,12 @@ mod tests {
                 [r[0][2], r[1][2], r[2][2]],
             ],
         );
-        for i in 0..3 {
-            for j in 0..3 {
-                assert!((rt[i][j] - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5);
+        for (i, row) in rt.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                assert!(
+                    (v - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5,
+                    "R·Rᵀ = I"
+                );
             }
         }
     }
