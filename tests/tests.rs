@@ -8,5 +8,6 @@ mod eval;
 mod nets;
 mod replay;
 mod sim;
+mod supervised;
 mod torch;
 mod train;
