@@ -47,6 +47,7 @@ fn clouds(counts: &[i64], n: i64, seed: i64) -> Input {
 
 #[test]
 fn every_variant_has_the_right_output_shapes() {
+    let _rng = crate::util::torch_seeded(1);
     let counts = [32, 10, 3];
     for name in NetworkName::all() {
         let cfg = tiny(&name.to_string());
@@ -84,6 +85,7 @@ fn every_variant_has_the_right_output_shapes() {
 
 #[test]
 fn wrong_input_shapes_are_typed_errors() {
+    let _rng = crate::util::torch_seeded(2);
     let cfg = tiny("encdec-css-rl");
     let vs = nn::VarStore::new(Device::Cpu);
     let net = Network::new(&vs.root(), &cfg, 1).unwrap();
@@ -117,6 +119,7 @@ fn css_reference(f: &[f32], mask: &[f32], v: usize, u: usize, m: usize) -> Vec<u
 
 #[test]
 fn css_picks_exactly_the_brute_force_points() {
+    let _rng = crate::util::torch_seeded(3);
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     for trial in 0..20 {
         let (b, v, u) = (3, 40 + trial % 7, 6);
@@ -177,6 +180,7 @@ fn fps_reference(p: &[f32], real: &[usize], start: usize, m: usize) -> Vec<usize
 
 #[test]
 fn fps_matches_brute_force_min_pairwise_distance() {
+    let _rng = crate::util::torch_seeded(4);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     for trial in 0..10 {
         let (b, v, m) = (4i64, 60i64, 15i64);
@@ -206,6 +210,7 @@ fn fps_matches_brute_force_min_pairwise_distance() {
 
 #[test]
 fn fps_is_seeded_and_breaks_ties_by_lowest_index() {
+    let _rng = crate::util::torch_seeded(5);
     // Every point at the same place: every distance ties, so picks follow the start then index order.
     let p = Tensor::ones([1, 8, 3], CPU);
     let mask = Tensor::ones([1, 8], CPU);
@@ -223,6 +228,7 @@ fn fps_is_seeded_and_breaks_ties_by_lowest_index() {
 
 #[test]
 fn padding_is_never_selected_even_with_too_few_real_points() {
+    let _rng = crate::util::torch_seeded(6);
     let (v, m) = (30i64, 12i64);
     let counts = [30i64, 12, 5, 1, 0];
     tch::manual_seed(8);
@@ -256,6 +262,7 @@ fn padding_is_never_selected_even_with_too_few_real_points() {
 
 #[test]
 fn padding_does_not_change_the_outputs() {
+    let _rng = crate::util::torch_seeded(7);
     // The same real points with different garbage in the padded rows give the same outputs.
     let cfg = tiny("encdec-css-rl");
     let vs = nn::VarStore::new(Device::Cpu);
@@ -271,6 +278,7 @@ fn padding_does_not_change_the_outputs() {
 
 #[test]
 fn distribution_sums_to_one_and_dueling_mean_advantage_is_zero() {
+    let _rng = crate::util::torch_seeded(8);
     for name in ["encdec-css-rl", "segm-rl", "classif-fps-rl"] {
         let cfg = tiny(name);
         let vs = nn::VarStore::new(Device::Cpu);
@@ -291,6 +299,7 @@ fn distribution_sums_to_one_and_dueling_mean_advantage_is_zero() {
 
 #[test]
 fn save_load_gives_identical_outputs() {
+    let _rng = crate::util::torch_seeded(9);
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("net.safetensors");
     for name in ["encdec-fps-rl", "encdec-css-segm"] {
@@ -323,6 +332,7 @@ fn save_load_gives_identical_outputs() {
 
 #[test]
 fn weights_blob_round_trip_and_checks() {
+    let _rng = crate::util::torch_seeded(10);
     let cfg = tiny("encdec-css-rl");
     let input = clouds(&[32, 30], 32, 6);
     tch::manual_seed(1);
@@ -360,6 +370,7 @@ fn weights_blob_round_trip_and_checks() {
 
 #[test]
 fn tiny_network_overfits_a_tiny_batch() {
+    let _rng = crate::util::torch_seeded(11);
     tch::manual_seed(0);
     let cfg = tiny("encdec-css-segm");
     let vs = nn::VarStore::new(Device::Cpu);
@@ -390,6 +401,7 @@ fn tiny_network_overfits_a_tiny_batch() {
 
 #[test]
 fn gradients_reach_every_trainable_variable_of_the_rl_net() {
+    let _rng = crate::util::torch_seeded(12);
     let cfg = tiny("encdec-css-rl");
     let vs = nn::VarStore::new(Device::Cpu);
     let net = Network::new(&vs.root(), &cfg, 1).unwrap();
@@ -409,6 +421,7 @@ fn gradients_reach_every_trainable_variable_of_the_rl_net() {
 
 #[test]
 fn paper_preset_reproduces_table_1_parameter_counts() {
+    let _rng = crate::util::torch_seeded(13);
     let cfg = Config::preset(Preset::Paper).network;
     for (name, want) in [("encdec-css-rl", 161.4e6), ("segm-rl", 144.2e6)] {
         let (report, _) = nets::bench::params(&cfg, name.parse().unwrap()).unwrap();
@@ -419,6 +432,7 @@ fn paper_preset_reproduces_table_1_parameter_counts() {
 
 #[test]
 fn presets_build_and_cpu_preset_runs() {
+    let _rng = crate::util::torch_seeded(14);
     let cfg = Config::preset(Preset::Cpu);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = Network::new(&vs.root(), &cfg.network, 1).unwrap();
@@ -430,6 +444,7 @@ fn presets_build_and_cpu_preset_runs() {
 
 #[test]
 fn pooled_tail_ignores_point_order_and_flattened_encdec_tail_does_not() {
+    let _rng = crate::util::torch_seeded(15);
     use common::config::TailInput;
     let (b, n, real) = (2i64, 32i64, [32i64, 20]);
     let input = clouds(&real, n, 11);

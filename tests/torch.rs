@@ -4,6 +4,7 @@ use tch::{Device, Kind, Tensor, nn, nn::Module, nn::OptimizerConfig};
 
 #[test]
 fn forward_and_backward_on_cpu() {
+    let _rng = crate::util::torch_seeded(1);
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = nn::seq()

@@ -38,7 +38,7 @@ pub const TINY: &[&str] = &[
 ];
 
 /// Kills the child on drop (a failing test never leaves processes behind).
-struct Guard(Option<Child>);
+pub(crate) struct Guard(pub(crate) Option<Child>);
 
 impl Drop for Guard {
     fn drop(&mut self) {
@@ -57,7 +57,7 @@ impl Drop for Guard {
     }
 }
 
-fn supervise(args: &[String]) -> Guard {
+pub(crate) fn supervise(args: &[String]) -> Guard {
     let child = Command::new(crate::util::bin("supervise"))
         .args(args)
         .args(["--no-progress", "--ready-timeout", "120", "--stop-timeout", "60"])
@@ -68,14 +68,14 @@ fn supervise(args: &[String]) -> Guard {
     Guard(Some(child))
 }
 
-fn last_update(run: &Path) -> u64 {
+pub(crate) fn last_update(run: &Path) -> u64 {
     std::fs::read_to_string(run.join("metrics/learner.csv"))
         .ok()
         .and_then(|s| s.lines().last().and_then(|l| l.split(',').next()?.parse().ok()))
         .unwrap_or(0)
 }
 
-fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+pub(crate) fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
         if f() {
@@ -86,11 +86,11 @@ fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
     panic!("timed out after {timeout:?} waiting for {what}");
 }
 
-fn pid_of(run: &Path, name: &str) -> Option<i32> {
+pub(crate) fn pid_of(run: &Path, name: &str) -> Option<i32> {
     std::fs::read_to_string(run.join("ready").join(name)).ok()?.trim().parse().ok()
 }
 
-fn stop(mut g: Guard) -> std::process::ExitStatus {
+pub(crate) fn stop(mut g: Guard) -> std::process::ExitStatus {
     let mut c = g.0.take().unwrap();
     unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
     let deadline = Instant::now() + Duration::from_secs(120);
@@ -103,7 +103,7 @@ fn stop(mut g: Guard) -> std::process::ExitStatus {
     }
 }
 
-fn manifest(run: &Path) -> (PathBuf, serde_json::Value) {
+pub(crate) fn manifest(run: &Path) -> (PathBuf, serde_json::Value) {
     let d = learner::checkpoint::CheckpointStore::new(run, 1).list().into_iter().next().expect("a checkpoint");
     let m = serde_json::from_str(&std::fs::read_to_string(d.join("manifest.json")).unwrap()).unwrap();
     (d, m)
@@ -164,6 +164,7 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     let store = learner::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
     let (c, skipped) = store.load_latest(&learner::train::fingerprint(&cfg)).unwrap();
     assert!(skipped.is_empty());
+    let rng = crate::util::torch_seeded(1);
     let mut l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
     l.restore(&c).unwrap();
     assert_eq!(l.counters.updates, updates);
@@ -172,6 +173,7 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
         assert!(vars[name].equal(t), "{name} differs after restore");
     }
     assert!(ckpt.exists());
+    drop(rng);
 
     // The checkpoint's greedy policy can be evaluated.
     let out = Command::new(crate::util::bin("actor")).args(["evaluate", "--episodes", "2", "--run-dir"]).arg(&run).output().unwrap();
@@ -205,7 +207,7 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     assert!(leftover.is_empty(), "iceoryx2 services left: {leftover:?}");
 }
 
-fn services_with_prefix(prefix: &str) -> Vec<String> {
+pub(crate) fn services_with_prefix(prefix: &str) -> Vec<String> {
     use iceoryx2::prelude::*;
     let mut names = Vec::new();
     ipc::Service::list(iceoryx2::config::Config::global_config(), |d| {
@@ -219,7 +221,7 @@ fn services_with_prefix(prefix: &str) -> Vec<String> {
     names
 }
 
-fn dir_prefix(run: &Path) -> String {
+pub(crate) fn dir_prefix(run: &Path) -> String {
     let (dir, cfg) = common::run::RunDir::open(run).unwrap();
     dir.service_prefix(&cfg)
 }
@@ -232,6 +234,7 @@ fn tiny_config_is_valid() {
 
 #[test]
 fn learner_overfits_a_fixed_tiny_replay() {
+    let _rng = crate::util::torch_seeded(2);
     let mut sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
     sets.push("rainbow.lr=1e-3".into());
     sets.push("network.dropout=0".into());
@@ -280,6 +283,7 @@ fn probe_sees_blocked_moves_in_the_agent_frame_and_trains() {
     // The observation must show what blocks a move where the agent frame says it is: a point
     // less than 1.5 cells ahead in the move's direction fires for nearly every blocked move
     // and for few free ones (a wrong frame convention or a mirrored axis breaks this).
+    let _rng = crate::util::torch_seeded(3);
     let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
     let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
     let r = actor::probe::probe(&cfg, 400, 20, 10, 3, 10.0, |_| {}).unwrap();
