@@ -199,7 +199,9 @@ fn multi_process_sigkill_every_transition_accounted_for() {
     let stopped = wait_line(&server_out, "replay: stopped", Duration::from_secs(30));
     assert!(wait_exit(&mut procs, server, Duration::from_secs(30)).success());
     assert_eq!(field(&stopped, "size"), 20_000);
-    assert!(run_dir.join("replay/snapshot.safetensors").exists());
+    // The shutdown snapshot holds the whole table.
+    let newest = replay::store::SnapshotStore::new(&run_dir.join("replay"), 1).list().into_iter().next().expect("a snapshot");
+    assert_eq!(replay::store::SnapshotStore::read_dir(&newest).unwrap().0.size, 20_000);
     assert!(!run_dir.join("replay/endpoint").exists());
     // The SIGKILLed publisher's iceoryx2 resources: removed when later nodes were created.
     let (_, failed) = replay::transport::cleanup_dead_nodes().expect("cleanup");

@@ -9,3 +9,4 @@ mod replay;
 mod sim;
 mod torch;
 mod train;
+mod faults;

@@ -183,16 +183,38 @@ impl<T: Transport> RolloutActor<T> {
         Ok(Vec::<f32>::try_from(out.q.view([-1])).map_err(|e| nets::NetError::Torch(e))?)
     }
 
-    /// Sends `t`, retrying while the server applies backpressure, until `stop`.
+    /// Sends `t`, retrying while the server applies backpressure or is away (a replay server that
+    /// crashed and is being restarted: the transport connects to the next one by itself), until
+    /// `stop`. Other transport errors are retried with a backoff for up to 5 minutes.
     fn send(&mut self, t: &WireTransition<'_>, stop: &AtomicBool) -> Result<bool, RolloutError> {
+        let mut failing: Option<(std::time::Instant, std::time::Duration)> = None;
+        let mut timeouts = 0u32;
         loop {
             match self.client.send(t) {
                 Ok(()) => {
                     self.state.transitions += 1;
+                    if timeouts >= 6 {
+                        tracing::info!("actor {}: the replay server takes transitions again", self.id);
+                    }
                     return Ok(true);
                 }
-                Err(SendError::Transport(TransportError::Timeout(_))) if !stop.load(Ordering::Relaxed) => continue,
+                Err(SendError::Transport(TransportError::Timeout(d))) if !stop.load(Ordering::Relaxed) => {
+                    timeouts += 1;
+                    if timeouts == 6 {
+                        tracing::warn!("actor {}: no transition taken for {:?} (replay server rate limiting, or away): retrying", self.id, d * 6);
+                    }
+                    continue;
+                }
                 Err(SendError::Transport(TransportError::Timeout(_))) => return Ok(false),
+                Err(SendError::Transport(e @ TransportError::Ipc { .. })) if !stop.load(Ordering::Relaxed) => {
+                    let (since, backoff) = failing.get_or_insert((std::time::Instant::now(), std::time::Duration::from_millis(50)));
+                    if since.elapsed() > std::time::Duration::from_secs(300) {
+                        return Err(RolloutError::Transport(format!("failing for 5 minutes: {e}")));
+                    }
+                    tracing::warn!("actor {}: {e}: retrying in {backoff:?}", self.id);
+                    std::thread::sleep(*backoff);
+                    *backoff = (*backoff * 2).min(std::time::Duration::from_secs(2));
+                }
                 // A stop was requested while sending: the transport may already be going down.
                 Err(e) if stop.load(Ordering::Relaxed) => {
                     tracing::debug!("actor {}: send during shutdown: {e}", self.id);
@@ -322,16 +344,39 @@ impl<T: Transport> RolloutActor<T> {
     }
 
     /// Runs episodes until `stop`, appending to `metrics/episodes.csv` and persisting the progress.
+    ///
+    /// Each finished episode is committed under an exclusive lock of `metrics/episodes.lock`:
+    /// its row is appended with the next run-wide episode number (one more than the last row's),
+    /// then the actor's progress file is written. A row is the commit point: an actor killed
+    /// after its row and before its progress file finds its row at restart and continues after
+    /// it; one killed before its row replays that episode (same seed). So every episode number
+    /// appears exactly once, in order.
     pub fn run(&mut self, dir: &RunDir, stop: &Arc<AtomicBool>) -> Result<(), RolloutError> {
         let io = |e: std::io::Error| RolloutError::Io(e.to_string());
-        let mut csv = CsvLog::open(&dir.metrics().join("episodes.csv"), EPISODE_COLUMNS).map_err(io)?;
+        let csv_path = dir.metrics().join("episodes.csv");
+        let lock = EpisodeLock::open(dir).map_err(io)?;
         let state_path = state_path(dir, self.id);
+        {
+            let _held = lock.hold().map_err(io)?;
+            repair_torn_row(&csv_path).map_err(io)?;
+            if let Some(last) = last_actor_episode(&csv_path, self.id).map_err(io)?
+                && last >= self.state.episodes
+            {
+                tracing::warn!(
+                    "actor {}: episodes.csv already has its episode {last} (the previous process died before saving its progress): continuing after it",
+                    self.id
+                );
+                self.state.episodes = last + 1;
+                write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes()).map_err(io)?;
+            }
+        }
+        let mut csv = CsvLog::open(&csv_path, EPISODE_COLUMNS).map_err(io)?;
         while !stop.load(Ordering::Relaxed) {
             let Some(s) = self.episode(stop)? else { break };
             let stats = self.env.stats();
-            write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes()).map_err(io)?;
-            // The run-wide episode number: episodes finished by all actors, this one included.
-            let episode = dir.actor_totals().episodes.saturating_sub(1);
+            let held = lock.hold().map_err(io)?;
+            // The run-wide episode number: one more than the last row's.
+            let episode = last_episode_number(&csv_path).map_err(io)?.map_or(0, |e| e + 1);
             csv.row(&[
                 episode.to_string(),
                 self.id.to_string(),
@@ -346,6 +391,8 @@ impl<T: Transport> RolloutActor<T> {
                 stats.overflow_steps.to_string(),
             ])
             .map_err(io)?;
+            write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes()).map_err(io)?;
+            drop(held);
         }
         // Let the server acknowledge what was sent before the process goes away.
         if let Err(e) = self.client.flush(std::time::Duration::from_secs(5)) {
@@ -353,6 +400,83 @@ impl<T: Transport> RolloutActor<T> {
         }
         Ok(())
     }
+}
+
+/// The lock that serializes the commits of finished episodes (`metrics/episodes.lock`).
+struct EpisodeLock(std::fs::File);
+
+/// Holds [`EpisodeLock`] until dropped.
+struct EpisodeLockGuard<'a>(&'a std::fs::File);
+
+impl Drop for EpisodeLockGuard<'_> {
+    fn drop(&mut self) {
+        let _ = self.0.unlock();
+    }
+}
+
+impl EpisodeLock {
+    fn open(dir: &RunDir) -> std::io::Result<Self> {
+        let p = dir.metrics().join("episodes.lock");
+        std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&p)
+            .map(EpisodeLock)
+            .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", p.display())))
+    }
+    fn hold(&self) -> std::io::Result<EpisodeLockGuard<'_>> {
+        self.0.lock()?;
+        Ok(EpisodeLockGuard(&self.0))
+    }
+}
+
+/// The complete lines at the end of the CSV file at `path` (up to the last 64 KiB).
+fn tail_lines(path: &std::path::Path) -> std::io::Result<Vec<String>> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = match std::fs::File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e),
+    };
+    let len = f.metadata()?.len();
+    let start = len.saturating_sub(64 * 1024);
+    f.seek(SeekFrom::Start(start))?;
+    let mut buf = String::new();
+    f.read_to_string(&mut buf)?;
+    let mut lines: Vec<String> = buf.split_inclusive('\n').filter(|l| l.ends_with('\n')).map(|l| l.trim_end().to_string()).collect();
+    if start > 0 && !lines.is_empty() {
+        lines.remove(0); // may be the end of a line that began before the window
+    }
+    Ok(lines)
+}
+
+/// The `episode` number of the last row of `episodes.csv` (None: no rows yet).
+fn last_episode_number(path: &std::path::Path) -> std::io::Result<Option<u64>> {
+    Ok(tail_lines(path)?.iter().rev().find_map(|l| l.split(',').next()?.parse().ok()))
+}
+
+/// The highest `actor_episode` of actor `id` among the last rows of `episodes.csv`.
+fn last_actor_episode(path: &std::path::Path, id: u32) -> std::io::Result<Option<u64>> {
+    Ok(tail_lines(path)?
+        .iter()
+        .filter_map(|l| {
+            let mut f = l.split(',');
+            let (_, a, e) = (f.next()?, f.next()?.parse::<u32>().ok()?, f.next()?.parse::<u64>().ok()?);
+            (a == id).then_some(e)
+        })
+        .max())
+}
+
+/// Cuts a row left incomplete by a crash in the middle of its write (no final newline).
+fn repair_torn_row(path: &std::path::Path) -> std::io::Result<()> {
+    let Ok(bytes) = std::fs::read(path) else { return Ok(()) };
+    if bytes.is_empty() || bytes.ends_with(b"\n") {
+        return Ok(());
+    }
+    let keep = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    tracing::warn!("{}: removing an incomplete last row ({} bytes)", path.display(), bytes.len() - keep);
+    std::fs::OpenOptions::new().write(true).open(path)?.set_len(keep as u64)
 }
 
 /// `actors/actor-<id>.json` of a run directory.

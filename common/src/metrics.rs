@@ -92,6 +92,20 @@ impl EventWriter {
         self.record(&ev)
     }
 
+    /// Writes a `SessionLog` START event at `step`: TensorBoard then purges the events of this run
+    /// with a larger step written before it (a session resumed from an older checkpoint redoes
+    /// those steps; without this the curves would fold back on themselves).
+    pub fn session_start(&mut self, step: i64) -> io::Result<()> {
+        let wall = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64();
+        let mut log = Vec::new();
+        put_varint_field(&mut log, 1, 1); // status = START
+        let mut ev = Vec::new();
+        put_double(&mut ev, 1, wall);
+        put_varint_field(&mut ev, 2, step as u64);
+        put_bytes(&mut ev, 7, &log); // Event.session_log
+        self.record(&ev)
+    }
+
     /// Flushes to disk.
     pub fn flush(&mut self) -> io::Result<()> {
         self.file.flush()

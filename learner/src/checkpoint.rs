@@ -174,6 +174,8 @@ impl CheckpointStore {
         let final_dir = self.dir.join(format!("ckpt-{:012}", ckpt.updates));
         let tmp = self.dir.join(format!(".tmp-ckpt-{:012}-{}", ckpt.updates, std::process::id()));
         let _ = fs::remove_dir_all(&tmp);
+        // Any failure below (a full disk, an I/O error) removes the partial directory.
+        let mut partial = RemoveOnDrop(Some(tmp.clone()));
         fs::create_dir_all(&tmp).map_err(io(&tmp))?;
         let mut files = Vec::new();
         for (group, tensors) in &ckpt.groups {
@@ -207,6 +209,7 @@ impl CheckpointStore {
             fs::remove_dir_all(&final_dir).map_err(io(&final_dir))?;
         }
         fs::rename(&tmp, &final_dir).map_err(io(&final_dir))?;
+        partial.0 = None;
         if let Ok(d) = fs::File::open(&self.dir) {
             let _ = d.sync_all();
         }
@@ -276,6 +279,17 @@ impl CheckpointStore {
         }
         let reasons = skipped.iter().map(|e| format!("  - {e}")).collect::<Vec<_>>().join("\n");
         Err(LoadError::NoneUsable { dir: self.dir.clone(), reasons })
+    }
+}
+
+/// Removes a directory when dropped, unless disarmed (`.0 = None`).
+struct RemoveOnDrop(Option<PathBuf>);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        if let Some(p) = self.0.take() {
+            let _ = fs::remove_dir_all(p);
+        }
     }
 }
 

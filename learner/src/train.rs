@@ -337,13 +337,28 @@ pub fn run<T: Transport>(
 ) -> Result<(), TrainError> {
     let cfg = learner.cfg.clone();
     let io = |e: std::io::Error| TrainError::Io(e.to_string());
-    let mut csv = CsvLog::open(&dir.metrics().join("learner.csv"), LEARNER_COLUMNS).map_err(io)?;
+    let csv_path = dir.metrics().join("learner.csv");
+    // Rows written after the checkpoint this session starts from describe updates that are redone
+    // now: they are dropped so that the `update` column stays increasing.
+    match drop_rows_after(&csv_path, learner.counters.updates) {
+        Ok(0) => {}
+        Ok(n) => tracing::warn!("dropped {n} row(s) of {} written after update {} (lost with the previous learner)", csv_path.display(), learner.counters.updates),
+        Err(e) => return Err(TrainError::Io(format!("{}: {e}", csv_path.display()))),
+    }
+    let mut csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).map_err(io)?;
     let mut events = EventWriter::create(&dir.metrics(), "learner").map_err(io)?;
+    // TensorBoard then purges the steps after this one that an earlier session wrote.
+    events.session_start(learner.counters.updates as i64).map_err(io)?;
     let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
     let publish = |learner: &mut Learner, client: &mut LearnerClient<T>| -> Result<(), TrainError> {
         learner.observe_actors(dir);
         let w = learner.weights()?;
-        client.publish_weights(&w).map_err(|e| TrainError::Transport(e.to_string()))
+        // Recorded before the weights go out, so that a restarted learner continues past them.
+        record_published_version(dir, w.version).map_err(io)?;
+        if let Err(e) = client.publish_weights(&w) {
+            tracing::warn!("publishing weights version {}: {e}", w.version);
+        }
+        Ok(())
     };
     publish(learner, client)?;
     dir.mark_ready("learner").map_err(io)?;
@@ -358,6 +373,7 @@ pub fn run<T: Transport>(
     let (mut sample_s, mut update_s) = (0.0f64, 0.0f64);
     let wait = Duration::from_millis(cfg.replay.deadline_ms.min(1000));
     let total_episodes = cfg.rainbow.episodes;
+    let mut outage = Outage::default();
     while !stop.load(Ordering::Relaxed) {
         if limits.max_updates.is_some_and(|m| learner.counters.updates >= m) {
             tracing::info!("reached {} updates", learner.counters.updates);
@@ -371,17 +387,29 @@ pub fn run<T: Transport>(
         let sampled = client.sample(cfg.rainbow.batch_size, wait);
         sample_s += t_sample.elapsed().as_secs_f64();
         let batch = match sampled {
-            Ok(b) => b,
-            Err(LearnerSampleError::RateLimited) | Err(LearnerSampleError::NoResponse(_)) => {
+            Ok(b) => {
+                outage.over();
+                b
+            }
+            Err(LearnerSampleError::RateLimited) => {
+                outage.over();
                 // Not enough data yet or the ratio holds us back: keep the weights and ε fresh.
                 if learner.counters.updates % cfg.learner.publish_every == 0 {
                     publish(learner, client)?;
                 }
                 continue;
             }
-            Err(LearnerSampleError::ShuttingDown) => {
+            Err(LearnerSampleError::ShuttingDown) if stop.load(Ordering::Relaxed) => {
                 tracing::info!("replay server is shutting down");
                 break;
+            }
+            // No server (crashed and being restarted by the supervisor, or stopping on its own):
+            // keep the weights fresh and retry with a backoff; the transport reconnects to the
+            // next server by itself.
+            Err(e @ (LearnerSampleError::NoResponse(_) | LearnerSampleError::Transport(_) | LearnerSampleError::ShuttingDown)) => {
+                publish(learner, client)?;
+                outage.wait(&e.to_string(), stop)?;
+                continue;
             }
             Err(e) => return Err(TrainError::Transport(e.to_string())),
         };
@@ -434,16 +462,22 @@ pub fn run<T: Transport>(
         }
         if last_ckpt.elapsed() >= Duration::from_secs_f64(cfg.learner.checkpoint_minutes * 60.0) {
             learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
-            let p = store.save(&learner.checkpoint(None))?;
-            tracing::info!("checkpoint {}", p.display());
+            let t = Instant::now();
+            match store.save(&learner.checkpoint(None)) {
+                Ok(p) => tracing::info!(ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3), "checkpoint {}", p.display()),
+                // A full disk or an I/O error: the previous checkpoints are intact; keep training
+                // and try again at the next interval (the final checkpoint's failure is an error).
+                Err(e) => tracing::error!("periodic checkpoint failed, the previous one is kept: {e}"),
+            }
             last_ckpt = Instant::now();
         }
     }
     learner.observe_actors(dir);
     learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
     let snapshot = cfg.replay.snapshot_on_shutdown.then(|| "replay".to_string());
+    let t = Instant::now();
     let p = store.save(&learner.checkpoint(snapshot))?;
-    tracing::info!(updates = learner.counters.updates, "final checkpoint {}", p.display());
+    tracing::info!(updates = learner.counters.updates, ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3), "final checkpoint {}", p.display());
     dir.clear_ready("learner");
     Ok(())
 }
@@ -464,12 +498,103 @@ pub fn open(dir: &RunDir, cfg: &Config, resume: bool) -> Result<Learner, TrainEr
                 }
                 learner.restore(&ckpt)?;
                 tracing::info!(updates = learner.counters.updates, episodes = learner.counters.episodes, "resumed");
+                continue_published_versions(dir, &mut learner);
             }
-            Err(LoadError::None(_)) => tracing::warn!("--resume: no checkpoint yet in {}, starting fresh", store.dir().display()),
+            Err(LoadError::None(_)) => {
+                tracing::warn!("--resume: no checkpoint yet in {}, starting fresh", store.dir().display());
+                continue_published_versions(dir, &mut learner);
+            }
             Err(e) => return Err(e.into()),
         }
     }
     Ok(learner)
+}
+
+/// `<run dir>/learner.json`: the newest policy version any learner of the run published.
+pub fn published_path(dir: &RunDir) -> std::path::PathBuf {
+    dir.root().join("learner.json")
+}
+
+/// Records `version` as published (a temporary file and a rename; no fsync: it must survive the
+/// learner's crash, not the machine's).
+fn record_published_version(dir: &RunDir, version: u64) -> std::io::Result<()> {
+    let path = published_path(dir);
+    let tmp = dir.root().join(format!(".learner.json.tmp-{}", std::process::id()));
+    std::fs::write(&tmp, format!("{{\"policy_version\": {version}}}\n"))?;
+    std::fs::rename(&tmp, &path)
+}
+
+/// After a restore: a learner that crashed after its checkpoint had published newer versions,
+/// which the actors hold and stamp their transitions with; the next version must be newer still
+/// (actors ignore older ones, and the policy version never goes backwards).
+fn continue_published_versions(dir: &RunDir, learner: &mut Learner) {
+    let path = published_path(dir);
+    let Ok(text) = std::fs::read_to_string(&path) else { return };
+    match serde_json::from_str::<serde_json::Value>(&text).ok().and_then(|v| v["policy_version"].as_u64()) {
+        Some(v) if v > learner.counters.policy_version => {
+            tracing::info!(checkpoint = learner.counters.policy_version, published = v, "policy versions continue after the newest published one");
+            learner.counters.policy_version = v;
+        }
+        Some(_) => {}
+        None => tracing::warn!("{}: unreadable, ignored ({text:?})", path.display()),
+    }
+}
+
+/// Drops the rows of the CSV file at `path` whose first column (`update`) is above `updates`;
+/// returns how many. The file is rewritten atomically; a missing file is fine.
+pub fn drop_rows_after(path: &Path, updates: u64) -> std::io::Result<usize> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e),
+    };
+    let mut kept = String::with_capacity(text.len());
+    let mut dropped = 0;
+    for (i, line) in text.split_inclusive('\n').enumerate() {
+        // A row cut short by a crash (no newline) is dropped too.
+        let later = line.split(',').next().and_then(|u| u.parse::<u64>().ok()).is_some_and(|u| u > updates);
+        if i > 0 && (later || !line.ends_with('\n')) {
+            dropped += 1;
+        } else {
+            kept.push_str(line);
+        }
+    }
+    if dropped > 0 {
+        common::run::write_atomic(path, kept.as_bytes())?;
+    }
+    Ok(dropped)
+}
+
+/// A replay outage seen by the learner: retries with an exponential backoff (0.1 s doubling to
+/// 2 s), a warning when it starts and every 30 s, and a note when it ends.
+#[derive(Debug, Default)]
+struct Outage {
+    since: Option<Instant>,
+    backoff: Duration,
+    warned: Option<Instant>,
+}
+
+impl Outage {
+    fn wait(&mut self, why: &str, stop: &AtomicBool) -> Result<(), TrainError> {
+        let since = *self.since.get_or_insert_with(Instant::now);
+        if self.warned.is_none_or(|w| w.elapsed() >= Duration::from_secs(30)) {
+            tracing::warn!("replay server unavailable for {:.0} s ({why}): retrying", since.elapsed().as_secs_f64());
+            self.warned = Some(Instant::now());
+        }
+        self.backoff = (self.backoff * 2).clamp(Duration::from_millis(100), Duration::from_secs(2));
+        let until = Instant::now() + self.backoff;
+        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Ok(())
+    }
+    fn over(&mut self) {
+        if let Some(since) = self.since.take() {
+            tracing::info!("replay server back after {:.1} s", since.elapsed().as_secs_f64());
+        }
+        self.backoff = Duration::ZERO;
+        self.warned = None;
+    }
 }
 
 /// Convenience for tests and tools: the saved online weights of the newest checkpoint in `run_dir`.

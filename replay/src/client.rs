@@ -101,6 +101,10 @@ pub struct ActorClient<T: Transport> {
     weights_version: Option<u64>,
     acked: u64,
     max_in_flight: u64,
+    server: u128,
+    lost: u64,
+    server_changes: u64,
+    flush_failed: bool,
 }
 
 /// Why [`ActorClient::flush`] failed.
@@ -123,7 +127,9 @@ pub enum FlushError {
 
 impl<T: Transport> Drop for ActorClient<T> {
     fn drop(&mut self) {
+        // Not twice: a flush that already timed out (no server) would only delay the exit.
         if self.acked < self.seq
+            && !self.flush_failed
             && let Err(e) = self.flush(self.deadline)
         {
             tracing::warn!(actor = self.actor_id, error = %e, "actor client dropped before the server acknowledged everything");
@@ -136,10 +142,43 @@ impl<T: Transport> ActorClient<T> {
     pub fn acked(&mut self) -> Result<u64, TransportError> {
         let mut acks = None;
         self.end.newest_acks(&mut |m| acks = wire::decode_acks(m).ok())?;
+        let source = self.end.acks_source();
+        if source != self.server {
+            if self.server != 0 {
+                self.server_replaced();
+            }
+            self.server = source;
+        }
         if let Some(a) = acks.and_then(|a| a.into_iter().find(|a| a.actor_id == self.actor_id && a.incarnation == self.incarnation)) {
             self.acked = self.acked.max(a.next_seq);
         }
         Ok(self.acked)
+    }
+
+    /// A new server (a restarted replay process) now acknowledges: what the old one had not
+    /// acknowledged is gone with it, and it holds none of the observations this client would
+    /// reference, so the window restarts at the next transition and observations are sent again.
+    fn server_replaced(&mut self) {
+        let lost = self.seq - self.acked;
+        self.lost += lost;
+        self.server_changes += 1;
+        tracing::warn!(
+            actor = self.actor_id,
+            lost,
+            "the replay server was replaced: {lost} unacknowledged transition(s) were lost with the old one; continuing with the new one"
+        );
+        self.acked = self.seq;
+        self.recent.clear();
+    }
+
+    /// Transitions lost with replay servers that went away before acknowledging them.
+    pub fn lost(&self) -> u64 {
+        self.lost
+    }
+
+    /// Times a new replay server took over from the one this client was sending to.
+    pub fn server_changes(&self) -> u64 {
+        self.server_changes
     }
 
     /// Waits until the server has received every transition sent so far (call before exiting:
@@ -151,6 +190,7 @@ impl<T: Transport> ActorClient<T> {
                 return Ok(());
             }
             if start.elapsed() >= deadline {
+                self.flush_failed = true;
                 return Err(FlushError::Timeout { acked: self.acked, sent: self.seq, deadline });
             }
             std::thread::sleep(Duration::from_micros(200));
@@ -172,6 +212,10 @@ impl<T: Transport> ActorClient<T> {
             weights_version: None,
             acked: 0,
             max_in_flight: cfg.replay.max_in_flight as u64,
+            server: 0,
+            lost: 0,
+            server_changes: 0,
+            flush_failed: false,
         })
     }
 
@@ -205,6 +249,20 @@ impl<T: Transport> ActorClient<T> {
                 return Err(SendError::Shape { got: c.max_points(), want: self.max_points });
             }
         }
+        // Wait, within the deadline, until fewer than `replay.max_in_flight` transitions are
+        // unacknowledged: actors then take turns when the rate limiter holds inserts back. The
+        // acknowledgements are read first in any case, so that a replaced server is noticed
+        // before observations are referenced that it never received.
+        self.acked()?;
+        if self.max_in_flight > 0 && self.seq - self.acked >= self.max_in_flight {
+            let start = Instant::now();
+            while self.seq - self.acked()? >= self.max_in_flight {
+                if start.elapsed() >= self.deadline {
+                    return Err(SendError::Transport(TransportError::Timeout(self.deadline)));
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
         let mut next = self.next_obs_seq;
         let mut new: Vec<(u64, u32, &Cloud)> = Vec::new();
         let o = resolve(&self.recent, &mut new, &mut next, t.obs);
@@ -226,17 +284,6 @@ impl<T: Transport> ActorClient<T> {
         );
         if let Some(f) = tweak {
             f(&mut h);
-        }
-        // Wait, within the deadline, until fewer than `replay.max_in_flight` transitions are
-        // unacknowledged: actors then take turns when the rate limiter holds inserts back.
-        if self.max_in_flight > 0 && self.seq - self.acked >= self.max_in_flight {
-            let start = Instant::now();
-            while self.seq - self.acked()? >= self.max_in_flight {
-                if start.elapsed() >= self.deadline {
-                    return Err(SendError::Transport(TransportError::Timeout(self.deadline)));
-                }
-                std::thread::sleep(Duration::from_micros(200));
-            }
         }
         let ks: Vec<u32> = inline.iter().map(|(_, c)| c.num_points).collect();
         let len = wire::transition_len(&ks);

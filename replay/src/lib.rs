@@ -13,7 +13,9 @@
 //!   deadlines on both sides and time-blocked accounting; [`stats`] and the `/metrics` endpoint;
 //! - [`client`]: [`client::ActorClient`] and [`client::LearnerClient`], what actors and the learner
 //!   code against;
-//! - [`snapshot`]: atomic safetensors snapshots of contents, priorities, keys and counters.
+//! - [`snapshot`]: atomic safetensors snapshots of contents, priorities, keys and counters;
+//!   [`store`]: the run's snapshot directories (periodic, manifest + CRC, keep the last K, fall
+//!   back past a corrupt one).
 //!
 //! Starting it: in-process, [`Server::spawn`]`(&cfg, transport, snapshot_options)` (tests,
 //! single-process runs); as a process, `replay serve --run-dir DIR [--restore]`, which serves the
@@ -62,6 +64,7 @@ pub mod metrics;
 pub mod server;
 pub mod snapshot;
 pub mod stats;
+pub mod store;
 pub mod sumtree;
 pub mod table;
 pub mod transport;

@@ -1,7 +1,8 @@
 //! `replay`: the replay server process and its tools.
 //!
 //! - `replay serve --run-dir DIR [--restore]`: serve the run's iceoryx2 services until SIGTERM/SIGINT
-//!   (writes a snapshot on shutdown when `replay.snapshot_on_shutdown`);
+//!   (snapshots every `replay.snapshot_interval_s` and on shutdown when `replay.snapshot_on_shutdown`,
+//!   into `<run dir>/replay/snap-<n>/`, the newest `replay.keep_snapshots` kept);
 //! - `replay stats [--json] [--watch] --run-dir DIR | --addr HOST:PORT`: what the server is doing;
 //! - `replay snapshot --run-dir DIR`: write a snapshot now;
 //! - `replay bench [--json]`: throughput and latency against a memcpy ceiling.
@@ -60,7 +61,8 @@ enum Cmd {
     Serve {
         #[command(flatten)]
         run: RunArgs,
-        /// Restore the contents from `<run dir>/replay/snapshot.safetensors`.
+        /// Restore the contents from the newest good snapshot in `<run dir>/replay/` (a corrupt
+        /// one is refused by name and the previous one used; with none, start empty and say so).
         #[arg(long)]
         restore: bool,
         /// Keep the rate limiter's counters from the snapshot instead of resetting them.
@@ -220,11 +222,7 @@ fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
         cfg.replay.reset_rate_limiter_on_restore = false;
     }
     let t = transport(&dir, &cfg);
-    let snap = SnapshotOptions {
-        path: dir.replay().join("snapshot.safetensors"),
-        restore,
-        on_shutdown: cfg.replay.snapshot_on_shutdown,
-    };
+    let snap = SnapshotOptions::from_config(&cfg, dir.replay(), restore);
     let server = replay::Server::spawn(&cfg, t.clone(), Some(snap)).context("starting the replay server")?;
     let metrics = replay::metrics::serve(cfg.replay.metrics_port, server.shared())?;
     common::run::write_atomic(&endpoint_path(dir.root()), format!("{}\n", metrics.addr).as_bytes())?;

@@ -18,7 +18,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::limiter::RateLimiter;
-use crate::snapshot::{self, SnapshotError};
+use crate::snapshot::SnapshotError;
+use crate::store::SnapshotStore;
 use crate::stats::{ActorStats, Stats};
 use crate::table::{RejectReason, Table, TableConfig};
 use crate::transport::{ServerEnd, Transport, TransportError};
@@ -37,15 +38,38 @@ pub enum ServerError {
     Panicked,
 }
 
-/// Where snapshots go and whether to restore from one at start.
+/// Where snapshots go, how often, and whether to restore from one at start.
 #[derive(Debug, Clone, Default)]
 pub struct SnapshotOptions {
-    /// Snapshot file (`<run dir>/replay/snapshot.safetensors`).
-    pub path: PathBuf,
-    /// Restore from `path` at start (an error if it is missing, corrupt or incompatible).
+    /// Directory of the snapshots (`<run dir>/replay`, see [`SnapshotStore`]).
+    pub dir: PathBuf,
+    /// Restore from the newest good snapshot at start: a corrupt one is refused by name and the
+    /// previous one used; with none, the table starts empty (with a warning); one written by an
+    /// incompatible config is an error.
     pub restore: bool,
     /// Write a snapshot when the server stops.
     pub on_shutdown: bool,
+    /// Time between snapshots while serving (None: only on shutdown and on request).
+    pub interval: Option<Duration>,
+    /// Snapshots kept (the newest).
+    pub keep: usize,
+}
+
+impl SnapshotOptions {
+    /// The options `cfg.replay` asks for, with snapshots in `dir`.
+    pub fn from_config(cfg: &Config, dir: PathBuf, restore: bool) -> Self {
+        let r = &cfg.replay;
+        SnapshotOptions {
+            dir,
+            restore,
+            on_shutdown: r.snapshot_on_shutdown,
+            interval: (r.snapshot_interval_s > 0.0).then(|| Duration::from_secs_f64(r.snapshot_interval_s)),
+            keep: r.keep_snapshots,
+        }
+    }
+    fn store(&self) -> SnapshotStore {
+        SnapshotStore::new(&self.dir, self.keep)
+    }
 }
 
 /// The table, rate limiter, RNG and counters: everything a snapshot holds.
@@ -205,12 +229,27 @@ impl Server {
         snapshot: Option<SnapshotOptions>,
     ) -> Result<Server, ServerError> {
         if let Some(s) = snapshot.as_ref().filter(|s| s.restore) {
-            core = snapshot::restore(&s.path, cfg)?;
-            if cfg.replay.reset_rate_limiter_on_restore {
-                let size = core.table.len();
-                core.limiter.reset(size);
+            let loaded = s.store().load_latest(cfg)?;
+            match (loaded.core, loaded.from) {
+                (Some(c), Some(from)) => {
+                    core = c;
+                    if cfg.replay.reset_rate_limiter_on_restore {
+                        let size = core.table.len();
+                        core.limiter.reset(size);
+                    }
+                    let c = core.table.counters();
+                    tracing::info!(path = %from.display(), size = core.table.len(), inserts = c.inserts, refused = loaded.refused.len(), "restored replay snapshot");
+                }
+                _ if loaded.refused.is_empty() => tracing::warn!(
+                    "no replay snapshot in {}: starting with an EMPTY table (the server was stopped before its first snapshot)",
+                    s.dir.display()
+                ),
+                _ => tracing::warn!(
+                    "no usable replay snapshot in {} ({} refused, see above): starting with an EMPTY table",
+                    s.dir.display(),
+                    loaded.refused.len()
+                ),
             }
-            tracing::info!(path = %s.path.display(), size = core.table.len(), "restored replay snapshot");
         }
         let shared = Arc::new(Shared::default());
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -348,6 +387,10 @@ pub fn serve<E: ServerEnd>(
     let mut acks_dirty = false;
     let mut last_acks = Instant::now();
     let mut inbox = Inbox::default();
+    let mut periodic = Periodic::new(snapshot.as_ref());
+    // Announce this server: a client that saw another server's acknowledgements learns from the
+    // change of publisher that its unacknowledged transitions are gone (see `ActorClient`).
+    end.publish_acks(&wire::encode_acks(&core.table.acks()))?;
     while !shared.stop.load(Ordering::SeqCst) {
         let mut busy = false;
         let now = Instant::now();
@@ -447,14 +490,18 @@ pub fn serve<E: ServerEnd>(
         let req = shared.snapshot_request.lock().expect("lock").take();
         if let Some(tx) = req {
             let r = match &snapshot {
-                Some(s) => snapshot::write(&core, cfg, &s.path).map(|()| s.path.clone()).map_err(|e| e.to_string()),
-                None => Err("this server has no snapshot path".to_string()),
+                Some(s) => {
+                    periodic.wait(&mut last_snapshot);
+                    s.store().save(&core, cfg).map_err(|e| e.to_string())
+                }
+                None => Err("this server has no snapshot directory".to_string()),
             };
             if let Ok(p) = &r {
                 last_snapshot = Some(p.display().to_string());
             }
             let _ = tx.send(r);
         }
+        periodic.tick(&core, cfg, &mut last_snapshot);
         if last_stats.elapsed() >= Duration::from_millis(100) {
             last_stats = Instant::now();
             let c = core.table.counters();
@@ -503,12 +550,71 @@ pub fn serve<E: ServerEnd>(
     if let Some(p) = pending {
         respond(&mut end, p.req.request_id, BatchStatus::ShuttingDown, &wire::Batch::default(), deadline);
     }
+    periodic.wait(&mut last_snapshot);
     if let Some(s) = snapshot.as_ref().filter(|s| s.on_shutdown) {
-        snapshot::write(&core, cfg, &s.path)?;
-        tracing::info!(path = %s.path.display(), size = core.table.len(), "wrote replay snapshot on shutdown");
+        let p = s.store().save(&core, cfg)?;
+        tracing::info!(path = %p.display(), size = core.table.len(), inserts = core.table.counters().inserts, "wrote replay snapshot on shutdown");
+        last_snapshot = Some(p.display().to_string());
     }
     let mut s = core.stats(transport, start.elapsed().as_secs_f64());
     s.last_snapshot = last_snapshot;
     *shared.stats.lock().expect("stats lock") = s;
     Ok(core)
+}
+
+/// Periodic snapshots: every interval the core is copied (the serving thread pauses only for the
+/// copy) and written by a background thread; one write at a time. A failed write (full disk,
+/// I/O error) is logged and retried at the next interval; the previous snapshots stay.
+struct Periodic {
+    store: Option<SnapshotStore>,
+    interval: Option<Duration>,
+    next: Instant,
+    writer: Option<(Instant, JoinHandle<Result<PathBuf, SnapshotError>>)>,
+}
+
+impl Periodic {
+    fn new(opts: Option<&SnapshotOptions>) -> Self {
+        let interval = opts.and_then(|o| o.interval);
+        Periodic { store: opts.map(SnapshotOptions::store), interval, next: Instant::now() + interval.unwrap_or_default(), writer: None }
+    }
+
+    fn tick(&mut self, core: &Core, cfg: &Config, last: &mut Option<String>) {
+        if self.writer.as_ref().is_some_and(|(_, w)| w.is_finished()) {
+            self.wait(last);
+        }
+        let (Some(store), Some(interval)) = (&self.store, self.interval) else { return };
+        if self.writer.is_some() || Instant::now() < self.next {
+            return;
+        }
+        let t = Instant::now();
+        let copy = core.clone();
+        let copy_ms = t.elapsed().as_secs_f64() * 1e3;
+        let (store, cfg) = (store.clone(), cfg.clone());
+        let w = std::thread::Builder::new().name("replay-snapshot".into()).spawn(move || {
+            let r = store.save(&copy, &cfg);
+            drop(copy);
+            r
+        });
+        match w {
+            Ok(w) => {
+                tracing::debug!(copy_ms = format!("{copy_ms:.1}"), "periodic snapshot started");
+                self.writer = Some((t, w));
+            }
+            Err(e) => tracing::error!("cannot start the snapshot thread: {e}"),
+        }
+        self.next = t + interval;
+    }
+
+    /// Waits for the background write in flight, if any, and reports it.
+    fn wait(&mut self, last: &mut Option<String>) {
+        let Some((t, w)) = self.writer.take() else { return };
+        match w.join() {
+            Ok(Ok(p)) => {
+                tracing::info!(path = %p.display(), seconds = format!("{:.2}", t.elapsed().as_secs_f64()), "wrote periodic replay snapshot");
+                *last = Some(p.display().to_string());
+            }
+            Ok(Err(e)) => tracing::error!("periodic replay snapshot failed, the previous one is kept: {e}"),
+            Err(_) => tracing::error!("the snapshot thread panicked; the previous snapshot is kept"),
+        }
+    }
 }

@@ -103,8 +103,8 @@ fn corrupt(path: &Path, message: impl std::fmt::Display) -> SnapshotError {
     SnapshotError::Corrupt { path: path.to_path_buf(), message: message.to_string() }
 }
 
-/// Writes `core` to `path` atomically.
-pub fn write(core: &Core, cfg: &Config, path: &Path) -> Result<(), SnapshotError> {
+/// Serializes `core` into the bytes of a snapshot file (`path` only names it in errors).
+pub fn encode(core: &Core, cfg: &Config, path: &Path) -> Result<Vec<u8>, SnapshotError> {
     let t = &core.table;
     let cap = t.cfg.capacity as usize;
     let mut occ = vec![0u8; cap];
@@ -179,6 +179,14 @@ pub fn write(core: &Core, cfg: &Config, path: &Path) -> Result<(), SnapshotError
     ]
     .into_iter()
     .collect();
+    let bytes = safetensors::tensor::serialize(views, Some(meta)).map_err(|e| corrupt(path, e))?;
+    drop(tensors);
+    Ok(bytes)
+}
+
+/// Writes `core` to `path` atomically.
+pub fn write(core: &Core, cfg: &Config, path: &Path) -> Result<(), SnapshotError> {
+    let bytes = encode(core, cfg, path)?;
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let tmp = dir.join(format!(
@@ -186,12 +194,14 @@ pub fn write(core: &Core, cfg: &Config, path: &Path) -> Result<(), SnapshotError
         path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
         std::process::id()
     ));
-    let bytes = safetensors::tensor::serialize(views, Some(meta)).map_err(|e| corrupt(path, e))?;
-    drop(tensors);
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-        f.write_all(&bytes).map_err(io(&tmp))?;
-        f.sync_all().map_err(io(&tmp))?;
+    let written = std::fs::File::create(&tmp).and_then(|mut f| {
+        f.write_all(&bytes)?;
+        f.sync_all()
+    });
+    if let Err(e) = written {
+        // A full disk or an I/O error: the previous snapshot stays; no partial file is left.
+        let _ = std::fs::remove_file(&tmp);
+        return Err(SnapshotError::Io { path: tmp, source: e });
     }
     // Read back and verify before replacing the previous snapshot.
     let check = std::fs::read(&tmp).map_err(io(&tmp)).and_then(|b| verify(&b, &tmp).map(|_| ()));
@@ -242,8 +252,13 @@ fn vec_of<T: bytemuck::Pod>(st: &SafeTensors<'_>, name: &str, len: usize, path: 
 /// snapshot (the server resets them unless configured otherwise).
 pub fn restore(path: &Path, cfg: &Config) -> Result<Core, SnapshotError> {
     let bytes = std::fs::read(path).map_err(io(path))?;
-    let st = verify(&bytes, path)?;
-    let (_, md) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(path, e))?;
+    decode(&bytes, path, cfg)
+}
+
+/// [`restore`] from the bytes of a snapshot file (`path` only names it in errors).
+pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<Core, SnapshotError> {
+    let st = verify(bytes, path)?;
+    let (_, md) = SafeTensors::read_metadata(bytes).map_err(|e| corrupt(path, e))?;
     let meta = md.metadata().clone().unwrap_or_default();
     let get = |k: &str| meta.get(k).ok_or_else(|| corrupt(path, format!("metadata {k} missing")));
     let compat: Compat = serde_json::from_str(get("compat")?).map_err(|e| corrupt(path, format!("compat: {e}")))?;

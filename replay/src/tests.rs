@@ -397,7 +397,7 @@ fn shutdown_snapshot_and_restore_through_the_server() {
     let mut c = cfg(64);
     c.replay.min_size = 5;
     let dir = tempfile::tempdir().unwrap();
-    let snap = SnapshotOptions { path: dir.path().join("s.safetensors"), restore: false, on_shutdown: true };
+    let snap = SnapshotOptions { dir: dir.path().join("replay"), restore: false, on_shutdown: true, interval: None, keep: 2 };
     let t = InProc::new(&c.replay);
     let server = Server::spawn(&c, t.clone(), Some(snap.clone())).unwrap();
     let mut a = ActorClient::new(&t, &c, 0).unwrap();
@@ -411,7 +411,8 @@ fn shutdown_snapshot_and_restore_through_the_server() {
         std::thread::sleep(Duration::from_millis(5));
     }
     let p = server.shared().request_snapshot(Duration::from_secs(5)).unwrap();
-    assert_eq!(p, snap.path);
+    assert_eq!(p, snap.dir.join("snap-00000001"));
+    assert!(p.join("manifest.json").exists() && p.join(crate::store::TABLE_FILE).exists());
     server.stop().unwrap();
     let t = InProc::new(&c.replay);
     let server = Server::spawn(&c, t.clone(), Some(SnapshotOptions { restore: true, ..snap })).unwrap();
@@ -419,4 +420,68 @@ fn shutdown_snapshot_and_restore_through_the_server() {
     let b = l.sample(8, Duration::from_secs(2)).unwrap();
     assert_eq!(b.table_size, 10);
     server.stop().unwrap();
+}
+
+#[test]
+fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one() {
+    use crate::store::SnapshotStore;
+    let mut c = cfg(64);
+    c.replay.min_size = 5;
+    let dir = tempfile::tempdir().unwrap();
+    let sdir = dir.path().join("replay");
+    let snap = SnapshotOptions { dir: sdir.clone(), restore: false, on_shutdown: false, interval: Some(Duration::from_millis(30)), keep: 2 };
+    let t = InProc::new(&c.replay);
+    let server = Server::spawn(&c, t.clone(), Some(snap.clone())).unwrap();
+    let mut a = ActorClient::new(&t, &c, 0).unwrap();
+    let clouds: Vec<Cloud> = (0..12).map(cloud).collect();
+    let store = SnapshotStore::new(&sdir, 2);
+    let inserts_of = |d: &std::path::Path| SnapshotStore::read_dir(d).unwrap().0.inserts;
+    for i in 0..10 {
+        a.send(&tr(&clouds[i], &clouds[i + 1], None)).unwrap();
+        // Each transition is in a snapshot before the next is sent.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while store.list().first().is_none_or(|d| inserts_of(d) < i as u64 + 1) {
+            assert!(Instant::now() < deadline, "no snapshot with {} inserts", i + 1);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    server.stop().unwrap();
+    // Only the newest 2 are kept, no temporary directory is left, and the newest holds all 10.
+    let list = store.list();
+    assert_eq!(list.len(), 2, "{list:?}");
+    assert_eq!(std::fs::read_dir(&sdir).unwrap().count(), 2);
+    let loaded = store.load_latest(&c).unwrap();
+    assert_eq!(loaded.core.as_ref().unwrap().table.len(), 10);
+    assert_eq!(loaded.from.as_ref(), Some(&list[0]));
+    // A corrupt newest snapshot is refused by name and the previous one is used.
+    let older = inserts_of(&list[1]);
+    let f = list[0].join(crate::store::TABLE_FILE);
+    let mut bytes = std::fs::read(&f).unwrap();
+    let k = bytes.len() / 2;
+    bytes[k] ^= 0x40;
+    std::fs::write(&f, bytes).unwrap();
+    let loaded = store.load_latest(&c).unwrap();
+    assert_eq!(loaded.from.as_ref(), Some(&list[1]));
+    assert_eq!(loaded.core.unwrap().table.counters().inserts, older);
+    assert_eq!(loaded.refused.len(), 1);
+    let why = loaded.refused[0].to_string();
+    assert!(why.contains(&f.display().to_string()) && why.contains("checksum"), "{why}");
+    // A truncated manifest of the other one too: nothing usable, start empty, both reported.
+    std::fs::write(list[1].join("manifest.json"), "{").unwrap();
+    let loaded = store.load_latest(&c).unwrap();
+    assert!(loaded.core.is_none() && loaded.refused.len() == 2);
+    // An incompatible config is an error naming the field, not an empty start.
+    let mut other = c.clone();
+    other.replay.capacity = 128;
+    let server_dir = dir.path().join("replay2");
+    let t2 = InProc::new(&c.replay);
+    let s2 = Server::spawn(&c, t2, Some(SnapshotOptions { dir: server_dir.clone(), restore: false, on_shutdown: true, interval: None, keep: 2 })).unwrap();
+    s2.stop().unwrap();
+    let e = SnapshotStore::new(&server_dir, 2).load_latest(&other).unwrap_err().to_string();
+    assert!(e.contains("replay.capacity: snapshot 64, config 128"), "{e}");
+    // No snapshot at all: a restoring server starts empty.
+    let t3 = InProc::new(&c.replay);
+    let empty = SnapshotOptions { dir: dir.path().join("none"), restore: true, on_shutdown: false, interval: None, keep: 2 };
+    let s3 = Server::spawn(&c, t3, Some(empty)).unwrap();
+    assert_eq!(s3.stop().unwrap().table.len(), 0);
 }

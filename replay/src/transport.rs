@@ -79,6 +79,10 @@ pub trait ActorEnd {
     fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
     /// Calls `f` with the newest acknowledgement table, if one arrived since the last call.
     fn newest_acks(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
+    /// Who sent the newest acknowledgement table received (0: none yet). A server end's identity
+    /// changes only when a new server process (or server end) took over: acknowledgements then
+    /// restart from what that server received.
+    fn acks_source(&self) -> u128;
 }
 
 /// The learner's end.
@@ -165,7 +169,8 @@ struct InProcInner {
     responses: Queue,
     priorities: Queue,
     weights: Mutex<(u64, Option<Arc<Vec<u8>>>)>,
-    acks: Mutex<(u64, Option<Arc<Vec<u8>>>)>,
+    acks: Mutex<(u64, Option<Arc<Vec<u8>>>, u128)>,
+    ends: std::sync::atomic::AtomicU64,
 }
 
 /// In-process transport: bounded queues shared by all ends (same semantics as [`Ipc`]).
@@ -187,6 +192,8 @@ pub struct InProcEnd {
     inner: Arc<InProcInner>,
     weights_seen: u64,
     acks_seen: u64,
+    id: u128,
+    acks_source: u128,
 }
 
 impl Transport for InProc {
@@ -194,7 +201,8 @@ impl Transport for InProc {
     type Actor = InProcEnd;
     type Learner = InProcEnd;
     fn server_end(&self) -> Result<InProcEnd, TransportError> {
-        Ok(InProcEnd { inner: self.inner.clone(), weights_seen: 0, acks_seen: 0 })
+        let id = 1 + self.inner.ends.fetch_add(1, std::sync::atomic::Ordering::Relaxed) as u128;
+        Ok(InProcEnd { inner: self.inner.clone(), weights_seen: 0, acks_seen: 0, id, acks_source: 0 })
     }
     fn actor_end(&self) -> Result<InProcEnd, TransportError> {
         self.server_end()
@@ -248,6 +256,7 @@ impl ServerEnd for InProcEnd {
         let mut a = self.inner.acks.lock().expect("acks lock");
         a.0 += 1;
         a.1 = Some(Arc::new(msg.to_vec()));
+        a.2 = self.id;
         Ok(())
     }
 }
@@ -264,12 +273,16 @@ impl ActorEnd for InProcEnd {
             let a = self.inner.acks.lock().expect("acks lock");
             if a.0 > self.acks_seen {
                 self.acks_seen = a.0;
+                self.acks_source = a.2;
                 a.1.clone()
             } else {
                 None
             }
         };
         Ok(a.map(|m| f(&m)).is_some())
+    }
+    fn acks_source(&self) -> u128 {
+        self.acks_source
     }
 }
 
@@ -482,6 +495,7 @@ mod ipc_impl {
         _weights_f: Factory,
         acks: Sub,
         _acks_f: Factory,
+        acks_source: u128,
     }
 
     /// The learner's iceoryx2 end.
@@ -535,6 +549,7 @@ mod ipc_impl {
                 transitions_f: tf,
                 _weights_f: wf,
                 _acks_f: af,
+                acks_source: 0,
                 names: [tn, wn, an],
                 _node: node,
             })
@@ -617,7 +632,13 @@ mod ipc_impl {
             while let Some(s) = self.acks.receive().map_err(|e| err("receive", &self.names[2], e))? {
                 last = Some(s);
             }
+            if let Some(s) = &last {
+                self.acks_source = s.header().publisher_id().value();
+            }
             Ok(last.map(|s| f(s.payload())).is_some())
+        }
+        fn acks_source(&self) -> u128 {
+            self.acks_source
         }
     }
 

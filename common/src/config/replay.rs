@@ -31,6 +31,14 @@ pub struct ReplayConfig {
     pub deadline_ms: u64,
     /// Write a snapshot of the contents to the run directory on shutdown.
     pub snapshot_on_shutdown: bool,
+    /// Seconds between snapshots while serving (0: only on shutdown). A replay server that
+    /// crashes loses at most the transitions of the last interval. Each snapshot copies the table
+    /// in memory (the serving thread pauses for the copy only) and writes it on another thread:
+    /// about `capacity · (110 + 6 · cloud.max_points · (1 + n_step / episode_steps))` bytes.
+    pub snapshot_interval_s: f64,
+    /// Snapshots kept in `<run dir>/replay/` (the newest; at least 1). More than one lets a
+    /// restore fall back past a snapshot that turns out corrupt.
+    pub keep_snapshots: usize,
     /// On restore, reset the rate limiter's counters to the min-size rule (the safe default).
     pub reset_rate_limiter_on_restore: bool,
     /// TCP port of the Prometheus `/metrics` endpoint on 127.0.0.1 (0: pick a free port).
@@ -71,6 +79,10 @@ impl ReplayConfig {
             default_priority: 1.0,
             deadline_ms: 5_000,
             snapshot_on_shutdown: true,
+            // cpu: a 50k table is ~100 MB, written in well under a second, every minute;
+            // paper: ~4 GB per snapshot, every 10 minutes.
+            snapshot_interval_s: if paper { 600.0 } else { 60.0 },
+            keep_snapshots: 2,
             reset_rate_limiter_on_restore: true,
             metrics_port: 0,
             service_prefix: "pointseek".into(),
@@ -91,6 +103,8 @@ impl ReplayConfig {
         c.within("replay.is_beta_end", self.is_beta_end, 0.0, 1.0);
         c.positive("replay.default_priority", self.default_priority);
         c.at_least("replay.deadline_ms", self.deadline_ms, 1);
+        c.non_negative("replay.snapshot_interval_s", self.snapshot_interval_s);
+        c.at_least("replay.keep_snapshots", self.keep_snapshots as u64, 1);
         c.within("replay.max_abs_coord", self.max_abs_coord as f64, 0.001, 32.0);
         c.at_least("replay.max_batch_size", self.max_batch_size as u64, 1);
         c.within("replay.queue_depth", self.queue_depth as f64, 2.0, 65536.0);

@@ -1,8 +1,21 @@
 //! The launcher behind `deploy/launch.sh`: starts the replay server, the learner and N actors of one
-//! run as child processes, waits until each is ready, restarts a crashed actor with the same id, and
-//! on Ctrl-C/SIGTERM (or when `--duration`/`--max-episodes` is reached) stops them in order — actors
-//! first, then the learner (final checkpoint), then the replay server (snapshot) — and removes what
-//! they left in shared memory.
+//! run as child processes, waits until each is ready, and on Ctrl-C/SIGTERM (or when
+//! `--duration`/`--max-episodes` is reached) stops them in order — actors first, then the learner
+//! (final checkpoint), then the replay server (snapshot) — and removes what they left in shared
+//! memory.
+//!
+//! Supervision: any child that dies is restarted while the others keep running — an actor with the
+//! same id (it continues its episode stream), the learner from its newest good checkpoint
+//! (`train --resume`), the replay server from its newest good snapshot (`serve --restore`); the
+//! others reconnect to the new process by themselves. Each process may be restarted at most
+//! `max_restarts` times within `restart_window`; one more crash stops the run (exit 1) with a
+//! message naming it and its log. Every restart is logged, and recorded in `logs/restarts.csv`
+//! with the time until the new process was ready again.
+//!
+//! The run directory is locked (`flock` of `supervisor.lock`, which holds the supervisor's pid)
+//! for as long as the supervisor or any of its children lives: a second launch on it is refused
+//! with the running supervisor's pid. Children get a parent-death signal (SIGTERM), so a
+//! supervisor that is killed leaves none behind for longer than their clean stop takes.
 //!
 //! It owns no training state: everything lives in the run directory ([`common::run::RunDir`]), so a
 //! stopped run resumes with `--resume DIR`. It must not link libtorch.
@@ -15,6 +28,7 @@
 //! ```
 
 pub mod curve;
+pub mod lock;
 pub mod progress;
 
 use std::fs::OpenOptions;
@@ -51,6 +65,10 @@ pub struct Options {
     pub ready_timeout: Duration,
     /// Deadline for each process to exit after SIGTERM before it is killed.
     pub stop_timeout: Duration,
+    /// Restarts allowed per process within `restart_window`; one more crash stops the run.
+    pub max_restarts: usize,
+    /// The window of `max_restarts`.
+    pub restart_window: Duration,
 }
 
 impl Default for Options {
@@ -66,6 +84,8 @@ impl Default for Options {
             progress: true,
             ready_timeout: Duration::from_secs(180),
             stop_timeout: Duration::from_secs(120),
+            max_restarts: 5,
+            restart_window: Duration::from_secs(300),
         }
     }
 }
@@ -90,6 +110,9 @@ pub enum LaunchError {
         /// The error.
         source: std::io::Error,
     },
+    /// The run directory is in use by another supervisor (or its processes).
+    #[error(transparent)]
+    Lock(#[from] lock::LockError),
     /// A process exited or timed out before it was ready.
     #[error("{name} did not become ready: {why} (see {log})")]
     NotReady {
@@ -105,10 +128,14 @@ pub enum LaunchError {
 /// A supervised child.
 struct Proc {
     name: String,
-    args: Vec<String>,
+    /// Arguments of a restart (the learner resumes, the replay server restores).
+    restart_args: Vec<String>,
     bin: PathBuf,
     child: Child,
     restarts: Vec<Instant>,
+    /// Restarted at this time, not ready again yet (the exit status that caused it).
+    down: Option<(Instant, String)>,
+    total_restarts: u64,
 }
 
 /// A running launch.
@@ -122,16 +149,19 @@ pub struct Supervisor {
     actors: Vec<Proc>,
     stop: Arc<AtomicBool>,
     started: Instant,
+    _lock: lock::RunLock,
 }
 
 impl Supervisor {
     /// Creates (or opens, on resume) the run directory and starts every process.
     pub fn start(opts: Options) -> Result<Supervisor, LaunchError> {
         let stop = common::run::stop_flag().expect("register SIGINT/SIGTERM handlers");
-        let (dir, cfg, resuming) = match &opts.resume {
+        let (dir, cfg, resuming, run_lock) = match &opts.resume {
             Some(root) => {
+                // Locked before anything else is read or written: a run in use is not touched.
+                let run_lock = lock::RunLock::acquire(root, Duration::from_secs(60))?;
                 let (dir, cfg) = RunDir::open(root)?;
-                (dir, cfg, true)
+                (dir, cfg, true, run_lock)
             }
             None => {
                 let mut cfg = opts.config.resolve()?;
@@ -143,7 +173,8 @@ impl Supervisor {
                         Path::new(&cfg.run.root).join(name)
                     }
                 };
-                (RunDir::create(&root, &cfg)?, cfg, false)
+                let run_lock = lock::RunLock::acquire(&root, Duration::ZERO)?;
+                (RunDir::create(&root, &cfg)?, cfg, false, run_lock)
             }
         };
         let bins = match &opts.bin_dir {
@@ -171,31 +202,30 @@ impl Supervisor {
             actors: Vec::new(),
             stop,
             started: Instant::now(),
+            _lock: run_lock,
         };
         tracing::info!("run directory: {run_dir}");
         eprintln!("run directory: {run_dir}");
         eprintln!("watch it with: target/release/replay stats --run-dir {run_dir} --watch");
         eprintln!("               tensorboard --logdir {run_dir}/metrics   (or target/release/plot --run-dir {run_dir})");
-        let mut replay_args = vec!["serve".to_string(), "--run-dir".into(), run_dir.clone()];
-        let mut learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
-        if resuming {
-            replay_args.push("--restore".into());
-            learner_args.push("--resume".into());
-        }
-        let replay = sup.spawn("replay", "replay", replay_args)?;
+        let replay_args = vec!["serve".to_string(), "--run-dir".into(), run_dir.clone()];
+        let learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
+        let with = |mut v: Vec<String>, flag: &str| {
+            v.push(flag.into());
+            v
+        };
+        let (replay_restart, learner_restart) = (with(replay_args.clone(), "--restore"), with(learner_args.clone(), "--resume"));
+        let (replay_first, learner_first) =
+            if resuming { (replay_restart.clone(), learner_restart.clone()) } else { (replay_args, learner_args) };
+        let replay = sup.spawn("replay", "replay", replay_first, replay_restart)?;
         sup.replay = Some(replay);
         sup.wait_ready("replay")?;
-        let learner = sup.spawn("learner", "learner", learner_args)?;
+        let learner = sup.spawn("learner", "learner", learner_first, learner_restart)?;
         sup.learner = Some(learner);
         sup.wait_ready("learner")?;
         for i in 0..sup.opts.actors {
-            let a = sup.spawn(&format!("actor-{i}"), "actor", vec![
-                "run".into(),
-                "--run-dir".into(),
-                run_dir.clone(),
-                "--id".into(),
-                i.to_string(),
-            ])?;
+            let args = vec!["run".into(), "--run-dir".into(), run_dir.clone(), "--id".into(), i.to_string()];
+            let a = sup.spawn(&format!("actor-{i}"), "actor", args.clone(), args)?;
             sup.actors.push(a);
         }
         Ok(sup)
@@ -206,12 +236,12 @@ impl Supervisor {
         &self.dir
     }
 
-    fn spawn(&self, name: &str, bin: &str, args: Vec<String>) -> Result<Proc, LaunchError> {
+    fn spawn(&self, name: &str, bin: &str, args: Vec<String>, restart_args: Vec<String>) -> Result<Proc, LaunchError> {
         let bin = self.bins.join(bin);
         let child = spawn_child(&bin, &args, &self.dir.logs().join(format!("{name}.log")))
             .map_err(|source| LaunchError::Spawn { name: name.into(), source })?;
         tracing::info!("started {name} (pid {})", child.id());
-        Ok(Proc { name: name.into(), args, bin, child, restarts: Vec::new() })
+        Ok(Proc { name: name.into(), restart_args, bin, child, restarts: Vec::new(), down: None, total_restarts: 0 })
     }
 
     fn wait_ready(&mut self, name: &str) -> Result<(), LaunchError> {
@@ -258,52 +288,20 @@ impl Supervisor {
                     break;
                 }
             }
-            // The learner ending by itself means training is complete (or it failed).
-            for name in ["replay", "learner"] {
-                let proc = if name == "replay" { self.replay.as_mut() } else { self.learner.as_mut() };
-                if let Some(proc) = proc {
-                    if let Ok(Some(status)) = proc.child.try_wait() {
-                        if status.success() && name == "learner" {
-                            tracing::info!("learner finished training");
-                        } else {
-                            tracing::error!("{name} exited with {status}: stopping the run (see {})", self.dir.logs().join(format!("{name}.log")).display());
-                            code = 1;
-                        }
-                        if name == "replay" {
-                            self.replay = None;
-                        } else {
-                            self.learner = None;
-                        }
-                    }
-                }
-            }
-            if code != 0 || self.learner.is_none() {
+            // The learner ending by itself with success means training is complete; any other
+            // exit of any process is a crash: it is restarted (within its budget).
+            if let Some(l) = self.learner.as_mut()
+                && let Ok(Some(status)) = l.child.try_wait()
+                && status.success()
+            {
+                tracing::info!("learner finished training");
+                self.learner = None;
                 break;
             }
-            for i in 0..self.actors.len() {
-                if let Ok(Some(status)) = self.actors[i].child.try_wait() {
-                    let log = self.dir.logs().join(format!("{}.log", self.actors[i].name));
-                    let now = Instant::now();
-                    self.actors[i].restarts.retain(|t| now.duration_since(*t) < Duration::from_secs(60));
-                    if self.actors[i].restarts.len() >= 5 {
-                        tracing::error!("{} crashed 5 times within a minute ({status}); not restarting it (see {})", self.actors[i].name, log.display());
-                        code = 1;
-                        break;
-                    }
-                    tracing::warn!("{} exited with {status}: restarting it with the same id", self.actors[i].name);
-                    match spawn_child(&self.actors[i].bin, &self.actors[i].args, &log) {
-                        Ok(child) => {
-                            self.actors[i].child = child;
-                            self.actors[i].restarts.push(now);
-                        }
-                        Err(e) => {
-                            tracing::error!("restarting {}: {e}", self.actors[i].name);
-                            code = 1;
-                        }
-                    }
-                }
-            }
-            if code != 0 {
+            if let Err(e) = self.supervise_all() {
+                tracing::error!("{e}");
+                eprintln!("supervise: {e}");
+                code = 1;
                 break;
             }
             std::thread::sleep(Duration::from_millis(200));
@@ -314,6 +312,55 @@ impl Supervisor {
         eprintln!("run directory: {root}");
         eprintln!("resume with:   deploy/launch.sh --resume {root} --actors {}", self.opts.actors);
         Ok(code)
+    }
+
+    /// Restarts every child that exited; notes the ones that are ready again. An error when a
+    /// child used up its restarts (or cannot be started again).
+    fn supervise_all(&mut self) -> Result<(), String> {
+        let (window, max) = (self.opts.restart_window, self.opts.max_restarts);
+        let stopping = &self.stop;
+        let dir = &self.dir;
+        let procs = self.replay.iter_mut().chain(self.learner.iter_mut()).chain(self.actors.iter_mut());
+        for p in procs {
+            if stopping.load(Ordering::Relaxed) {
+                return Ok(());
+            }
+            let log = dir.logs().join(format!("{}.log", p.name));
+            if let Some((since, why)) = &p.down {
+                // Ready again: its marker names the new process.
+                let marker = std::fs::read_to_string(dir.ready_path(&p.name)).ok().and_then(|s| s.trim().parse::<u32>().ok());
+                if marker == Some(p.child.id()) {
+                    let downtime = since.elapsed().as_secs_f64();
+                    tracing::info!("{} is ready again {downtime:.1} s after its restart (its restart number {})", p.name, p.total_restarts);
+                    record_restart(dir, &p.name, why, p.total_restarts, downtime);
+                    p.down = None;
+                }
+            }
+            let Ok(Some(status)) = p.child.try_wait() else { continue };
+            let now = Instant::now();
+            p.restarts.retain(|t| now.duration_since(*t) < window);
+            if p.restarts.len() >= max {
+                return Err(format!(
+                    "{} exited with {status} after {} restarts within {window:?}: giving up and stopping the run (see its log {})",
+                    p.name,
+                    p.restarts.len(),
+                    log.display()
+                ));
+            }
+            tracing::warn!("{} (pid {}) exited with {status}: restarting it (see {})", p.name, p.child.id(), log.display());
+            dir.clear_ready(&p.name);
+            // What the dead process left in shared memory goes before its successor connects.
+            let _ = replay::transport::cleanup_dead_nodes();
+            let child = spawn_child(&p.bin, &p.restart_args, &log).map_err(|e| format!("restarting {}: {e} (see {})", p.name, log.display()))?;
+            tracing::info!("restarted {} (pid {})", p.name, child.id());
+            p.child = child;
+            p.restarts.push(now);
+            p.total_restarts += 1;
+            if p.down.is_none() {
+                p.down = Some((now, status.to_string()));
+            }
+        }
+        Ok(())
     }
 
     /// Stops every child in order: actors, learner (final checkpoint), replay (snapshot); then removes
@@ -371,19 +418,43 @@ fn stop_all(procs: &mut [Proc], timeout: Duration) {
 /// terminal's Ctrl-C reaches only the supervisor, which stops children in order), and with a
 /// parent-death signal, so children never outlive a supervisor that was killed.
 pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<Child> {
-    let out = OpenOptions::new().create(true).append(true).open(log)?;
+    let out = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", log.display())))?;
     let err = out.try_clone()?;
     let mut cmd = Command::new(bin);
     cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err).process_group(0);
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: prctl and getppid are async-signal-safe; nothing is allocated between fork and exec.
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                 return Err(std::io::Error::last_os_error());
+            }
+            // The supervisor may have died between the fork and the prctl: then no signal would
+            // ever come, so do not start at all.
+            if libc::getppid() != parent {
+                return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
             }
             Ok(())
         });
     }
     cmd.spawn()
+}
+
+/// Appends one restart to `logs/restarts.csv` (time, process, why, its restart count, seconds
+/// until it was ready again).
+fn record_restart(dir: &RunDir, name: &str, why: &str, count: u64, downtime_s: f64) {
+    let path = dir.logs().join("restarts.csv");
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
+    let r = common::metrics::CsvLog::open(&path, &["unix_time", "process", "exit", "restart", "downtime_s"]).and_then(|mut c| {
+        c.row(&[format!("{now:.1}"), name.to_string(), why.replace(',', ";"), count.to_string(), format!("{downtime_s:.2}")])
+    });
+    if let Err(e) = r {
+        tracing::warn!("{}: {e}", path.display());
+    }
 }
 
 fn timestamp_name() -> String {

@@ -8,7 +8,7 @@ use clap::Parser;
 use common::config::ConfigArgs;
 
 #[derive(Parser)]
-#[command(name = "supervise", version, about = "Start replay, learner and N actors; restart crashed actors; stop cleanly on Ctrl-C/SIGTERM")]
+#[command(name = "supervise", version, about = "Start replay, learner and N actors; restart any that crashes; stop cleanly on Ctrl-C/SIGTERM")]
 struct Cli {
     /// Actor processes (default: actors.count of the config).
     #[arg(long)]
@@ -39,6 +39,12 @@ struct Cli {
     /// Seconds each process may take to stop after SIGTERM before it is killed.
     #[arg(long, default_value_t = 120)]
     stop_timeout: u64,
+    /// Restarts allowed per process within --restart-window seconds; one more crash stops the run.
+    #[arg(long, default_value_t = 5)]
+    max_restarts: usize,
+    /// The window of --max-restarts, in seconds.
+    #[arg(long, default_value_t = 300)]
+    restart_window: u64,
     /// Log format: text (default) or json.
     #[arg(long)]
     log_format: Option<common::logging::LogFormat>,
@@ -67,6 +73,8 @@ fn main() -> Result<()> {
         progress: !cli.no_progress,
         ready_timeout: Duration::from_secs(cli.ready_timeout),
         stop_timeout: Duration::from_secs(cli.stop_timeout),
+        max_restarts: cli.max_restarts,
+        restart_window: Duration::from_secs(cli.restart_window),
     };
     let sup = supervisor::Supervisor::start(opts)?;
     let code = sup.run()?;

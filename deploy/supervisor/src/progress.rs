@@ -41,17 +41,28 @@ pub struct Tail {
     offset: u64,
     partial: String,
     header: Option<Vec<String>>,
+    inode: u64,
 }
 
 impl Tail {
     /// Tails `path` from its start.
     pub fn new(path: PathBuf) -> Tail {
-        Tail { path, offset: 0, partial: String::new(), header: None }
+        Tail { path, offset: 0, partial: String::new(), header: None, inode: 0 }
     }
 
     /// New rows, as column-name → value lookups.
     pub fn rows(&mut self) -> Vec<Vec<(String, String)>> {
         let Ok(mut f) = File::open(&self.path) else { return Vec::new() };
+        // A file replaced (a restarted learner rewrites learner.csv without the rows after its
+        // checkpoint) or cut shorter is read again from its start.
+        if let Ok(m) = f.metadata() {
+            use std::os::unix::fs::MetadataExt;
+            if (self.inode != 0 && m.ino() != self.inode) || m.len() < self.offset {
+                (self.offset, self.header) = (0, None);
+                self.partial.clear();
+            }
+            self.inode = m.ino();
+        }
         if f.seek(SeekFrom::Start(self.offset)).is_err() {
             return Vec::new();
         }

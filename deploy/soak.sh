@@ -1,0 +1,179 @@
+#!/usr/bin/env bash
+# Soak test of pointseek's crash recovery (not run in CI): trains with N actors for M minutes and
+# SIGKILLs a random role K times (actor, learner, replay server or the supervisor itself), at
+# seeded random moments. The supervisor restarts what dies; a killed supervisor is resumed with
+# --resume. At the end it stops the run and prints the kills by role, the restarts, the downtime
+# of each restart, the data lost (transitions a replay server had inserted after its last
+# snapshot), and the checks: exit 0, every episode number exactly once, the learner's updates
+# increasing, no iceoryx2 service of the run left.
+#
+#   deploy/soak.sh --minutes M --kills K [--actors N] [--seed S] [--run-dir DIR] [--set key=value]...
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+minutes=20; kills=10; actors=8; seed=1; run_dir=""; sets=()
+usage() { sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'; }
+need() { [ $# -ge 2 ] && [ -n "$2" ] || { echo "soak.sh: $1 needs a value" >&2; exit 2; }; }
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --minutes) need "$@"; minutes=$2; shift 2 ;;
+    --kills) need "$@"; kills=$2; shift 2 ;;
+    --actors) need "$@"; actors=$2; shift 2 ;;
+    --seed) need "$@"; seed=$2; shift 2 ;;
+    --run-dir) need "$@"; run_dir=$2; shift 2 ;;
+    --set) need "$@"; sets+=(--set "$2"); shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "soak.sh: unknown argument '$1'" >&2; usage >&2; exit 2 ;;
+  esac
+done
+for v in minutes kills actors seed; do
+  [[ "${!v}" =~ ^[0-9]+$ ]] || { echo "soak.sh: --$v must be a whole number, not '${!v}'" >&2; exit 2; }
+done
+[ "$minutes" -ge 2 ] || { echo "soak.sh: --minutes must be at least 2" >&2; exit 2; }
+[ "$actors" -ge 1 ] || { echo "soak.sh: --actors must be at least 1" >&2; exit 2; }
+
+deploy/bootstrap.sh >/dev/null
+echo "soak.sh: building release binaries" >&2
+cargo build --release --locked --workspace --bins
+bin=target/release
+[ -n "$run_dir" ] || run_dir="runs/soak-$(date -u +%Y%m%d-%H%M%S)"
+[ ! -e "$run_dir/config.toml" ] || { echo "soak.sh: $run_dir already holds a run" >&2; exit 2; }
+mkdir -p "$run_dir"
+soak_log="$run_dir/soak.log"
+: >"$soak_log"
+say() { echo "[soak $(date -u +%H:%M:%S)] $*" | tee -a "$soak_log" >&2; }
+
+sup_pid=""
+start_supervisor() { # args...
+  "$bin/supervise" --no-progress "$@" >>"$run_dir/supervise.out" 2>&1 &
+  sup_pid=$!
+}
+ready_pid() { cat "$run_dir/ready/$1" 2>/dev/null | tr -d '[:space:]' || true; }
+wait_ready() { # name old_pid timeout_s -> prints seconds waited, fails on timeout
+  local name=$1 old=$2 t0 now
+  t0=$(date +%s.%N)
+  while :; do
+    local p; p=$(ready_pid "$name")
+    if [ -n "$p" ] && [ "$p" != "$old" ] && kill -0 "$p" 2>/dev/null; then break; fi
+    now=$(date +%s.%N)
+    if awk -v a="$t0" -v b="$now" -v t="$3" 'BEGIN{exit !(b-a>t)}'; then return 1; fi
+    sleep 0.2
+  done
+  awk -v a="$t0" -v b="$(date +%s.%N)" 'BEGIN{printf "%.1f", b-a}'
+}
+cleanup() {
+  if [ -n "$sup_pid" ] && kill -0 "$sup_pid" 2>/dev/null; then kill -TERM "$sup_pid"; wait "$sup_pid" || true; fi
+}
+trap cleanup EXIT
+
+# A fresh run; every later start resumes it.
+start_supervisor --actors "$actors" --run-dir "$run_dir" "${sets[@]}"
+say "run directory $run_dir, supervisor pid $sup_pid, $actors actors, $kills kills in $minutes minutes, seed $seed"
+wait_ready learner "" 600 >/dev/null || { say "the learner never became ready (see $run_dir/logs)"; exit 1; }
+t_start=$(date +%s)
+total=$((minutes * 60))
+
+# Seeded kill plan: K moments spread over the run (none in the first or last minute), K roles.
+mapfile -t plan < <(awk -v k="$kills" -v total="$total" -v seed="$seed" -v n="$actors" 'BEGIN {
+  srand(seed); split("actor learner replay supervisor", roles, " ");
+  span = total - 120; if (span < 1) span = 1;
+  for (i = 0; i < k; i++) t[i] = 60 + int(rand() * span);
+  asort(t);
+  for (i = 1; i <= k; i++) { r = roles[1 + int(rand() * 4)]; a = int(rand() * n); printf "%d %s %d\n", t[i], r, a }
+}')
+
+declare -A kills_by_role=()
+lost_total=0
+for entry in "${plan[@]}"; do
+  read -r at role actor <<<"$entry"
+  now=$(( $(date +%s) - t_start ))
+  [ "$at" -gt "$now" ] && sleep $((at - now))
+  kills_by_role[$role]=$(( ${kills_by_role[$role]:-0} + 1 ))
+  case "$role" in
+    actor|learner|replay)
+      name=$role; [ "$role" = actor ] && name="actor-$actor"
+      pid=$(ready_pid "$name")
+      if [ -z "$pid" ] || ! kill -0 "$pid" 2>/dev/null; then say "t=${now}s: $name is not running (still restarting?), kill skipped"; continue; fi
+      before=""
+      if [ "$role" = replay ]; then
+        before=$("$bin/replay" stats --json --run-dir "$run_dir" 2>/dev/null | awk -F'[:,]' '/"inserts_total"/{gsub(/ /,"",$2); print $2}')
+        restores_before=$(grep -c "restored replay snapshot\|starting with an EMPTY table" "$run_dir/logs/replay.log" || true)
+      fi
+      kill -KILL "$pid"
+      say "t=${at}s: kill -9 $name (pid $pid)"
+      if secs=$(wait_ready "$name" "$pid" 600); then say "  $name back (ready) after ${secs}s"; else say "  $name did not come back within 600 s"; fi
+      if [ "$role" = replay ]; then
+        line=$(grep "restored replay snapshot\|starting with an EMPTY table" "$run_dir/logs/replay.log" | sed -n "$((restores_before + 1))p")
+        restored=$(echo "$line" | grep -o 'inserts=[0-9]*' | cut -d= -f2 || true)
+        [ -n "$restored" ] || restored=0
+        lost=$(( ${before:-0} > restored ? ${before:-0} - restored : 0 ))
+        lost_total=$((lost_total + lost))
+        say "  replay had ${before:-?} inserts when killed; its last snapshot held $restored: $lost transitions lost"
+      fi
+      ;;
+    supervisor)
+      children=$(for f in "$run_dir"/ready/*; do cat "$f" 2>/dev/null; done | tr '\n' ' ')
+      kill -KILL "$sup_pid"; wait "$sup_pid" 2>/dev/null || true
+      t0=$(date +%s.%N)
+      say "t=${at}s: kill -9 supervisor (pid $sup_pid); its children: $children"
+      while :; do
+        left=""; for p in $children; do if [ -e "/proc/$p" ] && ! grep -q '^[^)]*) Z' "/proc/$p/stat" 2>/dev/null; then left="$left $p"; fi; done
+        [ -z "$left" ] && break
+        if awk -v a="$t0" -v b="$(date +%s.%N)" 'BEGIN{exit !(b-a>60)}'; then say "  children still alive 60 s later:$left"; break; fi
+        sleep 0.2
+      done
+      say "  every child gone $(awk -v a="$t0" -v b="$(date +%s.%N)" 'BEGIN{printf "%.1f", b-a}') s after the supervisor"
+      old=$(ready_pid learner)
+      start_supervisor --resume "$run_dir" --actors "$actors"
+      if secs=$(wait_ready learner "$old" 600); then
+        down=$(awk -v a="$t0" -v b="$(date +%s.%N)" 'BEGIN{printf "%.1f", b-a}')
+        say "  resumed (supervisor pid $sup_pid): learner ready ${secs}s after the relaunch, ${down}s after the kill"
+        echo "$(date +%s),supervisor,SIGKILL,resume,$down" >>"$run_dir/soak-resumes.csv"
+      else
+        say "  the resumed run did not become ready within 600 s"
+      fi
+      ;;
+  esac
+done
+now=$(( $(date +%s) - t_start ))
+[ "$now" -lt "$total" ] && sleep $((total - now))
+
+say "stopping the run"
+kill -TERM "$sup_pid"
+set +e; wait "$sup_pid"; code=$?; set -e
+sup_pid=""
+
+# ---- report -----------------------------------------------------------------------------------
+fail=0
+check() { if [ "$1" = ok ]; then echo "  PASS  $2"; else echo "  FAIL  $2"; fail=1; fi; }
+echo
+echo "== soak report: $run_dir ($minutes min, $actors actors, seed $seed)"
+echo "kills by role:"
+for r in actor learner replay supervisor; do echo "  $r: ${kills_by_role[$r]:-0}"; done
+echo "restarts (logs/restarts.csv, seconds until ready again):"
+if [ -f "$run_dir/logs/restarts.csv" ]; then
+  awk -F, 'NR>1 { printf "  %-10s exit %-28s downtime %6.1f s\n", $2, $3, $5; n++; s+=$5; if ($5>m) m=$5 }
+           END { printf "  %d restarts, mean downtime %.1f s, max %.1f s\n", n, (n? s/n : 0), m }' "$run_dir/logs/restarts.csv"
+else echo "  none"; fi
+if [ -f "$run_dir/soak-resumes.csv" ]; then
+  awk -F, '{ printf "  supervisor resumed, downtime %6.1f s (kill to learner ready)\n", $5 }' "$run_dir/soak-resumes.csv"
+fi
+echo "data lost (transitions inserted after the last snapshot of a killed replay server): $lost_total"
+echo "checks:"
+check "$([ "$code" = 0 ] && echo ok)" "the final supervisor exited 0 (got $code)"
+eps="$run_dir/metrics/episodes.csv"
+n=$(awk 'NR>1' "$eps" | wc -l)
+dups=$(awk -F, 'NR>1 { c[$1]++ } END { d=0; for (k in c) if (c[k]>1) d++; print d }' "$eps")
+exact=$(awk -F, 'NR>1 { if ($1 != NR-2) bad++ } END { print bad+0 }' "$eps")
+check "$([ "$n" -gt 0 ] && [ "$dups" = 0 ] && [ "$exact" = 0 ] && echo ok)" "episodes.csv: $n rows, episode numbers 0..$((n - 1)) exactly once in order ($dups duplicated, $exact out of place)"
+own=$(awk -F, 'NR>1 { if ($3 != next_[$2]+0) bad++; next_[$2] = $3 + 1 } END { print bad+0 }' "$eps")
+check "$([ "$own" = 0 ] && echo ok)" "each actor's own episodes continue across its restarts ($own out of order)"
+mono=$(awk -F, 'NR>1 { if (NR>2 && $1 <= prev) bad++; prev=$1 } END { print bad+0 }' "$run_dir/metrics/learner.csv")
+rows=$(awk 'NR>1' "$run_dir/metrics/learner.csv" | wc -l)
+check "$([ "$mono" = 0 ] && [ "$rows" -gt 0 ] && echo ok)" "learner.csv: update column increasing over $rows rows ($mono violations)"
+prefix=$(awk -F'"' '/^service_prefix/ {print $2}' "$run_dir/config.toml")-$(basename "$run_dir" | tr -c 'A-Za-z0-9_\n-' '_')
+shm=$(grep -l -- "$prefix" /dev/shm/* 2>/dev/null | wc -l || true)
+check "$([ "$shm" = 0 ] && echo ok)" "no shared memory of the run's iceoryx2 services left in /dev/shm ($shm files name $prefix)"
+strays=$(pgrep -f -- "--run-dir $run_dir" | wc -l || true)
+check "$([ "$strays" = 0 ] && echo ok)" "no process of the run left ($strays)"
+exit $fail
