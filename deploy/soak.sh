@@ -66,6 +66,9 @@ cleanup() {
 }
 trap cleanup EXIT
 
+# What is in shared memory before the run (to find what it leaves).
+shm_before=$(ls /dev/shm 2>/dev/null | sort)
+
 # A fresh run; every later start resumes it.
 start_supervisor --actors "$actors" --run-dir "$run_dir" "${sets[@]}"
 say "run directory $run_dir, supervisor pid $sup_pid, $actors actors, $kills kills in $minutes minutes, seed $seed"
@@ -172,8 +175,11 @@ mono=$(awk -F, 'NR>1 { if (NR>2 && $1 <= prev) bad++; prev=$1 } END { print bad+
 rows=$(awk 'NR>1' "$run_dir/metrics/learner.csv" | wc -l)
 check "$([ "$mono" = 0 ] && [ "$rows" -gt 0 ] && echo ok)" "learner.csv: update column increasing over $rows rows ($mono violations)"
 prefix=$(awk -F'"' '/^service_prefix/ {print $2}' "$run_dir/config.toml")-$(basename "$run_dir" | tr -c 'A-Za-z0-9_\n-' '_')
-shm=$(grep -l -- "$prefix" /dev/shm/* 2>/dev/null | wc -l || true)
-check "$([ "$shm" = 0 ] && echo ok)" "no shared memory of the run's iceoryx2 services left in /dev/shm ($shm files name $prefix)"
+# iceoryx2 names its /dev/shm segments by hash; its service descriptions (under /tmp/iceoryx2) carry
+# the names.
+services=$(grep -rl -- "$prefix" /tmp/iceoryx2/services 2>/dev/null | wc -l || true)
+shm_new=$(comm -13 <(echo "$shm_before") <(ls /dev/shm 2>/dev/null | sort) | grep -v 'global_mgmt$' | wc -l || true)
+check "$([ "$services" = 0 ] && [ "$shm_new" = 0 ] && echo ok)" "nothing of the run left in shared memory ($services iceoryx2 services named $prefix*, $shm_new new /dev/shm entries)"
 strays=$(pgrep -f -- "--run-dir $run_dir" | wc -l || true)
 check "$([ "$strays" = 0 ] && echo ok)" "no process of the run left ($strays)"
 exit $fail

@@ -55,6 +55,31 @@ impl CsvLog {
     }
 }
 
+/// Drops the rows of the CSV file at `path` whose first column (`update`) is above `updates`;
+/// returns how many. The file is rewritten atomically; a missing file is fine.
+pub fn drop_rows_after(path: &Path, updates: u64) -> std::io::Result<usize> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e),
+    };
+    let mut kept = String::with_capacity(text.len());
+    let mut dropped = 0;
+    for (i, line) in text.split_inclusive('\n').enumerate() {
+        // A row cut short by a crash (no newline) is dropped too.
+        let later = line.split(',').next().and_then(|u| u.parse::<u64>().ok()).is_some_and(|u| u > updates);
+        if i > 0 && (later || !line.ends_with('\n')) {
+            dropped += 1;
+        } else {
+            kept.push_str(line);
+        }
+    }
+    if dropped > 0 {
+        crate::run::write_atomic(path, kept.as_bytes())?;
+    }
+    Ok(dropped)
+}
+
 /// Writes TensorBoard scalar events to `dir/events.out.tfevents.<time>.<host>.<tag>`.
 #[derive(Debug)]
 pub struct EventWriter {
@@ -259,6 +284,41 @@ fn parse(mut d: &[u8]) -> Option<Vec<(u32, Wire<'_>)>> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn rows_after_a_restored_checkpoint_are_dropped() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("learner.csv");
+        std::fs::write(&p, "update,loss\n50,1\n100,0.9\n150,0.8\n200,0.7\n25").unwrap();
+        // The torn last row and the rows after update 100 go; the header and earlier rows stay.
+        assert_eq!(drop_rows_after(&p, 100).unwrap(), 3);
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "update,loss\n50,1\n100,0.9\n");
+        assert_eq!(drop_rows_after(&p, 100).unwrap(), 0);
+        assert_eq!(drop_rows_after(&d.path().join("missing.csv"), 0).unwrap(), 0);
+        // A resumed session's rows then continue the column.
+        let mut log = CsvLog::open(&p, &["update", "loss"]).unwrap();
+        log.row(&["110".into(), "0.85".into()]).unwrap();
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "update,loss\n50,1\n100,0.9\n110,0.85\n");
+    }
+
+    #[test]
+    fn session_start_is_a_session_log_event() {
+        let d = tempfile::tempdir().unwrap();
+        let mut w = EventWriter::create(d.path(), "t").unwrap();
+        w.session_start(1234).unwrap();
+        w.flush().unwrap();
+        let f = std::fs::read_dir(d.path()).unwrap().next().unwrap().unwrap().path();
+        let bytes = std::fs::read(f).unwrap();
+        // The second record: length, masked CRC of the length, the event, its masked CRC.
+        let first = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize + 16;
+        let len = u64::from_le_bytes(bytes[first..first + 8].try_into().unwrap()) as usize;
+        let ev = &bytes[first + 12..first + 12 + len];
+        assert_eq!(u32::from_le_bytes(bytes[first + 12 + len..first + 16 + len].try_into().unwrap()), masked_crc(ev));
+        // wall_time (field 1, fixed64), step 1234 (field 2, varint), session_log (field 7) {status: START}.
+        assert_eq!(ev[0], 0x09);
+        assert_eq!(&ev[9..12], &[0x10, 0xd2, 0x09]);
+        assert_eq!(&ev[12..], &[0x3a, 0x02, 0x08, 0x01]);
+    }
     use super::*;
 
     #[test]

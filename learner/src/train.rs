@@ -340,7 +340,7 @@ pub fn run<T: Transport>(
     let csv_path = dir.metrics().join("learner.csv");
     // Rows written after the checkpoint this session starts from describe updates that are redone
     // now: they are dropped so that the `update` column stays increasing.
-    match drop_rows_after(&csv_path, learner.counters.updates) {
+    match common::metrics::drop_rows_after(&csv_path, learner.counters.updates) {
         Ok(0) => {}
         Ok(n) => tracing::warn!("dropped {n} row(s) of {} written after update {} (lost with the previous learner)", csv_path.display(), learner.counters.updates),
         Err(e) => return Err(TrainError::Io(format!("{}: {e}", csv_path.display()))),
@@ -538,31 +538,6 @@ fn continue_published_versions(dir: &RunDir, learner: &mut Learner) {
         Some(_) => {}
         None => tracing::warn!("{}: unreadable, ignored ({text:?})", path.display()),
     }
-}
-
-/// Drops the rows of the CSV file at `path` whose first column (`update`) is above `updates`;
-/// returns how many. The file is rewritten atomically; a missing file is fine.
-pub fn drop_rows_after(path: &Path, updates: u64) -> std::io::Result<usize> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
-        Err(e) => return Err(e),
-    };
-    let mut kept = String::with_capacity(text.len());
-    let mut dropped = 0;
-    for (i, line) in text.split_inclusive('\n').enumerate() {
-        // A row cut short by a crash (no newline) is dropped too.
-        let later = line.split(',').next().and_then(|u| u.parse::<u64>().ok()).is_some_and(|u| u > updates);
-        if i > 0 && (later || !line.ends_with('\n')) {
-            dropped += 1;
-        } else {
-            kept.push_str(line);
-        }
-    }
-    if dropped > 0 {
-        common::run::write_atomic(path, kept.as_bytes())?;
-    }
-    Ok(dropped)
 }
 
 /// A replay outage seen by the learner: retries with an exponential backoff (0.1 s doubling to

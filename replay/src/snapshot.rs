@@ -93,6 +93,10 @@ struct State {
     insert_blocked_s: f64,
     sample_blocked_s: f64,
     sample_timeouts: u64,
+    /// Each actor stream's (actor, incarnation, next sequence number): after a restore, what an
+    /// actor sent after the snapshot shows as the gap it is (`missing`), not as everything before.
+    #[serde(default)]
+    streams: Vec<(u32, u64, u64)>,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SnapshotError + '_ {
@@ -169,6 +173,11 @@ pub fn encode(core: &Core, cfg: &Config, path: &Path) -> Result<Vec<u8>, Snapsho
         insert_blocked_s: core.insert_blocked_s,
         sample_blocked_s: core.sample_blocked_s,
         sample_timeouts: core.sample_timeouts,
+        streams: {
+            let mut v: Vec<(u32, u64, u64)> = t.streams.iter().map(|(&a, s)| (a, s.incarnation, s.next_seq)).collect();
+            v.sort_unstable();
+            v
+        },
     };
     let meta: HashMap<String, String> = [
         ("format".to_string(), FORMAT.to_string()),
@@ -317,7 +326,12 @@ pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<Core, SnapshotE
     table.obs.free = (0..npts as u32).rev().filter(|&s| table.obs.refs[s as usize] == 0).collect();
     table.counters = state.counters;
     table.known_version = state.known_version;
-    table.streams = HashMap::new();
+    // The observation windows are not kept: a client resends its observations to a new server.
+    table.streams = state
+        .streams
+        .iter()
+        .map(|&(a, incarnation, next_seq)| (a, crate::table::Stream { incarnation, next_seq, window: Default::default() }))
+        .collect();
     if table.size != state.size {
         return Err(corrupt(path, format!("{} items present, state says {}", table.size, state.size)));
     }

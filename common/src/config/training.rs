@@ -203,7 +203,10 @@ pub struct LearnerConfig {
     pub device: Device,
     /// Updates between weight broadcasts to the actors.
     pub publish_every: u64,
-    /// Minutes between checkpoints (one is also written at shutdown).
+    /// Minutes between checkpoints (one is also written at shutdown). A learner that crashes is
+    /// restarted from its newest checkpoint, so this bounds the updates a crash costs. cpu: 2
+    /// (a cpu-preset checkpoint takes ~20 ms); paper: 10 (online, target and Adam's two moments
+    /// are ~2.6 GB, seconds to write).
     pub checkpoint_minutes: f64,
     /// Checkpoints kept; older ones are deleted.
     pub keep_checkpoints: usize,
@@ -218,7 +221,7 @@ impl LearnerConfig {
         LearnerConfig {
             device: Device::Auto,
             publish_every: if paper { 100 } else { 20 },
-            checkpoint_minutes: if paper { 30.0 } else { 5.0 },
+            checkpoint_minutes: if paper { 10.0 } else { 2.0 },
             keep_checkpoints: 3,
             log_every: if paper { 500 } else { 50 },
             torch_threads: if paper { 0 } else { 1 },

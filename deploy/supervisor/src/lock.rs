@@ -25,7 +25,9 @@ pub enum LockError {
         source: std::io::Error,
     },
     /// Another supervisor is running on this directory.
-    #[error("run directory {dir} is in use by the supervisor with pid {pid} (lock {lock}); stop it first (kill -TERM {pid}) or pick another run directory")]
+    #[error(
+        "run directory {dir} is in use by the supervisor with pid {pid} (lock {lock}); stop it first (kill -TERM {pid}) or pick another run directory"
+    )]
     InUse {
         /// The run directory.
         dir: PathBuf,
@@ -35,7 +37,9 @@ pub enum LockError {
         lock: PathBuf,
     },
     /// The supervisor that held the lock is gone, but processes it started still hold it.
-    #[error("run directory {dir} is still locked (lock {lock}) by processes of the supervisor with pid {pid}, which has exited; they did not stop within {waited:?}")]
+    #[error(
+        "run directory {dir} is still locked (lock {lock}) by processes of the supervisor with pid {pid}, which has exited; they did not stop within {waited:?}"
+    )]
     Orphans {
         /// The run directory.
         dir: PathBuf,
@@ -57,7 +61,9 @@ pub struct RunLock {
 
 fn pid_alive(pid: u32) -> bool {
     // SAFETY: signal 0 only checks that the process exists.
-    pid != 0 && (unsafe { libc::kill(pid as libc::pid_t, 0) } == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
+    pid != 0
+        && (unsafe { libc::kill(pid as libc::pid_t, 0) } == 0
+            || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
 }
 
 impl RunLock {
@@ -76,32 +82,59 @@ impl RunLock {
         };
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let path = Self::path(dir);
-        let mut file = OpenOptions::new().create(true).truncate(false).read(true).write(true).open(&path).map_err(io(&path))?;
+        let mut file = OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .read(true)
+            .write(true)
+            .open(&path)
+            .map_err(io(&path))?;
         let start = Instant::now();
         let mut said = false;
         loop {
             match file.try_lock() {
                 Ok(()) => break,
                 Err(std::fs::TryLockError::WouldBlock) => {}
-                Err(std::fs::TryLockError::Error(e)) => return Err(LockError::Io { path, source: e }),
+                Err(std::fs::TryLockError::Error(e)) => {
+                    return Err(LockError::Io { path, source: e });
+                }
             }
             let mut text = String::new();
-            let _ = file.seek(SeekFrom::Start(0)).and_then(|_| file.read_to_string(&mut text));
+            let _ = file
+                .seek(SeekFrom::Start(0))
+                .and_then(|_| file.read_to_string(&mut text));
             let pid = text.trim().parse::<u32>().unwrap_or(0);
             if pid_alive(pid) && pid != std::process::id() {
-                return Err(LockError::InUse { dir: dir.to_path_buf(), pid, lock: path });
+                return Err(LockError::InUse {
+                    dir: dir.to_path_buf(),
+                    pid,
+                    lock: path,
+                });
             }
             if start.elapsed() >= orphans {
-                return Err(LockError::Orphans { dir: dir.to_path_buf(), pid, lock: path, waited: orphans });
+                return Err(LockError::Orphans {
+                    dir: dir.to_path_buf(),
+                    pid,
+                    lock: path,
+                    waited: orphans,
+                });
             }
             if !said {
-                tracing::warn!("the previous supervisor (pid {pid}) of {} is gone; waiting for its processes to stop", dir.display());
-                eprintln!("supervise: the previous supervisor (pid {pid}) is gone; waiting up to {orphans:?} for its processes to stop");
+                tracing::warn!(
+                    "the previous supervisor (pid {pid}) of {} is gone; waiting for its processes to stop",
+                    dir.display()
+                );
+                eprintln!(
+                    "supervise: the previous supervisor (pid {pid}) is gone; waiting up to {orphans:?} for its processes to stop"
+                );
                 said = true;
             }
             std::thread::sleep(Duration::from_millis(200));
         }
-        let w = file.set_len(0).and_then(|_| file.seek(SeekFrom::Start(0))).and_then(|_| writeln!(file, "{}", std::process::id()));
+        let w = file
+            .set_len(0)
+            .and_then(|_| file.seek(SeekFrom::Start(0)))
+            .and_then(|_| writeln!(file, "{}", std::process::id()));
         w.map_err(io(&path))?;
         // Inherited by the children: the directory stays locked while any of them lives.
         // SAFETY: fcntl on a descriptor this File owns.
