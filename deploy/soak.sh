@@ -80,10 +80,8 @@ total=$((minutes * 60))
 mapfile -t plan < <(awk -v k="$kills" -v total="$total" -v seed="$seed" -v n="$actors" 'BEGIN {
   srand(seed); split("actor learner replay supervisor", roles, " ");
   span = total - 120; if (span < 1) span = 1;
-  for (i = 0; i < k; i++) t[i] = 60 + int(rand() * span);
-  asort(t);
-  for (i = 1; i <= k; i++) { r = roles[1 + int(rand() * 4)]; a = int(rand() * n); printf "%d %s %d\n", t[i], r, a }
-}')
+  for (i = 1; i <= k; i++) printf "%d %s %d\n", 60 + int(rand() * span), roles[1 + int(rand() * 4)], int(rand() * n)
+}' | sort -n)
 
 declare -A kills_by_role=()
 lost_total=0

@@ -106,7 +106,7 @@ impl SnapshotStore {
                 e.path().is_dir().then(|| (n, e.path()))
             })
             .collect();
-        v.sort_by(|a, b| b.0.cmp(&a.0));
+        v.sort_by_key(|e| std::cmp::Reverse(e.0));
         v.into_iter().map(|(_, p)| p).collect()
     }
 

@@ -161,6 +161,9 @@ impl Queue {
     }
 }
 
+/// The newest acknowledgement table: (messages so far, the message, the end that published it).
+type Newest = (u64, Option<Arc<Vec<u8>>>, u128);
+
 #[derive(Debug, Default)]
 struct InProcInner {
     depth: usize,
@@ -169,7 +172,7 @@ struct InProcInner {
     responses: Queue,
     priorities: Queue,
     weights: Mutex<(u64, Option<Arc<Vec<u8>>>)>,
-    acks: Mutex<(u64, Option<Arc<Vec<u8>>>, u128)>,
+    acks: Mutex<Newest>,
     ends: std::sync::atomic::AtomicU64,
 }
 
