@@ -178,6 +178,6 @@ prefix=$(awk -F'"' '/^service_prefix/ {print $2}' "$run_dir/config.toml")-$(base
 services=$(grep -rl -- "$prefix" /tmp/iceoryx2/services 2>/dev/null | wc -l || true)
 shm_new=$(comm -13 <(echo "$shm_before") <(ls /dev/shm 2>/dev/null | sort) | grep -v 'global_mgmt$' | wc -l || true)
 check "$([ "$services" = 0 ] && [ "$shm_new" = 0 ] && echo ok)" "nothing of the run left in shared memory ($services iceoryx2 services named $prefix*, $shm_new new /dev/shm entries)"
-strays=$(pgrep -f -- "--run-dir $run_dir" | wc -l || true)
+strays=$(pgrep -f -- "(replay serve|learner train|actor run|supervise).*(--run-dir|--resume) $run_dir" | wc -l || true)
 check "$([ "$strays" = 0 ] && echo ok)" "no process of the run left ($strays)"
 exit $fail
