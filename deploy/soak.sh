@@ -176,8 +176,12 @@ prefix=$(awk -F'"' '/^service_prefix/ {print $2}' "$run_dir/config.toml")-$(base
 # iceoryx2 names its /dev/shm segments by hash; its service descriptions (under /tmp/iceoryx2) carry
 # the names.
 services=$(grep -rl -- "$prefix" /tmp/iceoryx2/services 2>/dev/null | wc -l || true)
-shm_new=$(comm -13 <(echo "$shm_before") <(ls /dev/shm 2>/dev/null | sort) | grep -v 'global_mgmt$' | wc -l || true)
-check "$([ "$services" = 0 ] && [ "$shm_new" = 0 ] && echo ok)" "nothing of the run left in shared memory ($services iceoryx2 services named $prefix*, $shm_new new /dev/shm entries)"
+# New /dev/shm entries that no live process maps are leftovers (other runs on the machine map theirs).
+shm_new=0
+for f in $(comm -13 <(echo "$shm_before") <(ls /dev/shm 2>/dev/null | sort) | grep -v 'global_mgmt$'); do
+  grep -qs -- "/dev/shm/$f" /proc/[0-9]*/maps || shm_new=$((shm_new + 1))
+done
+check "$([ "$services" = 0 ] && [ "$shm_new" = 0 ] && echo ok)" "nothing of the run left in shared memory ($services iceoryx2 services named $prefix*, $shm_new new /dev/shm entries mapped by no process)"
 strays=$(pgrep -f -- "(replay serve|learner train|actor run|supervise).*(--run-dir|--resume) $run_dir" | wc -l || true)
 check "$([ "$strays" = 0 ] && echo ok)" "no process of the run left ($strays)"
 exit $fail
