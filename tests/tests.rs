@@ -11,3 +11,4 @@ mod sim;
 mod supervised;
 mod torch;
 mod train;
+mod faults;
