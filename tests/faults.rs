@@ -602,6 +602,7 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
         fingerprint: Default::default(),
         state: serde_json::json!({ "updates": updates }),
         replay_snapshot: None,
+        attachments: Vec::new(),
     };
     let good = ckpts.save(&ckpt(10, 1000)).unwrap();
     let err = ckpts.save(&ckpt(20, 1 << 20)).unwrap_err().to_string();

@@ -168,15 +168,7 @@ impl Figure for LearningCurves {
                 .label(r.label.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], c.stroke_width(3)));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .label_font((FONT, 18))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
-        Ok(())
+        legend_box(&mut chart, SeriesLabelPosition::LowerRight, 18)
     }
 }
 
@@ -245,15 +237,7 @@ impl Figure for PerStep<'_> {
                 .label(format!("{name}: mean {:.1} (95% CI {:.1}–{:.1}); dashed: best/worst", s.mean_return, s.ci95_low, s.ci95_high))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], c.stroke_width(3)));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font((FONT, 18))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
-        Ok(())
+        legend_box(&mut chart, SeriesLabelPosition::UpperLeft, 18)
     }
 }
 
@@ -307,14 +291,12 @@ fn point_legend<'a, DB: DrawingBackend + 'a>(chart: &mut SceneChart<'a, DB>, ite
             .label(label)
             .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()
-        .map_err(err)
+    legend_box(chart, SeriesLabelPosition::UpperRight, 14)
+}
+
+/// Draws the legend of `chart`'s labelled series in a framed box at `position`.
+fn legend_box<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>(chart: &mut ChartContext<'a, DB, CT>, position: SeriesLabelPosition, size: u32) -> Result<(), String> {
+    chart.configure_series_labels().position(position).label_font((FONT, size)).background_style(WHITE.mix(0.85)).border_style(BLACK).draw().map_err(err)
 }
 
 /// Fig. 4: the trained agent's trajectory at four moments of one episode: the cloud so far

@@ -170,6 +170,23 @@ pub struct ActorTotals {
     pub transitions: u64,
 }
 
+/// The directories `<prefix><number>` in `dir` (e.g. `ckpt-000000001200`), newest (largest number)
+/// first; anything else, including temporary directories of a write in progress, is ignored.
+pub fn numbered_dirs(dir: &Path, prefix: &str) -> Vec<PathBuf> {
+    let mut v: Vec<(u64, PathBuf)> = fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let n = name.strip_prefix(prefix)?.parse::<u64>().ok()?;
+            e.path().is_dir().then(|| (n, e.path()))
+        })
+        .collect();
+    v.sort_by_key(|e| std::cmp::Reverse(e.0));
+    v.into_iter().map(|(_, p)| p).collect()
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so readers
 /// see the old or the new contents, never a mix.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {

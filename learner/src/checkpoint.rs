@@ -160,18 +160,7 @@ impl CheckpointStore {
 
     /// Checkpoint directories, newest first.
     pub fn list(&self) -> Vec<PathBuf> {
-        let mut v: Vec<(u64, PathBuf)> = fs::read_dir(&self.dir)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter_map(|e| {
-                let name = e.file_name().into_string().ok()?;
-                let n = name.strip_prefix("ckpt-")?.parse::<u64>().ok()?;
-                e.path().is_dir().then(|| (n, e.path()))
-            })
-            .collect();
-        v.sort_by(|a, b| b.0.cmp(&a.0));
-        v.into_iter().map(|(_, p)| p).collect()
+        common::run::numbered_dirs(&self.dir, "ckpt-")
     }
 
     /// Writes `ckpt` atomically and prunes old checkpoints; returns its directory.

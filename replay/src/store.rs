@@ -96,18 +96,7 @@ impl SnapshotStore {
 
     /// Snapshot directories, newest first.
     pub fn list(&self) -> Vec<PathBuf> {
-        let mut v: Vec<(u64, PathBuf)> = fs::read_dir(&self.dir)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter_map(|e| {
-                let name = e.file_name().into_string().ok()?;
-                let n = name.strip_prefix("snap-")?.parse::<u64>().ok()?;
-                e.path().is_dir().then(|| (n, e.path()))
-            })
-            .collect();
-        v.sort_by_key(|e| std::cmp::Reverse(e.0));
-        v.into_iter().map(|(_, p)| p).collect()
+        common::run::numbered_dirs(&self.dir, "snap-")
     }
 
     fn next_sequence(&self) -> u64 {
