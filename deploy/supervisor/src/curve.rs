@@ -1,7 +1,7 @@
 //! Learning curves of a run: the mean return per episode from `metrics/episodes.csv`, smoothed as
 //! in the paper's Fig. 3 (`C̄_{τ+1} = 0.99·C̄_τ + 0.01·C_τ`) and as a trailing 100-episode mean,
-//! drawn against the random and greedy baselines as an SVG (text is drawn by the SVG viewer, so
-//! no font is needed).
+//! drawn against the random and greedy baselines as an SVG. Text is laid out with the repository's
+//! embedded DejaVu Sans (`assets/`), as in `report`'s figures.
 
 use std::path::Path;
 
@@ -74,6 +74,11 @@ pub struct Baseline {
 
 /// Draws the learning curve with `baselines` into `out` (SVG).
 pub fn plot(episodes: &[Episode], baselines: &[Baseline], title: &str, out: &Path) -> Result<(), String> {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
+        let _ = plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, FONT);
+    });
     let returns: Vec<f64> = episodes.iter().map(|e| e.ret).collect();
     let smooth = ema(&returns, 0.99);
     let window = trailing_mean(&returns, 100);
