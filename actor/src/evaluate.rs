@@ -22,7 +22,7 @@
 //!   Pitman–Morgan test for paired variances (the paper claims RL has lower variance than greedy).
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader, Write as _};
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
@@ -772,6 +772,5 @@ pub fn evaluate(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Plan, 
     let t0 = Instant::now();
     let results = run_parallel(exe, source, cfg, plan, processes, done)?;
     let eval = summarise(source, cfg, plan, &results, processes.max(1).min(plan.trials as usize), t0.elapsed().as_secs_f64());
-    let _ = std::io::stderr().flush();
     Ok((eval, results))
 }

@@ -248,13 +248,13 @@ impl<T: Transport> RolloutActor<T> {
                 steps_since_poll = 0;
             }
             let eps = if self.have_weights { self.epsilon } else { 1.0 };
-            let mut ranking: Vec<usize> = (0..Action::COUNT).collect();
-            if rng.random::<f32>() < eps {
-                ranking.shuffle(&mut rng);
+            let ranking = if rng.random::<f32>() < eps {
+                let mut r: Vec<usize> = (0..Action::COUNT).collect();
+                r.shuffle(&mut rng);
+                r
             } else {
-                let q = self.q_values(&obs)?;
-                ranking.sort_by(|&a, &b| q[b].total_cmp(&q[a]));
-            }
+                crate::policy::QPolicy::ranking(&self.q_values(&obs)?)
+            };
             let mut chosen = None;
             for a in ranking {
                 let action = Action::from_index(a).expect("index < 6");

@@ -40,13 +40,7 @@ pub fn read_episodes(path: &Path) -> std::io::Result<Vec<Episode>> {
 
 /// The paper's exponential smoothing with factor `alpha` (0.99), started at the first return.
 pub fn ema(returns: &[f64], alpha: f64) -> Vec<f64> {
-    let mut out = Vec::with_capacity(returns.len());
-    let mut c = returns.first().copied().unwrap_or(0.0);
-    for &r in returns {
-        c = alpha * c + (1.0 - alpha) * r;
-        out.push(c);
-    }
-    out
+    common::stats::smooth(returns, alpha)
 }
 
 /// Trailing mean over `window` episodes.
