@@ -332,7 +332,14 @@ fn read_file(file: &Path, task: Task, out: &mut Split) -> Result<(), DataError> 
         file: file.to_path_buf(),
         message,
     };
-    let f = hdf5::File::open(file).map_err(h5("opening it as HDF5"))?;
+    // Read-only and unlocked: the datasets are inputs nobody writes while we read, and HDF5's own
+    // open(2) lacks O_CLOEXEC, so a writer's descriptor (and its flock) lives on in any child a
+    // process forked while the file was open (seen in the test binary, whose other tests spawn
+    // processes): a locking reader would then fail with EAGAIN long after the writer closed it.
+    let f = hdf5::File::with_options()
+        .with_fapl(|p| p.file_locking(false))
+        .open(file)
+        .map_err(h5("opening it as HDF5"))?;
     let need = |name: &str, expected: &str| {
         if f.link_exists(name) {
             f.dataset(name)
