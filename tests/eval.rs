@@ -25,7 +25,19 @@ fn fixture(name: &str, episodes: usize, sets: &[&str]) -> (tempfile::TempDir, Pa
     let mut csv = CsvLog::open(&dir.metrics().join("episodes.csv"), actor::rollout::EPISODE_COLUMNS).unwrap();
     for e in 0..episodes {
         let r = 10.0 + e as f64 * 0.5;
-        let row = [e.to_string(), "0".into(), e.to_string(), format!("{r}"), "20".into(), "0".into(), "1".into(), "1".into(), "3".into(), "0.1".into(), "0".into()];
+        let row = [
+            e.to_string(),
+            "0".into(),
+            e.to_string(),
+            format!("{r}"),
+            "20".into(),
+            "0".into(),
+            "1".into(),
+            "1".into(),
+            "3".into(),
+            "0.1".into(),
+            "0".into(),
+        ];
         csv.row(&row).unwrap();
     }
     (tmp, run, cfg)
@@ -82,25 +94,38 @@ fn results_depend_on_the_seed_only_not_on_processes() {
     let ckpt = checkpoint_dir(&run);
     let d1 = tmp.path().join("p1");
     let d2 = tmp.path().join("p2");
-    let a = evaluate_json(&["--trials", "5", "--seed", "9", "--processes", "1", "--json", "--checkpoint"], &[&ckpt, Path::new("--out"), &d1]).unwrap();
-    let b = evaluate_json(&["--trials", "5", "--seed", "9", "--processes", "2", "--json", "--checkpoint"], &[&ckpt, Path::new("--out"), &d2]).unwrap();
+    let a = evaluate_json(
+        &["--trials", "5", "--seed", "9", "--processes", "1", "--json", "--checkpoint"],
+        &[&ckpt, Path::new("--out"), &d1],
+    )
+    .unwrap();
+    let b = evaluate_json(
+        &["--trials", "5", "--seed", "9", "--processes", "2", "--json", "--checkpoint"],
+        &[&ckpt, Path::new("--out"), &d2],
+    )
+    .unwrap();
     assert_eq!(a["policies"], b["policies"], "per-policy results differ between 1 and 2 processes");
     assert_eq!(a["paired"], b["paired"]);
     assert_eq!(a["diagnostics"], b["diagnostics"]);
-    assert_eq!(std::fs::read_to_string(d1.join("trials.csv")).unwrap(), std::fs::read_to_string(d2.join("trials.csv")).unwrap());
+    assert_eq!(
+        std::fs::read_to_string(d1.join("trials.csv")).unwrap(),
+        std::fs::read_to_string(d2.join("trials.csv")).unwrap()
+    );
     for key in ["trials", "seed", "checkpoint"] {
         assert!(!a[key].is_null(), "{key} missing");
     }
     assert_eq!(a["trials"], 5);
     for p in ["rl", "greedy", "random"] {
         let s = &a["policies"][p];
-        for k in ["mean_return", "std_return", "ci95_low", "ci95_high", "best_return", "worst_return", "mean_coverage"] {
+        for k in ["mean_return", "std_return", "ci95_low", "ci95_high", "best_return", "worst_return", "mean_coverage"]
+        {
             assert!(s[k].is_number(), "policies.{p}.{k}: {}", s[k]);
         }
         for k in ["per_step_mean", "per_step_ci95_low", "per_step_ci95_high", "per_step_best", "per_step_worst"] {
             assert_eq!(s[k].as_array().unwrap().len(), 20, "policies.{p}.{k}");
         }
-        let (lo, m, hi) = (s["ci95_low"].as_f64().unwrap(), s["mean_return"].as_f64().unwrap(), s["ci95_high"].as_f64().unwrap());
+        let (lo, m, hi) =
+            (s["ci95_low"].as_f64().unwrap(), s["mean_return"].as_f64().unwrap(), s["ci95_high"].as_f64().unwrap());
         assert!(lo <= m && m <= hi);
         // The last per-step mean is the mean return.
         let last = s["per_step_mean"].as_array().unwrap().last().unwrap().as_f64().unwrap();
@@ -119,7 +144,8 @@ fn results_depend_on_the_seed_only_not_on_processes() {
     assert_eq!(lines.next().unwrap().split(',').count(), 8 + 20);
     assert_eq!(lines.count(), 15);
     // Another seed gives other trials.
-    let c = evaluate_json(&["--trials", "5", "--seed", "10", "--processes", "1", "--json", "--checkpoint"], &[&ckpt]).unwrap();
+    let c = evaluate_json(&["--trials", "5", "--seed", "10", "--processes", "1", "--json", "--checkpoint"], &[&ckpt])
+        .unwrap();
     assert_ne!(a["policies"]["random"]["returns"], c["policies"]["random"]["returns"]);
 }
 
@@ -133,7 +159,9 @@ fn bad_checkpoints_are_refused_by_name() {
     for e in std::fs::read_dir(&good).unwrap().flatten() {
         std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
     }
-    let ok = evaluate_json(&["--trials", "2", "--processes", "1", "--policies", "rl", "--json", "--checkpoint"], &[&copy]).unwrap();
+    let ok =
+        evaluate_json(&["--trials", "2", "--processes", "1", "--policies", "rl", "--json", "--checkpoint"], &[&copy])
+            .unwrap();
     assert_eq!(ok["network"], cfg.network.name.to_string());
     // Missing.
     let e = evaluate_json(&["--trials", "2", "--checkpoint"], &[&tmp.path().join("nope")]).unwrap_err();
@@ -153,7 +181,12 @@ fn bad_checkpoints_are_refused_by_name() {
     assert!(e.contains("corrupt-ckpt") && e.contains("online.safetensors") && e.contains("checksum"), "{e}");
     // Built for another network: the tensors of 16 features under a config that says 8 (with a
     // valid manifest and CRCs) are refused, naming the field that differs.
-    let other = Config::resolve(Preset::Cpu, None, &crate::train::TINY.iter().map(|s| s.to_string()).chain(["network.features=8".to_string()]).collect::<Vec<_>>()).unwrap();
+    let other = Config::resolve(
+        Preset::Cpu,
+        None,
+        &crate::train::TINY.iter().map(|s| s.to_string()).chain(["network.features=8".to_string()]).collect::<Vec<_>>(),
+    )
+    .unwrap();
     let l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
     let mut c = l.checkpoint(None);
     c.attachments = vec![(learner::checkpoint::CONFIG_FILE.into(), other.to_toml().into_bytes())];
@@ -170,13 +203,17 @@ fn bad_checkpoints_are_refused_by_name() {
 
 /// Parses `| name | a | b | …` rows of a Markdown table into cells.
 fn table_rows<'a>(md: &'a str, first: &str) -> Vec<Vec<&'a str>> {
-    md.lines().filter(|l| l.starts_with(&format!("| {first} "))).map(|l| l.trim_matches('|').split('|').map(str::trim).collect()).collect()
+    md.lines()
+        .filter(|l| l.starts_with(&format!("| {first} ")))
+        .map(|l| l.trim_matches('|').split('|').map(str::trim).collect())
+        .collect()
 }
 
 #[test]
 fn report_writes_every_figure_and_its_numbers_are_the_jsons() {
     let (tmp, run, _cfg) = fixture("fixture-run", 150, &[]);
-    let (_tmp2, run2, _) = fixture("segm-run", 120, &["network.name=segm-rl", "network.stage_points=[64]", "run.seed=4"]);
+    let (_tmp2, run2, _) =
+        fixture("segm-run", 120, &["network.name=segm-rl", "network.stage_points=[64]", "run.seed=4"]);
     let out = tmp.path().join("report");
     let st = Command::new(crate::util::bin("report"))
         .args(["--trials", "6", "--processes", "1", "--seed", "5", "--run-dir"])
@@ -200,8 +237,11 @@ fn report_writes_every_figure_and_its_numbers_are_the_jsons() {
     let svg = std::fs::read_to_string(out.join("fig3_left_learning_curves.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("episode"), "axis label in the SVG");
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("evaluation/fixture-run/evaluation.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("evaluation/fixture-run/evaluation.json")).unwrap())
+            .unwrap();
     assert_eq!(json["runs"][0]["evaluation"], eval, "report.json holds the evaluation it wrote beside it");
     assert!(md.contains("**6 trials**") && md.contains("evaluation seed **5**"), "{md}");
     assert!(md.contains(eval["config_fingerprint"].as_str().unwrap()));
@@ -223,11 +263,24 @@ fn report_writes_every_figure_and_its_numbers_are_the_jsons() {
     }
     // The verdict sentence carries the paired numbers.
     let c = &eval["paired"]["rl_vs_greedy"];
-    let line = md.lines().find(|l| l.contains("**fixture-run**") && l.contains("greedy") && l.contains("beats")).expect("verdict line");
+    let line = md
+        .lines()
+        .find(|l| l.contains("**fixture-run**") && l.contains("greedy") && l.contains("beats"))
+        .expect("verdict line");
     let d = c["mean_difference"].as_f64().unwrap().abs();
     assert!(line.contains(&actor::report::num(d)), "{line}");
-    assert!(line.contains(&format!("[{}, {}]", actor::report::num(c["ci95_low"].as_f64().unwrap()), actor::report::num(c["ci95_high"].as_f64().unwrap()))), "{line}");
-    assert!(line.contains(&actor::report::pval(c["t_test_p"].as_f64().unwrap())) && line.contains(&actor::report::pval(c["wilcoxon_p"].as_f64().unwrap())));
+    assert!(
+        line.contains(&format!(
+            "[{}, {}]",
+            actor::report::num(c["ci95_low"].as_f64().unwrap()),
+            actor::report::num(c["ci95_high"].as_f64().unwrap())
+        )),
+        "{line}"
+    );
+    assert!(
+        line.contains(&actor::report::pval(c["t_test_p"].as_f64().unwrap()))
+            && line.contains(&actor::report::pval(c["wilcoxon_p"].as_f64().unwrap()))
+    );
     assert!(line.ends_with(&format!("{}.", c["verdict"].as_str().unwrap())), "{line}");
     // Learning-curve table: the smoothed value by hand (returns 10 + 0.5·e).
     let returns: Vec<f64> = (0..150).map(|e| 10.0 + e as f64 * 0.5).collect();

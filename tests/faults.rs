@@ -16,9 +16,7 @@ use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 
-use crate::train::{
-    Guard, TINY, dir_prefix, last_update, pid_of, services_with_prefix, stop, supervise, wait_for,
-};
+use crate::train::{Guard, TINY, dir_prefix, last_update, pid_of, services_with_prefix, stop, supervise, wait_for};
 
 /// On top of `TINY`: frequent snapshots and checkpoints, all snapshots kept, no eviction.
 const FAULTS: &[&str] = &[
@@ -30,15 +28,8 @@ const FAULTS: &[&str] = &[
 
 fn new_run(role: &str) -> (tempfile::TempDir, PathBuf, Vec<String>) {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp
-        .path()
-        .join(crate::util::unique(&format!("fault-{role}")));
-    let mut args: Vec<String> = vec![
-        "--actors".into(),
-        "2".into(),
-        "--run-dir".into(),
-        run.display().to_string(),
-    ];
+    let run = tmp.path().join(crate::util::unique(&format!("fault-{role}")));
+    let mut args: Vec<String> = vec!["--actors".into(), "2".into(), "--run-dir".into(), run.display().to_string()];
     for s in TINY.iter().chain(FAULTS) {
         args.push("--set".into());
         args.push(s.to_string());
@@ -55,11 +46,7 @@ fn random_moment(seed: u64) {
 fn kill9(pid: i32) {
     assert!(pid > 1);
     // SAFETY: sending a signal to a process this test started (through the supervisor).
-    assert_eq!(
-        unsafe { libc::kill(pid, libc::SIGKILL) },
-        0,
-        "kill -9 {pid}"
-    );
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill -9 {pid}");
 }
 
 /// The process exists and is not a zombie waiting to be reaped.
@@ -68,10 +55,7 @@ fn alive(pid: i32) -> bool {
         return false;
     };
     // The state follows the command name in parentheses.
-    stat.rsplit(')')
-        .next()
-        .and_then(|r| r.split_whitespace().next())
-        .is_some_and(|st| st != "Z" && st != "X")
+    stat.rsplit(')').next().and_then(|r| r.split_whitespace().next()).is_some_and(|st| st != "Z" && st != "X")
 }
 
 /// Column `col` of every row of a CSV file.
@@ -81,13 +65,8 @@ fn column(path: &Path, col: &str) -> Vec<String> {
     let Some(head) = lines.next() else {
         return Vec::new();
     };
-    let i = head
-        .split(',')
-        .position(|c| c == col)
-        .unwrap_or_else(|| panic!("{} has no column {col}", path.display()));
-    lines
-        .map(|l| l.split(',').nth(i).unwrap_or_default().to_string())
-        .collect()
+    let i = head.split(',').position(|c| c == col).unwrap_or_else(|| panic!("{} has no column {col}", path.display()));
+    lines.map(|l| l.split(',').nth(i).unwrap_or_default().to_string()).collect()
 }
 
 fn snapshots(run: &Path) -> Vec<PathBuf> {
@@ -95,18 +74,15 @@ fn snapshots(run: &Path) -> Vec<PathBuf> {
 }
 
 fn snapshot_items(cfg: &common::config::Config, dir: &Path) -> Vec<replay::store::ItemSummary> {
-    let (_, core) =
-        replay::store::SnapshotStore::load_dir(dir, cfg).unwrap_or_else(|e| panic!("{e}"));
+    let (_, core) = replay::store::SnapshotStore::load_dir(dir, cfg).unwrap_or_else(|e| panic!("{e}"));
     replay::store::items(&core)
 }
 
 /// The checks every fault run ends with.
 fn check_run(run: &Path) {
     // Every episode number exactly once (0..n), and each actor's episodes in order, none twice.
-    let eps: Vec<u64> = column(&run.join("metrics/episodes.csv"), "episode")
-        .iter()
-        .map(|e| e.parse().unwrap())
-        .collect();
+    let eps: Vec<u64> =
+        column(&run.join("metrics/episodes.csv"), "episode").iter().map(|e| e.parse().unwrap()).collect();
     assert!(eps.len() >= 2, "episodes: {eps:?}");
     let mut sorted = eps.clone();
     sorted.sort_unstable();
@@ -120,28 +96,15 @@ fn check_run(run: &Path) {
     let actors = column(&run.join("metrics/episodes.csv"), "actor");
     let own = column(&run.join("metrics/episodes.csv"), "actor_episode");
     for a in ["0", "1"] {
-        let mine: Vec<u64> = actors
-            .iter()
-            .zip(&own)
-            .filter(|(x, _)| x.as_str() == a)
-            .map(|(_, e)| e.parse().unwrap())
-            .collect();
-        assert_eq!(
-            mine,
-            (0..mine.len() as u64).collect::<Vec<_>>(),
-            "actor {a}'s own episode numbers"
-        );
+        let mine: Vec<u64> =
+            actors.iter().zip(&own).filter(|(x, _)| x.as_str() == a).map(|(_, e)| e.parse().unwrap()).collect();
+        assert_eq!(mine, (0..mine.len() as u64).collect::<Vec<_>>(), "actor {a}'s own episode numbers");
     }
     // The learner's update column increases across every restart.
-    let updates: Vec<u64> = column(&run.join("metrics/learner.csv"), "update")
-        .iter()
-        .map(|u| u.parse().unwrap())
-        .collect();
+    let updates: Vec<u64> =
+        column(&run.join("metrics/learner.csv"), "update").iter().map(|u| u.parse().unwrap()).collect();
     assert!(!updates.is_empty());
-    assert!(
-        updates.windows(2).all(|w| w[1] > w[0]),
-        "learner.csv update column: {updates:?}"
-    );
+    assert!(updates.windows(2).all(|w| w[1] > w[0]), "learner.csv update column: {updates:?}");
     // Nothing of the run is left in shared memory.
     let left = services_with_prefix(&dir_prefix(run));
     assert!(left.is_empty(), "iceoryx2 services left: {left:?}");
@@ -157,12 +120,7 @@ fn check_run(run: &Path) {
 fn restarts_logged(run: &Path, process: &str) -> Vec<f64> {
     let procs = column(&run.join("logs/restarts.csv"), "process");
     let down = column(&run.join("logs/restarts.csv"), "downtime_s");
-    procs
-        .iter()
-        .zip(down)
-        .filter(|(p, _)| p.as_str() == process)
-        .map(|(_, d)| d.parse().unwrap())
-        .collect()
+    procs.iter().zip(down).filter(|(p, _)| p.as_str() == process).map(|(_, d)| d.parse().unwrap()).collect()
 }
 
 fn stop_ok(g: Guard) {
@@ -184,16 +142,12 @@ fn faults_actor_sigkill_is_restarted_and_episodes_stay_exact() {
         random_moment(10 + k as u64);
         let victim = pid_of(&run, name).unwrap();
         kill9(victim);
-        wait_for("the actor restarted", Duration::from_secs(60), || {
-            pid_of(&run, name).is_some_and(|p| p != victim)
-        });
+        wait_for("the actor restarted", Duration::from_secs(60), || pid_of(&run, name).is_some_and(|p| p != victim));
     }
     let n = column(&run.join("metrics/episodes.csv"), "episode").len();
-    wait_for(
-        "more episodes after the restarts",
-        Duration::from_secs(120),
-        || column(&run.join("metrics/episodes.csv"), "episode").len() >= n + 4,
-    );
+    wait_for("more episodes after the restarts", Duration::from_secs(120), || {
+        column(&run.join("metrics/episodes.csv"), "episode").len() >= n + 4
+    });
     stop_ok(g);
     check_run(&run);
     assert_eq!(restarts_logged(&run, "actor-1").len(), 2);
@@ -203,10 +157,7 @@ fn faults_actor_sigkill_is_restarted_and_episodes_stay_exact() {
 /// The newest policy version the learners of a run published (`learner.json`).
 fn published_version(run: &Path) -> u64 {
     let text = std::fs::read_to_string(run.join("learner.json")).unwrap_or_default();
-    serde_json::from_str::<serde_json::Value>(&text)
-        .ok()
-        .and_then(|v| v["policy_version"].as_u64())
-        .unwrap_or(0)
+    serde_json::from_str::<serde_json::Value>(&text).ok().and_then(|v| v["policy_version"].as_u64()).unwrap_or(0)
 }
 
 fn checkpoints(run: &Path) -> Vec<PathBuf> {
@@ -217,14 +168,10 @@ fn checkpoints(run: &Path) -> Vec<PathBuf> {
 fn faults_learner_sigkill_resumes_from_its_checkpoint_and_versions_continue() {
     let (_tmp, run, args) = new_run("learner");
     let g = supervise(&args);
-    wait_for("the learner ready", Duration::from_secs(120), || {
-        pid_of(&run, "learner").is_some()
+    wait_for("the learner ready", Duration::from_secs(120), || pid_of(&run, "learner").is_some());
+    wait_for("a checkpoint and 60 updates", Duration::from_secs(180), || {
+        !checkpoints(&run).is_empty() && last_update(&run) >= 60
     });
-    wait_for(
-        "a checkpoint and 60 updates",
-        Duration::from_secs(180),
-        || !checkpoints(&run).is_empty() && last_update(&run) >= 60,
-    );
     random_moment(20);
     let victim = pid_of(&run, "learner").unwrap();
     kill9(victim);
@@ -233,11 +180,7 @@ fn faults_learner_sigkill_resumes_from_its_checkpoint_and_versions_continue() {
     wait_for("the learner restarted", Duration::from_secs(120), || {
         pid_of(&run, "learner").is_some_and(|p| p != victim)
     });
-    wait_for(
-        "updates past those before the kill",
-        Duration::from_secs(180),
-        || last_update(&run) >= updates + 30,
-    );
+    wait_for("updates past those before the kill", Duration::from_secs(180), || last_update(&run) >= updates + 30);
     stop_ok(g);
     check_run(&run);
     // Policy versions and the ε position continue past what the killed learner had reached.
@@ -251,18 +194,11 @@ fn faults_learner_sigkill_resumes_from_its_checkpoint_and_versions_continue() {
     let restarts = restarts_logged(&run, "learner");
     assert_eq!(restarts.len(), 1, "{restarts:?}");
     let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap();
-    assert!(
-        log.contains("resumed"),
-        "the restarted learner did not resume: {log}"
-    );
+    assert!(log.contains("resumed"), "the restarted learner did not resume: {log}");
 }
 
 fn replay_inserts(run: &Path) -> Option<u64> {
-    let out = Command::new(crate::util::bin("replay"))
-        .args(["stats", "--json", "--run-dir"])
-        .arg(run)
-        .output()
-        .ok()?;
+    let out = Command::new(crate::util::bin("replay")).args(["stats", "--json", "--run-dir"]).arg(run).output().ok()?;
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
     v["inserts_total"].as_u64()
 }
@@ -274,20 +210,10 @@ fn faults_replay_sigkill_restores_its_last_snapshot_and_the_others_reconnect() {
     wait_for("both actors ready", Duration::from_secs(120), || {
         pid_of(&run, "actor-0").is_some() && pid_of(&run, "actor-1").is_some()
     });
-    let snap_inserts = |d: &Path| {
-        replay::store::SnapshotStore::read_dir(d)
-            .map(|(m, _)| m.inserts)
-            .unwrap_or(0)
-    };
-    wait_for(
-        "a snapshot with 100 transitions",
-        Duration::from_secs(180),
-        || {
-            snapshots(&run)
-                .first()
-                .is_some_and(|d| snap_inserts(d) >= 100)
-        },
-    );
+    let snap_inserts = |d: &Path| replay::store::SnapshotStore::read_dir(d).map(|(m, _)| m.inserts).unwrap_or(0);
+    wait_for("a snapshot with 100 transitions", Duration::from_secs(180), || {
+        snapshots(&run).first().is_some_and(|d| snap_inserts(d) >= 100)
+    });
     random_moment(30);
     let live = replay_inserts(&run).unwrap_or(0);
     let last = snapshots(&run)[0].clone();
@@ -295,11 +221,9 @@ fn faults_replay_sigkill_restores_its_last_snapshot_and_the_others_reconnect() {
     kill9(victim);
     let updates = last_update(&run);
     let before = snap_inserts(&last);
-    wait_for(
-        "the replay server restarted",
-        Duration::from_secs(120),
-        || pid_of(&run, "replay").is_some_and(|p| p != victim),
-    );
+    wait_for("the replay server restarted", Duration::from_secs(120), || {
+        pid_of(&run, "replay").is_some_and(|p| p != victim)
+    });
     let restored = replay_inserts(&run).expect("stats of the new server");
     assert!(
         restored >= before,
@@ -311,14 +235,8 @@ fn faults_replay_sigkill_restores_its_last_snapshot_and_the_others_reconnect() {
         live.saturating_sub(restored)
     );
     // Actors and learner reconnect by themselves.
-    wait_for("new inserts", Duration::from_secs(120), || {
-        replay_inserts(&run).is_some_and(|i| i >= restored + 50)
-    });
-    wait_for(
-        "learner updates after the restart",
-        Duration::from_secs(180),
-        || last_update(&run) >= updates + 30,
-    );
+    wait_for("new inserts", Duration::from_secs(120), || replay_inserts(&run).is_some_and(|i| i >= restored + 50));
+    wait_for("learner updates after the restart", Duration::from_secs(180), || last_update(&run) >= updates + 30);
     stop_ok(g);
     check_run(&run);
     // The final snapshot holds everything that was in the last snapshot before the kill.
@@ -331,25 +249,11 @@ fn faults_replay_sigkill_restores_its_last_snapshot_and_the_others_reconnect() {
         a.len(),
         b.len()
     );
-    let have: BTreeSet<(u64, u32, u32, u32)> = b
-        .iter()
-        .map(|i| {
-            (
-                i.generation,
-                i.actor_id,
-                i.action,
-                i.n_step_return.to_bits(),
-            )
-        })
-        .collect();
+    let have: BTreeSet<(u64, u32, u32, u32)> =
+        b.iter().map(|i| (i.generation, i.actor_id, i.action, i.n_step_return.to_bits())).collect();
     for i in &a {
         assert!(
-            have.contains(&(
-                i.generation,
-                i.actor_id,
-                i.action,
-                i.n_step_return.to_bits()
-            )),
+            have.contains(&(i.generation, i.actor_id, i.action, i.n_step_return.to_bits())),
             "{i:?} of {} is missing from {}",
             last.display(),
             newest.display()
@@ -365,17 +269,10 @@ fn faults_supervisor_sigkill_leaves_no_process_and_resume_works() {
     let (_tmp, run, args) = new_run("supervisor");
     let mut g = supervise(&args);
     wait_for("everything ready", Duration::from_secs(120), || {
-        ["replay", "learner", "actor-0", "actor-1"]
-            .iter()
-            .all(|n| pid_of(&run, n).is_some())
+        ["replay", "learner", "actor-0", "actor-1"].iter().all(|n| pid_of(&run, n).is_some())
     });
-    wait_for("50 updates", Duration::from_secs(180), || {
-        last_update(&run) >= 50
-    });
-    let pids: Vec<i32> = ["replay", "learner", "actor-0", "actor-1"]
-        .iter()
-        .map(|n| pid_of(&run, n).unwrap())
-        .collect();
+    wait_for("50 updates", Duration::from_secs(180), || last_update(&run) >= 50);
+    let pids: Vec<i32> = ["replay", "learner", "actor-0", "actor-1"].iter().map(|n| pid_of(&run, n).unwrap()).collect();
     random_moment(40);
     let mut sup = g.0.take().unwrap();
     kill9(sup.id() as i32);
@@ -391,40 +288,18 @@ fn faults_supervisor_sigkill_leaves_no_process_and_resume_works() {
         exits.iter().all(Option::is_some)
     });
     let gone = t.elapsed();
-    eprintln!(
-        "children of the killed supervisor (replay, learner, actor-0, actor-1) exited after {exits:.1?} s"
-    );
-    assert!(
-        gone < Duration::from_secs(15),
-        "children outlived the supervisor by {gone:?}"
-    );
+    eprintln!("children of the killed supervisor (replay, learner, actor-0, actor-1) exited after {exits:.1?} s");
+    assert!(gone < Duration::from_secs(15), "children outlived the supervisor by {gone:?}");
     let updates = last_update(&run);
-    let resume = vec![
-        "--resume".to_string(),
-        run.display().to_string(),
-        "--actors".into(),
-        "2".into(),
-    ];
+    let resume = vec!["--resume".to_string(), run.display().to_string(), "--actors".into(), "2".into()];
     let g = supervise(&resume);
     let pid = g.0.as_ref().unwrap().id();
-    wait_for("updates after the resume", Duration::from_secs(180), || {
-        last_update(&run) >= updates + 20
-    });
+    wait_for("updates after the resume", Duration::from_secs(180), || last_update(&run) >= updates + 20);
     // A second launch on the run in use is refused, naming the running supervisor.
-    let out = Command::new(crate::util::bin("supervise"))
-        .args(&resume)
-        .arg("--no-progress")
-        .output()
-        .unwrap();
+    let out = Command::new(crate::util::bin("supervise")).args(&resume).arg("--no-progress").output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success(),
-        "a second supervisor started on a run in use: {err}"
-    );
-    assert!(
-        err.contains(&format!("in use by the supervisor with pid {pid}")),
-        "{err}"
-    );
+    assert!(!out.status.success(), "a second supervisor started on a run in use: {err}");
+    assert!(err.contains(&format!("in use by the supervisor with pid {pid}")), "{err}");
     stop_ok(g);
     check_run(&run);
 }
@@ -435,10 +310,7 @@ struct Mount(PathBuf);
 impl Mount {
     fn tmpfs(dir: &Path, opts: &str) -> Option<Mount> {
         std::fs::create_dir_all(dir).unwrap();
-        let out = Command::new("mount")
-            .args(["-t", "tmpfs", "-o", opts, "tmpfs"])
-            .arg(dir)
-            .output();
+        let out = Command::new("mount").args(["-t", "tmpfs", "-o", opts, "tmpfs"]).arg(dir).output();
         match out {
             Ok(o) if o.status.success() => Some(Mount(dir.to_path_buf())),
             Ok(o) => {
@@ -479,21 +351,13 @@ fn faults_read_only_run_directory_is_a_clear_error() {
         None
     };
     let run = ro.join("run");
-    let mut args: Vec<String> = vec![
-        "--actors".into(),
-        "1".into(),
-        "--no-progress".into(),
-        "--run-dir".into(),
-        run.display().to_string(),
-    ];
+    let mut args: Vec<String> =
+        vec!["--actors".into(), "1".into(), "--no-progress".into(), "--run-dir".into(), run.display().to_string()];
     for s in TINY {
         args.push("--set".into());
         args.push(s.to_string());
     }
-    let out = Command::new(crate::util::bin("supervise"))
-        .args(&args)
-        .output()
-        .unwrap();
+    let out = Command::new(crate::util::bin("supervise")).args(&args).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
@@ -513,20 +377,10 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
         return;
     };
     let mut sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
-    sets.extend(
-        [
-            "replay.capacity=20000",
-            "replay.min_size=8",
-            "replay.samples_per_insert=0",
-        ]
-        .map(String::from),
-    );
+    sets.extend(["replay.capacity=20000", "replay.min_size=8", "replay.samples_per_insert=0"].map(String::from));
     let cfg = common::config::Config::resolve(common::config::Preset::Cpu, None, &sets).unwrap();
     let no_tmp = |d: &Path| {
-        std::fs::read_dir(d)
-            .unwrap()
-            .flatten()
-            .all(|e| !e.file_name().to_string_lossy().starts_with(".tmp"))
+        std::fs::read_dir(d).unwrap().flatten().all(|e| !e.file_name().to_string_lossy().starts_with(".tmp"))
     };
 
     // Replay: a first snapshot fits, a second one (5000 distinct observations more) does not.
@@ -535,14 +389,7 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
     let mut actor = ActorClient::new(&t, &cfg, 0).unwrap();
     let n = cfg.cloud.max_points;
     let cloud = |i: usize| {
-        Cloud::from_points(
-            &[[
-                (i % 50) as f32 * 0.25,
-                (i / 50 % 50) as f32 * 0.25,
-                (i / 2500) as f32 * 0.25 + 0.1,
-            ]],
-            n,
-        )
+        Cloud::from_points(&[[(i % 50) as f32 * 0.25, (i / 50 % 50) as f32 * 0.25, (i / 2500) as f32 * 0.25 + 0.1]], n)
     };
     let send = |actor: &mut ActorClient<_>, i: usize| {
         let (o, no) = (cloud(i), cloud(i + 1));
@@ -574,16 +421,9 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
     drop(actor);
     let core = server.stop().unwrap();
     let err = store.save(&core, &cfg).unwrap_err().to_string();
-    assert!(
-        err.contains(&disk.display().to_string()) && err.contains("No space left"),
-        "{err}"
-    );
+    assert!(err.contains(&disk.display().to_string()) && err.contains("No space left"), "{err}");
     assert_eq!(store.list(), vec![first.clone()]);
-    assert!(
-        no_tmp(store.dir()),
-        "a partial snapshot was left in {}",
-        store.dir().display()
-    );
+    assert!(no_tmp(store.dir()), "a partial snapshot was left in {}", store.dir().display());
     let loaded = store.load_latest(&cfg).unwrap();
     assert_eq!(loaded.core.unwrap().table.len(), 100);
     std::fs::remove_dir_all(store.dir()).unwrap();
@@ -594,10 +434,7 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
         updates,
         groups: vec![(
             "online".into(),
-            vec![(
-                "w".into(),
-                tch::Tensor::ones([numel], (tch::Kind::Float, tch::Device::Cpu)),
-            )],
+            vec![("w".into(), tch::Tensor::ones([numel], (tch::Kind::Float, tch::Device::Cpu)))],
         )],
         fingerprint: Default::default(),
         state: serde_json::json!({ "updates": updates }),
@@ -606,20 +443,10 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
     };
     let good = ckpts.save(&ckpt(10, 1000)).unwrap();
     let err = ckpts.save(&ckpt(20, 1 << 20)).unwrap_err().to_string();
-    assert!(
-        err.contains(&disk.display().to_string()) && err.contains("No space left"),
-        "{err}"
-    );
+    assert!(err.contains(&disk.display().to_string()) && err.contains("No space left"), "{err}");
     assert_eq!(ckpts.list(), vec![good]);
-    assert!(
-        no_tmp(ckpts.dir()),
-        "a partial checkpoint was left in {}",
-        ckpts.dir().display()
-    );
-    assert_eq!(
-        ckpts.load_latest(&Default::default()).unwrap().0.updates,
-        10
-    );
+    assert!(no_tmp(ckpts.dir()), "a partial checkpoint was left in {}", ckpts.dir().display());
+    assert_eq!(ckpts.load_latest(&Default::default()).unwrap().0.updates, 10);
 }
 
 #[test]
@@ -647,17 +474,13 @@ fn faults_a_process_that_keeps_crashing_stops_the_run_naming_it_and_its_log() {
         .spawn()
         .unwrap();
     let mut g = Guard(Some(child));
-    wait_for("actor-0 ready", Duration::from_secs(120), || {
-        pid_of(&run, "actor-0").is_some()
-    });
+    wait_for("actor-0 ready", Duration::from_secs(120), || pid_of(&run, "actor-0").is_some());
     wait_for("2 episodes", Duration::from_secs(120), || {
         column(&run.join("metrics/episodes.csv"), "episode").len() >= 2
     });
     let first = pid_of(&run, "actor-0").unwrap();
     kill9(first);
-    wait_for("actor-0 restarted", Duration::from_secs(60), || {
-        pid_of(&run, "actor-0").is_some_and(|p| p != first)
-    });
+    wait_for("actor-0 restarted", Duration::from_secs(60), || pid_of(&run, "actor-0").is_some_and(|p| p != first));
     kill9(pid_of(&run, "actor-0").unwrap());
     // The second crash within the window exceeds the budget of 1: a clean stop with exit 1.
     let mut c = g.0.take().unwrap();
@@ -666,10 +489,7 @@ fn faults_a_process_that_keeps_crashing_stops_the_run_naming_it_and_its_log() {
         if let Some(s) = c.try_wait().unwrap() {
             break s;
         }
-        assert!(
-            Instant::now() < deadline,
-            "the supervisor did not stop after the budget was used up"
-        );
+        assert!(Instant::now() < deadline, "the supervisor did not stop after the budget was used up");
         std::thread::sleep(Duration::from_millis(100));
     };
     assert_eq!(status.code(), Some(1), "{status}");

@@ -106,7 +106,9 @@ fn css_reference(f: &[f32], mask: &[f32], v: usize, u: usize, m: usize) -> Vec<u
         .map(|i| {
             let c: f64 = (0..v)
                 .filter(|&j| mask[j] > 0.5)
-                .map(|j| row(i).iter().zip(row(j)).map(|(a, b)| *a as f64 * *b as f64).sum::<f64>() / (norm(i) * norm(j)))
+                .map(|j| {
+                    row(i).iter().zip(row(j)).map(|(a, b)| *a as f64 * *b as f64).sum::<f64>() / (norm(i) * norm(j))
+                })
                 .sum();
             (c, i)
         })
@@ -161,7 +163,8 @@ fn min_pairwise(p: &[f32], idx: &[usize]) -> f64 {
 
 /// Brute-force FPS from `start` over the real points.
 fn fps_reference(p: &[f32], real: &[usize], start: usize, m: usize) -> Vec<usize> {
-    let d = |i: usize, j: usize| (0..3).map(|k| (p[i * 3 + k] as f64 - p[j * 3 + k] as f64).powi(2)).sum::<f64>().sqrt();
+    let d =
+        |i: usize, j: usize| (0..3).map(|k| (p[i * 3 + k] as f64 - p[j * 3 + k] as f64).powi(2)).sum::<f64>().sqrt();
     let mut sel = vec![start];
     while sel.len() < m {
         let next = *real
@@ -246,7 +249,8 @@ fn padding_is_never_selected_even_with_too_few_real_points() {
             if c > 0 {
                 assert!(row.iter().all(|&i| i < c), "cloud {bi} picked padding: {row:?}");
                 // The valid slots hold distinct points.
-                let vs: std::collections::HashSet<i64> = row.iter().zip(valid).filter(|(_, m)| **m > 0.5).map(|(i, _)| *i).collect();
+                let vs: std::collections::HashSet<i64> =
+                    row.iter().zip(valid).filter(|(_, m)| **m > 0.5).map(|(i, _)| *i).collect();
                 assert_eq!(vs.len() as i64, c.min(m));
             }
         }
@@ -256,7 +260,11 @@ fn padding_is_never_selected_even_with_too_few_real_points() {
     let nb = ops::knn(&q, &p, &mask, &Tensor::zeros([5, 1], (Kind::Int64, Device::Cpu)), 8);
     let nbh = to_vec_i(&nb);
     for (bi, &c) in counts.iter().enumerate() {
-        assert!(nbh[bi * 8..(bi + 1) * 8].iter().all(|&i| i < c.max(1)), "cloud {bi}: {:?}", &nbh[bi * 8..(bi + 1) * 8]);
+        assert!(
+            nbh[bi * 8..(bi + 1) * 8].iter().all(|&i| i < c.max(1)),
+            "cloud {bi}: {:?}",
+            &nbh[bi * 8..(bi + 1) * 8]
+        );
     }
 }
 
@@ -383,7 +391,13 @@ fn tiny_network_overfits_a_tiny_batch() {
     let mut opt = nn::OptimizerConfig::build(nn::Adam::default(), &vs, 1e-2).unwrap();
     let loss_of = |train| {
         let logits = net.forward_supervised(&input, train).unwrap();
-        let ce = logits.reshape([-1, 2]).cross_entropy_loss::<Tensor>(&labels.reshape([-1]), None, tch::Reduction::None, -100, 0.0);
+        let ce = logits.reshape([-1, 2]).cross_entropy_loss::<Tensor>(
+            &labels.reshape([-1]),
+            None,
+            tch::Reduction::None,
+            -100,
+            0.0,
+        );
         (ce * &w).sum(Kind::Float) / w.sum(Kind::Float)
     };
     let first = loss_of(true).double_value(&[]);
@@ -452,14 +466,17 @@ fn pooled_tail_ignores_point_order_and_flattened_encdec_tail_does_not() {
     let mut pts = to_vec_f(&input.points);
     for (i, &k) in real.iter().enumerate() {
         let base = i * n as usize * 3;
-        let rows: Vec<[f32; 3]> = (0..k as usize).map(|j| [pts[base + 3 * j], pts[base + 3 * j + 1], pts[base + 3 * j + 2]]).collect();
+        let rows: Vec<[f32; 3]> =
+            (0..k as usize).map(|j| [pts[base + 3 * j], pts[base + 3 * j + 1], pts[base + 3 * j + 2]]).collect();
         for (j, r) in rows.iter().rev().enumerate() {
             pts[base + 3 * j..base + 3 * j + 3].copy_from_slice(r);
         }
     }
     let reversed = Input::from_counts(Tensor::from_slice(&pts).view([b, n, 3]), &real).unwrap();
     for name in ["encdec-css-rl", "classif-css-rl"] {
-        for (tail, positions) in [(TailInput::Pool, true), (TailInput::Pool, false), (TailInput::Flatten, true), (TailInput::Flatten, false)] {
+        for (tail, positions) in
+            [(TailInput::Pool, true), (TailInput::Pool, false), (TailInput::Flatten, true), (TailInput::Flatten, false)]
+        {
             let mut cfg = tiny(name);
             cfg.tail_input = tail;
             cfg.tail_positions = positions;
@@ -471,7 +488,9 @@ fn pooled_tail_ignores_point_order_and_flattened_encdec_tail_does_not() {
             // order, so its flattened tail sees the order. (Classif's flattened tail reads the
             // representatives in the order the sampling returns them, which may follow the input.)
             match tail {
-                TailInput::Pool => assert!(d < 1e-4, "{name} {tail:?} positions={positions}: Q changed by {d} with the point order"),
+                TailInput::Pool => {
+                    assert!(d < 1e-4, "{name} {tail:?} positions={positions}: Q changed by {d} with the point order")
+                }
                 TailInput::Flatten if name.starts_with("encdec") => {
                     assert!(d > 1e-4, "{name} {tail:?} positions={positions}: Q did not depend on the order ({d})")
                 }

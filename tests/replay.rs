@@ -105,11 +105,44 @@ fn multi_process_sigkill_every_transition_accounted_for() {
     };
     const PER: u64 = 50_000;
     // Publisher A: actor 0, 50 000 transitions, every 1000th has a NaN return (rejected).
-    let (a, a_out) = start(&mut procs, &run(&["publish", "--actor-id", "0", "--count", "50000", "--bad-every", "1000", "--progress-every", "5000", "--pace-us", "20", "--deadline-s", "90"]));
+    let (a, a_out) = start(
+        &mut procs,
+        &run(&[
+            "publish",
+            "--actor-id",
+            "0",
+            "--count",
+            "50000",
+            "--bad-every",
+            "1000",
+            "--progress-every",
+            "5000",
+            "--pace-us",
+            "20",
+            "--deadline-s",
+            "90",
+        ]),
+    );
     // Publisher B: actor 1, paced so it is still running when it is killed.
-    let (b1, b1_out) = start(&mut procs, &run(&["publish", "--actor-id", "1", "--count", "50000", "--progress-every", "1000", "--pace-us", "20", "--deadline-s", "90"]));
+    let (b1, b1_out) = start(
+        &mut procs,
+        &run(&[
+            "publish",
+            "--actor-id",
+            "1",
+            "--count",
+            "50000",
+            "--progress-every",
+            "1000",
+            "--pace-us",
+            "20",
+            "--deadline-s",
+            "90",
+        ]),
+    );
     // The sampler: batches of 32 with priority updates while the publishers run.
-    let (smp, smp_out) = start(&mut procs, &run(&["sample", "--batch", "32", "--batches", "300", "--deadline-s", "90"]));
+    let (smp, smp_out) =
+        start(&mut procs, &run(&["sample", "--batch", "32", "--batches", "300", "--deadline-s", "90"]));
     // Kill B with SIGKILL once it has sent 10 000 (and keep the last count it reported).
     let mut reported = 0u64;
     while reported < 10_000 {
@@ -128,7 +161,20 @@ fn multi_process_sigkill_every_transition_accounted_for() {
     }
     // Restart actor 1 (same id, new process) for the rest.
     let rest = PER - reported;
-    let (b2, b2_out) = start(&mut procs, &run(&["publish", "--actor-id", "1", "--count", &rest.to_string(), "--progress-every", "0", "--deadline-s", "90"]));
+    let (b2, b2_out) = start(
+        &mut procs,
+        &run(&[
+            "publish",
+            "--actor-id",
+            "1",
+            "--count",
+            &rest.to_string(),
+            "--progress-every",
+            "0",
+            "--deadline-s",
+            "90",
+        ]),
+    );
     let a_done = wait_line(&a_out, "done", Duration::from_secs(90));
     let b2_done = wait_line(&b2_out, "done", Duration::from_secs(90));
     let s_done = wait_line(&smp_out, "done", Duration::from_secs(90));
@@ -172,7 +218,10 @@ fn multi_process_sigkill_every_transition_accounted_for() {
     assert_eq!(num(&a1["rejected"]), 0);
     assert_eq!(num(&a1["received_this_incarnation"]), rest);
     let from_killed = num(&a1["inserts"]) - rest;
-    assert!(from_killed >= reported && from_killed <= PER, "killed publisher: {from_killed} received, {reported} reported");
+    assert!(
+        from_killed >= reported && from_killed <= PER,
+        "killed publisher: {from_killed} received, {reported} reported"
+    );
     // Server-wide: stored + rejected = everything received.
     let rejected: u64 = s["rejected"].as_object().expect("rejected").values().map(num).sum();
     assert_eq!(rejected, 50);
@@ -200,7 +249,8 @@ fn multi_process_sigkill_every_transition_accounted_for() {
     assert!(wait_exit(&mut procs, server, Duration::from_secs(30)).success());
     assert_eq!(field(&stopped, "size"), 20_000);
     // The shutdown snapshot holds the whole table.
-    let newest = replay::store::SnapshotStore::new(&run_dir.join("replay"), 1).list().into_iter().next().expect("a snapshot");
+    let newest =
+        replay::store::SnapshotStore::new(&run_dir.join("replay"), 1).list().into_iter().next().expect("a snapshot");
     assert_eq!(replay::store::SnapshotStore::read_dir(&newest).unwrap().0.size, 20_000);
     assert!(!run_dir.join("replay/endpoint").exists());
     // The SIGKILLed publisher's iceoryx2 resources: removed when later nodes were created.
@@ -230,7 +280,20 @@ fn snapshot_from_another_config_is_refused_with_a_diff() {
     };
     let (srv, out) = start(&mut procs, &base("5000"));
     wait_line(&out, "replay: ready", Duration::from_secs(30));
-    let (p, p_out) = start(&mut procs, &["publish".into(), "--run-dir".into(), rd.clone(), "--actor-id".into(), "0".into(), "--count".into(), "1500".into(), "--progress-every".into(), "0".into()]);
+    let (p, p_out) = start(
+        &mut procs,
+        &[
+            "publish".into(),
+            "--run-dir".into(),
+            rd.clone(),
+            "--actor-id".into(),
+            "0".into(),
+            "--count".into(),
+            "1500".into(),
+            "--progress-every".into(),
+            "0".into(),
+        ],
+    );
     wait_line(&p_out, "done", Duration::from_secs(60));
     assert!(wait_exit(&mut procs, p, Duration::from_secs(10)).success());
     // SAFETY: signalling our own child.
@@ -240,7 +303,11 @@ fn snapshot_from_another_config_is_refused_with_a_diff() {
     let cfg_path = run_dir.join("config.toml");
     let text = std::fs::read_to_string(&cfg_path).unwrap().replace("capacity = 5000", "capacity = 6000");
     std::fs::write(&cfg_path, text).unwrap();
-    let o = Command::new(bin("replay")).args(["serve", "--restore", "--run-dir", &rd]).env("RUST_BACKTRACE", "0").output().expect("serve");
+    let o = Command::new(bin("replay"))
+        .args(["serve", "--restore", "--run-dir", &rd])
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("serve");
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("replay.capacity: snapshot 5000, config 6000"), "{err}");

@@ -67,7 +67,8 @@ fn scenario_validation_errors_name_the_problem() {
     let e = parse("[[targets]]\nshape = \"cylinder\"\nwidth = 0.8\nheight = 1.5\nat = [[8, 3]]\n").unwrap_err();
     assert!(matches!(e, ScenarioError::TargetOutside { .. }), "{e}");
     // A random range that leaves the scene.
-    let e = parse("[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\ncount = 1\ncells = [[2, 7], [2, 4]]\n").unwrap_err();
+    let e = parse("[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\ncount = 1\ncells = [[2, 7], [2, 4]]\n")
+        .unwrap_err();
     assert!(e.to_string().contains("targets[0].cells"), "{e}");
     // A wall without a doorway: unreachable room.
     let e = parse("[[walls]]\nfrom = [3.95, 1.0]\nto = [4.05, 7.0]\n").unwrap_err();
@@ -91,7 +92,9 @@ fn scenario_validation_errors_name_the_problem() {
 }
 
 fn random_cloud(rng: &mut ChaCha8Rng, n: usize) -> (Vec<[f32; 3]>, Vec<u8>) {
-    let pts = (0..n).map(|_| [rng.random_range(-3.0..3.0f32), rng.random_range(-3.0..3.0f32), rng.random_range(0.0..2.0f32)]).collect();
+    let pts = (0..n)
+        .map(|_| [rng.random_range(-3.0..3.0f32), rng.random_range(-3.0..3.0f32), rng.random_range(0.0..2.0f32)])
+        .collect();
     let labels = (0..n).map(|_| rng.random_range(0..2u8)).collect();
     (pts, labels)
 }
@@ -183,7 +186,8 @@ fn agent_frame_round_trip_and_agent_at_origin_facing_x() {
         expect.sort_unstable();
         got.sort_unstable();
         assert_eq!(got, expect);
-        let d: Vec<f32> = obs.points[..obs.len * 3].chunks(3).map(|q| q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).collect();
+        let d: Vec<f32> =
+            obs.points[..obs.len * 3].chunks(3).map(|q| q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).collect();
         assert!(d.windows(2).all(|w| w[0] <= w[1]), "observation not nearest-first");
     }
 }
@@ -323,7 +327,8 @@ fn reward_is_eq1_and_coverage_grows() {
         let before = env.counts();
         let t = p.step(&mut env);
         let after = env.counts();
-        let raw = 1.25 * (after.targets as f32 - before.targets as f32) + 0.25 * (after.background as f32 - before.background as f32);
+        let raw = 1.25 * (after.targets as f32 - before.targets as f32)
+            + 0.25 * (after.background as f32 - before.background as f32);
         assert_eq!(t.reward, raw.max(0.0));
         assert_eq!(after.targets, env.target_points());
         let cov = env.coverage();
@@ -363,7 +368,12 @@ fn observation_is_capped_padded_and_overflow_counted() {
         for i in 0..obs.len {
             let q = [obs.points[i * 3], obs.points[i * 3 + 1], obs.points[i * 3 + 2]];
             let w = frame.to_world(q);
-            let j = env.cloud().points().iter().position(|p| (0..3).all(|a| (p[a] - w[a]).abs() < 1e-4)).expect("observed point in cloud");
+            let j = env
+                .cloud()
+                .points()
+                .iter()
+                .position(|p| (0..3).all(|a| (p[a] - w[a]).abs() < 1e-4))
+                .expect("observed point in cloud");
             assert_eq!(obs.labels[i], env.cloud().labels()[j]);
         }
     }
@@ -410,7 +420,10 @@ fn cli_simulate_json_and_bad_scenario() {
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "name = \"b\"\nsize = [4, 4]\nwals = []\n").unwrap();
-    let out = Command::new(util::bin("actor")).args(["simulate", "--scenario", bad.to_str().unwrap(), "--episodes", "1"]).output().unwrap();
+    let out = Command::new(util::bin("actor"))
+        .args(["simulate", "--scenario", bad.to_str().unwrap(), "--episodes", "1"])
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.toml") && err.contains("wals"), "{err}");
@@ -446,7 +459,9 @@ fn thin_walls_block_moves_except_through_doorways() {
     }
     // The outer walls: leaving the interior is always blocked.
     for i in 1..13u32 {
-        assert!(s.move_blocked(1, i, 2) && s.move_blocked(12, i, 0) && s.move_blocked(i, 1, 3) && s.move_blocked(i, 12, 1));
+        assert!(
+            s.move_blocked(1, i, 2) && s.move_blocked(12, i, 0) && s.move_blocked(i, 1, 3) && s.move_blocked(i, 12, 1)
+        );
     }
     // Target footprints are not standable.
     for t in &s.targets {

@@ -5,10 +5,10 @@ mod util;
 
 mod config;
 mod eval;
+mod faults;
 mod nets;
 mod replay;
 mod sim;
 mod supervised;
 mod torch;
 mod train;
-mod faults;

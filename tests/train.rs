@@ -119,10 +119,13 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
         args.push(s.to_string());
     }
     let g = supervise(&args);
-    wait_for("both actors ready", Duration::from_secs(120), || pid_of(&run, "actor-0").is_some() && pid_of(&run, "actor-1").is_some());
+    wait_for("both actors ready", Duration::from_secs(120), || {
+        pid_of(&run, "actor-0").is_some() && pid_of(&run, "actor-1").is_some()
+    });
     wait_for("100 learner updates", Duration::from_secs(240), || last_update(&run) >= 100);
     // Weight sync is visible in `replay stats`: both actors act with recent versions.
-    let out = Command::new(crate::util::bin("replay")).args(["stats", "--json", "--run-dir"]).arg(&run).output().unwrap();
+    let out =
+        Command::new(crate::util::bin("replay")).args(["stats", "--json", "--run-dir"]).arg(&run).output().unwrap();
     assert!(out.status.success(), "replay stats: {}", String::from_utf8_lossy(&out.stderr));
     let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(stats["policy_version"].as_u64().unwrap() > 1, "{stats}");
@@ -156,7 +159,12 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     for col in ["update", "loss", "updates_per_second", "env_steps_per_second", "samples_per_insert"] {
         assert!(lh.lines().next().unwrap().split(',').any(|c| c == col), "learner.csv lacks {col}");
     }
-    assert!(std::fs::read_dir(run.join("metrics")).unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents")));
+    assert!(
+        std::fs::read_dir(run.join("metrics"))
+            .unwrap()
+            .flatten()
+            .any(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents"))
+    );
 
     // The saved weights restore exactly into a fresh learner.
     let (_, cfg) = common::run::RunDir::open(&run).unwrap();
@@ -176,12 +184,17 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     drop(rng);
 
     // The checkpoint's greedy policy can be evaluated.
-    let out = Command::new(crate::util::bin("actor")).args(["evaluate", "--trials", "2", "--processes", "1", "--json", "--run-dir"]).arg(&run).output().unwrap();
+    let out = Command::new(crate::util::bin("actor"))
+        .args(["evaluate", "--trials", "2", "--processes", "1", "--json", "--run-dir"])
+        .arg(&run)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "actor evaluate: {}", String::from_utf8_lossy(&out.stderr));
     let ev: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(ev["policies"]["rl"]["returns"].as_array().unwrap().len(), 2);
     assert_eq!(ev["updates"].as_u64().unwrap(), updates, "the newest checkpoint is evaluated");
-    let total: f64 = ev["diagnostics"]["action_fractions"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).sum();
+    let total: f64 =
+        ev["diagnostics"]["action_fractions"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).sum();
     assert!((total - 1.0).abs() < 1e-9, "{ev}");
 
     // Resume: counters continue from the checkpoint.
@@ -322,10 +335,20 @@ fn learning_waits_for_learning_starts_episodes() {
     // Far more than replay.min_size transitions, but only 3 + 3 of the 7 episodes.
     let mut actor = ActorClient::new(&t, &cfg, 0).unwrap();
     let n = cfg.cloud.max_points;
-    let clouds: Vec<common::wire::Cloud> =
-        (0..41).map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, i as f32 * 0.05]], n)).collect();
+    let clouds: Vec<common::wire::Cloud> = (0..41)
+        .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, i as f32 * 0.05]], n))
+        .collect();
     for i in 0..40 {
-        let tr = Transition { obs: &clouds[i], next_obs: &clouds[i + 1], action: (i % 6) as u32, n_step_return: 1.0, discount: 0.81, done: false, policy_version: 0, priority: None };
+        let tr = Transition {
+            obs: &clouds[i],
+            next_obs: &clouds[i + 1],
+            action: (i % 6) as u32,
+            n_step_return: 1.0,
+            discount: 0.81,
+            done: false,
+            policy_version: 0,
+            priority: None,
+        };
         actor.send(&tr).unwrap();
     }
     write_actor_state(&run, 0, 3);
@@ -350,7 +373,16 @@ fn learning_waits_for_learning_starts_episodes() {
     // The seventh episode finishes (the actors go on inserting): learning starts and runs to the
     // update limit.
     for i in 0..40 {
-        let tr = Transition { obs: &clouds[i + 1], next_obs: &clouds[i], action: (i % 6) as u32, n_step_return: 0.5, discount: 0.81, done: false, policy_version: 0, priority: None };
+        let tr = Transition {
+            obs: &clouds[i + 1],
+            next_obs: &clouds[i],
+            action: (i % 6) as u32,
+            n_step_return: 0.5,
+            discount: 0.81,
+            done: false,
+            policy_version: 0,
+            priority: None,
+        };
         actor.send(&tr).unwrap();
     }
     write_actor_state(&run, 1, 4);

@@ -58,7 +58,13 @@ pub const RESOLUTIONS: [(u32, u32); 3] = [(640, 380), (160, 120), (64, 48)];
 
 /// Benchmarks `scenario` with `cfg`'s settings at each resolution. `poses` is how many poses of a
 /// random walk are scanned per round, `rounds` how many alternating rounds are timed.
-pub fn bench(scenario: &Scenario, cfg: &Config, resolutions: &[(u32, u32)], poses: usize, rounds: usize) -> Result<Vec<BenchRow>, EnvError> {
+pub fn bench(
+    scenario: &Scenario,
+    cfg: &Config,
+    resolutions: &[(u32, u32)],
+    poses: usize,
+    rounds: usize,
+) -> Result<Vec<BenchRow>, EnvError> {
     let mut rows = Vec::new();
     for &(w, h) in resolutions {
         let mut cfg = cfg.clone();
@@ -183,7 +189,14 @@ pub fn table(rows: &[BenchRow]) -> String {
     for r in rows {
         s += &format!(
             "{:>9} {:>8} {:>12.1} {:>13.1} {:>8.3} {:>12.1} {:>9.0} {:>12.1}\n",
-            r.rays, r.rays_per_scan, r.sensor_ns_per_ray, r.raycast_ceiling_ns_per_ray, r.sensor_over_ceiling, r.voxel_filter_us, r.returns_per_scan, r.env_steps_per_second
+            r.rays,
+            r.rays_per_scan,
+            r.sensor_ns_per_ray,
+            r.raycast_ceiling_ns_per_ray,
+            r.sensor_over_ceiling,
+            r.voxel_filter_us,
+            r.returns_per_scan,
+            r.env_steps_per_second
         );
     }
     s

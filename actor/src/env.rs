@@ -63,7 +63,8 @@ impl Action {
     /// Number of actions.
     pub const COUNT: usize = 6;
     /// All actions in index order.
-    pub const ALL: [Action; 6] = [Action::Forward, Action::Backward, Action::Left, Action::Right, Action::RotateCcw, Action::RotateCw];
+    pub const ALL: [Action; 6] =
+        [Action::Forward, Action::Backward, Action::Left, Action::Right, Action::RotateCcw, Action::RotateCw];
 
     /// The action with network index `i`.
     pub fn from_index(i: usize) -> Option<Action> {
@@ -214,7 +215,9 @@ pub enum EnvError {
     #[error(transparent)]
     Scenario(#[from] ScenarioError),
     /// The config asks for discriminator labels but no discriminator labeler was given.
-    #[error("reward.labels = \"discriminator\" needs a discriminator labeler (Env::with_labeler); use reward.labels = \"oracle\" until one is trained")]
+    #[error(
+        "reward.labels = \"discriminator\" needs a discriminator labeler (Env::with_labeler); use reward.labels = \"oracle\" until one is trained"
+    )]
     NeedsDiscriminator,
 }
 
@@ -320,7 +323,14 @@ impl Env {
             seed: 0,
             pose: Pose { cell: [0, 0], yaw: 0 },
             counts: LabelCounts::default(),
-            stats: EpisodeStats { episode_return: 0.0, steps: 0, collisions: 0, overflow_steps: 0, max_cloud_points: 0, end: EndReason::Running },
+            stats: EpisodeStats {
+                episode_return: 0.0,
+                steps: 0,
+                collisions: 0,
+                overflow_steps: 0,
+                max_cloud_points: 0,
+                end: EndReason::Running,
+            },
             trajectory: Vec::new(),
             over: false,
         };
@@ -338,7 +348,14 @@ impl Env {
         let yaw = self.rng.random_range(0..4u8);
         self.pose = Pose { cell, yaw };
         self.cloud.clear();
-        self.stats = EpisodeStats { episode_return: 0.0, steps: 0, collisions: 0, overflow_steps: 0, max_cloud_points: 0, end: EndReason::Running };
+        self.stats = EpisodeStats {
+            episode_return: 0.0,
+            steps: 0,
+            collisions: 0,
+            overflow_steps: 0,
+            max_cloud_points: 0,
+            end: EndReason::Running,
+        };
         self.trajectory.clear();
         self.trajectory.push(self.pose);
         self.over = false;
@@ -472,7 +489,8 @@ impl Env {
                     // independent of how often the observation is read.
                     let mut r = ChaCha8Rng::seed_from_u64(self.seed ^ 0x5eed_0b5e);
                     r.set_stream(self.stats.steps as u64 + 1);
-                    let mut v: Vec<u32> = rand::seq::index::sample(&mut r, pts.len(), n).into_iter().map(|i| i as u32).collect();
+                    let mut v: Vec<u32> =
+                        rand::seq::index::sample(&mut r, pts.len(), n).into_iter().map(|i| i as u32).collect();
                     v.sort_unstable();
                     v
                 }
@@ -481,7 +499,16 @@ impl Env {
         } else {
             None
         };
-        obs.len = fill_observation(&frame, pts, self.cloud.labels(), n, select.as_deref(), self.settings.order, &mut obs.points, &mut obs.labels);
+        obs.len = fill_observation(
+            &frame,
+            pts,
+            self.cloud.labels(),
+            n,
+            select.as_deref(),
+            self.settings.order,
+            &mut obs.points,
+            &mut obs.labels,
+        );
     }
 
     /// The current observation, freshly allocated.
@@ -563,7 +590,9 @@ impl Env {
             return 0.0;
         }
         let labels = self.cloud.labels();
-        let hit = (0..self.cloud.len()).filter(|&i| labels[i] == LABEL_TARGET && surf.contains_key(&self.cloud.key_of(i))).count();
+        let hit = (0..self.cloud.len())
+            .filter(|&i| labels[i] == LABEL_TARGET && surf.contains_key(&self.cloud.key_of(i)))
+            .count();
         hit as f64 / surf.len() as f64
     }
 }

@@ -85,7 +85,9 @@ pub enum EvalError {
     #[error(transparent)]
     Config(#[from] ConfigError),
     /// A checkpoint directory has no config and no run config was given.
-    #[error("checkpoint {0} carries no {CONFIG_FILE} (written before checkpoints kept their config): evaluate it with --run-dir of its run")]
+    #[error(
+        "checkpoint {0} carries no {CONFIG_FILE} (written before checkpoints kept their config): evaluate it with --run-dir of its run"
+    )]
     NoConfig(PathBuf),
     /// The checkpoint's tensors do not fit the network its config describes.
     #[error("checkpoint {dir}: file online.safetensors does not fit network {network}: {message}")]
@@ -147,12 +149,20 @@ impl Source {
     /// The checkpoint in `dir`, with its own config or, when it carries none, `fallback`.
     pub fn checkpoint_with(dir: &Path, fallback: Option<&Path>) -> Result<Source, EvalError> {
         if !dir.join("manifest.json").exists() {
-            return Err(LoadError::Manifest { dir: dir.to_path_buf(), message: "no manifest.json: not a checkpoint directory".into() }.into());
+            return Err(LoadError::Manifest {
+                dir: dir.to_path_buf(),
+                message: "no manifest.json: not a checkpoint directory".into(),
+            }
+            .into());
         }
         let (cfg, config_path) = match CheckpointStore::read_attachment(dir, CONFIG_FILE)? {
             Some(bytes) => {
                 let path = dir.join(CONFIG_FILE);
-                let text = String::from_utf8(bytes).map_err(|e| LoadError::Corrupt { dir: dir.to_path_buf(), file: CONFIG_FILE.into(), message: e.to_string() })?;
+                let text = String::from_utf8(bytes).map_err(|e| LoadError::Corrupt {
+                    dir: dir.to_path_buf(),
+                    file: CONFIG_FILE.into(),
+                    message: e.to_string(),
+                })?;
                 (Config::from_toml_str(&text, &path)?, path)
             }
             None => match fallback {
@@ -196,7 +206,11 @@ impl Source {
     /// the checkpoint with its shape, and nothing else, before any is copied.
     pub fn load(&self) -> Result<(VarStore, nets::Network), EvalError> {
         let ckpt = CheckpointStore::load_dir(&self.checkpoint, &learner::train::fingerprint(&self.cfg))?;
-        let mismatch = |message: String| EvalError::Mismatch { dir: self.checkpoint.clone(), network: self.cfg.network.name.to_string(), message };
+        let mismatch = |message: String| EvalError::Mismatch {
+            dir: self.checkpoint.clone(),
+            network: self.cfg.network.name.to_string(),
+            message,
+        };
         let vs = VarStore::new(Device::Cpu);
         let net = nets::Network::new(&(vs.root() / "net"), &self.cfg.network, self.cfg.run.seed)?;
         let online = ckpt.group("online").ok_or_else(|| mismatch("the checkpoint has no online group".into()))?;
@@ -206,7 +220,9 @@ impl Source {
         for (name, v) in &vars {
             match saved.get(name.as_str()) {
                 None => problems.push(format!("variable {name} is missing")),
-                Some(t) if t.size() != v.size() => problems.push(format!("variable {name} has shape {:?}, the network's is {:?}", t.size(), v.size())),
+                Some(t) if t.size() != v.size() => {
+                    problems.push(format!("variable {name} has shape {:?}, the network's is {:?}", t.size(), v.size()))
+                }
                 Some(_) => {}
             }
         }
@@ -272,7 +288,15 @@ pub struct TrialResult {
 }
 
 /// Runs trial `trial` of `policy` (the network for `rl`).
-pub fn run_trial(env: &mut Env, cfg: &Config, policy: PolicyKind, net: Option<&nets::Network>, seed: u64, trial: u64, lookahead: bool) -> Result<TrialResult, EvalError> {
+pub fn run_trial(
+    env: &mut Env,
+    cfg: &Config,
+    policy: PolicyKind,
+    net: Option<&nets::Network>,
+    seed: u64,
+    trial: u64,
+    lookahead: bool,
+) -> Result<TrialResult, EvalError> {
     let ts = trial_seed(seed, trial);
     let steps = cfg.env.episode_steps as usize;
     let mut cumulative = Vec::with_capacity(steps);
@@ -302,7 +326,12 @@ pub fn run_trial(env: &mut Env, cfg: &Config, policy: PolicyKind, net: Option<&n
     let p = env.trajectory()[0];
     let mut fresh = env.clone();
     fresh.reset(ts);
-    let start = Start { cell: p.cell, yaw: p.yaw, targets: env.scene().targets.iter().map(|t| t.centre()).collect(), initial_points: fresh.cloud().len() };
+    let start = Start {
+        cell: p.cell,
+        yaw: p.yaw,
+        targets: env.scene().targets.iter().map(|t| t.centre()).collect(),
+        initial_points: fresh.cloud().len(),
+    };
     let last = cumulative.last().copied().unwrap_or(0.0);
     cumulative.resize(steps, last);
     Ok(TrialResult {
@@ -334,7 +363,13 @@ pub struct Plan {
 }
 
 /// Runs the trials `trials` of every policy of `plan` in this process, calling `done` after each.
-pub fn run_trials(source: Option<&Source>, cfg: &Config, plan: &Plan, trials: &[u64], mut done: impl FnMut(&TrialResult)) -> Result<Vec<TrialResult>, EvalError> {
+pub fn run_trials(
+    source: Option<&Source>,
+    cfg: &Config,
+    plan: &Plan,
+    trials: &[u64],
+    mut done: impl FnMut(&TrialResult),
+) -> Result<Vec<TrialResult>, EvalError> {
     let loaded = match (plan.policies.contains(&PolicyKind::Rl), source) {
         (true, Some(s)) => Some(s.load()?),
         (true, None) => return Err(EvalError::Usage("the rl policy needs a checkpoint".into())),
@@ -355,7 +390,14 @@ pub fn run_trials(source: Option<&Source>, cfg: &Config, plan: &Plan, trials: &[
 
 /// Runs every trial of `plan` over `processes` worker processes of the `actor` binary `exe`
 /// (`actor evaluate-worker`); `processes <= 1` runs them here. `done` sees each finished trial.
-pub fn run_parallel(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Plan, processes: usize, mut done: impl FnMut(&TrialResult)) -> Result<Vec<TrialResult>, EvalError> {
+pub fn run_parallel(
+    exe: &Path,
+    source: Option<&Source>,
+    cfg: &Config,
+    plan: &Plan,
+    processes: usize,
+    mut done: impl FnMut(&TrialResult),
+) -> Result<Vec<TrialResult>, EvalError> {
     let all: Vec<u64> = (0..plan.trials).collect();
     if processes <= 1 || plan.trials <= 1 {
         if source.is_some() && plan.policies.contains(&PolicyKind::Rl) {
@@ -369,7 +411,14 @@ pub fn run_parallel(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Pl
     for w in 0..p {
         let mine: Vec<String> = all.iter().filter(|&&i| i as usize % p == w).map(|i| i.to_string()).collect();
         let mut cmd = Command::new(exe);
-        cmd.arg("evaluate-worker").args(["--seed", &plan.seed.to_string(), "--policies", &policies, "--trials", &mine.join(",")]);
+        cmd.arg("evaluate-worker").args([
+            "--seed",
+            &plan.seed.to_string(),
+            "--policies",
+            &policies,
+            "--trials",
+            &mine.join(","),
+        ]);
         match source {
             Some(s) => {
                 cmd.arg("--checkpoint").arg(&s.checkpoint).arg("--config-file").arg(&s.config_path);
@@ -382,7 +431,9 @@ pub fn run_parallel(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Pl
             cmd.arg("--no-lookahead");
         }
         cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
-        let child = cmd.spawn().map_err(|e| EvalError::Worker { worker: w, message: format!("cannot start {}: {e}", exe.display()) })?;
+        let child = cmd
+            .spawn()
+            .map_err(|e| EvalError::Worker { worker: w, message: format!("cannot start {}: {e}", exe.display()) })?;
         children.push(child);
     }
     // Read every worker's lines as they come (one reader thread each, results over a channel).
@@ -395,7 +446,8 @@ pub fn run_parallel(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Pl
         readers.push(std::thread::spawn(move || {
             for line in BufReader::new(out).lines() {
                 let msg = match line {
-                    Ok(l) => serde_json::from_str::<TrialResult>(&l).map_err(|e| format!("unreadable result line ({e}): {l}")),
+                    Ok(l) => serde_json::from_str::<TrialResult>(&l)
+                        .map_err(|e| format!("unreadable result line ({e}): {l}")),
                     Err(e) => Err(e.to_string()),
                 };
                 let bad = msg.is_err();
@@ -441,7 +493,10 @@ pub fn run_parallel(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Pl
     }
     let expected = plan.trials as usize * plan.policies.len();
     if results.len() != expected {
-        return Err(EvalError::Worker { worker: 0, message: format!("{} results for {expected} trials", results.len()) });
+        return Err(EvalError::Worker {
+            worker: 0,
+            message: format!("{} results for {expected} trials", results.len()),
+        });
     }
     results.sort_by_key(|r| (r.policy, r.trial));
     Ok(results)
@@ -627,7 +682,14 @@ pub fn compare(a: &PolicySummary, b: &PolicySummary) -> Option<PairedSummary> {
 }
 
 /// Builds the [`Evaluation`] of `results`.
-pub fn summarise(source: Option<&Source>, cfg: &Config, plan: &Plan, results: &[TrialResult], processes: usize, seconds: f64) -> Evaluation {
+pub fn summarise(
+    source: Option<&Source>,
+    cfg: &Config,
+    plan: &Plan,
+    results: &[TrialResult],
+    processes: usize,
+    seconds: f64,
+) -> Evaluation {
     let mut policies = BTreeMap::new();
     for &p in &plan.policies {
         let mut mine: Vec<&TrialResult> = results.iter().filter(|r| r.policy == p).collect();
@@ -635,7 +697,11 @@ pub fn summarise(source: Option<&Source>, cfg: &Config, plan: &Plan, results: &[
         policies.insert(p.name().to_string(), summarise_policy(&mine));
     }
     let mut paired = BTreeMap::new();
-    for (a, b) in [(PolicyKind::Rl, PolicyKind::Greedy), (PolicyKind::Rl, PolicyKind::Random), (PolicyKind::Greedy, PolicyKind::Random)] {
+    for (a, b) in [
+        (PolicyKind::Rl, PolicyKind::Greedy),
+        (PolicyKind::Rl, PolicyKind::Random),
+        (PolicyKind::Greedy, PolicyKind::Random),
+    ] {
         if let (Some(x), Some(y)) = (policies.get(a.name()), policies.get(b.name())) {
             if let Some(c) = compare(x, y) {
                 paired.insert(format!("{}_vs_{}", a.name(), b.name()), c);
@@ -693,7 +759,17 @@ pub fn write_outputs(dir: &Path, eval: &Evaluation, results: &[TrialResult]) -> 
     let mut sorted: Vec<&TrialResult> = results.iter().collect();
     sorted.sort_by_key(|r| (r.policy, r.trial));
     for r in sorted {
-        csv.push_str(&format!("{},{},{},{},{},{},{},{}", r.policy.name(), r.trial, r.seed, r.episode_return, r.coverage, r.collisions, r.steps, r.target_points));
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{}",
+            r.policy.name(),
+            r.trial,
+            r.seed,
+            r.episode_return,
+            r.coverage,
+            r.collisions,
+            r.steps,
+            r.target_points
+        ));
         for c in &r.cumulative {
             csv.push_str(&format!(",{c}"));
         }
@@ -711,10 +787,21 @@ pub fn write_outputs(dir: &Path, eval: &Evaluation, results: &[TrialResult]) -> 
 pub fn table(eval: &Evaluation) -> String {
     let mut s = String::new();
     if let Some(c) = &eval.checkpoint {
-        s.push_str(&format!("checkpoint {c} ({} updates), network {}, config {}\n", eval.updates.unwrap_or(0), eval.network, eval.config_fingerprint));
+        s.push_str(&format!(
+            "checkpoint {c} ({} updates), network {}, config {}\n",
+            eval.updates.unwrap_or(0),
+            eval.network,
+            eval.config_fingerprint
+        ));
     }
-    s.push_str(&format!("{} paired trials, seed {}, {} steps each, {} processes, {:.1} s\n\n", eval.trials, eval.seed, eval.episode_steps, eval.processes, eval.seconds));
-    s.push_str(&format!("{:<8} {:>9} {:>8} {:>21} {:>8} {:>8} {:>9} {:>10}\n", "policy", "mean", "std", "95% CI of the mean", "best", "worst", "coverage", "collisions"));
+    s.push_str(&format!(
+        "{} paired trials, seed {}, {} steps each, {} processes, {:.1} s\n\n",
+        eval.trials, eval.seed, eval.episode_steps, eval.processes, eval.seconds
+    ));
+    s.push_str(&format!(
+        "{:<8} {:>9} {:>8} {:>21} {:>8} {:>8} {:>9} {:>10}\n",
+        "policy", "mean", "std", "95% CI of the mean", "best", "worst", "coverage", "collisions"
+    ));
     for p in PolicyKind::ALL {
         if let Some(x) = eval.policies.get(p.name()) {
             s.push_str(&format!(
@@ -762,15 +849,26 @@ pub fn write_line(out: &mut impl std::io::Write, r: &TrialResult) -> std::io::Re
 }
 
 /// Times a whole evaluation: runs it (see [`run_parallel`]) and summarises it.
-pub fn evaluate(exe: &Path, source: Option<&Source>, cfg: &Config, plan: &Plan, processes: usize, done: impl FnMut(&TrialResult)) -> Result<(Evaluation, Vec<TrialResult>), EvalError> {
+pub fn evaluate(
+    exe: &Path,
+    source: Option<&Source>,
+    cfg: &Config,
+    plan: &Plan,
+    processes: usize,
+    done: impl FnMut(&TrialResult),
+) -> Result<(Evaluation, Vec<TrialResult>), EvalError> {
     if plan.trials < 2 {
-        return Err(EvalError::Usage(format!("--trials must be at least 2 for confidence intervals, got {}", plan.trials)));
+        return Err(EvalError::Usage(format!(
+            "--trials must be at least 2 for confidence intervals, got {}",
+            plan.trials
+        )));
     }
     if plan.policies.is_empty() {
         return Err(EvalError::Usage("--policies is empty".into()));
     }
     let t0 = Instant::now();
     let results = run_parallel(exe, source, cfg, plan, processes, done)?;
-    let eval = summarise(source, cfg, plan, &results, processes.max(1).min(plan.trials as usize), t0.elapsed().as_secs_f64());
+    let eval =
+        summarise(source, cfg, plan, &results, processes.max(1).min(plan.trials as usize), t0.elapsed().as_secs_f64());
     Ok((eval, results))
 }

@@ -65,7 +65,11 @@ pub fn save(fig: &impl Figure, stem: &Path) -> Result<Vec<PathBuf>, FigureError>
     let mut out = Vec::new();
     for ext in ["png", "svg"] {
         let path = stem.with_extension(ext);
-        let tmp = path.with_file_name(format!(".tmp-{}-{}", std::process::id(), path.file_name().unwrap_or_default().to_string_lossy()));
+        let tmp = path.with_file_name(format!(
+            ".tmp-{}-{}",
+            std::process::id(),
+            path.file_name().unwrap_or_default().to_string_lossy()
+        ));
         let drawn = if ext == "png" {
             let root = BitMapBackend::new(&tmp, fig.size()).into_drawing_area();
             fig.draw(&root).and_then(|_| root.present().map_err(|e| e.to_string()))
@@ -163,7 +167,10 @@ impl Figure for LearningCurves {
         for r in &self.runs {
             let c = r.colour;
             chart
-                .draw_series(LineSeries::new(r.smoothed.iter().enumerate().map(|(i, y)| (i as f64 + 1.0, *y)), c.stroke_width(3)))
+                .draw_series(LineSeries::new(
+                    r.smoothed.iter().enumerate().map(|(i, y)| (i as f64 + 1.0, *y)),
+                    c.stroke_width(3),
+                ))
                 .map_err(err)?
                 .label(r.label.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], c.stroke_width(3)));
@@ -234,7 +241,10 @@ impl Figure for PerStep<'_> {
             chart
                 .draw_series(LineSeries::new(xs(&s.per_step_mean), c.stroke_width(3)))
                 .map_err(err)?
-                .label(format!("{name}: mean {:.1} (95% CI {:.1}–{:.1}); dashed: best/worst", s.mean_return, s.ci95_low, s.ci95_high))
+                .label(format!(
+                    "{name}: mean {:.1} (95% CI {:.1}–{:.1}); dashed: best/worst",
+                    s.mean_return, s.ci95_low, s.ci95_high
+                ))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], c.stroke_width(3)));
         }
         legend_box(&mut chart, SeriesLabelPosition::UpperLeft, 18)
@@ -245,20 +255,37 @@ impl Figure for PerStep<'_> {
 fn draw_scene<DB: DrawingBackend>(chart: &mut SceneChart<'_, DB>, env: &Env) -> Result<(), String> {
     let scene = env.scene();
     for w in &scene.statics.scenario.walls {
-        chart.draw_series(std::iter::once(Rectangle::new([(w.from[0], w.from[1]), (w.to[0], w.to[1])], RGBColor(70, 70, 80).filled()))).map_err(err)?;
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(w.from[0], w.from[1]), (w.to[0], w.to[1])],
+                RGBColor(70, 70, 80).filled(),
+            )))
+            .map_err(err)?;
     }
     for t in &scene.targets {
         let [cx, cy] = t.centre();
         let r = t.width / 2.0;
         chart
-            .draw_series(std::iter::once(Rectangle::new([(cx - r, cy - r), (cx + r, cy + r)], RGBColor(255, 225, 190).filled())))
+            .draw_series(std::iter::once(Rectangle::new(
+                [(cx - r, cy - r), (cx + r, cy + r)],
+                RGBColor(255, 225, 190).filled(),
+            )))
             .map_err(err)?;
-        chart.draw_series(std::iter::once(Rectangle::new([(cx - r, cy - r), (cx + r, cy + r)], RGBColor(200, 120, 60).stroke_width(1)))).map_err(err)?;
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(cx - r, cy - r), (cx + r, cy + r)],
+                RGBColor(200, 120, 60).stroke_width(1),
+            )))
+            .map_err(err)?;
     }
     Ok(())
 }
 
-fn scene_chart<'a, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>, env: &Env, caption: &str) -> Result<SceneChart<'a, DB>, String> {
+fn scene_chart<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+    env: &Env,
+    caption: &str,
+) -> Result<SceneChart<'a, DB>, String> {
     let [sx, sy] = env.scene().size();
     let mut chart = ChartBuilder::on(area)
         .caption(caption, (FONT, 22))
@@ -280,10 +307,14 @@ fn scene_chart<'a, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>, env: &E
     Ok(chart)
 }
 
-type SceneChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf32, plotters::coord::types::RangedCoordf32>>;
+type SceneChart<'a, DB> =
+    ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf32, plotters::coord::types::RangedCoordf32>>;
 
 /// A legend of coloured dots in the upper right of a scene panel.
-fn point_legend<'a, DB: DrawingBackend + 'a>(chart: &mut SceneChart<'a, DB>, items: &[(&str, RGBColor)]) -> Result<(), String> {
+fn point_legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut SceneChart<'a, DB>,
+    items: &[(&str, RGBColor)],
+) -> Result<(), String> {
     for &(label, c) in items {
         chart
             .draw_series(std::iter::empty::<Circle<(f32, f32), i32>>())
@@ -295,8 +326,19 @@ fn point_legend<'a, DB: DrawingBackend + 'a>(chart: &mut SceneChart<'a, DB>, ite
 }
 
 /// Draws the legend of `chart`'s labelled series in a framed box at `position`.
-fn legend_box<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>(chart: &mut ChartContext<'a, DB, CT>, position: SeriesLabelPosition, size: u32) -> Result<(), String> {
-    chart.configure_series_labels().position(position).label_font((FONT, size)).background_style(WHITE.mix(0.85)).border_style(BLACK).draw().map_err(err)
+fn legend_box<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+    size: u32,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .label_font((FONT, size))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)
 }
 
 /// Fig. 4: the trained agent's trajectory at four moments of one episode: the cloud so far
@@ -329,15 +371,29 @@ impl Figure for Trajectory {
                 let a = yaw - half + 2.0 * half * k as f32 / 16.0;
                 wedge.push((cx + self.range * a.cos(), cy + self.range * a.sin()));
             }
-            chart.draw_series(std::iter::once(Polygon::new(wedge, RGBColor(255, 210, 0).mix(0.25).filled()))).map_err(err)?;
+            chart
+                .draw_series(std::iter::once(Polygon::new(wedge, RGBColor(255, 210, 0).mix(0.25).filled())))
+                .map_err(err)?;
             let cloud = env.cloud();
-            let pts: Vec<((f32, f32), bool)> = cloud.points().iter().zip(cloud.labels()).map(|(p, &l)| ((p[0], p[1]), l == LABEL_TARGET)).collect();
-            chart.draw_series(pts.iter().filter(|(_, t)| !t).map(|(p, _)| Circle::new(*p, 2, RGBColor(150, 150, 150).filled()))).map_err(err)?;
-            chart.draw_series(pts.iter().filter(|(_, t)| *t).map(|(p, _)| Circle::new(*p, 3, RGBColor(225, 30, 30).filled()))).map_err(err)?;
-            let path: Vec<(f32, f32)> = env.trajectory().iter().map(|q| (q.cell[0] as f32 + 0.5, q.cell[1] as f32 + 0.5)).collect();
+            let pts: Vec<((f32, f32), bool)> =
+                cloud.points().iter().zip(cloud.labels()).map(|(p, &l)| ((p[0], p[1]), l == LABEL_TARGET)).collect();
+            chart
+                .draw_series(
+                    pts.iter().filter(|(_, t)| !t).map(|(p, _)| Circle::new(*p, 2, RGBColor(150, 150, 150).filled())),
+                )
+                .map_err(err)?;
+            chart
+                .draw_series(
+                    pts.iter().filter(|(_, t)| *t).map(|(p, _)| Circle::new(*p, 3, RGBColor(225, 30, 30).filled())),
+                )
+                .map_err(err)?;
+            let path: Vec<(f32, f32)> =
+                env.trajectory().iter().map(|q| (q.cell[0] as f32 + 0.5, q.cell[1] as f32 + 0.5)).collect();
             chart.draw_series(std::iter::once(PathElement::new(path.clone(), BLACK.stroke_width(2)))).map_err(err)?;
             if let Some(first) = path.first() {
-                chart.draw_series(std::iter::once(Circle::new(*first, 7, RGBColor(0, 160, 0).filled()))).map_err(err)?;
+                chart
+                    .draw_series(std::iter::once(Circle::new(*first, 7, RGBColor(0, 160, 0).filled())))
+                    .map_err(err)?;
             }
             chart.draw_series(std::iter::once(Circle::new((cx, cy), 7, BLUE.filled()))).map_err(err)?;
             if i == 0 {
@@ -385,11 +441,25 @@ impl Figure for Sampling {
         let panels = root.split_evenly((2, cols));
         for (i, (p, area)) in self.panels.iter().zip(panels.iter()).enumerate() {
             let mut chart = scene_chart(area, &self.env, &p.caption)?;
-            chart.draw_series(self.input.iter().map(|q| Circle::new(*q, 2, RGBColor(185, 185, 185).filled()))).map_err(err)?;
-            chart.draw_series(p.kept.iter().filter(|k| !k.2).map(|k| Circle::new((k.0, k.1), 5, RGBColor(40, 90, 200).filled()))).map_err(err)?;
-            chart.draw_series(p.kept.iter().filter(|k| k.2).map(|k| Circle::new((k.0, k.1), 6, RGBColor(0, 170, 60).filled()))).map_err(err)?;
+            chart
+                .draw_series(self.input.iter().map(|q| Circle::new(*q, 2, RGBColor(185, 185, 185).filled())))
+                .map_err(err)?;
+            chart
+                .draw_series(
+                    p.kept.iter().filter(|k| !k.2).map(|k| Circle::new((k.0, k.1), 5, RGBColor(40, 90, 200).filled())),
+                )
+                .map_err(err)?;
+            chart
+                .draw_series(
+                    p.kept.iter().filter(|k| k.2).map(|k| Circle::new((k.0, k.1), 6, RGBColor(0, 170, 60).filled())),
+                )
+                .map_err(err)?;
             if i == 0 {
-                let legend = [("kept, on a target", RGBColor(0, 170, 60)), ("kept, background", RGBColor(40, 90, 200)), ("network input", RGBColor(185, 185, 185))];
+                let legend = [
+                    ("kept, on a target", RGBColor(0, 170, 60)),
+                    ("kept, background", RGBColor(40, 90, 200)),
+                    ("network input", RGBColor(185, 185, 185)),
+                ];
                 point_legend(&mut chart, &legend)?;
             }
         }

@@ -15,7 +15,11 @@ use actor::scenario::Scenario;
 use actor::simulate;
 
 #[derive(Parser)]
-#[command(name = "actor", version, about = "pointseek actor: the active search and coverage simulator and its baselines")]
+#[command(
+    name = "actor",
+    version,
+    about = "pointseek actor: the active search and coverage simulator and its baselines"
+)]
 struct Cli {
     /// Log format: text (default) or json.
     #[arg(long, global = true)]
@@ -207,7 +211,10 @@ fn main() -> Result<()> {
             if json || !std::io::stderr().is_terminal() {
                 bar.set_draw_target(ProgressDrawTarget::hidden());
             }
-            bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})  {msg}").expect("template"));
+            bar.set_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})  {msg}")
+                    .expect("template"),
+            );
             let summary = simulate::run(&mut env, pol.as_mut(), episodes, seed, |env, r| {
                 if let Some(dir) = &save_ply {
                     simulate::save_ply(env, dir, r.episode)?;
@@ -232,7 +239,14 @@ fn main() -> Result<()> {
             } else {
                 println!(
                     "{} on {}: {} episodes, mean return {:.2} ± {:.2} (std), mean final target points {:.1}, mean coverage {:.3}, {:.1} steps/s",
-                    summary.policy, summary.scenario, summary.episodes, summary.mean_return, summary.std_return, summary.mean_final_target_points, summary.mean_final_coverage, summary.steps_per_second
+                    summary.policy,
+                    summary.scenario,
+                    summary.episodes,
+                    summary.mean_return,
+                    summary.std_return,
+                    summary.mean_final_target_points,
+                    summary.mean_final_coverage,
+                    summary.steps_per_second
                 );
             }
         }
@@ -258,13 +272,22 @@ fn main() -> Result<()> {
                 tch::set_num_threads(cfg.learner.torch_threads as i32);
             }
             if !json {
-                println!("{:>7} {:>8} {:>9} {:>9} {:>9} {:>8} {:>8}", "update", "loss", "Q blocked", "Q legal", "|Q-r|", "oracle", "blk last");
+                println!(
+                    "{:>7} {:>8} {:>9} {:>9} {:>9} {:>8} {:>8}",
+                    "update", "loss", "Q blocked", "Q legal", "|Q-r|", "oracle", "blk last"
+                );
             }
             let r = actor::probe::probe(&cfg, states, updates, every, seed, bonus, |p| {
                 if !json {
                     println!(
                         "{:>7} {:>8.4} {:>9.2} {:>9.2} {:>9.2} {:>8.3} {:>8.3}",
-                        p.updates, p.loss, p.q_blocked, p.q_legal, p.abs_error_legal, p.oracle_agreement, p.blocked_ranked_last
+                        p.updates,
+                        p.loss,
+                        p.q_blocked,
+                        p.q_legal,
+                        p.abs_error_legal,
+                        p.oracle_agreement,
+                        p.blocked_ranked_last
                     );
                 }
             })?;
@@ -277,7 +300,18 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Cmd::Evaluate { checkpoint, run_dir, config_only, trials, seed, policies, processes, no_lookahead, json, out } => {
+        Cmd::Evaluate {
+            checkpoint,
+            run_dir,
+            config_only,
+            trials,
+            seed,
+            policies,
+            processes,
+            no_lookahead,
+            json,
+            out,
+        } => {
             use actor::evaluate::{self, Plan, PolicyKind, Source};
             let source = match (&checkpoint, &run_dir) {
                 (Some(c), _) => Some(Source::checkpoint(c)?),
@@ -290,10 +324,13 @@ fn main() -> Result<()> {
                 (None, None) => anyhow::bail!("give --checkpoint DIR, --run-dir DIR or --config-only FILE"),
             };
             if source.is_none() && policies.contains(&PolicyKind::Rl) {
-                anyhow::bail!("--policies rl needs --checkpoint or --run-dir (with --config-only use --policies greedy,random)");
+                anyhow::bail!(
+                    "--policies rl needs --checkpoint or --run-dir (with --config-only use --policies greedy,random)"
+                );
             }
             let plan = Plan { trials, seed, policies, lookahead: !no_lookahead };
-            let processes = processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let processes =
+                processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
             anyhow::ensure!(processes >= 1, "--processes must be at least 1");
             if let Some(s) = &source {
                 tracing::info!(checkpoint = %s.checkpoint.display(), updates = s.updates, network = %s.cfg.network.name, trials, processes, "evaluating");
@@ -302,7 +339,10 @@ fn main() -> Result<()> {
             if !std::io::stderr().is_terminal() {
                 bar.set_draw_target(ProgressDrawTarget::hidden());
             }
-            bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} trials  {elapsed} (eta {eta})  {msg}").expect("template"));
+            bar.set_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} trials  {elapsed} (eta {eta})  {msg}")
+                    .expect("template"),
+            );
             let exe = std::env::current_exe().context("locating the actor binary")?;
             let (eval, results) = evaluate::evaluate(&exe, source.as_ref(), &cfg, &plan, processes, |r| {
                 bar.set_message(format!("{} trial {} return {:.1}", r.policy.name(), r.trial, r.episode_return));
@@ -329,8 +369,12 @@ fn main() -> Result<()> {
             let cfg = match (&source, &config_file, &config_toml) {
                 (Some(s), _, _) => s.cfg.clone(),
                 (None, Some(f), _) => common::config::Config::from_toml_file(f)?,
-                (None, None, Some(t)) => common::config::Config::from_toml_str(t, std::path::Path::new("--config-toml"))?,
-                (None, None, None) => anyhow::bail!("evaluate-worker needs --checkpoint, --config-file or --config-toml"),
+                (None, None, Some(t)) => {
+                    common::config::Config::from_toml_str(t, std::path::Path::new("--config-toml"))?
+                }
+                (None, None, None) => {
+                    anyhow::bail!("evaluate-worker needs --checkpoint, --config-file or --config-toml")
+                }
             };
             let plan = Plan { trials: trials.len() as u64, seed, policies, lookahead: !no_lookahead };
             let mut stdout = std::io::stdout().lock();

@@ -73,7 +73,8 @@ impl Policy for GreedyPolicy {
     fn step(&mut self, env: &mut Env) -> Transition {
         let mut look = Self::lookahead(env);
         let best = look.iter().flatten().map(|(t, _)| t.reward).fold(f32::NEG_INFINITY, f32::max);
-        let ties: Vec<usize> = (0..Action::COUNT).filter(|&i| matches!(&look[i], Some((t, _)) if t.reward == best)).collect();
+        let ties: Vec<usize> =
+            (0..Action::COUNT).filter(|&i| matches!(&look[i], Some((t, _)) if t.reward == best)).collect();
         let i = ties[self.rng.random_range(0..ties.len())];
         // Adopt the clone that already took the action rather than redoing its scan.
         let (t, next) = look[i].take().expect("a legal action");
@@ -195,11 +196,21 @@ impl Policy for QPolicy<'_> {
         if !env.is_legal(Action::from_index(ranking[0]).expect("< 6")) {
             self.blocked_choices += 1;
         }
-        let a = ranking.into_iter().map(|i| Action::from_index(i).expect("< 6")).find(|&a| env.is_legal(a)).expect("rotations are always legal");
+        let a = ranking
+            .into_iter()
+            .map(|i| Action::from_index(i).expect("< 6"))
+            .find(|&a| env.is_legal(a))
+            .expect("rotations are always legal");
         let d = &mut self.diagnostics;
         let legal = env.legal_mask();
         for (i, b) in Action::ALL.into_iter().enumerate() {
-            let group = if matches!(b, Action::RotateCcw | Action::RotateCw) { 2 } else if legal[i] { 0 } else { 1 };
+            let group = if matches!(b, Action::RotateCcw | Action::RotateCw) {
+                2
+            } else if legal[i] {
+                0
+            } else {
+                1
+            };
             d.q_sums[group].0 += q[i] as f64;
             d.q_sums[group].1 += 1;
         }

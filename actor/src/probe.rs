@@ -139,7 +139,15 @@ fn q_values(cfg: &Config, learner: &Learner, samples: &[Sample]) -> Result<Vec<V
 /// `updates` learner updates of `rainbow.batch_size`, an evaluation every `every` updates. A legal
 /// action's return is its reward plus `bonus`, standing in for the value of going on (a blocked
 /// move's is `env.collision_reward`), so that telling blocked from free matters as it does in RL.
-pub fn probe(cfg: &Config, states: usize, updates: u64, every: u64, seed: u64, bonus: f32, mut progress: impl FnMut(&ProbePoint)) -> Result<ProbeReport, RolloutError> {
+pub fn probe(
+    cfg: &Config,
+    states: usize,
+    updates: u64,
+    every: u64,
+    seed: u64,
+    bonus: f32,
+    mut progress: impl FnMut(&ProbePoint),
+) -> Result<ProbeReport, RolloutError> {
     let train = collect(cfg, states, seed)?;
     let test = collect(cfg, (states / 4).max(1), seed ^ 0x7e57)?;
     let pairs: Vec<(usize, usize)> = (0..train.len()).flat_map(|s| (0..Action::COUNT).map(move |a| (s, a))).collect();
@@ -186,10 +194,12 @@ pub fn probe(cfg: &Config, states: usize, updates: u64, every: u64, seed: u64, b
         k += 1;
         if u % every == 0 || u == updates {
             let q = q_values(cfg, &learner, &test)?;
-            let (mut qb, mut nb, mut ql, mut nl, mut err, mut agree, mut last, mut nlast) = (0.0, 0, 0.0, 0, 0.0, 0.0, 0.0, 0);
+            let (mut qb, mut nb, mut ql, mut nl, mut err, mut agree, mut last, mut nlast) =
+                (0.0, 0, 0.0, 0, 0.0, 0.0, 0.0, 0);
             for (s, q) in test.iter().zip(&q) {
                 let best_r = s.rewards.iter().flatten().copied().fold(f32::NEG_INFINITY, f32::max);
-                let min_legal_q = (0..Action::COUNT).filter(|&a| s.rewards[a].is_some()).map(|a| q[a]).fold(f32::INFINITY, f32::min);
+                let min_legal_q =
+                    (0..Action::COUNT).filter(|&a| s.rewards[a].is_some()).map(|a| q[a]).fold(f32::INFINITY, f32::min);
                 let mut pick = None;
                 for a in 0..Action::COUNT {
                     match s.rewards[a] {

@@ -146,7 +146,8 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
         let bad = |message: String| ReportError::Run { run: dir.clone(), message };
         let cfg = Config::from_toml_file(&dir.join("config.toml")).map_err(|e| bad(e.to_string()))?;
         let episodes = dir.join("metrics").join("episodes.csv");
-        let returns = common::metrics::read_column(&episodes, "return").map_err(|e| bad(format!("{}: {e}", episodes.display())))?;
+        let returns = common::metrics::read_column(&episodes, "return")
+            .map_err(|e| bad(format!("{}: {e}", episodes.display())))?;
         if returns.is_empty() {
             return Err(bad(format!("{} has no episodes yet", episodes.display())));
         }
@@ -154,9 +155,11 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
         let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
         tracing::info!(run = %dir.display(), checkpoint = %source.checkpoint.display(), trials = req.trials, "evaluating");
         let plan = Plan { trials: req.trials, seed: req.seed, policies: PolicyKind::ALL.to_vec(), lookahead: true };
-        let (eval, results) = evaluate::evaluate(&exe, Some(&source), &source.cfg, &plan, req.processes, |_| {}).map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
+        let (eval, results) = evaluate::evaluate(&exe, Some(&source), &source.cfg, &plan, req.processes, |_| {})
+            .map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
         let rel = format!("evaluation/{name}");
-        evaluate::write_outputs(&out.join(&rel), &eval, &results).map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
+        evaluate::write_outputs(&out.join(&rel), &eval, &results)
+            .map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
         let smoothed = common::stats::smooth(&returns, 0.99);
         let tail = &returns[returns.len().saturating_sub(100)..];
         runs.push((
@@ -191,19 +194,40 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
         .iter()
         .map(|(r, smoothed)| {
             let shade = seeds[&r.network].iter().position(|s| *s == r.seed).unwrap_or(0);
-            RunCurve { label: format!("{} seed {} ({})", r.network, r.seed, r.name), colour: figures::lighten(figures::network_colour(&r.network), 0.45 * shade.min(2) as f64), smoothed: smoothed.clone() }
+            RunCurve {
+                label: format!("{} seed {} ({})", r.network, r.seed, r.name),
+                colour: figures::lighten(figures::network_colour(&r.network), 0.45 * shade.min(2) as f64),
+                smoothed: smoothed.clone(),
+            }
         })
         .collect();
     let main = &runs[0].0.evaluation;
     let baselines = ["greedy", "random"]
         .iter()
-        .filter_map(|p| main.policies.get(*p).map(|s| (format!("{p} policy, {} trials", main.trials), s.mean_return, if *p == "greedy" { plotters::style::RGBColor(20, 140, 40) } else { plotters::style::RGBColor(150, 150, 150) })))
+        .filter_map(|p| {
+            main.policies.get(*p).map(|s| {
+                (
+                    format!("{p} policy, {} trials", main.trials),
+                    s.mean_return,
+                    if *p == "greedy" {
+                        plotters::style::RGBColor(20, 140, 40)
+                    } else {
+                        plotters::style::RGBColor(150, 150, 150)
+                    },
+                )
+            })
+        })
         .collect();
-    for p in figures::save(&figures::LearningCurves { runs: curves, baselines }, &out.join("fig3_left_learning_curves"))? {
+    for p in
+        figures::save(&figures::LearningCurves { runs: curves, baselines }, &out.join("fig3_left_learning_curves"))?
+    {
         figs.push(rel(&p));
     }
     // Fig. 3 right.
-    let per_step = figures::PerStep { policies: PolicyKind::ALL.iter().filter_map(|p| main.policies.get(p.name()).map(|s| (p.name(), s))).collect(), trials: main.trials };
+    let per_step = figures::PerStep {
+        policies: PolicyKind::ALL.iter().filter_map(|p| main.policies.get(p.name()).map(|s| (p.name(), s))).collect(),
+        trials: main.trials,
+    };
     for p in figures::save(&per_step, &out.join("fig3_right_per_step"))? {
         figs.push(rel(&p));
     }
@@ -220,11 +244,17 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
     let r = simulate::run_episode_with(&mut env, &mut policy, 0, trial_seed, |env, _| {
         let s = env.stats().steps;
         if marks.contains(&s) {
-            moments.push((format!("step {s}: return {:.1}, coverage {:.2}", env.stats().episode_return, env.coverage()), env.clone()));
+            moments.push((
+                format!("step {s}: return {:.1}, coverage {:.2}", env.stats().episode_return, env.coverage()),
+                env.clone(),
+            ));
         }
     });
     if moments.last().map(|(_, e)| e.stats().steps) != Some(r.steps) {
-        moments.push((format!("end, step {}: return {:.1}, coverage {:.2}", r.steps, r.episode_return, r.final_coverage), env.clone()));
+        moments.push((
+            format!("end, step {}: return {:.1}, coverage {:.2}", r.steps, r.episode_return, r.final_coverage),
+            env.clone(),
+        ));
     }
     let traj = figures::Trajectory { moments, fov_deg: cfg.sensor.fov_h_deg, range: cfg.sensor.range_max };
     for p in figures::save(&traj, &out.join("fig4_trajectory"))? {
@@ -250,7 +280,9 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
                 (w[0], w[1])
             })
             .collect();
-        for p in figures::save(&figures::Sampling { env: half.clone(), input, panels }, &out.join("fig5_representatives"))? {
+        for p in
+            figures::save(&figures::Sampling { env: half.clone(), input, panels }, &out.join("fig5_representatives"))?
+        {
             figs.push(rel(&p));
         }
     }
@@ -265,7 +297,8 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
         seen.push(key);
         table1.push(measure_complexity(&exe, s)?);
     }
-    let summary = Summary { runs: runs.into_iter().map(|(r, _)| r).collect(), table1, figures: figs, representatives: counts };
+    let summary =
+        Summary { runs: runs.into_iter().map(|(r, _)| r).collect(), table1, figures: figs, representatives: counts };
     let json = serde_json::to_string_pretty(&summary).expect("summary serializes");
     let p = out.join("report.json");
     common::run::write_atomic(&p, json.as_bytes()).map_err(io(&p))?;
@@ -276,7 +309,10 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
 
 /// Fig. 5's panels for `env`'s current observation: FPS and CSS at each sampling stage, with how
 /// many of the kept points lie on targets.
-fn representatives(net: &nets::Network, env: &Env) -> Result<(Vec<figures::Representatives>, Vec<(String, usize, usize)>), ReportError> {
+fn representatives(
+    net: &nets::Network,
+    env: &Env,
+) -> Result<(Vec<figures::Representatives>, Vec<(String, usize, usize)>), ReportError> {
     let obs = env.observation();
     let n = net.points();
     let input = nets::Input::from_counts(tch::Tensor::from_slice(&obs.points).view([1, n, 3]), &[obs.len as i64])?;
@@ -297,7 +333,9 @@ fn representatives(net: &nets::Network, env: &Env) -> Result<(Vec<figures::Repre
                 let q = [pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]];
                 // The kept points are input points: find the label of the one it is.
                 let j = (0..obs.len)
-                    .min_by(|&a, &b| dist2(&obs.points[3 * a..3 * a + 3], &q).total_cmp(&dist2(&obs.points[3 * b..3 * b + 3], &q)))
+                    .min_by(|&a, &b| {
+                        dist2(&obs.points[3 * a..3 * a + 3], &q).total_cmp(&dist2(&obs.points[3 * b..3 * b + 3], &q))
+                    })
                     .unwrap_or(0);
                 let w = frame.to_world(q);
                 kept.push((w[0], w[1], obs.labels.get(j) == Some(&LABEL_TARGET)));
@@ -324,11 +362,15 @@ fn measure_complexity(exe: &Path, source: &Source) -> Result<nets::bench::Comple
         .arg(&source.config_path)
         .args(["--batch", &source.cfg.rainbow.batch_size.to_string()])
         .output()
-        .map_err(|e| ReportError::Memory { network: network.clone(), message: format!("cannot start {}: {e}", exe.display()) })?;
+        .map_err(|e| ReportError::Memory {
+            network: network.clone(),
+            message: format!("cannot start {}: {e}", exe.display()),
+        })?;
     if !out.status.success() {
         return Err(ReportError::Memory { network, message: String::from_utf8_lossy(&out.stderr).into_owned() });
     }
-    serde_json::from_slice(&out.stdout).map_err(|e| ReportError::Memory { network, message: format!("unreadable output: {e}") })
+    serde_json::from_slice(&out.stdout)
+        .map_err(|e| ReportError::Memory { network, message: format!("unreadable output: {e}") })
 }
 
 /// Formats a number as the report does (so a test can find it in the JSON).
@@ -351,7 +393,8 @@ pub fn pval(p: f64) -> String {
 /// paired t-test p = 0.0001, Wilcoxon p = 0.0002): significant".
 pub fn verdict(a: &str, b: &str, c: &evaluate::PairedSummary) -> String {
     let half = (c.ci95_high - c.ci95_low) / 2.0;
-    let (winner, loser, d) = if c.mean_difference >= 0.0 { (a, b, c.mean_difference) } else { (b, a, -c.mean_difference) };
+    let (winner, loser, d) =
+        if c.mean_difference >= 0.0 { (a, b, c.mean_difference) } else { (b, a, -c.mean_difference) };
     format!(
         "{} beats {} by {} ± {} (95 % CI of {a} − {b}: [{}, {}]; paired t-test p = {}, Wilcoxon p = {}): {}",
         label(winner),
@@ -403,7 +446,11 @@ pub fn markdown(s: &Summary, req: &Request) -> String {
                 m.push_str(&format!("- **{}** ({}): {}.\n", r.name, r.network, verdict(a, b, c)));
             }
         }
-        if let (Some(rl), Some(g), Some(c)) = (r.evaluation.policies.get("rl"), r.evaluation.policies.get("greedy"), r.evaluation.paired.get("rl_vs_greedy")) {
+        if let (Some(rl), Some(g), Some(c)) = (
+            r.evaluation.policies.get("rl"),
+            r.evaluation.policies.get("greedy"),
+            r.evaluation.paired.get("rl_vs_greedy"),
+        ) {
             m.push_str(&format!(
                 "- **{}** variance: RL's standard deviation {} against greedy's {} (variance ratio {}, Pitman–Morgan p = {}).\n",
                 r.name,
@@ -453,10 +500,20 @@ pub fn markdown(s: &Summary, req: &Request) -> String {
         }
     }
     m.push_str("## Learning (Fig. 3 left)\n\n![Fig. 3 left](fig3_left_learning_curves.png)\n\n");
-    m.push_str("Smoothed as in the paper: C̄₀ = C₀, C̄ₜ₊₁ = 0.99·C̄ₜ + 0.01·Cₜ₊₁, episodes in the order they finished.\n\n");
+    m.push_str(
+        "Smoothed as in the paper: C̄₀ = C₀, C̄ₜ₊₁ = 0.99·C̄ₜ + 0.01·Cₜ₊₁, episodes in the order they finished.\n\n",
+    );
     m.push_str("| run | network | seed | episodes | final smoothed return | mean of the last 100 |\n|---|---|---|---|---|---|\n");
     for r in &s.runs {
-        m.push_str(&format!("| {} | {} | {} | {} | {} | {} |\n", r.name, r.network, r.seed, r.episodes, num(r.final_smoothed_return), num(r.last100_mean_return)));
+        m.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            r.name,
+            r.network,
+            r.seed,
+            r.episodes,
+            num(r.final_smoothed_return),
+            num(r.last100_mean_return)
+        ));
     }
     m.push_str(&format!(
         "\n## Per step (Fig. 3 right)\n\n![Fig. 3 right](fig3_right_per_step.png)\n\nMean cumulative reward of {}'s checkpoint over {} trials per step, the shaded band its 95 % confidence interval, dashed the best and worst trial at each step.\n\n",

@@ -7,7 +7,11 @@ use anyhow::{Context, Result};
 use clap::Parser;
 
 #[derive(Parser)]
-#[command(name = "report", version, about = "Write a run's report: paired evaluation, Fig. 3 left/right, Fig. 4, Fig. 5, Table 1 and report.md")]
+#[command(
+    name = "report",
+    version,
+    about = "Write a run's report: paired evaluation, Fig. 3 left/right, Fig. 4, Fig. 5, Table 1 and report.md"
+)]
 struct Cli {
     /// The main run directory (its newest good checkpoint is evaluated and drawn).
     #[arg(long)]
@@ -43,7 +47,15 @@ fn main() -> Result<()> {
         None => std::env::current_exe().context("locating this binary")?.parent().map(Into::into).unwrap_or_default(),
     };
     let processes = cli.processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    let req = actor::report::Request { run_dir: cli.run_dir, compare: cli.compare, trials: cli.trials, seed: cli.seed, processes, out: cli.out, bin_dir };
+    let req = actor::report::Request {
+        run_dir: cli.run_dir,
+        compare: cli.compare,
+        trials: cli.trials,
+        seed: cli.seed,
+        processes,
+        out: cli.out,
+        bin_dir,
+    };
     let (dir, summary) = actor::report::report(&req)?;
     for r in &summary.runs {
         if let Some(c) = r.evaluation.paired.get("rl_vs_greedy") {

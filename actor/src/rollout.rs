@@ -151,7 +151,18 @@ impl<T: Transport> RolloutActor<T> {
         let client = ActorClient::new(transport, cfg, id).map_err(|e| RolloutError::Transport(e.to_string()))?;
         let vs = VarStore::new(Device::Cpu);
         let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, episode_seed(cfg.run.seed, id, u64::MAX))?;
-        Ok(RolloutActor { cfg: cfg.clone(), id, env, client, vs, net, version: 0, epsilon: 1.0, have_weights: false, state })
+        Ok(RolloutActor {
+            cfg: cfg.clone(),
+            id,
+            env,
+            client,
+            vs,
+            net,
+            version: 0,
+            epsilon: 1.0,
+            have_weights: false,
+            state,
+        })
     }
 
     /// The policy version in use (0 before the first weights).
@@ -198,13 +209,18 @@ impl<T: Transport> RolloutActor<T> {
                 Err(SendError::Transport(TransportError::Timeout(d))) if !stop.load(Ordering::Relaxed) => {
                     timeouts += 1;
                     if timeouts == 6 {
-                        tracing::warn!("actor {}: no transition taken for {:?} (replay server rate limiting, or away): retrying", self.id, d * 6);
+                        tracing::warn!(
+                            "actor {}: no transition taken for {:?} (replay server rate limiting, or away): retrying",
+                            self.id,
+                            d * 6
+                        );
                     }
                     continue;
                 }
                 Err(SendError::Transport(TransportError::Timeout(_))) => return Ok(false),
                 Err(SendError::Transport(e @ TransportError::Ipc { .. })) if !stop.load(Ordering::Relaxed) => {
-                    let (since, backoff) = failing.get_or_insert((std::time::Instant::now(), std::time::Duration::from_millis(50)));
+                    let (since, backoff) =
+                        failing.get_or_insert((std::time::Instant::now(), std::time::Duration::from_millis(50)));
                     if since.elapsed() > std::time::Duration::from_secs(300) {
                         return Err(RolloutError::Transport(format!("failing for 5 minutes: {e}")));
                     }
@@ -337,7 +353,13 @@ impl<T: Transport> RolloutActor<T> {
             }
         }
         self.state.episodes += 1;
-        Ok(Some(EpisodeSummary { episode_return: ret, length, collisions, epsilon: eps_used, policy_version: self.version }))
+        Ok(Some(EpisodeSummary {
+            episode_return: ret,
+            length,
+            collisions,
+            epsilon: eps_used,
+            policy_version: self.version,
+        }))
     }
 
     /// Runs episodes until `stop`, appending to `metrics/episodes.csv` and persisting the progress.
@@ -364,7 +386,8 @@ impl<T: Transport> RolloutActor<T> {
                     self.id
                 );
                 self.state.episodes = last + 1;
-                write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes()).map_err(io)?;
+                write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes())
+                    .map_err(io)?;
             }
         }
         let mut csv = CsvLog::open(&csv_path, EPISODE_COLUMNS).map_err(io)?;
@@ -388,7 +411,8 @@ impl<T: Transport> RolloutActor<T> {
                 stats.overflow_steps.to_string(),
             ])
             .map_err(io)?;
-            write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes()).map_err(io)?;
+            write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes())
+                .map_err(io)?;
             drop(held);
         }
         // Let the server acknowledge what was sent before the process goes away.
@@ -441,7 +465,8 @@ fn tail_lines(path: &std::path::Path) -> std::io::Result<Vec<String>> {
     f.seek(SeekFrom::Start(start))?;
     let mut buf = String::new();
     f.read_to_string(&mut buf)?;
-    let mut lines: Vec<String> = buf.split_inclusive('\n').filter(|l| l.ends_with('\n')).map(|l| l.trim_end().to_string()).collect();
+    let mut lines: Vec<String> =
+        buf.split_inclusive('\n').filter(|l| l.ends_with('\n')).map(|l| l.trim_end().to_string()).collect();
     if start > 0 && !lines.is_empty() {
         lines.remove(0); // may be the end of a line that began before the window
     }

@@ -252,7 +252,8 @@ impl Scenario {
 
     /// Reads and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Scenario, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read { path: path.to_path_buf(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ScenarioError::Read { path: path.to_path_buf(), source })?;
         Scenario::parse(&text, &path.display().to_string())
     }
 
@@ -272,7 +273,8 @@ impl Scenario {
     }
 
     fn from_raw(raw: RawScenario, src: &str) -> Result<Scenario, ScenarioError> {
-        let invalid = |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let invalid =
+            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
         if raw.name.trim().is_empty() {
             return Err(invalid("name".into(), "must not be empty".into()));
         }
@@ -288,10 +290,16 @@ impl Scenario {
             let height = w.height.unwrap_or(raw.wall_height);
             let finite = w.from.iter().chain(&w.to).all(|v| v.is_finite());
             if !finite || w.to[0] <= w.from[0] || w.to[1] <= w.from[1] {
-                return Err(invalid(format!("walls[{i}].to"), format!("must be finite and > from on both axes, got from {:?} to {:?}", w.from, w.to)));
+                return Err(invalid(
+                    format!("walls[{i}].to"),
+                    format!("must be finite and > from on both axes, got from {:?} to {:?}", w.from, w.to),
+                ));
             }
             if w.from[0] < 0.0 || w.from[1] < 0.0 || w.to[0] > sx as f32 || w.to[1] > sy as f32 {
-                return Err(invalid(format!("walls[{i}]"), format!("must lie inside the scene [0, {sx}] × [0, {sy}], got from {:?} to {:?}", w.from, w.to)));
+                return Err(invalid(
+                    format!("walls[{i}]"),
+                    format!("must lie inside the scene [0, {sx}] × [0, {sy}], got from {:?} to {:?}", w.from, w.to),
+                ));
             }
             if !(height.is_finite() && height > 0.0) {
                 return Err(invalid(format!("walls[{i}].height"), format!("must be > 0, got {height}")));
@@ -301,7 +309,10 @@ impl Scenario {
         let mut targets = Vec::new();
         for (i, t) in raw.targets.iter().enumerate() {
             if !(t.width.is_finite() && t.width > 0.0 && t.width <= 16.0) {
-                return Err(invalid(format!("targets[{i}].width"), format!("must be in (0, 16] cells, got {}", t.width)));
+                return Err(invalid(
+                    format!("targets[{i}].width"),
+                    format!("must be in (0, 16] cells, got {}", t.width),
+                ));
             }
             if !(t.height.is_finite() && t.height > 0.0) {
                 return Err(invalid(format!("targets[{i}].height"), format!("must be > 0, got {}", t.height)));
@@ -325,7 +336,9 @@ impl Scenario {
                             return Err(ScenarioError::TargetOutside {
                                 source_name: src.to_string(),
                                 field: format!("targets[{i}].cells"),
-                                message: format!("{axis} range [{lo}, {hi}] must be ordered and keep the {footprint}-cell footprint inside the scene (< {lim})"),
+                                message: format!(
+                                    "{axis} range [{lo}, {hi}] must be ordered and keep the {footprint}-cell footprint inside the scene (< {lim})"
+                                ),
                             });
                         }
                     }
@@ -342,7 +355,10 @@ impl Scenario {
                 for a in 0..2 {
                     let lim = raw.size[a];
                     if s.cells[a][0] > s.cells[a][1] || s.cells[a][1] >= lim {
-                        return Err(invalid("start.cells".into(), format!("ranges must be ordered and inside the scene, got {:?}", s.cells)));
+                        return Err(invalid(
+                            "start.cells".into(),
+                            format!("ranges must be ordered and inside the scene, got {:?}", s.cells),
+                        ));
                     }
                 }
                 s.cells
@@ -430,7 +446,11 @@ impl Scenario {
                             continue;
                         }
                         let (nx, ny) = (nx as u32, ny as u32);
-                        if seen[idx(nx, ny)] || blocked[idx(nx, ny)] || self.wall_at(nx, ny) || self.wall_between(cx, cy, d) {
+                        if seen[idx(nx, ny)]
+                            || blocked[idx(nx, ny)]
+                            || self.wall_at(nx, ny)
+                            || self.wall_between(cx, cy, d)
+                        {
                             continue;
                         }
                         seen[idx(nx, ny)] = true;
@@ -450,7 +470,11 @@ impl Scenario {
         let empty = vec![false; (sx * sy) as usize];
         let regions = self.regions(&empty);
         if regions.is_empty() {
-            return Err(ScenarioError::Invalid { source_name: src, field: "walls".into(), message: "no free cell is left for the agent".into() });
+            return Err(ScenarioError::Invalid {
+                source_name: src,
+                field: "walls".into(),
+                message: "no free cell is left for the agent".into(),
+            });
         }
         if regions.len() > 1 {
             return Err(ScenarioError::Unreachable {
@@ -472,21 +496,32 @@ impl Scenario {
                     return Err(ScenarioError::TargetOutside {
                         source_name: src,
                         field,
-                        message: format!("footprint {}×{} at cell ({}, {}) leaves the {sx}×{sy} scene", t.footprint, t.footprint, c[0], c[1]),
+                        message: format!(
+                            "footprint {}×{} at cell ({}, {}) leaves the {sx}×{sy} scene",
+                            t.footprint, t.footprint, c[0], c[1]
+                        ),
                     });
                 }
                 if let Some(w) = self.footprint_hits_wall(c, t.footprint) {
                     return Err(ScenarioError::TargetOutside {
                         source_name: src,
                         field,
-                        message: format!("footprint at cell ({}, {}) overlaps a wall at cell ({}, {}): targets must stand in the free area", c[0], c[1], w[0], w[1]),
+                        message: format!(
+                            "footprint at cell ({}, {}) overlaps a wall at cell ({}, {}): targets must stand in the free area",
+                            c[0], c[1], w[0], w[1]
+                        ),
                     });
                 }
                 for dy in 0..t.footprint {
                     for dx in 0..t.footprint {
                         let k = ((c[1] + dy) * sx + c[0] + dx) as usize;
                         if let Some(prev) = &owner[k] {
-                            return Err(ScenarioError::TargetsOverlap { source_name: src, a: prev.clone(), b: field, cell: [c[0] + dx, c[1] + dy] });
+                            return Err(ScenarioError::TargetsOverlap {
+                                source_name: src,
+                                a: prev.clone(),
+                                b: field,
+                                cell: [c[0] + dx, c[1] + dy],
+                            });
                         }
                         owner[k] = Some(field.clone());
                         blocked[k] = true;
@@ -496,10 +531,20 @@ impl Scenario {
         }
         let regions = self.regions(&blocked);
         if regions.len() > 1 {
-            return Err(ScenarioError::Unreachable { source_name: src, regions: regions.len(), from: regions[0][0], unreachable: regions[1][0], with_targets: true });
+            return Err(ScenarioError::Unreachable {
+                source_name: src,
+                regions: regions.len(),
+                from: regions[0][0],
+                unreachable: regions[1][0],
+                with_targets: true,
+            });
         }
         if regions.is_empty() {
-            return Err(ScenarioError::Invalid { source_name: src, field: "targets".into(), message: "the targets leave no free cell for the agent".into() });
+            return Err(ScenarioError::Invalid {
+                source_name: src,
+                field: "targets".into(),
+                message: "the targets leave no free cell for the agent".into(),
+            });
         }
         // Random groups: at least one candidate cell must be free of walls.
         for (i, t) in self.targets.iter().enumerate() {
@@ -522,10 +567,17 @@ impl Scenario {
         }
         let starts = regions[0]
             .iter()
-            .filter(|c| (self.start_cells[0][0]..=self.start_cells[0][1]).contains(&c[0]) && (self.start_cells[1][0]..=self.start_cells[1][1]).contains(&c[1]))
+            .filter(|c| {
+                (self.start_cells[0][0]..=self.start_cells[0][1]).contains(&c[0])
+                    && (self.start_cells[1][0]..=self.start_cells[1][1]).contains(&c[1])
+            })
             .count();
         if starts == 0 {
-            return Err(ScenarioError::Invalid { source_name: src, field: "start.cells".into(), message: "contains no free cell".into() });
+            return Err(ScenarioError::Invalid {
+                source_name: src,
+                field: "start.cells".into(),
+                message: "contains no free cell".into(),
+            });
         }
         Ok(())
     }

@@ -86,7 +86,8 @@ impl StaticScene {
                 for (d, dv) in DIRS.iter().enumerate() {
                     let (nx, ny) = (x as i64 + dv[0] as i64, y as i64 + dv[1] as i64);
                     let outside = nx < 0 || ny < 0 || nx >= sx as i64 || ny >= sy as i64;
-                    wall_move[i][d] = outside || scenario.wall_between(x, y, d) || scenario.wall_at(nx as u32, ny as u32);
+                    wall_move[i][d] =
+                        outside || scenario.wall_between(x, y, d) || scenario.wall_at(nx as u32, ny as u32);
                 }
             }
         }
@@ -123,7 +124,13 @@ impl StaticScene {
             if let Placement::Fixed(at) = &g.placement {
                 for &c in at {
                     mark(&mut blocked, c, g.footprint, true);
-                    targets.push(PlacedTarget { shape: g.shape, cell: c, footprint: g.footprint, width: g.width, height: g.height });
+                    targets.push(PlacedTarget {
+                        shape: g.shape,
+                        cell: c,
+                        footprint: g.footprint,
+                        width: g.width,
+                        height: g.height,
+                    });
                 }
             }
         }
@@ -143,11 +150,21 @@ impl StaticScene {
                         mark(&mut blocked, c, g.footprint, false);
                         continue;
                     }
-                    targets.push(PlacedTarget { shape: g.shape, cell: c, footprint: g.footprint, width: g.width, height: g.height });
+                    targets.push(PlacedTarget {
+                        shape: g.shape,
+                        cell: c,
+                        footprint: g.footprint,
+                        width: g.width,
+                        height: g.height,
+                    });
                     placed = true;
                     break;
                 }
-                assert!(placed, "scenario {}: cannot place a {:?} after {MAX_PLACEMENT_TRIES} tries", sc.source, g.shape);
+                assert!(
+                    placed,
+                    "scenario {}: cannot place a {:?} after {MAX_PLACEMENT_TRIES} tries",
+                    sc.source, g.shape
+                );
             }
         }
         Scene::build(self.clone(), targets, blocked, target_leaf)
@@ -185,17 +202,24 @@ impl Scene {
                     // a convex polyhedron is ray cast by GJK at several times the cost. The base
                     // stands on the floor and can never be seen, so it is left out.
                     let h = t.width / 2.0;
-                    let c = [Vec3::new(-h, -h, 0.0), Vec3::new(h, -h, 0.0), Vec3::new(h, h, 0.0), Vec3::new(-h, h, 0.0)];
+                    let c =
+                        [Vec3::new(-h, -h, 0.0), Vec3::new(h, -h, 0.0), Vec3::new(h, h, 0.0), Vec3::new(-h, h, 0.0)];
                     let apex = Vec3::new(0.0, 0.0, t.height);
                     for k in 0..4 {
-                        parts.push((Pose::from_translation(Vec3::new(cx, cy, 0.0)), SharedShape::triangle(c[k], c[(k + 1) % 4], apex)));
+                        parts.push((
+                            Pose::from_translation(Vec3::new(cx, cy, 0.0)),
+                            SharedShape::triangle(c[k], c[(k + 1) % 4], apex),
+                        ));
                         part_labels.push(LABEL_TARGET);
                     }
                     continue;
                 }
                 TargetShape::Cylinder => {
                     // parry's cylinder runs along its local y axis: stand it up.
-                    let pose = Pose::from_parts(Vec3::new(cx, cy, t.height / 2.0), Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2));
+                    let pose = Pose::from_parts(
+                        Vec3::new(cx, cy, t.height / 2.0),
+                        Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2),
+                    );
                     parts.push((pose, SharedShape::cylinder(t.height / 2.0, t.width / 2.0)));
                 }
             }
@@ -252,7 +276,8 @@ fn surface_voxels(targets: &[PlacedTarget], leaf: f32) -> KeyMap<()> {
             TargetShape::Pyramid => {
                 let h = t.width / 2.0;
                 let apex = [cx, cy, t.height];
-                let corners = [[cx - h, cy - h, 0.0], [cx + h, cy - h, 0.0], [cx + h, cy + h, 0.0], [cx - h, cy + h, 0.0]];
+                let corners =
+                    [[cx - h, cy - h, 0.0], [cx + h, cy - h, 0.0], [cx + h, cy + h, 0.0], [cx - h, cy + h, 0.0]];
                 for k in 0..4 {
                     let (a, b) = (corners[k], corners[(k + 1) % 4]);
                     let edge = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();

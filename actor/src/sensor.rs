@@ -87,7 +87,14 @@ impl DepthSensor {
     /// Casts every ray from `origin` (the sensor's world position) with yaw `quarter_turns · 90°`
     /// and appends the returns' world points and labels to `points` / `labels`; returns how many
     /// were appended.
-    pub fn scan(&self, scene: &Scene, origin: Vec3, quarter_turns: u8, points: &mut Vec<[f32; 3]>, labels: &mut Vec<u8>) -> usize {
+    pub fn scan(
+        &self,
+        scene: &Scene,
+        origin: Vec3,
+        quarter_turns: u8,
+        points: &mut Vec<[f32; 3]>,
+        labels: &mut Vec<u8>,
+    ) -> usize {
         // One monomorphised loop per yaw, so the rotation is a fixed swizzle inside the loop.
         match quarter_turns & 3 {
             0 => self.scan_yaw::<0>(scene, origin, points, labels),
@@ -98,7 +105,13 @@ impl DepthSensor {
     }
 
     #[inline(always)]
-    fn scan_yaw<const Q: u8>(&self, scene: &Scene, origin: Vec3, points: &mut Vec<[f32; 3]>, labels: &mut Vec<u8>) -> usize {
+    fn scan_yaw<const Q: u8>(
+        &self,
+        scene: &Scene,
+        origin: Vec3,
+        points: &mut Vec<[f32; 3]>,
+        labels: &mut Vec<u8>,
+    ) -> usize {
         let before = points.len();
         let n = self.dirs.len();
         points.reserve(n);

@@ -106,7 +106,13 @@ pub fn run_episode(env: &mut Env, policy: &mut dyn Policy, episode: u64, seed: u
 
 /// Runs one episode of `policy` from `seed`, calling `on_step` with the environment after each
 /// step and that step's transition: the one episode loop of the baselines and of evaluation.
-pub fn run_episode_with(env: &mut Env, policy: &mut dyn Policy, episode: u64, seed: u64, mut on_step: impl FnMut(&Env, &Transition)) -> EpisodeResult {
+pub fn run_episode_with(
+    env: &mut Env,
+    policy: &mut dyn Policy,
+    episode: u64,
+    seed: u64,
+    mut on_step: impl FnMut(&Env, &Transition),
+) -> EpisodeResult {
     env.reset(seed);
     while !env.is_over() {
         let t = policy.step(env);
@@ -162,7 +168,13 @@ pub fn summarise(scenario: &str, policy: &str, seed: u64, results: Vec<EpisodeRe
 }
 
 /// Runs `episodes` episodes; `after` is called with each finished environment and its result.
-pub fn run(env: &mut Env, policy: &mut dyn Policy, episodes: u64, seed: u64, mut after: impl FnMut(&Env, &EpisodeResult) -> Result<(), OutputError>) -> Result<Summary, OutputError> {
+pub fn run(
+    env: &mut Env,
+    policy: &mut dyn Policy,
+    episodes: u64,
+    seed: u64,
+    mut after: impl FnMut(&Env, &EpisodeResult) -> Result<(), OutputError>,
+) -> Result<Summary, OutputError> {
     let t0 = Instant::now();
     let mut results = Vec::with_capacity(episodes as usize);
     for i in 0..episodes {
@@ -248,13 +260,19 @@ fn draw_png(env: &Env, path: &Path) -> Result<(), String> {
     root.fill(&RGBColor(250, 250, 250)).map_err(e)?;
     // Cell grid.
     for i in 0..=sx {
-        root.draw(&PathElement::new(vec![px(i as f32, 0.0), px(i as f32, sy as f32)], RGBColor(225, 225, 225))).map_err(e)?;
+        root.draw(&PathElement::new(vec![px(i as f32, 0.0), px(i as f32, sy as f32)], RGBColor(225, 225, 225)))
+            .map_err(e)?;
     }
     for j in 0..=sy {
-        root.draw(&PathElement::new(vec![px(0.0, j as f32), px(sx as f32, j as f32)], RGBColor(225, 225, 225))).map_err(e)?;
+        root.draw(&PathElement::new(vec![px(0.0, j as f32), px(sx as f32, j as f32)], RGBColor(225, 225, 225)))
+            .map_err(e)?;
     }
     for wall in &scene.statics.scenario.walls {
-        root.draw(&Rectangle::new([px(wall.from[0], wall.to[1]), px(wall.to[0], wall.from[1])], RGBColor(70, 70, 80).filled())).map_err(e)?;
+        root.draw(&Rectangle::new(
+            [px(wall.from[0], wall.to[1]), px(wall.to[0], wall.from[1])],
+            RGBColor(70, 70, 80).filled(),
+        ))
+        .map_err(e)?;
     }
     // Targets: footprint and edges to the apex.
     for t in &scene.targets {
@@ -263,7 +281,11 @@ fn draw_png(env: &Env, path: &Path) -> Result<(), String> {
         match t.shape {
             TargetShape::Pyramid => {
                 let c = [(cx - r, cy - r), (cx + r, cy - r), (cx + r, cy + r), (cx - r, cy + r)];
-                root.draw(&Polygon::new(c.iter().map(|&(x, y)| px(x, y)).collect::<Vec<_>>(), RGBColor(255, 220, 180).filled())).map_err(e)?;
+                root.draw(&Polygon::new(
+                    c.iter().map(|&(x, y)| px(x, y)).collect::<Vec<_>>(),
+                    RGBColor(255, 220, 180).filled(),
+                ))
+                .map_err(e)?;
                 for &(x, y) in &c {
                     root.draw(&PathElement::new(vec![px(x, y), px(cx, cy)], RGBColor(200, 120, 60))).map_err(e)?;
                 }
@@ -298,7 +320,11 @@ fn draw_png(env: &Env, path: &Path) -> Result<(), String> {
             let (x, y) = (q.cell[0] as f32 + 0.5, q.cell[1] as f32 + 0.5);
             let (dx, dy) = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][q.yaw as usize];
             root.draw(&Circle::new(px(x, y), 9, colour.filled())).map_err(e)?;
-            root.draw(&PathElement::new(vec![px(x, y), px(x + 0.45 * dx, y + 0.45 * dy)], ShapeStyle::from(&colour).stroke_width(4))).map_err(e)?;
+            root.draw(&PathElement::new(
+                vec![px(x, y), px(x + 0.45 * dx, y + 0.45 * dy)],
+                ShapeStyle::from(&colour).stroke_width(4),
+            ))
+            .map_err(e)?;
         }
     }
     root.present().map_err(e)?;

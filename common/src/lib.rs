@@ -17,10 +17,10 @@
 //! assert_eq!(cfg.env.episode_steps, 100);
 //! ```
 
+pub mod cloud;
 pub mod config;
 pub mod logging;
 pub mod metrics;
 pub mod run;
 pub mod stats;
-pub mod cloud;
 pub mod wire;

@@ -26,9 +26,8 @@ impl std::str::FromStr for LogFormat {
 /// Installs the global subscriber. The level comes from `RUST_LOG` (default `info`); the format from
 /// `format`, or from `POINTSEEK_LOG_FORMAT=json` when `format` is None. Calling it twice is harmless.
 pub fn init(format: Option<LogFormat>) {
-    let format = format.unwrap_or_else(|| {
-        std::env::var("POINTSEEK_LOG_FORMAT").ok().and_then(|s| s.parse().ok()).unwrap_or_default()
-    });
+    let format = format
+        .unwrap_or_else(|| std::env::var("POINTSEEK_LOG_FORMAT").ok().and_then(|s| s.parse().ok()).unwrap_or_default());
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     use std::io::IsTerminal;
     let builder = tracing_subscriber::fmt()

@@ -65,7 +65,10 @@ pub fn read_column(path: &Path, column: &str) -> io::Result<Vec<f64>> {
         .iter()
         .position(|c| *c == column)
         .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidData, format!("{}: no column {column}", path.display())))?;
-    Ok(lines.filter(|l| l.split(',').count() == header.len()).filter_map(|l| l.split(',').nth(i)?.parse().ok()).collect())
+    Ok(lines
+        .filter(|l| l.split(',').count() == header.len())
+        .filter_map(|l| l.split(',').nth(i)?.parse().ok())
+        .collect())
 }
 
 /// Drops the rows of the CSV file at `path` whose first column (`update`) is above `updates`;

@@ -122,7 +122,10 @@ impl RunDir {
             // complete before its rename) would count that actor twice.
             let name = e.file_name();
             let name = name.to_string_lossy();
-            let is_state = name.strip_prefix("actor-").and_then(|r| r.strip_suffix(".json")).is_some_and(|id| !id.is_empty() && id.bytes().all(|b| b.is_ascii_digit()));
+            let is_state = name
+                .strip_prefix("actor-")
+                .and_then(|r| r.strip_suffix(".json"))
+                .is_some_and(|id| !id.is_empty() && id.bytes().all(|b| b.is_ascii_digit()));
             if !is_state {
                 continue;
             }

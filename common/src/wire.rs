@@ -318,7 +318,14 @@ pub struct BatchRequest {
 impl BatchRequest {
     /// A request with magic and version set.
     pub fn new(request_id: u64, batch_size: u32, deadline_ms: u32, learner_version: u64) -> Self {
-        BatchRequest { magic: MAGIC_REQUEST, wire_version: WIRE_VERSION, request_id, learner_version, batch_size, deadline_ms }
+        BatchRequest {
+            magic: MAGIC_REQUEST,
+            wire_version: WIRE_VERSION,
+            request_id,
+            learner_version,
+            batch_size,
+            deadline_ms,
+        }
     }
     /// Decodes and checks a request.
     pub fn decode(msg: &[u8]) -> Result<Self, WireError> {
@@ -605,7 +612,10 @@ pub fn decode_weights(msg: &[u8]) -> Result<Weights, WireError> {
     let h = decode_weights_header(msg)?;
     let body = &msg[size_of::<WeightsHeader>()..];
     if body.len() as u64 != h.blob_len {
-        return Err(WireError::Field { field: "blob_len", message: format!("{} != {} bytes present", h.blob_len, body.len()) });
+        return Err(WireError::Field {
+            field: "blob_len",
+            message: format!("{} != {} bytes present", h.blob_len, body.len()),
+        });
     }
     if crc32fast::hash(body) != h.crc32 {
         return Err(WireError::Checksum);

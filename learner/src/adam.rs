@@ -32,8 +32,7 @@ pub struct Adam {
 impl Adam {
     /// An optimizer for every trainable variable of `vs`, with zeroed moments.
     pub fn new(vs: &VarStore, cfg: AdamConfig) -> Adam {
-        let mut vars: Vec<(String, Tensor)> =
-            vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let (names, params): (Vec<_>, Vec<_>) = vars.into_iter().unzip();
         let m = params.iter().map(|p| p.zeros_like()).collect();
@@ -64,12 +63,21 @@ impl Adam {
     /// Clips the gradients and takes one Adam step; returns the gradient norm before clipping.
     pub fn step(&mut self) -> f64 {
         let _guard = tch::no_grad_guard();
-        let grads: Vec<Tensor> =
-            self.params.iter().map(|p| { let g = p.grad(); if g.defined() { g } else { p.zeros_like() } }).collect();
+        let grads: Vec<Tensor> = self
+            .params
+            .iter()
+            .map(|p| {
+                let g = p.grad();
+                if g.defined() { g } else { p.zeros_like() }
+            })
+            .collect();
         let norm = grads
             .iter()
             .map(|g| g.to_kind(Kind::Float).square().sum(Kind::Float))
-            .fold(Tensor::from(0f32).to_device(self.params.first().map(|p| p.device()).unwrap_or(tch::Device::Cpu)), |a, b| a + b)
+            .fold(
+                Tensor::from(0f32).to_device(self.params.first().map(|p| p.device()).unwrap_or(tch::Device::Cpu)),
+                |a, b| a + b,
+            )
             .sqrt()
             .double_value(&[]);
         let scale = match self.cfg.clip_norm {
@@ -144,7 +152,8 @@ mod tests {
         // scale-invariant); the reported norm is the unclipped one.
         let vs = VarStore::new(Device::Cpu);
         let net = nn::linear(vs.root() / "l", 3, 1, Default::default());
-        let mut opt = Adam::new(&vs, AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: Some(0.5) });
+        let mut opt =
+            Adam::new(&vs, AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: Some(0.5) });
         let xs = Tensor::ones([8, 3], (Kind::Float, Device::Cpu)) * 100.0;
         for _ in 0..3 {
             opt.zero_grad();

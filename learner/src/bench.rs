@@ -101,7 +101,19 @@ pub fn bench_update(cfg: &Config, threads: &[i32], reps: usize) -> Result<Update
         let median = ms[ms.len() / 2];
         let ups = 1e3 / median;
         let speedup = rows.first().map_or(1.0, |r| ups / r.updates_per_second);
-        rows.push(UpdateTiming { threads: t.max(1), median_ms: median, min_ms: ms[0], updates_per_second: ups, speedup });
+        rows.push(UpdateTiming {
+            threads: t.max(1),
+            median_ms: median,
+            min_ms: ms[0],
+            updates_per_second: ups,
+            speedup,
+        });
     }
-    Ok(UpdateBench { net: cfg.network.name.to_string(), params, batch_size: cfg.rainbow.batch_size, max_points: cfg.cloud.max_points, rows })
+    Ok(UpdateBench {
+        net: cfg.network.name.to_string(),
+        params,
+        batch_size: cfg.rainbow.batch_size,
+        max_points: cfg.cloud.max_points,
+        rows,
+    })
 }

@@ -165,7 +165,10 @@ impl CheckpointStore {
 
     /// Writes `ckpt` atomically and prunes old checkpoints; returns its directory.
     pub fn save(&self, ckpt: &Checkpoint) -> Result<PathBuf, SaveError> {
-        let io = |dir: &Path| { let dir = dir.to_path_buf(); move |source| SaveError::Io { dir, source } };
+        let io = |dir: &Path| {
+            let dir = dir.to_path_buf();
+            move |source| SaveError::Io { dir, source }
+        };
         fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
         let final_dir = self.dir.join(format!("ckpt-{:012}", ckpt.updates));
         let tmp = self.dir.join(format!(".tmp-ckpt-{:012}-{}", ckpt.updates, std::process::id()));
@@ -197,7 +200,10 @@ impl CheckpointStore {
         let manifest = Manifest {
             format: MANIFEST_FORMAT,
             updates: ckpt.updates,
-            created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
+            created_unix: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
             fingerprint: ckpt.fingerprint.clone(),
             state: ckpt.state.clone(),
             replay_snapshot: ckpt.replay_snapshot.clone(),
@@ -205,7 +211,8 @@ impl CheckpointStore {
         };
         let mpath = tmp.join("manifest.json");
         let mut f = fs::File::create(&mpath).map_err(io(&mpath))?;
-        f.write_all(serde_json::to_string_pretty(&manifest).expect("manifest serializes").as_bytes()).map_err(io(&mpath))?;
+        f.write_all(serde_json::to_string_pretty(&manifest).expect("manifest serializes").as_bytes())
+            .map_err(io(&mpath))?;
         f.sync_all().map_err(io(&mpath))?;
         if final_dir.exists() {
             // Same update count written twice (e.g. a final checkpoint right after a periodic one).
@@ -246,14 +253,22 @@ impl CheckpointStore {
             let bytes = Self::read_verified(dir, f)?;
             match f.name.strip_suffix(".safetensors") {
                 Some(group) => {
-                    let corrupt = |message: String| LoadError::Corrupt { dir: dir.to_path_buf(), file: f.name.clone(), message };
+                    let corrupt =
+                        |message: String| LoadError::Corrupt { dir: dir.to_path_buf(), file: f.name.clone(), message };
                     let tensors = Tensor::read_safetensors(dir.join(&f.name)).map_err(|e| corrupt(e.to_string()))?;
                     groups.push((group.to_string(), tensors));
                 }
                 None => attachments.push((f.name.clone(), bytes)),
             }
         }
-        Ok(Checkpoint { updates: m.updates, groups, fingerprint: m.fingerprint, state: m.state, replay_snapshot: m.replay_snapshot, attachments })
+        Ok(Checkpoint {
+            updates: m.updates,
+            groups,
+            fingerprint: m.fingerprint,
+            state: m.state,
+            replay_snapshot: m.replay_snapshot,
+            attachments,
+        })
     }
 
     /// The manifest of the checkpoint in `dir`, checked for its format only.
@@ -293,7 +308,10 @@ impl CheckpointStore {
 
     /// The newest checkpoint that loads and matches `fingerprint`, with the reasons older-than-it
     /// (newer) ones were skipped. `Err(None)` when there are no checkpoints at all.
-    pub fn load_latest(&self, fingerprint: &BTreeMap<String, String>) -> Result<(Checkpoint, Vec<LoadError>), LoadError> {
+    pub fn load_latest(
+        &self,
+        fingerprint: &BTreeMap<String, String>,
+    ) -> Result<(Checkpoint, Vec<LoadError>), LoadError> {
         let list = self.list();
         if list.is_empty() {
             return Err(LoadError::None(self.dir.clone()));
@@ -340,7 +358,10 @@ mod tests {
         let t = Tensor::arange(6, (Kind::Float, Device::Cpu)).view([2, 3]) * updates as f64;
         Checkpoint {
             updates,
-            groups: vec![("online".into(), vec![("w".into(), t.copy())]), ("optimizer".into(), vec![("step".into(), Tensor::from(updates as i64))])],
+            groups: vec![
+                ("online".into(), vec![("w".into(), t.copy())]),
+                ("optimizer".into(), vec![("step".into(), Tensor::from(updates as i64))]),
+            ],
             fingerprint: BTreeMap::from([("network".to_string(), fp.to_string())]),
             state: serde_json::json!({ "episodes": updates * 2 }),
             replay_snapshot: None,
@@ -360,7 +381,10 @@ mod tests {
         let (c, skipped) = store.load_latest(&fp).unwrap();
         assert_eq!((c.updates, skipped.len()), (30, 0));
         assert_eq!(c.attachments, vec![(CONFIG_FILE.to_string(), b"# updates 30\n".to_vec())]);
-        assert_eq!(CheckpointStore::read_attachment(&store.list()[0], CONFIG_FILE).unwrap().unwrap(), b"# updates 30\n");
+        assert_eq!(
+            CheckpointStore::read_attachment(&store.list()[0], CONFIG_FILE).unwrap().unwrap(),
+            b"# updates 30\n"
+        );
         assert_eq!(CheckpointStore::read_attachment(&store.list()[0], "absent.toml").unwrap(), None);
         assert_eq!(c.state["episodes"], 60);
         let w = &c.group("online").unwrap()[0].1;

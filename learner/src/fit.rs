@@ -143,9 +143,7 @@ pub enum FitError {
     #[error(transparent)]
     Load(#[from] LoadError),
     /// The run directory has checkpoints but no resume was asked for.
-    #[error(
-        "{0} already holds checkpoints: pass --resume to continue that run, or choose another --out"
-    )]
+    #[error("{0} already holds checkpoints: pass --resume to continue that run, or choose another --out")]
     Exists(PathBuf),
     /// A checkpoint does not fit the network or optimizer.
     #[error("checkpoint {dir}: {message}")]
@@ -187,9 +185,7 @@ pub enum FitError {
 /// The seed of one (epoch, batch) — `batch = u64::MAX` for the epoch's shuffle, `u64::MAX - 1` for
 /// its evaluation (SplitMix64 of the three).
 pub fn derive_seed(seed: u64, epoch: u64, batch: u64) -> u64 {
-    let mut z = seed
-        ^ epoch.wrapping_mul(0xd1b5_4a32_d192_ed03)
-        ^ batch.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let mut z = seed ^ epoch.wrapping_mul(0xd1b5_4a32_d192_ed03) ^ batch.wrapping_mul(0x9e37_79b9_7f4a_7c15);
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -197,59 +193,30 @@ pub fn derive_seed(seed: u64, epoch: u64, batch: u64) -> u64 {
 
 /// The cosine schedule: `lr_end + (lr − lr_end)·(1 + cos(π·t))/2`, `t = step / total`.
 pub fn cosine_lr(lr: f64, lr_end: f64, step: u64, total: u64) -> f64 {
-    let t = if total == 0 {
-        1.0
-    } else {
-        (step as f64 / total as f64).min(1.0)
-    };
+    let t = if total == 0 { 1.0 } else { (step as f64 / total as f64).min(1.0) };
     lr_end + (lr - lr_end) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
 }
 
 /// The variables of `vs` (weights and buffers) on the CPU, in name order.
 pub fn vars_of(vs: &VarStore) -> Vec<(String, Tensor)> {
-    let mut v: Vec<(String, Tensor)> = vs
-        .variables()
-        .into_iter()
-        .map(|(k, t)| (k, t.to_device(Device::Cpu)))
-        .collect();
+    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
 
 /// Copies the tensors of `group` of `ckpt` into `vs`; every variable must be there with its shape.
-pub fn load_vars(
-    vs: &VarStore,
-    ckpt: &Checkpoint,
-    group: &str,
-    dir: &Path,
-) -> Result<(), FitError> {
-    let bad = |message: String| FitError::Restore {
-        dir: dir.to_path_buf(),
-        message,
-    };
-    let saved = ckpt
-        .group(group)
-        .ok_or_else(|| bad(format!("lacks the tensor group '{group}'")))?;
+pub fn load_vars(vs: &VarStore, ckpt: &Checkpoint, group: &str, dir: &Path) -> Result<(), FitError> {
+    let bad = |message: String| FitError::Restore { dir: dir.to_path_buf(), message };
+    let saved = ckpt.group(group).ok_or_else(|| bad(format!("lacks the tensor group '{group}'")))?;
     let vars = vs.variables();
     if vars.len() != saved.len() {
-        return Err(bad(format!(
-            "{group}: {} tensors, the network has {}",
-            saved.len(),
-            vars.len()
-        )));
+        return Err(bad(format!("{group}: {} tensors, the network has {}", saved.len(), vars.len())));
     }
     let _g = tch::no_grad_guard();
     for (name, t) in saved {
-        let mut v = vars
-            .get(name)
-            .ok_or_else(|| bad(format!("{group}: unknown variable {name}")))?
-            .shallow_clone();
+        let mut v = vars.get(name).ok_or_else(|| bad(format!("{group}: unknown variable {name}")))?.shallow_clone();
         if v.size() != t.size() {
-            return Err(bad(format!(
-                "{group}: {name} has shape {:?}, the network's is {:?}",
-                t.size(),
-                v.size()
-            )));
+            return Err(bad(format!("{group}: {name} has shape {:?}, the network's is {:?}", t.size(), v.size())));
         }
         v.f_copy_(&t.f_to_device(v.device())?)?;
     }
@@ -282,20 +249,11 @@ fn write_csv(path: &Path, names: &[String], history: &[EpochRecord]) -> Result<(
     for r in history {
         s.push_str(&format!("{},{}", r.epoch, r.train_loss));
         for n in names {
-            s.push_str(&format!(
-                ",{}",
-                r.metrics.get(n).copied().unwrap_or(f64::NAN)
-            ));
+            s.push_str(&format!(",{}", r.metrics.get(n).copied().unwrap_or(f64::NAN)));
         }
-        s.push_str(&format!(
-            ",{:.3},{:.3},{}\n",
-            r.train_seconds, r.eval_seconds, r.lr
-        ));
+        s.push_str(&format!(",{:.3},{:.3},{}\n", r.train_seconds, r.eval_seconds, r.lr));
     }
-    common::run::write_atomic(path, s.as_bytes()).map_err(|source| FitError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+    common::run::write_atomic(path, s.as_bytes()).map_err(|source| FitError::Io { path: path.to_path_buf(), source })
 }
 
 /// Trains `task`, whose network lives in `vs`, in `run_dir`. With `resume`, continues from the
@@ -321,19 +279,14 @@ pub fn fit(
         )));
     }
     if n < cfg.batch_size {
-        return Err(FitError::Config(format!(
-            "{n} training examples are fewer than one batch of {}",
-            cfg.batch_size
-        )));
+        return Err(FitError::Config(format!("{n} training examples are fewer than one batch of {}", cfg.batch_size)));
     }
     let names = task.metric_names();
     let best_metric = task.best_metric();
     let best_idx = names
         .iter()
         .position(|m| *m == best_metric)
-        .ok_or_else(|| {
-            FitError::Config(format!("best metric {best_metric} is not among {names:?}"))
-        })?;
+        .ok_or_else(|| FitError::Config(format!("best metric {best_metric} is not among {names:?}")))?;
     let batches = n / cfg.batch_size;
     let total_steps = (batches * cfg.epochs) as u64;
     let store = CheckpointStore::new(run_dir, cfg.keep);
@@ -354,15 +307,9 @@ pub fn fit(
             dir: dir.clone(),
             message: "lacks the tensor group 'optimizer'".into(),
         })?;
-        opt.load_state(opt_state)
-            .map_err(|message| FitError::Restore {
-                dir: dir.clone(),
-                message,
-            })?;
-        state = serde_json::from_value(ckpt.state.clone()).map_err(|e| FitError::Restore {
-            dir: dir.clone(),
-            message: format!("training state: {e}"),
-        })?;
+        opt.load_state(opt_state).map_err(|message| FitError::Restore { dir: dir.clone(), message })?;
+        state = serde_json::from_value(ckpt.state.clone())
+            .map_err(|e| FitError::Restore { dir: dir.clone(), message: format!("training state: {e}") })?;
         tracing::info!(
             epoch = state.epoch + 1,
             batch = state.next_batch,
@@ -371,10 +318,7 @@ pub fn fit(
             dir.display()
         );
     } else if resume {
-        tracing::info!(
-            "--resume: no checkpoint yet in {}, starting fresh",
-            store.dir().display()
-        );
+        tracing::info!("--resume: no checkpoint yet in {}, starting fresh", store.dir().display());
     }
     let mut sinks = Sinks {
         events: common::metrics::EventWriter::create(&run_dir.join("tensorboard"), "supervised")
@@ -386,13 +330,7 @@ pub fn fit(
         updates: state.steps,
         groups: vec![
             ("net".into(), vars_of(vs)),
-            (
-                "optimizer".into(),
-                opt.state()
-                    .into_iter()
-                    .map(|(k, t)| (k, t.to_device(Device::Cpu)))
-                    .collect(),
-            ),
+            ("optimizer".into(), opt.state().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect()),
         ],
         fingerprint: fingerprint.clone(),
         state: serde_json::to_value(state).expect("state serializes"),
@@ -400,28 +338,21 @@ pub fn fit(
         attachments: Vec::new(),
     };
     // The checkpoint written last in this session (or the one resumed from) and its step.
-    let mut last: Option<(u64, PathBuf)> =
-        store.list().into_iter().next().map(|d| (state.steps, d));
+    let mut last: Option<(u64, PathBuf)> = store.list().into_iter().next().map(|d| (state.steps, d));
     let mut session_steps = 0u64;
     while state.epoch < cfg.epochs {
         let epoch = state.epoch;
         let mut order: Vec<usize> = (0..n).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(
-            cfg.seed,
-            epoch as u64,
-            u64::MAX,
-        )));
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(cfg.seed, epoch as u64, u64::MAX)));
         let bar = if cfg.progress {
             ProgressBar::new(batches as u64)
         } else {
             ProgressBar::with_draw_target(Some(batches as u64), ProgressDrawTarget::hidden())
         };
         bar.set_style(
-            ProgressStyle::with_template(
-                "{prefix} [{bar:30}] {pos}/{len} batches, {msg} ({elapsed} < {eta})",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
+            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} batches, {msg} ({elapsed} < {eta})")
+                .expect("valid template")
+                .progress_chars("=> "),
         );
         bar.set_prefix(format!("epoch {}/{}", epoch + 1, cfg.epochs));
         bar.set_position(state.next_batch as u64);
@@ -430,8 +361,7 @@ pub fn fit(
         let seconds_before = state.epoch_seconds;
         let mut lr = cosine_lr(cfg.adam.lr, cfg.lr_end, state.steps, total_steps);
         while state.next_batch < batches {
-            let stop_now = stop.load(Ordering::SeqCst)
-                || cfg.stop_after_steps.is_some_and(|s| session_steps >= s);
+            let stop_now = stop.load(Ordering::SeqCst) || cfg.stop_after_steps.is_some_and(|s| session_steps >= s);
             if stop_now {
                 bar.abandon_with_message("stopped");
                 state.loss_sum_bits = loss_sum.to_bits();
@@ -447,11 +377,7 @@ pub fn fit(
                     "stopped: checkpoint {}",
                     p.display()
                 );
-                return Ok(FitOutcome {
-                    completed: false,
-                    state,
-                    last_checkpoint: Some(p),
-                });
+                return Ok(FitOutcome { completed: false, state, last_checkpoint: Some(p) });
             }
             let b = state.next_batch;
             let idx = &order[b * cfg.batch_size..(b + 1) * cfg.batch_size];
@@ -467,11 +393,7 @@ pub fn fit(
             opt.step();
             let l = loss.f_double_value(&[])?;
             if !l.is_finite() {
-                return Err(FitError::NonFinite {
-                    epoch: epoch + 1,
-                    batch: b,
-                    loss: l,
-                });
+                return Err(FitError::NonFinite { epoch: epoch + 1, batch: b, loss: l });
             }
             loss_sum += l;
             state.steps += 1;
@@ -523,11 +445,7 @@ pub fn fit(
         }
         on_epoch(&rec, improved);
     }
-    Ok(FitOutcome {
-        completed: true,
-        state,
-        last_checkpoint: last.map(|l| l.1),
-    })
+    Ok(FitOutcome { completed: true, state, last_checkpoint: last.map(|l| l.1) })
 }
 
 #[cfg(test)]
@@ -551,17 +469,10 @@ mod tests {
             let i = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
             let noise = rand::Rng::random::<f32>(rng) as f64 * 0.01;
             let x = self.x.index_select(0, &i).dropout(0.3, true) + noise;
-            Ok((self.net.forward(&x) - self.y.index_select(0, &i))
-                .square()
-                .mean(Kind::Float))
+            Ok((self.net.forward(&x) - self.y.index_select(0, &i)).square().mean(Kind::Float))
         }
         fn evaluate(&mut self) -> Result<Vec<f64>, FitError> {
-            let l = tch::no_grad(|| {
-                (self.net.forward(&self.x) - &self.y)
-                    .square()
-                    .mean(Kind::Float)
-                    .double_value(&[])
-            });
+            let l = tch::no_grad(|| (self.net.forward(&self.x) - &self.y).square().mean(Kind::Float).double_value(&[]));
             Ok(vec![-l])
         }
         fn metric_names(&self) -> Vec<String> {
@@ -577,24 +488,14 @@ mod tests {
         tch::manual_seed(3);
         let x = Tensor::randn([24, 4], (Kind::Float, Device::Cpu));
         let y = x.sum_dim_intlist(1, true, Kind::Float);
-        Toy {
-            net: nn::linear(vs.root() / "l", 4, 1, Default::default()),
-            x,
-            y,
-        }
+        Toy { net: nn::linear(vs.root() / "l", 4, 1, Default::default()), x, y }
     }
 
     fn cfg(stop: Option<u64>) -> FitConfig {
         FitConfig {
             epochs: 3,
             batch_size: 5,
-            adam: AdamConfig {
-                lr: 0.05,
-                beta1: 0.9,
-                beta2: 0.999,
-                eps: 1e-8,
-                clip_norm: None,
-            },
+            adam: AdamConfig { lr: 0.05, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: None },
             lr_end: 0.005,
             seed: 11,
             keep: 2,
@@ -604,10 +505,7 @@ mod tests {
     }
 
     fn weights(vs: &VarStore) -> Vec<f32> {
-        vars_of(vs)
-            .iter()
-            .flat_map(|(_, t)| Vec::<f32>::try_from(t.reshape([-1])).unwrap())
-            .collect()
+        vars_of(vs).iter().flat_map(|(_, t)| Vec::<f32>::try_from(t.reshape([-1])).unwrap()).collect()
     }
 
     #[test]
@@ -617,32 +515,13 @@ mod tests {
         let a = tempfile::tempdir().unwrap();
         let vs = VarStore::new(Device::Cpu);
         let mut t = toy(&vs);
-        let full = fit(
-            &mut t,
-            &vs,
-            &cfg(None),
-            a.path(),
-            &fp,
-            false,
-            &never,
-            &mut |_, _| {},
-        )
-        .unwrap();
+        let full = fit(&mut t, &vs, &cfg(None), a.path(), &fp, false, &never, &mut |_, _| {}).unwrap();
         assert!(full.completed);
         assert_eq!((full.state.steps, full.state.history.len()), (12, 3));
         let want = weights(&vs);
         // A second fresh run in the same directory is refused.
         assert!(matches!(
-            fit(
-                &mut t,
-                &vs,
-                &cfg(None),
-                a.path(),
-                &fp,
-                false,
-                &never,
-                &mut |_, _| {}
-            ),
+            fit(&mut t, &vs, &cfg(None), a.path(), &fp, false, &never, &mut |_, _| {}),
             Err(FitError::Exists(_))
         ));
 
@@ -652,41 +531,17 @@ mod tests {
         for stop in [Some(2), Some(5), None] {
             let vs = VarStore::new(Device::Cpu);
             let mut t = toy(&vs);
-            let o = fit(
-                &mut t,
-                &vs,
-                &cfg(stop),
-                b.path(),
-                &fp,
-                true,
-                &never,
-                &mut |_, _| {},
-            )
-            .unwrap();
+            let o = fit(&mut t, &vs, &cfg(stop), b.path(), &fp, true, &never, &mut |_, _| {}).unwrap();
             if !o.completed {
                 stops += 1;
                 continue;
             }
             assert_eq!(stops, 2);
-            assert_eq!(
-                weights(&vs),
-                want,
-                "bit-identical weights after two interruptions"
-            );
+            assert_eq!(weights(&vs), want, "bit-identical weights after two interruptions");
             let untimed = |h: &[EpochRecord]| {
-                h.iter()
-                    .map(|r| EpochRecord {
-                        train_seconds: 0.0,
-                        eval_seconds: 0.0,
-                        ..r.clone()
-                    })
-                    .collect::<Vec<_>>()
+                h.iter().map(|r| EpochRecord { train_seconds: 0.0, eval_seconds: 0.0, ..r.clone() }).collect::<Vec<_>>()
             };
-            assert_eq!(
-                untimed(&o.state.history),
-                untimed(&full.state.history),
-                "same losses and metrics"
-            );
+            assert_eq!(untimed(&o.state.history), untimed(&full.state.history), "same losses and metrics");
             assert_eq!(o.state.best.map(|b| b.0), full.state.best.map(|b| b.0));
         }
         // A different fingerprint is refused on resume.
@@ -694,16 +549,7 @@ mod tests {
         let mut t = toy(&vs);
         let other = BTreeMap::from([("net".to_string(), "other".to_string())]);
         assert!(matches!(
-            fit(
-                &mut t,
-                &vs,
-                &cfg(None),
-                b.path(),
-                &other,
-                true,
-                &never,
-                &mut |_, _| {}
-            ),
+            fit(&mut t, &vs, &cfg(None), b.path(), &other, true, &never, &mut |_, _| {}),
             Err(FitError::Load(_))
         ));
         let csv = std::fs::read_to_string(b.path().join("metrics/epochs.csv")).unwrap();

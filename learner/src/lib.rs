@@ -62,7 +62,11 @@ impl std::fmt::Display for TorchInfo {
         writeln!(f, "pointseek {}", self.pointseek)?;
         writeln!(f, "tch       {}", self.tch)?;
         writeln!(f, "libtorch  {}", self.libtorch)?;
-        writeln!(f, "cuda      {} ({} device(s), cudnn {})", self.cuda_available, self.cuda_devices, self.cudnn_available)?;
+        writeln!(
+            f,
+            "cuda      {} ({} device(s), cudnn {})",
+            self.cuda_available, self.cuda_devices, self.cudnn_available
+        )?;
         write!(f, "threads   {}", self.threads)
     }
 }

@@ -244,7 +244,10 @@ fn main() -> Result<()> {
                 println!("{} ({} params), batch {}, {} points per cloud", r.net, r.params, r.batch_size, r.max_points);
                 println!("{:>8} {:>10} {:>10} {:>10} {:>8}", "threads", "median ms", "min ms", "updates/s", "speedup");
                 for row in &r.rows {
-                    println!("{:>8} {:>10.1} {:>10.1} {:>10.2} {:>8.2}", row.threads, row.median_ms, row.min_ms, row.updates_per_second, row.speedup);
+                    println!(
+                        "{:>8} {:>10.1} {:>10.1} {:>10.2} {:>8.2}",
+                        row.threads, row.median_ms, row.min_ms, row.updates_per_second, row.speedup
+                    );
                 }
             }
         }
@@ -262,9 +265,18 @@ fn main() -> Result<()> {
             }
         }
         Cmd::GenDataset { task, out, per_class, test_per_class, points, seed, json } => {
-            let cfg = learner::supervised::synthetic::GenConfig { task, per_class, test_per_class: test_per_class.unwrap_or((per_class / 4).max(1)), points, seed };
+            let cfg = learner::supervised::synthetic::GenConfig {
+                task,
+                per_class,
+                test_per_class: test_per_class.unwrap_or((per_class / 4).max(1)),
+                points,
+                seed,
+            };
             let bar = indicatif::ProgressBar::new(0);
-            bar.set_style(indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} clouds ({elapsed} < {eta})")?.progress_chars("=> "));
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} clouds ({elapsed} < {eta})")?
+                    .progress_chars("=> "),
+            );
             bar.set_prefix(format!("gen-dataset {task}"));
             let summary = learner::supervised::synthetic::generate(&out, &cfg, |done, total| {
                 bar.set_length(total as u64);
@@ -368,7 +380,8 @@ fn main() -> Result<()> {
             let md = learner::supervised::table::markdown(&rs);
             print!("{md}");
             if let Some(o) = out {
-                common::run::write_atomic(&o, md.as_bytes()).map_err(|e| anyhow::anyhow!("writing {}: {e}", o.display()))?;
+                common::run::write_atomic(&o, md.as_bytes())
+                    .map_err(|e| anyhow::anyhow!("writing {}: {e}", o.display()))?;
             }
         }
     }

@@ -63,7 +63,12 @@ impl Support {
 
 /// The next-state action the target is built from: argmax of the online network's Q-values
 /// (double Q) or of the target network's (plain DQN). `[B]` int64.
-pub fn next_actions(support: &Support, online_next_probs: &Tensor, target_next_probs: &Tensor, double_q: bool) -> Tensor {
+pub fn next_actions(
+    support: &Support,
+    online_next_probs: &Tensor,
+    target_next_probs: &Tensor,
+    double_q: bool,
+) -> Tensor {
     let probs = if double_q { online_next_probs } else { target_next_probs };
     support.q_values(probs).argmax(-1, false)
 }
@@ -125,11 +130,7 @@ mod tests {
         // Terminal: the target is the reward alone, 0.5 → half on atom 0, half on atom 1.
         close(&s.project(&t(&[0.2, 0.3, 0.5]).view([1, 3]), &t(&[0.5]), &t(&[0.0])), &[0.5, 0.5, 0.0]);
         // Batched rows are independent.
-        let m = s.project(
-            &t(&[0.2, 0.3, 0.5, 1.0, 0.0, 0.0]).view([2, 3]),
-            &t(&[0.5, 1.0]),
-            &t(&[0.5, 0.99]),
-        );
+        let m = s.project(&t(&[0.2, 0.3, 0.5, 1.0, 0.0, 0.0]).view([2, 3]), &t(&[0.5, 1.0]), &t(&[0.5, 0.99]));
         close(&m, &[0.1, 0.65, 0.25, 0.0, 1.0, 0.0]);
     }
 
@@ -213,7 +214,8 @@ mod tests {
         let mut onehot = vec![0f32; 51];
         onehot[17] = 1.0;
         let uniform = vec![0f32; 51];
-        let ratio = norm(&grad(LossKind::CrossEntropy, &uniform, &onehot)) / norm(&grad(LossKind::L2, &uniform, &onehot));
+        let ratio =
+            norm(&grad(LossKind::CrossEntropy, &uniform, &onehot)) / norm(&grad(LossKind::L2, &uniform, &onehot));
         assert!((ratio - 25.5).abs() < 1e-3, "{ratio}");
     }
 }

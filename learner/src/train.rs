@@ -158,9 +158,16 @@ impl Learner {
         target_vs.copy(&online_vs)?;
         let opt = Adam::new(
             &online_vs,
-            AdamConfig { lr: cfg.rainbow.lr, beta1: 0.9, beta2: 0.999, eps: cfg.rainbow.adam_eps, clip_norm: Some(cfg.rainbow.grad_clip) },
+            AdamConfig {
+                lr: cfg.rainbow.lr,
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: cfg.rainbow.adam_eps,
+                clip_norm: Some(cfg.rainbow.grad_clip),
+            },
         );
-        let support = Support::new(cfg.network.v_min as f64, cfg.network.v_max as f64, cfg.network.atoms as i64, device);
+        let support =
+            Support::new(cfg.network.v_min as f64, cfg.network.v_max as f64, cfg.network.atoms as i64, device);
         Ok(Learner {
             cfg: cfg.clone(),
             device,
@@ -216,7 +223,8 @@ impl Learner {
         let actions = Tensor::from_slice(&batch.actions.iter().map(|&a| a as i64).collect::<Vec<_>>()).to_device(dev);
         let rewards = Tensor::from_slice(&batch.returns).to_device(dev);
         let not_done: Vec<f32> = batch.dones.iter().map(|&d| if d { 0.0 } else { 1.0 }).collect();
-        let discounts = Tensor::from_slice(&batch.discounts).to_device(dev) * Tensor::from_slice(&not_done).to_device(dev);
+        let discounts =
+            Tensor::from_slice(&batch.discounts).to_device(dev) * Tensor::from_slice(&not_done).to_device(dev);
         let is_w = Tensor::from_slice(&batch.weights).to_device(dev);
 
         // Target distribution, no gradient.
@@ -275,14 +283,19 @@ impl Learner {
     /// Everything a resume needs.
     pub fn checkpoint(&self, replay_snapshot: Option<String>) -> Checkpoint {
         let vars = |vs: &VarStore| {
-            let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
+            let mut v: Vec<(String, Tensor)> =
+                vs.variables().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
             v.sort_by(|a, b| a.0.cmp(&b.0));
             v
         };
         let opt = self.opt.state().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
         Checkpoint {
             updates: self.counters.updates,
-            groups: vec![("online".into(), vars(&self.online_vs)), ("target".into(), vars(&self.target_vs)), ("optimizer".into(), opt)],
+            groups: vec![
+                ("online".into(), vars(&self.online_vs)),
+                ("target".into(), vars(&self.target_vs)),
+                ("optimizer".into(), opt),
+            ],
             fingerprint: fingerprint(&self.cfg),
             state: serde_json::to_value(&self.counters).expect("counters serialize"),
             replay_snapshot,
@@ -296,13 +309,24 @@ impl Learner {
             let saved = ckpt.group(group).ok_or_else(|| TrainError::Restore(format!("lacks the {group} group")))?;
             let vars = vs.variables();
             if vars.len() != saved.len() {
-                return Err(TrainError::Restore(format!("{group}: {} tensors, the network has {}", saved.len(), vars.len())));
+                return Err(TrainError::Restore(format!(
+                    "{group}: {} tensors, the network has {}",
+                    saved.len(),
+                    vars.len()
+                )));
             }
             let _g = tch::no_grad_guard();
             for (name, t) in saved {
-                let mut v = vars.get(name).ok_or_else(|| TrainError::Restore(format!("{group}: unknown variable {name}")))?.shallow_clone();
+                let mut v = vars
+                    .get(name)
+                    .ok_or_else(|| TrainError::Restore(format!("{group}: unknown variable {name}")))?
+                    .shallow_clone();
                 if v.size() != t.size() {
-                    return Err(TrainError::Restore(format!("{group}: {name} has shape {:?}, expected {:?}", t.size(), v.size())));
+                    return Err(TrainError::Restore(format!(
+                        "{group}: {name} has shape {:?}, expected {:?}",
+                        t.size(),
+                        v.size()
+                    )));
                 }
                 v.copy_(t);
             }
@@ -313,7 +337,8 @@ impl Learner {
         let opt = ckpt.group("optimizer").ok_or_else(|| TrainError::Restore("lacks the optimizer group".into()))?;
         let opt: Vec<(String, Tensor)> = opt.iter().map(|(k, t)| (k.clone(), t.to_device(self.device))).collect();
         self.opt.load_state(&opt).map_err(TrainError::Restore)?;
-        self.counters = serde_json::from_value(ckpt.state.clone()).map_err(|e| TrainError::Restore(format!("state: {e}")))?;
+        self.counters =
+            serde_json::from_value(ckpt.state.clone()).map_err(|e| TrainError::Restore(format!("state: {e}")))?;
         // Dropout continues from a stream determined by the run's seed and the update count.
         tch::manual_seed((self.counters.seed ^ self.counters.updates.wrapping_mul(0x9e37_79b9)) as i64);
         Ok(())
@@ -343,7 +368,11 @@ pub fn run<T: Transport>(
     // now: they are dropped so that the `update` column stays increasing.
     match common::metrics::drop_rows_after(&csv_path, learner.counters.updates) {
         Ok(0) => {}
-        Ok(n) => tracing::warn!("dropped {n} row(s) of {} written after update {} (lost with the previous learner)", csv_path.display(), learner.counters.updates),
+        Ok(n) => tracing::warn!(
+            "dropped {n} row(s) of {} written after update {} (lost with the previous learner)",
+            csv_path.display(),
+            learner.counters.updates
+        ),
         Err(e) => return Err(TrainError::Io(format!("{}: {e}", csv_path.display()))),
     }
     let mut csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).map_err(io)?;
@@ -418,7 +447,11 @@ pub fn run<T: Transport>(
                         break;
                     }
                     // A replay server being restarted: as below, wait for it with a backoff.
-                    Err(e @ (LearnerSampleError::NoResponse(_) | LearnerSampleError::Transport(_) | LearnerSampleError::ShuttingDown)) => {
+                    Err(
+                        e @ (LearnerSampleError::NoResponse(_)
+                        | LearnerSampleError::Transport(_)
+                        | LearnerSampleError::ShuttingDown),
+                    ) => {
                         outage.wait(&e.to_string(), stop)?;
                     }
                     Err(e) => return Err(TrainError::Transport(e.to_string())),
@@ -451,7 +484,11 @@ pub fn run<T: Transport>(
             // No server (crashed and being restarted by the supervisor, or stopping on its own):
             // keep the weights fresh and retry with a backoff; the transport reconnects to the
             // next server by itself.
-            Err(e @ (LearnerSampleError::NoResponse(_) | LearnerSampleError::Transport(_) | LearnerSampleError::ShuttingDown)) => {
+            Err(
+                e @ (LearnerSampleError::NoResponse(_)
+                | LearnerSampleError::Transport(_)
+                | LearnerSampleError::ShuttingDown),
+            ) => {
                 publish(learner, client)?;
                 outage.wait(&e.to_string(), stop)?;
                 continue;
@@ -507,7 +544,14 @@ pub fn run<T: Transport>(
                 format!("{:.3e}", cfg.rainbow.lr_at(u)),
             ])
             .map_err(io)?;
-            for (tag, v) in [("loss", loss), ("mean_q", q), ("grad_norm", g), ("updates_per_second", ups), ("env_steps_per_second", sps), ("samples_per_insert", spi)] {
+            for (tag, v) in [
+                ("loss", loss),
+                ("mean_q", q),
+                ("grad_norm", g),
+                ("updates_per_second", ups),
+                ("env_steps_per_second", sps),
+                ("samples_per_insert", spi),
+            ] {
                 events.scalar(&format!("learner/{tag}"), u as i64, v as f32).map_err(io)?;
             }
             events.flush().map_err(io)?;
@@ -520,7 +564,9 @@ pub fn run<T: Transport>(
             learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
             let t = Instant::now();
             match store.save(&learner.checkpoint(None)) {
-                Ok(p) => tracing::info!(ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3), "checkpoint {}", p.display()),
+                Ok(p) => {
+                    tracing::info!(ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3), "checkpoint {}", p.display())
+                }
                 // A full disk or an I/O error: the previous checkpoints are intact; keep training
                 // and try again at the next interval (the final checkpoint's failure is an error).
                 Err(e) => tracing::error!("periodic checkpoint failed, the previous one is kept: {e}"),
@@ -533,7 +579,12 @@ pub fn run<T: Transport>(
     let snapshot = cfg.replay.snapshot_on_shutdown.then(|| "replay".to_string());
     let t = Instant::now();
     let p = store.save(&learner.checkpoint(snapshot))?;
-    tracing::info!(updates = learner.counters.updates, ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3), "final checkpoint {}", p.display());
+    tracing::info!(
+        updates = learner.counters.updates,
+        ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3),
+        "final checkpoint {}",
+        p.display()
+    );
     dir.clear_ready("learner");
     Ok(())
 }
@@ -588,7 +639,11 @@ fn continue_published_versions(dir: &RunDir, learner: &mut Learner) {
     let Ok(text) = std::fs::read_to_string(&path) else { return };
     match serde_json::from_str::<serde_json::Value>(&text).ok().and_then(|v| v["policy_version"].as_u64()) {
         Some(v) if v > learner.counters.policy_version => {
-            tracing::info!(checkpoint = learner.counters.policy_version, published = v, "policy versions continue after the newest published one");
+            tracing::info!(
+                checkpoint = learner.counters.policy_version,
+                published = v,
+                "policy versions continue after the newest published one"
+            );
             learner.counters.policy_version = v;
         }
         Some(_) => {}

@@ -117,7 +117,13 @@ fn time<F: FnMut() -> Result<(), NetError>>(reps: usize, mut f: F) -> Result<(f6
 }
 
 /// Times forward and forward+backward of `name` with `cfg`'s sizes at `batch` (random clouds, 3/4 real).
-pub fn time_net(preset: &str, cfg: &NetworkConfig, name: NetworkName, batch: i64, reps: usize) -> Result<NetTiming, NetError> {
+pub fn time_net(
+    preset: &str,
+    cfg: &NetworkConfig,
+    name: NetworkName,
+    batch: i64,
+    reps: usize,
+) -> Result<NetTiming, NetError> {
     let vs = nn::VarStore::new(Device::Cpu);
     let net = Network::with_name(&vs.root(), cfg, name, 1)?;
     let n = net.points();
@@ -204,7 +210,13 @@ pub fn rl_variants() -> Vec<NetworkName> {
 /// Runs the whole benchmark: every RL variant with the cpu preset's sizes (and the paper's when
 /// `paper`), batch 16 and 1, then FPS vs CSS at 1620→400 and 400→100 points, 256 features, batch 16.
 /// `only`, when not empty, limits the networks. `progress` receives one human-readable line per measurement.
-pub fn run(reps: usize, paper_reps: usize, paper: bool, only: &[NetworkName], mut progress: impl FnMut(String)) -> Result<BenchReport, NetError> {
+pub fn run(
+    reps: usize,
+    paper_reps: usize,
+    paper: bool,
+    only: &[NetworkName],
+    mut progress: impl FnMut(String),
+) -> Result<BenchReport, NetError> {
     use common::config::{Config, Preset};
     let mut presets = vec![(Preset::Cpu, reps.max(1))];
     if paper {
@@ -288,7 +300,10 @@ pub fn complexity(cfg: &NetworkConfig, batch: i64) -> Result<Complexity, NetErro
     let net = crate::Network::new(&(vs.root() / "net"), cfg, 0)?;
     let count = crate::param_count(&vs);
     let n = net.points();
-    let input = crate::Input::from_counts(Tensor::rand([batch, n, 3], (Kind::Float, Device::Cpu)) * 10.0 - 5.0, &vec![n; batch as usize])?;
+    let input = crate::Input::from_counts(
+        Tensor::rand([batch, n, 3], (Kind::Float, Device::Cpu)) * 10.0 - 5.0,
+        &vec![n; batch as usize],
+    )?;
     let before = read_status_kib("VmRSS:");
     let reset = std::fs::write("/proc/self/clear_refs", "5").is_ok();
     let out = net.forward_t(&input, true)?;
@@ -302,5 +317,11 @@ pub fn complexity(cfg: &NetworkConfig, batch: i64) -> Result<Complexity, NetErro
         (true, Some(b), Some(p)) => Some(p.saturating_sub(b) * 1024),
         _ => None,
     };
-    Ok(Complexity { network: net.name().to_string(), params: count.params, param_bytes: count.bytes, batch, forward_backward_peak_bytes })
+    Ok(Complexity {
+        network: net.name().to_string(),
+        params: count.params,
+        param_bytes: count.bytes,
+        batch,
+        forward_backward_peak_bytes,
+    })
 }

@@ -282,10 +282,21 @@ mod tests {
             let (m, v) = (3i64, 4i64);
             let xq = Tensor::randn([1, m + 2, 8], (Kind::Float, tch::Device::Cpu));
             let kv = Tensor::randn([1, v + 3, 8], (Kind::Float, tch::Device::Cpu)) * 3.0;
-            let mask = |real: i64, pad: i64| Tensor::cat(&[Tensor::ones([1, real], (Kind::Float, tch::Device::Cpu)), Tensor::zeros([1, pad], (Kind::Float, tch::Device::Cpu))], 1);
+            let mask = |real: i64, pad: i64| {
+                Tensor::cat(
+                    &[
+                        Tensor::ones([1, real], (Kind::Float, tch::Device::Cpu)),
+                        Tensor::zeros([1, pad], (Kind::Float, tch::Device::Cpu)),
+                    ],
+                    1,
+                )
+            };
             let (qm, km) = (mask(m, 2), mask(v, 3));
             let (q0, k0) = (xq.narrow(1, 0, m), kv.narrow(1, 0, v));
-            let (q1, k1) = (Tensor::ones([1, m], (Kind::Float, tch::Device::Cpu)), Tensor::ones([1, v], (Kind::Float, tch::Device::Cpu)));
+            let (q1, k1) = (
+                Tensor::ones([1, m], (Kind::Float, tch::Device::Cpu)),
+                Tensor::ones([1, v], (Kind::Float, tch::Device::Cpu)),
+            );
             let padded = t.forward(&xq, &qm, &kv, &km, false);
             let alone = t.forward(&q0, &q1, &k0, &k1, false);
             let diff = (padded.narrow(1, 0, m) - &alone).abs().max().double_value(&[]);

@@ -97,7 +97,14 @@ pub struct Level {
 impl EncoderStage {
     fn new(p: &nn::Path, u: i64, sampling: Sampling, out_points: i64, knn: i64, concat: bool) -> Self {
         let inp = if concat { 2 * u } else { u };
-        EncoderStage { sampling, out_points, knn, concat, lin0: Lbr::new(&(p / "lin0"), inp, u), lin1: Lbr::new(&(p / "lin1"), u, u) }
+        EncoderStage {
+            sampling,
+            out_points,
+            knn,
+            concat,
+            lin0: Lbr::new(&(p / "lin0"), inp, u),
+            lin1: Lbr::new(&(p / "lin1"), u, u),
+        }
     }
 
     fn forward(&self, lv: &Level, train: bool, rng: &Mutex<ChaCha8Rng>) -> Result<Level, NetError> {
@@ -106,7 +113,13 @@ impl EncoderStage {
 
     /// [`EncoderStage::forward`] with the representatives picked by `sampling` instead of the
     /// stage's own (for comparing FPS and CSS on the same weights and cloud).
-    fn forward_with(&self, lv: &Level, train: bool, rng: &Mutex<ChaCha8Rng>, sampling: Sampling) -> Result<Level, NetError> {
+    fn forward_with(
+        &self,
+        lv: &Level,
+        train: bool,
+        rng: &Mutex<ChaCha8Rng>,
+        sampling: Sampling,
+    ) -> Result<Level, NetError> {
         let (b, v, _) = lv.points.size3()?;
         let sel = match sampling {
             Sampling::All => Selection {
@@ -213,7 +226,18 @@ impl RlOutput {
 
 impl RlTail {
     #[allow(clippy::too_many_arguments)]
-    fn new(p: &nn::Path, input: TailInput, positions: bool, points: i64, u: i64, hidden: i64, actions: i64, atoms: i64, v_min: f64, v_max: f64) -> Self {
+    fn new(
+        p: &nn::Path,
+        input: TailInput,
+        positions: bool,
+        points: i64,
+        u: i64,
+        hidden: i64,
+        actions: i64,
+        atoms: i64,
+        v_min: f64,
+        v_max: f64,
+    ) -> Self {
         let per_point = u + if positions { 3 } else { 0 };
         let (pool, inp) = match input {
             TailInput::Flatten => (None, points * per_point),
@@ -362,7 +386,10 @@ impl Network {
     pub fn with_name(p: &nn::Path, cfg: &NetworkConfig, name: NetworkName, seed: u64) -> Result<Self, NetError> {
         let sp: Vec<i64> = cfg.stage_points.iter().map(|&x| x as i64).collect();
         if sp.is_empty() || (name.core != Core::Segm && sp.len() < 2) {
-            return Err(NetError::Config(format!("{name} needs at least two stage_points, got {:?}", cfg.stage_points)));
+            return Err(NetError::Config(format!(
+                "{name} needs at least two stage_points, got {:?}",
+                cfg.stage_points
+            )));
         }
         let u = cfg.features as i64;
         let k = cfg.knn as i64;
@@ -387,7 +414,14 @@ impl Network {
                 }
                 let bs = stages.len();
                 for b in (1..=bs).rev() {
-                    decoder.push(DecoderStage::new(&(&dec / format!("stage{b}")), u, t, true, cfg.dropout, cfg.attention));
+                    decoder.push(DecoderStage::new(
+                        &(&dec / format!("stage{b}")),
+                        u,
+                        t,
+                        true,
+                        cfg.dropout,
+                        cfg.attention,
+                    ));
                 }
                 n
             }
@@ -396,7 +430,14 @@ impl Network {
                     stages.push(EncoderStage::new(&(&enc / format!("stage{}", s - 1)), u, repres, m, k, true));
                 }
                 let bs = stages.len();
-                decoder.push(DecoderStage::new(&(&dec / format!("stage{bs}")), u, t, false, cfg.dropout, cfg.attention));
+                decoder.push(DecoderStage::new(
+                    &(&dec / format!("stage{bs}")),
+                    u,
+                    t,
+                    false,
+                    cfg.dropout,
+                    cfg.attention,
+                ));
                 *sp.last().expect("non-empty")
             }
             Core::Segm => {
@@ -411,10 +452,35 @@ impl Network {
         let tail = match name.tail {
             Tail::Rl => {
                 let h = if name.core == Core::Segm { cfg.tail_hidden_segm } else { cfg.tail_hidden } as i64;
-                TailImpl::Rl(RlTail::new(&tp, cfg.tail_input, cfg.tail_positions, out_points, u, h, cfg.actions as i64, cfg.atoms as i64, cfg.v_min as f64, cfg.v_max as f64))
+                TailImpl::Rl(RlTail::new(
+                    &tp,
+                    cfg.tail_input,
+                    cfg.tail_positions,
+                    out_points,
+                    u,
+                    h,
+                    cfg.actions as i64,
+                    cfg.atoms as i64,
+                    cfg.v_min as f64,
+                    cfg.v_max as f64,
+                ))
             }
-            Tail::Classif => TailImpl::Sup(SupervisedTail::new(&tp, u, cfg.supervised_hidden, cfg.classes as i64, false, cfg.dropout)),
-            Tail::Segm => TailImpl::Sup(SupervisedTail::new(&tp, u, cfg.supervised_hidden, cfg.part_types as i64, true, cfg.dropout)),
+            Tail::Classif => TailImpl::Sup(SupervisedTail::new(
+                &tp,
+                u,
+                cfg.supervised_hidden,
+                cfg.classes as i64,
+                false,
+                cfg.dropout,
+            )),
+            Tail::Segm => TailImpl::Sup(SupervisedTail::new(
+                &tp,
+                u,
+                cfg.supervised_hidden,
+                cfg.part_types as i64,
+                true,
+                cfg.dropout,
+            )),
         };
         Ok(Network {
             name,
@@ -449,7 +515,11 @@ impl Network {
     /// stage: `(points [B, m, 3], mask [B, m])`. `sampling` overrides the stages' own selection (e.g.
     /// FPS on a CSS network: the same cloud and weights, the other rule); stages that keep every
     /// point are left out. Inference mode, no gradient.
-    pub fn representatives(&self, input: &Input, sampling: Option<Sampling>) -> Result<Vec<(Tensor, Tensor)>, NetError> {
+    pub fn representatives(
+        &self,
+        input: &Input,
+        sampling: Option<Sampling>,
+    ) -> Result<Vec<(Tensor, Tensor)>, NetError> {
         tch::no_grad(|| {
             let mask = input.mask.f_to_kind(Kind::Float)?;
             let pts = input.points.f_to_kind(Kind::Float)? * mask.unsqueeze(-1);
@@ -473,7 +543,10 @@ impl Network {
         let (b, n, c) = input.points.size3()?;
         ops::check_dim("points", c, 3)?;
         if n != self.n {
-            return Err(NetError::Shape(format!("{}: clouds of {n} points, the network expects {}", self.name, self.n)));
+            return Err(NetError::Shape(format!(
+                "{}: clouds of {n} points, the network expects {}",
+                self.name, self.n
+            )));
         }
         ops::check_shape("mask", &input.mask.size(), &[b, n])?;
         let mask = input.mask.f_to_kind(Kind::Float)?;
@@ -542,7 +615,11 @@ impl Network {
     pub fn q_values(&self, points: &[f32], len: usize) -> Result<Vec<f32>, NetError> {
         let n = self.n;
         if points.len() as i64 != n * 3 || len as i64 > n {
-            return Err(NetError::Shape(format!("{}: an observation of {} floats holding {len} points, the network takes {n} points", self.name, points.len())));
+            return Err(NetError::Shape(format!(
+                "{}: an observation of {} floats holding {len} points, the network takes {n} points",
+                self.name,
+                points.len()
+            )));
         }
         let input = Input::from_counts(Tensor::from_slice(points).view([1, n, 3]), &[len as i64])?;
         let out = tch::no_grad(|| self.forward_rl(&input, false))?;

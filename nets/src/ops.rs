@@ -74,7 +74,8 @@ const PAD_PENALTY: f64 = 1e30;
 /// Picks a uniformly random real row of each cloud (row 0 for a cloud without real points): the FPS start.
 pub fn random_real_start<R: Rng + ?Sized>(mask: &Tensor, rng: &mut R) -> Tensor {
     let (b, v) = mask.size2().expect("mask must be [B, v]");
-    let host: Vec<f32> = Vec::<f32>::try_from(mask.to_device(Device::Cpu).to_kind(Kind::Float).reshape([-1])).expect("mask to host");
+    let host: Vec<f32> =
+        Vec::<f32>::try_from(mask.to_device(Device::Cpu).to_kind(Kind::Float).reshape([-1])).expect("mask to host");
     let starts: Vec<i64> = (0..b as usize)
         .map(|bi| {
             let row = &host[bi * v as usize..(bi + 1) * v as usize];
@@ -164,7 +165,12 @@ pub fn css_pairwise(features: &Tensor, mask: &Tensor, m: i64) -> Result<Selectio
     css_with(features, mask, m, css_scores_pairwise)
 }
 
-fn css_with(features: &Tensor, mask: &Tensor, m: i64, scores: fn(&Tensor, &Tensor) -> Tensor) -> Result<Selection, NetError> {
+fn css_with(
+    features: &Tensor,
+    mask: &Tensor,
+    m: i64,
+    scores: fn(&Tensor, &Tensor) -> Tensor,
+) -> Result<Selection, NetError> {
     let (b, v, _) = features.size3()?;
     check_shape("mask", &mask.size(), &[b, v])?;
     if m < 1 || m > v {

@@ -116,13 +116,19 @@ pub fn import_blob(vs: &VarStore, blob: &[u8]) -> Result<(), NetError> {
     }
     let need: usize = vars.iter().map(|(_, t)| t.numel()).sum();
     if total as usize != need || blob.len() != HEADER + 4 * need {
-        return Err(NetError::Blob(format!("blob holds {total} values in {} bytes, the network needs {need}", blob.len())));
+        return Err(NetError::Blob(format!(
+            "blob holds {total} values in {} bytes, the network needs {need}",
+            blob.len()
+        )));
     }
     let mut off = HEADER;
     tch::no_grad(|| -> Result<(), NetError> {
         for (_, t) in vars {
             let n = t.numel();
-            let vals: Vec<f32> = blob[off..off + 4 * n].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
+            let vals: Vec<f32> = blob[off..off + 4 * n]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect();
             off += 4 * n;
             let src = Tensor::f_from_slice(&vals)?.f_reshape(t.size())?.f_to_device(t.device())?.f_to_kind(t.kind())?;
             t.shallow_clone().f_copy_(&src)?;

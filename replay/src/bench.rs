@@ -199,7 +199,12 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
     let mut ins = Vec::new();
     for p in [1usize, 2, 4] {
         let r = inserts(&exe, &root, points, p, total)?;
-        ins.push(InsertRow { publishers: p, transitions: total / p as u64 * p as u64, inserts_per_second: r, insert_fraction_of_memcpy: r / memcpy });
+        ins.push(InsertRow {
+            publishers: p,
+            transitions: total / p as u64 * p as u64,
+            inserts_per_second: r,
+            insert_fraction_of_memcpy: r / memcpy,
+        });
         if !json {
             eprintln!("inserts with {p} publisher(s): {r:.0}/s");
         }
@@ -226,7 +231,10 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {
         println!("replay bench: {} points per cloud, {} bytes per transition message", rep.points, rep.message_bytes);
-        println!("memcpy ceiling: {:.0} messages/s ({:.2} GiB/s)", rep.memcpy_messages_per_second, rep.memcpy_gib_per_second);
+        println!(
+            "memcpy ceiling: {:.0} messages/s ({:.2} GiB/s)",
+            rep.memcpy_messages_per_second, rep.memcpy_gib_per_second
+        );
         println!("| publishers | inserts/s | fraction of memcpy |");
         println!("|---|---|---|");
         for r in &rep.inserts {

@@ -6,7 +6,10 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use common::config::Config;
-use common::wire::{self, Batch, BatchRequest, BatchStatus, CLIENT_OBS_WINDOW, Cloud, ItemKey, PriorityUpdate, TransitionHeader, Weights, WireError};
+use common::wire::{
+    self, Batch, BatchRequest, BatchStatus, CLIENT_OBS_WINDOW, Cloud, ItemKey, PriorityUpdate, TransitionHeader,
+    Weights, WireError,
+};
 
 use crate::transport::{ActorEnd, LearnerEnd, Transport, TransportError};
 
@@ -149,7 +152,9 @@ impl<T: Transport> ActorClient<T> {
             }
             self.server = source;
         }
-        if let Some(a) = acks.and_then(|a| a.into_iter().find(|a| a.actor_id == self.actor_id && a.incarnation == self.incarnation)) {
+        if let Some(a) =
+            acks.and_then(|a| a.into_iter().find(|a| a.actor_id == self.actor_id && a.incarnation == self.incarnation))
+        {
             self.acked = self.acked.max(a.next_seq);
         }
         Ok(self.acked)
@@ -234,7 +239,6 @@ impl<T: Transport> ActorClient<T> {
         self.incarnation
     }
 
-
     /// Sends one transition, waiting at most the deadline for room. Observations already sent
     /// recently are referenced, not resent.
     pub fn send(&mut self, t: &Transition<'_>) -> Result<(), SendError> {
@@ -243,7 +247,11 @@ impl<T: Transport> ActorClient<T> {
 
     /// [`ActorClient::send`] with a header hook (tests use it to forge bad messages).
     #[doc(hidden)]
-    pub fn send_raw(&mut self, t: &Transition<'_>, tweak: Option<&dyn Fn(&mut TransitionHeader)>) -> Result<(), SendError> {
+    pub fn send_raw(
+        &mut self,
+        t: &Transition<'_>,
+        tweak: Option<&dyn Fn(&mut TransitionHeader)>,
+    ) -> Result<(), SendError> {
         for c in [t.obs, t.next_obs] {
             if c.max_points() != self.max_points {
                 return Err(SendError::Shape { got: c.max_points(), want: self.max_points });
@@ -406,7 +414,8 @@ impl<T: Transport> LearnerClient<T> {
     /// are dropped and counted by the server.
     pub fn update_priorities(&mut self, keys: &[ItemKey], priorities: &[f64]) -> Result<(), TransportError> {
         assert_eq!(keys.len(), priorities.len(), "one priority per key");
-        let u: Vec<PriorityUpdate> = keys.iter().zip(priorities).map(|(&key, &priority)| PriorityUpdate { key, priority }).collect();
+        let u: Vec<PriorityUpdate> =
+            keys.iter().zip(priorities).map(|(&key, &priority)| PriorityUpdate { key, priority }).collect();
         for chunk in u.chunks(1024) {
             self.end.send_priorities(&wire::encode_priorities(chunk), self.deadline)?;
         }

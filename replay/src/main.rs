@@ -211,7 +211,8 @@ fn main() -> Result<()> {
 
 fn read_endpoint(dir: &Path) -> Result<String> {
     let p = endpoint_path(dir);
-    let s = std::fs::read_to_string(&p).with_context(|| format!("cannot read {} (is `replay serve` running for this run?)", p.display()))?;
+    let s = std::fs::read_to_string(&p)
+        .with_context(|| format!("cannot read {} (is `replay serve` running for this run?)", p.display()))?;
     Ok(s.trim().to_string())
 }
 
@@ -258,8 +259,9 @@ fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
 /// A deterministic synthetic cloud of actor `a` at step `s`.
 fn synthetic_cloud(a: u32, s: u64, n: usize, full: bool) -> Cloud {
     let k = if full { n } else { 1 + ((s * 7 + a as u64) % n as u64) as usize };
-    let pts: Vec<[f32; 3]> =
-        (0..k).map(|i| [((i % 23) as f32 - 11.0) * 0.5, ((s % 29) as f32 - 14.0) * 0.5, (a % 3) as f32 * 0.24]).collect();
+    let pts: Vec<[f32; 3]> = (0..k)
+        .map(|i| [((i % 23) as f32 - 11.0) * 0.5, ((s % 29) as f32 - 14.0) * 0.5, (a % 3) as f32 * 0.24])
+        .collect();
     Cloud::from_points(&pts, n)
 }
 

@@ -66,7 +66,8 @@ pub fn serve(port: u16, shared: Arc<Shared>) -> Result<MetricsServer, MetricsErr
                     }
                     ("POST", "/snapshot") => {
                         let sh = shared.clone();
-                        let r = tokio::task::spawn_blocking(move || sh.request_snapshot(Duration::from_secs(600))).await;
+                        let r =
+                            tokio::task::spawn_blocking(move || sh.request_snapshot(Duration::from_secs(600))).await;
                         match r {
                             Ok(Ok(p)) => (200, "text/plain", format!("{}\n", p.display())),
                             Ok(Err(e)) => (500, "text/plain", format!("{e}\n")),
@@ -92,7 +93,9 @@ pub fn serve(port: u16, shared: Arc<Shared>) -> Result<MetricsServer, MetricsErr
 /// A blocking HTTP request to the endpoint (for `replay stats` / `replay snapshot`); returns the body.
 pub fn http(addr: &str, method: &str, path: &str, timeout: Duration) -> Result<String, std::io::Error> {
     use std::io::{Read, Write};
-    let sa: SocketAddr = addr.parse().map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("address {addr}: {e}")))?;
+    let sa: SocketAddr = addr
+        .parse()
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("address {addr}: {e}")))?;
     let mut s = std::net::TcpStream::connect_timeout(&sa, timeout)?;
     s.set_read_timeout(Some(timeout))?;
     s.set_write_timeout(Some(timeout))?;

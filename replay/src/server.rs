@@ -19,8 +19,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::limiter::RateLimiter;
 use crate::snapshot::SnapshotError;
-use crate::store::SnapshotStore;
 use crate::stats::{ActorStats, Stats};
+use crate::store::SnapshotStore;
 use crate::table::{RejectReason, Table, TableConfig};
 use crate::transport::{ServerEnd, Transport, TransportError};
 
@@ -217,7 +217,11 @@ impl Server {
     /// Starts serving `transport` on a new thread. With `snapshot.restore`, the contents come from
     /// the snapshot (refused if incompatible with `cfg`). Returns once the transport's server end
     /// exists (so clients made afterwards find it).
-    pub fn spawn<T: Transport>(cfg: &Config, transport: T, snapshot: Option<SnapshotOptions>) -> Result<Server, ServerError> {
+    pub fn spawn<T: Transport>(
+        cfg: &Config,
+        transport: T,
+        snapshot: Option<SnapshotOptions>,
+    ) -> Result<Server, ServerError> {
         Self::spawn_with_core(cfg, transport, Core::new(cfg), snapshot)
     }
 
@@ -441,7 +445,9 @@ pub fn serve<E: ServerEnd>(
                         core.limiter.on_sample(b);
                         respond(&mut end, p.req.request_id, BatchStatus::Ok, &batch, deadline);
                     }
-                    Err(_) => respond(&mut end, p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline),
+                    Err(_) => {
+                        respond(&mut end, p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline)
+                    }
                 }
                 pending = None;
                 busy = true;
@@ -575,7 +581,12 @@ struct Periodic {
 impl Periodic {
     fn new(opts: Option<&SnapshotOptions>) -> Self {
         let interval = opts.and_then(|o| o.interval);
-        Periodic { store: opts.map(SnapshotOptions::store), interval, next: Instant::now() + interval.unwrap_or_default(), writer: None }
+        Periodic {
+            store: opts.map(SnapshotOptions::store),
+            interval,
+            next: Instant::now() + interval.unwrap_or_default(),
+            writer: None,
+        }
     }
 
     fn tick(&mut self, core: &Core, cfg: &Config, last: &mut Option<String>) {

@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 
 use common::config::Config;
 use half::f16;
-use rand_chacha::ChaCha8Rng;
 use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
@@ -77,7 +77,10 @@ impl Compat {
         let a = serde_json::to_value(self).expect("json");
         let b = serde_json::to_value(other).expect("json");
         let (a, b) = (a.as_object().expect("object"), b.as_object().expect("object"));
-        a.iter().filter(|(k, v)| b.get(*k) != Some(v)).map(|(k, v)| format!("  {k}: snapshot {v}, config {}", b[k])).collect()
+        a.iter()
+            .filter(|(k, v)| b.get(*k) != Some(v))
+            .map(|(k, v)| format!("  {k}: snapshot {v}, config {}", b[k]))
+            .collect()
     }
 }
 
@@ -160,7 +163,10 @@ pub fn encode(core: &Core, cfg: &Config, path: &Path) -> Result<Vec<u8>, Snapsho
     for (name, dt, shape, data) in &tensors {
         crc.update(name.as_bytes());
         crc.update(data);
-        views.push((name.to_string(), TensorView::new(*dt, shape.clone(), data).map_err(|e| corrupt(path, format!("{name}: {e}")))?));
+        views.push((
+            name.to_string(),
+            TensorView::new(*dt, shape.clone(), data).map_err(|e| corrupt(path, format!("{name}: {e}")))?,
+        ));
     }
     let state = State {
         counters: t.counters.clone(),
@@ -232,9 +238,24 @@ fn verify<'a>(bytes: &'a [u8], path: &Path) -> Result<SafeTensors<'a>, SnapshotE
     if meta.get("format").map(String::as_str) != Some(FORMAT) {
         return Err(corrupt(path, format!("format is {:?}, expected {FORMAT}", meta.get("format"))));
     }
-    let want: u32 = meta.get("crc32").and_then(|s| s.parse().ok()).ok_or_else(|| corrupt(path, "no crc32 in metadata"))?;
+    let want: u32 =
+        meta.get("crc32").and_then(|s| s.parse().ok()).ok_or_else(|| corrupt(path, "no crc32 in metadata"))?;
     let mut crc = crc32fast::Hasher::new();
-    for name in ["points", "obs_num_points", "occupied", "generation", "obs", "next_obs", "action", "done", "n_step_return", "discount", "policy_version", "actor_id", "priority"] {
+    for name in [
+        "points",
+        "obs_num_points",
+        "occupied",
+        "generation",
+        "obs",
+        "next_obs",
+        "action",
+        "done",
+        "n_step_return",
+        "discount",
+        "policy_version",
+        "actor_id",
+        "priority",
+    ] {
         let t = st.tensor(name).map_err(|e| corrupt(path, format!("tensor {name}: {e}")))?;
         crc.update(name.as_bytes());
         crc.update(t.data());
@@ -245,7 +266,12 @@ fn verify<'a>(bytes: &'a [u8], path: &Path) -> Result<SafeTensors<'a>, SnapshotE
     Ok(st)
 }
 
-fn vec_of<T: bytemuck::Pod>(st: &SafeTensors<'_>, name: &str, len: usize, path: &Path) -> Result<Vec<T>, SnapshotError> {
+fn vec_of<T: bytemuck::Pod>(
+    st: &SafeTensors<'_>,
+    name: &str,
+    len: usize,
+    path: &Path,
+) -> Result<Vec<T>, SnapshotError> {
     let t = st.tensor(name).map_err(|e| corrupt(path, format!("tensor {name}: {e}")))?;
     let d = t.data();
     if d.len() != len * size_of::<T>() {
@@ -330,7 +356,9 @@ pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<Core, SnapshotE
     table.streams = state
         .streams
         .iter()
-        .map(|&(a, incarnation, next_seq)| (a, crate::table::Stream { incarnation, next_seq, window: Default::default() }))
+        .map(|&(a, incarnation, next_seq)| {
+            (a, crate::table::Stream { incarnation, next_seq, window: Default::default() })
+        })
         .collect();
     if table.size != state.size {
         return Err(corrupt(path, format!("{} items present, state says {}", table.size, state.size)));
@@ -340,7 +368,12 @@ pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<Core, SnapshotE
     rng.set_stream(state.rng_stream);
     rng.set_word_pos(state.rng_word_pos.parse().map_err(|_| corrupt(path, "rng word position"))?);
     core.table = table;
-    core.limiter = RateLimiter { samples_per_insert: cfg.replay.samples_per_insert, min_size: cfg.replay.min_size, error_buffer: cfg.replay.error_buffer, ..state.limiter };
+    core.limiter = RateLimiter {
+        samples_per_insert: cfg.replay.samples_per_insert,
+        min_size: cfg.replay.min_size,
+        error_buffer: cfg.replay.error_buffer,
+        ..state.limiter
+    };
     core.rng = rng;
     core.insert_blocked_s = state.insert_blocked_s;
     core.sample_blocked_s = state.sample_blocked_s;

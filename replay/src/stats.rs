@@ -109,15 +109,51 @@ impl Stats {
     pub fn render_text(&self) -> String {
         let mut s = String::new();
         let _ = writeln!(s, "replay server ({}), up {:.0} s", self.transport, self.uptime_s);
-        let _ = writeln!(s, "  size               {} / {} ({} observations, {:.1} MiB points)", self.size, self.capacity, self.observations, self.point_bytes as f64 / 1048576.0);
+        let _ = writeln!(
+            s,
+            "  size               {} / {} ({} observations, {:.1} MiB points)",
+            self.size,
+            self.capacity,
+            self.observations,
+            self.point_bytes as f64 / 1048576.0
+        );
         let _ = writeln!(s, "  inserts/s          {:.1}   (total {})", self.inserts_per_s, self.inserts_total);
-        let _ = writeln!(s, "  samples/s          {:.1}   (total {}, {} batches)", self.samples_per_s, self.sampled_total, self.batches_total);
-        let _ = writeln!(s, "  samples/insert     {:.3} achieved, {:.3} target", self.achieved_samples_per_insert, self.target_samples_per_insert);
-        let _ = writeln!(s, "  blocked            insert {:.2} s, sample {:.2} s ({} timeouts)", self.insert_blocked_s, self.sample_blocked_s, self.sample_timeouts);
-        let _ = writeln!(s, "  priority (^α)      sum {:.4} min {:.4} max {:.4}, β {:.3}", self.priority_sum, self.priority_min, self.priority_max, self.beta);
-        let _ = writeln!(s, "  item age           {:.1} inserts; policy v{} lag {:.2}", self.mean_item_age, self.policy_version, self.policy_version_lag);
-        let _ = writeln!(s, "  rejected           {} {:?}", self.rejected_total(), self.rejected.iter().filter(|(_, v)| **v > 0).collect::<BTreeMap<_, _>>());
-        let _ = writeln!(s, "  priority updates   {} applied, {} dropped (evicted), {} invalid", self.updates_applied, self.updates_dropped, self.updates_invalid);
+        let _ = writeln!(
+            s,
+            "  samples/s          {:.1}   (total {}, {} batches)",
+            self.samples_per_s, self.sampled_total, self.batches_total
+        );
+        let _ = writeln!(
+            s,
+            "  samples/insert     {:.3} achieved, {:.3} target",
+            self.achieved_samples_per_insert, self.target_samples_per_insert
+        );
+        let _ = writeln!(
+            s,
+            "  blocked            insert {:.2} s, sample {:.2} s ({} timeouts)",
+            self.insert_blocked_s, self.sample_blocked_s, self.sample_timeouts
+        );
+        let _ = writeln!(
+            s,
+            "  priority (^α)      sum {:.4} min {:.4} max {:.4}, β {:.3}",
+            self.priority_sum, self.priority_min, self.priority_max, self.beta
+        );
+        let _ = writeln!(
+            s,
+            "  item age           {:.1} inserts; policy v{} lag {:.2}",
+            self.mean_item_age, self.policy_version, self.policy_version_lag
+        );
+        let _ = writeln!(
+            s,
+            "  rejected           {} {:?}",
+            self.rejected_total(),
+            self.rejected.iter().filter(|(_, v)| **v > 0).collect::<BTreeMap<_, _>>()
+        );
+        let _ = writeln!(
+            s,
+            "  priority updates   {} applied, {} dropped (evicted), {} invalid",
+            self.updates_applied, self.updates_dropped, self.updates_invalid
+        );
         for (id, a) in &self.actors {
             let _ = writeln!(
                 s,
@@ -143,7 +179,10 @@ impl Stats {
     pub fn render_prometheus(&self) -> String {
         let mut s = String::new();
         let mut g = |name: &str, help: &str, v: f64| {
-            let _ = writeln!(s, "# HELP pointseek_replay_{name} {help}\n# TYPE pointseek_replay_{name} gauge\npointseek_replay_{name} {v}");
+            let _ = writeln!(
+                s,
+                "# HELP pointseek_replay_{name} {help}\n# TYPE pointseek_replay_{name} gauge\npointseek_replay_{name} {v}"
+            );
         };
         g("size", "Items held", self.size as f64);
         g("capacity", "Capacity", self.capacity as f64);
@@ -163,19 +202,31 @@ impl Stats {
         g("policy_version_lag", "Known policy version minus mean stored version", self.policy_version_lag);
         g("priority_updates_dropped", "Priority updates for evicted items", self.updates_dropped as f64);
         g("priority_updates_applied", "Priority updates applied", self.updates_applied as f64);
-        let _ = writeln!(s, "# HELP pointseek_replay_rejected Rejected transitions by reason\n# TYPE pointseek_replay_rejected counter");
+        let _ = writeln!(
+            s,
+            "# HELP pointseek_replay_rejected Rejected transitions by reason\n# TYPE pointseek_replay_rejected counter"
+        );
         for (r, v) in &self.rejected {
             let _ = writeln!(s, "pointseek_replay_rejected{{reason=\"{r}\"}} {v}");
         }
-        let _ = writeln!(s, "# HELP pointseek_replay_actor_inserts Inserts per actor\n# TYPE pointseek_replay_actor_inserts counter");
+        let _ = writeln!(
+            s,
+            "# HELP pointseek_replay_actor_inserts Inserts per actor\n# TYPE pointseek_replay_actor_inserts counter"
+        );
         for (id, a) in &self.actors {
             let _ = writeln!(s, "pointseek_replay_actor_inserts{{actor=\"{id}\"}} {}", a.inserts);
         }
-        let _ = writeln!(s, "# HELP pointseek_replay_actor_policy_version_lag Newest published policy version minus the actor's newest stored one\n# TYPE pointseek_replay_actor_policy_version_lag gauge");
+        let _ = writeln!(
+            s,
+            "# HELP pointseek_replay_actor_policy_version_lag Newest published policy version minus the actor's newest stored one\n# TYPE pointseek_replay_actor_policy_version_lag gauge"
+        );
         for (id, a) in &self.actors {
             let _ = writeln!(s, "pointseek_replay_actor_policy_version_lag{{actor=\"{id}\"}} {}", a.policy_version_lag);
         }
-        let _ = writeln!(s, "# HELP pointseek_replay_actor_last_seen_seconds Seconds since the actor's last message\n# TYPE pointseek_replay_actor_last_seen_seconds gauge");
+        let _ = writeln!(
+            s,
+            "# HELP pointseek_replay_actor_last_seen_seconds Seconds since the actor's last message\n# TYPE pointseek_replay_actor_last_seen_seconds gauge"
+        );
         for (id, a) in &self.actors {
             let _ = writeln!(s, "pointseek_replay_actor_last_seen_seconds{{actor=\"{id}\"}} {}", a.last_seen_s_ago);
         }

@@ -67,26 +67,17 @@ pub struct SnapshotStore {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SnapshotError + '_ {
-    move |source| SnapshotError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+    move |source| SnapshotError::Io { path: path.to_path_buf(), source }
 }
 
 fn corrupt(path: &Path, message: impl std::fmt::Display) -> SnapshotError {
-    SnapshotError::Corrupt {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
+    SnapshotError::Corrupt { path: path.to_path_buf(), message: message.to_string() }
 }
 
 impl SnapshotStore {
     /// Snapshots under `dir` (`<run dir>/replay`), keeping the newest `keep` (at least 1).
     pub fn new(dir: &Path, keep: usize) -> SnapshotStore {
-        SnapshotStore {
-            dir: dir.to_path_buf(),
-            keep: keep.max(1),
-        }
+        SnapshotStore { dir: dir.to_path_buf(), keep: keep.max(1) }
     }
 
     /// The directory.
@@ -102,13 +93,7 @@ impl SnapshotStore {
     fn next_sequence(&self) -> u64 {
         self.list()
             .first()
-            .and_then(|p| {
-                p.file_name()?
-                    .to_str()?
-                    .strip_prefix("snap-")?
-                    .parse::<u64>()
-                    .ok()
-            })
+            .and_then(|p| p.file_name()?.to_str()?.strip_prefix("snap-")?.parse::<u64>().ok())
             .map_or(1, |n| n + 1)
     }
 
@@ -116,9 +101,7 @@ impl SnapshotStore {
     pub fn save(&self, core: &Core, cfg: &Config) -> Result<PathBuf, SnapshotError> {
         let seq = self.next_sequence();
         let final_dir = self.dir.join(format!("snap-{seq:08}"));
-        let tmp = self
-            .dir
-            .join(format!(".tmp-snap-{seq:08}-{}", std::process::id()));
+        let tmp = self.dir.join(format!(".tmp-snap-{seq:08}-{}", std::process::id()));
         let r = self.write_into(core, cfg, &tmp, &final_dir);
         if r.is_err() {
             // Whatever failed (full disk, I/O error, bad read-back), nothing half written stays.
@@ -134,13 +117,7 @@ impl SnapshotStore {
         Ok(final_dir)
     }
 
-    fn write_into(
-        &self,
-        core: &Core,
-        cfg: &Config,
-        tmp: &Path,
-        final_dir: &Path,
-    ) -> Result<(), SnapshotError> {
+    fn write_into(&self, core: &Core, cfg: &Config, tmp: &Path, final_dir: &Path) -> Result<(), SnapshotError> {
         fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
         let _ = fs::remove_dir_all(tmp);
         fs::create_dir_all(tmp).map_err(io(tmp))?;
@@ -162,17 +139,12 @@ impl SnapshotStore {
         drop(bytes);
         let mpath = tmp.join("manifest.json");
         let mut f = fs::File::create(&mpath).map_err(io(&mpath))?;
-        f.write_all(
-            serde_json::to_string_pretty(&manifest)
-                .expect("manifest serializes")
-                .as_bytes(),
-        )
-        .map_err(io(&mpath))?;
+        f.write_all(serde_json::to_string_pretty(&manifest).expect("manifest serializes").as_bytes())
+            .map_err(io(&mpath))?;
         f.sync_all().map_err(io(&mpath))?;
         drop(f);
         // Read back what is on disk and verify it before it can replace anything.
-        Self::read_dir(tmp)
-            .map_err(|e| corrupt(tmp, format!("read-back after writing failed: {e}")))?;
+        Self::read_dir(tmp).map_err(|e| corrupt(tmp, format!("read-back after writing failed: {e}")))?;
         fs::rename(tmp, final_dir).map_err(io(final_dir))
     }
 
@@ -182,18 +154,12 @@ impl SnapshotStore {
         let text = fs::read_to_string(&mpath).map_err(|e| corrupt(&mpath, e))?;
         let m: Manifest = serde_json::from_str(&text).map_err(|e| corrupt(&mpath, e))?;
         if m.format != MANIFEST_FORMAT {
-            return Err(corrupt(
-                &mpath,
-                format!("format {} (this build reads {MANIFEST_FORMAT})", m.format),
-            ));
+            return Err(corrupt(&mpath, format!("format {} (this build reads {MANIFEST_FORMAT})", m.format)));
         }
         let path = dir.join(&m.file);
         let bytes = fs::read(&path).map_err(|e| corrupt(&path, e))?;
         if bytes.len() as u64 != m.bytes {
-            return Err(corrupt(
-                &path,
-                format!("{} bytes, the manifest says {}", bytes.len(), m.bytes),
-            ));
+            return Err(corrupt(&path, format!("{} bytes, the manifest says {}", bytes.len(), m.bytes)));
         }
         if crc32fast::hash(&bytes) != m.crc32 {
             return Err(corrupt(&path, "checksum mismatch against the manifest"));
@@ -228,11 +194,7 @@ impl SnapshotStore {
         for dir in self.list() {
             match Self::load_dir(&dir, cfg) {
                 Ok((_, core)) => {
-                    return Ok(Loaded {
-                        core: Some(core),
-                        from: Some(dir),
-                        refused,
-                    });
+                    return Ok(Loaded { core: Some(core), from: Some(dir), refused });
                 }
                 Err(e) => {
                     tracing::warn!("refusing replay snapshot {}: {e}", dir.display());
@@ -244,11 +206,7 @@ impl SnapshotStore {
         if legacy.exists() {
             match snapshot::restore(&legacy, cfg) {
                 Ok(core) => {
-                    return Ok(Loaded {
-                        core: Some(core),
-                        from: Some(legacy),
-                        refused,
-                    });
+                    return Ok(Loaded { core: Some(core), from: Some(legacy), refused });
                 }
                 Err(e) => {
                     tracing::warn!("refusing replay snapshot {}: {e}", legacy.display());
@@ -256,17 +214,10 @@ impl SnapshotStore {
                 }
             }
         }
-        if let Some(i) = refused
-            .iter()
-            .position(|e| matches!(e, SnapshotError::Incompatible { .. }))
-        {
+        if let Some(i) = refused.iter().position(|e| matches!(e, SnapshotError::Incompatible { .. })) {
             return Err(refused.swap_remove(i));
         }
-        Ok(Loaded {
-            core: None,
-            from: None,
-            refused,
-        })
+        Ok(Loaded { core: None, from: None, refused })
     }
 }
 

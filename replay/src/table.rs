@@ -524,7 +524,8 @@ impl Table {
         let n = self.cfg.max_points;
         let mut slots = Vec::new();
         for d in 0..distinct {
-            let coords: Vec<u8> = (0..n * 3).flat_map(|i| ((i % 31) as f32 * 0.25 + d as f32 * 0.001).to_le_bytes()).collect();
+            let coords: Vec<u8> =
+                (0..n * 3).flat_map(|i| ((i % 31) as f32 * 0.25 + d as f32 * 0.001).to_le_bytes()).collect();
             let view = ObsView { seq: d as u64, num_points: n as u32, bytes: &coords };
             slots.push(self.obs.alloc(&view));
         }
@@ -534,7 +535,18 @@ impl Table {
             self.obs.incref(o);
             self.obs.incref(no);
             let priority = rng.random::<f64>() * 2.0 + 0.01;
-            self.put(Item { generation: g, obs: o, next_obs: no, action: (g % 6) as u32, done: false, n_step_return: 1.0, discount: 0.97, policy_version: 0, actor_id: 0, priority });
+            self.put(Item {
+                generation: g,
+                obs: o,
+                next_obs: no,
+                action: (g % 6) as u32,
+                done: false,
+                n_step_return: 1.0,
+                discount: 0.97,
+                policy_version: 0,
+                actor_id: 0,
+                priority,
+            });
         }
         for s in slots {
             self.obs.decref(s);

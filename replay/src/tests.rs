@@ -41,7 +41,16 @@ fn f16_rounded(c: &Cloud) -> Vec<f32> {
 }
 
 fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> Transition<'a> {
-    Transition { obs: o, next_obs: no, action: 2, n_step_return: 1.5, discount: 0.97, done: false, policy_version: 0, priority: p }
+    Transition {
+        obs: o,
+        next_obs: no,
+        action: 2,
+        n_step_return: 1.5,
+        discount: 0.97,
+        done: false,
+        policy_version: 0,
+        priority: p,
+    }
 }
 
 /// Fills a table directly (no transport) with `k` transitions of priorities `prio(i)`.
@@ -81,11 +90,13 @@ fn new_transitions_enter_at_the_running_max_priority_and_it_survives_a_snapshot(
     assert_eq!(core.table.priority(k0), Some(1.0));
     assert_eq!(core.table.insert_priority(), 1.0);
     // The learner raises one priority to 3.5 and lowers another: fresh data now enters at 3.5.
-    core.table.update_priorities(&[PriorityUpdate { key: k0, priority: 3.5 }, PriorityUpdate { key: k1, priority: 0.2 }]);
+    core.table
+        .update_priorities(&[PriorityUpdate { key: k0, priority: 3.5 }, PriorityUpdate { key: k1, priority: 0.2 }]);
     let k2 = push(&mut core.table, 2, None);
     assert_eq!(core.table.priority(k2), Some(3.5));
     // Lowering every priority again does not lower the running maximum (PER: max over all i < t).
-    core.table.update_priorities(&[PriorityUpdate { key: k0, priority: 0.5 }, PriorityUpdate { key: k2, priority: 0.5 }]);
+    core.table
+        .update_priorities(&[PriorityUpdate { key: k0, priority: 0.5 }, PriorityUpdate { key: k2, priority: 0.5 }]);
     let k3 = push(&mut core.table, 3, None);
     assert_eq!(core.table.priority(k3), Some(3.5));
     // An explicit priority is kept as sent, and counts towards the maximum.
@@ -211,7 +222,10 @@ fn snapshot_restore_gives_identical_sampling() {
     let path = dir.path().join("replay/snapshot.safetensors");
     let mut core = Core::new(&c);
     core.table = filled_table(&c, 50, |i| (i % 7) as f32 + 0.5);
-    core.table.update_priorities(&[PriorityUpdate { key: ItemKey { generation: 45, slot: 45 % 32, _pad: 0 }, priority: 9.0 }]);
+    core.table.update_priorities(&[PriorityUpdate {
+        key: ItemKey { generation: 45, slot: 45 % 32, _pad: 0 },
+        priority: 9.0,
+    }]);
     core.limiter.on_insert(50);
     crate::snapshot::write(&core, &c, &path).unwrap();
     let mut back = crate::snapshot::restore(&path, &c).unwrap();
@@ -334,7 +348,8 @@ fn validation<T: Transport>(t: T, c: &Config) {
     // A valid message cut short, and one claiming more inline observations than it carries.
     let h = TransitionHeader::new(1, actor.incarnation(), 99, 0, 1, 0, 0.0, 0.9, false, 0, None, N as u32);
     let full = wire::encode_transition(&h, &[(50, &good)]);
-    end.send_transition(full.len() - 4, &mut |b| b.copy_from_slice(&full[..full.len() - 4]), Duration::from_secs(2)).unwrap();
+    end.send_transition(full.len() - 4, &mut |b| b.copy_from_slice(&full[..full.len() - 4]), Duration::from_secs(2))
+        .unwrap();
     let mut lying = wire::encode_transition(&h, &[]);
     lying[12] = 2;
     end.send_transition(lying.len(), &mut |b| b.copy_from_slice(&lying), Duration::from_secs(2)).unwrap();
@@ -443,7 +458,8 @@ fn shutdown_snapshot_and_restore_through_the_server() {
     let mut c = cfg(64);
     c.replay.min_size = 5;
     let dir = tempfile::tempdir().unwrap();
-    let snap = SnapshotOptions { dir: dir.path().join("replay"), restore: false, on_shutdown: true, interval: None, keep: 2 };
+    let snap =
+        SnapshotOptions { dir: dir.path().join("replay"), restore: false, on_shutdown: true, interval: None, keep: 2 };
     let t = InProc::new(&c.replay);
     let server = Server::spawn(&c, t.clone(), Some(snap.clone())).unwrap();
     let mut a = ActorClient::new(&t, &c, 0).unwrap();
@@ -475,7 +491,13 @@ fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one(
     c.replay.min_size = 5;
     let dir = tempfile::tempdir().unwrap();
     let sdir = dir.path().join("replay");
-    let snap = SnapshotOptions { dir: sdir.clone(), restore: false, on_shutdown: false, interval: Some(Duration::from_millis(30)), keep: 2 };
+    let snap = SnapshotOptions {
+        dir: sdir.clone(),
+        restore: false,
+        on_shutdown: false,
+        interval: Some(Duration::from_millis(30)),
+        keep: 2,
+    };
     let t = InProc::new(&c.replay);
     let server = Server::spawn(&c, t.clone(), Some(snap.clone())).unwrap();
     let mut a = ActorClient::new(&t, &c, 0).unwrap();
@@ -521,13 +543,19 @@ fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one(
     other.replay.capacity = 128;
     let server_dir = dir.path().join("replay2");
     let t2 = InProc::new(&c.replay);
-    let s2 = Server::spawn(&c, t2, Some(SnapshotOptions { dir: server_dir.clone(), restore: false, on_shutdown: true, interval: None, keep: 2 })).unwrap();
+    let s2 = Server::spawn(
+        &c,
+        t2,
+        Some(SnapshotOptions { dir: server_dir.clone(), restore: false, on_shutdown: true, interval: None, keep: 2 }),
+    )
+    .unwrap();
     s2.stop().unwrap();
     let e = SnapshotStore::new(&server_dir, 2).load_latest(&other).unwrap_err().to_string();
     assert!(e.contains("replay.capacity: snapshot 64, config 128"), "{e}");
     // No snapshot at all: a restoring server starts empty.
     let t3 = InProc::new(&c.replay);
-    let empty = SnapshotOptions { dir: dir.path().join("none"), restore: true, on_shutdown: false, interval: None, keep: 2 };
+    let empty =
+        SnapshotOptions { dir: dir.path().join("none"), restore: true, on_shutdown: false, interval: None, keep: 2 };
     let s3 = Server::spawn(&c, t3, Some(empty)).unwrap();
     assert_eq!(s3.stop().unwrap().table.len(), 0);
 }

@@ -61,7 +61,12 @@ pub trait ServerEnd {
     /// The next batch request, if any.
     fn recv_request(&mut self) -> Result<Option<Vec<u8>>, TransportError>;
     /// Sends a response of `len` bytes written by `fill` (which writes every byte).
-    fn send_response(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8]), deadline: Duration) -> Result<(), TransportError>;
+    fn send_response(
+        &mut self,
+        len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        deadline: Duration,
+    ) -> Result<(), TransportError>;
     /// Calls `f` with the next priority update message, if any.
     fn recv_priorities(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
     /// The newest weights message's header bytes, if one was published since the last call.
@@ -74,7 +79,12 @@ pub trait ServerEnd {
 pub trait ActorEnd {
     /// Sends a transition message of `len` bytes written in place by `fill` (every byte);
     /// waits at most `deadline` for room.
-    fn send_transition(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8]), deadline: Duration) -> Result<(), TransportError>;
+    fn send_transition(
+        &mut self,
+        len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        deadline: Duration,
+    ) -> Result<(), TransportError>;
     /// Calls `f` with the newest weights message if one arrived since the last call (never blocks).
     fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
     /// Calls `f` with the newest acknowledgement table, if one arrived since the last call.
@@ -246,7 +256,12 @@ impl ServerEnd for InProcEnd {
     fn recv_request(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
         Ok(self.inner.requests.pop())
     }
-    fn send_response(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8]), deadline: Duration) -> Result<(), TransportError> {
+    fn send_response(
+        &mut self,
+        len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        deadline: Duration,
+    ) -> Result<(), TransportError> {
         self.inner.responses.push(filled(len, fill), self.inner.depth, deadline)
     }
     fn recv_priorities(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
@@ -265,7 +280,12 @@ impl ServerEnd for InProcEnd {
 }
 
 impl ActorEnd for InProcEnd {
-    fn send_transition(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8]), deadline: Duration) -> Result<(), TransportError> {
+    fn send_transition(
+        &mut self,
+        len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        deadline: Duration,
+    ) -> Result<(), TransportError> {
         self.inner.transitions.push(filled(len, fill), self.inner.depth, deadline)
     }
     fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
@@ -382,13 +402,26 @@ mod ipc_impl {
                 .map_err(|e| err("open service", &name, e))?;
             Ok((f, name))
         }
-        fn publisher(&self, f: &Factory, name: &str, initial_len: usize, lossless: bool) -> Result<Pub, TransportError> {
+        fn publisher(
+            &self,
+            f: &Factory,
+            name: &str,
+            initial_len: usize,
+            lossless: bool,
+        ) -> Result<Pub, TransportError> {
             let deadline = self.deadline;
-            let b = f.publisher_builder().initial_max_slice_len(initial_len).allocation_strategy(AllocationStrategy::PowerOfTwo);
+            let b = f
+                .publisher_builder()
+                .initial_max_slice_len(initial_len)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo);
             let b = if lossless {
                 b.backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).set_backpressure_handler(
                     move |info: &BackpressureInfo| {
-                        if info.elapsed_time < deadline { BackpressureAction::Retry } else { BackpressureAction::DiscardDataAndFail }
+                        if info.elapsed_time < deadline {
+                            BackpressureAction::Retry
+                        } else {
+                            BackpressureAction::DiscardDataAndFail
+                        }
                     },
                 )
             } else {
@@ -593,7 +626,12 @@ mod ipc_impl {
             recv(&self.requests, &self.names[1], &mut |b| out = Some(b.to_vec()))?;
             Ok(out)
         }
-        fn send_response(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8]), deadline: Duration) -> Result<(), TransportError> {
+        fn send_response(
+            &mut self,
+            len: usize,
+            fill: &mut dyn FnMut(&mut [u8]),
+            deadline: Duration,
+        ) -> Result<(), TransportError> {
             send_lossless(&self.responses, &self.responses_f, &self.names[2], len, fill, deadline)
         }
         fn recv_priorities(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
@@ -617,7 +655,12 @@ mod ipc_impl {
     }
 
     impl ActorEnd for IpcActor {
-        fn send_transition(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8]), deadline: Duration) -> Result<(), TransportError> {
+        fn send_transition(
+            &mut self,
+            len: usize,
+            fill: &mut dyn FnMut(&mut [u8]),
+            deadline: Duration,
+        ) -> Result<(), TransportError> {
             if len > self.transitions.initial_max_slice_len() {
                 return Err(TransportError::TooLarge { len, max: self.transitions.initial_max_slice_len() });
             }
@@ -647,13 +690,27 @@ mod ipc_impl {
 
     impl LearnerEnd for IpcLearner {
         fn send_request(&mut self, msg: &[u8], deadline: Duration) -> Result<(), TransportError> {
-            send_lossless(&self.requests, &self.requests_f, &self.names[0], msg.len(), &mut |b| b.copy_from_slice(msg), deadline)
+            send_lossless(
+                &self.requests,
+                &self.requests_f,
+                &self.names[0],
+                msg.len(),
+                &mut |b| b.copy_from_slice(msg),
+                deadline,
+            )
         }
         fn recv_response(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
             recv(&self.responses, &self.names[1], f)
         }
         fn send_priorities(&mut self, msg: &[u8], deadline: Duration) -> Result<(), TransportError> {
-            send_lossless(&self.priorities, &self.priorities_f, &self.names[2], msg.len(), &mut |b| b.copy_from_slice(msg), deadline)
+            send_lossless(
+                &self.priorities,
+                &self.priorities_f,
+                &self.names[2],
+                msg.len(),
+                &mut |b| b.copy_from_slice(msg),
+                deadline,
+            )
         }
         fn publish_weights(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8])) -> Result<(), TransportError> {
             let mut s = self.weights.loan_slice_uninit(len).map_err(|e| err("loan", &self.names[3], e))?;

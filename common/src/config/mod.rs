@@ -30,7 +30,9 @@ use serde::{Deserialize, Serialize};
 
 pub use network::{Attention, Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
 pub use replay::ReplayConfig;
-pub use sim::{CloudConfig, EnvConfig, LabelSource, OverflowPolicy, PointOrder, RewardConfig, ScenarioConfig, SensorConfig};
+pub use sim::{
+    CloudConfig, EnvConfig, LabelSource, OverflowPolicy, PointOrder, RewardConfig, ScenarioConfig, SensorConfig,
+};
 pub use training::{ActorsConfig, Device, EpsilonMode, LearnerConfig, LossKind, RainbowConfig, RunConfig};
 
 /// A named set of defaults for every field.

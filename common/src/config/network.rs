@@ -107,7 +107,11 @@ impl std::str::FromStr for NetworkName {
             "classif" => Some(Tail::Classif),
             _ => None,
         };
-        let bad = || format!("unknown network '{s}': expected Core-Repres+Tail such as encdec-css-rl, encdec-fps-rl, segm-rl, classif-css-rl, encdec-css-segm");
+        let bad = || {
+            format!(
+                "unknown network '{s}': expected Core-Repres+Tail such as encdec-css-rl, encdec-fps-rl, segm-rl, classif-css-rl, encdec-css-segm"
+            )
+        };
         let name = match parts.as_slice() {
             [c, t] => NetworkName { core: core(c).ok_or_else(bad)?, repres: None, tail: tail(t).ok_or_else(bad)? },
             [c, r, t] => NetworkName {
@@ -118,8 +122,12 @@ impl std::str::FromStr for NetworkName {
             _ => return Err(bad()),
         };
         match (name.core, name.repres) {
-            (Core::Segm, Some(_)) => Err(format!("network '{s}': the segmentation core samples no points, write segm-{}", &parts[2])),
-            (Core::EncDec | Core::Classif, None) => Err(format!("network '{s}': this core needs a sampling method (css or fps)")),
+            (Core::Segm, Some(_)) => {
+                Err(format!("network '{s}': the segmentation core samples no points, write segm-{}", &parts[2]))
+            }
+            (Core::EncDec | Core::Classif, None) => {
+                Err(format!("network '{s}': this core needs a sampling method (css or fps)"))
+            }
             _ => Ok(name),
         }
     }
@@ -275,16 +283,29 @@ impl NetworkConfig {
     }
     pub(super) fn check(&self, c: &mut Checker) {
         c.at_least("network.features", self.features as u64, 2);
-        c.check(self.features.is_multiple_of(2), "network.features", format!("must be even (features are halved after concatenation), got {}", self.features));
+        c.check(
+            self.features.is_multiple_of(2),
+            "network.features",
+            format!("must be even (features are halved after concatenation), got {}", self.features),
+        );
         c.check(!self.stage_points.is_empty(), "network.stage_points", "must list at least v0");
         c.at_least("network.knn", self.knn as u64, 1);
         for (b, w) in self.stage_points.windows(2).enumerate() {
             let (vb, vn) = (w[0], w[1]);
-            c.check(vn >= 1 && vn <= vb, "network.stage_points", format!("stage {} keeps {vn} points, must be in [1, {vb}]", b + 1));
+            c.check(
+                vn >= 1 && vn <= vb,
+                "network.stage_points",
+                format!("stage {} keeps {vn} points, must be in [1, {vb}]", b + 1),
+            );
             c.check(
                 self.knn * vn >= vb,
                 "network.knn",
-                format!("K·v_{} = {}·{vn} = {} must be >= v_{b} = {vb} so every point is some neighbour", b + 1, self.knn, self.knn * vn),
+                format!(
+                    "K·v_{} = {}·{vn} = {} must be >= v_{b} = {vb} so every point is some neighbour",
+                    b + 1,
+                    self.knn,
+                    self.knn * vn
+                ),
             );
         }
         c.at_least("network.transformers_per_stage", self.transformers_per_stage as u64, 1);

@@ -134,7 +134,8 @@ impl ReplayConfig {
             format!("must be <= {}, got {}", u32::MAX / 2, self.capacity),
         );
         c.check(
-            !self.service_prefix.is_empty() && self.service_prefix.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_'),
+            !self.service_prefix.is_empty()
+                && self.service_prefix.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_'),
             "replay.service_prefix",
             format!("must be non-empty ASCII letters, digits, '-' or '_', got '{}'", self.service_prefix),
         );

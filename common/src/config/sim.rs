@@ -57,7 +57,15 @@ pub struct SensorConfig {
 impl SensorConfig {
     pub(super) fn new(paper: bool) -> Self {
         let (width, height) = if paper { (640, 380) } else { (32, 24) };
-        SensorConfig { width, height, fov_h_deg: 80.0, fov_v_deg: None, range_min: 0.2, range_max: 5.0, mount_height: 1.0 }
+        SensorConfig {
+            width,
+            height,
+            fov_h_deg: 80.0,
+            fov_v_deg: None,
+            range_min: 0.2,
+            range_max: 5.0,
+            mount_height: 1.0,
+        }
     }
     /// The vertical field of view in degrees, given or derived from the aspect ratio.
     pub fn fov_v(&self) -> f32 {
@@ -69,7 +77,11 @@ impl SensorConfig {
     pub(super) fn check(&self, c: &mut Checker) {
         c.at_least("sensor.width", self.width as u64, 1);
         c.at_least("sensor.height", self.height as u64, 1);
-        c.check(self.fov_h_deg > 0.0 && self.fov_h_deg < 180.0, "sensor.fov_h_deg", format!("must be in (0, 180), got {}", self.fov_h_deg));
+        c.check(
+            self.fov_h_deg > 0.0 && self.fov_h_deg < 180.0,
+            "sensor.fov_h_deg",
+            format!("must be in (0, 180), got {}", self.fov_h_deg),
+        );
         if let Some(v) = self.fov_v_deg {
             c.check(v > 0.0 && v < 180.0, "sensor.fov_v_deg", format!("must be in (0, 180), got {v}"));
         }
@@ -168,9 +180,21 @@ pub struct CloudConfig {
 impl CloudConfig {
     pub(super) fn new(paper: bool) -> Self {
         if paper {
-            CloudConfig { voxel_background: 0.24, voxel_target: 0.24, max_points: 1620, overflow: OverflowPolicy::EndEpisode, order: PointOrder::NearestFirst }
+            CloudConfig {
+                voxel_background: 0.24,
+                voxel_target: 0.24,
+                max_points: 1620,
+                overflow: OverflowPolicy::EndEpisode,
+                order: PointOrder::NearestFirst,
+            }
         } else {
-            CloudConfig { voxel_background: 1.5, voxel_target: 0.4, max_points: 256, overflow: OverflowPolicy::KeepNearest, order: PointOrder::NearestFirst }
+            CloudConfig {
+                voxel_background: 1.5,
+                voxel_target: 0.4,
+                max_points: 256,
+                overflow: OverflowPolicy::KeepNearest,
+                order: PointOrder::NearestFirst,
+            }
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
@@ -219,7 +243,13 @@ pub struct RewardConfig {
 
 impl RewardConfig {
     pub(super) fn new(_paper: bool) -> Self {
-        RewardConfig { target_weight: 1.25, background_weight: 0.25, clamp_negative: true, labels: LabelSource::Oracle, discriminator: None }
+        RewardConfig {
+            target_weight: 1.25,
+            background_weight: 0.25,
+            clamp_negative: true,
+            labels: LabelSource::Oracle,
+            discriminator: None,
+        }
     }
     pub(super) fn check(&self, c: &mut Checker) {
         c.non_negative("reward.target_weight", self.target_weight as f64);
@@ -258,7 +288,11 @@ impl EnvConfig {
     }
     pub(super) fn check(&self, c: &mut Checker) {
         c.at_least("env.episode_steps", self.episode_steps as u64, 1);
-        c.check(self.collision_reward.is_finite(), "env.collision_reward", format!("must be finite, got {}", self.collision_reward));
+        c.check(
+            self.collision_reward.is_finite(),
+            "env.collision_reward",
+            format!("must be finite, got {}", self.collision_reward),
+        );
     }
 }
 

@@ -128,7 +128,11 @@ impl RainbowConfig {
         c.positive("rainbow.adam_eps", self.adam_eps);
         c.positive("rainbow.grad_clip", self.grad_clip);
         c.at_least("rainbow.n_step", self.n_step as u64, 1);
-        c.check(self.gamma > 0.0 && self.gamma <= 1.0, "rainbow.gamma", format!("must be in (0, 1], got {}", self.gamma));
+        c.check(
+            self.gamma > 0.0 && self.gamma <= 1.0,
+            "rainbow.gamma",
+            format!("must be in (0, 1], got {}", self.gamma),
+        );
         c.at_least("rainbow.target_update_every", self.target_update_every, 1);
     }
 

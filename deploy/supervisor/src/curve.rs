@@ -90,17 +90,25 @@ pub fn plot(episodes: &[Episode], baselines: &[Baseline], title: &str, out: &Pat
         .map_err(|x| e(&x))?;
     chart.configure_mesh().x_desc("episode").y_desc("return").draw().map_err(|x| e(&x))?;
     chart
-        .draw_series(episodes.iter().map(|p| Circle::new((p.episode as f64, p.ret), 1, RGBColor(150, 170, 220).filled())))
+        .draw_series(
+            episodes.iter().map(|p| Circle::new((p.episode as f64, p.ret), 1, RGBColor(150, 170, 220).filled())),
+        )
         .map_err(|x| e(&x))?
         .label("return per episode")
         .legend(|(x, y)| Circle::new((x + 10, y), 2, RGBColor(150, 170, 220).filled()));
     chart
-        .draw_series(LineSeries::new(episodes.iter().zip(&window).map(|(p, &m)| (p.episode as f64, m)), BLUE.stroke_width(2)))
+        .draw_series(LineSeries::new(
+            episodes.iter().zip(&window).map(|(p, &m)| (p.episode as f64, m)),
+            BLUE.stroke_width(2),
+        ))
         .map_err(|x| e(&x))?
         .label("mean of last 100")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE.stroke_width(2)));
     chart
-        .draw_series(LineSeries::new(episodes.iter().zip(&smooth).map(|(p, &m)| (p.episode as f64, m)), RGBColor(0, 0, 110).stroke_width(1)))
+        .draw_series(LineSeries::new(
+            episodes.iter().zip(&smooth).map(|(p, &m)| (p.episode as f64, m)),
+            RGBColor(0, 0, 110).stroke_width(1),
+        ))
         .map_err(|x| e(&x))?
         .label("EMA 0.99 (paper Fig. 3)")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(0, 0, 110)));
@@ -113,7 +121,13 @@ pub fn plot(episodes: &[Episode], baselines: &[Baseline], title: &str, out: &Pat
             .label(format!("{} ({:.1})", b.label, b.mean))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).position(SeriesLabelPosition::LowerRight).draw().map_err(|x| e(&x))?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|x| e(&x))?;
     root.present().map_err(|x| e(&x))?;
     Ok(())
 }
@@ -132,7 +146,11 @@ mod tests {
         let csv = d.path().join("e.csv");
         std::fs::write(&csv, "episode,actor,return\n1,0,5\n0,1,3\nbad\n").unwrap();
         let eps = read_episodes(&csv).unwrap();
-        assert_eq!(eps, vec![Episode { episode: 0, ret: 5.0 }, Episode { episode: 1, ret: 3.0 }], "row order, bad rows skipped");
+        assert_eq!(
+            eps,
+            vec![Episode { episode: 0, ret: 5.0 }, Episode { episode: 1, ret: 3.0 }],
+            "row order, bad rows skipped"
+        );
         let out = d.path().join("c.svg");
         plot(&eps, &[Baseline { label: "greedy".into(), mean: 4.0 }], "t", &out).unwrap();
         let svg = std::fs::read_to_string(&out).unwrap();

@@ -51,9 +51,17 @@ impl EpisodeEvents {
             }),
             Err(_) => State::default(),
         };
-        let created = std::fs::metadata(dir.config_path()).and_then(|m| m.modified()).unwrap_or_else(|_| SystemTime::now());
+        let created =
+            std::fs::metadata(dir.config_path()).and_then(|m| m.modified()).unwrap_or_else(|_| SystemTime::now());
         let recent = state.recent.iter().copied().collect();
-        Ok(EpisodeEvents { writer: EventWriter::create(&dir.metrics(), "episodes")?, state_path, seen: 0, state, recent, created })
+        Ok(EpisodeEvents {
+            writer: EventWriter::create(&dir.metrics(), "episodes")?,
+            state_path,
+            seen: 0,
+            state,
+            recent,
+            created,
+        })
     }
 
     /// Takes one row of episodes.csv (as column → value); rows already written are skipped.
@@ -75,7 +83,12 @@ impl EpisodeEvents {
             let secs = SystemTime::now().duration_since(self.created).map(|d| d.as_secs()).unwrap_or(0);
             self.writer.scalar("episode_by_seconds/return_mean100", secs as i64, mean as f32)?;
         }
-        for (col, tag) in [("coverage", "episode/coverage"), ("length", "episode/length"), ("collisions", "episode/collisions"), ("epsilon", "episode/epsilon")] {
+        for (col, tag) in [
+            ("coverage", "episode/coverage"),
+            ("length", "episode/length"),
+            ("collisions", "episode/collisions"),
+            ("epsilon", "episode/epsilon"),
+        ] {
             if let Some(v) = get(col) {
                 self.writer.scalar(tag, step, v as f32)?;
             }
@@ -88,7 +101,10 @@ impl EpisodeEvents {
     pub fn flush(&mut self) -> std::io::Result<()> {
         self.writer.flush()?;
         self.state.recent = self.recent.iter().copied().collect();
-        common::run::write_atomic(&self.state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes())
+        common::run::write_atomic(
+            &self.state_path,
+            serde_json::to_string(&self.state).expect("state serializes").as_bytes(),
+        )
     }
 }
 
@@ -100,7 +116,12 @@ mod tests {
     /// u32 CRC, data, u32 CRC; the tag is the first string of the summary value).
     fn tags(dir: &std::path::Path) -> Vec<String> {
         let mut out = Vec::new();
-        let mut files: Vec<_> = std::fs::read_dir(dir).unwrap().flatten().map(|e| e.path()).filter(|p| p.to_string_lossy().contains("tfevents")).collect();
+        let mut files: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.to_string_lossy().contains("tfevents"))
+            .collect();
         files.sort();
         for f in files {
             let b = std::fs::read(f).unwrap();
@@ -110,7 +131,12 @@ mod tests {
                 let data = &b[i + 12..i + 12 + len];
                 let text = String::from_utf8_lossy(data);
                 if let Some(start) = text.find("episode") {
-                    out.push(text[start..].chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '/' || *c == '_').collect());
+                    out.push(
+                        text[start..]
+                            .chars()
+                            .take_while(|c| c.is_ascii_alphanumeric() || *c == '/' || *c == '_')
+                            .collect(),
+                    );
                 }
                 i += 12 + len + 4;
             }
@@ -123,7 +149,15 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let run = d.path().join("run");
         let dir = RunDir::create(&run, &common::config::Config::default()).unwrap();
-        let row = |r: f64| vec![("return".to_string(), r.to_string()), ("coverage".to_string(), "0.5".to_string()), ("length".into(), "100".into()), ("collisions".into(), "1".into()), ("epsilon".into(), "0.3".into())];
+        let row = |r: f64| {
+            vec![
+                ("return".to_string(), r.to_string()),
+                ("coverage".to_string(), "0.5".to_string()),
+                ("length".into(), "100".into()),
+                ("collisions".into(), "1".into()),
+                ("epsilon".into(), "0.3".into()),
+            ]
+        };
         let mut ev = EpisodeEvents::open(&dir).unwrap();
         for r in [1.0, 2.0, 3.0] {
             ev.row(&row(r)).unwrap();
@@ -140,7 +174,13 @@ mod tests {
         let t = tags(&dir.metrics());
         assert_eq!(t.iter().filter(|t| *t == "episode/return").count(), 5, "{t:?}");
         assert_eq!(t.iter().filter(|t| *t == "episode/return_mean100").count(), 5);
-        for tag in ["episode/coverage", "episode/length", "episode/collisions", "episode/epsilon", "episode_by_seconds/return_mean100"] {
+        for tag in [
+            "episode/coverage",
+            "episode/length",
+            "episode/collisions",
+            "episode/epsilon",
+            "episode_by_seconds/return_mean100",
+        ] {
             assert_eq!(t.iter().filter(|x| *x == tag).count(), 5, "{tag}: {t:?}");
         }
         // The trailing mean continues across the restart: after 1..5 it is 3.

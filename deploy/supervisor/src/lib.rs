@@ -208,14 +208,17 @@ impl Supervisor {
         tracing::info!("run directory: {run_dir}");
         eprintln!("run directory: {run_dir}");
         eprintln!("watch it with: target/release/replay stats --run-dir {run_dir} --watch");
-        eprintln!("               tensorboard --logdir {run_dir}/metrics   (or target/release/plot --run-dir {run_dir})");
+        eprintln!(
+            "               tensorboard --logdir {run_dir}/metrics   (or target/release/plot --run-dir {run_dir})"
+        );
         let replay_args = vec!["serve".to_string(), "--run-dir".into(), run_dir.clone()];
         let learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
         let with = |mut v: Vec<String>, flag: &str| {
             v.push(flag.into());
             v
         };
-        let (replay_restart, learner_restart) = (with(replay_args.clone(), "--restore"), with(learner_args.clone(), "--resume"));
+        let (replay_restart, learner_restart) =
+            (with(replay_args.clone(), "--restore"), with(learner_args.clone(), "--resume"));
         let (replay_first, learner_first) =
             if resuming { (replay_restart.clone(), learner_restart.clone()) } else { (replay_args, learner_args) };
         let replay = sup.spawn("replay", "replay", replay_first, replay_restart)?;
@@ -260,7 +263,11 @@ impl Supervisor {
             }
             if Instant::now() > deadline || self.stop.load(Ordering::Relaxed) {
                 self.shutdown();
-                let why = if Instant::now() > deadline { format!("no ready marker after {:?}", self.opts.ready_timeout) } else { "interrupted".into() };
+                let why = if Instant::now() > deadline {
+                    format!("no ready marker after {:?}", self.opts.ready_timeout)
+                } else {
+                    "interrupted".into()
+                };
                 return Err(LaunchError::NotReady { name: name.into(), why, log });
             }
             std::thread::sleep(Duration::from_millis(100));
@@ -329,10 +336,15 @@ impl Supervisor {
             let log = dir.logs().join(format!("{}.log", p.name));
             if let Some((since, why)) = &p.down {
                 // Ready again: its marker names the new process.
-                let marker = std::fs::read_to_string(dir.ready_path(&p.name)).ok().and_then(|s| s.trim().parse::<u32>().ok());
+                let marker =
+                    std::fs::read_to_string(dir.ready_path(&p.name)).ok().and_then(|s| s.trim().parse::<u32>().ok());
                 if marker == Some(p.child.id()) {
                     let downtime = since.elapsed().as_secs_f64();
-                    tracing::info!("{} is ready again {downtime:.1} s after its restart (its restart number {})", p.name, p.total_restarts);
+                    tracing::info!(
+                        "{} is ready again {downtime:.1} s after its restart (its restart number {})",
+                        p.name,
+                        p.total_restarts
+                    );
                     record_restart(dir, &p.name, why, p.total_restarts, downtime);
                     p.down = None;
                 }
@@ -348,11 +360,17 @@ impl Supervisor {
                     log.display()
                 ));
             }
-            tracing::warn!("{} (pid {}) exited with {status}: restarting it (see {})", p.name, p.child.id(), log.display());
+            tracing::warn!(
+                "{} (pid {}) exited with {status}: restarting it (see {})",
+                p.name,
+                p.child.id(),
+                log.display()
+            );
             dir.clear_ready(&p.name);
             // What the dead process left in shared memory goes before its successor connects.
             let _ = replay::transport::cleanup_dead_nodes();
-            let child = spawn_child(&p.bin, &p.restart_args, &log).map_err(|e| format!("restarting {}: {e} (see {})", p.name, log.display()))?;
+            let child = spawn_child(&p.bin, &p.restart_args, &log)
+                .map_err(|e| format!("restarting {}: {e} (see {})", p.name, log.display()))?;
             tracing::info!("restarted {} (pid {})", p.name, child.id());
             p.child = child;
             p.restarts.push(now);
@@ -449,10 +467,19 @@ pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<C
 /// until it was ready again).
 fn record_restart(dir: &RunDir, name: &str, why: &str, count: u64, downtime_s: f64) {
     let path = dir.logs().join("restarts.csv");
-    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
-    let r = common::metrics::CsvLog::open(&path, &["unix_time", "process", "exit", "restart", "downtime_s"]).and_then(|mut c| {
-        c.row(&[format!("{now:.1}"), name.to_string(), why.replace(',', ";"), count.to_string(), format!("{downtime_s:.2}")])
-    });
+    let now =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
+    let r = common::metrics::CsvLog::open(&path, &["unix_time", "process", "exit", "restart", "downtime_s"]).and_then(
+        |mut c| {
+            c.row(&[
+                format!("{now:.1}"),
+                name.to_string(),
+                why.replace(',', ";"),
+                count.to_string(),
+                format!("{downtime_s:.2}"),
+            ])
+        },
+    );
     if let Err(e) = r {
         tracing::warn!("{}: {e}", path.display());
     }

@@ -82,13 +82,8 @@ impl RunLock {
         };
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let path = Self::path(dir);
-        let mut file = OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .read(true)
-            .write(true)
-            .open(&path)
-            .map_err(io(&path))?;
+        let mut file =
+            OpenOptions::new().create(true).truncate(false).read(true).write(true).open(&path).map_err(io(&path))?;
         let start = Instant::now();
         let mut said = false;
         loop {
@@ -100,24 +95,13 @@ impl RunLock {
                 }
             }
             let mut text = String::new();
-            let _ = file
-                .seek(SeekFrom::Start(0))
-                .and_then(|_| file.read_to_string(&mut text));
+            let _ = file.seek(SeekFrom::Start(0)).and_then(|_| file.read_to_string(&mut text));
             let pid = text.trim().parse::<u32>().unwrap_or(0);
             if pid_alive(pid) && pid != std::process::id() {
-                return Err(LockError::InUse {
-                    dir: dir.to_path_buf(),
-                    pid,
-                    lock: path,
-                });
+                return Err(LockError::InUse { dir: dir.to_path_buf(), pid, lock: path });
             }
             if start.elapsed() >= orphans {
-                return Err(LockError::Orphans {
-                    dir: dir.to_path_buf(),
-                    pid,
-                    lock: path,
-                    waited: orphans,
-                });
+                return Err(LockError::Orphans { dir: dir.to_path_buf(), pid, lock: path, waited: orphans });
             }
             if !said {
                 tracing::warn!(

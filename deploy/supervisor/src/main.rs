@@ -8,7 +8,11 @@ use clap::Parser;
 use common::config::ConfigArgs;
 
 #[derive(Parser)]
-#[command(name = "supervise", version, about = "Start replay, learner and N actors; restart any that crashes; stop cleanly on Ctrl-C/SIGTERM")]
+#[command(
+    name = "supervise",
+    version,
+    about = "Start replay, learner and N actors; restart any that crashes; stop cleanly on Ctrl-C/SIGTERM"
+)]
 struct Cli {
     /// Actor processes (default: actors.count of the config).
     #[arg(long)]

@@ -33,14 +33,24 @@ fn main() -> Result<()> {
     if eps.is_empty() {
         bail!("{} has no episodes yet", dir.metrics().join("episodes.csv").display());
     }
-    let bins = cli.bin_dir.unwrap_or_else(|| std::env::current_exe().ok().and_then(|p| p.parent().map(Into::into)).unwrap_or_default());
+    let bins = cli
+        .bin_dir
+        .unwrap_or_else(|| std::env::current_exe().ok().and_then(|p| p.parent().map(Into::into)).unwrap_or_default());
     let mut baselines = Vec::new();
     if cli.baseline_episodes > 0 {
         for policy in ["random", "greedy"] {
             let out = Command::new(bins.join("actor"))
                 .args(["simulate", "--config"])
                 .arg(dir.config_path())
-                .args(["--policy", policy, "--episodes", &cli.baseline_episodes.to_string(), "--seed", "12345", "--json"])
+                .args([
+                    "--policy",
+                    policy,
+                    "--episodes",
+                    &cli.baseline_episodes.to_string(),
+                    "--seed",
+                    "12345",
+                    "--json",
+                ])
                 .output()
                 .with_context(|| format!("running actor simulate --policy {policy}"))?;
             if !out.status.success() {
@@ -63,7 +73,10 @@ fn main() -> Result<()> {
         "baselines": baselines.iter().map(|b| serde_json::json!({"policy": b.label, "mean_return": b.mean})).collect::<Vec<_>>(),
         "figure": svg.display().to_string(),
     });
-    common::run::write_atomic(&dir.figures().join("learning_curve.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    common::run::write_atomic(
+        &dir.figures().join("learning_curve.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
 }

@@ -103,7 +103,10 @@ impl Progress {
     /// Progress of the run in `dir`; `show` false draws nothing.
     pub fn new(dir: &RunDir, cfg: &Config, show: bool) -> Progress {
         let total = cfg.rainbow.episodes;
-        let bar = ProgressBar::with_draw_target(Some(total), if show { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
+        let bar = ProgressBar::with_draw_target(
+            Some(total),
+            if show { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() },
+        );
         bar.set_style(
             ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")
                 .expect("template")
@@ -160,7 +163,13 @@ impl Progress {
         let s = &self.snap;
         let msg = format!(
             "ε {:.3}  return {:.1}  updates {}  loss {:.4}  {:.1} upd/s  {:.0} steps/s  spi {:.1}",
-            s.epsilon, s.mean_return, s.updates, s.loss, s.updates_per_second, s.env_steps_per_second, s.samples_per_insert
+            s.epsilon,
+            s.mean_return,
+            s.updates,
+            s.loss,
+            s.updates_per_second,
+            s.env_steps_per_second,
+            s.samples_per_insert
         );
         self.bar.set_position(s.episodes);
         self.bar.set_message(msg.clone());

@@ -163,13 +163,7 @@ impl Dataset {
                 "train and test clouds have different point counts"
             );
         }
-        let max_label = train
-            .labels
-            .iter()
-            .chain(&test.labels)
-            .copied()
-            .max()
-            .unwrap_or(0);
+        let max_label = train.labels.iter().chain(&test.labels).copied().max().unwrap_or(0);
         let classes = (max_label + 1) as usize;
         let (part_types, category_parts) = match task {
             Task::Classification => (0, Vec::new()),
@@ -182,16 +176,8 @@ impl Dataset {
                         set.extend(parts[c * s.points..(c + 1) * s.points].iter().copied());
                     }
                 }
-                let pt = sets
-                    .iter()
-                    .flat_map(|s| s.iter().copied())
-                    .max()
-                    .unwrap_or(0)
-                    + 1;
-                (
-                    pt as usize,
-                    sets.into_iter().map(|s| s.into_iter().collect()).collect(),
-                )
+                let pt = sets.iter().flat_map(|s| s.iter().copied()).max().unwrap_or(0) + 1;
+                (pt as usize, sets.into_iter().map(|s| s.into_iter().collect()).collect())
             }
         };
         if task == Task::Segmentation && part_types < 2 {
@@ -207,16 +193,7 @@ impl Dataset {
             });
         }
         let class_names = read_names(dir);
-        Ok(Dataset {
-            task,
-            dir: dir.to_path_buf(),
-            train,
-            test,
-            classes,
-            part_types,
-            category_parts,
-            class_names,
-        })
+        Ok(Dataset { task, dir: dir.to_path_buf(), train, test, classes, part_types, category_parts, class_names })
     }
 
     /// A one-line description for logs and checkpoint fingerprints.
@@ -224,11 +201,7 @@ impl Dataset {
         let names = |s: &Split| {
             s.files
                 .iter()
-                .map(|f| {
-                    f.file_name()
-                        .map(|n| n.to_string_lossy().into_owned())
-                        .unwrap_or_default()
-                })
+                .map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default())
                 .collect::<Vec<_>>()
                 .join("+")
         };
@@ -248,10 +221,7 @@ impl Dataset {
 fn read_names(dir: &Path) -> Option<Vec<String>> {
     for name in ["shape_names.txt", "all_object_categories.txt"] {
         if let Ok(s) = std::fs::read_to_string(dir.join(name)) {
-            let v: Vec<String> = s
-                .lines()
-                .filter_map(|l| l.split_whitespace().next().map(str::to_string))
-                .collect();
+            let v: Vec<String> = s.lines().filter_map(|l| l.split_whitespace().next().map(str::to_string)).collect();
             if !v.is_empty() {
                 return Some(v);
             }
@@ -260,35 +230,17 @@ fn read_names(dir: &Path) -> Option<Vec<String>> {
     None
 }
 
-fn read_split(
-    dir: &Path,
-    split: &'static str,
-    lists: &[&str],
-    task: Task,
-) -> Result<Split, DataError> {
-    let list = lists
-        .iter()
-        .map(|l| dir.join(l))
-        .find(|p| p.is_file())
-        .ok_or_else(|| DataError::MissingList {
-            dir: dir.to_path_buf(),
-            split,
-            expected: lists.join(" or "),
-        })?;
-    let text = std::fs::read_to_string(&list).map_err(|e| DataError::List {
-        list: list.clone(),
-        message: e.to_string(),
+fn read_split(dir: &Path, split: &'static str, lists: &[&str], task: Task) -> Result<Split, DataError> {
+    let list = lists.iter().map(|l| dir.join(l)).find(|p| p.is_file()).ok_or_else(|| DataError::MissingList {
+        dir: dir.to_path_buf(),
+        split,
+        expected: lists.join(" or "),
     })?;
-    let entries: Vec<&str> = text
-        .lines()
-        .map(str::trim)
-        .filter(|l| !l.is_empty())
-        .collect();
+    let text =
+        std::fs::read_to_string(&list).map_err(|e| DataError::List { list: list.clone(), message: e.to_string() })?;
+    let entries: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
     if entries.is_empty() {
-        return Err(DataError::List {
-            list,
-            message: "names no file".into(),
-        });
+        return Err(DataError::List { list, message: "names no file".into() });
     }
     let mut out = Split {
         clouds: 0,
@@ -310,11 +262,7 @@ fn read_split(
                 Some(p) if *p != direct => format!("{} nor {}", direct.display(), p.display()),
                 _ => direct.display().to_string(),
             };
-            return Err(DataError::MissingFile {
-                list,
-                entry: entry.to_string(),
-                tried,
-            });
+            return Err(DataError::MissingFile { list, entry: entry.to_string(), tried });
         };
         read_file(&file, task, &mut out)?;
         out.files.push(file);
@@ -328,22 +276,16 @@ fn read_file(file: &Path, task: Task, out: &mut Split) -> Result<(), DataError> 
         let (file, what) = (file.to_path_buf(), what.to_string());
         move |source| DataError::Hdf5 { file, what, source }
     };
-    let layout = |message: String| DataError::Layout {
-        file: file.to_path_buf(),
-        message,
-    };
+    let layout = |message: String| DataError::Layout { file: file.to_path_buf(), message };
     // Read-only and unlocked: the datasets are inputs nobody writes while we read, and HDF5's own
     // open(2) lacks O_CLOEXEC, so a writer's descriptor (and its flock) lives on in any child a
     // process forked while the file was open (seen in the test binary, whose other tests spawn
     // processes): a locking reader would then fail with EAGAIN long after the writer closed it.
-    let f = hdf5::File::with_options()
-        .with_fapl(|p| p.file_locking(false))
-        .open(file)
-        .map_err(h5("opening it as HDF5"))?;
+    let f =
+        hdf5::File::with_options().with_fapl(|p| p.file_locking(false)).open(file).map_err(h5("opening it as HDF5"))?;
     let need = |name: &str, expected: &str| {
         if f.link_exists(name) {
-            f.dataset(name)
-                .map_err(h5(&format!("opening dataset {name}")))
+            f.dataset(name).map_err(h5(&format!("opening dataset {name}")))
         } else {
             Err(layout(format!(
                 "no dataset '{name}': expected {expected} (members: {})",
@@ -354,44 +296,27 @@ fn read_file(file: &Path, task: Task, out: &mut Split) -> Result<(), DataError> 
     let data = need("data", "f32 [N, points, 3]")?;
     let shape = data.shape();
     if shape.len() != 3 || shape[2] != 3 || shape[0] == 0 || shape[1] == 0 {
-        return Err(layout(format!(
-            "dataset 'data' has shape {shape:?}, expected [N, points, 3] with N, points >= 1"
-        )));
+        return Err(layout(format!("dataset 'data' has shape {shape:?}, expected [N, points, 3] with N, points >= 1")));
     }
     let (n, p) = (shape[0], shape[1]);
     if out.points != 0 && p != out.points {
-        return Err(layout(format!(
-            "'data' has {p} points per cloud, the split's earlier files have {}",
-            out.points
-        )));
+        return Err(layout(format!("'data' has {p} points per cloud, the split's earlier files have {}", out.points)));
     }
     let label = need("label", "integer [N, 1] (or [N])")?;
     let ls = label.shape();
     if !(ls == [n] || ls == [n, 1]) {
-        return Err(layout(format!(
-            "dataset 'label' has shape {ls:?}, expected [{n}, 1] to match 'data'"
-        )));
+        return Err(layout(format!("dataset 'label' has shape {ls:?}, expected [{n}, 1] to match 'data'")));
     }
     let values: Vec<f32> = data.read_raw().map_err(h5("reading 'data' as f32"))?;
     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-        return Err(layout(format!(
-            "'data' holds a non-finite value at cloud {}",
-            i / (3 * p)
-        )));
+        return Err(layout(format!("'data' holds a non-finite value at cloud {}", i / (3 * p))));
     }
-    let labels: Vec<i64> = label
-        .read_raw()
-        .map_err(h5("reading 'label' as integers"))?;
+    let labels: Vec<i64> = label.read_raw().map_err(h5("reading 'label' as integers"))?;
     if let Some(l) = labels.iter().find(|l| **l < 0 || **l > 65535) {
-        return Err(layout(format!(
-            "'label' holds {l}, expected class indices in [0, 65535]"
-        )));
+        return Err(layout(format!("'label' holds {l}, expected class indices in [0, 65535]")));
     }
     if task == Task::Segmentation {
-        let pid = need(
-            "pid",
-            "integer [N, points] part labels (ShapeNet Parts layout)",
-        )?;
+        let pid = need("pid", "integer [N, points] part labels (ShapeNet Parts layout)")?;
         if pid.shape() != [n, p] {
             return Err(layout(format!(
                 "dataset 'pid' has shape {:?}, expected [{n}, {p}] to match 'data'",
@@ -400,9 +325,7 @@ fn read_file(file: &Path, task: Task, out: &mut Split) -> Result<(), DataError> 
         }
         let parts: Vec<i64> = pid.read_raw().map_err(h5("reading 'pid' as integers"))?;
         if let Some(v) = parts.iter().find(|v| **v < 0 || **v > 65535) {
-            return Err(layout(format!(
-                "'pid' holds {v}, expected part indices in [0, 65535]"
-            )));
+            return Err(layout(format!("'pid' holds {v}, expected part indices in [0, 65535]")));
         }
         out.parts.as_mut().expect("segmentation").extend(parts);
     }
@@ -428,24 +351,14 @@ pub struct Augment {
 
 impl Default for Augment {
     fn default() -> Self {
-        Augment {
-            scale: (2.0 / 3.0, 1.5),
-            translate: 0.2,
-            jitter_sigma: 0.01,
-            jitter_clip: 0.05,
-        }
+        Augment { scale: (2.0 / 3.0, 1.5), translate: 0.2, jitter_sigma: 0.01, jitter_clip: 0.05 }
     }
 }
 
 impl Augment {
     /// No augmentation.
     pub fn none() -> Augment {
-        Augment {
-            scale: (1.0, 1.0),
-            translate: 0.0,
-            jitter_sigma: 0.0,
-            jitter_clip: 0.0,
-        }
+        Augment { scale: (1.0, 1.0), translate: 0.0, jitter_sigma: 0.0, jitter_clip: 0.0 }
     }
 
     /// Augments one cloud `[n, 3]` in place.
@@ -462,14 +375,11 @@ impl Augment {
                 t[a] = rng.random_range(-self.translate..self.translate);
             }
         }
-        let jitter = (self.jitter_sigma > 0.0)
-            .then(|| Normal::new(0.0f32, self.jitter_sigma).expect("positive sigma"));
+        let jitter = (self.jitter_sigma > 0.0).then(|| Normal::new(0.0f32, self.jitter_sigma).expect("positive sigma"));
         for p in pts.chunks_exact_mut(3) {
             for a in 0..3 {
-                let j = jitter
-                    .as_ref()
-                    .map(|d| d.sample(rng).clamp(-self.jitter_clip, self.jitter_clip))
-                    .unwrap_or(0.0);
+                let j =
+                    jitter.as_ref().map(|d| d.sample(rng).clamp(-self.jitter_clip, self.jitter_clip)).unwrap_or(0.0);
                 p[a] = p[a] * s[a] + t[a] + j;
             }
         }
@@ -546,10 +456,7 @@ pub fn make_batch(
     use rand::SeedableRng;
     let p = split.points;
     let mut data = Vec::with_capacity(idx.len() * points * 3);
-    let mut parts = split
-        .parts
-        .as_ref()
-        .map(|_| Vec::with_capacity(idx.len() * points));
+    let mut parts = split.parts.as_ref().map(|_| Vec::with_capacity(idx.len() * points));
     for &c in idx {
         let chosen = match eval_seed {
             Some(s) => choose_points(
@@ -560,14 +467,8 @@ pub fn make_batch(
             None => choose_points(p, points, rng),
         };
         let base = c * p;
-        let mut cloud: Vec<f32> = chosen
-            .iter()
-            .flat_map(|&i| {
-                split.data[(base + i) * 3..(base + i) * 3 + 3]
-                    .iter()
-                    .copied()
-            })
-            .collect();
+        let mut cloud: Vec<f32> =
+            chosen.iter().flat_map(|&i| split.data[(base + i) * 3..(base + i) * 3 + 3].iter().copied()).collect();
         normalize(&mut cloud);
         if let Some(a) = augment {
             a.apply(&mut cloud, rng);
@@ -577,13 +478,7 @@ pub fn make_batch(
             out.extend(chosen.iter().map(|&i| src[base + i]));
         }
     }
-    Batch {
-        size: idx.len(),
-        points,
-        data,
-        labels: idx.iter().map(|&c| split.labels[c]).collect(),
-        parts,
-    }
+    Batch { size: idx.len(), points, data, labels: idx.iter().map(|&c| split.labels[c]).collect(), parts }
 }
 
 #[cfg(test)]
@@ -593,9 +488,7 @@ mod tests {
 
     /// Clouds whose point `i` lies at x = i (y, z small) with part `i`, class `c % 3`.
     fn split(clouds: usize, points: usize) -> Split {
-        let data = (0..clouds * points)
-            .flat_map(|i| [(i % points) as f32, 0.01 * (i % 3) as f32, 0.0])
-            .collect();
+        let data = (0..clouds * points).flat_map(|i| [(i % points) as f32, 0.01 * (i % 3) as f32, 0.0]).collect();
         Split {
             clouds,
             points,
@@ -611,21 +504,11 @@ mod tests {
         let s = split(6, 40);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let idx = [4, 1, 5];
-        let no_jitter = Augment {
-            jitter_sigma: 0.0,
-            ..Augment::default()
-        };
-        for (points, aug) in [
-            (16, Some(Augment::default())),
-            (16, Some(no_jitter)),
-            (40, Some(no_jitter)),
-            (64, None),
-        ] {
+        let no_jitter = Augment { jitter_sigma: 0.0, ..Augment::default() };
+        for (points, aug) in [(16, Some(Augment::default())), (16, Some(no_jitter)), (40, Some(no_jitter)), (64, None)]
+        {
             let b = make_batch(&s, &idx, points, aug.as_ref(), &mut rng, None);
-            assert_eq!(
-                (b.size, b.points, b.data.len()),
-                (3, points, 3 * points * 3)
-            );
+            assert_eq!((b.size, b.points, b.data.len()), (3, points, 3 * points * 3));
             assert_eq!(b.labels, vec![1, 1, 2]);
             let parts = b.parts.as_ref().unwrap();
             assert_eq!(parts.len(), 3 * points);
@@ -652,22 +535,8 @@ mod tests {
             }
         }
         // With an eval seed the subset is the same every time, whatever the generator's state.
-        let a = make_batch(
-            &s,
-            &idx,
-            16,
-            None,
-            &mut ChaCha8Rng::seed_from_u64(1),
-            Some(9),
-        );
-        let b = make_batch(
-            &s,
-            &idx,
-            16,
-            None,
-            &mut ChaCha8Rng::seed_from_u64(2),
-            Some(9),
-        );
+        let a = make_batch(&s, &idx, 16, None, &mut ChaCha8Rng::seed_from_u64(1), Some(9));
+        let b = make_batch(&s, &idx, 16, None, &mut ChaCha8Rng::seed_from_u64(2), Some(9));
         assert_eq!(a, b);
     }
 

@@ -18,10 +18,7 @@ pub struct ClassifAccumulator {
 impl ClassifAccumulator {
     /// For `classes` classes.
     pub fn new(classes: usize) -> Self {
-        ClassifAccumulator {
-            correct: vec![0; classes],
-            total: vec![0; classes],
-        }
+        ClassifAccumulator { correct: vec![0; classes], total: vec![0; classes] }
     }
 
     /// Adds predictions `pred` for true labels `truth`.
@@ -36,20 +33,12 @@ impl ClassifAccumulator {
     /// Overall accuracy.
     pub fn oa(&self) -> f64 {
         let n: u64 = self.total.iter().sum();
-        if n == 0 {
-            0.0
-        } else {
-            self.correct.iter().sum::<u64>() as f64 / n as f64
-        }
+        if n == 0 { 0.0 } else { self.correct.iter().sum::<u64>() as f64 / n as f64 }
     }
 
     /// Accuracy of each class (None for a class that did not occur).
     pub fn per_class(&self) -> Vec<Option<f64>> {
-        self.correct
-            .iter()
-            .zip(&self.total)
-            .map(|(&c, &t)| (t > 0).then(|| c as f64 / t as f64))
-            .collect()
+        self.correct.iter().zip(&self.total).map(|(&c, &t)| (t > 0).then(|| c as f64 / t as f64)).collect()
     }
 
     /// Mean class accuracy over the classes that occurred.
@@ -70,11 +59,7 @@ pub fn shape_iou(pred: &[i64], truth: &[i64], parts: &[i64]) -> f64 {
             inter += u64::from(x && y);
             union += u64::from(x || y);
         }
-        if union == 0 {
-            1.0
-        } else {
-            inter as f64 / union as f64
-        }
+        if union == 0 { 1.0 } else { inter as f64 / union as f64 }
     });
     mean(ious)
 }
@@ -91,11 +76,7 @@ impl SegmAccumulator {
     /// For categories whose parts are `category_parts[c]`.
     pub fn new(category_parts: Vec<Vec<i64>>) -> Self {
         let n = category_parts.len();
-        SegmAccumulator {
-            category_parts,
-            sum: vec![0.0; n],
-            count: vec![0; n],
-        }
+        SegmAccumulator { category_parts, sum: vec![0.0; n], count: vec![0; n] }
     }
 
     /// Adds one shape of `category`: per-point predicted and true parts.
@@ -108,20 +89,12 @@ impl SegmAccumulator {
     /// Mean shape IoU over all shapes.
     pub fn instance_miou(&self) -> f64 {
         let n: u64 = self.count.iter().sum();
-        if n == 0 {
-            0.0
-        } else {
-            self.sum.iter().sum::<f64>() / n as f64
-        }
+        if n == 0 { 0.0 } else { self.sum.iter().sum::<f64>() / n as f64 }
     }
 
     /// Mean shape IoU of each category (None for one without shapes).
     pub fn per_category(&self) -> Vec<Option<f64>> {
-        self.sum
-            .iter()
-            .zip(&self.count)
-            .map(|(&s, &n)| (n > 0).then(|| s / n as f64))
-            .collect()
+        self.sum.iter().zip(&self.count).map(|(&s, &n)| (n > 0).then(|| s / n as f64)).collect()
     }
 
     /// Mean over the categories that occurred.

@@ -106,11 +106,7 @@ enum Shape {
 fn tri_area(a: V3, b: V3, c: V3) -> f32 {
     let u = sub(b, a);
     let v = sub(c, a);
-    let n = [
-        u[1] * v[2] - u[2] * v[1],
-        u[2] * v[0] - u[0] * v[2],
-        u[0] * v[1] - u[1] * v[0],
-    ];
+    let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
     0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
 }
 
@@ -146,8 +142,7 @@ impl Shape {
                 let (a, z0, z1) = (s / 2.0, -h / 2.0, h / 2.0);
                 let base = [[-a, -a, z0], [a, -a, z0], [a, a, z0], [-a, a, z0]];
                 let apex = [0.0, 0.0, z1];
-                let mut t: Vec<[V3; 3]> =
-                    (0..4).map(|i| [base[i], base[(i + 1) % 4], apex]).collect();
+                let mut t: Vec<[V3; 3]> = (0..4).map(|i| [base[i], base[(i + 1) % 4], apex]).collect();
                 t.push([base[0], base[1], base[2]]);
                 t.push([base[0], base[2], base[3]]);
                 t
@@ -170,27 +165,20 @@ impl Shape {
     fn area(&self) -> f32 {
         match *self {
             Shape::Cuboid([a, b, c]) => 8.0 * (a * b + b * c + a * c),
-            Shape::Cylinder { r, h, caps } => {
-                2.0 * PI * r * h + if caps { 2.0 * PI * r * r } else { 0.0 }
-            }
+            Shape::Cylinder { r, h, caps } => 2.0 * PI * r * h + if caps { 2.0 * PI * r * r } else { 0.0 },
             Shape::Cone { r, h } => PI * r * (r * r + h * h).sqrt() + PI * r * r,
             Shape::Sphere { r, half } => 4.0 * PI * r * r * if half { 0.5 } else { 1.0 },
             Shape::Torus { big, small, arc } => 4.0 * PI * PI * big * small * arc,
-            Shape::Pyramid { .. } | Shape::Octahedron(_) => self
-                .triangles()
-                .iter()
-                .map(|t| tri_area(t[0], t[1], t[2]))
-                .sum(),
+            Shape::Pyramid { .. } | Shape::Octahedron(_) => {
+                self.triangles().iter().map(|t| tri_area(t[0], t[1], t[2])).sum()
+            }
         }
     }
 
     fn sample(&self, rng: &mut ChaCha8Rng) -> V3 {
         let u = |rng: &mut ChaCha8Rng| rng.random::<f32>();
         let disc = |r: f32, z: f32, rng: &mut ChaCha8Rng| {
-            let (rr, t) = (
-                r * rng.random::<f32>().sqrt(),
-                2.0 * PI * rng.random::<f32>(),
-            );
+            let (rr, t) = (r * rng.random::<f32>().sqrt(), 2.0 * PI * rng.random::<f32>());
             [rr * t.cos(), rr * t.sin(), z]
         };
         match *self {
@@ -265,28 +253,15 @@ struct Piece {
 const ID: [V3; 3] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
 
 fn piece(shape: Shape, offset: V3, part: u8) -> Piece {
-    Piece {
-        shape,
-        rot: ID,
-        offset,
-        part,
-    }
+    Piece { shape, rot: ID, offset, part }
 }
 
 fn rot_z(a: f32) -> [V3; 3] {
-    [
-        [a.cos(), -a.sin(), 0.0],
-        [a.sin(), a.cos(), 0.0],
-        [0.0, 0.0, 1.0],
-    ]
+    [[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]]
 }
 
 fn rot_x(a: f32) -> [V3; 3] {
-    [
-        [1.0, 0.0, 0.0],
-        [0.0, a.cos(), -a.sin()],
-        [0.0, a.sin(), a.cos()],
-    ]
+    [[1.0, 0.0, 0.0], [0.0, a.cos(), -a.sin()], [0.0, a.sin(), a.cos()]]
 }
 
 fn mat_mul(a: &[V3; 3], b: &[V3; 3]) -> [V3; 3] {
@@ -314,34 +289,13 @@ fn random_rotation(rng: &mut ChaCha8Rng) -> [V3; 3] {
     };
     let [w, x, y, z] = q;
     [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - w * z),
-            2.0 * (x * z + w * y),
-        ],
-        [
-            2.0 * (x * y + w * z),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - w * x),
-        ],
-        [
-            2.0 * (x * z - w * y),
-            2.0 * (y * z + w * x),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
     ]
 }
 
-const CLASS_NAMES: [&str; 8] = [
-    "box",
-    "cylinder",
-    "cone",
-    "sphere",
-    "torus",
-    "pyramid",
-    "capsule",
-    "octahedron",
-];
+const CLASS_NAMES: [&str; 8] = ["box", "cylinder", "cone", "sphere", "torus", "pyramid", "capsule", "octahedron"];
 const OBJECT_NAMES: [&str; 6] = ["table", "lamp", "rocket", "mug", "dumbbell", "chair"];
 const PART_TYPES: usize = 14;
 
@@ -352,51 +306,21 @@ fn range(rng: &mut ChaCha8Rng, lo: f32, hi: f32) -> f32 {
 /// The pieces of one cloud of classification class `c`.
 fn class_pieces(c: usize, rng: &mut ChaCha8Rng) -> Vec<Piece> {
     let s = match c {
-        0 => Shape::Cuboid([
-            range(rng, 0.3, 1.0),
-            range(rng, 0.3, 1.0),
-            range(rng, 0.3, 1.0),
-        ]),
-        1 => Shape::Cylinder {
-            r: range(rng, 0.3, 0.7),
-            h: range(rng, 0.8, 2.0),
-            caps: true,
-        },
-        2 => Shape::Cone {
-            r: range(rng, 0.4, 0.8),
-            h: range(rng, 0.8, 1.6),
-        },
-        3 => Shape::Sphere {
-            r: 1.0,
-            half: false,
-        },
-        4 => Shape::Torus {
-            big: 0.8,
-            small: range(rng, 0.15, 0.4),
-            arc: 1.0,
-        },
-        5 => Shape::Pyramid {
-            s: range(rng, 0.8, 1.4),
-            h: range(rng, 0.8, 1.5),
-        },
+        0 => Shape::Cuboid([range(rng, 0.3, 1.0), range(rng, 0.3, 1.0), range(rng, 0.3, 1.0)]),
+        1 => Shape::Cylinder { r: range(rng, 0.3, 0.7), h: range(rng, 0.8, 2.0), caps: true },
+        2 => Shape::Cone { r: range(rng, 0.4, 0.8), h: range(rng, 0.8, 1.6) },
+        3 => Shape::Sphere { r: 1.0, half: false },
+        4 => Shape::Torus { big: 0.8, small: range(rng, 0.15, 0.4), arc: 1.0 },
+        5 => Shape::Pyramid { s: range(rng, 0.8, 1.4), h: range(rng, 0.8, 1.5) },
         6 => {
             let (r, h) = (range(rng, 0.25, 0.5), range(rng, 0.6, 1.4));
             return vec![
                 piece(Shape::Cylinder { r, h, caps: false }, [0.0; 3], 0),
                 piece(Shape::Sphere { r, half: true }, [0.0, 0.0, h / 2.0], 0),
-                Piece {
-                    shape: Shape::Sphere { r, half: true },
-                    rot: rot_x(PI),
-                    offset: [0.0, 0.0, -h / 2.0],
-                    part: 0,
-                },
+                Piece { shape: Shape::Sphere { r, half: true }, rot: rot_x(PI), offset: [0.0, 0.0, -h / 2.0], part: 0 },
             ];
         }
-        _ => Shape::Octahedron([
-            range(rng, 0.6, 1.0),
-            range(rng, 0.6, 1.0),
-            range(rng, 0.6, 1.0),
-        ]),
+        _ => Shape::Octahedron([range(rng, 0.6, 1.0), range(rng, 0.6, 1.0), range(rng, 0.6, 1.0)]),
     };
     vec![piece(s, [0.0; 3], 0)]
 }
@@ -407,12 +331,8 @@ fn object_pieces(c: usize, rng: &mut ChaCha8Rng) -> Vec<Piece> {
     match c {
         0 => {
             // Table: top (0), four legs (1).
-            let (w, d, t, h) = (
-                range(rng, 0.7, 1.2),
-                range(rng, 0.4, 0.8),
-                range(rng, 0.03, 0.08),
-                range(rng, 0.5, 0.9),
-            );
+            let (w, d, t, h) =
+                (range(rng, 0.7, 1.2), range(rng, 0.4, 0.8), range(rng, 0.03, 0.08), range(rng, 0.5, 0.9));
             v.push(piece(Shape::Cuboid([w, d, t]), [0.0, 0.0, h], 0));
             let r = range(rng, 0.03, 0.07);
             for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
@@ -425,69 +345,32 @@ fn object_pieces(c: usize, rng: &mut ChaCha8Rng) -> Vec<Piece> {
         }
         1 => {
             // Lamp: stem (2), cap (3).
-            let (h, r, cap) = (
-                range(rng, 0.8, 1.4),
-                range(rng, 0.05, 0.12),
-                range(rng, 0.35, 0.6),
-            );
-            v.push(piece(
-                Shape::Cylinder { r, h, caps: true },
-                [0.0, 0.0, h / 2.0],
-                2,
-            ));
-            v.push(piece(
-                Shape::Sphere { r: cap, half: true },
-                [0.0, 0.0, h],
-                3,
-            ));
+            let (h, r, cap) = (range(rng, 0.8, 1.4), range(rng, 0.05, 0.12), range(rng, 0.35, 0.6));
+            v.push(piece(Shape::Cylinder { r, h, caps: true }, [0.0, 0.0, h / 2.0], 2));
+            v.push(piece(Shape::Sphere { r: cap, half: true }, [0.0, 0.0, h], 3));
         }
         2 => {
             // Rocket: body (4), nose (5), three fins (6).
-            let (r, h, nose) = (
-                range(rng, 0.15, 0.3),
-                range(rng, 1.0, 1.6),
-                range(rng, 0.3, 0.6),
-            );
+            let (r, h, nose) = (range(rng, 0.15, 0.3), range(rng, 1.0, 1.6), range(rng, 0.3, 0.6));
             v.push(piece(Shape::Cylinder { r, h, caps: false }, [0.0; 3], 4));
-            v.push(piece(
-                Shape::Cone { r, h: nose },
-                [0.0, 0.0, h / 2.0 + nose / 2.0],
-                5,
-            ));
+            v.push(piece(Shape::Cone { r, h: nose }, [0.0, 0.0, h / 2.0 + nose / 2.0], 5));
             let (fw, fh) = (range(rng, 0.15, 0.3), range(rng, 0.2, 0.4));
             for k in 0..3 {
                 let a = 2.0 * PI * k as f32 / 3.0;
                 let m = rot_z(a);
                 let off = apply(&m, [r + fw, 0.0, -h / 2.0 + fh]);
-                v.push(Piece {
-                    shape: Shape::Cuboid([fw, 0.015, fh]),
-                    rot: m,
-                    offset: off,
-                    part: 6,
-                });
+                v.push(Piece { shape: Shape::Cuboid([fw, 0.015, fh]), rot: m, offset: off, part: 6 });
             }
         }
         3 => {
             // Mug: body (7, open top), handle (8, half torus on the side).
             let (r, h) = (range(rng, 0.35, 0.55), range(rng, 0.6, 1.1));
             v.push(piece(Shape::Cylinder { r, h, caps: false }, [0.0; 3], 7));
-            v.push(piece(
-                Shape::Cylinder {
-                    r,
-                    h: 0.0,
-                    caps: true,
-                },
-                [0.0, 0.0, -h / 2.0],
-                7,
-            ));
+            v.push(piece(Shape::Cylinder { r, h: 0.0, caps: true }, [0.0, 0.0, -h / 2.0], 7));
             let big = range(rng, 0.2, 0.3);
             let m = mat_mul(&rot_x(PI / 2.0), &rot_z(-PI / 2.0));
             v.push(Piece {
-                shape: Shape::Torus {
-                    big,
-                    small: 0.05,
-                    arc: 0.5,
-                },
+                shape: Shape::Torus { big, small: 0.05, arc: 0.5 },
                 rot: m,
                 offset: [r, 0.0, 0.0],
                 part: 8,
@@ -495,52 +378,20 @@ fn object_pieces(c: usize, rng: &mut ChaCha8Rng) -> Vec<Piece> {
         }
         4 => {
             // Dumbbell: bar (9), two weights (10).
-            let (len, r, w) = (
-                range(rng, 0.8, 1.4),
-                range(rng, 0.04, 0.09),
-                range(rng, 0.2, 0.4),
-            );
-            v.push(piece(
-                Shape::Cylinder {
-                    r,
-                    h: len,
-                    caps: false,
-                },
-                [0.0; 3],
-                9,
-            ));
-            v.push(piece(
-                Shape::Sphere { r: w, half: false },
-                [0.0, 0.0, len / 2.0],
-                10,
-            ));
-            v.push(piece(
-                Shape::Sphere { r: w, half: false },
-                [0.0, 0.0, -len / 2.0],
-                10,
-            ));
+            let (len, r, w) = (range(rng, 0.8, 1.4), range(rng, 0.04, 0.09), range(rng, 0.2, 0.4));
+            v.push(piece(Shape::Cylinder { r, h: len, caps: false }, [0.0; 3], 9));
+            v.push(piece(Shape::Sphere { r: w, half: false }, [0.0, 0.0, len / 2.0], 10));
+            v.push(piece(Shape::Sphere { r: w, half: false }, [0.0, 0.0, -len / 2.0], 10));
         }
         _ => {
             // Chair: seat (11), back (12), legs (13).
-            let (w, t, h, bh) = (
-                range(rng, 0.35, 0.55),
-                range(rng, 0.03, 0.07),
-                range(rng, 0.4, 0.7),
-                range(rng, 0.4, 0.8),
-            );
+            let (w, t, h, bh) =
+                (range(rng, 0.35, 0.55), range(rng, 0.03, 0.07), range(rng, 0.4, 0.7), range(rng, 0.4, 0.8));
             v.push(piece(Shape::Cuboid([w, w, t]), [0.0, 0.0, h], 11));
-            v.push(piece(
-                Shape::Cuboid([w, t, bh / 2.0]),
-                [0.0, w - t, h + t + bh / 2.0],
-                12,
-            ));
+            v.push(piece(Shape::Cuboid([w, t, bh / 2.0]), [0.0, w - t, h + t + bh / 2.0], 12));
             let r = range(rng, 0.03, 0.06);
             for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
-                v.push(piece(
-                    Shape::Cylinder { r, h, caps: false },
-                    [sx * (w - r), sy * (w - r), h / 2.0],
-                    13,
-                ));
+                v.push(piece(Shape::Cylinder { r, h, caps: false }, [sx * (w - r), sy * (w - r), h / 2.0], 13));
             }
         }
     }
@@ -574,9 +425,7 @@ fn cloud(task: Task, c: usize, points: usize, rng: &mut ChaCha8Rng) -> (Vec<f32>
 
 fn seed_for(seed: u64, split: u64, index: u64) -> u64 {
     // SplitMix64 of the three, so nearby seeds give unrelated streams.
-    let mut z = seed
-        ^ split.wrapping_mul(0xd1b5_4a32_d192_ed03)
-        ^ index.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let mut z = seed ^ split.wrapping_mul(0xd1b5_4a32_d192_ed03) ^ index.wrapping_mul(0x9e37_79b9_7f4a_7c15);
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -587,11 +436,7 @@ pub const CLOUDS_PER_FILE: usize = 2048;
 
 /// Generates the dataset into `out` (created if needed; existing files of the same names are
 /// replaced atomically, each written to a temporary name and renamed).
-pub fn generate(
-    out: &Path,
-    cfg: &GenConfig,
-    mut progress: impl FnMut(usize, usize),
-) -> Result<GenSummary, GenError> {
+pub fn generate(out: &Path, cfg: &GenConfig, mut progress: impl FnMut(usize, usize)) -> Result<GenSummary, GenError> {
     if cfg.per_class == 0 || cfg.test_per_class == 0 {
         return Err(GenError::Config(format!(
             "--per-class ({}) and the test clouds per class ({}) must be at least 1",
@@ -615,14 +460,9 @@ pub fn generate(
     let mut done = 0;
     let mut files = Vec::new();
     let mut counts = [0usize; 2];
-    for (si, (split, per)) in [("train", cfg.per_class), ("test", cfg.test_per_class)]
-        .into_iter()
-        .enumerate()
-    {
+    for (si, (split, per)) in [("train", cfg.per_class), ("test", cfg.test_per_class)].into_iter().enumerate() {
         // Labels in class order, then shuffled (the official files mix classes).
-        let mut labels: Vec<usize> = (0..classes)
-            .flat_map(|c| std::iter::repeat_n(c, per))
-            .collect();
+        let mut labels: Vec<usize> = (0..classes).flat_map(|c| std::iter::repeat_n(c, per)).collect();
         let mut order_rng = ChaCha8Rng::seed_from_u64(seed_for(cfg.seed, 10 + si as u64, 0));
         rand::seq::SliceRandom::shuffle(labels.as_mut_slice(), &mut order_rng);
         counts[si] = labels.len();
@@ -656,8 +496,7 @@ pub fn generate(
             files.push(name);
         }
         let list_name = format!("{split}_files.txt");
-        common::run::write_atomic(&out.join(&list_name), list.as_bytes())
-            .map_err(io(&out.join(&list_name)))?;
+        common::run::write_atomic(&out.join(&list_name), list.as_bytes()).map_err(io(&out.join(&list_name)))?;
         files.push(list_name);
     }
     let mut shape_names = names.join("\n");
@@ -668,11 +507,7 @@ pub fn generate(
     Ok(GenSummary {
         task: cfg.task,
         classes: names,
-        part_types: if cfg.task == Task::Segmentation {
-            PART_TYPES
-        } else {
-            0
-        },
+        part_types: if cfg.task == Task::Segmentation { PART_TYPES } else { 0 },
         train_clouds: counts[0],
         test_clouds: counts[1],
         points: cfg.points,
@@ -694,53 +529,26 @@ pub fn write_h5(
     let dir = path.parent().unwrap_or(Path::new("."));
     let tmp = dir.join(format!(
         ".{}.tmp-{}",
-        path.file_name()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default(),
+        path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
         std::process::id()
     ));
-    let h5 = |source| GenError::Hdf5 {
-        path: path.to_path_buf(),
-        source,
-    };
+    let h5 = |source| GenError::Hdf5 { path: path.to_path_buf(), source };
     {
         let f = hdf5::File::create(&tmp).map_err(h5)?;
-        let d = f
-            .new_dataset::<f32>()
-            .shape([n, p, 3])
-            .chunk([1, p, 3])
-            .deflate(4)
-            .create("data")
-            .map_err(h5)?;
+        let d = f.new_dataset::<f32>().shape([n, p, 3]).chunk([1, p, 3]).deflate(4).create("data").map_err(h5)?;
         d.write_raw(data).map_err(h5)?;
-        let l = f
-            .new_dataset::<u8>()
-            .shape([n, 1])
-            .create("label")
-            .map_err(h5)?;
+        let l = f.new_dataset::<u8>().shape([n, 1]).create("label").map_err(h5)?;
         l.write_raw(label).map_err(h5)?;
         if let Some(pid) = pid {
-            let d = f
-                .new_dataset::<u8>()
-                .shape([n, p])
-                .chunk([1, p])
-                .deflate(4)
-                .create("pid")
-                .map_err(h5)?;
+            let d = f.new_dataset::<u8>().shape([n, p]).chunk([1, p]).deflate(4).create("pid").map_err(h5)?;
             d.write_raw(pid).map_err(h5)?;
         }
         f.flush().map_err(h5)?;
     }
     std::fs::File::open(&tmp)
         .and_then(|f| f.sync_all())
-        .map_err(|source| GenError::Io {
-            path: tmp.clone(),
-            source,
-        })?;
-    std::fs::rename(&tmp, path).map_err(|source| GenError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+        .map_err(|source| GenError::Io { path: tmp.clone(), source })?;
+    std::fs::rename(&tmp, path).map_err(|source| GenError::Io { path: path.to_path_buf(), source })
 }
 
 #[cfg(test)]
@@ -753,41 +561,23 @@ mod tests {
         for c in 0..CLASS_NAMES.len() {
             let (pos, parts) = cloud(Task::Classification, c, 500, &mut rng);
             assert_eq!((pos.len(), parts.len()), (1500, 500));
-            assert!(
-                pos.iter().all(|x| x.is_finite() && x.abs() < 3.0),
-                "class {c}"
-            );
+            assert!(pos.iter().all(|x| x.is_finite() && x.abs() < 3.0), "class {c}");
         }
         for c in 0..OBJECT_NAMES.len() {
             let (_, parts) = cloud(Task::Segmentation, c, 2000, &mut rng);
             let set: std::collections::BTreeSet<u8> = parts.iter().copied().collect();
             // Every part of the object is hit with 2000 points, and all ids are the category's.
-            let want: std::collections::BTreeSet<u8> =
-                object_pieces(c, &mut rng).iter().map(|p| p.part).collect();
+            let want: std::collections::BTreeSet<u8> = object_pieces(c, &mut rng).iter().map(|p| p.part).collect();
             assert_eq!(set, want, "object {c}");
             assert!(set.iter().all(|p| (*p as usize) < PART_TYPES));
         }
         // Closed-form areas: unit sphere 4π, a 1×1×1 half-extent box 24.
-        assert!(
-            (Shape::Sphere {
-                r: 1.0,
-                half: false
-            }
-            .area()
-                - 4.0 * PI)
-                .abs()
-                < 1e-5
-        );
+        assert!((Shape::Sphere { r: 1.0, half: false }.area() - 4.0 * PI).abs() < 1e-5);
         assert!((Shape::Cuboid([1.0; 3]).area() - 24.0).abs() < 1e-5);
         assert!((Shape::Octahedron([1.0; 3]).area() - 4.0 * 3f32.sqrt()).abs() < 1e-4);
         // Samples lie on the surfaces.
         for _ in 0..200 {
-            let p = Shape::Torus {
-                big: 0.8,
-                small: 0.2,
-                arc: 1.0,
-            }
-            .sample(&mut rng);
+            let p = Shape::Torus { big: 0.8, small: 0.2, arc: 1.0 }.sample(&mut rng);
             let d = ((p[0] * p[0] + p[1] * p[1]).sqrt() - 0.8).hypot(p[2]);
             assert!((d - 0.2).abs() < 1e-4);
             let q = Shape::Cone { r: 0.5, h: 1.0 }.sample(&mut rng);
@@ -795,20 +585,10 @@ mod tests {
             assert!(on_side || (q[2] + 0.5).abs() < 1e-5);
         }
         let r = random_rotation(&mut rng);
-        let rt = mat_mul(
-            &r,
-            &[
-                [r[0][0], r[1][0], r[2][0]],
-                [r[0][1], r[1][1], r[2][1]],
-                [r[0][2], r[1][2], r[2][2]],
-            ],
-        );
+        let rt = mat_mul(&r, &[[r[0][0], r[1][0], r[2][0]], [r[0][1], r[1][1], r[2][1]], [r[0][2], r[1][2], r[2][2]]]);
         for (i, row) in rt.iter().enumerate() {
             for (j, v) in row.iter().enumerate() {
-                assert!(
-                    (v - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5,
-                    "R·Rᵀ = I"
-                );
+                assert!((v - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5, "R·Rᵀ = I");
             }
         }
     }

@@ -28,8 +28,7 @@ fn row_key(net: &str) -> (usize, String, String) {
 }
 
 fn pct(v: Option<f64>) -> String {
-    v.map(|x| format!("{:.1}", 100.0 * x))
-        .unwrap_or_else(|| "–".into())
+    v.map(|x| format!("{:.1}", 100.0 * x)).unwrap_or_else(|| "–".into())
 }
 
 fn secs(v: Option<f64>) -> String {
@@ -41,14 +40,11 @@ pub fn markdown(results: &[SupervisedResult]) -> String {
     let mut rows: Vec<(usize, String, String)> = results.iter().map(|r| row_key(&r.net)).collect();
     rows.sort();
     rows.dedup();
-    let find = |base: &str, task: Task| {
-        results
-            .iter()
-            .rev()
-            .find(|r| r.task == task && row_key(&r.net).1 == base)
-    };
+    let find = |base: &str, task: Task| results.iter().rev().find(|r| r.task == task && row_key(&r.net).1 == base);
     let mut s = String::new();
-    s.push_str("| Network | OA (%) | mAcc (%) | s/epoch (classif.) | instance mIoU (%) | class mIoU (%) | s/epoch (segm.) |\n");
+    s.push_str(
+        "| Network | OA (%) | mAcc (%) | s/epoch (classif.) | instance mIoU (%) | class mIoU (%) | s/epoch (segm.) |\n",
+    );
     s.push_str("|---|---:|---:|---:|---:|---:|---:|\n");
     for (_, base, label) in &rows {
         let c = find(base, Task::Classification);
@@ -116,27 +112,11 @@ mod tests {
             result(Task::Classification, "encdec-css-classif", 0.9, 0.85, 12.0),
             result(Task::Classification, "classif-css-classif", 0.8, 0.75, 5.0),
             result(Task::Segmentation, "encdec-css-segm", 0.7, 0.6, 20.0),
-            result(
-                Task::Classification,
-                "classif-fps-classif",
-                0.81234,
-                0.7,
-                6.0,
-            ),
+            result(Task::Classification, "classif-fps-classif", 0.81234, 0.7, 6.0),
         ]);
         let lines: Vec<&str> = md.lines().collect();
-        assert!(
-            lines[2]
-                .starts_with("| PCT-like (Classif core) + FPS | 81.2 | 70.0 | 6.0 | – | – | – |"),
-            "{md}"
-        );
-        assert!(
-            lines[3].starts_with("| PCT-like (Classif core) + CSS | 80.0 | 75.0 | 5.0 |"),
-            "{md}"
-        );
-        assert_eq!(
-            lines[4],
-            "| EncDec-CSS | 90.0 | 85.0 | 12.0 | 70.0 | 60.0 | 20.0 |"
-        );
+        assert!(lines[2].starts_with("| PCT-like (Classif core) + FPS | 81.2 | 70.0 | 6.0 | – | – | – |"), "{md}");
+        assert!(lines[3].starts_with("| PCT-like (Classif core) + CSS | 80.0 | 75.0 | 5.0 |"), "{md}");
+        assert_eq!(lines[4], "| EncDec-CSS | 90.0 | 85.0 | 12.0 | 70.0 | 60.0 | 20.0 |");
     }
 }

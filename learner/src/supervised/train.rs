@@ -143,13 +143,9 @@ struct SupTask<'a> {
 
 impl SupTask<'_> {
     fn input(&self, b: &Batch) -> Result<nets::Input, FitError> {
-        let pts = Tensor::f_from_slice(&b.data)?
-            .f_reshape([b.size as i64, b.points as i64, 3])?
-            .f_to_device(self.device)?;
-        Ok(nets::Input::from_counts(
-            pts,
-            &vec![b.points as i64; b.size],
-        )?)
+        let pts =
+            Tensor::f_from_slice(&b.data)?.f_reshape([b.size as i64, b.points as i64, 3])?.f_to_device(self.device)?;
+        Ok(nets::Input::from_counts(pts, &vec![b.points as i64; b.size])?)
     }
 
     fn labels(&self, v: &[i64]) -> Result<Tensor, FitError> {
@@ -163,27 +159,15 @@ impl Trainable for SupTask<'_> {
     }
 
     fn train_loss(&mut self, idx: &[usize], rng: &mut ChaCha8Rng) -> Result<Tensor, FitError> {
-        let b = make_batch(
-            &self.data.train,
-            idx,
-            self.points,
-            self.augment.as_ref(),
-            rng,
-            None,
-        );
+        let b = make_batch(&self.data.train, idx, self.points, self.augment.as_ref(), rng, None);
         let logits = self.net.forward_supervised(&self.input(&b)?, true)?;
         Ok(match self.task {
-            Task::Classification => logits.f_cross_entropy_loss(
-                &self.labels(&b.labels)?,
-                None::<Tensor>,
-                Reduction::Mean,
-                -100,
-                0.0,
-            )?,
+            Task::Classification => {
+                logits.f_cross_entropy_loss(&self.labels(&b.labels)?, None::<Tensor>, Reduction::Mean, -100, 0.0)?
+            }
             Task::Segmentation => {
                 let p = *logits.size().last().expect("logits have a last dim");
-                let parts =
-                    self.labels(b.parts.as_ref().expect("segmentation batches have parts"))?;
+                let parts = self.labels(b.parts.as_ref().expect("segmentation batches have parts"))?;
                 logits.f_reshape([-1, p])?.f_cross_entropy_loss(
                     &parts.f_reshape([-1])?,
                     None::<Tensor>,
@@ -203,34 +187,17 @@ impl Trainable for SupTask<'_> {
         let _g = tch::no_grad_guard();
         let all: Vec<usize> = (0..test.clouds).collect();
         for chunk in all.chunks(self.eval_batch) {
-            let b = make_batch(
-                test,
-                chunk,
-                self.points,
-                None,
-                &mut unused,
-                Some(self.eval_seed),
-            );
+            let b = make_batch(test, chunk, self.points, None, &mut unused, Some(self.eval_seed));
             let logits = self.net.forward_supervised(&self.input(&b)?, false)?;
             match self.task {
                 Task::Classification => {
-                    let pred = Vec::<i64>::try_from(
-                        logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?,
-                    )?;
+                    let pred = Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?;
                     classif.add(&pred, &b.labels);
                 }
                 Task::Segmentation => {
-                    let mask = self
-                        .part_mask
-                        .as_ref()
-                        .expect("segmentation has a part mask");
-                    let allowed = mask
-                        .f_index_select(0, &self.labels(&b.labels)?)?
-                        .f_unsqueeze(1)?;
-                    let pred = (logits + allowed)
-                        .f_argmax(-1, false)?
-                        .f_to_device(Device::Cpu)?
-                        .f_reshape([-1])?;
+                    let mask = self.part_mask.as_ref().expect("segmentation has a part mask");
+                    let allowed = mask.f_index_select(0, &self.labels(&b.labels)?)?.f_unsqueeze(1)?;
+                    let pred = (logits + allowed).f_argmax(-1, false)?.f_to_device(Device::Cpu)?.f_reshape([-1])?;
                     let pred = Vec::<i64>::try_from(pred)?;
                     let truth = b.parts.as_ref().expect("segmentation batches have parts");
                     for k in 0..b.size {
@@ -266,10 +233,7 @@ impl Trainable for SupTask<'_> {
 /// the task and data, and the training hyper-parameters.
 fn fingerprint(cfg: &Config, opts: &SupervisedOptions, data: &Dataset) -> BTreeMap<String, String> {
     let mut f: BTreeMap<String, String> = match toml::Value::try_from(&cfg.network) {
-        Ok(toml::Value::Table(t)) => t
-            .into_iter()
-            .map(|(k, v)| (format!("network.{k}"), v.to_string()))
-            .collect(),
+        Ok(toml::Value::Table(t)) => t.into_iter().map(|(k, v)| (format!("network.{k}"), v.to_string())).collect(),
         _ => BTreeMap::new(),
     };
     f.insert("task".into(), opts.task.to_string());
@@ -297,20 +261,14 @@ pub fn run(
         Task::Segmentation => Tail::Segm,
     };
     if opts.net.tail != wanted {
-        let suffix = if wanted == Tail::Classif {
-            "classif"
-        } else {
-            "segm"
-        };
+        let suffix = if wanted == Tail::Classif { "classif" } else { "segm" };
         return Err(SupervisedError::Config(format!(
             "--net {}: {} needs a network with the {suffix} tail (e.g. classif-css-{suffix}, encdec-css-{suffix})",
             opts.net, opts.task
         )));
     }
     if opts.eval_batch == 0 {
-        return Err(SupervisedError::Config(
-            "--eval-batch must be at least 1".into(),
-        ));
+        return Err(SupervisedError::Config("--eval-batch must be at least 1".into()));
     }
     let data = Dataset::load(&opts.data, opts.task)?;
     tracing::info!("dataset {}: {}", opts.data.display(), data.describe());
@@ -334,21 +292,12 @@ pub fn run(
                 m[c * data.part_types + p as usize] = 0.0;
             }
         }
-        Tensor::from_slice(&m)
-            .reshape([data.classes as i64, data.part_types as i64])
-            .to_device(device)
+        Tensor::from_slice(&m).reshape([data.classes as i64, data.part_types as i64]).to_device(device)
     });
-    std::fs::create_dir_all(&opts.out).map_err(|source| SupervisedError::Io {
-        path: opts.out.clone(),
-        source,
-    })?;
+    std::fs::create_dir_all(&opts.out).map_err(|source| SupervisedError::Io { path: opts.out.clone(), source })?;
     let cfg_path = opts.out.join("config.toml");
-    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes()).map_err(|source| {
-        SupervisedError::Io {
-            path: cfg_path,
-            source,
-        }
-    })?;
+    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes())
+        .map_err(|source| SupervisedError::Io { path: cfg_path, source })?;
     let mut task = SupTask {
         net,
         data: &data,
@@ -363,13 +312,7 @@ pub fn run(
     let fcfg = FitConfig {
         epochs: opts.epochs,
         batch_size: opts.batch_size,
-        adam: AdamConfig {
-            lr: opts.lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            clip_norm: None,
-        },
+        adam: AdamConfig { lr: opts.lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: None },
         lr_end: opts.lr_end,
         seed: opts.seed,
         keep: opts.keep,
@@ -377,34 +320,17 @@ pub fn run(
         stop_after_steps: opts.stop_after_steps,
     };
     let fp = fingerprint(&cfg, opts, &data);
-    let outcome = fit::fit(
-        &mut task,
-        &vs,
-        &fcfg,
-        &opts.out,
-        &fp,
-        opts.resume,
-        stop,
-        on_epoch,
-    )?;
+    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.resume, stop, on_epoch)?;
     if !outcome.completed {
         return Ok(None);
     }
     let h = &outcome.state.history;
     let last = h.last().map(|r| r.metrics.clone()).unwrap_or_default();
     let mean = |f: &dyn Fn(&EpochRecord) -> f64| {
-        if h.is_empty() {
-            0.0
-        } else {
-            h.iter().map(f).sum::<f64>() / h.len() as f64
-        }
+        if h.is_empty() { 0.0 } else { h.iter().map(f).sum::<f64>() / h.len() as f64 }
     };
     let best_epoch = outcome.state.best.map(|b| b.0).unwrap_or(0);
-    let best = h
-        .iter()
-        .find(|r| r.epoch == best_epoch)
-        .map(|r| r.metrics.clone())
-        .unwrap_or_default();
+    let best = h.iter().find(|r| r.epoch == best_epoch).map(|r| r.metrics.clone()).unwrap_or_default();
     let classif = opts.task == Task::Classification;
     let result = SupervisedResult {
         task: opts.task,
@@ -413,12 +339,8 @@ pub fn run(
         seconds_per_epoch: mean(&|r| r.train_seconds),
         test_oa: classif.then(|| last.get("oa").copied()).flatten(),
         test_macc: classif.then(|| last.get("macc").copied()).flatten(),
-        test_instance_miou: (!classif)
-            .then(|| last.get("instance_miou").copied())
-            .flatten(),
-        test_class_miou: (!classif)
-            .then(|| last.get("class_miou").copied())
-            .flatten(),
+        test_instance_miou: (!classif).then(|| last.get("instance_miou").copied()).flatten(),
+        test_class_miou: (!classif).then(|| last.get("class_miou").copied()).flatten(),
         best_epoch,
         best,
         eval_seconds_per_epoch: mean(&|r| r.eval_seconds),
@@ -431,24 +353,16 @@ pub fn run(
     };
     let path = opts.out.join("result.json");
     let json = serde_json::to_string_pretty(&result).expect("result serializes");
-    common::run::write_atomic(&path, json.as_bytes()).map_err(|source| SupervisedError::Io {
-        path: path.clone(),
-        source,
-    })?;
+    common::run::write_atomic(&path, json.as_bytes())
+        .map_err(|source| SupervisedError::Io { path: path.clone(), source })?;
     let md = super::table::markdown(std::slice::from_ref(&result));
     let path = opts.out.join("table.md");
-    common::run::write_atomic(&path, md.as_bytes())
-        .map_err(|source| SupervisedError::Io { path, source })?;
+    common::run::write_atomic(&path, md.as_bytes()).map_err(|source| SupervisedError::Io { path, source })?;
     Ok(Some(result))
 }
 
 /// Reads a `result.json` written by [`run`].
 pub fn read_result(path: &Path) -> Result<SupervisedResult, String> {
     let s = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    serde_json::from_str(&s).map_err(|e| {
-        format!(
-            "{}: not a train-supervised result.json: {e}",
-            path.display()
-        )
-    })
+    serde_json::from_str(&s).map_err(|e| format!("{}: not a train-supervised result.json: {e}", path.display()))
 }
