@@ -3,6 +3,11 @@
 //! full clouds, at each requested libtorch thread count. This is what bounds a run's updates/s,
 //! and so how many updates a fixed wall-clock budget buys.
 //!
+//! Beside the time, the FLOPs of one update, counted from the shapes of the matrix products it
+//! runs ([`nets::flops`]: the three forwards and the online network's backward), give the achieved
+//! GFLOP/s, and a plain libtorch matrix product timed at the same thread count in the same run
+//! gives the ceiling to read it against.
+//!
 //! ```no_run
 //! let cfg = common::config::Config::default();
 //! let report = learner::bench::bench_update(&cfg, &[1, 2], 10).unwrap();
@@ -30,6 +35,12 @@ pub struct UpdateTiming {
     pub updates_per_second: f64,
     /// This row's updates/s over the first row's (the baseline of the same run).
     pub speedup: f64,
+    /// FLOPs of one update over the median time, in GFLOP/s.
+    pub achieved_gflops: f64,
+    /// A plain `[n, n] × [n, n]` libtorch matmul at this thread count, GFLOP/s (median of its reps).
+    pub matmul_gflops: f64,
+    /// `achieved_gflops / matmul_gflops`: the share of the machine's matmul ceiling an update reaches.
+    pub fraction_of_matmul: f64,
 }
 
 /// The whole benchmark.
@@ -43,8 +54,34 @@ pub struct UpdateBench {
     pub batch_size: usize,
     /// Points per cloud.
     pub max_points: usize,
+    /// FLOPs of one update (forward and backward matrix products; elementwise ops not counted).
+    pub flops_per_update: nets::flops::Flops,
+    /// Side of the square matmul the ceiling is measured with.
+    pub matmul_n: i64,
     /// One row per thread count, in the order asked.
     pub rows: Vec<UpdateTiming>,
+}
+
+/// Side of the square matrices of the ceiling measurement: large enough that libtorch's GEMM runs
+/// at its best (2·1024³ ≈ 2.1 GFLOP per product), small enough to time in well under a second.
+pub const MATMUL_N: i64 = 1024;
+
+/// GFLOP/s of a plain `[n, n] × [n, n]` float matmul at the current thread count: the median of
+/// `reps` products after one warm-up.
+pub fn matmul_gflops(n: i64, reps: usize) -> f64 {
+    let opts = (tch::Kind::Float, Device::Cpu);
+    let (a, b) = (tch::Tensor::randn([n, n], opts), tch::Tensor::randn([n, n], opts));
+    let _ = a.mm(&b);
+    let mut ms: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            let c = a.mm(&b);
+            let _ = c.double_value(&[0, 0]); // the product is done before the clock stops
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    2.0 * (n * n * n) as f64 / (ms[ms.len() / 2] * 1e6)
 }
 
 /// A batch of `b` full clouds of uniform random points in a 10 m box around the agent.
@@ -84,13 +121,16 @@ pub fn bench_update(cfg: &Config, threads: &[i32], reps: usize) -> Result<Update
     let batch = synthetic_batch(cfg, cfg.rainbow.batch_size, cfg.run.seed);
     let mut rows: Vec<UpdateTiming> = Vec::new();
     let mut params = 0;
+    let mut flops = nets::flops::Flops::default();
     for &t in threads {
         tch::set_num_threads(t.max(1));
         let mut learner = Learner::new(cfg, Device::Cpu)?;
         params = learner.online_vars().trainable_variables().iter().map(|v| v.numel() as i64).sum();
-        for _ in 0..2 {
-            learner.update(&batch)?;
-        }
+        // The first warm-up update is counted (the count does not depend on the thread count).
+        let (first, counted) = nets::flops::count(|| learner.update(&batch));
+        first?;
+        flops = counted;
+        learner.update(&batch)?;
         let mut ms: Vec<f64> = (0..reps.max(1))
             .map(|_| {
                 let t0 = std::time::Instant::now();
@@ -101,12 +141,17 @@ pub fn bench_update(cfg: &Config, threads: &[i32], reps: usize) -> Result<Update
         let median = ms[ms.len() / 2];
         let ups = 1e3 / median;
         let speedup = rows.first().map_or(1.0, |r| ups / r.updates_per_second);
+        let achieved_gflops = flops.total() as f64 / (median * 1e6);
+        let matmul_gflops = matmul_gflops(MATMUL_N, 5);
         rows.push(UpdateTiming {
             threads: t.max(1),
             median_ms: median,
             min_ms: ms[0],
             updates_per_second: ups,
             speedup,
+            achieved_gflops,
+            matmul_gflops,
+            fraction_of_matmul: achieved_gflops / matmul_gflops,
         });
     }
     Ok(UpdateBench {
@@ -114,6 +159,8 @@ pub fn bench_update(cfg: &Config, threads: &[i32], reps: usize) -> Result<Update
         params,
         batch_size: cfg.rainbow.batch_size,
         max_points: cfg.cloud.max_points,
+        flops_per_update: flops,
+        matmul_n: MATMUL_N,
         rows,
     })
 }

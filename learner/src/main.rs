@@ -242,11 +242,35 @@ fn main() -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!("{} ({} params), batch {}, {} points per cloud", r.net, r.params, r.batch_size, r.max_points);
-                println!("{:>8} {:>10} {:>10} {:>10} {:>8}", "threads", "median ms", "min ms", "updates/s", "speedup");
+                let f = &r.flops_per_update;
+                println!(
+                    "one update: {:.3} GFLOP ({:.3} forward, {:.3} backward; matrix products only)",
+                    f.total() as f64 / 1e9,
+                    f.forward as f64 / 1e9,
+                    f.backward as f64 / 1e9
+                );
+                println!(
+                    "{:>8} {:>10} {:>10} {:>10} {:>8} {:>10} {:>12} {:>9}",
+                    "threads",
+                    "median ms",
+                    "min ms",
+                    "updates/s",
+                    "speedup",
+                    "GFLOP/s",
+                    format!("matmul{}", r.matmul_n),
+                    "fraction"
+                );
                 for row in &r.rows {
                     println!(
-                        "{:>8} {:>10.1} {:>10.1} {:>10.2} {:>8.2}",
-                        row.threads, row.median_ms, row.min_ms, row.updates_per_second, row.speedup
+                        "{:>8} {:>10.1} {:>10.1} {:>10.2} {:>8.2} {:>10.2} {:>12.2} {:>9.3}",
+                        row.threads,
+                        row.median_ms,
+                        row.min_ms,
+                        row.updates_per_second,
+                        row.speedup,
+                        row.achieved_gflops,
+                        row.matmul_gflops,
+                        row.fraction_of_matmul
                     );
                 }
             }

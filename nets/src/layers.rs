@@ -3,6 +3,8 @@
 
 use tch::{Kind, Tensor, nn};
 
+use crate::flops;
+
 /// Batch norm over the last (feature) dimension whose statistics skip padded rows.
 ///
 /// Variables: `weight`, `bias` (trainable), `running_mean`, `running_var` (buffers).
@@ -70,7 +72,7 @@ impl Lbr {
 
     /// `x [..., inp]`, `mask` over the leading dims.
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Tensor {
-        self.bn.forward(&x.apply(&self.lin), mask, train).relu()
+        self.bn.forward(&flops::linear(x, &self.lin), mask, train).relu()
     }
 }
 
@@ -114,7 +116,7 @@ impl SnLinear {
         }
         let sigma = self.u.dot(&self.weight.mv(&self.v));
         // (x·Wᵀ)/σ rather than x·(W/σ)ᵀ: the same value and gradient without a copy of W.
-        x.matmul(&self.weight.tr()) / sigma + &self.bias
+        flops::matmul(x, &self.weight.tr()) / sigma + &self.bias
     }
 }
 
@@ -173,17 +175,18 @@ impl Transformer {
 
     /// `xq [B, m, u]` with `qmask [B, m]`, `kv [B, v, u]` with `kvmask [B, v]` → `[B, m, u]`.
     pub fn forward(&self, xq: &Tensor, qmask: &Tensor, kv: &Tensor, kvmask: &Tensor, train: bool) -> Tensor {
-        let v = kv.apply(&self.v);
+        let v = flops::linear(kv, &self.v);
         let r = match &self.k {
             None => {
                 // [B, v, m]: rows key/value points i, columns query points j.
-                let energy = kv.apply(&self.q).matmul(&xq.apply(&self.q).transpose(1, 2));
-                offset_attention(&energy, kvmask, qmask).transpose(1, 2).matmul(&v)
+                let energy = flops::matmul(&flops::linear(kv, &self.q), &flops::linear(xq, &self.q).transpose(1, 2));
+                flops::matmul(&offset_attention(&energy, kvmask, qmask).transpose(1, 2), &v)
             }
             Some(k) => {
-                let energy = xq.apply(&self.q).matmul(&kv.apply(k).transpose(1, 2)) * self.scale;
+                let energy =
+                    flops::matmul(&flops::linear(xq, &self.q), &flops::linear(kv, k).transpose(1, 2)) * self.scale;
                 let energy = energy.masked_fill(&kvmask.unsqueeze(1).eq(0.0), -1e9);
-                energy.softmax(-1, Kind::Float).matmul(&v)
+                flops::matmul(&energy.softmax(-1, Kind::Float), &v)
             }
         };
         let off = self.trans.forward(&(xq - r), qmask, train);

@@ -1,7 +1,8 @@
 //! `nets`: the paper's point-cloud network family (§4) in tch, for CPU and CUDA alike:
 //! point-cloud ops ([`ops`]: K-NN, FPS, CSS with padding masks), the building blocks ([`layers`]),
 //! the `Core-Repres+Tail` networks ([`net`]: EncDec/Classif/Segm cores, RL and supervised tails),
-//! variable save/load and the weights blob for broadcasting ([`weights`]), and the parameter count and
+//! variable save/load and the weights blob for broadcasting ([`weights`]), the FLOP count of a forward
+//! from its matrix products ([`flops`]), and the parameter count and
 //! micro-benchmarks behind `learner params` and `learner bench-net` ([`bench`]).
 //!
 //! This crate must not know about replay, actors, training loops or processes: it builds networks on
@@ -25,6 +26,7 @@
 //! ```
 
 pub mod bench;
+pub mod flops;
 pub mod layers;
 pub mod net;
 pub mod ops;

@@ -57,9 +57,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor, nn};
 
-use crate::NetError;
 use crate::layers::{Lbr, SnLinear, Transformer};
 use crate::ops::{self, Selection};
+use crate::{NetError, flops};
 
 /// How an encoder stage picks its representatives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -263,7 +263,7 @@ impl RlTail {
         let x = match &self.pool {
             Some(point0) => {
                 // Masked max and mean over the real points (a cloud without points gives -1e4 maxima).
-                let h = y.apply(point0).relu();
+                let h = flops::linear(&y, point0).relu();
                 let real = m.sum_dim_intlist(1, false, Kind::Float).clamp_min(1.0);
                 let mean = (&h * &m).sum_dim_intlist(1, false, Kind::Float) / real;
                 let max = h.masked_fill(&m.eq(0.0), f64::NEG_INFINITY).amax(1, false).clamp_min(-1e4);
@@ -271,8 +271,8 @@ impl RlTail {
             }
             None => (y * &m).reshape([b, -1]),
         };
-        let value = self.v0.forward(&x, train).relu().apply(&self.v1).reshape([b, 1, self.atoms]);
-        let adv = self.a0.forward(&x, train).relu().apply(&self.a1).reshape([b, self.actions, self.atoms]);
+        let value = flops::linear(&self.v0.forward(&x, train).relu(), &self.v1).reshape([b, 1, self.atoms]);
+        let adv = flops::linear(&self.a0.forward(&x, train).relu(), &self.a1).reshape([b, self.actions, self.atoms]);
         let advantage = &adv - adv.mean_dim(1, true, Kind::Float);
         let log_probs = (&value + &advantage).log_softmax(-1, Kind::Float);
         let q = (log_probs.exp() * &self.support).sum_dim_intlist(-1, false, Kind::Float);
@@ -312,7 +312,7 @@ impl SupervisedTail {
             (pooled * &any, any.squeeze_dim(1))
         };
         let h = self.lin0.forward(&x, &m, train).dropout(self.dropout, train);
-        self.lin1.forward(&h, &m, train).apply(&self.out)
+        flops::linear(&self.lin1.forward(&h, &m, train), &self.out)
     }
 }
 

@@ -9,7 +9,7 @@
 use rand::Rng;
 use tch::{Device, Kind, Tensor};
 
-use crate::NetError;
+use crate::{NetError, flops};
 
 /// A selection of representative points: indices into the input rows and the validity of each slot.
 #[derive(Debug)]
@@ -49,7 +49,7 @@ pub fn gather_mask(mask: &Tensor, idx: &Tensor) -> Tensor {
 pub fn sq_dists(q: &Tensor, p: &Tensor) -> Tensor {
     let qq = q.square().sum_dim_intlist(-1, true, Kind::Float);
     let pp = p.square().sum_dim_intlist(-1, false, Kind::Float).unsqueeze(1);
-    (qq + pp - q.matmul(&p.transpose(1, 2)) * 2.0).clamp_min(0.0)
+    (qq + pp - flops::matmul(q, &p.transpose(1, 2)) * 2.0).clamp_min(0.0)
 }
 
 /// K nearest real neighbours (in `p`, by position) of each query point.
@@ -64,7 +64,7 @@ pub fn knn(q: &Tensor, p: &Tensor, mask: &Tensor, self_idx: &Tensor, k: i64) -> 
     // huge penalty on padded columns, in one batched matmul.
     let pen = (mask.ones_like() - mask) * PAD_PENALTY;
     let pp = (p.square().sum_dim_intlist(-1, false, Kind::Float) + pen).unsqueeze(1);
-    let d = pp.baddbmm(q, &p.transpose(1, 2), 1.0, -2.0);
+    let d = flops::baddbmm(&pp, q, &p.transpose(1, 2), 1.0, -2.0);
     let (vals, idx) = d.topk(k, -1, false, true);
     idx.where_self(&vals.lt(PAD_PENALTY / 2.0), &self_idx.unsqueeze(-1))
 }
@@ -144,7 +144,7 @@ pub fn css_scores(features: &Tensor, mask: &Tensor) -> Tensor {
 /// matrix, summed over rows. Quadratic in `v`; kept for the benchmark.
 pub fn css_scores_pairwise(features: &Tensor, mask: &Tensor) -> Tensor {
     let f = unit_rows(features, mask);
-    let s = f.matmul(&f.transpose(1, 2));
+    let s = flops::matmul(&f, &f.transpose(1, 2));
     s.sum_dim_intlist(-1, false, Kind::Float).masked_fill(&mask.eq(0.0), f64::INFINITY)
 }
 
