@@ -84,6 +84,9 @@ pub struct FitConfig {
     pub progress: bool,
     /// Stop (as on SIGTERM) after this many training steps in this process (for tests).
     pub stop_after_steps: Option<u64>,
+    /// Files every checkpoint carries (name → bytes, e.g. the trainer's `config.toml`).
+    #[serde(skip)]
+    pub attachments: Vec<(String, Vec<u8>)>,
 }
 
 /// One finished epoch.
@@ -335,7 +338,7 @@ pub fn fit(
         fingerprint: fingerprint.clone(),
         state: serde_json::to_value(state).expect("state serializes"),
         replay_snapshot: None,
-        attachments: Vec::new(),
+        attachments: cfg.attachments.clone(),
     };
     // The checkpoint written last in this session (or the one resumed from) and its step.
     let mut last: Option<(u64, PathBuf)> = store.list().into_iter().next().map(|d| (state.steps, d));
@@ -501,6 +504,7 @@ mod tests {
             keep: 2,
             progress: false,
             stop_after_steps: stop,
+            attachments: Vec::new(),
         }
     }
 

@@ -1,6 +1,7 @@
 //! The pointseek learner: Rainbow updates on batches from the replay server, the target network,
 //! checkpoints and the weight broadcast to the actors; and the supervised benchmarks
-//! ([`supervised`], on the shared epoch loop of [`fit`]).
+//! ([`supervised`], on the shared epoch loop of [`fit`]), and the discriminator of the learned
+//! reward ([`discriminator`]).
 //!
 //! It runs as one process, on CUDA when available and on the CPU otherwise. It must not own replay
 //! data (the replay server does) nor run the simulator (the actors do).
@@ -13,6 +14,7 @@
 pub mod adam;
 pub mod bench;
 pub mod checkpoint;
+pub mod discriminator;
 pub mod fit;
 pub mod rainbow;
 pub mod supervised;

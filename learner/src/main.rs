@@ -177,6 +177,63 @@ enum Cmd {
         #[arg(long, hide = true)]
         stop_after_steps: Option<u64>,
     },
+    /// Train the discriminator (EncDec-CSS+Segm, two classes: target and background; paper §4.5)
+    /// on clouds gathered by `actor collect`: class-weighted cross entropy, validation accuracy,
+    /// per-class precision/recall/IoU and wrong points per cloud after every epoch (padding
+    /// excluded), TensorBoard scalars, the best checkpoint by target IoU, exact resume.
+    TrainDiscriminator {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// The training collection (actor collect --out).
+        #[arg(long)]
+        data: std::path::PathBuf,
+        /// The validation collection (collected with another seed).
+        #[arg(long)]
+        val: std::path::PathBuf,
+        /// The run directory (checkpoints/, best/, metrics/epochs.csv, tensorboard/, result.json);
+        /// reward.discriminator names it. Default: runs/discriminator.
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+        /// The network (any *-segm network; the paper's discriminator is encdec-css-segm).
+        #[arg(long, default_value = "encdec-css-segm")]
+        net: common::config::NetworkName,
+        /// Epochs in total (a resumed run continues up to this number).
+        #[arg(long, default_value_t = 10)]
+        epochs: usize,
+        /// Clouds per training batch.
+        #[arg(long, default_value_t = 32)]
+        batch_size: usize,
+        /// Clouds per validation batch.
+        #[arg(long, default_value_t = 64)]
+        eval_batch: usize,
+        /// Adam's learning rate at the start of the cosine schedule.
+        #[arg(long, default_value_t = 3e-3)]
+        lr: f64,
+        /// The learning rate at the end of the last epoch.
+        #[arg(long, default_value_t = 1e-5)]
+        lr_end: f64,
+        /// Class weighting of the cross entropy: none, sqrt ((N / 2N_c)^½, default) or balanced (N / 2N_c).
+        #[arg(long, value_enum, default_value = "sqrt")]
+        class_weights: learner::discriminator::train::ClassWeights,
+        /// Seed of the initialisation and shuffles.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Continue the run in --out from its newest good checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Checkpoints kept (besides the best one).
+        #[arg(long, default_value_t = 2)]
+        keep: usize,
+        /// libtorch intra-op threads (default: the config's learner.torch_threads; 0: libtorch's choice).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Print {val_accuracy, target_iou, background_iou, wrong_points_per_cloud, epochs, seconds, …} at the end.
+        #[arg(long)]
+        json: bool,
+        /// Stop as on SIGTERM after this many training steps (for tests).
+        #[arg(long, hide = true)]
+        stop_after_steps: Option<u64>,
+    },
     /// Print the paper's supervised table (Markdown) from train-supervised result.json files.
     SupervisedTable {
         /// result.json files (or run directories holding one).
@@ -390,6 +447,94 @@ fn main() -> Result<()> {
                     } else {
                         print!("{}", learner::supervised::table::markdown(std::slice::from_ref(&result)));
                         println!("results in {}", out.display());
+                    }
+                }
+                None => eprintln!("stopped with a checkpoint in {}: rerun with --resume to continue", out.display()),
+            }
+        }
+        Cmd::TrainDiscriminator {
+            config,
+            data,
+            val,
+            out,
+            net,
+            epochs,
+            batch_size,
+            eval_batch,
+            lr,
+            lr_end,
+            class_weights,
+            seed,
+            resume,
+            keep,
+            threads,
+            json,
+            stop_after_steps,
+        } => {
+            let stop = common::run::stop_flag()?;
+            let cfg = config.resolve()?;
+            let threads = threads.unwrap_or(cfg.learner.torch_threads);
+            if threads > 0 {
+                tch::set_num_threads(threads as i32);
+            }
+            let out = out.unwrap_or_else(|| std::path::PathBuf::from("runs").join("discriminator"));
+            let opts = learner::discriminator::train::DiscriminatorOptions {
+                net,
+                data,
+                val,
+                out: out.clone(),
+                epochs,
+                batch_size,
+                eval_batch,
+                lr,
+                lr_end,
+                class_weights,
+                seed,
+                resume,
+                keep,
+                progress: true,
+                stop_after_steps,
+            };
+            let mut print_epoch = |r: &learner::fit::EpochRecord, best: bool| {
+                let m = |k: &str| r.metrics.get(k).copied().unwrap_or(f64::NAN);
+                let line = format!(
+                    "epoch {}/{}: loss {:.4}, accuracy {:.3} %, target IoU {:.3} %, background IoU {:.3} %, target P/R {:.2}/{:.2} %, background P/R {:.2}/{:.2} %, {:.2} wrong points per cloud, train {:.1} s, eval {:.1} s{}",
+                    r.epoch,
+                    epochs,
+                    r.train_loss,
+                    100.0 * m("accuracy"),
+                    100.0 * m("target_iou"),
+                    100.0 * m("background_iou"),
+                    100.0 * m("target_precision"),
+                    100.0 * m("target_recall"),
+                    100.0 * m("background_precision"),
+                    100.0 * m("background_recall"),
+                    m("wrong_points_per_cloud"),
+                    r.train_seconds,
+                    r.eval_seconds,
+                    if best { " (best)" } else { "" }
+                );
+                if json {
+                    tracing::info!("{line}");
+                } else {
+                    println!("{line}");
+                }
+            };
+            match learner::discriminator::train::run(&cfg, &opts, &stop, &mut print_epoch)? {
+                Some(r) => {
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&r)?);
+                    } else {
+                        println!(
+                            "best epoch {}: validation accuracy {:.3} %, target IoU {:.3} %, background IoU {:.3} %, {:.2} wrong points per cloud; {:.0} s; reward.discriminator = {}",
+                            r.best_epoch,
+                            100.0 * r.val_accuracy,
+                            100.0 * r.target_iou,
+                            100.0 * r.background_iou,
+                            r.wrong_points_per_cloud,
+                            r.seconds,
+                            out.display()
+                        );
                     }
                 }
                 None => eprintln!("stopped with a checkpoint in {}: rerun with --resume to continue", out.display()),

@@ -318,6 +318,7 @@ pub fn run(
         keep: opts.keep,
         progress: opts.progress,
         stop_after_steps: opts.stop_after_steps,
+        attachments: Vec::new(),
     };
     let fp = fingerprint(&cfg, opts, &data);
     let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.resume, stop, on_epoch)?;
