@@ -16,8 +16,9 @@
 //!   `cloud.max_points` (the `cloud.overflow` policy decides which points past the cap) and
 //!   zero-padded ([`Env::observe`]), with ground-truth labels for discriminator training.
 //! - **Reward** (eq. 1): `max(0, wT·(|T̂'|−|T̂|) + wB·(|B̂'|−|B̂|))`, with T̂/B̂ counted by a
-//!   [`Labeler`] on the whole voxel-filtered cloud: [`Oracle`] (ground truth) or, later, the
-//!   discriminator.
+//!   [`Labeler`] on the whole voxel-filtered cloud: [`Oracle`] (ground truth) or the
+//!   discriminator (`crate::labeler`). The same reward under ground-truth labels is kept beside
+//!   it ([`EpisodeStats::oracle_return`]), so a learned-reward run is also measured by the truth.
 //! - **Episodes**: `env.episode_steps` legal steps (a time limit: `truncated`, not `done`); the
 //!   start pose is drawn uniformly from the free start cells and the four yaws. The initial
 //!   observation already holds the scan from the start pose; that scan earns no reward.
@@ -196,6 +197,9 @@ pub enum EndReason {
 pub struct EpisodeStats {
     /// Sum of the rewards of legal steps (colliding transitions are stored, not followed).
     pub episode_return: f64,
+    /// The same sum with T̂/B̂ counted by ground-truth labels (equals `episode_return` when the
+    /// labeler is the oracle).
+    pub oracle_return: f64,
     /// Legal steps taken.
     pub steps: u32,
     /// Illegal actions attempted.
@@ -219,6 +223,9 @@ pub enum EnvError {
         "reward.labels = \"discriminator\" needs a discriminator labeler (Env::with_labeler); use reward.labels = \"oracle\" until one is trained"
     )]
     NeedsDiscriminator,
+    /// The discriminator labeler could not be built.
+    #[error(transparent)]
+    Labeler(Box<dyn std::error::Error + Send + Sync>),
 }
 
 /// The settings an environment reads from the run config.
@@ -234,6 +241,16 @@ struct Settings {
     episode_steps: u32,
     collision_free: bool,
     collision_reward: f32,
+}
+
+impl Settings {
+    /// Eq. (1) for the counts before and after a step.
+    fn reward(&self, before: LabelCounts, after: LabelCounts) -> f32 {
+        let dt = after.targets as f32 - before.targets as f32;
+        let db = after.background as f32 - before.background as f32;
+        let r = self.target_weight * dt + self.background_weight * db;
+        if self.clamp_negative { r.max(0.0) } else { r }
+    }
 }
 
 /// The agent-frame observation handed to the network.
@@ -267,6 +284,7 @@ pub struct Env {
     pose: Pose,
     cloud: VoxelCloud,
     counts: LabelCounts,
+    oracle_counts: LabelCounts,
     stats: EpisodeStats,
     trajectory: Vec<Pose>,
     over: bool,
@@ -323,8 +341,10 @@ impl Env {
             seed: 0,
             pose: Pose { cell: [0, 0], yaw: 0 },
             counts: LabelCounts::default(),
+            oracle_counts: LabelCounts::default(),
             stats: EpisodeStats {
                 episode_return: 0.0,
+                oracle_return: 0.0,
                 steps: 0,
                 collisions: 0,
                 overflow_steps: 0,
@@ -350,6 +370,7 @@ impl Env {
         self.cloud.clear();
         self.stats = EpisodeStats {
             episode_return: 0.0,
+            oracle_return: 0.0,
             steps: 0,
             collisions: 0,
             overflow_steps: 0,
@@ -361,6 +382,7 @@ impl Env {
         self.over = false;
         self.scan();
         self.counts = self.labeler.count(&self.cloud, &self.frame());
+        self.oracle_counts = Oracle.count(&self.cloud, &self.frame());
         self.stats.max_cloud_points = self.cloud.len();
     }
 
@@ -446,14 +468,12 @@ impl Env {
         self.trajectory.push(pose);
         self.scan();
         let counts = self.labeler.count(&self.cloud, &self.frame());
+        let oracle = Oracle.count(&self.cloud, &self.frame());
         let s = &self.settings;
-        let dt = counts.targets as f32 - self.counts.targets as f32;
-        let db = counts.background as f32 - self.counts.background as f32;
-        let mut reward = s.target_weight * dt + s.background_weight * db;
-        if s.clamp_negative {
-            reward = reward.max(0.0);
-        }
+        let reward = s.reward(self.counts, counts);
+        self.stats.oracle_return += s.reward(self.oracle_counts, oracle) as f64;
         self.counts = counts;
+        self.oracle_counts = oracle;
         self.stats.steps += 1;
         self.stats.episode_return += reward as f64;
         self.stats.max_cloud_points = self.stats.max_cloud_points.max(self.cloud.len());
@@ -541,6 +561,11 @@ impl Env {
     /// T̂/B̂ as the labeler last counted them.
     pub fn counts(&self) -> LabelCounts {
         self.counts
+    }
+
+    /// T̂/B̂ by ground-truth labels.
+    pub fn oracle_counts(&self) -> LabelCounts {
+        self.oracle_counts
     }
 
     /// This episode's scene.

@@ -269,6 +269,10 @@ pub struct TrialResult {
     pub seed: u64,
     /// Return.
     pub episode_return: f64,
+    /// The return under ground-truth labels (equals `episode_return` with `reward.labels =
+    /// "oracle"`; with the discriminator, what the policy earned by the truth).
+    #[serde(default)]
+    pub oracle_return: f64,
     /// Fraction of the targets' surface voxels seen at the end.
     pub coverage: f64,
     /// Illegal actions the policy chose: for `rl`, steps whose highest-Q action was blocked (the
@@ -339,6 +343,7 @@ pub fn run_trial(
         trial,
         seed: ts,
         episode_return: r.episode_return,
+        oracle_return: env.stats().oracle_return,
         coverage: r.final_coverage,
         collisions: collisions + r.collisions,
         steps: r.steps,
@@ -376,7 +381,7 @@ pub fn run_trials(
         (false, _) => None,
     };
     let net = loaded.as_ref().map(|(_, n)| n);
-    let mut env = Env::from_config(cfg)?;
+    let mut env = crate::labeler::env_from_config(cfg)?;
     let mut out = Vec::new();
     for &i in trials {
         for &p in &plan.policies {
@@ -537,6 +542,15 @@ pub struct PolicySummary {
     pub per_step_worst: Vec<f64>,
     /// Every trial's return, in trial order.
     pub returns: Vec<f64>,
+    /// Mean return under ground-truth labels (equals `mean_return` with oracle labels).
+    #[serde(default)]
+    pub oracle_mean_return: f64,
+    /// Lower bound of its 95 % confidence interval.
+    #[serde(default)]
+    pub oracle_ci95_low: f64,
+    /// Upper bound of its 95 % confidence interval.
+    #[serde(default)]
+    pub oracle_ci95_high: f64,
 }
 
 /// A paired comparison (`paired.<a>_vs_<b>` in the JSON).
@@ -608,6 +622,10 @@ pub struct Evaluation {
     pub config_fingerprint: String,
     /// Steps per trial.
     pub episode_steps: u32,
+    /// Who labelled the points of the reward (`oracle` or `discriminator`); with the
+    /// discriminator, each policy's `oracle_*` fields give its return under ground-truth labels.
+    #[serde(default)]
+    pub reward_labels: String,
     /// Worker processes used.
     pub processes: usize,
     /// Wall time.
@@ -641,6 +659,7 @@ pub fn summarise_policy(trials: &[&TrialResult]) -> PolicySummary {
         worst.push(col.iter().copied().fold(f64::INFINITY, f64::min));
     }
     let mean = |f: &dyn Fn(&TrialResult) -> f64| stats::mean(&trials.iter().map(|t| f(t)).collect::<Vec<_>>());
+    let oracle = stats::mean_ci95(&trials.iter().map(|t| t.oracle_return).collect::<Vec<_>>());
     PolicySummary {
         trials: trials.len(),
         mean_return: ci.mean,
@@ -658,6 +677,9 @@ pub fn summarise_policy(trials: &[&TrialResult]) -> PolicySummary {
         per_step_best: best,
         per_step_worst: worst,
         returns,
+        oracle_mean_return: oracle.mean,
+        oracle_ci95_low: oracle.low,
+        oracle_ci95_high: oracle.high,
     }
 }
 
@@ -734,6 +756,10 @@ pub fn summarise(
         network: cfg.network.name.to_string(),
         config_fingerprint: config_fingerprint(cfg),
         episode_steps: cfg.env.episode_steps,
+        reward_labels: match cfg.reward.labels {
+            common::config::LabelSource::Oracle => "oracle".into(),
+            common::config::LabelSource::Discriminator => "discriminator".into(),
+        },
         processes,
         seconds,
         policies,
@@ -815,6 +841,20 @@ pub fn table(eval: &Evaluation) -> String {
                 x.mean_coverage,
                 x.mean_collisions
             ));
+        }
+    }
+    if eval.reward_labels == "discriminator" {
+        s.push_str("\nreturns under ground-truth labels (the reward above counts the discriminator's labels):\n");
+        for p in PolicyKind::ALL {
+            if let Some(x) = eval.policies.get(p.name()) {
+                s.push_str(&format!(
+                    "{:<8} {:>9.2} {:>21}  (learned-label {:.2})\n",
+                    p.name(),
+                    x.oracle_mean_return,
+                    format!("[{:.2}, {:.2}]", x.oracle_ci95_low, x.oracle_ci95_high),
+                    x.mean_return
+                ));
+            }
         }
     }
     if !eval.paired.is_empty() {

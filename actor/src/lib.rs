@@ -17,7 +17,8 @@
 //!   [`probe`]: whether the network can learn blocked moves and immediate rewards, supervised.
 //!
 //! The simulator modules use no libtorch (only [`rollout`] runs the network, through `nets`); the
-//! discriminator plugs into the reward through [`env::Labeler`].
+//! discriminator plugs into the reward through [`env::Labeler`] ([`labeler`]); [`collect`]
+//! gathers its labelled training data and [`inspect`] shows where it errs.
 //! Lengths are in cells.
 //!
 //! ```
@@ -35,9 +36,12 @@
 //! ```
 
 pub mod bench;
+pub mod collect;
 pub mod env;
 pub mod evaluate;
 pub mod figures;
+pub mod inspect;
+pub mod labeler;
 pub mod policy;
 pub mod probe;
 pub mod report;

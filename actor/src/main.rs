@@ -36,6 +36,12 @@ enum PolicyName {
     Greedy,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum CollectPolicy {
+    /// Uniformly random over the legal actions.
+    Random,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Run episodes with a baseline policy and print per-episode returns (or one JSON summary).
@@ -172,6 +178,69 @@ enum Cmd {
         #[arg(long)]
         batch: i64,
     },
+    /// Collect ground-truth-labelled clouds along random-policy trajectories (the discriminator's
+    /// data, paper §4.5) as safetensors shards with a manifest; resumes an interrupted collection.
+    Collect {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Episodes (paper: 400 for training, as many again for validation with another seed).
+        #[arg(long)]
+        episodes: u32,
+        /// Steps per episode (paper: 100).
+        #[arg(long, default_value_t = 100)]
+        steps: u32,
+        /// The policy moving the sensor (only random: the data must be representative of exploration).
+        #[arg(long, value_enum, default_value = "random")]
+        policy: CollectPolicy,
+        /// The collection directory (manifest.json and shard-NNNNN.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+        /// Collection seed (episode e is seeded from it and e).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Worker processes (default: the number of cores); the shards do not depend on it.
+        #[arg(long)]
+        processes: Option<usize>,
+        /// Episodes per shard.
+        #[arg(long, default_value_t = 10)]
+        episodes_per_shard: u32,
+        /// Print the manifest's totals as JSON at the end.
+        #[arg(long)]
+        json: bool,
+        /// Abort as a crash would after this many shards are recorded (for tests).
+        #[arg(long, hide = true)]
+        stop_after_shards: Option<usize>,
+    },
+    /// Show where a trained discriminator errs: random episodes in the settings it was trained
+    /// with, every step's cloud labelled and compared with the truth; wrong points per cloud and
+    /// their distance to the nearest target surface; the final clouds as PLY with the errors coloured.
+    InspectDiscriminator {
+        /// A train-discriminator run directory (its best checkpoint) or a checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Random-policy episodes.
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+        /// Episode seed (use one the training collections did not use).
+        #[arg(long, default_value_t = 2_000_000)]
+        seed: u64,
+        /// Write each episode's final cloud with its errors coloured into this folder.
+        #[arg(long, value_name = "DIR")]
+        save_ply: Option<PathBuf>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// One worker of `actor collect --processes P` (started by it).
+    #[command(hide = true)]
+    CollectWorker {
+        /// The collection directory (its manifest says what to collect).
+        #[arg(long)]
+        out: PathBuf,
+        /// Shard indices, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        shards: Vec<u32>,
+    },
     /// Benchmark the sensor against bare parry3d ray casting, the voxel filter and whole steps.
     BenchSim {
         #[command(flatten)]
@@ -201,7 +270,7 @@ fn main() -> Result<()> {
                 cfg.scenario.name = s;
             }
             let sc = Scenario::load(&cfg.scenario.name).with_context(|| format!("--scenario {}", cfg.scenario.name))?;
-            let mut env = Env::new(sc, &cfg)?;
+            let mut env = actor::labeler::env_for(sc, &cfg)?;
             let mut pol: Box<dyn Policy> = match policy {
                 PolicyName::Random => Box::new(RandomPolicy::new(seed)),
                 PolicyName::Greedy => Box::new(GreedyPolicy::new(seed)),
@@ -394,6 +463,89 @@ fn main() -> Result<()> {
             tch::set_num_threads(1);
             let c = nets::bench::complexity(&cfg.network, batch)?;
             println!("{}", serde_json::to_string(&c)?);
+        }
+        Cmd::Collect {
+            config,
+            episodes,
+            steps,
+            policy: CollectPolicy::Random,
+            out,
+            seed,
+            processes,
+            episodes_per_shard,
+            json,
+            stop_after_shards,
+        } => {
+            let cfg = config.resolve()?;
+            let plan = actor::collect::CollectPlan { episodes, steps, seed, episodes_per_shard };
+            let processes =
+                processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let bar = ProgressBar::new(episodes as u64);
+            if !std::io::stderr().is_terminal() {
+                bar.set_draw_target(ProgressDrawTarget::hidden());
+            }
+            bar.set_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})  {msg}")
+                    .expect("template"),
+            );
+            let exe = std::env::current_exe().context("locating the actor binary")?;
+            let fresh = actor::collect::new_manifest(&cfg, &plan);
+            let m = actor::collect::run(&exe, &out, fresh, processes, stop_after_shards, |_, m| {
+                let done: u32 = m.shards.iter().map(|s| s.episodes).sum();
+                bar.set_position(done as u64);
+                bar.set_message(format!("{} of {} shards", m.shards.len(), m.shard_count()));
+            })?;
+            bar.finish_and_clear();
+            let (clouds, points, targets) = m.totals();
+            if json {
+                let v = serde_json::json!({
+                    "out": out, "episodes": m.episodes, "steps": m.steps, "seed": m.seed, "shards": m.shards.len(),
+                    "clouds": clouds, "points": points, "target_points": targets,
+                    "target_fraction": targets as f64 / points.max(1) as f64,
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "{}: {} episodes x {} steps (seed {}), {} shards, {clouds} clouds, {points} points, {targets} target points ({:.2} %)",
+                    out.display(),
+                    m.episodes,
+                    m.steps,
+                    m.seed,
+                    m.shards.len(),
+                    100.0 * targets as f64 / points.max(1) as f64
+                );
+            }
+        }
+        Cmd::InspectDiscriminator { checkpoint, episodes, seed, save_ply, json } => {
+            tch::set_num_threads(1);
+            let dir = learner::discriminator::model::resolve_checkpoint(&checkpoint)?;
+            let bytes = learner::checkpoint::CheckpointStore::read_attachment(&dir, learner::checkpoint::CONFIG_FILE)?
+                .with_context(|| format!("{}: the checkpoint carries no config.toml", dir.display()))?;
+            let mut cfg = common::config::Config::from_toml_str(
+                &String::from_utf8(bytes).context("config.toml is not UTF-8")?,
+                &dir.join(learner::checkpoint::CONFIG_FILE),
+            )?;
+            cfg.reward.labels = common::config::LabelSource::Oracle;
+            let disc = actor::labeler::DiscriminatorLabeler::load(&dir, &cfg)?;
+            let mut env = Env::from_config(&cfg)?;
+            let bar = ProgressBar::new(episodes);
+            if json || !std::io::stderr().is_terminal() {
+                bar.set_draw_target(ProgressDrawTarget::hidden());
+            }
+            bar.set_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})").expect("template"),
+            );
+            let r =
+                actor::inspect::inspect(&mut env, &disc, episodes, seed, save_ply.as_deref(), |e| bar.set_position(e))?;
+            bar.finish_and_clear();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", actor::inspect::table(&r));
+            }
+        }
+        Cmd::CollectWorker { out, shards } => {
+            actor::collect::worker(&out, &shards, &mut std::io::stdout().lock())?;
         }
         Cmd::BenchSim { config, scenario, poses, rounds, json } => {
             let mut cfg = config.resolve()?;

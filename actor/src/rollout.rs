@@ -147,7 +147,7 @@ impl<T: Transport> RolloutActor<T> {
     /// An actor `id` for `cfg`, connected through `transport`, resuming `state`.
     pub fn new(cfg: &Config, id: u32, transport: &T, state: ActorState) -> Result<Self, RolloutError> {
         tch::set_num_threads(cfg.actors.torch_threads as i32);
-        let env = Env::from_config(cfg)?;
+        let env = crate::labeler::env_from_config(cfg)?;
         let client = ActorClient::new(transport, cfg, id).map_err(|e| RolloutError::Transport(e.to_string()))?;
         let vs = VarStore::new(Device::Cpu);
         let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, episode_seed(cfg.run.seed, id, u64::MAX))?;

@@ -237,7 +237,11 @@ pub struct RewardConfig {
     pub clamp_negative: bool,
     /// Who labels points.
     pub labels: LabelSource,
-    /// Path to discriminator weights (safetensors), used when `labels = "discriminator"`.
+    /// The trained discriminator, used when `labels = "discriminator"`: a `learner
+    /// train-discriminator` run directory (its best checkpoint) or one checkpoint directory. It
+    /// must have been trained on clouds of this config's `scenario`, `sensor` and `cloud` fields
+    /// (checked when an actor or evaluation starts). A relative path is taken from the working
+    /// directory of the process that loads it.
     pub discriminator: Option<String>,
 }
 
