@@ -4,6 +4,7 @@
 mod util;
 
 mod config;
+mod discriminator;
 mod eval;
 mod faults;
 mod nets;

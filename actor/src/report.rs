@@ -235,7 +235,7 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
     let source = &sources[0];
     let cfg = &source.cfg;
     let (_vs, net) = source.load().map_err(|e| ReportError::Eval { run: req.run_dir.clone(), source: e })?;
-    let mut env = Env::from_config(cfg)?;
+    let mut env = crate::labeler::env_from_config(cfg)?;
     let steps = cfg.env.episode_steps;
     let marks: Vec<u32> = (1..=4).map(|k| (steps * k / 4).max(1)).collect();
     let mut moments = Vec::new();

@@ -206,6 +206,12 @@ enum Cmd {
         /// Clouds per validation batch.
         #[arg(long, default_value_t = 64)]
         eval_batch: usize,
+        /// Train on the clouds after every K-th step of each episode (1: every cloud).
+        #[arg(long, value_name = "K", default_value_t = 1)]
+        stride: u32,
+        /// Validate on the clouds after every K-th step of each validation episode.
+        #[arg(long, value_name = "K", default_value_t = 1)]
+        val_stride: u32,
         /// Adam's learning rate at the start of the cosine schedule.
         #[arg(long, default_value_t = 3e-3)]
         lr: f64,
@@ -461,6 +467,8 @@ fn main() -> Result<()> {
             epochs,
             batch_size,
             eval_batch,
+            stride,
+            val_stride,
             lr,
             lr_end,
             class_weights,
@@ -486,6 +494,8 @@ fn main() -> Result<()> {
                 epochs,
                 batch_size,
                 eval_batch,
+                stride,
+                val_stride,
                 lr,
                 lr_end,
                 class_weights,

@@ -119,7 +119,12 @@ impl Discriminator {
         if let Some((field, diff)) = fingerprint_difference(&data_fingerprint(&cfg), &data_fingerprint(user)) {
             return Err(mismatch(&field, format!("trained with {diff} (discriminator != this config)")));
         }
-        let ckpt = CheckpointStore::load_dir(&dir, &fingerprint(&cfg))?;
+        // The network and data fields must be those of the attached config; the rest of the
+        // fingerprint (the training data and hyper-parameters) is the checkpoint's own.
+        let mut expected = CheckpointStore::read_manifest(&dir)?.fingerprint;
+        expected.retain(|k, _| !k.starts_with("network.") && !k.contains('.'));
+        expected.extend(fingerprint(&cfg));
+        let ckpt = CheckpointStore::load_dir(&dir, &expected)?;
         let vs = VarStore::new(Device::Cpu);
         let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, 0)?;
         crate::fit::load_vars(&vs, &ckpt, "net", &dir).map_err(|e| mismatch("network", e.to_string()))?;

@@ -71,6 +71,23 @@ impl Clouds {
         self.step.push(step);
     }
 
+    /// The clouds observed after steps `0, k, 2k, …` of their episodes (all of them for `k ≤ 1`).
+    pub fn every_kth_step(&self, k: u32) -> Clouds {
+        if k <= 1 {
+            return self.clone();
+        }
+        let n = self.n;
+        let mut out = Clouds::new(n);
+        for c in (0..self.count()).filter(|&c| self.step[c] % k == 0) {
+            out.points.extend_from_slice(&self.points[c * n * 3..(c + 1) * n * 3]);
+            out.labels.extend_from_slice(&self.labels[c * n..(c + 1) * n]);
+            out.len.push(self.len[c]);
+            out.episode.push(self.episode[c]);
+            out.step.push(self.step[c]);
+        }
+        out
+    }
+
     /// Appends every cloud of `other` (same `n`).
     pub fn append(&mut self, other: &Clouds) {
         assert_eq!(self.n, other.n, "clouds of the same size");

@@ -85,6 +85,11 @@ pub struct DiscriminatorOptions {
     pub batch_size: usize,
     /// Clouds per validation batch.
     pub eval_batch: usize,
+    /// Train on the clouds after every `stride`-th step of each episode (1: all). Consecutive
+    /// clouds of an episode differ by one scan, so a stride trades little information for time.
+    pub stride: u32,
+    /// Validate on the clouds after every `val_stride`-th step of each validation episode.
+    pub val_stride: u32,
     /// Adam's starting learning rate.
     pub lr: f64,
     /// The cosine schedule's final learning rate.
@@ -132,10 +137,12 @@ pub struct DiscriminatorResult {
     pub net: String,
     /// Trainable parameters.
     pub params: u64,
-    /// Training and validation clouds.
+    /// Training clouds (after the stride).
     pub train_clouds: usize,
-    /// Validation clouds.
+    /// Validation clouds (after the validation stride).
     pub val_clouds: usize,
+    /// The training and validation strides.
+    pub strides: [u32; 2],
     /// Fraction of the training set's real points that are target points.
     pub train_target_fraction: f64,
     /// libtorch intra-op threads.
@@ -297,8 +304,19 @@ pub fn run(
         tracing::info!("{flag} {}: {}", dir.display(), c.describe());
         Ok(c)
     };
-    let train = load(&opts.data, "--data")?;
-    let val = load(&opts.val, "--val")?;
+    let mut train = load(&opts.data, "--data")?;
+    let mut val = load(&opts.val, "--val")?;
+    if opts.stride > 1 || opts.val_stride > 1 {
+        train.clouds = train.clouds.every_kth_step(opts.stride);
+        val.clouds = val.clouds.every_kth_step(opts.val_stride);
+        tracing::info!(
+            train = train.clouds.count(),
+            val = val.clouds.count(),
+            "clouds after every {}-th (training) and {}-th (validation) step",
+            opts.stride.max(1),
+            opts.val_stride.max(1)
+        );
+    }
     if train.clouds.count() == 0 || val.clouds.count() == 0 {
         return Err(DiscriminatorError::Config("--data and --val must each hold at least one cloud".into()));
     }
@@ -346,8 +364,14 @@ pub fn run(
     fp.insert(
         "training".into(),
         format!(
-            "batch {} lr {} lr_end {} seed {} class weights {:?}",
-            opts.batch_size, opts.lr, opts.lr_end, opts.seed, opts.class_weights
+            "batch {} lr {} lr_end {} seed {} class weights {:?} strides {}/{}",
+            opts.batch_size,
+            opts.lr,
+            opts.lr_end,
+            opts.seed,
+            opts.class_weights,
+            opts.stride.max(1),
+            opts.val_stride.max(1)
         ),
     );
     let started = Instant::now();
@@ -383,6 +407,7 @@ pub fn run(
         params,
         train_clouds: train.clouds.count(),
         val_clouds: val.clouds.count(),
+        strides: [opts.stride.max(1), opts.val_stride.max(1)],
         train_target_fraction: tp as f64 / p.max(1) as f64,
         threads: tch::get_num_threads(),
     };
