@@ -218,9 +218,9 @@ pub enum EnvError {
     /// The scenario did not load.
     #[error(transparent)]
     Scenario(#[from] ScenarioError),
-    /// The config asks for discriminator labels but no discriminator labeler was given.
+    /// The config asks for discriminator labels where none is loaded (`crate::labeler` loads it).
     #[error(
-        "reward.labels = \"discriminator\" needs a discriminator labeler (Env::with_labeler); use reward.labels = \"oracle\" until one is trained"
+        "reward.labels = \"discriminator\" needs reward.discriminator and a tool that loads it (actor run, evaluate, simulate, report); this one simulates with ground-truth labels: use reward.labels = \"oracle\""
     )]
     NeedsDiscriminator,
     /// The discriminator labeler could not be built.
