@@ -166,9 +166,9 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
             .any(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents"))
     );
 
-    // The saved weights restore exactly into a fresh learner.
+    // The final checkpoint restores into a fresh learner with its counters (that its weights are
+    // the ones the learner published is `final_checkpoint_restores_the_weights_last_published`).
     let (_, cfg) = common::run::RunDir::open(&run).unwrap();
-    let saved = learner::train::latest_online_weights(&run, &cfg).unwrap();
     let store = learner::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
     let (c, skipped) = store.load_latest(&learner::train::fingerprint(&cfg)).unwrap();
     assert!(skipped.is_empty());
@@ -176,10 +176,6 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     let mut l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
     l.restore(&c).unwrap();
     assert_eq!(l.counters.updates, updates);
-    let vars = l.online_vars().variables();
-    for (name, t) in &saved {
-        assert!(vars[name].equal(t), "{name} differs after restore");
-    }
     assert!(ckpt.exists());
     drop(rng);
 
@@ -399,4 +395,77 @@ fn learning_waits_for_learning_starts_episodes() {
     assert_eq!(learner.counters.episodes, 7);
     drop(deadline); // detached; it only sets a flag nobody reads any more
     server.stop().unwrap();
+}
+
+#[test]
+fn final_checkpoint_restores_the_weights_last_published() {
+    use replay::client::{ActorClient, LearnerClient, Transition};
+    use replay::transport::InProc;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let mut sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    sets.push("rainbow.learning_starts_episodes=0".into());
+    sets.push("replay.min_size=16".into());
+    let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let dir = common::run::RunDir::create(&run, &cfg).unwrap();
+    let t = InProc::new(&cfg.replay);
+    let server = replay::Server::spawn(&cfg, t.clone(), None).unwrap();
+    let mut actor = ActorClient::new(&t, &cfg, 0).unwrap();
+    let n = cfg.cloud.max_points;
+    let clouds: Vec<common::wire::Cloud> = (0..81)
+        .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, i as f32 * 0.05]], n))
+        .collect();
+    for i in 0..80 {
+        let tr = Transition {
+            obs: &clouds[i],
+            next_obs: &clouds[i + 1],
+            action: (i % 6) as u32,
+            n_step_return: (i % 3) as f32,
+            discount: 0.81,
+            done: i % 7 == 0,
+            policy_version: 0,
+            priority: None,
+        };
+        actor.send(&tr).unwrap();
+    }
+    write_actor_state(&run, 0, 1);
+    let _rng = crate::util::torch_seeded(4);
+    let mut learner = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    let untrained = nets::export_blob(learner.online_vars()).unwrap();
+    let mut client = LearnerClient::new(&t, &cfg).unwrap();
+    // Two publishing intervals: the last update publishes, then the run stops and checkpoints.
+    let updates = 2 * cfg.learner.publish_every;
+    let limits = learner::train::RunLimits { max_updates: Some(updates) };
+    let stop = Arc::new(AtomicBool::new(false));
+    let deadline = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_secs(60));
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    learner::train::run(&mut learner, &mut client, &dir, &stop, &limits).unwrap();
+    assert_eq!(learner.counters.updates, updates, "the run stopped before its update limit");
+    drop(deadline); // detached; it only sets a flag nobody reads any more
+    // What an actor sees: the newest weights the learner published.
+    let published = actor.newest_weights().unwrap().expect("weights were published");
+    assert_eq!(published.learner_step, updates);
+    server.stop().unwrap();
+    // The final checkpoint, restored into a fresh learner, holds exactly those weights.
+    let store = learner::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
+    let (c, skipped) = store.load_latest(&learner::train::fingerprint(&cfg)).unwrap();
+    assert!(skipped.is_empty(), "{skipped:?}");
+    assert_eq!(c.updates, updates);
+    let mut fresh = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    assert_ne!(nets::export_blob(fresh.online_vars()).unwrap(), published.blob, "the updates changed nothing");
+    assert_ne!(untrained, published.blob, "the updates changed nothing");
+    fresh.restore(&c).unwrap();
+    assert_eq!(fresh.counters.updates, updates);
+    assert!(
+        nets::export_blob(fresh.online_vars()).unwrap() == published.blob,
+        "the restored online network differs from the weights the learner last published (version {})",
+        published.version
+    );
 }

@@ -503,7 +503,6 @@ impl Env {
             &frame,
             pts,
             self.cloud.labels(),
-            n,
             select.as_deref(),
             self.settings.order,
             &mut obs.points,

@@ -702,10 +702,10 @@ pub fn summarise(
         (PolicyKind::Rl, PolicyKind::Random),
         (PolicyKind::Greedy, PolicyKind::Random),
     ] {
-        if let (Some(x), Some(y)) = (policies.get(a.name()), policies.get(b.name())) {
-            if let Some(c) = compare(x, y) {
-                paired.insert(format!("{}_vs_{}", a.name(), b.name()), c);
-            }
+        if let (Some(x), Some(y)) = (policies.get(a.name()), policies.get(b.name()))
+            && let Some(c) = compare(x, y)
+        {
+            paired.insert(format!("{}_vs_{}", a.name(), b.name()), c);
         }
     }
     let diagnostics = plan.policies.contains(&PolicyKind::Rl).then(|| {

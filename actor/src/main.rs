@@ -253,7 +253,12 @@ fn main() -> Result<()> {
         Cmd::Run { run_dir, id } => {
             let stop = common::run::stop_flag()?;
             let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
-            anyhow::ensure!((id as usize) < cfg.actors.count.max(id as usize + 1), "actor id {id} out of range");
+            anyhow::ensure!(
+                (id as usize) < cfg.actors.count,
+                "actor id {id} out of range: the run has actors.count = {} (ids 0 to {})",
+                cfg.actors.count,
+                cfg.actors.count.saturating_sub(1)
+            );
             let mut state = actor::rollout::load_state(&dir, id)?;
             state.starts += 1;
             let transport = replay::transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);

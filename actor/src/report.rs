@@ -307,12 +307,12 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
     Ok((out, summary))
 }
 
+/// Per panel of Fig. 5: its title, the points kept and how many of them lie on targets.
+type KeptCounts = Vec<(String, usize, usize)>;
+
 /// Fig. 5's panels for `env`'s current observation: FPS and CSS at each sampling stage, with how
 /// many of the kept points lie on targets.
-fn representatives(
-    net: &nets::Network,
-    env: &Env,
-) -> Result<(Vec<figures::Representatives>, Vec<(String, usize, usize)>), ReportError> {
+fn representatives(net: &nets::Network, env: &Env) -> Result<(Vec<figures::Representatives>, KeptCounts), ReportError> {
     let obs = env.observation();
     let n = net.points();
     let input = nets::Input::from_counts(tch::Tensor::from_slice(&obs.points).view([1, n, 3]), &[obs.len as i64])?;

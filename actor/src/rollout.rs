@@ -274,24 +274,24 @@ impl<T: Transport> RolloutActor<T> {
             let mut chosen = None;
             for a in ranking {
                 let action = Action::from_index(a).expect("index < 6");
-                if self.cfg.env.collision_free {
-                    if let Some(c) = self.env.collision_transition(action) {
-                        collisions += 1;
-                        let t = WireTransition {
-                            obs: &cur,
-                            next_obs: &cur,
-                            action: a as u32,
-                            n_step_return: c.reward,
-                            discount: 0.0,
-                            done: true,
-                            policy_version: self.version,
-                            priority: None,
-                        };
-                        if !self.send(&t, stop)? {
-                            return Ok(None);
-                        }
-                        continue;
+                if self.cfg.env.collision_free
+                    && let Some(c) = self.env.collision_transition(action)
+                {
+                    collisions += 1;
+                    let t = WireTransition {
+                        obs: &cur,
+                        next_obs: &cur,
+                        action: a as u32,
+                        n_step_return: c.reward,
+                        discount: 0.0,
+                        done: true,
+                        policy_version: self.version,
+                        priority: None,
+                    };
+                    if !self.send(&t, stop)? {
+                        return Ok(None);
                     }
+                    continue;
                 }
                 chosen = Some(action);
                 break;

@@ -301,7 +301,7 @@ impl AgentFrame {
 }
 
 /// Writes the cloud in the agent's frame into `out_points` (`n × 3`, row-major) and the labels into
-/// `out_labels` (`n`), zero-padding past the real points; returns the number of real points
+/// `out_labels` (`n` = its length), zero-padding past the real points; returns the number of real points
 /// (`min(len, n)`). When the cloud holds more than `n` points, `select` chooses which: `None` keeps
 /// the `n` nearest the agent, `Some(indices)` takes those indices. `order` decides the order of
 /// the real points (nearest-first sorts by distance from the frame's origin, ties by index).
@@ -309,15 +309,14 @@ pub fn fill_observation(
     frame: &AgentFrame,
     points: &[[f32; 3]],
     labels: &[u8],
-    n: usize,
     select: Option<&[u32]>,
     order: PointOrder,
     out_points: &mut [f32],
     out_labels: &mut [u8],
 ) -> usize {
     assert_eq!(points.len(), labels.len(), "one label per point");
-    assert_eq!(out_points.len(), n * 3, "out_points must hold n × 3 values");
-    assert_eq!(out_labels.len(), n, "out_labels must hold n labels");
+    let n = out_labels.len();
+    assert_eq!(out_points.len(), n * 3, "out_points must hold 3 values per label slot");
     let idx: Vec<u32> = if points.len() <= n {
         (0..points.len() as u32).collect()
     } else if let Some(idx) = select {
@@ -376,19 +375,19 @@ mod tests {
         let pts = [[3.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
         let labels = [0, 1, 0, 1];
         let (mut out, mut lab) = (vec![9.0; 5 * 3], vec![9u8; 5]);
-        let k = fill_observation(&frame, &pts, &labels, 5, None, PointOrder::NearestFirst, &mut out, &mut lab);
+        let k = fill_observation(&frame, &pts, &labels, None, PointOrder::NearestFirst, &mut out, &mut lab);
         assert_eq!(k, 4);
         // Distances 3, 1, 2, 1: the two at 1 by insertion, then 2, then 3; padding zeroed.
         assert_eq!(&out[..12], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, -2.0, 0.0, 0.0, 3.0, 0.0, 0.0]);
         assert_eq!(lab, vec![1, 1, 0, 0, 0]);
         assert_eq!(&out[12..], &[0.0; 3]);
-        let k = fill_observation(&frame, &pts, &labels, 5, None, PointOrder::Insertion, &mut out, &mut lab);
+        let k = fill_observation(&frame, &pts, &labels, None, PointOrder::Insertion, &mut out, &mut lab);
         assert_eq!(k, 4);
         assert_eq!(&out[..3], &[3.0, 0.0, 0.0]);
         assert_eq!(lab, vec![0, 1, 0, 1, 0]);
         // Over the cap: the nearest 2, still nearest first.
         let (mut out2, mut lab2) = (vec![0.0; 6], vec![0u8; 2]);
-        fill_observation(&frame, &pts, &labels, 2, None, PointOrder::NearestFirst, &mut out2, &mut lab2);
+        fill_observation(&frame, &pts, &labels, None, PointOrder::NearestFirst, &mut out2, &mut lab2);
         assert_eq!(out2, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
     }
 

@@ -301,6 +301,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::approx_constant)] // 3.14 is a measurement of the example, not π
     fn wilcoxon_exact_against_hollander_wolfe() {
         // Hollander & Wolfe's depression example (scipy's docs): T = 5, exact p = 0.0390625.
         let x = [1.83, 0.50, 1.62, 2.48, 1.68, 1.88, 1.55, 3.06, 1.30];

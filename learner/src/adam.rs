@@ -88,13 +88,13 @@ impl Adam {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let bc1 = 1.0 - b1.powi(self.step as i32);
         let bc2 = 1.0 - b2.powi(self.step as i32);
-        for i in 0..self.params.len() {
-            let g = &grads[i] * scale;
-            let _ = self.m[i].g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
-            let _ = self.v[i].g_mul_scalar_(b2).g_add_(&(g.square() * (1.0 - b2)));
-            let denom = (&self.v[i] / bc2).sqrt() + self.cfg.eps;
-            let update = (&self.m[i] / bc1) / denom * self.cfg.lr;
-            let _ = self.params[i].g_sub_(&update);
+        for (((p, m), v), g) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v).zip(&grads) {
+            let g = g * scale;
+            let _ = m.g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
+            let _ = v.g_mul_scalar_(b2).g_add_(&(g.square() * (1.0 - b2)));
+            let denom = (&*v / bc2).sqrt() + self.cfg.eps;
+            let update = (&*m / bc1) / denom * self.cfg.lr;
+            let _ = p.g_sub_(&update);
         }
         norm
     }
@@ -134,33 +134,79 @@ mod tests {
     use tch::{Device, nn, nn::Module};
 
     #[test]
-    fn matches_torch_adam_on_a_quadratic_and_clips() {
-        // One parameter vector, loss = Σ (x - 3)²; compare with the closed-form first Adam step.
+    fn first_step_moves_by_lr_and_reports_the_unclipped_norm() {
+        // One parameter vector, loss = Σ (x - 3)²: grad = -6 per element, norm 12.
         let vs = VarStore::new(Device::Cpu);
         let x = vs.root().zeros("x", &[4]);
-        let mut opt = Adam::new(&vs, AdamConfig { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: None });
+        let mut opt = Adam::new(&vs, AdamConfig { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: Some(1.0) });
         let loss = (&x - 3.0).square().sum(Kind::Float);
         opt.zero_grad();
         loss.backward();
         let norm = opt.step();
-        assert!((norm - 12.0).abs() < 1e-4, "grad = -6 per element, norm 12, got {norm}");
-        // First Adam step moves each coordinate by lr·sign(g).
+        assert!((norm - 12.0).abs() < 1e-4, "the reported norm is the unclipped one, got {norm}");
+        // Adam's first step moves each coordinate by lr·sign(g), clipped or not (scale-invariant).
         let v: Vec<f32> = Vec::try_from(&x).unwrap();
         assert!(v.iter().all(|e| (e - 0.1).abs() < 1e-5), "{v:?}");
+        assert_eq!(opt.steps(), 1);
+    }
 
-        // With clipping the gradient is rescaled, but the first step still moves by lr (Adam is
-        // scale-invariant); the reported norm is the unclipped one.
-        let vs = VarStore::new(Device::Cpu);
-        let net = nn::linear(vs.root() / "l", 3, 1, Default::default());
-        let mut opt =
-            Adam::new(&vs, AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: Some(0.5) });
-        let xs = Tensor::ones([8, 3], (Kind::Float, Device::Cpu)) * 100.0;
-        for _ in 0..3 {
-            opt.zero_grad();
-            net.forward(&xs).square().mean(Kind::Float).backward();
-            assert!(opt.step() > 0.5);
+    /// Trains the same two-layer net from the same initial weights with this Adam and with
+    /// libtorch's (`tch::nn::Adam`, gradients clipped with `clip_grad_norm` as torch's
+    /// `clip_grad_norm_`), on the same batches; returns both nets' final weights.
+    fn train_both(clip: Option<f64>, steps: usize) -> (Vec<f32>, Vec<f32>) {
+        use tch::nn::OptimizerConfig;
+        let (lr, eps) = (3e-2, 1e-4);
+        tch::manual_seed(11);
+        let ours_vs = VarStore::new(Device::Cpu);
+        let build =
+            |vs: &VarStore| {
+                nn::seq()
+                    .add(nn::linear(vs.root() / "a", 3, 8, Default::default()))
+                    .add_fn(|x| x.tanh())
+                    .add(nn::linear(vs.root() / "b", 8, 2, Default::default()))
+            };
+        let ours_net = build(&ours_vs);
+        let mut torch_vs = VarStore::new(Device::Cpu);
+        let torch_net = build(&torch_vs);
+        torch_vs.copy(&ours_vs).unwrap();
+        let mut ours = Adam::new(&ours_vs, AdamConfig { lr, beta1: 0.9, beta2: 0.999, eps, clip_norm: clip });
+        let mut torch =
+            nn::Adam { beta1: 0.9, beta2: 0.999, wd: 0.0, eps, amsgrad: false }.build(&torch_vs, lr).unwrap();
+        for k in 0..steps {
+            // Batches of growing scale, so that the clipped run clips on some steps and not others.
+            let xs = (Tensor::arange(24, (Kind::Float, Device::Cpu)).view([8, 3]) / 10.0 - 1.0) * (1.0 + k as f64);
+            let target = xs.sum_dim_intlist(1, true, Kind::Float).sin().repeat([1, 2]);
+            ours.zero_grad();
+            (ours_net.forward(&xs) - &target).square().mean(Kind::Float).backward();
+            ours.step();
+            torch.zero_grad();
+            (torch_net.forward(&xs) - &target).square().mean(Kind::Float).backward();
+            if let Some(c) = clip {
+                torch.clip_grad_norm(c);
+            }
+            torch.step();
         }
-        assert_eq!(opt.steps(), 3);
+        let flat = |vs: &VarStore| {
+            let mut v = vs.variables().into_iter().collect::<Vec<_>>();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v.iter().flat_map(|(_, t)| Vec::<f32>::try_from(t.view([-1])).unwrap()).collect::<Vec<f32>>()
+        };
+        (flat(&ours_vs), flat(&torch_vs))
+    }
+
+    #[test]
+    fn matches_torch_adam_with_and_without_clipping() {
+        for clip in [None, Some(0.5)] {
+            let (ours, torch) = train_both(clip, 25);
+            assert_eq!(ours.len(), torch.len());
+            let max_diff = ours.iter().zip(&torch).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(max_diff < 1e-5, "clip {clip:?}: weights differ from tch::nn::Adam's by up to {max_diff}");
+        }
+        // The comparison can fail: with and without clipping the weights end up far apart.
+        let (clipped, _) = train_both(Some(0.5), 25);
+        let (free, _) = train_both(None, 25);
+        let apart = clipped.iter().zip(&free).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(apart > 1e-3, "clipping made no difference ({apart})");
     }
 
     #[test]

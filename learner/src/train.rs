@@ -9,7 +9,6 @@
 //! updates, write metrics, checkpoint every `learner.checkpoint_minutes` and at shutdown.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -246,7 +245,7 @@ impl Learner {
         let grad_norm = self.opt.step();
         let mean_q = tch::no_grad(|| out.q.gather(1, &actions.unsqueeze(1), false).mean(Kind::Float).double_value(&[]));
         self.counters.updates += 1;
-        if self.counters.updates % self.cfg.rainbow.target_update_every == 0 {
+        if self.counters.updates.is_multiple_of(self.cfg.rainbow.target_update_every) {
             self.target_vs.copy(&self.online_vs)?;
         }
         Ok(UpdateStats { loss: loss.double_value(&[]), mean_q, grad_norm, priorities: rainbow::priorities(&per_item) })
@@ -472,7 +471,7 @@ pub fn run<T: Transport>(
             Err(LearnerSampleError::RateLimited) => {
                 outage.over();
                 // Not enough data yet or the ratio holds us back: keep the weights and ε fresh.
-                if learner.counters.updates % cfg.learner.publish_every == 0 {
+                if learner.counters.updates.is_multiple_of(cfg.learner.publish_every) {
                     publish(learner, client)?;
                 }
                 continue;
@@ -517,10 +516,10 @@ pub fn run<T: Transport>(
         g_sum += s.grad_norm;
         n += 1;
         let u = learner.counters.updates;
-        if u % cfg.learner.publish_every == 0 {
+        if u.is_multiple_of(cfg.learner.publish_every) {
             publish(learner, client)?;
         }
-        if u % cfg.learner.log_every == 0 && n > 0 {
+        if u.is_multiple_of(cfg.learner.log_every) && n > 0 {
             let dt = interval.0.elapsed().as_secs_f64().max(1e-9);
             let ups = (u - interval.1) as f64 / dt;
             let sps = learner.counters.env_steps.saturating_sub(interval.2) as f64 / dt;
@@ -681,11 +680,4 @@ impl Outage {
         self.backoff = Duration::ZERO;
         self.warned = None;
     }
-}
-
-/// Convenience for tests and tools: the saved online weights of the newest checkpoint in `run_dir`.
-pub fn latest_online_weights(run_dir: &Path, cfg: &Config) -> Result<Vec<(String, Tensor)>, TrainError> {
-    let store = CheckpointStore::new(run_dir, cfg.learner.keep_checkpoints);
-    let (c, _) = store.load_latest(&fingerprint(cfg))?;
-    Ok(c.group("online").map(|g| g.iter().map(|(k, t)| (k.clone(), t.shallow_clone())).collect()).unwrap_or_default())
 }

@@ -249,9 +249,8 @@ mod tests {
         // The numbers themselves (first row): e^0, e^1, e^2 over their sum, then column sums.
         assert!((got[0][0] - 0.078_913_196).abs() < 1e-6 && (got[0][2] - 0.541_813_580).abs() < 1e-6, "{got:?}");
         // Every column sums to one (over i); rows need not.
-        for j in 0..3 {
-            assert!(((0..3).map(|i| got[i][j]).sum::<f64>() - 1.0).abs() < 1e-6);
-        }
+        let column_sums: Vec<f64> = (0..3).map(|j| got.iter().map(|row| row[j]).sum()).collect();
+        assert!(column_sums.iter().all(|s| (s - 1.0).abs() < 1e-6), "{column_sums:?}");
     }
 
     #[test]

@@ -326,10 +326,10 @@ fn respond(end: &mut dyn ServerEnd, id: u64, status: BatchStatus, batch: &wire::
 /// Inserts one received message; one from an unknown (newer) policy version is judged again after
 /// a look at the newest weights, which may have been published after this round's look.
 fn insert_message<E: ServerEnd>(core: &mut Core, end: &mut E, m: &[u8]) -> Result<(), ServerError> {
-    if core.table.unknown_version(m).is_some() {
-        if let Some(v) = end.newest_weights_version()? {
-            core.table.set_known_version(v);
-        }
+    if core.table.unknown_version(m).is_some()
+        && let Some(v) = end.newest_weights_version()?
+    {
+        core.table.set_known_version(v);
     }
     let _ = core.insert(m);
     Ok(())

@@ -321,10 +321,10 @@ impl Config {
                         // A consistency rule names the other field in its message: if that one was
                         // overridden and this one was not, the override is the origin.
                         let mut origin = origin_of(&field);
-                        if origin == Origin::Preset(preset) {
-                            if let Some((_, o)) = origins.iter().rev().find(|(k, _)| message.contains(k.as_str())) {
-                                origin = o.clone();
-                            }
+                        if origin == Origin::Preset(preset)
+                            && let Some((_, o)) = origins.iter().rev().find(|(k, _)| message.contains(k.as_str()))
+                        {
+                            origin = o.clone();
                         }
                         Problem { origin, field, message }
                     })

@@ -124,6 +124,19 @@ pub enum LaunchError {
         /// Its log file.
         log: PathBuf,
     },
+    /// `--resume` asked for more actors than the run was created with.
+    #[error(
+        "--actors {asked}: the run in {run} was created with actors.count = {count} (actor ids run below it; \
+         Ape-X ε is spread over that many actors); resume it with --actors {count} or fewer"
+    )]
+    TooManyActors {
+        /// Actors asked for.
+        asked: usize,
+        /// The run's `actors.count`.
+        count: usize,
+        /// The run directory.
+        run: PathBuf,
+    },
 }
 
 /// A supervised child.
@@ -162,6 +175,13 @@ impl Supervisor {
                 // Locked before anything else is read or written: a run in use is not touched.
                 let run_lock = lock::RunLock::acquire(root, Duration::from_secs(60))?;
                 let (dir, cfg) = RunDir::open(root)?;
+                if opts.actors > cfg.actors.count {
+                    return Err(LaunchError::TooManyActors {
+                        asked: opts.actors,
+                        count: cfg.actors.count,
+                        run: root.clone(),
+                    });
+                }
                 (dir, cfg, true, run_lock)
             }
             None => {
@@ -283,18 +303,18 @@ impl Supervisor {
                 tracing::info!("stop requested");
                 break;
             }
-            if let Some(d) = self.opts.duration {
-                if self.started.elapsed() >= d {
-                    tracing::info!("duration of {d:?} reached");
-                    break;
-                }
+            if let Some(d) = self.opts.duration
+                && self.started.elapsed() >= d
+            {
+                tracing::info!("duration of {d:?} reached");
+                break;
             }
             let p = progress.tick();
-            if let Some(max) = self.opts.max_episodes {
-                if p.episodes >= max {
-                    tracing::info!("{max} episodes reached");
-                    break;
-                }
+            if let Some(max) = self.opts.max_episodes
+                && p.episodes >= max
+            {
+                tracing::info!("{max} episodes reached");
+                break;
             }
             // The learner ending by itself with success means training is complete; any other
             // exit of any process is a crash: it is restarted (within its budget).

@@ -201,7 +201,7 @@ mod tests {
         let rows = t.rows();
         assert_eq!(rows.len(), 1);
         assert_eq!(get(&rows[0], "return"), Some(1.5));
-        write!(f, ".5\n").unwrap();
+        writeln!(f, ".5").unwrap();
         let rows = t.rows();
         assert_eq!(rows.len(), 1);
         assert_eq!(get(&rows[0], "return"), Some(2.5));
