@@ -65,20 +65,17 @@ pub fn save(fig: &impl Figure, stem: &Path) -> Result<Vec<PathBuf>, FigureError>
     let mut out = Vec::new();
     for ext in ["png", "svg"] {
         let path = stem.with_extension(ext);
-        let tmp = path.with_file_name(format!(
-            ".tmp-{}-{}",
-            std::process::id(),
-            path.file_name().unwrap_or_default().to_string_lossy()
-        ));
-        let drawn = if ext == "png" {
-            let root = BitMapBackend::new(&tmp, fig.size()).into_drawing_area();
-            fig.draw(&root).and_then(|_| root.present().map_err(|e| e.to_string()))
-        } else {
-            let root = SVGBackend::new(&tmp, fig.size()).into_drawing_area();
-            fig.draw(&root).and_then(|_| root.present().map_err(|e| e.to_string()))
+        let draw = |tmp: &Path| {
+            let drawn = if ext == "png" {
+                let root = BitMapBackend::new(tmp, fig.size()).into_drawing_area();
+                fig.draw(&root).and_then(|_| root.present().map_err(|e| e.to_string()))
+            } else {
+                let root = SVGBackend::new(tmp, fig.size()).into_drawing_area();
+                fig.draw(&root).and_then(|_| root.present().map_err(|e| e.to_string()))
+            };
+            drawn.map_err(|message| FigureError::Draw { path: path.clone(), message })
         };
-        drawn.map_err(|message| FigureError::Draw { path: path.clone(), message })?;
-        std::fs::rename(&tmp, &path).map_err(|source| FigureError::Io { path: path.clone(), source })?;
+        common::run::write_atomic_with(&path, draw, |source| FigureError::Io { path: path.clone(), source })?;
         out.push(path);
     }
     Ok(out)

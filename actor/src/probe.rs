@@ -23,7 +23,20 @@ use learner::train::Learner;
 
 use crate::env::{Action, Env, Observation};
 use crate::policy::GreedyPolicy;
-use crate::rollout::RolloutError;
+
+/// Why the probe failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ProbeError {
+    /// The environment could not be built.
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+    /// The network failed.
+    #[error(transparent)]
+    Net(#[from] nets::NetError),
+    /// The learner failed (building it, an update, or its Q-values).
+    #[error(transparent)]
+    Learner(#[from] learner::train::TrainError),
+}
 
 /// One state with what every action earns (None: blocked).
 struct Sample {
@@ -71,7 +84,7 @@ pub struct ProbeReport {
     pub points: Vec<ProbePoint>,
 }
 
-fn collect(cfg: &Config, states: usize, seed: u64) -> Result<Vec<Sample>, RolloutError> {
+fn collect(cfg: &Config, states: usize, seed: u64) -> Result<Vec<Sample>, ProbeError> {
     let mut env = Env::from_config(cfg)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out = Vec::with_capacity(states);
@@ -118,7 +131,7 @@ fn batch(cfg: &Config, items: &[(&Sample, usize)], bonus: f32) -> Batch {
 }
 
 /// Q-values of `samples` with the learner's online network.
-fn q_values(cfg: &Config, learner: &Learner, samples: &[Sample]) -> Result<Vec<Vec<f32>>, RolloutError> {
+fn q_values(cfg: &Config, learner: &Learner, samples: &[Sample]) -> Result<Vec<Vec<f32>>, ProbeError> {
     let n = cfg.cloud.max_points as i64;
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(64) {
@@ -128,7 +141,7 @@ fn q_values(cfg: &Config, learner: &Learner, samples: &[Sample]) -> Result<Vec<V
         }
         let counts: Vec<i64> = chunk.iter().map(|s| s.obs.len as i64).collect();
         let input = nets::Input::from_counts(Tensor::from_slice(&pts).view([chunk.len() as i64, n, 3]), &counts)?;
-        let q = learner.q_values(&input).map_err(|e| RolloutError::Io(e.to_string()))?;
+        let q = learner.q_values(&input)?;
         let q: Vec<f32> = Vec::try_from(q.view([-1])).map_err(nets::NetError::Torch)?;
         out.extend(q.chunks(Action::COUNT).map(|c| c.to_vec()));
     }
@@ -147,7 +160,7 @@ pub fn probe(
     seed: u64,
     bonus: f32,
     mut progress: impl FnMut(&ProbePoint),
-) -> Result<ProbeReport, RolloutError> {
+) -> Result<ProbeReport, ProbeError> {
     let train = collect(cfg, states, seed)?;
     let test = collect(cfg, (states / 4).max(1), seed ^ 0x7e57)?;
     let pairs: Vec<(usize, usize)> = (0..train.len()).flat_map(|s| (0..Action::COUNT).map(move |a| (s, a))).collect();
@@ -182,14 +195,14 @@ pub fn probe(
             }
         }
     }
-    let mut learner = Learner::new(cfg, Device::Cpu).map_err(|e| RolloutError::Io(e.to_string()))?;
+    let mut learner = Learner::new(cfg, Device::Cpu)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xb0b);
     let mut points = Vec::new();
     let (mut loss, mut k) = (0.0, 0u64);
     for u in 1..=updates {
         let items: Vec<(&Sample, usize)> =
             pairs.choose_multiple(&mut rng, cfg.rainbow.batch_size).map(|&(s, a)| (&train[s], a)).collect();
-        let st = learner.update(&batch(cfg, &items, bonus)).map_err(|e| RolloutError::Io(e.to_string()))?;
+        let st = learner.update(&batch(cfg, &items, bonus))?;
         loss += st.loss;
         k += 1;
         if u % every == 0 || u == updates {

@@ -34,6 +34,7 @@ use tch::{Device, nn::VarStore};
 
 use common::config::{Config, EpsilonMode};
 use common::metrics::CsvLog;
+use common::retry::Backoff;
 use common::run::{RunDir, write_atomic};
 use common::wire::Cloud;
 use replay::client::{ActorClient, SendError, Transition as WireTransition};
@@ -65,12 +66,31 @@ pub enum RolloutError {
     /// The network could not be built or run, or new weights did not fit it.
     #[error(transparent)]
     Net(#[from] nets::NetError),
-    /// The replay transport failed.
-    #[error("replay transport: {0}")]
-    Transport(String),
-    /// Run-directory I/O.
-    #[error("{0}")]
-    Io(String),
+    /// The replay client could not be set up.
+    #[error("connecting to the replay server")]
+    Connect(#[source] TransportError),
+    /// A transition could not be sent.
+    #[error("sending a transition to the replay server")]
+    Send(#[from] SendError),
+    /// Sending kept failing with a transport error for 5 minutes.
+    #[error("sending transitions to the replay server has failed for 5 minutes")]
+    SendFailing(#[source] SendError),
+    /// Run-directory I/O on `path`.
+    #[error("{path}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The actor's progress file does not parse.
+    #[error("actor progress file {path}")]
+    State {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The error.
+        source: serde_json::Error,
+    },
 }
 
 /// An actor's progress, persisted in the run directory.
@@ -148,7 +168,7 @@ impl<T: Transport> RolloutActor<T> {
     pub fn new(cfg: &Config, id: u32, transport: &T, state: ActorState) -> Result<Self, RolloutError> {
         tch::set_num_threads(cfg.actors.torch_threads as i32);
         let env = Env::from_config(cfg)?;
-        let client = ActorClient::new(transport, cfg, id).map_err(|e| RolloutError::Transport(e.to_string()))?;
+        let client = ActorClient::new(transport, cfg, id).map_err(RolloutError::Connect)?;
         let vs = VarStore::new(Device::Cpu);
         let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, episode_seed(cfg.run.seed, id, u64::MAX))?;
         Ok(RolloutActor {
@@ -195,7 +215,7 @@ impl<T: Transport> RolloutActor<T> {
     /// crashed and is being restarted: the transport connects to the next one by itself), until
     /// `stop`. Other transport errors are retried with a backoff for up to 5 minutes.
     fn send(&mut self, t: &WireTransition<'_>, stop: &AtomicBool) -> Result<bool, RolloutError> {
-        let mut failing: Option<(std::time::Instant, std::time::Duration)> = None;
+        let mut backoff = Backoff::new(std::time::Duration::from_millis(50), std::time::Duration::from_secs(2));
         let mut timeouts = 0u32;
         loop {
             match self.client.send(t) {
@@ -219,21 +239,19 @@ impl<T: Transport> RolloutActor<T> {
                 }
                 Err(SendError::Transport(TransportError::Timeout(_))) => return Ok(false),
                 Err(SendError::Transport(e @ TransportError::Ipc { .. })) if !stop.load(Ordering::Relaxed) => {
-                    let (since, backoff) =
-                        failing.get_or_insert((std::time::Instant::now(), std::time::Duration::from_millis(50)));
-                    if since.elapsed() > std::time::Duration::from_secs(300) {
-                        return Err(RolloutError::Transport(format!("failing for 5 minutes: {e}")));
+                    if backoff.failing_since().is_some_and(|s| s.elapsed() > std::time::Duration::from_secs(300)) {
+                        return Err(RolloutError::SendFailing(SendError::Transport(e)));
                     }
-                    tracing::warn!("actor {}: {e}: retrying in {backoff:?}", self.id);
-                    std::thread::sleep(*backoff);
-                    *backoff = (*backoff * 2).min(std::time::Duration::from_secs(2));
+                    let wait = backoff.next_wait();
+                    tracing::warn!("actor {}: {e}: retrying in {wait:?}", self.id);
+                    std::thread::sleep(wait);
                 }
                 // A stop was requested while sending: the transport may already be going down.
                 Err(e) if stop.load(Ordering::Relaxed) => {
                     tracing::debug!("actor {}: send during shutdown: {e}", self.id);
                     return Ok(false);
                 }
-                Err(e) => return Err(RolloutError::Transport(e.to_string())),
+                Err(e) => return Err(e.into()),
             }
         }
     }
@@ -371,14 +389,18 @@ impl<T: Transport> RolloutActor<T> {
     /// it; one killed before its row replays that episode (same seed). So every episode number
     /// appears exactly once, in order.
     pub fn run(&mut self, dir: &RunDir, stop: &Arc<AtomicBool>) -> Result<(), RolloutError> {
-        let io = |e: std::io::Error| RolloutError::Io(e.to_string());
         let csv_path = dir.metrics().join("episodes.csv");
-        let lock = EpisodeLock::open(dir).map_err(io)?;
+        let lock_path = dir.metrics().join("episodes.lock");
         let state_path = state_path(dir, self.id);
+        let io = |path: &std::path::Path| {
+            let path = path.to_path_buf();
+            move |source| RolloutError::Io { path, source }
+        };
+        let lock = EpisodeLock::open(dir).map_err(io(&lock_path))?;
         {
-            let _held = lock.hold().map_err(io)?;
-            repair_torn_row(&csv_path).map_err(io)?;
-            if let Some(last) = last_actor_episode(&csv_path, self.id).map_err(io)?
+            let _held = lock.hold().map_err(io(&lock_path))?;
+            repair_torn_row(&csv_path).map_err(io(&csv_path))?;
+            if let Some(last) = last_actor_episode(&csv_path, self.id).map_err(io(&csv_path))?
                 && last >= self.state.episodes
             {
                 tracing::warn!(
@@ -387,16 +409,16 @@ impl<T: Transport> RolloutActor<T> {
                 );
                 self.state.episodes = last + 1;
                 write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes())
-                    .map_err(io)?;
+                    .map_err(io(&state_path))?;
             }
         }
-        let mut csv = CsvLog::open(&csv_path, EPISODE_COLUMNS).map_err(io)?;
+        let mut csv = CsvLog::open(&csv_path, EPISODE_COLUMNS).map_err(io(&csv_path))?;
         while !stop.load(Ordering::Relaxed) {
             let Some(s) = self.episode(stop)? else { break };
             let stats = self.env.stats();
-            let held = lock.hold().map_err(io)?;
+            let held = lock.hold().map_err(io(&lock_path))?;
             // The run-wide episode number: one more than the last row's.
-            let episode = last_episode_number(&csv_path).map_err(io)?.map_or(0, |e| e + 1);
+            let episode = last_episode_number(&csv_path).map_err(io(&csv_path))?.map_or(0, |e| e + 1);
             csv.row(&[
                 episode.to_string(),
                 self.id.to_string(),
@@ -410,9 +432,9 @@ impl<T: Transport> RolloutActor<T> {
                 format!("{:.4}", self.env.coverage()),
                 stats.overflow_steps.to_string(),
             ])
-            .map_err(io)?;
+            .map_err(io(&csv_path))?;
             write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes())
-                .map_err(io)?;
+                .map_err(io(&state_path))?;
             drop(held);
         }
         // Let the server acknowledge what was sent before the process goes away.
@@ -510,9 +532,9 @@ pub fn state_path(dir: &RunDir, id: u32) -> std::path::PathBuf {
 pub fn load_state(dir: &RunDir, id: u32) -> Result<ActorState, RolloutError> {
     let p = state_path(dir, id);
     match std::fs::read_to_string(&p) {
-        Ok(s) => serde_json::from_str(&s).map_err(|e| RolloutError::Io(format!("{}: {e}", p.display()))),
+        Ok(s) => serde_json::from_str(&s).map_err(|source| RolloutError::State { path: p, source }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(ActorState::default()),
-        Err(e) => Err(RolloutError::Io(format!("{}: {e}", p.display()))),
+        Err(source) => Err(RolloutError::Io { path: p, source }),
     }
 }
 

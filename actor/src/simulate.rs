@@ -1,7 +1,6 @@
 //! Running episodes with a baseline policy, their summary, and the PLY / PNG outputs.
 
 use std::fmt::Write as _;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -189,18 +188,7 @@ pub fn run(
 
 /// Writes `bytes` to `path` atomically (a temporary file in the same folder, then a rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OutputError> {
-    let io = |source| OutputError::Io { path: path.to_path_buf(), source };
-    let tmp = tmp_path(path);
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(bytes).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
-}
-
-fn tmp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    // Keep the extension last: plotters picks the image format from it.
-    path.with_file_name(format!(".tmp-{}-{name}", std::process::id()))
+    common::run::write_atomic(path, bytes).map_err(|source| OutputError::Io { path: path.to_path_buf(), source })
 }
 
 /// The final cloud as ASCII PLY (world frame), targets red and background grey.
@@ -242,9 +230,12 @@ fn height_colour(z: f32, top: f32) -> RGBColor {
 pub fn save_png(env: &Env, dir: &Path, episode: u64) -> Result<PathBuf, OutputError> {
     std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
     let path = dir.join(format!("episode-{episode:04}.png"));
-    let tmp = tmp_path(&path);
-    draw_png(env, &tmp).map_err(|message| OutputError::Draw { path: path.clone(), message })?;
-    std::fs::rename(&tmp, &path).map_err(|source| OutputError::Io { path: path.clone(), source })?;
+    // The temporary file keeps the extension last: plotters picks the image format from it.
+    common::run::write_atomic_with(
+        &path,
+        |tmp| draw_png(env, tmp).map_err(|message| OutputError::Draw { path: path.clone(), message }),
+        |source| OutputError::Io { path: path.clone(), source },
+    )?;
     Ok(path)
 }
 

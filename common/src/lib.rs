@@ -5,7 +5,8 @@
 //! - [`cloud`]: point-cloud operations on plain arrays (voxel filter, agent frame, padding);
 //! - [`wire`]: the types processes exchange (transitions, batches, priorities, weights);
 //! - [`metrics`]: CSV and TensorBoard event files of a run directory;
-//! - [`run`]: the run directory layout, ready markers, atomic writes;
+//! - [`run`]: the run directory layout, ready markers, atomic writes, the stop flag;
+//! - [`retry`]: the exponential backoff of clients waiting for a restarted replay server;
 //! - [`stats`]: confidence intervals, the paired t-test and the Wilcoxon signed-rank test;
 //! - [`logging`]: tracing set-up shared by every binary (human-readable or JSON).
 //!
@@ -21,6 +22,7 @@ pub mod cloud;
 pub mod config;
 pub mod logging;
 pub mod metrics;
+pub mod retry;
 pub mod run;
 pub mod stats;
 pub mod wire;

@@ -190,22 +190,44 @@ pub fn numbered_dirs(dir: &Path, prefix: &str) -> Vec<PathBuf> {
     v.into_iter().map(|(_, p)| p).collect()
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so readers
-/// see the old or the new contents, never a mix.
+/// Writes `bytes` to `path` through a temporary file in the same directory, flushed to disk, and a
+/// rename, so readers see the old or the new contents, never a mix, and a crash leaves the old one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     fs::create_dir_all(dir)?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        std::process::id()
-    ));
-    {
-        let mut f = fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
+    write_atomic_with(
+        path,
+        |tmp| {
+            let mut f = fs::File::create(tmp)?;
+            f.write_all(bytes)?;
+            f.sync_all()
+        },
+        |e| e,
+    )
+}
+
+/// The temporary file [`write_atomic_with`] writes `path` under: `.tmp-<pid>-<name>` in the same
+/// directory (the extension stays last, for writers that choose the format by it).
+pub fn temp_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!(".tmp-{}-{name}", std::process::id()))
+}
+
+/// The one atomic write of the workspace: `write` fills the temporary file [`temp_path`]`(path)`
+/// (it decides whether to flush it to disk), which is then renamed over `path`. When `write` or
+/// the rename fails the temporary file is removed and `path` is untouched; the rename's error goes
+/// through `io`.
+pub fn write_atomic_with<E>(
+    path: &Path,
+    write: impl FnOnce(&Path) -> Result<(), E>,
+    io: impl FnOnce(io::Error) -> E,
+) -> Result<(), E> {
+    let tmp = temp_path(path);
+    let done = write(&tmp).and_then(|()| fs::rename(&tmp, path).map_err(io));
+    if done.is_err() {
+        let _ = fs::remove_file(&tmp);
     }
-    fs::rename(&tmp, path)
+    done
 }
 
 #[cfg(test)]

@@ -9,6 +9,7 @@
 //! updates, write metrics, checkpoint every `learner.checkpoint_minutes` and at shutdown.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -18,6 +19,7 @@ use tch::{Device, Kind, Tensor, nn::VarStore};
 
 use common::config::{self, Config, EpsilonMode};
 use common::metrics::{CsvLog, EventWriter};
+use common::retry::Backoff;
 use common::run::RunDir;
 use common::wire::{Batch, Weights};
 use nets::{Input, Network};
@@ -55,9 +57,9 @@ pub enum TrainError {
     /// libtorch failed.
     #[error(transparent)]
     Torch(#[from] tch::TchError),
-    /// The replay transport failed.
-    #[error("replay transport: {0}")]
-    Transport(String),
+    /// Sampling from the replay server failed in a way a retry does not mend.
+    #[error("sampling a batch from the replay server")]
+    Sample(#[source] LearnerSampleError),
     /// The batch does not fit the network.
     #[error("bad batch: {0}")]
     Batch(String),
@@ -70,9 +72,17 @@ pub enum TrainError {
     /// A checkpoint does not fit the networks.
     #[error("checkpoint {0}")]
     Restore(String),
-    /// Run-directory or metrics I/O.
-    #[error("{0}")]
-    Io(String),
+    /// A checkpoint's training state (counters) does not parse.
+    #[error("checkpoint state")]
+    RestoreState(#[source] serde_json::Error),
+    /// Run-directory or metrics I/O on `path`.
+    #[error("{path}")]
+    Io {
+        /// The file or directory.
+        path: std::path::PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
     /// CUDA was asked for and is not usable.
     #[error("learner.device = \"cuda\" but CUDA is not available (learner info tells more)")]
     NoCuda,
@@ -336,8 +346,7 @@ impl Learner {
         let opt = ckpt.group("optimizer").ok_or_else(|| TrainError::Restore("lacks the optimizer group".into()))?;
         let opt: Vec<(String, Tensor)> = opt.iter().map(|(k, t)| (k.clone(), t.to_device(self.device))).collect();
         self.opt.load_state(&opt).map_err(TrainError::Restore)?;
-        self.counters =
-            serde_json::from_value(ckpt.state.clone()).map_err(|e| TrainError::Restore(format!("state: {e}")))?;
+        self.counters = serde_json::from_value(ckpt.state.clone()).map_err(TrainError::RestoreState)?;
         // Dropout continues from a stream determined by the run's seed and the update count.
         tch::manual_seed((self.counters.seed ^ self.counters.updates.wrapping_mul(0x9e37_79b9)) as i64);
         Ok(())
@@ -361,8 +370,11 @@ pub fn run<T: Transport>(
     limits: &RunLimits,
 ) -> Result<(), TrainError> {
     let cfg = learner.cfg.clone();
-    let io = |e: std::io::Error| TrainError::Io(e.to_string());
     let csv_path = dir.metrics().join("learner.csv");
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| TrainError::Io { path, source }
+    };
     // Rows written after the checkpoint this session starts from describe updates that are redone
     // now: they are dropped so that the `update` column stays increasing.
     match common::metrics::drop_rows_after(&csv_path, learner.counters.updates) {
@@ -372,25 +384,26 @@ pub fn run<T: Transport>(
             csv_path.display(),
             learner.counters.updates
         ),
-        Err(e) => return Err(TrainError::Io(format!("{}: {e}", csv_path.display()))),
+        Err(e) => return Err(io(&csv_path)(e)),
     }
-    let mut csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).map_err(io)?;
-    let mut events = EventWriter::create(&dir.metrics(), "learner").map_err(io)?;
+    let mut csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).map_err(io(&csv_path))?;
+    let metrics_dir = dir.metrics();
+    let mut events = EventWriter::create(&metrics_dir, "learner").map_err(io(&metrics_dir))?;
     // TensorBoard then purges the steps after this one that an earlier session wrote.
-    events.session_start(learner.counters.updates as i64).map_err(io)?;
+    events.session_start(learner.counters.updates as i64).map_err(io(&metrics_dir))?;
     let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
     let publish = |learner: &mut Learner, client: &mut LearnerClient<T>| -> Result<(), TrainError> {
         learner.observe_actors(dir);
         let w = learner.weights()?;
         // Recorded before the weights go out, so that a restarted learner continues past them.
-        record_published_version(dir, w.version).map_err(io)?;
+        record_published_version(dir, w.version).map_err(io(&published_path(dir)))?;
         if let Err(e) = client.publish_weights(&w) {
             tracing::warn!("publishing weights version {}: {e}", w.version);
         }
         Ok(())
     };
     publish(learner, client)?;
-    dir.mark_ready("learner").map_err(io)?;
+    dir.mark_ready("learner").map_err(io(&dir.root().join("ready")))?;
     tracing::info!(updates = learner.counters.updates, version = learner.counters.policy_version, "learner ready");
 
     let session_start = Instant::now();
@@ -453,7 +466,7 @@ pub fn run<T: Transport>(
                     ) => {
                         outage.wait(&e.to_string(), stop)?;
                     }
-                    Err(e) => return Err(TrainError::Transport(e.to_string())),
+                    Err(e) => return Err(TrainError::Sample(e)),
                 }
             } else {
                 std::thread::sleep(Duration::from_millis(50));
@@ -492,7 +505,7 @@ pub fn run<T: Transport>(
                 outage.wait(&e.to_string(), stop)?;
                 continue;
             }
-            Err(e) => return Err(TrainError::Transport(e.to_string())),
+            Err(e) => return Err(TrainError::Sample(e)),
         };
         if !started {
             started = true;
@@ -542,7 +555,7 @@ pub fn run<T: Transport>(
                 format!("{:.2}", 1e3 * update_s / n as f64),
                 format!("{:.3e}", cfg.rainbow.lr_at(u)),
             ])
-            .map_err(io)?;
+            .map_err(io(&csv_path))?;
             for (tag, v) in [
                 ("loss", loss),
                 ("mean_q", q),
@@ -551,9 +564,9 @@ pub fn run<T: Transport>(
                 ("env_steps_per_second", sps),
                 ("samples_per_insert", spi),
             ] {
-                events.scalar(&format!("learner/{tag}"), u as i64, v as f32).map_err(io)?;
+                events.scalar(&format!("learner/{tag}"), u as i64, v as f32).map_err(io(&metrics_dir))?;
             }
-            events.flush().map_err(io)?;
+            events.flush().map_err(io(&metrics_dir))?;
             tracing::debug!(update = u, loss, mean_q = q, ups, "learner interval");
             interval = (Instant::now(), u, learner.counters.env_steps);
             (loss_sum, q_sum, g_sum, n) = (0.0, 0.0, 0.0, 0);
@@ -624,10 +637,8 @@ pub fn published_path(dir: &RunDir) -> std::path::PathBuf {
 /// Records `version` as published (a temporary file and a rename; no fsync: it must survive the
 /// learner's crash, not the machine's).
 fn record_published_version(dir: &RunDir, version: u64) -> std::io::Result<()> {
-    let path = published_path(dir);
-    let tmp = dir.root().join(format!(".learner.json.tmp-{}", std::process::id()));
-    std::fs::write(&tmp, format!("{{\"policy_version\": {version}}}\n"))?;
-    std::fs::rename(&tmp, &path)
+    let text = format!("{{\"policy_version\": {version}}}\n");
+    common::run::write_atomic_with(&published_path(dir), |tmp| std::fs::write(tmp, &text), |e| e)
 }
 
 /// After a restore: a learner that crashed after its checkpoint had published newer versions,
@@ -652,32 +663,32 @@ fn continue_published_versions(dir: &RunDir, learner: &mut Learner) {
 
 /// A replay outage seen by the learner: retries with an exponential backoff (0.1 s doubling to
 /// 2 s), a warning when it starts and every 30 s, and a note when it ends.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Outage {
-    since: Option<Instant>,
-    backoff: Duration,
+    backoff: Backoff,
     warned: Option<Instant>,
+}
+
+impl Default for Outage {
+    fn default() -> Self {
+        Outage { backoff: Backoff::new(Duration::from_millis(100), Duration::from_secs(2)), warned: None }
+    }
 }
 
 impl Outage {
     fn wait(&mut self, why: &str, stop: &AtomicBool) -> Result<(), TrainError> {
-        let since = *self.since.get_or_insert_with(Instant::now);
         if self.warned.is_none_or(|w| w.elapsed() >= Duration::from_secs(30)) {
-            tracing::warn!("replay server unavailable for {:.0} s ({why}): retrying", since.elapsed().as_secs_f64());
+            let secs = self.backoff.failing_since().map_or(0.0, |s| s.elapsed().as_secs_f64());
+            tracing::warn!("replay server unavailable for {secs:.0} s ({why}): retrying");
             self.warned = Some(Instant::now());
         }
-        self.backoff = (self.backoff * 2).clamp(Duration::from_millis(100), Duration::from_secs(2));
-        let until = Instant::now() + self.backoff;
-        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        self.backoff.sleep(stop);
         Ok(())
     }
     fn over(&mut self) {
-        if let Some(since) = self.since.take() {
-            tracing::info!("replay server back after {:.1} s", since.elapsed().as_secs_f64());
+        if let Some(lasted) = self.backoff.reset() {
+            tracing::info!("replay server back after {:.1} s", lasted.as_secs_f64());
         }
-        self.backoff = Duration::ZERO;
         self.warned = None;
     }
 }

@@ -10,7 +10,7 @@
 mod bench;
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -147,20 +147,6 @@ enum Cmd {
     },
 }
 
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    STOP.store(true, Ordering::SeqCst);
-}
-
-fn install_signals() {
-    // SAFETY: the handler only stores to an atomic (async-signal-safe).
-    unsafe {
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-    }
-}
-
 fn endpoint_path(dir: &Path) -> PathBuf {
     dir.join("replay").join("endpoint")
 }
@@ -217,7 +203,7 @@ fn read_endpoint(dir: &Path) -> Result<String> {
 }
 
 fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
-    install_signals();
+    let stop = common::run::stop_flag()?;
     let (dir, mut cfg) = run.open()?;
     if keep_rate_limiter {
         cfg.replay.reset_rate_limiter_on_restore = false;
@@ -237,7 +223,7 @@ fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
         "replay server ready"
     );
     println!("replay: ready services={} metrics=http://{}/metrics", t.prefix(), metrics.addr);
-    while !STOP.load(Ordering::SeqCst) {
+    while !stop.load(Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(20));
     }
     tracing::info!("replay server shutting down");

@@ -204,27 +204,19 @@ pub fn write(core: &Core, cfg: &Config, path: &Path) -> Result<(), SnapshotError
     let bytes = encode(core, cfg, path)?;
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
-        std::process::id()
-    ));
-    let written = std::fs::File::create(&tmp).and_then(|mut f| {
-        f.write_all(&bytes)?;
-        f.sync_all()
-    });
-    if let Err(e) = written {
-        // A full disk or an I/O error: the previous snapshot stays; no partial file is left.
-        let _ = std::fs::remove_file(&tmp);
-        return Err(SnapshotError::Io { path: tmp, source: e });
-    }
-    // Read back and verify before replacing the previous snapshot.
-    let check = std::fs::read(&tmp).map_err(io(&tmp)).and_then(|b| verify(&b, &tmp).map(|_| ()));
-    if let Err(e) = check {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    std::fs::rename(&tmp, path).map_err(io(path))?;
+    // A full disk or an I/O error, or a file that does not read back and verify: the previous
+    // snapshot stays and no partial file is left.
+    let write_and_verify = |tmp: &Path| {
+        std::fs::File::create(tmp)
+            .and_then(|mut f| {
+                f.write_all(&bytes)?;
+                f.sync_all()
+            })
+            .map_err(io(tmp))?;
+        let back = std::fs::read(tmp).map_err(io(tmp))?;
+        verify(&back, tmp).map(|_| ())
+    };
+    common::run::write_atomic_with(path, write_and_verify, io(path))?;
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }

@@ -526,29 +526,25 @@ pub fn write_h5(
     label: &[u8],
     pid: Option<&[u8]>,
 ) -> Result<(), GenError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
-        std::process::id()
-    ));
     let h5 = |source| GenError::Hdf5 { path: path.to_path_buf(), source };
-    {
-        let f = hdf5::File::create(&tmp).map_err(h5)?;
-        let d = f.new_dataset::<f32>().shape([n, p, 3]).chunk([1, p, 3]).deflate(4).create("data").map_err(h5)?;
-        d.write_raw(data).map_err(h5)?;
-        let l = f.new_dataset::<u8>().shape([n, 1]).create("label").map_err(h5)?;
-        l.write_raw(label).map_err(h5)?;
-        if let Some(pid) = pid {
-            let d = f.new_dataset::<u8>().shape([n, p]).chunk([1, p]).deflate(4).create("pid").map_err(h5)?;
-            d.write_raw(pid).map_err(h5)?;
+    let write = |tmp: &Path| {
+        {
+            let f = hdf5::File::create(tmp).map_err(h5)?;
+            let d = f.new_dataset::<f32>().shape([n, p, 3]).chunk([1, p, 3]).deflate(4).create("data").map_err(h5)?;
+            d.write_raw(data).map_err(h5)?;
+            let l = f.new_dataset::<u8>().shape([n, 1]).create("label").map_err(h5)?;
+            l.write_raw(label).map_err(h5)?;
+            if let Some(pid) = pid {
+                let d = f.new_dataset::<u8>().shape([n, p]).chunk([1, p]).deflate(4).create("pid").map_err(h5)?;
+                d.write_raw(pid).map_err(h5)?;
+            }
+            f.flush().map_err(h5)?;
         }
-        f.flush().map_err(h5)?;
-    }
-    std::fs::File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .map_err(|source| GenError::Io { path: tmp.clone(), source })?;
-    std::fs::rename(&tmp, path).map_err(|source| GenError::Io { path: path.to_path_buf(), source })
+        std::fs::File::open(tmp)
+            .and_then(|f| f.sync_all())
+            .map_err(|source| GenError::Io { path: tmp.to_path_buf(), source })
+    };
+    common::run::write_atomic_with(path, write, |source| GenError::Io { path: path.to_path_buf(), source })
 }
 
 #[cfg(test)]
