@@ -1,4 +1,4 @@
-//! The rollout actor of the distributed system (DESIGN §6): one process per actor, running the
+//! The rollout actor of the distributed system (ARCHITECTURE.md, steps 1–5): one process per actor, running the
 //! simulator on one CPU thread with the network in inference mode, ε-greedy with the paper's
 //! global schedule (ε comes with the weights) or Ape-X per-actor ε, collision-free exploration,
 //! n-step assembly, and episode statistics.

@@ -1,4 +1,4 @@
-//! The Rainbow learner (paper §4–5, DESIGN §5): distributional C51 with the categorical projection,
+//! The Rainbow learner (paper §4–5; ARCHITECTURE.md, steps 8–11): distributional C51 with the categorical projection,
 //! dueling, double-Q targets from a target network, n-step returns (assembled by the actors),
 //! importance-sampling weights and priorities from the replay server, the paper's L2 loss or the
 //! cross-entropy, Adam with gradient-norm clipping, target copies every N updates.

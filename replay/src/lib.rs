@@ -1,4 +1,4 @@
-//! pointseek's prioritized replay server (DESIGN §5–6).
+//! pointseek's prioritized replay server (ARCHITECTURE.md, steps 6–9).
 //!
 //! The server owns the experience: actors write transitions into it, the learner samples batches
 //! from it and sends priority updates back, and the learner's weights are broadcast through the

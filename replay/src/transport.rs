@@ -17,7 +17,7 @@
 //!
 //! No message is silently dropped: a lossless send either reaches a connected receiver's queue or
 //! returns [`TransportError::Timeout`] after its deadline. In particular a publisher whose
-//! subscriber has not connected yet (iceoryx2 delivers to nobody then, DESIGN §2) waits for it
+//! subscriber has not connected yet (iceoryx2 delivers to nobody then; ARCHITECTURE.md, wire formats) waits for it
 //! and retries, instead of counting a delivery to zero receivers as success.
 
 use std::collections::VecDeque;

@@ -1,4 +1,4 @@
-//! Config of the networks (paper §4, DESIGN §4). The naming scheme is the paper's
+//! Config of the networks (paper §4; ARCHITECTURE.md, crates: `nets`). The naming scheme is the paper's
 //! `Core-Repres+Tail`, written in config and on the command line as `encdec-css-rl`, `segm-rl`, …
 
 use std::fmt;

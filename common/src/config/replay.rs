@@ -1,4 +1,4 @@
-//! Config of the prioritized replay server (DESIGN §5–6).
+//! Config of the prioritized replay server (ARCHITECTURE.md, steps 6–9).
 
 use serde::{Deserialize, Serialize};
 

@@ -1,4 +1,4 @@
-//! Config of the simulator: scenario, sensor, point cloud, reward, episodes (paper §3, DESIGN §3).
+//! Config of the simulator: scenario, sensor, point cloud, reward, episodes (paper §3; ARCHITECTURE.md, step 1).
 
 use serde::{Deserialize, Serialize};
 

@@ -1,4 +1,4 @@
-//! Config of training: Rainbow, actors, learner, run directory (paper §5, DESIGN §5–6).
+//! Config of training: Rainbow, actors, learner, run directory (paper §5; ARCHITECTURE.md, processes).
 
 use serde::{Deserialize, Serialize};
 
