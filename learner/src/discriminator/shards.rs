@@ -78,7 +78,7 @@ impl Clouds {
         }
         let n = self.n;
         let mut out = Clouds::new(n);
-        for c in (0..self.count()).filter(|&c| self.step[c] % k == 0) {
+        for c in (0..self.count()).filter(|&c| self.step[c].is_multiple_of(k)) {
             out.points.extend_from_slice(&self.points[c * n * 3..(c + 1) * n * 3]);
             out.labels.extend_from_slice(&self.labels[c * n..(c + 1) * n]);
             out.len.push(self.len[c]);
