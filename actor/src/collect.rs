@@ -18,7 +18,7 @@
 //!   removes leftover temporary files and collects only the missing shards. A rerun with other
 //!   arguments is refused naming the first that differs.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
@@ -253,55 +253,11 @@ pub fn run(
             .map_err(|e| CollectError::Worker { worker: w, message: format!("cannot start {}: {e}", exe.display()) })?;
         children.push(child);
     }
-    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<ShardEntry, String>)>();
-    let mut stderrs = Vec::new();
-    for (w, c) in children.iter_mut().enumerate() {
-        let out = c.stdout.take().expect("piped");
-        let tx = tx.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(out).lines() {
-                let msg = line.map_err(|e| e.to_string()).and_then(|l| {
-                    serde_json::from_str::<ShardEntry>(&l).map_err(|e| format!("unreadable line ({e}): {l}"))
-                });
-                let bad = msg.is_err();
-                if tx.send((w, msg)).is_err() || bad {
-                    break;
-                }
-            }
-        });
-        let err = c.stderr.take().expect("piped");
-        stderrs.push(std::thread::spawn(move || {
-            let mut s = String::new();
-            let _ = std::io::Read::read_to_string(&mut BufReader::new(err), &mut s);
-            s
-        }));
-    }
-    drop(tx);
-    let mut failure = None;
-    for (w, msg) in rx {
-        match msg {
-            Ok(e) if failure.is_none() => {
-                if let Err(err) = after(&mut m, e) {
-                    failure = Some(err);
-                }
-            }
-            Ok(_) => {}
-            Err(message) => {
-                failure.get_or_insert(CollectError::Worker { worker: w, message });
-            }
-        }
-    }
-    for (w, (mut c, e)) in children.into_iter().zip(stderrs).enumerate() {
-        let status = c.wait().map_err(|e| CollectError::Worker { worker: w, message: e.to_string() })?;
-        let err = e.join().unwrap_or_default();
-        if !status.success() && failure.is_none() {
-            let tail: Vec<&str> = err.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect();
-            failure = Some(CollectError::Worker { worker: w, message: format!("{status}: {}", tail.join(" | ")) });
-        }
-    }
-    if let Some(f) = failure {
-        return Err(f);
-    }
+    crate::workers::stream_json_lines(
+        children,
+        |_, e: ShardEntry| after(&mut m, e),
+        |worker, message| CollectError::Worker { worker, message },
+    )?;
     if !m.complete() {
         return Err(CollectError::Worker {
             worker: 0,

@@ -22,7 +22,6 @@
 //!   Pitman–Morgan test for paired variances (the paper claims RL has lower variance than greedy).
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
@@ -441,61 +440,16 @@ pub fn run_parallel(
             .map_err(|e| EvalError::Worker { worker: w, message: format!("cannot start {}: {e}", exe.display()) })?;
         children.push(child);
     }
-    // Read every worker's lines as they come (one reader thread each, results over a channel).
-    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<TrialResult, String>)>();
-    let mut readers = Vec::new();
-    let mut stderrs = Vec::new();
-    for (w, c) in children.iter_mut().enumerate() {
-        let out = c.stdout.take().expect("piped");
-        let tx = tx.clone();
-        readers.push(std::thread::spawn(move || {
-            for line in BufReader::new(out).lines() {
-                let msg = match line {
-                    Ok(l) => serde_json::from_str::<TrialResult>(&l)
-                        .map_err(|e| format!("unreadable result line ({e}): {l}")),
-                    Err(e) => Err(e.to_string()),
-                };
-                let bad = msg.is_err();
-                if tx.send((w, msg)).is_err() || bad {
-                    break;
-                }
-            }
-        }));
-        let err = c.stderr.take().expect("piped");
-        stderrs.push(std::thread::spawn(move || {
-            let mut s = String::new();
-            let _ = std::io::Read::read_to_string(&mut BufReader::new(err), &mut s);
-            s
-        }));
-    }
-    drop(tx);
     let mut results = Vec::new();
-    let mut failure = None;
-    for (w, msg) in rx {
-        match msg {
-            Ok(r) => {
-                done(&r);
-                results.push(r);
-            }
-            Err(m) => {
-                failure.get_or_insert(EvalError::Worker { worker: w, message: m });
-            }
-        }
-    }
-    for (w, (mut c, e)) in children.into_iter().zip(stderrs).enumerate() {
-        let status = c.wait().map_err(|e| EvalError::Worker { worker: w, message: e.to_string() })?;
-        let err = e.join().unwrap_or_default();
-        if !status.success() && failure.is_none() {
-            let tail: Vec<&str> = err.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect();
-            failure = Some(EvalError::Worker { worker: w, message: format!("{status}: {}", tail.join(" | ")) });
-        }
-    }
-    for r in readers {
-        let _ = r.join();
-    }
-    if let Some(f) = failure {
-        return Err(f);
-    }
+    crate::workers::stream_json_lines(
+        children,
+        |_, r: TrialResult| {
+            done(&r);
+            results.push(r);
+            Ok(())
+        },
+        |worker, message| EvalError::Worker { worker, message },
+    )?;
     let expected = plan.trials as usize * plan.policies.len();
     if results.len() != expected {
         return Err(EvalError::Worker {

@@ -18,7 +18,8 @@
 //!
 //! The simulator modules use no libtorch (only [`rollout`] runs the network, through `nets`); the
 //! discriminator plugs into the reward through [`env::Labeler`] ([`labeler`]); [`collect`]
-//! gathers its labelled training data and [`inspect`] shows where it errs.
+//! gathers its labelled training data and [`inspect`] shows where it errs. [`evaluate`] and
+//! [`collect`] spread their work over worker processes that stream JSON lines ([`workers`]).
 //! Lengths are in cells.
 //!
 //! ```
@@ -50,3 +51,4 @@ pub mod scenario;
 pub mod scene;
 pub mod sensor;
 pub mod simulate;
+pub mod workers;
