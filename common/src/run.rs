@@ -152,6 +152,26 @@ impl RunDir {
     }
 }
 
+/// This host's name in a multi-host run: `transport.host`, else the system host name (else
+/// `localhost`).
+pub fn host_name(cfg: &crate::config::TransportConfig) -> String {
+    if !cfg.host.is_empty() {
+        return cfg.host.clone();
+    }
+    let sys = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    let name: String = sys
+        .trim()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' { c } else { '_' })
+        .collect();
+    if name.is_empty() { "localhost".into() } else { name }
+}
+
+/// Where the learner host's bridge writes its per-host counters (read by the replay server's stats).
+pub fn bridge_hosts_path(root: &Path) -> PathBuf {
+    root.join("bridge").join("hosts.json")
+}
+
 /// A flag set by SIGINT or SIGTERM: every process of a run polls it and stops cleanly (final
 /// checkpoint, snapshot, flushed transitions) instead of dying mid-write.
 pub fn stop_flag() -> io::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {

@@ -22,6 +22,7 @@ mod network;
 mod replay;
 mod sim;
 mod training;
+mod transport;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -34,6 +35,7 @@ pub use sim::{
     CloudConfig, EnvConfig, LabelSource, OverflowPolicy, PointOrder, RewardConfig, ScenarioConfig, SensorConfig,
 };
 pub use training::{ActorsConfig, Device, EpsilonMode, LearnerConfig, LossKind, RainbowConfig, RunConfig};
+pub use transport::{TransportConfig, TransportKind};
 
 /// A named set of defaults for every field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -105,6 +107,9 @@ pub struct Config {
     pub learner: LearnerConfig,
     /// Run directory, naming and the master seed.
     pub run: RunConfig,
+    /// How the hosts of a multi-host run are joined (one host: the default, iceoryx2 only).
+    #[serde(default)]
+    pub transport: TransportConfig,
 }
 
 impl Default for Config {
@@ -256,6 +261,7 @@ impl Config {
             actors: ActorsConfig::new(paper),
             learner: LearnerConfig::new(paper),
             run: RunConfig::new(paper),
+            transport: TransportConfig::default(),
         }
     }
 
@@ -361,6 +367,7 @@ impl Config {
         self.actors.check(&mut c);
         self.learner.check(&mut c);
         self.run.check(&mut c);
+        self.transport.check(&mut c);
         // Cross-section rules.
         if let Some(&v0) = self.network.stage_points.first() {
             c.check(
