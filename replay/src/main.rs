@@ -211,6 +211,7 @@ fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
     let t = transport(&dir, &cfg);
     let snap = SnapshotOptions::from_config(&cfg, dir.replay(), restore);
     let server = replay::Server::spawn(&cfg, t.clone(), Some(snap)).context("starting the replay server")?;
+    server.shared().set_hosts(common::run::host_name(&cfg.transport), common::run::bridge_hosts_path(dir.root()));
     let metrics = replay::metrics::serve(cfg.replay.metrics_port, server.shared())?;
     common::run::write_atomic(&endpoint_path(dir.root()), format!("{}\n", metrics.addr).as_bytes())?;
     dir.mark_ready("replay")?;

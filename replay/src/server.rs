@@ -167,6 +167,7 @@ impl Core {
                 })
                 .collect(),
             last_snapshot: None,
+            hosts: Vec::new(),
         }
     }
 }
@@ -182,12 +183,22 @@ pub struct Shared {
     stop: AtomicBool,
     stats: Mutex<Stats>,
     snapshot_request: Mutex<Option<std::sync::mpsc::Sender<Result<PathBuf, String>>>>,
+    /// This host's name and the bridge's hosts file, for [`Stats::hosts`].
+    hosts: std::sync::OnceLock<(String, PathBuf)>,
 }
 
 impl Shared {
-    /// The latest stats (refreshed every 100 ms by the serving thread).
+    /// The latest stats (refreshed every 100 ms by the serving thread), with one entry per host.
     pub fn stats(&self) -> Stats {
-        self.stats.lock().expect("stats lock").clone()
+        let mut s = self.stats.lock().expect("stats lock").clone();
+        let (host, file) = self.hosts.get().map(|(h, f)| (h.as_str(), Some(f))).unwrap_or(("local", None));
+        let bridge = file.and_then(|f| crate::stats::BridgeHosts::read(f));
+        s.merge_hosts(host, bridge.as_ref(), now_ms());
+        s
+    }
+    /// Names this host and where the learner host's bridge writes its hosts file (once).
+    pub fn set_hosts(&self, host: String, bridge_file: PathBuf) {
+        let _ = self.hosts.set((host, bridge_file));
     }
     /// Asks the serving thread for a snapshot and waits up to `deadline` for it.
     pub fn request_snapshot(&self, deadline: Duration) -> Result<PathBuf, String> {

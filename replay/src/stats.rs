@@ -97,9 +97,126 @@ pub struct Stats {
     pub actors: BTreeMap<u32, ActorStats>,
     /// Last snapshot written (path), if any.
     pub last_snapshot: Option<String>,
+    /// One entry per host: this (learner) host's own actors, then every actor host whose
+    /// transitions arrive through the bridge (`transport.kind = "zenoh"`).
+    #[serde(default)]
+    pub hosts: Vec<HostStats>,
+}
+
+/// One host of a run, as `replay stats` shows it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct HostStats {
+    /// The host's name (`transport.host`, or its system host name).
+    pub host: String,
+    /// Whether its actors reach the server through the bridge (another host).
+    pub remote: bool,
+    /// Actors seen from this host.
+    pub actors: usize,
+    /// Their ids in this server (remote actors get ids from [`REMOTE_ID_BASE`] up).
+    pub actor_ids: Vec<u32>,
+    /// Transitions stored from this host.
+    pub inserts: u64,
+    /// Transitions refused: by the server (malformed, out of order, …) plus, for a remote host, by
+    /// the bridge (wire version, CRC, malformed envelope, flood, overflow).
+    pub rejected: u64,
+    /// Largest policy-version lag of its actors.
+    pub policy_lag: u64,
+    /// Remote host: messages received by the bridge.
+    #[serde(default)]
+    pub received: u64,
+    /// Remote host: the bridge's refusals by reason.
+    #[serde(default)]
+    pub refused: BTreeMap<String, u64>,
+    /// Remote host: transitions missing in the bridge's sequence numbering (lost on the wire).
+    #[serde(default)]
+    pub lost: u64,
+    /// Remote host: transitions the actor host dropped from its buffer while the link was down
+    /// (as it last reported).
+    #[serde(default)]
+    pub dropped_at_host: u64,
+    /// Remote host: seconds since its last message.
+    #[serde(default)]
+    pub last_seen_s_ago: f64,
+}
+
+/// Actor ids the learner host's bridge gives remote actors start here (local actors' ids are
+/// below `actors.count`).
+pub const REMOTE_ID_BASE: u32 = 1_000_000;
+
+/// What the learner host's bridge writes to `<run dir>/bridge/hosts.json` (atomically, every
+/// second) for the server's stats to merge.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BridgeHosts {
+    /// Unix time of the write, in milliseconds.
+    pub written_unix_ms: u64,
+    /// Every actor host seen since the run began (the id map is kept across bridge restarts).
+    pub hosts: Vec<BridgeHost>,
+    /// Messages refused because their key named no usable host (or one host too many).
+    #[serde(default)]
+    pub unknown_hosts: u64,
+}
+
+/// One actor host as the learner host's bridge sees it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BridgeHost {
+    /// Its name (the last segment of its key expressions).
+    pub host: String,
+    /// Its actors: (id on that host, id in this server).
+    pub actor_ids: Vec<(u32, u32)>,
+    /// Messages received.
+    pub received: u64,
+    /// Transitions forwarded into the replay server.
+    pub forwarded: u64,
+    /// Refusals by reason (`wire_version`, `crc`, `malformed`, `flood`, `overflow`).
+    pub refused: BTreeMap<String, u64>,
+    /// Transitions missing in the envelope sequence numbers.
+    pub lost: u64,
+    /// Transitions the host reported dropping from its buffer while the link was down.
+    pub dropped_at_host: u64,
+    /// Unix time of its last message, in milliseconds.
+    pub last_seen_unix_ms: u64,
+}
+
+impl BridgeHosts {
+    /// Reads the bridge's file; `None` when there is none (a one-host run) or it is unreadable.
+    pub fn read(path: &std::path::Path) -> Option<BridgeHosts> {
+        serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+    }
 }
 
 impl Stats {
+    /// Fills [`Stats::hosts`]: `local_host`'s own actors (ids below [`REMOTE_ID_BASE`]) and every
+    /// host of the bridge's file.
+    pub fn merge_hosts(&mut self, local_host: &str, bridge: Option<&BridgeHosts>, now_unix_ms: u64) {
+        let local: Vec<u32> = self.actors.keys().copied().filter(|&id| id < REMOTE_ID_BASE).collect();
+        let mut hosts = vec![self.host_entry(local_host, false, local)];
+        for b in bridge.map(|b| b.hosts.as_slice()).unwrap_or_default() {
+            let mut h = self.host_entry(&b.host, true, b.actor_ids.iter().map(|&(_, g)| g).collect());
+            h.received = b.received;
+            h.refused = b.refused.clone();
+            h.rejected += b.refused.values().sum::<u64>();
+            h.lost = b.lost;
+            h.dropped_at_host = b.dropped_at_host;
+            h.last_seen_s_ago = now_unix_ms.saturating_sub(b.last_seen_unix_ms) as f64 / 1e3;
+            hosts.push(h);
+        }
+        self.hosts = hosts;
+    }
+
+    fn host_entry(&self, host: &str, remote: bool, ids: Vec<u32>) -> HostStats {
+        let of = |id: &u32| self.actors.get(id);
+        HostStats {
+            host: host.to_string(),
+            remote,
+            actors: ids.len(),
+            inserts: ids.iter().filter_map(of).map(|a| a.inserts).sum(),
+            rejected: ids.iter().filter_map(of).map(|a| a.rejected).sum(),
+            policy_lag: ids.iter().filter_map(of).map(|a| a.policy_version_lag).max().unwrap_or(0),
+            actor_ids: ids,
+            ..HostStats::default()
+        }
+    }
+
     /// Total rejected.
     pub fn rejected_total(&self) -> u64 {
         self.rejected.values().sum()
@@ -168,6 +285,32 @@ impl Stats {
                 a.policy_version_lag,
                 if a.policy_version_lag > STALE_VERSIONS { "  STALE WEIGHTS" } else { "" }
             );
+        }
+        if self.hosts.len() > 1 {
+            for h in &self.hosts {
+                let _ = writeln!(
+                    s,
+                    "  host {:<16} {} actors {:<3} inserts {:<9} rejected {:<6} policy lag {}{}",
+                    h.host,
+                    if h.remote { "remote" } else { "local " },
+                    h.actors,
+                    h.inserts,
+                    h.rejected,
+                    h.policy_lag,
+                    if h.remote {
+                        format!(
+                            "  received {} lost {} dropped at host {} last seen {:.1} s ago {:?}",
+                            h.received,
+                            h.lost,
+                            h.dropped_at_host,
+                            h.last_seen_s_ago,
+                            h.refused.iter().filter(|(_, v)| **v > 0).collect::<BTreeMap<_, _>>()
+                        )
+                    } else {
+                        String::new()
+                    }
+                );
+            }
         }
         if let Some(p) = &self.last_snapshot {
             let _ = writeln!(s, "  last snapshot      {p}");

@@ -330,7 +330,7 @@ impl LearnerEnd for InProcEnd {
 // ---------------------------------------------------------------------------------------------
 // iceoryx2 transport
 
-pub use ipc_impl::{Ipc, IpcActor, IpcLearner, IpcServer, cleanup_dead_nodes};
+pub use ipc_impl::{Ipc, IpcActor, IpcLearner, IpcRelay, IpcServer, cleanup_dead_nodes};
 
 mod ipc_impl {
     use super::*;
@@ -546,6 +546,61 @@ mod ipc_impl {
         priorities_f: Factory,
         weights: Pub,
         _weights_f: Factory,
+    }
+
+    /// The actor-facing half of a host's services with no replay server or learner behind it:
+    /// what an actor host's bridge uses to take its actors' transitions and to hand them weights
+    /// and acknowledgements that arrived from another host.
+    pub struct IpcRelay {
+        _node: Node<ipc::Service>,
+        names: [String; 3],
+        transitions: Sub,
+        weights: Pub,
+        acks: Pub,
+        _factories: Vec<Factory>,
+    }
+
+    impl std::fmt::Debug for IpcRelay {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "IpcRelay({})", self.names[0])
+        }
+    }
+
+    impl Ipc {
+        /// Makes the relay end (one per host, in place of the server and the learner).
+        pub fn relay_end(&self) -> Result<IpcRelay, TransportError> {
+            let node = self.node()?;
+            let (tf, tn) = self.service(&node, "transitions")?;
+            let (wf, wn) = self.service(&node, "weights")?;
+            let (af, an) = self.service(&node, "acks")?;
+            Ok(IpcRelay {
+                transitions: self.subscriber(&tf, &tn, self.depth)?,
+                weights: self.publisher(&wf, &wn, 4096, false)?,
+                acks: self.publisher(&af, &an, 4096, false)?,
+                _factories: vec![tf, wf, af],
+                names: [tn, wn, an],
+                _node: node,
+            })
+        }
+    }
+
+    impl IpcRelay {
+        /// Calls `f` with the next transition message of a local actor, if any.
+        pub fn recv_transition(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+            recv(&self.transitions, &self.names[0], f)
+        }
+        /// Publishes a weights message to the local actors (newest only).
+        pub fn publish_weights(&mut self, msg: &[u8]) -> Result<(), TransportError> {
+            let s = self.weights.loan_slice_uninit(msg.len()).map_err(|e| err("loan", &self.names[1], e))?;
+            s.write_from_slice(msg).send().map_err(|e| err("send", &self.names[1], e))?;
+            Ok(())
+        }
+        /// Publishes an acknowledgement table to the local actors (newest only).
+        pub fn publish_acks(&mut self, msg: &[u8]) -> Result<(), TransportError> {
+            let s = self.acks.loan_slice_uninit(msg.len()).map_err(|e| err("loan", &self.names[2], e))?;
+            s.write_from_slice(msg).send().map_err(|e| err("send", &self.names[2], e))?;
+            Ok(())
+        }
     }
 
     impl Transport for Ipc {
