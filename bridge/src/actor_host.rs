@@ -1,0 +1,256 @@
+//! The actor host's bridge: the local actors' iceoryx2 end (transitions in, weights and
+//! acknowledgements out) on one side, one Zenoh peer connected to the learner host on the other.
+//!
+//! Flow control: at most `transport.window` transitions are on their way (sent and not yet
+//! reported done by the learner host's credit). While the learner host answers (any message within
+//! `transport.link_timeout_ms`) and the window is full, the bridge stops taking transitions, so a
+//! busy replay server slows remote actors exactly as it slows local ones. While the link is down
+//! the bridge keeps taking them into a buffer of `transport.buffer`, dropping (and counting) the
+//! oldest when it is full, so the actors never stop; when the link returns the buffer drains. A
+//! window that stays full past twice the link timeout (transitions lost with a broken
+//! connection) is written off, so the flow never stalls for good.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use common::config::Config;
+use replay::transport::Ipc;
+use zenoh::Wait;
+
+use crate::envelope::{self, HostStatus, Kind};
+use crate::{BridgeError, Keys, zerr};
+
+/// What the two threads of the actor-host bridge share.
+#[derive(Debug, Default)]
+struct State {
+    buffer: VecDeque<Vec<u8>>,
+    /// Transitions sent so far.
+    sent: u64,
+    /// The learner host's credit: transitions of this incarnation it is done with.
+    done: u64,
+    /// Everything below this count is written off (lost with a broken connection).
+    floor: u64,
+    /// When `done` last moved (or the window last had room).
+    progress: Option<Instant>,
+    dropped: u64,
+    /// Newest weights and acknowledgement table from the learner host, not yet handed on.
+    weights: Option<Vec<u8>>,
+    acks: Option<Vec<u8>>,
+    /// Last time anything arrived from the learner host.
+    heard: Option<Instant>,
+    written_off: u64,
+}
+
+impl State {
+    fn in_flight(&self) -> u64 {
+        self.sent.saturating_sub(self.done.max(self.floor))
+    }
+}
+
+/// Counters of an actor-host bridge (logged at exit).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Summary {
+    /// Transitions sent to the learner host.
+    pub sent: u64,
+    /// Dropped from the buffer while the link was down.
+    pub dropped: u64,
+    /// Written off after the window stalled (lost in flight).
+    pub written_off: u64,
+    /// Still buffered at exit.
+    pub buffered: u64,
+}
+
+/// The actor host's bridge.
+pub struct ActorHost {
+    cfg: Config,
+    ipc: Ipc,
+    host: String,
+}
+
+impl ActorHost {
+    /// A bridge for the actors of `ipc`'s services, named `host` to the learner host.
+    pub fn new(cfg: &Config, ipc: Ipc, host: String) -> Self {
+        ActorHost { cfg: cfg.clone(), ipc, host }
+    }
+
+    /// Runs until `stop` is set; then sends what is buffered for up to `flush` and returns.
+    pub fn run(&self, stop: &AtomicBool, flush: Duration, ready: impl FnOnce()) -> Result<Summary, BridgeError> {
+        let t = &self.cfg.transport;
+        let keys = Keys::new(t);
+        let me = crate::incarnation();
+        let session = crate::open_session(t)?;
+        let shared = Arc::new((Mutex::new(State::default()), Condvar::new()));
+        let on_down = {
+            let shared = shared.clone();
+            move |s: zenoh::sample::Sample, is_weights: bool| {
+                let bytes = s.payload().to_bytes();
+                let Ok(e) = envelope::decode(&bytes) else {
+                    tracing::warn!("refused a message from the learner host: {:?}", envelope::decode(&bytes).err());
+                    return;
+                };
+                let (lock, cv) = &*shared;
+                let mut st = lock.lock().expect("state lock");
+                st.heard = Some(Instant::now());
+                match (e.kind, is_weights) {
+                    (Kind::Weights, true) => st.weights = Some(e.payload.to_vec()),
+                    (Kind::Acks, false) => {
+                        if let Some((a, table)) = envelope::decode_host_ack(e.payload) {
+                            if a.incarnation == me && a.done > st.done {
+                                st.done = a.done;
+                                st.progress = Some(Instant::now());
+                            }
+                            st.acks = Some(table.to_vec());
+                        }
+                    }
+                    _ => {}
+                }
+                cv.notify_all();
+            }
+        };
+        let on_weights = on_down.clone();
+        let _weights_sub = session
+            .declare_subscriber(keys.weights())
+            .callback(move |s| on_weights(s, true))
+            .wait()
+            .map_err(zerr("declare weights subscriber"))?;
+        let _acks_sub = session
+            .declare_subscriber(keys.acks(&self.host))
+            .callback(move |s| on_down(s, false))
+            .wait()
+            .map_err(zerr("declare acks subscriber"))?;
+        let up = session
+            .declare_publisher(keys.up(&self.host))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(zerr("declare transitions publisher"))?;
+
+        // Sender thread: buffer → Zenoh, within the window; heartbeats with the host's status.
+        let sender_stop = Arc::new(AtomicBool::new(false));
+        let sent_total = Arc::new(AtomicU64::new(0));
+        let sender = {
+            let (shared, sender_stop, sent_total) = (shared.clone(), sender_stop.clone(), sent_total.clone());
+            let (window, timeout) = (t.window as u64, Duration::from_millis(t.link_timeout_ms));
+            let beat = timeout / 5;
+            std::thread::Builder::new()
+                .name("bridge-sender".into())
+                .spawn(move || -> Result<(), BridgeError> {
+                    let (mut seq, mut status_seq, mut last_beat) = (0u64, 0u64, Instant::now() - beat);
+                    loop {
+                        let next = {
+                            let (lock, cv) = &*shared;
+                            let mut st = lock.lock().expect("state lock");
+                            loop {
+                                if st.in_flight() >= window && st.progress.is_some_and(|p| p.elapsed() > 2 * timeout) {
+                                    // The window stalled: what is in flight was lost with the link.
+                                    st.written_off += st.in_flight();
+                                    st.floor = st.sent;
+                                    st.progress = Some(Instant::now());
+                                }
+                                if st.in_flight() < window && !st.buffer.is_empty() {
+                                    if st.in_flight() == 0 {
+                                        st.progress = Some(Instant::now());
+                                    }
+                                    break st.buffer.pop_front();
+                                }
+                                if sender_stop.load(Ordering::Relaxed) || last_beat.elapsed() >= beat {
+                                    break None;
+                                }
+                                st = cv.wait_timeout(st, beat).expect("state lock").0;
+                            }
+                        };
+                        if let Some(m) = next {
+                            up.put(envelope::encode(Kind::Transition, me, seq, &m))
+                                .wait()
+                                .map_err(zerr("send a transition"))?;
+                            seq += 1;
+                            sent_total.store(seq, Ordering::Relaxed);
+                            shared.0.lock().expect("state lock").sent = seq;
+                        }
+                        if last_beat.elapsed() >= beat {
+                            let status = {
+                                let st = shared.0.lock().expect("state lock");
+                                HostStatus { dropped: st.dropped, buffered: st.buffer.len() as u64, sent: st.sent }
+                            };
+                            let _ = up
+                                .put(envelope::encode(Kind::Status, me, status_seq, bytemuck::bytes_of(&status)))
+                                .wait();
+                            status_seq += 1;
+                            last_beat = Instant::now();
+                        }
+                        if sender_stop.load(Ordering::Relaxed) && shared.0.lock().expect("state lock").buffer.is_empty()
+                        {
+                            return Ok(());
+                        }
+                    }
+                })
+                .expect("spawn the sender thread")
+        };
+
+        // This thread: the local actors' iceoryx2 end.
+        let mut relay = self.ipc.relay_end()?;
+        ready();
+        tracing::info!(host = %self.host, connect = ?t.connect, "actor-host bridge running");
+        let (cap, timeout) = (t.buffer, Duration::from_millis(t.link_timeout_ms));
+        let mut stopping_since: Option<Instant> = None;
+        loop {
+            if stop.load(Ordering::Relaxed) && stopping_since.is_none() {
+                stopping_since = Some(Instant::now());
+                sender_stop.store(true, Ordering::Relaxed);
+            }
+            if stopping_since.is_some_and(|s| s.elapsed() >= flush) || sender.is_finished() {
+                break;
+            }
+            let mut busy = false;
+            let (weights, acks) = {
+                let (lock, cv) = &*shared;
+                let mut st = lock.lock().expect("state lock");
+                let link_up = st.heard.is_some_and(|h| h.elapsed() < timeout);
+                // Take the actors' transitions while there is room, or always while the link is
+                // down (then the oldest buffered one makes room).
+                let mut n = 0;
+                while n < 256 && (st.buffer.len() < cap || !link_up) {
+                    let mut msg = None;
+                    relay.recv_transition(&mut |m| msg = Some(m.to_vec()))?;
+                    let Some(m) = msg else { break };
+                    if st.buffer.len() >= cap {
+                        st.buffer.pop_front();
+                        st.dropped += 1;
+                    }
+                    st.buffer.push_back(m);
+                    n += 1;
+                }
+                if n > 0 {
+                    cv.notify_all();
+                    busy = true;
+                }
+                (st.weights.take(), st.acks.take())
+            };
+            if let Some(w) = weights {
+                relay.publish_weights(&w)?;
+                busy = true;
+            }
+            if let Some(a) = acks {
+                relay.publish_acks(&a)?;
+            }
+            if !busy {
+                std::thread::sleep(Duration::from_micros(500));
+            }
+        }
+        sender_stop.store(true, Ordering::Relaxed);
+        shared.1.notify_all();
+        let st = shared.0.lock().expect("state lock");
+        let summary = Summary {
+            sent: sent_total.load(Ordering::Relaxed),
+            dropped: st.dropped,
+            written_off: st.written_off,
+            buffered: st.buffer.len() as u64,
+        };
+        drop(st);
+        if sender.is_finished() {
+            sender.join().expect("sender thread")?;
+        }
+        Ok(summary)
+    }
+}

@@ -1,0 +1,258 @@
+//! The envelope around every message that crosses hosts, and the small control payloads only the
+//! bridges exchange.
+//!
+//! A Zenoh message is one [`Header`] (magic, [`common::wire::WIRE_VERSION`], kind, CRC-32,
+//! sender incarnation, sequence number, payload length) followed by the payload: a transition or
+//! weights message of [`common::wire`] unchanged, or a [`HostAck`] / [`HostStatus`]. The CRC
+//! covers the header (with its CRC field zero) and the payload, so a truncated, corrupted or
+//! foreign message is refused before anything reads its payload.
+//!
+//! ```
+//! use bridge::envelope::{decode, encode, Kind};
+//! let m = encode(Kind::Transition, 7, 3, b"payload");
+//! let e = decode(&m).unwrap();
+//! assert_eq!((e.kind, e.incarnation, e.seq, e.payload), (Kind::Transition, 7, 3, &b"payload"[..]));
+//! let mut bad = m.clone();
+//! *bad.last_mut().unwrap() ^= 1;
+//! assert!(decode(&bad).is_err());
+//! ```
+
+use bytemuck::{Pod, Zeroable};
+
+/// `PSZN`: a pointseek message between hosts.
+pub const MAGIC: u32 = u32::from_le_bytes(*b"PSZN");
+
+/// Fixed part of every message between hosts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Pod, Zeroable)]
+#[repr(C)]
+pub struct Header {
+    /// [`MAGIC`].
+    pub magic: u32,
+    /// [`common::wire::WIRE_VERSION`] of the sender.
+    pub wire_version: u32,
+    /// [`Kind`] as a number.
+    pub kind: u32,
+    /// CRC-32 of this header (with `crc32` = 0) and the payload.
+    pub crc32: u32,
+    /// The sending bridge process (random per start): sequence numbers restart with it.
+    pub incarnation: u64,
+    /// Number of this message among the sender's messages of its kind (0, 1, …).
+    pub seq: u64,
+    /// Payload bytes after the header.
+    pub len: u64,
+}
+
+/// What the payload is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// A transition message (actor host → learner host).
+    Transition = 1,
+    /// A weights message (learner host → every actor host).
+    Weights = 2,
+    /// A [`HostAck`] followed by an acknowledgement table (learner host → one actor host).
+    Acks = 3,
+    /// A [`HostStatus`] (actor host → learner host, with every heartbeat).
+    Status = 4,
+}
+
+impl Kind {
+    fn from_u32(v: u32) -> Option<Kind> {
+        Some(match v {
+            1 => Kind::Transition,
+            2 => Kind::Weights,
+            3 => Kind::Acks,
+            4 => Kind::Status,
+            _ => return None,
+        })
+    }
+}
+
+/// Why a message between hosts was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum EnvelopeError {
+    /// Shorter than a header.
+    #[error("message of {0} bytes is shorter than the {1}-byte envelope header")]
+    Short(usize, usize),
+    /// Not a pointseek message.
+    #[error("bad magic {0:#010x} (not a pointseek message)")]
+    Magic(u32),
+    /// Another wire version.
+    #[error("wire version {found}, this build speaks {expected}")]
+    Version {
+        /// The sender's version.
+        found: u32,
+        /// Ours.
+        expected: u32,
+    },
+    /// An unknown kind.
+    #[error("unknown message kind {0}")]
+    Kind(u32),
+    /// The payload length does not match the header.
+    #[error("header declares {declared} payload bytes, message carries {actual}")]
+    Length {
+        /// Declared.
+        declared: u64,
+        /// Present.
+        actual: usize,
+    },
+    /// The CRC does not match (corrupted or tampered on the way).
+    #[error("CRC mismatch: header {expected:#010x}, computed {found:#010x}")]
+    Crc {
+        /// In the header.
+        expected: u32,
+        /// Computed.
+        found: u32,
+    },
+}
+
+impl EnvelopeError {
+    /// The counter a refusal goes to in the per-host stats.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            EnvelopeError::Version { .. } => "wire_version",
+            EnvelopeError::Crc { .. } => "crc",
+            _ => "malformed",
+        }
+    }
+}
+
+/// A decoded envelope (the payload borrowed from the message).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Envelope<'a> {
+    /// What the payload is.
+    pub kind: Kind,
+    /// The sending process.
+    pub incarnation: u64,
+    /// Sequence number within the sender's messages of this kind.
+    pub seq: u64,
+    /// The payload.
+    pub payload: &'a [u8],
+}
+
+const HEADER: usize = std::mem::size_of::<Header>();
+
+fn crc(header: &Header, payload: &[u8]) -> u32 {
+    let mut h = *header;
+    h.crc32 = 0;
+    let mut c = crc32fast::Hasher::new();
+    c.update(bytemuck::bytes_of(&h));
+    c.update(payload);
+    c.finalize()
+}
+
+/// Wraps `payload`.
+pub fn encode(kind: Kind, incarnation: u64, seq: u64, payload: &[u8]) -> Vec<u8> {
+    let mut h = Header {
+        magic: MAGIC,
+        wire_version: common::wire::WIRE_VERSION,
+        kind: kind as u32,
+        crc32: 0,
+        incarnation,
+        seq,
+        len: payload.len() as u64,
+    };
+    h.crc32 = crc(&h, payload);
+    let mut v = Vec::with_capacity(HEADER + payload.len());
+    v.extend_from_slice(bytemuck::bytes_of(&h));
+    v.extend_from_slice(payload);
+    v
+}
+
+/// Checks and unwraps a message; never trusts a byte of it.
+pub fn decode(msg: &[u8]) -> Result<Envelope<'_>, EnvelopeError> {
+    if msg.len() < HEADER {
+        return Err(EnvelopeError::Short(msg.len(), HEADER));
+    }
+    let h: Header = bytemuck::pod_read_unaligned(&msg[..HEADER]);
+    if h.magic != MAGIC {
+        return Err(EnvelopeError::Magic(h.magic));
+    }
+    if h.wire_version != common::wire::WIRE_VERSION {
+        return Err(EnvelopeError::Version { found: h.wire_version, expected: common::wire::WIRE_VERSION });
+    }
+    let payload = &msg[HEADER..];
+    if h.len != payload.len() as u64 {
+        return Err(EnvelopeError::Length { declared: h.len, actual: payload.len() });
+    }
+    let found = crc(&h, payload);
+    if found != h.crc32 {
+        return Err(EnvelopeError::Crc { expected: h.crc32, found });
+    }
+    let kind = Kind::from_u32(h.kind).ok_or(EnvelopeError::Kind(h.kind))?;
+    Ok(Envelope { kind, incarnation: h.incarnation, seq: h.seq, payload })
+}
+
+/// Learner host → one actor host: how far its transitions have got, then (after this struct)
+/// the replay server's acknowledgement table for that host's actors, with their own ids.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Pod, Zeroable)]
+#[repr(C)]
+pub struct HostAck {
+    /// The actor-host bridge incarnation these counts are about (0: none heard yet).
+    pub incarnation: u64,
+    /// Transitions of that incarnation the learner host is done with (forwarded into the replay
+    /// server, refused, or counted lost): the actor host's flow-control credit.
+    pub done: u64,
+}
+
+/// Actor host → learner host, with every heartbeat.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Pod, Zeroable)]
+#[repr(C)]
+pub struct HostStatus {
+    /// Transitions dropped from the buffer while the link was down, since the bridge started.
+    pub dropped: u64,
+    /// Transitions waiting in the buffer.
+    pub buffered: u64,
+    /// Transitions sent since the bridge started.
+    pub sent: u64,
+}
+
+/// Encodes a [`HostAck`] and an acknowledgement table.
+pub fn encode_host_ack(ack: &HostAck, table: &[common::wire::Ack]) -> Vec<u8> {
+    let mut v = bytemuck::bytes_of(ack).to_vec();
+    v.extend_from_slice(&common::wire::encode_acks(table));
+    v
+}
+
+/// Decodes what [`encode_host_ack`] wrote.
+pub fn decode_host_ack(payload: &[u8]) -> Option<(HostAck, &[u8])> {
+    let n = std::mem::size_of::<HostAck>();
+    if payload.len() < n {
+        return None;
+    }
+    let a: HostAck = bytemuck::pod_read_unaligned(&payload[..n]);
+    let table = &payload[n..];
+    common::wire::decode_acks(table).ok()?;
+    Some((a, table))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_corruption_is_refused_with_its_reason() {
+        let m = encode(Kind::Weights, 1, 2, &[1, 2, 3, 4]);
+        assert_eq!(decode(&m).unwrap().payload, &[1, 2, 3, 4]);
+        assert_eq!(decode(&m[..10]).unwrap_err().reason(), "malformed");
+        assert_eq!(decode(&m[..m.len() - 1]).unwrap_err(), EnvelopeError::Length { declared: 4, actual: 3 });
+        let mut v = m.clone();
+        v[4] ^= 0xff; // wire version
+        assert_eq!(decode(&v).unwrap_err().reason(), "wire_version");
+        let mut c = m.clone();
+        c[20] ^= 1; // incarnation bit: CRC
+        assert_eq!(decode(&c).unwrap_err().reason(), "crc");
+        let mut k = m.clone();
+        k[0] ^= 1;
+        assert!(matches!(decode(&k).unwrap_err(), EnvelopeError::Magic(_)));
+    }
+
+    #[test]
+    fn host_ack_round_trips() {
+        let t = [common::wire::Ack { actor_id: 3, _pad: 0, incarnation: 9, next_seq: 11 }];
+        let p = encode_host_ack(&HostAck { incarnation: 5, done: 40 }, &t);
+        let (a, table) = decode_host_ack(&p).unwrap();
+        assert_eq!((a.incarnation, a.done), (5, 40));
+        assert_eq!(common::wire::decode_acks(table).unwrap(), t.to_vec());
+        assert!(decode_host_ack(&p[..p.len() - 2]).is_none());
+    }
+}
