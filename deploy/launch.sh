@@ -3,13 +3,20 @@
 #
 #   deploy/launch.sh --actors N [--preset cpu|paper] [--config FILE] [--set key=value]...
 #                    [--run-dir DIR] [--resume DIR] [--duration SECONDS] [--max-episodes E] [--cuda]
+#                    [--role single|learner-host|actor-host] [--listen LOCATOR] [--connect LOCATOR]
+#                    [--host NAME]
+#
+# Several hosts (Zenoh between hosts, iceoryx2 on each): the learner host runs
+#   deploy/launch.sh --role learner-host --listen tcp/<its address>:7447 --actors N ...
+# and every actor host, with the same config flags and a run directory of its own,
+#   deploy/launch.sh --role actor-host --connect tcp/<learner host>:7447 --actors N ...
 #
 # It installs libtorch when needed (deploy/bootstrap.sh), builds the release binaries when they are
 # missing or stale, validates the config, then starts the processes.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
-actors=""; preset=cpu; config=""; sets=(); run_dir=""; resume=""; duration=""; max_episodes=""; flavour=()
+role=single; listen=""; connect=""; host=""; actors=""; preset=cpu; config=""; sets=(); run_dir=""; resume=""; duration=""; max_episodes=""; flavour=()
 usage() { sed -n '2,8p' "$0" | sed 's/^# \{0,1\}//'; }
 need() { [ $# -ge 2 ] && [ -n "$2" ] || { echo "launch.sh: $1 needs a value" >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
@@ -23,11 +30,24 @@ while [ $# -gt 0 ]; do
     --duration) need "$@"; duration=$2; shift 2 ;;
     --max-episodes) need "$@"; max_episodes=$2; shift 2 ;;
     --cuda) flavour=(--cuda); shift ;;
+    --role) need "$@"; role=$2; shift 2 ;;
+    --listen) need "$@"; listen=$2; shift 2 ;;
+    --connect) need "$@"; connect=$2; shift 2 ;;
+    --host) need "$@"; host=$2; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "launch.sh: unknown argument '$1'" >&2; usage >&2; exit 2 ;;
   esac
 done
 case "$preset" in cpu|paper) ;; *) echo "launch.sh: --preset must be cpu or paper, not '$preset'" >&2; exit 2 ;; esac
+case "$role" in
+  single) { [ -z "$listen" ] && [ -z "$connect" ]; } || { echo "launch.sh: --listen/--connect need --role learner-host or actor-host" >&2; exit 2; } ;;
+  learner-host) [ -n "$listen" ] && [ -z "$connect" ] || { echo "launch.sh: --role learner-host needs --listen LOCATOR (e.g. tcp/10.0.0.1:7447) and no --connect" >&2; exit 2; }
+    sets+=(--set transport.kind=zenoh --set "transport.listen=[\"$listen\"]") ;;
+  actor-host) [ -n "$connect" ] && [ -z "$listen" ] || { echo "launch.sh: --role actor-host needs --connect LOCATOR (the learner host's --listen) and no --listen" >&2; exit 2; }
+    sets+=(--set transport.kind=zenoh --set "transport.connect=[\"$connect\"]") ;;
+  *) echo "launch.sh: --role must be single, learner-host or actor-host, not '$role'" >&2; exit 2 ;;
+esac
+[ -n "$host" ] && sets+=(--set "transport.host=$host")
 if [ -n "$actors" ] && ! [[ "$actors" =~ ^[1-9][0-9]*$ ]]; then echo "launch.sh: --actors must be a positive integer, not '$actors'" >&2; exit 2; fi
 if [ -n "$duration" ] && ! [[ "$duration" =~ ^[0-9]+$ ]]; then echo "launch.sh: --duration takes whole seconds, not '$duration'" >&2; exit 2; fi
 if [ -n "$max_episodes" ] && ! [[ "$max_episodes" =~ ^[0-9]+$ ]]; then echo "launch.sh: --max-episodes must be an integer, not '$max_episodes'" >&2; exit 2; fi

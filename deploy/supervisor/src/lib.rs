@@ -160,6 +160,8 @@ pub struct Supervisor {
     bins: PathBuf,
     replay: Option<Proc>,
     learner: Option<Proc>,
+    /// The multi-host bridge (`transport.kind = "zenoh"`).
+    bridge: Option<Proc>,
     actors: Vec<Proc>,
     stop: Arc<AtomicBool>,
     started: Instant,
@@ -202,14 +204,21 @@ impl Supervisor {
             Some(b) => b.clone(),
             None => std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).unwrap_or_default(),
         };
-        for b in ["replay", "learner", "actor"] {
+        let multi_host = cfg.transport.kind == common::config::TransportKind::Zenoh;
+        let actor_host = cfg.transport.is_actor_host();
+        let needed: &[&str] = match (multi_host, actor_host) {
+            (_, true) => &["actor", "bridge"],
+            (true, false) => &["replay", "learner", "actor", "bridge"],
+            (false, _) => &["replay", "learner", "actor"],
+        };
+        for &b in needed {
             if !bins.join(b).exists() {
                 return Err(LaunchError::MissingBinary(bins.join(b)));
             }
         }
         // Leftovers of a crashed earlier run (dead iceoryx2 nodes) are removed before we start.
         let _ = replay::transport::cleanup_dead_nodes();
-        for name in ["replay", "learner"] {
+        for name in ["replay", "learner", "bridge"] {
             dir.clear_ready(name);
         }
         let run_dir = dir.root().display().to_string();
@@ -220,6 +229,7 @@ impl Supervisor {
             bins,
             replay: None,
             learner: None,
+            bridge: None,
             actors: Vec::new(),
             stop,
             started: Instant::now(),
@@ -241,12 +251,22 @@ impl Supervisor {
             (with(replay_args.clone(), "--restore"), with(learner_args.clone(), "--resume"));
         let (replay_first, learner_first) =
             if resuming { (replay_restart.clone(), learner_restart.clone()) } else { (replay_args, learner_args) };
-        let replay = sup.spawn("replay", "replay", replay_first, replay_restart)?;
-        sup.replay = Some(replay);
-        sup.wait_ready("replay")?;
-        let learner = sup.spawn("learner", "learner", learner_first, learner_restart)?;
-        sup.learner = Some(learner);
-        sup.wait_ready("learner")?;
+        if !actor_host {
+            let replay = sup.spawn("replay", "replay", replay_first, replay_restart)?;
+            sup.replay = Some(replay);
+            sup.wait_ready("replay")?;
+            let learner = sup.spawn("learner", "learner", learner_first, learner_restart)?;
+            sup.learner = Some(learner);
+            sup.wait_ready("learner")?;
+        }
+        if multi_host {
+            // Learner host: remote transitions in, weights out. Actor host: the local end of the
+            // actors, connected to the learner host (ARCHITECTURE.md, "Several hosts").
+            let args = vec!["run".to_string(), "--run-dir".into(), run_dir.clone()];
+            let bridge = sup.spawn("bridge", "bridge", args.clone(), args)?;
+            sup.bridge = Some(bridge);
+            sup.wait_ready("bridge")?;
+        }
         for i in 0..sup.opts.actors {
             let args = vec!["run".into(), "--run-dir".into(), run_dir.clone(), "--id".into(), i.to_string()];
             let a = sup.spawn(&format!("actor-{i}"), "actor", args.clone(), args)?;
@@ -272,7 +292,12 @@ impl Supervisor {
         let deadline = Instant::now() + self.opts.ready_timeout;
         let log = self.dir.logs().join(format!("{name}.log"));
         loop {
-            let proc = if name == "replay" { self.replay.as_mut() } else { self.learner.as_mut() }.expect("spawned");
+            let proc = match name {
+                "replay" => self.replay.as_mut(),
+                "bridge" => self.bridge.as_mut(),
+                _ => self.learner.as_mut(),
+            }
+            .expect("spawned");
             if let Ok(Some(status)) = proc.child.try_wait() {
                 self.shutdown();
                 return Err(LaunchError::NotReady { name: name.into(), why: format!("exited with {status}"), log });
@@ -348,7 +373,12 @@ impl Supervisor {
         let (window, max) = (self.opts.restart_window, self.opts.max_restarts);
         let stopping = &self.stop;
         let dir = &self.dir;
-        let procs = self.replay.iter_mut().chain(self.learner.iter_mut()).chain(self.actors.iter_mut());
+        let procs = self
+            .replay
+            .iter_mut()
+            .chain(self.learner.iter_mut())
+            .chain(self.bridge.iter_mut())
+            .chain(self.actors.iter_mut());
         for p in procs {
             if stopping.load(Ordering::Relaxed) {
                 return Ok(());
@@ -408,6 +438,10 @@ impl Supervisor {
         let t = self.opts.stop_timeout;
         let mut actors = std::mem::take(&mut self.actors);
         stop_all(&mut actors, Duration::from_secs(20).min(t));
+        // The bridge after the actors (an actor host's bridge sends what they left in its buffer).
+        if let Some(mut b) = self.bridge.take() {
+            stop_all(std::slice::from_mut(&mut b), Duration::from_secs(20).min(t));
+        }
         if let Some(mut l) = self.learner.take() {
             stop_all(std::slice::from_mut(&mut l), t);
         }
@@ -421,7 +455,7 @@ impl Supervisor {
             Ok(_) => {}
             Err(e) => tracing::warn!("shared-memory cleanup: {e}"),
         }
-        for name in ["replay", "learner"] {
+        for name in ["replay", "learner", "bridge"] {
             self.dir.clear_ready(name);
         }
     }
