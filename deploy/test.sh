@@ -15,6 +15,7 @@ deploy/bootstrap.sh --cpu
 # included (clippy needs the libtorch that bootstrap.sh points .libtorch at).
 cargo fmt --all --check || { echo "test.sh: run 'cargo fmt --all'" >&2; exit 1; }
 cargo clippy --workspace --all-targets --locked -- -D warnings
+deploy/check-manifests.sh
 # The process tests start the real binaries; build them (same profile as the tests) first.
 cargo build --workspace --bins --locked
 cargo test --workspace --locked "$@"

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+#SBATCH --job-name=pointseek-actors
+#SBATCH --nodes=1
+#SBATCH --ntasks=1
+#SBATCH --output=pointseek-actors-%A-%a.out
+# One actor host of a multi-host pointseek run per array task: it waits for the learner job's
+# locator file, then runs N actors and the bridge that connects them to the learner host.
+# Submitted by deploy/slurm/submit.sh as an array (--array=0-K-1), after the learner job started.
+#
+# Environment: PS_SHARED (required, as for learner.sbatch), PS_ACTORS (actors per host, default
+# 8), PS_ARGS (the same deploy/launch.sh arguments as the learner's), PS_WAIT_S (seconds to wait
+# for the learner's locator, default 600).
+set -euo pipefail
+cd "${SLURM_SUBMIT_DIR:-$(dirname "${BASH_SOURCE[0]}")/../..}"
+: "${PS_SHARED:?set PS_SHARED to a directory every node of the job sees}"
+file="$PS_SHARED/learner.locator"
+deadline=$(( $(date +%s) + ${PS_WAIT_S:-600} ))
+until [ -s "$file" ]; do
+  [ "$(date +%s)" -lt "$deadline" ] || { echo "actor-hosts.sbatch: no $file after ${PS_WAIT_S:-600} s: is the learner job running?" >&2; exit 1; }
+  sleep 2
+done
+read -r locator namespace < "$file"
+task=${SLURM_ARRAY_TASK_ID:-0}
+job=${SLURM_ARRAY_JOB_ID:-${SLURM_JOB_ID:-local}}
+set -f # PS_ARGS is split into words, never globbed
+# shellcheck disable=SC2086 # PS_ARGS is a list of arguments
+exec deploy/launch.sh --role actor-host --connect "$locator" --host "$(hostname -s)-$job-$task" \
+  --actors "${PS_ACTORS:-8}" --run-dir "$PS_SHARED/actors-$job-$task" \
+  --set "transport.namespace=$namespace" ${PS_ARGS:-}

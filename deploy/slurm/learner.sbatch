@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+#SBATCH --job-name=pointseek-learner
+#SBATCH --nodes=1
+#SBATCH --ntasks=1
+#SBATCH --output=pointseek-learner-%j.out
+# The learner host of a multi-host pointseek run: replay server, learner, its own actors and the
+# bridge that remote actor hosts connect to (README, "Several hosts"). Submit it with
+# deploy/slurm/submit.sh, which also submits the actor hosts as an array job that finds it.
+#
+# Environment (exported to the job):
+#   PS_SHARED   a directory every node sees (required): the locator file and the run directories
+#   PS_PORT     Zenoh TCP port to listen on (default 7447)
+#   PS_ADDR     the address actor hosts reach this node at (default: its first `hostname -I` address)
+#   PS_ACTORS   actors on this host (default 2)
+#   PS_ARGS     further deploy/launch.sh arguments, the same for every host (e.g. "--preset paper
+#               --duration 86400"; --set flags included)
+set -euo pipefail
+cd "${SLURM_SUBMIT_DIR:-$(dirname "${BASH_SOURCE[0]}")/../..}"
+: "${PS_SHARED:?set PS_SHARED to a directory every node of the job sees}"
+port=${PS_PORT:-7447}
+addr=${PS_ADDR:-$(hostname -I | awk '{print $1}')}
+[ -n "$addr" ] || { echo "learner.sbatch: no address found; set PS_ADDR" >&2; exit 2; }
+job=${SLURM_JOB_ID:-local}
+locator="tcp/$addr:$port"
+namespace="pointseek-$job"
+mkdir -p "$PS_SHARED"
+# The actor hosts read the locator and the run's Zenoh namespace from here (written atomically).
+tmp="$PS_SHARED/.learner.locator.$$"
+printf '%s %s\n' "$locator" "$namespace" > "$tmp" && mv "$tmp" "$PS_SHARED/learner.locator"
+trap 'rm -f "$PS_SHARED/learner.locator"' EXIT
+set -f # PS_ARGS is split into words, never globbed
+# shellcheck disable=SC2086 # PS_ARGS is a list of arguments
+deploy/launch.sh --role learner-host --listen "$locator" --host "learner-$job" \
+  --actors "${PS_ACTORS:-2}" --run-dir "$PS_SHARED/learner-$job" \
+  --set "transport.namespace=$namespace" ${PS_ARGS:-}

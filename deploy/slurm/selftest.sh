@@ -1,0 +1,98 @@
+#!/usr/bin/env bash
+# Runs the Slurm launchers for real on a single-node Slurm started on this machine: installs
+# slurm-wlm and munge (Debian) when missing, starts munged, slurmctld and slurmd with a throw-away
+# slurm.conf, submits a learner job and a one-task actor-host array with deploy/slurm/submit.sh
+# (a tiny config), waits until the learner has made updates with transitions from the remote host
+# counted by its bridge, then cancels the jobs and stops Slurm. Needs root.
+#
+#   deploy/slurm/selftest.sh [--timeout SECONDS]   (default 600)
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+timeout=600
+[ "${1:-}" = --timeout ] && timeout=$2
+[ "$(id -u)" = 0 ] || { echo "selftest: needs root (it starts slurmctld, slurmd and munged)" >&2; exit 2; }
+if ! command -v slurmctld >/dev/null || ! command -v munged >/dev/null; then
+  DEBIAN_FRONTEND=noninteractive apt-get install -y slurm-wlm munge >/dev/null
+fi
+cargo build --release --locked --workspace --bins   # the jobs' launch.sh then finds them fresh
+work=$(mktemp -d /tmp/pointseek-slurm-XXXXXX)
+node=$(hostname -s)
+pids=()
+cleanup() {
+  scancel --quiet --user=root 2>/dev/null || true
+  sleep 2
+  for f in "$work"/slurmd.pid "$work"/slurmctld.pid; do [ -f "$f" ] && kill "$(cat "$f")" 2>/dev/null || true; done
+  for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+  sleep 1
+  rm -rf "$work"
+}
+trap cleanup EXIT
+# munge: a key of its own unless one exists, and the daemon as its usual user.
+if [ ! -s /etc/munge/munge.key ]; then
+  dd if=/dev/urandom of=/etc/munge/munge.key bs=1024 count=1 status=none
+  chown munge:munge /etc/munge/munge.key && chmod 400 /etc/munge/munge.key
+fi
+mkdir -p /run/munge && chown munge:munge /run/munge
+pgrep -x munged >/dev/null || runuser -u munge -- /usr/sbin/munged
+mkdir -p "$work/state" "$work/spool" "$work/shared"
+cat > "$work/slurm.conf" <<CONF
+ClusterName=pointseek-selftest
+SlurmctldHost=$node(127.0.0.1)
+SlurmUser=root
+SlurmdUser=root
+AuthType=auth/munge
+SlurmctldPort=16817
+SlurmdPort=16818
+StateSaveLocation=$work/state
+SlurmdSpoolDir=$work/spool
+SlurmctldPidFile=$work/slurmctld.pid
+SlurmdPidFile=$work/slurmd.pid
+SlurmctldLogFile=$work/slurmctld.log
+SlurmdLogFile=$work/slurmd.log
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+SchedulerType=sched/builtin
+SelectType=select/cons_tres
+SelectTypeParameters=CR_CPU
+ReturnToService=2
+MpiDefault=none
+JobAcctGatherType=jobacct_gather/none
+AccountingStorageType=accounting_storage/none
+NodeName=$node NodeAddr=127.0.0.1 CPUs=$(nproc) RealMemory=1000 State=UNKNOWN
+PartitionName=selftest Nodes=$node Default=YES MaxTime=INFINITE State=UP OverSubscribe=FORCE:4
+CONF
+export SLURM_CONF="$work/slurm.conf"
+slurmctld -f "$SLURM_CONF"
+slurmd -f "$SLURM_CONF"
+deadline=$(( $(date +%s) + 60 ))
+until sinfo -h -o %T 2>/dev/null | grep -qE 'idle|mixed'; do
+  [ "$(date +%s)" -lt "$deadline" ] || { echo "selftest: the Slurm node never became idle:" >&2; tail -20 "$work"/slurm*.log >&2; exit 1; }
+  sleep 1
+done
+echo "selftest: single-node Slurm up ($(sinfo -h -o '%P %D %T'))" >&2
+tiny="--set sensor.width=16 --set sensor.height=12 --set cloud.max_points=64 --set cloud.voxel_background=0.6
+ --set cloud.voxel_target=0.4 --set network.features=16 --set network.stage_points=[64,16,4] --set network.knn=8
+ --set network.transformers_per_stage=1 --set network.tail_hidden=16 --set network.atoms=11 --set network.v_max=60
+ --set env.episode_steps=20 --set rainbow.batch_size=8 --set rainbow.n_step=2 --set replay.capacity=4000
+ --set replay.min_size=64 --set learner.publish_every=10 --set learner.log_every=10 --set actors.weight_poll_steps=5"
+export PS_SHARED="$work/shared" PS_ADDR=127.0.0.1 PS_PORT=17447
+deploy/slurm/submit.sh --hosts 1 --actors-per-host 1 --learner-actors 1 -- $tiny
+deadline=$(( $(date +%s) + timeout ))
+while :; do
+  hosts=$(ls "$work"/shared/learner-*/bridge/hosts.json 2>/dev/null | head -1 || true)
+  csv=$(ls "$work"/shared/learner-*/metrics/learner.csv 2>/dev/null | head -1 || true)
+  updates=0; forwarded=0
+  [ -n "$csv" ] && updates=$(tail -1 "$csv" | cut -d, -f1 | grep -E '^[0-9]+$' || echo 0)
+  [ -n "$hosts" ] && forwarded=$(python3 -c "import json,sys; print(sum(h['forwarded'] for h in json.load(open(sys.argv[1]))['hosts']))" "$hosts" 2>/dev/null || echo 0)
+  if [ "$updates" -ge 100 ] && [ "$forwarded" -ge 100 ]; then
+    echo "selftest: passed: $updates learner updates, $forwarded transitions forwarded from the actor-host array task" >&2
+    squeue -h -o '%i %j %T' >&2
+    exit 0
+  fi
+  if [ "$(date +%s)" -ge "$deadline" ]; then
+    echo "selftest: failed: after $timeout s, $updates updates and $forwarded remote transitions" >&2
+    squeue >&2 || true; tail -30 "$work"/shared/*.out "$work"/slurm*.log >&2 || true
+    exit 1
+  fi
+  sleep 5
+done
