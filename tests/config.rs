@@ -123,7 +123,14 @@ fn every_range_rule_rejects_and_names_its_field() {
         (&["scenario.name="], "scenario.name"),
         (&["sensor.width=0"], "sensor.width"),
         (&["transport.kind=zenoh"], "transport.listen"),
-        (&["transport.kind=zenoh", "transport.listen=[\"tcp/10.0.0.1:7447\"]", "transport.connect=[\"tcp/10.0.0.1:7447\"]"], "transport.listen"),
+        (
+            &[
+                "transport.kind=zenoh",
+                "transport.listen=[\"tcp/10.0.0.1:7447\"]",
+                "transport.connect=[\"tcp/10.0.0.1:7447\"]",
+            ],
+            "transport.listen",
+        ),
         (&["transport.listen=[\"tcp/10.0.0.1:7447\"]"], "transport.kind"),
         (&["transport.kind=zenoh", "transport.connect=[\"udp/10.0.0.1:7447\"]"], "transport.connect"),
         (&["transport.kind=zenoh", "transport.connect=[\"tcp/nohost\"]"], "transport.connect"),

@@ -4,6 +4,10 @@
 //! (final checkpoint), then the replay server (snapshot) — and removes what they left in shared
 //! memory.
 //!
+//! With `transport.kind = "zenoh"` it also starts the host's bridge (`bridge run`) after the learner
+//! and before the actors, and stops it right after the actors; on an actor host
+//! (`transport.connect` set) it starts only the bridge and the actors.
+//!
 //! Supervision: any child that dies is restarted while the others keep running — an actor with the
 //! same id (it continues its episode stream), the learner from its newest good checkpoint
 //! (`train --resume`), the replay server from its newest good snapshot (`serve --restore`); the
