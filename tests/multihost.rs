@@ -97,7 +97,7 @@ fn stats_in(ns: &str, run: &Path) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn host<'a>(stats: &'a serde_json::Value, remote: bool) -> &'a serde_json::Value {
+fn host(stats: &serde_json::Value, remote: bool) -> &serde_json::Value {
     stats["hosts"].as_array().unwrap().iter().find(|h| h["remote"] == remote).unwrap_or_else(|| panic!("{stats}"))
 }
 
