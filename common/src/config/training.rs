@@ -96,8 +96,10 @@ impl RainbowConfig {
             // 0.99: the reward is front-loaded (the one-step greedy oracle doubles the random
             // return), and a 10-step horizon bootstraps far faster than a 100-step one — with
             // 0.99 the Q-values were still 70 when the policy earned 45. lr 1e-3, decaying to
-            // 1e-4 over 60 000 updates (~27 minutes): at a constant 1e-3 the return rose for 15
-            // minutes and then stayed at ~130.
+            // 1e-4 over 180 000 updates (the 2-hour budget at ~30 updates/s): at a constant 1e-3
+            // the return rose for 15 minutes and then stayed at ~130; decaying over 60 000 updates,
+            // a 110-minute run (seed 1) ended 23.7 below the greedy oracle, over 180 000 updates
+            // the same seed ended 4.8 below it (not significant), still rising (README).
             RainbowConfig {
                 episodes: 20_000,
                 epsilon_start: 1.0,
@@ -107,7 +109,7 @@ impl RainbowConfig {
                 batch_size: 16,
                 lr: 1e-3,
                 lr_end: 1e-4,
-                lr_decay_updates: 60_000,
+                lr_decay_updates: 180_000,
                 adam_eps: 1e-4,
                 grad_clip: 10.0,
                 n_step: 3,
