@@ -17,13 +17,18 @@ fi
 cargo build --release --locked --workspace --bins   # the jobs' launch.sh then finds them fresh
 work=$(mktemp -d /tmp/pointseek-slurm-XXXXXX)
 node=$(hostname -s)
-pids=()
+started_munge=0
 cleanup() {
-  scancel --quiet --user=root 2>/dev/null || true
+  # Cancel the jobs (SIGTERM: each host stops cleanly), wait until Slurm has none, then stop the
+  # daemons and anything left that still runs from this test's directory.
+  scancel --quiet --full --user=root 2>/dev/null || true
+  for _ in $(seq 60); do [ -z "$(squeue -h 2>/dev/null)" ] && break; sleep 1; done
+  pkill -f "$work/slurm.conf" 2>/dev/null || true
   sleep 2
-  for f in "$work"/slurmd.pid "$work"/slurmctld.pid; do [ -f "$f" ] && kill "$(cat "$f")" 2>/dev/null || true; done
-  for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
-  sleep 1
+  pkill -f "$work" 2>/dev/null || true
+  sleep 2
+  pkill -9 -f "$work" 2>/dev/null || true
+  [ "$started_munge" = 1 ] && pkill -x munged 2>/dev/null
   rm -rf "$work"
 }
 trap cleanup EXIT
@@ -33,7 +38,7 @@ if [ ! -s /etc/munge/munge.key ]; then
   chown munge:munge /etc/munge/munge.key && chmod 400 /etc/munge/munge.key
 fi
 mkdir -p /run/munge && chown munge:munge /run/munge
-pgrep -x munged >/dev/null || runuser -u munge -- /usr/sbin/munged
+if ! pgrep -x munged >/dev/null; then runuser -u munge -- /usr/sbin/munged; started_munge=1; fi
 mkdir -p "$work/state" "$work/spool" "$work/shared"
 cat > "$work/slurm.conf" <<CONF
 ClusterName=pointseek-selftest
@@ -66,7 +71,7 @@ slurmctld -f "$SLURM_CONF"
 slurmd -f "$SLURM_CONF"
 deadline=$(( $(date +%s) + 60 ))
 until sinfo -h -o %T 2>/dev/null | grep -qE 'idle|mixed'; do
-  [ "$(date +%s)" -lt "$deadline" ] || { echo "selftest: the Slurm node never became idle:" >&2; tail -20 "$work"/slurm*.log >&2; exit 1; }
+  [ "$(date +%s)" -lt "$deadline" ] || { echo "selftest: the Slurm node never became idle:" >&2; tail -n 20 "$work"/slurm*.log >&2; exit 1; }
   sleep 1
 done
 echo "selftest: single-node Slurm up ($(sinfo -h -o '%P %D %T'))" >&2
@@ -91,7 +96,7 @@ while :; do
   fi
   if [ "$(date +%s)" -ge "$deadline" ]; then
     echo "selftest: failed: after $timeout s, $updates updates and $forwarded remote transitions" >&2
-    squeue >&2 || true; tail -30 "$work"/shared/*.out "$work"/slurm*.log >&2 || true
+    squeue >&2 || true; tail -n 30 "$work"/shared/*.out "$work"/slurm*.log >&2 || true
     exit 1
   fi
   sleep 5
