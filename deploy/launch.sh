@@ -39,6 +39,9 @@ while [ $# -gt 0 ]; do
   esac
 done
 case "$preset" in cpu|paper) ;; *) echo "launch.sh: --preset must be cpu or paper, not '$preset'" >&2; exit 2 ;; esac
+if [ -n "$resume" ] && { [ "$role" != single ] || [ -n "$host" ]; }; then
+  echo "launch.sh: --resume keeps the host's role from the run directory's config.toml; drop --role/--listen/--connect/--host" >&2; exit 2
+fi
 case "$role" in
   single) { [ -z "$listen" ] && [ -z "$connect" ]; } || { echo "launch.sh: --listen/--connect need --role learner-host or actor-host" >&2; exit 2; } ;;
   learner-host) [ -n "$listen" ] && [ -z "$connect" ] || { echo "launch.sh: --role learner-host needs --listen LOCATOR (e.g. tcp/10.0.0.1:7447) and no --connect" >&2; exit 2; }
