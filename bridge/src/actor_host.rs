@@ -11,7 +11,7 @@
 //! connection) is written off, so the flow never stalls for good.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -128,9 +128,8 @@ impl ActorHost {
 
         // Sender thread: buffer → Zenoh, within the window; heartbeats with the host's status.
         let sender_stop = Arc::new(AtomicBool::new(false));
-        let sent_total = Arc::new(AtomicU64::new(0));
         let sender = {
-            let (shared, sender_stop, sent_total) = (shared.clone(), sender_stop.clone(), sent_total.clone());
+            let (shared, sender_stop) = (shared.clone(), sender_stop.clone());
             let (window, timeout) = (t.window as u64, Duration::from_millis(t.link_timeout_ms));
             let beat = timeout / 5;
             std::thread::Builder::new()
@@ -165,7 +164,6 @@ impl ActorHost {
                                 .wait()
                                 .map_err(zerr("send a transition"))?;
                             seq += 1;
-                            sent_total.store(seq, Ordering::Relaxed);
                             shared.0.lock().expect("state lock").sent = seq;
                         }
                         if last_beat.elapsed() >= beat {
@@ -242,7 +240,7 @@ impl ActorHost {
         shared.1.notify_all();
         let st = shared.0.lock().expect("state lock");
         let summary = Summary {
-            sent: sent_total.load(Ordering::Relaxed),
+            sent: st.sent,
             dropped: st.dropped,
             written_off: st.written_off,
             buffered: st.buffer.len() as u64,

@@ -491,6 +491,13 @@ mod ipc_impl {
         }
     }
 
+    /// Publishes a copy of `msg` (newest-only services: nobody connected is not an error).
+    fn publish_copy(p: &Pub, name: &str, msg: &[u8]) -> Result<(), TransportError> {
+        let s = p.loan_slice_uninit(msg.len()).map_err(|e| err("loan", name, e))?;
+        s.write_from_slice(msg).send().map_err(|e| err("send", name, e))?;
+        Ok(())
+    }
+
     fn recv(s: &Sub, name: &str, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
         match s.receive().map_err(|e| err("receive", name, e))? {
             Some(sample) => {
@@ -591,15 +598,11 @@ mod ipc_impl {
         }
         /// Publishes a weights message to the local actors (newest only).
         pub fn publish_weights(&mut self, msg: &[u8]) -> Result<(), TransportError> {
-            let s = self.weights.loan_slice_uninit(msg.len()).map_err(|e| err("loan", &self.names[1], e))?;
-            s.write_from_slice(msg).send().map_err(|e| err("send", &self.names[1], e))?;
-            Ok(())
+            publish_copy(&self.weights, &self.names[1], msg)
         }
         /// Publishes an acknowledgement table to the local actors (newest only).
         pub fn publish_acks(&mut self, msg: &[u8]) -> Result<(), TransportError> {
-            let s = self.acks.loan_slice_uninit(msg.len()).map_err(|e| err("loan", &self.names[2], e))?;
-            s.write_from_slice(msg).send().map_err(|e| err("send", &self.names[2], e))?;
-            Ok(())
+            publish_copy(&self.acks, &self.names[2], msg)
         }
     }
 
@@ -702,10 +705,7 @@ mod ipc_impl {
             Ok(v)
         }
         fn publish_acks(&mut self, msg: &[u8]) -> Result<(), TransportError> {
-            let s = self.acks.loan_slice_uninit(msg.len()).map_err(|e| err("loan", &self.names[5], e))?;
-            let s = s.write_from_slice(msg);
-            s.send().map_err(|e| err("send", &self.names[5], e))?;
-            Ok(())
+            publish_copy(&self.acks, &self.names[5], msg)
         }
     }
 
