@@ -103,6 +103,26 @@ fn a_typo_in_a_file_key_names_the_field_and_the_file() {
 }
 
 #[test]
+fn the_action_count_is_not_a_setting() {
+    // One action count (common::action::Action::COUNT): a run cannot ask the network for another.
+    let err = set(&["network.actions=4"]).unwrap_err();
+    assert_eq!(err.fields(), vec!["network.actions".to_string()], "{err}");
+    assert!(err.to_string().contains("--set network.actions=4"), "{err}");
+    // A run directory's config.toml written before the field was removed still loads if it says 6,
+    // and is refused, naming the field and the file, if it says anything else.
+    let dir = tempfile::tempdir().unwrap();
+    let full = Config::preset(Preset::Cpu).to_toml();
+    let legacy = full.replacen("[network]\n", "[network]\nactions = 6\n", 1);
+    assert_ne!(legacy, full, "the [network] table is where the old field was");
+    let path = write(&dir, "old.toml", &legacy);
+    assert_eq!(Config::from_toml_file(&path).unwrap(), Config::preset(Preset::Cpu));
+    let path = write(&dir, "bad.toml", &full.replacen("[network]\n", "[network]\nactions = 4\n", 1));
+    let err = Config::from_toml_file(&path).unwrap_err();
+    assert_eq!(err.fields(), vec!["network.actions".to_string()], "{err}");
+    assert!(err.to_string().contains("bad.toml"), "{err}");
+}
+
+#[test]
 fn wrong_types_are_rejected_with_the_field() {
     for (arg, field) in [
         ("sensor.width=\"wide\"", "sensor.width"),

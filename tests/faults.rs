@@ -370,7 +370,8 @@ fn faults_read_only_run_directory_is_a_clear_error() {
 #[test]
 fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
     use common::wire::Cloud;
-    use replay::client::{ActorClient, Transition};
+    use common::wire::NStepTransition;
+    use replay::client::ActorClient;
     let tmp = tempfile::tempdir().unwrap();
     let disk = tmp.path().join("disk");
     let Some(_mount) = Mount::tmpfs(&disk, "size=2m") else {
@@ -394,7 +395,7 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
     let send = |actor: &mut ActorClient<_>, i: usize| {
         let (o, no) = (cloud(i), cloud(i + 1));
         actor
-            .send(&Transition {
+            .send(&NStepTransition {
                 obs: &o,
                 next_obs: &no,
                 action: 1,

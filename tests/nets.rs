@@ -453,7 +453,7 @@ fn presets_build_and_cpu_preset_runs() {
     let n = cfg.cloud.max_points as i64;
     assert_eq!(net.points(), n);
     let o = tch::no_grad(|| net.forward_rl(&clouds(&[n, 40], n, 1), false)).unwrap();
-    assert_eq!(o.log_probs.size(), vec![2, cfg.network.actions as i64, cfg.network.atoms as i64]);
+    assert_eq!(o.log_probs.size(), vec![2, common::action::Action::COUNT as i64, cfg.network.atoms as i64]);
 }
 
 #[test]

@@ -204,7 +204,7 @@ fn collisions_never_move_the_agent() {
             let a = Action::ALL[rng.random_range(0..6)];
             let (pose, n, ret) = (env.pose(), env.cloud().len(), env.stats().episode_return);
             let legal = env.is_legal(a);
-            assert_eq!(env.collision_transition(a).is_some(), !legal);
+            assert_eq!(env.collision_step(a).is_some(), !legal);
             let t = env.step(a);
             if !legal {
                 collisions += 1;

@@ -315,7 +315,8 @@ fn write_actor_state(run: &Path, id: u32, episodes: u64) {
 
 #[test]
 fn learning_waits_for_learning_starts_episodes() {
-    use replay::client::{ActorClient, LearnerClient, Transition};
+    use common::wire::NStepTransition;
+    use replay::client::{ActorClient, LearnerClient};
     use replay::transport::InProc;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
@@ -335,7 +336,7 @@ fn learning_waits_for_learning_starts_episodes() {
         .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, i as f32 * 0.05]], n))
         .collect();
     for i in 0..40 {
-        let tr = Transition {
+        let tr = NStepTransition {
             obs: &clouds[i],
             next_obs: &clouds[i + 1],
             action: (i % 6) as u32,
@@ -369,7 +370,7 @@ fn learning_waits_for_learning_starts_episodes() {
     // The seventh episode finishes (the actors go on inserting): learning starts and runs to the
     // update limit.
     for i in 0..40 {
-        let tr = Transition {
+        let tr = NStepTransition {
             obs: &clouds[i + 1],
             next_obs: &clouds[i],
             action: (i % 6) as u32,
@@ -399,7 +400,8 @@ fn learning_waits_for_learning_starts_episodes() {
 
 #[test]
 fn final_checkpoint_restores_the_weights_last_published() {
-    use replay::client::{ActorClient, LearnerClient, Transition};
+    use common::wire::NStepTransition;
+    use replay::client::{ActorClient, LearnerClient};
     use replay::transport::InProc;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
@@ -418,7 +420,7 @@ fn final_checkpoint_restores_the_weights_last_published() {
         .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, i as f32 * 0.05]], n))
         .collect();
     for i in 0..80 {
-        let tr = Transition {
+        let tr = NStepTransition {
             obs: &clouds[i],
             next_obs: &clouds[i + 1],
             action: (i % 6) as u32,

@@ -10,7 +10,7 @@
 //! - **Collision-free exploration** (paper §4, `env.collision_free`): stepping an illegal action
 //!   returns its terminal transition (reward `env.collision_reward`, `done = true`) for the replay
 //!   buffer, counts it, and leaves the episode running so the caller continues with another action.
-//!   [`Env::legal_mask`] and [`Env::collision_transition`] let the caller ask first.
+//!   [`Env::legal_mask`] and [`Env::collision_step`] let the caller ask first.
 //! - **Cloud**: after each legal action the sensor scans; the returns are voxel-filtered into the
 //!   cloud so far ([`VoxelCloud`]). The observation is that cloud in the agent's frame, capped at
 //!   `cloud.max_points` (the `cloud.overflow` policy decides which points past the cap) and
@@ -31,6 +31,7 @@
 use std::fmt;
 use std::sync::Arc;
 
+pub use common::action::Action;
 use common::cloud::{AgentFrame, LABEL_BACKGROUND, LABEL_TARGET, VoxelCloud, fill_observation, nearest_indices};
 use common::config::{Config, LabelSource, OverflowPolicy, PointOrder};
 use parry3d::math::Vec3;
@@ -40,67 +41,6 @@ use rand_chacha::ChaCha8Rng;
 use crate::scenario::{DIRS, Scenario, ScenarioError};
 use crate::scene::{Scene, StaticScene};
 use crate::sensor::DepthSensor;
-
-/// The six actions, in the agent's frame (paper §3.2). The discriminant is the network's action
-/// index.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-#[repr(u8)]
-pub enum Action {
-    /// One cell along the viewing direction (+x of the agent).
-    Forward = 0,
-    /// One cell backwards.
-    Backward = 1,
-    /// One cell to the agent's left (+y of the agent).
-    Left = 2,
-    /// One cell to the agent's right.
-    Right = 3,
-    /// Rotate 90° counter-clockwise (seen from above).
-    RotateCcw = 4,
-    /// Rotate 90° clockwise.
-    RotateCw = 5,
-}
-
-impl Action {
-    /// Number of actions.
-    pub const COUNT: usize = 6;
-    /// All actions in index order.
-    pub const ALL: [Action; 6] =
-        [Action::Forward, Action::Backward, Action::Left, Action::Right, Action::RotateCcw, Action::RotateCw];
-
-    /// The action with network index `i`.
-    pub fn from_index(i: usize) -> Option<Action> {
-        Action::ALL.get(i).copied()
-    }
-
-    /// The network index.
-    pub fn index(self) -> usize {
-        self as usize
-    }
-
-    /// For moves, the direction in quarter turns relative to the agent's yaw.
-    fn move_offset(self) -> Option<u8> {
-        match self {
-            Action::Forward => Some(0),
-            Action::Left => Some(1),
-            Action::Backward => Some(2),
-            Action::Right => Some(3),
-            _ => None,
-        }
-    }
-}
-
-impl fmt::Display for Action {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Action::Forward => "forward",
-            Action::Backward => "backward",
-            Action::Left => "left",
-            Action::Right => "right",
-            Action::RotateCcw => "rotate-ccw",
-            Action::RotateCw => "rotate-cw",
-        })
-    }
-}
 
 /// The agent's pose: a cell and a yaw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -160,7 +100,7 @@ impl Labeler for Oracle {
 
 /// The outcome of one step.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Transition {
+pub struct Step {
     /// The action taken.
     pub action: Action,
     /// Reward r_{t+1}.
@@ -432,12 +372,12 @@ impl Env {
 
     /// The colliding transition `action` would produce (reward, `done = true`), or None when it is
     /// legal. Changes nothing.
-    pub fn collision_transition(&self, action: Action) -> Option<Transition> {
+    pub fn collision_step(&self, action: Action) -> Option<Step> {
         if self.is_legal(action) {
             return None;
         }
         let episode_over = !self.settings.collision_free;
-        Some(Transition {
+        Some(Step {
             action,
             reward: self.settings.collision_reward,
             done: true,
@@ -452,11 +392,11 @@ impl Env {
     /// ends the episode only when collision-free exploration is off).
     ///
     /// # Panics
-    /// When the episode is over (see [`Transition::episode_over`]); call [`Env::reset`].
-    pub fn step(&mut self, action: Action) -> Transition {
+    /// When the episode is over (see [`Step::episode_over`]); call [`Env::reset`].
+    pub fn step(&mut self, action: Action) -> Step {
         assert!(!self.over, "Env::step after the episode ended; call reset first");
         let Some(pose) = self.next_pose(action) else {
-            let t = self.collision_transition(action).expect("illegal action");
+            let t = self.collision_step(action).expect("illegal action");
             self.stats.collisions += 1;
             if t.episode_over {
                 self.over = true;
@@ -491,7 +431,7 @@ impl Env {
             self.stats.end = EndReason::TimeLimit;
         }
         self.over = done || truncated;
-        Transition { action, reward, done, truncated, collided: false, overflowed, episode_over: self.over }
+        Step { action, reward, done, truncated, collided: false, overflowed, episode_over: self.over }
     }
 
     /// Writes the current observation into `obs` (sized for `cloud.max_points`).

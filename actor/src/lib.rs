@@ -5,12 +5,13 @@
 //!   built-ins `three-rooms` (the paper's) and `one-room` (the earlier paper's two cylinders);
 //! - [`scene`]: one episode's geometry as a parry3d compound, movement table, coverage reference;
 //! - [`sensor`]: the horizontal depth camera, ray cast with parry3d, returns labelled by ground truth;
-//! - [`env`]: the MDP: 6 agent-frame actions, collisions, voxel-filtered cloud, agent-frame
+//! - [`env`]: the MDP: 6 agent-frame actions ([`common::action::Action`]), collisions, voxel-filtered cloud, agent-frame
 //!   observation capped and zero-padded to `n`, reward eq. (1) through a [`env::Labeler`];
 //! - [`policy`]: the random and greedy baselines; [`simulate`]: running episodes, summaries, PLY/PNG;
 //!   [`bench`]: the sensor/ray-casting/voxel/step benchmark;
 //! - [`rollout`]: the distributed system's rollout actor (ε-greedy with the network, collision-free
-//!   exploration, n-step transitions to the replay server, episode metrics, restartable);
+//!   exploration, n-step transitions to the replay server, episode metrics, restartable), its
+//!   [`adder`] (the n-step assembly and the collision-free rule, a pure state machine);
 //!   [`evaluate`]: the paired evaluation of a checkpoint against the greedy oracle and random
 //!   (confidence intervals, paired tests, Q diagnostics); [`report`] and [`figures`]: the paper's
 //!   figures (Fig. 3–5), Table 1 and a Markdown summary;
@@ -36,6 +37,7 @@
 //! assert!(env.legal_mask()[Action::RotateCcw.index()]); // rotations never collide
 //! ```
 
+pub mod adder;
 pub mod bench;
 pub mod collect;
 pub mod env;

@@ -3,12 +3,12 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{Action, Env, Transition};
+use crate::env::{Action, Env, Step};
 
 /// Something that drives an [`Env`] one step at a time.
 pub trait Policy {
     /// Takes one (legal) step in `env`, which must not be over, and returns its transition.
-    fn step(&mut self, env: &mut Env) -> Transition;
+    fn step(&mut self, env: &mut Env) -> Step;
     /// Short name.
     fn name(&self) -> &'static str;
 }
@@ -29,7 +29,7 @@ impl RandomPolicy {
 }
 
 impl Policy for RandomPolicy {
-    fn step(&mut self, env: &mut Env) -> Transition {
+    fn step(&mut self, env: &mut Env) -> Step {
         let legal = env.legal_actions();
         let a = legal[self.rng.random_range(0..legal.len())];
         env.step(a)
@@ -57,7 +57,7 @@ impl GreedyPolicy {
 
     /// The transition of every legal action (None for illegal ones), each taken on a clone, with
     /// the clone after it.
-    pub fn lookahead(env: &Env) -> [Option<(Transition, Env)>; Action::COUNT] {
+    pub fn lookahead(env: &Env) -> [Option<(Step, Env)>; Action::COUNT] {
         Action::ALL.map(|a| {
             if !env.is_legal(a) {
                 return None;
@@ -70,7 +70,7 @@ impl GreedyPolicy {
 }
 
 impl Policy for GreedyPolicy {
-    fn step(&mut self, env: &mut Env) -> Transition {
+    fn step(&mut self, env: &mut Env) -> Step {
         let mut look = Self::lookahead(env);
         let best = look.iter().flatten().map(|(t, _)| t.reward).fold(f32::NEG_INFINITY, f32::max);
         let ties: Vec<usize> =
@@ -183,7 +183,7 @@ impl<'a> QPolicy<'a> {
 }
 
 impl Policy for QPolicy<'_> {
-    fn step(&mut self, env: &mut Env) -> Transition {
+    fn step(&mut self, env: &mut Env) -> Step {
         env.observe(&mut self.obs);
         let q = match self.net.q_values(&self.obs.points, self.obs.len) {
             Ok(q) => q,

@@ -15,7 +15,7 @@ use rand::seq::IndexedRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use tch::{Device, Tensor};
+use tch::Device;
 
 use common::config::Config;
 use common::wire::{Batch, ItemKey};
@@ -132,18 +132,15 @@ fn batch(cfg: &Config, items: &[(&Sample, usize)], bonus: f32) -> Batch {
 
 /// Q-values of `samples` with the learner's online network.
 fn q_values(cfg: &Config, learner: &Learner, samples: &[Sample]) -> Result<Vec<Vec<f32>>, ProbeError> {
-    let n = cfg.cloud.max_points as i64;
+    let n = cfg.cloud.max_points;
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(64) {
-        let mut pts = Vec::with_capacity(chunk.len() * n as usize * 3);
+        let mut pts = Vec::with_capacity(chunk.len() * n * 3);
         for s in chunk {
             pts.extend_from_slice(&s.obs.points);
         }
-        let counts: Vec<i64> = chunk.iter().map(|s| s.obs.len as i64).collect();
-        let input = nets::Input::from_counts(Tensor::from_slice(&pts).view([chunk.len() as i64, n, 3]), &counts)?;
-        let q = learner.q_values(&input)?;
-        let q: Vec<f32> = Vec::try_from(q.view([-1])).map_err(nets::NetError::Torch)?;
-        out.extend(q.chunks(Action::COUNT).map(|c| c.to_vec()));
+        let counts: Vec<u32> = chunk.iter().map(|s| s.obs.len as u32).collect();
+        out.extend(learner.q_values(&nets::Input::from_flat(&pts, &counts, n, Device::Cpu)?)?);
     }
     Ok(out)
 }

@@ -315,7 +315,7 @@ type KeptCounts = Vec<(String, usize, usize)>;
 fn representatives(net: &nets::Network, env: &Env) -> Result<(Vec<figures::Representatives>, KeptCounts), ReportError> {
     let obs = env.observation();
     let n = net.points();
-    let input = nets::Input::from_counts(tch::Tensor::from_slice(&obs.points).view([1, n, 3]), &[obs.len as i64])?;
+    let input = nets::Input::from_flat(&obs.points, &[obs.len as u32], n as usize, tch::Device::Cpu)?;
     let frame = env.frame();
     let mut panels = Vec::new();
     let mut counts = Vec::new();

@@ -4,13 +4,10 @@
 //! n-step assembly, and episode statistics.
 //!
 //! - **Collision-free exploration** (paper §4; the authors' code): actions are ranked — by Q-value
-//!   when exploiting, in a random order when exploring — and the best legal one is taken; every
-//!   illegal action ranked above it is sent to replay as its colliding transition (its reward,
-//!   `done = true`, next observation = the current one) without moving the agent.
-//! - **n-step returns**: `R = Σ_{k<n} γ^k r_{t+k}`, next observation `s_{t+n}`, discount `γ^n`; at the
-//!   end of an episode the remaining transitions are flushed with the shorter horizon `k` (discount
-//!   `γ^k`), terminal when the episode ended in a terminal state, bootstrapped when it hit the time
-//!   limit.
+//!   when exploiting, in a random order when exploring — and the best legal one is taken
+//!   ([`crate::adder::first_legal`]); every illegal action ranked above it is sent to replay as its
+//!   colliding transition without moving the agent.
+//! - **n-step returns**: assembled by [`crate::adder::NStepAdder`] from the episode's steps.
 //! - **Initial priorities**: none is sent, so the replay server gives new items the running
 //!   maximum priority seen so far (as PER, Rainbow and the authors' code do), starting from
 //!   `replay.default_priority`.
@@ -22,7 +19,6 @@
 //!   `e` of actor `i` is seeded from `(run.seed, i, e)`, so a restarted actor continues its RNG stream
 //!   with the episode it had not finished.
 
-use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -37,9 +33,11 @@ use common::metrics::CsvLog;
 use common::retry::Backoff;
 use common::run::{RunDir, write_atomic};
 use common::wire::Cloud;
-use replay::client::{ActorClient, SendError, Transition as WireTransition};
+use common::wire::NStepTransition;
+use replay::client::{ActorClient, SendError};
 use replay::transport::{Transport, TransportError};
 
+use crate::adder::{EpisodeEnd, NStepAdder, first_legal};
 use crate::env::{Action, Env, Observation};
 
 /// Columns of `metrics/episodes.csv`.
@@ -137,17 +135,6 @@ pub fn apex_epsilon(i: u32, n: usize) -> f32 {
     0.4f64.powf(1.0 + 7.0 * i as f64 / (n - 1) as f64) as f32
 }
 
-/// `first + γ·r_1 + γ²·r_2 + …` over the rewards still pending after `first`.
-fn discounted(first: f32, rest: &VecDeque<Pending>, gamma: f32) -> f32 {
-    std::iter::once(first).chain(rest.iter().map(|q| q.reward)).enumerate().map(|(k, r)| gamma.powi(k as i32) * r).sum()
-}
-
-struct Pending {
-    obs: Cloud,
-    action: u32,
-    reward: f32,
-}
-
 /// One rollout actor.
 pub struct RolloutActor<T: Transport> {
     cfg: Config,
@@ -214,7 +201,7 @@ impl<T: Transport> RolloutActor<T> {
     /// Sends `t`, retrying while the server applies backpressure or is away (a replay server that
     /// crashed and is being restarted: the transport connects to the next one by itself), until
     /// `stop`. Other transport errors are retried with a backoff for up to 5 minutes.
-    fn send(&mut self, t: &WireTransition<'_>, stop: &AtomicBool) -> Result<bool, RolloutError> {
+    fn send(&mut self, t: &NStepTransition<'_>, stop: &AtomicBool) -> Result<bool, RolloutError> {
         let mut backoff = Backoff::new(std::time::Duration::from_millis(50), std::time::Duration::from_secs(2));
         let mut timeouts = 0u32;
         loop {
@@ -256,6 +243,17 @@ impl<T: Transport> RolloutActor<T> {
         }
     }
 
+    /// Sends what the adder has ready; false when `stop` interrupted it.
+    fn send_ready(&mut self, adder: &mut NStepAdder, stop: &AtomicBool) -> Result<bool, RolloutError> {
+        for t in adder.ready() {
+            if !self.send(&t, stop)? {
+                return Ok(false);
+            }
+        }
+        adder.clear_ready();
+        Ok(true)
+    }
+
     /// Plays one episode (the next of this actor's stream), sending its transitions. Returns None
     /// when `stop` interrupted it.
     pub fn episode(&mut self, stop: &AtomicBool) -> Result<Option<EpisodeSummary>, RolloutError> {
@@ -263,12 +261,10 @@ impl<T: Transport> RolloutActor<T> {
         self.env.reset(seed);
         self.net.reseed(seed);
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-        let gamma = self.cfg.rainbow.gamma as f32;
-        let n_step = self.cfg.rainbow.n_step;
         let cloud = |o: &Observation| Cloud { points: o.points.clone(), num_points: o.len as u32 };
         let mut obs = self.env.observation();
-        let mut cur = cloud(&obs);
-        let mut pending: VecDeque<Pending> = VecDeque::new();
+        let mut adder = NStepAdder::new(self.cfg.rainbow.n_step, self.cfg.rainbow.gamma as f32);
+        adder.reset(cloud(&obs));
         let mut steps_since_poll = self.cfg.actors.weight_poll_steps; // poll before the first step
         let (mut collisions, mut length) = (0u32, 0u32);
         let mut ret = 0.0f64;
@@ -289,34 +285,22 @@ impl<T: Transport> RolloutActor<T> {
             } else {
                 crate::policy::QPolicy::ranking(&self.q_values(&obs)?)
             };
-            let mut chosen = None;
-            for a in ranking {
-                let action = Action::from_index(a).expect("index < 6");
-                if self.cfg.env.collision_free
-                    && let Some(c) = self.env.collision_transition(action)
-                {
-                    collisions += 1;
-                    let t = WireTransition {
-                        obs: &cur,
-                        next_obs: &cur,
-                        action: a as u32,
-                        n_step_return: c.reward,
-                        discount: 0.0,
-                        done: true,
-                        policy_version: self.version,
-                        priority: None,
-                    };
-                    if !self.send(&t, stop)? {
-                        return Ok(None);
-                    }
-                    continue;
-                }
-                chosen = Some(action);
-                break;
+            let env = &self.env;
+            let (chosen, illegal) = if self.cfg.env.collision_free {
+                first_legal(&ranking, |a| env.collision_step(a).map(|c| c.reward))
+            } else {
+                (Action::from_index(ranking[0]), Vec::new())
+            };
+            for (a, reward) in illegal {
+                collisions += 1;
+                adder.collision(a, reward, self.version);
             }
             let Some(action) = chosen else {
                 // No legal action at all: the scenario left the agent boxed in; end the episode.
                 tracing::warn!("actor {}: no legal action at {:?}", self.id, self.env.pose());
+                if !self.send_ready(&mut adder, stop)? {
+                    return Ok(None);
+                }
                 break;
             };
             let t = self.env.step(action);
@@ -328,45 +312,17 @@ impl<T: Transport> RolloutActor<T> {
                 self.state.env_steps += 1;
             }
             ret += t.reward as f64;
-            pending.push_back(Pending { obs: cur.clone(), action: action.index() as u32, reward: t.reward });
             self.env.observe(&mut obs);
-            cur = cloud(&obs);
-            if pending.len() == n_step && !t.episode_over {
-                let p = pending.pop_front().expect("n pending");
-                let r = discounted(p.reward, &pending, gamma);
-                let wt = WireTransition {
-                    obs: &p.obs,
-                    next_obs: &cur,
-                    action: p.action,
-                    n_step_return: r,
-                    discount: gamma.powi(n_step as i32),
-                    done: false,
-                    policy_version: self.version,
-                    priority: None,
-                };
-                if !self.send(&wt, stop)? {
-                    return Ok(None);
-                }
+            let end = match (t.episode_over, t.done) {
+                (false, _) => EpisodeEnd::No,
+                (true, true) => EpisodeEnd::Terminal,
+                (true, false) => EpisodeEnd::TimeLimit,
+            };
+            adder.step(action, t.reward, self.version, cloud(&obs), end);
+            if !self.send_ready(&mut adder, stop)? {
+                return Ok(None);
             }
             if t.episode_over {
-                // Flush with the shorter horizons; terminal unless the time limit ended it.
-                while let Some(p) = pending.pop_front() {
-                    let r = discounted(p.reward, &pending, gamma);
-                    let k = pending.len() + 1;
-                    let wt = WireTransition {
-                        obs: &p.obs,
-                        next_obs: &cur,
-                        action: p.action,
-                        n_step_return: r,
-                        discount: if t.done { 0.0 } else { gamma.powi(k as i32) },
-                        done: t.done,
-                        policy_version: self.version,
-                        priority: None,
-                    };
-                    if !self.send(&wt, stop)? {
-                        return Ok(None);
-                    }
-                }
                 break;
             }
         }
@@ -543,11 +499,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn n_step_return_and_seeds() {
-        let p = |r: f32| Pending { obs: Cloud::default(), action: 0, reward: r };
-        let rest: VecDeque<Pending> = [p(2.0), p(3.0)].into_iter().collect();
-        assert_eq!(discounted(1.0, &rest, 0.5), 1.0 + 0.5 * 2.0 + 0.25 * 3.0);
-        assert_eq!(discounted(4.0, &VecDeque::new(), 0.9), 4.0);
+    fn seeds_and_apex_epsilons() {
         // Streams differ by actor and episode, and are stable.
         assert_ne!(episode_seed(1, 0, 0), episode_seed(1, 1, 0));
         assert_ne!(episode_seed(1, 0, 0), episode_seed(1, 0, 1));

@@ -8,7 +8,7 @@ use common::cloud::LABEL_TARGET;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use crate::env::{EndReason, Env, Transition};
+use crate::env::{EndReason, Env, Step};
 use crate::policy::Policy;
 use crate::scenario::TargetShape;
 
@@ -110,7 +110,7 @@ pub fn run_episode_with(
     policy: &mut dyn Policy,
     episode: u64,
     seed: u64,
-    mut on_step: impl FnMut(&Env, &Transition),
+    mut on_step: impl FnMut(&Env, &Step),
 ) -> EpisodeResult {
     env.reset(seed);
     while !env.is_over() {

@@ -2,6 +2,7 @@
 //!
 //! - [`config`]: the one [`config::Config`] of a run (presets `cpu` and `paper`, TOML files,
 //!   `--set key=value` overrides, validation naming the field and its origin);
+//! - [`action`]: the six actions and their network indices (the one action count);
 //! - [`cloud`]: point-cloud operations on plain arrays (voxel filter, agent frame, padding);
 //! - [`wire`]: the types processes exchange (transitions, batches, priorities, weights);
 //! - [`metrics`]: CSV and TensorBoard event files of a run directory;
@@ -18,6 +19,7 @@
 //! assert_eq!(cfg.env.episode_steps, 100);
 //! ```
 
+pub mod action;
 pub mod cloud;
 pub mod config;
 pub mod logging;

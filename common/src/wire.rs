@@ -32,8 +32,6 @@ use bytemuck::{Pod, Zeroable};
 
 /// Version of the byte layout below; a message of another version is rejected and counted.
 pub const WIRE_VERSION: u32 = 1;
-/// Number of discrete actions (paper: move forward/backward/left/right, rotate ±90°).
-pub const NUM_ACTIONS: u32 = 6;
 /// Observations of a stream the server keeps referencable after they arrive.
 pub const OBS_WINDOW: u64 = 16;
 /// Observations a sender may reference without resending them (must stay below [`OBS_WINDOW`]).
@@ -138,6 +136,29 @@ pub struct ItemKey {
     pub _pad: u32,
 }
 
+/// One n-step transition as its producer (the actor's n-step adder) hands it to the replay client:
+/// the observation at t, the one n steps later, the action at t and the discounted return between.
+/// The client turns it into a [`TransitionHeader`] message, sending each observation once.
+#[derive(Debug, Clone, Copy)]
+pub struct NStepTransition<'a> {
+    /// Observation at t (padded to `cloud.max_points`).
+    pub obs: &'a Cloud,
+    /// Observation at t + n (or the terminal one).
+    pub next_obs: &'a Cloud,
+    /// Action taken at t.
+    pub action: u32,
+    /// n-step discounted return.
+    pub n_step_return: f32,
+    /// Bootstrap discount γ^n.
+    pub discount: f32,
+    /// Episode ended within the n steps.
+    pub done: bool,
+    /// Policy version that chose the action.
+    pub policy_version: u64,
+    /// Initial priority (None: the server's default).
+    pub priority: Option<f32>,
+}
+
 /// Fixed part of a transition message; followed by `new_obs` × ([`ObsHeader`] + real points).
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 #[repr(C)]
@@ -160,7 +181,7 @@ pub struct TransitionHeader {
     pub next_obs_seq: u64,
     /// Policy (weights) version the action was chosen with.
     pub policy_version: u64,
-    /// Action index, `< NUM_ACTIONS`.
+    /// Action index, `< Action::COUNT` ([`crate::action::Action`]).
     pub action: u32,
     /// 1 if the episode ended within the n steps (next observation is terminal), else 0.
     pub done: u32,
@@ -276,8 +297,8 @@ pub fn encode_transition(header: &TransitionHeader, obs: &[(u64, &Cloud)]) -> Ve
 /// Decodes a transition message (checks magic, version and lengths; not the values).
 pub fn decode_transition(msg: &[u8]) -> Result<(TransitionHeader, Vec<ObsView<'_>>), WireError> {
     let mut r = Reader { buf: msg, at: 0 };
-    let h: TransitionHeader = r.pod("transition header")?;
-    check_magic(h.magic, MAGIC_TRANSITION, h.wire_version)?;
+    let h = decode_transition_header(msg)?;
+    r.at = size_of::<TransitionHeader>();
     if h.new_obs > 2 {
         return Err(WireError::Field { field: "new_obs", message: format!("{} > 2", h.new_obs) });
     }
@@ -295,6 +316,15 @@ pub fn decode_transition(msg: &[u8]) -> Result<(TransitionHeader, Vec<ObsView<'_
     }
     r.finish()?;
     Ok((h, obs))
+}
+
+/// The fixed part of a transition message only (magic and wire version checked), e.g. to route
+/// it by actor before [`decode_transition`] reads the rest.
+pub fn decode_transition_header(msg: &[u8]) -> Result<TransitionHeader, WireError> {
+    let mut r = Reader { buf: msg, at: 0 };
+    let h: TransitionHeader = r.pod("transition header")?;
+    check_magic(h.magic, MAGIC_TRANSITION, h.wire_version)?;
+    Ok(h)
 }
 
 /// A request for one batch.

@@ -147,6 +147,11 @@ pub struct CheckpointStore {
     keep: usize,
 }
 
+/// Fingerprint entries of checkpoints written before a config field was removed, with the one value
+/// the field could take: `network.actions` became the simulator's fixed action count
+/// ([`common::action::Action::COUNT`]).
+const RETIRED: &[(&str, &str)] = &[("network.actions", "6")];
+
 impl CheckpointStore {
     /// Checkpoints under `run_dir/checkpoints`, keeping the newest `keep` (at least 1).
     pub fn new(run_dir: &Path, keep: usize) -> CheckpointStore {
@@ -235,7 +240,11 @@ impl CheckpointStore {
         let mut diff = String::new();
         let keys: std::collections::BTreeSet<&String> = m.fingerprint.keys().chain(fingerprint.keys()).collect();
         for k in keys {
-            let (a, b) = (m.fingerprint.get(k), fingerprint.get(k));
+            let (mut a, b) = (m.fingerprint.get(k), fingerprint.get(k));
+            // A retired field with the only value it could have had is no difference.
+            if b.is_none() && RETIRED.iter().any(|(rk, rv)| rk == k && a.is_some_and(|v| v == rv)) {
+                a = None;
+            }
             if a != b {
                 diff.push_str(&format!(
                     "  {k}: checkpoint {} != current {}\n",
@@ -367,6 +376,22 @@ mod tests {
             replay_snapshot: None,
             attachments: vec![(CONFIG_FILE.to_string(), format!("# updates {updates}\n").into_bytes())],
         }
+    }
+
+    #[test]
+    fn a_retired_field_with_its_only_value_is_no_difference() {
+        let run = tempfile::tempdir().unwrap();
+        let store = CheckpointStore::new(run.path(), 3);
+        let now = BTreeMap::from([("network".to_string(), "a".to_string())]);
+        for (updates, actions) in [(1, "6"), (2, "4")] {
+            let mut c = ckpt(updates, "a");
+            c.fingerprint.insert("network.actions".into(), actions.into());
+            store.save(&c).unwrap();
+        }
+        let dirs = store.list();
+        let err = CheckpointStore::load_dir(&dirs[0], &now).unwrap_err();
+        assert!(err.to_string().contains("network.actions: checkpoint 4 != current <absent>"), "{err}");
+        assert_eq!(CheckpointStore::load_dir(&dirs[1], &now).unwrap().updates, 1);
     }
 
     #[test]

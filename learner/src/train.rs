@@ -209,15 +209,12 @@ impl Learner {
                 counts.len()
             )));
         }
-        let t = Tensor::from_slice(points).view([b as i64, n as i64, 3]).to_device(self.device);
-        let counts: Vec<i64> = counts.iter().map(|&c| c as i64).collect();
-        Ok(Input::from_counts(t, &counts)?)
+        Ok(Input::from_flat(points, counts, n, self.device)?)
     }
 
-    /// The online network's Q-values `[B, A]` for `input` (inference mode, no gradient).
-    pub fn q_values(&self, input: &Input) -> Result<Tensor, TrainError> {
-        let input = Input { points: input.points.to_device(self.device), mask: input.mask.to_device(self.device) };
-        Ok(tch::no_grad(|| self.online.forward_rl(&input, false))?.q.to_device(Device::Cpu))
+    /// The online network's Q-values, one row per cloud of `input` (inference mode, no gradient).
+    pub fn q_values(&self, input: &Input) -> Result<Vec<Vec<f32>>, TrainError> {
+        Ok(self.online.q_values_batch(&input.to_device(self.device)?)?)
     }
 
     /// One Rainbow update on `batch`; copies the target network when due.

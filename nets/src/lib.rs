@@ -19,7 +19,7 @@
 //! let n = net.points();
 //! let input = nets::Input::from_counts(Tensor::randn([2, n, 3], (Kind::Float, Device::Cpu)), &[n, n / 2])?;
 //! let out = tch::no_grad(|| net.forward_rl(&input, false))?;
-//! assert_eq!(out.q.size(), vec![2, cfg.network.actions as i64]);
+//! assert_eq!(out.q.size(), vec![2, common::action::Action::COUNT as i64]);
 //! let blob = nets::weights::export_blob(&vs)?;
 //! nets::weights::import_blob(&vs, &blob)?;
 //! # Ok::<(), nets::NetError>(())

@@ -55,7 +55,7 @@ use std::sync::Mutex;
 use common::config::{Attention, Core, NetworkConfig, NetworkName, Repres, Tail, TailInput};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tch::{Kind, Tensor, nn};
+use tch::{Device, Kind, Tensor, nn};
 
 use crate::layers::{Lbr, SnLinear, Transformer};
 use crate::ops::{self, Selection};
@@ -338,6 +338,29 @@ impl Input {
         let mask = ops::mask_from_counts(counts, n, points.device());
         Ok(Input { points, mask })
     }
+
+    /// A batch from the flat arrays the simulator's observation, the wire's cloud and a replay
+    /// batch hold: `points` is `B × n × 3` agent-frame coordinates (row-major, zero past each
+    /// cloud's count), `counts[b]` the real points of cloud `b`. The one place flat floats become a
+    /// network input.
+    pub fn from_flat(points: &[f32], counts: &[u32], n: usize, device: Device) -> Result<Self, NetError> {
+        let b = counts.len();
+        if points.len() != b * n * 3 {
+            return Err(NetError::Shape(format!(
+                "{} coordinates for {b} clouds of {n} points (want {})",
+                points.len(),
+                b * n * 3
+            )));
+        }
+        let t = Tensor::f_from_slice(points)?.f_view([b as i64, n as i64, 3])?.f_to_device(device)?;
+        let counts: Vec<i64> = counts.iter().map(|&c| c as i64).collect();
+        Input::from_counts(t, &counts)
+    }
+
+    /// This input on `device`.
+    pub fn to_device(&self, device: Device) -> Result<Self, NetError> {
+        Ok(Input { points: self.points.f_to_device(device)?, mask: self.mask.f_to_device(device)? })
+    }
 }
 
 /// The output of a forward pass, by tail.
@@ -459,7 +482,7 @@ impl Network {
                     out_points,
                     u,
                     h,
-                    cfg.actions as i64,
+                    common::action::Action::COUNT as i64,
                     cfg.atoms as i64,
                     cfg.v_min as f64,
                     cfg.v_max as f64,
@@ -611,7 +634,7 @@ impl Network {
 
     /// The expected Q-value of every action for one padded cloud: `points` holds `n × 3`
     /// agent-frame coordinates (row-major, zero past `len`), as the simulator's observation and the
-    /// wire's cloud do. Inference mode, no gradient. The one place a single observation becomes Q.
+    /// wire's cloud do. Inference mode, no gradient.
     pub fn q_values(&self, points: &[f32], len: usize) -> Result<Vec<f32>, NetError> {
         let n = self.n;
         if points.len() as i64 != n * 3 || len as i64 > n {
@@ -621,9 +644,16 @@ impl Network {
                 points.len()
             )));
         }
-        let input = Input::from_counts(Tensor::from_slice(points).view([1, n, 3]), &[len as i64])?;
-        let out = tch::no_grad(|| self.forward_rl(&input, false))?;
-        Ok(Vec::<f32>::try_from(out.q.view([-1]))?)
+        Ok(self.q_values_batch(&Input::from_flat(points, &[len as u32], n as usize, Device::Cpu)?)?.remove(0))
+    }
+
+    /// The expected Q-value of every action of every cloud of `input` (on the network's device),
+    /// one row per cloud. Inference mode, no gradient. The one place an input becomes Q.
+    pub fn q_values_batch(&self, input: &Input) -> Result<Vec<Vec<f32>>, NetError> {
+        let out = tch::no_grad(|| self.forward_rl(input, false))?;
+        let q = out.q.f_to_device(Device::Cpu)?;
+        let a = q.size().last().copied().unwrap_or(0).max(1) as usize;
+        Ok(Vec::<f32>::try_from(q.f_view([-1])?)?.chunks(a).map(<[f32]>::to_vec).collect())
     }
 
     /// Forward pass of a supervised network: classification `[B, classes]` or segmentation

@@ -7,32 +7,11 @@ use std::time::{Duration, Instant};
 
 use common::config::Config;
 use common::wire::{
-    self, Batch, BatchRequest, BatchStatus, CLIENT_OBS_WINDOW, Cloud, ItemKey, PriorityUpdate, TransitionHeader,
-    Weights, WireError,
+    self, Batch, BatchRequest, BatchStatus, CLIENT_OBS_WINDOW, Cloud, ItemKey, NStepTransition, PriorityUpdate,
+    TransitionHeader, Weights, WireError,
 };
 
 use crate::transport::{ActorEnd, LearnerEnd, Transport, TransportError};
-
-/// One n-step transition as the actor has it.
-#[derive(Debug, Clone, Copy)]
-pub struct Transition<'a> {
-    /// Observation at t (padded to `cloud.max_points`).
-    pub obs: &'a Cloud,
-    /// Observation at t + n (or the terminal one).
-    pub next_obs: &'a Cloud,
-    /// Action taken at t.
-    pub action: u32,
-    /// n-step discounted return.
-    pub n_step_return: f32,
-    /// Bootstrap discount γ^n.
-    pub discount: f32,
-    /// Episode ended within the n steps.
-    pub done: bool,
-    /// Policy version that chose the action.
-    pub policy_version: u64,
-    /// Initial priority (None: the server's default).
-    pub priority: Option<f32>,
-}
 
 /// Why [`ActorClient::send`] failed. The transition was not delivered; sending again is safe.
 #[derive(Debug, thiserror::Error)]
@@ -241,7 +220,7 @@ impl<T: Transport> ActorClient<T> {
 
     /// Sends one transition, waiting at most the deadline for room. Observations already sent
     /// recently are referenced, not resent.
-    pub fn send(&mut self, t: &Transition<'_>) -> Result<(), SendError> {
+    pub fn send(&mut self, t: &NStepTransition<'_>) -> Result<(), SendError> {
         self.send_raw(t, None)
     }
 
@@ -249,7 +228,7 @@ impl<T: Transport> ActorClient<T> {
     #[doc(hidden)]
     pub fn send_raw(
         &mut self,
-        t: &Transition<'_>,
+        t: &NStepTransition<'_>,
         tweak: Option<&dyn Fn(&mut TransitionHeader)>,
     ) -> Result<(), SendError> {
         for c in [t.obs, t.next_obs] {

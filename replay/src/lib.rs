@@ -35,8 +35,8 @@
 //!
 //! ```
 //! use common::config::Config;
-//! use common::wire::Cloud;
-//! use replay::{client::{ActorClient, LearnerClient, Transition}, transport::InProc, Server};
+//! use common::wire::{Cloud, NStepTransition};
+//! use replay::{client::{ActorClient, LearnerClient}, transport::InProc, Server};
 //! use std::time::Duration;
 //!
 //! let mut cfg = Config::default();
@@ -48,7 +48,7 @@
 //! let n = cfg.cloud.max_points;
 //! let (a, b) = (Cloud::from_points(&[[1.0, 0.0, 0.5]], n), Cloud::from_points(&[[2.0, 0.0, 0.5]], n));
 //! for _ in 0..2 {
-//!     actor.send(&Transition { obs: &a, next_obs: &b, action: 1, n_step_return: 0.5,
+//!     actor.send(&NStepTransition { obs: &a, next_obs: &b, action: 1, n_step_return: 0.5,
 //!         discount: 0.97, done: false, policy_version: 0, priority: None }).unwrap();
 //! }
 //! let mut learner = LearnerClient::new(&transport, &cfg).unwrap();

@@ -69,7 +69,7 @@ impl Compat {
         Compat {
             capacity: cfg.replay.capacity,
             max_points: cfg.cloud.max_points,
-            num_actions: common::wire::NUM_ACTIONS,
+            num_actions: common::action::Action::COUNT as u32,
             wire_version: common::wire::WIRE_VERSION,
         }
     }

@@ -7,10 +7,11 @@ use common::wire::{self, Cloud, ItemKey, PriorityUpdate, TransitionHeader, Weigh
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::client::{ActorClient, LearnerClient, LearnerSampleError, SendError, Transition};
+use crate::client::{ActorClient, LearnerClient, LearnerSampleError, SendError};
 use crate::server::{Core, Server, SnapshotOptions};
 use crate::table::{RejectReason, Table, TableConfig};
 use crate::transport::{ActorEnd, InProc, Ipc, Transport, TransportError};
+use common::wire::NStepTransition;
 
 const N: usize = 8;
 
@@ -40,8 +41,8 @@ fn f16_rounded(c: &Cloud) -> Vec<f32> {
     r
 }
 
-fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> Transition<'a> {
-    Transition {
+fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> NStepTransition<'a> {
+    NStepTransition {
         obs: o,
         next_obs: no,
         action: 2,

@@ -403,14 +403,32 @@ impl Config {
 
     /// Parses and validates a full config written by [`Config::to_toml`]; `path` names where the
     /// text came from in errors (e.g. a checkpoint's `config.toml`).
+    ///
+    /// Files written before `network.actions` was removed (the action count is
+    /// [`crate::action::Action::COUNT`], not a setting) still load when it says 6; any other value
+    /// is refused, naming the field.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Config, ConfigError> {
-        let de = toml::Deserializer::parse(text)
+        let mut table: toml::Table = toml::from_str(text)
             .map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.to_string() })?;
-        let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| ConfigError::Field {
-            field: e.path().to_string(),
-            message: e.inner().to_string(),
-            origin: Origin::File(path.to_path_buf()),
-        })?;
+        if let Some(toml::Value::Table(net)) = table.get_mut("network")
+            && let Some(v) = net.remove("actions")
+            && v.as_integer() != Some(crate::action::Action::COUNT as i64)
+        {
+            return Err(ConfigError::Field {
+                field: "network.actions".into(),
+                message: format!(
+                    "is no longer a setting: the network has one output per action of the simulator ({}), got {v}",
+                    crate::action::Action::COUNT
+                ),
+                origin: Origin::File(path.to_path_buf()),
+            });
+        }
+        let cfg: Config =
+            serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| ConfigError::Field {
+                field: e.path().to_string(),
+                message: e.inner().to_string(),
+                origin: Origin::File(path.to_path_buf()),
+            })?;
         cfg.validate()?;
         Ok(cfg)
     }

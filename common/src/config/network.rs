@@ -209,8 +209,6 @@ pub struct NetworkConfig {
     pub attention: Attention,
     /// Widths of the supervised tail's first two linear layers (PCT: 512, 256).
     pub supervised_hidden: [usize; 2],
-    /// Number of actions of the RL tail (paper: 6).
-    pub actions: usize,
     /// Atoms of the return distribution (paper: 51).
     pub atoms: usize,
     /// Lower end of the return support (paper: 0).
@@ -241,7 +239,6 @@ impl NetworkConfig {
                 tail_positions: false,
                 attention: Attention::Offset,
                 supervised_hidden: [512, 256],
-                actions: 6,
                 atoms: 51,
                 v_min: 0.0,
                 v_max: 530.0,
@@ -271,7 +268,6 @@ impl NetworkConfig {
                 tail_positions: true,
                 attention: Attention::Offset,
                 supervised_hidden: [64, 32],
-                actions: 6,
                 atoms: 51,
                 v_min: 0.0,
                 v_max: 100.0,
@@ -312,7 +308,6 @@ impl NetworkConfig {
         c.at_least("network.tail_hidden", self.tail_hidden as u64, 1);
         c.at_least("network.tail_hidden_segm", self.tail_hidden_segm as u64, 1);
         c.at_least("network.supervised_hidden", self.supervised_hidden.iter().copied().min().unwrap_or(0) as u64, 1);
-        c.at_least("network.actions", self.actions as u64, 2);
         c.at_least("network.atoms", self.atoms as u64, 2);
         c.check(
             self.v_min.is_finite() && self.v_max.is_finite() && self.v_min < self.v_max,

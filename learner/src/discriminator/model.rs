@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use common::config::{Config, PointOrder, Tail};
-use tch::{Device, Tensor, nn::VarStore};
+use tch::{Device, nn::VarStore};
 
 use super::shards::{data_fingerprint, fingerprint_difference};
 use super::train::{fingerprint, predictions};
@@ -165,10 +165,9 @@ impl Discriminator {
             for (slot, &i) in idx[s..s + len].iter().enumerate() {
                 flat[(g * n + slot) * 3..(g * n + slot) * 3 + 3].copy_from_slice(&points[i]);
             }
-            counts.push(len as i64);
+            counts.push(len as u32);
         }
-        let input =
-            nets::Input::from_counts(Tensor::f_from_slice(&flat)?.f_reshape([groups as i64, n as i64, 3])?, &counts)?;
+        let input = nets::Input::from_flat(&flat, &counts, n, tch::Device::Cpu)?;
         let net = self.net.lock().unwrap_or_else(|p| p.into_inner());
         let pred = tch::no_grad(|| -> Result<Vec<u8>, ModelError> {
             Ok(predictions(&net.forward_supervised(&input, false)?)?)

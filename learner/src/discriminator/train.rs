@@ -192,10 +192,9 @@ pub fn batch(c: &Clouds, idx: &[usize], device: Device) -> Result<(nets::Input, 
         let l = c.len[i] as usize;
         labels
             .extend(c.labels[i * n..(i + 1) * n].iter().enumerate().map(|(k, &x)| if k < l { x as i64 } else { -100 }));
-        counts.push(l as i64);
+        counts.push(l as u32);
     }
-    let t = Tensor::f_from_slice(&pts)?.f_reshape([idx.len() as i64, n as i64, 3])?.f_to_device(device)?;
-    Ok((nets::Input::from_counts(t, &counts)?, labels))
+    Ok((nets::Input::from_flat(&pts, &counts, n, device)?, labels))
 }
 
 /// Labels (argmax of the two logits, 1 = target) of the `[B, n, 2]` logits, on the CPU.

@@ -143,9 +143,7 @@ struct SupTask<'a> {
 
 impl SupTask<'_> {
     fn input(&self, b: &Batch) -> Result<nets::Input, FitError> {
-        let pts =
-            Tensor::f_from_slice(&b.data)?.f_reshape([b.size as i64, b.points as i64, 3])?.f_to_device(self.device)?;
-        Ok(nets::Input::from_counts(pts, &vec![b.points as i64; b.size])?)
+        Ok(nets::Input::from_flat(&b.data, &vec![b.points as u32; b.size], b.points, self.device)?)
     }
 
     fn labels(&self, v: &[i64]) -> Result<Tensor, FitError> {
