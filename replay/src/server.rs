@@ -105,7 +105,15 @@ impl Core {
 
     /// Inserts one message if the rate limiter allows (the caller checks `can_insert` first).
     pub fn insert(&mut self, msg: &[u8]) -> Result<wire::ItemKey, RejectReason> {
-        let r = self.table.insert_message(msg, now_ms());
+        self.insert_decoded(wire::decode_transition(msg))
+    }
+
+    /// [`Core::insert`] of a message the caller has decoded.
+    pub fn insert_decoded(
+        &mut self,
+        decoded: Result<(wire::TransitionHeader, Vec<wire::ObsView<'_>>), wire::WireError>,
+    ) -> Result<wire::ItemKey, RejectReason> {
+        let r = self.table.insert_decoded(decoded, now_ms());
         if r.is_ok() {
             self.limiter.on_insert(1);
         }
@@ -219,7 +227,7 @@ pub struct Server {
     thread: Option<JoinHandle<Result<Core, ServerError>>>,
 }
 
-struct Pending {
+struct WaitingRequest {
     req: BatchRequest,
     since: Instant,
 }
@@ -333,19 +341,6 @@ fn respond(end: &mut dyn ServerEnd, id: u64, status: BatchStatus, batch: &wire::
     }
 }
 
-/// Takes one transition, if any, and stores or rejects it.
-/// Inserts one received message; one from an unknown (newer) policy version is judged again after
-/// a look at the newest weights, which may have been published after this round's look.
-fn insert_message<E: ServerEnd>(core: &mut Core, end: &mut E, m: &[u8]) -> Result<(), ServerError> {
-    if core.table.unknown_version(m).is_some()
-        && let Some(v) = end.newest_weights_version()?
-    {
-        core.table.set_known_version(v);
-    }
-    let _ = core.insert(m);
-    Ok(())
-}
-
 /// Transitions received but not yet inserted, one queue per actor, served round-robin.
 ///
 /// iceoryx2's subscriber serves its publishers in a fixed order, so while the rate limiter holds
@@ -383,45 +378,111 @@ impl Inbox {
 
 /// Serves until `shared` is told to stop; returns the core.
 pub fn serve<E: ServerEnd>(
-    mut core: Core,
-    mut end: E,
+    core: Core,
+    end: E,
     cfg: &Config,
     transport: &str,
     shared: &Shared,
     snapshot: Option<SnapshotOptions>,
 ) -> Result<Core, ServerError> {
-    let start = Instant::now();
-    let deadline = Duration::from_millis(cfg.replay.deadline_ms);
-    let mut pending: Option<Pending> = None;
-    let mut last_stats = Instant::now() - Duration::from_secs(1);
-    let mut last_counts = (Instant::now(), core.table.counters().inserts, core.table.counters().sampled);
-    let mut rates = (0.0, 0.0);
-    let mut last_snapshot: Option<String> = None;
-    let mut last_round = Instant::now();
-    let mut spins = 0u32;
-    let mut acks_dirty = false;
-    let mut last_acks = Instant::now();
-    let mut inbox = Inbox::default();
-    let mut periodic = Periodic::new(snapshot.as_ref());
-    // Announce this server: a client that saw another server's acknowledgements learns from the
-    // change of publisher that its unacknowledged transitions are gone (see `ActorClient`).
-    end.publish_acks(&wire::encode_acks(&core.table.acks()))?;
-    while !shared.stop.load(Ordering::SeqCst) {
-        let mut busy = false;
-        let now = Instant::now();
-        let dt = now.duration_since(last_round).as_secs_f64();
-        last_round = now;
-        if let Some(v) = end.newest_weights_version()? {
-            core.table.set_known_version(v);
+    let now = Instant::now();
+    let c = core.table.counters();
+    let last_counts = (now, c.inserts, c.sampled);
+    Serving {
+        periodic: Periodic::new(snapshot.as_ref()),
+        core,
+        end,
+        cfg,
+        transport,
+        shared,
+        snapshot,
+        deadline: Duration::from_millis(cfg.replay.deadline_ms),
+        start: now,
+        waiting: None,
+        inbox: Inbox::default(),
+        last_snapshot: None,
+        acks_dirty: false,
+        last_acks: now,
+        last_stats: now - Duration::from_secs(1),
+        last_counts,
+        rates: (0.0, 0.0),
+        spins: 0,
+    }
+    .run()
+}
+
+/// The serving loop's state, with one method per phase of a round (module docs): weights version,
+/// priority updates, batch requests, receiving transitions, inserting them, acknowledgements,
+/// snapshots, stats, idling; and the drain at shutdown.
+struct Serving<'a, E: ServerEnd> {
+    core: Core,
+    end: E,
+    cfg: &'a Config,
+    transport: &'a str,
+    shared: &'a Shared,
+    snapshot: Option<SnapshotOptions>,
+    /// `replay.deadline_ms`: how long a response or the shutdown drain may take.
+    deadline: Duration,
+    start: Instant,
+    /// The batch request the rate limiter cannot serve yet.
+    waiting: Option<WaitingRequest>,
+    inbox: Inbox,
+    periodic: Periodic,
+    last_snapshot: Option<String>,
+    /// Acknowledgements not yet published, and when they last were.
+    acks_dirty: bool,
+    last_acks: Instant,
+    /// When stats were last published, and the counters the rates are measured from.
+    last_stats: Instant,
+    last_counts: (Instant, u64, u64),
+    rates: (f64, f64),
+    /// Rounds in a row with nothing to do.
+    spins: u32,
+}
+
+impl<E: ServerEnd> Serving<'_, E> {
+    fn run(mut self) -> Result<Core, ServerError> {
+        // Announce this server: a client that saw another server's acknowledgements learns from the
+        // change of publisher that its unacknowledged transitions are gone (see `ActorClient`).
+        self.end.publish_acks(&wire::encode_acks(&self.core.table.acks()))?;
+        let mut last_round = Instant::now();
+        while !self.shared.stop.load(Ordering::SeqCst) {
+            let now = Instant::now();
+            let dt = now.duration_since(last_round).as_secs_f64();
+            last_round = now;
+            self.follow_weights()?;
+            let mut busy = self.priorities()?;
+            busy |= self.requests(dt)?;
+            busy |= self.receive()?;
+            busy |= self.insert_round(dt)?;
+            self.publish_acks()?;
+            self.snapshot_requests();
+            self.periodic.tick(&self.core, self.cfg, &mut self.last_snapshot);
+            self.publish_stats();
+            self.idle(busy);
         }
-        // Priority updates.
+        self.shutdown()
+    }
+
+    /// The newest published weights version: transitions acted with it are not from the future.
+    fn follow_weights(&mut self) -> Result<(), ServerError> {
+        if let Some(v) = self.end.newest_weights_version()? {
+            self.core.table.set_known_version(v);
+        }
+        Ok(())
+    }
+
+    /// Applies up to 64 priority-update messages.
+    fn priorities(&mut self) -> Result<bool, ServerError> {
+        let mut busy = false;
         for _ in 0..64 {
+            let table = &mut self.core.table;
             let mut got = false;
-            end.recv_priorities(&mut |m| {
+            self.end.recv_priorities(&mut |m| {
                 got = true;
                 match wire::decode_priorities(m) {
                     Ok(u) => {
-                        core.table.update_priorities(&u);
+                        table.update_priorities(&u);
                     }
                     Err(e) => tracing::warn!(error = %e, "malformed priority update message ignored"),
                 }
@@ -431,152 +492,204 @@ pub fn serve<E: ServerEnd>(
             }
             busy = true;
         }
-        // Batch requests.
-        if pending.is_none()
-            && let Some(m) = end.recv_request()?
+        Ok(busy)
+    }
+
+    /// Takes a batch request when none is waiting; answers the waiting one when the rate limiter
+    /// allows, or `TimedOut` at its deadline.
+    fn requests(&mut self, dt: f64) -> Result<bool, ServerError> {
+        let mut busy = false;
+        if self.waiting.is_none()
+            && let Some(m) = self.end.recv_request()?
         {
             busy = true;
             match BatchRequest::decode(&m) {
                 Ok(req) => {
-                    core.table.set_known_version(req.learner_version);
-                    if req.batch_size == 0 || req.batch_size > cfg.replay.max_batch_size {
-                        respond(&mut end, req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline);
+                    self.core.table.set_known_version(req.learner_version);
+                    if req.batch_size == 0 || req.batch_size > self.cfg.replay.max_batch_size {
+                        self.respond(req.request_id, BatchStatus::BadRequest, &wire::Batch::default());
                     } else {
-                        pending = Some(Pending { req, since: Instant::now() });
+                        self.waiting = Some(WaitingRequest { req, since: Instant::now() });
                     }
                 }
                 Err(e) => tracing::warn!(error = %e, "malformed batch request ignored"),
             }
         }
-        if let Some(p) = &pending {
-            let b = p.req.batch_size as u64;
-            if core.limiter.can_sample(b, core.table.len()) {
-                match core.table.sample(b as usize, &mut core.rng) {
-                    Ok(batch) => {
-                        core.limiter.on_sample(b);
-                        respond(&mut end, p.req.request_id, BatchStatus::Ok, &batch, deadline);
-                    }
-                    Err(_) => {
-                        respond(&mut end, p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default(), deadline)
-                    }
+        let Some(p) = self.waiting.take() else { return Ok(busy) };
+        let b = p.req.batch_size as u64;
+        if self.core.limiter.can_sample(b, self.core.table.len()) {
+            match self.core.table.sample(b as usize, &mut self.core.rng) {
+                Ok(batch) => {
+                    self.core.limiter.on_sample(b);
+                    self.respond(p.req.request_id, BatchStatus::Ok, &batch);
                 }
-                pending = None;
-                busy = true;
-            } else if p.since.elapsed() >= Duration::from_millis(p.req.deadline_ms as u64) {
-                core.sample_timeouts += 1;
-                respond(&mut end, p.req.request_id, BatchStatus::TimedOut, &wire::Batch::default(), deadline);
-                pending = None;
-                busy = true;
-            } else {
-                core.sample_blocked_s += dt;
+                Err(_) => self.respond(p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default()),
             }
+            busy = true;
+        } else if p.since.elapsed() >= Duration::from_millis(p.req.deadline_ms as u64) {
+            self.core.sample_timeouts += 1;
+            self.respond(p.req.request_id, BatchStatus::TimedOut, &wire::Batch::default());
+            busy = true;
+        } else {
+            self.core.sample_blocked_s += dt;
+            self.waiting = Some(p);
         }
-        // Transitions: drain the transport into per-actor queues, then insert round-robin.
-        let cap = (cfg.replay.queue_depth as usize * 4).max(1024);
-        while inbox.len < cap {
+        Ok(busy)
+    }
+
+    fn respond(&mut self, id: u64, status: BatchStatus, batch: &wire::Batch) {
+        respond(&mut self.end, id, status, batch, self.deadline);
+    }
+
+    /// Drains the transport into the per-actor queues (up to a bound). Only the header is read
+    /// here, to find the actor; a message whose header does not decode is rejected and counted at
+    /// once (no rate limit applies to a rejection).
+    fn receive(&mut self) -> Result<bool, ServerError> {
+        let mut busy = false;
+        let cap = (self.cfg.replay.queue_depth as usize * 4).max(1024);
+        while self.inbox.len < cap {
             let mut msg = None;
-            if !end.recv_transition(&mut |m| msg = Some(m.to_vec()))? {
+            if !self.end.recv_transition(&mut |m| msg = Some(m.to_vec()))? {
                 break;
             }
             let m = msg.expect("received");
-            match wire::decode_transition(&m) {
-                Ok((h, _)) => inbox.push(h.actor_id, m),
-                // Undecodable: rejected and counted now (no rate limit applies to a rejection).
-                Err(_) => insert_message(&mut core, &mut end, &m)?,
+            match wire::decode_transition_header(&m) {
+                Ok(h) => self.inbox.push(h.actor_id, m),
+                Err(_) => self.insert(&m)?,
             }
             busy = true;
         }
+        Ok(busy)
+    }
+
+    /// Inserts up to 256 queued transitions round-robin over actors while the rate limiter allows.
+    fn insert_round(&mut self, dt: f64) -> Result<bool, ServerError> {
         let mut inserted = 0;
-        while inserted < 256 && inbox.len > 0 {
-            if !core.limiter.can_insert(1) {
-                core.insert_blocked_s += dt;
+        while inserted < 256 && self.inbox.len > 0 {
+            if !self.core.limiter.can_insert(1) {
+                self.core.insert_blocked_s += dt;
                 break;
             }
-            let m = inbox.pop().expect("inbox not empty");
-            insert_message(&mut core, &mut end, &m)?;
+            let m = self.inbox.pop().expect("inbox not empty");
+            self.insert(&m)?;
             inserted += 1;
-            busy = true;
-            acks_dirty = true;
+            self.acks_dirty = true;
         }
-        if acks_dirty && last_acks.elapsed() >= Duration::from_millis(1) {
-            end.publish_acks(&wire::encode_acks(&core.table.acks()))?;
-            acks_dirty = false;
-            last_acks = Instant::now();
+        Ok(inserted > 0)
+    }
+
+    /// Stores or rejects one message (decoded here, once). One from an unknown (newer) policy
+    /// version is judged again after a look at the newest weights, which may have been published
+    /// after this round's look.
+    fn insert(&mut self, m: &[u8]) -> Result<(), ServerError> {
+        let decoded = wire::decode_transition(m);
+        if let Ok((h, _)) = &decoded
+            && h.policy_version > self.core.table.known_version()
+        {
+            self.follow_weights()?;
         }
-        // Snapshot requests.
-        let req = shared.snapshot_request.lock().expect("lock").take();
+        let _ = self.core.insert_decoded(decoded);
+        Ok(())
+    }
+
+    /// Publishes the acknowledgements at most once a millisecond.
+    fn publish_acks(&mut self) -> Result<(), ServerError> {
+        if self.acks_dirty && self.last_acks.elapsed() >= Duration::from_millis(1) {
+            self.end.publish_acks(&wire::encode_acks(&self.core.table.acks()))?;
+            self.acks_dirty = false;
+            self.last_acks = Instant::now();
+        }
+        Ok(())
+    }
+
+    /// Answers a `POST /snapshot` (or `replay snapshot`) request.
+    fn snapshot_requests(&mut self) {
+        let req = self.shared.snapshot_request.lock().expect("lock").take();
         if let Some(tx) = req {
-            let r = match &snapshot {
+            let r = match &self.snapshot {
                 Some(s) => {
-                    periodic.wait(&mut last_snapshot);
-                    s.store().save(&core, cfg).map_err(|e| e.to_string())
+                    self.periodic.wait(&mut self.last_snapshot);
+                    s.store().save(&self.core, self.cfg).map_err(|e| e.to_string())
                 }
                 None => Err("this server has no snapshot directory".to_string()),
             };
             if let Ok(p) = &r {
-                last_snapshot = Some(p.display().to_string());
+                self.last_snapshot = Some(p.display().to_string());
             }
             let _ = tx.send(r);
         }
-        periodic.tick(&core, cfg, &mut last_snapshot);
-        if last_stats.elapsed() >= Duration::from_millis(100) {
-            last_stats = Instant::now();
-            let c = core.table.counters();
-            let el = last_counts.0.elapsed().as_secs_f64();
-            if el >= 1.0 {
-                rates = ((c.inserts - last_counts.1) as f64 / el, (c.sampled - last_counts.2) as f64 / el);
-                last_counts = (Instant::now(), c.inserts, c.sampled);
-            }
-            let mut s = core.stats(transport, start.elapsed().as_secs_f64());
-            s.inserts_per_s = rates.0;
-            s.samples_per_s = rates.1;
-            s.last_snapshot = last_snapshot.clone();
-            *shared.stats.lock().expect("stats lock") = s;
+    }
+
+    /// Publishes the stats every 100 ms (rates measured over ≥ 1 s).
+    fn publish_stats(&mut self) {
+        if self.last_stats.elapsed() < Duration::from_millis(100) {
+            return;
         }
+        self.last_stats = Instant::now();
+        let c = self.core.table.counters();
+        let el = self.last_counts.0.elapsed().as_secs_f64();
+        if el >= 1.0 {
+            self.rates = ((c.inserts - self.last_counts.1) as f64 / el, (c.sampled - self.last_counts.2) as f64 / el);
+            self.last_counts = (Instant::now(), c.inserts, c.sampled);
+        }
+        let mut s = self.core.stats(self.transport, self.start.elapsed().as_secs_f64());
+        s.inserts_per_s = self.rates.0;
+        s.samples_per_s = self.rates.1;
+        s.last_snapshot = self.last_snapshot.clone();
+        *self.shared.stats.lock().expect("stats lock") = s;
+    }
+
+    /// Yields, then sleeps, after rounds with nothing to do.
+    fn idle(&mut self, busy: bool) {
         if busy {
-            spins = 0;
+            self.spins = 0;
         } else {
-            spins += 1;
-            if spins < 200 {
+            self.spins += 1;
+            if self.spins < 200 {
                 std::thread::yield_now();
             } else {
                 std::thread::sleep(Duration::from_micros(20));
             }
         }
     }
-    // Drain what actors already delivered (shutdown ignores the rate limiter: nothing is lost).
-    let drain_until = Instant::now() + deadline;
-    while let Some(m) = inbox.pop() {
-        insert_message(&mut core, &mut end, &m)?;
-    }
-    while Instant::now() < drain_until {
-        let mut msg = None;
-        if !end.recv_transition(&mut |m| msg = Some(m.to_vec()))? {
-            break;
+
+    /// Drains what actors already delivered (ignoring the rate limiter: nothing is lost), answers
+    /// a waiting request `ShuttingDown`, writes the shutdown snapshot and the final stats.
+    fn shutdown(mut self) -> Result<Core, ServerError> {
+        let drain_until = Instant::now() + self.deadline;
+        while let Some(m) = self.inbox.pop() {
+            self.insert(&m)?;
         }
-        insert_message(&mut core, &mut end, &msg.expect("received"))?;
-    }
-    end.publish_acks(&wire::encode_acks(&core.table.acks()))?;
-    while Instant::now() < drain_until
-        && end.recv_priorities(&mut |m| {
-            if let Ok(u) = wire::decode_priorities(m) {
-                core.table.update_priorities(&u);
+        while Instant::now() < drain_until {
+            let mut msg = None;
+            if !self.end.recv_transition(&mut |m| msg = Some(m.to_vec()))? {
+                break;
             }
-        })?
-    {}
-    if let Some(p) = pending {
-        respond(&mut end, p.req.request_id, BatchStatus::ShuttingDown, &wire::Batch::default(), deadline);
+            self.insert(&msg.expect("received"))?;
+        }
+        self.end.publish_acks(&wire::encode_acks(&self.core.table.acks()))?;
+        let table = &mut self.core.table;
+        while Instant::now() < drain_until
+            && self.end.recv_priorities(&mut |m| {
+                if let Ok(u) = wire::decode_priorities(m) {
+                    table.update_priorities(&u);
+                }
+            })?
+        {}
+        if let Some(p) = self.waiting.take() {
+            self.respond(p.req.request_id, BatchStatus::ShuttingDown, &wire::Batch::default());
+        }
+        self.periodic.wait(&mut self.last_snapshot);
+        if let Some(s) = self.snapshot.as_ref().filter(|s| s.on_shutdown) {
+            let p = s.store().save(&self.core, self.cfg)?;
+            tracing::info!(path = %p.display(), size = self.core.table.len(), inserts = self.core.table.counters().inserts, "wrote replay snapshot on shutdown");
+            self.last_snapshot = Some(p.display().to_string());
+        }
+        let mut s = self.core.stats(self.transport, self.start.elapsed().as_secs_f64());
+        s.last_snapshot = self.last_snapshot.take();
+        *self.shared.stats.lock().expect("stats lock") = s;
+        Ok(self.core)
     }
-    periodic.wait(&mut last_snapshot);
-    if let Some(s) = snapshot.as_ref().filter(|s| s.on_shutdown) {
-        let p = s.store().save(&core, cfg)?;
-        tracing::info!(path = %p.display(), size = core.table.len(), inserts = core.table.counters().inserts, "wrote replay snapshot on shutdown");
-        last_snapshot = Some(p.display().to_string());
-    }
-    let mut s = core.stats(transport, start.elapsed().as_secs_f64());
-    s.last_snapshot = last_snapshot;
-    *shared.stats.lock().expect("stats lock") = s;
-    Ok(core)
 }
 
 /// Periodic snapshots: every interval the core is copied (the serving thread pauses only for the

@@ -4,9 +4,7 @@
 use std::collections::{HashMap, VecDeque};
 
 use common::config::Config;
-use common::wire::{
-    self, Batch, ItemKey, NUM_ACTIONS, OBS_WINDOW, ObsView, PriorityUpdate, TransitionHeader, WireError,
-};
+use common::wire::{self, Batch, ItemKey, OBS_WINDOW, ObsView, PriorityUpdate, TransitionHeader, WireError};
 use half::f16;
 use half::slice::HalfFloatSliceExt;
 
@@ -372,16 +370,6 @@ impl Table {
         self.counters.rejected.iter().sum()
     }
 
-    /// The policy version of a transition message if it is newer than the known version (the
-    /// server then refreshes its known version before inserting).
-    pub fn unknown_version(&self, msg: &[u8]) -> Option<u64> {
-        if msg.len() < size_of::<TransitionHeader>() {
-            return None;
-        }
-        let h: TransitionHeader = bytemuck::pod_read_unaligned(&msg[..size_of::<TransitionHeader>()]);
-        (h.policy_version > self.known_version).then_some(h.policy_version)
-    }
-
     /// β after `inserts` inserts.
     pub fn beta(&self) -> f64 {
         let c = &self.cfg;
@@ -403,7 +391,16 @@ impl Table {
 
     /// Validates and stores one transition message; `now_ms` stamps the actor's last-seen time.
     pub fn insert_message(&mut self, msg: &[u8], now_ms: u64) -> Result<ItemKey, RejectReason> {
-        let (h, obs) = match wire::decode_transition(msg) {
+        self.insert_decoded(wire::decode_transition(msg), now_ms)
+    }
+
+    /// [`Table::insert_message`] of a message the caller has decoded (once).
+    pub fn insert_decoded(
+        &mut self,
+        decoded: Result<(TransitionHeader, Vec<ObsView<'_>>), WireError>,
+        now_ms: u64,
+    ) -> Result<ItemKey, RejectReason> {
+        let (h, obs) = match decoded {
             Ok(x) => x,
             Err(WireError::Version { .. }) => return Err(self.reject(None, RejectReason::WireVersion)),
             Err(_) => return Err(self.reject(None, RejectReason::Malformed)),
@@ -471,7 +468,7 @@ impl Table {
         let finite = h.n_step_return.is_finite() && h.discount.is_finite() && h.priority.is_finite();
         let reason = if !finite {
             Some(RejectReason::NonFinite)
-        } else if h.action >= NUM_ACTIONS {
+        } else if h.action as usize >= common::action::Action::COUNT {
             Some(RejectReason::ActionRange)
         } else if !(0.0..=1.0).contains(&h.discount) {
             Some(RejectReason::DiscountRange)
