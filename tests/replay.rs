@@ -232,17 +232,13 @@ fn multi_process_sigkill_every_transition_accounted_for() {
 
     // Metrics endpoint and clean shutdown (SIGTERM: snapshot, exit 0).
     let addr = std::fs::read_to_string(run_dir.join("replay/endpoint")).expect("endpoint");
-    let metrics = {
-        use std::io::{Read, Write};
-        let mut c = std::net::TcpStream::connect(addr.trim()).expect("connect metrics");
-        c.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-        c.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
-        let mut m = String::new();
-        c.read_to_string(&mut m).unwrap();
-        m
-    };
-    assert!(metrics.contains("pointseek_replay_size 20000"), "{metrics}");
-    assert!(metrics.contains("pointseek_replay_rejected{reason=\"non_finite\"} 50"));
+    let metrics = replay::metrics::http(addr.trim(), "GET", "/metrics", Duration::from_secs(5)).expect("GET /metrics");
+    // OpenMetrics: levels are gauges, what only grows is a counter exposed as `*_total`.
+    assert!(metrics.contains("# TYPE pointseek_replay_size gauge\npointseek_replay_size 20000"), "{metrics}");
+    assert!(metrics.contains("# TYPE pointseek_replay_inserts counter\npointseek_replay_inserts_total "), "{metrics}");
+    assert!(metrics.contains("pointseek_replay_rejected_total{reason=\"non_finite\"} 50"), "{metrics}");
+    assert!(metrics.ends_with("# EOF\n"), "{metrics}");
+    assert!(replay::metrics::http(addr.trim(), "GET", "/nothing", Duration::from_secs(5)).is_err());
     // SAFETY: signalling our own child.
     unsafe { libc::kill(procs.0[server].id() as i32, libc::SIGTERM) };
     let stopped = wait_line(&server_out, "replay: stopped", Duration::from_secs(30));

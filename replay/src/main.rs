@@ -18,8 +18,9 @@ use clap::{Parser, Subcommand};
 use common::config::{Config, ConfigArgs};
 use common::run::RunDir;
 use common::wire::Cloud;
+use common::wire::NStepTransition;
 use rand::{Rng, SeedableRng};
-use replay::client::{ActorClient, LearnerClient, Transition};
+use replay::client::{ActorClient, LearnerClient};
 use replay::server::SnapshotOptions;
 use replay::stats::Stats;
 use replay::transport::Ipc;
@@ -89,6 +90,14 @@ enum Cmd {
         /// Run directory of the server.
         #[arg(long)]
         run_dir: PathBuf,
+    },
+    /// Remove what dead processes left in iceoryx2's shared memory (their nodes and the ports they
+    /// held); prints `cleaned N failed M`. The supervisor runs it before starting and after
+    /// stopping a run, and before restarting a crashed process.
+    Cleanup {
+        /// Print JSON (`{"cleaned": N, "failed": M}`).
+        #[arg(long)]
+        json: bool,
     },
     /// Benchmark: inserts/s over iceoryx2 (1, 2, 4 publisher processes) vs memcpy, sampling
     /// latency, priority updates/s.
@@ -187,6 +196,16 @@ fn main() -> Result<()> {
             println!("snapshot written: {}", body.trim());
             Ok(())
         }
+        Cmd::Cleanup { json } => {
+            let (cleaned, failed) =
+                replay::transport::cleanup_dead_nodes().context("cleaning up dead iceoryx2 nodes")?;
+            if json {
+                println!("{}", serde_json::json!({ "cleaned": cleaned, "failed": failed }));
+            } else {
+                println!("cleaned {cleaned} failed {failed}");
+            }
+            Ok(())
+        }
         Cmd::Bench { json, quick, points } => bench::run(json, quick, points),
         Cmd::Publish { run, actor_id, count, bad_every, progress_every, start_at_ms, pace_us, deadline_s, full } => {
             publish(&run, actor_id, count, bad_every, progress_every, start_at_ms, pace_us, deadline_s, full)
@@ -279,7 +298,7 @@ fn publish(
     while sent < count {
         let s = sent;
         let bad = bad_every > 0 && s % bad_every == bad_every - 1;
-        let tr = Transition {
+        let tr = NStepTransition {
             obs: &clouds[(s % 61) as usize],
             next_obs: &clouds[((s + 3) % 61) as usize],
             action: (s % 6) as u32,
@@ -329,7 +348,7 @@ fn sample(run: &RunArgs, batch: usize, batches: u64, deadline_s: u64) -> Result<
         match learner.sample(batch, Duration::from_millis(500)) {
             Ok(b) => {
                 for i in 0..b.len() {
-                    let ok = b.actions[i] < 6
+                    let ok = (b.actions[i] as usize) < common::action::Action::COUNT
                         && b.obs_num_points[i] as usize <= n
                         && b.next_num_points[i] as usize <= n
                         && b.weights[i] > 0.0

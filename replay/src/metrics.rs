@@ -1,111 +1,185 @@
-//! The stats HTTP endpoint (tokio): `GET /metrics` (Prometheus text), `GET /stats.json`,
-//! `POST /snapshot` (write a snapshot now; answers with its path). Bound to 127.0.0.1.
+//! The stats HTTP endpoint: `GET /metrics` (OpenMetrics text, encoded by `prometheus-client`),
+//! `GET /stats.json`, `POST /snapshot` (write a snapshot now; answers with its path). Bound to
+//! 127.0.0.1, served by `tiny_http` on one thread of its own (a scrape is rare and cheap: it
+//! copies the server's stats under a lock); [`http`] is the blocking client `replay stats` and
+//! `replay snapshot` use (`ureq`).
 
 use std::net::SocketAddr;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
 use std::time::Duration;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::registry::Registry;
 
 use crate::server::Shared;
+use crate::stats::Stats;
+
+/// The `Content-Type` of `/metrics` (what Prometheus negotiates for OpenMetrics).
+pub const OPENMETRICS: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
 
 /// Why the endpoint could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum MetricsError {
     /// Binding the port failed.
-    #[error("cannot listen on 127.0.0.1:{port}: {source}")]
+    #[error("cannot listen on 127.0.0.1:{port}: {message}")]
     Bind {
         /// The port (0: any).
         port: u16,
-        /// The error.
-        source: std::io::Error,
+        /// What the HTTP server said.
+        message: String,
     },
 }
 
-/// A running endpoint; dropped: stopped.
+/// A running endpoint; dropped: stopped (its thread joined).
 pub struct MetricsServer {
     /// The bound address.
     pub addr: SocketAddr,
-    _rt: tokio::runtime::Runtime,
+    server: Arc<tiny_http::Server>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Drop for MetricsServer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        self.server.unblock();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 /// Starts the endpoint on `port` (0: a free one) serving `shared`'s stats.
 pub fn serve(port: u16, shared: Arc<Shared>) -> Result<MetricsServer, MetricsError> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .thread_name("replay-metrics")
-        .enable_all()
-        .build()
-        .map_err(|source| MetricsError::Bind { port, source })?;
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind(("127.0.0.1", port)))
-        .map_err(|source| MetricsError::Bind { port, source })?;
-    let addr = listener.local_addr().map_err(|source| MetricsError::Bind { port, source })?;
-    rt.spawn(async move {
-        loop {
-            let Ok((mut sock, _)) = listener.accept().await else { continue };
-            let shared = shared.clone();
-            tokio::spawn(async move {
-                let mut buf = Vec::with_capacity(1024);
-                let mut chunk = [0u8; 1024];
-                // Read the request head (until the blank line), at most 16 KiB and 5 s.
-                while !buf.windows(4).any(|w| w == b"\r\n\r\n") && buf.len() < 16384 {
-                    match tokio::time::timeout(Duration::from_secs(5), sock.read(&mut chunk)).await {
-                        Ok(Ok(0)) | Ok(Err(_)) | Err(_) => break,
-                        Ok(Ok(n)) => buf.extend_from_slice(&chunk[..n]),
-                    }
+    let server = Arc::new(
+        tiny_http::Server::http(("127.0.0.1", port))
+            .map_err(|e| MetricsError::Bind { port, message: e.to_string() })?,
+    );
+    let addr = server
+        .server_addr()
+        .to_ip()
+        .ok_or_else(|| MetricsError::Bind { port, message: "not bound to an IP address".into() })?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let (srv, st) = (server.clone(), stop.clone());
+    let thread = std::thread::Builder::new()
+        .name("replay-metrics".into())
+        .spawn(move || {
+            while !st.load(Ordering::SeqCst) {
+                match srv.recv() {
+                    Ok(req) => answer(req, &shared),
+                    Err(e) => tracing::debug!("metrics endpoint: {e}"),
                 }
-                let req = String::from_utf8_lossy(&buf);
-                let line = req.lines().next().unwrap_or_default().to_string();
-                let mut parts = line.split_whitespace();
-                let (method, path) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-                let (code, ctype, body) = match (method, path) {
-                    ("GET", "/metrics") => (200, "text/plain; version=0.0.4", shared.stats().render_prometheus()),
-                    ("GET", "/stats.json") => {
-                        (200, "application/json", serde_json::to_string(&shared.stats()).unwrap_or_default())
-                    }
-                    ("POST", "/snapshot") => {
-                        let sh = shared.clone();
-                        let r =
-                            tokio::task::spawn_blocking(move || sh.request_snapshot(Duration::from_secs(600))).await;
-                        match r {
-                            Ok(Ok(p)) => (200, "text/plain", format!("{}\n", p.display())),
-                            Ok(Err(e)) => (500, "text/plain", format!("{e}\n")),
-                            Err(e) => (500, "text/plain", format!("{e}\n")),
-                        }
-                    }
-                    _ => (404, "text/plain", "try /metrics, /stats.json or POST /snapshot\n".to_string()),
-                };
-                let head = format!(
-                    "HTTP/1.1 {code} {}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-                    if code == 200 { "OK" } else { "Error" },
-                    body.len()
-                );
-                let _ = sock.write_all(head.as_bytes()).await;
-                let _ = sock.write_all(body.as_bytes()).await;
-                let _ = sock.shutdown().await;
-            });
-        }
-    });
-    Ok(MetricsServer { addr, _rt: rt })
+            }
+        })
+        .map_err(|e| MetricsError::Bind { port, message: e.to_string() })?;
+    Ok(MetricsServer { addr, server, stop, thread: Some(thread) })
 }
 
-/// A blocking HTTP request to the endpoint (for `replay stats` / `replay snapshot`); returns the body.
-pub fn http(addr: &str, method: &str, path: &str, timeout: Duration) -> Result<String, std::io::Error> {
-    use std::io::{Read, Write};
-    let sa: SocketAddr = addr
-        .parse()
-        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("address {addr}: {e}")))?;
-    let mut s = std::net::TcpStream::connect_timeout(&sa, timeout)?;
-    s.set_read_timeout(Some(timeout))?;
-    s.set_write_timeout(Some(timeout))?;
-    let req = format!("{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n");
-    s.write_all(req.as_bytes())?;
-    let mut out = String::new();
-    s.read_to_string(&mut out)?;
-    let (head, body) = out.split_once("\r\n\r\n").unwrap_or((&out, ""));
-    if !head.starts_with("HTTP/1.1 200") {
-        return Err(std::io::Error::other(format!("{}: {}", head.lines().next().unwrap_or(""), body.trim())));
+fn answer(req: tiny_http::Request, shared: &Shared) {
+    use tiny_http::Method;
+    let (code, ctype, body) = match (req.method(), req.url()) {
+        (Method::Get, "/metrics") => (200, OPENMETRICS, openmetrics(&shared.stats())),
+        (Method::Get, "/stats.json") => {
+            (200, "application/json", serde_json::to_string(&shared.stats()).unwrap_or_default())
+        }
+        (Method::Post, "/snapshot") => match shared.request_snapshot(Duration::from_secs(600)) {
+            Ok(p) => (200, "text/plain", format!("{}\n", p.display())),
+            Err(e) => (500, "text/plain", format!("{e}\n")),
+        },
+        _ => (404, "text/plain", "try /metrics, /stats.json or POST /snapshot\n".to_string()),
+    };
+    let header = tiny_http::Header::from_bytes("Content-Type", ctype).expect("a valid header");
+    let _ = req.respond(tiny_http::Response::from_string(body).with_status_code(code).with_header(header));
+}
+
+/// A gauge holding `v`.
+fn gauge(v: f64) -> Gauge<f64, std::sync::atomic::AtomicU64> {
+    let g = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
+    g.set(v);
+    g
+}
+
+/// A counter holding `v` (exposed as `<name>_total`).
+fn counter(v: u64) -> Counter {
+    let c = Counter::default();
+    c.inc_by(v);
+    c
+}
+
+/// `stats` in the OpenMetrics text format: counters for what only grows (`*_total`), gauges for
+/// levels and rates, one label per actor, reason or host.
+pub fn openmetrics(stats: &Stats) -> String {
+    let mut r = Registry::with_prefix("pointseek_replay");
+    r.register("size", "Items held", gauge(stats.size as f64));
+    r.register("capacity", "Capacity", gauge(stats.capacity as f64));
+    r.register("observations", "Observations held", gauge(stats.observations as f64));
+    r.register("inserts", "Inserts ever", counter(stats.inserts_total));
+    r.register("sampled", "Sampled items ever", counter(stats.sampled_total));
+    r.register("inserts_per_second", "Inserts per second", gauge(stats.inserts_per_s));
+    r.register("samples_per_second", "Sampled items per second", gauge(stats.samples_per_s));
+    r.register("samples_per_insert_target", "Target samples per insert", gauge(stats.target_samples_per_insert));
+    r.register("samples_per_insert_achieved", "Achieved samples per insert", gauge(stats.achieved_samples_per_insert));
+    r.register("insert_blocked_seconds", "Seconds inserts were held back", gauge(stats.insert_blocked_s));
+    r.register("sample_blocked_seconds", "Seconds batch requests waited", gauge(stats.sample_blocked_s));
+    r.register("priority_sum", "Sum of priorities after alpha", gauge(stats.priority_sum));
+    r.register("priority_min", "Min priority after alpha", gauge(stats.priority_min));
+    r.register("priority_max", "Max priority after alpha", gauge(stats.priority_max));
+    r.register("mean_item_age", "Mean item age in inserts", gauge(stats.mean_item_age));
+    r.register("policy_version_lag", "Known policy version minus mean stored version", gauge(stats.policy_version_lag));
+    r.register("priority_updates_dropped", "Priority updates for evicted items", counter(stats.updates_dropped));
+    r.register("priority_updates_applied", "Priority updates applied", counter(stats.updates_applied));
+    type Labels = Vec<(String, String)>;
+    let rejected = Family::<Labels, Counter>::default();
+    for (reason, v) in &stats.rejected {
+        rejected.get_or_create(&vec![("reason".into(), reason.to_string())]).inc_by(*v);
     }
-    Ok(body.to_string())
+    r.register("rejected", "Rejected transitions by reason", rejected);
+    let inserts = Family::<Labels, Counter>::default();
+    let lag = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
+    let seen = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
+    for (id, a) in &stats.actors {
+        let l = vec![("actor".to_string(), id.to_string())];
+        inserts.get_or_create(&l).inc_by(a.inserts);
+        lag.get_or_create(&l).set(a.policy_version_lag as f64);
+        seen.get_or_create(&l).set(a.last_seen_s_ago);
+    }
+    r.register("actor_inserts", "Inserts per actor", inserts);
+    r.register("actor_policy_version_lag", "Newest published policy version minus the actor's newest stored one", lag);
+    r.register("actor_last_seen_seconds", "Seconds since the actor's last message", seen);
+    let host_inserts = Family::<Labels, Counter>::default();
+    let host_lost = Family::<Labels, Counter>::default();
+    for h in &stats.hosts {
+        let l = vec![("host".to_string(), h.host.clone())];
+        host_inserts.get_or_create(&l).inc_by(h.inserts);
+        host_lost.get_or_create(&l).inc_by(h.lost);
+    }
+    r.register("host_inserts", "Inserts per host", host_inserts);
+    r.register("host_lost", "Transitions lost on the wire per remote host", host_lost);
+    let mut s = String::new();
+    encode(&mut s, &r).expect("writing to a String cannot fail");
+    s
+}
+
+/// A blocking HTTP request to the endpoint at `addr` (host:port), for `replay stats` and
+/// `replay snapshot`; returns the body of a 200 answer, else an error with the status and body.
+pub fn http(addr: &str, method: &str, path: &str, timeout: Duration) -> Result<String, std::io::Error> {
+    let agent: ureq::Agent =
+        ureq::Agent::config_builder().timeout_global(Some(timeout)).http_status_as_error(false).build().into();
+    let url = format!("http://{addr}{path}");
+    let resp = match method {
+        "POST" => agent.post(&url).send_empty(),
+        _ => agent.get(&url).call(),
+    };
+    let mut resp = resp.map_err(|e| std::io::Error::other(format!("{method} {url}: {e}")))?;
+    let status = resp.status();
+    let body = resp.body_mut().read_to_string().map_err(|e| std::io::Error::other(format!("{method} {url}: {e}")))?;
+    if status != 200 {
+        return Err(std::io::Error::other(format!("{method} {url}: HTTP {status}: {}", body.trim())));
+    }
+    Ok(body)
 }

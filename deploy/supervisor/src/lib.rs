@@ -221,7 +221,9 @@ impl Supervisor {
             }
         }
         // Leftovers of a crashed earlier run (dead iceoryx2 nodes) are removed before we start.
-        let _ = replay::transport::cleanup_dead_nodes();
+        if let Err(e) = cleanup_shared_memory(&bins) {
+            tracing::warn!("shared-memory cleanup before the start: {e}");
+        }
         for name in ["replay", "learner", "bridge"] {
             dir.clear_ready(name);
         }
@@ -422,7 +424,9 @@ impl Supervisor {
             );
             dir.clear_ready(&p.name);
             // What the dead process left in shared memory goes before its successor connects.
-            let _ = replay::transport::cleanup_dead_nodes();
+            if let Err(e) = cleanup_shared_memory(&self.bins) {
+                tracing::warn!("shared-memory cleanup before restarting {}: {e}", p.name);
+            }
             let child = spawn_child(&p.bin, &p.restart_args, &log)
                 .map_err(|e| format!("restarting {}: {e} (see {})", p.name, log.display()))?;
             tracing::info!("restarted {} (pid {})", p.name, child.id());
@@ -452,7 +456,7 @@ impl Supervisor {
         if let Some(mut r) = self.replay.take() {
             stop_all(std::slice::from_mut(&mut r), t);
         }
-        match replay::transport::cleanup_dead_nodes() {
+        match cleanup_shared_memory(&self.bins) {
             Ok((cleaned, failed)) if cleaned + failed > 0 => {
                 tracing::info!("cleaned {cleaned} dead iceoryx2 node(s), {failed} failed")
             }
@@ -489,6 +493,40 @@ fn stop_all(procs: &mut [Proc], timeout: Duration) {
             }
         }
     }
+}
+
+/// Removes what dead processes left in iceoryx2's shared memory by running `replay cleanup` (the
+/// crate that owns the transport owns its cleanup; the supervisor links neither iceoryx2 nor
+/// tokio). Returns the nodes cleaned and those that failed; gives up after 10 s.
+pub fn cleanup_shared_memory(bins: &Path) -> Result<(u64, u64), String> {
+    let bin = bins.join("replay");
+    let mut child = Command::new(&bin)
+        .args(["cleanup", "--json"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| format!("{}: {e}", bin.display()))?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let status = loop {
+        match child.try_wait() {
+            Ok(Some(s)) => break s,
+            Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Ok(None) => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(format!("{} cleanup did not finish in 10 s", bin.display()));
+            }
+            Err(e) => return Err(format!("{}: {e}", bin.display())),
+        }
+    };
+    let out = child.wait_with_output().map_err(|e| format!("{}: {e}", bin.display()))?;
+    if !status.success() {
+        return Err(format!("{} cleanup: {status}: {}", bin.display(), String::from_utf8_lossy(&out.stderr).trim()));
+    }
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).map_err(|e| format!("{} cleanup printed no JSON: {e}", bin.display()))?;
+    Ok((v["cleaned"].as_u64().unwrap_or(0), v["failed"].as_u64().unwrap_or(0)))
 }
 
 /// Starts `bin args` with stdout and stderr appended to `log`, in its own process group (so a
