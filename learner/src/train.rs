@@ -366,177 +366,271 @@ pub fn run<T: Transport>(
     stop: &Arc<AtomicBool>,
     limits: &RunLimits,
 ) -> Result<(), TrainError> {
-    let cfg = learner.cfg.clone();
-    let csv_path = dir.metrics().join("learner.csv");
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| TrainError::Io { path, source }
-    };
-    // Rows written after the checkpoint this session starts from describe updates that are redone
-    // now: they are dropped so that the `update` column stays increasing.
-    match common::metrics::drop_rows_after(&csv_path, learner.counters.updates) {
-        Ok(0) => {}
-        Ok(n) => tracing::warn!(
-            "dropped {n} row(s) of {} written after update {} (lost with the previous learner)",
-            csv_path.display(),
-            learner.counters.updates
-        ),
-        Err(e) => return Err(io(&csv_path)(e)),
+    let mut t = Training::open(learner, client, dir, stop)?;
+    t.publish()?;
+    dir.mark_ready("learner").map_err(io(&dir.root().join("ready")))?;
+    tracing::info!(updates = t.learner.counters.updates, version = t.learner.counters.policy_version, "learner ready");
+    if !t.started {
+        t.learner.observe_actors(dir);
+        tracing::info!(
+            episodes = t.learner.counters.episodes,
+            "learning starts after {} episodes (rainbow.learning_starts_episodes) and {} stored transitions (replay.min_size)",
+            t.cfg.rainbow.learning_starts_episodes,
+            t.cfg.replay.min_size
+        );
     }
-    let mut csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).map_err(io(&csv_path))?;
-    let metrics_dir = dir.metrics();
-    let mut events = EventWriter::create(&metrics_dir, "learner").map_err(io(&metrics_dir))?;
-    // TensorBoard then purges the steps after this one that an earlier session wrote.
-    events.session_start(learner.counters.updates as i64).map_err(io(&metrics_dir))?;
-    let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
-    let publish = |learner: &mut Learner, client: &mut LearnerClient<T>| -> Result<(), TrainError> {
-        learner.observe_actors(dir);
-        let w = learner.weights()?;
+    while !stop.load(Ordering::Relaxed) {
+        if limits.max_updates.is_some_and(|m| t.learner.counters.updates >= m) {
+            tracing::info!("reached {} updates", t.learner.counters.updates);
+            break;
+        }
+        if t.learner.counters.episodes >= t.cfg.rainbow.episodes {
+            tracing::info!("reached rainbow.episodes = {}: training complete", t.cfg.rainbow.episodes);
+            break;
+        }
+        let flow = if t.started { t.step()? } else { t.warm_up()? };
+        if flow == Flow::Stop {
+            break;
+        }
+    }
+    t.finish()
+}
+
+/// `TrainError::Io` for `path`.
+fn io(path: &Path) -> impl Fn(std::io::Error) -> TrainError + use<> {
+    let path = path.to_path_buf();
+    move |source| TrainError::Io { path: path.clone(), source }
+}
+
+/// What the loop does after one phase.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Flow {
+    /// Go on.
+    Continue,
+    /// The replay server is shutting down because the run is: stop.
+    Stop,
+}
+
+/// Means over a logging interval.
+#[derive(Debug, Default)]
+struct Interval {
+    loss: f64,
+    mean_q: f64,
+    grad_norm: f64,
+    updates: u64,
+    /// Seconds spent waiting for batches (including rate-limited waits) and updating.
+    sample_s: f64,
+    update_s: f64,
+}
+
+/// One training session's state ([`run`]), with one method per phase: warming up until learning
+/// starts, one update, the interval's metrics, checkpoints, weights.
+struct Training<'a, T: Transport> {
+    learner: &'a mut Learner,
+    client: &'a mut LearnerClient<T>,
+    dir: &'a RunDir,
+    stop: &'a AtomicBool,
+    cfg: Config,
+    csv_path: std::path::PathBuf,
+    csv: CsvLog,
+    events: EventWriter,
+    store: CheckpointStore,
+    session_start: Instant,
+    wall_before: f64,
+    last_ckpt: Instant,
+    /// Start of the logging interval: when, at which update, at which env step.
+    interval_start: (Instant, u64, u64),
+    interval: Interval,
+    /// How long one batch request may wait.
+    wait: Duration,
+    /// Learning has started (`rainbow.learning_starts_episodes` episodes and `replay.min_size`
+    /// transitions); a resumed run that already updated has started.
+    started: bool,
+    last_observed: Instant,
+    outage: Outage,
+}
+
+impl<'a, T: Transport> Training<'a, T> {
+    fn open(
+        learner: &'a mut Learner,
+        client: &'a mut LearnerClient<T>,
+        dir: &'a RunDir,
+        stop: &'a AtomicBool,
+    ) -> Result<Self, TrainError> {
+        let cfg = learner.cfg.clone();
+        let csv_path = dir.metrics().join("learner.csv");
+        // Rows written after the checkpoint this session starts from describe updates that are
+        // redone now: they are dropped so that the `update` column stays increasing.
+        match common::metrics::drop_rows_after(&csv_path, learner.counters.updates) {
+            Ok(0) => {}
+            Ok(n) => tracing::warn!(
+                "dropped {n} row(s) of {} written after update {} (lost with the previous learner)",
+                csv_path.display(),
+                learner.counters.updates
+            ),
+            Err(e) => return Err(io(&csv_path)(e)),
+        }
+        let csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).map_err(io(&csv_path))?;
+        let metrics_dir = dir.metrics();
+        let mut events = EventWriter::create(&metrics_dir, "learner").map_err(io(&metrics_dir))?;
+        // TensorBoard then purges the steps after this one that an earlier session wrote.
+        events.session_start(learner.counters.updates as i64).map_err(io(&metrics_dir))?;
+        let now = Instant::now();
+        Ok(Training {
+            store: CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints),
+            wait: Duration::from_millis(cfg.replay.deadline_ms.min(1000)),
+            session_start: now,
+            wall_before: learner.counters.wall_seconds,
+            last_ckpt: now,
+            interval_start: (now, learner.counters.updates, learner.counters.env_steps),
+            interval: Interval::default(),
+            started: learner.counters.updates > 0,
+            last_observed: now,
+            outage: Outage::default(),
+            learner,
+            client,
+            dir,
+            stop,
+            cfg,
+            csv_path,
+            csv,
+            events,
+        })
+    }
+
+    /// Publishes the current weights (ε and the actors' progress refreshed first).
+    fn publish(&mut self) -> Result<(), TrainError> {
+        self.learner.observe_actors(self.dir);
+        let w = self.learner.weights()?;
         // Recorded before the weights go out, so that a restarted learner continues past them.
-        record_published_version(dir, w.version).map_err(io(&published_path(dir)))?;
-        if let Err(e) = client.publish_weights(&w) {
+        record_published_version(self.dir, w.version).map_err(io(&published_path(self.dir)))?;
+        if let Err(e) = self.client.publish_weights(&w) {
             tracing::warn!("publishing weights version {}: {e}", w.version);
         }
         Ok(())
-    };
-    publish(learner, client)?;
-    dir.mark_ready("learner").map_err(io(&dir.root().join("ready")))?;
-    tracing::info!(updates = learner.counters.updates, version = learner.counters.policy_version, "learner ready");
-
-    let session_start = Instant::now();
-    let wall_before = learner.counters.wall_seconds;
-    let mut last_ckpt = Instant::now();
-    let mut interval = (Instant::now(), learner.counters.updates, learner.counters.env_steps);
-    let (mut loss_sum, mut q_sum, mut g_sum, mut n) = (0.0, 0.0, 0.0, 0u64);
-    // Seconds spent waiting for batches (including rate-limited waits) and updating.
-    let (mut sample_s, mut update_s) = (0.0f64, 0.0f64);
-    let wait = Duration::from_millis(cfg.replay.deadline_ms.min(1000));
-    let total_episodes = cfg.rainbow.episodes;
-    // Learning starts once `rainbow.learning_starts_episodes` episodes are done (the paper: 200)
-    // and the replay holds `replay.min_size` transitions (the server's floor). A resumed run that
-    // already updated has started.
-    let starts = cfg.rainbow.learning_starts_episodes;
-    let mut started = learner.counters.updates > 0;
-    let mut last_observed = Instant::now();
-    if !started {
-        learner.observe_actors(dir);
-        tracing::info!(
-            episodes = learner.counters.episodes,
-            "learning starts after {starts} episodes (rainbow.learning_starts_episodes) and {} stored transitions (replay.min_size)",
-            cfg.replay.min_size
-        );
     }
-    let mut outage = Outage::default();
-    while !stop.load(Ordering::Relaxed) {
-        if limits.max_updates.is_some_and(|m| learner.counters.updates >= m) {
-            tracing::info!("reached {} updates", learner.counters.updates);
-            break;
-        }
-        if learner.counters.episodes >= total_episodes {
-            tracing::info!("reached rainbow.episodes = {total_episodes}: training complete");
-            break;
-        }
-        if !started && learner.counters.episodes < starts {
-            // Waiting for episodes: keep ε and the weights fresh. With a samples-per-insert ratio
-            // the learner still draws (and discards) batches, as the paper's agent collects its
-            // first 200 episodes without updating, so that the rate limiter never holds the
-            // actors back before learning can start; without one it just waits.
-            if last_observed.elapsed() >= Duration::from_millis(250) {
-                publish(learner, client)?;
-                last_observed = Instant::now();
-                if learner.counters.episodes >= starts {
-                    continue;
-                }
+
+    /// A failed batch request: stop if the server is shutting down with the run; wait with a
+    /// backoff for a server that is away (crashed and being restarted by the supervisor: the
+    /// transport reconnects to the next one by itself); other errors end training.
+    fn sample_failed(&mut self, e: LearnerSampleError) -> Result<Flow, TrainError> {
+        match e {
+            LearnerSampleError::RateLimited => {
+                self.outage.over();
+                Ok(Flow::Continue)
             }
-            if cfg.replay.samples_per_insert > 0.0 {
-                match client.sample(cfg.rainbow.batch_size, wait) {
-                    Ok(_) | Err(LearnerSampleError::RateLimited) => outage.over(),
-                    Err(LearnerSampleError::ShuttingDown) if stop.load(Ordering::Relaxed) => {
-                        tracing::info!("replay server is shutting down");
-                        break;
-                    }
-                    // A replay server being restarted: as below, wait for it with a backoff.
-                    Err(
-                        e @ (LearnerSampleError::NoResponse(_)
-                        | LearnerSampleError::Transport(_)
-                        | LearnerSampleError::ShuttingDown),
-                    ) => {
-                        outage.wait(&e.to_string(), stop)?;
-                    }
-                    Err(e) => return Err(TrainError::Sample(e)),
-                }
-            } else {
-                std::thread::sleep(Duration::from_millis(50));
+            LearnerSampleError::ShuttingDown if self.stop.load(Ordering::Relaxed) => {
+                tracing::info!("replay server is shutting down");
+                Ok(Flow::Stop)
             }
-            continue;
+            e @ (LearnerSampleError::NoResponse(_)
+            | LearnerSampleError::Transport(_)
+            | LearnerSampleError::ShuttingDown) => {
+                self.publish()?;
+                self.outage.wait(&e.to_string(), self.stop)?;
+                Ok(Flow::Continue)
+            }
+            e => Err(TrainError::Sample(e)),
         }
+    }
+
+    /// Before learning starts: keep ε and the weights fresh. With a samples-per-insert ratio the
+    /// learner still draws (and discards) batches, as the paper's agent collects its first 200
+    /// episodes without updating, so that the rate limiter never holds the actors back before
+    /// learning can start; without one it just waits.
+    fn warm_up(&mut self) -> Result<Flow, TrainError> {
+        if self.learner.counters.episodes >= self.cfg.rainbow.learning_starts_episodes {
+            return self.step();
+        }
+        if self.last_observed.elapsed() >= Duration::from_millis(250) {
+            self.publish()?;
+            self.last_observed = Instant::now();
+            if self.learner.counters.episodes >= self.cfg.rainbow.learning_starts_episodes {
+                return Ok(Flow::Continue);
+            }
+        }
+        if self.cfg.replay.samples_per_insert > 0.0 {
+            match self.client.sample(self.cfg.rainbow.batch_size, self.wait) {
+                Ok(_) => self.outage.over(),
+                Err(e) => return self.sample_failed(e),
+            }
+        } else {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        Ok(Flow::Continue)
+    }
+
+    /// One batch, one Rainbow update, its priorities; weights and metrics when due.
+    fn step(&mut self) -> Result<Flow, TrainError> {
         let t_sample = Instant::now();
-        let sampled = client.sample(cfg.rainbow.batch_size, wait);
-        sample_s += t_sample.elapsed().as_secs_f64();
+        let sampled = self.client.sample(self.cfg.rainbow.batch_size, self.wait);
+        self.interval.sample_s += t_sample.elapsed().as_secs_f64();
         let batch = match sampled {
             Ok(b) => {
-                outage.over();
+                self.outage.over();
                 b
             }
             Err(LearnerSampleError::RateLimited) => {
-                outage.over();
+                self.outage.over();
                 // Not enough data yet or the ratio holds us back: keep the weights and ε fresh.
-                if learner.counters.updates.is_multiple_of(cfg.learner.publish_every) {
-                    publish(learner, client)?;
+                if self.learner.counters.updates.is_multiple_of(self.cfg.learner.publish_every) {
+                    self.publish()?;
                 }
-                continue;
+                return Ok(Flow::Continue);
             }
-            Err(LearnerSampleError::ShuttingDown) if stop.load(Ordering::Relaxed) => {
-                tracing::info!("replay server is shutting down");
-                break;
-            }
-            // No server (crashed and being restarted by the supervisor, or stopping on its own):
-            // keep the weights fresh and retry with a backoff; the transport reconnects to the
-            // next server by itself.
-            Err(
-                e @ (LearnerSampleError::NoResponse(_)
-                | LearnerSampleError::Transport(_)
-                | LearnerSampleError::ShuttingDown),
-            ) => {
-                publish(learner, client)?;
-                outage.wait(&e.to_string(), stop)?;
-                continue;
-            }
-            Err(e) => return Err(TrainError::Sample(e)),
+            Err(e) => return self.sample_failed(e),
         };
-        if !started {
-            started = true;
+        if !self.started {
+            self.started = true;
             tracing::info!(
-                episodes = learner.counters.episodes,
+                episodes = self.learner.counters.episodes,
                 table_size = batch.table_size,
-                "learning starts: {} episodes done (rainbow.learning_starts_episodes = {starts}), {} transitions stored (replay.min_size = {})",
-                learner.counters.episodes,
+                "learning starts: {} episodes done (rainbow.learning_starts_episodes = {}), {} transitions stored (replay.min_size = {})",
+                self.learner.counters.episodes,
+                self.cfg.rainbow.learning_starts_episodes,
                 batch.table_size,
-                cfg.replay.min_size
+                self.cfg.replay.min_size
             );
         }
         let t_update = Instant::now();
-        let s = learner.update(&batch)?;
-        if let Err(e) = client.update_priorities(&batch.keys, &s.priorities) {
+        let s = self.learner.update(&batch)?;
+        if let Err(e) = self.client.update_priorities(&batch.keys, &s.priorities) {
             tracing::warn!("priority update not delivered: {e}");
         }
-        update_s += t_update.elapsed().as_secs_f64();
-        loss_sum += s.loss;
-        q_sum += s.mean_q;
-        g_sum += s.grad_norm;
-        n += 1;
-        let u = learner.counters.updates;
-        if u.is_multiple_of(cfg.learner.publish_every) {
-            publish(learner, client)?;
+        let i = &mut self.interval;
+        i.update_s += t_update.elapsed().as_secs_f64();
+        i.loss += s.loss;
+        i.mean_q += s.mean_q;
+        i.grad_norm += s.grad_norm;
+        i.updates += 1;
+        let u = self.learner.counters.updates;
+        if u.is_multiple_of(self.cfg.learner.publish_every) {
+            self.publish()?;
         }
-        if u.is_multiple_of(cfg.learner.log_every) && n > 0 {
-            let dt = interval.0.elapsed().as_secs_f64().max(1e-9);
-            let ups = (u - interval.1) as f64 / dt;
-            let sps = learner.counters.env_steps.saturating_sub(interval.2) as f64 / dt;
-            let spi = (u * cfg.rainbow.batch_size as u64) as f64 / learner.counters.transitions.max(1) as f64;
-            let wall = wall_before + session_start.elapsed().as_secs_f64();
-            let (loss, q, g) = (loss_sum / n as f64, q_sum / n as f64, g_sum / n as f64);
-            csv.row(&[
+        if u.is_multiple_of(self.cfg.learner.log_every) {
+            self.log_interval()?;
+        }
+        self.periodic_checkpoint();
+        Ok(Flow::Continue)
+    }
+
+    /// Writes the interval's means to `metrics/learner.csv` and TensorBoard, and starts the next.
+    fn log_interval(&mut self) -> Result<(), TrainError> {
+        let i = std::mem::take(&mut self.interval);
+        if i.updates == 0 {
+            return Ok(());
+        }
+        let c = &self.learner.counters;
+        let u = c.updates;
+        let n = i.updates as f64;
+        let dt = self.interval_start.0.elapsed().as_secs_f64().max(1e-9);
+        let ups = (u - self.interval_start.1) as f64 / dt;
+        let sps = c.env_steps.saturating_sub(self.interval_start.2) as f64 / dt;
+        let spi = (u * self.cfg.rainbow.batch_size as u64) as f64 / c.transitions.max(1) as f64;
+        let wall = self.wall_before + self.session_start.elapsed().as_secs_f64();
+        let (loss, q, g) = (i.loss / n, i.mean_q / n, i.grad_norm / n);
+        self.csv
+            .row(&[
                 u.to_string(),
                 format!("{loss:.6}"),
                 format!("{q:.4}"),
@@ -544,58 +638,66 @@ pub fn run<T: Transport>(
                 format!("{ups:.2}"),
                 format!("{sps:.1}"),
                 format!("{spi:.3}"),
-                format!("{:.4}", learner.epsilon().max(0.0)),
-                learner.counters.episodes.to_string(),
-                learner.counters.policy_version.to_string(),
+                format!("{:.4}", self.learner.epsilon().max(0.0)),
+                c.episodes.to_string(),
+                c.policy_version.to_string(),
                 format!("{wall:.1}"),
-                format!("{:.2}", 1e3 * sample_s / n as f64),
-                format!("{:.2}", 1e3 * update_s / n as f64),
-                format!("{:.3e}", cfg.rainbow.lr_at(u)),
+                format!("{:.2}", 1e3 * i.sample_s / n),
+                format!("{:.2}", 1e3 * i.update_s / n),
+                format!("{:.3e}", self.cfg.rainbow.lr_at(u)),
             ])
-            .map_err(io(&csv_path))?;
-            for (tag, v) in [
-                ("loss", loss),
-                ("mean_q", q),
-                ("grad_norm", g),
-                ("updates_per_second", ups),
-                ("env_steps_per_second", sps),
-                ("samples_per_insert", spi),
-            ] {
-                events.scalar(&format!("learner/{tag}"), u as i64, v as f32).map_err(io(&metrics_dir))?;
-            }
-            events.flush().map_err(io(&metrics_dir))?;
-            tracing::debug!(update = u, loss, mean_q = q, ups, "learner interval");
-            interval = (Instant::now(), u, learner.counters.env_steps);
-            (loss_sum, q_sum, g_sum, n) = (0.0, 0.0, 0.0, 0);
-            (sample_s, update_s) = (0.0, 0.0);
+            .map_err(io(&self.csv_path))?;
+        let metrics_dir = self.dir.metrics();
+        for (tag, v) in [
+            ("loss", loss),
+            ("mean_q", q),
+            ("grad_norm", g),
+            ("updates_per_second", ups),
+            ("env_steps_per_second", sps),
+            ("samples_per_insert", spi),
+        ] {
+            self.events.scalar(&format!("learner/{tag}"), u as i64, v as f32).map_err(io(&metrics_dir))?;
         }
-        if last_ckpt.elapsed() >= Duration::from_secs_f64(cfg.learner.checkpoint_minutes * 60.0) {
-            learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
-            let t = Instant::now();
-            match store.save(&learner.checkpoint(None)) {
-                Ok(p) => {
-                    tracing::info!(ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3), "checkpoint {}", p.display())
-                }
-                // A full disk or an I/O error: the previous checkpoints are intact; keep training
-                // and try again at the next interval (the final checkpoint's failure is an error).
-                Err(e) => tracing::error!("periodic checkpoint failed, the previous one is kept: {e}"),
-            }
-            last_ckpt = Instant::now();
-        }
+        self.events.flush().map_err(io(&metrics_dir))?;
+        tracing::debug!(update = u, loss, mean_q = q, ups, "learner interval");
+        self.interval_start = (Instant::now(), u, c.env_steps);
+        Ok(())
     }
-    learner.observe_actors(dir);
-    learner.counters.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
-    let snapshot = cfg.replay.snapshot_on_shutdown.then(|| "replay".to_string());
-    let t = Instant::now();
-    let p = store.save(&learner.checkpoint(snapshot))?;
-    tracing::info!(
-        updates = learner.counters.updates,
-        ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3),
-        "final checkpoint {}",
-        p.display()
-    );
-    dir.clear_ready("learner");
-    Ok(())
+
+    /// A checkpoint every `learner.checkpoint_minutes`. A failure (full disk, I/O error) leaves the
+    /// previous checkpoints intact: training goes on and tries again at the next interval (the
+    /// final checkpoint's failure is an error).
+    fn periodic_checkpoint(&mut self) {
+        if self.last_ckpt.elapsed() < Duration::from_secs_f64(self.cfg.learner.checkpoint_minutes * 60.0) {
+            return;
+        }
+        self.learner.counters.wall_seconds = self.wall_before + self.session_start.elapsed().as_secs_f64();
+        let t = Instant::now();
+        match self.store.save(&self.learner.checkpoint(None)) {
+            Ok(p) => {
+                tracing::info!(ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3), "checkpoint {}", p.display())
+            }
+            Err(e) => tracing::error!("periodic checkpoint failed, the previous one is kept: {e}"),
+        }
+        self.last_ckpt = Instant::now();
+    }
+
+    /// The final checkpoint (naming the replay snapshot written on shutdown, if any).
+    fn finish(self) -> Result<(), TrainError> {
+        self.learner.observe_actors(self.dir);
+        self.learner.counters.wall_seconds = self.wall_before + self.session_start.elapsed().as_secs_f64();
+        let snapshot = self.cfg.replay.snapshot_on_shutdown.then(|| "replay".to_string());
+        let t = Instant::now();
+        let p = self.store.save(&self.learner.checkpoint(snapshot))?;
+        tracing::info!(
+            updates = self.learner.counters.updates,
+            ms = format!("{:.0}", t.elapsed().as_secs_f64() * 1e3),
+            "final checkpoint {}",
+            p.display()
+        );
+        self.dir.clear_ready("learner");
+        Ok(())
+    }
 }
 
 /// Builds a learner for the run in `dir`, restoring its newest good checkpoint when `resume`.
