@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::limiter::RateLimiter;
 use crate::server::Core;
-use crate::table::{Item, Table, TableConfig, TableCounters};
+use crate::table::{Item, OwnedTableParts, Table, TableConfig, TableCounters};
 
 const FORMAT: &str = "pointseek-replay-snapshot-v1";
 
@@ -112,8 +112,8 @@ fn corrupt(path: &Path, message: impl std::fmt::Display) -> SnapshotError {
 
 /// Serializes `core` into the bytes of a snapshot file (`path` only names it in errors).
 pub fn encode(core: &Core, cfg: &Config, path: &Path) -> Result<Vec<u8>, SnapshotError> {
-    let t = &core.table;
-    let cap = t.cfg.capacity as usize;
+    let t = core.table.to_parts();
+    let cap = core.table.config().capacity as usize;
     let mut occ = vec![0u8; cap];
     let mut generation = vec![0u64; cap];
     let mut obs = vec![0u32; cap];
@@ -140,12 +140,12 @@ pub fn encode(core: &Core, cfg: &Config, path: &Path) -> Result<Vec<u8>, Snapsho
             priority[i] = it.priority;
         }
     }
-    let slots = t.obs.num_points.len();
-    let n = t.obs.n;
-    let points: &[u8] = bytemuck::cast_slice(&t.obs.points);
+    let slots = t.obs_num_points.len();
+    let n = core.table.config().max_points;
+    let points: &[u8] = bytemuck::cast_slice(t.points);
     let tensors: Vec<(&str, Dtype, Vec<usize>, &[u8])> = vec![
         ("points", Dtype::F16, vec![slots, n, 3], points),
-        ("obs_num_points", Dtype::U32, vec![slots], bytemuck::cast_slice(&t.obs.num_points)),
+        ("obs_num_points", Dtype::U32, vec![slots], bytemuck::cast_slice(t.obs_num_points)),
         ("occupied", Dtype::U8, vec![cap], &occ),
         ("generation", Dtype::U64, vec![cap], bytemuck::cast_slice(&generation)),
         ("obs", Dtype::U32, vec![cap], bytemuck::cast_slice(&obs)),
@@ -179,16 +179,12 @@ pub fn encode(core: &Core, cfg: &Config, path: &Path) -> Result<Vec<u8>, Snapsho
         insert_blocked_s: core.insert_blocked_s,
         sample_blocked_s: core.sample_blocked_s,
         sample_timeouts: core.sample_timeouts,
-        streams: {
-            let mut v: Vec<(u32, u64, u64)> = t.streams.iter().map(|(&a, s)| (a, s.incarnation, s.next_seq)).collect();
-            v.sort_unstable();
-            v
-        },
+        streams: t.streams.clone(),
     };
     let meta: HashMap<String, String> = [
         ("format".to_string(), FORMAT.to_string()),
         ("compat".to_string(), serde_json::to_string(&Compat::of(cfg)).expect("json")),
-        ("table_config".to_string(), serde_json::to_string(&t.cfg).expect("json")),
+        ("table_config".to_string(), serde_json::to_string(core.table.config()).expect("json")),
         ("state".to_string(), serde_json::to_string(&state).expect("json")),
         ("crc32".to_string(), crc.finalize().to_string()),
     ]
@@ -298,12 +294,9 @@ pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<Core, SnapshotE
     let cap = tcfg.capacity as usize;
     let n = tcfg.max_points;
     let mut core = Core::new(cfg);
-    let mut table = Table::new(tcfg);
     let npts = st.tensor("obs_num_points").map_err(|e| corrupt(path, e))?.shape().first().copied().unwrap_or(0);
     let points: Vec<u16> = vec_of(&st, "points", npts * n * 3, path)?;
-    table.obs.points = points.into_iter().map(f16::from_bits).collect();
-    table.obs.num_points = vec_of(&st, "obs_num_points", npts, path)?;
-    table.obs.refs = vec![0; npts];
+    let obs_num_points: Vec<u32> = vec_of(&st, "obs_num_points", npts, path)?;
     let occ: Vec<u8> = vec_of(&st, "occupied", cap, path)?;
     let generation: Vec<u64> = vec_of(&st, "generation", cap, path)?;
     let obs: Vec<u32> = vec_of(&st, "obs", cap, path)?;
@@ -315,46 +308,32 @@ pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<Core, SnapshotE
     let version: Vec<u64> = vec_of(&st, "policy_version", cap, path)?;
     let actor: Vec<u32> = vec_of(&st, "actor_id", cap, path)?;
     let priority: Vec<f64> = vec_of(&st, "priority", cap, path)?;
-    // Re-insert in generation order so every derived structure is rebuilt exactly.
-    let mut order: Vec<usize> = (0..cap).filter(|&i| occ[i] == 1).collect();
-    order.sort_by_key(|&i| generation[i]);
-    for i in order {
-        if obs[i] as usize >= npts || next_obs[i] as usize >= npts || generation[i] as usize % cap != i {
-            return Err(corrupt(path, format!("item in slot {i} references missing data")));
-        }
-        if !priority[i].is_finite() || priority[i] < 0.0 {
-            return Err(corrupt(path, format!("item in slot {i} has priority {}", priority[i])));
-        }
-        table.obs.refs[obs[i] as usize] += 1;
-        table.obs.refs[next_obs[i] as usize] += 1;
-        table.put(Item {
-            generation: generation[i],
-            obs: obs[i],
-            next_obs: next_obs[i],
-            action: action[i],
-            done: done[i] != 0,
-            n_step_return: ret[i],
-            discount: disc[i],
-            policy_version: version[i],
-            actor_id: actor[i],
-            priority: priority[i],
-        });
-    }
-    // `put` counted evictions of nothing and inserts as generations: restore the true counters.
-    table.obs.free = (0..npts as u32).rev().filter(|&s| table.obs.refs[s as usize] == 0).collect();
-    table.counters = state.counters;
-    table.known_version = state.known_version;
-    // The observation windows are not kept: a client resends its observations to a new server.
-    table.streams = state
-        .streams
-        .iter()
-        .map(|&(a, incarnation, next_seq)| {
-            (a, crate::table::Stream { incarnation, next_seq, window: Default::default() })
+    let items = (0..cap)
+        .map(|i| {
+            (occ[i] == 1).then(|| Item {
+                generation: generation[i],
+                obs: obs[i],
+                next_obs: next_obs[i],
+                action: action[i],
+                done: done[i] != 0,
+                n_step_return: ret[i],
+                discount: disc[i],
+                policy_version: version[i],
+                actor_id: actor[i],
+                priority: priority[i],
+            })
         })
         .collect();
-    if table.size != state.size {
-        return Err(corrupt(path, format!("{} items present, state says {}", table.size, state.size)));
-    }
+    let parts = OwnedTableParts {
+        points: points.into_iter().map(f16::from_bits).collect(),
+        obs_num_points,
+        items,
+        counters: state.counters,
+        known_version: state.known_version,
+        size: state.size,
+        streams: state.streams,
+    };
+    let table = Table::from_parts(tcfg, parts).map_err(|m| corrupt(path, m))?;
     let seed: [u8; 32] = state.rng_seed.as_slice().try_into().map_err(|_| corrupt(path, "rng seed length"))?;
     let mut rng = ChaCha8Rng::from_seed(seed);
     rng.set_stream(state.rng_stream);

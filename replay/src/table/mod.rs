@@ -1,20 +1,23 @@
-//! The table: fixed-capacity FIFO storage of transitions, deduplicated observation store,
-//! validation, prioritized (sum-tree) or uniform sampling, and priority updates by key+generation.
+//! The table: fixed-capacity FIFO storage of transitions, validation, prioritized (sum-tree) or
+//! uniform sampling, and priority updates by key+generation. The deduplicated f16 observation
+//! store is `obs.rs` ([`ObsStore`]), the actors' streams (numbering, restarts, the window of
+//! referencable observations) `streams.rs` ([`Streams`]); a snapshot reads and rebuilds a table
+//! through [`Table::to_parts`] and [`Table::from_parts`].
 
-use std::collections::{HashMap, VecDeque};
+mod obs;
+mod streams;
+
+use std::collections::HashMap;
 
 use common::config::Config;
-use common::wire::{self, Batch, ItemKey, OBS_WINDOW, ObsView, PriorityUpdate, TransitionHeader, WireError};
+use common::wire::{self, Batch, ItemKey, ObsView, PriorityUpdate, TransitionHeader, WireError};
 use half::f16;
-use half::slice::HalfFloatSliceExt;
-
-thread_local! {
-    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-}
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::sumtree::SumTree;
+pub(crate) use obs::ObsStore;
+use streams::Streams;
 
 /// What the table needs from the run's config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -153,86 +156,69 @@ pub enum SampleError {
     BatchSize(usize, u32),
 }
 
-/// Point-cloud storage shared by transitions: f16 points, reference counted.
-#[derive(Debug, Clone)]
-pub(crate) struct ObsStore {
-    pub(crate) n: usize,
-    pub(crate) points: Vec<f16>,
-    pub(crate) num_points: Vec<u32>,
-    pub(crate) refs: Vec<u32>,
-    pub(crate) free: Vec<u32>,
-}
-
-impl ObsStore {
-    fn new(n: usize) -> Self {
-        ObsStore { n, points: Vec::new(), num_points: Vec::new(), refs: Vec::new(), free: Vec::new() }
-    }
-    fn alloc(&mut self, obs: &ObsView<'_>) -> u32 {
-        let slot = match self.free.pop() {
-            Some(s) => s,
-            None => {
-                self.points.resize(self.points.len() + self.n * 3, f16::ZERO);
-                self.num_points.push(0);
-                self.refs.push(0);
-                (self.refs.len() - 1) as u32
-            }
-        };
-        let s = slot as usize;
-        let dst = &mut self.points[s * self.n * 3..(s + 1) * self.n * 3];
-        let k = obs.num_points as usize * 3;
-        // Through an aligned f32 scratch buffer: `half`'s slice conversion uses F16C when present.
-        SCRATCH.with(|sc| {
-            let mut sc = sc.borrow_mut();
-            sc.clear();
-            sc.extend(obs.coords());
-            dst[..k].convert_from_f32_slice(&sc[..k]);
-        });
-        dst[k..].fill(f16::ZERO);
-        self.num_points[s] = obs.num_points;
-        self.refs[s] = 1;
-        slot
-    }
-    fn incref(&mut self, s: u32) {
-        self.refs[s as usize] += 1;
-    }
-    fn decref(&mut self, s: u32) {
-        let r = &mut self.refs[s as usize];
-        *r -= 1;
-        if *r == 0 {
-            self.free.push(s);
-        }
-    }
-    /// Observations currently held.
-    pub(crate) fn live(&self) -> usize {
-        self.refs.len() - self.free.len()
-    }
-    fn write_f32(&self, s: u32, out: &mut [f32]) {
-        let s = s as usize;
-        self.points[s * self.n * 3..(s + 1) * self.n * 3].convert_to_f32_slice(out);
-    }
-}
-
 /// A stored transition (observations by slot in the [`ObsStore`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Item {
-    pub(crate) generation: u64,
-    pub(crate) obs: u32,
-    pub(crate) next_obs: u32,
-    pub(crate) action: u32,
-    pub(crate) done: bool,
-    pub(crate) n_step_return: f32,
-    pub(crate) discount: f32,
-    pub(crate) policy_version: u64,
-    pub(crate) actor_id: u32,
-    pub(crate) priority: f64,
+pub struct Item {
+    /// Insert number (the slot is `generation % capacity`).
+    pub generation: u64,
+    /// Observation slot of s_t.
+    pub obs: u32,
+    /// Observation slot of s_{t+n}.
+    pub next_obs: u32,
+    /// Action index.
+    pub action: u32,
+    /// The episode ended within the n steps.
+    pub done: bool,
+    /// n-step discounted return.
+    pub n_step_return: f32,
+    /// Bootstrap discount.
+    pub discount: f32,
+    /// Policy version that chose the action.
+    pub policy_version: u64,
+    /// The actor.
+    pub actor_id: u32,
+    /// Raw priority (before α).
+    pub priority: f64,
 }
 
-/// One actor's observation stream (one per actor id; a new incarnation replaces it).
-#[derive(Debug, Clone)]
-pub(crate) struct Stream {
-    pub(crate) incarnation: u64,
-    pub(crate) next_seq: u64,
-    pub(crate) window: VecDeque<(u64, u32)>,
+/// What a snapshot keeps of a [`Table`] ([`Table::to_parts`]): the observation store's points and
+/// real-point counts by slot, the items by slot, the counters, the newest known policy version,
+/// the item count and each stream's (actor, incarnation, next seq).
+#[derive(Debug)]
+pub struct TableParts<'a> {
+    /// f16 points, `slots × max_points × 3`.
+    pub points: &'a [f16],
+    /// Real points of each observation slot.
+    pub obs_num_points: &'a [u32],
+    /// Items by table slot.
+    pub items: &'a [Option<Item>],
+    /// Counters.
+    pub counters: TableCounters,
+    /// Newest known policy version.
+    pub known_version: u64,
+    /// Items held.
+    pub size: u64,
+    /// (actor, incarnation, next seq) of every stream.
+    pub streams: Vec<(u32, u64, u64)>,
+}
+
+/// [`TableParts`] owned, as a snapshot is read back ([`Table::from_parts`]).
+#[derive(Debug)]
+pub struct OwnedTableParts {
+    /// f16 points, `slots × max_points × 3`.
+    pub points: Vec<f16>,
+    /// Real points of each observation slot.
+    pub obs_num_points: Vec<u32>,
+    /// Items by table slot.
+    pub items: Vec<Option<Item>>,
+    /// Counters.
+    pub counters: TableCounters,
+    /// Newest known policy version.
+    pub known_version: u64,
+    /// Items held.
+    pub size: u64,
+    /// (actor, incarnation, next seq) of every stream.
+    pub streams: Vec<(u32, u64, u64)>,
 }
 
 /// Per-actor counters.
@@ -296,7 +282,7 @@ pub struct Table {
     pub(crate) items: Vec<Option<Item>>,
     pub(crate) tree: SumTree,
     pub(crate) obs: ObsStore,
-    pub(crate) streams: HashMap<u32, Stream>,
+    pub(crate) streams: Streams,
     pub(crate) size: u64,
     pub(crate) counters: TableCounters,
     pub(crate) known_version: u64,
@@ -312,7 +298,7 @@ impl Table {
             items: vec![None; cap],
             tree: SumTree::new(cap),
             obs: ObsStore::new(cfg.max_points),
-            streams: HashMap::new(),
+            streams: Streams::default(),
             size: 0,
             counters: TableCounters { rejected: vec![0; RejectReason::ALL.len()], ..Default::default() },
             known_version: 0,
@@ -356,13 +342,7 @@ impl Table {
     }
     /// How far each actor stream has been received.
     pub fn acks(&self) -> Vec<wire::Ack> {
-        let mut v: Vec<wire::Ack> = self
-            .streams
-            .iter()
-            .map(|(&actor_id, s)| wire::Ack { actor_id, _pad: 0, incarnation: s.incarnation, next_seq: s.next_seq })
-            .collect();
-        v.sort_by_key(|a| a.actor_id);
-        v
+        self.streams.acks()
     }
 
     /// Total rejected.
@@ -407,62 +387,16 @@ impl Table {
         };
         let actor = h.actor_id;
         // Stream bookkeeping first: every decodable message consumes its number.
-        {
-            let counters = self.counters.actors.entry(actor).or_default();
-            counters.last_seen_ms = now_ms;
-            if let std::collections::hash_map::Entry::Vacant(e) = self.streams.entry(actor) {
-                e.insert(Stream { incarnation: h.incarnation, next_seq: 0, window: VecDeque::new() });
-                if counters.incarnation != h.incarnation && counters.received_this_incarnation > 0 {
-                    counters.restarts += 1; // restored counters from a snapshot: a new process
-                }
-                counters.incarnation = h.incarnation;
-                counters.received_this_incarnation = 0;
-            }
-            let stream = self.streams.get_mut(&actor).expect("stream");
-            if stream.incarnation != h.incarnation {
-                counters.restarts += 1;
-                for (_, s) in stream.window.drain(..) {
-                    self.obs.decref(s);
-                }
-                stream.incarnation = h.incarnation;
-                stream.next_seq = 0;
-                counters.incarnation = h.incarnation;
-                counters.received_this_incarnation = 0;
-            }
-            counters.received_this_incarnation += 1;
-            if h.seq < stream.next_seq {
-                return Err(self.reject(Some(actor), RejectReason::OutOfOrder));
-            }
-            if h.seq > stream.next_seq {
-                counters.gaps += 1;
-                counters.missing += h.seq - stream.next_seq;
-            }
-            stream.next_seq = h.seq + 1;
+        let counters = self.counters.actors.entry(actor).or_default();
+        counters.last_seen_ms = now_ms;
+        if let Err(r) = self.streams.admit(&h, counters, &mut self.obs) {
+            return Err(self.reject(Some(actor), r));
         }
         if h.max_points as usize != self.cfg.max_points {
             return Err(self.reject(Some(actor), RejectReason::Shape));
         }
         // Observations: stored when valid, even if the transition itself is rejected below.
-        let mut obs_problem = None;
-        for o in &obs {
-            let stream = self.streams.get_mut(&actor).expect("stream");
-            if stream.window.iter().any(|&(s, _)| s == o.seq) {
-                continue;
-            }
-            if let Some(r) = check_coords(o, self.cfg.max_abs_coord) {
-                obs_problem.get_or_insert(r);
-                continue;
-            }
-            let slot = self.obs.alloc(o);
-            let pos = stream.window.partition_point(|&(s, _)| s < o.seq);
-            stream.window.insert(pos, (o.seq, slot));
-            let newest = stream.window.back().expect("non-empty").0;
-            while stream.window.front().is_some_and(|&(s, _)| s + OBS_WINDOW <= newest) {
-                let (_, old) = stream.window.pop_front().expect("non-empty");
-                self.obs.decref(old);
-            }
-        }
-        if let Some(r) = obs_problem {
+        if let Some(r) = self.streams.store(actor, &obs, &mut self.obs, self.cfg.max_abs_coord) {
             return Err(self.reject(Some(actor), r));
         }
         let finite = h.n_step_return.is_finite() && h.discount.is_finite() && h.priority.is_finite();
@@ -482,9 +416,8 @@ impl Table {
         if let Some(r) = reason {
             return Err(self.reject(Some(actor), r));
         }
-        let stream = &self.streams[&actor];
-        let find = |seq: u64| stream.window.iter().find(|&&(s, _)| s == seq).map(|&(_, slot)| slot);
-        let (Some(o), Some(no)) = (find(h.obs_seq), find(h.next_obs_seq)) else {
+        let (Some(o), Some(no)) = (self.streams.slot(actor, h.obs_seq), self.streams.slot(actor, h.next_obs_seq))
+        else {
             return Err(self.reject(Some(actor), RejectReason::UnknownObservation));
         };
         let priority = if h.priority < 0.0 {
@@ -512,6 +445,65 @@ impl Table {
         a.inserts += 1;
         a.policy_version = h.policy_version;
         Ok(self.put(item))
+    }
+
+    /// What a snapshot stores of the table, borrowed.
+    pub fn to_parts(&self) -> TableParts<'_> {
+        TableParts {
+            points: &self.obs.points,
+            obs_num_points: &self.obs.num_points,
+            items: &self.items,
+            counters: self.counters.clone(),
+            known_version: self.known_version,
+            size: self.size,
+            streams: self.streams.positions(),
+        }
+    }
+
+    /// A table rebuilt from a snapshot's parts: items re-inserted in generation order (so the
+    /// sum-tree, the sums and the observations' reference counts are rebuilt exactly), then the
+    /// counters, the known version and the streams' positions restored. An item that refers to a
+    /// missing observation, sits in the wrong slot or has an invalid priority is an error naming
+    /// the slot.
+    pub fn from_parts(cfg: TableConfig, parts: OwnedTableParts) -> Result<Table, String> {
+        let n = cfg.max_points;
+        let slots = parts.obs_num_points.len();
+        if parts.points.len() != slots * n * 3 || parts.items.len() != cfg.capacity as usize {
+            return Err(format!(
+                "{} points for {slots} observations of {n}, {} item slots for capacity {}",
+                parts.points.len(),
+                parts.items.len(),
+                cfg.capacity
+            ));
+        }
+        let cap = cfg.capacity;
+        let mut t = Table::new(cfg);
+        t.obs.points = parts.points;
+        t.obs.num_points = parts.obs_num_points;
+        t.obs.refs = vec![0; slots];
+        let mut items: Vec<(usize, Item)> =
+            parts.items.into_iter().enumerate().filter_map(|(i, it)| Some((i, it?))).collect();
+        items.sort_by_key(|(_, it)| it.generation);
+        for (i, it) in items {
+            if it.obs as usize >= slots || it.next_obs as usize >= slots || (it.generation % cap) as usize != i {
+                return Err(format!("item in slot {i} references missing data"));
+            }
+            if !it.priority.is_finite() || it.priority < 0.0 {
+                return Err(format!("item in slot {i} has priority {}", it.priority));
+            }
+            t.obs.refs[it.obs as usize] += 1;
+            t.obs.refs[it.next_obs as usize] += 1;
+            t.put(it);
+        }
+        // `put` counted evictions of nothing and inserts as generations: restore the true counters.
+        t.obs.free = (0..slots as u32).rev().filter(|&s| t.obs.refs[s as usize] == 0).collect();
+        if t.size != parts.size {
+            return Err(format!("{} items present, the state says {}", t.size, parts.size));
+        }
+        t.counters = parts.counters;
+        t.known_version = parts.known_version;
+        t.streams = Streams::from_positions(&parts.streams);
+        Ok(t)
     }
 
     /// Fills the table with `count` synthetic items cycling over `distinct` observations (for
@@ -681,15 +673,4 @@ impl Table {
         }
         self.known_version as f64 - self.sum_version as f64 / self.size as f64
     }
-}
-
-fn check_coords(o: &ObsView<'_>, max_abs: f32) -> Option<RejectReason> {
-    let mut range = false;
-    for v in o.coords() {
-        if !v.is_finite() {
-            return Some(RejectReason::NonFinite);
-        }
-        range |= v.abs() > max_abs;
-    }
-    range.then_some(RejectReason::CoordinateRange)
 }

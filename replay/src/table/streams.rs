@@ -1,0 +1,133 @@
+//! The actors' streams: one per actor id, numbered by the actor (`seq`); a new incarnation (a
+//! restarted actor process) replaces its stream. Each keeps the window of recent observations the
+//! actor may reference without resending them ([`OBS_WINDOW`]).
+
+use std::collections::{HashMap, VecDeque};
+
+use common::wire::{self, OBS_WINDOW, ObsView, TransitionHeader};
+
+use super::obs::{ObsStore, check_coords};
+use super::{ActorCounters, RejectReason};
+
+/// One actor's observation stream (one per actor id; a new incarnation replaces it).
+#[derive(Debug, Clone)]
+pub(crate) struct Stream {
+    pub(crate) incarnation: u64,
+    pub(crate) next_seq: u64,
+    pub(crate) window: VecDeque<(u64, u32)>,
+}
+
+/// Every actor's stream.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Streams {
+    map: HashMap<u32, Stream>,
+}
+
+impl Streams {
+    /// Numbers `h` in its actor's stream: a new incarnation replaces the stream (its window's
+    /// observations released into `obs`) and counts a restart; a jump forward counts a gap and the
+    /// missing transitions. Every decodable message consumes its number; one numbered before the
+    /// stream's next is refused ([`RejectReason::OutOfOrder`]).
+    pub(crate) fn admit(
+        &mut self,
+        h: &TransitionHeader,
+        counters: &mut ActorCounters,
+        obs: &mut ObsStore,
+    ) -> Result<(), RejectReason> {
+        if let std::collections::hash_map::Entry::Vacant(e) = self.map.entry(h.actor_id) {
+            e.insert(Stream { incarnation: h.incarnation, next_seq: 0, window: VecDeque::new() });
+            if counters.incarnation != h.incarnation && counters.received_this_incarnation > 0 {
+                counters.restarts += 1; // restored counters from a snapshot: a new process
+            }
+            counters.incarnation = h.incarnation;
+            counters.received_this_incarnation = 0;
+        }
+        let stream = self.map.get_mut(&h.actor_id).expect("stream");
+        if stream.incarnation != h.incarnation {
+            counters.restarts += 1;
+            for (_, s) in stream.window.drain(..) {
+                obs.decref(s);
+            }
+            stream.incarnation = h.incarnation;
+            stream.next_seq = 0;
+            counters.incarnation = h.incarnation;
+            counters.received_this_incarnation = 0;
+        }
+        counters.received_this_incarnation += 1;
+        if h.seq < stream.next_seq {
+            return Err(RejectReason::OutOfOrder);
+        }
+        if h.seq > stream.next_seq {
+            counters.gaps += 1;
+            counters.missing += h.seq - stream.next_seq;
+        }
+        stream.next_seq = h.seq + 1;
+        Ok(())
+    }
+
+    /// Stores `actor`'s new observations (those not already in its window and whose coordinates
+    /// pass), keeping the window to [`OBS_WINDOW`]; returns the first coordinate problem. A valid
+    /// observation is stored even when another one, or the transition, is refused.
+    pub(crate) fn store(
+        &mut self,
+        actor: u32,
+        views: &[ObsView<'_>],
+        obs: &mut ObsStore,
+        max_abs: f32,
+    ) -> Option<RejectReason> {
+        let stream = self.map.get_mut(&actor).expect("admitted stream");
+        let mut problem = None;
+        for o in views {
+            if stream.window.iter().any(|&(s, _)| s == o.seq) {
+                continue;
+            }
+            if let Some(r) = check_coords(o, max_abs) {
+                problem.get_or_insert(r);
+                continue;
+            }
+            let slot = obs.alloc(o);
+            let pos = stream.window.partition_point(|&(s, _)| s < o.seq);
+            stream.window.insert(pos, (o.seq, slot));
+            let newest = stream.window.back().expect("non-empty").0;
+            while stream.window.front().is_some_and(|&(s, _)| s + OBS_WINDOW <= newest) {
+                let (_, old) = stream.window.pop_front().expect("non-empty");
+                obs.decref(old);
+            }
+        }
+        problem
+    }
+
+    /// The store slot of `actor`'s observation number `seq`, if its window holds it.
+    pub(crate) fn slot(&self, actor: u32, seq: u64) -> Option<u32> {
+        self.map.get(&actor)?.window.iter().find(|&&(s, _)| s == seq).map(|&(_, slot)| slot)
+    }
+
+    /// How far each stream has been received, by actor id.
+    pub(crate) fn acks(&self) -> Vec<wire::Ack> {
+        let mut v: Vec<wire::Ack> = self
+            .map
+            .iter()
+            .map(|(&actor_id, s)| wire::Ack { actor_id, _pad: 0, incarnation: s.incarnation, next_seq: s.next_seq })
+            .collect();
+        v.sort_by_key(|a| a.actor_id);
+        v
+    }
+
+    /// (actor, incarnation, next seq) of every stream, sorted: what a snapshot keeps (the windows
+    /// are not kept: a client resends its observations to a new server).
+    pub(crate) fn positions(&self) -> Vec<(u32, u64, u64)> {
+        let mut v: Vec<(u32, u64, u64)> = self.map.iter().map(|(&a, s)| (a, s.incarnation, s.next_seq)).collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// Streams at `positions`, with empty windows.
+    pub(crate) fn from_positions(positions: &[(u32, u64, u64)]) -> Self {
+        Streams {
+            map: positions
+                .iter()
+                .map(|&(a, incarnation, next_seq)| (a, Stream { incarnation, next_seq, window: VecDeque::new() }))
+                .collect(),
+        }
+    }
+}
