@@ -120,9 +120,10 @@ pub struct Step {
 }
 
 /// Why an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum EndReason {
     /// Still running.
+    #[default]
     Running,
     /// `env.episode_steps` steps taken.
     TimeLimit,
@@ -132,8 +133,8 @@ pub enum EndReason {
     Overflow,
 }
 
-/// Running statistics of the current episode.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Running statistics of the current episode (default: a fresh one).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EpisodeStats {
     /// Sum of the rewards of legal steps (colliding transitions are stored, not followed).
     pub episode_return: f64,
@@ -282,15 +283,7 @@ impl Env {
             pose: Pose { cell: [0, 0], yaw: 0 },
             counts: LabelCounts::default(),
             oracle_counts: LabelCounts::default(),
-            stats: EpisodeStats {
-                episode_return: 0.0,
-                oracle_return: 0.0,
-                steps: 0,
-                collisions: 0,
-                overflow_steps: 0,
-                max_cloud_points: 0,
-                end: EndReason::Running,
-            },
+            stats: EpisodeStats::default(),
             trajectory: Vec::new(),
             over: false,
         };
@@ -308,15 +301,7 @@ impl Env {
         let yaw = self.rng.random_range(0..4u8);
         self.pose = Pose { cell, yaw };
         self.cloud.clear();
-        self.stats = EpisodeStats {
-            episode_return: 0.0,
-            oracle_return: 0.0,
-            steps: 0,
-            collisions: 0,
-            overflow_steps: 0,
-            max_cloud_points: 0,
-            end: EndReason::Running,
-        };
+        self.stats = EpisodeStats::default();
         self.trajectory.clear();
         self.trajectory.push(self.pose);
         self.over = false;

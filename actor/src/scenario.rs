@@ -172,6 +172,18 @@ pub enum ScenarioError {
     #[error("unknown built-in scenario '{0}' (expected one of: three-rooms, one-room, or a path to a .toml file)")]
     UnknownBuiltin(String),
 }
+impl ScenarioError {
+    /// The free cells of `source_name` fall apart into `regions` (at least two).
+    fn unreachable(source_name: String, regions: &[Vec<[u32; 2]>], with_targets: bool) -> Self {
+        ScenarioError::Unreachable {
+            source_name,
+            regions: regions.len(),
+            from: regions[0][0],
+            unreachable: regions[1][0],
+            with_targets,
+        }
+    }
+}
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -477,13 +489,7 @@ impl Scenario {
             });
         }
         if regions.len() > 1 {
-            return Err(ScenarioError::Unreachable {
-                source_name: src,
-                regions: regions.len(),
-                from: regions[0][0],
-                unreachable: regions[1][0],
-                with_targets: false,
-            });
+            return Err(ScenarioError::unreachable(src, &regions, false));
         }
         // Fixed targets: inside, off walls, no overlaps.
         let mut owner: Vec<Option<String>> = vec![None; (sx * sy) as usize];
@@ -531,13 +537,7 @@ impl Scenario {
         }
         let regions = self.regions(&blocked);
         if regions.len() > 1 {
-            return Err(ScenarioError::Unreachable {
-                source_name: src,
-                regions: regions.len(),
-                from: regions[0][0],
-                unreachable: regions[1][0],
-                with_targets: true,
-            });
+            return Err(ScenarioError::unreachable(src, &regions, true));
         }
         if regions.is_empty() {
             return Err(ScenarioError::Invalid {

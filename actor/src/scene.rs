@@ -35,6 +35,10 @@ pub struct PlacedTarget {
 }
 
 impl PlacedTarget {
+    /// A target of group `g` placed with its lower-left footprint cell at `cell`.
+    pub fn of(g: &crate::scenario::TargetGroup, cell: [u32; 2]) -> Self {
+        PlacedTarget { shape: g.shape, cell, footprint: g.footprint, width: g.width, height: g.height }
+    }
     /// Centre of the footprint on the floor (x, y).
     pub fn centre(&self) -> [f32; 2] {
         let h = self.footprint as f32 / 2.0;
@@ -124,13 +128,7 @@ impl StaticScene {
             if let Placement::Fixed(at) = &g.placement {
                 for &c in at {
                     mark(&mut blocked, c, g.footprint, true);
-                    targets.push(PlacedTarget {
-                        shape: g.shape,
-                        cell: c,
-                        footprint: g.footprint,
-                        width: g.width,
-                        height: g.height,
-                    });
+                    targets.push(PlacedTarget::of(g, c));
                 }
             }
         }
@@ -150,13 +148,7 @@ impl StaticScene {
                         mark(&mut blocked, c, g.footprint, false);
                         continue;
                     }
-                    targets.push(PlacedTarget {
-                        shape: g.shape,
-                        cell: c,
-                        footprint: g.footprint,
-                        width: g.width,
-                        height: g.height,
-                    });
+                    targets.push(PlacedTarget::of(g, c));
                     placed = true;
                     break;
                 }

@@ -440,11 +440,7 @@ fn main() -> Result<()> {
                     r.eval_seconds,
                     if best { " (best)" } else { "" }
                 );
-                if json {
-                    tracing::info!("{line}");
-                } else {
-                    println!("{line}");
-                }
+                say(&line, json);
             };
             match learner::supervised::train::run(&cfg, &opts, &stop, &mut print_epoch)? {
                 Some(result) => {
@@ -524,11 +520,7 @@ fn main() -> Result<()> {
                     r.eval_seconds,
                     if best { " (best)" } else { "" }
                 );
-                if json {
-                    tracing::info!("{line}");
-                } else {
-                    println!("{line}");
-                }
+                say(&line, json);
             };
             match learner::discriminator::train::run(&cfg, &opts, &stop, &mut print_epoch)? {
                 Some(r) => {
@@ -565,4 +557,13 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A progress line: on stdout, or as a log event when stdout carries JSON.
+fn say(line: &str, json: bool) {
+    if json {
+        tracing::info!("{line}");
+    } else {
+        println!("{line}");
+    }
 }
