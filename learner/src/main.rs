@@ -161,21 +161,11 @@ enum Cmd {
         /// Train without augmentations (scale, translation, jitter).
         #[arg(long)]
         no_augment: bool,
-        /// Continue the run in --out from its newest good checkpoint.
-        #[arg(long)]
-        resume: bool,
-        /// Checkpoints kept (besides the best one).
-        #[arg(long, default_value_t = 2)]
-        keep: usize,
-        /// libtorch intra-op threads (default: the config's learner.torch_threads; 0: libtorch's choice).
-        #[arg(long)]
-        threads: Option<usize>,
+        #[command(flatten)]
+        fit: FitArgs,
         /// Print one JSON object at the end (task, net, epochs, seconds_per_epoch and the test metrics).
         #[arg(long)]
         json: bool,
-        /// Stop as on SIGTERM after this many training steps (for tests).
-        #[arg(long, hide = true)]
-        stop_after_steps: Option<u64>,
     },
     /// Train the discriminator (EncDec-CSS+Segm, two classes: target and background; paper §4.5)
     /// on clouds gathered by `actor collect`: class-weighted cross entropy, validation accuracy,
@@ -224,21 +214,11 @@ enum Cmd {
         /// Seed of the initialisation and shuffles.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Continue the run in --out from its newest good checkpoint.
-        #[arg(long)]
-        resume: bool,
-        /// Checkpoints kept (besides the best one).
-        #[arg(long, default_value_t = 2)]
-        keep: usize,
-        /// libtorch intra-op threads (default: the config's learner.torch_threads; 0: libtorch's choice).
-        #[arg(long)]
-        threads: Option<usize>,
+        #[command(flatten)]
+        fit: FitArgs,
         /// Print {val_accuracy, target_iou, background_iou, wrong_points_per_cloud, epochs, seconds, …} at the end.
         #[arg(long)]
         json: bool,
-        /// Stop as on SIGTERM after this many training steps (for tests).
-        #[arg(long, hide = true)]
-        stop_after_steps: Option<u64>,
     },
     /// Print the paper's supervised table (Markdown) from train-supervised result.json files.
     SupervisedTable {
@@ -398,18 +378,12 @@ fn main() -> Result<()> {
             lr_end,
             seed,
             no_augment,
-            resume,
-            keep,
-            threads,
+            fit,
             json,
-            stop_after_steps,
         } => {
             let stop = common::run::stop_flag()?;
             let cfg = config.resolve()?;
-            let threads = threads.unwrap_or(cfg.learner.torch_threads);
-            if threads > 0 {
-                tch::set_num_threads(threads as i32);
-            }
+            fit.set_threads(&cfg);
             let out = out.unwrap_or_else(|| std::path::PathBuf::from("runs").join(format!("supervised-{task}-{net}")));
             let opts = learner::supervised::train::SupervisedOptions {
                 task,
@@ -423,10 +397,10 @@ fn main() -> Result<()> {
                 lr_end,
                 seed,
                 augment: (!no_augment).then(learner::supervised::data::Augment::default),
-                resume,
-                keep,
+                resume: fit.resume,
+                keep: fit.keep,
                 progress: true,
-                stop_after_steps,
+                stop_after_steps: fit.stop_after_steps,
             };
             let mut print_epoch = |r: &learner::fit::EpochRecord, best: bool| {
                 let metrics: Vec<String> = r.metrics.iter().map(|(k, v)| format!("{k} {:.2} %", 100.0 * v)).collect();
@@ -469,18 +443,12 @@ fn main() -> Result<()> {
             lr_end,
             class_weights,
             seed,
-            resume,
-            keep,
-            threads,
+            fit,
             json,
-            stop_after_steps,
         } => {
             let stop = common::run::stop_flag()?;
             let cfg = config.resolve()?;
-            let threads = threads.unwrap_or(cfg.learner.torch_threads);
-            if threads > 0 {
-                tch::set_num_threads(threads as i32);
-            }
+            fit.set_threads(&cfg);
             let out = out.unwrap_or_else(|| std::path::PathBuf::from("runs").join("discriminator"));
             let opts = learner::discriminator::train::DiscriminatorOptions {
                 net,
@@ -496,10 +464,10 @@ fn main() -> Result<()> {
                 lr_end,
                 class_weights,
                 seed,
-                resume,
-                keep,
+                resume: fit.resume,
+                keep: fit.keep,
                 progress: true,
-                stop_after_steps,
+                stop_after_steps: fit.stop_after_steps,
             };
             let mut print_epoch = |r: &learner::fit::EpochRecord, best: bool| {
                 let m = |k: &str| r.metrics.get(k).copied().unwrap_or(f64::NAN);
@@ -565,5 +533,32 @@ fn say(line: &str, json: bool) {
         tracing::info!("{line}");
     } else {
         println!("{line}");
+    }
+}
+
+/// What both fit commands (`train-supervised`, `train-discriminator`) take besides their data.
+#[derive(clap::Args)]
+struct FitArgs {
+    /// Continue the run in --out from its newest good checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Checkpoints kept (besides the best one).
+    #[arg(long, default_value_t = 2)]
+    keep: usize,
+    /// libtorch intra-op threads (default: the config's learner.torch_threads; 0: libtorch's choice).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Stop as on SIGTERM after this many training steps (for tests).
+    #[arg(long, hide = true)]
+    stop_after_steps: Option<u64>,
+}
+
+impl FitArgs {
+    /// Sets libtorch's intra-op threads from `--threads`, else from `learner.torch_threads`.
+    fn set_threads(&self, cfg: &common::config::Config) {
+        let threads = self.threads.unwrap_or(cfg.learner.torch_threads);
+        if threads > 0 {
+            tch::set_num_threads(threads as i32);
+        }
     }
 }
