@@ -17,6 +17,9 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
 
 use crate::server::Shared;
+
+/// A gauge of an f64 level.
+type F64Gauge = Gauge<f64, std::sync::atomic::AtomicU64>;
 use crate::stats::Stats;
 
 /// The `Content-Type` of `/metrics` (what Prometheus negotiates for OpenMetrics).
@@ -98,8 +101,8 @@ fn answer(req: tiny_http::Request, shared: &Shared) {
 }
 
 /// A gauge holding `v`.
-fn gauge(v: f64) -> Gauge<f64, std::sync::atomic::AtomicU64> {
-    let g = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
+fn gauge(v: f64) -> F64Gauge {
+    let g = F64Gauge::default();
     g.set(v);
     g
 }
@@ -140,8 +143,8 @@ pub fn openmetrics(stats: &Stats) -> String {
     }
     r.register("rejected", "Rejected transitions by reason", rejected);
     let inserts = Family::<Labels, Counter>::default();
-    let lag = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
-    let seen = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
+    let lag = Family::<Labels, F64Gauge>::default();
+    let seen = Family::<Labels, F64Gauge>::default();
     for (id, a) in &stats.actors {
         let l = vec![("actor".to_string(), id.to_string())];
         inserts.get_or_create(&l).inc_by(a.inserts);
