@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use common::config::{Config, Preset};
 use learner::discriminator::metrics::Confusion;
-use learner::discriminator::shards::{self, Collection};
+use nets::discriminator::shards::{self, Collection};
 
 use crate::util::bin;
 

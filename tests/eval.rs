@@ -21,7 +21,7 @@ fn fixture(name: &str, episodes: usize, sets: &[&str]) -> (tempfile::TempDir, Pa
     let cfg = Config::resolve(Preset::Cpu, None, &all).unwrap();
     let dir = common::run::RunDir::create(&run, &cfg).unwrap();
     let l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
-    learner::checkpoint::CheckpointStore::new(&run, 3).save(&l.checkpoint(None)).unwrap();
+    nets::checkpoint::CheckpointStore::new(&run, 3).save(&l.checkpoint(None)).unwrap();
     let mut csv = CsvLog::open(&dir.metrics().join("episodes.csv"), actor::rollout::EPISODE_COLUMNS).unwrap();
     for e in 0..episodes {
         let r = 10.0 + e as f64 * 0.5;
@@ -44,7 +44,7 @@ fn fixture(name: &str, episodes: usize, sets: &[&str]) -> (tempfile::TempDir, Pa
 }
 
 fn checkpoint_dir(run: &Path) -> PathBuf {
-    learner::checkpoint::CheckpointStore::new(run, 1).list().into_iter().next().expect("a checkpoint")
+    nets::checkpoint::CheckpointStore::new(run, 1).list().into_iter().next().expect("a checkpoint")
 }
 
 fn evaluate_json(args: &[&str], extra: &[&Path]) -> Result<serde_json::Value, String> {
@@ -189,14 +189,14 @@ fn bad_checkpoints_are_refused_by_name() {
     .unwrap();
     let l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
     let mut c = l.checkpoint(None);
-    c.attachments = vec![(learner::checkpoint::CONFIG_FILE.into(), other.to_toml().into_bytes())];
+    c.attachments = vec![(nets::checkpoint::CONFIG_FILE.into(), other.to_toml().into_bytes())];
     let store_dir = tmp.path().join("mismatch");
-    let saved = learner::checkpoint::CheckpointStore::new(&store_dir, 1).save(&c).unwrap();
+    let saved = nets::checkpoint::CheckpointStore::new(&store_dir, 1).save(&c).unwrap();
     let e = evaluate_json(&["--trials", "2", "--processes", "1", "--checkpoint"], &[&saved]).unwrap_err();
     assert!(e.contains("network.features") && e.contains("incompatible"), "{e}");
     // And when even the fingerprint agrees but a tensor has another shape, nothing is loaded.
-    c.fingerprint = learner::train::fingerprint(&other);
-    let saved = learner::checkpoint::CheckpointStore::new(&tmp.path().join("mismatch2"), 1).save(&c).unwrap();
+    c.fingerprint = nets::checkpoint::network_fingerprint(&other);
+    let saved = nets::checkpoint::CheckpointStore::new(&tmp.path().join("mismatch2"), 1).save(&c).unwrap();
     let err = Source::checkpoint(&saved).unwrap().load().unwrap_err().to_string();
     assert!(err.contains("online.safetensors") && err.contains("shape"), "{err}");
 }

@@ -161,7 +161,7 @@ fn published_version(run: &Path) -> u64 {
 }
 
 fn checkpoints(run: &Path) -> Vec<PathBuf> {
-    learner::checkpoint::CheckpointStore::new(run, 1).list()
+    nets::checkpoint::CheckpointStore::new(run, 1).list()
 }
 
 #[test]
@@ -430,8 +430,8 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
     std::fs::remove_dir_all(store.dir()).unwrap();
 
     // Learner: a small checkpoint fits, a 4 MB one does not.
-    let ckpts = learner::checkpoint::CheckpointStore::new(&disk, 3);
-    let ckpt = |updates: u64, numel: i64| learner::checkpoint::Checkpoint {
+    let ckpts = nets::checkpoint::CheckpointStore::new(&disk, 3);
+    let ckpt = |updates: u64, numel: i64| nets::checkpoint::Checkpoint {
         updates,
         groups: vec![(
             "online".into(),

@@ -209,7 +209,7 @@ fn train(data: &Path, out: &Path, net: &str, task: &str, epochs: usize, extra: &
 /// The CRC of the `net` and `optimizer` files of the newest checkpoint (weights, batch-norm
 /// statistics, Adam's moments and step), and its step count.
 fn newest_checkpoint(run: &Path) -> (u64, Vec<(String, u32)>) {
-    let store = learner::checkpoint::CheckpointStore::new(run, 2);
+    let store = nets::checkpoint::CheckpointStore::new(run, 2);
     let dir = store.list().into_iter().next().expect("a checkpoint");
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();

@@ -104,7 +104,7 @@ pub(crate) fn stop(mut g: Guard) -> std::process::ExitStatus {
 }
 
 pub(crate) fn manifest(run: &Path) -> (PathBuf, serde_json::Value) {
-    let d = learner::checkpoint::CheckpointStore::new(run, 1).list().into_iter().next().expect("a checkpoint");
+    let d = nets::checkpoint::CheckpointStore::new(run, 1).list().into_iter().next().expect("a checkpoint");
     let m = serde_json::from_str(&std::fs::read_to_string(d.join("manifest.json")).unwrap()).unwrap();
     (d, m)
 }
@@ -169,8 +169,8 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     // The final checkpoint restores into a fresh learner with its counters (that its weights are
     // the ones the learner published is `final_checkpoint_restores_the_weights_last_published`).
     let (_, cfg) = common::run::RunDir::open(&run).unwrap();
-    let store = learner::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
-    let (c, skipped) = store.load_latest(&learner::train::fingerprint(&cfg)).unwrap();
+    let store = nets::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
+    let (c, skipped) = store.load_latest(&nets::checkpoint::network_fingerprint(&cfg)).unwrap();
     assert!(skipped.is_empty());
     let rng = crate::util::torch_seeded(1);
     let mut l = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
@@ -296,7 +296,7 @@ fn probe_sees_blocked_moves_in_the_agent_frame_and_trains() {
     let _rng = crate::util::torch_seeded(3);
     let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
     let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
-    let r = actor::probe::probe(&cfg, 400, 20, 10, 3, 10.0, |_| {}).unwrap();
+    let r = probe::probe(&cfg, 400, 20, 10, 3, 10.0, |_| {}).unwrap();
     assert!(r.blocked_fraction > 0.05 && r.blocked_fraction < 0.6, "{r:?}");
     assert!(r.rule_fires_blocked > 0.8, "{r:?}");
     assert!(r.rule_fires_free < 0.5 * r.rule_fires_blocked, "{r:?}");
@@ -456,8 +456,8 @@ fn final_checkpoint_restores_the_weights_last_published() {
     assert_eq!(published.learner_step, updates);
     server.stop().unwrap();
     // The final checkpoint, restored into a fresh learner, holds exactly those weights.
-    let store = learner::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
-    let (c, skipped) = store.load_latest(&learner::train::fingerprint(&cfg)).unwrap();
+    let store = nets::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
+    let (c, skipped) = store.load_latest(&nets::checkpoint::network_fingerprint(&cfg)).unwrap();
     assert!(skipped.is_empty(), "{skipped:?}");
     assert_eq!(c.updates, updates);
     let mut fresh = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use common::config::{Config, LabelSource};
-use learner::discriminator::shards::{self, Clouds, Manifest, ShardEntry, ShardError};
+use nets::discriminator::shards::{self, Clouds, Manifest, ShardEntry, ShardError};
 
 use crate::env::{Env, EnvError, Observation};
 use crate::policy::{Policy, RandomPolicy};

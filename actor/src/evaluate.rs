@@ -31,7 +31,7 @@ use tch::{Device, nn::VarStore};
 
 use common::config::{Config, ConfigError};
 use common::stats;
-use learner::checkpoint::{CONFIG_FILE, CheckpointStore, LoadError};
+use nets::checkpoint::{CONFIG_FILE, CheckpointStore, LoadError, network_fingerprint};
 
 use crate::env::{Action, Env, EnvError};
 use crate::policy::{GreedyPolicy, Policy, QDiagnostics, QPolicy, RandomPolicy};
@@ -197,48 +197,20 @@ impl Source {
 
     /// Checks every file's CRC and the fingerprint without building the network.
     pub fn verify(&self) -> Result<(), EvalError> {
-        CheckpointStore::load_dir(&self.checkpoint, &learner::train::fingerprint(&self.cfg))?;
+        CheckpointStore::load_dir(&self.checkpoint, &network_fingerprint(&self.cfg))?;
         Ok(())
     }
 
     /// Loads the online network: every variable of the network the config describes must be in
     /// the checkpoint with its shape, and nothing else, before any is copied.
     pub fn load(&self) -> Result<(VarStore, nets::Network), EvalError> {
-        let ckpt = CheckpointStore::load_dir(&self.checkpoint, &learner::train::fingerprint(&self.cfg))?;
-        let mismatch = |message: String| EvalError::Mismatch {
-            dir: self.checkpoint.clone(),
-            network: self.cfg.network.name.to_string(),
-            message,
-        };
+        let ckpt = CheckpointStore::load_dir(&self.checkpoint, &network_fingerprint(&self.cfg))?;
         let vs = VarStore::new(Device::Cpu);
         let net = nets::Network::new(&(vs.root() / "net"), &self.cfg.network, self.cfg.run.seed)?;
-        let online = ckpt.group("online").ok_or_else(|| mismatch("the checkpoint has no online group".into()))?;
-        let vars = vs.variables();
-        let saved: BTreeMap<&str, &tch::Tensor> = online.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        let mut problems = Vec::new();
-        for (name, v) in &vars {
-            match saved.get(name.as_str()) {
-                None => problems.push(format!("variable {name} is missing")),
-                Some(t) if t.size() != v.size() => {
-                    problems.push(format!("variable {name} has shape {:?}, the network's is {:?}", t.size(), v.size()))
-                }
-                Some(_) => {}
-            }
-        }
-        for name in saved.keys() {
-            if !vars.contains_key(*name) {
-                problems.push(format!("variable {name} is not in the network"));
-            }
-        }
-        if !problems.is_empty() {
-            let more = if problems.len() > 5 { format!(" (and {} more)", problems.len() - 5) } else { String::new() };
-            return Err(mismatch(format!("{}{more}", problems[..problems.len().min(5)].join("; "))));
-        }
-        tch::no_grad(|| -> Result<(), EvalError> {
-            for (name, v) in &vars {
-                v.shallow_clone().f_copy_(saved[name.as_str()]).map_err(nets::NetError::Torch)?;
-            }
-            Ok(())
+        ckpt.copy_group_into(&vs, "online").map_err(|e| EvalError::Mismatch {
+            dir: self.checkpoint.clone(),
+            network: self.cfg.network.name.to_string(),
+            message: e.to_string(),
         })?;
         Ok((vs, net))
     }

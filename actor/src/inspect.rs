@@ -201,7 +201,7 @@ pub fn table(r: &Inspection) -> String {
 pub enum InspectError {
     /// The discriminator failed.
     #[error(transparent)]
-    Model(#[from] learner::discriminator::model::ModelError),
+    Model(#[from] nets::discriminator::model::ModelError),
     /// An output could not be written.
     #[error(transparent)]
     Output(#[from] OutputError),

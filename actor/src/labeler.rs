@@ -4,7 +4,7 @@
 //! With `reward.labels = "discriminator"` and `reward.discriminator = PATH` (a
 //! `learner train-discriminator` run directory or one of its checkpoints), every new cloud is
 //! labelled by the discriminator — all its points, in full groups of the network's size, as one
-//! batch, in inference mode without gradients ([`learner::discriminator::model`]) — and eq. (1)
+//! batch, in inference mode without gradients ([`nets::discriminator::model`]) — and eq. (1)
 //! counts T̂/B̂ from those labels with its max(0, ·) guard. The discriminator is loaded and checked
 //! when the environment is built, so a missing, corrupt or mismatched one stops an actor or an
 //! evaluation at its start, naming the file and the field.
@@ -14,7 +14,7 @@ use std::sync::Arc;
 
 use common::cloud::{AgentFrame, LABEL_TARGET, VoxelCloud};
 use common::config::{Config, LabelSource};
-use learner::discriminator::model::{Discriminator, ModelError};
+use nets::discriminator::model::{Discriminator, ModelError};
 
 use crate::env::{Env, EnvError, LabelCounts, Labeler};
 use crate::scenario::Scenario;

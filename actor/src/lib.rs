@@ -14,14 +14,15 @@
 //!   [`adder`] (the n-step assembly and the collision-free rule, a pure state machine);
 //!   [`evaluate`]: the paired evaluation of a checkpoint against the greedy oracle and random
 //!   (confidence intervals, paired tests, Q diagnostics); [`report`] and [`figures`]: the paper's
-//!   figures (Fig. 3–5), Table 1 and a Markdown summary;
-//!   [`probe`]: whether the network can learn blocked moves and immediate rewards, supervised.
+//!   figures (Fig. 3–5), Table 1 and a Markdown summary.
 //!
 //! The simulator modules use no libtorch (only [`rollout`] runs the network, through `nets`); the
 //! discriminator plugs into the reward through [`env::Labeler`] ([`labeler`]); [`collect`]
 //! gathers its labelled training data and [`inspect`] shows where it errs. [`evaluate`] and
 //! [`collect`] spread their work over worker processes that stream JSON lines ([`workers`]).
-//! Lengths are in cells.
+//! Lengths are in cells. Checkpoints and the discriminator's model and shards come from `nets`
+//! (the learner writes them); this crate does not depend on the learner. The learnability probe,
+//! which needs both the simulator and the learner, is the `probe` crate.
 //!
 //! ```
 //! use actor::env::{Action, Env};
@@ -46,7 +47,6 @@ pub mod figures;
 pub mod inspect;
 pub mod labeler;
 pub mod policy;
-pub mod probe;
 pub mod report;
 pub mod rollout;
 pub mod scenario;

@@ -21,9 +21,8 @@ use actor::simulate;
     about = "pointseek actor: the active search and coverage simulator and its baselines"
 )]
 struct Cli {
-    /// Log format: text (default) or json.
-    #[arg(long, global = true)]
-    log_format: Option<common::logging::LogFormat>,
+    #[command(flatten)]
+    log: common::logging::LogArgs,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -79,31 +78,6 @@ enum Cmd {
         /// Actor id (kept across restarts; selects the RNG stream and, with Ape-X, ε).
         #[arg(long)]
         id: u32,
-    },
-    /// Learnability probe: train the configured network with the real learner on the one-step
-    /// oracle's returns (blocked moves 0) from random episodes; report held-out Q separation and
-    /// agreement with the oracle.
-    Probe {
-        #[command(flatten)]
-        config: ConfigArgs,
-        /// Training states (a quarter as many are held out).
-        #[arg(long, default_value_t = 4000)]
-        states: usize,
-        /// Learner updates.
-        #[arg(long, default_value_t = 1000)]
-        updates: u64,
-        /// Evaluate every this many updates.
-        #[arg(long, default_value_t = 100)]
-        every: u64,
-        /// Seed of the episodes.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Added to a legal action's return, standing in for the value of going on.
-        #[arg(long, default_value_t = 10.0)]
-        bonus: f32,
-        /// Print one JSON object at the end.
-        #[arg(long)]
-        json: bool,
     },
     /// Paired evaluation of a checkpoint's greedy policy (ε = 0, collision-free) against the greedy
     /// oracle and the random policy: per-policy means with 95 % CIs, per-step curves, paired t and
@@ -262,7 +236,7 @@ enum Cmd {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    common::logging::init(cli.log_format);
+    cli.log.init();
     match cli.cmd {
         Cmd::Simulate { config, scenario, policy, episodes, seed, json, save_ply, save_png } => {
             let mut cfg = config.resolve()?;
@@ -339,40 +313,6 @@ fn main() -> Result<()> {
             dir.clear_ready(&name);
             r?;
             tracing::info!(id, episodes = a.state.episodes, "actor stopped");
-        }
-        Cmd::Probe { config, states, updates, every, seed, bonus, json } => {
-            let cfg = config.resolve()?;
-            if cfg.learner.torch_threads > 0 {
-                tch::set_num_threads(cfg.learner.torch_threads as i32);
-            }
-            if !json {
-                println!(
-                    "{:>7} {:>8} {:>9} {:>9} {:>9} {:>8} {:>8}",
-                    "update", "loss", "Q blocked", "Q legal", "|Q-r|", "oracle", "blk last"
-                );
-            }
-            let r = actor::probe::probe(&cfg, states, updates, every, seed, bonus, |p| {
-                if !json {
-                    println!(
-                        "{:>7} {:>8.4} {:>9.2} {:>9.2} {:>9.2} {:>8.3} {:>8.3}",
-                        p.updates,
-                        p.loss,
-                        p.q_blocked,
-                        p.q_legal,
-                        p.abs_error_legal,
-                        p.oracle_agreement,
-                        p.blocked_ranked_last
-                    );
-                }
-            })?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                println!(
-                    "blocked fraction of moves {:.3}, chance agreement {:.3}; a point-ahead rule fires on {:.3} of blocked and {:.3} of free moves",
-                    r.blocked_fraction, r.chance_agreement, r.rule_fires_blocked, r.rule_fires_free
-                );
-            }
         }
         Cmd::Evaluate {
             checkpoint,
@@ -523,12 +463,12 @@ fn main() -> Result<()> {
         }
         Cmd::InspectDiscriminator { checkpoint, episodes, seed, save_ply, json } => {
             tch::set_num_threads(1);
-            let dir = learner::discriminator::model::resolve_checkpoint(&checkpoint)?;
-            let bytes = learner::checkpoint::CheckpointStore::read_attachment(&dir, learner::checkpoint::CONFIG_FILE)?
+            let dir = nets::discriminator::model::resolve_checkpoint(&checkpoint)?;
+            let bytes = nets::checkpoint::CheckpointStore::read_attachment(&dir, nets::checkpoint::CONFIG_FILE)?
                 .with_context(|| format!("{}: the checkpoint carries no config.toml", dir.display()))?;
             let mut cfg = common::config::Config::from_toml_str(
                 &String::from_utf8(bytes).context("config.toml is not UTF-8")?,
-                &dir.join(learner::checkpoint::CONFIG_FILE),
+                &dir.join(nets::checkpoint::CONFIG_FILE),
             )?;
             cfg.reward.labels = common::config::LabelSource::Oracle;
             let disc = actor::labeler::DiscriminatorLabeler::load(&dir, &cfg)?;

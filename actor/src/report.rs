@@ -416,6 +416,22 @@ fn label(p: &str) -> &str {
     }
 }
 
+/// A Markdown table: the header, its rule and one line per row.
+fn table(header: &[&str], rows: impl IntoIterator<Item = Vec<String>>) -> String {
+    let line = |cells: &[String]| format!("| {} |\n", cells.join(" | "));
+    let mut t = line(&header.iter().map(|h| h.to_string()).collect::<Vec<_>>());
+    t.push_str(&format!("|{}\n", "---|".repeat(header.len())));
+    for row in rows {
+        t.push_str(&line(&row));
+    }
+    t
+}
+
+/// The cells that open every per-run row: name, network, training seed, episodes.
+fn run_cells(r: &RunEntry) -> Vec<String> {
+    vec![r.name.clone(), r.network.to_string(), r.seed.to_string(), r.episodes.to_string()]
+}
+
 /// The Markdown summary.
 pub fn markdown(s: &Summary, req: &Request) -> String {
     let mut m = String::new();
@@ -426,19 +442,16 @@ pub fn markdown(s: &Summary, req: &Request) -> String {
         "Paired evaluation: **{} trials** per policy, evaluation seed **{}**, {} steps per trial; trial i of every policy starts from the same scene, targets and start pose.\n\n",
         e.trials, e.seed, e.episode_steps
     ));
-    m.push_str("| run | network | training seed | episodes | checkpoint | updates | config fingerprint |\n|---|---|---|---|---|---|---|\n");
-    for r in &s.runs {
-        m.push_str(&format!(
-            "| {} | {} | {} | {} | `{}` | {} | `{}` |\n",
-            r.name,
-            r.network,
-            r.seed,
-            r.episodes,
-            r.evaluation.checkpoint.as_deref().unwrap_or("-"),
-            r.evaluation.updates.unwrap_or(0),
-            r.evaluation.config_fingerprint
-        ));
-    }
+    m.push_str(&table(
+        &["run", "network", "training seed", "episodes", "checkpoint", "updates", "config fingerprint"],
+        s.runs.iter().map(|r| {
+            let mut row = run_cells(r);
+            row.push(format!("`{}`", r.evaluation.checkpoint.as_deref().unwrap_or("-")));
+            row.push(r.evaluation.updates.unwrap_or(0).to_string());
+            row.push(format!("`{}`", r.evaluation.config_fingerprint));
+            row
+        }),
+    ));
     m.push_str("\n## Verdict\n\n");
     for r in &s.runs {
         for (k, a, b) in [("rl_vs_greedy", "rl", "greedy"), ("rl_vs_random", "rl", "random")] {
@@ -464,23 +477,22 @@ pub fn markdown(s: &Summary, req: &Request) -> String {
     m.push_str("\n## Returns per policy\n\n");
     for r in &s.runs {
         m.push_str(&format!("**{}** (`{}`)\n\n", r.name, r.evaluation_json));
-        m.push_str("| policy | mean return | std | 95 % CI of the mean | best | worst | coverage | collisions |\n|---|---|---|---|---|---|---|---|\n");
-        for p in PolicyKind::ALL {
-            if let Some(x) = r.evaluation.policies.get(p.name()) {
-                m.push_str(&format!(
-                    "| {} | {} | {} | [{}, {}] | {} | {} | {} | {} |\n",
-                    p.name(),
+        m.push_str(&table(
+            &["policy", "mean return", "std", "95 % CI of the mean", "best", "worst", "coverage", "collisions"],
+            PolicyKind::ALL.iter().filter_map(|p| {
+                let x = r.evaluation.policies.get(p.name())?;
+                Some(vec![
+                    p.name().to_string(),
                     num(x.mean_return),
                     num(x.std_return),
-                    num(x.ci95_low),
-                    num(x.ci95_high),
+                    format!("[{}, {}]", num(x.ci95_low), num(x.ci95_high)),
                     num(x.best_return),
                     num(x.worst_return),
                     num(x.mean_coverage),
-                    num(x.mean_collisions)
-                ));
-            }
-        }
+                    num(x.mean_collisions),
+                ])
+            }),
+        ));
         m.push('\n');
         if let Some(d) = &r.evaluation.diagnostics {
             let a = d.action_fractions;
@@ -503,41 +515,41 @@ pub fn markdown(s: &Summary, req: &Request) -> String {
     m.push_str(
         "Smoothed as in the paper: C̄₀ = C₀, C̄ₜ₊₁ = 0.99·C̄ₜ + 0.01·Cₜ₊₁, episodes in the order they finished.\n\n",
     );
-    m.push_str("| run | network | seed | episodes | final smoothed return | mean of the last 100 |\n|---|---|---|---|---|---|\n");
-    for r in &s.runs {
-        m.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} |\n",
-            r.name,
-            r.network,
-            r.seed,
-            r.episodes,
-            num(r.final_smoothed_return),
-            num(r.last100_mean_return)
-        ));
-    }
+    m.push_str(&table(
+        &["run", "network", "seed", "episodes", "final smoothed return", "mean of the last 100"],
+        s.runs.iter().map(|r| {
+            let mut row = run_cells(r);
+            row.extend([num(r.final_smoothed_return), num(r.last100_mean_return)]);
+            row
+        }),
+    ));
     m.push_str(&format!(
         "\n## Per step (Fig. 3 right)\n\n![Fig. 3 right](fig3_right_per_step.png)\n\nMean cumulative reward of {}'s checkpoint over {} trials per step, the shaded band its 95 % confidence interval, dashed the best and worst trial at each step.\n\n",
         main.name, e.trials
     ));
     m.push_str("## A trajectory (Fig. 4)\n\n![Fig. 4](fig4_trajectory.png)\n\nTrial 0, the trained agent acting greedily: the cloud so far (targets red), the path from the start (green) to the agent (blue) and the sensor's field of view at four moments.\n\n");
     if !s.representatives.is_empty() {
-        m.push_str("## Representative points (Fig. 5)\n\n![Fig. 5](fig5_representatives.png)\n\nOn the same cloud (the greedy oracle's, half-way through trial 0, so that it holds targets), the points each encoder stage keeps with FPS and with CSS, with the trained weights:\n\n| panel | kept | on targets |\n|---|---|---|\n");
-        for (c, k, on) in &s.representatives {
-            m.push_str(&format!("| {c} | {k} | {on} |\n"));
-        }
+        m.push_str("## Representative points (Fig. 5)\n\n![Fig. 5](fig5_representatives.png)\n\nOn the same cloud (the greedy oracle's, half-way through trial 0, so that it holds targets), the points each encoder stage keeps with FPS and with CSS, with the trained weights:\n\n");
+        m.push_str(&table(
+            &["panel", "kept", "on targets"],
+            s.representatives.iter().map(|(c, k, on)| vec![c.to_string(), k.to_string(), on.to_string()]),
+        ));
         m.push('\n');
     }
-    m.push_str("## Complexity (Table 1)\n\n| network | params | network size (MiB) | batch | forward+backward peak memory (MiB) |\n|---|---|---|---|---|\n");
-    for t in &s.table1 {
-        m.push_str(&format!(
-            "| {} | {} | {} | {} | {} |\n",
-            t.network,
-            t.params,
-            num(t.param_bytes as f64 / (1024.0 * 1024.0)),
-            t.batch,
-            t.forward_backward_peak_bytes.map(|b| num(b as f64 / (1024.0 * 1024.0))).unwrap_or_else(|| "n/a".into())
-        ));
-    }
+    m.push_str("## Complexity (Table 1)\n\n");
+    let mib = |b: u64| num(b as f64 / (1024.0 * 1024.0));
+    m.push_str(&table(
+        &["network", "params", "network size (MiB)", "batch", "forward+backward peak memory (MiB)"],
+        s.table1.iter().map(|t| {
+            vec![
+                t.network.to_string(),
+                t.params.to_string(),
+                mib(t.param_bytes),
+                t.batch.to_string(),
+                t.forward_backward_peak_bytes.map(mib).unwrap_or_else(|| "n/a".into()),
+            ]
+        }),
+    ));
     m.push_str("\nMemory is the peak resident memory of one CPU forward+backward above what the process held before it (the paper's GPU memory, less the parameters).\n\n");
     m.push_str(&format!(
         "Made by `report --run-dir {}{} --trials {} --seed {}`.\n",

@@ -34,14 +34,13 @@ struct Cli {
     /// Directory of the actor binary (default: beside this one).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
-    /// Log format: text (default) or json.
-    #[arg(long)]
-    log_format: Option<common::logging::LogFormat>,
+    #[command(flatten)]
+    log: common::logging::LogArgs,
 }
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    common::logging::init(cli.log_format);
+    cli.log.init();
     let bin_dir = match cli.bin_dir {
         Some(d) => d,
         None => std::env::current_exe().context("locating this binary")?.parent().map(Into::into).unwrap_or_default(),

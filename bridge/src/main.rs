@@ -12,9 +12,8 @@ use common::run::RunDir;
 #[derive(Parser)]
 #[command(name = "bridge", about = "pointseek's multi-host bridge (Zenoh between hosts, iceoryx2 on each host)")]
 struct Cli {
-    /// Log format: text (default) or json.
-    #[arg(long, global = true)]
-    log_format: Option<common::logging::LogFormat>,
+    #[command(flatten)]
+    log: common::logging::LogArgs,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -61,7 +60,7 @@ enum Cmd {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    common::logging::init(cli.log_format);
+    cli.log.init();
     match cli.cmd {
         Cmd::Bench { seconds, points, weights_params, json } => {
             let exe = std::env::current_exe().context("this binary's path")?;

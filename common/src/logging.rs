@@ -23,6 +23,21 @@ impl std::str::FromStr for LogFormat {
     }
 }
 
+/// The `--log-format` flag of every binary (`#[command(flatten)]` it into the CLI).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct LogArgs {
+    /// Log format: text (default) or json.
+    #[arg(long, global = true)]
+    pub log_format: Option<LogFormat>,
+}
+
+impl LogArgs {
+    /// Installs the global subscriber with this format ([`init`]).
+    pub fn init(&self) {
+        init(self.log_format)
+    }
+}
+
 /// Installs the global subscriber. The level comes from `RUST_LOG` (default `info`); the format from
 /// `format`, or from `POINTSEEK_LOG_FORMAT=json` when `format` is None. Calling it twice is harmless.
 pub fn init(format: Option<LogFormat>) {

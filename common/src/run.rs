@@ -3,7 +3,7 @@
 //! ```text
 //! runs/<name>/
 //!   config.toml        the resolved config (written once by the launcher; every process reads it)
-//!   checkpoints/       learner checkpoints (see learner::checkpoint)
+//!   checkpoints/       learner checkpoints (see nets::checkpoint)
 //!   replay/            replay snapshots
 //!   metrics/           episodes.csv, learner.csv, TensorBoard event files
 //!   logs/              one log file per process

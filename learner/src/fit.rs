@@ -43,7 +43,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor, nn::VarStore};
 
 use crate::adam::{Adam, AdamConfig};
-use crate::checkpoint::{Checkpoint, CheckpointStore, LoadError, SaveError};
+use nets::checkpoint::{Checkpoint, CheckpointStore, GroupError, LoadError, SaveError};
 
 /// What a supervised trainer supplies to [`fit`].
 pub trait Trainable {
@@ -87,6 +87,20 @@ pub struct FitConfig {
     /// Files every checkpoint carries (name → bytes, e.g. the trainer's `config.toml`).
     #[serde(skip)]
     pub attachments: Vec<(String, Vec<u8>)>,
+}
+
+/// How this process runs a fit, whatever it trains: resume or start, checkpoints kept, progress
+/// bars, and a step budget for tests.
+#[derive(Debug, Clone, Default)]
+pub struct Session {
+    /// Continue the run in its directory from its newest good checkpoint.
+    pub resume: bool,
+    /// Checkpoints kept (besides the best one).
+    pub keep: usize,
+    /// Show progress bars on stderr.
+    pub progress: bool,
+    /// Stop (as on SIGTERM) after this many training steps in this process (tests).
+    pub stop_after_steps: Option<u64>,
 }
 
 /// One finished epoch.
@@ -148,7 +162,15 @@ pub enum FitError {
     /// The run directory has checkpoints but no resume was asked for.
     #[error("{0} already holds checkpoints: pass --resume to continue that run, or choose another --out")]
     Exists(PathBuf),
-    /// A checkpoint does not fit the network or optimizer.
+    /// A checkpoint's network group does not fit the network.
+    #[error("checkpoint {dir}")]
+    RestoreGroup {
+        /// The checkpoint.
+        dir: PathBuf,
+        /// What does not fit.
+        source: GroupError,
+    },
+    /// A checkpoint does not fit the optimizer, or its training state does not parse.
     #[error("checkpoint {dir}: {message}")]
     Restore {
         /// The checkpoint.
@@ -205,25 +227,6 @@ pub fn vars_of(vs: &VarStore) -> Vec<(String, Tensor)> {
     let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
-}
-
-/// Copies the tensors of `group` of `ckpt` into `vs`; every variable must be there with its shape.
-pub fn load_vars(vs: &VarStore, ckpt: &Checkpoint, group: &str, dir: &Path) -> Result<(), FitError> {
-    let bad = |message: String| FitError::Restore { dir: dir.to_path_buf(), message };
-    let saved = ckpt.group(group).ok_or_else(|| bad(format!("lacks the tensor group '{group}'")))?;
-    let vars = vs.variables();
-    if vars.len() != saved.len() {
-        return Err(bad(format!("{group}: {} tensors, the network has {}", saved.len(), vars.len())));
-    }
-    let _g = tch::no_grad_guard();
-    for (name, t) in saved {
-        let mut v = vars.get(name).ok_or_else(|| bad(format!("{group}: unknown variable {name}")))?.shallow_clone();
-        if v.size() != t.size() {
-            return Err(bad(format!("{group}: {name} has shape {:?}, the network's is {:?}", t.size(), v.size())));
-        }
-        v.f_copy_(&t.f_to_device(v.device())?)?;
-    }
-    Ok(())
 }
 
 struct Sinks {
@@ -305,7 +308,7 @@ pub fn fit(
             tracing::warn!("refused checkpoint: {s}");
         }
         let dir = store.dir().join(format!("ckpt-{:012}", ckpt.updates));
-        load_vars(vs, &ckpt, "net", &dir)?;
+        ckpt.copy_group_into(vs, "net").map_err(|source| FitError::RestoreGroup { dir: dir.clone(), source })?;
         let opt_state = ckpt.group("optimizer").ok_or_else(|| FitError::Restore {
             dir: dir.clone(),
             message: "lacks the tensor group 'optimizer'".into(),

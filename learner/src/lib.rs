@@ -1,5 +1,5 @@
 //! The pointseek learner: Rainbow updates on batches from the replay server, the target network,
-//! checkpoints and the weight broadcast to the actors; and the supervised benchmarks
+//! checkpoints (in the format of `nets::checkpoint`) and the weight broadcast to the actors; and the supervised benchmarks
 //! ([`supervised`], on the shared epoch loop of [`fit`]), and the discriminator of the learned
 //! reward ([`discriminator`]).
 //!
@@ -13,7 +13,6 @@
 
 pub mod adam;
 pub mod bench;
-pub mod checkpoint;
 pub mod discriminator;
 pub mod fit;
 pub mod rainbow;

@@ -7,9 +7,8 @@ use common::config::ConfigArgs;
 #[derive(Parser)]
 #[command(name = "learner", version = learner::VERSION_LINE, about = "pointseek learner: Rainbow updates, checkpoints, weight broadcast")]
 struct Cli {
-    /// Log format: text (default) or json.
-    #[arg(long, global = true)]
-    log_format: Option<common::logging::LogFormat>,
+    #[command(flatten)]
+    log: common::logging::LogArgs,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -233,7 +232,7 @@ enum Cmd {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    common::logging::init(cli.log_format);
+    cli.log.init();
     match cli.cmd {
         Cmd::Info { json } => {
             let info = learner::TorchInfo::probe();
@@ -397,24 +396,11 @@ fn main() -> Result<()> {
                 lr_end,
                 seed,
                 augment: (!no_augment).then(learner::supervised::data::Augment::default),
-                resume: fit.resume,
-                keep: fit.keep,
-                progress: true,
-                stop_after_steps: fit.stop_after_steps,
+                session: fit.session(),
             };
             let mut print_epoch = |r: &learner::fit::EpochRecord, best: bool| {
                 let metrics: Vec<String> = r.metrics.iter().map(|(k, v)| format!("{k} {:.2} %", 100.0 * v)).collect();
-                let line = format!(
-                    "epoch {}/{}: loss {:.4}, {}, train {:.1} s, eval {:.1} s{}",
-                    r.epoch,
-                    epochs,
-                    r.train_loss,
-                    metrics.join(", "),
-                    r.train_seconds,
-                    r.eval_seconds,
-                    if best { " (best)" } else { "" }
-                );
-                say(&line, json);
+                say(&epoch_line(r, epochs, &metrics.join(", "), best), json);
             };
             match learner::supervised::train::run(&cfg, &opts, &stop, &mut print_epoch)? {
                 Some(result) => {
@@ -464,18 +450,12 @@ fn main() -> Result<()> {
                 lr_end,
                 class_weights,
                 seed,
-                resume: fit.resume,
-                keep: fit.keep,
-                progress: true,
-                stop_after_steps: fit.stop_after_steps,
+                session: fit.session(),
             };
             let mut print_epoch = |r: &learner::fit::EpochRecord, best: bool| {
                 let m = |k: &str| r.metrics.get(k).copied().unwrap_or(f64::NAN);
-                let line = format!(
-                    "epoch {}/{}: loss {:.4}, accuracy {:.3} %, target IoU {:.3} %, background IoU {:.3} %, target P/R {:.2}/{:.2} %, background P/R {:.2}/{:.2} %, {:.2} wrong points per cloud, train {:.1} s, eval {:.1} s{}",
-                    r.epoch,
-                    epochs,
-                    r.train_loss,
+                let metrics = format!(
+                    "accuracy {:.3} %, target IoU {:.3} %, background IoU {:.3} %, target P/R {:.2}/{:.2} %, background P/R {:.2}/{:.2} %, {:.2} wrong points per cloud",
                     100.0 * m("accuracy"),
                     100.0 * m("target_iou"),
                     100.0 * m("background_iou"),
@@ -484,11 +464,8 @@ fn main() -> Result<()> {
                     100.0 * m("background_precision"),
                     100.0 * m("background_recall"),
                     m("wrong_points_per_cloud"),
-                    r.train_seconds,
-                    r.eval_seconds,
-                    if best { " (best)" } else { "" }
                 );
-                say(&line, json);
+                say(&epoch_line(r, epochs, &metrics, best), json);
             };
             match learner::discriminator::train::run(&cfg, &opts, &stop, &mut print_epoch)? {
                 Some(r) => {
@@ -528,6 +505,19 @@ fn main() -> Result<()> {
 }
 
 /// A progress line: on stdout, or as a log event when stdout carries JSON.
+/// One epoch's progress line: `epoch e/E: loss L, <metrics>, train T s, eval V s[ (best)]`.
+fn epoch_line(r: &learner::fit::EpochRecord, epochs: usize, metrics: &str, best: bool) -> String {
+    format!(
+        "epoch {}/{}: loss {:.4}, {metrics}, train {:.1} s, eval {:.1} s{}",
+        r.epoch,
+        epochs,
+        r.train_loss,
+        r.train_seconds,
+        r.eval_seconds,
+        if best { " (best)" } else { "" }
+    )
+}
+
 fn say(line: &str, json: bool) {
     if json {
         tracing::info!("{line}");
@@ -554,6 +544,16 @@ struct FitArgs {
 }
 
 impl FitArgs {
+    /// The fit session these flags ask for (progress bars on).
+    fn session(&self) -> learner::fit::Session {
+        learner::fit::Session {
+            resume: self.resume,
+            keep: self.keep,
+            progress: true,
+            stop_after_steps: self.stop_after_steps,
+        }
+    }
+
     /// Sets libtorch's intra-op threads from `--threads`, else from `learner.torch_threads`.
     fn set_threads(&self, cfg: &common::config::Config) {
         let threads = self.threads.unwrap_or(cfg.learner.torch_threads);

@@ -8,7 +8,6 @@
 //! priorities, publish versioned weights (with the global ε) every `learner.publish_every`
 //! updates, write metrics, checkpoint every `learner.checkpoint_minutes` and at shutdown.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -27,8 +26,8 @@ use replay::client::{LearnerClient, LearnerSampleError};
 use replay::transport::Transport;
 
 use crate::adam::{Adam, AdamConfig};
-use crate::checkpoint::{Checkpoint, CheckpointStore, LoadError};
 use crate::rainbow::{self, Support};
+use nets::checkpoint::{Checkpoint, CheckpointStore, GroupError, LoadError, network_fingerprint};
 
 /// Columns of `metrics/learner.csv`.
 pub const LEARNER_COLUMNS: &[&str] = &[
@@ -65,11 +64,14 @@ pub enum TrainError {
     Batch(String),
     /// A checkpoint could not be written.
     #[error(transparent)]
-    Save(#[from] crate::checkpoint::SaveError),
+    Save(#[from] nets::checkpoint::SaveError),
     /// `--resume` found no usable checkpoint.
     #[error(transparent)]
     Load(#[from] LoadError),
-    /// A checkpoint does not fit the networks.
+    /// A checkpoint's network group does not fit the networks.
+    #[error("checkpoint")]
+    RestoreGroup(#[from] GroupError),
+    /// A checkpoint's optimizer state does not fit the optimizer.
     #[error("checkpoint {0}")]
     Restore(String),
     /// A checkpoint's training state (counters) does not parse.
@@ -128,18 +130,6 @@ pub fn device(cfg: &Config) -> Result<Device, TrainError> {
         config::Device::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
         config::Device::Cuda => Err(TrainError::NoCuda),
     }
-}
-
-/// What must match between a checkpoint and the config resuming it.
-pub fn fingerprint(cfg: &Config) -> BTreeMap<String, String> {
-    // One entry per network field, so that a refusal names the fields that differ.
-    let mut f: BTreeMap<String, String> = match toml::Value::try_from(&cfg.network) {
-        Ok(toml::Value::Table(t)) => t.into_iter().map(|(k, v)| (format!("network.{k}"), v.to_string())).collect(),
-        _ => BTreeMap::from([("network".to_string(), format!("{:?}", cfg.network))]),
-    };
-    f.insert("cloud.max_points".to_string(), cfg.cloud.max_points.to_string());
-    f.insert("cloud.order".to_string(), format!("{:?}", cfg.cloud.order));
-    f
 }
 
 /// Online and target networks, the optimizer and the counters.
@@ -302,44 +292,17 @@ impl Learner {
                 ("target".into(), vars(&self.target_vs)),
                 ("optimizer".into(), opt),
             ],
-            fingerprint: fingerprint(&self.cfg),
+            fingerprint: network_fingerprint(&self.cfg),
             state: serde_json::to_value(&self.counters).expect("counters serialize"),
             replay_snapshot,
-            attachments: vec![(crate::checkpoint::CONFIG_FILE.to_string(), self.cfg.to_toml().into_bytes())],
+            attachments: vec![(nets::checkpoint::CONFIG_FILE.to_string(), self.cfg.to_toml().into_bytes())],
         }
     }
 
     /// Restores networks, optimizer and counters from `ckpt`.
     pub fn restore(&mut self, ckpt: &Checkpoint) -> Result<(), TrainError> {
-        let load = |vs: &VarStore, group: &str| -> Result<(), TrainError> {
-            let saved = ckpt.group(group).ok_or_else(|| TrainError::Restore(format!("lacks the {group} group")))?;
-            let vars = vs.variables();
-            if vars.len() != saved.len() {
-                return Err(TrainError::Restore(format!(
-                    "{group}: {} tensors, the network has {}",
-                    saved.len(),
-                    vars.len()
-                )));
-            }
-            let _g = tch::no_grad_guard();
-            for (name, t) in saved {
-                let mut v = vars
-                    .get(name)
-                    .ok_or_else(|| TrainError::Restore(format!("{group}: unknown variable {name}")))?
-                    .shallow_clone();
-                if v.size() != t.size() {
-                    return Err(TrainError::Restore(format!(
-                        "{group}: {name} has shape {:?}, expected {:?}",
-                        t.size(),
-                        v.size()
-                    )));
-                }
-                v.copy_(t);
-            }
-            Ok(())
-        };
-        load(&self.online_vs, "online")?;
-        load(&self.target_vs, "target")?;
+        ckpt.copy_group_into(&self.online_vs, "online")?;
+        ckpt.copy_group_into(&self.target_vs, "target")?;
         let opt = ckpt.group("optimizer").ok_or_else(|| TrainError::Restore("lacks the optimizer group".into()))?;
         let opt: Vec<(String, Tensor)> = opt.iter().map(|(k, t)| (k.clone(), t.to_device(self.device))).collect();
         self.opt.load_state(&opt).map_err(TrainError::Restore)?;
@@ -709,7 +672,7 @@ pub fn open(dir: &RunDir, cfg: &Config, resume: bool) -> Result<Learner, TrainEr
     let mut learner = Learner::new(cfg, dev)?;
     if resume {
         let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
-        match store.load_latest(&fingerprint(cfg)) {
+        match store.load_latest(&network_fingerprint(cfg)) {
             Ok((ckpt, skipped)) => {
                 for s in &skipped {
                     tracing::warn!("refused checkpoint: {s}");

@@ -3,10 +3,14 @@
 //! the `Core-Repres+Tail` networks ([`net`]: EncDec/Classif/Segm cores, RL and supervised tails),
 //! variable save/load and the weights blob for broadcasting ([`weights`]), the FLOP count of a forward
 //! from its matrix products ([`flops`]), and the parameter count and
-//! micro-benchmarks behind `learner params` and `learner bench-net` ([`bench`]).
+//! micro-benchmarks behind `learner params` and `learner bench-net` ([`bench`]); and the files both
+//! sides read: checkpoints ([`checkpoint`]: the learner writes and resumes them, `actor evaluate`
+//! loads a network from them) and the discriminator's labelled shards and inference model
+//! ([`discriminator`]: `actor collect` writes shards, the learner trains on them, the actors'
+//! learned reward labels clouds with the model).
 //!
 //! This crate must not know about replay, actors, training loops or processes: it builds networks on
-//! a caller's `nn::Path` and runs forward passes. It must stay out of `common`, which the replay server
+//! a caller's `nn::Path`, runs forward passes and reads and writes their files. It must stay out of `common`, which the replay server
 //! links without libtorch. Errors are typed ([`NetError`]).
 //!
 //! ```no_run
@@ -26,6 +30,8 @@
 //! ```
 
 pub mod bench;
+pub mod checkpoint;
+pub mod discriminator;
 pub mod flops;
 pub mod layers;
 pub mod net;

@@ -201,7 +201,7 @@ pub struct NetworkConfig {
     /// Whether the RL tail also reads each core output point's agent-frame position (paper: no).
     /// The EncDec encoder works on centred neighbour features (`F_j − F_i`), so its per-point
     /// output describes local shape but not where the point lies; a blocked move or a promising
-    /// direction is about where. Measured with `actor probe` (cpu preset): see the README.
+    /// direction is about where. Measured with `probe` (cpu preset): see the README.
     pub tail_positions: bool,
     /// The transformers' attention (both presets: `offset`, PCT's, which the paper builds on;
     /// `scaled-dot` is the plain scaled dot-product attention). Part of the checkpoint

@@ -49,14 +49,13 @@ struct Cli {
     /// The window of --max-restarts, in seconds.
     #[arg(long, default_value_t = 300)]
     restart_window: u64,
-    /// Log format: text (default) or json.
-    #[arg(long)]
-    log_format: Option<common::logging::LogFormat>,
+    #[command(flatten)]
+    log: common::logging::LogArgs,
 }
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    common::logging::init(cli.log_format);
+    cli.log.init();
     if cli.resume.is_some() && (cli.config.config.is_some() || !cli.config.set.is_empty()) {
         anyhow::bail!("--resume uses the run directory's config.toml: --config and --set cannot be combined with it");
     }

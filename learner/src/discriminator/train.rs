@@ -31,13 +31,14 @@ use std::time::Instant;
 use common::config::{Config, Core, NetworkName, Repres, Tail};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Reduction, Tensor, nn};
+use tch::{Device, Reduction, Tensor, nn};
 
 use super::metrics::{Confusion, METRIC_NAMES};
-use super::shards::{Clouds, Collection, ShardError, data_fingerprint, fingerprint_difference};
 use crate::adam::AdamConfig;
-use crate::checkpoint::CONFIG_FILE;
 use crate::fit::{self, EpochRecord, FitConfig, FitError, Trainable};
+use nets::checkpoint::CONFIG_FILE;
+use nets::discriminator::shards::{Clouds, Collection, ShardError, data_fingerprint, fingerprint_difference};
+use nets::discriminator::{fingerprint, predictions};
 
 /// The discriminator's network name in the paper.
 pub const DISCRIMINATOR_NET: NetworkName =
@@ -98,14 +99,8 @@ pub struct DiscriminatorOptions {
     pub class_weights: ClassWeights,
     /// Seed of the initialisation and the loop.
     pub seed: u64,
-    /// Continue the run in `out`.
-    pub resume: bool,
-    /// Checkpoints kept.
-    pub keep: usize,
-    /// Show progress bars.
-    pub progress: bool,
-    /// Stop after this many steps (tests).
-    pub stop_after_steps: Option<u64>,
+    /// Resume, checkpoints kept, progress, step budget.
+    pub session: fit::Session,
 }
 
 /// The result of a finished run (`result.json`; `--json` prints it).
@@ -197,12 +192,6 @@ pub fn batch(c: &Clouds, idx: &[usize], device: Device) -> Result<(nets::Input, 
     Ok((nets::Input::from_flat(&pts, &counts, n, device)?, labels))
 }
 
-/// Labels (argmax of the two logits, 1 = target) of the `[B, n, 2]` logits, on the CPU.
-pub fn predictions(logits: &Tensor) -> Result<Vec<u8>, tch::TchError> {
-    let p = logits.f_argmax(-1, false)?.f_to_kind(Kind::Uint8)?.f_to_device(Device::Cpu)?.f_reshape([-1])?;
-    Vec::<u8>::try_from(p)
-}
-
 impl Trainable for Task<'_> {
     fn train_len(&self) -> usize {
         self.train.count()
@@ -251,17 +240,6 @@ pub fn discriminator_config(cfg: &Config, net: NetworkName) -> Config {
     c
 }
 
-/// What a checkpoint of the discriminator must match to be resumed or used: every network field
-/// and the data fingerprint ([`data_fingerprint`]).
-pub fn fingerprint(cfg: &Config) -> BTreeMap<String, String> {
-    let mut f: BTreeMap<String, String> = match toml::Value::try_from(&cfg.network) {
-        Ok(toml::Value::Table(t)) => t.into_iter().map(|(k, v)| (format!("network.{k}"), v.to_string())).collect(),
-        _ => BTreeMap::new(),
-    };
-    f.extend(data_fingerprint(cfg));
-    f
-}
-
 /// Runs (or resumes) a discriminator training: the result when every epoch ran, None when it
 /// was stopped (a checkpoint to resume from is in `opts.out`).
 pub fn run(
@@ -282,7 +260,7 @@ pub fn run(
     let cfg = discriminator_config(cfg, opts.net);
     let want = data_fingerprint(&cfg);
     let load = |dir: &std::path::Path, flag: &str| -> Result<Collection, DiscriminatorError> {
-        let bar = if opts.progress { indicatif::ProgressBar::new(0) } else { indicatif::ProgressBar::hidden() };
+        let bar = if opts.session.progress { indicatif::ProgressBar::new(0) } else { indicatif::ProgressBar::hidden() };
         bar.set_style(
             indicatif::ProgressStyle::with_template("reading {prefix} [{bar:30}] {pos}/{len} shards ({elapsed})")
                 .expect("valid template")
@@ -352,9 +330,9 @@ pub fn run(
         adam: AdamConfig { lr: opts.lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: None },
         lr_end: opts.lr_end,
         seed: opts.seed,
-        keep: opts.keep,
-        progress: opts.progress,
-        stop_after_steps: opts.stop_after_steps,
+        keep: opts.session.keep,
+        progress: opts.session.progress,
+        stop_after_steps: opts.session.stop_after_steps,
         attachments: vec![(CONFIG_FILE.to_string(), cfg.to_toml().into_bytes())],
     };
     let mut fp = fingerprint(&cfg);
@@ -374,7 +352,7 @@ pub fn run(
         ),
     );
     let started = Instant::now();
-    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.resume, stop, on_epoch)?;
+    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.session.resume, stop, on_epoch)?;
     if !outcome.completed {
         return Ok(None);
     }
@@ -383,11 +361,8 @@ pub fn run(
     let best = h.iter().find(|r| r.epoch == best_epoch).map(|r| r.metrics.clone()).unwrap_or_default();
     let last = h.last().map(|r| r.metrics.clone()).unwrap_or_default();
     let get = |k: &str| best.get(k).copied().unwrap_or(f64::NAN);
-    let best_dir = crate::checkpoint::CheckpointStore::new(&opts.out.join("best"), 1)
-        .list()
-        .into_iter()
-        .next()
-        .unwrap_or_default();
+    let best_dir =
+        nets::checkpoint::CheckpointStore::new(&opts.out.join("best"), 1).list().into_iter().next().unwrap_or_default();
     let seconds: f64 = h.iter().map(|r| r.train_seconds + r.eval_seconds).sum();
     tracing::debug!(wall = started.elapsed().as_secs_f64(), "this session");
     let result = DiscriminatorResult {

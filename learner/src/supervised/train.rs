@@ -53,14 +53,8 @@ pub struct SupervisedOptions {
     pub seed: u64,
     /// Training augmentations (None: off).
     pub augment: Option<Augment>,
-    /// Continue the run in `out`.
-    pub resume: bool,
-    /// Checkpoints kept.
-    pub keep: usize,
-    /// Show progress bars.
-    pub progress: bool,
-    /// Stop after this many steps (tests).
-    pub stop_after_steps: Option<u64>,
+    /// Resume, checkpoints kept, progress, step budget.
+    pub session: fit::Session,
 }
 
 /// The result of a finished run (`result.json`, and `--json` on stdout).
@@ -230,10 +224,7 @@ impl Trainable for SupTask<'_> {
 /// What must match between a checkpoint and the run resuming it: one entry per network field,
 /// the task and data, and the training hyper-parameters.
 fn fingerprint(cfg: &Config, opts: &SupervisedOptions, data: &Dataset) -> BTreeMap<String, String> {
-    let mut f: BTreeMap<String, String> = match toml::Value::try_from(&cfg.network) {
-        Ok(toml::Value::Table(t)) => t.into_iter().map(|(k, v)| (format!("network.{k}"), v.to_string())).collect(),
-        _ => BTreeMap::new(),
-    };
+    let mut f = nets::checkpoint::network_fields(cfg);
     f.insert("task".into(), opts.task.to_string());
     f.insert("data".into(), data.describe());
     f.insert(
@@ -313,13 +304,13 @@ pub fn run(
         adam: AdamConfig { lr: opts.lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: None },
         lr_end: opts.lr_end,
         seed: opts.seed,
-        keep: opts.keep,
-        progress: opts.progress,
-        stop_after_steps: opts.stop_after_steps,
+        keep: opts.session.keep,
+        progress: opts.session.progress,
+        stop_after_steps: opts.session.stop_after_steps,
         attachments: Vec::new(),
     };
     let fp = fingerprint(&cfg, opts, &data);
-    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.resume, stop, on_epoch)?;
+    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.session.resume, stop, on_epoch)?;
     if !outcome.completed {
         return Ok(None);
     }

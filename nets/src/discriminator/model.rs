@@ -20,7 +20,7 @@ use common::config::{Config, PointOrder, Tail};
 use tch::{Device, nn::VarStore};
 
 use super::shards::{data_fingerprint, fingerprint_difference};
-use super::train::{fingerprint, predictions};
+use super::{fingerprint, predictions};
 use crate::checkpoint::{CONFIG_FILE, CheckpointStore, LoadError};
 
 /// Why a discriminator could not be used.
@@ -57,7 +57,7 @@ pub enum ModelError {
     },
     /// The network failed.
     #[error(transparent)]
-    Net(#[from] nets::NetError),
+    Net(#[from] crate::NetError),
     /// libtorch failed.
     #[error(transparent)]
     Torch(#[from] tch::TchError),
@@ -67,7 +67,7 @@ pub enum ModelError {
 pub struct Discriminator {
     // The variables live here; `net` refers to them.
     _vs: VarStore,
-    net: Mutex<nets::Network>,
+    net: Mutex<crate::Network>,
     n: usize,
     order: PointOrder,
     /// The checkpoint directory it came from.
@@ -126,8 +126,8 @@ impl Discriminator {
         expected.extend(fingerprint(&cfg));
         let ckpt = CheckpointStore::load_dir(&dir, &expected)?;
         let vs = VarStore::new(Device::Cpu);
-        let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, 0)?;
-        crate::fit::load_vars(&vs, &ckpt, "net", &dir).map_err(|e| mismatch("network", e.to_string()))?;
+        let net = crate::Network::new(&(vs.root() / "net"), &cfg.network, 0)?;
+        ckpt.copy_group_into(&vs, "net").map_err(|e| mismatch("network", e.to_string()))?;
         Ok(Discriminator {
             _vs: vs,
             net: Mutex::new(net),
@@ -167,7 +167,7 @@ impl Discriminator {
             }
             counts.push(len as u32);
         }
-        let input = nets::Input::from_flat(&flat, &counts, n, tch::Device::Cpu)?;
+        let input = crate::Input::from_flat(&flat, &counts, n, tch::Device::Cpu)?;
         let net = self.net.lock().unwrap_or_else(|p| p.into_inner());
         let pred = tch::no_grad(|| -> Result<Vec<u8>, ModelError> {
             Ok(predictions(&net.forward_supervised(&input, false)?)?)

@@ -12,6 +12,10 @@
 //! On load, checkpoints are tried newest first; one whose manifest is unreadable, whose files are
 //! missing or fail their checksum, or whose fingerprint differs is reported and skipped, and the
 //! next older good one is used.
+//!
+//! It lives in `nets` because both sides read checkpoints: the learner writes and resumes them,
+//! the actor's `evaluate` and the discriminator labeller load a network from them
+//! ([`Checkpoint::copy_group_into`], [`network_fingerprint`]).
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -20,6 +24,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
+use tch::nn::VarStore;
+
+use common::config::Config;
 
 /// Format version of `manifest.json`.
 pub const MANIFEST_FORMAT: u32 = 1;
@@ -351,10 +358,81 @@ impl Drop for RemoveOnDrop {
     }
 }
 
+/// One fingerprint entry per `network` field, `network.<field> → TOML value`, so that a refusal
+/// names the fields that differ.
+pub fn network_fields(cfg: &Config) -> BTreeMap<String, String> {
+    match toml::Value::try_from(&cfg.network) {
+        Ok(toml::Value::Table(t)) => t.into_iter().map(|(k, v)| (format!("network.{k}"), v.to_string())).collect(),
+        _ => BTreeMap::from([("network".to_string(), format!("{:?}", cfg.network))]),
+    }
+}
+
+/// What makes a Rainbow checkpoint fit a config: [`network_fields`], `cloud.max_points` and
+/// `cloud.order`.
+pub fn network_fingerprint(cfg: &Config) -> BTreeMap<String, String> {
+    let mut f = network_fields(cfg);
+    f.insert("cloud.max_points".to_string(), cfg.cloud.max_points.to_string());
+    f.insert("cloud.order".to_string(), format!("{:?}", cfg.cloud.order));
+    f
+}
+
+/// Why a tensor group does not fit a network's variables.
+#[derive(Debug, thiserror::Error)]
+pub enum GroupError {
+    /// The checkpoint has no such group.
+    #[error("the checkpoint has no {0} group")]
+    Missing(String),
+    /// Variables are missing, extra or of another shape (the first five, and how many more).
+    #[error("{0}")]
+    Mismatch(String),
+    /// Copying failed in libtorch.
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+}
+
 impl Checkpoint {
     /// The tensors of `group`, if present.
     pub fn group(&self, group: &str) -> Option<&[(String, Tensor)]> {
         self.groups.iter().find(|(g, _)| g == group).map(|(_, t)| t.as_slice())
+    }
+
+    /// Copies the tensors of `group` into `vs`: every variable of `vs` must be in the group with
+    /// its shape, and the group must hold nothing else, before any is copied.
+    pub fn copy_group_into(&self, vs: &VarStore, group: &str) -> Result<(), GroupError> {
+        let saved: BTreeMap<&str, &Tensor> = self
+            .group(group)
+            .ok_or_else(|| GroupError::Missing(group.to_string()))?
+            .iter()
+            .map(|(n, t)| (n.as_str(), t))
+            .collect();
+        let vars = vs.variables();
+        let mut problems = Vec::new();
+        for (name, v) in &vars {
+            match saved.get(name.as_str()) {
+                None => problems.push(format!("variable {name} is missing")),
+                Some(t) if t.size() != v.size() => {
+                    problems.push(format!("variable {name} has shape {:?}, the network's is {:?}", t.size(), v.size()))
+                }
+                Some(_) => {}
+            }
+        }
+        for name in saved.keys() {
+            if !vars.contains_key(*name) {
+                problems.push(format!("variable {name} is not in the network"));
+            }
+        }
+        if !problems.is_empty() {
+            let more = if problems.len() > 5 { format!(" (and {} more)", problems.len() - 5) } else { String::new() };
+            return Err(GroupError::Mismatch(format!(
+                "{group}: {}{more}",
+                problems[..problems.len().min(5)].join("; ")
+            )));
+        }
+        let _g = tch::no_grad_guard();
+        for (name, v) in &vars {
+            v.shallow_clone().f_copy_(&saved[name.as_str()].f_to_device(v.device())?)?;
+        }
+        Ok(())
     }
 }
 

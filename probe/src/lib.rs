@@ -1,4 +1,4 @@
-//! The learnability probe (`actor probe`): can the configured network, trained by the real
+//! `probe`: the learnability probe: can the configured network, trained by the real
 //! learner, learn from observations what an RL agent most needs in this task — which moves are
 //! blocked and how much each action earns right now — in a few minutes?
 //!
@@ -10,6 +10,10 @@
 //! often the best legal action by Q is the oracle's. An RL run that cannot beat random while the
 //! probe can points at exploration or bootstrapping; a probe that cannot learn points at the
 //! network or its input.
+//!
+//! It is a crate of its own because it is the one tool that needs both sides: the simulator
+//! (`actor`) for the states and the oracle, and the learner (`learner`) for the updates. Neither of
+//! those crates depends on the other.
 
 use rand::seq::IndexedRandom;
 use rand::{Rng, SeedableRng};
@@ -21,15 +25,15 @@ use common::config::Config;
 use common::wire::{Batch, ItemKey};
 use learner::train::Learner;
 
-use crate::env::{Action, Env, Observation};
-use crate::policy::GreedyPolicy;
+use actor::env::{Action, Env, Observation};
+use actor::policy::GreedyPolicy;
 
 /// Why the probe failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ProbeError {
     /// The environment could not be built.
     #[error(transparent)]
-    Env(#[from] crate::env::EnvError),
+    Env(#[from] actor::env::EnvError),
     /// The network failed.
     #[error(transparent)]
     Net(#[from] nets::NetError),
