@@ -497,6 +497,15 @@ pub fn write_batch_response(out: &mut [u8], request_id: u64, status: BatchStatus
 
 /// Decodes a response into (request id, status, batch).
 pub fn decode_batch_response(msg: &[u8]) -> Result<(u64, BatchStatus, Batch), WireError> {
+    let mut batch = Batch::default();
+    let (id, status) = decode_batch_response_into(msg, &mut batch)?;
+    Ok((id, status, batch))
+}
+
+/// [`decode_batch_response`] into `batch`, reusing its buffers (a learner drawing batches of one
+/// size allocates, and faults in, its observation arrays once). On an error `batch` holds partial
+/// contents.
+pub fn decode_batch_response_into(msg: &[u8], batch: &mut Batch) -> Result<(u64, BatchStatus), WireError> {
     let mut r = Reader { buf: msg, at: 0 };
     let h: BatchResponseHeader = r.pod("batch response header")?;
     check_magic(h.magic, MAGIC_RESPONSE, h.wire_version)?;
@@ -509,26 +518,27 @@ pub fn decode_batch_response(msg: &[u8]) -> Result<(u64, BatchStatus, Batch), Wi
     };
     let b = h.batch_size as usize;
     let n = h.max_points as usize;
-    let mut batch = Batch { max_points: n, beta: h.beta, table_size: h.table_size, ..Batch::default() };
-    if b > 0 {
-        batch.keys = r.array("keys", b)?;
-        batch.policy_versions = r.array("policy_versions", b)?;
-        let dones: Vec<u32> = r.array("dones", b)?;
-        let _pad: Vec<u32> = r.array("dones padding", b)?;
-        batch.dones = dones.iter().map(|&d| d != 0).collect();
-        batch.weights = r.array("weights", b)?;
-        batch.probabilities = r.array("probabilities", b)?;
-        batch.actions = r.array("actions", b)?;
-        batch.returns = r.array("returns", b)?;
-        batch.discounts = r.array("discounts", b)?;
-        batch.actor_ids = r.array("actor_ids", b)?;
-        batch.obs_num_points = r.array("obs_num_points", b)?;
-        batch.next_num_points = r.array("next_num_points", b)?;
-        batch.obs = r.array("obs", b * n * 3)?;
-        batch.next_obs = r.array("next_obs", b * n * 3)?;
-    }
+    batch.max_points = n;
+    batch.beta = h.beta;
+    batch.table_size = h.table_size;
+    r.array_into("keys", b, &mut batch.keys)?;
+    r.array_into("policy_versions", b, &mut batch.policy_versions)?;
+    let dones = r.take("dones", b * size_of::<u32>())?;
+    batch.dones.clear();
+    batch.dones.extend(dones.chunks_exact(4).map(|d| d != [0; 4]));
+    r.take("dones padding", b * size_of::<u32>())?;
+    r.array_into("weights", b, &mut batch.weights)?;
+    r.array_into("probabilities", b, &mut batch.probabilities)?;
+    r.array_into("actions", b, &mut batch.actions)?;
+    r.array_into("returns", b, &mut batch.returns)?;
+    r.array_into("discounts", b, &mut batch.discounts)?;
+    r.array_into("actor_ids", b, &mut batch.actor_ids)?;
+    r.array_into("obs_num_points", b, &mut batch.obs_num_points)?;
+    r.array_into("next_num_points", b, &mut batch.next_num_points)?;
+    r.array_into("obs", b * n * 3, &mut batch.obs)?;
+    r.array_into("next_obs", b * n * 3, &mut batch.next_obs)?;
     r.finish()?;
-    Ok((h.request_id, status, batch))
+    Ok((h.request_id, status))
 }
 
 /// One priority update.
@@ -732,6 +742,13 @@ impl<'a> Reader<'a> {
         let mut v = vec![T::zeroed(); n];
         bytemuck::cast_slice_mut::<T, u8>(&mut v).copy_from_slice(bytes);
         Ok(v)
+    }
+    /// `n` values into `v` (resized to `n`, its allocation reused).
+    fn array_into<T: Pod>(&mut self, what: &'static str, n: usize, v: &mut Vec<T>) -> Result<(), WireError> {
+        let bytes = self.take(what, n.saturating_mul(size_of::<T>()))?;
+        v.resize(n, T::zeroed());
+        bytemuck::cast_slice_mut::<T, u8>(v).copy_from_slice(bytes);
+        Ok(())
     }
     fn finish(&self) -> Result<(), WireError> {
         match self.buf.len() - self.at {

@@ -411,6 +411,8 @@ struct Training<'a, T: Transport> {
     started: bool,
     last_observed: Instant,
     outage: Outage,
+    /// Every batch is received into this one (its buffers are reused).
+    batch: common::wire::Batch,
 }
 
 impl<'a, T: Transport> Training<'a, T> {
@@ -450,6 +452,7 @@ impl<'a, T: Transport> Training<'a, T> {
             started: learner.counters.updates > 0,
             last_observed: now,
             outage: Outage::default(),
+            batch: common::wire::Batch::default(),
             learner,
             client,
             dir,
@@ -513,8 +516,8 @@ impl<'a, T: Transport> Training<'a, T> {
             }
         }
         if self.cfg.replay.samples_per_insert > 0.0 {
-            match self.client.sample(self.cfg.rainbow.batch_size, self.wait) {
-                Ok(_) => self.outage.over(),
+            match self.client.sample_into(&mut self.batch, self.cfg.rainbow.batch_size, self.wait) {
+                Ok(()) => self.outage.over(),
                 Err(e) => return self.sample_failed(e),
             }
         } else {
@@ -526,13 +529,10 @@ impl<'a, T: Transport> Training<'a, T> {
     /// One batch, one Rainbow update, its priorities; weights and metrics when due.
     fn step(&mut self) -> Result<Flow, TrainError> {
         let t_sample = Instant::now();
-        let sampled = self.client.sample(self.cfg.rainbow.batch_size, self.wait);
+        let sampled = self.client.sample_into(&mut self.batch, self.cfg.rainbow.batch_size, self.wait);
         self.interval.sample_s += t_sample.elapsed().as_secs_f64();
-        let batch = match sampled {
-            Ok(b) => {
-                self.outage.over();
-                b
-            }
+        match sampled {
+            Ok(()) => self.outage.over(),
             Err(LearnerSampleError::RateLimited) => {
                 self.outage.over();
                 // Not enough data yet or the ratio holds us back: keep the weights and ε fresh.
@@ -542,7 +542,8 @@ impl<'a, T: Transport> Training<'a, T> {
                 return Ok(Flow::Continue);
             }
             Err(e) => return self.sample_failed(e),
-        };
+        }
+        let batch = &self.batch;
         if !self.started {
             self.started = true;
             tracing::info!(
@@ -556,7 +557,7 @@ impl<'a, T: Transport> Training<'a, T> {
             );
         }
         let t_update = Instant::now();
-        let s = self.learner.update(&batch)?;
+        let s = self.learner.update(batch)?;
         if let Err(e) = self.client.update_priorities(&batch.keys, &s.priorities) {
             tracing::warn!("priority update not delivered: {e}");
         }

@@ -17,6 +17,10 @@ use serde::Serialize;
 
 #[derive(Serialize)]
 struct InsertRow {
+    /// Points per cloud of this row's messages.
+    points: usize,
+    /// Bytes of one transition message (one inline cloud).
+    message_bytes: usize,
     publishers: usize,
     transitions: u64,
     inserts_per_second: f64,
@@ -46,7 +50,7 @@ struct Report {
 fn config(points: usize, capacity: u64) -> Result<Config> {
     let sets = vec![
         format!("cloud.max_points={points}"),
-        format!("network.stage_points=[{points}, {}, {}]", (points / 4).max(1), (points / 16).max(1)),
+        format!("network.stage_points=[{points}, {}, {}]", points.div_ceil(4), points.div_ceil(16)),
         format!("replay.capacity={capacity}"),
         "replay.min_size=512".into(),
         "replay.samples_per_insert=0".into(),
@@ -88,7 +92,7 @@ impl Drop for Children {
 }
 
 fn inserts(exe: &PathBuf, root: &std::path::Path, points: usize, publishers: usize, total: u64) -> Result<f64> {
-    let dir_path = root.join(format!("ins{publishers}"));
+    let dir_path = root.join(format!("ins{publishers}-{points}"));
     let cfg = config(points, total.max(1000))?;
     let dir = RunDir::create(&dir_path, &cfg)?;
     // The children derive the prefix from the run dir (unique per bench process and run).
@@ -144,16 +148,18 @@ fn sampling(root: &std::path::Path, points: usize, items: u64, rows: &mut Vec<La
     core.limiter.on_insert(items);
     let server = Server::spawn_with_core(&cfg, t.clone(), core, None)?;
     let mut l = LearnerClient::new(&t, &cfg)?;
+    // As the learner does: one batch whose buffers every sample reuses.
+    let mut b = common::wire::Batch::default();
     for (batch, n) in [(16usize, 2000usize), (512, 200)] {
         for _ in 0..10 {
-            l.sample(batch, Duration::from_secs(5))?;
+            l.sample_into(&mut b, batch, Duration::from_secs(5))?;
         }
         let mut lat = Vec::with_capacity(n);
         for _ in 0..n {
             let t0 = Instant::now();
-            let b = l.sample(batch, Duration::from_secs(5))?;
+            l.sample_into(&mut b, batch, Duration::from_secs(5))?;
             lat.push(t0.elapsed().as_secs_f64() * 1e6);
-            std::hint::black_box(b);
+            std::hint::black_box(&b);
         }
         rows.push(LatencyRow { items, batch, samples: n, p50_us: pct(&mut lat, 0.5), p99_us: pct(&mut lat, 0.99) });
     }
@@ -200,6 +206,8 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
     for p in [1usize, 2, 4] {
         let r = inserts(&exe, &root, points, p, total)?;
         ins.push(InsertRow {
+            points,
+            message_bytes: len,
             publishers: p,
             transitions: total / p as u64 * p as u64,
             inserts_per_second: r,
@@ -207,6 +215,25 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
         });
         if !json {
             eprintln!("inserts with {p} publisher(s): {r:.0}/s");
+        }
+    }
+    // The paper preset's message size (cloud.max_points = 1620), one publisher, against its own memcpy.
+    let paper_points = 1620;
+    if points != paper_points {
+        let plen = common::wire::transition_len(&[paper_points as u32]);
+        let pmem = memcpy_rate(plen);
+        let ptotal = total / 2;
+        let r = inserts(&exe, &root, paper_points, 1, ptotal)?;
+        ins.push(InsertRow {
+            points: paper_points,
+            message_bytes: plen,
+            publishers: 1,
+            transitions: ptotal,
+            inserts_per_second: r,
+            insert_fraction_of_memcpy: r / pmem,
+        });
+        if !json {
+            eprintln!("inserts with 1 publisher at {paper_points} points: {r:.0}/s");
         }
     }
     let mut lat = Vec::new();
@@ -235,10 +262,13 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
             "memcpy ceiling: {:.0} messages/s ({:.2} GiB/s)",
             rep.memcpy_messages_per_second, rep.memcpy_gib_per_second
         );
-        println!("| publishers | inserts/s | fraction of memcpy |");
-        println!("|---|---|---|");
+        println!("| points | message bytes | publishers | inserts/s | fraction of memcpy |");
+        println!("|---|---|---|---|---|");
         for r in &rep.inserts {
-            println!("| {} | {:.0} | {:.3} |", r.publishers, r.inserts_per_second, r.insert_fraction_of_memcpy);
+            println!(
+                "| {} | {} | {} | {:.0} | {:.3} |",
+                r.points, r.message_bytes, r.publishers, r.inserts_per_second, r.insert_fraction_of_memcpy
+            );
         }
         println!("| items | batch | p50 µs | p99 µs |");
         println!("|---|---|---|---|");

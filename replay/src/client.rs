@@ -243,11 +243,21 @@ impl<T: Transport> ActorClient<T> {
         self.acked()?;
         if self.max_in_flight > 0 && self.seq - self.acked >= self.max_in_flight {
             let start = Instant::now();
+            let mut spins = 0u32;
             while self.seq - self.acked()? >= self.max_in_flight {
                 if start.elapsed() >= self.deadline {
                     return Err(SendError::Transport(TransportError::Timeout(self.deadline)));
                 }
-                std::thread::sleep(Duration::from_micros(200));
+                // Spin, then yield (the next acknowledgement is ~100 µs away when the server is
+                // just busy), then sleep: when the rate limiter holds inserts back the wait is long.
+                spins += 1;
+                if spins < 64 {
+                    std::hint::spin_loop();
+                } else if spins < 512 {
+                    std::thread::yield_now();
+                } else {
+                    std::thread::sleep(Duration::from_micros(200));
+                }
             }
         }
         let mut next = self.next_obs_seq;
@@ -353,6 +363,18 @@ impl<T: Transport> LearnerClient<T> {
 
     /// Requests a batch; the server may wait up to `wait` for its rate limiter.
     pub fn sample(&mut self, batch_size: usize, wait: Duration) -> Result<Batch, LearnerSampleError> {
+        let mut b = Batch::default();
+        self.sample_into(&mut b, batch_size, wait)?;
+        Ok(b)
+    }
+
+    /// [`LearnerClient::sample`] into `batch`, reusing its buffers (the learner keeps one).
+    pub fn sample_into(
+        &mut self,
+        batch: &mut Batch,
+        batch_size: usize,
+        wait: Duration,
+    ) -> Result<(), LearnerSampleError> {
         let id = self.next_id;
         self.next_id += 1;
         let req = BatchRequest::new(id, batch_size as u32, wait.as_millis().min(u32::MAX as u128) as u32, self.version);
@@ -362,12 +384,12 @@ impl<T: Transport> LearnerClient<T> {
         let mut spins = 0u32;
         loop {
             let mut out = None;
-            self.end.recv_response(&mut |m| out = Some(wire::decode_batch_response(m)))?;
+            self.end.recv_response(&mut |m| out = Some(wire::decode_batch_response_into(m, batch)))?;
             if let Some(r) = out {
-                let (rid, status, batch) = r?;
+                let (rid, status) = r?;
                 if rid == id {
                     return match status {
-                        BatchStatus::Ok => Ok(batch),
+                        BatchStatus::Ok => Ok(()),
                         BatchStatus::TimedOut => Err(LearnerSampleError::RateLimited),
                         BatchStatus::BadRequest => Err(LearnerSampleError::BadRequest),
                         BatchStatus::ShuttingDown => Err(LearnerSampleError::ShuttingDown),

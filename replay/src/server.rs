@@ -341,6 +341,13 @@ fn respond(end: &mut dyn ServerEnd, id: u64, status: BatchStatus, batch: &wire::
     }
 }
 
+/// How often at most the acknowledgements are published. An actor keeps at most
+/// `replay.max_in_flight` transitions unacknowledged, so one actor's insert rate is bounded by
+/// `max_in_flight / (ACK_INTERVAL + its polling delay)`: at 1 ms and 32 that was ~30 000/s, the
+/// single-publisher ceiling `replay bench` measured; at 100 µs one publish costs ~1 % of a round's
+/// budget at 100 000 inserts/s.
+const ACK_INTERVAL: Duration = Duration::from_micros(100);
+
 /// Transitions received but not yet inserted, one queue per actor, served round-robin.
 ///
 /// iceoryx2's subscriber serves its publishers in a fixed order, so while the rate limiter holds
@@ -399,6 +406,7 @@ pub fn serve<E: ServerEnd>(
         deadline: Duration::from_millis(cfg.replay.deadline_ms),
         start: now,
         waiting: None,
+        batch: wire::Batch::default(),
         inbox: Inbox::default(),
         last_snapshot: None,
         acks_dirty: false,
@@ -426,6 +434,8 @@ struct Serving<'a, E: ServerEnd> {
     start: Instant,
     /// The batch request the rate limiter cannot serve yet.
     waiting: Option<WaitingRequest>,
+    /// Every batch is drawn into this one (its buffers are reused).
+    batch: wire::Batch,
     inbox: Inbox,
     periodic: Periodic,
     last_snapshot: Option<String>,
@@ -518,10 +528,10 @@ impl<E: ServerEnd> Serving<'_, E> {
         let Some(p) = self.waiting.take() else { return Ok(busy) };
         let b = p.req.batch_size as u64;
         if self.core.limiter.can_sample(b, self.core.table.len()) {
-            match self.core.table.sample(b as usize, &mut self.core.rng) {
-                Ok(batch) => {
+            match self.core.table.sample_into(&mut self.batch, b as usize, &mut self.core.rng) {
+                Ok(()) => {
                     self.core.limiter.on_sample(b);
-                    self.respond(p.req.request_id, BatchStatus::Ok, &batch);
+                    respond(&mut self.end, p.req.request_id, BatchStatus::Ok, &self.batch, self.deadline);
                 }
                 Err(_) => self.respond(p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default()),
             }
@@ -541,21 +551,36 @@ impl<E: ServerEnd> Serving<'_, E> {
         respond(&mut self.end, id, status, batch, self.deadline);
     }
 
-    /// Drains the transport into the per-actor queues (up to a bound). Only the header is read
-    /// here, to find the actor; a message whose header does not decode is rejected and counted at
-    /// once (no rate limit applies to a rejection).
+    /// Drains the transport (up to a bound): each message is decoded once, in place; it is stored
+    /// at once when nothing is queued and the rate limiter allows, else copied into its actor's
+    /// queue for [`Serving::insert_round`]. A message that does not decode is rejected and
+    /// counted at once (no rate limit applies to a rejection).
     fn receive(&mut self) -> Result<bool, ServerError> {
         let mut busy = false;
         let cap = (self.cfg.replay.queue_depth as usize * 4).max(1024);
-        while self.inbox.len < cap {
-            let mut msg = None;
-            if !self.end.recv_transition(&mut |m| msg = Some(m.to_vec()))? {
+        let Serving { end, core, inbox, acks_dirty, .. } = self;
+        while inbox.len < cap {
+            let got = end.recv_transition(&mut |m| match wire::decode_transition(m) {
+                // Nothing queued and the limiter allows it: store straight from the transport's
+                // buffer (shared memory), without a copy. Queued messages go first otherwise, and
+                // one from a version the server has not seen yet waits for a look at the weights.
+                Ok((h, obs))
+                    if inbox.len == 0
+                        && core.limiter.can_insert(1)
+                        && h.policy_version <= core.table.known_version() =>
+                {
+                    let _ = core.insert_decoded(Ok((h, obs)));
+                    *acks_dirty = true;
+                }
+                Ok((h, _)) => inbox.push(h.actor_id, m.to_vec()),
+                // Not decodable: rejected and counted at once (no rate limit applies).
+                Err(e) => {
+                    let _ = core.insert_decoded(Err(e));
+                    *acks_dirty = true;
+                }
+            })?;
+            if !got {
                 break;
-            }
-            let m = msg.expect("received");
-            match wire::decode_transition_header(&m) {
-                Ok(h) => self.inbox.push(h.actor_id, m),
-                Err(_) => self.insert(&m)?,
             }
             busy = true;
         }
@@ -592,9 +617,9 @@ impl<E: ServerEnd> Serving<'_, E> {
         Ok(())
     }
 
-    /// Publishes the acknowledgements at most once a millisecond.
+    /// Publishes the acknowledgements at most every [`ACK_INTERVAL`].
     fn publish_acks(&mut self) -> Result<(), ServerError> {
-        if self.acks_dirty && self.last_acks.elapsed() >= Duration::from_millis(1) {
+        if self.acks_dirty && self.last_acks.elapsed() >= ACK_INTERVAL {
             self.end.publish_acks(&wire::encode_acks(&self.core.table.acks()))?;
             self.acks_dirty = false;
             self.last_acks = Instant::now();

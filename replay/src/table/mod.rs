@@ -565,6 +565,15 @@ impl Table {
 
     /// Draws `batch_size` items (with replacement): proportional to priority^α, or uniform.
     pub fn sample(&mut self, batch_size: usize, rng: &mut impl Rng) -> Result<Batch, SampleError> {
+        let mut b = Batch::default();
+        self.sample_into(&mut b, batch_size, rng)?;
+        Ok(b)
+    }
+
+    /// [`Table::sample`] into `b`, reusing its buffers: the server draws every batch into the same
+    /// one, so its observation arrays (megabytes at batch 512) are allocated and faulted in once,
+    /// and every slot of them is overwritten (padding included), never cleared.
+    pub fn sample_into(&mut self, b: &mut Batch, batch_size: usize, rng: &mut impl Rng) -> Result<(), SampleError> {
         if batch_size == 0 || batch_size > self.cfg.max_batch_size as usize {
             return Err(SampleError::BatchSize(batch_size, self.cfg.max_batch_size));
         }
@@ -575,14 +584,20 @@ impl Table {
         let beta = self.beta();
         let size = self.size as f64;
         let total = self.tree.total();
-        let mut b = Batch {
-            max_points: n,
-            beta: beta as f32,
-            table_size: self.size,
-            obs: vec![0.0; batch_size * n * 3],
-            next_obs: vec![0.0; batch_size * n * 3],
-            ..Batch::default()
-        };
+        b.max_points = n;
+        b.beta = beta as f32;
+        b.table_size = self.size;
+        b.obs.resize(batch_size * n * 3, 0.0);
+        b.next_obs.resize(batch_size * n * 3, 0.0);
+        for v in [&mut b.weights, &mut b.probabilities, &mut b.returns, &mut b.discounts] {
+            v.clear();
+        }
+        for v in [&mut b.actions, &mut b.actor_ids, &mut b.obs_num_points, &mut b.next_num_points] {
+            v.clear();
+        }
+        b.keys.clear();
+        b.dones.clear();
+        b.policy_versions.clear();
         let max_w = if self.cfg.prioritized { (size * self.tree.min() / total).powf(-beta) } else { 1.0 };
         for i in 0..batch_size {
             let (slot, p) = if self.cfg.prioritized {
@@ -609,7 +624,7 @@ impl Table {
         }
         self.counters.sampled += batch_size as u64;
         self.counters.batches += 1;
-        Ok(b)
+        Ok(())
     }
 
     /// Applies priority updates; returns (applied, dropped as stale, invalid).
