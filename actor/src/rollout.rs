@@ -14,6 +14,12 @@
 //! - **Weights**: the newest are taken every `actors.weight_poll_steps` steps without blocking; until
 //!   the first arrive the actor acts uniformly at random (ε = 1). Every transition carries the
 //!   version it was acted with.
+//! - **Inference** (`actors.inference`): `local`, the actor's own copy of the network; `central`,
+//!   the run's inference service (`learner infer`) answers each greedy step's observation
+//!   ([`replay::inference::InferenceClient`]), and the actor reads only the weights' header (version,
+//!   ε). A greedy step's transition then carries the version the service used. No answer within
+//!   `actors.inference_timeout_ms` stops the actor with [`RolloutError::Inference`] (the supervisor
+//!   restarts it); it never acts on Q-values of another observation.
 //! - **Restarts**: the actor's progress (episodes, steps, transitions) is kept in
 //!   `actors/actor-<id>.json` in the run directory, written atomically after every episode. Episode
 //!   `e` of actor `i` is seeded from `(run.seed, i, e)`, so a restarted actor continues its RNG stream
@@ -28,13 +34,14 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, nn::VarStore};
 
-use common::config::{Config, EpsilonMode};
+use common::config::{Config, EpsilonMode, InferenceMode};
 use common::metrics::CsvLog;
 use common::retry::Backoff;
 use common::run::{RunDir, write_atomic};
 use common::wire::Cloud;
 use common::wire::NStepTransition;
 use replay::client::{ActorClient, SendError};
+use replay::inference::{InferenceClient, InferenceError};
 use replay::transport::{Transport, TransportError};
 
 use crate::adder::{EpisodeEnd, NStepAdder, first_legal};
@@ -67,6 +74,12 @@ pub enum RolloutError {
     /// The replay client could not be set up.
     #[error("connecting to the replay server")]
     Connect(#[source] TransportError),
+    /// The inference service's client could not be set up.
+    #[error("connecting to the inference service")]
+    ConnectInference(#[source] TransportError),
+    /// Central inference gave no Q-values.
+    #[error("central inference")]
+    Inference(#[from] InferenceError),
     /// A transition could not be sent.
     #[error("sending a transition to the replay server")]
     Send(#[from] SendError),
@@ -135,14 +148,21 @@ pub fn apex_epsilon(i: u32, n: usize) -> f32 {
     0.4f64.powf(1.0 + 7.0 * i as f64 / (n - 1) as f64) as f32
 }
 
+/// Where an actor's Q-values come from (`actors.inference`).
+enum Inference<T: Transport> {
+    /// Its own network (the variables live in `vs`).
+    Local { vs: VarStore, net: Box<nets::Network> },
+    /// The run's inference service.
+    Central(InferenceClient<T>),
+}
+
 /// One rollout actor.
 pub struct RolloutActor<T: Transport> {
     cfg: Config,
     id: u32,
     env: Env,
     client: ActorClient<T>,
-    vs: VarStore,
-    net: nets::Network,
+    inference: Inference<T>,
     version: u64,
     epsilon: f32,
     have_weights: bool,
@@ -156,15 +176,23 @@ impl<T: Transport> RolloutActor<T> {
         tch::set_num_threads(cfg.actors.torch_threads as i32);
         let env = crate::labeler::env_from_config(cfg)?;
         let client = ActorClient::new(transport, cfg, id).map_err(RolloutError::Connect)?;
-        let vs = VarStore::new(Device::Cpu);
-        let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, episode_seed(cfg.run.seed, id, u64::MAX))?;
+        let inference = match cfg.actors.inference {
+            InferenceMode::Local => {
+                let vs = VarStore::new(Device::Cpu);
+                let seed = episode_seed(cfg.run.seed, id, u64::MAX);
+                let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, seed)?;
+                Inference::Local { vs, net: Box::new(net) }
+            }
+            InferenceMode::Central => {
+                Inference::Central(InferenceClient::new(transport, cfg, id).map_err(RolloutError::ConnectInference)?)
+            }
+        };
         Ok(RolloutActor {
             cfg: cfg.clone(),
             id,
             env,
             client,
-            vs,
-            net,
+            inference,
             version: 0,
             epsilon: 1.0,
             have_weights: false,
@@ -178,14 +206,25 @@ impl<T: Transport> RolloutActor<T> {
     }
 
     fn poll_weights(&mut self) -> Result<(), RolloutError> {
-        match self.client.newest_weights() {
-            Ok(Some(w)) => {
-                nets::import_blob(&self.vs, &w.blob)?;
-                self.version = w.version;
+        // Central inference needs only the version and ε; a local network takes the blob.
+        let newest = match &self.inference {
+            Inference::Local { vs, .. } => match self.client.newest_weights() {
+                Ok(Some(w)) => {
+                    nets::import_blob(vs, &w.blob)?;
+                    Ok(Some((w.version, w.epsilon)))
+                }
+                Ok(None) => Ok(None),
+                Err(e) => Err(e),
+            },
+            Inference::Central(_) => self.client.newest_weights_header().map(|h| h.map(|h| (h.version, h.epsilon))),
+        };
+        match newest {
+            Ok(Some((version, epsilon))) => {
+                self.version = version;
                 self.have_weights = true;
                 self.epsilon = match self.cfg.actors.epsilon_mode {
                     EpsilonMode::ApeX => apex_epsilon(self.id, self.cfg.actors.count),
-                    EpsilonMode::Global => w.epsilon.clamp(0.0, 1.0),
+                    EpsilonMode::Global => epsilon.clamp(0.0, 1.0),
                 };
             }
             Ok(None) => {}
@@ -194,8 +233,17 @@ impl<T: Transport> RolloutActor<T> {
         Ok(())
     }
 
-    fn q_values(&self, obs: &Observation) -> Result<Vec<f32>, RolloutError> {
-        Ok(self.net.q_values(&obs.points, obs.len)?)
+    /// The Q-values of `obs` and the policy version they come from; None when the inference
+    /// service has no weights yet (the step then explores, as before the first weights).
+    fn q_values(&mut self, obs: &Observation) -> Result<Option<(Vec<f32>, u64)>, RolloutError> {
+        match &mut self.inference {
+            Inference::Local { net, .. } => Ok(Some((net.q_values(&obs.points, obs.len)?, self.version))),
+            Inference::Central(c) => match c.q_values(&obs.points, obs.len) {
+                Ok(a) => Ok(Some((a.q, a.policy_version))),
+                Err(InferenceError::NoWeights) => Ok(None),
+                Err(e) => Err(e.into()),
+            },
+        }
     }
 
     /// Sends `t`, retrying while the server applies backpressure or is away (a replay server that
@@ -259,7 +307,9 @@ impl<T: Transport> RolloutActor<T> {
     pub fn episode(&mut self, stop: &AtomicBool) -> Result<Option<EpisodeSummary>, RolloutError> {
         let seed = episode_seed(self.cfg.run.seed, self.id, self.state.episodes);
         self.env.reset(seed);
-        self.net.reseed(seed);
+        if let Inference::Local { net, .. } = &self.inference {
+            net.reseed(seed);
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
         let cloud = |o: &Observation| Cloud { points: o.points.clone(), num_points: o.len as u32 };
         let mut obs = self.env.observation();
@@ -278,12 +328,20 @@ impl<T: Transport> RolloutActor<T> {
                 steps_since_poll = 0;
             }
             let eps = if self.have_weights { self.epsilon } else { 1.0 };
-            let ranking = if rng.random::<f32>() < eps {
-                let mut r: Vec<usize> = (0..Action::COUNT).collect();
-                r.shuffle(&mut rng);
-                r
-            } else {
-                crate::policy::QPolicy::ranking(&self.q_values(&obs)?)
+            // The version the step's action is taken with: the newest weights, or the ones the
+            // inference service used for this observation.
+            let mut version = self.version;
+            let greedy = if rng.random::<f32>() < eps { None } else { self.q_values(&obs)? };
+            let ranking = match greedy {
+                Some((q, v)) => {
+                    version = v;
+                    crate::policy::QPolicy::ranking(&q)
+                }
+                None => {
+                    let mut r: Vec<usize> = (0..Action::COUNT).collect();
+                    r.shuffle(&mut rng);
+                    r
+                }
             };
             let env = &self.env;
             let (chosen, illegal) = if self.cfg.env.collision_free {
@@ -293,7 +351,7 @@ impl<T: Transport> RolloutActor<T> {
             };
             for (a, reward) in illegal {
                 collisions += 1;
-                adder.collision(a, reward, self.version);
+                adder.collision(a, reward, version);
             }
             let Some(action) = chosen else {
                 // No legal action at all: the scenario left the agent boxed in; end the episode.
@@ -318,7 +376,7 @@ impl<T: Transport> RolloutActor<T> {
                 (true, true) => EpisodeEnd::Terminal,
                 (true, false) => EpisodeEnd::TimeLimit,
             };
-            adder.step(action, t.reward, self.version, cloud(&obs), end);
+            adder.step(action, t.reward, version, cloud(&obs), end);
             if !self.send_ready(&mut adder, stop)? {
                 return Ok(None);
             }

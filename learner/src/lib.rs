@@ -15,6 +15,7 @@ pub mod adam;
 pub mod bench;
 pub mod discriminator;
 pub mod fit;
+pub mod inference;
 pub mod rainbow;
 pub mod supervised;
 pub mod train;

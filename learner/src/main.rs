@@ -53,6 +53,13 @@ enum Cmd {
         #[arg(long)]
         max_updates: Option<u64>,
     },
+    /// Central inference (`actors.inference = "central"`): answer the run's actors' observations
+    /// with batched forwards of the newest weights until SIGTERM/SIGINT (the supervisor starts it).
+    Infer {
+        /// The run directory (its config.toml is used).
+        #[arg(long)]
+        run_dir: std::path::PathBuf,
+    },
     /// Time one whole Rainbow update (3 forwards, 1 backward, Adam) for the resolved config on
     /// synthetic full clouds, at each thread count; prints a table (or JSON) with speedups over
     /// the first thread count.
@@ -276,6 +283,28 @@ fn main() -> Result<()> {
             let mut client = replay::client::LearnerClient::new(&transport, &cfg)?;
             let limits = learner::train::RunLimits { max_updates };
             learner::train::run(&mut learner, &mut client, &dir, &stop, &limits)?;
+        }
+        Cmd::Infer { run_dir } => {
+            let stop = common::run::stop_flag()?;
+            let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
+            let transport = replay::transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+            let mut service = learner::inference::InferenceService::new(&cfg, &transport)?;
+            tracing::info!(
+                device = ?service.device(),
+                max_batch = cfg.actors.inference_batch(),
+                gather_us = cfg.actors.inference_gather_us,
+                "inference service ready"
+            );
+            dir.mark_ready("inference")?;
+            let r = service.run(&stop);
+            dir.clear_ready("inference");
+            let s = r?;
+            tracing::info!(
+                answered = s.answered,
+                batches = s.batches,
+                mean_batch = s.mean_batch(),
+                "inference service stopped"
+            );
         }
         Cmd::BenchUpdate { config, threads, reps, json } => {
             let cfg = config.resolve()?;

@@ -301,6 +301,24 @@ impl<T: Transport> ActorClient<T> {
         }
     }
 
+    /// The newest weights' header (version, ε) if newer than the last weights returned, without
+    /// copying or checking the blob (never blocks): what an actor with central inference reads.
+    pub fn newest_weights_header(&mut self) -> Result<Option<wire::WeightsHeader>, WeightsError> {
+        let mut out = None;
+        self.end.newest_weights(&mut |m| out = Some(wire::decode_weights_header(m)))?;
+        match out {
+            Some(h) => {
+                let h = h?;
+                if self.weights_version.is_some_and(|v| v >= h.version) {
+                    return Ok(None);
+                }
+                self.weights_version = Some(h.version);
+                Ok(Some(h))
+            }
+            None => Ok(None),
+        }
+    }
+
     /// The newest weights if newer than the last ones returned (never blocks).
     pub fn newest_weights(&mut self) -> Result<Option<Weights>, WeightsError> {
         let mut out = None;

@@ -12,7 +12,8 @@
 //! - [`server`]: the serving loop ([`Server::spawn`] in-process, or the `replay` binary), with
 //!   deadlines on both sides and time-blocked accounting; [`stats`] and the `/metrics` endpoint;
 //! - [`client`]: [`client::ActorClient`] and [`client::LearnerClient`], what actors and the learner
-//!   code against;
+//!   code against; [`inference`]: [`inference::InferenceClient`], an actor's side of central
+//!   inference (the service itself runs the network, so it lives in the learner crate);
 //! - [`snapshot`]: atomic safetensors snapshots of contents, priorities, keys and counters;
 //!   [`store`]: the run's snapshot directories (periodic, manifest + CRC, keep the last K, fall
 //!   back past a corrupt one).
@@ -59,6 +60,7 @@
 //! ```
 
 pub mod client;
+pub mod inference;
 pub mod limiter;
 pub mod metrics;
 pub mod server;

@@ -34,7 +34,9 @@ pub use replay::ReplayConfig;
 pub use sim::{
     CloudConfig, EnvConfig, LabelSource, OverflowPolicy, PointOrder, RewardConfig, ScenarioConfig, SensorConfig,
 };
-pub use training::{ActorsConfig, Device, EpsilonMode, LearnerConfig, LossKind, RainbowConfig, RunConfig};
+pub use training::{
+    ActorsConfig, Device, EpsilonMode, InferenceMode, LearnerConfig, LossKind, RainbowConfig, RunConfig,
+};
 pub use transport::{TransportConfig, TransportKind};
 
 /// A named set of defaults for every field.
@@ -385,6 +387,11 @@ impl Config {
             self.replay.min_size >= self.rainbow.batch_size as u64,
             "replay.min_size",
             format!("must be >= rainbow.batch_size = {}, got {}", self.rainbow.batch_size, self.replay.min_size),
+        );
+        c.check(
+            !(self.actors.inference == InferenceMode::Central && self.transport.is_actor_host()),
+            "actors.inference",
+            "\"central\" serves the actors of the learner host only; an actor host (transport.connect set) uses \"local\"",
         );
         c.problems
     }

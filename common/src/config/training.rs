@@ -173,6 +173,20 @@ pub enum EpsilonMode {
     ApeX,
 }
 
+/// Where an actor's Q-values come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InferenceMode {
+    /// Each actor runs its own copy of the network, one observation at a time, on its CPU thread.
+    #[default]
+    Local,
+    /// Actors send observations to one inference service on the learner host (`learner infer`,
+    /// started by the supervisor), which runs one batched forward for all waiting actors, on the
+    /// GPU when there is one (SEED RL's split; ε-greedy and collision-free exploration stay in the
+    /// actor).
+    Central,
+}
+
 /// The actor processes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -185,16 +199,45 @@ pub struct ActorsConfig {
     pub weight_poll_steps: u64,
     /// libtorch intra-op threads per actor (1: one CPU thread per actor).
     pub torch_threads: usize,
+    /// Local networks or the central inference service (the paper's 161 M-parameter network acts
+    /// about once a second per CPU actor at batch 1; batched on a GPU it is orders faster).
+    pub inference: InferenceMode,
+    /// With central inference: how long an actor waits for its Q-values before it fails with an
+    /// error naming the service (the supervisor restarts it; it never acts on older Q-values).
+    pub inference_timeout_ms: u64,
+    /// With central inference: the most observations in one forward (0: `actors.count`).
+    pub inference_max_batch: usize,
+    /// With central inference: after the first waiting request, how long the service gathers more
+    /// before its forward (µs); a full batch goes at once.
+    pub inference_gather_us: u64,
+    /// With central inference: libtorch intra-op threads of the service on the CPU.
+    pub inference_threads: usize,
 }
 
 impl ActorsConfig {
     pub(super) fn new(_paper: bool) -> Self {
-        ActorsConfig { count: 8, epsilon_mode: EpsilonMode::Global, weight_poll_steps: 100, torch_threads: 1 }
+        ActorsConfig {
+            count: 8,
+            epsilon_mode: EpsilonMode::Global,
+            weight_poll_steps: 100,
+            torch_threads: 1,
+            inference: InferenceMode::Local,
+            inference_timeout_ms: 1000,
+            inference_max_batch: 0,
+            inference_gather_us: 200,
+            inference_threads: 1,
+        }
+    }
+    /// The most observations the inference service batches.
+    pub fn inference_batch(&self) -> usize {
+        if self.inference_max_batch == 0 { self.count } else { self.inference_max_batch }
     }
     pub(super) fn check(&self, c: &mut Checker) {
         c.at_least("actors.count", self.count as u64, 1);
         c.at_least("actors.weight_poll_steps", self.weight_poll_steps, 1);
         c.at_least("actors.torch_threads", self.torch_threads as u64, 1);
+        c.at_least("actors.inference_timeout_ms", self.inference_timeout_ms, 1);
+        c.at_least("actors.inference_threads", self.inference_threads as u64, 1);
     }
 }
 

@@ -4,7 +4,9 @@
 //! (final checkpoint), then the replay server (snapshot) — and removes what they left in shared
 //! memory.
 //!
-//! With `transport.kind = "zenoh"` it also starts the host's bridge (`bridge run`) after the learner
+//! With `actors.inference = "central"` it starts the inference service (`learner infer`, named
+//! `inference`) after the learner and before the actors, stops it after the actors, and restarts
+//! it like the others. With `transport.kind = "zenoh"` it also starts the host's bridge (`bridge run`) after the learner
 //! and before the actors, and stops it right after the actors; on an actor host
 //! (`transport.connect` set) it starts only the bridge and the actors.
 //!
@@ -164,6 +166,8 @@ pub struct Supervisor {
     bins: PathBuf,
     replay: Option<Proc>,
     learner: Option<Proc>,
+    /// The central inference service (`actors.inference = "central"`: `learner infer`).
+    inference: Option<Proc>,
     /// The multi-host bridge (`transport.kind = "zenoh"`).
     bridge: Option<Proc>,
     actors: Vec<Proc>,
@@ -224,9 +228,10 @@ impl Supervisor {
         if let Err(e) = cleanup_shared_memory(&bins) {
             tracing::warn!("shared-memory cleanup before the start: {e}");
         }
-        for name in ["replay", "learner", "bridge"] {
+        for name in ["replay", "learner", "inference", "bridge"] {
             dir.clear_ready(name);
         }
+        let central = !actor_host && cfg.actors.inference == common::config::InferenceMode::Central;
         let run_dir = dir.root().display().to_string();
         let mut sup = Supervisor {
             opts,
@@ -235,6 +240,7 @@ impl Supervisor {
             bins,
             replay: None,
             learner: None,
+            inference: None,
             bridge: None,
             actors: Vec::new(),
             stop,
@@ -264,6 +270,12 @@ impl Supervisor {
             let learner = sup.spawn("learner", "learner", learner_first, learner_restart)?;
             sup.learner = Some(learner);
             sup.wait_ready("learner")?;
+        }
+        if central {
+            let args = vec!["infer".to_string(), "--run-dir".into(), run_dir.clone()];
+            let inference = sup.spawn("inference", "learner", args.clone(), args)?;
+            sup.inference = Some(inference);
+            sup.wait_ready("inference")?;
         }
         if multi_host {
             // Learner host: remote transitions in, weights out. Actor host: the local end of the
@@ -301,6 +313,7 @@ impl Supervisor {
             let proc = match name {
                 "replay" => self.replay.as_mut(),
                 "bridge" => self.bridge.as_mut(),
+                "inference" => self.inference.as_mut(),
                 _ => self.learner.as_mut(),
             }
             .expect("spawned");
@@ -383,6 +396,7 @@ impl Supervisor {
             .replay
             .iter_mut()
             .chain(self.learner.iter_mut())
+            .chain(self.inference.iter_mut())
             .chain(self.bridge.iter_mut())
             .chain(self.actors.iter_mut());
         for p in procs {
@@ -450,6 +464,9 @@ impl Supervisor {
         if let Some(mut b) = self.bridge.take() {
             stop_all(std::slice::from_mut(&mut b), Duration::from_secs(20).min(t));
         }
+        if let Some(mut i) = self.inference.take() {
+            stop_all(std::slice::from_mut(&mut i), Duration::from_secs(20).min(t));
+        }
         if let Some(mut l) = self.learner.take() {
             stop_all(std::slice::from_mut(&mut l), t);
         }
@@ -463,7 +480,7 @@ impl Supervisor {
             Ok(_) => {}
             Err(e) => tracing::warn!("shared-memory cleanup: {e}"),
         }
-        for name in ["replay", "learner", "bridge"] {
+        for name in ["replay", "learner", "inference", "bridge"] {
             self.dir.clear_ready(name);
         }
     }

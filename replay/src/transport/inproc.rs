@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use common::config::ReplayConfig;
 
-use super::{ActorEnd, LearnerEnd, ServerEnd, Transport, TransportError, idle};
+use super::{ActorEnd, InferenceClientEnd, InferenceServerEnd, LearnerEnd, ServerEnd, Transport, TransportError, idle};
 
 #[derive(Debug, Default)]
 struct Queue {
@@ -55,7 +55,20 @@ struct InProcInner {
     weights: Mutex<(u64, Option<Arc<Vec<u8>>>)>,
     acks: Mutex<Newest>,
     ends: std::sync::atomic::AtomicU64,
+    inference_requests: Queue,
+    inference_responses: Mutex<Broadcast>,
 }
+
+/// A broadcast of the newest [`BROADCAST_KEEP`] messages, numbered: each reader keeps the number
+/// of the next one it reads (what iceoryx2's safe-overflow subscriber buffers do per subscriber).
+#[derive(Debug, Default)]
+struct Broadcast {
+    next: u64,
+    kept: VecDeque<(u64, Vec<u8>)>,
+}
+
+/// Messages a [`Broadcast`] keeps for slow readers.
+const BROADCAST_KEEP: usize = 1024;
 
 /// In-process transport: bounded queues shared by all ends (same semantics as [`Ipc`]).
 #[derive(Debug, Clone)]
@@ -78,20 +91,31 @@ pub struct InProcEnd {
     acks_seen: u64,
     id: u128,
     acks_source: u128,
+    /// The next inference response this end reads.
+    responses_seen: u64,
 }
 
 impl Transport for InProc {
     type Server = InProcEnd;
     type Actor = InProcEnd;
     type Learner = InProcEnd;
+    type InferenceServer = InProcEnd;
+    type InferenceClient = InProcEnd;
     fn server_end(&self) -> Result<InProcEnd, TransportError> {
         let id = 1 + self.inner.ends.fetch_add(1, std::sync::atomic::Ordering::Relaxed) as u128;
-        Ok(InProcEnd { inner: self.inner.clone(), weights_seen: 0, acks_seen: 0, id, acks_source: 0 })
+        let responses_seen = self.inner.inference_responses.lock().expect("responses lock").next;
+        Ok(InProcEnd { inner: self.inner.clone(), weights_seen: 0, acks_seen: 0, id, acks_source: 0, responses_seen })
     }
     fn actor_end(&self) -> Result<InProcEnd, TransportError> {
         self.server_end()
     }
     fn learner_end(&self) -> Result<InProcEnd, TransportError> {
+        self.server_end()
+    }
+    fn inference_server_end(&self) -> Result<InProcEnd, TransportError> {
+        self.server_end()
+    }
+    fn inference_client_end(&self) -> Result<InProcEnd, TransportError> {
         self.server_end()
     }
     fn describe(&self) -> String {
@@ -195,5 +219,47 @@ impl LearnerEnd for InProcEnd {
         w.0 += 1;
         w.1 = Some(Arc::new(filled(len, fill)));
         Ok(())
+    }
+}
+
+impl InferenceServerEnd for InProcEnd {
+    fn recv_request(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+        Ok(self.inner.inference_requests.pop().map(|m| f(&m)).is_some())
+    }
+    fn send_response(&mut self, msg: &[u8]) -> Result<(), TransportError> {
+        let mut b = self.inner.inference_responses.lock().expect("responses lock");
+        let n = b.next;
+        b.next += 1;
+        b.kept.push_back((n, msg.to_vec()));
+        while b.kept.len() > BROADCAST_KEEP {
+            b.kept.pop_front();
+        }
+        Ok(())
+    }
+    fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+        ActorEnd::newest_weights(self, f)
+    }
+}
+
+impl InferenceClientEnd for InProcEnd {
+    fn send_request(
+        &mut self,
+        len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        deadline: Duration,
+    ) -> Result<(), TransportError> {
+        self.inner.inference_requests.push(filled(len, fill), self.inner.depth, deadline)
+    }
+    fn recv_response(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+        let msg = {
+            let b = self.inner.inference_responses.lock().expect("responses lock");
+            let seen = self.responses_seen;
+            let m = b.kept.iter().find(|(n, _)| *n >= seen).cloned();
+            if let Some((n, _)) = &m {
+                self.responses_seen = n + 1;
+            }
+            m
+        };
+        Ok(msg.map(|(_, m)| f(&m)).is_some())
     }
 }

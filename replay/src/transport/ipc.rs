@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use common::config::ReplayConfig;
 
-use super::{ActorEnd, LearnerEnd, ServerEnd, Transport, TransportError, idle};
+use super::{ActorEnd, InferenceClientEnd, InferenceServerEnd, LearnerEnd, ServerEnd, Transport, TransportError, idle};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
@@ -25,6 +25,7 @@ pub struct Ipc {
     prefix: String,
     depth: usize,
     max_transition: usize,
+    max_request: usize,
     initial_response: usize,
     deadline: Duration,
 }
@@ -36,6 +37,7 @@ impl Ipc {
             prefix: prefix.to_string(),
             depth: cfg.queue_depth as usize,
             max_transition: common::wire::transition_len(&[max_points as u32, max_points as u32]),
+            max_request: common::wire::inference_request_len(max_points),
             initial_response: common::wire::batch_response_len(32, max_points),
             deadline: Duration::from_millis(cfg.deadline_ms),
         }
@@ -67,8 +69,12 @@ impl Ipc {
             Service::BatchRequest | Service::BatchResponse => {
                 b.history_size(0).subscriber_max_buffer_size(16).enable_safe_overflow(false)
             }
-            Service::Transitions | Service::Priorities => {
+            Service::Transitions | Service::Priorities | Service::InferenceRequest => {
                 b.history_size(0).subscriber_max_buffer_size(self.depth).enable_safe_overflow(false)
+            }
+            // Every actor reads every response (and keeps its own): a slow one loses its oldest.
+            Service::InferenceResponse => {
+                b.history_size(0).subscriber_max_buffer_size(self.depth).enable_safe_overflow(true)
             }
         };
         let f = b
@@ -135,6 +141,10 @@ pub enum Service {
     Weights,
     /// Server → actors, newest only: how far each actor stream has been received.
     Acks,
+    /// Actors → the central inference service, many publishers, lossless.
+    InferenceRequest,
+    /// The inference service → every actor, safe overflow (never blocks the service).
+    InferenceResponse,
 }
 
 impl Service {
@@ -147,6 +157,8 @@ impl Service {
             Service::Priorities => "priorities",
             Service::Weights => "weights",
             Service::Acks => "acks",
+            Service::InferenceRequest => "inference_request",
+            Service::InferenceResponse => "inference_response",
         }
     }
 }
@@ -287,6 +299,21 @@ pub struct IpcLearner {
     weights: Out,
 }
 
+/// The central inference service's iceoryx2 end.
+pub struct IpcInferenceServer {
+    _node: Node<ipc::Service>,
+    requests: In,
+    responses: Out,
+    weights: In,
+}
+
+/// An actor's iceoryx2 end of central inference.
+pub struct IpcInferenceClient {
+    _node: Node<ipc::Service>,
+    requests: Out,
+    responses: In,
+}
+
 /// The actor-facing half of a host's services with no replay server or learner behind it:
 /// what an actor host's bridge uses to take its actors' transitions and to hand them weights
 /// and acknowledgements that arrived from another host.
@@ -335,6 +362,26 @@ impl Transport for Ipc {
     type Server = IpcServer;
     type Actor = IpcActor;
     type Learner = IpcLearner;
+    type InferenceServer = IpcInferenceServer;
+    type InferenceClient = IpcInferenceClient;
+    fn inference_server_end(&self) -> Result<IpcInferenceServer, TransportError> {
+        let node = self.node()?;
+        let response = size_of::<common::wire::InferenceResponse>();
+        Ok(IpcInferenceServer {
+            requests: self.input(&node, Service::InferenceRequest, self.depth)?,
+            responses: self.output(&node, Service::InferenceResponse, response, false)?,
+            weights: self.input(&node, Service::Weights, 1)?,
+            _node: node,
+        })
+    }
+    fn inference_client_end(&self) -> Result<IpcInferenceClient, TransportError> {
+        let node = self.node()?;
+        Ok(IpcInferenceClient {
+            requests: self.output(&node, Service::InferenceRequest, self.max_request, true)?,
+            responses: self.input(&node, Service::InferenceResponse, self.depth)?,
+            _node: node,
+        })
+    }
     fn server_end(&self) -> Result<IpcServer, TransportError> {
         let node = self.node()?;
         Ok(IpcServer {
@@ -458,5 +505,35 @@ impl LearnerEnd for IpcLearner {
         let s = unsafe { s.assume_init() };
         s.send().map_err(|e| err("send", name, e))?;
         Ok(())
+    }
+}
+
+impl InferenceServerEnd for IpcInferenceServer {
+    fn recv_request(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+        self.requests.recv(f)
+    }
+    fn send_response(&mut self, msg: &[u8]) -> Result<(), TransportError> {
+        self.responses.publish_copy(msg)
+    }
+    fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+        Ok(self.weights.newest()?.map(|s| f(s.payload())).is_some())
+    }
+}
+
+impl InferenceClientEnd for IpcInferenceClient {
+    fn send_request(
+        &mut self,
+        len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        deadline: Duration,
+    ) -> Result<(), TransportError> {
+        let max = self.requests.port.initial_max_slice_len();
+        if len > max {
+            return Err(TransportError::TooLarge { len, max });
+        }
+        self.requests.send_lossless(len, fill, deadline)
+    }
+    fn recv_response(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError> {
+        self.responses.recv(f)
     }
 }

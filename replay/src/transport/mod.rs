@@ -27,7 +27,9 @@ mod inproc;
 mod ipc;
 
 pub use inproc::{InProc, InProcEnd};
-pub use ipc::{Ipc, IpcActor, IpcLearner, IpcRelay, IpcServer, Service, cleanup_dead_nodes};
+pub use ipc::{
+    Ipc, IpcActor, IpcInferenceClient, IpcInferenceServer, IpcLearner, IpcRelay, IpcServer, Service, cleanup_dead_nodes,
+};
 
 /// Why a transport operation failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -110,6 +112,32 @@ pub trait LearnerEnd {
     fn publish_weights(&mut self, len: usize, fill: &mut dyn FnMut(&mut [u8])) -> Result<(), TransportError>;
 }
 
+/// The central inference service's end (`actors.inference = "central"`).
+pub trait InferenceServerEnd {
+    /// Calls `f` with the next inference request, if any.
+    fn recv_request(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
+    /// Publishes a response to every client (each keeps those addressed to it); never blocks: a
+    /// client that does not read loses its oldest unread responses, not the others theirs.
+    fn send_response(&mut self, msg: &[u8]) -> Result<(), TransportError>;
+    /// Calls `f` with the newest weights message if one arrived since the last call.
+    fn newest_weights(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
+}
+
+/// An actor's end of central inference.
+pub trait InferenceClientEnd {
+    /// Sends a request of `len` bytes written in place by `fill`; waits at most `deadline` for
+    /// room (and for the service to be connected).
+    fn send_request(
+        &mut self,
+        len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        deadline: Duration,
+    ) -> Result<(), TransportError>;
+    /// Calls `f` with the next response published since this end was made, if any (addressed to
+    /// any client: the caller keeps its own).
+    fn recv_response(&mut self, f: &mut dyn FnMut(&[u8])) -> Result<bool, TransportError>;
+}
+
 /// A transport: where the queues are. Ends are made on the thread that uses them.
 pub trait Transport: Clone + Send + Sync + 'static {
     /// The server's end.
@@ -118,12 +146,20 @@ pub trait Transport: Clone + Send + Sync + 'static {
     type Actor: ActorEnd;
     /// The learner's end.
     type Learner: LearnerEnd;
+    /// The central inference service's end.
+    type InferenceServer: InferenceServerEnd;
+    /// An actor's end of central inference.
+    type InferenceClient: InferenceClientEnd;
     /// Makes the server's end (one per transport).
     fn server_end(&self) -> Result<Self::Server, TransportError>;
     /// Makes an actor's end.
     fn actor_end(&self) -> Result<Self::Actor, TransportError>;
     /// Makes the learner's end.
     fn learner_end(&self) -> Result<Self::Learner, TransportError>;
+    /// Makes the inference service's end (one per transport).
+    fn inference_server_end(&self) -> Result<Self::InferenceServer, TransportError>;
+    /// Makes an actor's inference end; it receives the responses published after it was made.
+    fn inference_client_end(&self) -> Result<Self::InferenceClient, TransportError>;
     /// A human-readable description (logs, stats).
     fn describe(&self) -> String;
 }
