@@ -64,7 +64,7 @@ fn spawn_service<T: Transport>(t: &T, c: &Config) -> (Arc<AtomicBool>, std::thre
             let _g = crate::util::torch_seeded(0);
             InferenceService::new(&c, &t).unwrap()
         };
-        service.run(&s).unwrap().answered
+        service.run(&s, None).unwrap().answered
     });
     (stop, h)
 }

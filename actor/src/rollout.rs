@@ -27,6 +27,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -115,6 +116,18 @@ pub struct ActorState {
     pub transitions: u64,
     /// Times this actor process was started.
     pub starts: u64,
+    /// Seconds (over all starts) simulating: stepping, observing, checking moves.
+    #[serde(default)]
+    pub env_s: f64,
+    /// Seconds computing Q-values (local) or waiting for the inference service (central).
+    #[serde(default)]
+    pub inference_s: f64,
+    /// Seconds in sends to the replay server, of which `window_wait_s` with a full window.
+    #[serde(default)]
+    pub send_s: f64,
+    /// Seconds waiting with `replay.max_in_flight` transitions unacknowledged (the rate limiter).
+    #[serde(default)]
+    pub window_wait_s: f64,
 }
 
 /// Statistics of one finished episode.
@@ -293,13 +306,20 @@ impl<T: Transport> RolloutActor<T> {
 
     /// Sends what the adder has ready; false when `stop` interrupted it.
     fn send_ready(&mut self, adder: &mut NStepAdder, stop: &AtomicBool) -> Result<bool, RolloutError> {
+        let (t0, w0) = (Instant::now(), self.client.window_wait_s());
+        let mut all = true;
         for t in adder.ready() {
             if !self.send(&t, stop)? {
-                return Ok(false);
+                all = false;
+                break;
             }
         }
-        adder.clear_ready();
-        Ok(true)
+        self.state.send_s += t0.elapsed().as_secs_f64();
+        self.state.window_wait_s += self.client.window_wait_s() - w0;
+        if all {
+            adder.clear_ready();
+        }
+        Ok(all)
     }
 
     /// Plays one episode (the next of this actor's stream), sending its transitions. Returns None
@@ -331,7 +351,10 @@ impl<T: Transport> RolloutActor<T> {
             // The version the step's action is taken with: the newest weights, or the ones the
             // inference service used for this observation.
             let mut version = self.version;
+            let t_q = Instant::now();
             let greedy = if rng.random::<f32>() < eps { None } else { self.q_values(&obs)? };
+            let t_env = Instant::now();
+            self.state.inference_s += (t_env - t_q).as_secs_f64();
             let ranking = match greedy {
                 Some((q, v)) => {
                     version = v;
@@ -371,6 +394,7 @@ impl<T: Transport> RolloutActor<T> {
             }
             ret += t.reward as f64;
             self.env.observe(&mut obs);
+            self.state.env_s += t_env.elapsed().as_secs_f64();
             let end = match (t.episode_over, t.done) {
                 (false, _) => EpisodeEnd::No,
                 (true, true) => EpisodeEnd::Terminal,

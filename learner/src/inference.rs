@@ -12,6 +12,7 @@
 //! request. A request before the first weights gets `NoWeights` (the actor then explores as it
 //! would locally without weights); one that does not fit the network gets `BadRequest`.
 
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -217,8 +218,20 @@ impl<E: InferenceServerEnd> InferenceService<E> {
         Ok(true)
     }
 
-    /// Serves until `stop`; logs its rates every 10 s.
-    pub fn run(&mut self, stop: &AtomicBool) -> Result<ServiceStats, InferenceServiceError> {
+    /// Serves until `stop`; logs its rates every 10 s and writes its stats to `stats_file` (JSON,
+    /// atomically; what `bench-system` reads) every second and at the end.
+    pub fn run(&mut self, stop: &AtomicBool, stats_file: Option<&Path>) -> Result<ServiceStats, InferenceServiceError> {
+        let started = Instant::now();
+        let mut last_write = Instant::now();
+        let write = |s: &ServiceStats| {
+            if let Some(p) = stats_file {
+                let mut v = serde_json::to_value(s).unwrap_or_default();
+                v["wall_s"] = serde_json::json!(started.elapsed().as_secs_f64());
+                if let Err(e) = common::run::write_atomic(p, v.to_string().as_bytes()) {
+                    tracing::warn!("{}: {e}", p.display());
+                }
+            }
+        };
         let mut idle = 0u32;
         let mut last_log = (Instant::now(), 0u64);
         while !stop.load(Ordering::Relaxed) {
@@ -234,6 +247,10 @@ impl<E: InferenceServerEnd> InferenceService<E> {
                     std::thread::sleep(Duration::from_micros(20));
                 }
             }
+            if last_write.elapsed() >= Duration::from_secs(1) {
+                write(&self.stats);
+                last_write = Instant::now();
+            }
             if last_log.0.elapsed() >= Duration::from_secs(10) {
                 let dt = last_log.0.elapsed().as_secs_f64();
                 tracing::info!(
@@ -247,6 +264,7 @@ impl<E: InferenceServerEnd> InferenceService<E> {
                 last_log = (Instant::now(), self.stats.answered);
             }
         }
+        write(&self.stats);
         Ok(self.stats.clone())
     }
 }

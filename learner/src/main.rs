@@ -296,7 +296,7 @@ fn main() -> Result<()> {
                 "inference service ready"
             );
             dir.mark_ready("inference")?;
-            let r = service.run(&stop);
+            let r = service.run(&stop, Some(&dir.metrics().join("inference.json")));
             dir.clear_ready("inference");
             let s = r?;
             tracing::info!(

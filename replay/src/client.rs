@@ -87,6 +87,9 @@ pub struct ActorClient<T: Transport> {
     lost: u64,
     server_changes: u64,
     flush_failed: bool,
+    /// Time spent waiting for acknowledgements with a full window (the rate limiter holding this
+    /// actor back, or a busy server).
+    window_wait: Duration,
 }
 
 /// Why [`ActorClient::flush`] failed.
@@ -155,6 +158,12 @@ impl<T: Transport> ActorClient<T> {
         self.recent.clear();
     }
 
+    /// Seconds spent waiting with a full window of unacknowledged transitions
+    /// (`replay.max_in_flight`): the rate limiter holding this actor back, or a busy server.
+    pub fn window_wait_s(&self) -> f64 {
+        self.window_wait.as_secs_f64()
+    }
+
     /// Transitions lost with replay servers that went away before acknowledging them.
     pub fn lost(&self) -> u64 {
         self.lost
@@ -200,6 +209,7 @@ impl<T: Transport> ActorClient<T> {
             lost: 0,
             server_changes: 0,
             flush_failed: false,
+            window_wait: Duration::ZERO,
         })
     }
 
@@ -244,9 +254,12 @@ impl<T: Transport> ActorClient<T> {
         if self.max_in_flight > 0 && self.seq - self.acked >= self.max_in_flight {
             let start = Instant::now();
             let mut spins = 0u32;
-            while self.seq - self.acked()? >= self.max_in_flight {
+            let waited = loop {
+                if self.seq - self.acked()? < self.max_in_flight {
+                    break Ok(());
+                }
                 if start.elapsed() >= self.deadline {
-                    return Err(SendError::Transport(TransportError::Timeout(self.deadline)));
+                    break Err(SendError::Transport(TransportError::Timeout(self.deadline)));
                 }
                 // Spin, then yield (the next acknowledgement is ~100 µs away when the server is
                 // just busy), then sleep: when the rate limiter holds inserts back the wait is long.
@@ -258,7 +271,9 @@ impl<T: Transport> ActorClient<T> {
                 } else {
                     std::thread::sleep(Duration::from_micros(200));
                 }
-            }
+            };
+            self.window_wait += start.elapsed();
+            waited?;
         }
         let mut next = self.next_obs_seq;
         let mut new: Vec<(u64, u32, &Cloud)> = Vec::new();

@@ -74,7 +74,7 @@ impl Ipc {
             }
             // Every actor reads every response (and keeps its own): a slow one loses its oldest.
             Service::InferenceResponse => {
-                b.history_size(0).subscriber_max_buffer_size(self.depth).enable_safe_overflow(true)
+                b.history_size(0).subscriber_max_buffer_size(RESPONSE_BUFFER).enable_safe_overflow(true)
             }
         };
         let f = b
@@ -125,6 +125,10 @@ impl Ipc {
         Ok(In { port, _factory: f, name })
     }
 }
+
+/// Inference responses an actor's subscriber holds (every actor reads every response; the
+/// oldest go first when it does not read).
+const RESPONSE_BUFFER: usize = 64;
 
 /// The services of a run, each named `<prefix>/<suffix>`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -366,10 +370,19 @@ impl Transport for Ipc {
     type InferenceClient = IpcInferenceClient;
     fn inference_server_end(&self) -> Result<IpcInferenceServer, TransportError> {
         let node = self.node()?;
-        let response = size_of::<common::wire::InferenceResponse>();
+        // Fixed-size responses, and samples preallocated for every subscriber's full buffer (the
+        // newest-only publishers' 4 would run out: up to RESPONSE_BUFFER per actor are in flight).
+        let (f, name) = self.service(&node, Service::InferenceResponse)?;
+        let port = f
+            .publisher_builder()
+            .initial_max_slice_len(size_of::<common::wire::InferenceResponse>())
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| err("create publisher", &name, e))?;
         Ok(IpcInferenceServer {
             requests: self.input(&node, Service::InferenceRequest, self.depth)?,
-            responses: self.output(&node, Service::InferenceResponse, response, false)?,
+            responses: Out { port, factory: f, name },
             weights: self.input(&node, Service::Weights, 1)?,
             _node: node,
         })
@@ -378,7 +391,7 @@ impl Transport for Ipc {
         let node = self.node()?;
         Ok(IpcInferenceClient {
             requests: self.output(&node, Service::InferenceRequest, self.max_request, true)?,
-            responses: self.input(&node, Service::InferenceResponse, self.depth)?,
+            responses: self.input(&node, Service::InferenceResponse, RESPONSE_BUFFER)?,
             _node: node,
         })
     }
