@@ -1,5 +1,6 @@
 //! Retrying while a peer is away: an exponential [`Backoff`] shared by the actors (sending
-//! transitions) and the learner (sampling batches) while the replay server is being restarted.
+//! transitions) and the learner (sampling batches) while the replay server is being restarted;
+//! and polling for what a peer will do within microseconds ([`Poller`]: spin, yield, sleep).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -76,5 +77,40 @@ mod tests {
         let t = Instant::now();
         b.sleep(&AtomicBool::new(true));
         assert!(t.elapsed() < Duration::from_secs(1));
+    }
+}
+
+/// Waiting for something another process will do within microseconds to milliseconds (a message,
+/// an acknowledgement, an answer): spin, then yield, then sleep, as the wait grows. Every polling
+/// loop of the transports and clients uses one; they differ only in the three limits.
+#[derive(Debug, Clone)]
+pub struct Poller {
+    n: u32,
+    spins: u32,
+    yields: u32,
+    sleep: Duration,
+}
+
+impl Poller {
+    /// Spins for the first `spins` waits, yields until `yields`, then sleeps `sleep` each time.
+    pub const fn new(spins: u32, yields: u32, sleep: Duration) -> Poller {
+        Poller { n: 0, spins, yields, sleep }
+    }
+
+    /// One wait.
+    pub fn wait(&mut self) {
+        self.n = self.n.saturating_add(1);
+        if self.n < self.spins {
+            std::hint::spin_loop();
+        } else if self.n < self.yields {
+            std::thread::yield_now();
+        } else {
+            std::thread::sleep(self.sleep);
+        }
+    }
+
+    /// Starts over (something arrived).
+    pub fn reset(&mut self) {
+        self.n = 0;
     }
 }

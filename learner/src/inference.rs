@@ -232,20 +232,13 @@ impl<E: InferenceServerEnd> InferenceService<E> {
                 }
             }
         };
-        let mut idle = 0u32;
+        let mut idle = common::retry::Poller::new(256, 1024, Duration::from_micros(20));
         let mut last_log = (Instant::now(), 0u64);
         while !stop.load(Ordering::Relaxed) {
             if self.round()? {
-                idle = 0;
+                idle.reset();
             } else {
-                idle += 1;
-                if idle < 256 {
-                    std::hint::spin_loop();
-                } else if idle < 1024 {
-                    std::thread::yield_now();
-                } else {
-                    std::thread::sleep(Duration::from_micros(20));
-                }
+                idle.wait();
             }
             if last_write.elapsed() >= Duration::from_secs(1) {
                 write(&self.stats);

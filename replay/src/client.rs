@@ -11,6 +11,8 @@ use common::wire::{
     TransitionHeader, Weights, WireError,
 };
 
+use common::retry::Poller;
+
 use crate::transport::{ActorEnd, LearnerEnd, Transport, TransportError};
 
 /// Why [`ActorClient::send`] failed. The transition was not delivered; sending again is safe.
@@ -253,7 +255,9 @@ impl<T: Transport> ActorClient<T> {
         self.acked()?;
         if self.max_in_flight > 0 && self.seq - self.acked >= self.max_in_flight {
             let start = Instant::now();
-            let mut spins = 0u32;
+            // Spin, then yield (the next acknowledgement is ~100 µs away when the server is just
+            // busy), then sleep: when the rate limiter holds inserts back the wait is long.
+            let mut poll = Poller::new(64, 512, Duration::from_micros(200));
             let waited = loop {
                 if self.seq - self.acked()? < self.max_in_flight {
                     break Ok(());
@@ -261,16 +265,7 @@ impl<T: Transport> ActorClient<T> {
                 if start.elapsed() >= self.deadline {
                     break Err(SendError::Transport(TransportError::Timeout(self.deadline)));
                 }
-                // Spin, then yield (the next acknowledgement is ~100 µs away when the server is
-                // just busy), then sleep: when the rate limiter holds inserts back the wait is long.
-                spins += 1;
-                if spins < 64 {
-                    std::hint::spin_loop();
-                } else if spins < 512 {
-                    std::thread::yield_now();
-                } else {
-                    std::thread::sleep(Duration::from_micros(200));
-                }
+                poll.wait();
             };
             self.window_wait += start.elapsed();
             waited?;
@@ -414,7 +409,7 @@ impl<T: Transport> LearnerClient<T> {
         self.end.send_request(bytemuck::bytes_of(&req), self.deadline)?;
         let limit = wait + self.deadline;
         let start = Instant::now();
-        let mut spins = 0u32;
+        let mut poll = Poller::new(1000, 2000, Duration::from_micros(20));
         loop {
             let mut out = None;
             self.end.recv_response(&mut |m| out = Some(wire::decode_batch_response_into(m, batch)))?;
@@ -433,14 +428,7 @@ impl<T: Transport> LearnerClient<T> {
             if start.elapsed() >= limit {
                 return Err(LearnerSampleError::NoResponse(limit));
             }
-            spins += 1;
-            if spins < 1000 {
-                std::hint::spin_loop();
-            } else if spins < 2000 {
-                std::thread::yield_now();
-            } else {
-                std::thread::sleep(Duration::from_micros(20));
-            }
+            poll.wait();
         }
     }
 

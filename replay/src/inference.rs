@@ -94,7 +94,7 @@ impl<T: Transport> InferenceClient<T> {
                 TransportError::Timeout(_) => InferenceError::Timeout(self.timeout),
                 e => InferenceError::Send(e),
             })?;
-        let mut spins = 0u32;
+        let mut poll = common::retry::Poller::new(256, 1024, Duration::from_micros(20));
         loop {
             let mut mine = None;
             let mut late = false;
@@ -129,14 +129,7 @@ impl<T: Transport> InferenceClient<T> {
             if start.elapsed() >= self.timeout {
                 return Err(InferenceError::Timeout(self.timeout));
             }
-            spins += 1;
-            if spins < 256 {
-                std::hint::spin_loop();
-            } else if spins < 1024 {
-                std::thread::yield_now();
-            } else {
-                std::thread::sleep(Duration::from_micros(20));
-            }
+            poll.wait();
         }
     }
 }

@@ -414,7 +414,7 @@ pub fn serve<E: ServerEnd>(
         last_stats: now - Duration::from_secs(1),
         last_counts,
         rates: (0.0, 0.0),
-        spins: 0,
+        idle: common::retry::Poller::new(0, 200, Duration::from_micros(20)),
     }
     .run()
 }
@@ -446,8 +446,8 @@ struct Serving<'a, E: ServerEnd> {
     last_stats: Instant,
     last_counts: (Instant, u64, u64),
     rates: (f64, f64),
-    /// Rounds in a row with nothing to do.
-    spins: u32,
+    /// How the loop waits after rounds with nothing to do.
+    idle: common::retry::Poller,
 }
 
 impl<E: ServerEnd> Serving<'_, E> {
@@ -667,14 +667,9 @@ impl<E: ServerEnd> Serving<'_, E> {
     /// Yields, then sleeps, after rounds with nothing to do.
     fn idle(&mut self, busy: bool) {
         if busy {
-            self.spins = 0;
+            self.idle.reset();
         } else {
-            self.spins += 1;
-            if self.spins < 200 {
-                std::thread::yield_now();
-            } else {
-                std::thread::sleep(Duration::from_micros(20));
-            }
+            self.idle.wait();
         }
     }
 

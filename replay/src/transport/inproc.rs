@@ -8,7 +8,9 @@ use std::time::{Duration, Instant};
 
 use common::config::ReplayConfig;
 
-use super::{ActorEnd, InferenceClientEnd, InferenceServerEnd, LearnerEnd, ServerEnd, Transport, TransportError, idle};
+use super::{
+    ActorEnd, InferenceClientEnd, InferenceServerEnd, LearnerEnd, ServerEnd, Transport, TransportError, sender_poller,
+};
 
 #[derive(Debug, Default)]
 struct Queue {
@@ -18,7 +20,7 @@ struct Queue {
 impl Queue {
     fn push(&self, msg: Vec<u8>, depth: usize, deadline: Duration) -> Result<(), TransportError> {
         let start = Instant::now();
-        let mut spins = 0;
+        let mut poll = sender_poller();
         let mut msg = Some(msg);
         loop {
             {
@@ -31,7 +33,7 @@ impl Queue {
             if start.elapsed() >= deadline {
                 return Err(TransportError::Timeout(deadline));
             }
-            idle(&mut spins);
+            poll.wait();
         }
     }
     fn pop(&self) -> Option<Vec<u8>> {

@@ -7,7 +7,9 @@ use std::time::{Duration, Instant};
 
 use common::config::ReplayConfig;
 
-use super::{ActorEnd, InferenceClientEnd, InferenceServerEnd, LearnerEnd, ServerEnd, Transport, TransportError, idle};
+use super::{
+    ActorEnd, InferenceClientEnd, InferenceServerEnd, LearnerEnd, ServerEnd, Transport, TransportError, sender_poller,
+};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
@@ -231,7 +233,7 @@ impl Out {
     ) -> Result<(), TransportError> {
         let (p, f, name) = (&self.port, &self.factory, self.name.as_str());
         let start = Instant::now();
-        let mut spins = 0;
+        let mut poll = sender_poller();
         loop {
             if f.dynamic_config().number_of_subscribers() > 0 {
                 let mut s = p.loan_slice_uninit(len).map_err(|e| err("loan", name, e))?;
@@ -256,7 +258,7 @@ impl Out {
             if start.elapsed() >= deadline {
                 return Err(TransportError::Timeout(deadline));
             }
-            idle(&mut spins);
+            poll.wait();
         }
     }
 

@@ -164,14 +164,7 @@ pub trait Transport: Clone + Send + Sync + 'static {
     fn describe(&self) -> String;
 }
 
-/// Busy-waits, then yields, then sleeps, as `spins` grows (a sender waiting for room).
-pub(crate) fn idle(spins: &mut u32) {
-    *spins += 1;
-    if *spins < 64 {
-        std::hint::spin_loop();
-    } else if *spins < 256 {
-        std::thread::yield_now();
-    } else {
-        std::thread::sleep(Duration::from_micros(50));
-    }
+/// How a sender waiting for room (or for a subscriber) polls.
+pub(crate) fn sender_poller() -> common::retry::Poller {
+    common::retry::Poller::new(64, 256, Duration::from_micros(50))
 }
