@@ -210,6 +210,27 @@ pub fn numbered_dirs(dir: &Path, prefix: &str) -> Vec<PathBuf> {
     v.into_iter().map(|(_, p)| p).collect()
 }
 
+/// Removes the temporary directories `<prefix>…-<pid>` in `dir` that another process left (a
+/// writer killed mid-write: only one process of a run writes a given store, so any other pid's are
+/// dead); returns how many. The caller's own temporaries (this pid) are kept.
+pub fn remove_stale_temporaries(dir: &Path, prefix: &str) -> usize {
+    let me = std::process::id().to_string();
+    let mut n = 0;
+    for e in fs::read_dir(dir).into_iter().flatten().flatten() {
+        let Ok(name) = e.file_name().into_string() else { continue };
+        if name.starts_with(prefix) && name.rsplit('-').next() != Some(me.as_str()) && e.path().is_dir() {
+            match fs::remove_dir_all(e.path()) {
+                Ok(()) => {
+                    tracing::info!("removed {} (left by a writer that died mid-write)", e.path().display());
+                    n += 1;
+                }
+                Err(err) => tracing::warn!("could not remove {}: {err}", e.path().display()),
+            }
+        }
+    }
+    n
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory, flushed to disk, and a
 /// rename, so readers see the old or the new contents, never a mix, and a crash leaves the old one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {

@@ -183,6 +183,7 @@ impl CheckpointStore {
         };
         fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
         let final_dir = self.dir.join(format!("ckpt-{:012}", ckpt.updates));
+        common::run::remove_stale_temporaries(&self.dir, ".tmp-ckpt-");
         let tmp = self.dir.join(format!(".tmp-ckpt-{:012}-{}", ckpt.updates, std::process::id()));
         let _ = fs::remove_dir_all(&tmp);
         // Any failure below (a full disk, an I/O error) removes the partial directory.
@@ -508,6 +509,10 @@ mod tests {
         // A leftover temporary directory (crash mid-write) is never taken for a checkpoint.
         fs::create_dir_all(store.dir().join(".tmp-ckpt-000000000040-1")).unwrap();
         assert_eq!(store.load_latest(&fp).unwrap().0.updates, 20);
+        // The next save removes what the dead writer (pid 1 is not this test) left.
+        store.save(&ckpt(25, "a")).unwrap();
+        assert!(!store.dir().join(".tmp-ckpt-000000000040-1").exists());
+        assert_eq!(store.load_latest(&fp).unwrap().0.updates, 25);
         // Truncated manifest.
         fs::write(store.list()[1].join("manifest.json"), "{").unwrap();
         assert!(matches!(store.load_latest(&fp), Err(LoadError::NoneUsable { .. })));

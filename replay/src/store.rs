@@ -99,6 +99,7 @@ impl SnapshotStore {
 
     /// Writes `core` as a new snapshot and prunes old ones; returns its directory.
     pub fn save(&self, core: &Core, cfg: &Config) -> Result<PathBuf, SnapshotError> {
+        common::run::remove_stale_temporaries(&self.dir, ".tmp-snap-");
         let seq = self.next_sequence();
         let final_dir = self.dir.join(format!("snap-{seq:08}"));
         let tmp = self.dir.join(format!(".tmp-snap-{seq:08}-{}", std::process::id()));

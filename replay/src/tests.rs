@@ -499,6 +499,8 @@ fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one(
         interval: Some(Duration::from_millis(30)),
         keep: 2,
     };
+    // What a server killed mid-snapshot left (pid 1 is not this test): the next snapshot removes it.
+    std::fs::create_dir_all(sdir.join(".tmp-snap-00000007-1")).unwrap();
     let t = InProc::new(&c.replay);
     let server = Server::spawn(&c, t.clone(), Some(snap.clone())).unwrap();
     let mut a = ActorClient::new(&t, &c, 0).unwrap();
