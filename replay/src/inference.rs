@@ -114,7 +114,7 @@ impl<T: Transport> InferenceClient<T> {
                 })
                 .map_err(InferenceError::Receive)?;
             self.late += late as u64;
-            if got && mine.is_none() {
+            if got && mine.is_none() && start.elapsed() < self.timeout {
                 continue; // another actor's answer (or a late one of ours): read on
             }
             match mine {
