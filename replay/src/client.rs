@@ -314,33 +314,31 @@ impl<T: Transport> ActorClient<T> {
     /// The newest weights' header (version, ε) if newer than the last weights returned, without
     /// copying or checking the blob (never blocks): what an actor with central inference reads.
     pub fn newest_weights_header(&mut self) -> Result<Option<wire::WeightsHeader>, WeightsError> {
-        let mut out = None;
-        self.end.newest_weights(&mut |m| out = Some(wire::decode_weights_header(m)))?;
-        match out {
-            Some(h) => {
-                let h = h?;
-                if self.weights_version.is_some_and(|v| v >= h.version) {
-                    return Ok(None);
-                }
-                self.weights_version = Some(h.version);
-                Ok(Some(h))
-            }
-            None => Ok(None),
-        }
+        self.newest_newer(wire::decode_weights_header)
     }
 
     /// The newest weights if newer than the last ones returned (never blocks).
     pub fn newest_weights(&mut self) -> Result<Option<Weights>, WeightsError> {
+        self.newest_newer(wire::decode_weights)
+    }
+
+    /// The newest weights message decoded by `decode`, if its version is newer than the last one
+    /// returned; the version is read from the header first, so an old blob is neither copied nor
+    /// checksummed.
+    fn newest_newer<R>(&mut self, decode: fn(&[u8]) -> Result<R, WireError>) -> Result<Option<R>, WeightsError> {
+        let seen = self.weights_version;
         let mut out = None;
-        self.end.newest_weights(&mut |m| out = Some(wire::decode_weights(m)))?;
-        match out {
-            Some(w) => {
-                let w = w?;
-                if self.weights_version.is_some_and(|v| v >= w.version) {
-                    return Ok(None);
-                }
-                self.weights_version = Some(w.version);
-                Ok(Some(w))
+        self.end.newest_weights(&mut |m| {
+            out = Some(match wire::decode_weights_header(m) {
+                Ok(h) if seen.is_some_and(|v| v >= h.version) => Ok(None),
+                Ok(h) => decode(m).map(|r| Some((h.version, r))),
+                Err(e) => Err(e),
+            })
+        })?;
+        match out.transpose()?.flatten() {
+            Some((version, r)) => {
+                self.weights_version = Some(version);
+                Ok(Some(r))
             }
             None => Ok(None),
         }
