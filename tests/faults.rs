@@ -404,6 +404,7 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
                 done: false,
                 policy_version: 0,
                 priority: None,
+                keys: None,
             })
             .unwrap()
     };

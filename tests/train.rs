@@ -345,6 +345,7 @@ fn learning_waits_for_learning_starts_episodes() {
             done: false,
             policy_version: 0,
             priority: None,
+            keys: None,
         };
         actor.send(&tr).unwrap();
     }
@@ -379,6 +380,7 @@ fn learning_waits_for_learning_starts_episodes() {
             done: false,
             policy_version: 0,
             priority: None,
+            keys: None,
         };
         actor.send(&tr).unwrap();
     }
@@ -429,6 +431,7 @@ fn final_checkpoint_restores_the_weights_last_published() {
             done: i % 7 == 0,
             policy_version: 0,
             priority: None,
+            keys: None,
         };
         actor.send(&tr).unwrap();
     }

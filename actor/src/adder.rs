@@ -14,12 +14,14 @@
 //!
 //! The adder owns the observations it still needs (the current one and those of the steps whose
 //! n-step return is not complete); what it hands out borrows them ([`NStepTransition`]), so the
-//! replay client sends each observation once.
+//! replay client sends each observation once. Each observation gets a number, unique over the
+//! adder's life, that the transitions carry as their keys ([`NStepTransition::keys`]): the
+//! client recognises what it already sent by number, without reading the points again.
 
 use std::collections::VecDeque;
 
 use common::action::Action;
-use common::wire::{Cloud, NStepTransition};
+use common::wire::{Cloud, NStepTransition, ObsKeys};
 
 /// How a step ended the episode, if it did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -36,6 +38,7 @@ pub enum EpisodeEnd {
 #[derive(Debug)]
 struct Open {
     obs: Cloud,
+    key: u64,
     action: u32,
     reward: f32,
     policy_version: u64,
@@ -45,6 +48,7 @@ struct Open {
 #[derive(Debug)]
 struct Ready {
     obs: Cloud,
+    key: u64,
     /// The next observation is `obs` itself (a colliding transition), not the adder's current one.
     to_itself: bool,
     action: u32,
@@ -60,6 +64,10 @@ pub struct NStepAdder {
     gamma: f32,
     n: usize,
     current: Cloud,
+    /// The current observation's number.
+    current_key: u64,
+    /// The number the next observation gets.
+    next_key: u64,
     open: VecDeque<Open>,
     ready: Vec<Ready>,
 }
@@ -68,14 +76,29 @@ impl NStepAdder {
     /// An adder for `n`-step returns with discount `gamma` (`rainbow.n_step`, `rainbow.gamma`).
     pub fn new(n: usize, gamma: f32) -> Self {
         assert!(n >= 1, "n-step horizon must be at least 1");
-        NStepAdder { gamma, n, current: Cloud::default(), open: VecDeque::new(), ready: Vec::new() }
+        NStepAdder {
+            gamma,
+            n,
+            current: Cloud::default(),
+            current_key: 0,
+            next_key: 1,
+            open: VecDeque::new(),
+            ready: Vec::new(),
+        }
     }
 
     /// Starts an episode at observation `first`, forgetting anything unsent of the last one.
     pub fn reset(&mut self, first: Cloud) {
         self.current = first;
+        self.current_key = self.take_key();
         self.open.clear();
         self.ready.clear();
+    }
+
+    fn take_key(&mut self) -> u64 {
+        let k = self.next_key;
+        self.next_key += 1;
+        k
     }
 
     /// The observation the next action is taken at.
@@ -88,6 +111,7 @@ impl NStepAdder {
     pub fn collision(&mut self, action: Action, reward: f32, policy_version: u64) {
         self.ready.push(Ready {
             obs: self.current.clone(),
+            key: self.current_key,
             to_itself: true,
             action: action.index() as u32,
             n_step_return: reward,
@@ -101,7 +125,9 @@ impl NStepAdder {
     /// `reward` and led to `next`; `end` says whether the episode ended there.
     pub fn step(&mut self, action: Action, reward: f32, policy_version: u64, next: Cloud, end: EpisodeEnd) {
         let obs = std::mem::replace(&mut self.current, next);
-        self.open.push_back(Open { obs, action: action.index() as u32, reward, policy_version });
+        let next_key = self.take_key();
+        let key = std::mem::replace(&mut self.current_key, next_key);
+        self.open.push_back(Open { obs, key, action: action.index() as u32, reward, policy_version });
         match end {
             EpisodeEnd::No => {
                 if self.open.len() == self.n {
@@ -129,6 +155,7 @@ impl NStepAdder {
         let o = self.open.pop_front().expect("an open step");
         self.ready.push(Ready {
             obs: o.obs,
+            key: o.key,
             to_itself: false,
             action: o.action,
             n_step_return,
@@ -155,6 +182,7 @@ impl NStepAdder {
             done: r.done,
             policy_version: r.policy_version,
             priority: None,
+            keys: Some(ObsKeys { obs: r.key, next_obs: if r.to_itself { r.key } else { self.current_key } }),
         })
     }
 
@@ -291,6 +319,36 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn keys_name_each_observation_and_are_never_reused() {
+        let mut a = NStepAdder::new(2, 0.9);
+        let mut seen: Vec<(u64, usize, usize)> = Vec::new(); // (key, episode, observation)
+        for episode in 0..2 {
+            a.reset(obs(0));
+            for i in 0..5 {
+                if i == 2 {
+                    a.collision(Action::Backward, -1.0, 0);
+                }
+                let end = if i == 4 { EpisodeEnd::TimeLimit } else { EpisodeEnd::No };
+                a.step(Action::Forward, 1.0, 0, obs(i + 1), end);
+                for t in a.ready() {
+                    let k = t.keys.expect("the adder names its observations");
+                    seen.push((k.obs, episode, which(t.obs)));
+                    seen.push((k.next_obs, episode, which(t.next_obs)));
+                }
+                a.clear_ready();
+            }
+        }
+        // One key ↔ one observation of one episode: the second episode repeats the clouds of the
+        // first but gets keys of its own.
+        for x in &seen {
+            for y in &seen {
+                assert_eq!(x.0 == y.0, (x.1, x.2) == (y.1, y.2), "{x:?} vs {y:?}");
+            }
+        }
+        assert!(seen.iter().any(|x| x.1 == 1));
     }
 
     #[test]

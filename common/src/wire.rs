@@ -31,7 +31,8 @@
 use bytemuck::{Pod, Zeroable};
 
 /// Version of the byte layout below; a message of another version is rejected and counted.
-pub const WIRE_VERSION: u32 = 1;
+/// Version 2: a batch response carries its clouds as f16, as the replay table stores them.
+pub const WIRE_VERSION: u32 = 2;
 /// Observations of a stream the server keeps referencable after they arrive.
 pub const OBS_WINDOW: u64 = 16;
 /// Observations a sender may reference without resending them (must stay below [`OBS_WINDOW`]).
@@ -161,6 +162,20 @@ pub struct NStepTransition<'a> {
     pub policy_version: u64,
     /// Initial priority (None: the server's default).
     pub priority: Option<f32>,
+    /// The producer's names of `obs` and `next_obs`, if it has them (the adder numbers its
+    /// observations): equal keys promise equal clouds, so the client finds what it already sent
+    /// by key. `None`: the client compares checksums and points instead (slower: it reads each
+    /// cloud twice more and keeps copies).
+    pub keys: Option<ObsKeys>,
+}
+
+/// A producer's names of a transition's two observations (see [`NStepTransition::keys`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObsKeys {
+    /// Key of the observation at t.
+    pub obs: u64,
+    /// Key of the observation n steps later (equal to `obs` for a transition to itself).
+    pub next_obs: u64,
 }
 
 /// Fixed part of a transition message; followed by `new_obs` × ([`ObsHeader`] + real points).
@@ -266,7 +281,21 @@ impl ObsView<'_> {
     }
     /// The coordinates copied into a vector.
     pub fn to_vec(&self) -> Vec<f32> {
-        self.coords().collect()
+        let mut v = Vec::new();
+        self.copy_into(&mut v);
+        v
+    }
+    /// The coordinates copied into `out` (cleared first): one copy of the bytes on a
+    /// little-endian machine, whatever their alignment.
+    pub fn copy_into(&self, out: &mut Vec<f32>) {
+        out.clear();
+        if cfg!(target_endian = "little") {
+            let k = self.bytes.len() / 4;
+            out.resize(k, 0.0);
+            bytemuck::cast_slice_mut::<f32, u8>(out).copy_from_slice(&self.bytes[..k * 4]);
+        } else {
+            out.extend(self.coords());
+        }
     }
 }
 
@@ -456,15 +485,39 @@ impl Batch {
     }
 }
 
-/// Bytes of an Ok response with `b` items of `n` point slots.
+/// Bytes of an Ok response with `b` items of `n` point slots (clouds as f16).
 pub fn batch_response_len(b: usize, n: usize) -> usize {
-    size_of::<BatchResponseHeader>() + b * (16 + 8 + 8 + 4 * 8) + 2 * b * n * 12
+    size_of::<BatchResponseHeader>() + b * (16 + 8 + 8 + 4 * 8) + 2 * b * n * 6
 }
 
 /// Writes a response (Ok with `batch`, or a status without items) into `out`, which must be
 /// exactly [`batch_response_len`]`(batch.len(), batch.max_points)` bytes for Ok, or the header
-/// size otherwise.
+/// size otherwise. The clouds are `batch.obs` / `batch.next_obs` rounded to f16.
 pub fn write_batch_response(out: &mut [u8], request_id: u64, status: BatchStatus, batch: &Batch) {
+    write_batch_response_with(out, request_id, status, batch, &mut |obs, next| {
+        f16_into(&batch.obs, obs);
+        f16_into(&batch.next_obs, next);
+    })
+}
+
+/// `src` as little-endian f16 bytes into `dst` (`2 * src.len()` bytes).
+fn f16_into(src: &[f32], dst: &mut [u8]) {
+    for (d, &v) in dst.chunks_exact_mut(2).zip(src) {
+        d.copy_from_slice(&half::f16::from_f32(v).to_le_bytes());
+    }
+}
+
+/// [`write_batch_response`] whose clouds `clouds(obs, next_obs)` writes: into each section,
+/// item i's `max_points * 3` coordinates as little-endian f16 at byte `i * max_points * 6`
+/// (the replay server copies them straight from its f16 store); `batch`'s own `obs` and
+/// `next_obs` are not read.
+pub fn write_batch_response_with(
+    out: &mut [u8],
+    request_id: u64,
+    status: BatchStatus,
+    batch: &Batch,
+    clouds: &mut dyn FnMut(&mut [u8], &mut [u8]),
+) {
     let b = if status == BatchStatus::Ok { batch.len() } else { 0 };
     let h = BatchResponseHeader {
         magic: MAGIC_RESPONSE,
@@ -481,10 +534,12 @@ pub fn write_batch_response(out: &mut [u8], request_id: u64, status: BatchStatus
     if b > 0 {
         w.put(bytemuck::cast_slice(&batch.keys));
         w.put(bytemuck::cast_slice(&batch.policy_versions));
-        let dones: Vec<u32> = batch.dones.iter().map(|&d| d as u32).collect();
-        let dones_pad: Vec<u32> = vec![0; b];
-        w.put(bytemuck::cast_slice(&dones));
-        w.put(bytemuck::cast_slice(&dones_pad));
+        for &d in &batch.dones {
+            w.put(&(d as u32).to_le_bytes());
+        }
+        for _ in 0..b {
+            w.put(&[0; 4]); // dones padding
+        }
         w.put(bytemuck::cast_slice(&batch.weights));
         w.put(bytemuck::cast_slice(&batch.probabilities));
         w.put(bytemuck::cast_slice(&batch.actions));
@@ -493,8 +548,12 @@ pub fn write_batch_response(out: &mut [u8], request_id: u64, status: BatchStatus
         w.put(bytemuck::cast_slice(&batch.actor_ids));
         w.put(bytemuck::cast_slice(&batch.obs_num_points));
         w.put(bytemuck::cast_slice(&batch.next_num_points));
-        w.put(bytemuck::cast_slice(&batch.obs));
-        w.put(bytemuck::cast_slice(&batch.next_obs));
+        let section = b * batch.max_points * 6;
+        let rest = &mut w.buf[w.at..];
+        assert_eq!(rest.len(), 2 * section, "write_batch_response: buffer length mismatch");
+        let (obs, next) = rest.split_at_mut(section);
+        clouds(obs, next);
+        w.at += 2 * section;
     }
     assert_eq!(w.at, w.buf.len(), "write_batch_response: buffer length mismatch");
 }
@@ -539,10 +598,25 @@ pub fn decode_batch_response_into(msg: &[u8], batch: &mut Batch) -> Result<(u64,
     r.array_into("actor_ids", b, &mut batch.actor_ids)?;
     r.array_into("obs_num_points", b, &mut batch.obs_num_points)?;
     r.array_into("next_num_points", b, &mut batch.next_num_points)?;
-    r.array_into("obs", b * n * 3, &mut batch.obs)?;
-    r.array_into("next_obs", b * n * 3, &mut batch.next_obs)?;
+    f32_from_f16(r.take("obs", b * n * 6)?, &mut batch.obs);
+    f32_from_f16(r.take("next_obs", b * n * 6)?, &mut batch.next_obs);
     r.finish()?;
     Ok((h.request_id, status))
+}
+
+/// Little-endian f16 bytes converted into `out` (resized to `bytes.len() / 2`): F16C through
+/// `half` when the bytes are 2-aligned (as in a message), one value at a time otherwise.
+fn f32_from_f16(bytes: &[u8], out: &mut Vec<f32>) {
+    use half::slice::HalfFloatSliceExt;
+    out.resize(bytes.len() / 2, 0.0);
+    match bytemuck::try_cast_slice::<u8, half::f16>(bytes) {
+        Ok(h) if cfg!(target_endian = "little") => h.convert_to_f32_slice(out),
+        _ => {
+            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32();
+            }
+        }
+    }
 }
 
 /// One priority update.
@@ -925,6 +999,28 @@ mod tests {
         assert_eq!((id, st), (77, BatchStatus::Ok));
         assert_eq!(d, b);
         assert!(decode_batch_response(&out[..out.len() - 1]).is_err());
+        // Clouds travel as f16: what arrives is each coordinate rounded to f16, whichever way the
+        // sender wrote them.
+        let mut r = b.clone();
+        r.obs = vec![0.1, -3.3, 1e-3, 7.77, 100.5, 0.0];
+        let mut a = vec![0u8; batch_response_len(1, 2)];
+        write_batch_response(&mut a, 1, BatchStatus::Ok, &r);
+        let mut c = vec![0u8; batch_response_len(1, 2)];
+        write_batch_response_with(&mut c, 1, BatchStatus::Ok, &r, &mut |o, n| {
+            for (k, v) in r.obs.iter().enumerate() {
+                o[2 * k..2 * k + 2].copy_from_slice(&half::f16::from_f32(*v).to_le_bytes());
+            }
+            n.copy_from_slice(&a[a.len() - n.len()..]);
+        });
+        assert_eq!(a, c);
+        let (_, _, d) = decode_batch_response(&a).unwrap();
+        let want: Vec<f32> = r.obs.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+        assert_eq!(d.obs, want);
+        assert!(d.obs.iter().zip(&r.obs).all(|(x, y)| (x - y).abs() <= y.abs() / 1024.0));
+        // An odd offset (a copy of the message out of place) decodes the same.
+        let mut shifted = vec![0u8; a.len() + 1];
+        shifted[1..].copy_from_slice(&a);
+        assert_eq!(decode_batch_response(&shifted[1..]).unwrap().2, d);
     }
 
     #[test]

@@ -22,6 +22,9 @@ struct InsertRow {
     /// Bytes of one transition message (one inline cloud).
     message_bytes: usize,
     publishers: usize,
+    /// How the publisher recognises observations it already sent: "key" (the adder's numbers, as
+    /// actors send) or "content" (checksum and points, a producer without keys).
+    recognised_by: &'static str,
     transitions: u64,
     inserts_per_second: f64,
     insert_fraction_of_memcpy: f64,
@@ -91,8 +94,15 @@ impl Drop for Children {
     }
 }
 
-fn inserts(exe: &PathBuf, root: &std::path::Path, points: usize, publishers: usize, total: u64) -> Result<f64> {
-    let dir_path = root.join(format!("ins{publishers}-{points}"));
+fn inserts(
+    exe: &PathBuf,
+    root: &std::path::Path,
+    points: usize,
+    publishers: usize,
+    total: u64,
+    by_content: bool,
+) -> Result<f64> {
+    let dir_path = root.join(format!("ins{publishers}-{points}-{}", if by_content { "content" } else { "key" }));
     let cfg = config(points, total.max(1000))?;
     let dir = RunDir::create(&dir_path, &cfg)?;
     // The children derive the prefix from the run dir (unique per bench process and run).
@@ -108,6 +118,7 @@ fn inserts(exe: &PathBuf, root: &std::path::Path, points: usize, publishers: usi
                 .arg(&dir_path)
                 .args(["--actor-id", &a.to_string(), "--count", &per.to_string(), "--progress-every", "0", "--full"])
                 .args(["--start-at-ms", &start_at.to_string(), "--deadline-s", "120"])
+                .args(if by_content { &["--by-content"][..] } else { &[] })
                 .stdout(Stdio::piped())
                 .spawn()
                 .context("spawning a publisher")?,
@@ -203,18 +214,20 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
     let memcpy = memcpy_rate(len);
     let total: u64 = if quick { 40_000 } else { 200_000 };
     let mut ins = Vec::new();
-    for p in [1usize, 2, 4] {
-        let r = inserts(&exe, &root, points, p, total)?;
+    for (p, by_content) in [(1usize, false), (2, false), (4, false), (1, true)] {
+        let r = inserts(&exe, &root, points, p, total, by_content)?;
+        let recognised_by = if by_content { "content" } else { "key" };
         ins.push(InsertRow {
             points,
             message_bytes: len,
             publishers: p,
+            recognised_by,
             transitions: total / p as u64 * p as u64,
             inserts_per_second: r,
             insert_fraction_of_memcpy: r / memcpy,
         });
         if !json {
-            eprintln!("inserts with {p} publisher(s): {r:.0}/s");
+            eprintln!("inserts with {p} publisher(s), observations recognised by {recognised_by}: {r:.0}/s");
         }
     }
     // The paper preset's message size (cloud.max_points = 1620), one publisher, against its own memcpy.
@@ -223,11 +236,12 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
         let plen = common::wire::transition_len(&[paper_points as u32]);
         let pmem = memcpy_rate(plen);
         let ptotal = total / 2;
-        let r = inserts(&exe, &root, paper_points, 1, ptotal)?;
+        let r = inserts(&exe, &root, paper_points, 1, ptotal, false)?;
         ins.push(InsertRow {
             points: paper_points,
             message_bytes: plen,
             publishers: 1,
+            recognised_by: "key",
             transitions: ptotal,
             inserts_per_second: r,
             insert_fraction_of_memcpy: r / pmem,
@@ -262,12 +276,17 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
             "memcpy ceiling: {:.0} messages/s ({:.2} GiB/s)",
             rep.memcpy_messages_per_second, rep.memcpy_gib_per_second
         );
-        println!("| points | message bytes | publishers | inserts/s | fraction of memcpy |");
-        println!("|---|---|---|---|---|");
+        println!("| points | message bytes | publishers | recognised by | inserts/s | fraction of memcpy |");
+        println!("|---|---|---|---|---|---|");
         for r in &rep.inserts {
             println!(
-                "| {} | {} | {} | {:.0} | {:.3} |",
-                r.points, r.message_bytes, r.publishers, r.inserts_per_second, r.insert_fraction_of_memcpy
+                "| {} | {} | {} | {} | {:.0} | {:.3} |",
+                r.points,
+                r.message_bytes,
+                r.publishers,
+                r.recognised_by,
+                r.inserts_per_second,
+                r.insert_fraction_of_memcpy
             );
         }
         println!("| items | batch | p50 µs | p99 µs |");

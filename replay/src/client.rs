@@ -39,24 +39,64 @@ fn digest(c: &Cloud) -> u32 {
     crc32fast::hash(bytemuck::cast_slice(c.real())) ^ c.num_points
 }
 
+/// How the client recognises an observation it already sent.
+#[derive(Debug)]
+enum Known {
+    /// By the producer's key ([`NStepTransition::keys`]).
+    Key(u64),
+    /// By content: a checksum, compared first, and a copy of the points, compared when it matches.
+    Content(u32, Cloud),
+}
+
+/// How an observation of the transition being sent is recognised.
+#[derive(Debug, Clone, Copy)]
+enum Probe {
+    Key(u64),
+    Content(u32),
+}
+
+impl Probe {
+    fn new(key: Option<u64>, c: &Cloud) -> Probe {
+        match key {
+            Some(k) => Probe::Key(k),
+            None => Probe::Content(digest(c)),
+        }
+    }
+
+    fn matches(self, known: &Known, c: &Cloud) -> bool {
+        match (self, known) {
+            (Probe::Key(k), Known::Key(r)) => k == *r,
+            (Probe::Content(d), Known::Content(rd, r)) => d == *rd && same(r, c),
+            _ => false,
+        }
+    }
+
+    fn same_as(self, other: Probe, c: &Cloud, other_cloud: &Cloud) -> bool {
+        match (self, other) {
+            (Probe::Key(a), Probe::Key(b)) => a == b,
+            (Probe::Content(a), Probe::Content(b)) => a == b && same(c, other_cloud),
+            _ => false,
+        }
+    }
+}
+
 /// The number of `c` if recently sent or already queued in `new`; else a new number (queued).
-/// A checksum is compared first, the points only when it matches.
 fn resolve<'c>(
-    recent: &VecDeque<(u64, u32, Cloud)>,
-    new: &mut Vec<(u64, u32, &'c Cloud)>,
+    recent: &VecDeque<(u64, Known)>,
+    new: &mut Vec<(u64, Probe, &'c Cloud)>,
     next: &mut u64,
+    probe: Probe,
     c: &'c Cloud,
 ) -> u64 {
-    let d = digest(c);
-    if let Some((s, _, _)) = recent.iter().rev().find(|(_, rd, r)| *rd == d && same(r, c)) {
+    if let Some((s, _)) = recent.iter().rev().find(|(_, k)| probe.matches(k, c)) {
         return *s;
     }
-    if let Some((s, _, _)) = new.iter().find(|(_, rd, r)| *rd == d && same(r, c)) {
+    if let Some((s, _, _)) = new.iter().find(|(_, p, r)| probe.same_as(*p, c, r)) {
         return *s;
     }
     let s = *next;
     *next += 1;
-    new.push((s, d, c));
+    new.push((s, probe, c));
     s
 }
 
@@ -79,7 +119,8 @@ pub struct ActorClient<T: Transport> {
     incarnation: u64,
     seq: u64,
     next_obs_seq: u64,
-    recent: VecDeque<(u64, u32, Cloud)>,
+    /// The last [`CLIENT_OBS_WINDOW`] observations sent: their numbers and how to recognise them.
+    recent: VecDeque<(u64, Known)>,
     max_points: usize,
     deadline: Duration,
     weights_version: Option<u64>,
@@ -271,9 +312,10 @@ impl<T: Transport> ActorClient<T> {
             waited?;
         }
         let mut next = self.next_obs_seq;
-        let mut new: Vec<(u64, u32, &Cloud)> = Vec::new();
-        let o = resolve(&self.recent, &mut new, &mut next, t.obs);
-        let no = resolve(&self.recent, &mut new, &mut next, t.next_obs);
+        let mut new: Vec<(u64, Probe, &Cloud)> = Vec::new();
+        let o = resolve(&self.recent, &mut new, &mut next, Probe::new(t.keys.map(|k| k.obs), t.obs), t.obs);
+        let no =
+            resolve(&self.recent, &mut new, &mut next, Probe::new(t.keys.map(|k| k.next_obs), t.next_obs), t.next_obs);
         let inline: Vec<(u64, &Cloud)> = new.iter().map(|&(s, _, c)| (s, c)).collect();
         let mut h = TransitionHeader::new(
             self.actor_id,
@@ -298,8 +340,12 @@ impl<T: Transport> ActorClient<T> {
             Ok(()) => {
                 self.seq += 1;
                 self.next_obs_seq = next;
-                for (s, d, c) in new {
-                    self.recent.push_back((s, d, c.clone()));
+                for (s, probe, c) in new {
+                    let known = match probe {
+                        Probe::Key(k) => Known::Key(k),
+                        Probe::Content(d) => Known::Content(d, c.clone()),
+                    };
+                    self.recent.push_back((s, known));
                     while self.recent.len() > CLIENT_OBS_WINDOW {
                         self.recent.pop_front();
                     }

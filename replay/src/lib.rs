@@ -50,7 +50,7 @@
 //! let (a, b) = (Cloud::from_points(&[[1.0, 0.0, 0.5]], n), Cloud::from_points(&[[2.0, 0.0, 0.5]], n));
 //! for _ in 0..2 {
 //!     actor.send(&NStepTransition { obs: &a, next_obs: &b, action: 1, n_step_return: 0.5,
-//!         discount: 0.97, done: false, policy_version: 0, priority: None }).unwrap();
+//!         discount: 0.97, done: false, policy_version: 0, priority: None, keys: None }).unwrap();
 //! }
 //! let mut learner = LearnerClient::new(&transport, &cfg).unwrap();
 //! let batch = learner.sample(2, Duration::from_secs(5)).unwrap();

@@ -18,7 +18,7 @@ use clap::{Parser, Subcommand};
 use common::config::{Config, ConfigArgs};
 use common::run::RunDir;
 use common::wire::Cloud;
-use common::wire::NStepTransition;
+use common::wire::{NStepTransition, ObsKeys};
 use rand::{Rng, SeedableRng};
 use replay::client::{ActorClient, LearnerClient};
 use replay::server::SnapshotOptions;
@@ -114,32 +114,7 @@ enum Cmd {
     },
     /// (internal) A publisher process: send synthetic transitions as one actor.
     #[command(hide = true)]
-    Publish {
-        #[command(flatten)]
-        run: RunArgs,
-        #[arg(long)]
-        actor_id: u32,
-        #[arg(long)]
-        count: u64,
-        /// Every k-th transition carries a NaN return (must be rejected); 0: none.
-        #[arg(long, default_value_t = 0)]
-        bad_every: u64,
-        /// Print `sent N` every this many transitions.
-        #[arg(long, default_value_t = 1000)]
-        progress_every: u64,
-        /// Wait until this Unix time (ms) before sending (benchmarks start publishers together).
-        #[arg(long, default_value_t = 0)]
-        start_at_ms: u64,
-        /// Sleep this many microseconds between sends.
-        #[arg(long, default_value_t = 0)]
-        pace_us: u64,
-        /// Give up after this many seconds.
-        #[arg(long, default_value_t = 120)]
-        deadline_s: u64,
-        /// Full clouds (every point slot real), as the benchmark sends.
-        #[arg(long)]
-        full: bool,
-    },
+    Publish(PublishArgs),
     /// (internal) A sampler process: request batches and send priority updates.
     #[command(hide = true)]
     Sample {
@@ -207,11 +182,44 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::Bench { json, quick, points } => bench::run(json, quick, points),
-        Cmd::Publish { run, actor_id, count, bad_every, progress_every, start_at_ms, pace_us, deadline_s, full } => {
-            publish(&run, actor_id, count, bad_every, progress_every, start_at_ms, pace_us, deadline_s, full)
-        }
+        Cmd::Publish(args) => publish(&args),
         Cmd::Sample { run, batch, batches, deadline_s } => sample(&run, batch, batches, deadline_s),
     }
+}
+
+/// What `replay publish` sends and how.
+#[derive(clap::Args)]
+struct PublishArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// The actor id to send as.
+    #[arg(long)]
+    actor_id: u32,
+    /// Transitions to send.
+    #[arg(long)]
+    count: u64,
+    /// Every k-th transition carries a NaN return (must be rejected); 0: none.
+    #[arg(long, default_value_t = 0)]
+    bad_every: u64,
+    /// Print `sent N` every this many transitions.
+    #[arg(long, default_value_t = 1000)]
+    progress_every: u64,
+    /// Wait until this Unix time (ms) before sending (benchmarks start publishers together).
+    #[arg(long, default_value_t = 0)]
+    start_at_ms: u64,
+    /// Sleep this many microseconds between sends.
+    #[arg(long, default_value_t = 0)]
+    pace_us: u64,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 120)]
+    deadline_s: u64,
+    /// Recognise observations already sent by their content (checksum and points), as a
+    /// producer without keys does; default: by key, as the actors' adder names them.
+    #[arg(long)]
+    by_content: bool,
+    /// Full clouds (every point slot real), as the benchmark sends.
+    #[arg(long)]
+    full: bool,
 }
 
 fn read_endpoint(dir: &Path) -> Result<String> {
@@ -271,18 +279,19 @@ fn synthetic_cloud(a: u32, s: u64, n: usize, full: bool) -> Cloud {
     Cloud::from_points(&pts, n)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn publish(
-    run: &RunArgs,
-    actor_id: u32,
-    count: u64,
-    bad_every: u64,
-    progress_every: u64,
-    start_at_ms: u64,
-    pace_us: u64,
-    deadline_s: u64,
-    full: bool,
-) -> Result<()> {
+fn publish(args: &PublishArgs) -> Result<()> {
+    let &PublishArgs {
+        ref run,
+        actor_id,
+        count,
+        bad_every,
+        progress_every,
+        start_at_ms,
+        pace_us,
+        deadline_s,
+        by_content,
+        full,
+    } = args;
     let (dir, cfg) = run.open()?;
     let t = transport(&dir, &cfg);
     let n = cfg.cloud.max_points;
@@ -307,6 +316,8 @@ fn publish(
             done: s % 100 == 99,
             policy_version: 0,
             priority: Some(1.0 + (s % 5) as f32),
+            // Key k names clouds[k % 61], as the adder names its observations by step.
+            keys: (!by_content).then_some(ObsKeys { obs: s, next_obs: s + 3 }),
         };
         match actor.send(&tr) {
             Ok(()) => {

@@ -330,13 +330,37 @@ impl Drop for Server {
     }
 }
 
-fn respond(end: &mut dyn ServerEnd, id: u64, status: BatchStatus, batch: &wire::Batch, deadline: Duration) {
+/// Sends a status without items (`batch` empty), or an Ok response whose clouds are the f16
+/// bytes of the store slots `slots` names (item i: `slots[i]`), copied from `table` straight into
+/// the loaned message.
+fn respond(
+    end: &mut dyn ServerEnd,
+    id: u64,
+    status: BatchStatus,
+    batch: &wire::Batch,
+    clouds: Option<(&Table, &[(u32, u32)])>,
+    deadline: Duration,
+) {
     let len = if status == BatchStatus::Ok {
         wire::batch_response_len(batch.len(), batch.max_points)
     } else {
         size_of::<wire::BatchResponseHeader>()
     };
-    if let Err(e) = end.send_response(len, &mut |b| wire::write_batch_response(b, id, status, batch), deadline) {
+    let sent = end.send_response(
+        len,
+        &mut |b| {
+            wire::write_batch_response_with(b, id, status, batch, &mut |obs, next| {
+                let Some((table, slots)) = clouds else { return };
+                let k = batch.max_points * 6;
+                for (i, &(o, no)) in slots.iter().enumerate() {
+                    obs[i * k..(i + 1) * k].copy_from_slice(table.cloud_f16(o));
+                    next[i * k..(i + 1) * k].copy_from_slice(table.cloud_f16(no));
+                }
+            })
+        },
+        deadline,
+    );
+    if let Err(e) = sent {
         tracing::warn!(error = %e, "could not deliver a batch response");
     }
 }
@@ -407,6 +431,7 @@ pub fn serve<E: ServerEnd>(
         start: now,
         waiting: None,
         batch: wire::Batch::default(),
+        slots: Vec::new(),
         inbox: Inbox::default(),
         last_snapshot: None,
         acks_dirty: false,
@@ -434,8 +459,10 @@ struct Serving<'a, E: ServerEnd> {
     start: Instant,
     /// The batch request the rate limiter cannot serve yet.
     waiting: Option<WaitingRequest>,
-    /// Every batch is drawn into this one (its buffers are reused).
+    /// Every batch is drawn into this one (its buffers are reused), without its clouds: those are
+    /// copied from the store into the response, by the store slots in `slots`.
     batch: wire::Batch,
+    slots: Vec<(u32, u32)>,
     inbox: Inbox,
     periodic: Periodic,
     last_snapshot: Option<String>,
@@ -528,10 +555,11 @@ impl<E: ServerEnd> Serving<'_, E> {
         let Some(p) = self.waiting.take() else { return Ok(busy) };
         let b = p.req.batch_size as u64;
         if self.core.limiter.can_sample(b, self.core.table.len()) {
-            match self.core.table.sample_into(&mut self.batch, b as usize, &mut self.core.rng) {
+            match self.core.table.sample_slots_into(&mut self.batch, &mut self.slots, b as usize, &mut self.core.rng) {
                 Ok(()) => {
                     self.core.limiter.on_sample(b);
-                    respond(&mut self.end, p.req.request_id, BatchStatus::Ok, &self.batch, self.deadline);
+                    let clouds = Some((&self.core.table, &self.slots[..]));
+                    respond(&mut self.end, p.req.request_id, BatchStatus::Ok, &self.batch, clouds, self.deadline);
                 }
                 Err(_) => self.respond(p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default()),
             }
@@ -548,7 +576,7 @@ impl<E: ServerEnd> Serving<'_, E> {
     }
 
     fn respond(&mut self, id: u64, status: BatchStatus, batch: &wire::Batch) {
-        respond(&mut self.end, id, status, batch, self.deadline);
+        respond(&mut self.end, id, status, batch, None, self.deadline);
     }
 
     /// Drains the transport (up to a bound): each message is decoded once, in place; it is stored

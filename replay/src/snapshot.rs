@@ -61,8 +61,16 @@ struct Compat {
     #[serde(rename = "cloud.max_points")]
     max_points: usize,
     num_actions: u32,
-    wire_version: u32,
+    /// [`TABLE_LAYOUT`]. Stored under the name `wire_version`: until wire version 2 (f16 batch
+    /// responses, which left the stored table as it was) the two numbers were the same, so the
+    /// snapshots written before still restore.
+    #[serde(rename = "wire_version")]
+    table_layout: u32,
 }
+
+/// Version of the stored table's layout (f16 clouds, items, streams); a snapshot of another is
+/// refused. Independent of [`common::wire::WIRE_VERSION`], which versions the messages.
+const TABLE_LAYOUT: u32 = 1;
 
 impl Compat {
     fn of(cfg: &Config) -> Self {
@@ -70,7 +78,7 @@ impl Compat {
             capacity: cfg.replay.capacity,
             max_points: cfg.cloud.max_points,
             num_actions: common::action::Action::COUNT as u32,
-            wire_version: common::wire::WIRE_VERSION,
+            table_layout: TABLE_LAYOUT,
         }
     }
     fn diff(&self, other: &Compat) -> Vec<String> {

@@ -8,65 +8,62 @@
 #[derive(Debug, Clone)]
 pub struct SumTree {
     size: usize,
-    sum: Vec<f64>,
-    min: Vec<f64>,
-    max: Vec<f64>,
+    /// Heap order (root at 1, children of n at 2n and 2n + 1, leaves from `size`); a node's three
+    /// values side by side, so that a leaf's update touches one cache line per level.
+    nodes: Vec<Node>,
 }
+
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    sum: f64,
+    min: f64,
+    max: f64,
+}
+
+const EMPTY: Node = Node { sum: 0.0, min: f64::INFINITY, max: f64::NEG_INFINITY };
 
 impl SumTree {
     /// A tree of `capacity` empty leaves.
     pub fn new(capacity: usize) -> Self {
         let size = capacity.max(1).next_power_of_two();
-        SumTree {
-            size,
-            sum: vec![0.0; 2 * size],
-            min: vec![f64::INFINITY; 2 * size],
-            max: vec![f64::NEG_INFINITY; 2 * size],
-        }
+        SumTree { size, nodes: vec![EMPTY; 2 * size] }
     }
 
     /// Sets leaf `i` (`None`: empty).
     pub fn set(&mut self, i: usize, value: Option<f64>) {
         let mut n = self.size + i;
-        match value {
+        self.nodes[n] = match value {
             Some(v) => {
                 debug_assert!(v.is_finite() && v >= 0.0);
-                self.sum[n] = v;
-                self.min[n] = v;
-                self.max[n] = v;
+                Node { sum: v, min: v, max: v }
             }
-            None => {
-                self.sum[n] = 0.0;
-                self.min[n] = f64::INFINITY;
-                self.max[n] = f64::NEG_INFINITY;
-            }
-        }
+            None => EMPTY,
+        };
         while n > 1 {
             n /= 2;
-            self.sum[n] = self.sum[2 * n] + self.sum[2 * n + 1];
-            self.min[n] = self.min[2 * n].min(self.min[2 * n + 1]);
-            self.max[n] = self.max[2 * n].max(self.max[2 * n + 1]);
+            let (l, r) = (self.nodes[2 * n], self.nodes[2 * n + 1]);
+            self.nodes[n] = Node { sum: l.sum + r.sum, min: l.min.min(r.min), max: l.max.max(r.max) };
         }
     }
 
     /// Leaf `i`'s value (0 when empty).
     pub fn get(&self, i: usize) -> f64 {
-        self.sum[self.size + i]
+        self.nodes[self.size + i].sum
     }
 
     /// Sum of all leaves.
     pub fn total(&self) -> f64 {
-        self.sum[1]
+        self.nodes[1].sum
     }
 
     /// Smallest non-empty leaf (+inf when empty).
     pub fn min(&self) -> f64 {
-        self.min[1]
+        self.nodes[1].min
     }
 
     /// Largest non-empty leaf (-inf when empty).
     pub fn max(&self) -> f64 {
-        self.max[1]
+        self.nodes[1].max
     }
 
     /// The leaf where the prefix sum crosses `mass` (`0 <= mass < total`); never an empty leaf
@@ -74,8 +71,8 @@ impl SumTree {
     pub fn find(&self, mut mass: f64) -> usize {
         let mut n = 1;
         while n < self.size {
-            let left = self.sum[2 * n];
-            if mass < left || self.sum[2 * n + 1] <= 0.0 {
+            let left = self.nodes[2 * n].sum;
+            if mass < left || self.nodes[2 * n + 1].sum <= 0.0 {
                 n *= 2;
                 if mass >= left {
                     // Rounding put us past the left subtree while the right one is empty.

@@ -51,6 +51,7 @@ fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> NStepTransition<'a> {
         done: false,
         policy_version: 0,
         priority: p,
+        keys: None,
     }
 }
 
@@ -311,6 +312,37 @@ fn roundtrip<T: Transport>(t: T, c: &Config) {
     assert_eq!(core.table.counters().actors[&3].inserts, 21);
 }
 
+/// Transitions that name their observations by key (as the adder's do): each observation is sent
+/// and stored once, a transition to itself carries one, and what is sampled is what was sent.
+fn keyed_observations_are_sent_once<T: Transport>(t: T, c: &Config) {
+    use common::wire::ObsKeys;
+    let server = Server::spawn(c, t.clone(), None).unwrap();
+    let mut actor = ActorClient::new(&t, c, 4).unwrap();
+    let clouds: Vec<Cloud> = (0..30).map(cloud).collect();
+    for i in 0..20 {
+        let mut x = tr(&clouds[i], &clouds[i + 3], Some(1.0));
+        x.keys = Some(ObsKeys { obs: 100 + i as u64, next_obs: 103 + i as u64 });
+        actor.send(&x).unwrap();
+    }
+    let mut x = tr(&clouds[25], &clouds[25], Some(1.0));
+    x.keys = Some(ObsKeys { obs: 125, next_obs: 125 });
+    actor.send(&x).unwrap();
+    let mut learner = LearnerClient::new(&t, c).unwrap();
+    let b = learner.sample(16, Duration::from_secs(5)).unwrap();
+    let n = N * 3;
+    for i in 0..16 {
+        let g = b.keys[i].generation as usize;
+        let (o, no) = if g == 20 { (25, 25) } else { (g, g + 3) };
+        assert_eq!(&b.obs[i * n..(i + 1) * n], &f16_rounded(&clouds[o]), "obs of item {g}");
+        assert_eq!(&b.next_obs[i * n..(i + 1) * n], &f16_rounded(&clouds[no]), "next obs of item {g}");
+    }
+    let core = server.stop().unwrap();
+    assert_eq!(core.table.len(), 21);
+    assert_eq!(core.table.rejected_total(), 0);
+    // Observations 0..23 once each, and observation 25 once for the transition to itself.
+    assert_eq!(core.table.observations(), 24);
+}
+
 fn validation<T: Transport>(t: T, c: &Config) {
     let server = Server::spawn(c, t.clone(), None).unwrap();
     let mut actor = ActorClient::new(&t, c, 1).unwrap();
@@ -452,7 +484,7 @@ macro_rules! over_both {
     };
 }
 
-over_both!(roundtrip, validation, rate_limited, restart_is_a_new_stream);
+over_both!(roundtrip, keyed_observations_are_sent_once, validation, rate_limited, restart_is_a_new_stream);
 
 #[test]
 fn shutdown_snapshot_and_restore_through_the_server() {

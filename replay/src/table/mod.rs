@@ -513,10 +513,8 @@ impl Table {
         let n = self.cfg.max_points;
         let mut slots = Vec::new();
         for d in 0..distinct {
-            let coords: Vec<u8> =
-                (0..n * 3).flat_map(|i| ((i % 31) as f32 * 0.25 + d as f32 * 0.001).to_le_bytes()).collect();
-            let view = ObsView { seq: d as u64, num_points: n as u32, bytes: &coords };
-            slots.push(self.obs.alloc(&view));
+            let coords: Vec<f32> = (0..n * 3).map(|i| (i % 31) as f32 * 0.25 + d as f32 * 0.001).collect();
+            slots.push(self.obs.alloc(n as u32, &coords));
         }
         for _ in 0..count {
             let g = self.counters.inserts;
@@ -574,6 +572,28 @@ impl Table {
     /// one, so its observation arrays (megabytes at batch 512) are allocated and faulted in once,
     /// and every slot of them is overwritten (padding included), never cleared.
     pub fn sample_into(&mut self, b: &mut Batch, batch_size: usize, rng: &mut impl Rng) -> Result<(), SampleError> {
+        let mut slots = Vec::new();
+        self.sample_slots_into(b, &mut slots, batch_size, rng)?;
+        let n3 = self.cfg.max_points * 3;
+        b.obs.resize(batch_size * n3, 0.0);
+        b.next_obs.resize(batch_size * n3, 0.0);
+        for (i, &(o, no)) in slots.iter().enumerate() {
+            self.obs.write_f32(o, &mut b.obs[i * n3..(i + 1) * n3]);
+            self.obs.write_f32(no, &mut b.next_obs[i * n3..(i + 1) * n3]);
+        }
+        Ok(())
+    }
+
+    /// [`Table::sample_into`] without the clouds: `b`'s `obs` and `next_obs` are left empty and
+    /// `slots` gets each item's (observation, next observation) store slots instead, whose f16
+    /// bytes [`Table::cloud_f16`] gives — what the server copies straight into a response.
+    pub fn sample_slots_into(
+        &mut self,
+        b: &mut Batch,
+        slots: &mut Vec<(u32, u32)>,
+        batch_size: usize,
+        rng: &mut impl Rng,
+    ) -> Result<(), SampleError> {
         if batch_size == 0 || batch_size > self.cfg.max_batch_size as usize {
             return Err(SampleError::BatchSize(batch_size, self.cfg.max_batch_size));
         }
@@ -587,8 +607,9 @@ impl Table {
         b.max_points = n;
         b.beta = beta as f32;
         b.table_size = self.size;
-        b.obs.resize(batch_size * n * 3, 0.0);
-        b.next_obs.resize(batch_size * n * 3, 0.0);
+        b.obs.clear();
+        b.next_obs.clear();
+        slots.clear();
         for v in [&mut b.weights, &mut b.probabilities, &mut b.returns, &mut b.discounts] {
             v.clear();
         }
@@ -599,7 +620,7 @@ impl Table {
         b.dones.clear();
         b.policy_versions.clear();
         let max_w = if self.cfg.prioritized { (size * self.tree.min() / total).powf(-beta) } else { 1.0 };
-        for i in 0..batch_size {
+        for _ in 0..batch_size {
             let (slot, p) = if self.cfg.prioritized {
                 let slot = self.tree.find(rng.random::<f64>() * total);
                 (slot, self.tree.get(slot) / total)
@@ -619,12 +640,17 @@ impl Table {
             b.actor_ids.push(it.actor_id);
             b.obs_num_points.push(self.obs.num_points[it.obs as usize]);
             b.next_num_points.push(self.obs.num_points[it.next_obs as usize]);
-            self.obs.write_f32(it.obs, &mut b.obs[i * n * 3..(i + 1) * n * 3]);
-            self.obs.write_f32(it.next_obs, &mut b.next_obs[i * n * 3..(i + 1) * n * 3]);
+            slots.push((it.obs, it.next_obs));
         }
         self.counters.sampled += batch_size as u64;
         self.counters.batches += 1;
         Ok(())
+    }
+
+    /// Store slot `slot`'s cloud (every point slot) as little-endian f16 bytes, as
+    /// [`Table::sample_slots_into`] names them.
+    pub fn cloud_f16(&self, slot: u32) -> &[u8] {
+        self.obs.f16_bytes(slot)
     }
 
     /// Applies priority updates; returns (applied, dropped as stale, invalid).

@@ -2,15 +2,10 @@
 //! reference-counted slot (a transition holds its observation and its next one; a stream's window
 //! holds the observations it may still reference), and the coordinate check a new one passes.
 
-use common::wire::ObsView;
 use half::f16;
 use half::slice::HalfFloatSliceExt;
 
 use super::RejectReason;
-
-thread_local! {
-    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-}
 
 /// Point-cloud storage shared by transitions: f16 points, reference counted.
 #[derive(Debug, Clone)]
@@ -26,7 +21,9 @@ impl ObsStore {
     pub(crate) fn new(n: usize) -> Self {
         ObsStore { n, points: Vec::new(), num_points: Vec::new(), refs: Vec::new(), free: Vec::new() }
     }
-    pub(crate) fn alloc(&mut self, obs: &ObsView<'_>) -> u32 {
+    /// Stores a cloud of `num_points` real points whose coordinates are `coords` (x, y, z per
+    /// point; `num_points * 3` values) in a free slot, with one reference.
+    pub(crate) fn alloc(&mut self, num_points: u32, coords: &[f32]) -> u32 {
         let slot = match self.free.pop() {
             Some(s) => s,
             None => {
@@ -38,16 +35,11 @@ impl ObsStore {
         };
         let s = slot as usize;
         let dst = &mut self.points[s * self.n * 3..(s + 1) * self.n * 3];
-        let k = obs.num_points as usize * 3;
-        // Through an aligned f32 scratch buffer: `half`'s slice conversion uses F16C when present.
-        SCRATCH.with(|sc| {
-            let mut sc = sc.borrow_mut();
-            sc.clear();
-            sc.extend(obs.coords());
-            dst[..k].convert_from_f32_slice(&sc[..k]);
-        });
+        let k = num_points as usize * 3;
+        // `half`'s slice conversion uses F16C when present.
+        dst[..k].convert_from_f32_slice(&coords[..k]);
         dst[k..].fill(f16::ZERO);
-        self.num_points[s] = obs.num_points;
+        self.num_points[s] = num_points;
         self.refs[s] = 1;
         slot
     }
@@ -65,20 +57,25 @@ impl ObsStore {
     pub(crate) fn live(&self) -> usize {
         self.refs.len() - self.free.len()
     }
+    /// Slot `s`'s cloud (all `n` point slots) as little-endian f16 bytes.
+    pub(crate) fn f16_bytes(&self, s: u32) -> &[u8] {
+        let s = s as usize;
+        // Native order is little-endian here, as for every Pod header of the wire format.
+        bytemuck::cast_slice(&self.points[s * self.n * 3..(s + 1) * self.n * 3])
+    }
     pub(crate) fn write_f32(&self, s: u32, out: &mut [f32]) {
         let s = s as usize;
         self.points[s * self.n * 3..(s + 1) * self.n * 3].convert_to_f32_slice(out);
     }
 }
 
-/// The first problem of `o`'s coordinates: not finite, or beyond `max_abs` (`replay.max_abs_coord`).
-pub(crate) fn check_coords(o: &ObsView<'_>, max_abs: f32) -> Option<RejectReason> {
-    let mut range = false;
-    for v in o.coords() {
-        if !v.is_finite() {
-            return Some(RejectReason::NonFinite);
-        }
+/// The first problem of `coords`: not finite, or beyond `max_abs` (`replay.max_abs_coord`).
+/// One branch-free pass (it vectorises); a non-finite value is reported before a range problem.
+pub(crate) fn check_coords(coords: &[f32], max_abs: f32) -> Option<RejectReason> {
+    let (mut non_finite, mut range) = (false, false);
+    for &v in coords {
+        non_finite |= !v.is_finite();
         range |= v.abs() > max_abs;
     }
-    range.then_some(RejectReason::CoordinateRange)
+    if non_finite { Some(RejectReason::NonFinite) } else { range.then_some(RejectReason::CoordinateRange) }
 }

@@ -9,6 +9,12 @@ use common::wire::{self, OBS_WINDOW, ObsView, TransitionHeader};
 use super::obs::{ObsStore, check_coords};
 use super::{ActorCounters, RejectReason};
 
+thread_local! {
+    /// A new observation's coordinates, copied once out of the message (which may sit unaligned
+    /// in shared memory), then checked and stored from here.
+    static COORDS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// One actor's observation stream (one per actor id; a new incarnation replaces it).
 #[derive(Debug, Clone)]
 pub(crate) struct Stream {
@@ -81,11 +87,21 @@ impl Streams {
             if stream.window.iter().any(|&(s, _)| s == o.seq) {
                 continue;
             }
-            if let Some(r) = check_coords(o, max_abs) {
-                problem.get_or_insert(r);
-                continue;
-            }
-            let slot = obs.alloc(o);
+            let stored = COORDS.with(|c| {
+                let mut c = c.borrow_mut();
+                o.copy_into(&mut c);
+                match check_coords(&c, max_abs) {
+                    Some(r) => Err(r),
+                    None => Ok(obs.alloc(o.num_points, &c)),
+                }
+            });
+            let slot = match stored {
+                Ok(slot) => slot,
+                Err(r) => {
+                    problem.get_or_insert(r);
+                    continue;
+                }
+            };
             let pos = stream.window.partition_point(|&(s, _)| s < o.seq);
             stream.window.insert(pos, (o.seq, slot));
             let newest = stream.window.back().expect("non-empty").0;
