@@ -5,6 +5,7 @@
 //! - [`action`]: the six actions and their network indices (the one action count);
 //! - [`cloud`]: point-cloud operations on plain arrays (voxel filter, agent frame, padding);
 //! - [`wire`]: the types processes exchange (transitions, batches, priorities, weights);
+//! - [`f16`]: f16 ⇄ f32 conversion of whole slices (the replay store's and batches' clouds);
 //! - [`metrics`]: CSV and TensorBoard event files of a run directory;
 //! - [`run`]: the run directory layout, ready markers, atomic writes, the stop flag;
 //! - [`retry`]: the exponential backoff of clients waiting for a restarted replay server;
@@ -22,6 +23,7 @@
 pub mod action;
 pub mod cloud;
 pub mod config;
+pub mod f16;
 pub mod logging;
 pub mod metrics;
 pub mod retry;

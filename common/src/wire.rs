@@ -604,13 +604,13 @@ pub fn decode_batch_response_into(msg: &[u8], batch: &mut Batch) -> Result<(u64,
     Ok((h.request_id, status))
 }
 
-/// Little-endian f16 bytes converted into `out` (resized to `bytes.len() / 2`): F16C through
-/// `half` when the bytes are 2-aligned (as in a message), one value at a time otherwise.
+/// Little-endian f16 bytes converted into `out` (resized to `bytes.len() / 2`): with
+/// [`crate::f16::to_f32`] when the bytes are 2-aligned (as in a message), one value at a time
+/// otherwise.
 fn f32_from_f16(bytes: &[u8], out: &mut Vec<f32>) {
-    use half::slice::HalfFloatSliceExt;
     out.resize(bytes.len() / 2, 0.0);
     match bytemuck::try_cast_slice::<u8, half::f16>(bytes) {
-        Ok(h) if cfg!(target_endian = "little") => h.convert_to_f32_slice(out),
+        Ok(h) if cfg!(target_endian = "little") => crate::f16::to_f32(h, out),
         _ => {
             for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
                 *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32();

@@ -330,6 +330,19 @@ impl Drop for Server {
     }
 }
 
+/// Publishes the table's acknowledgements now.
+fn publish_acks<E: ServerEnd>(
+    end: &mut E,
+    table: &Table,
+    unacked: &mut u32,
+    last_acks: &mut Instant,
+) -> Result<(), ServerError> {
+    end.publish_acks(&wire::encode_acks(&table.acks()))?;
+    *unacked = 0;
+    *last_acks = Instant::now();
+    Ok(())
+}
+
 /// Sends a status without items (`batch` empty), or an Ok response whose clouds are the f16
 /// bytes of the store slots `slots` names (item i: `slots[i]`), copied from `table` straight into
 /// the loaned message.
@@ -365,11 +378,12 @@ fn respond(
     }
 }
 
-/// How often at most the acknowledgements are published. An actor keeps at most
-/// `replay.max_in_flight` transitions unacknowledged, so one actor's insert rate is bounded by
-/// `max_in_flight / (ACK_INTERVAL + its polling delay)`: at 1 ms and 32 that was ~30 000/s, the
-/// single-publisher ceiling `replay bench` measured; at 100 µs one publish costs ~1 % of a round's
-/// budget at 100 000 inserts/s.
+/// How long new acknowledgements wait at most before they are published. An actor keeps at most
+/// `replay.max_in_flight` transitions unacknowledged, so if acknowledgements came only at this
+/// interval one actor's insert rate would be bounded by `max_in_flight / (ACK_INTERVAL + its
+/// polling delay)` (at 1 ms and 32 that was ~30 000/s, the single-publisher ceiling `replay
+/// bench` once measured); they are therefore also published as soon as half a window's worth
+/// of transitions was handled (`Serving::ack_every`).
 const ACK_INTERVAL: Duration = Duration::from_micros(100);
 
 /// Transitions received but not yet inserted, one queue per actor, served round-robin.
@@ -434,7 +448,8 @@ pub fn serve<E: ServerEnd>(
         slots: Vec::new(),
         inbox: Inbox::default(),
         last_snapshot: None,
-        acks_dirty: false,
+        unacked: 0,
+        ack_every: (cfg.replay.max_in_flight / 2).max(1),
         last_acks: now,
         last_stats: now - Duration::from_secs(1),
         last_counts,
@@ -466,9 +481,13 @@ struct Serving<'a, E: ServerEnd> {
     inbox: Inbox,
     periodic: Periodic,
     last_snapshot: Option<String>,
-    /// Acknowledgements not yet published, and when they last were.
-    acks_dirty: bool,
+    /// Transitions handled (stored or rejected) since the acknowledgements were last published,
+    /// and when that was.
+    unacked: u32,
     last_acks: Instant,
+    /// Handled transitions that publish the acknowledgements at once: half of
+    /// `replay.max_in_flight`, so that an actor's window never runs dry waiting for the interval.
+    ack_every: u32,
     /// When stats were last published, and the counters the rates are measured from.
     last_stats: Instant,
     last_counts: (Instant, u64, u64),
@@ -586,7 +605,7 @@ impl<E: ServerEnd> Serving<'_, E> {
     fn receive(&mut self) -> Result<bool, ServerError> {
         let mut busy = false;
         let cap = (self.cfg.replay.queue_depth as usize * 4).max(1024);
-        let Serving { end, core, inbox, acks_dirty, .. } = self;
+        let Serving { end, core, inbox, unacked, last_acks, ack_every, .. } = self;
         while inbox.len < cap {
             let got = end.recv_transition(&mut |m| match wire::decode_transition(m) {
                 // Nothing queued and the limiter allows it: store straight from the transport's
@@ -598,19 +617,22 @@ impl<E: ServerEnd> Serving<'_, E> {
                         && h.policy_version <= core.table.known_version() =>
                 {
                     let _ = core.insert_decoded(Ok((h, obs)));
-                    *acks_dirty = true;
+                    *unacked += 1;
                 }
                 Ok((h, _)) => inbox.push(h.actor_id, m.to_vec()),
                 // Not decodable: rejected and counted at once (no rate limit applies).
                 Err(e) => {
                     let _ = core.insert_decoded(Err(e));
-                    *acks_dirty = true;
+                    *unacked += 1;
                 }
             })?;
             if !got {
                 break;
             }
             busy = true;
+            if *unacked >= *ack_every {
+                publish_acks(end, &core.table, unacked, last_acks)?;
+            }
         }
         Ok(busy)
     }
@@ -626,7 +648,7 @@ impl<E: ServerEnd> Serving<'_, E> {
             let m = self.inbox.pop().expect("inbox not empty");
             self.insert(&m)?;
             inserted += 1;
-            self.acks_dirty = true;
+            self.unacked += 1;
         }
         Ok(inserted > 0)
     }
@@ -645,12 +667,11 @@ impl<E: ServerEnd> Serving<'_, E> {
         Ok(())
     }
 
-    /// Publishes the acknowledgements at most every [`ACK_INTERVAL`].
+    /// Publishes the acknowledgements when some are new: every [`ACK_INTERVAL`] at most, or at
+    /// once after half an actor's window (`replay.max_in_flight / 2` transitions) was handled.
     fn publish_acks(&mut self) -> Result<(), ServerError> {
-        if self.acks_dirty && self.last_acks.elapsed() >= ACK_INTERVAL {
-            self.end.publish_acks(&wire::encode_acks(&self.core.table.acks()))?;
-            self.acks_dirty = false;
-            self.last_acks = Instant::now();
+        if self.unacked > 0 && (self.unacked >= self.ack_every || self.last_acks.elapsed() >= ACK_INTERVAL) {
+            publish_acks(&mut self.end, &self.core.table, &mut self.unacked, &mut self.last_acks)?;
         }
         Ok(())
     }

@@ -71,19 +71,44 @@ impl SumTree {
     pub fn find(&self, mut mass: f64) -> usize {
         let mut n = 1;
         while n < self.size {
-            let left = self.nodes[2 * n].sum;
-            if mass < left || self.nodes[2 * n + 1].sum <= 0.0 {
-                n *= 2;
-                if mass >= left {
-                    // Rounding put us past the left subtree while the right one is empty.
-                    mass = left * (1.0 - f64::EPSILON);
-                }
-            } else {
-                mass -= left;
-                n = 2 * n + 1;
-            }
+            n = self.step(n, &mut mass);
         }
         n - self.size
+    }
+
+    /// [`SumTree::find`] of each of `masses` (which it uses up), into `leaves` (cleared first):
+    /// the descents go down the tree side by side, one level for all of them at a time, so the
+    /// cache misses of a big tree's lower levels overlap instead of following one another (a
+    /// batch of 512 from 10⁶ items misses the cache ~10 times per descent).
+    pub fn find_many(&self, masses: &mut [f64], leaves: &mut Vec<usize>) {
+        leaves.clear();
+        leaves.resize(masses.len(), 1);
+        let mut width = 1;
+        while width < self.size {
+            for (n, mass) in leaves.iter_mut().zip(masses.iter_mut()) {
+                *n = self.step(*n, mass);
+            }
+            width *= 2;
+        }
+        for n in leaves.iter_mut() {
+            *n -= self.size;
+        }
+    }
+
+    /// One level of a descent from internal node `n` towards `mass`: the child to go on with.
+    #[inline(always)]
+    fn step(&self, n: usize, mass: &mut f64) -> usize {
+        let left = self.nodes[2 * n].sum;
+        if *mass < left || self.nodes[2 * n + 1].sum <= 0.0 {
+            if *mass >= left {
+                // Rounding put us past the left subtree while the right one is empty.
+                *mass = left * (1.0 - f64::EPSILON);
+            }
+            2 * n
+        } else {
+            *mass -= left;
+            2 * n + 1
+        }
     }
 }
 
@@ -108,5 +133,27 @@ mod tests {
         assert_eq!(t.total(), 3.0);
         assert_eq!(t.max(), 2.0);
         assert_eq!(t.find(2.9999999), 1);
+    }
+
+    /// `find_many` finds what `find` finds, mass by mass: over a tree with empty leaves (the
+    /// rounding case included: a mass at the total with the right part empty) and one leaf.
+    #[test]
+    fn find_many_agrees_with_find() {
+        let mut t = SumTree::new(1000);
+        for i in 0..700 {
+            t.set(i, (i % 7 != 3).then(|| ((i * 37) % 101) as f64 * 0.01 + 0.001));
+        }
+        let total = t.total();
+        let mut masses: Vec<f64> = (0..4096).map(|k| total * k as f64 / 4096.0).collect();
+        masses.extend([total * (1.0 - f64::EPSILON), 0.0, total - 1e-9]);
+        let want: Vec<usize> = masses.iter().map(|&m| t.find(m)).collect();
+        let mut leaves = vec![99; 3];
+        t.find_many(&mut masses.clone(), &mut leaves);
+        assert_eq!(leaves, want);
+        assert!(leaves.iter().all(|&l| l < 700 && t.get(l) > 0.0));
+        let mut one = SumTree::new(1);
+        one.set(0, Some(2.0));
+        one.find_many(&mut [0.5, 1.9], &mut leaves);
+        assert_eq!(leaves, vec![0, 0]);
     }
 }

@@ -620,13 +620,16 @@ impl Table {
         b.dones.clear();
         b.policy_versions.clear();
         let max_w = if self.cfg.prioritized { (size * self.tree.min() / total).powf(-beta) } else { 1.0 };
-        for _ in 0..batch_size {
-            let (slot, p) = if self.cfg.prioritized {
-                let slot = self.tree.find(rng.random::<f64>() * total);
-                (slot, self.tree.get(slot) / total)
-            } else {
-                (rng.random_range(0..self.size as usize), 1.0 / size)
-            };
+        // The slots first (the draws in the same order as one at a time), the descents side by side.
+        let mut drawn = Vec::with_capacity(batch_size);
+        if self.cfg.prioritized {
+            let mut masses: Vec<f64> = (0..batch_size).map(|_| rng.random::<f64>() * total).collect();
+            self.tree.find_many(&mut masses, &mut drawn);
+        } else {
+            drawn.extend((0..batch_size).map(|_| rng.random_range(0..self.size as usize)));
+        }
+        for slot in drawn {
+            let p = if self.cfg.prioritized { self.tree.get(slot) / total } else { 1.0 / size };
             let it = self.items[slot].expect("sampled slot is occupied");
             let w = if self.cfg.prioritized { (size * p).powf(-beta) / max_w } else { 1.0 };
             b.keys.push(ItemKey { generation: it.generation, slot: slot as u32, _pad: 0 });

@@ -3,7 +3,6 @@
 //! holds the observations it may still reference), and the coordinate check a new one passes.
 
 use half::f16;
-use half::slice::HalfFloatSliceExt;
 
 use super::RejectReason;
 
@@ -36,8 +35,7 @@ impl ObsStore {
         let s = slot as usize;
         let dst = &mut self.points[s * self.n * 3..(s + 1) * self.n * 3];
         let k = num_points as usize * 3;
-        // `half`'s slice conversion uses F16C when present.
-        dst[..k].convert_from_f32_slice(&coords[..k]);
+        common::f16::from_f32(&coords[..k], &mut dst[..k]);
         dst[k..].fill(f16::ZERO);
         self.num_points[s] = num_points;
         self.refs[s] = 1;
@@ -65,7 +63,7 @@ impl ObsStore {
     }
     pub(crate) fn write_f32(&self, s: u32, out: &mut [f32]) {
         let s = s as usize;
-        self.points[s * self.n * 3..(s + 1) * self.n * 3].convert_to_f32_slice(out);
+        common::f16::to_f32(&self.points[s * self.n * 3..(s + 1) * self.n * 3], out);
     }
 }
 
