@@ -1,6 +1,8 @@
 //! `replay bench`: inserts/s over iceoryx2 from 1, 2 and 4 publisher processes against a memcpy
-//! of the same bytes (the ceiling, measured in the same run), batch-sample latency over iceoryx2
-//! at two table sizes, and priority updates/s.
+//! of the same bytes (the ceiling, measured in the same run) and against the transport alone (one
+//! publisher writing the same messages into iceoryx2, received by a bare loop: what the actor
+//! client, the server and the table add), batch-sample latency over iceoryx2 at two table sizes,
+//! and priority updates/s.
 
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -23,7 +25,10 @@ struct InsertRow {
     message_bytes: usize,
     publishers: usize,
     /// How the publisher recognises observations it already sent: "key" (the adder's numbers, as
-    /// actors send) or "content" (checksum and points, a producer without keys).
+    /// actors send) or "content" (checksum and points, a producer without keys); "raw": the
+    /// transport alone — each message written straight into iceoryx2 (no actor client, window or
+    /// acknowledgements) and received by a bare loop that checks its header and copies it once
+    /// (no server, no table), the floor of the per-message cost.
     recognised_by: &'static str,
     transitions: u64,
     inserts_per_second: f64,
@@ -94,21 +99,80 @@ impl Drop for Children {
     }
 }
 
+/// How a row's publishers send: through the actor client recognising observations by key or by
+/// content, or raw (the transport alone, see [`InsertRow::recognised_by`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Via {
+    Key,
+    Content,
+    Raw,
+}
+
+impl Via {
+    fn name(self) -> &'static str {
+        match self {
+            Via::Key => "key",
+            Via::Content => "content",
+            Via::Raw => "raw",
+        }
+    }
+}
+
+/// The receiving end of a raw row: takes `total` messages off the transport, checks each
+/// header and copies each message once (as the server copies a new cloud once).
+fn receive_raw(t: Ipc, total: u64, ready: std::sync::mpsc::Sender<()>) -> Result<u64> {
+    use replay::transport::{ServerEnd, Transport};
+    let mut end = t.server_end()?;
+    let _ = ready.send(());
+    let mut scratch = vec![0u8; 1 << 20];
+    let (mut got, mut bad) = (0u64, 0u64);
+    let give_up = Instant::now() + Duration::from_secs(120);
+    while got < total {
+        let any = end.recv_transition(&mut |m| {
+            if common::wire::decode_transition(m).is_err() {
+                bad += 1;
+            }
+            scratch[..m.len()].copy_from_slice(m);
+            got += 1;
+        })?;
+        if !any {
+            if Instant::now() > give_up {
+                bail!("raw receiver: {got} of {total} messages within 120 s");
+            }
+            std::hint::spin_loop();
+        }
+    }
+    std::hint::black_box(&scratch);
+    if bad > 0 {
+        bail!("raw receiver: {bad} of {got} messages did not decode");
+    }
+    Ok(got)
+}
+
 fn inserts(
     exe: &PathBuf,
     root: &std::path::Path,
     points: usize,
     publishers: usize,
     total: u64,
-    by_content: bool,
+    via: Via,
 ) -> Result<f64> {
-    let dir_path = root.join(format!("ins{publishers}-{points}-{}", if by_content { "content" } else { "key" }));
+    let dir_path = root.join(format!("ins{publishers}-{points}-{}", via.name()));
     let cfg = config(points, total.max(1000))?;
     let dir = RunDir::create(&dir_path, &cfg)?;
     // The children derive the prefix from the run dir (unique per bench process and run).
     let t = Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, points);
-    let server = Server::spawn(&cfg, t, None)?;
     let per = total / publishers as u64;
+    let (server, receiver) = if via == Via::Raw {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let h = std::thread::Builder::new()
+            .name("raw-receiver".into())
+            .spawn(move || receive_raw(t, per * publishers as u64, tx))?;
+        rx.recv_timeout(Duration::from_secs(30)).context("the raw receiver did not start")?;
+        (None, Some(h))
+    } else {
+        (Some(Server::spawn(&cfg, t, None)?), None)
+    };
     let start_at = replay::server::now_ms() + 1500;
     let mut kids = Children(Vec::new());
     for a in 0..publishers {
@@ -118,7 +182,11 @@ fn inserts(
                 .arg(&dir_path)
                 .args(["--actor-id", &a.to_string(), "--count", &per.to_string(), "--progress-every", "0", "--full"])
                 .args(["--start-at-ms", &start_at.to_string(), "--deadline-s", "120"])
-                .args(if by_content { &["--by-content"][..] } else { &[] })
+                .args(match via {
+                    Via::Key => &[][..],
+                    Via::Content => &["--by-content"][..],
+                    Via::Raw => &["--raw"][..],
+                })
                 .stdout(Stdio::piped())
                 .spawn()
                 .context("spawning a publisher")?,
@@ -138,11 +206,16 @@ fn inserts(
             .context("publisher printed no elapsed time")?;
         worst = worst.max(el);
     }
-    let core = server.stop()?;
-    if core.table.counters().inserts != per * publishers as u64 {
-        bail!("server stored {} of {} transitions", core.table.counters().inserts, per * publishers as u64);
+    let want = per * publishers as u64;
+    let got = match (server, receiver) {
+        (Some(server), _) => server.stop()?.table.counters().inserts,
+        (None, Some(h)) => h.join().map_err(|_| anyhow::anyhow!("the raw receiver panicked"))??,
+        (None, None) => unreachable!("a server or a receiver"),
+    };
+    if got != want {
+        bail!("{} {got} of {want} transitions", if via == Via::Raw { "received" } else { "server stored" });
     }
-    Ok((per * publishers as u64) as f64 / worst)
+    Ok(want as f64 / worst)
 }
 
 fn pct(v: &mut [f64], p: f64) -> f64 {
@@ -204,7 +277,16 @@ fn sampling(root: &std::path::Path, points: usize, items: u64, rows: &mut Vec<La
     Ok(Some(rate))
 }
 
-pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
+/// One part of the benchmark, to run alone (e.g. to profile it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Phase {
+    /// Inserts over iceoryx2 from publisher processes (and the memcpy ceiling).
+    Inserts,
+    /// Batch latency and priority updates.
+    Sampling,
+}
+
+pub fn run(json: bool, quick: bool, points: usize, only: Option<Phase>) -> Result<()> {
     let exe = std::env::current_exe()?;
     let root = std::env::temp_dir().join(format!("pointseek-replay-bench-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
@@ -214,9 +296,12 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
     let memcpy = memcpy_rate(len);
     let total: u64 = if quick { 40_000 } else { 200_000 };
     let mut ins = Vec::new();
-    for (p, by_content) in [(1usize, false), (2, false), (4, false), (1, true)] {
-        let r = inserts(&exe, &root, points, p, total, by_content)?;
-        let recognised_by = if by_content { "content" } else { "key" };
+    let (do_inserts, do_sampling) = (only != Some(Phase::Sampling), only != Some(Phase::Inserts));
+    let phases: &[(usize, Via)] =
+        if do_inserts { &[(1, Via::Raw), (1, Via::Key), (2, Via::Key), (4, Via::Key), (1, Via::Content)] } else { &[] };
+    for &(p, via) in phases {
+        let r = inserts(&exe, &root, points, p, total, via)?;
+        let recognised_by = via.name();
         ins.push(InsertRow {
             points,
             message_bytes: len,
@@ -232,11 +317,11 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
     }
     // The paper preset's message size (cloud.max_points = 1620), one publisher, against its own memcpy.
     let paper_points = 1620;
-    if points != paper_points {
+    if do_inserts && points != paper_points {
         let plen = common::wire::transition_len(&[paper_points as u32]);
         let pmem = memcpy_rate(plen);
         let ptotal = total / 2;
-        let r = inserts(&exe, &root, paper_points, 1, ptotal, false)?;
+        let r = inserts(&exe, &root, paper_points, 1, ptotal, Via::Key)?;
         ins.push(InsertRow {
             points: paper_points,
             message_bytes: plen,
@@ -252,7 +337,12 @@ pub fn run(json: bool, quick: bool, points: usize) -> Result<()> {
     }
     let mut lat = Vec::new();
     let mut upd = 0.0;
-    for (i, items) in (if quick { [10_000u64, 100_000] } else { [100_000, 1_000_000] }).into_iter().enumerate() {
+    let sizes: &[u64] = match (do_sampling, quick) {
+        (false, _) => &[],
+        (true, true) => &[10_000, 100_000],
+        (true, false) => &[100_000, 1_000_000],
+    };
+    for (i, &items) in sizes.iter().enumerate() {
         let r = sampling(&root, points, items, &mut lat)?;
         if i == 0 {
             upd = r.unwrap_or(0.0);

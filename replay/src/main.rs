@@ -111,6 +111,9 @@ enum Cmd {
         /// cloud.max_points of the benchmark messages.
         #[arg(long, default_value_t = 512)]
         points: usize,
+        /// Run one phase only (e.g. under `perf record`): `inserts` or `sampling` (default: both).
+        #[arg(long, value_enum)]
+        only: Option<bench::Phase>,
     },
     /// (internal) A publisher process: send synthetic transitions as one actor.
     #[command(hide = true)]
@@ -181,7 +184,7 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Bench { json, quick, points } => bench::run(json, quick, points),
+        Cmd::Bench { json, quick, points, only } => bench::run(json, quick, points, only),
         Cmd::Publish(args) => publish(&args),
         Cmd::Sample { run, batch, batches, deadline_s } => sample(&run, batch, batches, deadline_s),
     }
@@ -220,6 +223,12 @@ struct PublishArgs {
     /// Full clouds (every point slot real), as the benchmark sends.
     #[arg(long)]
     full: bool,
+    /// Bypass the actor client: write each message (header and one new cloud, the bytes an
+    /// actor's transition carries) straight into the transport, with no window, no
+    /// acknowledgements and no observation references; the `replay bench` row of the transport
+    /// alone, received by a bare loop instead of the server.
+    #[arg(long, conflicts_with = "by_content")]
+    raw: bool,
 }
 
 fn read_endpoint(dir: &Path) -> Result<String> {
@@ -291,10 +300,21 @@ fn publish(args: &PublishArgs) -> Result<()> {
         deadline_s,
         by_content,
         full,
+        raw,
     } = args;
     let (dir, cfg) = run.open()?;
     let t = transport(&dir, &cfg);
     let n = cfg.cloud.max_points;
+    if raw {
+        return publish_raw(
+            &t,
+            actor_id,
+            count,
+            start_at_ms,
+            Duration::from_secs(deadline_s),
+            synthetic_cloud(actor_id, 0, n, full),
+        );
+    }
     let mut actor = ActorClient::new(&t, &cfg, actor_id)?;
     let give_up = Instant::now() + Duration::from_secs(deadline_s);
     while replay::server::now_ms() < start_at_ms {
@@ -341,6 +361,41 @@ fn publish(args: &PublishArgs) -> Result<()> {
     actor.flush(left).context("flushing")?;
     let el = t0.elapsed().as_secs_f64();
     println!("done sent={sent} bad={rejected_planned} elapsed_s={el:.6} incarnation={}", actor.incarnation());
+    Ok(())
+}
+
+/// `replay publish --raw`: `count` transition messages, each with one new cloud, written
+/// straight into the transport (the sequence numbers and observation numbers advance as an
+/// actor's would).
+fn publish_raw(t: &Ipc, actor_id: u32, count: u64, start_at_ms: u64, deadline: Duration, cloud: Cloud) -> Result<()> {
+    use replay::transport::{ActorEnd, Transport};
+    let mut end = t.actor_end()?;
+    let incarnation = rand::random::<u64>() | 1;
+    let len = common::wire::transition_len(&[cloud.num_points]);
+    while replay::server::now_ms() < start_at_ms {
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let t0 = Instant::now();
+    for s in 0..count {
+        let h = common::wire::TransitionHeader::new(
+            actor_id,
+            incarnation,
+            s,
+            s,
+            s + 1,
+            (s % 6) as u32,
+            (s % 10) as f32 * 0.1,
+            0.97,
+            s % 100 == 99,
+            0,
+            None,
+            cloud.max_points() as u32,
+        );
+        end.send_transition(len, &mut |b| common::wire::write_transition(b, &h, &[(s + 1, &cloud)]), deadline)
+            .with_context(|| format!("actor {actor_id}: message {s}"))?;
+    }
+    let el = t0.elapsed().as_secs_f64();
+    println!("done sent={count} bad=0 elapsed_s={el:.6} incarnation={incarnation}");
     Ok(())
 }
 
