@@ -111,6 +111,8 @@ struct Snapshot {
     sample_blocked_s: f64,
     inference: Option<(u64, u64, f64)>,
     cpu: BTreeMap<String, f64>,
+    /// The pid each running role's ready marker names.
+    pids: BTreeMap<String, u32>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -135,6 +137,13 @@ fn cpu_seconds(pid: u32) -> Option<f64> {
     let (utime, stime): (f64, f64) = (f.get(11)?.parse().ok()?, f.get(12)?.parse().ok()?);
     let tck = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
     Some((utime + stime) / tck)
+}
+
+/// The last `n` lines of a log (empty when it cannot be read).
+fn log_tail(path: &Path, n: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
 }
 
 fn snapshot(run: &Path, bins: &Path, actors: usize) -> Result<Snapshot> {
@@ -196,7 +205,8 @@ fn snapshot(run: &Path, bins: &Path, actors: usize) -> Result<Snapshot> {
     names.extend((0..actors).map(|i| format!("actor-{i}")));
     for n in names {
         let pid = std::fs::read_to_string(run.join("ready").join(&n)).ok().and_then(|p| p.trim().parse::<u32>().ok());
-        if let Some(c) = pid.and_then(cpu_seconds) {
+        if let Some((pid, c)) = pid.and_then(|p| Some((p, cpu_seconds(p)?))) {
+            s.pids.insert(n.clone(), pid);
             s.cpu.insert(n, c);
         }
     }
@@ -213,8 +223,10 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
         cli.actors.to_string(),
         "--run-dir".into(),
         run.display().to_string(),
+        // Counted from the supervisor's start, so it covers the start-up (up to 300 s, below) as
+        // well; the run is stopped with SIGTERM once the window is measured.
         "--duration".into(),
-        (cli.warmup + cli.seconds + 5).to_string(),
+        (300 + cli.warmup + cli.seconds + 60).to_string(),
         "--no-progress".into(),
         "--set".into(),
         format!("actors.inference={name}"),
@@ -247,10 +259,37 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
     let a = snapshot(&run, bins, cli.actors)?;
     std::thread::sleep(Duration::from_secs(cli.seconds));
     let b = snapshot(&run, bins, cli.actors)?;
+    // The figures hold only if the run was up for the whole window, each role the same process.
+    let died = child.try_wait()?;
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let st = child.wait()?;
+    let log = root.join(format!("bench-system-{name}.log"));
+    let mut broken: Vec<String> = a
+        .pids
+        .iter()
+        .filter(|(role, pid)| b.pids.get(*role) != Some(pid))
+        .map(|(role, pid)| match b.pids.get(role) {
+            Some(new) => format!("{role} was restarted (pid {pid} -> {new})"),
+            None => format!("{role} (pid {pid}) was gone"),
+        })
+        .collect();
+    if let Some(st) = died {
+        broken.insert(0, format!("supervise exited with {st}"));
+    }
+    if !broken.is_empty() {
+        let mut why = format!("the end of the supervisor's log ({}):\n{}", log.display(), log_tail(&log, 8));
+        for role in a.pids.keys().filter(|r| b.pids.get(*r) != a.pids.get(*r)) {
+            let l = run.join("logs").join(format!("{role}.log"));
+            why.push_str(&format!("\nthe end of {}:\n{}", l.display(), log_tail(&l, 4)));
+        }
+        bail!(
+            "{name} inference: the run broke during the measured window, so no figures are reported: {} \
+             (--keep DIR keeps the run directories); {why}",
+            broken.join("; ")
+        );
+    }
     if !st.success() {
-        tracing::warn!("supervise exited with {st}");
+        tracing::warn!("supervise exited with {st} after the measurement (see {})", log.display());
     }
     let wall = b.at.expect("set").duration_since(a.at.expect("set")).as_secs_f64();
     let n = cli.actors as f64;

@@ -129,8 +129,13 @@ impl Ipc {
 }
 
 /// Inference responses an actor's subscriber holds (every actor reads every response; the
-/// oldest go first when it does not read).
-const RESPONSE_BUFFER: usize = 64;
+/// oldest go first when it does not read). An actor taken off the CPU right after its request
+/// loses its own answer once this many others' answers arrive after it, and then fails on its
+/// timeout: with 64 (~90 ms of answers at the ~700/s of eight actors) that happened within a
+/// minute of `bench-system --actors 8 --inference central` with the rate limiter off on two
+/// cores. 256 is ~0.4 s there; the publisher preallocates this many 64-byte samples per possible
+/// subscriber.
+const RESPONSE_BUFFER: usize = 256;
 
 /// The services of a run, each named `<prefix>/<suffix>`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
