@@ -5,17 +5,20 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 cache=${POINTSEEK_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointseek}
-kv=$(command -v kubernetes-validate || true)
-if [ -z "$kv" ]; then
+# The venv is built in a temporary directory and renamed into place, so it is run through its
+# python (`python -m`): the entry-point scripts pip writes name the temporary path in their shebang.
+if command -v kubernetes-validate >/dev/null 2>&1; then
+  kv=(kubernetes-validate)
+else
   venv="$cache/venv-kubernetes-validate"
-  if [ ! -x "$venv/bin/kubernetes-validate" ]; then
+  if ! "$venv/bin/python" -c 'import kubernetes_validate' >/dev/null 2>&1; then
     echo "check-manifests: installing kubernetes-validate into $venv" >&2
     python3 -m venv "$venv.tmp.$$" && "$venv.tmp.$$/bin/pip" install --quiet kubernetes-validate \
       && rm -rf "$venv" && mv "$venv.tmp.$$" "$venv" \
       || { rm -rf "$venv.tmp.$$"; echo "check-manifests: could not install kubernetes-validate" >&2; exit 1; }
   fi
-  kv="$venv/bin/kubernetes-validate"
+  kv=("$venv/bin/python" -m kubernetes_validate)
 fi
-"$kv" --strict --quiet deploy/k8s/*.yaml
+"${kv[@]}" --strict --quiet deploy/k8s/*.yaml
 for f in deploy/slurm/*.sbatch deploy/slurm/*.sh; do bash -n "$f"; done
 echo "check-manifests: deploy/k8s and deploy/slurm are valid" >&2
