@@ -11,11 +11,17 @@
 use half::f16;
 use half::slice::HalfFloatSliceExt;
 
+/// Whether this CPU has F16C and AVX (the x86 loops' requirement; cached by std after the first call).
+#[cfg(target_arch = "x86_64")]
+fn has_f16c() -> bool {
+    std::arch::is_x86_feature_detected!("f16c") && std::arch::is_x86_feature_detected!("avx")
+}
+
 /// `src` converted into `dst` (same length; panics otherwise).
 pub fn to_f32(src: &[f16], dst: &mut [f32]) {
     assert_eq!(src.len(), dst.len(), "f16 → f32: source and destination lengths differ");
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("f16c") && std::arch::is_x86_feature_detected!("avx") {
+    if has_f16c() {
         // SAFETY: the CPU has F16C and AVX (checked just above); the lengths are equal.
         unsafe { x86::to_f32(src, dst) };
         return;
@@ -27,7 +33,7 @@ pub fn to_f32(src: &[f16], dst: &mut [f32]) {
 pub fn from_f32(src: &[f32], dst: &mut [f16]) {
     assert_eq!(src.len(), dst.len(), "f32 → f16: source and destination lengths differ");
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("f16c") && std::arch::is_x86_feature_detected!("avx") {
+    if has_f16c() {
         // SAFETY: as in `to_f32`.
         unsafe { x86::from_f32(src, dst) };
         return;
