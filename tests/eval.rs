@@ -60,7 +60,8 @@ fn paired_trials_start_identically_for_every_policy() {
     let (_tmp, run, cfg) = fixture("fixture-run", 5, &[]);
     let source = Source::checkpoint(&checkpoint_dir(&run)).unwrap();
     assert_eq!(source.cfg, cfg, "the checkpoint carries the run's config");
-    let plan = Plan { trials: 4, seed: 77, policies: PolicyKind::ALL.to_vec(), lookahead: true };
+    let plan =
+        Plan { trials: 4, seed: 77, policies: PolicyKind::ALL.to_vec(), lookahead: true, revisits: Default::default() };
     let results = evaluate::run_trials(Some(&source), &cfg, &plan, &[0, 1, 2, 3], |_| {}).unwrap();
     assert_eq!(results.len(), 12);
     let mut env = actor::env::Env::from_config(&cfg).unwrap();
@@ -86,6 +87,52 @@ fn paired_trials_start_identically_for_every_policy() {
         let first = |p: PolicyKind| results.iter().find(|r| r.trial == i && r.policy == p).unwrap().cumulative[0];
         assert!(first(PolicyKind::Greedy) >= first(PolicyKind::Random), "trial {i}");
     }
+}
+
+#[test]
+fn the_revisit_rule_takes_the_least_tried_action_of_a_repeated_state() {
+    use actor::policy::{Policy, QPolicy, Revisits};
+    use std::collections::HashMap;
+    let (_tmp, run, cfg) = fixture("fixture-run", 5, &[]);
+    let source = Source::checkpoint(&checkpoint_dir(&run)).unwrap();
+    let (_vs, net) = source.load().unwrap();
+    let mut env = actor::env::Env::from_config(&cfg).unwrap();
+    let key = |e: &actor::env::Env| (e.pose().cell, e.pose().yaw, e.cloud().len());
+    let mut totals = HashMap::new();
+    for revisits in [Revisits::Allow, Revisits::Avoid] {
+        let mut policy = QPolicy::new(&net, cfg.cloud.max_points, cfg.rainbow.gamma, false, revisits);
+        let (mut revisit_steps, mut steps) = (0u64, 0u64);
+        for trial in 0..6u64 {
+            env.reset(evaluate::trial_seed(77, trial));
+            let mut tried: HashMap<_, [u16; 6]> = HashMap::new();
+            while !env.is_over() {
+                let (k, legal) = (key(&env), env.legal_mask());
+                let t = policy.step(&mut env);
+                let n = tried.entry(k).or_default();
+                revisit_steps += n.iter().any(|&c| c > 0) as u64;
+                steps += 1;
+                let a = t.action.index();
+                assert!(legal[a], "{revisits:?}: an illegal action was taken");
+                if revisits == Revisits::Avoid {
+                    let least = (0..6).filter(|&i| legal[i]).map(|i| n[i]).min().unwrap();
+                    assert_eq!(
+                        n[a], least,
+                        "trial {trial}: action {a} taken again from {k:?} while {n:?} (legal {legal:?})"
+                    );
+                }
+                n[a] += 1;
+            }
+        }
+        let d = &policy.diagnostics;
+        assert_eq!(d.revisits, (revisit_steps as f64, steps), "{revisits:?}: the diagnostics count the revisits");
+        if revisits == Revisits::Allow {
+            assert_eq!(d.loop_breaks.0, 0.0, "plain greedy never breaks a loop");
+        }
+        totals.insert(revisits.name(), (revisit_steps, d.loop_breaks.0));
+    }
+    // Under the rule, every loop break happened at a revisited state.
+    let (revisited, breaks) = totals["avoid"];
+    assert!(breaks <= revisited as f64, "{totals:?}");
 }
 
 #[test]
@@ -115,6 +162,19 @@ fn results_depend_on_the_seed_only_not_on_processes() {
         assert!(!a[key].is_null(), "{key} missing");
     }
     assert_eq!(a["trials"], 5);
+    assert_eq!(a["revisits"], "avoid", "revisit-free unless asked");
+    assert!(a["diagnostics"]["revisit_steps"].is_number() && a["diagnostics"]["loop_breaks"].is_number());
+    // Plain greedy changes the rl policy only: the baselines' trials are the same.
+    let plain = evaluate_json(
+        &["--trials", "5", "--seed", "9", "--processes", "1", "--revisits", "allow", "--json", "--checkpoint"],
+        &[&ckpt],
+    )
+    .unwrap();
+    assert_eq!(plain["revisits"], "allow");
+    assert_eq!(plain["diagnostics"]["loop_breaks"], 0.0, "plain greedy breaks no loop");
+    for p in ["greedy", "random"] {
+        assert_eq!(plain["policies"][p], a["policies"][p], "{p} depends on the rl policy's revisit rule");
+    }
     for p in ["rl", "greedy", "random"] {
         let s = &a["policies"][p];
         for k in ["mean_return", "std_return", "ci95_low", "ci95_high", "best_return", "worst_return", "mean_coverage"]

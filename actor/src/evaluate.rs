@@ -12,7 +12,9 @@
 //!   random policy draw from streams seeded by that trial seed alone, so a trial's result depends on
 //!   `--seed` and `i` only, never on how trials are spread over processes.
 //! - **One episode loop**: every policy runs through [`crate::simulate::run_episode_with`], the loop
-//!   of the baselines; the checkpoint acts through [`QPolicy`] (the legal action of largest Q).
+//!   of the baselines; the checkpoint acts through [`QPolicy`] (the legal action of largest Q; with
+//!   [`Revisits::Avoid`], the default, of those least tried from a state the trial was in before,
+//!   so that a deterministic cycle is not repeated until the episode ends).
 //! - **Processes**: [`run_parallel`] spreads trials over worker processes (`actor evaluate-worker`,
 //!   trial `i` to worker `i mod P`), each printing one JSON line per finished trial.
 //! - **Statistics** ([`common::stats`]): per policy the mean return with its 95 % CI, best and worst,
@@ -34,14 +36,15 @@ use common::stats;
 use nets::checkpoint::{CONFIG_FILE, CheckpointStore, LoadError, network_fingerprint};
 
 use crate::env::{Action, Env, EnvError};
-use crate::policy::{GreedyPolicy, Policy, QDiagnostics, QPolicy, RandomPolicy};
+use crate::policy::{GreedyPolicy, Policy, QDiagnostics, QPolicy, RandomPolicy, Revisits};
 use crate::simulate::{self, episode_seed};
 
 /// The policies an evaluation can run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum PolicyKind {
-    /// The checkpoint's network, greedy in Q (ε = 0), collision-free.
+    /// The checkpoint's network, greedy in Q (ε = 0), collision-free, and revisit-free unless
+    /// `--revisits allow` (see [`Revisits`]).
     Rl,
     /// The one-step oracle: the legal action of largest immediate reward (it sees the next
     /// observation in advance, so no real policy can be built like it).
@@ -262,24 +265,23 @@ pub struct TrialResult {
     pub diagnostics: Option<QDiagnostics>,
 }
 
-/// Runs trial `trial` of `policy` (the network for `rl`).
+/// Runs trial `trial` of `policy` (the network for `rl`) under `plan`'s seed and rules.
 pub fn run_trial(
     env: &mut Env,
     cfg: &Config,
     policy: PolicyKind,
     net: Option<&nets::Network>,
-    seed: u64,
+    plan: &Plan,
     trial: u64,
-    lookahead: bool,
 ) -> Result<TrialResult, EvalError> {
-    let ts = trial_seed(seed, trial);
+    let ts = trial_seed(plan.seed, trial);
     let steps = cfg.env.episode_steps as usize;
     let mut cumulative = Vec::with_capacity(steps);
     let mut record = |env: &Env| cumulative.push(env.stats().episode_return);
     let (r, diagnostics, collisions) = match policy {
         PolicyKind::Rl => {
             let net = net.ok_or_else(|| EvalError::Usage("the rl policy needs a checkpoint".into()))?;
-            let mut q = QPolicy::new(net, cfg.cloud.max_points, cfg.rainbow.gamma, lookahead);
+            let mut q = QPolicy::new(net, cfg.cloud.max_points, cfg.rainbow.gamma, plan.lookahead, plan.revisits);
             let r = simulate::run_episode_with(env, &mut q, trial, ts, |env, _| record(env));
             if let Some(e) = q.error.take() {
                 return Err(e.into());
@@ -336,6 +338,8 @@ pub struct Plan {
     pub policies: Vec<PolicyKind>,
     /// Record oracle agreement for `rl` (one scan per legal action per step).
     pub lookahead: bool,
+    /// What `rl` does on returning to a state it was in before (plain greedy or revisit-free).
+    pub revisits: Revisits,
 }
 
 /// Runs the trials `trials` of every policy of `plan` in this process, calling `done` after each.
@@ -356,7 +360,7 @@ pub fn run_trials(
     let mut out = Vec::new();
     for &i in trials {
         for &p in &plan.policies {
-            let r = run_trial(&mut env, cfg, p, net, plan.seed, i, plan.lookahead)?;
+            let r = run_trial(&mut env, cfg, p, net, plan, i)?;
             done(&r);
             out.push(r);
         }
@@ -406,6 +410,7 @@ pub fn run_parallel(
         if !plan.lookahead {
             cmd.arg("--no-lookahead");
         }
+        cmd.args(["--revisits", plan.revisits.name()]);
         cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
         let child = cmd
             .spawn()
@@ -528,6 +533,14 @@ pub struct Diagnostics {
     pub first_q: f64,
     /// Mean discounted return (`rainbow.gamma`) each trial earned from its first step.
     pub first_discounted_return: f64,
+    /// Fraction of steps taken from a state (pose and cloud) already visited in the same trial:
+    /// with plain greedy, a deterministic cycle that lasts until the episode ends.
+    #[serde(default)]
+    pub revisit_steps: f64,
+    /// Fraction of steps where the revisit rule (`revisits = "avoid"`) chose another action than
+    /// the plain greedy one.
+    #[serde(default)]
+    pub loop_breaks: f64,
 }
 
 /// A whole evaluation (what `actor evaluate --json` prints).
@@ -556,6 +569,10 @@ pub struct Evaluation {
     pub processes: usize,
     /// Wall time.
     pub seconds: f64,
+    /// The `rl` policy's revisit rule (`allow`: plain greedy; `avoid`: revisit-free, see
+    /// [`Revisits`]); absent in evaluations written before the rule existed (plain greedy).
+    #[serde(default = "default_revisits")]
+    pub revisits: String,
     /// Per policy.
     pub policies: BTreeMap<String, PolicySummary>,
     /// Paired comparisons of `rl` against the others (and greedy against random).
@@ -672,6 +689,8 @@ pub fn summarise(
             missed_reward: QDiagnostics::mean(d.missed_reward),
             first_q: QDiagnostics::mean(d.first_q),
             first_discounted_return: QDiagnostics::mean(d.first_discounted_return),
+            revisit_steps: QDiagnostics::mean(d.revisits),
+            loop_breaks: QDiagnostics::mean(d.loop_breaks),
         }
     });
     Evaluation {
@@ -688,10 +707,15 @@ pub fn summarise(
         },
         processes,
         seconds,
+        revisits: plan.revisits.name().to_string(),
         policies,
         paired,
         diagnostics,
     }
+}
+
+fn default_revisits() -> String {
+    Revisits::Allow.name().to_string()
 }
 
 /// Writes `DIR/trials.csv` (one row per policy and trial: return, coverage, collisions, then the
@@ -801,6 +825,10 @@ pub fn table(eval: &Evaluation) -> String {
         s.push_str(&format!(
             "rl Q: legal moves {:.2}, blocked moves {:.2}, rotations {:.2}; oracle agreement {:.3}, missed reward {:.3}; first Q {:.2} vs discounted return {:.2}\n",
             d.mean_q_legal_moves, d.mean_q_blocked_moves, d.mean_q_rotations, d.oracle_agreement, d.missed_reward, d.first_q, d.first_discounted_return
+        ));
+        s.push_str(&format!(
+            "rl revisits ({}): {:.3} of steps from a state already visited, {:.3} changed by the rule\n",
+            eval.revisits, d.revisit_steps, d.loop_breaks
         ));
     }
     s

@@ -108,6 +108,12 @@ enum Cmd {
         /// Skip the rl policy's one-step lookahead (oracle agreement), which costs one scan per legal action.
         #[arg(long)]
         no_lookahead: bool,
+        /// What the rl policy does when it is back in a state (pose and cloud) it was in before in
+        /// the same trial: `avoid` (revisit-free) takes the legal action least tried from that
+        /// state, by Q; `allow` (plain greedy) repeats its earlier choice, and so the cycle that led
+        /// back there, the simulator being deterministic.
+        #[arg(long, value_enum, default_value_t = actor::policy::Revisits::Avoid)]
+        revisits: actor::policy::Revisits,
         /// Print the evaluation as JSON.
         #[arg(long)]
         json: bool,
@@ -140,6 +146,9 @@ enum Cmd {
         /// See `evaluate --no-lookahead`.
         #[arg(long)]
         no_lookahead: bool,
+        /// See `evaluate --revisits`.
+        #[arg(long, value_enum, default_value_t = actor::policy::Revisits::Allow)]
+        revisits: actor::policy::Revisits,
     },
     /// Table 1's complexity of a config's network: parameters, their bytes, and the peak memory of
     /// one training forward+backward at the given batch (run in its own process, as `report` does).
@@ -323,6 +332,7 @@ fn main() -> Result<()> {
             policies,
             processes,
             no_lookahead,
+            revisits,
             json,
             out,
         } => {
@@ -342,7 +352,7 @@ fn main() -> Result<()> {
                     "--policies rl needs --checkpoint or --run-dir (with --config-only use --policies greedy,random)"
                 );
             }
-            let plan = Plan { trials, seed, policies, lookahead: !no_lookahead };
+            let plan = Plan { trials, seed, policies, lookahead: !no_lookahead, revisits };
             let processes =
                 processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
             anyhow::ensure!(processes >= 1, "--processes must be at least 1");
@@ -373,7 +383,16 @@ fn main() -> Result<()> {
                 print!("{}", evaluate::table(&eval));
             }
         }
-        Cmd::EvaluateWorker { checkpoint, config_file, config_toml, seed, policies, trials, no_lookahead } => {
+        Cmd::EvaluateWorker {
+            checkpoint,
+            config_file,
+            config_toml,
+            seed,
+            policies,
+            trials,
+            no_lookahead,
+            revisits,
+        } => {
             use actor::evaluate::{self, Plan, Source};
             tch::set_num_threads(1);
             let source = match &checkpoint {
@@ -390,7 +409,7 @@ fn main() -> Result<()> {
                     anyhow::bail!("evaluate-worker needs --checkpoint, --config-file or --config-toml")
                 }
             };
-            let plan = Plan { trials: trials.len() as u64, seed, policies, lookahead: !no_lookahead };
+            let plan = Plan { trials: trials.len() as u64, seed, policies, lookahead: !no_lookahead, revisits };
             let mut stdout = std::io::stdout().lock();
             let mut err = None;
             evaluate::run_trials(source.as_ref(), &cfg, &plan, &trials, |r| {

@@ -1,4 +1,5 @@
-//! Baseline policies: uniformly random over legal actions, and the greedy one-step oracle lookahead.
+//! Baseline policies: uniformly random over legal actions, and the greedy one-step oracle lookahead;
+//! and the trained network's greedy policy ([`QPolicy`]) with its collision-free and revisit rules.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -86,8 +87,41 @@ impl Policy for GreedyPolicy {
     }
 }
 
+/// What the greedy Q policy does when it is back in a state it was in before in the same episode.
+///
+/// The state here is the agent's pose and its whole point cloud (the paper's observation q_t, P_t;
+/// the cloud only grows, so the same pose with the same number of points is the same
+/// observation). The simulator is deterministic, so a deterministic policy that returns to a state
+/// repeats the cycle that led it there until the episode ends — e.g. four clockwise turns that
+/// reveal nothing new. ε-greedy training breaks such cycles by chance; at ε = 0 nothing does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Revisits {
+    /// Plain greedy: the legal action of largest Q, whatever was done here before.
+    #[default]
+    Allow,
+    /// Revisit-free: among the legal actions, those taken least often from this exact state so far
+    /// in the episode, and of them the one of largest Q. On a first visit this is the plain greedy
+    /// choice; it only acts on a return to a state, where repeating the earlier choice would repeat
+    /// the cycle. It uses only the agent's own history (its poses and clouds), not the simulator.
+    Avoid,
+}
+
+impl Revisits {
+    /// The lowercase name used in JSON and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Revisits::Allow => "allow",
+            Revisits::Avoid => "avoid",
+        }
+    }
+}
+
+/// A state of the revisit rule: the agent's cell, its heading and the size of its cloud.
+type StateKey = ([u32; 2], u8, usize);
+
 /// A trained network acting greedily (ε = 0) with collision-free action selection: the legal
-/// action of largest Q. This is how `actor evaluate` runs a checkpoint; the rollout actor ranks
+/// action of largest Q (with [`Revisits::Avoid`], of those least tried from a repeated state). This is how `actor evaluate` runs a checkpoint; the rollout actor ranks
 /// actions the same way when it exploits.
 ///
 /// It records, per step, what the Q-values say ([`QDiagnostics`]); with `lookahead` on also how
@@ -98,6 +132,9 @@ pub struct QPolicy<'a> {
     gamma: f64,
     discount: f64,
     lookahead: bool,
+    revisits: Revisits,
+    /// Per state visited in this episode: how often each action was taken from it.
+    visits: std::collections::HashMap<StateKey, [u16; Action::COUNT]>,
     /// What the Q-values said so far.
     pub diagnostics: QDiagnostics,
     /// Steps whose highest-Q action was illegal (the collision-free rule took the next legal one).
@@ -123,6 +160,12 @@ pub struct QDiagnostics {
     pub first_q: (f64, u64),
     /// (sum, count) of the discounted return each episode earned from its first step.
     pub first_discounted_return: (f64, u64),
+    /// (sum, count) of steps taken from a state already visited in the same episode.
+    #[serde(default)]
+    pub revisits: (f64, u64),
+    /// (sum, count) of steps where the revisit rule chose another action than the plain greedy one.
+    #[serde(default)]
+    pub loop_breaks: (f64, u64),
 }
 
 impl QDiagnostics {
@@ -140,6 +183,8 @@ impl QDiagnostics {
             (&mut self.missed_reward, &other.missed_reward),
             (&mut self.first_q, &other.first_q),
             (&mut self.first_discounted_return, &other.first_discounted_return),
+            (&mut self.revisits, &other.revisits),
+            (&mut self.loop_breaks, &other.loop_breaks),
         ] {
             a.0 += b.0;
             a.1 += b.1;
@@ -161,13 +206,15 @@ impl QDiagnostics {
 impl<'a> QPolicy<'a> {
     /// The greedy policy of `net` for observations of `max_points` points; `gamma` discounts the
     /// diagnostics' first return.
-    pub fn new(net: &'a nets::Network, max_points: usize, gamma: f64, lookahead: bool) -> Self {
+    pub fn new(net: &'a nets::Network, max_points: usize, gamma: f64, lookahead: bool, revisits: Revisits) -> Self {
         QPolicy {
             net,
             obs: crate::env::Observation::new(max_points),
             gamma,
             discount: 1.0,
             lookahead,
+            revisits,
+            visits: std::collections::HashMap::new(),
             diagnostics: QDiagnostics::default(),
             blocked_choices: 0,
             error: None,
@@ -179,6 +226,26 @@ impl<'a> QPolicy<'a> {
         let mut ranking: Vec<usize> = (0..q.len()).collect();
         ranking.sort_by(|&a, &b| q[b].total_cmp(&q[a]));
         ranking
+    }
+
+    /// The action of `ranking` (highest Q first) that `revisits` picks given how often each action
+    /// was taken from this state (`tried`) and which are legal: the first legal one, or with
+    /// [`Revisits::Avoid`] the first legal one among the least tried.
+    pub fn choose(
+        ranking: &[usize],
+        legal: &[bool; Action::COUNT],
+        tried: &[u16; Action::COUNT],
+        revisits: Revisits,
+    ) -> usize {
+        let legal_ranked = ranking.iter().copied().filter(|&i| legal[i]);
+        match revisits {
+            Revisits::Allow => legal_ranked.clone().next(),
+            Revisits::Avoid => {
+                let least = legal_ranked.clone().map(|i| tried[i]).min();
+                legal_ranked.clone().find(|&i| Some(tried[i]) == least)
+            }
+        }
+        .expect("rotations are always legal")
     }
 }
 
@@ -196,13 +263,22 @@ impl Policy for QPolicy<'_> {
         if !env.is_legal(Action::from_index(ranking[0]).expect("< 6")) {
             self.blocked_choices += 1;
         }
-        let a = ranking
-            .into_iter()
-            .map(|i| Action::from_index(i).expect("< 6"))
-            .find(|&a| env.is_legal(a))
-            .expect("rotations are always legal");
-        let d = &mut self.diagnostics;
+        if env.stats().steps == 0 {
+            self.visits.clear();
+        }
         let legal = env.legal_mask();
+        let pose = env.pose();
+        let tried = self.visits.entry((pose.cell, pose.yaw, env.cloud().len())).or_default();
+        let revisit = tried.iter().any(|&n| n > 0);
+        let plain = Self::choose(&ranking, &legal, tried, Revisits::Allow);
+        let chosen = Self::choose(&ranking, &legal, tried, self.revisits);
+        tried[chosen] = tried[chosen].saturating_add(1);
+        let a = Action::from_index(chosen).expect("< 6");
+        let d = &mut self.diagnostics;
+        d.revisits.0 += if revisit { 1.0 } else { 0.0 };
+        d.revisits.1 += 1;
+        d.loop_breaks.0 += if chosen != plain { 1.0 } else { 0.0 };
+        d.loop_breaks.1 += 1;
         for (i, b) in Action::ALL.into_iter().enumerate() {
             let group = if matches!(b, Action::RotateCcw | Action::RotateCw) {
                 2
@@ -241,5 +317,37 @@ impl Policy for QPolicy<'_> {
     }
     fn name(&self) -> &'static str {
         "rl"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn choose_takes_the_best_legal_action_then_the_least_tried() {
+        // Q ranks rotate-cw (5) first, then forward (0), rotate-ccw (4), ...; backward (1) is blocked.
+        let ranking = [5, 0, 4, 2, 1, 3];
+        let mut legal = [true; Action::COUNT];
+        legal[1] = false;
+        let fresh = [0u16; Action::COUNT];
+        assert_eq!(QPolicy::choose(&ranking, &legal, &fresh, Revisits::Allow), 5);
+        assert_eq!(QPolicy::choose(&ranking, &legal, &fresh, Revisits::Avoid), 5, "a first visit is plain greedy");
+        // Back in a state where rotate-cw was taken once: plain greedy repeats it, the rule takes
+        // the next by Q.
+        let mut tried = fresh;
+        tried[5] = 1;
+        assert_eq!(QPolicy::choose(&ranking, &legal, &tried, Revisits::Allow), 5);
+        assert_eq!(QPolicy::choose(&ranking, &legal, &tried, Revisits::Avoid), 0);
+        // Every legal action but `left` (2) tried: `left`, though ranked below them.
+        let tried = [1, 0, 0, 1, 1, 1];
+        assert_eq!(QPolicy::choose(&ranking, &legal, &tried, Revisits::Avoid), 2);
+        // A blocked move is never chosen, however untried; all legal tried equally: best by Q.
+        let tried = [2, 0, 2, 2, 2, 2];
+        assert_eq!(QPolicy::choose(&ranking, &legal, &tried, Revisits::Avoid), 5);
+        // The best by Q blocked: the next legal one, as collision-free selection does.
+        let mut legal = [true; Action::COUNT];
+        legal[5] = false;
+        assert_eq!(QPolicy::choose(&ranking, &legal, &fresh, Revisits::Allow), 0);
     }
 }

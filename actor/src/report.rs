@@ -93,6 +93,8 @@ pub struct Request {
     pub out: Option<PathBuf>,
     /// Directory of the `actor` binary.
     pub bin_dir: PathBuf,
+    /// The `rl` policy's revisit rule (see [`crate::policy::Revisits`]).
+    pub revisits: crate::policy::Revisits,
 }
 
 /// One run of the report.
@@ -154,7 +156,13 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
         let source = Source::run_dir(dir).map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
         let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
         tracing::info!(run = %dir.display(), checkpoint = %source.checkpoint.display(), trials = req.trials, "evaluating");
-        let plan = Plan { trials: req.trials, seed: req.seed, policies: PolicyKind::ALL.to_vec(), lookahead: true };
+        let plan = Plan {
+            trials: req.trials,
+            seed: req.seed,
+            policies: PolicyKind::ALL.to_vec(),
+            lookahead: true,
+            revisits: req.revisits,
+        };
         let (eval, results) = evaluate::evaluate(&exe, Some(&source), &source.cfg, &plan, req.processes, |_| {})
             .map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
         let rel = format!("evaluation/{name}");
@@ -239,7 +247,7 @@ pub fn report(req: &Request) -> Result<(PathBuf, Summary), ReportError> {
     let steps = cfg.env.episode_steps;
     let marks: Vec<u32> = (1..=4).map(|k| (steps * k / 4).max(1)).collect();
     let mut moments = Vec::new();
-    let mut policy = QPolicy::new(&net, cfg.cloud.max_points, cfg.rainbow.gamma, false);
+    let mut policy = QPolicy::new(&net, cfg.cloud.max_points, cfg.rainbow.gamma, false, req.revisits);
     let trial_seed = evaluate::trial_seed(req.seed, 0);
     let r = simulate::run_episode_with(&mut env, &mut policy, 0, trial_seed, |env, _| {
         let s = env.stats().steps;

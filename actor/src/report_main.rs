@@ -34,6 +34,9 @@ struct Cli {
     /// Directory of the actor binary (default: beside this one).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    /// What the rl policy does on returning to a state it was in before (see `actor evaluate --revisits`).
+    #[arg(long, value_enum, default_value_t = actor::policy::Revisits::Avoid)]
+    revisits: actor::policy::Revisits,
     #[command(flatten)]
     log: common::logging::LogArgs,
 }
@@ -54,6 +57,7 @@ fn main() -> Result<()> {
         processes,
         out: cli.out,
         bin_dir,
+        revisits: cli.revisits,
     };
     let (dir, summary) = actor::report::report(&req)?;
     for r in &summary.runs {
