@@ -2,7 +2,8 @@
 # pointseek's main entry point: trains the paper's agent with a replay server, a learner and N actors.
 #
 #   deploy/launch.sh --actors N [--preset cpu|paper] [--config FILE] [--set key=value]...
-#                    [--run-dir DIR] [--resume DIR] [--duration SECONDS] [--max-episodes E] [--cuda]
+#                    [--run-dir DIR] [--resume DIR] [--max-updates N] [--duration SECONDS]
+#                    [--max-episodes E] [--cuda]
 #                    [--role single|learner-host|actor-host] [--listen LOCATOR] [--connect LOCATOR]
 #                    [--host NAME]
 #
@@ -16,8 +17,8 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
-role=single; listen=""; connect=""; host=""; actors=""; preset=cpu; config=""; sets=(); run_dir=""; resume=""; duration=""; max_episodes=""; flavour=()
-usage() { sed -n '2,8p' "$0" | sed 's/^# \{0,1\}//'; }
+role=single; listen=""; connect=""; host=""; actors=""; preset=cpu; config=""; sets=(); run_dir=""; resume=""; duration=""; max_episodes=""; max_updates=""; flavour=()
+usage() { sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; }
 need() { [ $# -ge 2 ] && [ -n "$2" ] || { echo "launch.sh: $1 needs a value" >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -29,6 +30,7 @@ while [ $# -gt 0 ]; do
     --resume) need "$@"; resume=$2; shift 2 ;;
     --duration) need "$@"; duration=$2; shift 2 ;;
     --max-episodes) need "$@"; max_episodes=$2; shift 2 ;;
+    --max-updates) need "$@"; max_updates=$2; shift 2 ;;
     --cuda) flavour=(--cuda); shift ;;
     --role) need "$@"; role=$2; shift 2 ;;
     --listen) need "$@"; listen=$2; shift 2 ;;
@@ -54,6 +56,7 @@ esac
 if [ -n "$actors" ] && ! [[ "$actors" =~ ^[1-9][0-9]*$ ]]; then echo "launch.sh: --actors must be a positive integer, not '$actors'" >&2; exit 2; fi
 if [ -n "$duration" ] && ! [[ "$duration" =~ ^[0-9]+$ ]]; then echo "launch.sh: --duration takes whole seconds, not '$duration'" >&2; exit 2; fi
 if [ -n "$max_episodes" ] && ! [[ "$max_episodes" =~ ^[0-9]+$ ]]; then echo "launch.sh: --max-episodes must be an integer, not '$max_episodes'" >&2; exit 2; fi
+if [ -n "$max_updates" ] && ! [[ "$max_updates" =~ ^[1-9][0-9]*$ ]]; then echo "launch.sh: --max-updates must be a positive integer, not '$max_updates'" >&2; exit 2; fi
 if [ -n "$config" ] && [ ! -f "$config" ]; then echo "launch.sh: config file '$config' does not exist" >&2; exit 2; fi
 if [ -n "$resume" ] && [ ! -d "$resume" ]; then echo "launch.sh: run directory '$resume' does not exist" >&2; exit 2; fi
 
@@ -77,4 +80,5 @@ fi
 [ -n "$actors" ] && args+=(--actors "$actors")
 [ -n "$duration" ] && args+=(--duration "$duration")
 [ -n "$max_episodes" ] && args+=(--max-episodes "$max_episodes")
+[ -n "$max_updates" ] && args+=(--max-updates "$max_updates")
 exec target/release/supervise "${args[@]}"

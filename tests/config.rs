@@ -35,7 +35,7 @@ fn paper_preset_has_the_papers_values() {
     assert_eq!((c.sensor.width, c.sensor.height), (640, 380));
     assert_eq!((c.sensor.range_min, c.sensor.range_max, c.sensor.mount_height), (0.2, 5.0, 1.0));
     assert_eq!(c.cloud.max_points, 1620);
-    assert_eq!((c.cloud.voxel_background, c.cloud.voxel_target), (0.24, 0.24));
+    assert_eq!(c.cloud.voxel, 0.24);
     assert_eq!((c.reward.target_weight, c.reward.background_weight), (1.25, 0.25));
     assert_eq!(c.env.episode_steps, 100);
     assert_eq!(c.network.name.to_string(), "encdec-css-rl");
@@ -70,13 +70,13 @@ fn file_overrides_preset_and_set_overrides_file() {
     let cfg = set(&[
         "network.name=segm-rl",
         "rainbow.loss=l2",
-        "network.stage_points=[256, 128, 64]",
+        "network.stage_points=[512, 128, 64]",
         "sensor.fov_v_deg=45",
         "run.name=abc",
     ])
     .unwrap();
     assert_eq!(cfg.network.name.to_string(), "segm-rl");
-    assert_eq!(cfg.network.stage_points, vec![256, 128, 64]);
+    assert_eq!(cfg.network.stage_points, vec![512, 128, 64]);
     assert_eq!(cfg.sensor.fov_v_deg, Some(45.0));
     assert_eq!(cfg.run.name, "abc");
 }
@@ -166,8 +166,8 @@ fn every_range_rule_rejects_and_names_its_field() {
         (&["sensor.range_min=-1"], "sensor.range_min"),
         (&["sensor.range_max=0.1"], "sensor.range_max"),
         (&["sensor.mount_height=0"], "sensor.mount_height"),
-        (&["cloud.voxel_background=0"], "cloud.voxel_background"),
-        (&["cloud.voxel_target=-0.1"], "cloud.voxel_target"),
+        (&["cloud.voxel=0"], "cloud.voxel"),
+        (&["cloud.voxel=-0.1"], "cloud.voxel"),
         (&["cloud.max_points=0"], "cloud.max_points"),
         (&["reward.target_weight=-1"], "reward.target_weight"),
         (&["reward.background_weight=nan"], "reward.background_weight"),
@@ -222,6 +222,16 @@ fn every_range_rule_rejects_and_names_its_field() {
             Err(other) => panic!("{args:?}: expected a range error for {field}, got {other}"),
             Ok(_) => panic!("{args:?}: accepted, expected a range error for {field}"),
         }
+    }
+}
+
+/// The label-keyed filter's two leaves are gone (issue 26): a config that still names them is
+/// refused naming the field and the one that replaced it.
+#[test]
+fn the_label_keyed_voxel_fields_are_refused_naming_cloud_voxel() {
+    for old in ["cloud.voxel_target=0.4", "cloud.voxel_background=1.5"] {
+        let err = set(&[old]).unwrap_err().to_string();
+        assert!(err.contains(old.split('=').next().unwrap()) && err.contains("`voxel`"), "{err}");
     }
 }
 

@@ -138,9 +138,10 @@ fn shards_round_trip_and_a_corrupt_shard_is_refused_by_name() {
     let cfg = Config::from_toml_str(&m.config, Path::new("config")).unwrap();
     let mut env = actor::env::Env::from_config(&cfg).unwrap();
     env.reset(actor::simulate::episode_seed(7, 0));
-    let obs = env.observation();
+    let (mut obs, mut labels) = (env.observation(), Vec::new());
+    env.observe_labels(&mut obs, &mut labels);
     assert_eq!(&first.points[..cfg.cloud.max_points * 3], &obs.points[..]);
-    assert_eq!(&first.labels[..cfg.cloud.max_points], &obs.labels[..]);
+    assert_eq!(&first.labels[..cfg.cloud.max_points], &labels[..]);
 
     // One flipped byte in shard 1: refused by name, by the reader and by the trainer.
     let bad = t.path().join("bad");
@@ -260,6 +261,26 @@ fn a_trained_discriminator_labels_the_reward_and_shows_its_errors() {
     assert_eq!(o_res.episode_return, env.stats().oracle_return);
     assert_eq!(o_env.stats().oracle_return, o_res.episode_return);
 
+    // Evaluation scores every policy by the true-label return, and the oracle maximises the
+    // true one-step reward: under the learned reward it plays exactly as under oracle labels,
+    // while its learned-label return (what it would be paid) is reported beside.
+    use actor::evaluate::{Plan, PolicyKind, run_trials};
+    let plan = Plan {
+        trials: 3,
+        seed: 41,
+        policies: vec![PolicyKind::Greedy, PolicyKind::Random],
+        lookahead: false,
+        revisits: Default::default(),
+    };
+    let learned = run_trials(None, &cfg, &plan, &[0, 1, 2], |_| {}).unwrap();
+    let truth = run_trials(None, &o_cfg, &plan, &[0, 1, 2], |_| {}).unwrap();
+    for (l, o) in learned.iter().zip(&truth) {
+        assert_eq!((l.policy, l.trial), (o.policy, o.trial));
+        assert_eq!(l.episode_return, o.episode_return, "{:?} trial {}: scored by the truth", l.policy, l.trial);
+        assert_eq!(l.cumulative, o.cumulative);
+        assert_eq!(o.learned_return, o.episode_return, "oracle labels: no gap");
+    }
+
     // A real process with the learned reward: `actor simulate`; then refusals at start.
     let sim = |extra: &[String]| {
         let mut c = Command::new(bin("actor"));
@@ -284,10 +305,10 @@ fn a_trained_discriminator_labels_the_reward_and_shows_its_errors() {
         "{err}"
     );
     let mut other = with(&run);
-    other.extend(["--set".into(), "cloud.voxel_target=0.5".into()]);
+    other.extend(["--set".into(), "cloud.voxel=0.55".into()]);
     let out = run_within(&mut sim(&other), Duration::from_secs(60));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("cloud.voxel_target") && err.contains("ckpt-"), "{err}");
+    assert!(!out.status.success() && err.contains("cloud.voxel") && err.contains("ckpt-"), "{err}");
 
     // Inspection: PLY files with the errors coloured and the error distances.
     let ply = t.path().join("ply");

@@ -135,6 +135,54 @@ fn the_revisit_rule_takes_the_least_tried_action_of_a_repeated_state() {
     assert!(breaks <= revisited as f64, "{totals:?}");
 }
 
+/// With the revisit rule the oracle, like the rl policy, takes on a return to a state only an
+/// action least tried from there (the best by immediate reward among them); until its first
+/// return to a state it plays exactly as plain greedy does.
+#[test]
+fn the_oracle_gets_the_same_revisit_rule() {
+    use actor::policy::{GreedyPolicy, Policy, Revisits};
+    use std::collections::HashMap;
+    // The cpu preset's 100-step episodes: the oracle comes back to states in them.
+    let cfg = Config::preset(Preset::Cpu);
+    let mut env = actor::env::Env::from_config(&cfg).unwrap();
+    let mut revisited_states = 0;
+    for trial in 0..4u64 {
+        let seed = evaluate::trial_seed(77, trial);
+        let stream = PolicyKind::Greedy.stream_seed(seed);
+        // Plain greedy's trajectory.
+        env.reset(seed);
+        let mut plain = GreedyPolicy::new(stream);
+        let mut plain_actions = Vec::new();
+        while !env.is_over() {
+            plain_actions.push(plain.step(&mut env).action);
+        }
+        // The rule's.
+        env.reset(seed);
+        let mut rule = GreedyPolicy::with_revisits(stream, Revisits::Avoid);
+        let mut tried: HashMap<_, [u16; 6]> = HashMap::new();
+        let mut diverged = false;
+        let mut k = 0;
+        while !env.is_over() {
+            let (state, legal) = (env.state(), env.legal_mask());
+            let n = tried.entry(state).or_default();
+            let seen = n.iter().any(|&c| c > 0);
+            revisited_states += seen as usize;
+            diverged |= seen;
+            let t = rule.step(&mut env);
+            let a = t.action.index();
+            assert!(legal[a]);
+            let least = (0..6).filter(|&i| legal[i]).map(|i| n[i]).min().unwrap();
+            assert_eq!(n[a], least, "trial {trial}: oracle took {a} again from {state:?} while {n:?}");
+            if !diverged {
+                assert_eq!(t.action, plain_actions[k], "trial {trial} step {k}: before any return it is plain greedy");
+            }
+            n[a] += 1;
+            k += 1;
+        }
+    }
+    assert!(revisited_states > 0, "the oracle returns to states (its ties are random), so the rule acts");
+}
+
 #[test]
 fn results_depend_on_the_seed_only_not_on_processes() {
     let (tmp, run, _cfg) = fixture("fixture-run", 5, &[]);
@@ -162,19 +210,27 @@ fn results_depend_on_the_seed_only_not_on_processes() {
         assert!(!a[key].is_null(), "{key} missing");
     }
     assert_eq!(a["trials"], 5);
-    assert_eq!(a["revisits"], "avoid", "revisit-free unless asked");
-    assert!(a["diagnostics"]["revisit_steps"].is_number() && a["diagnostics"]["loop_breaks"].is_number());
-    // Plain greedy changes the rl policy only: the baselines' trials are the same.
-    let plain = evaluate_json(
-        &["--trials", "5", "--seed", "9", "--processes", "1", "--revisits", "allow", "--json", "--checkpoint"],
+    assert_eq!(a["revisits"], "allow", "plain greedy unless asked (the paper's protocol)");
+    assert_eq!(a["scored_by"], "ground-truth labels");
+    assert_eq!(a["diagnostics"]["loop_breaks"], 0.0, "plain greedy breaks no loop");
+    for p in ["rl", "greedy", "random"] {
+        assert_eq!(a["policies"][p]["revisits"], "allow", "{p}");
+        assert!(a["policies"][p]["revisit_share"].is_number(), "{p}");
+        assert_eq!(a["policies"][p]["label_gap"], 0.0, "{p}: oracle labels, no gap");
+    }
+    assert!(a["provenance"]["git"]["commit"].is_string() && a["provenance"]["load"]["samples"].as_u64() >= Some(1));
+    // The revisit rule is an ablation given to the oracle as well; the random policy has none.
+    let avoid = evaluate_json(
+        &["--trials", "5", "--seed", "9", "--processes", "1", "--revisits", "avoid", "--json", "--checkpoint"],
         &[&ckpt],
     )
     .unwrap();
-    assert_eq!(plain["revisits"], "allow");
-    assert_eq!(plain["diagnostics"]["loop_breaks"], 0.0, "plain greedy breaks no loop");
-    for p in ["greedy", "random"] {
-        assert_eq!(plain["policies"][p], a["policies"][p], "{p} depends on the rl policy's revisit rule");
-    }
+    assert_eq!(avoid["revisits"], "avoid");
+    assert_eq!(avoid["policies"]["rl"]["revisits"], "avoid");
+    assert_eq!(avoid["policies"]["greedy"]["revisits"], "avoid", "the oracle gets the same rule");
+    assert_eq!(avoid["policies"]["random"]["revisits"], "allow");
+    assert_eq!(avoid["policies"]["random"], a["policies"]["random"], "the random policy does not depend on the rule");
+    assert!(avoid["diagnostics"]["revisit_steps"].is_number() && avoid["diagnostics"]["loop_breaks"].is_number());
     for p in ["rl", "greedy", "random"] {
         let s = &a["policies"][p];
         for k in ["mean_return", "std_return", "ci95_low", "ci95_high", "best_return", "worst_return", "mean_coverage"]
@@ -353,4 +409,52 @@ fn report_writes_every_figure_and_its_numbers_are_the_jsons() {
     for t in json["table1"].as_array().unwrap() {
         assert!(md.contains(&format!("| {} | {} |", t["network"].as_str().unwrap(), t["params"])), "{t}");
     }
+}
+
+/// Test seeds are refused without `--test` by every command that plays evaluation trials, and
+/// each use with `--test` is appended to the log kept with the model (issue 26 §6).
+#[test]
+fn test_seeds_need_test_and_every_use_is_logged() {
+    use common::seeds::{TEST_SEEDS, read_uses};
+    let (tmp, run, _cfg) = fixture("fixture-run", 5, &[]);
+    let ckpt = checkpoint_dir(&run);
+    let test_seed = TEST_SEEDS[0].to_string();
+    let actor = |args: &[&str]| Command::new(crate::util::bin("actor")).args(args).output().unwrap();
+    let refused = |out: &std::process::Output, what: &str| {
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{what}: a test seed was accepted without --test");
+        assert!(err.contains("test seed") && err.contains("--test"), "{what}: {err}");
+    };
+    let c = ckpt.display().to_string();
+    refused(&actor(&["evaluate", "--trials", "2", "--seed", &test_seed, "--checkpoint", &c]), "actor evaluate");
+    refused(&actor(&["simulate", "--episodes", "1", "--seed", &test_seed]), "actor simulate");
+    refused(&actor(&["inspect-discriminator", "--episodes", "1", "--seed", &test_seed, "--checkpoint", &c]), "inspect");
+    let report = Command::new(crate::util::bin("report"))
+        .args(["--trials", "2", "--seed", &test_seed, "--run-dir"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    refused(&report, "report");
+    assert!(read_uses(&run.join("test-uses")).unwrap().is_empty(), "a refused use is not logged");
+    // --test with a validation seed is a mistake too.
+    let out = actor(&["evaluate", "--trials", "2", "--seed", "1000000", "--test", "--checkpoint", &c]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("not a test seed"));
+    // Accepted with --test and logged in the run of the checkpoint, once per use.
+    for n in 1..=2 {
+        let out = actor(&["evaluate", "--trials", "2", "--seed", &test_seed, "--test", "--json", "--checkpoint", &c]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let uses = read_uses(&run.join("test-uses")).unwrap();
+        assert_eq!(uses.len(), n);
+        let u = &uses[n - 1];
+        assert_eq!((u.command.as_str(), u.seed, u.trials), ("actor evaluate", TEST_SEEDS[0], 2));
+        assert_eq!(u.model.as_deref(), ckpt.file_name().and_then(|f| f.to_str()));
+    }
+    // A command that evaluates no model needs --test-log.
+    let out = actor(&["simulate", "--episodes", "1", "--seed", &test_seed, "--test"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--test-log"));
+    let log = tmp.path().join("sim-test-uses");
+    let l = log.display().to_string();
+    let out = actor(&["simulate", "--episodes", "1", "--seed", &test_seed, "--test", "--test-log", &l, "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(read_uses(&log).unwrap().len(), 1);
 }

@@ -507,3 +507,46 @@ fn faults_a_process_that_keeps_crashing_stops_the_run_naming_it_and_its_log() {
     assert!(!checkpoints(&run).is_empty() && !snapshots(&run).is_empty());
     check_run(&run);
 }
+
+/// `--max-updates N` is a run's budget (issue 26 §5): the learner stops at exactly N updates,
+/// writes its final checkpoint and the completion marker, and the supervisor ends the run with
+/// exit 0. A learner that exits without the marker — here a SIGTERM, after which it exits 0 with a
+/// final checkpoint — is a crash: it is restarted and continues to the same budget. The run's
+/// provenance records the budget, the commit and the load.
+#[test]
+fn faults_max_updates_ends_the_run_and_a_learner_gone_without_the_marker_is_restarted() {
+    let (_tmp, run, mut args) = new_run("budget");
+    args.extend(["--max-updates".into(), "150".into()]);
+    let mut g = supervise(&args);
+    wait_for("the learner ready", Duration::from_secs(120), || pid_of(&run, "learner").is_some());
+    wait_for("40 updates", Duration::from_secs(180), || last_update(&run) >= 40);
+    let victim = pid_of(&run, "learner").unwrap();
+    assert!(last_update(&run) < 150, "the budget was reached before the test could stop the learner");
+    // SAFETY: a signal to a process of this test's run.
+    assert_eq!(unsafe { libc::kill(victim, libc::SIGTERM) }, 0);
+    let mut child = g.0.take().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "the run did not end by its budget within 300 s");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(status.success(), "supervise exited with {status}");
+    assert_eq!(restarts_logged(&run, "learner").len(), 1, "the learner's exit without the marker was a crash");
+    let c: common::run::Completion =
+        serde_json::from_str(&std::fs::read_to_string(run.join("complete.json")).unwrap()).unwrap();
+    assert_eq!((c.reason.as_str(), c.updates), ("max-updates", 150));
+    let (dir, m) = crate::train::manifest(&run);
+    assert_eq!(m["updates"].as_u64(), Some(150), "{m}");
+    assert_eq!(dir.file_name().unwrap().to_string_lossy(), c.checkpoint);
+    let p = common::provenance::Provenance::read(&run.join("provenance.json")).expect("provenance.json");
+    assert_eq!(p.max_updates, Some(150));
+    assert!(p.ended_unix.is_some() && p.load.samples >= 1 && !p.git.commit.is_empty(), "{p:?}");
+    assert!(p.overrides.iter().any(|o| o == "replay.snapshot_interval_s=1"), "{:?}", p.overrides);
+    let ck: common::provenance::Provenance =
+        serde_json::from_slice(&std::fs::read(dir.join("provenance.json")).unwrap()).unwrap();
+    assert_eq!(ck.max_updates, Some(150));
+    check_run(&run);
+}

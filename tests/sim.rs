@@ -108,39 +108,39 @@ fn as_set(p: &[[f32; 3]], l: &[u8]) -> Vec<(u8, [u32; 3])> {
 #[test]
 fn voxel_filter_one_point_per_voxel_idempotent_order_independent() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let leaves = [0.5, 0.24];
+    let leaf = 0.5;
     let (pts, labels) = random_cloud(&mut rng, 5000);
-    let (fp, fl) = voxel_filter(&pts, &labels, leaves);
+    let (fp, fl) = voxel_filter(&pts, &labels, leaf);
     assert!(fp.len() < pts.len() && !fp.is_empty());
-    let mut keys: Vec<u64> = fp.iter().zip(&fl).map(|(p, &l)| voxel_key(*p, l, leaves[l as usize])).collect();
+    let mut keys: Vec<u64> = fp.iter().map(|p| voxel_key(*p, leaf)).collect();
     let n = keys.len();
     keys.sort_unstable();
     keys.dedup();
     assert_eq!(keys.len(), n, "two points in one voxel");
     // Every input voxel is represented.
-    let mut in_keys: Vec<u64> = pts.iter().zip(&labels).map(|(p, &l)| voxel_key(*p, l, leaves[l as usize])).collect();
+    let mut in_keys: Vec<u64> = pts.iter().map(|p| voxel_key(*p, leaf)).collect();
     in_keys.sort_unstable();
     in_keys.dedup();
     assert_eq!(in_keys, keys);
     // Idempotent.
-    let (gp, gl) = voxel_filter(&fp, &fl, leaves);
+    let (gp, gl) = voxel_filter(&fp, &fl, leaf);
     assert_eq!(as_set(&gp, &gl), as_set(&fp, &fl));
     // Order-independent (ties are broken by coordinates, so exactly).
     let mut idx: Vec<usize> = (0..pts.len()).collect();
     idx.shuffle(&mut rng);
     let sp: Vec<_> = idx.iter().map(|&i| pts[i]).collect();
     let sl: Vec<_> = idx.iter().map(|&i| labels[i]).collect();
-    let (hp, hl) = voxel_filter(&sp, &sl, leaves);
+    let (hp, hl) = voxel_filter(&sp, &sl, leaf);
     assert_eq!(as_set(&hp, &hl), as_set(&fp, &fl));
     // Incremental = batch: inserting in two halves gives the same cloud.
-    let mut c = VoxelCloud::new(leaves[0], leaves[1]);
+    let mut c = VoxelCloud::new(leaf);
     c.extend(&pts[..2500], &labels[..2500]);
     c.extend(&pts[2500..], &labels[2500..]);
     assert_eq!(as_set(c.points(), c.labels()), as_set(&fp, &fl));
     assert_eq!(c.count(LABEL_TARGET) + c.count(LABEL_BACKGROUND), c.len());
-    // Per-label leaves: the same location holds one point per label.
-    let (p2, _) = voxel_filter(&[[0.1, 0.1, 0.1], [0.12, 0.1, 0.1], [0.1, 0.1, 0.1]], &[0, 0, 1], leaves);
-    assert_eq!(p2.len(), 2);
+    // One grid for every label: the same voxel holds one point, whatever the labels.
+    let (p2, _) = voxel_filter(&[[0.1, 0.1, 0.1], [0.12, 0.1, 0.1], [0.1, 0.1, 0.1]], &[0, 0, 1], leaf);
+    assert_eq!(p2.len(), 1);
 }
 
 #[test]
@@ -239,16 +239,74 @@ fn collisions_never_move_the_agent() {
     assert!(ended, "walking forward must eventually face a wall");
 }
 
-fn rollout(env: &mut Env, seed: u64) -> (Vec<f32>, Vec<Observation>) {
+fn rollout(env: &mut Env, seed: u64) -> (Vec<f32>, Vec<(Observation, Vec<u8>)>) {
     env.reset(seed);
     let mut p = RandomPolicy::new(seed);
     let mut rewards = Vec::new();
-    let mut obs = vec![env.observation()];
+    let labelled = |env: &Env| {
+        let (mut o, mut l) = (env.observation(), Vec::new());
+        env.observe_labels(&mut o, &mut l);
+        (o, l)
+    };
+    let mut obs = vec![labelled(env)];
     while !env.is_over() {
         rewards.push(p.step(env).reward);
-        obs.push(env.observation());
+        obs.push(labelled(env));
     }
     (rewards, obs)
+}
+
+/// The observation is label-blind (issue 26): the three-room scene with its pyramids as targets
+/// and the same scene with one, then all of them relabelled as background distractors give
+/// bit-identical network inputs step by step for the same actions, while the rewards, the
+/// ground-truth labels and the target counts differ.
+#[test]
+fn relabelling_targets_leaves_the_network_inputs_unchanged() {
+    let cfg = cpu();
+    let text = actor::scenario::THREE_ROOMS_TOML;
+    assert!(text.contains("count = 3"), "the built-in three-room scenario places its pyramids in one group");
+    // One group of three pyramids → one distractor group and one target group drawn in the same
+    // order (the placement stream does not read the flag), or every pyramid a distractor.
+    let split = text.replace("count = 3", "count = 1\ntarget = false")
+        + "\n[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\ncount = 2\ncells = [[2, 10], [2, 10]]\n";
+    let whole = text.replace("count = 3", "count = 1")
+        + "\n[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\ncount = 2\ncells = [[2, 10], [2, 10]]\n";
+    let none =
+        whole.replace("count = 1", "count = 1\ntarget = false").replace("count = 2", "count = 2\ntarget = false");
+    let scenes: Vec<Scenario> =
+        [&whole, &split, &none].iter().map(|t| Scenario::parse(t, "relabel-test").unwrap()).collect();
+    assert_eq!(scenes.iter().map(|s| s.target_count()).collect::<Vec<_>>(), vec![3, 2, 0]);
+    let mut envs: Vec<Env> = scenes.into_iter().map(|s| Env::new(s, &cfg).unwrap()).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(26);
+    let mut returns = [0.0f64; 3];
+    for seed in [3u64, 11, 2026] {
+        for e in &mut envs {
+            e.reset(seed);
+        }
+        let placed: Vec<Vec<[u32; 2]>> =
+            envs.iter().map(|e| e.scene().targets.iter().map(|t| t.cell).collect()).collect();
+        assert!(placed.iter().all(|p| *p == placed[0]), "same placements: {placed:?}");
+        let mut steps = 0;
+        while !envs[0].is_over() {
+            let obs: Vec<Observation> = envs.iter().map(|e| e.observation()).collect();
+            for o in &obs[1..] {
+                assert_eq!(o.len, obs[0].len, "seed {seed} step {steps}");
+                assert!(o.points.iter().zip(&obs[0].points).all(|(a, b)| a.to_bits() == b.to_bits()));
+            }
+            let legal = envs[0].legal_actions();
+            assert!(envs.iter().all(|e| e.legal_actions() == legal));
+            let a = legal[rng.random_range(0..legal.len())];
+            for (k, e) in envs.iter_mut().enumerate() {
+                returns[k] += e.step(a).reward as f64;
+            }
+            steps += 1;
+        }
+        assert!(envs.iter().all(|e| e.is_over()));
+        assert_eq!(envs[2].target_points(), 0, "no targets, no target points");
+        assert_eq!(envs[0].cloud().len(), envs[2].cloud().len());
+    }
+    assert!(envs[0].target_points() > 0);
+    assert!(returns[0] > returns[1] && returns[1] > returns[2], "the reward reads the labels: {returns:?}");
 }
 
 #[test]
@@ -261,10 +319,10 @@ fn same_seed_same_episode_bit_for_bit() {
     let (rb, ob) = rollout(&mut b, 42);
     assert_eq!(ra.iter().map(|r| r.to_bits()).collect::<Vec<_>>(), rb.iter().map(|r| r.to_bits()).collect::<Vec<_>>());
     assert_eq!(oa.len(), ob.len());
-    for (x, y) in oa.iter().zip(&ob) {
+    for ((x, xl), (y, yl)) in oa.iter().zip(&ob) {
         assert_eq!(x.len, y.len);
         assert!(x.points.iter().zip(&y.points).all(|(p, q)| p.to_bits() == q.to_bits()));
-        assert_eq!(x.labels, y.labels);
+        assert_eq!(xl, yl);
     }
     assert_eq!(a.scene().targets, b.scene().targets);
     let (rc, _) = rollout(&mut b, 43);
@@ -352,7 +410,9 @@ fn observation_is_capped_padded_and_overflow_counted() {
             last = Some(p.step(&mut env));
         }
         let t = last.unwrap();
-        let obs = env.observation();
+        let (mut obs, mut labels) = (env.observation(), Vec::new());
+        env.observe_labels(&mut obs, &mut labels);
+        assert_eq!(obs, env.observation(), "the labels are a separate output");
         assert_eq!(obs.points.len(), 64 * 3);
         assert_eq!(obs.len, 64.min(env.cloud().len()));
         assert!(obs.points[obs.len * 3..].iter().all(|&v| v == 0.0));
@@ -365,16 +425,15 @@ fn observation_is_capped_padded_and_overflow_counted() {
         }
         // Labels of the observation are the ground truth of the chosen points.
         let frame = env.frame();
-        for i in 0..obs.len {
-            let q = [obs.points[i * 3], obs.points[i * 3 + 1], obs.points[i * 3 + 2]];
-            let w = frame.to_world(q);
+        for (q, &label) in obs.points.chunks_exact(3).zip(&labels).take(obs.len) {
+            let w = frame.to_world([q[0], q[1], q[2]]);
             let j = env
                 .cloud()
                 .points()
                 .iter()
                 .position(|p| (0..3).all(|a| (p[a] - w[a]).abs() < 1e-4))
                 .expect("observed point in cloud");
-            assert_eq!(obs.labels[i], env.cloud().labels()[j]);
+            assert_eq!(label, env.cloud().labels()[j]);
         }
     }
 }
@@ -391,10 +450,10 @@ fn one_room_runs() {
 /// simulator changes on purpose, update these numbers and say why in the commit.
 #[test]
 fn regression_fixed_seed_point_count_and_return() {
-    // Pinned to the 1-cell background voxels these numbers were recorded with (the cpu preset
-    // moved to 1.5): this test guards the simulator, not the preset.
+    // Pinned to the one 0.75-cell leaf these numbers were recorded with (the label-blind filter
+    // of issue 26): this test guards the simulator, not the preset.
     let mut cfg = cpu();
-    cfg.cloud.voxel_background = 1.0;
+    cfg.cloud.voxel = 0.75;
     let mut env = three_rooms(&cfg);
     let (rewards, _) = rollout(&mut env, 2024);
     let ret: f64 = rewards.iter().map(|&r| r as f64).sum();
@@ -402,8 +461,8 @@ fn regression_fixed_seed_point_count_and_return() {
     assert_eq!((env.cloud().len(), env.target_points()), REGRESSION_POINTS);
     assert!((ret - REGRESSION_RETURN).abs() < 1e-9, "return {ret}");
 }
-const REGRESSION_POINTS: (usize, usize) = (271, 97);
-const REGRESSION_RETURN: f64 = 147.0;
+const REGRESSION_POINTS: (usize, usize) = (316, 46);
+const REGRESSION_RETURN: f64 = 109.0;
 
 #[test]
 fn cli_simulate_json_and_bad_scenario() {

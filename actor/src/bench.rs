@@ -138,7 +138,7 @@ pub fn bench(
             .collect();
         let mut best_voxel = f64::INFINITY;
         for _ in 0..rounds {
-            let mut cloud = VoxelCloud::new(cfg.cloud.voxel_background, cfg.cloud.voxel_target);
+            let mut cloud = VoxelCloud::new(cfg.cloud.voxel);
             let t = thread_cpu_seconds();
             for (a, b) in &scans {
                 cloud.extend(a, b);

@@ -116,16 +116,17 @@ pub fn collect_episodes(m: &Manifest, first: u32, count: u32) -> Result<Clouds, 
     let mut env = Env::from_config(&cfg)?;
     let mut clouds = Clouds::new(m.points_per_cloud);
     let mut obs = Observation::new(m.points_per_cloud);
+    let mut labels = Vec::new();
     for e in first..first + count {
         let mut policy = RandomPolicy::new(episode_seed(m.seed ^ POLICY_SALT, e as u64));
         env.reset(episode_seed(m.seed, e as u64));
-        env.observe(&mut obs);
-        clouds.push(&obs.points, &obs.labels, obs.len, e, 0);
+        env.observe_labels(&mut obs, &mut labels);
+        clouds.push(&obs.points, &labels, obs.len, e, 0);
         while !env.is_over() {
             let t = policy.step(&mut env);
             if !t.collided {
-                env.observe(&mut obs);
-                clouds.push(&obs.points, &obs.labels, obs.len, e, env.stats().steps);
+                env.observe_labels(&mut obs, &mut labels);
+                clouds.push(&obs.points, &labels, obs.len, e, env.stats().steps);
             }
         }
     }

@@ -14,7 +14,9 @@
 //! - **Cloud**: after each legal action the sensor scans; the returns are voxel-filtered into the
 //!   cloud so far ([`VoxelCloud`]). The observation is that cloud in the agent's frame, capped at
 //!   `cloud.max_points` (the `cloud.overflow` policy decides which points past the cap) and
-//!   zero-padded ([`Env::observe`]), with ground-truth labels for discriminator training.
+//!   zero-padded ([`Env::observe`]). The filter has one leaf for every point and no label in its
+//!   key, so the observation is label-blind; [`Env::observe_labels`] gives the ground-truth labels
+//!   beside it for the discriminator's training data.
 //! - **Reward** (eq. 1): `max(0, wT·(|T̂'|−|T̂|) + wB·(|B̂'|−|B̂|))`, with T̂/B̂ counted by a
 //!   [`Labeler`] on the whole voxel-filtered cloud: [`Oracle`] (ground truth) or the
 //!   discriminator (`crate::labeler`). The same reward under ground-truth labels is kept beside
@@ -103,8 +105,11 @@ impl Labeler for Oracle {
 pub struct Step {
     /// The action taken.
     pub action: Action,
-    /// Reward r_{t+1}.
+    /// Reward r_{t+1}, counted by the environment's labeler (what the agent is paid).
     pub reward: f32,
+    /// The same reward counted with ground-truth labels (equals `reward` under oracle labels):
+    /// what evaluation scores and the greedy oracle maximises.
+    pub oracle_reward: f32,
     /// Terminal for the MDP (a collision, or an overflow under `overflow = "end-episode"`): no
     /// bootstrapping from the next state.
     pub done: bool,
@@ -149,6 +154,10 @@ pub struct EpisodeStats {
     pub overflow_steps: u32,
     /// Largest cloud size seen.
     pub max_cloud_points: usize,
+    /// Legal steps taken from a state already visited in this episode (same cell, heading and
+    /// number of cloud points: the paper's observation q_t, P_t, since the cloud only grows). A
+    /// deterministic policy back in a state repeats the cycle that led there.
+    pub revisit_steps: u32,
     /// Why the episode ended.
     pub end: EndReason,
 }
@@ -175,7 +184,7 @@ struct Settings {
     max_points: usize,
     overflow: OverflowPolicy,
     order: PointOrder,
-    voxel: [f32; 2],
+    voxel: f32,
     target_weight: f32,
     background_weight: f32,
     clamp_negative: bool,
@@ -194,13 +203,13 @@ impl Settings {
     }
 }
 
-/// The agent-frame observation handed to the network.
+/// The agent-frame observation handed to the network: points only, no labels (the paper's P_t).
+/// [`Env::observe_labels`] gives the ground-truth label of each slot beside it, for the
+/// discriminator's training data and figures.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
     /// `n × 3` agent-frame coordinates, row-major, zero past `len`.
     pub points: Vec<f32>,
-    /// `n` ground-truth labels (0 background, 1 target), zero past `len`.
-    pub labels: Vec<u8>,
     /// Number of real points.
     pub len: usize,
 }
@@ -208,7 +217,12 @@ pub struct Observation {
 impl Observation {
     /// An empty observation for `n` points.
     pub fn new(n: usize) -> Observation {
-        Observation { points: vec![0.0; n * 3], labels: vec![0; n], len: 0 }
+        Observation { points: vec![0.0; n * 3], len: 0 }
+    }
+
+    /// Slots (real or padding) in this observation.
+    pub fn slots(&self) -> usize {
+        self.points.len() / 3
     }
 }
 
@@ -228,8 +242,14 @@ pub struct Env {
     oracle_counts: LabelCounts,
     stats: EpisodeStats,
     trajectory: Vec<Pose>,
+    /// The states (pose, cloud size) legal steps were taken from this episode.
+    visited: std::collections::HashSet<StateKey>,
     over: bool,
 }
+
+/// A state of the episode as the agent observes it: cell, heading and the size of its cloud (the
+/// cloud only grows, so the same pose with the same number of points is the same observation).
+pub type StateKey = ([u32; 2], u8, usize);
 
 thread_local! {
     /// Scan buffers shared by every environment (and clone) on this thread: a 640×380 scan is
@@ -260,7 +280,7 @@ impl Env {
             max_points: cfg.cloud.max_points,
             overflow: cfg.cloud.overflow,
             order: cfg.cloud.order,
-            voxel: [cfg.cloud.voxel_background, cfg.cloud.voxel_target],
+            voxel: cfg.cloud.voxel,
             target_weight: cfg.reward.target_weight,
             background_weight: cfg.reward.background_weight,
             clamp_negative: cfg.reward.clamp_negative,
@@ -270,9 +290,9 @@ impl Env {
         };
         let statics = StaticScene::new(scenario);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let scene = Arc::new(statics.episode(&mut rng, settings.voxel[1]));
+        let scene = Arc::new(statics.episode(&mut rng, settings.voxel));
         let mut env = Env {
-            cloud: VoxelCloud::new(settings.voxel[0], settings.voxel[1]),
+            cloud: VoxelCloud::new(settings.voxel),
             settings: Arc::new(settings),
             statics,
             scene,
@@ -285,6 +305,7 @@ impl Env {
             oracle_counts: LabelCounts::default(),
             stats: EpisodeStats::default(),
             trajectory: Vec::new(),
+            visited: Default::default(),
             over: false,
         };
         env.reset(0);
@@ -295,7 +316,7 @@ impl Env {
     pub fn reset(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
         self.seed = seed;
-        self.scene = Arc::new(self.statics.episode(&mut self.rng, self.settings.voxel[1]));
+        self.scene = Arc::new(self.statics.episode(&mut self.rng, self.settings.voxel));
         let starts = self.scene.start_cells();
         let cell = starts[self.rng.random_range(0..starts.len())];
         let yaw = self.rng.random_range(0..4u8);
@@ -304,6 +325,7 @@ impl Env {
         self.stats = EpisodeStats::default();
         self.trajectory.clear();
         self.trajectory.push(self.pose);
+        self.visited.clear();
         self.over = false;
         self.scan();
         self.counts = self.labeler.count(&self.cloud, &self.frame());
@@ -365,6 +387,7 @@ impl Env {
         Some(Step {
             action,
             reward: self.settings.collision_reward,
+            oracle_reward: self.settings.collision_reward,
             done: true,
             truncated: false,
             collided: true,
@@ -389,6 +412,9 @@ impl Env {
             }
             return t;
         };
+        if !self.visited.insert(self.state()) {
+            self.stats.revisit_steps += 1;
+        }
         self.pose = pose;
         self.trajectory.push(pose);
         self.scan();
@@ -396,7 +422,8 @@ impl Env {
         let oracle = Oracle.count(&self.cloud, &self.frame());
         let s = &self.settings;
         let reward = s.reward(self.counts, counts);
-        self.stats.oracle_return += s.reward(self.oracle_counts, oracle) as f64;
+        let oracle_reward = s.reward(self.oracle_counts, oracle);
+        self.stats.oracle_return += oracle_reward as f64;
         self.counts = counts;
         self.oracle_counts = oracle;
         self.stats.steps += 1;
@@ -416,13 +443,24 @@ impl Env {
             self.stats.end = EndReason::TimeLimit;
         }
         self.over = done || truncated;
-        Step { action, reward, done, truncated, collided: false, overflowed, episode_over: self.over }
+        Step { action, reward, oracle_reward, done, truncated, collided: false, overflowed, episode_over: self.over }
     }
 
     /// Writes the current observation into `obs` (sized for `cloud.max_points`).
     pub fn observe(&self, obs: &mut Observation) {
+        self.fill(obs, None);
+    }
+
+    /// Writes the current observation into `obs` and the ground-truth label of each of its slots
+    /// into `labels` (0 background, 1 target, 0 past `obs.len`): the discriminator's training data.
+    pub fn observe_labels(&self, obs: &mut Observation, labels: &mut Vec<u8>) {
+        labels.resize(self.settings.max_points, 0);
+        self.fill(obs, Some(labels));
+    }
+
+    fn fill(&self, obs: &mut Observation, labels: Option<&mut [u8]>) {
         let n = self.settings.max_points;
-        if obs.labels.len() != n {
+        if obs.slots() != n {
             *obs = Observation::new(n);
         }
         let frame = self.frame();
@@ -447,11 +485,10 @@ impl Env {
         obs.len = fill_observation(
             &frame,
             pts,
-            self.cloud.labels(),
             select.as_deref(),
             self.settings.order,
             &mut obs.points,
-            &mut obs.labels,
+            labels.map(|l| (self.cloud.labels(), l)),
         );
     }
 
@@ -470,6 +507,11 @@ impl Env {
     /// The current pose.
     pub fn pose(&self) -> Pose {
         self.pose
+    }
+
+    /// The current state as the agent observes it (see [`StateKey`]).
+    pub fn state(&self) -> StateKey {
+        (self.pose.cell, self.pose.yaw, self.cloud.len())
     }
 
     /// Poses visited this episode, starting with the start pose.

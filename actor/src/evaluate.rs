@@ -12,9 +12,14 @@
 //!   random policy draw from streams seeded by that trial seed alone, so a trial's result depends on
 //!   `--seed` and `i` only, never on how trials are spread over processes.
 //! - **One episode loop**: every policy runs through [`crate::simulate::run_episode_with`], the loop
-//!   of the baselines; the checkpoint acts through [`QPolicy`] (the legal action of largest Q; with
-//!   [`Revisits::Avoid`], the default, of those least tried from a state the trial was in before,
-//!   so that a deterministic cycle is not repeated until the episode ends).
+//!   of the baselines; the checkpoint acts through [`QPolicy`]: plain greedy by default (the legal
+//!   action of largest Q, the paper's protocol). The revisit rule ([`Revisits::Avoid`]: of the
+//!   legal actions least tried from a state the trial was in before, the best) is an ablation, and
+//!   the oracle gets the same rule on its own ranking whenever the rl policy does.
+//! - **Scoring**: every policy is scored by its **ground-truth-label return** (eq. 1 with the
+//!   simulator's labels), whatever labeler paid the agent in training; with `reward.labels =
+//!   "discriminator"` the learned-label return and its gap to the true one are reported beside
+//!   it (an agent or oracle that profits from the discriminator's mistakes shows a positive gap).
 //! - **Processes**: [`run_parallel`] spreads trials over worker processes (`actor evaluate-worker`,
 //!   trial `i` to worker `i mod P`), each printing one JSON line per finished trial.
 //! - **Statistics** ([`common::stats`]): per policy the mean return with its 95 % CI, best and worst,
@@ -43,8 +48,8 @@ use crate::simulate::{self, episode_seed};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum PolicyKind {
-    /// The checkpoint's network, greedy in Q (ε = 0), collision-free, and revisit-free unless
-    /// `--revisits allow` (see [`Revisits`]).
+    /// The checkpoint's network, greedy in Q (ε = 0), collision-free; plain greedy unless
+    /// `--revisits avoid` (see [`Revisits`]).
     Rl,
     /// The one-step oracle: the legal action of largest immediate reward (it sees the next
     /// observation in advance, so no real policy can be built like it).
@@ -241,12 +246,17 @@ pub struct TrialResult {
     pub trial: u64,
     /// The trial's environment seed.
     pub seed: u64,
-    /// Return.
+    /// The return under ground-truth labels: what every policy is scored by.
     pub episode_return: f64,
-    /// The return under ground-truth labels (equals `episode_return` with `reward.labels =
-    /// "oracle"`; with the discriminator, what the policy earned by the truth).
-    #[serde(default)]
-    pub oracle_return: f64,
+    /// The return as the config's labeler counts it (equals `episode_return` with `reward.labels
+    /// = "oracle"`; with the discriminator, what the agent would have been paid).
+    pub learned_return: f64,
+    /// The revisit rule the policy used (`allow` or `avoid`; the random policy has none: `allow`).
+    pub revisits: Revisits,
+    /// Steps taken from a state (pose and cloud) already visited in the trial.
+    pub revisit_steps: u32,
+    /// Steps where the revisit rule chose another action than plain greedy.
+    pub loop_breaks: u32,
     /// Fraction of the targets' surface voxels seen at the end.
     pub coverage: f64,
     /// Illegal actions the policy chose: for `rl`, steps whose highest-Q action was blocked (the
@@ -258,8 +268,8 @@ pub struct TrialResult {
     pub target_points: usize,
     /// The start state.
     pub start: Start,
-    /// Cumulative reward after each step `1..=env.episode_steps` (the last value repeated when an
-    /// episode ends early).
+    /// Cumulative ground-truth-label reward after each step `1..=env.episode_steps` (the last
+    /// value repeated when an episode ends early).
     pub cumulative: Vec<f64>,
     /// What the Q-values said (for `rl`).
     pub diagnostics: Option<QDiagnostics>,
@@ -277,8 +287,8 @@ pub fn run_trial(
     let ts = trial_seed(plan.seed, trial);
     let steps = cfg.env.episode_steps as usize;
     let mut cumulative = Vec::with_capacity(steps);
-    let mut record = |env: &Env| cumulative.push(env.stats().episode_return);
-    let (r, diagnostics, collisions) = match policy {
+    let mut record = |env: &Env| cumulative.push(env.stats().oracle_return);
+    let (r, diagnostics, collisions, loop_breaks) = match policy {
         PolicyKind::Rl => {
             let net = net.ok_or_else(|| EvalError::Usage("the rl policy needs a checkpoint".into()))?;
             let mut q = QPolicy::new(net, cfg.cloud.max_points, cfg.rainbow.gamma, plan.lookahead, plan.revisits);
@@ -287,15 +297,17 @@ pub fn run_trial(
                 return Err(e.into());
             }
             let blocked = q.blocked_choices;
-            (r, Some(q.diagnostics), blocked)
+            let breaks = QDiagnostics::mean(q.diagnostics.loop_breaks) * q.diagnostics.loop_breaks.1 as f64;
+            (r, Some(q.diagnostics), blocked, breaks.round() as u32)
         }
         PolicyKind::Greedy => {
-            let mut p = GreedyPolicy::new(policy.stream_seed(ts));
-            (simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env)), None, 0)
+            let mut p = GreedyPolicy::with_revisits(policy.stream_seed(ts), plan.revisits);
+            let r = simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env));
+            (r, None, 0, p.loop_breaks())
         }
         PolicyKind::Random => {
             let mut p = RandomPolicy::new(policy.stream_seed(ts));
-            (simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env)), None, 0)
+            (simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env)), None, 0, 0)
         }
     };
     // The start pose is the trajectory's first; the first observation's size comes from a fresh
@@ -315,8 +327,11 @@ pub fn run_trial(
         policy,
         trial,
         seed: ts,
-        episode_return: r.episode_return,
-        oracle_return: env.stats().oracle_return,
+        episode_return: env.stats().oracle_return,
+        learned_return: r.episode_return,
+        revisits: if policy == PolicyKind::Random { Revisits::Allow } else { plan.revisits },
+        revisit_steps: env.stats().revisit_steps,
+        loop_breaks,
         coverage: r.final_coverage,
         collisions: collisions + r.collisions,
         steps: r.steps,
@@ -338,7 +353,8 @@ pub struct Plan {
     pub policies: Vec<PolicyKind>,
     /// Record oracle agreement for `rl` (one scan per legal action per step).
     pub lookahead: bool,
-    /// What `rl` does on returning to a state it was in before (plain greedy or revisit-free).
+    /// What `rl` and the oracle do on returning to a state they were in before (plain greedy, the
+    /// default and the headline, or revisit-free, an ablation).
     pub revisits: Revisits,
 }
 
@@ -473,15 +489,21 @@ pub struct PolicySummary {
     pub per_step_worst: Vec<f64>,
     /// Every trial's return, in trial order.
     pub returns: Vec<f64>,
-    /// Mean return under ground-truth labels (equals `mean_return` with oracle labels).
-    #[serde(default)]
-    pub oracle_mean_return: f64,
+    /// Mean return as the config's labeler counts it (equals `mean_return` with oracle labels).
+    pub learned_mean_return: f64,
     /// Lower bound of its 95 % confidence interval.
-    #[serde(default)]
-    pub oracle_ci95_low: f64,
+    pub learned_ci95_low: f64,
     /// Upper bound of its 95 % confidence interval.
-    #[serde(default)]
-    pub oracle_ci95_high: f64,
+    pub learned_ci95_high: f64,
+    /// `learned_mean_return − mean_return`: how much the labeler's mistakes pay (0 with oracle
+    /// labels).
+    pub label_gap: f64,
+    /// The revisit rule this policy used (`allow`: plain greedy; `avoid`: revisit-free).
+    pub revisits: String,
+    /// Fraction of steps taken from a state (pose and cloud) already visited in the same trial.
+    pub revisit_share: f64,
+    /// Fraction of steps where the revisit rule changed the plain greedy choice.
+    pub loop_break_share: f64,
 }
 
 /// A paired comparison (`paired.<a>_vs_<b>` in the JSON).
@@ -561,17 +583,18 @@ pub struct Evaluation {
     pub config_fingerprint: String,
     /// Steps per trial.
     pub episode_steps: u32,
-    /// Who labelled the points of the reward (`oracle` or `discriminator`); with the
-    /// discriminator, each policy's `oracle_*` fields give its return under ground-truth labels.
-    #[serde(default)]
+    /// Who labelled the points of the reward the agent was paid (`oracle` or `discriminator`).
+    /// Every return above is scored with ground-truth labels whatever this says; each policy's
+    /// `learned_*` fields give the return under these labels.
     pub reward_labels: String,
+    /// What the returns are scored by: always `ground-truth labels`.
+    pub scored_by: String,
     /// Worker processes used.
     pub processes: usize,
     /// Wall time.
     pub seconds: f64,
-    /// The `rl` policy's revisit rule (`allow`: plain greedy; `avoid`: revisit-free, see
-    /// [`Revisits`]); absent in evaluations written before the rule existed (plain greedy).
-    #[serde(default = "default_revisits")]
+    /// The revisit rule of the rl policy and the oracle (`allow`: plain greedy, the headline;
+    /// `avoid`: revisit-free, an ablation, see [`Revisits`]); each policy's own is in its summary.
     pub revisits: String,
     /// Per policy.
     pub policies: BTreeMap<String, PolicySummary>,
@@ -579,6 +602,9 @@ pub struct Evaluation {
     pub paired: BTreeMap<String, PairedSummary>,
     /// The `rl` policy's Q diagnostics.
     pub diagnostics: Option<Diagnostics>,
+    /// The commit, tree state and machine load it was made with (absent in files written before).
+    #[serde(default)]
+    pub provenance: Option<common::provenance::Provenance>,
 }
 
 /// The fingerprint of a config as [`Evaluation::config_fingerprint`] writes it.
@@ -602,7 +628,8 @@ pub fn summarise_policy(trials: &[&TrialResult]) -> PolicySummary {
         worst.push(col.iter().copied().fold(f64::INFINITY, f64::min));
     }
     let mean = |f: &dyn Fn(&TrialResult) -> f64| stats::mean(&trials.iter().map(|t| f(t)).collect::<Vec<_>>());
-    let oracle = stats::mean_ci95(&trials.iter().map(|t| t.oracle_return).collect::<Vec<_>>());
+    let learned = stats::mean_ci95(&trials.iter().map(|t| t.learned_return).collect::<Vec<_>>());
+    let total_steps = trials.iter().map(|t| t.steps as f64).sum::<f64>().max(1.0);
     PolicySummary {
         trials: trials.len(),
         mean_return: ci.mean,
@@ -619,10 +646,14 @@ pub fn summarise_policy(trials: &[&TrialResult]) -> PolicySummary {
         per_step_ci95_high: hi,
         per_step_best: best,
         per_step_worst: worst,
+        learned_mean_return: learned.mean,
+        learned_ci95_low: learned.low,
+        learned_ci95_high: learned.high,
+        label_gap: learned.mean - ci.mean,
+        revisits: trials.first().map(|t| t.revisits).unwrap_or_default().name().to_string(),
+        revisit_share: trials.iter().map(|t| t.revisit_steps as f64).sum::<f64>() / total_steps,
+        loop_break_share: trials.iter().map(|t| t.loop_breaks as f64).sum::<f64>() / total_steps,
         returns,
-        oracle_mean_return: oracle.mean,
-        oracle_ci95_low: oracle.low,
-        oracle_ci95_high: oracle.high,
     }
 }
 
@@ -705,17 +736,15 @@ pub fn summarise(
             common::config::LabelSource::Oracle => "oracle".into(),
             common::config::LabelSource::Discriminator => "discriminator".into(),
         },
+        scored_by: "ground-truth labels".into(),
         processes,
         seconds,
         revisits: plan.revisits.name().to_string(),
         policies,
         paired,
         diagnostics,
+        provenance: None,
     }
-}
-
-fn default_revisits() -> String {
-    Revisits::Allow.name().to_string()
 }
 
 /// Writes `DIR/trials.csv` (one row per policy and trial: return, coverage, collisions, then the
@@ -771,8 +800,18 @@ pub fn table(eval: &Evaluation) -> String {
         ));
     }
     s.push_str(&format!(
-        "{} paired trials, seed {}, {} steps each, {} processes, {:.1} s\n\n",
+        "{} paired trials, seed {}, {} steps each, {} processes, {:.1} s\n",
         eval.trials, eval.seed, eval.episode_steps, eval.processes, eval.seconds
+    ));
+    s.push_str(&format!(
+        "{}, returns scored by {} (the agent was paid by {} labels)\n\n",
+        if eval.revisits == Revisits::Allow.name() {
+            "plain greedy (ε = 0, collision-free)".to_string()
+        } else {
+            format!("ABLATION: revisit rule '{}' for rl and the oracle alike", eval.revisits)
+        },
+        eval.scored_by,
+        eval.reward_labels
     ));
     s.push_str(&format!(
         "{:<8} {:>9} {:>8} {:>21} {:>8} {:>8} {:>9} {:>10}\n",
@@ -794,19 +833,26 @@ pub fn table(eval: &Evaluation) -> String {
         }
     }
     if eval.reward_labels == "discriminator" {
-        s.push_str("\nreturns under ground-truth labels (the reward above counts the discriminator's labels):\n");
+        s.push_str("\nreturns under the discriminator's labels (what the agent was paid; gap = learned − true):\n");
         for p in PolicyKind::ALL {
             if let Some(x) = eval.policies.get(p.name()) {
                 s.push_str(&format!(
-                    "{:<8} {:>9.2} {:>21}  (learned-label {:.2})\n",
+                    "{:<8} {:>9.2} {:>21}  gap {:+.2}\n",
                     p.name(),
-                    x.oracle_mean_return,
-                    format!("[{:.2}, {:.2}]", x.oracle_ci95_low, x.oracle_ci95_high),
-                    x.mean_return
+                    x.learned_mean_return,
+                    format!("[{:.2}, {:.2}]", x.learned_ci95_low, x.learned_ci95_high),
+                    x.label_gap
                 ));
             }
         }
     }
+    s.push_str("\nrevisited states (share of steps from a state already visited in the trial):");
+    for p in PolicyKind::ALL {
+        if let Some(x) = eval.policies.get(p.name()) {
+            s.push_str(&format!(" {} {:.3}", p.name(), x.revisit_share));
+        }
+    }
+    s.push('\n');
     if !eval.paired.is_empty() {
         s.push('\n');
         for (k, c) in &eval.paired {
@@ -861,8 +907,11 @@ pub fn evaluate(
         return Err(EvalError::Usage("--policies is empty".into()));
     }
     let t0 = Instant::now();
+    let mut prov = common::provenance::Provenance::now(cfg.preset.name(), None, &[], None);
     let results = run_parallel(exe, source, cfg, plan, processes, done)?;
-    let eval =
+    let mut eval =
         summarise(source, cfg, plan, &results, processes.max(1).min(plan.trials as usize), t0.elapsed().as_secs_f64());
+    prov.finish();
+    eval.provenance = Some(prov);
     Ok((eval, results))
 }

@@ -41,6 +41,18 @@ enum CollectPolicy {
     Random,
 }
 
+/// The test-seed flags of every command that plays evaluation trials (`common::seeds`).
+#[derive(clap::Args, Clone, Debug, Default)]
+struct TestArgs {
+    /// Allow a test seed (looked at once per final model); the use is appended to the model's
+    /// `test-uses` log (its run directory's, or `models/<name>/test-uses`).
+    #[arg(long)]
+    test: bool,
+    /// Where to log a test-seed use when the command evaluates no model (or to log elsewhere).
+    #[arg(long, value_name = "FILE")]
+    test_log: Option<PathBuf>,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Run episodes with a baseline policy and print per-episode returns (or one JSON summary).
@@ -56,9 +68,11 @@ enum Cmd {
         /// Number of episodes.
         #[arg(long, default_value_t = 10)]
         episodes: u64,
-        /// Run seed (episode seeds derive from it).
+        /// Run seed (episode seeds derive from it as evaluation trials do: a test seed needs --test).
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        #[command(flatten)]
+        test: TestArgs,
         /// Print one JSON object (summary with per-episode results) instead of text.
         #[arg(long)]
         json: bool,
@@ -79,10 +93,10 @@ enum Cmd {
         #[arg(long)]
         id: u32,
     },
-    /// Paired evaluation of a checkpoint's greedy policy (ε = 0, collision-free) against the greedy
-    /// oracle and the random policy: per-policy means with 95 % CIs, per-step curves, paired t and
-    /// Wilcoxon tests, and the Q-value diagnostics (action mix, Q of free/blocked moves, oracle
-    /// agreement).
+    /// Paired evaluation of a checkpoint's plain greedy policy (ε = 0, collision-free) against the
+    /// greedy oracle and the random policy, every policy scored by its ground-truth-label return:
+    /// per-policy means with 95 % CIs, per-step curves, paired t and Wilcoxon tests, and the
+    /// Q-value diagnostics (action mix, Q of free/blocked moves, oracle agreement, revisits).
     Evaluate {
         /// A checkpoint directory (it carries the config it was trained with).
         #[arg(long, conflicts_with = "run_dir", required_unless_present_any = ["run_dir", "config_only"])]
@@ -97,8 +111,11 @@ enum Cmd {
         #[arg(long, alias = "episodes", default_value_t = 100)]
         trials: u64,
         /// Evaluation seed: trial i starts from the environment seeded by (seed, i) for every policy.
-        #[arg(long, default_value_t = 1_000_000)]
+        /// The default is a validation seed; a test seed needs --test (README "Seeds").
+        #[arg(long, default_value_t = common::seeds::VALIDATION_SEEDS[0])]
         seed: u64,
+        #[command(flatten)]
+        test: TestArgs,
         /// Policies, comma-separated.
         #[arg(long, value_enum, value_delimiter = ',', default_value = "rl,greedy,random")]
         policies: Vec<actor::evaluate::PolicyKind>,
@@ -108,11 +125,12 @@ enum Cmd {
         /// Skip the rl policy's one-step lookahead (oracle agreement), which costs one scan per legal action.
         #[arg(long)]
         no_lookahead: bool,
-        /// What the rl policy does when it is back in a state (pose and cloud) it was in before in
-        /// the same trial: `avoid` (revisit-free) takes the legal action least tried from that
-        /// state, by Q; `allow` (plain greedy) repeats its earlier choice, and so the cycle that led
-        /// back there, the simulator being deterministic.
-        #[arg(long, value_enum, default_value_t = actor::policy::Revisits::Avoid)]
+        /// What the rl policy and the oracle do when back in a state (pose and cloud) they were in
+        /// before in the same trial: `allow` (plain greedy, the default and the paper's protocol)
+        /// takes the legal action ranked first, repeating an earlier choice and so the cycle that
+        /// led back there; `avoid` (an ablation) takes, of the legal actions least tried from that
+        /// state, the one ranked first (by Q for rl, by immediate reward for the oracle).
+        #[arg(long, value_enum, default_value_t = actor::policy::Revisits::Allow)]
         revisits: actor::policy::Revisits,
         /// Print the evaluation as JSON.
         #[arg(long)]
@@ -204,9 +222,11 @@ enum Cmd {
         /// Random-policy episodes.
         #[arg(long, default_value_t = 10)]
         episodes: u64,
-        /// Episode seed (use one the training collections did not use).
+        /// Episode seed (use one the training collections did not use; a test seed needs --test).
         #[arg(long, default_value_t = 2_000_000)]
         seed: u64,
+        #[command(flatten)]
+        test: TestArgs,
         /// Write each episode's final cloud with its errors coloured into this folder.
         #[arg(long, value_name = "DIR")]
         save_ply: Option<PathBuf>,
@@ -247,7 +267,16 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     cli.log.init();
     match cli.cmd {
-        Cmd::Simulate { config, scenario, policy, episodes, seed, json, save_ply, save_png } => {
+        Cmd::Simulate { config, scenario, policy, episodes, seed, test, json, save_ply, save_png } => {
+            common::seeds::check_and_log(
+                "actor simulate",
+                seed,
+                test.test,
+                episodes,
+                test.test_log.as_deref(),
+                None,
+                None,
+            )?;
             let mut cfg = config.resolve()?;
             if let Some(s) = scenario {
                 cfg.scenario.name = s;
@@ -329,6 +358,7 @@ fn main() -> Result<()> {
             config_only,
             trials,
             seed,
+            test,
             policies,
             processes,
             no_lookahead,
@@ -337,6 +367,15 @@ fn main() -> Result<()> {
             out,
         } => {
             use actor::evaluate::{self, Plan, PolicyKind, Source};
+            common::seeds::check_and_log(
+                "actor evaluate",
+                seed,
+                test.test,
+                trials,
+                test.test_log.as_deref(),
+                run_dir.as_deref(),
+                checkpoint.as_deref(),
+            )?;
             let source = match (&checkpoint, &run_dir) {
                 (Some(c), _) => Some(Source::checkpoint(c)?),
                 (None, Some(r)) => Some(Source::run_dir(r)?),
@@ -480,7 +519,16 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Cmd::InspectDiscriminator { checkpoint, episodes, seed, save_ply, json } => {
+        Cmd::InspectDiscriminator { checkpoint, episodes, seed, test, save_ply, json } => {
+            common::seeds::check_and_log(
+                "actor inspect-discriminator",
+                seed,
+                test.test,
+                episodes,
+                test.test_log.as_deref(),
+                None,
+                Some(&checkpoint),
+            )?;
             tch::set_num_threads(1);
             let dir = nets::discriminator::model::resolve_checkpoint(&checkpoint)?;
             let bytes = nets::checkpoint::CheckpointStore::read_attachment(&dir, nets::checkpoint::CONFIG_FILE)?

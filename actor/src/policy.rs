@@ -1,10 +1,15 @@
 //! Baseline policies: uniformly random over legal actions, and the greedy one-step oracle lookahead;
 //! and the trained network's greedy policy ([`QPolicy`]) with its collision-free and revisit rules.
+//!
+//! The headline policy of every evaluation is **plain greedy** ([`Revisits::Allow`]): the legal
+//! action the policy ranks first. The revisit rule ([`Revisits::Avoid`]) is an ablation, and when
+//! it is on, the rl policy and the oracle get exactly the same rule ([`VisitCounts`]), each applied
+//! to its own ranking, so the comparison stays fair.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{Action, Env, Step};
+use crate::env::{Action, Env, StateKey, Step};
 
 /// Something that drives an [`Env`] one step at a time.
 pub trait Policy {
@@ -41,19 +46,35 @@ impl Policy for RandomPolicy {
 }
 
 /// The greedy baseline (paper §5): at each step, try every legal action on a clone of the
-/// simulator and keep the one with the largest immediate reward. It knows the next observation,
-/// so it is stronger than any real one-step policy. Exact ties (common: e.g. several actions that
-/// reveal nothing new) are broken uniformly at random from a seeded stream; breaking them by
-/// index would make it oscillate forward/backward in empty regions.
+/// simulator and keep the one with the largest immediate **ground-truth** reward
+/// ([`Step::oracle_reward`]; with a learned reward the oracle still maximises the true one, the
+/// strongest one-step baseline). It knows the next observation, so it is stronger than any real
+/// one-step policy. Exact ties (common: e.g. several actions that reveal nothing new) are broken
+/// uniformly at random from a seeded stream; breaking them by index would make it oscillate
+/// forward/backward in empty regions. With [`Revisits::Avoid`] it takes, on a return to a state,
+/// the best by reward among the legal actions least tried from there, as the rl policy does.
 #[derive(Debug, Clone)]
 pub struct GreedyPolicy {
     rng: ChaCha8Rng,
+    revisits: Revisits,
+    visits: VisitCounts,
 }
 
 impl GreedyPolicy {
-    /// A greedy policy whose tie-breaking stream is seeded by `seed`.
+    /// A plain greedy oracle whose tie-breaking stream is seeded by `seed`.
     pub fn new(seed: u64) -> Self {
-        GreedyPolicy { rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self::with_revisits(seed, Revisits::Allow)
+    }
+
+    /// A greedy oracle with the given revisit rule.
+    pub fn with_revisits(seed: u64, revisits: Revisits) -> Self {
+        GreedyPolicy { rng: ChaCha8Rng::seed_from_u64(seed), revisits, visits: VisitCounts::default() }
+    }
+
+    /// Steps where the revisit rule chose another action than plain greedy would have (its
+    /// choice being among the best-reward ties otherwise).
+    pub fn loop_breaks(&self) -> u32 {
+        self.visits.loop_breaks
     }
 
     /// The transition of every legal action (None for illegal ones), each taken on a clone, with
@@ -73,10 +94,16 @@ impl GreedyPolicy {
 impl Policy for GreedyPolicy {
     fn step(&mut self, env: &mut Env) -> Step {
         let mut look = Self::lookahead(env);
-        let best = look.iter().flatten().map(|(t, _)| t.reward).fold(f32::NEG_INFINITY, f32::max);
-        let ties: Vec<usize> =
-            (0..Action::COUNT).filter(|&i| matches!(&look[i], Some((t, _)) if t.reward == best)).collect();
+        let tried = self.visits.at(env);
+        // Plain greedy: every legal action is a candidate. Revisit-free: those least tried here.
+        let least = look.iter().enumerate().filter(|(_, l)| l.is_some()).map(|(i, _)| tried[i]).min();
+        let candidate = |i: usize| look[i].is_some() && (self.revisits == Revisits::Allow || Some(tried[i]) == least);
+        let reward = |i: usize| look[i].as_ref().map(|(t, _)| t.oracle_reward).unwrap_or(f32::NEG_INFINITY);
+        let best = (0..Action::COUNT).filter(|&i| candidate(i)).map(reward).fold(f32::NEG_INFINITY, f32::max);
+        let ties: Vec<usize> = (0..Action::COUNT).filter(|&i| candidate(i) && reward(i) == best).collect();
         let i = ties[self.rng.random_range(0..ties.len())];
+        let plain_best = (0..Action::COUNT).map(reward).fold(f32::NEG_INFINITY, f32::max);
+        self.visits.record(env, i, reward(i) != plain_best);
         // Adopt the clone that already took the action rather than redoing its scan.
         let (t, next) = look[i].take().expect("a legal action");
         *env = next;
@@ -84,6 +111,35 @@ impl Policy for GreedyPolicy {
     }
     fn name(&self) -> &'static str {
         "greedy"
+    }
+}
+
+/// How often each action was taken from each state of the current episode: the memory of the
+/// revisit rule ([`Revisits::Avoid`]), shared by the rl policy and the oracle. It holds only the
+/// agent's own history (its poses and cloud sizes), never the simulator's state.
+#[derive(Debug, Clone, Default)]
+pub struct VisitCounts {
+    visits: std::collections::HashMap<StateKey, [u16; Action::COUNT]>,
+    /// Steps where the rule chose another action than plain greedy.
+    pub loop_breaks: u32,
+}
+
+impl VisitCounts {
+    /// How often each action was taken from `env`'s current state this episode (forgetting
+    /// earlier episodes when `env` is at its first step).
+    pub fn at(&mut self, env: &Env) -> [u16; Action::COUNT] {
+        if env.stats().steps == 0 {
+            self.visits.clear();
+        }
+        self.visits.get(&env.state()).copied().unwrap_or_default()
+    }
+
+    /// Records that action `i` was taken from `env`'s current state; `broke_loop` when the rule
+    /// changed the choice.
+    pub fn record(&mut self, env: &Env, i: usize, broke_loop: bool) {
+        let t = self.visits.entry(env.state()).or_default();
+        t[i] = t[i].saturating_add(1);
+        self.loop_breaks += broke_loop as u32;
     }
 }
 
@@ -97,13 +153,15 @@ impl Policy for GreedyPolicy {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Revisits {
-    /// Plain greedy: the legal action of largest Q, whatever was done here before.
+    /// Plain greedy (the headline of every evaluation): the legal action ranked first (largest Q;
+    /// for the oracle, largest immediate reward), whatever was done here before.
     #[default]
     Allow,
-    /// Revisit-free: among the legal actions, those taken least often from this exact state so far
-    /// in the episode, and of them the one of largest Q. On a first visit this is the plain greedy
-    /// choice; it only acts on a return to a state, where repeating the earlier choice would repeat
-    /// the cycle. It uses only the agent's own history (its poses and clouds), not the simulator.
+    /// Revisit-free (an ablation): among the legal actions, those taken least often from this
+    /// exact state so far in the episode, and of them the one ranked first. On a first visit this
+    /// is the plain greedy choice; it only acts on a return to a state, where repeating the
+    /// earlier choice would repeat the cycle. It uses only the agent's own history (its poses and
+    /// clouds), not the simulator; the oracle gets the same rule whenever the rl policy does.
     Avoid,
 }
 
@@ -116,9 +174,6 @@ impl Revisits {
         }
     }
 }
-
-/// A state of the revisit rule: the agent's cell, its heading and the size of its cloud.
-type StateKey = ([u32; 2], u8, usize);
 
 /// A trained network acting greedily (ε = 0) with collision-free action selection: the legal
 /// action of largest Q (with [`Revisits::Avoid`], of those least tried from a repeated state). This is how `actor evaluate` runs a checkpoint; the rollout actor ranks
@@ -134,7 +189,7 @@ pub struct QPolicy<'a> {
     lookahead: bool,
     revisits: Revisits,
     /// Per state visited in this episode: how often each action was taken from it.
-    visits: std::collections::HashMap<StateKey, [u16; Action::COUNT]>,
+    visits: VisitCounts,
     /// What the Q-values said so far.
     pub diagnostics: QDiagnostics,
     /// Steps whose highest-Q action was illegal (the collision-free rule took the next legal one).
@@ -214,7 +269,7 @@ impl<'a> QPolicy<'a> {
             discount: 1.0,
             lookahead,
             revisits,
-            visits: std::collections::HashMap::new(),
+            visits: VisitCounts::default(),
             diagnostics: QDiagnostics::default(),
             blocked_choices: 0,
             error: None,
@@ -263,16 +318,12 @@ impl Policy for QPolicy<'_> {
         if !env.is_legal(Action::from_index(ranking[0]).expect("< 6")) {
             self.blocked_choices += 1;
         }
-        if env.stats().steps == 0 {
-            self.visits.clear();
-        }
         let legal = env.legal_mask();
-        let pose = env.pose();
-        let tried = self.visits.entry((pose.cell, pose.yaw, env.cloud().len())).or_default();
+        let tried = self.visits.at(env);
         let revisit = tried.iter().any(|&n| n > 0);
-        let plain = Self::choose(&ranking, &legal, tried, Revisits::Allow);
-        let chosen = Self::choose(&ranking, &legal, tried, self.revisits);
-        tried[chosen] = tried[chosen].saturating_add(1);
+        let plain = Self::choose(&ranking, &legal, &tried, Revisits::Allow);
+        let chosen = Self::choose(&ranking, &legal, &tried, self.revisits);
+        self.visits.record(env, chosen, chosen != plain);
         let a = Action::from_index(chosen).expect("< 6");
         let d = &mut self.diagnostics;
         d.revisits.0 += if revisit { 1.0 } else { 0.0 };
@@ -299,13 +350,13 @@ impl Policy for QPolicy<'_> {
         d.action_counts[a.index()] += 1;
         let t = if self.lookahead {
             let mut look = GreedyPolicy::lookahead(env);
-            let best = look.iter().flatten().map(|(t, _)| t.reward).fold(f32::NEG_INFINITY, f32::max);
+            let best = look.iter().flatten().map(|(t, _)| t.oracle_reward).fold(f32::NEG_INFINITY, f32::max);
             // Adopt the clone that already took the action (the simulator is deterministic).
             let (t, next) = look[a.index()].take().expect("a legal action");
             *env = next;
-            d.oracle_agreement.0 += if t.reward >= best { 1.0 } else { 0.0 };
+            d.oracle_agreement.0 += if t.oracle_reward >= best { 1.0 } else { 0.0 };
             d.oracle_agreement.1 += 1;
-            d.missed_reward.0 += if best > 0.0 && t.reward <= 0.0 { 1.0 } else { 0.0 };
+            d.missed_reward.0 += if best > 0.0 && t.oracle_reward <= 0.0 { 1.0 } else { 0.0 };
             d.missed_reward.1 += 1;
             t
         } else {

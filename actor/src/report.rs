@@ -321,7 +321,8 @@ type KeptCounts = Vec<(String, usize, usize)>;
 /// Fig. 5's panels for `env`'s current observation: FPS and CSS at each sampling stage, with how
 /// many of the kept points lie on targets.
 fn representatives(net: &nets::Network, env: &Env) -> Result<(Vec<figures::Representatives>, KeptCounts), ReportError> {
-    let obs = env.observation();
+    let (mut obs, mut labels) = (env.observation(), Vec::new());
+    env.observe_labels(&mut obs, &mut labels);
     let n = net.points();
     let input = nets::Input::from_flat(&obs.points, &[obs.len as u32], n as usize, tch::Device::Cpu)?;
     let frame = env.frame();
@@ -346,7 +347,7 @@ fn representatives(net: &nets::Network, env: &Env) -> Result<(Vec<figures::Repre
                     })
                     .unwrap_or(0);
                 let w = frame.to_world(q);
-                kept.push((w[0], w[1], obs.labels.get(j) == Some(&LABEL_TARGET)));
+                kept.push((w[0], w[1], labels.get(j) == Some(&LABEL_TARGET)));
             }
             let on = kept.iter().filter(|k| k.2).count();
             let caption = format!("{rule}, stage {}: {} kept, {on} on targets", k + 1, kept.len());

@@ -22,9 +22,13 @@ struct Cli {
     /// Paired trials per policy.
     #[arg(long, default_value_t = 100)]
     trials: u64,
-    /// Evaluation seed.
-    #[arg(long, default_value_t = 1_000_000)]
+    /// Evaluation seed (default a validation seed; a test seed needs --test, README "Seeds").
+    #[arg(long, default_value_t = common::seeds::VALIDATION_SEEDS[0])]
     seed: u64,
+    /// Allow a test seed (looked at once per final model); each run's use is appended to its
+    /// run directory's `test-uses` log.
+    #[arg(long)]
+    test: bool,
     /// Worker processes per evaluation (default: the number of cores).
     #[arg(long)]
     processes: Option<usize>,
@@ -34,8 +38,9 @@ struct Cli {
     /// Directory of the actor binary (default: beside this one).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
-    /// What the rl policy does on returning to a state it was in before (see `actor evaluate --revisits`).
-    #[arg(long, value_enum, default_value_t = actor::policy::Revisits::Avoid)]
+    /// What the rl policy and the oracle do on returning to a state they were in before (see
+    /// `actor evaluate --revisits`; default plain greedy, the paper's protocol).
+    #[arg(long, value_enum, default_value_t = actor::policy::Revisits::Allow)]
     revisits: actor::policy::Revisits,
     #[command(flatten)]
     log: common::logging::LogArgs,
@@ -48,6 +53,9 @@ fn main() -> Result<()> {
         Some(d) => d,
         None => std::env::current_exe().context("locating this binary")?.parent().map(Into::into).unwrap_or_default(),
     };
+    for dir in std::iter::once(&cli.run_dir).chain(&cli.compare) {
+        common::seeds::check_and_log("report", cli.seed, cli.test, cli.trials, None, Some(dir), None)?;
+    }
     let processes = cli.processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let req = actor::report::Request {
         run_dir: cli.run_dir,

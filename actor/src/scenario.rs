@@ -80,6 +80,11 @@ pub struct TargetGroup {
     pub footprint: u32,
     /// How the targets are placed.
     pub placement: Placement,
+    /// Whether these objects are targets (TOML `target`, default true). With `target = false` the
+    /// group is a distractor: the same geometry, placement and collisions, but its points are
+    /// labelled background, earn the background reward and count for no coverage. Two scenarios
+    /// that differ only in this flag give the agent the same observations.
+    pub is_target: bool,
 }
 
 /// Where targets go.
@@ -228,6 +233,8 @@ struct RawTargets {
     count: Option<u32>,
     cells: Option<[[u32; 2]; 2]>,
     at: Option<Vec<[u32; 2]>>,
+    #[serde(default = "default_true")]
+    target: bool,
 }
 
 #[derive(Deserialize)]
@@ -360,7 +367,14 @@ impl Scenario {
                     return Err(invalid(format!("targets[{i}]"), "give either `at = [[x, y], ...]` (fixed) or both `count` and `cells = [[x0, x1], [y0, y1]]` (random)".into()));
                 }
             };
-            targets.push(TargetGroup { shape: t.shape, width: t.width, height: t.height, footprint, placement });
+            targets.push(TargetGroup {
+                shape: t.shape,
+                width: t.width,
+                height: t.height,
+                footprint,
+                placement,
+                is_target: t.target,
+            });
         }
         let start_cells = match &raw.start {
             Some(s) => {
@@ -582,10 +596,11 @@ impl Scenario {
         Ok(())
     }
 
-    /// Total number of targets placed each episode.
+    /// Total number of targets placed each episode (distractor groups, `target = false`, excluded).
     pub fn target_count(&self) -> usize {
         self.targets
             .iter()
+            .filter(|t| t.is_target)
             .map(|t| match &t.placement {
                 Placement::Fixed(v) => v.len(),
                 Placement::Random { count, .. } => *count as usize,

@@ -32,12 +32,21 @@ pub struct PlacedTarget {
     pub width: f32,
     /// Height.
     pub height: f32,
+    /// A target (true) or a distractor of the same shape, labelled background.
+    pub is_target: bool,
 }
 
 impl PlacedTarget {
     /// A target of group `g` placed with its lower-left footprint cell at `cell`.
     pub fn of(g: &crate::scenario::TargetGroup, cell: [u32; 2]) -> Self {
-        PlacedTarget { shape: g.shape, cell, footprint: g.footprint, width: g.width, height: g.height }
+        PlacedTarget {
+            shape: g.shape,
+            cell,
+            footprint: g.footprint,
+            width: g.width,
+            height: g.height,
+            is_target: g.is_target,
+        }
     }
     /// Centre of the footprint on the floor (x, y).
     pub fn centre(&self) -> [f32; 2] {
@@ -111,8 +120,8 @@ impl StaticScene {
 
     /// Draws one episode's targets (fixed ones as given, random ones by rejection sampling so that
     /// targets do not overlap each other or walls and the free area stays connected) and builds
-    /// the episode's geometry. `target_leaf` is the target voxel size, for the coverage reference.
-    pub fn episode(self: &Arc<Self>, rng: &mut impl Rng, target_leaf: f32) -> Scene {
+    /// the episode's geometry. `leaf` is the cloud's voxel size, for the coverage reference.
+    pub fn episode(self: &Arc<Self>, rng: &mut impl Rng, leaf: f32) -> Scene {
         let sc = &self.scenario;
         let [sx, _] = sc.size;
         let mut targets = Vec::new();
@@ -159,7 +168,7 @@ impl StaticScene {
                 );
             }
         }
-        Scene::build(self.clone(), targets, blocked, target_leaf)
+        Scene::build(self.clone(), targets, blocked, leaf)
     }
 }
 
@@ -176,18 +185,19 @@ pub struct Scene {
     pub part_labels: Vec<u8>,
     /// Per cell: a target covers it.
     target_cell: Vec<bool>,
-    /// Voxel keys (target grid) of the targets' visible surface: the reference for coverage.
+    /// Voxel keys of the targets' visible surface: the reference for coverage.
     pub surface_voxels: KeyMap<()>,
-    /// The target leaf size `surface_voxels` was computed for.
-    pub target_leaf: f32,
+    /// The leaf size `surface_voxels` was computed for (`cloud.voxel`).
+    pub leaf: f32,
 }
 
 impl Scene {
-    fn build(statics: Arc<StaticScene>, targets: Vec<PlacedTarget>, target_cell: Vec<bool>, target_leaf: f32) -> Scene {
+    fn build(statics: Arc<StaticScene>, targets: Vec<PlacedTarget>, target_cell: Vec<bool>, leaf: f32) -> Scene {
         let mut parts = statics.parts.clone();
         let mut part_labels = vec![LABEL_BACKGROUND; parts.len()];
         for t in &targets {
             let [cx, cy] = t.centre();
+            let label = if t.is_target { LABEL_TARGET } else { LABEL_BACKGROUND };
             match t.shape {
                 TargetShape::Pyramid => {
                     // The four side faces as triangles: ray-triangle tests are analytic, whereas
@@ -202,7 +212,7 @@ impl Scene {
                             Pose::from_translation(Vec3::new(cx, cy, 0.0)),
                             SharedShape::triangle(c[k], c[(k + 1) % 4], apex),
                         ));
-                        part_labels.push(LABEL_TARGET);
+                        part_labels.push(label);
                     }
                     continue;
                 }
@@ -215,11 +225,11 @@ impl Scene {
                     parts.push((pose, SharedShape::cylinder(t.height / 2.0, t.width / 2.0)));
                 }
             }
-            part_labels.push(LABEL_TARGET);
+            part_labels.push(label);
         }
         let compound = Compound::new(parts);
-        let surface_voxels = surface_voxels(&targets, target_leaf);
-        Scene { statics, targets, compound, part_labels, target_cell, surface_voxels, target_leaf }
+        let surface_voxels = surface_voxels(&targets, leaf);
+        Scene { statics, targets, compound, part_labels, target_cell, surface_voxels, leaf }
     }
 
     /// Scene extent in cells.
@@ -255,14 +265,14 @@ impl Scene {
 }
 
 /// Samples the targets' surfaces that can be seen (not the base standing on the floor) densely
-/// and returns the target-grid voxels they touch.
+/// and returns the voxels they touch.
 fn surface_voxels(targets: &[PlacedTarget], leaf: f32) -> KeyMap<()> {
     let mut set = KeyMap::default();
     let step = leaf / 6.0;
     let mut add = |p: [f32; 3]| {
-        set.insert(voxel_key(p, LABEL_TARGET, leaf), ());
+        set.insert(voxel_key(p, leaf), ());
     };
-    for t in targets {
+    for t in targets.iter().filter(|t| t.is_target) {
         let [cx, cy] = t.centre();
         match t.shape {
             TargetShape::Pyramid => {

@@ -28,8 +28,10 @@ pub struct EpisodeResult {
     pub episode: u64,
     /// The episode's seed.
     pub seed: u64,
-    /// Return (sum of rewards).
+    /// Return (sum of rewards, as the config's labeler counts them).
     pub episode_return: f64,
+    /// The return under ground-truth labels (equals `episode_return` with oracle labels).
+    pub oracle_return: f64,
     /// Legal steps taken.
     pub steps: u32,
     /// Illegal actions attempted.
@@ -42,6 +44,10 @@ pub struct EpisodeResult {
     pub final_coverage: f64,
     /// Steps after which the cloud was over the cap.
     pub overflow_steps: u32,
+    /// Largest cloud seen.
+    pub max_cloud_points: usize,
+    /// Steps taken from a state (pose and cloud) already visited in the episode.
+    pub revisit_steps: u32,
     /// Why it ended: time-limit, collision or overflow.
     pub end: String,
 }
@@ -71,6 +77,17 @@ pub struct Summary {
     pub mean_collisions: f64,
     /// Mean overflow steps per episode.
     pub mean_overflow_steps: f64,
+    /// Fraction of all steps after which the cloud was over `cloud.max_points`.
+    pub overflow_step_share: f64,
+    /// Mean ground-truth target points per final cloud (same as `mean_final_target_points`) over
+    /// mean final points: the target share of the cloud.
+    pub target_share: f64,
+    /// Mean return under ground-truth labels.
+    pub mean_oracle_return: f64,
+    /// Largest cloud of any episode.
+    pub max_cloud_points: usize,
+    /// Fraction of steps taken from a state already visited in the episode.
+    pub revisit_share: f64,
     /// Environment steps per second of wall time (for greedy, each step includes its six lookaheads).
     pub steps_per_second: f64,
     /// Per-episode results.
@@ -122,12 +139,15 @@ pub fn run_episode_with(
         episode,
         seed,
         episode_return: s.episode_return,
+        oracle_return: s.oracle_return,
         steps: s.steps,
         collisions: s.collisions,
         final_target_points: env.target_points(),
         final_points: env.cloud().len(),
         final_coverage: env.coverage(),
         overflow_steps: s.overflow_steps,
+        max_cloud_points: s.max_cloud_points,
+        revisit_steps: s.revisit_steps,
         end: match s.end {
             EndReason::Running => "running",
             EndReason::TimeLimit => "time-limit",
@@ -161,6 +181,11 @@ pub fn summarise(scenario: &str, policy: &str, seed: u64, results: Vec<EpisodeRe
         mean_final_coverage: mean(&|r| r.final_coverage),
         mean_collisions: mean(&|r| r.collisions as f64),
         mean_overflow_steps: mean(&|r| r.overflow_steps as f64),
+        overflow_step_share: results.iter().map(|r| r.overflow_steps as f64).sum::<f64>() / (steps.max(1) as f64),
+        target_share: mean(&|r| r.final_target_points as f64) / mean(&|r| r.final_points as f64).max(1.0),
+        mean_oracle_return: mean(&|r| r.oracle_return),
+        max_cloud_points: results.iter().map(|r| r.max_cloud_points).max().unwrap_or(0),
+        revisit_share: results.iter().map(|r| r.revisit_steps as f64).sum::<f64>() / (steps.max(1) as f64),
         steps_per_second: if seconds > 0.0 { steps as f64 / seconds } else { 0.0 },
         per_episode: results,
     }

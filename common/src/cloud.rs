@@ -4,21 +4,26 @@
 //! replay server and the learner agree on the same operations without sharing a geometry library.
 //! Lengths are in cells (paper §3).
 //!
-//! - [`VoxelCloud`]: an incrementally voxel-filtered, labelled cloud (paper §3.1: each new scan is
-//!   concatenated with the cloud so far and a voxel filter removes duplicates). One point per voxel
-//!   and label; the leaf size may differ per label (the authors' code used 0.86 cells for background
-//!   and 0.24 for targets). [`voxel_filter`] is the same filter applied to a batch.
+//! - [`VoxelCloud`]: an incrementally voxel-filtered cloud (paper §3.1: each new scan is
+//!   concatenated with the cloud so far and a voxel filter removes duplicates). One leaf size for
+//!   every point and one point per voxel, whatever its label: the label is **not** part of the voxel
+//!   key, so the cloud's geometry (what the network sees) is the same whichever objects are
+//!   targets. Each point carries the ground-truth label of the return it came from, which only the
+//!   reward's oracle labeler, the evaluation's diagnostics and the discriminator's training data
+//!   read. [`voxel_filter`] is the same filter applied to a batch.
 //! - [`AgentFrame`]: the rigid transform into the agent's frame (paper §4: the network sees the
 //!   cloud translated and rotated so that the agent is at the origin facing +x).
 //! - [`fill_observation`]: caps the cloud at `n` points and zero-pads it to exactly `n`.
 //!
 //! ```
 //! use common::cloud::{VoxelCloud, LABEL_TARGET, LABEL_BACKGROUND, AgentFrame};
-//! let mut cloud = VoxelCloud::new(0.5, 0.25);
+//! let mut cloud = VoxelCloud::new(0.5);
 //! cloud.insert([0.1, 0.1, 0.1], LABEL_BACKGROUND);
 //! cloud.insert([0.2, 0.2, 0.2], LABEL_BACKGROUND); // same 0.5-voxel: filtered out
-//! cloud.insert([0.2, 0.2, 0.2], LABEL_TARGET);     // other label: its own grid
-//! assert_eq!(cloud.len(), 2);
+//! cloud.insert([0.3, 0.3, 0.3], LABEL_TARGET);     // same voxel, other label: filtered out too
+//! assert_eq!(cloud.len(), 1);
+//! cloud.insert([0.6, 0.1, 0.1], LABEL_TARGET);     // a new voxel
+//! assert_eq!((cloud.len(), cloud.count(LABEL_TARGET)), (2, 1));
 //! let f = AgentFrame::from_quarter_turns([1.0, 2.0, 1.0], 1); // at (1,2,1) facing +y
 //! assert_eq!(f.to_agent([1.0, 3.0, 1.0]), [1.0, 0.0, 0.0]);   // one cell ahead
 //! ```
@@ -71,17 +76,17 @@ pub fn voxel_index(p: [f32; 3], leaf: f32) -> [i32; 3] {
     [(p[0] * inv).floor() as i32, (p[1] * inv).floor() as i32, (p[2] * inv).floor() as i32]
 }
 
-/// Packs a label and a voxel index into one key (21 bits per axis, so ±2^20 voxels per axis).
+/// Packs a voxel index into one key (21 bits per axis, so ±2^20 voxels per axis).
 #[inline]
-pub fn pack_key(label: u8, idx: [i32; 3]) -> u64 {
+pub fn pack_key(idx: [i32; 3]) -> u64 {
     let a = |i: i32| ((i as i64 + AXIS_OFFSET) as u64) & AXIS_MASK;
-    ((label as u64) << (3 * AXIS_BITS)) | (a(idx[0]) << (2 * AXIS_BITS)) | (a(idx[1]) << AXIS_BITS) | a(idx[2])
+    (a(idx[0]) << (2 * AXIS_BITS)) | (a(idx[1]) << AXIS_BITS) | a(idx[2])
 }
 
-/// The key of the voxel holding `p` in the grid of `label`, whose leaf size is `leaf`.
+/// The key of the voxel holding `p` in the grid of leaf size `leaf`.
 #[inline]
-pub fn voxel_key(p: [f32; 3], label: u8, leaf: f32) -> u64 {
-    pack_key(label, voxel_index(p, leaf))
+pub fn voxel_key(p: [f32; 3], leaf: f32) -> u64 {
+    pack_key(voxel_index(p, leaf))
 }
 
 /// Squared distance of `p` to the centre of its voxel.
@@ -108,16 +113,16 @@ fn better(a: [f32; 3], b: [f32; 3], leaf: f32) -> bool {
     bits(a) < bits(b)
 }
 
-/// A labelled point cloud under a voxel filter: at most one point per voxel of its label's grid.
+/// A point cloud under a voxel filter: at most one point per voxel, whatever the points' labels.
 ///
 /// Each voxel is represented by the point nearest its centre seen so far (ties broken by the
-/// coordinates' bits). Unlike PCL's centroid filter, this keeps measured points, makes the filter
+/// coordinates' bits); its label is that point's. Unlike PCL's centroid filter, this keeps measured points, makes the filter
 /// idempotent and independent of the order points arrive in, and lets the cloud grow incrementally
 /// in O(new points). Points keep the order in which their voxel was first filled, so two runs that
 /// insert the same points in the same order produce the same arrays bit for bit.
 #[derive(Debug, Clone)]
 pub struct VoxelCloud {
-    leaf: [f32; NUM_LABELS],
+    leaf: f32,
     index: KeyMap<u32>,
     points: Vec<[f32; 3]>,
     labels: Vec<u8>,
@@ -125,40 +130,42 @@ pub struct VoxelCloud {
 }
 
 impl VoxelCloud {
-    /// An empty cloud with leaf sizes (in cells) for background and target points.
-    pub fn new(leaf_background: f32, leaf_target: f32) -> Self {
-        assert!(leaf_background > 0.0 && leaf_target > 0.0, "voxel leaf sizes must be > 0");
-        VoxelCloud {
-            leaf: [leaf_background, leaf_target],
-            index: KeyMap::default(),
-            points: Vec::new(),
-            labels: Vec::new(),
-            counts: [0; NUM_LABELS],
-        }
+    /// An empty cloud with one leaf size (in cells) for every point.
+    pub fn new(leaf: f32) -> Self {
+        assert!(leaf > 0.0, "the voxel leaf size must be > 0");
+        VoxelCloud { leaf, index: KeyMap::default(), points: Vec::new(), labels: Vec::new(), counts: [0; NUM_LABELS] }
     }
 
-    /// The leaf size used for `label`.
+    /// The leaf size.
     #[inline]
-    pub fn leaf(&self, label: u8) -> f32 {
-        self.leaf[label as usize]
+    pub fn leaf(&self) -> f32 {
+        self.leaf
     }
 
     /// Inserts one point; returns true when it filled a new voxel.
     #[inline]
     pub fn insert(&mut self, p: [f32; 3], label: u8) -> bool {
-        let leaf = self.leaf[label as usize];
-        let key = voxel_key(p, label, leaf);
-        self.insert_keyed(key, p, label, leaf)
+        let key = voxel_key(p, self.leaf);
+        self.insert_keyed(key, p, label)
+    }
+
+    /// Makes `p` (labelled `label`) the representative of slot `i` when it is nearer the centre.
+    #[inline]
+    fn improve(&mut self, i: usize, p: [f32; 3], label: u8) {
+        if better(p, self.points[i], self.leaf) {
+            self.points[i] = p;
+            let old = std::mem::replace(&mut self.labels[i], label);
+            self.counts[old as usize] -= 1;
+            self.counts[label as usize] += 1;
+        }
     }
 
     #[inline]
-    fn insert_keyed(&mut self, key: u64, p: [f32; 3], label: u8, leaf: f32) -> bool {
+    fn insert_keyed(&mut self, key: u64, p: [f32; 3], label: u8) -> bool {
         match self.index.entry(key) {
             std::collections::hash_map::Entry::Occupied(e) => {
                 let i = *e.get() as usize;
-                if better(p, self.points[i], leaf) {
-                    self.points[i] = p;
-                }
+                self.improve(i, p, label);
                 false
             }
             std::collections::hash_map::Entry::Vacant(e) => {
@@ -179,15 +186,12 @@ impl VoxelCloud {
         let mut last_key = u64::MAX;
         let mut last_slot = 0usize;
         for (&p, &label) in points.iter().zip(labels) {
-            let leaf = self.leaf[label as usize];
-            let key = voxel_key(p, label, leaf);
+            let key = voxel_key(p, self.leaf);
             if key == last_key {
-                if better(p, self.points[last_slot], leaf) {
-                    self.points[last_slot] = p;
-                }
+                self.improve(last_slot, p, label);
                 continue;
             }
-            if self.insert_keyed(key, p, label, leaf) {
+            if self.insert_keyed(key, p, label) {
                 added += 1;
             }
             last_key = key;
@@ -214,7 +218,8 @@ impl VoxelCloud {
         &self.points
     }
 
-    /// The ground-truth label of each point.
+    /// The ground-truth label of each point (for the oracle reward, diagnostics and discriminator
+    /// data only: never part of what the network is given).
     #[inline]
     pub fn labels(&self) -> &[u8] {
         &self.labels
@@ -229,8 +234,7 @@ impl VoxelCloud {
     /// The voxel key of point `i`.
     #[inline]
     pub fn key_of(&self, i: usize) -> u64 {
-        let l = self.labels[i];
-        voxel_key(self.points[i], l, self.leaf[l as usize])
+        voxel_key(self.points[i], self.leaf)
     }
 
     /// Removes every point, keeping the allocations.
@@ -242,11 +246,11 @@ impl VoxelCloud {
     }
 }
 
-/// The voxel filter on a batch: at most one point per voxel of each label's grid (`leaves[label]`),
-/// the representative being the point nearest the voxel centre. Output order is the order in which
+/// The voxel filter on a batch: at most one point per voxel of leaf size `leaf`, the representative
+/// being the point nearest the voxel centre (with its label). Output order is the order in which
 /// voxels were first filled; as a set the output does not depend on the input order.
-pub fn voxel_filter(points: &[[f32; 3]], labels: &[u8], leaves: [f32; NUM_LABELS]) -> (Vec<[f32; 3]>, Vec<u8>) {
-    let mut c = VoxelCloud::new(leaves[0], leaves[1]);
+pub fn voxel_filter(points: &[[f32; 3]], labels: &[u8], leaf: f32) -> (Vec<[f32; 3]>, Vec<u8>) {
+    let mut c = VoxelCloud::new(leaf);
     c.extend(points, labels);
     (c.points, c.labels)
 }
@@ -300,23 +304,26 @@ impl AgentFrame {
     }
 }
 
-/// Writes the cloud in the agent's frame into `out_points` (`n × 3`, row-major) and the labels into
-/// `out_labels` (`n` = its length), zero-padding past the real points; returns the number of real points
+/// Writes the cloud in the agent's frame into `out_points` (`n × 3`, row-major, `n` =
+/// `out_points.len() / 3`), zero-padding past the real points; returns the number of real points
 /// (`min(len, n)`). When the cloud holds more than `n` points, `select` chooses which: `None` keeps
 /// the `n` nearest the agent, `Some(indices)` takes those indices. `order` decides the order of
 /// the real points (nearest-first sorts by distance from the frame's origin, ties by index).
+///
+/// The network's input is the points alone. `labels`, when given as `(the cloud's labels, out)`,
+/// also writes each slot's ground-truth label into `out` (`n` entries, zero past the real points),
+/// for the discriminator's training data and figures: a separate output, so what the network is
+/// given never depends on them.
 pub fn fill_observation(
     frame: &AgentFrame,
     points: &[[f32; 3]],
-    labels: &[u8],
     select: Option<&[u32]>,
     order: PointOrder,
     out_points: &mut [f32],
-    out_labels: &mut [u8],
+    labels: Option<(&[u8], &mut [u8])>,
 ) -> usize {
-    assert_eq!(points.len(), labels.len(), "one label per point");
-    let n = out_labels.len();
-    assert_eq!(out_points.len(), n * 3, "out_points must hold 3 values per label slot");
+    assert_eq!(out_points.len() % 3, 0, "out_points must hold 3 values per point");
+    let n = out_points.len() / 3;
     let idx: Vec<u32> = if points.len() <= n {
         (0..points.len() as u32).collect()
     } else if let Some(idx) = select {
@@ -332,11 +339,17 @@ pub fn fill_observation(
     }
     for (slot, &k) in slots.iter().enumerate() {
         out_points[slot * 3..slot * 3 + 3].copy_from_slice(&agent[k]);
-        out_labels[slot] = labels[idx[k] as usize];
     }
     let real = slots.len();
     out_points[real * 3..].fill(0.0);
-    out_labels[real..].fill(0);
+    if let Some((labels, out)) = labels {
+        assert_eq!(labels.len(), points.len(), "one label per point");
+        assert_eq!(out.len(), n, "one label slot per point slot");
+        for (slot, &k) in slots.iter().enumerate() {
+            out[slot] = labels[idx[k] as usize];
+        }
+        out[real..].fill(0);
+    }
     real
 }
 
@@ -363,9 +376,9 @@ mod tests {
 
     #[test]
     fn key_packs_negative_indices_distinctly() {
-        let a = pack_key(0, [-1, 0, 0]);
-        let b = pack_key(0, [1, 0, 0]);
-        let c = pack_key(1, [-1, 0, 0]);
+        let a = pack_key([-1, 0, 0]);
+        let b = pack_key([1, 0, 0]);
+        let c = pack_key([0, -1, 0]);
         assert!(a != b && a != c && b != c);
     }
 
@@ -375,20 +388,39 @@ mod tests {
         let pts = [[3.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
         let labels = [0, 1, 0, 1];
         let (mut out, mut lab) = (vec![9.0; 5 * 3], vec![9u8; 5]);
-        let k = fill_observation(&frame, &pts, &labels, None, PointOrder::NearestFirst, &mut out, &mut lab);
+        let k = fill_observation(&frame, &pts, None, PointOrder::NearestFirst, &mut out, Some((&labels, &mut lab)));
         assert_eq!(k, 4);
         // Distances 3, 1, 2, 1: the two at 1 by insertion, then 2, then 3; padding zeroed.
         assert_eq!(&out[..12], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, -2.0, 0.0, 0.0, 3.0, 0.0, 0.0]);
         assert_eq!(lab, vec![1, 1, 0, 0, 0]);
         assert_eq!(&out[12..], &[0.0; 3]);
-        let k = fill_observation(&frame, &pts, &labels, None, PointOrder::Insertion, &mut out, &mut lab);
+        let k = fill_observation(&frame, &pts, None, PointOrder::Insertion, &mut out, Some((&labels, &mut lab)));
         assert_eq!(k, 4);
         assert_eq!(&out[..3], &[3.0, 0.0, 0.0]);
         assert_eq!(lab, vec![0, 1, 0, 1, 0]);
         // Over the cap: the nearest 2, still nearest first.
-        let (mut out2, mut lab2) = (vec![0.0; 6], vec![0u8; 2]);
-        fill_observation(&frame, &pts, &labels, None, PointOrder::NearestFirst, &mut out2, &mut lab2);
+        let mut out2 = vec![0.0; 6];
+        fill_observation(&frame, &pts, None, PointOrder::NearestFirst, &mut out2, None);
         assert_eq!(out2, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn one_grid_for_every_label_and_the_representative_keeps_its_label() {
+        let mut c = VoxelCloud::new(1.0);
+        assert!(c.insert([0.1, 0.1, 0.1], LABEL_BACKGROUND));
+        // Same voxel, nearer its centre (0.5, 0.5, 0.5), a target return: it represents the voxel.
+        assert!(!c.insert([0.45, 0.5, 0.5], LABEL_TARGET));
+        assert_eq!((c.len(), c.count(LABEL_TARGET), c.count(LABEL_BACKGROUND)), (1, 1, 0));
+        assert_eq!(c.labels(), &[LABEL_TARGET]);
+        // Farther from the centre: ignored, whatever its label.
+        c.extend(&[[0.9, 0.9, 0.9], [0.95, 0.9, 0.9]], &[LABEL_BACKGROUND, LABEL_BACKGROUND]);
+        assert_eq!((c.len(), c.count(LABEL_TARGET)), (1, 1));
+        // The batch filter agrees, and its geometry does not depend on the labels.
+        let pts = [[0.1, 0.1, 0.1], [0.45, 0.5, 0.5], [1.5, 0.5, 0.5]];
+        let (a, _) = voxel_filter(&pts, &[0, 1, 0], 1.0);
+        let (b, _) = voxel_filter(&pts, &[1, 0, 1], 1.0);
+        assert_eq!(a, b);
+        assert_eq!(a.len(), 2);
     }
 
     #[test]

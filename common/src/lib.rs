@@ -9,6 +9,8 @@
 //! - [`metrics`]: CSV and TensorBoard event files of a run directory;
 //! - [`run`]: the run directory layout, ready markers, atomic writes, the stop flag;
 //! - [`retry`]: the exponential backoff of clients waiting for a restarted replay server;
+//! - [`seeds`]: validation and test seeds, the `--test` guard and the test-use log;
+//! - [`provenance`]: commit, dirty tree, preset, overrides and machine load of a result;
 //! - [`stats`]: confidence intervals, the paired t-test and the Wilcoxon signed-rank test;
 //! - [`logging`]: tracing set-up shared by every binary (human-readable or JSON).
 //!
@@ -26,7 +28,9 @@ pub mod config;
 pub mod f16;
 pub mod logging;
 pub mod metrics;
+pub mod provenance;
 pub mod retry;
 pub mod run;
+pub mod seeds;
 pub mod stats;
 pub mod wire;

@@ -37,6 +37,19 @@ pub enum RunDirError {
     Exists(PathBuf),
 }
 
+/// What the learner's completion marker says.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Completion {
+    /// Why training ended: `max-updates` or `episodes`.
+    pub reason: String,
+    /// Learner updates at the end.
+    pub updates: u64,
+    /// Episodes at the end.
+    pub episodes: u64,
+    /// The final checkpoint's directory name.
+    pub checkpoint: String,
+}
+
 /// Paths of one run directory.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunDir {
@@ -109,6 +122,29 @@ impl RunDir {
     /// Removes the ready marker of `name` (at shutdown).
     pub fn clear_ready(&self, name: &str) {
         let _ = fs::remove_file(self.ready_path(name));
+    }
+    /// `complete.json`: written by the learner after its final checkpoint when it reached its
+    /// budget (`--max-updates`) or `rainbow.episodes`; the supervisor ends the run (exit 0) only
+    /// on it. A learner that exits without it crashed, whatever its exit status.
+    pub fn complete_path(&self) -> PathBuf {
+        self.root.join("complete.json")
+    }
+    /// Writes the completion marker (atomically).
+    pub fn mark_complete(&self, c: &Completion) -> io::Result<()> {
+        write_atomic(&self.complete_path(), serde_json::to_string_pretty(c).expect("serializes").as_bytes())
+    }
+    /// The completion marker, if the run is complete.
+    pub fn completion(&self) -> Option<Completion> {
+        serde_json::from_slice(&fs::read(self.complete_path()).ok()?).ok()
+    }
+    /// Removes the completion marker (a learner that goes on training is no longer complete).
+    pub fn clear_complete(&self) {
+        let _ = fs::remove_file(self.complete_path());
+    }
+    /// `provenance.json`: how the run was started (commit, preset, overrides, budget) and the
+    /// machine's load over it (see [`crate::provenance`]).
+    pub fn provenance_path(&self) -> PathBuf {
+        self.root.join("provenance.json")
     }
     /// `actors/actor-<id>.json`: the progress an actor keeps across restarts.
     pub fn actor_state_path(&self, id: u32) -> PathBuf {

@@ -144,6 +144,9 @@ pub struct Learner {
     support: Support,
     /// Counters a resume continues.
     pub counters: Counters,
+    /// Where the run came from (the run directory's `provenance.json`, else this process's),
+    /// attached to every checkpoint with the load at the time.
+    pub provenance: common::provenance::Provenance,
 }
 
 impl Learner {
@@ -177,6 +180,7 @@ impl Learner {
             opt,
             support,
             counters: Counters { seed: cfg.run.seed, ..Counters::default() },
+            provenance: common::provenance::Provenance::now(cfg.preset.name(), None, &[], None),
         })
     }
 
@@ -295,7 +299,14 @@ impl Learner {
             fingerprint: network_fingerprint(&self.cfg),
             state: serde_json::to_value(&self.counters).expect("counters serialize"),
             replay_snapshot,
-            attachments: vec![(nets::checkpoint::CONFIG_FILE.to_string(), self.cfg.to_toml().into_bytes())],
+            attachments: vec![
+                (nets::checkpoint::CONFIG_FILE.to_string(), self.cfg.to_toml().into_bytes()),
+                (PROVENANCE_FILE.to_string(), {
+                    let mut p = self.provenance.clone();
+                    p.finish();
+                    serde_json::to_vec_pretty(&p).expect("provenance serializes")
+                }),
+            ],
         }
     }
 
@@ -313,6 +324,10 @@ impl Learner {
     }
 }
 
+/// The checkpoint attachment recording where it came from ([`common::provenance::Provenance`]:
+/// the run's commit, preset, overrides and budget, with the load when it was written).
+pub const PROVENANCE_FILE: &str = "provenance.json";
+
 /// Limits of a [`run`].
 #[derive(Debug, Clone, Default)]
 pub struct RunLimits {
@@ -322,6 +337,8 @@ pub struct RunLimits {
 
 /// Trains until `stop` is set, `limits` are reached or `rainbow.episodes` are done; checkpoints at
 /// the end. Marks the learner ready in the run directory once the first weights are published.
+/// When a budget is reached (not on a stop), the completion marker ([`RunDir::mark_complete`]) is
+/// written after the final checkpoint: the supervisor ends a run only on it.
 pub fn run<T: Transport>(
     learner: &mut Learner,
     client: &mut LearnerClient<T>,
@@ -329,6 +346,7 @@ pub fn run<T: Transport>(
     stop: &Arc<AtomicBool>,
     limits: &RunLimits,
 ) -> Result<(), TrainError> {
+    dir.clear_complete();
     let mut t = Training::open(learner, client, dir, stop)?;
     t.publish()?;
     dir.mark_ready("learner").map_err(io(&dir.root().join("ready")))?;
@@ -342,13 +360,16 @@ pub fn run<T: Transport>(
             t.cfg.replay.min_size
         );
     }
+    let mut reason = None;
     while !stop.load(Ordering::Relaxed) {
         if limits.max_updates.is_some_and(|m| t.learner.counters.updates >= m) {
-            tracing::info!("reached {} updates", t.learner.counters.updates);
+            tracing::info!("reached {} updates (--max-updates): training complete", t.learner.counters.updates);
+            reason = Some("max-updates");
             break;
         }
         if t.learner.counters.episodes >= t.cfg.rainbow.episodes {
             tracing::info!("reached rainbow.episodes = {}: training complete", t.cfg.rainbow.episodes);
+            reason = Some("episodes");
             break;
         }
         let flow = if t.started { t.step()? } else { t.warm_up()? };
@@ -356,7 +377,19 @@ pub fn run<T: Transport>(
             break;
         }
     }
-    t.finish()
+    let (updates, episodes) = (t.learner.counters.updates, t.learner.counters.episodes);
+    let ckpt = t.finish()?;
+    if let Some(reason) = reason {
+        let c = common::run::Completion {
+            reason: reason.into(),
+            updates,
+            episodes,
+            checkpoint: ckpt.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        };
+        dir.mark_complete(&c).map_err(io(&dir.complete_path()))?;
+        tracing::info!(updates, "wrote the completion marker {}", dir.complete_path().display());
+    }
+    Ok(())
 }
 
 /// `TrainError::Io` for `path`.
@@ -647,7 +680,8 @@ impl<'a, T: Transport> Training<'a, T> {
     }
 
     /// The final checkpoint (naming the replay snapshot written on shutdown, if any).
-    fn finish(self) -> Result<(), TrainError> {
+    /// The final checkpoint; returns its directory.
+    fn finish(self) -> Result<std::path::PathBuf, TrainError> {
         self.learner.observe_actors(self.dir);
         self.learner.counters.wall_seconds = self.wall_before + self.session_start.elapsed().as_secs_f64();
         let snapshot = self.cfg.replay.snapshot_on_shutdown.then(|| "replay".to_string());
@@ -660,7 +694,7 @@ impl<'a, T: Transport> Training<'a, T> {
             p.display()
         );
         self.dir.clear_ready("learner");
-        Ok(())
+        Ok(p)
     }
 }
 
@@ -671,6 +705,9 @@ pub fn open(dir: &RunDir, cfg: &Config, resume: bool) -> Result<Learner, TrainEr
         tch::set_num_threads(cfg.learner.torch_threads as i32);
     }
     let mut learner = Learner::new(cfg, dev)?;
+    if let Some(p) = common::provenance::Provenance::read(&dir.provenance_path()) {
+        learner.provenance = p;
+    }
     if resume {
         let store = CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints);
         match store.load_latest(&network_fingerprint(cfg)) {

@@ -254,12 +254,13 @@ impl NetworkConfig {
                 // learning is bought with. The tail pools over points and reads their positions
                 // (`tail_input = "pool"`, `tail_positions = true`): with the paper's flattened
                 // tail the Q-values of blocked and free moves stayed equal after 8 900 updates
-                // and the greedy policy turned in place (README, "What to expect"). 256 points, 32
-                // features, K = 4 (K·v_1 = 256 = v_0), one transformer per decoder stage, the
-                // paper's ratio 0.25 between stages (256 → 64 → 16).
+                // and the greedy policy turned in place (README, "What to expect"). 512 points (the
+                // label-blind cloud's cap, `cloud.voxel`), 32 features, K = 4 (K·v_1 = 512 = v_0),
+                // one transformer per decoder stage, the paper's ratio 0.25 between stages
+                // (512 → 128 → 32).
                 name: NetworkName { core: Core::Classif, repres: Some(Repres::Css), tail: Tail::Rl },
                 features: 32,
-                stage_points: vec![256, 64, 16],
+                stage_points: vec![512, 128, 32],
                 knn: 4,
                 transformers_per_stage: 1,
                 tail_hidden: 64,

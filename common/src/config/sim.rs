@@ -137,38 +137,39 @@ pub enum PointOrder {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CloudConfig {
-    /// Voxel leaf size for background points, in cells (paper: 0.24, the filter's one size in the
-    /// text; the authors' code used 0.86).
+    /// Voxel leaf size, in cells, for every point (paper §3.1: one filter, 0.24 cells).
     ///
-    /// Measured in this simulator (three rooms, floor returns, 640×380 rays, 1620-point cap):
-    /// with 0.24 the cloud passes the cap within 16–86 steps even for a random policy (so with
-    /// `overflow = "end-episode"` episodes end early), and a random policy's return (~570)
-    /// already exceeds the paper's largest return (515, hence V_max = 530). With 0.86
-    /// (`--set cloud.voxel_background=0.86`) episodes run their 100 steps under the cap; a random
-    /// policy returns ~340 and the greedy oracle ~650. Neither reproduces the paper's return scale
-    /// exactly, so V_max should be re-derived from the returns of the setting used.
+    /// One leaf and no label in the voxel key (`common::cloud::VoxelCloud`), so the observation
+    /// is label-blind: two scenes that differ only in which objects are targets give the same
+    /// network inputs. (Until the protocol issue the cpu preset filtered background at 1.5 cells
+    /// and targets at 0.4, which made targets ~4× denser per axis and so visible to the network by
+    /// density alone.)
     ///
-    /// cpu: 1.5. Background points only pay for exploration (weight 0.25 in eq. 1). At 1 cell a
-    /// greedy episode's cloud passed the 256-point cap on ~64 of its 100 steps (so the network saw
-    /// only the nearest 256 points); at 1.5 the whole cloud fits on ≥ 97 % of steps for the greedy
-    /// oracle and on every step for a random policy, at the same network cost. Measured with
-    /// `actor simulate --episodes 20 --seed 0 --json` (greedy / random): 1.0: return 197.0 / 91.4,
-    /// final points 341 / 178, overflow steps 63.9 / 2.8 per episode; 1.25: 170.3 / 82.3, 256 / 139,
-    /// 31.9 / 0; 1.5: 158.6 / 77.6, 209 / 116, 2.75 / 0; 2.0 with 0.5-cell targets: 82.1 / 48.3,
-    /// 97 / 62, 0 / 0. The greedy/random ratio stays ~2; returns shrink by ~18 %, well inside
-    /// `network.v_max` = 100 (a γ = 0.9 return).
-    pub voxel_background: f32,
-    /// Voxel leaf size for target points, in cells (paper: 0.24).
+    /// cpu: 0.75, with `max_points` = 512: the smallest cap at which the whole cloud fits on every
+    /// step of both a random and a greedy-oracle episode, and the greedy oracle's final cloud
+    /// holds ≥ 40 target points. Measured with `actor simulate --episodes 20 --seed 0 --json`
+    /// (`--set cloud.voxel=L --set cloud.max_points=C`), random / greedy oracle, mean final points,
+    /// largest cloud, final target points, share of steps over the cap:
     ///
-    /// cpu: 0.4, which puts ~220 voxels on the three pyramids' side faces: enough that
-    /// scanning a pyramid from each side is rewarded separately.
-    pub voxel_target: f32,
-    /// Points given to the network, zero-padded up to exactly this many (paper: 1620; cpu: 256;
-    /// must equal `network.stage_points[0]`). cpu: with 1.5-cell background voxels a greedy episode
-    /// ends with ~210 points and a random one with ~120, so the whole cloud fits on ≥ 97 % of
-    /// steps; past the cap the network sees the 256 points nearest to the agent
-    /// (`overflow = "keep-nearest"`); the reward always counts the whole cloud. 256 rather
-    /// than 512 halves the network's cost, which is what bounds training speed on 2 cores.
+    /// | leaf | cap | points | largest | targets | over the cap | return |
+    /// |---|---|---|---|---|---|---|
+    /// | 0.6 | 768 | 369 / 667 | 545 / 782 | 36.0 / 74.2 | 0 / 0.085 | 115.0 / 227.7 |
+    /// | 0.7 | 512 | 252 / 492 | 380 / 569 | 25.8 / 58.4 | 0 / 0.294 | 79.5 / 172.4 |
+    /// | 0.7 | 768 | 252 / 492 | 380 / 569 | 25.8 / 58.4 | 0 / 0 | 79.5 / 172.4 |
+    /// | **0.75** | **512** | 229 / 408 | 337 / 481 | 23.7 / **49.5** | **0 / 0** | 72.4 / 142.9 |
+    /// | 0.75 | 384 | 229 / 408 | 337 / 481 | 23.7 / 49.5 | 0 / 0.350 | 72.4 / 142.9 |
+    /// | 0.8 | 384 | 204 / 339 | 295 / 422 | 18.6 / 35.1 | 0 / 0.195 | 61.6 / 111.7 |
+    /// | 1.0 | 384 | 135 / 254 | 207 / 303 | 10.4 / 20.4 | 0 / 0 | 39.2 / 79.0 |
+    ///
+    /// Targets are ~12 % of the greedy oracle's final cloud (49.5 of 408), as they are of the
+    /// scene's visible surface; the greedy oracle doubles the random return, as before.
+    pub voxel: f32,
+    /// Points given to the network, zero-padded up to exactly this many (paper: 1620; must equal
+    /// `network.stage_points[0]`). Past the cap the `overflow` policy decides; the reward always
+    /// counts the whole cloud.
+    ///
+    /// cpu: 512 (see `voxel`: no step of a random or greedy-oracle episode passes it at 0.75
+    /// cells; the largest cloud seen in 20 oracle episodes held 481 points).
     pub max_points: usize,
     /// What happens past `max_points`.
     pub overflow: OverflowPolicy,
@@ -181,30 +182,27 @@ impl CloudConfig {
     pub(super) fn new(paper: bool) -> Self {
         if paper {
             CloudConfig {
-                voxel_background: 0.24,
-                voxel_target: 0.24,
+                voxel: 0.24,
                 max_points: 1620,
                 overflow: OverflowPolicy::EndEpisode,
                 order: PointOrder::NearestFirst,
             }
         } else {
             CloudConfig {
-                voxel_background: 1.5,
-                voxel_target: 0.4,
-                max_points: 256,
+                voxel: 0.75,
+                max_points: 512,
                 overflow: OverflowPolicy::KeepNearest,
                 order: PointOrder::NearestFirst,
             }
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
-        c.positive("cloud.voxel_background", self.voxel_background as f64);
-        c.positive("cloud.voxel_target", self.voxel_target as f64);
+        c.positive("cloud.voxel", self.voxel as f64);
         c.at_least("cloud.max_points", self.max_points as u64, 1);
         c.check(
-            self.voxel_background.max(self.voxel_target) <= 1e4 && self.voxel_background.min(self.voxel_target) >= 1e-3,
-            "cloud.voxel_background",
-            "voxel leaf sizes must lie in [0.001, 10000] cells (voxel keys hold ±2^20 voxels per axis)",
+            (1e-3..=1e4).contains(&self.voxel),
+            "cloud.voxel",
+            "the voxel leaf size must lie in [0.001, 10000] cells (voxel keys hold ±2^20 voxels per axis)",
         );
     }
 }

@@ -64,6 +64,10 @@ pub struct Options {
     pub duration: Option<Duration>,
     /// Stop after this many episodes in total (counted over the run, resumes included).
     pub max_episodes: Option<u64>,
+    /// The run's budget in learner updates (`learner train --max-updates`, kept across restarts
+    /// and resumes): the learner writes its final checkpoint and the completion marker, and the
+    /// run ends with exit 0. A learner that exits without the marker is a crash and is restarted.
+    pub max_updates: Option<u64>,
     /// Directory holding the `replay`, `learner` and `actor` binaries (default: beside this one).
     pub bin_dir: Option<PathBuf>,
     /// Show a progress line.
@@ -87,6 +91,7 @@ impl Default for Options {
             resume: None,
             duration: None,
             max_episodes: None,
+            max_updates: None,
             bin_dir: None,
             progress: true,
             ready_timeout: Duration::from_secs(180),
@@ -173,6 +178,8 @@ pub struct Supervisor {
     actors: Vec<Proc>,
     stop: Arc<AtomicBool>,
     started: Instant,
+    /// Written at the start and at the end with the load over the run.
+    provenance: common::provenance::Provenance,
     _lock: lock::RunLock,
 }
 
@@ -233,6 +240,34 @@ impl Supervisor {
         }
         let central = !actor_host && cfg.actors.inference == common::config::InferenceMode::Central;
         let run_dir = dir.root().display().to_string();
+        let provenance = {
+            let c = &opts.config;
+            let fresh =
+                common::provenance::Provenance::now(cfg.preset.name(), c.config.as_deref(), &c.set, opts.max_updates);
+            let mut p = match (resuming, common::provenance::Provenance::read(&dir.provenance_path())) {
+                (true, Some(mut old)) => {
+                    // A resume keeps how the run was started; the code it runs now may differ.
+                    if old.git != fresh.git {
+                        tracing::warn!(
+                            "resuming a run started at commit {} (dirty: {}) with commit {} (dirty: {})",
+                            old.git.commit,
+                            old.git.dirty,
+                            fresh.git.commit,
+                            fresh.git.dirty
+                        );
+                    }
+                    old.max_updates = opts.max_updates.or(old.max_updates);
+                    old.ended_unix = None;
+                    old
+                }
+                _ => fresh,
+            };
+            p.load.sample();
+            p
+        };
+        provenance
+            .write(&dir.provenance_path())
+            .map_err(|source| common::run::RunDirError::Io { path: dir.provenance_path(), source })?;
         let mut sup = Supervisor {
             opts,
             dir,
@@ -245,6 +280,7 @@ impl Supervisor {
             actors: Vec::new(),
             stop,
             started: Instant::now(),
+            provenance,
             _lock: run_lock,
         };
         tracing::info!("run directory: {run_dir}");
@@ -254,7 +290,10 @@ impl Supervisor {
             "               tensorboard --logdir {run_dir}/metrics   (or target/release/plot --run-dir {run_dir})"
         );
         let replay_args = vec!["serve".to_string(), "--run-dir".into(), run_dir.clone()];
-        let learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
+        let mut learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
+        if let Some(n) = sup.opts.max_updates {
+            learner_args.extend(["--max-updates".into(), n.to_string()]);
+        }
         let with = |mut v: Vec<String>, flag: &str| {
             v.push(flag.into());
             v
@@ -342,7 +381,12 @@ impl Supervisor {
     pub fn run(mut self) -> Result<i32, LaunchError> {
         let mut progress = progress::Progress::new(&self.dir, &self.cfg, self.opts.progress);
         let mut code = 0;
+        let mut last_load = Instant::now();
         loop {
+            if last_load.elapsed() >= Duration::from_secs(10) {
+                self.provenance.load.sample();
+                last_load = Instant::now();
+            }
             if self.stop.load(Ordering::Relaxed) {
                 tracing::info!("stop requested");
                 break;
@@ -360,15 +404,35 @@ impl Supervisor {
                 tracing::info!("{max} episodes reached");
                 break;
             }
-            // The learner ending by itself with success means training is complete; any other
-            // exit of any process is a crash: it is restarted (within its budget).
+            // The learner ending by itself with success and its completion marker means
+            // training is complete (its budget or rainbow.episodes); any other exit of any
+            // process, a learner's exit 0 without the marker included, is a crash: it is
+            // restarted (within its budget).
             if let Some(l) = self.learner.as_mut()
                 && let Ok(Some(status)) = l.child.try_wait()
-                && status.success()
             {
-                tracing::info!("learner finished training");
-                self.learner = None;
-                break;
+                match self.dir.completion() {
+                    Some(c) if status.success() => {
+                        tracing::info!(
+                            updates = c.updates,
+                            episodes = c.episodes,
+                            "learner finished training ({}): final checkpoint {}",
+                            c.reason,
+                            c.checkpoint
+                        );
+                        eprintln!(
+                            "training complete ({}): {} updates, final checkpoint {}",
+                            c.reason, c.updates, c.checkpoint
+                        );
+                        self.learner = None;
+                        break;
+                    }
+                    _ => {
+                        // Put the status back for supervise_all, which restarts it: try_wait has
+                        // reaped the child, and a second try_wait returns the same status.
+                        tracing::warn!("learner exited with {status} without the completion marker: a crash");
+                    }
+                }
             }
             if let Err(e) = self.supervise_all() {
                 tracing::error!("{e}");
@@ -380,6 +444,10 @@ impl Supervisor {
         }
         progress.finish();
         self.shutdown();
+        self.provenance.finish();
+        if let Err(e) = self.provenance.write(&self.dir.provenance_path()) {
+            tracing::warn!("{}: {e}", self.dir.provenance_path().display());
+        }
         let root = self.dir.root().display().to_string();
         eprintln!("run directory: {root}");
         eprintln!("resume with:   deploy/launch.sh --resume {root} --actors {}", self.opts.actors);

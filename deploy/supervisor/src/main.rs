@@ -31,6 +31,11 @@ struct Cli {
     /// Stop after this many episodes in total.
     #[arg(long)]
     max_episodes: Option<u64>,
+    /// The run's budget in learner updates: the learner writes its final checkpoint and a
+    /// completion marker, the actors are stopped and the run ends with exit 0 (a learner that
+    /// exits without the marker is restarted as a crash). Bound experiments by this, not by time.
+    #[arg(long)]
+    max_updates: Option<u64>,
     /// Directory of the replay, learner and actor binaries (default: beside this one).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -72,6 +77,7 @@ fn main() -> Result<()> {
         resume: cli.resume,
         duration: cli.duration.map(Duration::from_secs),
         max_episodes: cli.max_episodes,
+        max_updates: cli.max_updates,
         bin_dir: cli.bin_dir,
         progress: !cli.no_progress,
         ready_timeout: Duration::from_secs(cli.ready_timeout),
