@@ -246,7 +246,15 @@ fn a_trained_discriminator_labels_the_reward_and_shows_its_errors() {
     let mut env = actor::labeler::env_from_config(&cfg).unwrap();
     assert_eq!(env.labeler().name(), "discriminator");
     let mut policy = actor::policy::RandomPolicy::new(3);
-    let res = actor::simulate::run_episode_with(&mut env, &mut policy, 0, 99, |_, tr| assert!(tr.reward >= 0.0));
+    // Each point is labelled once, when it enters the cloud: old points keep their labels.
+    let mut before: Vec<u8> = Vec::new();
+    let res = actor::simulate::run_episode_with(&mut env, &mut policy, 0, 99, |e, tr| {
+        assert!(tr.reward >= 0.0);
+        let now = e.learned_labels();
+        assert_eq!(now.len(), e.cloud().len());
+        assert_eq!(&now[..before.len()], &before[..], "a label of an old point changed");
+        before = now.to_vec();
+    });
     assert_eq!(res.steps, cfg.env.episode_steps);
     let counts = env.counts();
     assert_eq!(counts.targets + counts.background, env.cloud().len());

@@ -143,7 +143,8 @@ fn the_oracle_gets_the_same_revisit_rule() {
     use actor::policy::{GreedyPolicy, Policy, Revisits};
     use std::collections::HashMap;
     // The cpu preset's 100-step episodes: the oracle comes back to states in them.
-    let cfg = Config::preset(Preset::Cpu);
+    let mut cfg = Config::preset(Preset::Cpu);
+    cfg.reward.labels = common::config::LabelSource::Oracle;
     let mut env = actor::env::Env::from_config(&cfg).unwrap();
     let mut revisited_states = 0;
     for trial in 0..4u64 {

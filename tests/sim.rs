@@ -13,8 +13,12 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::util;
 
+/// The cpu preset with ground-truth labels in the reward (these tests are about the simulator;
+/// the preset's discriminator is tested in `discriminator.rs`).
 fn cpu() -> Config {
-    Config::preset(Preset::Cpu)
+    let mut c = Config::preset(Preset::Cpu);
+    c.reward.labels = common::config::LabelSource::Oracle;
+    c
 }
 
 fn three_rooms(cfg: &Config) -> Env {

@@ -14,6 +14,8 @@ pub const TINY: &[&str] = &[
     "sensor.height=12",
     "cloud.max_points=64",
     "cloud.voxel=0.6",
+    // The cpu preset's discriminator was trained on the preset's sensor and cloud, not these.
+    "reward.labels=oracle",
     "network.features=16",
     "network.stage_points=[64,16,4]",
     "network.knn=8",

@@ -74,29 +74,49 @@ pub struct LabelCounts {
     pub background: usize,
 }
 
-/// Counts target and background points for the reward (T̂ and B̂ in eq. 1).
+/// Labels the points of the cloud for the reward (T̂ and B̂ in eq. 1).
 ///
-/// Called once per legal step with the whole voxel-filtered cloud (world frame, ground-truth
-/// labels) and the agent frame; a discriminator implementation transforms the points into the
-/// agent frame and segments them, ignoring the labels. Implementations must be deterministic for
-/// reproducible episodes.
+/// Each point is labelled **once**, when its voxel first enters the cloud: after every scan that
+/// added points, [`Labeler::label_new`] is called with the whole voxel-filtered cloud (world frame;
+/// its ground-truth labels must not be read by a learned labeler) as context, and labels the new
+/// points `first..`. The counts of eq. (1) are those frozen labels, so a learned labeler's later
+/// change of mind about an old point is never paid (whole-cloud relabelling paid every
+/// background→target flip of the discriminator: a random policy earned 122 learned-label points
+/// for 72 true ones), and a step that adds no point needs no forward. Implementations must be
+/// deterministic for reproducible episodes.
 pub trait Labeler: Send + Sync + fmt::Debug {
-    /// The counts for this cloud.
-    fn count(&self, cloud: &VoxelCloud, frame: &AgentFrame) -> LabelCounts;
+    /// Appends the labels (0 background, 1 target) of points `first..` of `cloud`, seen from
+    /// `frame`, to `out`.
+    fn label_new(&self, cloud: &VoxelCloud, frame: &AgentFrame, first: usize, out: &mut Vec<u8>);
     /// Short name for logs.
     fn name(&self) -> &'static str;
+    /// Whether the labels are the ground truth: the environment then counts the cloud's own
+    /// labels, which follow a voxel's representative when a nearer point replaces it.
+    fn is_ground_truth(&self) -> bool {
+        false
+    }
 }
 
 /// Ground-truth labels (`reward.labels = "oracle"`).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Oracle;
 
-impl Labeler for Oracle {
-    fn count(&self, cloud: &VoxelCloud, _frame: &AgentFrame) -> LabelCounts {
+impl Oracle {
+    /// The ground-truth counts of `cloud`.
+    pub fn counts(cloud: &VoxelCloud) -> LabelCounts {
         LabelCounts { targets: cloud.count(LABEL_TARGET), background: cloud.count(LABEL_BACKGROUND) }
+    }
+}
+
+impl Labeler for Oracle {
+    fn label_new(&self, cloud: &VoxelCloud, _frame: &AgentFrame, first: usize, out: &mut Vec<u8>) {
+        out.extend_from_slice(&cloud.labels()[first..]);
     }
     fn name(&self) -> &'static str {
         "oracle"
+    }
+    fn is_ground_truth(&self) -> bool {
+        true
     }
 }
 
@@ -238,6 +258,8 @@ pub struct Env {
     seed: u64,
     pose: Pose,
     cloud: VoxelCloud,
+    /// The labeler's frozen label of each cloud point (empty for a ground-truth labeler).
+    learned: Vec<u8>,
     counts: LabelCounts,
     oracle_counts: LabelCounts,
     stats: EpisodeStats,
@@ -293,6 +315,7 @@ impl Env {
         let scene = Arc::new(statics.episode(&mut rng, settings.voxel));
         let mut env = Env {
             cloud: VoxelCloud::new(settings.voxel),
+            learned: Vec::new(),
             settings: Arc::new(settings),
             statics,
             scene,
@@ -322,15 +345,30 @@ impl Env {
         let yaw = self.rng.random_range(0..4u8);
         self.pose = Pose { cell, yaw };
         self.cloud.clear();
+        self.learned.clear();
         self.stats = EpisodeStats::default();
         self.trajectory.clear();
         self.trajectory.push(self.pose);
         self.visited.clear();
         self.over = false;
         self.scan();
-        self.counts = self.labeler.count(&self.cloud, &self.frame());
-        self.oracle_counts = Oracle.count(&self.cloud, &self.frame());
+        self.oracle_counts = Oracle::counts(&self.cloud);
+        self.counts = self.label_new_points(0);
         self.stats.max_cloud_points = self.cloud.len();
+    }
+
+    /// The labeler's counts after labelling the points from `first` on (see [`Labeler`]).
+    fn label_new_points(&mut self, first: usize) -> LabelCounts {
+        if self.labeler.is_ground_truth() {
+            return self.oracle_counts;
+        }
+        if self.cloud.len() > first {
+            let frame = self.frame();
+            self.labeler.label_new(&self.cloud, &frame, first, &mut self.learned);
+            assert_eq!(self.learned.len(), self.cloud.len(), "the labeler labels every new point once");
+        }
+        let targets = self.learned.iter().filter(|&&l| l == LABEL_TARGET).count();
+        LabelCounts { targets, background: self.learned.len() - targets }
     }
 
     fn scan(&mut self) {
@@ -417,15 +455,17 @@ impl Env {
         }
         self.pose = pose;
         self.trajectory.push(pose);
+        let before = self.cloud.len();
         self.scan();
-        let counts = self.labeler.count(&self.cloud, &self.frame());
-        let oracle = Oracle.count(&self.cloud, &self.frame());
+        let oracle = Oracle::counts(&self.cloud);
+        let (old_oracle, old_counts) = (self.oracle_counts, self.counts);
+        self.oracle_counts = oracle;
+        let counts = self.label_new_points(before);
         let s = &self.settings;
-        let reward = s.reward(self.counts, counts);
-        let oracle_reward = s.reward(self.oracle_counts, oracle);
+        let reward = s.reward(old_counts, counts);
+        let oracle_reward = s.reward(old_oracle, oracle);
         self.stats.oracle_return += oracle_reward as f64;
         self.counts = counts;
-        self.oracle_counts = oracle;
         self.stats.steps += 1;
         self.stats.episode_return += reward as f64;
         self.stats.max_cloud_points = self.stats.max_cloud_points.max(self.cloud.len());
@@ -522,6 +562,12 @@ impl Env {
     /// The whole voxel-filtered cloud (world frame, ground-truth labels).
     pub fn cloud(&self) -> &VoxelCloud {
         &self.cloud
+    }
+
+    /// The labeler's frozen label of each cloud point (the cloud's own labels for a ground-truth
+    /// labeler).
+    pub fn learned_labels(&self) -> &[u8] {
+        if self.labeler.is_ground_truth() { self.cloud.labels() } else { &self.learned }
     }
 
     /// T̂/B̂ as the labeler last counted them.

@@ -2,21 +2,22 @@
 //! environments are built from a config whichever `reward.labels` says.
 //!
 //! With `reward.labels = "discriminator"` and `reward.discriminator = PATH` (a
-//! `learner train-discriminator` run directory or one of its checkpoints), every new cloud is
-//! labelled by the discriminator — all its points, in full groups of the network's size, as one
-//! batch, in inference mode without gradients ([`nets::discriminator::model`]) — and eq. (1)
-//! counts T̂/B̂ from those labels with its max(0, ·) guard. The discriminator is loaded and checked
+//! `learner train-discriminator` run directory or one of its checkpoints), every scan that adds
+//! points is labelled by the discriminator — the whole cloud as context, in full groups of the
+//! network's size, as one batch, in inference mode without gradients
+//! ([`nets::discriminator::model`]) — and the new points keep those labels for the rest of the
+//! episode (see [`Labeler`]); eq. (1) counts T̂/B̂ from them with its max(0, ·) guard. The discriminator is loaded and checked
 //! when the environment is built, so a missing, corrupt or mismatched one stops an actor or an
 //! evaluation at its start, naming the file and the field.
 
 use std::path::Path;
 use std::sync::Arc;
 
-use common::cloud::{AgentFrame, LABEL_TARGET, VoxelCloud};
+use common::cloud::{AgentFrame, VoxelCloud};
 use common::config::{Config, LabelSource};
 use nets::discriminator::model::{Discriminator, ModelError};
 
-use crate::env::{Env, EnvError, LabelCounts, Labeler};
+use crate::env::{Env, EnvError, Labeler};
 use crate::scenario::Scenario;
 
 /// Counts T̂/B̂ with a trained discriminator.
@@ -46,13 +47,14 @@ impl DiscriminatorLabeler {
 }
 
 impl Labeler for DiscriminatorLabeler {
-    fn count(&self, cloud: &VoxelCloud, frame: &AgentFrame) -> LabelCounts {
-        // The network and its input sizes were checked at load; a failing forward is a bug.
+    fn label_new(&self, cloud: &VoxelCloud, frame: &AgentFrame, first: usize, out: &mut Vec<u8>) {
+        // The whole cloud is the context the new points are segmented in (the network was
+        // trained on whole clouds); only the new points' labels are kept. The network and its
+        // input sizes were checked at load; a failing forward is a bug.
         let labels = self
             .labels(cloud, frame)
             .unwrap_or_else(|e| panic!("discriminator {} failed on a cloud: {e}", self.model.checkpoint.display()));
-        let targets = labels.iter().filter(|&&l| l == LABEL_TARGET).count();
-        LabelCounts { targets, background: labels.len() - targets }
+        out.extend_from_slice(&labels[first..]);
     }
     fn name(&self) -> &'static str {
         "discriminator"

@@ -27,7 +27,8 @@
 //! ```
 //! use actor::env::{Action, Env};
 //! use actor::policy::{GreedyPolicy, Policy};
-//! let cfg = common::config::Config::default(); // cpu preset, three-room scene, oracle labels
+//! let mut cfg = common::config::Config::default(); // cpu preset, three-room scene
+//! cfg.reward.labels = common::config::LabelSource::Oracle; // (the preset's own: the discriminator)
 //! let mut env = Env::from_config(&cfg).unwrap();
 //! env.reset(7);
 //! let obs = env.observation();

@@ -16,5 +16,10 @@ RUN apt-get update && apt-get install -y --no-install-recommends libhdf5-103-1 c
 COPY --from=build /root/.cache/pointseek /root/.cache/pointseek
 COPY --from=build /src/target/release/supervise /src/target/release/replay /src/target/release/learner \
     /src/target/release/actor /src/target/release/bridge /src/target/release/plot /usr/local/bin/
+# The shipped models, the cpu preset's discriminator (reward.discriminator = "models/discriminator-cpu")
+# among them: a relative path is found from the working directory or, failing that, from the
+# source tree the binaries were built in (/src).
+COPY --from=build /src/models /src/models
+WORKDIR /src
 EXPOSE 7447
 CMD ["supervise", "--help"]

@@ -75,7 +75,7 @@ until sinfo -h -o %T 2>/dev/null | grep -qE 'idle|mixed'; do
   sleep 1
 done
 echo "selftest: single-node Slurm up ($(sinfo -h -o '%P %D %T'))" >&2
-tiny="--set sensor.width=16 --set sensor.height=12 --set cloud.max_points=64 --set cloud.voxel=0.6
+tiny="--set sensor.width=16 --set sensor.height=12 --set cloud.max_points=64 --set cloud.voxel=0.6 --set reward.labels=oracle
  --set network.features=16 --set network.stage_points=[64,16,4] --set network.knn=8
  --set network.transformers_per_stage=1 --set network.tail_hidden=16 --set network.atoms=11 --set network.v_max=60
  --set env.episode_steps=20 --set rainbow.batch_size=8 --set rainbow.n_step=2 --set replay.capacity=4000

@@ -135,6 +135,7 @@ mod tests {
 
     #[test]
     fn first_step_moves_by_lr_and_reports_the_unclipped_norm() {
+        let _torch = crate::torch_test_lock();
         // One parameter vector, loss = Σ (x - 3)²: grad = -6 per element, norm 12.
         let vs = VarStore::new(Device::Cpu);
         let x = vs.root().zeros("x", &[4]);
@@ -196,6 +197,7 @@ mod tests {
 
     #[test]
     fn matches_torch_adam_with_and_without_clipping() {
+        let _torch = crate::torch_test_lock();
         for clip in [None, Some(0.5)] {
             let (ours, torch) = train_both(clip, 25);
             assert_eq!(ours.len(), torch.len());
@@ -211,6 +213,7 @@ mod tests {
 
     #[test]
     fn state_round_trip_continues_identically() {
+        let _torch = crate::torch_test_lock();
         let cfg = AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.999, eps: 1e-4, clip_norm: Some(1.5) };
         let xs = Tensor::arange(24, (Kind::Float, Device::Cpu)).view([8, 3]) / 10.0;
         let train = |net: &nn::Linear, opt: &mut Adam, steps: usize| {

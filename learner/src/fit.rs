@@ -517,6 +517,7 @@ mod tests {
 
     #[test]
     fn interrupted_and_resumed_equals_uninterrupted() {
+        let _torch = crate::torch_test_lock();
         let fp = BTreeMap::from([("net".to_string(), "toy".to_string())]);
         let never = AtomicBool::new(false);
         let a = tempfile::tempdir().unwrap();

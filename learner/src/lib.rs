@@ -73,3 +73,12 @@ impl std::fmt::Display for TorchInfo {
         write!(f, "threads   {}", self.threads)
     }
 }
+
+/// Serialises the unit tests that seed or draw from libtorch's one global CPU generator: run on
+/// parallel threads, a test's draws would otherwise depend on the interleaving (a flaky
+/// bit-identity assertion).
+#[cfg(test)]
+pub(crate) fn torch_test_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}

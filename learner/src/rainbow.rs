@@ -136,6 +136,7 @@ mod tests {
 
     #[test]
     fn projection_preserves_mass_on_random_inputs() {
+        let _torch = crate::torch_test_lock();
         tch::manual_seed(3);
         let s = Support::new(0.0, 530.0, 51, Device::Cpu);
         // Mass only on atoms up to z = 413 so that r + d·z stays below v_max (no clamping).

@@ -233,24 +233,31 @@ pub struct RewardConfig {
     pub background_weight: f32,
     /// Clamp negative rewards to zero, as eq. (1) does.
     pub clamp_negative: bool,
-    /// Who labels points.
+    /// Who labels points (paper: the discriminator, §4.5; cpu: the discriminator too). Evaluation
+    /// scores every policy by ground-truth labels whatever this says.
     pub labels: LabelSource,
     /// The trained discriminator, used when `labels = "discriminator"`: a `learner
     /// train-discriminator` run directory (its best checkpoint) or one checkpoint directory. It
     /// must have been trained on clouds of this config's `scenario`, `sensor` and `cloud` fields
     /// (checked when an actor or evaluation starts). A relative path is taken from the working
-    /// directory of the process that loads it.
+    /// directory of the process that loads it or, when nothing is there, from the source tree the
+    /// binaries were built in.
+    ///
+    /// cpu: `models/discriminator-cpu`, EncDec-CSS+Segm at the cpu preset's sizes trained on
+    /// label-blind clouds of random trajectories (docs/experiments.md, "Discriminators"). The
+    /// paper preset has none shipped (`reward.labels = "oracle"` until one is trained: a 0.24-cell
+    /// cloud at 640 × 380 rays takes a GPU to collect and train on in reasonable time).
     pub discriminator: Option<String>,
 }
 
 impl RewardConfig {
-    pub(super) fn new(_paper: bool) -> Self {
+    pub(super) fn new(paper: bool) -> Self {
         RewardConfig {
             target_weight: 1.25,
             background_weight: 0.25,
             clamp_negative: true,
-            labels: LabelSource::Oracle,
-            discriminator: None,
+            labels: if paper { LabelSource::Oracle } else { LabelSource::Discriminator },
+            discriminator: (!paper).then(|| "models/discriminator-cpu".to_string()),
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {

@@ -83,8 +83,16 @@ impl std::fmt::Debug for Discriminator {
 }
 
 /// The checkpoint directory `path` names: itself when it holds a manifest, else the newest
-/// checkpoint of `path/best/checkpoints/`.
+/// checkpoint of `path/best/checkpoints/`. A relative path is taken from the working directory
+/// or, when nothing is there, from the source tree the binaries were built in, so the cpu
+/// preset's `reward.discriminator = "models/discriminator-cpu"` is found from any directory.
 pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, ModelError> {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(|r| r.join(path));
+    let path = match repo {
+        Some(r) if path.is_relative() && !path.exists() && r.exists() => r,
+        _ => path.to_path_buf(),
+    };
+    let path = path.as_path();
     if !path.exists() {
         return Err(ModelError::Missing(path.to_path_buf()));
     }
