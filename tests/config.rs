@@ -171,7 +171,6 @@ fn every_range_rule_rejects_and_names_its_field() {
         (&["cloud.max_points=0"], "cloud.max_points"),
         (&["reward.target_weight=-1"], "reward.target_weight"),
         (&["reward.background_weight=nan"], "reward.background_weight"),
-        (&["reward.labels=discriminator"], "reward.discriminator"),
         (&["env.episode_steps=0"], "env.episode_steps"),
         (&["network.features=3"], "network.features"),
         (&["network.stage_points=[]"], "network.stage_points"),
@@ -223,6 +222,18 @@ fn every_range_rule_rejects_and_names_its_field() {
             Ok(_) => panic!("{args:?}: accepted, expected a range error for {field}"),
         }
     }
+}
+
+/// The learned reward needs a discriminator: the paper preset ships none.
+#[test]
+fn the_learned_reward_without_a_discriminator_is_refused() {
+    match Config::resolve(Preset::Paper, None, &["reward.labels=discriminator".into()]) {
+        Err(ConfigError::Invalid(p)) => assert!(p.iter().any(|p| p.field == "reward.discriminator"), "{p:?}"),
+        other => panic!("expected a range error for reward.discriminator, got {other:?}"),
+    }
+    let cpu = Config::preset(Preset::Cpu);
+    assert_eq!(cpu.reward.labels, common::config::LabelSource::Discriminator, "the cpu preset's reward is learned");
+    assert_eq!(cpu.reward.discriminator.as_deref(), Some("models/discriminator-cpu"));
 }
 
 /// The label-keyed filter's two leaves are gone (issue 26): a config that still names them is

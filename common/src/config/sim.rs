@@ -246,7 +246,9 @@ pub struct RewardConfig {
     /// cpu: `models/discriminator-cpu`, EncDec-CSS+Segm at the cpu preset's sizes trained on
     /// label-blind clouds of random trajectories (docs/experiments.md, "Discriminators"). The
     /// paper preset has none shipped (`reward.labels = "oracle"` until one is trained: a 0.24-cell
-    /// cloud at 640 × 380 rays takes a GPU to collect and train on in reasonable time).
+    /// cloud at 640 × 380 rays takes a GPU to collect and train on in reasonable time). Absent
+    /// from a file means none, whatever the preset.
+    #[serde(default)]
     pub discriminator: Option<String>,
 }
 
