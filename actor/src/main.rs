@@ -53,6 +53,20 @@ struct TestArgs {
     test_log: Option<PathBuf>,
 }
 
+impl TestArgs {
+    /// Refuses a test seed without `--test` and logs an accepted use (`common::seeds`) beside the
+    /// model the command looks at (`run_dir` or `checkpoint`), or in `--test-log`.
+    fn check(
+        &self,
+        command: &str,
+        seed: u64,
+        trials: u64,
+        model: (Option<&std::path::Path>, Option<&std::path::Path>),
+    ) -> Result<(), common::seeds::SeedError> {
+        common::seeds::check_and_log(command, seed, self.test, trials, self.test_log.as_deref(), model.0, model.1)
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Run episodes with a baseline policy and print per-episode returns (or one JSON summary).
@@ -268,15 +282,7 @@ fn main() -> Result<()> {
     cli.log.init();
     match cli.cmd {
         Cmd::Simulate { config, scenario, policy, episodes, seed, test, json, save_ply, save_png } => {
-            common::seeds::check_and_log(
-                "actor simulate",
-                seed,
-                test.test,
-                episodes,
-                test.test_log.as_deref(),
-                None,
-                None,
-            )?;
+            test.check("actor simulate", seed, episodes, (None, None))?;
             let mut cfg = config.resolve()?;
             if let Some(s) = scenario {
                 cfg.scenario.name = s;
@@ -367,15 +373,7 @@ fn main() -> Result<()> {
             out,
         } => {
             use actor::evaluate::{self, Plan, PolicyKind, Source};
-            common::seeds::check_and_log(
-                "actor evaluate",
-                seed,
-                test.test,
-                trials,
-                test.test_log.as_deref(),
-                run_dir.as_deref(),
-                checkpoint.as_deref(),
-            )?;
+            test.check("actor evaluate", seed, trials, (run_dir.as_deref(), checkpoint.as_deref()))?;
             let source = match (&checkpoint, &run_dir) {
                 (Some(c), _) => Some(Source::checkpoint(c)?),
                 (None, Some(r)) => Some(Source::run_dir(r)?),
@@ -520,15 +518,7 @@ fn main() -> Result<()> {
             }
         }
         Cmd::InspectDiscriminator { checkpoint, episodes, seed, test, save_ply, json } => {
-            common::seeds::check_and_log(
-                "actor inspect-discriminator",
-                seed,
-                test.test,
-                episodes,
-                test.test_log.as_deref(),
-                None,
-                Some(&checkpoint),
-            )?;
+            test.check("actor inspect-discriminator", seed, episodes, (None, Some(&checkpoint)))?;
             tch::set_num_threads(1);
             let dir = nets::discriminator::model::resolve_checkpoint(&checkpoint)?;
             let bytes = nets::checkpoint::CheckpointStore::read_attachment(&dir, nets::checkpoint::CONFIG_FILE)?

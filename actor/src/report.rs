@@ -448,8 +448,18 @@ pub fn markdown(s: &Summary, req: &Request) -> String {
     let e = &main.evaluation;
     m.push_str(&format!("# Report: {}\n\n", main.name));
     m.push_str(&format!(
-        "Paired evaluation: **{} trials** per policy, evaluation seed **{}**, {} steps per trial; trial i of every policy starts from the same scene, targets and start pose.\n\n",
-        e.trials, e.seed, e.episode_steps
+        "Paired evaluation: **{} trials** per policy, evaluation seed **{}** ({} seed), {} steps per trial; trial i of every policy starts from the same scene, targets and start pose. {}; every policy scored by its **{}** return (the agent was paid by {} labels).\n\n",
+        e.trials,
+        e.seed,
+        if common::seeds::is_test(e.seed) { "a test" } else { "a validation or development" },
+        e.episode_steps,
+        if e.revisits == crate::policy::Revisits::Allow.name() {
+            "**Plain greedy** (ε = 0, collision-free), the paper's protocol".to_string()
+        } else {
+            format!("**Ablation**: the revisit rule `{}` for the agent and the oracle alike", e.revisits)
+        },
+        e.scored_by,
+        e.reward_labels
     ));
     m.push_str(&table(
         &["run", "network", "training seed", "episodes", "checkpoint", "updates", "config fingerprint"],

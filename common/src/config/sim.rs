@@ -145,6 +145,26 @@ pub struct CloudConfig {
     /// and targets at 0.4, which made targets ~4× denser per axis and so visible to the network by
     /// density alone.)
     ///
+    /// paper: **0.45**, not the paper's 0.24. The paper's 0.24-cell filter, its 1 620-point cap
+    /// ("an upper bound") and Table 1's network (whose size follows from 1 620 points) cannot all
+    /// hold in this simulator: at 0.24 cells and 640 × 380 rays the cloud passes 1 620 points
+    /// within 16–86 steps, so `overflow = "end-episode"` cuts episodes short, and a random policy's
+    /// return (~570) is above V_max = 530. The leaf gives way, so that the cap stays an upper
+    /// bound for whole 100-step episodes and Table 1's network and V_max stay the paper's.
+    /// Measured with `actor simulate --preset paper --episodes 5 --seed 0 --json --set
+    /// cloud.voxel=L --set cloud.overflow=keep-nearest` (random / greedy oracle; mean final
+    /// points, largest cloud, final target points, share of steps over 1 620, mean and largest
+    /// return):
+    ///
+    /// | leaf | points | largest | targets | over the cap | return | largest return |
+    /// |---|---|---|---|---|---|---|
+    /// | 0.4 | 900 / 1369 | 1024 / **1623** | 77.8 / 132.2 | 0 / 0.028 | 273.1 / 444.6 | 316.8 / 530.2 |
+    /// | **0.45** | 752 / 1221 | 850 / 1354 | 91.0 / 149.2 | 0 / 0 | 251.3 / 427.0 | 289.5 / 489.5 |
+    /// | 0.5 | 694 / – | 789 / – | 51.6 / – | 0 / – | 203.3 / – | 237.2 / – |
+    ///
+    /// At 0.45 no step of either policy passes the cap and the largest return (489.5, the oracle)
+    /// stays below V_max = 530, as the paper's largest (515) did.
+    ///
     /// cpu: 0.75, with `max_points` = 512: the smallest cap at which the whole cloud fits on every
     /// step of both a random and a greedy-oracle episode, and the greedy oracle's final cloud
     /// holds ≥ 40 target points. Measured with `actor simulate --episodes 20 --seed 0 --json`
@@ -164,7 +184,7 @@ pub struct CloudConfig {
     /// Targets are ~12 % of the greedy oracle's final cloud (49.5 of 408), as they are of the
     /// scene's visible surface; the greedy oracle doubles the random return, as before.
     pub voxel: f32,
-    /// Points given to the network, zero-padded up to exactly this many (paper: 1620; must equal
+    /// Points given to the network, zero-padded up to exactly this many (paper: 1620, kept; must equal
     /// `network.stage_points[0]`). Past the cap the `overflow` policy decides; the reward always
     /// counts the whole cloud.
     ///
@@ -182,7 +202,7 @@ impl CloudConfig {
     pub(super) fn new(paper: bool) -> Self {
         if paper {
             CloudConfig {
-                voxel: 0.24,
+                voxel: 0.45,
                 max_points: 1620,
                 overflow: OverflowPolicy::EndEpisode,
                 order: PointOrder::NearestFirst,
@@ -245,7 +265,7 @@ pub struct RewardConfig {
     ///
     /// cpu: `models/discriminator-cpu`, EncDec-CSS+Segm at the cpu preset's sizes trained on
     /// label-blind clouds of random trajectories (docs/experiments.md, "Discriminators"). The
-    /// paper preset has none shipped (`reward.labels = "oracle"` until one is trained: a 0.24-cell
+    /// paper preset has none shipped (`reward.labels = "oracle"` until one is trained: a 0.45-cell
     /// cloud at 640 × 380 rays takes a GPU to collect and train on in reasonable time). Absent
     /// from a file means none, whatever the preset.
     #[serde(default)]

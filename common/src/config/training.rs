@@ -100,11 +100,19 @@ impl RainbowConfig {
             // the return rose for 15 minutes and then stayed at ~130; decaying over 60 000 updates,
             // a 110-minute run (seed 1) ended 23.7 below the greedy oracle, over 180 000 updates
             // the same seed ended 4.8 below it (not significant), still rising (README).
+            // ε: 1 → 0, as the paper's, over 1 300 episodes — 30 % of the ~4 300 episodes a 2-hour
+            // budget makes at 512 points (~15.8 updates/s, ~26 updates per episode at
+            // samples-per-insert 4), the paper's 3 000 of 10 000 — so that most of the data comes
+            // from the greedy policy itself (issue 26 §3; until then ε stopped at 0.05 after 200
+            // episodes). Measured at 15 000 updates, seed 101, validation seed 1 000 000
+            // (docs/experiments.md): ε → 0 over 200 episodes, plain greedy 87.0 with 73.8 % of its
+            // steps from a revisited state; Ape-X's per-actor ε (0.4 and 0.0007 for 2 actors) 77.3
+            // and 70.1 %: no clear difference this early, both still loop.
             RainbowConfig {
                 episodes: 20_000,
                 epsilon_start: 1.0,
-                epsilon_end: 0.05,
-                epsilon_decay_episodes: 200,
+                epsilon_end: 0.0,
+                epsilon_decay_episodes: 1_300,
                 learning_starts_episodes: 10,
                 batch_size: 16,
                 lr: 1e-3,
