@@ -20,6 +20,8 @@ pub mod inference;
 pub mod rainbow;
 pub mod supervised;
 pub mod train;
+#[cfg(test)]
+mod unchanged_maths;
 
 use serde::Serialize;
 
