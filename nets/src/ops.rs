@@ -65,11 +65,147 @@ pub fn knn(q: &Tensor, p: &Tensor, mask: &Tensor, self_idx: &Tensor, k: i64) -> 
     let pen = (mask.ones_like() - mask) * PAD_PENALTY;
     let pp = (p.square().sum_dim_intlist(-1, false, Kind::Float) + pen).unsqueeze(1);
     let d = flops::baddbmm(&pp, q, &p.transpose(1, 2), 1.0, -2.0);
-    let (vals, idx) = d.topk(k, -1, false, true);
+    let (vals, idx) = smallest_k(&d, k);
     idx.where_self(&vals.lt(PAD_PENALTY / 2.0), &self_idx.unsqueeze(-1))
 }
 
 const PAD_PENALTY: f64 = 1e30;
+
+/// The `k` smallest entries of each row (last axis) of `d`, ascending, with their indices: exactly
+/// `d.topk(k, -1, largest = false, sorted = true)`, ties and NaN included.
+///
+/// libtorch's CPU top-k copies every row into (value, index) pairs and, when `64·k ≤ v`, runs
+/// libstdc++'s `std::partial_sort` on them (a max-heap of the first `k` pairs, each later pair
+/// that ranks before the top replacing it, then a heap sort). That copy and sort made it the
+/// largest single cost of a K-NN (`docs/performance.md`). Here, on the CPU for a float tensor with
+/// `64·k ≤ v`, the same heap algorithm (libstdc++'s `__heap_select` and `__sort_heap`, step for
+/// step, so that equal values come out in the same order) runs over the row in place with a
+/// heap of `k`, on libtorch's intra-op threads. Every other case calls `topk`.
+pub fn smallest_k(d: &Tensor, k: i64) -> (Tensor, Tensor) {
+    let size = d.size();
+    let v = *size.last().unwrap_or(&0);
+    if d.device() != Device::Cpu || d.kind() != Kind::Float || k < 1 || k * 64 > v || d.requires_grad() {
+        return d.topk(k, -1, false, true);
+    }
+    let d = d.contiguous();
+    let rows = (d.numel() as i64 / v) as usize;
+    let (v, k) = (v as usize, k as usize);
+    let mut vals = vec![0f32; rows * k];
+    let mut idx = vec![0i64; rows * k];
+    {
+        // SAFETY: `d` is a contiguous CPU float tensor of `rows · v` elements that outlives the
+        // borrow, and nothing writes to it meanwhile.
+        let data: &[f32] = unsafe { std::slice::from_raw_parts(d.data_ptr() as *const f32, rows * v) };
+        let threads = (tch::get_num_threads().max(1) as usize).min(rows.max(1));
+        let per = if rows * v < (1 << 16) { rows.max(1) } else { rows.div_ceil(threads) };
+        let work = |dc: &[f32], vc: &mut [f32], ic: &mut [i64]| {
+            let mut heap = vec![(0f32, 0i64); k];
+            for ((row, rv), ri) in dc.chunks(v).zip(vc.chunks_mut(k)).zip(ic.chunks_mut(k)) {
+                partial_sort_row(row, &mut heap);
+                for (j, &(x, i)) in heap.iter().enumerate() {
+                    rv[j] = x;
+                    ri[j] = i;
+                }
+            }
+        };
+        let mut chunks = data.chunks(per * v).zip(vals.chunks_mut(per * k)).zip(idx.chunks_mut(per * k));
+        let first = chunks.next();
+        std::thread::scope(|s| {
+            // The other chunks on their own threads, the first on this one.
+            let handles: Vec<_> = chunks.map(|((dc, vc), ic)| s.spawn(move || work(dc, vc, ic))).collect();
+            if let Some(((dc, vc), ic)) = first {
+                work(dc, vc, ic);
+            }
+            for h in handles {
+                h.join().expect("top-k worker");
+            }
+        });
+    }
+    let mut shape = size;
+    if let Some(last) = shape.last_mut() {
+        *last = k as i64;
+    }
+    (Tensor::from_slice(&vals).view(shape.as_slice()), Tensor::from_slice(&idx).view(shape.as_slice()))
+}
+
+type Pair = (f32, i64);
+
+/// libtorch's order for `largest = false`: smaller first, NaN last.
+fn before(a: &Pair, b: &Pair) -> bool {
+    (!a.0.is_nan() && b.0.is_nan()) || a.0 < b.0
+}
+
+/// libstdc++'s `std::partial_sort(row, row + k, row_end, before)` on the pairs `(row[j], j)`,
+/// leaving the first `k` pairs in `out` (`k = out.len()`). The pairs a heap pop moves behind the
+/// heap are never read again, so only the heap is kept.
+fn partial_sort_row(row: &[f32], out: &mut [Pair]) {
+    let k = out.len();
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = (row[j], j as i64);
+    }
+    make_heap(out);
+    for (j, &x) in row.iter().enumerate().skip(k) {
+        let p = (x, j as i64);
+        if before(&p, &out[0]) {
+            // __pop_heap(first, middle, i): the top goes to i, the value at i sifts in from the top.
+            adjust_heap(out, 0, k, p);
+        }
+    }
+    // __sort_heap.
+    let mut last = k;
+    while last > 1 {
+        last -= 1;
+        let value = out[last];
+        out[last] = out[0];
+        adjust_heap(out, 0, last, value);
+    }
+}
+
+/// libstdc++'s `__make_heap`.
+fn make_heap(h: &mut [Pair]) {
+    let len = h.len();
+    if len < 2 {
+        return;
+    }
+    let mut parent = (len - 2) / 2;
+    loop {
+        let value = h[parent];
+        adjust_heap(h, parent, len, value);
+        if parent == 0 {
+            return;
+        }
+        parent -= 1;
+    }
+}
+
+/// libstdc++'s `__adjust_heap(first, hole, len, value)` followed by its `__push_heap`.
+fn adjust_heap(h: &mut [Pair], mut hole: usize, len: usize, value: Pair) {
+    let top = hole;
+    let mut second = hole;
+    while second < len.saturating_sub(1) / 2 {
+        second = 2 * (second + 1);
+        if before(&h[second], &h[second - 1]) {
+            second -= 1;
+        }
+        h[hole] = h[second];
+        hole = second;
+    }
+    if len & 1 == 0 && len >= 2 && second == (len - 2) / 2 {
+        second = 2 * (second + 1);
+        h[hole] = h[second - 1];
+        hole = second - 1;
+    }
+    // __push_heap(first, hole, top, value).
+    while hole > top {
+        let parent = (hole - 1) / 2;
+        if !before(&h[parent], &value) {
+            break;
+        }
+        h[hole] = h[parent];
+        hole = parent;
+    }
+    h[hole] = value;
+}
 
 /// Picks a uniformly random real row of each cloud (row 0 for a cloud without real points): the FPS start.
 pub fn random_real_start<R: Rng + ?Sized>(mask: &Tensor, rng: &mut R) -> Tensor {
@@ -191,4 +327,39 @@ pub(crate) fn check_dim(what: &str, got: i64, want: i64) -> Result<(), NetError>
 
 pub(crate) fn check_shape(what: &str, got: &[i64], want: &[i64]) -> Result<(), NetError> {
     if got == want { Ok(()) } else { Err(NetError::Shape(format!("{what}: shape {got:?}, expected {want:?}"))) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The heap selection gives exactly libtorch's top-k, ties and NaN included: on rows with many
+    /// exactly equal values, at the shapes the networks use (and the shapes left to `topk`).
+    #[test]
+    fn smallest_k_matches_libtorch_topk() {
+        tch::manual_seed(17);
+        for (shape, k) in [
+            (vec![3i64, 5, 512], 4i64),
+            (vec![16, 128, 512], 4),
+            (vec![2, 7, 128], 4),
+            (vec![4, 640], 10),
+            (vec![4, 64], 1),
+            (vec![4, 65], 1),
+            (vec![2, 3, 9], 9),
+        ] {
+            for spread in [1e6, 20.0, 3.0] {
+                // Integers from a small range: many exact ties (spread 3: almost all equal).
+                let d = (Tensor::rand(shape.as_slice(), (Kind::Float, Device::Cpu)) * spread).floor();
+                let _ = d.view([-1]).narrow(0, 3, 1).fill_(f64::NAN);
+                let (tv, ti) = d.topk(k, -1, false, true);
+                let (ov, oi) = smallest_k(&d, k);
+                assert_eq!(ov.size(), tv.size());
+                assert!(oi.equal(&ti), "{shape:?} k {k} spread {spread}: indices differ");
+                assert!(
+                    ov.isnan().equal(&tv.isnan())
+                        && ov.nan_to_num(0.0, None, None).equal(&tv.nan_to_num(0.0, None, None))
+                );
+            }
+        }
+    }
 }
