@@ -229,8 +229,10 @@ impl Learner {
 
         // Target distribution, no gradient.
         let target_dist = tch::no_grad(|| -> Result<Tensor, TrainError> {
-            let online_next = self.online.forward_rl(&next, false)?.probs();
-            let target_next = self.target.forward_rl(&next, false)?.probs();
+            // The two forwards over the next observations share their weight-independent work.
+            let prepared = self.online.prepare(&next)?;
+            let online_next = self.online.forward_rl_prepared(&next, false, &prepared)?.probs();
+            let target_next = self.target.forward_rl_prepared(&next, false, &prepared)?.probs();
             let a_next = rainbow::next_actions(&self.support, &online_next, &target_next, self.cfg.rainbow.double_q);
             let p_next = rainbow::gather_action(&target_next, &a_next);
             Ok(self.support.project(&p_next, &rewards, &discounts))

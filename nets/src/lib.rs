@@ -38,7 +38,7 @@ pub mod net;
 pub mod ops;
 pub mod weights;
 
-pub use net::{Input, Network, Output, RlOutput, Sampling};
+pub use net::{Input, Network, Output, Prepared, RlOutput, Sampling};
 pub use weights::{ParamCount, export_blob, import_blob, load_safetensors, param_count, save_safetensors};
 
 /// Errors of the network crate.

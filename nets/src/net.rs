@@ -108,7 +108,15 @@ impl EncoderStage {
     }
 
     fn forward(&self, lv: &Level, train: bool, rng: &Mutex<ChaCha8Rng>) -> Result<Level, NetError> {
-        self.forward_with(lv, train, rng, self.sampling)
+        self.forward_with(lv, train, rng, self.sampling, None)
+    }
+
+    /// The K-NN of a stage that keeps every row: it depends on the level's positions and mask only.
+    fn all_rows_knn(&self, lv: &Level) -> Result<Tensor, NetError> {
+        let (b, v, _) = lv.points.size3()?;
+        let idx = Tensor::arange(v, (Kind::Int64, lv.points.device())).unsqueeze(0).expand([b, v], false);
+        let q = ops::gather_rows(&lv.points, &idx);
+        Ok(tch::no_grad(|| ops::knn(&q, &lv.points, &lv.mask, &idx, self.knn)))
     }
 
     /// [`EncoderStage::forward`] with the representatives picked by `sampling` instead of the
@@ -119,6 +127,7 @@ impl EncoderStage {
         train: bool,
         rng: &Mutex<ChaCha8Rng>,
         sampling: Sampling,
+        knn: Option<&Tensor>,
     ) -> Result<Level, NetError> {
         let (b, v, _) = lv.points.size3()?;
         let sel = match sampling {
@@ -133,7 +142,11 @@ impl EncoderStage {
             Sampling::Css => ops::css(&lv.features, &lv.mask, self.out_points)?,
         };
         let q = ops::gather_rows(&lv.points, &sel.idx);
-        let nb = ops::knn(&q, &lv.points, &lv.mask, &sel.idx, self.knn);
+        // A K-NN computed beforehand ([`Network::prepare`]) is the one this stage would compute.
+        let nb = match knn {
+            Some(nb) if sampling == Sampling::All => nb.shallow_clone(),
+            _ => ops::knn(&q, &lv.points, &lv.mask, &sel.idx, self.knn),
+        };
         let k = nb.size()[2];
         let fi = ops::gather_rows(&lv.features, &sel.idx); // [B, m, u]
         let fj = ops::gather_neighbours(&lv.features, &nb); // [B, m, K, u]
@@ -363,6 +376,14 @@ impl Input {
     }
 }
 
+/// The weight-independent part of a forward over one input ([`Network::prepare`]); the default
+/// holds nothing (every forward computes everything).
+#[derive(Debug, Default)]
+pub struct Prepared {
+    /// `[B, n, K]` neighbours of the first encoder stage, when it keeps every point.
+    knn0: Option<Tensor>,
+}
+
 /// The output of a forward pass, by tail.
 #[derive(Debug)]
 pub enum Output {
@@ -554,15 +575,30 @@ impl Network {
                     lv = s.forward(&lv, false, &self.rng)?;
                     continue;
                 }
-                lv = s.forward_with(&lv, false, &self.rng, sampling.unwrap_or(s.sampling))?;
+                lv = s.forward_with(&lv, false, &self.rng, sampling.unwrap_or(s.sampling), None)?;
                 out.push((lv.points.shallow_clone(), lv.mask.shallow_clone()));
             }
             Ok(out)
         })
     }
 
-    /// The core: `(features [B, v_out, u], mask [B, v_out], positions [B, v_out, 3])`.
-    fn core(&self, input: &Input, train: bool) -> Result<(Tensor, Tensor, Tensor), NetError> {
+    /// What of a forward over `input` depends on the input alone and not on the weights, computed
+    /// once for several forwards of networks of the same config over the same input (the learner's
+    /// online and target forwards over the next observations): the K-NN of the first encoder stage
+    /// when that stage keeps every point (EncDec, Segm; the Classif core samples by features).
+    pub fn prepare(&self, input: &Input) -> Result<Prepared, NetError> {
+        let knn0 = match self.stages.first() {
+            Some(s) if s.sampling == Sampling::All => {
+                let (pts, mask) = self.level0_points(input)?;
+                Some(s.all_rows_knn(&Level { features: pts.shallow_clone(), points: pts, mask })?)
+            }
+            _ => None,
+        };
+        Ok(Prepared { knn0 })
+    }
+
+    /// The checked input's positions (padding zeroed) and mask.
+    fn level0_points(&self, input: &Input) -> Result<(Tensor, Tensor), NetError> {
         let (b, n, c) = input.points.size3()?;
         ops::check_dim("points", c, 3)?;
         if n != self.n {
@@ -574,10 +610,18 @@ impl Network {
         ops::check_shape("mask", &input.mask.size(), &[b, n])?;
         let mask = input.mask.f_to_kind(Kind::Float)?;
         let pts = input.points.f_to_kind(Kind::Float)? * mask.unsqueeze(-1);
+        Ok((pts, mask))
+    }
+
+    /// The core: `(features [B, v_out, u], mask [B, v_out], positions [B, v_out, 3])`, with what
+    /// `prepared` holds reused.
+    fn core(&self, input: &Input, train: bool, prepared: &Prepared) -> Result<(Tensor, Tensor, Tensor), NetError> {
+        let (pts, mask) = self.level0_points(input)?;
         let f0 = self.embed1.forward(&self.embed0.forward(&pts, &mask, train), &mask, train) * mask.unsqueeze(-1);
         let mut levels = vec![Level { points: pts, features: f0, mask }];
-        for s in &self.stages {
-            let next = s.forward(levels.last().expect("non-empty"), train, &self.rng)?;
+        for (i, s) in self.stages.iter().enumerate() {
+            let knn = if i == 0 { prepared.knn0.as_ref() } else { None };
+            let next = s.forward_with(levels.last().expect("non-empty"), train, &self.rng, s.sampling, knn)?;
             levels.push(next);
         }
         match self.name.core {
@@ -605,7 +649,18 @@ impl Network {
 
     /// Forward pass (`train` selects batch statistics, dropout and spectral-norm power iterations).
     pub fn forward_t(&self, input: &Input, train: bool) -> Result<Output, NetError> {
-        let (y, m, pos) = self.core(input, train)?;
+        self.forward_prepared(input, train, &Prepared::default())
+    }
+
+    /// [`Network::forward_t`] reusing what [`Network::prepare`] computed for `input` (by this
+    /// network or one of the same config): the same result.
+    pub fn forward_prepared(&self, input: &Input, train: bool, prepared: &Prepared) -> Result<Output, NetError> {
+        if let Some(nb) = &prepared.knn0 {
+            let (b, n, _) = input.points.size3()?;
+            let k = self.stages.first().map_or(0, |s| s.knn.min(n));
+            ops::check_shape("prepared K-NN", &nb.size(), &[b, n, k])?;
+        }
+        let (y, m, pos) = self.core(input, train, prepared)?;
         Ok(match (&self.tail, self.name.tail) {
             (TailImpl::Rl(t), _) => Output::Rl(t.forward(&y, &m, &pos, train)),
             (TailImpl::Sup(t), Tail::Classif) => Output::Classif(t.forward(&y, &m, train)),
@@ -626,7 +681,12 @@ impl Network {
 
     /// Forward pass of an RL network.
     pub fn forward_rl(&self, input: &Input, train: bool) -> Result<RlOutput, NetError> {
-        match self.forward_t(input, train)? {
+        self.forward_rl_prepared(input, train, &Prepared::default())
+    }
+
+    /// [`Network::forward_rl`] with [`Network::prepare`]'s work reused.
+    pub fn forward_rl_prepared(&self, input: &Input, train: bool, prepared: &Prepared) -> Result<RlOutput, NetError> {
+        match self.forward_prepared(input, train, prepared)? {
             Output::Rl(o) => Ok(o),
             _ => Err(NetError::WrongTail { net: self.name.to_string(), wanted: "rl" }),
         }
