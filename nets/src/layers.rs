@@ -50,6 +50,15 @@ impl MaskedBatchNorm {
             });
             (mean, var)
         } else {
+            if !grad_mode(&self.weight) {
+                // Without autograd the same ops in the same order, in place on one new tensor
+                // (bitwise the expression below, three allocations fewer).
+                let mut y = x - &self.running_mean;
+                let _ = y.g_mul_(&(&self.running_var + self.eps).rsqrt());
+                let _ = y.g_mul_(&self.weight);
+                let _ = y.g_add_(&self.bias);
+                return y;
+            }
             (self.running_mean.shallow_clone(), self.running_var.shallow_clone())
         };
         (x - mean) * (var + self.eps).rsqrt() * &self.weight + &self.bias
@@ -72,7 +81,12 @@ impl Lbr {
 
     /// `x [..., inp]`, `mask` over the leading dims.
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Tensor {
-        self.bn.forward(&flops::linear(x, &self.lin), mask, train).relu()
+        let mut y = self.bn.forward(&flops::linear(x, &self.lin), mask, train);
+        if train || grad_mode(&self.lin.ws) {
+            return y.relu();
+        }
+        let _ = y.relu_();
+        y
     }
 }
 
@@ -118,6 +132,12 @@ impl SnLinear {
         // (x·Wᵀ)/σ rather than x·(W/σ)ᵀ: the same value and gradient without a copy of W.
         flops::matmul(x, &self.weight.tr()) / sigma + &self.bias
     }
+}
+
+/// Whether autograd records ops now (grad mode on), read off a variable that requires a gradient:
+/// a view of it taken under `no_grad` does not.
+fn grad_mode(var: &Tensor) -> bool {
+    var.view([-1]).requires_grad()
 }
 
 fn normalize(x: &Tensor) -> Tensor {
