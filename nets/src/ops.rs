@@ -190,7 +190,7 @@ fn adjust_heap(h: &mut [Pair], mut hole: usize, len: usize, value: Pair) {
         h[hole] = h[second];
         hole = second;
     }
-    if len & 1 == 0 && len >= 2 && second == (len - 2) / 2 {
+    if len.is_multiple_of(2) && len >= 2 && second == (len - 2) / 2 {
         second = 2 * (second + 1);
         h[hole] = h[second - 1];
         hole = second - 1;
