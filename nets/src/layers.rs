@@ -135,9 +135,10 @@ impl SnLinear {
 }
 
 /// Whether autograd records ops now (grad mode on), read off a variable that requires a gradient:
-/// a view of it taken under `no_grad` does not.
+/// the result of an op on it requires one only then. (A view would not do: views taken under
+/// `no_grad` keep `requires_grad`.) One op on a `[c]` tensor.
 fn grad_mode(var: &Tensor) -> bool {
-    var.view([-1]).requires_grad()
+    (var * 1.0).requires_grad()
 }
 
 fn normalize(x: &Tensor) -> Tensor {
