@@ -76,10 +76,10 @@ fn batch(cfg: &Config, k: usize) -> common::wire::Batch {
     let mut b = synthetic_batch(cfg, cfg.rainbow.batch_size, 1000 + k as u64);
     let n = cfg.cloud.max_points;
     for i in 0..b.len() {
-        let real = if (i + k) % 3 == 0 { n - 37 * (1 + (i + k) % 5) } else { n };
+        let real = if (i + k).is_multiple_of(3) { n - 37 * (1 + (i + k) % 5) } else { n };
         b.obs_num_points[i] = real as u32;
         b.obs[(i * n + real) * 3..(i + 1) * n * 3].fill(0.0);
-        let real_next = if (i + 2 * k) % 4 == 0 { n / 2 + i } else { n };
+        let real_next = if (i + 2 * k).is_multiple_of(4) { n / 2 + i } else { n };
         b.next_num_points[i] = real_next as u32;
         b.next_obs[(i * n + real_next) * 3..(i + 1) * n * 3].fill(0.0);
         b.weights[i] = 0.4 + 0.6 * ((i * 7 + k) % 10) as f32 / 10.0;
