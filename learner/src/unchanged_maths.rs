@@ -9,6 +9,7 @@
 //! up to [`SAMPLES`] elements at a fixed stride, and every update's loss, gradient norm and
 //! priorities. They are written by running this test with `POINTSEEK_WRITE_FIXTURES=1` on a commit
 //! whose maths is the reference (only ever before a speed change, never to make a failing test pass).
+//! They were written on 2dcdc22 (the commit before the first speed change) with one libtorch thread.
 
 use std::path::PathBuf;
 
@@ -89,6 +90,10 @@ fn batch(cfg: &Config, k: usize) -> common::wire::Batch {
 
 fn run(net: &str) -> Fixture {
     let _torch = crate::torch_test_lock();
+    // One intra-op thread: libtorch's parallel reductions split by the thread count, so the
+    // rounding (and, the update being chaotic at rounding level, the result) would otherwise
+    // depend on the machine's cores. The fixtures are written with one thread too.
+    tch::set_num_threads(1);
     let cfg = config(net);
     let mut learner = Learner::new(&cfg, tch::Device::Cpu).expect("learner");
     let (mut losses, mut grad_norms, mut priorities) = (Vec::new(), Vec::new(), Vec::new());
