@@ -516,12 +516,14 @@ fn faults_a_process_that_keeps_crashing_stops_the_run_naming_it_and_its_log() {
 #[test]
 fn faults_max_updates_ends_the_run_and_a_learner_gone_without_the_marker_is_restarted() {
     let (_tmp, run, mut args) = new_run("budget");
-    args.extend(["--max-updates".into(), "150".into()]);
+    args.extend(["--max-updates".into(), "400".into()]);
     let mut g = supervise(&args);
     wait_for("the learner ready", Duration::from_secs(120), || pid_of(&run, "learner").is_some());
     wait_for("40 updates", Duration::from_secs(180), || last_update(&run) >= 40);
     let victim = pid_of(&run, "learner").unwrap();
-    assert!(last_update(&run) < 150, "the budget was reached before the test could stop the learner");
+    assert!(last_update(&run) < 400, "the budget was reached before the test could stop the learner");
+    // (learner.csv lags the learner by up to `learner.log_every` updates: the budget leaves
+    // hundreds of updates of margin before the learner could finish on its own.)
     // SAFETY: a signal to a process of this test's run.
     assert_eq!(unsafe { libc::kill(victim, libc::SIGTERM) }, 0);
     let mut child = g.0.take().unwrap();
@@ -537,16 +539,16 @@ fn faults_max_updates_ends_the_run_and_a_learner_gone_without_the_marker_is_rest
     assert_eq!(restarts_logged(&run, "learner").len(), 1, "the learner's exit without the marker was a crash");
     let c: common::run::Completion =
         serde_json::from_str(&std::fs::read_to_string(run.join("complete.json")).unwrap()).unwrap();
-    assert_eq!((c.reason.as_str(), c.updates), ("max-updates", 150));
+    assert_eq!((c.reason.as_str(), c.updates), ("max-updates", 400));
     let (dir, m) = crate::train::manifest(&run);
-    assert_eq!(m["updates"].as_u64(), Some(150), "{m}");
+    assert_eq!(m["updates"].as_u64(), Some(400), "{m}");
     assert_eq!(dir.file_name().unwrap().to_string_lossy(), c.checkpoint);
     let p = common::provenance::Provenance::read(&run.join("provenance.json")).expect("provenance.json");
-    assert_eq!(p.max_updates, Some(150));
+    assert_eq!(p.max_updates, Some(400));
     assert!(p.ended_unix.is_some() && p.load.samples >= 1 && !p.git.commit.is_empty(), "{p:?}");
     assert!(p.overrides.iter().any(|o| o == "replay.snapshot_interval_s=1"), "{:?}", p.overrides);
     let ck: common::provenance::Provenance =
         serde_json::from_slice(&std::fs::read(dir.join("provenance.json")).unwrap()).unwrap();
-    assert_eq!(ck.max_updates, Some(150));
+    assert_eq!(ck.max_updates, Some(400));
     check_run(&run);
 }

@@ -297,8 +297,8 @@ pub fn run_trial(
                 return Err(e.into());
             }
             let blocked = q.blocked_choices;
-            let breaks = QDiagnostics::mean(q.diagnostics.loop_breaks) * q.diagnostics.loop_breaks.1 as f64;
-            (r, Some(q.diagnostics), blocked, breaks.round() as u32)
+            let breaks = q.diagnostics.loop_breaks.0 as u32;
+            (r, Some(q.diagnostics), blocked, breaks)
         }
         PolicyKind::Greedy => {
             let mut p = GreedyPolicy::with_revisits(policy.stream_seed(ts), plan.revisits);

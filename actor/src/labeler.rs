@@ -6,9 +6,9 @@
 //! points is labelled by the discriminator — the whole cloud as context, in full groups of the
 //! network's size, as one batch, in inference mode without gradients
 //! ([`nets::discriminator::model`]) — and the new points keep those labels for the rest of the
-//! episode (see [`Labeler`]); eq. (1) counts T̂/B̂ from them with its max(0, ·) guard. The discriminator is loaded and checked
-//! when the environment is built, so a missing, corrupt or mismatched one stops an actor or an
-//! evaluation at its start, naming the file and the field.
+//! episode (see [`Labeler`]); eq. (1) counts T̂/B̂ from them with its max(0, ·) guard. The
+//! discriminator is loaded and checked when the environment is built, so a missing, corrupt or
+//! mismatched one stops an actor or an evaluation at its start, naming the file and the field.
 
 use std::path::Path;
 use std::sync::Arc;

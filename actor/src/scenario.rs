@@ -2,10 +2,12 @@
 //!
 //! A scenario file describes a rectangular area of `size` cells, axis-aligned wall boxes, an
 //! optional floor, and groups of targets (square pyramids or upright cylinders) that are either at
-//! fixed cells or drawn at random free cells each episode. The agent stands at cell centres: a cell
-//! is free when no wall box contains its centre and no target footprint covers it; a move between
-//! neighbouring cells is blocked when a wall box crosses the segment between their centres (so a
-//! thin wall on a cell boundary blocks movement without taking up cells, and a doorway is a gap).
+//! fixed cells or drawn at random free cells each episode; a group with `target = false` is a
+//! distractor (same geometry and collisions, labelled background). The agent stands at cell
+//! centres: a cell is free when no wall box contains its centre and no target footprint covers it;
+//! a move between neighbouring cells is blocked when a wall box crosses the segment between their
+//! centres (so a thin wall on a cell boundary blocks movement without taking up cells, and a
+//! doorway is a gap).
 //!
 //! ```
 //! let s = actor::scenario::Scenario::builtin("three-rooms").unwrap();

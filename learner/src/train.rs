@@ -305,7 +305,7 @@ impl Learner {
                 (nets::checkpoint::CONFIG_FILE.to_string(), self.cfg.to_toml().into_bytes()),
                 (PROVENANCE_FILE.to_string(), {
                     let mut p = self.provenance.clone();
-                    p.finish();
+                    p.load.sample();
                     serde_json::to_vec_pretty(&p).expect("provenance serializes")
                 }),
             ],

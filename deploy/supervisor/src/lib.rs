@@ -427,11 +427,8 @@ impl Supervisor {
                         self.learner = None;
                         break;
                     }
-                    _ => {
-                        // Put the status back for supervise_all, which restarts it: try_wait has
-                        // reaped the child, and a second try_wait returns the same status.
-                        tracing::warn!("learner exited with {status} without the completion marker: a crash");
-                    }
+                    // supervise_all below restarts it (a reaped `Child` reports the same status again).
+                    _ => tracing::warn!("learner exited with {status} without the completion marker: a crash"),
                 }
             }
             if let Err(e) = self.supervise_all() {
