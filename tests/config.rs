@@ -156,7 +156,17 @@ fn every_range_rule_rejects_and_names_its_field() {
         (&["transport.kind=zenoh", "transport.connect=[\"tcp/nohost\"]"], "transport.connect"),
         (&["transport.host=a/b"], "transport.host"),
         (&["transport.namespace="], "transport.namespace"),
-        (&["transport.user=u"], "transport.password"),
+        (&["transport.password=x"], "transport.password"),
+        (&["transport.user=u", "transport.host=v"], "transport.user"),
+        (&["transport.kind=zenoh", "transport.listen=[\"tcp/10.0.0.1:7447\"]"], "transport.listen"),
+        (
+            &["transport.kind=zenoh", "transport.connect=[\"tls/10.0.0.1:7447\"]", "transport.tls_ca=\"\""],
+            "transport.tls_ca",
+        ),
+        (
+            &["transport.kind=zenoh", "transport.connect=[\"tcp/10.0.0.1:7447\"]", "transport.tls_key=k.pem"],
+            "transport.tls_key",
+        ),
         (&["transport.window=0"], "transport.window"),
         (&["transport.link_timeout_ms=10"], "transport.link_timeout_ms"),
         (&["transport.max_rate_per_host=0"], "transport.max_rate_per_host"),
@@ -224,6 +234,117 @@ fn every_range_rule_rejects_and_names_its_field() {
     }
 }
 
+/// Secure by default (issue 29): a learner host listening beyond loopback without authentication
+/// is refused unless `transport.insecure` is set on purpose; loopback, a dictionary, or the flag
+/// make it acceptable; and no secret is ever written with the config.
+#[test]
+fn an_open_learner_host_is_refused_unless_insecure_and_no_secret_is_written() {
+    let base = ["transport.kind=zenoh".to_string()];
+    let with = |extra: &[&str]| {
+        let mut v = base.to_vec();
+        v.extend(extra.iter().map(|s| s.to_string()));
+        Config::resolve(Preset::Cpu, None, &v)
+    };
+    for open in ["tcp/0.0.0.0:7447", "tcp/10.0.0.1:7447", "tls/learner:7447", "tcp/[2001:db8::1]:7447"] {
+        let l = format!("transport.listen=[\"{open}\"]");
+        let tls = ["transport.tls_ca=ca.pem", "transport.tls_cert=c.pem", "transport.tls_key=k.pem"];
+        let mut args = vec![l.as_str()];
+        if open.starts_with("tls/") {
+            args.extend(tls);
+        }
+        let err = with(&args).unwrap_err().to_string();
+        assert!(err.contains("transport.listen") && err.contains("transport.insecure"), "{open}: {err}");
+        let mut ok = args.clone();
+        ok.push("transport.insecure=true");
+        with(&ok).unwrap_or_else(|e| panic!("{open} with insecure: {e}"));
+        let mut ok = args.clone();
+        ok.push("transport.dictionary_file=/etc/pointseek/users.txt");
+        with(&ok).unwrap_or_else(|e| panic!("{open} with a dictionary: {e}"));
+    }
+    for lo in ["tcp/127.0.0.1:7447", "tcp/localhost:7447", "tcp/[::1]:7447"] {
+        with(&[&format!("transport.listen=[\"{lo}\"]")]).unwrap_or_else(|e| panic!("{lo}: {e}"));
+    }
+    // The password is refused as a field (it would be in `ps`, the run's config and checkpoints)…
+    let err = with(&["transport.connect=[\"tcp/10.0.0.1:7447\"]", "transport.password=hunter2"]).unwrap_err();
+    assert!(err.to_string().contains("transport.password_file"), "{err}");
+    // …and a config that carries one from an old file is never written back with it.
+    let mut cfg = Config::preset(Preset::Cpu);
+    cfg.transport.password = "hunter2".into();
+    assert!(!cfg.to_toml().contains("hunter2"));
+    // Old configs (models/*/config.toml: `password = ""`) still load.
+    let old = Config::preset(Preset::Cpu).to_toml().replace("[transport]\n", "[transport]\npassword = \"\"\n");
+    assert!(old.contains("password = \"\""));
+    Config::from_toml_str(&old, std::path::Path::new("old.toml")).unwrap();
+}
+
+/// An actor host's password comes from a 0600 file (or the environment), never from the config;
+/// one connecting beyond loopback without any is refused unless insecure.
+#[test]
+fn an_actor_host_reads_its_password_from_a_private_file_and_refuses_to_connect_openly_without() {
+    use common::config::transport::SecretError;
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Config::preset(Preset::Cpu).transport;
+    t.kind = common::config::TransportKind::Zenoh;
+    t.connect = vec!["tcp/10.0.0.1:7447".into()];
+    // (POINTSEEK_ZENOH_PASSWORD is not set in the test environment.)
+    if std::env::var_os(common::config::transport::PASSWORD_ENV).is_none() {
+        assert!(matches!(t.secrets("node-a"), Err(SecretError::NoPassword(_))));
+        t.insecure = true;
+        assert_eq!(t.secrets("node-a").unwrap().login, None);
+        t.insecure = false;
+    }
+    let f = dir.path().join("node-a.password");
+    std::fs::write(&f, "s3cret\n").unwrap();
+    std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o644)).unwrap();
+    t.password_file = dir.path().join("{host}.password").display().to_string();
+    let err = t.secrets("node-a").unwrap_err();
+    assert!(matches!(err, SecretError::Exposed { .. }) && err.to_string().contains("chmod 600"), "{err}");
+    std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600)).unwrap();
+    assert_eq!(t.secrets("node-a").unwrap().login, Some(("node-a".into(), "s3cret".into())));
+    assert!(matches!(t.secrets("node-b"), Err(SecretError::Read { .. })), "{{host}} names each host's own file");
+    // The learner host's dictionary: private, well-formed.
+    let mut l = Config::preset(Preset::Cpu).transport;
+    l.kind = common::config::TransportKind::Zenoh;
+    l.listen = vec!["tcp/10.0.0.1:7447".into()];
+    let d = dir.path().join("users.txt");
+    common::run::write_atomic_private(&d, b"node-a:s3cret\n# comment\nnode-b:other\n").unwrap();
+    l.dictionary_file = d.display().to_string();
+    assert_eq!(l.secrets("learner").unwrap().users.len(), 2);
+    common::run::write_atomic_private(&d, b"node-a\n").unwrap();
+    assert!(matches!(l.secrets("learner"), Err(SecretError::Malformed { .. })));
+}
+
+/// A run's config.toml is readable by its owner only, and nothing the repository ships (models'
+/// configs included) holds a password.
+#[test]
+fn the_run_config_is_private_and_no_model_holds_a_secret() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let run = common::run::RunDir::create(&dir.path().join("r"), &Config::preset(Preset::Cpu)).unwrap();
+    let mode = std::fs::metadata(run.config_path()).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "config.toml mode {mode:o}");
+    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let mut stack = vec![models];
+    let mut configs = 0;
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().map(Result::unwrap) {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().is_some_and(|n| n == "config.toml") {
+                configs += 1;
+                // Textually: archived models predate fields the config has since refused.
+                for line in std::fs::read_to_string(&p).unwrap().lines() {
+                    let l = line.replace(' ', "");
+                    assert!(!l.starts_with("password=") || l == "password=\"\"", "{} holds a password", p.display());
+                }
+            }
+        }
+    }
+    assert!(configs > 0, "no model configs found");
+}
+
 /// The learned reward needs a discriminator: the paper preset ships none.
 #[test]
 fn the_learned_reward_without_a_discriminator_is_refused() {
@@ -257,6 +378,31 @@ fn unreadable_files_and_bad_set_syntax_are_clear_errors() {
     assert!(matches!(err, ConfigError::Syntax { .. }) && err.to_string().contains("bad.toml"), "{err}");
     for arg in ["rainbow.lr", "=3", "rainbow..lr=3", "rainbow.lr.x=3"] {
         assert!(set(&[arg]).is_err(), "{arg} accepted");
+    }
+}
+
+/// The supervisor of a learner host that would listen openly refuses to start, writes no run
+/// directory, and says how to secure it; an actor host without a password likewise.
+#[test]
+fn supervise_refuses_an_open_multi_host_run_before_writing_anything() {
+    let dir = tempfile::tempdir().unwrap();
+    for (role, field) in [
+        ("transport.listen=[\"tcp/0.0.0.0:7447\"]", "transport.dictionary_file"),
+        ("transport.connect=[\"tcp/10.0.0.1:7447\"]", "transport.password_file"),
+    ] {
+        let run = dir.path().join(crate::util::unique("open"));
+        let out = Command::new(crate::util::bin("supervise"))
+            .args(["--actors", "1", "--no-progress", "--run-dir"])
+            .arg(&run)
+            .args(["--set", "transport.kind=zenoh", "--set", role])
+            .env_remove(common::config::transport::PASSWORD_ENV)
+            .env("RUST_BACKTRACE", "0")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{role}: started");
+        assert!(err.contains(field) && err.contains("transport.insecure"), "{role}: {err}");
+        assert!(!run.exists(), "{role}: a run directory was written");
     }
 }
 

@@ -67,7 +67,8 @@ impl RunDir {
             let p = root.join(sub);
             fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
         }
-        write_atomic(&dir.config_path(), cfg.to_toml().as_bytes())
+        // 0600: a run's config names where its secrets are (never the secrets themselves).
+        write_atomic_private(&dir.config_path(), cfg.to_toml().as_bytes())
             .map_err(|source| RunDirError::Io { path: dir.config_path(), source })?;
         Ok(dir)
     }
@@ -188,11 +189,14 @@ impl RunDir {
     }
 }
 
-/// This host's name in a multi-host run: `transport.host`, else the system host name (else
-/// `localhost`).
+/// This host's name in a multi-host run: `transport.host`, else `transport.user`, else the system
+/// host name (else `localhost`).
 pub fn host_name(cfg: &crate::config::TransportConfig) -> String {
     if !cfg.host.is_empty() {
         return cfg.host.clone();
+    }
+    if !cfg.user.is_empty() {
+        return cfg.user.clone(); // the host's identity is its user name
     }
     let sys = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
     let name: String = sys
@@ -276,6 +280,24 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
         path,
         |tmp| {
             let mut f = fs::File::create(tmp)?;
+            f.write_all(bytes)?;
+            f.sync_all()
+        },
+        |e| e,
+    )
+}
+
+/// [`write_atomic`] for a file only its owner may read (mode 0600 from the moment it is created,
+/// so no other user ever sees a partial or complete copy): secrets, and a run's `config.toml`.
+pub fn write_atomic_private(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    fs::create_dir_all(dir)?;
+    write_atomic_with(
+        path,
+        |tmp| {
+            let _ = fs::remove_file(tmp);
+            let mut f = fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(tmp)?;
             f.write_all(bytes)?;
             f.sync_all()
         },

@@ -22,7 +22,7 @@ mod network;
 mod replay;
 mod sim;
 mod training;
-mod transport;
+pub mod transport;
 
 use std::fmt;
 use std::path::{Path, PathBuf};

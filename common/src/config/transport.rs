@@ -10,6 +10,113 @@ use serde::{Deserialize, Serialize};
 
 use super::Checker;
 
+/// The environment variable an actor host's password is read from when `transport.password_file`
+/// is empty.
+pub const PASSWORD_ENV: &str = "POINTSEEK_ZENOH_PASSWORD";
+
+/// A Zenoh locator this project accepts: `tcp/<host>:<port>` or `tls/<host>:<port>`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Locator<'a> {
+    /// `tls/` (else `tcp/`).
+    pub tls: bool,
+    /// The host part (a name, an IPv4 address, or an IPv6 one without its brackets).
+    pub host: &'a str,
+    /// Whether `host` is `localhost` or a loopback address (only this machine can reach it).
+    pub loopback: bool,
+}
+
+impl<'a> Locator<'a> {
+    /// Parses `tcp/10.0.0.1:7447`, `tls/learner:7447`, `tcp/[::1]:7447`; None for anything else.
+    pub fn parse(l: &'a str) -> Option<Locator<'a>> {
+        let (proto, addr) = l.split_once('/')?;
+        let tls = match proto {
+            "tcp" => false,
+            "tls" => true,
+            _ => return None,
+        };
+        let (host, port) = addr.rsplit_once(':')?;
+        port.parse::<u16>().ok()?;
+        let host = host.strip_prefix('[').and_then(|h| h.strip_suffix(']')).unwrap_or(host);
+        if host.is_empty() {
+            return None;
+        }
+        let loopback = host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback());
+        Some(Locator { tls, host, loopback })
+    }
+}
+
+/// Why a host's secrets could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum SecretError {
+    /// A secret file could not be read.
+    #[error("{field} = {path}: {source}")]
+    Read {
+        /// The config field naming the file.
+        field: &'static str,
+        /// The file.
+        path: std::path::PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// A secret file is readable by group or others.
+    #[error("{field} = {path} is readable by group or others (mode {mode:o}): chmod 600 it")]
+    Exposed {
+        /// The config field naming the file.
+        field: &'static str,
+        /// The file.
+        path: std::path::PathBuf,
+        /// Its permission bits.
+        mode: u32,
+    },
+    /// A secret file is empty or malformed.
+    #[error("{field} = {path}: {problem}")]
+    Malformed {
+        /// The config field naming the file.
+        field: &'static str,
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+    /// An actor host connecting beyond loopback has no password.
+    #[error(
+        "transport.connect {0:?} is beyond loopback and this host has no password: set transport.password_file \
+         (or the environment variable {PASSWORD_ENV}), or transport.insecure = true on purpose"
+    )]
+    NoPassword(Vec<String>),
+}
+
+/// The secrets of one host, read from the files (or environment) its config names; never written
+/// anywhere.
+#[derive(Clone, Default, PartialEq, Eq)]
+pub struct Secrets {
+    /// Actor host: its user name (the host name) and password.
+    pub login: Option<(String, String)>,
+    /// Learner host: every actor host's password, by user (host) name.
+    pub users: std::collections::BTreeMap<String, String>,
+}
+
+impl std::fmt::Debug for Secrets {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Secrets")
+            .field("login", &self.login.as_ref().map(|(u, _)| u))
+            .field("users", &self.users.keys().collect::<Vec<_>>())
+            .finish()
+    }
+}
+
+/// Reads a secret file, refusing one that group or others may read.
+fn read_secret(field: &'static str, path: &str) -> Result<String, SecretError> {
+    use std::os::unix::fs::PermissionsExt;
+    let path = std::path::PathBuf::from(path);
+    let meta = std::fs::metadata(&path).map_err(|source| SecretError::Read { field, path: path.clone(), source })?;
+    let mode = meta.permissions().mode() & 0o777;
+    if mode & 0o077 != 0 {
+        return Err(SecretError::Exposed { field, path, mode });
+    }
+    std::fs::read_to_string(&path).map_err(|source| SecretError::Read { field, path, source })
+}
+
 /// How the processes of a run reach each other.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -40,14 +147,42 @@ pub struct TransportConfig {
     /// First segment of every Zenoh key expression (`<namespace>/transitions/<host>`, …): every
     /// host of one run uses the same value, two runs on one network different ones.
     pub namespace: String,
-    /// Zenoh user/password authentication, connecting side (actor hosts): the user name (empty:
-    /// none). Zenoh's `transport/auth/usrpwd/user`.
+    /// Zenoh user/password authentication, connecting side (actor hosts): the user name; empty:
+    /// the host name ([`crate::run::host_name`]). It must be the host name when both are given: the
+    /// learner host accepts transitions under `<namespace>/up/<host>` only when they are signed
+    /// with that user's password (ARCHITECTURE.md, "Several hosts": identity). Zenoh's
+    /// `transport/auth/usrpwd/user`.
     pub user: String,
-    /// The password that goes with `user`. Zenoh's `transport/auth/usrpwd/password`.
+    /// Never set: a secret in the config would be copied into the run's `config.toml`, every
+    /// checkpoint and `ps` (a non-empty value is refused, naming [`TransportConfig::password_file`]
+    /// and [`PASSWORD_ENV`]). Read only so that configs of earlier versions (`password = ""`)
+    /// still load; never written.
+    #[serde(skip_serializing)]
     pub password: String,
-    /// Listening side (learner host): a file of `user:password` lines; when set, a peer that does
-    /// not present one of them is refused. Zenoh's `transport/auth/usrpwd/dictionary_file`.
+    /// Connecting side (actor hosts): a file holding this host's password (its first line; the
+    /// file must not be readable by group or others). `{host}` is replaced by the host name, so
+    /// one config serves every host of a cluster (`/etc/pointseek-auth/{host}.password`). The
+    /// environment variable [`PASSWORD_ENV`] is used when this is empty.
+    pub password_file: String,
+    /// Listening side (learner host): a file of `user:password` lines, one per actor host (the
+    /// user is the host's name); when set, a peer that does not present one of them is refused
+    /// (Zenoh's `transport/auth/usrpwd/dictionary_file`), and every transition must be signed with
+    /// its host's password. Must not be readable by group or others.
     pub dictionary_file: String,
+    /// TLS (`tls/` locators, mutual authentication): the PEM file of the certificate authority
+    /// every host's certificate must be signed by (`bridge make-secrets` makes one for a test
+    /// cluster). Zenoh's `transport/link/tls/root_ca_certificate`.
+    pub tls_ca: String,
+    /// TLS: this host's certificate (PEM, signed by [`TransportConfig::tls_ca`]; the learner
+    /// host's names the address actor hosts connect to). `{host}` is replaced by the host name.
+    pub tls_cert: String,
+    /// TLS: this host's private key (PEM; not readable by group or others). `{host}` is replaced
+    /// by the host name.
+    pub tls_key: String,
+    /// Accept a multi-host run that anyone who reaches the learner host's port could join: a
+    /// non-loopback `listen` without `dictionary_file`, or a non-loopback `connect` without a
+    /// password. Off by default; set it on purpose, on a network you control.
+    pub insecure: bool,
     /// Actor host: transitions buffered while the learner host is unreachable; when full the
     /// oldest is dropped and counted, so the actors never stop.
     pub buffer: usize,
@@ -75,7 +210,12 @@ impl Default for TransportConfig {
             namespace: "pointseek".into(),
             user: String::new(),
             password: String::new(),
+            password_file: String::new(),
             dictionary_file: String::new(),
+            tls_ca: String::new(),
+            tls_cert: String::new(),
+            tls_key: String::new(),
+            insecure: false,
             buffer: 4096,
             window: 256,
             link_timeout_ms: 1000,
@@ -89,6 +229,81 @@ fn name_ok(s: &str) -> bool {
 }
 
 impl TransportConfig {
+    /// `path` with `{host}` replaced by `host`.
+    pub fn for_host(path: &str, host: &str) -> String {
+        path.replace("{host}", host)
+    }
+
+    /// This host's secrets: on an actor host its login (user = the host name `host`, the password
+    /// from `password_file` or [`PASSWORD_ENV`]); on a learner host the users of
+    /// `dictionary_file`. Refuses an actor host that connects beyond loopback without a password
+    /// unless `insecure`, and secret files that group or others may read.
+    pub fn secrets(&self, host: &str) -> Result<Secrets, SecretError> {
+        let mut s = Secrets::default();
+        if self.is_actor_host() {
+            let password = if !self.password_file.is_empty() {
+                let path = Self::for_host(&self.password_file, host);
+                let text = read_secret("transport.password_file", &path)?;
+                let line = text.lines().next().unwrap_or("").trim().to_string();
+                if line.is_empty() {
+                    return Err(SecretError::Malformed {
+                        field: "transport.password_file",
+                        path: path.into(),
+                        problem: "the first line (the password) is empty".into(),
+                    });
+                }
+                Some(line)
+            } else {
+                std::env::var(PASSWORD_ENV).ok().filter(|p| !p.is_empty())
+            };
+            let user = if self.user.is_empty() { host.to_string() } else { self.user.clone() };
+            match password {
+                Some(p) => s.login = Some((user, p)),
+                None => {
+                    let open: Vec<String> = self
+                        .connect
+                        .iter()
+                        .filter(|l| Locator::parse(l).is_some_and(|l| !l.loopback))
+                        .cloned()
+                        .collect();
+                    if !open.is_empty() && !self.insecure {
+                        return Err(SecretError::NoPassword(open));
+                    }
+                }
+            }
+        }
+        if self.is_learner_host() && !self.dictionary_file.is_empty() {
+            let field = "transport.dictionary_file";
+            let text = read_secret(field, &self.dictionary_file)?;
+            for (i, line) in text.lines().enumerate() {
+                let line = line.trim();
+                if line.is_empty() || line.starts_with('#') {
+                    continue;
+                }
+                let malformed = |problem: String| SecretError::Malformed {
+                    field,
+                    path: self.dictionary_file.clone().into(),
+                    problem: format!("line {}: {problem}", i + 1),
+                };
+                let (u, p) = line.split_once(':').ok_or_else(|| malformed("not `user:password`".into()))?;
+                if u.is_empty() || p.is_empty() || !name_ok(u) {
+                    return Err(malformed(format!("user '{u}' must be a host name and the password non-empty")));
+                }
+                if s.users.insert(u.to_string(), p.to_string()).is_some() {
+                    return Err(malformed(format!("user '{u}' appears twice")));
+                }
+            }
+            if s.users.is_empty() {
+                return Err(SecretError::Malformed {
+                    field,
+                    path: self.dictionary_file.clone().into(),
+                    problem: "no `user:password` line".into(),
+                });
+            }
+        }
+        Ok(s)
+    }
+
     /// Whether this host is an actor host (actors and a bridge only).
     pub fn is_actor_host(&self) -> bool {
         self.kind == TransportKind::Zenoh && !self.connect.is_empty()
@@ -119,9 +334,9 @@ impl TransportConfig {
         for (field, list) in [("transport.listen", &self.listen), ("transport.connect", &self.connect)] {
             for l in list {
                 c.check(
-                    l.split_once('/').is_some_and(|(proto, addr)| proto == "tcp" && addr.contains(':')),
+                    Locator::parse(l).is_some(),
                     field,
-                    format!("'{l}' is not a Zenoh TCP locator such as tcp/10.0.0.1:7447"),
+                    format!("'{l}' is not a Zenoh TCP or TLS locator such as tcp/10.0.0.1:7447 or tls/learner:7447"),
                 );
             }
         }
@@ -136,10 +351,59 @@ impl TransportConfig {
             format!("must be non-empty ASCII letters, digits, '-', '_' or '.', got '{}'", self.namespace),
         );
         c.check(
-            self.user.is_empty() == self.password.is_empty(),
-            "transport.password",
-            "transport.user and transport.password go together",
+            name_ok(&self.user),
+            "transport.user",
+            format!("must be ASCII letters, digits, '-', '_' or '.', got '{}'", self.user),
         );
+        c.check(
+            self.user.is_empty() || self.host.is_empty() || self.user == self.host,
+            "transport.user",
+            format!(
+                "is the host's identity and must equal transport.host (or be empty), got user '{}' and host '{}'",
+                self.user, self.host
+            ),
+        );
+        c.check(
+            self.password.is_empty(),
+            "transport.password",
+            format!(
+                "a secret is never kept in the config (it would be copied into the run's config.toml, every \
+                 checkpoint, and `ps` for a --set): put it in a file named by transport.password_file, or in \
+                 the environment variable {PASSWORD_ENV}"
+            ),
+        );
+        let tls = self.listen.iter().chain(&self.connect).any(|l| Locator::parse(l).is_some_and(|l| l.tls));
+        let tls_files = [
+            ("transport.tls_ca", &self.tls_ca),
+            ("transport.tls_cert", &self.tls_cert),
+            ("transport.tls_key", &self.tls_key),
+        ];
+        for (field, v) in tls_files {
+            c.check(
+                !tls || !v.is_empty(),
+                field,
+                "tls/ locators need transport.tls_ca, transport.tls_cert and transport.tls_key (mutual TLS: \
+                 `bridge make-secrets` makes them for a test cluster)",
+            );
+            c.check(
+                tls || v.is_empty() || self.kind != TransportKind::Zenoh,
+                field,
+                "is set but no locator of transport.listen / transport.connect is a tls/ one",
+            );
+        }
+        if self.is_learner_host() && !self.insecure && self.dictionary_file.is_empty() {
+            let open: Vec<&String> =
+                self.listen.iter().filter(|l| Locator::parse(l).is_some_and(|l| !l.loopback)).collect();
+            c.check(
+                open.is_empty(),
+                "transport.listen",
+                format!(
+                    "listening on {open:?} beyond loopback without authentication would let anyone who reaches \
+                     the port train this learner: set transport.dictionary_file (a `user:password` line per \
+                     actor host; with tls/ locators for encryption), or transport.insecure = true on purpose"
+                ),
+            );
+        }
         c.at_least("transport.buffer", self.buffer as u64, 1);
         c.at_least("transport.window", self.window as u64, 1);
         c.at_least("transport.link_timeout_ms", self.link_timeout_ms, 50);

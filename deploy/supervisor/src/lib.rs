@@ -111,6 +111,9 @@ pub enum LaunchError {
     /// The config could not be resolved.
     #[error(transparent)]
     Config(#[from] common::config::ConfigError),
+    /// This host's secrets cannot be read, or the multi-host set-up would be open.
+    #[error(transparent)]
+    Secrets(#[from] common::config::transport::SecretError),
     /// A binary is missing.
     #[error("binary {0} not found (build with `cargo build --release --workspace`)")]
     MissingBinary(PathBuf),
@@ -211,6 +214,11 @@ impl Supervisor {
                         Path::new(&cfg.run.root).join(name)
                     }
                 };
+                // A multi-host set-up that would be open, or secrets that cannot be read, are refused
+                // before anything is written.
+                if cfg.transport.kind == common::config::TransportKind::Zenoh {
+                    cfg.transport.secrets(&common::run::host_name(&cfg.transport))?;
+                }
                 let run_lock = lock::RunLock::acquire(&root, Duration::ZERO)?;
                 (RunDir::create(&root, &cfg)?, cfg, false, run_lock)
             }
@@ -220,6 +228,9 @@ impl Supervisor {
             None => std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).unwrap_or_default(),
         };
         let multi_host = cfg.transport.kind == common::config::TransportKind::Zenoh;
+        if multi_host && resuming {
+            cfg.transport.secrets(&common::run::host_name(&cfg.transport))?;
+        }
         let actor_host = cfg.transport.is_actor_host();
         let needed: &[&str] = match (multi_host, actor_host) {
             (_, true) => &["actor", "bridge"],
