@@ -1,8 +1,9 @@
 //! Two hosts in two network namespaces joined by a veth pair (link-local 169.254.77.1/.2, nothing
 //! else reachable, no multicast: Zenoh's scouting is off): the learner host trains with one local
-//! actor, the actor host sends two remote actors' transitions over Zenoh through the bridges; the
-//! link is cut for 5 s and the remote actors resume by themselves. Needs root (network
-//! namespaces); skips with a message where they cannot be made.
+//! actor, the actor host sends two remote actors' transitions over Zenoh through the bridges, with
+//! the secure set-up of the README (mutual TLS, the actor host's password from a 0600 file, its
+//! messages signed); the link is cut for 5 s and the remote actors resume by themselves. Needs root
+//! (network namespaces); skips with a message where they cannot be made.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -113,14 +114,34 @@ fn multihost_remote_actors_train_through_zenoh_and_survive_a_cut_link() {
     let tmp = tempfile::tempdir().unwrap();
     let ns_key = crate::util::unique("mh");
     let (run_a, run_b) = (tmp.path().join(format!("{ns_key}-learner")), tmp.path().join(format!("{ns_key}-actors")));
-    let locator = format!("tcp/{ADDR_A}:7447");
+    let locator = format!("tls/{ADDR_A}:7447");
+    let secrets = tmp.path().join("secrets");
+    let made = Command::new(crate::util::bin("bridge"))
+        .args(["make-secrets", "--dir"])
+        .arg(&secrets)
+        .args(["--learner", "learner", "--learner-name", ADDR_A, "--actor", "actorhost"])
+        .output()
+        .expect("bridge make-secrets");
+    assert!(made.status.success(), "make-secrets: {}", String::from_utf8_lossy(&made.stderr));
+    let s = |f: &str| secrets.join(f).display().to_string();
     let common = |v: &mut Vec<String>| {
         v.push(format!("transport.namespace={ns_key}"));
         v.push("transport.kind=zenoh".into());
+        v.push(format!("transport.tls_ca={}", s("ca.pem")));
+        v.push(format!("transport.tls_cert={}", s("{host}.pem")));
+        v.push(format!("transport.tls_key={}", s("{host}.key")));
     };
-    let mut a_extra = vec![format!("transport.listen=[\"{locator}\"]"), "transport.host=learner".into()];
+    let mut a_extra = vec![
+        format!("transport.listen=[\"{locator}\"]"),
+        "transport.host=learner".into(),
+        format!("transport.dictionary_file={}", s("users.txt")),
+    ];
     common(&mut a_extra);
-    let mut b_extra = vec![format!("transport.connect=[\"{locator}\"]"), "transport.host=actorhost".into()];
+    let mut b_extra = vec![
+        format!("transport.connect=[\"{locator}\"]"),
+        "transport.host=actorhost".into(),
+        format!("transport.password_file={}", s("{host}.password")),
+    ];
     common(&mut b_extra);
     let ga = supervise_in(&net.a, &host_args(&run_a, 1, &a_extra), &tmp.path().join("a.log"));
     wait_for("the learner host's bridge", Duration::from_secs(120), || pid_of(&run_a, "bridge").is_some());
@@ -145,6 +166,7 @@ fn multihost_remote_actors_train_through_zenoh_and_survive_a_cut_link() {
     assert!(local["inserts"].as_u64().unwrap() > 0, "{s}");
     assert_eq!(local["actors"], 1, "{s}");
     assert!(remote["policy_lag"].as_u64().unwrap() <= replay::stats::STALE_VERSIONS, "remote actors take weights: {s}");
+    assert_eq!(s["identity_refused"], 0, "every message was signed by its host: {s}");
 
     // Cut the link for 5 s.
     let before = remote["inserts"].as_u64().unwrap();

@@ -80,7 +80,10 @@ impl ActorHost {
         let t = &self.cfg.transport;
         let keys = Keys::new(t);
         let me = crate::incarnation();
-        let session = crate::open_session(t)?;
+        let secrets = t.secrets(&self.host)?;
+        let session = crate::open_session(t, &secrets, &self.host)?;
+        // What this host signs its messages with: its name and password (none: unsigned).
+        let signer: Option<(String, Vec<u8>)> = secrets.login.map(|(_, p)| (self.host.clone(), p.into_bytes()));
         let shared = Arc::new((Mutex::new(State::default()), Condvar::new()));
         let on_down = {
             let shared = shared.clone();
@@ -129,13 +132,14 @@ impl ActorHost {
         // Sender thread: buffer → Zenoh, within the window; heartbeats with the host's status.
         let sender_stop = Arc::new(AtomicBool::new(false));
         let sender = {
-            let (shared, sender_stop) = (shared.clone(), sender_stop.clone());
+            let (shared, sender_stop, signer) = (shared.clone(), sender_stop.clone(), signer.clone());
             let (window, timeout) = (t.window as u64, Duration::from_millis(t.link_timeout_ms));
             let beat = timeout / 5;
             std::thread::Builder::new()
                 .name("bridge-sender".into())
                 .spawn(move || -> Result<(), BridgeError> {
                     let (mut seq, mut status_seq, mut last_beat) = (0u64, 0u64, Instant::now() - beat);
+                    let signer = signer.as_ref().map(|(h, k)| (h.as_str(), k.as_slice()));
                     loop {
                         let next = {
                             let (lock, cv) = &*shared;
@@ -160,7 +164,7 @@ impl ActorHost {
                             }
                         };
                         if let Some(m) = next {
-                            up.put(envelope::encode(Kind::Transition, me, seq, &m))
+                            up.put(envelope::encode_signed(Kind::Transition, me, seq, &m, signer))
                                 .wait()
                                 .map_err(zerr("send a transition"))?;
                             seq += 1;
@@ -172,7 +176,13 @@ impl ActorHost {
                                 HostStatus { dropped: st.dropped, buffered: st.buffer.len() as u64, sent: st.sent }
                             };
                             let _ = up
-                                .put(envelope::encode(Kind::Status, me, status_seq, bytemuck::bytes_of(&status)))
+                                .put(envelope::encode_signed(
+                                    Kind::Status,
+                                    me,
+                                    status_seq,
+                                    bytemuck::bytes_of(&status),
+                                    signer,
+                                ))
                                 .wait();
                             status_seq += 1;
                             last_beat = Instant::now();

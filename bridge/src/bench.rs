@@ -72,8 +72,11 @@ fn session(listen: Option<String>, connect: Option<String>) -> Result<zenoh::Ses
         namespace: format!("pointseek-bench-{}", std::process::id()),
         ..TransportConfig::default()
     };
-    crate::open_session(&t)
+    crate::open_session(&t, &crate::Secrets::default(), "bench")
 }
+
+/// The host name and password the benchmark's transitions are signed with.
+const BENCH_SIGNER: (&str, &[u8]) = ("bench", b"bench-password");
 
 /// The sender process: `count` transitions to `<ns>/up/bench`, then `weights` broadcasts received.
 pub fn send(connect: &str, ns: &str, count: u64, points: usize) -> Result<(), BridgeError> {
@@ -95,7 +98,8 @@ pub fn send(connect: &str, ns: &str, count: u64, points: usize) -> Result<(), Br
     let me = crate::incarnation();
     let msgs: Vec<Vec<u8>> = (0..64).map(|i| sample_transition(points, i)).collect();
     for seq in 0..count {
-        up.put(envelope::encode(Kind::Transition, me, seq, &msgs[(seq % 64) as usize])).wait().map_err(zerr("put"))?;
+        let m = envelope::encode_signed(Kind::Transition, me, seq, &msgs[(seq % 64) as usize], Some(BENCH_SIGNER));
+        up.put(m).wait().map_err(zerr("put"))?;
     }
     // Echo weights back (one subscriber, one publisher) so the parent can time a broadcast.
     let echo = s.declare_publisher(format!("{ns}/bench/echo")).wait().map_err(zerr("declare echo"))?;
@@ -120,7 +124,9 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
     let ns = format!("pointseek-bench-{}", std::process::id());
     let s = session(Some(locator.clone()), None)?;
     let keys = Keys { ns: ns.clone() };
-    let inbox = Arc::new(Mutex::new(Inbox::default()));
+    // Signed and checked as in a secure run (the signature's cost is part of the figures).
+    let users = [(BENCH_SIGNER.0.to_string(), BENCH_SIGNER.1.to_vec())].into();
+    let inbox = Arc::new(Mutex::new(Inbox::with_users(users)));
     let admitted = Arc::new(AtomicU64::new(0));
     let (cb_inbox, cb_keys) = (inbox.clone(), keys.clone());
     let (first, last) = (Arc::new(Mutex::new(None::<Instant>)), Arc::new(Mutex::new(None::<Instant>)));

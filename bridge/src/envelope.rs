@@ -2,10 +2,17 @@
 //! bridges exchange.
 //!
 //! A Zenoh message is one [`Header`] (magic, [`common::wire::WIRE_VERSION`], kind, CRC-32,
-//! sender incarnation, sequence number, payload length) followed by the payload: a transition or
-//! weights message of [`common::wire`] unchanged, or a [`HostAck`] / [`HostStatus`]. The CRC
-//! covers the header (with its CRC field zero) and the payload, so a truncated, corrupted or
-//! foreign message is refused before anything reads its payload.
+//! sender incarnation, sequence number, payload length, signature) followed by the payload: a
+//! transition or weights message of [`common::wire`] unchanged, or a [`HostAck`] /
+//! [`HostStatus`]. The CRC covers the header (with its CRC field zero) and the payload, so a
+//! truncated, corrupted or foreign message is refused before anything reads its payload.
+//!
+//! **Identity**: an actor host signs what it sends ([`encode_signed`]) with HMAC-SHA256 keyed by
+//! its password, over its host name, the header (CRC and signature zero) and the payload; the
+//! learner host checks the signature against the password its `transport.dictionary_file` holds
+//! for the host the key expression names ([`Envelope::signed_by`]), so a peer that authenticated
+//! as one host cannot publish as another (nor reset that host's sequence numbers and credit).
+//! Unsigned messages (`transport.insecure` runs) carry a zero signature.
 //!
 //! ```
 //! use bridge::envelope::{decode, encode, Kind};
@@ -19,8 +26,14 @@
 
 use bytemuck::{Pod, Zeroable};
 
-/// `PSZN`: a pointseek message between hosts.
-pub const MAGIC: u32 = u32::from_le_bytes(*b"PSZN");
+/// `PSZ2`: a pointseek message between hosts (the second envelope layout, with a signature; the
+/// first, `PSZN`, is refused as foreign).
+pub const MAGIC: u32 = u32::from_le_bytes(*b"PSZ2");
+
+/// Bytes of a signature (HMAC-SHA256).
+pub const SIGNATURE: usize = 32;
+
+type HmacSha256 = hmac::Hmac<sha2::Sha256>;
 
 /// Fixed part of every message between hosts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Pod, Zeroable)]
@@ -40,6 +53,9 @@ pub struct Header {
     pub seq: u64,
     /// Payload bytes after the header.
     pub len: u64,
+    /// HMAC-SHA256 of the sender's host name, this header (with `crc32` and `signature` zero) and
+    /// the payload, keyed by the sender's password; zero when unsigned.
+    pub signature: [u8; SIGNATURE],
 }
 
 /// What the payload is.
@@ -119,6 +135,8 @@ impl EnvelopeError {
 /// A decoded envelope (the payload borrowed from the message).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Envelope<'a> {
+    /// The header as received.
+    pub header: Header,
     /// What the payload is.
     pub kind: Kind,
     /// The sending process.
@@ -131,6 +149,27 @@ pub struct Envelope<'a> {
 
 const HEADER: usize = std::mem::size_of::<Header>();
 
+fn mac(host: &str, key: &[u8], header: &Header, payload: &[u8]) -> HmacSha256 {
+    use hmac::{KeyInit, Mac};
+    let mut h = *header;
+    h.crc32 = 0;
+    h.signature = [0; SIGNATURE];
+    let mut m = HmacSha256::new_from_slice(key).expect("HMAC takes keys of any length");
+    m.update(&(host.len() as u64).to_le_bytes());
+    m.update(host.as_bytes());
+    m.update(bytemuck::bytes_of(&h));
+    m.update(payload);
+    m
+}
+
+impl Envelope<'_> {
+    /// Whether `host`, holding `key`, signed this message (compared in constant time).
+    pub fn signed_by(&self, host: &str, key: &[u8]) -> bool {
+        use hmac::Mac;
+        mac(host, key, &self.header, self.payload).verify_slice(&self.header.signature).is_ok()
+    }
+}
+
 fn crc(header: &Header, payload: &[u8]) -> u32 {
     let mut h = *header;
     h.crc32 = 0;
@@ -140,8 +179,13 @@ fn crc(header: &Header, payload: &[u8]) -> u32 {
     c.finalize()
 }
 
-/// Wraps `payload`.
+/// Wraps `payload`, unsigned.
 pub fn encode(kind: Kind, incarnation: u64, seq: u64, payload: &[u8]) -> Vec<u8> {
+    encode_signed(kind, incarnation, seq, payload, None)
+}
+
+/// Wraps `payload`, signed by `signer` (its host name and password) when given.
+pub fn encode_signed(kind: Kind, incarnation: u64, seq: u64, payload: &[u8], signer: Option<(&str, &[u8])>) -> Vec<u8> {
     let mut h = Header {
         magic: MAGIC,
         wire_version: common::wire::WIRE_VERSION,
@@ -150,7 +194,12 @@ pub fn encode(kind: Kind, incarnation: u64, seq: u64, payload: &[u8]) -> Vec<u8>
         incarnation,
         seq,
         len: payload.len() as u64,
+        signature: [0; SIGNATURE],
     };
+    if let Some((host, key)) = signer {
+        use hmac::Mac;
+        h.signature = mac(host, key, &h, payload).finalize().into_bytes().into();
+    }
     h.crc32 = crc(&h, payload);
     let mut v = Vec::with_capacity(HEADER + payload.len());
     v.extend_from_slice(bytemuck::bytes_of(&h));
@@ -179,7 +228,7 @@ pub fn decode(msg: &[u8]) -> Result<Envelope<'_>, EnvelopeError> {
         return Err(EnvelopeError::Crc { expected: h.crc32, found });
     }
     let kind = Kind::from_u32(h.kind).ok_or(EnvelopeError::Kind(h.kind))?;
-    Ok(Envelope { kind, incarnation: h.incarnation, seq: h.seq, payload })
+    Ok(Envelope { header: h, kind, incarnation: h.incarnation, seq: h.seq, payload })
 }
 
 /// Learner host → one actor host: how far its transitions have got, then (after this struct)
@@ -244,6 +293,24 @@ mod tests {
         let mut k = m.clone();
         k[0] ^= 1;
         assert!(matches!(decode(&k).unwrap_err(), EnvelopeError::Magic(_)));
+    }
+
+    #[test]
+    fn a_signature_binds_the_host_its_password_and_every_byte() {
+        let m = encode_signed(Kind::Transition, 7, 3, b"payload", Some(("node-a", b"s3cret")));
+        let e = decode(&m).unwrap();
+        assert!(e.signed_by("node-a", b"s3cret"));
+        assert!(!e.signed_by("node-b", b"s3cret"), "another host name");
+        assert!(!e.signed_by("node-a", b"other"), "another password");
+        assert!(!decode(&encode(Kind::Transition, 7, 3, b"payload")).unwrap().signed_by("node-a", b"s3cret"));
+        // A changed sequence number with a recomputed CRC (what a forger can do) fails the signature.
+        let mut h: Header = bytemuck::pod_read_unaligned(&m[..HEADER]);
+        h.seq = 0;
+        h.crc32 = 0;
+        h.crc32 = crc(&h, b"payload");
+        let mut forged = bytemuck::bytes_of(&h).to_vec();
+        forged.extend_from_slice(b"payload");
+        assert!(!decode(&forged).unwrap().signed_by("node-a", b"s3cret"));
     }
 
     #[test]

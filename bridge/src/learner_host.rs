@@ -48,6 +48,18 @@ pub(crate) struct Remote {
 pub(crate) struct Inbox {
     pub(crate) hosts: BTreeMap<String, Remote>,
     unknown_hosts: u64,
+    /// Every actor host's password (`transport.dictionary_file`): when set, only these hosts are
+    /// admitted and each message must be signed by the host its key names.
+    users: Option<BTreeMap<String, Vec<u8>>>,
+    /// Messages refused because they were not signed by the host their key names.
+    pub(crate) identity_refused: u64,
+}
+
+impl Inbox {
+    /// An inbox admitting only the hosts of `users` (name → password), their messages signed.
+    pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> Inbox {
+        Inbox { users: Some(users), ..Inbox::default() }
+    }
 }
 
 fn refuse(r: &mut Remote, reason: &str) {
@@ -55,8 +67,32 @@ fn refuse(r: &mut Remote, reason: &str) {
 }
 
 /// Checks one message from `host` and queues it; runs on Zenoh's callback thread, never blocks.
+///
+/// With authentication, nothing about a host changes (not even its last-seen time) unless the
+/// message is signed with that host's password: a message under an unknown host's key, or one
+/// signed by another, is refused and counted (`identity` per host, and in
+/// [`BridgeHosts::identity_refused`]).
 pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, depth: usize) {
     let mut inbox = inbox.lock().expect("inbox lock");
+    let decoded = envelope::decode(msg);
+    let inbox = &mut *inbox;
+    if let Some(users) = &inbox.users {
+        let Some(key) = users.get(host) else {
+            inbox.unknown_hosts += 1;
+            inbox.identity_refused += 1;
+            return;
+        };
+        if let Ok(e) = &decoded
+            && !e.signed_by(host, key)
+        {
+            tracing::debug!(host, "refused: not signed by the host its key names");
+            inbox.identity_refused += 1;
+            let r = inbox.hosts.entry(host.to_string()).or_default();
+            r.stats.host = host.to_string();
+            r.stats.received += 1;
+            return refuse(r, "identity");
+        }
+    }
     if !inbox.hosts.contains_key(host) && inbox.hosts.len() >= MAX_HOSTS {
         inbox.unknown_hosts += 1;
         return;
@@ -64,14 +100,14 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     let r = inbox.hosts.entry(host.to_string()).or_default();
     r.stats.host = host.to_string();
     r.stats.received += 1;
-    r.stats.last_seen_unix_ms = crate::now_ms();
-    let e = match envelope::decode(msg) {
+    let e = match decoded {
         Ok(e) => e,
         Err(e) => {
             tracing::debug!(host, "refused: {e}");
             return refuse(r, e.reason());
         }
     };
+    r.stats.last_seen_unix_ms = crate::now_ms();
     if e.incarnation != r.incarnation {
         // A new bridge process on that host: its numbering starts again.
         r.incarnation = e.incarnation;
@@ -92,9 +128,13 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
                 refuse(r, "out_of_order");
                 return;
             }
+            if e.seq == u64::MAX {
+                // No successor number: a crafted message (a real sender never gets there).
+                return refuse(r, "malformed");
+            }
             let lost = e.seq - r.next_seq;
-            r.stats.lost += lost;
-            r.done += lost + 1;
+            r.stats.lost = r.stats.lost.saturating_add(lost);
+            r.done = r.done.saturating_add(lost + 1);
             r.next_seq = e.seq + 1;
             // Token bucket: `rate` per second, bursts of one second's worth.
             let now = Instant::now();
@@ -138,8 +178,14 @@ impl<T: Transport> LearnerHost<T> {
     pub fn run(&self, stop: &AtomicBool, ready: impl FnOnce()) -> Result<(), BridgeError> {
         let t = &self.cfg.transport;
         let keys = Keys::new(t);
-        let session = crate::open_session(t)?;
-        let inbox = Arc::new(Mutex::new(Inbox::default()));
+        let host = common::run::host_name(t);
+        let secrets = t.secrets(&host)?;
+        let session = crate::open_session(t, &secrets, &host)?;
+        let inbox = Arc::new(Mutex::new(if t.dictionary_file.is_empty() {
+            Inbox::default()
+        } else {
+            Inbox::with_users(secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect())
+        }));
         // The id map survives bridge restarts: read what the previous bridge wrote.
         let mut ids: HashMap<(String, u32), u32> = HashMap::new();
         let mut next_id = REMOTE_ID_BASE;
@@ -315,7 +361,12 @@ impl<T: Transport> LearnerHost<T> {
             h.actor_ids.sort_unstable();
             h.actor_ids.dedup();
         }
-        let file = BridgeHosts { written_unix_ms: crate::now_ms(), hosts, unknown_hosts: g.unknown_hosts };
+        let file = BridgeHosts {
+            written_unix_ms: crate::now_ms(),
+            hosts,
+            unknown_hosts: g.unknown_hosts,
+            identity_refused: g.identity_refused,
+        };
         let json = serde_json::to_vec_pretty(&file).expect("serializes");
         if let Some(dir) = self.hosts_file.parent() {
             std::fs::create_dir_all(dir).map_err(|source| BridgeError::Io { path: dir.to_path_buf(), source })?;
@@ -386,6 +437,48 @@ mod tests {
         assert_eq!(refused(&inbox, "slow", "overflow"), 34);
         // Refused transitions are done (credit) as soon as they are refused; queued ones when forwarded.
         assert_eq!(inbox.lock().unwrap().hosts["slow"].done, 34);
+    }
+
+    #[test]
+    fn a_host_signing_as_another_is_refused_and_changes_nothing_of_that_host() {
+        let users: BTreeMap<String, Vec<u8>> =
+            [("a".to_string(), b"pw-a".to_vec()), ("b".to_string(), b"pw-b".to_vec())].into();
+        let inbox = Mutex::new(Inbox::with_users(users));
+        let signed = |host: &str, key: &[u8], inc: u64, seq: u64| {
+            envelope::encode_signed(Kind::Transition, inc, seq, &transition(0, seq), Some((host, key)))
+        };
+        for seq in 0..3 {
+            admit(&inbox, "a", &signed("a", b"pw-a", 5, seq), 1e6, 16);
+        }
+        let before = {
+            let g = inbox.lock().unwrap();
+            (g.hosts["a"].incarnation, g.hosts["a"].next_seq, g.hosts["a"].done, g.hosts["a"].stats.last_seen_unix_ms)
+        };
+        // b (authenticated as b) publishes under a's key: signed with its own password, with a's
+        // name, and unsigned; a new incarnation would reset a's numbering and credit.
+        admit(&inbox, "a", &signed("b", b"pw-b", 99, 0), 1e6, 16);
+        admit(&inbox, "a", &signed("a", b"pw-b", 99, 0), 1e6, 16);
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 99, 0, &transition(0, 0)), 1e6, 16);
+        // And under a host the dictionary does not know.
+        admit(&inbox, "c", &signed("c", b"pw-b", 1, 0), 1e6, 16);
+        let g = inbox.lock().unwrap();
+        let a = &g.hosts["a"];
+        assert_eq!((a.incarnation, a.next_seq, a.done, a.stats.last_seen_unix_ms), before);
+        assert_eq!(a.queue.len(), 3);
+        assert_eq!(a.stats.refused.get("identity"), Some(&3));
+        assert_eq!(g.identity_refused, 4);
+        assert!(!g.hosts.contains_key("c"));
+        drop(g);
+        admit(&inbox, "b", &signed("b", b"pw-b", 7, 0), 1e6, 16);
+        assert_eq!(inbox.lock().unwrap().hosts["b"].queue.len(), 1, "b under its own name gets in");
+    }
+
+    #[test]
+    fn a_crafted_last_sequence_number_is_refused_without_overflow() {
+        let inbox = Mutex::new(Inbox::default());
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX - 1, &transition(0, 0)), 1e6, 16);
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX, &transition(0, 0)), 1e6, 16);
+        assert_eq!(refused(&inbox, "a", "malformed"), 1);
     }
 
     #[test]

@@ -17,15 +17,22 @@
 //!
 //! Zenoh's scouting (multicast and gossip) is off in every session made here ([`zenoh_config`]):
 //! a learner host listens only on its locators, an actor host listens on nothing and connects only
-//! to its locators. User/password authentication is the `transport.user` / `transport.password` /
-//! `transport.dictionary_file` fields.
+//! to its locators. Security (ARCHITECTURE.md, "Several hosts"): a learner host listening beyond
+//! loopback needs `transport.dictionary_file` (Zenoh's user/password authentication, one user per
+//! actor host, the user being the host's name) unless `transport.insecure`; every transition is
+//! signed with its host's password ([`envelope`]), so a host cannot publish as another; `tls/`
+//! locators add mutual TLS (`transport.tls_*`; [`secrets::make`] makes a CA, certificates and
+//! passwords for a test cluster). Secrets are read from files (or the environment), never kept in
+//! the config.
 
 pub mod actor_host;
 pub mod bench;
 pub mod envelope;
 pub mod learner_host;
+pub mod secrets;
 
 use common::config::TransportConfig;
+pub use common::config::transport::Secrets;
 
 /// Why the bridge failed.
 #[derive(Debug, thiserror::Error)]
@@ -41,6 +48,9 @@ pub enum BridgeError {
     /// The local iceoryx2 services failed.
     #[error(transparent)]
     Transport(#[from] replay::transport::TransportError),
+    /// This host's secrets could not be read (or an insecure set-up was refused).
+    #[error(transparent)]
+    Secrets(#[from] common::config::transport::SecretError),
     /// A run-directory file could not be written.
     #[error("writing {path}: {source}")]
     Io {
@@ -58,32 +68,44 @@ pub(crate) fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> Brid
 
 /// The Zenoh config of a bridge: peer mode, no scouting of any kind, listening only on
 /// `transport.listen` (the learner host) or on nothing at all (an actor host), connecting only to
-/// `transport.connect` (retrying for ever, so actor hosts may start first), and user/password
-/// authentication when it is configured.
-pub fn zenoh_config(t: &TransportConfig) -> Result<zenoh::Config, BridgeError> {
+/// `transport.connect` (retrying for ever, so actor hosts may start first); user/password
+/// authentication with `secrets`' login (actor host) or `transport.dictionary_file` (learner
+/// host); and for `tls/` locators mutual TLS with `transport.tls_ca` / `tls_cert` / `tls_key`
+/// (`{host}` replaced by `host`), the learner host's name checked against its certificate.
+pub fn zenoh_config(t: &TransportConfig, secrets: &Secrets, host: &str) -> Result<zenoh::Config, BridgeError> {
     let mut c = zenoh::Config::default();
     let json = |v: &[String]| serde_json::to_string(v).expect("strings serialize");
-    let mut set =
-        |key: &str, value: String| c.insert_json5(key, &value).map_err(zerr(format!("config {key} = {value}")));
+    let string = |v: &str| serde_json::to_string(v).expect("string");
+    let mut set = |key: &str, value: String| c.insert_json5(key, &value).map_err(zerr(format!("config {key}")));
     set("mode", "\"peer\"".into())?;
     set("scouting/multicast/enabled", "false".into())?;
     set("scouting/gossip/enabled", "false".into())?;
     set("listen/endpoints", json(&t.listen))?;
     set("connect/endpoints", json(&t.connect))?;
-    if !t.user.is_empty() {
-        set("transport/auth/usrpwd/user", serde_json::to_string(&t.user).expect("string"))?;
-        set("transport/auth/usrpwd/password", serde_json::to_string(&t.password).expect("string"))?;
+    if let Some((user, password)) = &secrets.login {
+        set("transport/auth/usrpwd/user", string(user))?;
+        set("transport/auth/usrpwd/password", string(password))?;
     }
-    if !t.dictionary_file.is_empty() {
-        set("transport/auth/usrpwd/dictionary_file", serde_json::to_string(&t.dictionary_file).expect("string"))?;
+    if t.is_learner_host() && !t.dictionary_file.is_empty() {
+        set("transport/auth/usrpwd/dictionary_file", string(&t.dictionary_file))?;
+    }
+    if !t.tls_ca.is_empty() {
+        let (cert, key) = (TransportConfig::for_host(&t.tls_cert, host), TransportConfig::for_host(&t.tls_key, host));
+        set("transport/link/tls/root_ca_certificate", string(&t.tls_ca))?;
+        set("transport/link/tls/listen_certificate", string(&cert))?;
+        set("transport/link/tls/listen_private_key", string(&key))?;
+        set("transport/link/tls/connect_certificate", string(&cert))?;
+        set("transport/link/tls/connect_private_key", string(&key))?;
+        set("transport/link/tls/enable_mtls", "true".into())?;
+        set("transport/link/tls/verify_name_on_connect", "true".into())?;
     }
     Ok(c)
 }
 
-/// Opens a Zenoh session for `t`.
-pub fn open_session(t: &TransportConfig) -> Result<zenoh::Session, BridgeError> {
+/// Opens a Zenoh session for `t` as `host` with its `secrets`.
+pub fn open_session(t: &TransportConfig, secrets: &Secrets, host: &str) -> Result<zenoh::Session, BridgeError> {
     use zenoh::Wait;
-    zenoh::open(zenoh_config(t)?).wait().map_err(zerr("open session"))
+    zenoh::open(zenoh_config(t, secrets, host)?).wait().map_err(zerr("open session"))
 }
 
 /// Key expressions of one run's namespace.
@@ -148,10 +170,18 @@ mod tests {
         std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
     }
 
-    /// Sends on `key` from a peer with `t`'s credentials for up to `within`; whether anything arrived.
-    fn gets_through(t: &TransportConfig, key: &str, got: &AtomicU64, within: Duration) -> bool {
+    /// Sends on `key` from a peer `t` as `host` with `secrets` for up to `within`; whether anything
+    /// arrived.
+    fn gets_through(
+        t: &TransportConfig,
+        secrets: &Secrets,
+        host: &str,
+        key: &str,
+        got: &AtomicU64,
+        within: Duration,
+    ) -> bool {
         let before = got.load(Ordering::SeqCst);
-        let s = open_session(t).unwrap();
+        let s = open_session(t, secrets, host).unwrap();
         let p = s.declare_publisher(key.to_string()).wait().unwrap();
         let start = Instant::now();
         while start.elapsed() < within {
@@ -164,11 +194,33 @@ mod tests {
         false
     }
 
+    fn login(user: &str, password: &str) -> Secrets {
+        Secrets { login: Some((user.into(), password.into())), ..Secrets::default() }
+    }
+
+    /// A learner-host session listening on `learner` (with its dictionary), counting what arrives
+    /// on `key`.
+    fn listening(learner: &TransportConfig, key: &str) -> (zenoh::Session, Arc<AtomicU64>) {
+        let secrets = learner.secrets("learner").unwrap();
+        let server = open_session(learner, &secrets, "learner").unwrap();
+        let got = Arc::new(AtomicU64::new(0));
+        let g = got.clone();
+        server
+            .declare_subscriber(key.to_string())
+            .callback(move |_| {
+                g.fetch_add(1, Ordering::SeqCst);
+            })
+            .background()
+            .wait()
+            .unwrap();
+        (server, got)
+    }
+
     #[test]
     fn a_peer_without_the_credentials_is_refused() {
         let dir = tempfile::tempdir().unwrap();
         let dict = dir.path().join("users.txt");
-        std::fs::write(&dict, "actorhost:s3cret\n").unwrap();
+        common::run::write_atomic_private(&dict, b"actorhost:s3cret\n").unwrap();
         let locator = format!("tcp/127.0.0.1:{}", free_port());
         let learner = TransportConfig {
             kind: TransportKind::Zenoh,
@@ -176,33 +228,146 @@ mod tests {
             dictionary_file: dict.display().to_string(),
             ..TransportConfig::default()
         };
-        let server = open_session(&learner).unwrap();
-        let got = Arc::new(AtomicU64::new(0));
-        let g = got.clone();
         let key = format!("auth-test-{}/x", std::process::id());
-        let _sub = server
-            .declare_subscriber(key.clone())
-            .callback(move |_| {
-                g.fetch_add(1, Ordering::SeqCst);
-            })
-            .wait()
-            .unwrap();
-        let peer = |user: &str, password: &str| TransportConfig {
+        let (_server, got) = listening(&learner, &key);
+        let peer = TransportConfig {
             kind: TransportKind::Zenoh,
             connect: vec![locator.clone()],
-            user: user.into(),
-            password: password.into(),
             ..TransportConfig::default()
         };
-        assert!(!gets_through(&peer("", ""), &key, &got, Duration::from_secs(3)), "no credentials got in");
-        assert!(
-            !gets_through(&peer("actorhost", "wrong"), &key, &got, Duration::from_secs(3)),
-            "a wrong password got in"
+        let through = |s: &Secrets, within| gets_through(&peer, s, "actorhost", &key, &got, within);
+        assert!(!through(&Secrets::default(), Duration::from_secs(3)), "no credentials got in");
+        assert!(!through(&login("actorhost", "wrong"), Duration::from_secs(3)), "a wrong password got in");
+        assert!(through(&login("actorhost", "s3cret"), Duration::from_secs(20)), "the right one was refused");
+    }
+
+    #[test]
+    fn mutual_tls_admits_only_certificates_of_the_cluster_ca() {
+        let dir = tempfile::tempdir().unwrap();
+        let (ours, theirs) = (dir.path().join("ours"), dir.path().join("theirs"));
+        secrets::make(&ours, "learner", &["127.0.0.1".into()], &["actorhost".into()]).unwrap();
+        secrets::make(&theirs, "learner", &["127.0.0.1".into()], &["actorhost".into()]).unwrap();
+        let tls = |d: &std::path::Path, t: TransportConfig| TransportConfig {
+            tls_ca: d.join("ca.pem").display().to_string(),
+            tls_cert: d.join("{host}.pem").display().to_string(),
+            tls_key: d.join("{host}.key").display().to_string(),
+            ..t
+        };
+        let locator = format!("tls/127.0.0.1:{}", free_port());
+        let learner = tls(
+            &ours,
+            TransportConfig {
+                kind: TransportKind::Zenoh,
+                listen: vec![locator.clone()],
+                dictionary_file: ours.join("users.txt").display().to_string(),
+                ..TransportConfig::default()
+            },
         );
+        let key = format!("tls-test-{}/x", std::process::id());
+        let (_server, got) = listening(&learner, &key);
+        let peer = |d: &std::path::Path| {
+            tls(
+                d,
+                TransportConfig {
+                    kind: TransportKind::Zenoh,
+                    connect: vec![locator.clone()],
+                    ..TransportConfig::default()
+                },
+            )
+        };
+        let password = std::fs::read_to_string(ours.join("actorhost.password")).unwrap().trim().to_string();
+        let right = login("actorhost", &password);
+        // A certificate of another CA (with the right password) gets nothing through.
+        let foreign = peer(&theirs);
         assert!(
-            gets_through(&peer("actorhost", "s3cret"), &key, &got, Duration::from_secs(20)),
-            "the right one was refused"
+            !gets_through(&foreign, &right, "actorhost", &key, &got, Duration::from_secs(3)),
+            "a foreign certificate got in"
         );
+        // The cluster's certificate with a wrong password neither.
+        let member = peer(&ours);
+        assert!(!gets_through(&member, &login("actorhost", "wrong"), "actorhost", &key, &got, Duration::from_secs(3)));
+        // Plain TCP to the TLS port neither.
+        let plain = TransportConfig {
+            kind: TransportKind::Zenoh,
+            connect: vec![locator.replace("tls/", "tcp/")],
+            ..TransportConfig::default()
+        };
+        assert!(!gets_through(&plain, &right, "actorhost", &key, &got, Duration::from_secs(3)));
+        assert!(
+            gets_through(&member, &right, "actorhost", &key, &got, Duration::from_secs(20)),
+            "the cluster's host was refused"
+        );
+    }
+
+    #[test]
+    fn an_authenticated_host_publishing_as_another_is_refused_and_counted() {
+        let dir = tempfile::tempdir().unwrap();
+        let dict = dir.path().join("users.txt");
+        common::run::write_atomic_private(&dict, b"host-a:pw-a\nhost-b:pw-b\n").unwrap();
+        let locator = format!("tcp/127.0.0.1:{}", free_port());
+        let ns = format!("ident-{}", std::process::id());
+        let learner = TransportConfig {
+            kind: TransportKind::Zenoh,
+            listen: vec![locator.clone()],
+            dictionary_file: dict.display().to_string(),
+            namespace: ns.clone(),
+            ..TransportConfig::default()
+        };
+        let secrets = learner.secrets("learner").unwrap();
+        let server = open_session(&learner, &secrets, "learner").unwrap();
+        let users = secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect();
+        let inbox = Arc::new(std::sync::Mutex::new(learner_host::Inbox::with_users(users)));
+        let keys = Keys::new(&learner);
+        let (cb_inbox, cb_keys) = (inbox.clone(), keys.clone());
+        server
+            .declare_subscriber(keys.up_all())
+            .callback(move |s| {
+                if let Some(h) = cb_keys.host_of(s.key_expr().as_str()) {
+                    learner_host::admit(&cb_inbox, h, &s.payload().to_bytes(), 1e6, 64);
+                }
+            })
+            .background()
+            .wait()
+            .unwrap();
+        // host-b logs in as itself (Zenoh lets it: its password is right) and publishes under
+        // host-a's key, signing with its own password, then host-a publishes as itself.
+        let peer = TransportConfig {
+            kind: TransportKind::Zenoh,
+            connect: vec![locator],
+            namespace: ns,
+            ..TransportConfig::default()
+        };
+        let c = common::wire::Cloud::from_points(&[[1.0, 2.0, 3.0]], 8);
+        let h = common::wire::TransitionHeader::new(0, 9, 0, 0, 1, 1, 0.5, 0.9, false, 1, None, 8);
+        let transition = common::wire::encode_transition(&h, &[(0, &c), (1, &c)]);
+        let send = |host: &str, pw: &str, as_host: &str, until: &dyn Fn() -> bool| {
+            let s = open_session(&peer, &login(host, pw), host).unwrap();
+            let p = s.declare_publisher(keys.up(as_host)).wait().unwrap();
+            let start = Instant::now();
+            let mut seq = 0;
+            while start.elapsed() < Duration::from_secs(20) && !until() {
+                let m = envelope::encode_signed(
+                    envelope::Kind::Transition,
+                    77,
+                    seq,
+                    &transition,
+                    Some((host, pw.as_bytes())),
+                );
+                p.put(m).wait().unwrap();
+                seq += 1;
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        };
+        let refused = || inbox.lock().unwrap().identity_refused;
+        send("host-b", "pw-b", "host-a", &|| refused() >= 3);
+        assert!(refused() >= 3, "the impersonation was not counted");
+        assert!(
+            inbox.lock().unwrap().hosts.get("host-a").is_none_or(|r| r.queue.is_empty()),
+            "host-b got in as host-a"
+        );
+        let queued = || inbox.lock().unwrap().hosts.get("host-a").map_or(0, |r| r.queue.len());
+        send("host-a", "pw-a", "host-a", &|| queued() > 0);
+        assert!(queued() > 0, "host-a under its own name was refused");
     }
 
     #[test]
@@ -212,7 +377,7 @@ mod tests {
             connect: vec!["tcp/10.0.0.1:7447".into()],
             ..TransportConfig::default()
         };
-        let c = zenoh_config(&t).unwrap();
+        let c = zenoh_config(&t, &Secrets::default(), "h").unwrap();
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
         assert_eq!(c.get_json("scouting/gossip/enabled").unwrap(), "false");
         assert_eq!(c.get_json("listen/endpoints").unwrap(), "[]");

@@ -29,6 +29,23 @@ enum Cmd {
         #[arg(long, default_value_t = 5.0)]
         flush_s: f64,
     },
+    /// Make a test cluster's secrets in DIR: a CA, a certificate and key per host (mutual TLS), a
+    /// password per actor host and the learner host's users file; prints the config that uses them.
+    MakeSecrets {
+        /// Directory to write them to (created; refused if it already holds a CA).
+        #[arg(long)]
+        dir: PathBuf,
+        /// The learner host's name (transport.host on the learner host).
+        #[arg(long, default_value = "learner")]
+        learner: String,
+        /// An address actor hosts connect to the learner host by (DNS name or IP address; repeat),
+        /// written into its certificate: the host part of their `tls/…` locator.
+        #[arg(long = "learner-name")]
+        learner_names: Vec<String>,
+        /// An actor host's name (repeat): its user name, certificate and password file.
+        #[arg(long = "actor", required = true)]
+        actors: Vec<String>,
+    },
     /// Bandwidth and CPU figures of the multi-host wire over loopback (table, or --json).
     Bench {
         /// Seconds of transitions to send (about 40 000 per second of it).
@@ -85,6 +102,22 @@ fn main() -> Result<()> {
                     println!("{k:<44} {v:>14}");
                 }
             }
+            Ok(())
+        }
+        Cmd::MakeSecrets { dir, learner, learner_names, actors } => {
+            let files = bridge::secrets::make(&dir, &learner, &learner_names, &actors)
+                .with_context(|| format!("making secrets in {}", dir.display()))?;
+            let d = dir.display();
+            println!("wrote {} files to {d}; ca.key signs new hosts: keep it off the cluster", files.len());
+            println!();
+            println!("# every host");
+            println!("transport.tls_ca = \"{d}/ca.pem\"");
+            println!("transport.tls_cert = \"{d}/{{host}}.pem\"");
+            println!("transport.tls_key = \"{d}/{{host}}.key\"");
+            println!("# the learner host (transport.host = \"{learner}\"), listening on tls/<address>:7447");
+            println!("transport.dictionary_file = \"{d}/users.txt\"");
+            println!("# each actor host (transport.host = its name), connecting to tls/<learner-name>:7447");
+            println!("transport.password_file = \"{d}/{{host}}.password\"");
             Ok(())
         }
         Cmd::BenchSend { connect, namespace, count, points } => {

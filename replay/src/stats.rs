@@ -101,6 +101,10 @@ pub struct Stats {
     /// transitions arrive through the bridge (`transport.kind = "zenoh"`).
     #[serde(default)]
     pub hosts: Vec<HostStats>,
+    /// Messages the learner host's bridge refused because they were not signed by the host their
+    /// key names ([`BridgeHosts::identity_refused`]).
+    #[serde(default)]
+    pub identity_refused: u64,
 }
 
 /// One host of a run, as `replay stats` shows it.
@@ -154,6 +158,10 @@ pub struct BridgeHosts {
     /// Messages refused because their key named no usable host (or one host too many).
     #[serde(default)]
     pub unknown_hosts: u64,
+    /// Messages refused because they were not signed by the host their key names (a peer
+    /// publishing as another host, or one the learner host's `transport.dictionary_file` lacks).
+    #[serde(default)]
+    pub identity_refused: u64,
 }
 
 /// One actor host as the learner host's bridge sees it.
@@ -201,6 +209,7 @@ impl Stats {
             hosts.push(h);
         }
         self.hosts = hosts;
+        self.identity_refused = bridge.map_or(0, |b| b.identity_refused);
     }
 
     fn host_entry(&self, host: &str, remote: bool, ids: Vec<u32>) -> HostStats {
@@ -311,6 +320,13 @@ impl Stats {
                     }
                 );
             }
+        }
+        if self.identity_refused > 0 {
+            let _ = writeln!(
+                s,
+                "  IDENTITY REFUSED   {} messages not signed by the host their key names (see the bridge's log)",
+                self.identity_refused
+            );
         }
         if let Some(p) = &self.last_snapshot {
             let _ = writeln!(s, "  last snapshot      {p}");
