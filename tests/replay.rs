@@ -232,13 +232,14 @@ fn multi_process_sigkill_every_transition_accounted_for() {
 
     // Metrics endpoint and clean shutdown (SIGTERM: snapshot, exit 0).
     let addr = std::fs::read_to_string(run_dir.join("replay/endpoint")).expect("endpoint");
-    let metrics = replay::metrics::http(addr.trim(), "GET", "/metrics", Duration::from_secs(5)).expect("GET /metrics");
+    let metrics =
+        replay::metrics::http(addr.trim(), "GET", "/metrics", Duration::from_secs(5), None).expect("GET /metrics");
     // OpenMetrics: levels are gauges, what only grows is a counter exposed as `*_total`.
     assert!(metrics.contains("# TYPE pointseek_replay_size gauge\npointseek_replay_size 20000"), "{metrics}");
     assert!(metrics.contains("# TYPE pointseek_replay_inserts counter\npointseek_replay_inserts_total "), "{metrics}");
     assert!(metrics.contains("pointseek_replay_rejected_total{reason=\"non_finite\"} 50"), "{metrics}");
     assert!(metrics.ends_with("# EOF\n"), "{metrics}");
-    assert!(replay::metrics::http(addr.trim(), "GET", "/nothing", Duration::from_secs(5)).is_err());
+    assert!(replay::metrics::http(addr.trim(), "GET", "/nothing", Duration::from_secs(5), None).is_err());
     // SAFETY: signalling our own child.
     unsafe { libc::kill(procs.0[server].id() as i32, libc::SIGTERM) };
     let stopped = wait_line(&server_out, "replay: stopped", Duration::from_secs(30));
@@ -307,4 +308,120 @@ fn snapshot_from_another_config_is_refused_with_a_diff() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("replay.capacity: snapshot 5000, config 6000"), "{err}");
+}
+
+/// `POST /snapshot` (issue 29): refused without the run's token (kept 0600 in the run directory),
+/// written by the background writer so inserts go on during the write (measured: the inserts
+/// counter moves while the request is in flight), and rate-limited (429).
+#[test]
+fn snapshot_requests_need_the_token_are_rate_limited_and_leave_inserts_running() {
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let run_dir = tmp.path().join(unique("replay-snapreq"));
+    let rd = run_dir.to_string_lossy().to_string();
+    let prefix = unique("ps-snap").replace('.', "_");
+    let mut procs = Procs(Vec::new());
+    // A table big enough that its write takes a while: 40 000 full clouds of 512 points.
+    let sets = [
+        "cloud.max_points=512".to_string(),
+        "replay.capacity=40000".into(),
+        "replay.min_size=64".into(),
+        "replay.samples_per_insert=0".into(),
+        "replay.snapshot_interval_s=0".into(),
+        "replay.snapshot_request_interval_s=30".into(),
+        "replay.snapshot_on_shutdown=false".into(),
+        format!("replay.service_prefix=\"{prefix}\""),
+    ];
+    let mut args = vec!["serve".to_string(), "--run-dir".into(), rd.clone()];
+    for s in &sets {
+        args.push("--set".into());
+        args.push(s.clone());
+    }
+    let (_server, server_out) = start(&mut procs, &args);
+    wait_line(&server_out, "replay: ready", Duration::from_secs(30));
+    let pubargs: Vec<String> = [
+        "publish",
+        "--run-dir",
+        &rd,
+        "--actor-id",
+        "0",
+        "--count",
+        "10000000",
+        "--full",
+        "--progress-every",
+        "1000000",
+        "--deadline-s",
+        "240",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let _publisher = start(&mut procs, &pubargs);
+    let addr = std::fs::read_to_string(run_dir.join("replay/endpoint")).expect("endpoint").trim().to_string();
+    let stats = || -> serde_json::Value {
+        let body = replay::metrics::http(&addr, "GET", "/stats.json", Duration::from_secs(5), None).expect("stats");
+        serde_json::from_str(&body).expect("json")
+    };
+    let inserts = |s: &serde_json::Value| s["inserts_total"].as_u64().expect("inserts_total");
+    let full = Instant::now() + Duration::from_secs(180);
+    while stats()["size"].as_u64() < Some(40_000) {
+        assert!(Instant::now() < full, "the table did not fill: {}", stats());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let token_path = replay::metrics::snapshot_token_path(&run_dir);
+    let mode = std::fs::metadata(&token_path).expect("token file").permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "token mode {mode:o}");
+    let token = std::fs::read_to_string(&token_path).unwrap().trim().to_string();
+    let post =
+        |bearer: Option<&str>| replay::metrics::http(&addr, "POST", "/snapshot", Duration::from_secs(300), bearer);
+    for bad in [None, Some("0123456789abcdef0123456789abcdef"), Some("")] {
+        let err = post(bad).expect_err("a snapshot without the token").to_string();
+        assert!(err.contains("HTTP 401"), "{bad:?}: {err}");
+    }
+    assert!(replay::store::SnapshotStore::new(&run_dir.join("replay"), 2).list().is_empty(), "a refused request wrote");
+    // With the token: sample the inserts counter while the request is in flight.
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let epoch = Instant::now();
+    let sampler = {
+        let (done, addr) = (done.clone(), addr.clone());
+        std::thread::spawn(move || {
+            let mut v = Vec::new();
+            let t0 = epoch;
+            while !done.load(std::sync::atomic::Ordering::SeqCst) {
+                if let Ok(b) = replay::metrics::http(&addr, "GET", "/stats.json", Duration::from_secs(5), None) {
+                    let s: serde_json::Value = serde_json::from_str(&b).unwrap();
+                    v.push((t0.elapsed().as_secs_f64(), s["inserts_total"].as_u64().unwrap()));
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            v
+        })
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    let before = inserts(&stats());
+    let t_req = Instant::now();
+    let r0 = t_req.duration_since(epoch).as_secs_f64();
+    let path = post(Some(&token)).expect("a snapshot with the token");
+    let took = t_req.elapsed().as_secs_f64();
+    let after = inserts(&stats());
+    done.store(true, std::sync::atomic::Ordering::SeqCst);
+    let samples = sampler.join().unwrap();
+    assert!(std::path::Path::new(path.trim()).is_dir(), "{path}");
+    // The counter's value a tenth and nine tenths into the request: a write on the serving thread
+    // freezes it for the whole write (stats are published by that thread).
+    let at = |frac: f64| {
+        let t = r0 + frac * took;
+        samples.iter().rev().find(|(ts, _)| *ts <= t).map(|&(_, n)| n).unwrap_or(before)
+    };
+    eprintln!(
+        "snapshot request took {took:.2} s; inserts {before} before, {} at 10 %, {} at 90 %, {after} after",
+        at(0.1),
+        at(0.9)
+    );
+    assert!(took > 0.05, "the write was too quick to tell ({took} s)");
+    assert!(at(0.9) > at(0.1), "no inserts while the snapshot was written: {samples:?}");
+    // A second request at once is refused with 429 (one per replay.snapshot_request_interval_s).
+    let err = post(Some(&token)).expect_err("a second request within the interval").to_string();
+    assert!(err.contains("HTTP 429"), "{err}");
+    assert_eq!(replay::store::SnapshotStore::new(&run_dir.join("replay"), 2).list().len(), 1);
 }

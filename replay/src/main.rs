@@ -150,7 +150,7 @@ fn main() -> Result<()> {
                 (None, None) => bail!("give --run-dir DIR or --addr HOST:PORT"),
             };
             loop {
-                let body = replay::metrics::http(&addr, "GET", "/stats.json", Duration::from_secs(5))
+                let body = replay::metrics::http(&addr, "GET", "/stats.json", Duration::from_secs(5), None)
                     .with_context(|| format!("no replay server answering at {addr}"))?;
                 let s: Stats = serde_json::from_str(&body).context("stats endpoint sent invalid JSON")?;
                 if json {
@@ -169,7 +169,11 @@ fn main() -> Result<()> {
         }
         Cmd::Snapshot { run_dir } => {
             let addr = read_endpoint(&run_dir)?;
-            let body = replay::metrics::http(&addr, "POST", "/snapshot", Duration::from_secs(600))
+            let token_path = replay::metrics::snapshot_token_path(&run_dir);
+            let token = std::fs::read_to_string(&token_path).with_context(|| {
+                format!("reading the snapshot token {} (written by the running replay server)", token_path.display())
+            })?;
+            let body = replay::metrics::http(&addr, "POST", "/snapshot", Duration::from_secs(600), Some(token.trim()))
                 .with_context(|| format!("snapshot request to {addr} failed"))?;
             println!("snapshot written: {}", body.trim());
             Ok(())
@@ -248,6 +252,12 @@ fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
     let snap = SnapshotOptions::from_config(&cfg, dir.replay(), restore);
     let server = replay::Server::spawn(&cfg, t.clone(), Some(snap)).context("starting the replay server")?;
     server.shared().set_hosts(common::run::host_name(&cfg.transport), common::run::bridge_hosts_path(dir.root()));
+    // The token of POST /snapshot: new at every start, readable by the run's owner only.
+    let token = replay::metrics::new_token();
+    let token_path = replay::metrics::snapshot_token_path(dir.root());
+    common::run::write_atomic_private(&token_path, format!("{token}\n").as_bytes())
+        .with_context(|| format!("writing {}", token_path.display()))?;
+    server.shared().set_snapshot_token(token);
     let metrics = replay::metrics::serve(cfg.replay.metrics_port, server.shared())?;
     common::run::write_atomic(&endpoint_path(dir.root()), format!("{}\n", metrics.addr).as_bytes())?;
     dir.mark_ready("replay")?;

@@ -3,6 +3,13 @@
 //! 127.0.0.1, served by `tiny_http` on one thread of its own (a scrape is rare and cheap: it
 //! copies the server's stats under a lock); [`http`] is the blocking client `replay stats` and
 //! `replay snapshot` use (`ureq`).
+//!
+//! `POST /snapshot` changes state, so it is guarded: it needs `Authorization: Bearer <token>`,
+//! the token `replay serve` writes to `<run dir>/replay/snapshot.token` (0600, new at every
+//! start: only the run's owner can read it), else 401; at most one request per
+//! `replay.snapshot_request_interval_s` is admitted, else 429 with `Retry-After`. The snapshot is
+//! written by the server's background writer, and the request waits for it on a thread of its
+//! own, so neither inserts nor scrapes wait for the write.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -83,17 +90,51 @@ pub fn serve(port: u16, shared: Arc<Shared>) -> Result<MetricsServer, MetricsErr
     Ok(MetricsServer { addr, server, stop, thread: Some(thread) })
 }
 
-fn answer(req: tiny_http::Request, shared: &Shared) {
+fn answer(req: tiny_http::Request, shared: &Arc<Shared>) {
     use tiny_http::Method;
     let (code, ctype, body) = match (req.method(), req.url()) {
         (Method::Get, "/metrics") => (200, OPENMETRICS, openmetrics(&shared.stats())),
         (Method::Get, "/stats.json") => {
             (200, "application/json", serde_json::to_string(&shared.stats()).unwrap_or_default())
         }
-        (Method::Post, "/snapshot") => match shared.request_snapshot(Duration::from_secs(600)) {
-            Ok(p) => (200, "text/plain", format!("{}\n", p.display())),
-            Err(e) => (500, "text/plain", format!("{e}\n")),
-        },
+        (Method::Post, "/snapshot") => {
+            let bearer = req
+                .headers()
+                .iter()
+                .find(|h| h.field.equiv("Authorization"))
+                .and_then(|h| h.value.as_str().strip_prefix("Bearer "))
+                .map(str::trim)
+                .unwrap_or("");
+            if !shared.snapshot_token_ok(bearer) {
+                tracing::warn!("refused a POST /snapshot without the run's token");
+                (
+                    401,
+                    "text/plain",
+                    "POST /snapshot needs the run's token (replay snapshot --run-dir DIR)\n".to_string(),
+                )
+            } else if let Err(wait) = shared.admit_snapshot_request() {
+                let retry = format!("{}", wait.as_secs() + 1);
+                let h = tiny_http::Header::from_bytes("Retry-After", retry.as_bytes()).expect("a valid header");
+                let body = format!("one snapshot request per replay.snapshot_request_interval_s: retry in {retry} s\n");
+                let resp = tiny_http::Response::from_string(body).with_status_code(429).with_header(h);
+                let _ = req.respond(resp);
+                return;
+            } else {
+                // Wait for the background write on a thread of our own: scrapes go on meanwhile.
+                let shared = shared.clone();
+                let spawned = std::thread::Builder::new().name("replay-snapshot-request".into()).spawn(move || {
+                    let (code, body) = match shared.request_snapshot(Duration::from_secs(600)) {
+                        Ok(p) => (200, format!("{}\n", p.display())),
+                        Err(e) => (500, format!("{e}\n")),
+                    };
+                    let _ = req.respond(tiny_http::Response::from_string(body).with_status_code(code));
+                });
+                if let Err(e) = spawned {
+                    tracing::error!("cannot start the snapshot request thread: {e}");
+                }
+                return;
+            }
+        }
         _ => (404, "text/plain", "try /metrics, /stats.json or POST /snapshot\n".to_string()),
     };
     let header = tiny_http::Header::from_bytes("Content-Type", ctype).expect("a valid header");
@@ -163,20 +204,35 @@ pub fn openmetrics(stats: &Stats) -> String {
     }
     r.register("host_inserts", "Inserts per host", host_inserts);
     r.register("host_lost", "Transitions lost on the wire per remote host", host_lost);
+    r.register(
+        "bridge_identity_refused",
+        "Messages refused by the bridge: not signed by the host their key names",
+        counter(stats.identity_refused),
+    );
     let mut s = String::new();
     encode(&mut s, &r).expect("writing to a String cannot fail");
     s
 }
 
 /// A blocking HTTP request to the endpoint at `addr` (host:port), for `replay stats` and
-/// `replay snapshot`; returns the body of a 200 answer, else an error with the status and body.
-pub fn http(addr: &str, method: &str, path: &str, timeout: Duration) -> Result<String, std::io::Error> {
+/// `replay snapshot`, with `bearer` as its `Authorization: Bearer` token when given; returns the
+/// body of a 200 answer, else an error with the status and body.
+pub fn http(
+    addr: &str,
+    method: &str,
+    path: &str,
+    timeout: Duration,
+    bearer: Option<&str>,
+) -> Result<String, std::io::Error> {
     let agent: ureq::Agent =
         ureq::Agent::config_builder().timeout_global(Some(timeout)).http_status_as_error(false).build().into();
     let url = format!("http://{addr}{path}");
-    let resp = match method {
-        "POST" => agent.post(&url).send_empty(),
-        _ => agent.get(&url).call(),
+    let auth = bearer.map(|t| format!("Bearer {t}"));
+    let resp = match (method, &auth) {
+        ("POST", Some(a)) => agent.post(&url).header("Authorization", a).send_empty(),
+        ("POST", None) => agent.post(&url).send_empty(),
+        (_, Some(a)) => agent.get(&url).header("Authorization", a).call(),
+        (_, None) => agent.get(&url).call(),
     };
     let mut resp = resp.map_err(|e| std::io::Error::other(format!("{method} {url}: {e}")))?;
     let status = resp.status();
@@ -185,4 +241,17 @@ pub fn http(addr: &str, method: &str, path: &str, timeout: Duration) -> Result<S
         return Err(std::io::Error::other(format!("{method} {url}: HTTP {status}: {}", body.trim())));
     }
     Ok(body)
+}
+
+/// Where `replay serve` keeps the token of `POST /snapshot`: `<run dir>/replay/snapshot.token`.
+pub fn snapshot_token_path(run_dir: &std::path::Path) -> std::path::PathBuf {
+    run_dir.join("replay").join("snapshot.token")
+}
+
+/// A new random token (128 bits from the OS-seeded CSPRNG, as 32 hexadecimal digits).
+pub fn new_token() -> String {
+    use rand::RngCore;
+    let mut b = [0u8; 16];
+    rand::rng().fill_bytes(&mut b);
+    b.iter().map(|x| format!("{x:02x}")).collect()
 }

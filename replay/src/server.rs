@@ -176,6 +176,7 @@ impl Core {
                 .collect(),
             last_snapshot: None,
             hosts: Vec::new(),
+            identity_refused: 0,
         }
     }
 }
@@ -193,6 +194,10 @@ pub struct Shared {
     snapshot_request: Mutex<Option<std::sync::mpsc::Sender<Result<PathBuf, String>>>>,
     /// This host's name and the bridge's hosts file, for [`Stats::hosts`].
     hosts: std::sync::OnceLock<(String, PathBuf)>,
+    /// The bearer token `POST /snapshot` must present (none set: every such request is refused).
+    snapshot_token: std::sync::OnceLock<String>,
+    /// `replay.snapshot_request_interval_s`, and when the last request was admitted.
+    snapshot_gate: Mutex<(Duration, Option<Instant>)>,
 }
 
 impl Shared {
@@ -207,6 +212,28 @@ impl Shared {
     /// Names this host and where the learner host's bridge writes its hosts file (once).
     pub fn set_hosts(&self, host: String, bridge_file: PathBuf) {
         let _ = self.hosts.set((host, bridge_file));
+    }
+    /// Sets the token `POST /snapshot` must present (once; see [`crate::metrics`]).
+    pub fn set_snapshot_token(&self, token: String) {
+        let _ = self.snapshot_token.set(token);
+    }
+    /// Whether `presented` is the snapshot token (compared in constant time; false when none is set).
+    pub fn snapshot_token_ok(&self, presented: &str) -> bool {
+        let Some(t) = self.snapshot_token.get() else { return false };
+        t.len() == presented.len() && t.bytes().zip(presented.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+    }
+    /// Admits one snapshot request per `replay.snapshot_request_interval_s`; else how long until
+    /// the next one is admitted.
+    pub fn admit_snapshot_request(&self) -> Result<(), Duration> {
+        let mut g = self.snapshot_gate.lock().expect("lock");
+        let (interval, last) = *g;
+        if let Some(t) = last
+            && t.elapsed() < interval
+        {
+            return Err(interval - t.elapsed());
+        }
+        g.1 = Some(Instant::now());
+        Ok(())
     }
     /// Asks the serving thread for a snapshot and waits up to `deadline` for it.
     pub fn request_snapshot(&self, deadline: Duration) -> Result<PathBuf, String> {
@@ -275,6 +302,7 @@ impl Server {
             }
         }
         let shared = Arc::new(Shared::default());
+        shared.snapshot_gate.lock().expect("lock").0 = Duration::from_secs_f64(cfg.replay.snapshot_request_interval_s);
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let sh = shared.clone();
         let cfg = cfg.clone();
@@ -676,22 +704,19 @@ impl<E: ServerEnd> Serving<'_, E> {
         Ok(())
     }
 
-    /// Answers a `POST /snapshot` (or `replay snapshot`) request.
+    /// Starts the snapshot a `POST /snapshot` (or `replay snapshot`) asked for on the background
+    /// writer; a request that finds a write in flight waits for it to end (so that its snapshot
+    /// holds everything inserted before the request) and then gets a write of its own.
     fn snapshot_requests(&mut self) {
-        let req = self.shared.snapshot_request.lock().expect("lock").take();
-        if let Some(tx) = req {
-            let r = match &self.snapshot {
-                Some(s) => {
-                    self.periodic.wait(&mut self.last_snapshot);
-                    s.store().save(&self.core, self.cfg).map_err(|e| e.to_string())
-                }
-                None => Err("this server has no snapshot directory".to_string()),
-            };
-            if let Ok(p) = &r {
-                self.last_snapshot = Some(p.display().to_string());
-            }
-            let _ = tx.send(r);
+        if self.periodic.writer.is_some() {
+            return;
         }
+        let Some(tx) = self.shared.snapshot_request.lock().expect("lock").take() else { return };
+        if self.snapshot.is_none() {
+            let _ = tx.send(Err("this server has no snapshot directory".to_string()));
+            return;
+        }
+        self.periodic.start(&self.core, self.cfg, Some(tx));
     }
 
     /// Publishes the stats every 100 ms (rates measured over ≥ 1 s).
@@ -761,14 +786,24 @@ impl<E: ServerEnd> Serving<'_, E> {
     }
 }
 
-/// Periodic snapshots: every interval the core is copied (the serving thread pauses only for the
-/// copy) and written by a background thread; one write at a time. A failed write (full disk,
-/// I/O error) is logged and retried at the next interval; the previous snapshots stay.
+/// A snapshot requester's answer channel.
+type Responder = std::sync::mpsc::Sender<Result<PathBuf, String>>;
+
+/// The background snapshot writer: periodic snapshots, and those asked for by `POST /snapshot`.
+/// The serving thread only copies the table (in memory); the write runs on a thread of its own, so
+/// inserts and batches go on meanwhile.
 struct Periodic {
     store: Option<SnapshotStore>,
     interval: Option<Duration>,
     next: Instant,
-    writer: Option<(Instant, JoinHandle<Result<PathBuf, SnapshotError>>)>,
+    writer: Option<Writer>,
+}
+
+/// A write in flight, and who waits for its path.
+struct Writer {
+    started: Instant,
+    handle: JoinHandle<Result<PathBuf, SnapshotError>>,
+    requesters: Vec<Responder>,
 }
 
 impl Periodic {
@@ -783,12 +818,21 @@ impl Periodic {
     }
 
     fn tick(&mut self, core: &Core, cfg: &Config, last: &mut Option<String>) {
-        if self.writer.as_ref().is_some_and(|(_, w)| w.is_finished()) {
+        if self.writer.as_ref().is_some_and(|w| w.handle.is_finished()) {
             self.wait(last);
         }
-        let (Some(store), Some(interval)) = (&self.store, self.interval) else { return };
-        if self.writer.is_some() || Instant::now() < self.next {
+        if self.interval.is_none() || self.writer.is_some() || Instant::now() < self.next {
             return;
+        }
+        self.start(core, cfg, None);
+    }
+
+    /// Starts a background write of `core` (answering `requester` when it ends); false when no
+    /// store is configured, a write is in flight, or the thread cannot start.
+    fn start(&mut self, core: &Core, cfg: &Config, requester: Option<Responder>) -> bool {
+        let Some(store) = &self.store else { return false };
+        if self.writer.is_some() {
+            return false;
         }
         let t = Instant::now();
         let copy = core.clone();
@@ -799,26 +843,43 @@ impl Periodic {
             drop(copy);
             r
         });
+        self.next = t + self.interval.unwrap_or_default();
         match w {
-            Ok(w) => {
-                tracing::debug!(copy_ms = format!("{copy_ms:.1}"), "periodic snapshot started");
-                self.writer = Some((t, w));
+            Ok(handle) => {
+                tracing::debug!(copy_ms = format!("{copy_ms:.1}"), requested = requester.is_some(), "snapshot started");
+                self.writer = Some(Writer { started: t, handle, requesters: requester.into_iter().collect() });
+                true
             }
-            Err(e) => tracing::error!("cannot start the snapshot thread: {e}"),
+            Err(e) => {
+                tracing::error!("cannot start the snapshot thread: {e}");
+                if let Some(r) = requester {
+                    let _ = r.send(Err(format!("cannot start the snapshot thread: {e}")));
+                }
+                false
+            }
         }
-        self.next = t + interval;
     }
 
-    /// Waits for the background write in flight, if any, and reports it.
+    /// Waits for the background write in flight, if any, reports it and answers its requesters.
     fn wait(&mut self, last: &mut Option<String>) {
-        let Some((t, w)) = self.writer.take() else { return };
-        match w.join() {
+        let Some(Writer { started, handle, requesters }) = self.writer.take() else { return };
+        let answer = match handle.join() {
             Ok(Ok(p)) => {
-                tracing::info!(path = %p.display(), seconds = format!("{:.2}", t.elapsed().as_secs_f64()), "wrote periodic replay snapshot");
+                tracing::info!(path = %p.display(), seconds = format!("{:.2}", started.elapsed().as_secs_f64()), "wrote replay snapshot");
                 *last = Some(p.display().to_string());
+                Ok(p)
             }
-            Ok(Err(e)) => tracing::error!("periodic replay snapshot failed, the previous one is kept: {e}"),
-            Err(_) => tracing::error!("the snapshot thread panicked; the previous snapshot is kept"),
+            Ok(Err(e)) => {
+                tracing::error!("replay snapshot failed, the previous one is kept: {e}");
+                Err(e.to_string())
+            }
+            Err(_) => {
+                tracing::error!("the snapshot thread panicked; the previous snapshot is kept");
+                Err("the snapshot thread panicked; the previous snapshot is kept".to_string())
+            }
+        };
+        for r in requesters {
+            let _ = r.send(answer.clone());
         }
     }
 }

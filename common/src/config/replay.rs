@@ -40,6 +40,10 @@ pub struct ReplayConfig {
     /// in memory (the serving thread pauses for the copy only) and writes it on another thread:
     /// about `capacity · (110 + 6 · cloud.max_points · (1 + n_step / episode_steps))` bytes.
     pub snapshot_interval_s: f64,
+    /// Least seconds between two snapshots asked for by `POST /snapshot` (`replay snapshot`);
+    /// requests sooner are answered 429. A loop of requests can then neither keep the snapshot
+    /// writer busy nor rotate the good snapshots out of `keep_snapshots`.
+    pub snapshot_request_interval_s: f64,
     /// Snapshots kept in `<run dir>/replay/` (the newest; at least 1). More than one lets a
     /// restore fall back past a snapshot that turns out corrupt.
     pub keep_snapshots: usize,
@@ -86,6 +90,7 @@ impl ReplayConfig {
             // cpu: a 50k table is ~100 MB, written in well under a second, every minute;
             // paper: ~4 GB per snapshot, every 10 minutes.
             snapshot_interval_s: if paper { 600.0 } else { 60.0 },
+            snapshot_request_interval_s: 30.0,
             keep_snapshots: 2,
             reset_rate_limiter_on_restore: true,
             metrics_port: 0,
@@ -108,6 +113,7 @@ impl ReplayConfig {
         c.positive("replay.default_priority", self.default_priority);
         c.at_least("replay.deadline_ms", self.deadline_ms, 1);
         c.non_negative("replay.snapshot_interval_s", self.snapshot_interval_s);
+        c.non_negative("replay.snapshot_request_interval_s", self.snapshot_request_interval_s);
         c.at_least("replay.keep_snapshots", self.keep_snapshots as u64, 1);
         c.within("replay.max_abs_coord", self.max_abs_coord as f64, 0.001, 32.0);
         c.at_least("replay.max_batch_size", self.max_batch_size as u64, 1);
