@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Offline checks of the cluster launchers: the Kubernetes manifests against the API schemas
 # (kubernetes-validate --strict, installed from PyPI into the cache on first use; the schemas ship
-# with it) and the Slurm scripts' syntax. Run by deploy/test.sh.
+# with it), the Secrets deploy/k8s/secrets.sh makes with the built bridge binary (BRIDGE=PATH, else
+# target/debug/bridge), and the Slurm scripts' syntax. Run by deploy/test.sh after the build.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 cache=${POINTSEEK_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointseek}
@@ -20,5 +21,17 @@ else
   kv=("$venv/bin/python" -m kubernetes_validate)
 fi
 "${kv[@]}" --strict --quiet deploy/k8s/*.yaml
-for f in deploy/slurm/*.sbatch deploy/slurm/*.sh; do bash -n "$f"; done
+# The Secrets deploy/k8s/secrets.sh makes (with the bridge binary just built; never committed).
+bridge=${BRIDGE:-}
+[ -z "$bridge" ] && for b in target/debug/bridge target/release/bridge; do [ -x "$b" ] && { bridge=$b; break; }; done
+if [ -n "$bridge" ]; then
+  tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
+  deploy/k8s/secrets.sh --actors 2 --bridge "$bridge" > "$tmp/secrets.yaml" 2>/dev/null
+  grep -q 'pointseek-actors-1.password' "$tmp/secrets.yaml" || { echo "check-manifests: secrets.sh made no actor secrets" >&2; exit 1; }
+  "${kv[@]}" --strict --quiet "$tmp/secrets.yaml"
+else
+  echo "check-manifests: no bridge binary built: the generated Secrets were not checked" >&2
+  exit 1
+fi
+for f in deploy/slurm/*.sbatch deploy/slurm/*.sh deploy/k8s/*.sh; do bash -n "$f"; done
 echo "check-manifests: deploy/k8s and deploy/slurm are valid" >&2

@@ -15,8 +15,8 @@ deploy/bootstrap.sh --cpu
 # included (clippy needs the libtorch that bootstrap.sh points .libtorch at).
 cargo fmt --all --check || { echo "test.sh: run 'cargo fmt --all'" >&2; exit 1; }
 cargo clippy --workspace --all-targets --locked -- -D warnings
-deploy/check-manifests.sh
 # The process tests start the real binaries; build them (same profile as the tests) first.
 cargo build --workspace --bins --locked
+deploy/check-manifests.sh
 cargo test --workspace --locked "$@"
 echo "test.sh: all tests passed in $(( $(date +%s) - start )) s"

@@ -36,7 +36,7 @@ spec:
                 exec supervise --resume /data/run --actors 2 --no-progress
               fi
               exec supervise --config /etc/pointseek/config.toml --actors 2 --run-dir /data/run --no-progress \
-                --set 'transport.listen=["tcp/0.0.0.0:7447"]' --set transport.host=learner
+                --set 'transport.listen=["tls/0.0.0.0:7447"]' --set transport.host=learner
           ports:
             - {name: zenoh, containerPort: 7447, protocol: TCP}
           resources:
@@ -44,10 +44,13 @@ spec:
           volumeMounts:
             - {name: data, mountPath: /data}
             - {name: config, mountPath: /etc/pointseek}
+            - {name: auth, mountPath: /etc/pointseek-auth, readOnly: true}
             - {name: shm, mountPath: /dev/shm}
       volumes:
         - name: config
           configMap: {name: pointseek-config}
+        - name: auth                         # deploy/k8s/secrets.sh; 0400: secrets are refused if others may read them
+          secret: {secretName: pointseek-learner-secrets, defaultMode: 0400}
         - name: shm                          # iceoryx2 shared memory (the default 64 MiB is too small)
           emptyDir: {medium: Memory, sizeLimit: 8Gi}
   volumeClaimTemplates:

@@ -19,11 +19,15 @@ until [ -s "$file" ]; do
   [ "$(date +%s)" -lt "$deadline" ] || { echo "actor-hosts.sbatch: no $file after ${PS_WAIT_S:-600} s: is the learner job running?" >&2; exit 1; }
   sleep 2
 done
-read -r locator namespace < "$file"
+read -r locator namespace secrets learner_job < "$file"
 task=${SLURM_ARRAY_TASK_ID:-0}
 job=${SLURM_ARRAY_JOB_ID:-${SLURM_JOB_ID:-local}}
+name="actor-$learner_job-$task" # the name the learner job made this host's certificate and password for
+[ -s "$secrets/$name.password" ] || { echo "actor-hosts.sbatch: no $secrets/$name.password: the learner job made secrets for fewer hosts (PS_HOSTS)" >&2; exit 1; }
 set -f # PS_ARGS is split into words, never globbed
 # shellcheck disable=SC2086 # PS_ARGS is a list of arguments
-exec deploy/launch.sh --role actor-host --connect "$locator" --host "$(hostname -s)-$job-$task" \
+exec deploy/launch.sh --role actor-host --connect "$locator" --host "$name" \
   --actors "${PS_ACTORS:-8}" --run-dir "$PS_SHARED/actors-$job-$task" \
-  --set "transport.namespace=$namespace" ${PS_ARGS:-}
+  --set "transport.namespace=$namespace" --set "transport.tls_ca=$secrets/ca.pem" \
+  --set "transport.tls_cert=$secrets/{host}.pem" --set "transport.tls_key=$secrets/{host}.key" \
+  --set "transport.password_file=$secrets/{host}.password" ${PS_ARGS:-}

@@ -24,7 +24,7 @@ done
 command -v sbatch >/dev/null || { echo "submit.sh: sbatch not found (is this a Slurm login node?)" >&2; exit 1; }
 export PS_SHARED PS_ARGS="$*"
 rm -f "$PS_SHARED/learner.locator"
-learner=$(PS_ACTORS=$learner_actors sbatch --parsable --export=ALL --output="$PS_SHARED/pointseek-learner-%j.out" \
+learner=$(PS_ACTORS=$learner_actors PS_HOSTS=$hosts sbatch --parsable --export=ALL --output="$PS_SHARED/pointseek-learner-%j.out" \
   deploy/slurm/learner.sbatch)
 actors=$(PS_ACTORS=$per_host sbatch --parsable --export=ALL --array=0-$((hosts - 1)) \
   --output="$PS_SHARED/pointseek-actors-%A-%a.out" \
