@@ -179,6 +179,15 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     assert_eq!(l.counters.updates, updates);
     assert!(ckpt.exists());
     drop(rng);
+    // Secrets never reach a checkpoint (issue 29): its config has no password field at all, and
+    // the run's config.toml is its owner's only.
+    let ckpt_cfg = std::fs::read_to_string(ckpt.join(nets::checkpoint::CONFIG_FILE)).unwrap();
+    assert!(ckpt_cfg.contains("[transport]") && !ckpt_cfg.lines().any(|l| l.trim_start().starts_with("password ")));
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(run.join("config.toml")).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600, "the run's config.toml: mode {mode:o}");
+    }
 
     // The checkpoint's greedy policy can be evaluated.
     let out = Command::new(crate::util::bin("actor"))

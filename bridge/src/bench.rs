@@ -38,8 +38,14 @@ pub struct Report {
     pub transitions_per_second: f64,
     /// MB/s of transition payload.
     pub megabytes_per_second: f64,
-    /// CPU microseconds of the learner-host side per admitted transition.
+    /// CPU microseconds of the learner-host side per admitted transition (the signature check
+    /// included: the benchmark's transitions are signed, as in a secure run).
     pub learner_host_cpu_us_per_transition: f64,
+    /// Of which the signature check alone (HMAC-SHA256 over the envelope), timed in-process on
+    /// the same messages: microseconds per transition.
+    pub verify_us_per_transition: f64,
+    /// What signing costs the actor host, microseconds per transition (in-process).
+    pub sign_us_per_transition: f64,
     /// Bytes of one weights broadcast on the wire (envelope included), for `weights_params` f32.
     pub weights_wire_bytes: usize,
     /// Parameters of the weights broadcast measured.
@@ -213,7 +219,30 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
     admitted.store(u64::MAX, Ordering::Relaxed);
     let _ = drain.join();
     let tb = sample_transition(points, 0).len();
+    // The signature's share: sign and check the same messages in-process.
+    let (sign_us, verify_us) = {
+        let msgs: Vec<Vec<u8>> = (0..64).map(|i| sample_transition(points, i)).collect();
+        let n = 2000u64;
+        let t = Instant::now();
+        let signed: Vec<Vec<u8>> = (0..n)
+            .map(|i| envelope::encode_signed(Kind::Transition, 1, i, &msgs[(i % 64) as usize], Some(BENCH_SIGNER)))
+            .collect();
+        let sign = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+        let t = Instant::now();
+        let ok = signed
+            .iter()
+            .filter(|m| envelope::decode(m).is_ok_and(|e| e.signed_by(BENCH_SIGNER.0, BENCH_SIGNER.1)))
+            .count();
+        let decode_and_verify = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+        let t = Instant::now();
+        let decoded = signed.iter().filter(|m| envelope::decode(m).is_ok()).count();
+        let decode = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+        assert_eq!((ok, decoded), (n as usize, n as usize), "every signed message verifies");
+        (sign, (decode_and_verify - decode).max(0.0))
+    };
     Ok(Report {
+        verify_us_per_transition: verify_us,
+        sign_us_per_transition: sign_us,
         points,
         transitions: count,
         admitted: n,

@@ -87,7 +87,7 @@ fn main() -> Result<()> {
             } else {
                 println!("multi-host wire over loopback TCP (one actor-host sender process -> this learner-host side)");
                 println!("{:<44} {:>14}", "quantity", "value");
-                let rows: [(&str, String); 9] = [
+                let rows: [(&str, String); 11] = [
                     ("points per observation", r.points.to_string()),
                     ("transition message bytes", r.transition_bytes.to_string()),
                     ("wire bytes per transition (with envelope)", r.wire_bytes_per_transition.to_string()),
@@ -95,6 +95,8 @@ fn main() -> Result<()> {
                     ("transitions/s from one actor host", format!("{:.0}", r.transitions_per_second)),
                     ("payload MB/s", format!("{:.1}", r.megabytes_per_second)),
                     ("learner-host CPU us per transition", format!("{:.2}", r.learner_host_cpu_us_per_transition)),
+                    ("  of which the signature check (us)", format!("{:.2}", r.verify_us_per_transition)),
+                    ("actor-host signing us per transition", format!("{:.2}", r.sign_us_per_transition)),
                     ("weights broadcast wire bytes", format!("{} ({} params)", r.weights_wire_bytes, r.weights_params)),
                     ("weights broadcast ms (median of 15)", format!("{:.2}", r.weights_ms)),
                 ];
