@@ -9,7 +9,18 @@
 //! up to [`SAMPLES`] elements at a fixed stride, and every update's loss, gradient norm and
 //! priorities. They are written by running this test with `POINTSEEK_WRITE_FIXTURES=1` on a commit
 //! whose maths is the reference (only ever before a speed change, never to make a failing test pass).
-//! They were written on 2dcdc22 (the commit before the first speed change) with one libtorch thread.
+//! They were written on c8884ac (the base maths: 2dcdc22, the commit before the first speed
+//! change, plus this test) with one thread and [`PINNED`] numerics, on an AMD EPYC (AVX2) machine;
+//! the head of the speed changes wrote byte-identical files there.
+//!
+//! **Pinned numerics.** The update is chaotic at rounding level, so the fixtures reproduce only
+//! where every floating-point operation is the same: one thread, and the same instruction set in
+//! libtorch's kernels and in MKL's BLAS, which otherwise both pick the fastest path of the CPU
+//! they run on (fixtures written on the previous machine failed on an AVX2 AMD EPYC by the sixth
+//! update). Each test therefore runs the updates in a child process of this test binary with
+//! [`PINNED`] set before libtorch loads: `ATEN_CPU_CAPABILITY=default` (ATen's baseline kernels),
+//! `MKL_CBWR=COMPATIBLE` (MKL's conditional numerical reproducibility, the same results on every
+//! x86-64 CPU), oneDNN held to SSE4.1, one OpenMP and one MKL thread.
 
 use std::path::PathBuf;
 
@@ -194,12 +205,44 @@ fn check(net: &str) {
     assert_eq!(differences(&perturbed, &want).len(), 2, "the comparison sees a perturbation of 10x its tolerance");
 }
 
+/// The environment the updates run in (module docs, "Pinned numerics").
+pub const PINNED: [(&str, &str); 7] = [
+    ("ATEN_CPU_CAPABILITY", "default"),
+    ("MKL_CBWR", "COMPATIBLE"),
+    ("ONEDNN_MAX_CPU_ISA", "SSE41"),
+    ("DNNL_MAX_CPU_ISA", "SSE41"),
+    ("OMP_NUM_THREADS", "1"),
+    ("MKL_NUM_THREADS", "1"),
+    ("MKL_DYNAMIC", "FALSE"),
+];
+
+/// Set in the child process that does the work.
+const CHILD: &str = "POINTSEEK_UNCHANGED_MATHS_CHILD";
+
+/// In the child (its environment pinned): the check. In the test process: runs this test alone in
+/// a child process of the same binary with [`PINNED`] set, and passes or fails with it.
+fn check_pinned(net: &str, test: &str) {
+    if std::env::var_os(CHILD).is_some() {
+        return check(net);
+    }
+    let exe = std::env::current_exe().expect("the test binary");
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(["--exact", &format!("unchanged_maths::{test}"), "--nocapture", "--test-threads=1"]).env(CHILD, "1");
+    for (k, v) in PINNED {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().expect("run the pinned child");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{net} (pinned numerics, child process):\n{text}");
+    assert!(text.contains("1 passed"), "the child ran no test:\n{text}");
+}
+
 #[test]
 fn classif_css_rl_20_updates_match_the_fixture() {
-    check("classif-css-rl");
+    check_pinned("classif-css-rl", "classif_css_rl_20_updates_match_the_fixture");
 }
 
 #[test]
 fn encdec_css_rl_20_updates_match_the_fixture() {
-    check("encdec-css-rl");
+    check_pinned("encdec-css-rl", "encdec_css_rl_20_updates_match_the_fixture");
 }
