@@ -55,11 +55,14 @@ fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> NStepTransition<'a> {
     }
 }
 
-/// Fills a table directly (no transport) with `k` transitions of priorities `prio(i)`.
+/// Fills a table directly (no transport) with `k` transitions of priorities `prio(i)` (each set
+/// by a priority update right after its insert: a priority sent with a transition may only lower
+/// its entry priority).
 fn filled_table(c: &Config, k: usize, prio: impl Fn(usize) -> f32) -> Table {
     let mut t = Table::new(TableConfig::from_config(c));
     for i in 0..k {
-        push(&mut t, i, Some(prio(i)));
+        let key = push(&mut t, i, None);
+        t.update_priorities(&[PriorityUpdate { key, priority: prio(i) as f64 }]);
     }
     t
 }
@@ -101,11 +104,14 @@ fn new_transitions_enter_at_the_running_max_priority_and_it_survives_a_snapshot(
         .update_priorities(&[PriorityUpdate { key: k0, priority: 0.5 }, PriorityUpdate { key: k2, priority: 0.5 }]);
     let k3 = push(&mut core.table, 3, None);
     assert_eq!(core.table.priority(k3), Some(3.5));
-    // An explicit priority is kept as sent, and counts towards the maximum.
+    // A priority sent with a transition may lower its entry priority, not raise it (nor the max).
     let k4 = push(&mut core.table, 4, Some(6.0));
-    assert_eq!(core.table.priority(k4), Some(6.0));
-    let k5 = push(&mut core.table, 5, None);
-    assert_eq!(core.table.priority(k5), Some(6.0));
+    assert_eq!(core.table.priority(k4), Some(3.5));
+    assert_eq!(core.table.counters().priorities_clamped, 1);
+    let k5 = push(&mut core.table, 5, Some(0.25));
+    assert_eq!(core.table.priority(k5), Some(0.25));
+    assert_eq!(core.table.insert_priority(), 3.5);
+    core.table.update_priorities(&[PriorityUpdate { key: k5, priority: 6.0 }]);
     // The maximum is part of the snapshot: a restored table inserts at the same level.
     crate::snapshot::write(&core, &c, &path).unwrap();
     let mut back = crate::snapshot::restore(&path, &c).unwrap();
@@ -114,6 +120,37 @@ fn new_transitions_enter_at_the_running_max_priority_and_it_survives_a_snapshot(
     assert_eq!(back.table.priority(k6), Some(6.0));
     let (_, _, max_leaf) = back.table.priority_stats();
     assert!((max_leaf - 6.0f64.powf(c.replay.priority_exponent)).abs() < 1e-9);
+}
+
+/// Issue 30: a sender's priority raised the running maximum, forever and into snapshots.
+#[test]
+fn sent_priorities_cannot_raise_the_running_maximum_and_updates_are_capped() {
+    let mut c = cfg(16);
+    c.replay.default_priority = 1.0;
+    c.replay.max_priority = 50.0;
+    let mut core = Core::new(&c);
+    // A poisoned transition asks for an enormous (finite) priority: stored at the running max.
+    let k0 = push(&mut core.table, 0, Some(1e30));
+    assert_eq!(core.table.priority(k0), Some(1.0));
+    assert_eq!(core.table.insert_priority(), 1.0);
+    let k1 = push(&mut core.table, 1, None);
+    assert_eq!(core.table.priority(k1), Some(1.0));
+    // A priority update above the ceiling is applied at the ceiling, and counted.
+    let (applied, _, invalid) = core.table.update_priorities(&[PriorityUpdate { key: k1, priority: f32::MAX as f64 }]);
+    assert_eq!((applied, invalid), (1, 0));
+    assert_eq!(core.table.priority(k1), Some(50.0));
+    assert_eq!(core.table.insert_priority(), 50.0);
+    assert_eq!(core.table.counters().updates_clamped, 1);
+    assert_eq!(core.table.counters().priorities_clamped, 1);
+    // A snapshot written under a higher ceiling restores under today's.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("snap.safetensors");
+    crate::snapshot::write(&core, &c, &path).unwrap();
+    let mut lower = c.clone();
+    lower.replay.max_priority = 10.0;
+    let back = crate::snapshot::restore(&path, &lower).unwrap();
+    assert_eq!(back.table.insert_priority(), 10.0);
+    assert_eq!(back.table.priority(k1), Some(10.0));
 }
 
 #[test]

@@ -31,6 +31,15 @@ pub struct ReplayConfig {
     /// authors' code. Before the first priority update new data enters at exactly this value.
     /// The running maximum is kept in replay snapshots.
     pub default_priority: f64,
+    /// Ceiling of every raw priority the table holds. Priorities come from other processes (the
+    /// learner's updates, a transition's optional priority) and PER keeps their running maximum
+    /// forever (and in snapshots) as the level new data enters at, so one absurd value from one
+    /// sender would make every later insertion dominate sampling. Updates above the ceiling are
+    /// clamped to it and counted (`updates_clamped`). The learner's priorities are per-item C51
+    /// cross-entropies (`rainbow::priorities`, about ln 51 ≈ 3.9 untrained), far below the default.
+    /// A priority sent with a transition may only lower its entry priority: it is clamped to
+    /// the running maximum and never raises it (`priorities_clamped`).
+    pub max_priority: f64,
     /// Deadline of every blocking call (insert, sample), in milliseconds.
     pub deadline_ms: u64,
     /// Write a snapshot of the contents to the run directory on shutdown.
@@ -81,6 +90,7 @@ impl ReplayConfig {
             is_beta_start: 0.4,
             is_beta_end: 1.0,
             default_priority: 1.0,
+            max_priority: 1_000.0,
             deadline_ms: 5_000,
             snapshot_on_shutdown: true,
             // cpu: a 50k table is ~100 MB, written in well under a second, every minute;
@@ -106,6 +116,14 @@ impl ReplayConfig {
         c.within("replay.is_beta_start", self.is_beta_start, 0.0, 1.0);
         c.within("replay.is_beta_end", self.is_beta_end, 0.0, 1.0);
         c.positive("replay.default_priority", self.default_priority);
+        c.check(
+            self.max_priority.is_finite() && self.max_priority >= self.default_priority,
+            "replay.max_priority",
+            format!(
+                "must be finite and >= replay.default_priority = {}, got {}",
+                self.default_priority, self.max_priority
+            ),
+        );
         c.at_least("replay.deadline_ms", self.deadline_ms, 1);
         c.non_negative("replay.snapshot_interval_s", self.snapshot_interval_s);
         c.at_least("replay.keep_snapshots", self.keep_snapshots as u64, 1);

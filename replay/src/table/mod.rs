@@ -39,6 +39,8 @@ pub struct TableConfig {
     /// Initial value of the running maximum priority: a transition sent without a priority
     /// enters at `max(default_priority, largest priority ever set)`.
     pub default_priority: f64,
+    /// Ceiling of every raw priority (`replay.max_priority`).
+    pub max_priority: f64,
     /// Largest |coordinate| accepted.
     pub max_abs_coord: f32,
     /// Largest batch.
@@ -63,6 +65,7 @@ impl TableConfig {
                 (cfg.rainbow.episodes * cfg.env.episode_steps as u64).max(1)
             },
             default_priority: r.default_priority,
+            max_priority: r.max_priority,
             max_abs_coord: r.max_abs_coord,
             max_batch_size: r.max_batch_size,
         }
@@ -263,14 +266,22 @@ pub struct TableCounters {
     pub updates_dropped: u64,
     /// Priority updates refused as invalid (NaN, negative, slot out of range).
     pub updates_invalid: u64,
+    /// Priority updates above `replay.max_priority`, applied at that ceiling.
+    #[serde(default)]
+    pub updates_clamped: u64,
+    /// Transitions sent with a priority above the running maximum, stored at the maximum (a
+    /// sender may lower its transition's entry priority, never raise it).
+    #[serde(default)]
+    pub priorities_clamped: u64,
     /// Items evicted (FIFO).
     pub evicted: u64,
     /// Per actor id.
     pub actors: HashMap<u32, ActorCounters>,
-    /// Largest raw priority ever set (by a priority update or sent with a transition); 0 before
-    /// any. A transition sent without a priority enters at the max of this and
-    /// `replay.default_priority` (PER/Rainbow: new data at the maximum priority seen so far).
-    /// Persisted in snapshots so a restored table keeps inserting at the same level.
+    /// Largest raw priority ever set by a priority update (at most `replay.max_priority`); 0
+    /// before any. A transition enters at the max of this and `replay.default_priority`
+    /// (PER/Rainbow: new data at the maximum priority seen so far), or lower if its sender asked
+    /// for less; a priority sent with a transition never raises it. Persisted in snapshots so a
+    /// restored table keeps inserting at the same level (clamped to the ceiling on restore).
     #[serde(default)]
     pub max_priority: f64,
 }
@@ -420,12 +431,16 @@ impl Table {
         else {
             return Err(self.reject(Some(actor), RejectReason::UnknownObservation));
         };
+        // The server assigns the entry priority: the running maximum (PER). A sender may ask for
+        // less, never for more (a sent priority would otherwise raise the maximum for everyone).
+        let ceiling = self.insert_priority();
         let priority = if h.priority < 0.0 {
-            self.insert_priority()
+            ceiling
+        } else if h.priority as f64 > ceiling {
+            self.counters.priorities_clamped += 1;
+            ceiling
         } else {
-            let p = h.priority as f64;
-            self.counters.max_priority = self.counters.max_priority.max(p);
-            p
+            h.priority as f64
         };
         self.obs.incref(o);
         self.obs.incref(no);
@@ -491,6 +506,8 @@ impl Table {
             if !it.priority.is_finite() || it.priority < 0.0 {
                 return Err(format!("item in slot {i} has priority {}", it.priority));
             }
+            // A snapshot of an older build may hold priorities above today's ceiling.
+            let it = Item { priority: it.priority.min(t.cfg.max_priority), ..it };
             t.obs.refs[it.obs as usize] += 1;
             t.obs.refs[it.next_obs as usize] += 1;
             t.put(it);
@@ -501,6 +518,7 @@ impl Table {
             return Err(format!("{} items present, the state says {}", t.size, parts.size));
         }
         t.counters = parts.counters;
+        t.counters.max_priority = t.counters.max_priority.min(t.cfg.max_priority);
         t.known_version = parts.known_version;
         t.streams = Streams::from_positions(&parts.streams);
         Ok(t)
@@ -656,9 +674,11 @@ impl Table {
         self.obs.f16_bytes(slot)
     }
 
-    /// Applies priority updates; returns (applied, dropped as stale, invalid).
+    /// Applies priority updates; returns (applied, dropped as stale, invalid). A priority above
+    /// `replay.max_priority` is applied at that ceiling (counted in `updates_clamped`).
     pub fn update_priorities(&mut self, updates: &[PriorityUpdate]) -> (u64, u64, u64) {
         let (mut applied, mut dropped, mut invalid) = (0, 0, 0);
+        let ceiling = self.cfg.max_priority;
         for u in updates {
             let slot = u.key.slot as usize;
             if slot >= self.items.len() || !u.priority.is_finite() || u.priority < 0.0 {
@@ -667,9 +687,13 @@ impl Table {
             }
             match &mut self.items[slot] {
                 Some(it) if it.generation == u.key.generation => {
-                    it.priority = u.priority;
-                    self.counters.max_priority = self.counters.max_priority.max(u.priority);
-                    let leaf = self.leaf(u.priority);
+                    if u.priority > ceiling {
+                        self.counters.updates_clamped += 1;
+                    }
+                    let p = u.priority.min(ceiling);
+                    it.priority = p;
+                    self.counters.max_priority = self.counters.max_priority.max(p);
+                    let leaf = self.leaf(p);
                     self.tree.set(slot, Some(leaf));
                     applied += 1;
                 }
