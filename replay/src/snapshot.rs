@@ -218,7 +218,8 @@ pub fn write(core: &Core, cfg: &Config, path: &Path) -> Result<(), SnapshotError
             })
             .map_err(io(tmp))?;
         let back = std::fs::read(tmp).map_err(io(tmp))?;
-        verify(&back, tmp).map(|_| ())
+        // Decoded in full, as a restore would: not only checksummed.
+        decode(&back, tmp, cfg).map(|_| ())
     };
     common::run::write_atomic_with(path, write_and_verify, io(path))?;
     if let Ok(d) = std::fs::File::open(dir) {

@@ -3,7 +3,7 @@
 //! the file with its size and CRC-32, the table's insert count and size, and when it was written.
 //!
 //! Like the learner's checkpoints: a snapshot is written into a temporary directory, fsynced, read
-//! back and verified, then renamed into place, so a crash or a full disk mid-write leaves no half
+//! back and decoded in full (as a restore would), then renamed into place, so a crash or a full disk mid-write leaves no half
 //! snapshot under a real name (and the temporary directory is removed on failure); the newest
 //! `keep` are kept, older ones are deleted only after the new one is in place. On restore, the
 //! snapshots are tried newest first; one that is unreadable, truncated, fails a checksum or was
@@ -144,8 +144,10 @@ impl SnapshotStore {
             .map_err(io(&mpath))?;
         f.sync_all().map_err(io(&mpath))?;
         drop(f);
-        // Read back what is on disk and verify it before it can replace anything.
-        Self::read_dir(tmp).map_err(|e| corrupt(tmp, format!("read-back after writing failed: {e}")))?;
+        // Read back what is on disk and decode it in full, as a restore would, before it can
+        // replace anything: a file that verifies byte for byte can still be one no restore reads
+        // (e.g. a header beyond safetensors' limit of 100 MB, which restored as an empty table).
+        Self::load_dir(tmp, cfg).map_err(|e| corrupt(tmp, format!("read-back after writing failed: {e}")))?;
         fs::rename(tmp, final_dir).map_err(io(final_dir))
     }
 

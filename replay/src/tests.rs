@@ -631,3 +631,85 @@ fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one(
     let s3 = Server::spawn(&c, t3, Some(empty)).unwrap();
     assert_eq!(s3.stop().unwrap().table.len(), 0);
 }
+
+/// A transition of actor `actor` (its first: both observations sent) at time `now_ms`.
+fn first_of(t: &mut Table, actor: u32, now_ms: u64) -> Result<ItemKey, RejectReason> {
+    let h = TransitionHeader::new(actor, 1, 0, 0, 1, 1, 0.0, 0.9, false, 0, None, N as u32);
+    // Coordinates within `replay.max_abs_coord` (cloud(i) puts x at i / 100).
+    let (c0, c1) = (cloud(actor as usize % 64), cloud(actor as usize % 64 + 1));
+    t.insert_message(&wire::encode_transition(&h, &[(0, &c0), (1, &c1)]), now_ms)
+}
+
+/// Issue 30: every new actor id got a stream pinning up to 16 observations, never removed, so a
+/// flood of ids grew the table's memory without bound whatever its capacity.
+#[test]
+fn a_flood_of_actor_ids_is_bounded_by_the_capacity_and_idle_streams_give_their_place() {
+    let mut c = cfg(64);
+    c.replay.stream_idle_s = 1.0;
+    let mut t = Table::new(TableConfig::from_config(&c));
+    let ids = 5_000u32;
+    for a in 0..ids {
+        let _ = first_of(&mut t, 1_000_000 + a, 10_000);
+    }
+    // Capacity 64: at most 64 items (2 observations each) plus 64 / 16 = 4 streams' windows.
+    let bound = 2 * 64 + 64;
+    assert!(t.observations() <= bound, "{} observations held for capacity 64 after {ids} ids", t.observations());
+    assert!(t.counters().actors.len() <= 4, "{} actors' counters kept", t.counters().actors.len());
+    assert_eq!(t.streams(), 4);
+    let refused = t.counters().rejected[RejectReason::TooManyStreams.index()];
+    assert_eq!(refused, ids as u64 - 4);
+    // A stream silent for `stream_idle_s` gives its place to a new id; the others stay.
+    assert_eq!(first_of(&mut t, 7, 10_999), Err(RejectReason::TooManyStreams));
+    first_of(&mut t, 7, 11_000).expect("the stream silent longest gave its place");
+    assert_eq!((t.streams(), t.counters().streams_expired), (4, 1));
+    assert!(t.counters().actors.contains_key(&7));
+    assert!(t.observations() <= bound);
+}
+
+/// Issue 30: a snapshot that does not decode was written "successfully" (the read-back only
+/// compared its bytes with the manifest) and then restored as an empty table, the good one
+/// pruned. The read-back now decodes it in full: the write fails and the previous one stays.
+#[test]
+fn a_snapshot_that_does_not_decode_fails_its_write_and_the_previous_one_stays() {
+    use crate::store::SnapshotStore;
+    let c = cfg(16);
+    let dir = tempfile::tempdir().unwrap();
+    let store = SnapshotStore::new(&dir.path().join("replay"), 1);
+    let mut core = Core::new(&c);
+    for i in 0..5 {
+        push(&mut core.table, i, None);
+    }
+    let good = store.save(&core, &c).unwrap();
+    let restores_the_good_one = |store: &SnapshotStore| {
+        assert_eq!(store.list(), vec![good.clone()], "the previous snapshot stays, nothing else");
+        let loaded = store.load_latest(&c).unwrap();
+        assert_eq!(loaded.from.as_deref(), Some(good.as_path()));
+        assert_eq!(loaded.core.expect("restored").table.len(), 5);
+    };
+    // State that encodes but does not decode (JSON writes a non-finite number as null).
+    let mut bad = Core::new(&c);
+    bad.table = core.table.clone();
+    bad.insert_blocked_s = f64::INFINITY;
+    let e = store.save(&bad, &c).expect_err("a snapshot no restore can read must not be written");
+    assert!(e.to_string().contains("read-back"), "{e}");
+    restores_the_good_one(&store);
+    // Counters of ~320 000 actors (as a build without a bound on streams could gather): a
+    // metadata header past safetensors' 100 MB limit (which safetensors 0.8 refuses to encode).
+    let huge = crate::table::ActorCounters {
+        inserts: u64::MAX,
+        rejected: u64::MAX,
+        gaps: u64::MAX,
+        missing: u64::MAX,
+        restarts: u64::MAX,
+        last_seen_ms: u64::MAX,
+        incarnation: u64::MAX,
+        received_this_incarnation: u64::MAX,
+        policy_version: u64::MAX,
+    };
+    for a in 0..320_000u32 {
+        core.table.counters.actors.insert(4_000_000_000 - a, huge.clone());
+    }
+    let e = store.save(&core, &c).expect_err("a header past the limit must not be written");
+    assert!(e.to_string().contains("header too large"), "{e}");
+    restores_the_good_one(&store);
+}

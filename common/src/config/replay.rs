@@ -74,6 +74,18 @@ pub struct ReplayConfig {
     /// could fill the table while the rate limiter holds the others back; with it, actors take
     /// turns in chunks of at most this many transitions. 0 disables the window.
     pub max_in_flight: u32,
+    /// Actor streams the table holds at once (each pins up to `wire::OBS_WINDOW` = 16
+    /// observations the actor may refer to without resending). Actor ids come from other
+    /// processes and, through the bridge, other hosts (up to 4 096 × 4 096 remote ids), so
+    /// without a bound every new id would pin memory forever. The table also holds at most
+    /// `capacity / 16` streams, so that the windows' observations never outnumber the items.
+    /// A new id beyond the bound takes the place of the stream silent longest, if that one has
+    /// been silent for `stream_idle_s`, and is refused (`too_many_streams`) otherwise.
+    pub max_streams: u32,
+    /// Seconds a stream must have been silent before a new actor id may take its place (when
+    /// `max_streams` are held). Streams are never expired on time alone: an actor held back by
+    /// the rate limiter is silent but alive.
+    pub stream_idle_s: f64,
 }
 
 impl ReplayConfig {
@@ -105,6 +117,8 @@ impl ReplayConfig {
             max_batch_size: 1024,
             queue_depth: 256,
             max_in_flight: 32,
+            max_streams: 4096,
+            stream_idle_s: 600.0,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
@@ -129,6 +143,8 @@ impl ReplayConfig {
         c.at_least("replay.keep_snapshots", self.keep_snapshots as u64, 1);
         c.within("replay.max_abs_coord", self.max_abs_coord as f64, 0.001, 32.0);
         c.at_least("replay.max_batch_size", self.max_batch_size as u64, 1);
+        c.at_least("replay.max_streams", self.max_streams as u64, 1);
+        c.non_negative("replay.stream_idle_s", self.stream_idle_s);
         c.within("replay.queue_depth", self.queue_depth as f64, 2.0, 65536.0);
         c.check(
             self.max_in_flight <= self.queue_depth,

@@ -45,6 +45,11 @@ pub struct TableConfig {
     pub max_abs_coord: f32,
     /// Largest batch.
     pub max_batch_size: u32,
+    /// Actor streams held at most (`replay.max_streams`; the table also caps them at
+    /// `capacity / OBS_WINDOW`, see `streams.rs`).
+    pub max_streams: u32,
+    /// Silence before a stream may give its place to a new id, in milliseconds.
+    pub stream_idle_ms: u64,
 }
 
 impl TableConfig {
@@ -68,6 +73,8 @@ impl TableConfig {
             max_priority: r.max_priority,
             max_abs_coord: r.max_abs_coord,
             max_batch_size: r.max_batch_size,
+            max_streams: r.max_streams,
+            stream_idle_ms: (r.stream_idle_s * 1000.0) as u64,
         }
     }
 }
@@ -109,11 +116,15 @@ pub enum RejectReason {
     /// A transition number at or below one already seen on this stream (replayed message).
     #[error("out-of-order or duplicate transition")]
     OutOfOrder,
+    /// A new actor id while the table holds all the streams it may and none has been idle long
+    /// enough to give its place (`replay.max_streams`, `replay.stream_idle_s`).
+    #[error("too many actor streams")]
+    TooManyStreams,
 }
 
 impl RejectReason {
     /// Every reason, in the order of [`RejectReason::index`].
-    pub const ALL: [RejectReason; 11] = [
+    pub const ALL: [RejectReason; 12] = [
         RejectReason::Malformed,
         RejectReason::WireVersion,
         RejectReason::Shape,
@@ -125,6 +136,7 @@ impl RejectReason {
         RejectReason::UnknownPolicyVersion,
         RejectReason::UnknownObservation,
         RejectReason::OutOfOrder,
+        RejectReason::TooManyStreams,
     ];
     /// Position in [`RejectReason::ALL`].
     pub fn index(self) -> usize {
@@ -144,6 +156,7 @@ impl RejectReason {
             RejectReason::UnknownPolicyVersion => "unknown_policy_version",
             RejectReason::UnknownObservation => "unknown_observation",
             RejectReason::OutOfOrder => "out_of_order",
+            RejectReason::TooManyStreams => "too_many_streams",
         }
     }
 }
@@ -275,8 +288,11 @@ pub struct TableCounters {
     pub priorities_clamped: u64,
     /// Items evicted (FIFO).
     pub evicted: u64,
-    /// Per actor id.
+    /// Per actor id (of the streams held: an expired stream's counters go with it).
     pub actors: HashMap<u32, ActorCounters>,
+    /// Streams that gave their place to a new actor id after `replay.stream_idle_s` of silence.
+    #[serde(default)]
+    pub streams_expired: u64,
     /// Largest raw priority ever set by a priority update (at most `replay.max_priority`); 0
     /// before any. A transition enters at the max of this and `replay.default_priority`
     /// (PER/Rainbow: new data at the maximum priority seen so far), or lower if its sender asked
@@ -309,7 +325,7 @@ impl Table {
             items: vec![None; cap],
             tree: SumTree::new(cap),
             obs: ObsStore::new(cfg.max_points),
-            streams: Streams::default(),
+            streams: Streams::new(Self::stream_limit(&cfg), cfg.stream_idle_ms),
             size: 0,
             counters: TableCounters { rejected: vec![0; RejectReason::ALL.len()], ..Default::default() },
             known_version: 0,
@@ -317,6 +333,17 @@ impl Table {
             sum_version: 0,
             cfg,
         }
+    }
+
+    /// Actor streams held at most: `replay.max_streams`, and no more than `capacity /
+    /// OBS_WINDOW` (at least 1), so that the observations the streams' windows pin never
+    /// outnumber the items the capacity allows.
+    pub fn stream_limit(cfg: &TableConfig) -> usize {
+        (cfg.max_streams as u64).min((cfg.capacity / wire::OBS_WINDOW).max(1)) as usize
+    }
+    /// Actor streams held now.
+    pub fn streams(&self) -> usize {
+        self.streams.len()
     }
 
     /// The config.
@@ -397,10 +424,19 @@ impl Table {
             Err(_) => return Err(self.reject(None, RejectReason::Malformed)),
         };
         let actor = h.actor_id;
+        // A new id needs room among the bounded streams (refused before it gets any counters).
+        let expire = match self.streams.room_for(actor, now_ms) {
+            Ok(e) => e,
+            Err(r) => return Err(self.reject(None, r)),
+        };
+        if let Some(old) = expire {
+            self.counters.actors.remove(&old);
+            self.counters.streams_expired += 1;
+        }
         // Stream bookkeeping first: every decodable message consumes its number.
         let counters = self.counters.actors.entry(actor).or_default();
         counters.last_seen_ms = now_ms;
-        if let Err(r) = self.streams.admit(&h, counters, &mut self.obs) {
+        if let Err(r) = self.streams.admit(&h, counters, &mut self.obs, expire, now_ms) {
             return Err(self.reject(Some(actor), r));
         }
         if h.max_points as usize != self.cfg.max_points {
@@ -519,8 +555,15 @@ impl Table {
         }
         t.counters = parts.counters;
         t.counters.max_priority = t.counters.max_priority.min(t.cfg.max_priority);
+        // Reasons added since the snapshot was written start at 0.
+        t.counters.rejected.resize(RejectReason::ALL.len(), 0);
         t.known_version = parts.known_version;
-        t.streams = Streams::from_positions(&parts.streams);
+        t.streams = Streams::from_positions(
+            &parts.streams,
+            Self::stream_limit(&t.cfg),
+            t.cfg.stream_idle_ms,
+            crate::server::now_ms(),
+        );
         Ok(t)
     }
 

@@ -1,6 +1,15 @@
 //! The actors' streams: one per actor id, numbered by the actor (`seq`); a new incarnation (a
 //! restarted actor process) replaces its stream. Each keeps the window of recent observations the
 //! actor may reference without resending them ([`OBS_WINDOW`]).
+//!
+//! The streams are bounded, because their ids come from other processes (and hosts): at most
+//! `Table::stream_limit` are held at once, `min(replay.max_streams, capacity / OBS_WINDOW)` (at
+//! least 1), so the observations the windows pin never exceed the table's capacity. A new id
+//! beyond the limit takes the place of the stream idle longest if that one has been silent for
+//! `replay.stream_idle_s` (its window is released, its counters dropped and counted in
+//! `streams_expired`); otherwise the newcomer is refused ([`RejectReason::TooManyStreams`]).
+//! Streams are never expired on time alone: a stream whose actor waits on the rate limiter is
+//! idle but alive.
 
 use std::collections::{HashMap, VecDeque};
 
@@ -21,27 +30,69 @@ pub(crate) struct Stream {
     pub(crate) incarnation: u64,
     pub(crate) next_seq: u64,
     pub(crate) window: VecDeque<(u64, u32)>,
+    /// Last message admitted, milliseconds since the Unix epoch (0: restored, not heard from).
+    pub(crate) last_seen_ms: u64,
 }
 
 /// Every actor's stream.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub(crate) struct Streams {
     map: HashMap<u32, Stream>,
+    /// Streams held at most.
+    limit: usize,
+    /// Silence after which a stream may give its place to a new id, in milliseconds.
+    idle_ms: u64,
 }
 
 impl Streams {
+    /// No streams; at most `limit` (at least 1) at once, an idle one replaceable after `idle_ms`.
+    pub(crate) fn new(limit: usize, idle_ms: u64) -> Self {
+        Streams { map: HashMap::new(), limit: limit.max(1), idle_ms }
+    }
+
+    /// Streams held now.
+    pub(crate) fn len(&self) -> usize {
+        self.map.len()
+    }
+
+    /// Whether a message of `actor` can get a stream: it has one, there is room, or the stream idle
+    /// longest has been silent for the idle time at `now_ms` (then its id is returned in `Ok`).
+    pub(crate) fn room_for(&self, actor: u32, now_ms: u64) -> Result<Option<u32>, RejectReason> {
+        if self.map.contains_key(&actor) || self.map.len() < self.limit {
+            return Ok(None);
+        }
+        let (&oldest, s) = self.map.iter().min_by_key(|&(&a, s)| (s.last_seen_ms, a)).expect("limit >= 1");
+        if now_ms.saturating_sub(s.last_seen_ms) >= self.idle_ms {
+            Ok(Some(oldest))
+        } else {
+            Err(RejectReason::TooManyStreams)
+        }
+    }
+
     /// Numbers `h` in its actor's stream: a new incarnation replaces the stream (its window's
     /// observations released into `obs`) and counts a restart; a jump forward counts a gap and the
     /// missing transitions. Every decodable message consumes its number; one numbered before the
     /// stream's next is refused ([`RejectReason::OutOfOrder`]).
+    ///
+    /// `expire` is what [`Streams::room_for`] returned: the stream to remove first (its window
+    /// released).
     pub(crate) fn admit(
         &mut self,
         h: &TransitionHeader,
         counters: &mut ActorCounters,
         obs: &mut ObsStore,
+        expire: Option<u32>,
+        now_ms: u64,
     ) -> Result<(), RejectReason> {
+        if let Some(old) = expire
+            && let Some(s) = self.map.remove(&old)
+        {
+            for (_, slot) in s.window {
+                obs.decref(slot);
+            }
+        }
         if let std::collections::hash_map::Entry::Vacant(e) = self.map.entry(h.actor_id) {
-            e.insert(Stream { incarnation: h.incarnation, next_seq: 0, window: VecDeque::new() });
+            e.insert(Stream { incarnation: h.incarnation, next_seq: 0, window: VecDeque::new(), last_seen_ms: now_ms });
             if counters.incarnation != h.incarnation && counters.received_this_incarnation > 0 {
                 counters.restarts += 1; // restored counters from a snapshot: a new process
             }
@@ -59,6 +110,7 @@ impl Streams {
             counters.incarnation = h.incarnation;
             counters.received_this_incarnation = 0;
         }
+        stream.last_seen_ms = now_ms;
         counters.received_this_incarnation += 1;
         if h.seq < stream.next_seq {
             return Err(RejectReason::OutOfOrder);
@@ -137,13 +189,14 @@ impl Streams {
         v
     }
 
-    /// Streams at `positions`, with empty windows.
-    pub(crate) fn from_positions(positions: &[(u32, u64, u64)]) -> Self {
-        Streams {
-            map: positions
-                .iter()
-                .map(|&(a, incarnation, next_seq)| (a, Stream { incarnation, next_seq, window: VecDeque::new() }))
-                .collect(),
+    /// Streams at `positions`, with empty windows, as restored: not heard from yet (each may give
+    /// its place to a new id once the idle time has passed since the restore, `now_ms`). Beyond
+    /// the limit (a snapshot of a build without one), the highest ids are dropped.
+    pub(crate) fn from_positions(positions: &[(u32, u64, u64)], limit: usize, idle_ms: u64, now_ms: u64) -> Self {
+        let mut s = Streams::new(limit, idle_ms);
+        for &(a, incarnation, next_seq) in positions.iter().take(s.limit) {
+            s.map.insert(a, Stream { incarnation, next_seq, window: VecDeque::new(), last_seen_ms: now_ms });
         }
+        s
     }
 }
