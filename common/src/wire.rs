@@ -344,7 +344,7 @@ pub fn decode_transition(msg: &[u8]) -> Result<(TransitionHeader, Vec<ObsView<'_
                 message: format!("{} real points > max_points {}", oh.num_points, h.max_points),
             });
         }
-        let bytes = r.take("observation points", oh.num_points as usize * 12)?;
+        let bytes = r.take("observation points", (oh.num_points as usize).saturating_mul(12))?;
         obs.push(ObsView { seq: oh.seq, num_points: oh.num_points, bytes });
     }
     r.finish()?;
@@ -586,10 +586,10 @@ pub fn decode_batch_response_into(msg: &[u8], batch: &mut Batch) -> Result<(u64,
     batch.table_size = h.table_size;
     r.array_into("keys", b, &mut batch.keys)?;
     r.array_into("policy_versions", b, &mut batch.policy_versions)?;
-    let dones = r.take("dones", b * size_of::<u32>())?;
+    let dones = r.take("dones", b.saturating_mul(size_of::<u32>()))?;
     batch.dones.clear();
     batch.dones.extend(dones.chunks_exact(4).map(|d| d != [0; 4]));
-    r.take("dones padding", b * size_of::<u32>())?;
+    r.take("dones padding", b.saturating_mul(size_of::<u32>()))?;
     r.array_into("weights", b, &mut batch.weights)?;
     r.array_into("probabilities", b, &mut batch.probabilities)?;
     r.array_into("actions", b, &mut batch.actions)?;
@@ -598,8 +598,13 @@ pub fn decode_batch_response_into(msg: &[u8], batch: &mut Batch) -> Result<(u64,
     r.array_into("actor_ids", b, &mut batch.actor_ids)?;
     r.array_into("obs_num_points", b, &mut batch.obs_num_points)?;
     r.array_into("next_num_points", b, &mut batch.next_num_points)?;
-    f32_from_f16(r.take("obs", b * n * 6)?, &mut batch.obs);
-    f32_from_f16(r.take("next_obs", b * n * 6)?, &mut batch.next_obs);
+    // Both counts come from the message: a product that overflows cannot be present.
+    let section = b.checked_mul(n).and_then(|k| k.checked_mul(6)).ok_or_else(|| WireError::Field {
+        field: "max_points",
+        message: format!("batch_size {b} × max_points {n} overflows"),
+    })?;
+    f32_from_f16(r.take("obs", section)?, &mut batch.obs);
+    f32_from_f16(r.take("next_obs", section)?, &mut batch.next_obs);
     r.finish()?;
     Ok((h.request_id, status))
 }
@@ -864,7 +869,7 @@ pub fn decode_inference_request(msg: &[u8]) -> Result<(InferenceRequestHeader, O
             message: format!("{} points exceed max_points = {}", h.num_points, h.max_points),
         });
     }
-    let bytes = r.take("inference request points", h.num_points as usize * 12)?;
+    let bytes = r.take("inference request points", (h.num_points as usize).saturating_mul(12))?;
     r.finish()?;
     Ok((h, ObsView { seq: h.request_id, num_points: h.num_points, bytes }))
 }

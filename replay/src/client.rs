@@ -129,6 +129,8 @@ pub struct ActorClient<T: Transport> {
     server: u128,
     lost: u64,
     server_changes: u64,
+    /// Acknowledgements of transitions this client never sent (a next number beyond its own).
+    implausible_acks: u64,
     flush_failed: bool,
     /// Time spent waiting for acknowledgements with a full window (the rate limiter holding this
     /// actor back, or a busy server).
@@ -180,7 +182,14 @@ impl<T: Transport> ActorClient<T> {
         if let Some(a) =
             acks.and_then(|a| a.into_iter().find(|a| a.actor_id == self.actor_id && a.incarnation == self.incarnation))
         {
-            self.acked = self.acked.max(a.next_seq);
+            // An acknowledgement comes from another process: one beyond what this client sent
+            // (corrupt, or crafted) is refused and counted, never trusted into the window
+            // arithmetic below.
+            if a.next_seq > self.seq {
+                self.implausible_acks += 1;
+            } else {
+                self.acked = self.acked.max(a.next_seq);
+            }
         }
         Ok(self.acked)
     }
@@ -189,7 +198,7 @@ impl<T: Transport> ActorClient<T> {
     /// acknowledged is gone with it, and it holds none of the observations this client would
     /// reference, so the window restarts at the next transition and observations are sent again.
     fn server_replaced(&mut self) {
-        let lost = self.seq - self.acked;
+        let lost = self.seq.saturating_sub(self.acked);
         self.lost += lost;
         self.server_changes += 1;
         tracing::warn!(
@@ -215,6 +224,11 @@ impl<T: Transport> ActorClient<T> {
     /// Times a new replay server took over from the one this client was sending to.
     pub fn server_changes(&self) -> u64 {
         self.server_changes
+    }
+
+    /// Acknowledgements refused because they acknowledged more than this client had sent.
+    pub fn implausible_acks(&self) -> u64 {
+        self.implausible_acks
     }
 
     /// Waits until the server has received every transition sent so far (call before exiting:
@@ -251,6 +265,7 @@ impl<T: Transport> ActorClient<T> {
             server: 0,
             lost: 0,
             server_changes: 0,
+            implausible_acks: 0,
             flush_failed: false,
             window_wait: Duration::ZERO,
         })
@@ -294,13 +309,13 @@ impl<T: Transport> ActorClient<T> {
         // acknowledgements are read first in any case, so that a replaced server is noticed
         // before observations are referenced that it never received.
         self.acked()?;
-        if self.max_in_flight > 0 && self.seq - self.acked >= self.max_in_flight {
+        if self.max_in_flight > 0 && self.seq.saturating_sub(self.acked) >= self.max_in_flight {
             let start = Instant::now();
             // Spin, then yield (the next acknowledgement is ~100 µs away when the server is just
             // busy), then sleep: when the rate limiter holds inserts back the wait is long.
             let mut poll = Poller::new(64, 512, Duration::from_micros(200));
             let waited = loop {
-                if self.seq - self.acked()? < self.max_in_flight {
+                if self.seq.saturating_sub(self.acked()?) < self.max_in_flight {
                     break Ok(());
                 }
                 if start.elapsed() >= self.deadline {

@@ -713,3 +713,47 @@ fn a_snapshot_that_does_not_decode_fails_its_write_and_the_previous_one_stays() 
     assert!(e.to_string().contains("header too large"), "{e}");
     restores_the_good_one(&store);
 }
+
+/// Issue 30: a crafted transition number of `u64::MAX` overflowed `seq + 1` (a panic in debug
+/// builds, a wrapped stream in release), and a huge jump poisoned the stream for its actor.
+#[test]
+fn crafted_sequence_numbers_are_refused_and_counted_without_moving_the_stream() {
+    let c = cfg(64);
+    let mut t = Table::new(TableConfig::from_config(&c));
+    let send = |t: &mut Table, seq: u64, obs: u64| {
+        let h = TransitionHeader::new(3, 1, seq, obs, obs + 1, 1, 0.0, 0.9, false, 0, None, N as u32);
+        let (c0, c1) = (cloud(obs as usize), cloud(obs as usize + 1));
+        t.insert_message(&wire::encode_transition(&h, &[(obs, &c0), (obs + 1, &c1)]), 0)
+    };
+    send(&mut t, 0, 0).unwrap();
+    assert_eq!(send(&mut t, u64::MAX, 2), Err(RejectReason::SequenceRange));
+    assert_eq!(send(&mut t, 1 << 40, 4), Err(RejectReason::SequenceRange));
+    // The stream did not move: the actor's next transition is taken as the next one.
+    send(&mut t, 1, 6).unwrap();
+    let a = &t.counters().actors[&3];
+    assert_eq!((a.inserts, a.gaps, a.missing), (2, 0, 0));
+    assert_eq!(t.counters().rejected[RejectReason::SequenceRange.index()], 2);
+    assert_eq!(t.acks()[0].next_seq, 2);
+    // Observation numbers at the top of the range do not overflow the window either.
+    let h = TransitionHeader::new(3, 1, 2, u64::MAX - 1, u64::MAX, 1, 0.0, 0.9, false, 0, None, N as u32);
+    let (c0, c1) = (cloud(1), cloud(2));
+    t.insert_message(&wire::encode_transition(&h, &[(u64::MAX - 1, &c0), (u64::MAX, &c1)]), 0).unwrap();
+}
+
+/// Issue 30: an acknowledgement beyond what the actor sent (`next_seq = u64::MAX`) underflowed
+/// `seq - acked` (a panic in debug builds); it is refused and counted instead.
+#[test]
+fn an_acknowledgement_of_more_than_was_sent_is_refused_and_counted() {
+    use crate::transport::ServerEnd;
+    let c = cfg(64);
+    let t = InProc::new(&c.replay);
+    let mut server = t.server_end().unwrap();
+    let mut a = ActorClient::new(&t, &c, 0).unwrap();
+    let ack = wire::Ack { actor_id: 0, _pad: 0, incarnation: a.incarnation(), next_seq: u64::MAX };
+    server.publish_acks(&wire::encode_acks(&[ack])).unwrap();
+    assert_eq!(a.acked().unwrap(), 0);
+    assert_eq!(a.implausible_acks(), 1);
+    let (o, no) = (cloud(0), cloud(1));
+    a.send(&tr(&o, &no, None)).unwrap();
+    assert_eq!(a.lost(), 0);
+}

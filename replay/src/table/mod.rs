@@ -116,6 +116,10 @@ pub enum RejectReason {
     /// A transition number at or below one already seen on this stream (replayed message).
     #[error("out-of-order or duplicate transition")]
     OutOfOrder,
+    /// A transition number that cannot follow the stream's (`u64::MAX`, or further ahead than
+    /// `streams::MAX_SEQ_JUMP`): refused without moving the stream.
+    #[error("transition number out of range")]
+    SequenceRange,
     /// A new actor id while the table holds all the streams it may and none has been idle long
     /// enough to give its place (`replay.max_streams`, `replay.stream_idle_s`).
     #[error("too many actor streams")]
@@ -124,7 +128,7 @@ pub enum RejectReason {
 
 impl RejectReason {
     /// Every reason, in the order of [`RejectReason::index`].
-    pub const ALL: [RejectReason; 12] = [
+    pub const ALL: [RejectReason; 13] = [
         RejectReason::Malformed,
         RejectReason::WireVersion,
         RejectReason::Shape,
@@ -136,6 +140,7 @@ impl RejectReason {
         RejectReason::UnknownPolicyVersion,
         RejectReason::UnknownObservation,
         RejectReason::OutOfOrder,
+        RejectReason::SequenceRange,
         RejectReason::TooManyStreams,
     ];
     /// Position in [`RejectReason::ALL`].
@@ -156,6 +161,7 @@ impl RejectReason {
             RejectReason::UnknownPolicyVersion => "unknown_policy_version",
             RejectReason::UnknownObservation => "unknown_observation",
             RejectReason::OutOfOrder => "out_of_order",
+            RejectReason::SequenceRange => "sequence_range",
             RejectReason::TooManyStreams => "too_many_streams",
         }
     }

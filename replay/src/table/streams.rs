@@ -34,6 +34,12 @@ pub(crate) struct Stream {
     pub(crate) last_seen_ms: u64,
 }
 
+/// The largest forward jump of a stream's numbering that is counted as a gap; a transition
+/// numbered further ahead is refused ([`RejectReason::SequenceRange`]) without consuming its
+/// number: billions of lost messages are not a gap but a crafted number, which would otherwise
+/// make every later message of the real actor a duplicate.
+pub const MAX_SEQ_JUMP: u64 = 1 << 32;
+
 /// Every actor's stream.
 #[derive(Debug, Clone)]
 pub(crate) struct Streams {
@@ -75,7 +81,9 @@ impl Streams {
     /// stream's next is refused ([`RejectReason::OutOfOrder`]).
     ///
     /// `expire` is what [`Streams::room_for`] returned: the stream to remove first (its window
-    /// released).
+    /// released). The numbering is checked, never overflowed: a number of `u64::MAX` (no next) or
+    /// more than [`MAX_SEQ_JUMP`] ahead is refused ([`RejectReason::SequenceRange`]) and does
+    /// not move the stream.
     pub(crate) fn admit(
         &mut self,
         h: &TransitionHeader,
@@ -111,15 +119,18 @@ impl Streams {
             counters.received_this_incarnation = 0;
         }
         stream.last_seen_ms = now_ms;
-        counters.received_this_incarnation += 1;
+        counters.received_this_incarnation = counters.received_this_incarnation.saturating_add(1);
         if h.seq < stream.next_seq {
             return Err(RejectReason::OutOfOrder);
         }
+        let Some(next) = h.seq.checked_add(1).filter(|_| h.seq - stream.next_seq <= MAX_SEQ_JUMP) else {
+            return Err(RejectReason::SequenceRange);
+        };
         if h.seq > stream.next_seq {
-            counters.gaps += 1;
-            counters.missing += h.seq - stream.next_seq;
+            counters.gaps = counters.gaps.saturating_add(1);
+            counters.missing = counters.missing.saturating_add(h.seq - stream.next_seq);
         }
-        stream.next_seq = h.seq + 1;
+        stream.next_seq = next;
         Ok(())
     }
 
@@ -157,7 +168,8 @@ impl Streams {
             let pos = stream.window.partition_point(|&(s, _)| s < o.seq);
             stream.window.insert(pos, (o.seq, slot));
             let newest = stream.window.back().expect("non-empty").0;
-            while stream.window.front().is_some_and(|&(s, _)| s + OBS_WINDOW <= newest) {
+            // The window is sorted: `newest - s` cannot underflow (`s + OBS_WINDOW` could overflow).
+            while stream.window.front().is_some_and(|&(s, _)| newest - s >= OBS_WINDOW) {
                 let (_, old) = stream.window.pop_front().expect("non-empty");
                 obs.decref(old);
             }
