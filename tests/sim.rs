@@ -95,6 +95,53 @@ fn scenario_validation_errors_name_the_problem() {
     assert!(e.to_string().contains("does/not/exist.toml"), "{e}");
 }
 
+/// Issue 30: coordinates near `u32::MAX` overflowed `cell + footprint` (a panic in debug builds);
+/// each is now an error naming the file and the field.
+#[test]
+fn scenario_with_huge_coordinates_is_an_error_naming_the_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let max = u32::MAX;
+    let cases = [
+        (
+            format!("[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\nat = [[{max}, 3]]\n"),
+            "targets[0].at[0]",
+        ),
+        (
+            format!("[[targets]]\nshape = \"pyramid\"\nwidth = 2.0\nheight = 2.0\nat = [[3, {max}]]\n"),
+            "targets[0].at[0]",
+        ),
+        (
+            format!(
+                "[[targets]]\nshape = \"cylinder\"\nwidth = 0.8\nheight = 1.5\ncount = 1\ncells = [[2, {max}], [2, 4]]\n"
+            ),
+            "targets[0].cells",
+        ),
+        (
+            format!(
+                "[[targets]]\nshape = \"cylinder\"\nwidth = 0.8\nheight = 1.5\ncount = 1\ncells = [[2, 4], [{max}, {max}]]\n"
+            ),
+            "targets[0].cells",
+        ),
+        (
+            "[[targets]]\nshape = \"cylinder\"\nwidth = 0.8\nheight = 1e30\nat = [[3, 3]]\n".to_string(),
+            "targets[0].height",
+        ),
+        ("[[walls]]\nfrom = [2.0, 2.0]\nto = [3.0, 3.0]\nheight = 3e38\n".to_string(), "walls[4].height"),
+        ("[[walls]]\nfrom = [2.0, 2.0]\nto = [3e38, 3.0]\n".to_string(), "walls[4]"),
+        (
+            "[[targets]]\nshape = \"cylinder\"\nwidth = 0.8\nheight = 1.5\nat = [[3, 99999999999]]\n".to_string(),
+            "targets[0].at",
+        ),
+    ];
+    for (i, (extra, field)) in cases.iter().enumerate() {
+        let path = dir.path().join(format!("huge-{i}.toml"));
+        std::fs::write(&path, format!("{BASE}{extra}")).unwrap();
+        let r = std::panic::catch_unwind(|| Scenario::from_file(&path));
+        let e = r.unwrap_or_else(|_| panic!("case {i} ({field}) panicked")).expect_err(field).to_string();
+        assert!(e.contains(&path.display().to_string()) && e.contains(field), "case {i}: {e}");
+    }
+}
+
 fn random_cloud(rng: &mut ChaCha8Rng, n: usize) -> (Vec<[f32; 3]>, Vec<u8>) {
     let pts = (0..n)
         .map(|_| [rng.random_range(-3.0..3.0f32), rng.random_range(-3.0..3.0f32), rng.random_range(0.0..2.0f32)])

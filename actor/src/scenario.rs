@@ -245,6 +245,11 @@ struct RawStart {
     cells: [[u32; 2]; 2],
 }
 
+/// Largest wall or target height, in cells: the scene is at most 1024 cells across, and heights
+/// far beyond it would only push the geometry's bounds (and the f32 ray casts against them)
+/// towards overflow.
+pub const MAX_HEIGHT: f32 = 1024.0;
+
 /// The four moves on the grid, in world directions: +x, +y, −x, −y.
 pub const DIRS: [[i32; 2]; 4] = [[1, 0], [0, 1], [-1, 0], [0, -1]];
 
@@ -303,8 +308,11 @@ impl Scenario {
         if !(1..=1024).contains(&sx) || !(1..=1024).contains(&sy) {
             return Err(invalid("size".into(), format!("each side must be in [1, 1024] cells, got [{sx}, {sy}]")));
         }
-        if !(raw.wall_height.is_finite() && raw.wall_height > 0.0) {
-            return Err(invalid("wall_height".into(), format!("must be > 0, got {}", raw.wall_height)));
+        if !(raw.wall_height.is_finite() && raw.wall_height > 0.0 && raw.wall_height <= MAX_HEIGHT) {
+            return Err(invalid(
+                "wall_height".into(),
+                format!("must be in (0, {MAX_HEIGHT}] cells, got {}", raw.wall_height),
+            ));
         }
         let mut walls = Vec::new();
         for (i, w) in raw.walls.iter().enumerate() {
@@ -322,8 +330,11 @@ impl Scenario {
                     format!("must lie inside the scene [0, {sx}] × [0, {sy}], got from {:?} to {:?}", w.from, w.to),
                 ));
             }
-            if !(height.is_finite() && height > 0.0) {
-                return Err(invalid(format!("walls[{i}].height"), format!("must be > 0, got {height}")));
+            if !(height.is_finite() && height > 0.0 && height <= MAX_HEIGHT) {
+                return Err(invalid(
+                    format!("walls[{i}].height"),
+                    format!("must be in (0, {MAX_HEIGHT}] cells, got {height}"),
+                ));
             }
             walls.push(Wall { from: w.from, to: w.to, height });
         }
@@ -335,8 +346,11 @@ impl Scenario {
                     format!("must be in (0, 16] cells, got {}", t.width),
                 ));
             }
-            if !(t.height.is_finite() && t.height > 0.0) {
-                return Err(invalid(format!("targets[{i}].height"), format!("must be > 0, got {}", t.height)));
+            if !(t.height.is_finite() && t.height > 0.0 && t.height <= MAX_HEIGHT) {
+                return Err(invalid(
+                    format!("targets[{i}].height"),
+                    format!("must be in (0, {MAX_HEIGHT}] cells, got {}", t.height),
+                ));
             }
             let footprint = (t.width - 1e-4).ceil().max(1.0) as u32;
             let placement = match (&t.at, t.count, t.cells) {
@@ -353,7 +367,8 @@ impl Scenario {
                     for (a, axis) in ["x", "y"].iter().enumerate() {
                         let [lo, hi] = cells[a];
                         let lim = if a == 0 { sx } else { sy };
-                        if lo > hi || hi + footprint > lim {
+                        // u64: `hi` comes from the file and may be any u32.
+                        if lo > hi || hi as u64 + footprint as u64 > lim as u64 {
                             return Err(ScenarioError::TargetOutside {
                                 source_name: src.to_string(),
                                 field: format!("targets[{i}].cells"),
@@ -514,7 +529,8 @@ impl Scenario {
             let Placement::Fixed(at) = &t.placement else { continue };
             for (j, &c) in at.iter().enumerate() {
                 let field = format!("targets[{i}].at[{j}]");
-                if c[0] + t.footprint > sx || c[1] + t.footprint > sy {
+                // u64: the cell comes from the file and may be any u32.
+                if c[0] as u64 + t.footprint as u64 > sx as u64 || c[1] as u64 + t.footprint as u64 > sy as u64 {
                     return Err(ScenarioError::TargetOutside {
                         source_name: src,
                         field,
