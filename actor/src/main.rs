@@ -340,6 +340,7 @@ fn main() -> Result<()> {
         Cmd::Run { run_dir, id } => {
             let stop = common::run::stop_flag()?;
             let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
+            let _lock = dir.hold_lock()?;
             anyhow::ensure!(
                 (id as usize) < cfg.actors.count,
                 "actor id {id} out of range: the run has actors.count = {} (ids 0 to {})",

@@ -173,8 +173,11 @@ impl RunDir {
         }
         t
     }
-    /// The iceoryx2 service prefix of this run: the configured prefix plus the run's directory name
-    /// (sanitized), so that two runs on one machine never share services.
+    /// The iceoryx2 service prefix of this run: the configured prefix, the run directory's name
+    /// (sanitized, at most 32 characters, to stay readable) and a hash of its canonical path, e.g.
+    /// `pointseek-run-3f9a0c1d2e4b`. Two runs whose directories share a name (`…/a/run` and
+    /// `…/b/run`) never share a service; every process of one run, however it names the
+    /// directory (relative, through a link), computes the same prefix.
     pub fn service_prefix(&self, cfg: &Config) -> String {
         let name: String = self
             .root
@@ -183,9 +186,101 @@ impl RunDir {
             .unwrap_or_default()
             .chars()
             .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+            .take(32)
             .collect();
-        format!("{}-{}", cfg.replay.service_prefix, name)
+        let canonical = fs::canonicalize(&self.root)
+            .or_else(|_| std::path::absolute(&self.root))
+            .unwrap_or_else(|_| self.root.clone());
+        // FNV-1a (64 bits) of the path's bytes; 48 of them shown.
+        let hash = canonical
+            .as_os_str()
+            .as_encoded_bytes()
+            .iter()
+            .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+        format!("{}-{}-{:012x}", cfg.replay.service_prefix, name, hash >> 16)
     }
+
+    /// `supervisor.lock`: the run's lock (the supervisor holds it exclusively, see
+    /// [`RunDir::hold_lock`]).
+    pub fn lock_path(&self) -> PathBuf {
+        self.root.join("supervisor.lock")
+    }
+
+    /// Takes this process's part of the run lock, for as long as the returned guard lives; every
+    /// process of a run (replay server, learner, inference service, actors) calls it before it
+    /// touches the run's services or files.
+    ///
+    /// A process started by the supervisor shares the supervisor's exclusive lock through the
+    /// inherited descriptor the supervisor names in [`RUN_LOCK_FD_ENV`] (checked to be this run's
+    /// lock file). A process started on its own takes a shared lock: any number of them may
+    /// serve one run together (as the tests start them), but not while a supervisor holds the
+    /// run, nor may a supervisor take a run they hold. Refused: [`RunLockError::InUse`] naming
+    /// the lock file and the pid it holds.
+    pub fn hold_lock(&self) -> Result<RunLockGuard, RunLockError> {
+        let path = self.lock_path();
+        let io = |source| RunLockError::Io { path: path.clone(), source };
+        if inherited_lock_is(&path) {
+            return Ok(RunLockGuard { _file: None });
+        }
+        let mut file =
+            fs::OpenOptions::new().create(true).truncate(false).read(true).write(true).open(&path).map_err(io)?;
+        match file.try_lock_shared() {
+            Ok(()) => Ok(RunLockGuard { _file: Some(file) }),
+            Err(fs::TryLockError::WouldBlock) => {
+                let mut text = String::new();
+                let _ = io::Read::read_to_string(&mut file, &mut text);
+                Err(RunLockError::InUse { lock: path, holder: text.trim().to_string() })
+            }
+            Err(fs::TryLockError::Error(e)) => Err(io(e)),
+        }
+    }
+}
+
+/// The environment variable by which the supervisor tells its children the number of the
+/// descriptor of its (inherited) run lock.
+pub const RUN_LOCK_FD_ENV: &str = "POINTSEEK_RUN_LOCK_FD";
+
+/// Whether this process inherited a descriptor, named by [`RUN_LOCK_FD_ENV`], of the file at `path`.
+fn inherited_lock_is(path: &Path) -> bool {
+    use std::os::fd::{FromRawFd, RawFd};
+    use std::os::unix::fs::MetadataExt;
+    let Some(fd) = std::env::var(RUN_LOCK_FD_ENV).ok().and_then(|v| v.parse::<RawFd>().ok()) else { return false };
+    let Ok(want) = fs::metadata(path) else { return false };
+    if fd < 0 || std::fs::read_link(format!("/proc/self/fd/{fd}")).is_err() {
+        return false; // not open
+    }
+    // SAFETY: the descriptor is open (checked above); ManuallyDrop never closes it.
+    let file = std::mem::ManuallyDrop::new(unsafe { fs::File::from_raw_fd(fd) });
+    file.metadata().is_ok_and(|m| m.dev() == want.dev() && m.ino() == want.ino())
+}
+
+/// This process's hold on the run lock ([`RunDir::hold_lock`]); released when dropped.
+#[derive(Debug)]
+pub struct RunLockGuard {
+    _file: Option<fs::File>,
+}
+
+/// Why [`RunDir::hold_lock`] refused.
+#[derive(Debug, thiserror::Error)]
+pub enum RunLockError {
+    /// The lock file cannot be opened or locked.
+    #[error("run lock {path}: {source}")]
+    Io {
+        /// The lock file.
+        path: PathBuf,
+        /// The error.
+        source: io::Error,
+    },
+    /// A supervisor holds the run, and this process is not one of its children.
+    #[error(
+        "the run is in use by a supervisor (lock {lock}, pid {holder}): start its processes through that supervisor, or stop it first"
+    )]
+    InUse {
+        /// The lock file.
+        lock: PathBuf,
+        /// What the lock file says (the supervisor's pid).
+        holder: String,
+    },
 }
 
 /// This host's name in a multi-host run: `transport.host`, else the system host name (else
@@ -328,6 +423,39 @@ mod tests {
         assert_eq!((totals.episodes, totals.env_steps, totals.transitions), (20, 2000, 2400));
     }
 
+    /// Issue 30: two runs whose directories share a name (`…/a/run`, `…/b/run`) shared every
+    /// iceoryx2 service; one run named two ways keeps one prefix.
+    #[test]
+    fn runs_with_the_same_directory_name_get_different_service_prefixes() {
+        let t = tempfile::tempdir().unwrap();
+        let cfg = Config::default();
+        let a = RunDir::create(&t.path().join("a").join("run"), &cfg).unwrap();
+        let b = RunDir::create(&t.path().join("b").join("run"), &cfg).unwrap();
+        let (pa, pb) = (a.service_prefix(&cfg), b.service_prefix(&cfg));
+        assert_ne!(pa, pb);
+        assert!(pa.starts_with("pointseek-run-") && pb.starts_with("pointseek-run-"), "{pa} {pb}");
+        let same = RunDir::open(&t.path().join("a").join("..").join("a").join("run")).unwrap().0;
+        assert_eq!(same.service_prefix(&cfg), pa);
+    }
+
+    #[test]
+    fn a_process_of_a_run_refuses_a_run_a_supervisor_holds() {
+        let t = tempfile::tempdir().unwrap();
+        let dir = RunDir::create(&t.path().join("r"), &Config::default()).unwrap();
+        // Processes started on their own share the run.
+        let g1 = dir.hold_lock().unwrap();
+        let g2 = dir.hold_lock().unwrap();
+        drop((g1, g2));
+        // A supervisor's exclusive lock (another open file description, as another process has).
+        let sup = fs::OpenOptions::new().read(true).write(true).open(dir.lock_path()).unwrap();
+        sup.try_lock().unwrap();
+        fs::write(dir.lock_path(), "4242\n").unwrap();
+        match dir.hold_lock() {
+            Err(RunLockError::InUse { holder, .. }) => assert_eq!(holder, "4242"),
+            other => panic!("{other:?}"),
+        }
+    }
+
     #[test]
     fn create_open_and_refuse_to_overwrite() {
         let t = tempfile::tempdir().unwrap();
@@ -340,7 +468,7 @@ mod tests {
         assert_eq!((dir2, cfg2), (dir.clone(), cfg.clone()));
         dir.mark_ready("replay").unwrap();
         assert!(dir.ready_path("replay").exists());
-        assert_eq!(dir.service_prefix(&cfg), "pointseek-r1");
+        assert!(dir.service_prefix(&cfg).starts_with("pointseek-r1-"), "{}", dir.service_prefix(&cfg));
         fs::write(dir.config_path(), "[rainbow]\nlr = -1\n").unwrap();
         assert!(RunDir::open(&root).is_err());
     }

@@ -278,6 +278,7 @@ fn main() -> Result<()> {
         Cmd::Train { run_dir, resume, max_updates } => {
             let stop = common::run::stop_flag()?;
             let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
+            let _lock = dir.hold_lock()?;
             let mut learner = learner::train::open(&dir, &cfg, resume)?;
             let transport = replay::transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
             let mut client = replay::client::LearnerClient::new(&transport, &cfg)?;
@@ -287,6 +288,7 @@ fn main() -> Result<()> {
         Cmd::Infer { run_dir } => {
             let stop = common::run::stop_flag()?;
             let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
+            let _lock = dir.hold_lock()?;
             let transport = replay::transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
             let mut service = learner::inference::InferenceService::new(&cfg, &transport)?;
             tracing::info!(

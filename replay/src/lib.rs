@@ -20,7 +20,7 @@
 //!
 //! Starting it: in-process, [`Server::spawn`]`(&cfg, transport, snapshot_options)` (tests,
 //! single-process runs); as a process, `replay serve --run-dir DIR [--restore]`, which serves the
-//! iceoryx2 services named `<replay.service_prefix>-<run dir name>/{transitions, batch_request,
+//! iceoryx2 services named `<replay.service_prefix>-<run dir name>-<path hash>/{transitions, batch_request,
 //! batch_response, priorities, weights, acks}` (see [`common::run::RunDir::service_prefix`]) and
 //! prints `replay: ready …` once clients may connect. Clients make the same
 //! [`transport::Ipc`]`::new(&run_dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points)`.

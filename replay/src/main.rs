@@ -241,6 +241,7 @@ fn read_endpoint(dir: &Path) -> Result<String> {
 fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
     let stop = common::run::stop_flag()?;
     let (dir, mut cfg) = run.open()?;
+    let _lock = dir.hold_lock()?;
     if keep_rate_limiter {
         cfg.replay.reset_rate_limiter_on_restore = false;
     }

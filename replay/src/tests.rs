@@ -757,3 +757,38 @@ fn an_acknowledgement_of_more_than_was_sent_is_refused_and_counted() {
     a.send(&tr(&o, &no, None)).unwrap();
     assert_eq!(a.lost(), 0);
 }
+
+/// Issue 30: two runs whose directories share a name (`…/a/run`, `…/b/run`) shared every
+/// iceoryx2 service, so their actors, tables and weights mixed. Each now reaches its own server.
+#[test]
+fn two_runs_in_directories_of_the_same_name_do_not_share_services() {
+    use common::run::RunDir;
+    let mut c = cfg(64);
+    c.replay.service_prefix = format!("pointseek-test-{}-samename", std::process::id());
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (
+        RunDir::create(&tmp.path().join("a").join("run"), &c).unwrap(),
+        RunDir::create(&tmp.path().join("b").join("run"), &c).unwrap(),
+    );
+    let (ta, tb) = (Ipc::new(&a.service_prefix(&c), &c.replay, N), Ipc::new(&b.service_prefix(&c), &c.replay, N));
+    let (sa, sb) = (Server::spawn(&c, ta.clone(), None).unwrap(), Server::spawn(&c, tb.clone(), None).unwrap());
+    let clouds: Vec<Cloud> = (0..8).map(cloud).collect();
+    for (t, id) in [(&ta, 3), (&tb, 9)] {
+        let mut actor = ActorClient::new(t, &c, id).unwrap();
+        for i in 0..5 {
+            actor.send(&tr(&clouds[i], &clouds[i + 1], None)).unwrap();
+        }
+        actor.flush(Duration::from_secs(5)).unwrap();
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while sa.stats().inserts_total < 5 || sb.stats().inserts_total < 5 {
+        assert!(Instant::now() < deadline, "the servers did not get their own run's transitions");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let (ma, mb) = (sa.stats(), sb.stats());
+    assert_eq!(ma.actors.keys().copied().collect::<Vec<_>>(), vec![3], "run a's server heard: {:?}", ma.actors.keys());
+    assert_eq!(mb.actors.keys().copied().collect::<Vec<_>>(), vec![9], "run b's server heard: {:?}", mb.actors.keys());
+    assert_eq!((ma.inserts_total, mb.inserts_total), (5, 5));
+    sa.stop().unwrap();
+    sb.stop().unwrap();
+}

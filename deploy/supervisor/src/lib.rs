@@ -180,7 +180,7 @@ pub struct Supervisor {
     started: Instant,
     /// Written at the start and at the end with the load over the run.
     provenance: common::provenance::Provenance,
-    _lock: lock::RunLock,
+    run_lock: lock::RunLock,
 }
 
 impl Supervisor {
@@ -281,7 +281,7 @@ impl Supervisor {
             stop,
             started: Instant::now(),
             provenance,
-            _lock: run_lock,
+            run_lock,
         };
         tracing::info!("run directory: {run_dir}");
         eprintln!("run directory: {run_dir}");
@@ -339,7 +339,8 @@ impl Supervisor {
 
     fn spawn(&self, name: &str, bin: &str, args: Vec<String>, restart_args: Vec<String>) -> Result<Proc, LaunchError> {
         let bin = self.bins.join(bin);
-        let child = spawn_child(&bin, &args, &self.dir.logs().join(format!("{name}.log")))
+        let lock_fd = (common::run::RUN_LOCK_FD_ENV, self.run_lock.fd().to_string());
+        let child = spawn_child_with(&bin, &args, &self.dir.logs().join(format!("{name}.log")), &[lock_fd])
             .map_err(|source| LaunchError::Spawn { name: name.into(), source })?;
         tracing::info!("started {name} (pid {})", child.id());
         Ok(Proc { name: name.into(), restart_args, bin, child, restarts: Vec::new(), down: None, total_restarts: 0 })
@@ -457,6 +458,7 @@ impl Supervisor {
         let (window, max) = (self.opts.restart_window, self.opts.max_restarts);
         let stopping = &self.stop;
         let dir = &self.dir;
+        let lock_fd = [(common::run::RUN_LOCK_FD_ENV, self.run_lock.fd().to_string())];
         let procs = self
             .replay
             .iter_mut()
@@ -506,7 +508,7 @@ impl Supervisor {
             if let Err(e) = cleanup_shared_memory(&self.bins) {
                 tracing::warn!("shared-memory cleanup before restarting {}: {e}", p.name);
             }
-            let child = spawn_child(&p.bin, &p.restart_args, &log)
+            let child = spawn_child_with(&p.bin, &p.restart_args, &log, &lock_fd)
                 .map_err(|e| format!("restarting {}: {e} (see {})", p.name, log.display()))?;
             tracing::info!("restarted {} (pid {})", p.name, child.id());
             p.child = child;
@@ -615,6 +617,12 @@ pub fn cleanup_shared_memory(bins: &Path) -> Result<(u64, u64), String> {
 /// terminal's Ctrl-C reaches only the supervisor, which stops children in order), and with a
 /// parent-death signal, so children never outlive a supervisor that was killed.
 pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<Child> {
+    spawn_child_with(bin, args, log, &[])
+}
+
+/// [`spawn_child`] with extra environment variables (the supervisor names its run lock's
+/// descriptor to its children, [`common::run::RUN_LOCK_FD_ENV`]).
+pub fn spawn_child_with(bin: &Path, args: &[String], log: &Path, env: &[(&str, String)]) -> std::io::Result<Child> {
     let out = OpenOptions::new()
         .create(true)
         .append(true)
@@ -623,6 +631,9 @@ pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<C
     let err = out.try_clone()?;
     let mut cmd = Command::new(bin);
     cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err).process_group(0);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
     let parent = std::process::id() as libc::pid_t;
     // SAFETY: prctl and getppid are async-signal-safe; nothing is allocated between fork and exec.
     unsafe {

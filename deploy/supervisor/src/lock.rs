@@ -136,6 +136,12 @@ impl RunLock {
     pub fn lock_path(&self) -> &Path {
         &self.path
     }
+
+    /// The descriptor of the lock, which the children inherit (named to them in
+    /// [`common::run::RUN_LOCK_FD_ENV`], so that they know they share it).
+    pub fn fd(&self) -> std::os::fd::RawFd {
+        self._file.as_raw_fd()
+    }
 }
 
 #[cfg(test)]

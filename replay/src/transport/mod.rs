@@ -9,7 +9,7 @@
 //! - [`InProc`]: bounded in-memory queues, for tests and single-process runs;
 //! - [`Ipc`]: iceoryx2 0.10 shared memory (`[u8]` slice payloads written in place: the actor
 //!   encodes a transition straight into the loaned sample). Services, under the run's prefix
-//!   `<replay.service_prefix>/<run name>/`: `transitions` (many publishers → server, lossless,
+//!   `<replay.service_prefix>-<run name>-<hash of the run's canonical path>/`: `transitions` (many publishers → server, lossless,
 //!   no safe overflow, senders retry until the deadline), `batch_request` and `batch_response`
 //!   (a pub/sub pair: learner ↔ server), `priorities` (learner → server, lossless), `weights`
 //!   (learner → everyone, history 1, safe overflow: newest only), `acks` (server → actors,
