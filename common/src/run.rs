@@ -327,10 +327,21 @@ pub struct ActorTotals {
 /// The directories `<prefix><number>` in `dir` (e.g. `ckpt-000000001200`), newest (largest number)
 /// first; anything else, including temporary directories of a write in progress, is ignored.
 pub fn numbered_dirs(dir: &Path, prefix: &str) -> Vec<PathBuf> {
-    let mut v: Vec<(u64, PathBuf)> = fs::read_dir(dir)
+    try_numbered_dirs(dir, prefix).unwrap_or_default()
+}
+
+/// [`numbered_dirs`], but a directory that exists and cannot be listed (or an entry that cannot
+/// be read) is an error rather than "none": a resume must not take an unreadable store for an
+/// empty one. A missing directory holds none.
+pub fn try_numbered_dirs(dir: &Path, prefix: &str) -> io::Result<Vec<PathBuf>> {
+    let entries = match fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e),
+    };
+    let entries = entries.collect::<io::Result<Vec<_>>>()?;
+    let mut v: Vec<(u64, PathBuf)> = entries
         .into_iter()
-        .flatten()
-        .flatten()
         .filter_map(|e| {
             let name = e.file_name().into_string().ok()?;
             let n = name.strip_prefix(prefix)?.parse::<u64>().ok()?;
@@ -338,7 +349,7 @@ pub fn numbered_dirs(dir: &Path, prefix: &str) -> Vec<PathBuf> {
         })
         .collect();
     v.sort_by_key(|e| std::cmp::Reverse(e.0));
-    v.into_iter().map(|(_, p)| p).collect()
+    Ok(v.into_iter().map(|(_, p)| p).collect())
 }
 
 /// Removes the temporary directories `<prefix>…-<pid>` in `dir` that another process left (a

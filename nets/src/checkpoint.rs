@@ -137,6 +137,15 @@ pub enum LoadError {
         /// `key: checkpoint value != current value` lines.
         diff: String,
     },
+    /// The checkpoints directory exists but cannot be listed (permissions, not a directory, an
+    /// I/O error): never taken for an empty one.
+    #[error("cannot read the checkpoints directory {dir}: {source}")]
+    Unreadable {
+        /// The checkpoints directory.
+        dir: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
     /// Every checkpoint was refused.
     #[error("no usable checkpoint in {dir}:\n{reasons}")]
     NoneUsable {
@@ -329,7 +338,8 @@ impl CheckpointStore {
         &self,
         fingerprint: &BTreeMap<String, String>,
     ) -> Result<(Checkpoint, Vec<LoadError>), LoadError> {
-        let list = self.list();
+        let list = common::run::try_numbered_dirs(&self.dir, "ckpt-")
+            .map_err(|source| LoadError::Unreadable { dir: self.dir.clone(), source })?;
         if list.is_empty() {
             return Err(LoadError::None(self.dir.clone()));
         }
@@ -441,6 +451,26 @@ impl Checkpoint {
 mod tests {
     use super::*;
     use tch::{Device, Kind};
+
+    /// Issue 30: a checkpoints directory that exists but cannot be listed was taken for an empty
+    /// one, so `--resume` started fresh (and then dropped every row of learner.csv).
+    #[test]
+    fn an_unreadable_checkpoints_directory_is_an_error_naming_it_not_a_fresh_start() {
+        let t = tempfile::tempdir().unwrap();
+        let store = CheckpointStore::new(t.path(), 2);
+        // Missing: no checkpoint yet (a fresh start is right).
+        assert!(matches!(store.load_latest(&BTreeMap::new()), Err(LoadError::None(_))));
+        // Present but not listable (a file where the directory should be: permissions do not stop
+        // root, which the tests may run as).
+        std::fs::write(t.path().join("checkpoints"), b"not a directory").unwrap();
+        match store.load_latest(&BTreeMap::new()) {
+            Err(e @ LoadError::Unreadable { .. }) => {
+                assert!(e.to_string().contains(&store.dir().display().to_string()), "{e}")
+            }
+            Err(e) => panic!("expected Unreadable, got {e}"),
+            Ok(_) => panic!("expected Unreadable, got a checkpoint"),
+        }
+    }
 
     fn ckpt(updates: u64, fp: &str) -> Checkpoint {
         let t = Tensor::arange(6, (Kind::Float, Device::Cpu)).view([2, 3]) * updates as f64;
