@@ -306,6 +306,8 @@ impl Supervisor {
             let replay = sup.spawn("replay", "replay", replay_first, replay_restart)?;
             sup.replay = Some(replay);
             sup.wait_ready("replay")?;
+            // A marker left by an earlier session (an earlier budget) says nothing about this one.
+            sup.dir.clear_complete();
             let learner = sup.spawn("learner", "learner", learner_first, learner_restart)?;
             sup.learner = Some(learner);
             sup.wait_ready("learner")?;
@@ -413,7 +415,7 @@ impl Supervisor {
                 && let Ok(Some(status)) = l.child.try_wait()
             {
                 match self.dir.completion() {
-                    Some(c) if status.success() => {
+                    Some(c) if status.success() && completes(&c, self.opts.max_updates, self.cfg.rainbow.episodes) => {
                         tracing::info!(
                             updates = c.updates,
                             episodes = c.episodes,
@@ -579,6 +581,18 @@ fn stop_all(procs: &mut [Proc], timeout: Duration) {
     }
 }
 
+/// Whether the learner's completion marker `c` is that of this run's budget: `--max-updates`
+/// reached (`max_updates`), or `rainbow.episodes` done. Anything else (a marker of another
+/// budget, or one that does not say it reached its own) is no completion: the learner's exit
+/// is a crash, whatever its status (a learner stopped by SIGTERM exits 0 without one).
+pub fn completes(c: &common::run::Completion, max_updates: Option<u64>, episodes: u64) -> bool {
+    match c.reason.as_str() {
+        "max-updates" => max_updates.is_some_and(|m| c.updates >= m),
+        "episodes" => c.episodes >= episodes,
+        _ => false,
+    }
+}
+
 /// Removes what dead processes left in iceoryx2's shared memory by running `replay cleanup` (the
 /// crate that owns the transport owns its cleanup; the supervisor links neither iceoryx2 nor
 /// tokio). Returns the nodes cleaned and those that failed; gives up after 10 s.
@@ -689,4 +703,26 @@ fn timestamp_name() -> String {
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
     format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, (rem % 3600) / 60, rem % 60)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_marker_of_this_runs_budget_completes_it() {
+        let c = |reason: &str, updates, episodes| common::run::Completion {
+            reason: reason.into(),
+            updates,
+            episodes,
+            checkpoint: "ckpt-000000000400".into(),
+        };
+        assert!(completes(&c("max-updates", 400, 3), Some(400), 1_000));
+        // A marker of an earlier, smaller budget, or of a budget this run was not given.
+        assert!(!completes(&c("max-updates", 400, 3), Some(800), 1_000));
+        assert!(!completes(&c("max-updates", 400, 3), None, 1_000));
+        assert!(completes(&c("episodes", 900, 1_000), None, 1_000));
+        assert!(!completes(&c("episodes", 900, 999), None, 1_000));
+        assert!(!completes(&c("stopped", 900, 1_000), None, 1_000));
+    }
 }
