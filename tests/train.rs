@@ -475,3 +475,126 @@ fn final_checkpoint_restores_the_weights_last_published() {
         published.version
     );
 }
+
+/// Issue 30: a full disk mid-run killed training: a failed `learner.csv` row ended the learner
+/// with an error, before its final checkpoint. Metrics may be lost; training and the final
+/// checkpoint may not. `fill` makes the metrics' disk full once the learner has opened its
+/// metrics (and before it has data to train on, so every row it writes fails).
+fn full_disk_under_the_metrics(fill: impl FnOnce(&Path) + Send + 'static, mount: Option<&str>) {
+    use common::wire::NStepTransition;
+    use replay::client::{ActorClient, LearnerClient};
+    use replay::transport::InProc;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let mut sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    sets.extend(["rainbow.learning_starts_episodes=0", "replay.min_size=16", "learner.log_every=2"].map(String::from));
+    let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let dir = common::run::RunDir::create(&run, &cfg).unwrap();
+    /// Unmounts what it mounted, whatever happens.
+    struct Mounted(PathBuf);
+    impl Drop for Mounted {
+        fn drop(&mut self) {
+            let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+        }
+    }
+    let _mounted = mount.map(|size| {
+        let m = run.join("metrics");
+        let ok = Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"]).arg(&m).status();
+        assert!(ok.is_ok_and(|s| s.success()), "cannot mount a tmpfs on {} (needs root)", m.display());
+        Mounted(m)
+    });
+    let t = InProc::new(&cfg.replay);
+    let server = replay::Server::spawn(&cfg, t.clone(), None).unwrap();
+    write_actor_state(&run, 0, 1);
+    let _rng = crate::util::torch_seeded(5);
+    let mut learner = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
+    let mut client = LearnerClient::new(&t, &cfg).unwrap();
+    let updates = 2 * cfg.learner.publish_every;
+    let limits = learner::train::RunLimits { max_updates: Some(updates) };
+    let stop = Arc::new(AtomicBool::new(false));
+    // The replay holds nothing until the disk is full: the learner waits for min_size after it
+    // opened its metrics and marked itself ready.
+    let feeder = {
+        let (t, cfg, run, stop) = (t.clone(), cfg.clone(), run.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let deadline = Instant::now() + Duration::from_secs(120);
+            while !run.join("ready/learner").exists() {
+                assert!(Instant::now() < deadline, "the learner never became ready");
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            fill(&run.join("metrics"));
+            let mut actor = ActorClient::new(&t, &cfg, 0).unwrap();
+            let n = cfg.cloud.max_points;
+            let clouds: Vec<common::wire::Cloud> = (0..41)
+                .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, 0.2]], n))
+                .collect();
+            for i in 0..40 {
+                let tr = NStepTransition {
+                    obs: &clouds[i],
+                    next_obs: &clouds[i + 1],
+                    action: (i % 6) as u32,
+                    n_step_return: (i % 3) as f32,
+                    discount: 0.81,
+                    done: i % 7 == 0,
+                    policy_version: 0,
+                    priority: None,
+                    keys: None,
+                };
+                actor.send(&tr).unwrap();
+            }
+            // The learner's deadline: it stops by its update limit long before.
+            while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    let r = learner::train::run(&mut learner, &mut client, &dir, &stop, &limits);
+    stop.store(true, Ordering::Relaxed);
+    feeder.join().unwrap();
+    server.stop().unwrap();
+    r.expect("training goes on without its metrics");
+    assert_eq!(learner.counters.updates, updates, "the run stopped before its update limit");
+    assert!(learner.metric_write_failures >= 1, "no metric write failed: the disk was not full");
+    // The final checkpoint (on another disk) was written.
+    let store = nets::checkpoint::CheckpointStore::new(&run, cfg.learner.keep_checkpoints);
+    let (c, _) = store.load_latest(&nets::checkpoint::network_fingerprint(&cfg)).unwrap();
+    assert_eq!(c.updates, updates);
+}
+
+/// The full disk of [`full_disk_under_the_metrics`] as `/dev/full` (every write fails with
+/// ENOSPC), which `metrics/learner.csv` is pointed at: runs anywhere, without root.
+#[test]
+fn a_full_disk_under_the_metrics_loses_metrics_not_training() {
+    assert!(Path::new("/dev/full").exists(), "this test needs /dev/full");
+    full_disk_under_the_metrics(
+        |metrics| {
+            let csv = metrics.join("learner.csv");
+            std::fs::remove_file(&csv).unwrap();
+            std::os::unix::fs::symlink("/dev/full", &csv).unwrap();
+        },
+        None,
+    );
+}
+
+/// The same on a real full file system: a 256 KiB tmpfs mounted on the run's `metrics/`, filled
+/// up once the learner has opened its files (writes through descriptors it holds fail too).
+#[test]
+#[ignore = "needs root: mounts a small tmpfs on the run's metrics directory (run with --ignored as root)"]
+fn a_full_tmpfs_under_the_metrics_loses_metrics_not_training() {
+    full_disk_under_the_metrics(
+        |metrics| {
+            use std::io::Write;
+            let mut f = std::fs::File::create(metrics.join("filler")).unwrap();
+            let block = vec![0u8; 4096];
+            while f.write_all(&block).is_ok() {}
+            // The last page of learner.csv has room left on a full tmpfs: fill it too (with
+            // lines no reader of this test looks at), so that the learner's next row needs a page.
+            let mut csv = std::fs::OpenOptions::new().append(true).open(metrics.join("learner.csv")).unwrap();
+            while csv.write_all(b"# filler: the disk is full\n").is_ok() {}
+        },
+        Some("256k"),
+    );
+}

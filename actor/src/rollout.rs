@@ -181,6 +181,9 @@ pub struct RolloutActor<T: Transport> {
     have_weights: bool,
     /// Progress (persisted by [`RolloutActor::run`]).
     pub state: ActorState,
+    /// Writes of `episodes.csv` rows or of the progress file that failed (a full disk, say):
+    /// logged and counted, and the actor goes on.
+    pub write_failures: u64,
 }
 
 impl<T: Transport> RolloutActor<T> {
@@ -210,7 +213,21 @@ impl<T: Transport> RolloutActor<T> {
             epsilon: 1.0,
             have_weights: false,
             state,
+            write_failures: 0,
         })
+    }
+
+    /// Logs and counts a failed metric or progress write (the first, then every 100th).
+    fn write_failed(&mut self, path: &std::path::Path, e: &std::io::Error) {
+        self.write_failures += 1;
+        if self.write_failures == 1 || self.write_failures.is_multiple_of(100) {
+            tracing::warn!(
+                actor = self.id,
+                failures = self.write_failures,
+                "not written, the actor goes on: {}: {e}",
+                path.display()
+            );
+        }
     }
 
     /// The policy version in use (0 before the first weights).
@@ -457,7 +474,11 @@ impl<T: Transport> RolloutActor<T> {
             let held = lock.hold().map_err(io(&lock_path))?;
             // The run-wide episode number: one more than the last row's.
             let episode = last_episode_number(&csv_path).map_err(io(&csv_path))?.map_or(0, |e| e + 1);
-            csv.row(&[
+            // Metrics and progress may be lost (a full disk, say), the actor's training data may
+            // not: a failed write is logged and counted, and the actor goes on. A missing row
+            // leaves no gap in the numbering (the next row takes the number); a missing
+            // progress file makes a restarted actor continue after its last row.
+            let row = csv.row(&[
                 episode.to_string(),
                 self.id.to_string(),
                 (self.state.episodes - 1).to_string(),
@@ -469,10 +490,14 @@ impl<T: Transport> RolloutActor<T> {
                 self.env.target_points().to_string(),
                 format!("{:.4}", self.env.coverage()),
                 stats.overflow_steps.to_string(),
-            ])
-            .map_err(io(&csv_path))?;
-            write_atomic(&state_path, serde_json::to_string(&self.state).expect("state serializes").as_bytes())
-                .map_err(io(&state_path))?;
+            ]);
+            if let Err(e) = row {
+                self.write_failed(&csv_path, &e);
+            }
+            let state = serde_json::to_string(&self.state).expect("state serializes");
+            if let Err(e) = write_atomic(&state_path, state.as_bytes()) {
+                self.write_failed(&state_path, &e);
+            }
             drop(held);
         }
         // Let the server acknowledge what was sent before the process goes away.

@@ -13,7 +13,6 @@ use std::path::{Path, PathBuf};
 /// Appends rows to a CSV file, writing the header when the file is new or empty.
 #[derive(Debug)]
 pub struct CsvLog {
-    file: File,
     columns: usize,
     path: PathBuf,
 }
@@ -25,7 +24,7 @@ impl CsvLog {
         if let Some(dir) = path.parent() {
             fs::create_dir_all(dir)?;
         }
-        let mut file = OpenOptions::new().create(true).append(true).read(true).open(path)?;
+        let mut file = OpenOptions::new().create(true).append(true).open(path)?;
         let head = header.join(",");
         let existing = fs::read_to_string(path)?;
         match existing.lines().next() {
@@ -38,7 +37,7 @@ impl CsvLog {
                 ));
             }
         }
-        Ok(CsvLog { file, columns: header.len(), path: path.to_path_buf() })
+        Ok(CsvLog { columns: header.len(), path: path.to_path_buf() })
     }
 
     /// Appends one row (values already formatted; commas are not allowed in them).
@@ -51,7 +50,18 @@ impl CsvLog {
         }
         let mut line = values.join(",");
         line.push('\n');
-        self.file.write_all(line.as_bytes())
+        // Opened for each row: rows are seconds apart, and the row goes to what the path names
+        // now. A write that fails part-way (a full disk) is cut back off, so that the next row
+        // does not continue a torn one.
+        let mut file = OpenOptions::new().create(true).append(true).open(&self.path)?;
+        let before = file.metadata().map(|m| m.len()).ok();
+        let written = file.write_all(line.as_bytes());
+        if written.is_err()
+            && let Some(len) = before
+        {
+            let _ = file.set_len(len);
+        }
+        written
     }
 }
 

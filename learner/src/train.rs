@@ -147,6 +147,13 @@ pub struct Learner {
     /// Where the run came from (the run directory's `provenance.json`, else this process's),
     /// attached to every checkpoint with the load at the time.
     pub provenance: common::provenance::Provenance,
+    /// Metric writes that failed this session (`metrics/learner.csv`, TensorBoard events), e.g.
+    /// on a full disk: logged, counted here, and training goes on (metrics may be lost, training
+    /// and checkpoints may not).
+    pub metric_write_failures: u64,
+    /// Weights not published because `learner.json` could not record their version (a full
+    /// disk): the actors keep the previous weights until a later publish records.
+    pub publishes_skipped: u64,
 }
 
 impl Learner {
@@ -181,6 +188,8 @@ impl Learner {
             support,
             counters: Counters { seed: cfg.run.seed, ..Counters::default() },
             provenance: common::provenance::Provenance::now(cfg.preset.name(), None, &[], None),
+            metric_write_failures: 0,
+            publishes_skipped: 0,
         })
     }
 
@@ -504,7 +513,18 @@ impl<'a, T: Transport> Training<'a, T> {
         self.learner.observe_actors(self.dir);
         let w = self.learner.weights()?;
         // Recorded before the weights go out, so that a restarted learner continues past them.
-        record_published_version(self.dir, w.version).map_err(io(&published_path(self.dir)))?;
+        // When it cannot be recorded (a full disk), these weights are not published (a restarted
+        // learner could reuse their version); training goes on and a later publish catches up.
+        if let Err(e) = record_published_version(self.dir, w.version) {
+            self.learner.publishes_skipped += 1;
+            tracing::warn!(
+                skipped = self.learner.publishes_skipped,
+                "weights version {} not published: {}: {e}",
+                w.version,
+                published_path(self.dir).display()
+            );
+            return Ok(());
+        }
         if let Err(e) = self.client.publish_weights(&w) {
             tracing::warn!("publishing weights version {}: {e}", w.version);
         }
@@ -613,6 +633,15 @@ impl<'a, T: Transport> Training<'a, T> {
         Ok(Flow::Continue)
     }
 
+    /// Logs and counts a failed metric write (the first, then every 100th, at warning level).
+    fn metric_write_failed(&mut self, path: &std::path::Path, e: &std::io::Error) {
+        self.learner.metric_write_failures += 1;
+        let n = self.learner.metric_write_failures;
+        if n == 1 || n.is_multiple_of(100) {
+            tracing::warn!(failures = n, "metrics not written, training goes on: {}: {e}", path.display());
+        }
+    }
+
     /// Writes the interval's means to `metrics/learner.csv` and TensorBoard, and starts the next.
     fn log_interval(&mut self) -> Result<(), TrainError> {
         let i = std::mem::take(&mut self.interval);
@@ -628,25 +657,29 @@ impl<'a, T: Transport> Training<'a, T> {
         let spi = (u * self.cfg.rainbow.batch_size as u64) as f64 / c.transitions.max(1) as f64;
         let wall = self.wall_before + self.session_start.elapsed().as_secs_f64();
         let (loss, q, g) = (i.loss / n, i.mean_q / n, i.grad_norm / n);
-        self.csv
-            .row(&[
-                u.to_string(),
-                format!("{loss:.6}"),
-                format!("{q:.4}"),
-                format!("{g:.4}"),
-                format!("{ups:.2}"),
-                format!("{sps:.1}"),
-                format!("{spi:.3}"),
-                format!("{:.4}", self.learner.epsilon().max(0.0)),
-                c.episodes.to_string(),
-                c.policy_version.to_string(),
-                format!("{wall:.1}"),
-                format!("{:.2}", 1e3 * i.sample_s / n),
-                format!("{:.2}", 1e3 * i.update_s / n),
-                format!("{:.3e}", self.cfg.rainbow.lr_at(u)),
-            ])
-            .map_err(io(&self.csv_path))?;
+        // Metrics may be lost (a full disk, say), training may not: a failed write is logged and
+        // counted, and the loop goes on.
+        let row = self.csv.row(&[
+            u.to_string(),
+            format!("{loss:.6}"),
+            format!("{q:.4}"),
+            format!("{g:.4}"),
+            format!("{ups:.2}"),
+            format!("{sps:.1}"),
+            format!("{spi:.3}"),
+            format!("{:.4}", self.learner.epsilon().max(0.0)),
+            c.episodes.to_string(),
+            c.policy_version.to_string(),
+            format!("{wall:.1}"),
+            format!("{:.2}", 1e3 * i.sample_s / n),
+            format!("{:.2}", 1e3 * i.update_s / n),
+            format!("{:.3e}", self.cfg.rainbow.lr_at(u)),
+        ]);
+        if let Err(e) = row {
+            self.metric_write_failed(&self.csv_path.clone(), &e);
+        }
         let metrics_dir = self.dir.metrics();
+        let mut events = Ok(());
         for (tag, v) in [
             ("loss", loss),
             ("mean_q", q),
@@ -655,11 +688,13 @@ impl<'a, T: Transport> Training<'a, T> {
             ("env_steps_per_second", sps),
             ("samples_per_insert", spi),
         ] {
-            self.events.scalar(&format!("learner/{tag}"), u as i64, v as f32).map_err(io(&metrics_dir))?;
+            events = events.and(self.events.scalar(&format!("learner/{tag}"), u as i64, v as f32));
         }
-        self.events.flush().map_err(io(&metrics_dir))?;
+        if let Err(e) = events.and(self.events.flush()) {
+            self.metric_write_failed(&metrics_dir, &e);
+        }
         tracing::debug!(update = u, loss, mean_q = q, ups, "learner interval");
-        self.interval_start = (Instant::now(), u, c.env_steps);
+        self.interval_start = (Instant::now(), u, self.learner.counters.env_steps);
         Ok(())
     }
 
