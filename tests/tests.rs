@@ -11,6 +11,7 @@ mod inference;
 mod multihost;
 mod nets;
 mod replay;
+mod scripts;
 mod sim;
 mod supervised;
 mod torch;

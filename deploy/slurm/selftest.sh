@@ -17,18 +17,45 @@ fi
 cargo build --release --locked --workspace --bins   # the jobs' launch.sh then finds them fresh
 work=$(mktemp -d /tmp/pointseek-slurm-XXXXXX)
 node=$(hostname -s)
-started_munge=0
+munged_pid=""
+# Every process of this test, by pid: the daemons it started (their pid files) and, before they go,
+# all their descendants (the jobs' steps, launch.sh, the supervisors and their children). Nothing
+# is matched by name or command line, so no other process on the machine is touched.
+descendants() {
+  local p
+  for p in $(ps -o pid= --ppid "$1" 2>/dev/null); do
+    echo "$p"
+    descendants "$p"
+  done
+}
+ours() {
+  local f p
+  for f in "$work/slurmctld.pid" "$work/slurmd.pid"; do
+    p=$(cat "$f" 2>/dev/null || true)
+    [[ "$p" =~ ^[0-9]+$ ]] || continue
+    descendants "$p"
+    echo "$p"
+  done
+  [ -n "$munged_pid" ] && echo "$munged_pid"
+  return 0
+}
 cleanup() {
-  # Cancel the jobs (SIGTERM: each host stops cleanly), wait until Slurm has none, then stop the
-  # daemons and anything left that still runs from this test's directory.
+  # Cancel the jobs (SIGTERM: each host stops cleanly; the throw-away cluster runs only this
+  # test's jobs), wait until Slurm has none, then stop what this test started, by pid.
   scancel --quiet --full --user=root 2>/dev/null || true
   for _ in $(seq 60); do [ -z "$(squeue -h 2>/dev/null)" ] && break; sleep 1; done
-  pkill -f "$work/slurm.conf" 2>/dev/null || true
-  sleep 2
-  pkill -f "$work" 2>/dev/null || true
-  sleep 2
-  pkill -9 -f "$work" 2>/dev/null || true
-  [ "$started_munge" = 1 ] && pkill -x munged 2>/dev/null
+  local pids
+  pids=$(ours | sort -u)
+  if [ -n "$pids" ]; then
+    kill -TERM $pids 2>/dev/null || true
+    for _ in $(seq 10); do
+      alive=""
+      for p in $pids; do kill -0 "$p" 2>/dev/null && alive="$alive $p"; done
+      [ -z "$alive" ] && break
+      sleep 1
+    done
+    [ -n "$alive" ] && kill -KILL $alive 2>/dev/null || true
+  fi
   rm -rf "$work"
 }
 trap cleanup EXIT
@@ -38,7 +65,11 @@ if [ ! -s /etc/munge/munge.key ]; then
   chown munge:munge /etc/munge/munge.key && chmod 400 /etc/munge/munge.key
 fi
 mkdir -p /run/munge && chown munge:munge /run/munge
-if ! pgrep -x munged >/dev/null; then runuser -u munge -- /usr/sbin/munged; started_munge=1; fi
+if ! pgrep -x munged >/dev/null; then
+  runuser -u munge -- /usr/sbin/munged
+  munged_pid=$(cat /run/munge/munged.pid 2>/dev/null || true)
+  [[ "$munged_pid" =~ ^[0-9]+$ ]] || munged_pid=""
+fi
 mkdir -p "$work/state" "$work/spool" "$work/shared"
 cat > "$work/slurm.conf" <<CONF
 ClusterName=pointseek-selftest
