@@ -7,6 +7,7 @@ mod config;
 mod discriminator;
 mod eval;
 mod faults;
+mod fuzz;
 mod inference;
 mod multihost;
 mod nets;

@@ -373,6 +373,13 @@ pub fn remove_stale_temporaries(dir: &Path, prefix: &str) -> usize {
     n
 }
 
+/// Whether `name` (from a manifest: a file a checkpoint or snapshot lists) names a file in the
+/// manifest's own directory: one plain component, not `.` or `..`, no separator. A manifest
+/// comes from a file that may be corrupt or crafted; it must never lead a reader elsewhere.
+pub fn is_plain_file_name(name: &str) -> bool {
+    !name.is_empty() && name != "." && name != ".." && !name.contains(['/', '\\', '\0'])
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory, flushed to disk, and a
 /// rename, so readers see the old or the new contents, never a mix, and a crash leaves the old one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {

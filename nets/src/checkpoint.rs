@@ -306,6 +306,9 @@ impl CheckpointStore {
         if m.format != MANIFEST_FORMAT {
             return Err(bad(format!("format {} (this build reads {MANIFEST_FORMAT})", m.format)));
         }
+        if let Some(f) = m.files.iter().find(|f| !common::run::is_plain_file_name(&f.name)) {
+            return Err(bad(format!("{}: files: {:?} is not a file name in the checkpoint", path.display(), f.name)));
+        }
         Ok(m)
     }
 

@@ -159,6 +159,9 @@ impl SnapshotStore {
         if m.format != MANIFEST_FORMAT {
             return Err(corrupt(&mpath, format!("format {} (this build reads {MANIFEST_FORMAT})", m.format)));
         }
+        if !common::run::is_plain_file_name(&m.file) {
+            return Err(corrupt(&mpath, format!("file: {:?} is not a file name in the snapshot", m.file)));
+        }
         let path = dir.join(&m.file);
         let bytes = fs::read(&path).map_err(|e| corrupt(&path, e))?;
         if bytes.len() as u64 != m.bytes {

@@ -758,6 +758,26 @@ fn an_acknowledgement_of_more_than_was_sent_is_refused_and_counted() {
     assert_eq!(a.lost(), 0);
 }
 
+/// A manifest names the snapshot's table file; a corrupt or crafted one must not lead the reader
+/// out of the snapshot's directory (found while fuzzing the manifests, issue 30).
+#[test]
+fn a_snapshot_manifest_naming_a_file_elsewhere_is_refused() {
+    use crate::store::SnapshotStore;
+    let c = cfg(16);
+    let dir = tempfile::tempdir().unwrap();
+    let mut core = Core::new(&c);
+    push(&mut core.table, 0, None);
+    let snap = SnapshotStore::new(&dir.path().join("replay"), 1).save(&core, &c).unwrap();
+    std::fs::copy(snap.join(crate::store::TABLE_FILE), dir.path().join("elsewhere")).unwrap();
+    let m = std::fs::read_to_string(snap.join("manifest.json")).unwrap();
+    for name in ["../../elsewhere", "/etc/hostname", "..", ""] {
+        let crafted = m.replace(crate::store::TABLE_FILE, name);
+        std::fs::write(snap.join("manifest.json"), crafted).unwrap();
+        let e = SnapshotStore::load_dir(&snap, &c).map(|_| ()).unwrap_err().to_string();
+        assert!(e.contains("is not a file name"), "{name}: {e}");
+    }
+}
+
 /// Issue 30: two runs whose directories share a name (`…/a/run`, `…/b/run`) shared every
 /// iceoryx2 service, so their actors, tables and weights mixed. Each now reaches its own server.
 #[test]
