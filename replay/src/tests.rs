@@ -55,11 +55,14 @@ fn tr<'a>(o: &'a Cloud, no: &'a Cloud, p: Option<f32>) -> NStepTransition<'a> {
     }
 }
 
-/// Fills a table directly (no transport) with `k` transitions of priorities `prio(i)`.
+/// Fills a table directly (no transport) with `k` transitions of priorities `prio(i)` (each set
+/// by a priority update right after its insert: a priority sent with a transition may only lower
+/// its entry priority).
 fn filled_table(c: &Config, k: usize, prio: impl Fn(usize) -> f32) -> Table {
     let mut t = Table::new(TableConfig::from_config(c));
     for i in 0..k {
-        push(&mut t, i, Some(prio(i)));
+        let key = push(&mut t, i, None);
+        t.update_priorities(&[PriorityUpdate { key, priority: prio(i) as f64 }]);
     }
     t
 }
@@ -101,11 +104,14 @@ fn new_transitions_enter_at_the_running_max_priority_and_it_survives_a_snapshot(
         .update_priorities(&[PriorityUpdate { key: k0, priority: 0.5 }, PriorityUpdate { key: k2, priority: 0.5 }]);
     let k3 = push(&mut core.table, 3, None);
     assert_eq!(core.table.priority(k3), Some(3.5));
-    // An explicit priority is kept as sent, and counts towards the maximum.
+    // A priority sent with a transition may lower its entry priority, not raise it (nor the max).
     let k4 = push(&mut core.table, 4, Some(6.0));
-    assert_eq!(core.table.priority(k4), Some(6.0));
-    let k5 = push(&mut core.table, 5, None);
-    assert_eq!(core.table.priority(k5), Some(6.0));
+    assert_eq!(core.table.priority(k4), Some(3.5));
+    assert_eq!(core.table.counters().priorities_clamped, 1);
+    let k5 = push(&mut core.table, 5, Some(0.25));
+    assert_eq!(core.table.priority(k5), Some(0.25));
+    assert_eq!(core.table.insert_priority(), 3.5);
+    core.table.update_priorities(&[PriorityUpdate { key: k5, priority: 6.0 }]);
     // The maximum is part of the snapshot: a restored table inserts at the same level.
     crate::snapshot::write(&core, &c, &path).unwrap();
     let mut back = crate::snapshot::restore(&path, &c).unwrap();
@@ -114,6 +120,37 @@ fn new_transitions_enter_at_the_running_max_priority_and_it_survives_a_snapshot(
     assert_eq!(back.table.priority(k6), Some(6.0));
     let (_, _, max_leaf) = back.table.priority_stats();
     assert!((max_leaf - 6.0f64.powf(c.replay.priority_exponent)).abs() < 1e-9);
+}
+
+/// Issue 30: a sender's priority raised the running maximum, forever and into snapshots.
+#[test]
+fn sent_priorities_cannot_raise_the_running_maximum_and_updates_are_capped() {
+    let mut c = cfg(16);
+    c.replay.default_priority = 1.0;
+    c.replay.max_priority = 50.0;
+    let mut core = Core::new(&c);
+    // A poisoned transition asks for an enormous (finite) priority: stored at the running max.
+    let k0 = push(&mut core.table, 0, Some(1e30));
+    assert_eq!(core.table.priority(k0), Some(1.0));
+    assert_eq!(core.table.insert_priority(), 1.0);
+    let k1 = push(&mut core.table, 1, None);
+    assert_eq!(core.table.priority(k1), Some(1.0));
+    // A priority update above the ceiling is applied at the ceiling, and counted.
+    let (applied, _, invalid) = core.table.update_priorities(&[PriorityUpdate { key: k1, priority: f32::MAX as f64 }]);
+    assert_eq!((applied, invalid), (1, 0));
+    assert_eq!(core.table.priority(k1), Some(50.0));
+    assert_eq!(core.table.insert_priority(), 50.0);
+    assert_eq!(core.table.counters().updates_clamped, 1);
+    assert_eq!(core.table.counters().priorities_clamped, 1);
+    // A snapshot written under a higher ceiling restores under today's.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("snap.safetensors");
+    crate::snapshot::write(&core, &c, &path).unwrap();
+    let mut lower = c.clone();
+    lower.replay.max_priority = 10.0;
+    let back = crate::snapshot::restore(&path, &lower).unwrap();
+    assert_eq!(back.table.insert_priority(), 10.0);
+    assert_eq!(back.table.priority(k1), Some(10.0));
 }
 
 #[test]
@@ -593,4 +630,185 @@ fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one(
         SnapshotOptions { dir: dir.path().join("none"), restore: true, on_shutdown: false, interval: None, keep: 2 };
     let s3 = Server::spawn(&c, t3, Some(empty)).unwrap();
     assert_eq!(s3.stop().unwrap().table.len(), 0);
+}
+
+/// A transition of actor `actor` (its first: both observations sent) at time `now_ms`.
+fn first_of(t: &mut Table, actor: u32, now_ms: u64) -> Result<ItemKey, RejectReason> {
+    let h = TransitionHeader::new(actor, 1, 0, 0, 1, 1, 0.0, 0.9, false, 0, None, N as u32);
+    // Coordinates within `replay.max_abs_coord` (cloud(i) puts x at i / 100).
+    let (c0, c1) = (cloud(actor as usize % 64), cloud(actor as usize % 64 + 1));
+    t.insert_message(&wire::encode_transition(&h, &[(0, &c0), (1, &c1)]), now_ms)
+}
+
+/// Issue 30: every new actor id got a stream pinning up to 16 observations, never removed, so a
+/// flood of ids grew the table's memory without bound whatever its capacity.
+#[test]
+fn a_flood_of_actor_ids_is_bounded_by_the_capacity_and_idle_streams_give_their_place() {
+    let mut c = cfg(64);
+    c.replay.stream_idle_s = 1.0;
+    let mut t = Table::new(TableConfig::from_config(&c));
+    let ids = 5_000u32;
+    for a in 0..ids {
+        let _ = first_of(&mut t, 1_000_000 + a, 10_000);
+    }
+    // Capacity 64: at most 64 items (2 observations each) plus 64 / 16 = 4 streams' windows.
+    let bound = 2 * 64 + 64;
+    assert!(t.observations() <= bound, "{} observations held for capacity 64 after {ids} ids", t.observations());
+    assert!(t.counters().actors.len() <= 4, "{} actors' counters kept", t.counters().actors.len());
+    assert_eq!(t.streams(), 4);
+    let refused = t.counters().rejected[RejectReason::TooManyStreams.index()];
+    assert_eq!(refused, ids as u64 - 4);
+    // A stream silent for `stream_idle_s` gives its place to a new id; the others stay.
+    assert_eq!(first_of(&mut t, 7, 10_999), Err(RejectReason::TooManyStreams));
+    first_of(&mut t, 7, 11_000).expect("the stream silent longest gave its place");
+    assert_eq!((t.streams(), t.counters().streams_expired), (4, 1));
+    assert!(t.counters().actors.contains_key(&7));
+    assert!(t.observations() <= bound);
+}
+
+/// Issue 30: a snapshot that does not decode was written "successfully" (the read-back only
+/// compared its bytes with the manifest) and then restored as an empty table, the good one
+/// pruned. The read-back now decodes it in full: the write fails and the previous one stays.
+#[test]
+fn a_snapshot_that_does_not_decode_fails_its_write_and_the_previous_one_stays() {
+    use crate::store::SnapshotStore;
+    let c = cfg(16);
+    let dir = tempfile::tempdir().unwrap();
+    let store = SnapshotStore::new(&dir.path().join("replay"), 1);
+    let mut core = Core::new(&c);
+    for i in 0..5 {
+        push(&mut core.table, i, None);
+    }
+    let good = store.save(&core, &c).unwrap();
+    let restores_the_good_one = |store: &SnapshotStore| {
+        assert_eq!(store.list(), vec![good.clone()], "the previous snapshot stays, nothing else");
+        let loaded = store.load_latest(&c).unwrap();
+        assert_eq!(loaded.from.as_deref(), Some(good.as_path()));
+        assert_eq!(loaded.core.expect("restored").table.len(), 5);
+    };
+    // State that encodes but does not decode (JSON writes a non-finite number as null).
+    let mut bad = Core::new(&c);
+    bad.table = core.table.clone();
+    bad.insert_blocked_s = f64::INFINITY;
+    let e = store.save(&bad, &c).expect_err("a snapshot no restore can read must not be written");
+    assert!(e.to_string().contains("read-back"), "{e}");
+    restores_the_good_one(&store);
+    // Counters of ~320 000 actors (as a build without a bound on streams could gather): a
+    // metadata header past safetensors' 100 MB limit (which safetensors 0.8 refuses to encode).
+    let huge = crate::table::ActorCounters {
+        inserts: u64::MAX,
+        rejected: u64::MAX,
+        gaps: u64::MAX,
+        missing: u64::MAX,
+        restarts: u64::MAX,
+        last_seen_ms: u64::MAX,
+        incarnation: u64::MAX,
+        received_this_incarnation: u64::MAX,
+        policy_version: u64::MAX,
+    };
+    for a in 0..320_000u32 {
+        core.table.counters.actors.insert(4_000_000_000 - a, huge.clone());
+    }
+    let e = store.save(&core, &c).expect_err("a header past the limit must not be written");
+    assert!(e.to_string().contains("header too large"), "{e}");
+    restores_the_good_one(&store);
+}
+
+/// Issue 30: a crafted transition number of `u64::MAX` overflowed `seq + 1` (a panic in debug
+/// builds, a wrapped stream in release), and a huge jump poisoned the stream for its actor.
+#[test]
+fn crafted_sequence_numbers_are_refused_and_counted_without_moving_the_stream() {
+    let c = cfg(64);
+    let mut t = Table::new(TableConfig::from_config(&c));
+    let send = |t: &mut Table, seq: u64, obs: u64| {
+        let h = TransitionHeader::new(3, 1, seq, obs, obs + 1, 1, 0.0, 0.9, false, 0, None, N as u32);
+        let (c0, c1) = (cloud(obs as usize), cloud(obs as usize + 1));
+        t.insert_message(&wire::encode_transition(&h, &[(obs, &c0), (obs + 1, &c1)]), 0)
+    };
+    send(&mut t, 0, 0).unwrap();
+    assert_eq!(send(&mut t, u64::MAX, 2), Err(RejectReason::SequenceRange));
+    assert_eq!(send(&mut t, 1 << 40, 4), Err(RejectReason::SequenceRange));
+    // The stream did not move: the actor's next transition is taken as the next one.
+    send(&mut t, 1, 6).unwrap();
+    let a = &t.counters().actors[&3];
+    assert_eq!((a.inserts, a.gaps, a.missing), (2, 0, 0));
+    assert_eq!(t.counters().rejected[RejectReason::SequenceRange.index()], 2);
+    assert_eq!(t.acks()[0].next_seq, 2);
+    // Observation numbers at the top of the range do not overflow the window either.
+    let h = TransitionHeader::new(3, 1, 2, u64::MAX - 1, u64::MAX, 1, 0.0, 0.9, false, 0, None, N as u32);
+    let (c0, c1) = (cloud(1), cloud(2));
+    t.insert_message(&wire::encode_transition(&h, &[(u64::MAX - 1, &c0), (u64::MAX, &c1)]), 0).unwrap();
+}
+
+/// Issue 30: an acknowledgement beyond what the actor sent (`next_seq = u64::MAX`) underflowed
+/// `seq - acked` (a panic in debug builds); it is refused and counted instead.
+#[test]
+fn an_acknowledgement_of_more_than_was_sent_is_refused_and_counted() {
+    use crate::transport::ServerEnd;
+    let c = cfg(64);
+    let t = InProc::new(&c.replay);
+    let mut server = t.server_end().unwrap();
+    let mut a = ActorClient::new(&t, &c, 0).unwrap();
+    let ack = wire::Ack { actor_id: 0, _pad: 0, incarnation: a.incarnation(), next_seq: u64::MAX };
+    server.publish_acks(&wire::encode_acks(&[ack])).unwrap();
+    assert_eq!(a.acked().unwrap(), 0);
+    assert_eq!(a.implausible_acks(), 1);
+    let (o, no) = (cloud(0), cloud(1));
+    a.send(&tr(&o, &no, None)).unwrap();
+    assert_eq!(a.lost(), 0);
+}
+
+/// A manifest names the snapshot's table file; a corrupt or crafted one must not lead the reader
+/// out of the snapshot's directory (found while fuzzing the manifests, issue 30).
+#[test]
+fn a_snapshot_manifest_naming_a_file_elsewhere_is_refused() {
+    use crate::store::SnapshotStore;
+    let c = cfg(16);
+    let dir = tempfile::tempdir().unwrap();
+    let mut core = Core::new(&c);
+    push(&mut core.table, 0, None);
+    let snap = SnapshotStore::new(&dir.path().join("replay"), 1).save(&core, &c).unwrap();
+    std::fs::copy(snap.join(crate::store::TABLE_FILE), dir.path().join("elsewhere")).unwrap();
+    let m = std::fs::read_to_string(snap.join("manifest.json")).unwrap();
+    for name in ["../../elsewhere", "/etc/hostname", "..", ""] {
+        let crafted = m.replace(crate::store::TABLE_FILE, name);
+        std::fs::write(snap.join("manifest.json"), crafted).unwrap();
+        let e = SnapshotStore::load_dir(&snap, &c).map(|_| ()).unwrap_err().to_string();
+        assert!(e.contains("is not a file name"), "{name}: {e}");
+    }
+}
+
+/// Issue 30: two runs whose directories share a name (`…/a/run`, `…/b/run`) shared every
+/// iceoryx2 service, so their actors, tables and weights mixed. Each now reaches its own server.
+#[test]
+fn two_runs_in_directories_of_the_same_name_do_not_share_services() {
+    use common::run::RunDir;
+    let mut c = cfg(64);
+    c.replay.service_prefix = format!("pointseek-test-{}-samename", std::process::id());
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (
+        RunDir::create(&tmp.path().join("a").join("run"), &c).unwrap(),
+        RunDir::create(&tmp.path().join("b").join("run"), &c).unwrap(),
+    );
+    let (ta, tb) = (Ipc::new(&a.service_prefix(&c), &c.replay, N), Ipc::new(&b.service_prefix(&c), &c.replay, N));
+    let (sa, sb) = (Server::spawn(&c, ta.clone(), None).unwrap(), Server::spawn(&c, tb.clone(), None).unwrap());
+    let clouds: Vec<Cloud> = (0..8).map(cloud).collect();
+    for (t, id) in [(&ta, 3), (&tb, 9)] {
+        let mut actor = ActorClient::new(t, &c, id).unwrap();
+        for i in 0..5 {
+            actor.send(&tr(&clouds[i], &clouds[i + 1], None)).unwrap();
+        }
+        actor.flush(Duration::from_secs(5)).unwrap();
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while sa.stats().inserts_total < 5 || sb.stats().inserts_total < 5 {
+        assert!(Instant::now() < deadline, "the servers did not get their own run's transitions");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let (ma, mb) = (sa.stats(), sb.stats());
+    assert_eq!(ma.actors.keys().copied().collect::<Vec<_>>(), vec![3], "run a's server heard: {:?}", ma.actors.keys());
+    assert_eq!(mb.actors.keys().copied().collect::<Vec<_>>(), vec![9], "run b's server heard: {:?}", mb.actors.keys());
+    assert_eq!((ma.inserts_total, mb.inserts_total), (5, 5));
+    sa.stop().unwrap();
+    sb.stop().unwrap();
 }

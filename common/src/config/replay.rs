@@ -31,6 +31,15 @@ pub struct ReplayConfig {
     /// authors' code. Before the first priority update new data enters at exactly this value.
     /// The running maximum is kept in replay snapshots.
     pub default_priority: f64,
+    /// Ceiling of every raw priority the table holds. Priorities come from other processes (the
+    /// learner's updates, a transition's optional priority) and PER keeps their running maximum
+    /// forever (and in snapshots) as the level new data enters at, so one absurd value from one
+    /// sender would make every later insertion dominate sampling. Updates above the ceiling are
+    /// clamped to it and counted (`updates_clamped`). The learner's priorities are per-item C51
+    /// cross-entropies (`rainbow::priorities`, about ln 51 ≈ 3.9 untrained), far below the default.
+    /// A priority sent with a transition may only lower its entry priority: it is clamped to
+    /// the running maximum and never raises it (`priorities_clamped`).
+    pub max_priority: f64,
     /// Deadline of every blocking call (insert, sample), in milliseconds.
     pub deadline_ms: u64,
     /// Write a snapshot of the contents to the run directory on shutdown.
@@ -69,6 +78,18 @@ pub struct ReplayConfig {
     /// could fill the table while the rate limiter holds the others back; with it, actors take
     /// turns in chunks of at most this many transitions. 0 disables the window.
     pub max_in_flight: u32,
+    /// Actor streams the table holds at once (each pins up to `wire::OBS_WINDOW` = 16
+    /// observations the actor may refer to without resending). Actor ids come from other
+    /// processes and, through the bridge, other hosts (up to 4 096 × 4 096 remote ids), so
+    /// without a bound every new id would pin memory forever. The table also holds at most
+    /// `capacity / 16` streams, so that the windows' observations never outnumber the items.
+    /// A new id beyond the bound takes the place of the stream silent longest, if that one has
+    /// been silent for `stream_idle_s`, and is refused (`too_many_streams`) otherwise.
+    pub max_streams: u32,
+    /// Seconds a stream must have been silent before a new actor id may take its place (when
+    /// `max_streams` are held). Streams are never expired on time alone: an actor held back by
+    /// the rate limiter is silent but alive.
+    pub stream_idle_s: f64,
 }
 
 impl ReplayConfig {
@@ -85,6 +106,7 @@ impl ReplayConfig {
             is_beta_start: 0.4,
             is_beta_end: 1.0,
             default_priority: 1.0,
+            max_priority: 1_000.0,
             deadline_ms: 5_000,
             snapshot_on_shutdown: true,
             // cpu: a 50k table is ~100 MB, written in well under a second, every minute;
@@ -100,6 +122,8 @@ impl ReplayConfig {
             max_batch_size: 1024,
             queue_depth: 256,
             max_in_flight: 32,
+            max_streams: 4096,
+            stream_idle_s: 600.0,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
@@ -111,12 +135,22 @@ impl ReplayConfig {
         c.within("replay.is_beta_start", self.is_beta_start, 0.0, 1.0);
         c.within("replay.is_beta_end", self.is_beta_end, 0.0, 1.0);
         c.positive("replay.default_priority", self.default_priority);
+        c.check(
+            self.max_priority.is_finite() && self.max_priority >= self.default_priority,
+            "replay.max_priority",
+            format!(
+                "must be finite and >= replay.default_priority = {}, got {}",
+                self.default_priority, self.max_priority
+            ),
+        );
         c.at_least("replay.deadline_ms", self.deadline_ms, 1);
         c.non_negative("replay.snapshot_interval_s", self.snapshot_interval_s);
         c.non_negative("replay.snapshot_request_interval_s", self.snapshot_request_interval_s);
         c.at_least("replay.keep_snapshots", self.keep_snapshots as u64, 1);
         c.within("replay.max_abs_coord", self.max_abs_coord as f64, 0.001, 32.0);
         c.at_least("replay.max_batch_size", self.max_batch_size as u64, 1);
+        c.at_least("replay.max_streams", self.max_streams as u64, 1);
+        c.non_negative("replay.stream_idle_s", self.stream_idle_s);
         c.within("replay.queue_depth", self.queue_depth as f64, 2.0, 65536.0);
         c.check(
             self.max_in_flight <= self.queue_depth,

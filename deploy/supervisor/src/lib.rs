@@ -183,7 +183,7 @@ pub struct Supervisor {
     started: Instant,
     /// Written at the start and at the end with the load over the run.
     provenance: common::provenance::Provenance,
-    _lock: lock::RunLock,
+    run_lock: lock::RunLock,
 }
 
 impl Supervisor {
@@ -292,7 +292,7 @@ impl Supervisor {
             stop,
             started: Instant::now(),
             provenance,
-            _lock: run_lock,
+            run_lock,
         };
         tracing::info!("run directory: {run_dir}");
         eprintln!("run directory: {run_dir}");
@@ -317,6 +317,8 @@ impl Supervisor {
             let replay = sup.spawn("replay", "replay", replay_first, replay_restart)?;
             sup.replay = Some(replay);
             sup.wait_ready("replay")?;
+            // A marker left by an earlier session (an earlier budget) says nothing about this one.
+            sup.dir.clear_complete();
             let learner = sup.spawn("learner", "learner", learner_first, learner_restart)?;
             sup.learner = Some(learner);
             sup.wait_ready("learner")?;
@@ -350,7 +352,8 @@ impl Supervisor {
 
     fn spawn(&self, name: &str, bin: &str, args: Vec<String>, restart_args: Vec<String>) -> Result<Proc, LaunchError> {
         let bin = self.bins.join(bin);
-        let child = spawn_child(&bin, &args, &self.dir.logs().join(format!("{name}.log")))
+        let lock_fd = (common::run::RUN_LOCK_FD_ENV, self.run_lock.fd().to_string());
+        let child = spawn_child_with(&bin, &args, &self.dir.logs().join(format!("{name}.log")), &[lock_fd])
             .map_err(|source| LaunchError::Spawn { name: name.into(), source })?;
         tracing::info!("started {name} (pid {})", child.id());
         Ok(Proc { name: name.into(), restart_args, bin, child, restarts: Vec::new(), down: None, total_restarts: 0 })
@@ -423,7 +426,7 @@ impl Supervisor {
                 && let Ok(Some(status)) = l.child.try_wait()
             {
                 match self.dir.completion() {
-                    Some(c) if status.success() => {
+                    Some(c) if status.success() && completes(&c, self.opts.max_updates, self.cfg.rainbow.episodes) => {
                         tracing::info!(
                             updates = c.updates,
                             episodes = c.episodes,
@@ -468,6 +471,7 @@ impl Supervisor {
         let (window, max) = (self.opts.restart_window, self.opts.max_restarts);
         let stopping = &self.stop;
         let dir = &self.dir;
+        let lock_fd = [(common::run::RUN_LOCK_FD_ENV, self.run_lock.fd().to_string())];
         let procs = self
             .replay
             .iter_mut()
@@ -517,7 +521,7 @@ impl Supervisor {
             if let Err(e) = cleanup_shared_memory(&self.bins) {
                 tracing::warn!("shared-memory cleanup before restarting {}: {e}", p.name);
             }
-            let child = spawn_child(&p.bin, &p.restart_args, &log)
+            let child = spawn_child_with(&p.bin, &p.restart_args, &log, &lock_fd)
                 .map_err(|e| format!("restarting {}: {e} (see {})", p.name, log.display()))?;
             tracing::info!("restarted {} (pid {})", p.name, child.id());
             p.child = child;
@@ -588,6 +592,18 @@ fn stop_all(procs: &mut [Proc], timeout: Duration) {
     }
 }
 
+/// Whether the learner's completion marker `c` is that of this run's budget: `--max-updates`
+/// reached (`max_updates`), or `rainbow.episodes` done. Anything else (a marker of another
+/// budget, or one that does not say it reached its own) is no completion: the learner's exit
+/// is a crash, whatever its status (a learner stopped by SIGTERM exits 0 without one).
+pub fn completes(c: &common::run::Completion, max_updates: Option<u64>, episodes: u64) -> bool {
+    match c.reason.as_str() {
+        "max-updates" => max_updates.is_some_and(|m| c.updates >= m),
+        "episodes" => c.episodes >= episodes,
+        _ => false,
+    }
+}
+
 /// Removes what dead processes left in iceoryx2's shared memory by running `replay cleanup` (the
 /// crate that owns the transport owns its cleanup; the supervisor links neither iceoryx2 nor
 /// tokio). Returns the nodes cleaned and those that failed; gives up after 10 s.
@@ -626,6 +642,12 @@ pub fn cleanup_shared_memory(bins: &Path) -> Result<(u64, u64), String> {
 /// terminal's Ctrl-C reaches only the supervisor, which stops children in order), and with a
 /// parent-death signal, so children never outlive a supervisor that was killed.
 pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<Child> {
+    spawn_child_with(bin, args, log, &[])
+}
+
+/// [`spawn_child`] with extra environment variables (the supervisor names its run lock's
+/// descriptor to its children, [`common::run::RUN_LOCK_FD_ENV`]).
+pub fn spawn_child_with(bin: &Path, args: &[String], log: &Path, env: &[(&str, String)]) -> std::io::Result<Child> {
     let out = OpenOptions::new()
         .create(true)
         .append(true)
@@ -634,6 +656,9 @@ pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<C
     let err = out.try_clone()?;
     let mut cmd = Command::new(bin);
     cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err).process_group(0);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
     let parent = std::process::id() as libc::pid_t;
     // SAFETY: prctl and getppid are async-signal-safe; nothing is allocated between fork and exec.
     unsafe {
@@ -689,4 +714,26 @@ fn timestamp_name() -> String {
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
     format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, (rem % 3600) / 60, rem % 60)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_marker_of_this_runs_budget_completes_it() {
+        let c = |reason: &str, updates, episodes| common::run::Completion {
+            reason: reason.into(),
+            updates,
+            episodes,
+            checkpoint: "ckpt-000000000400".into(),
+        };
+        assert!(completes(&c("max-updates", 400, 3), Some(400), 1_000));
+        // A marker of an earlier, smaller budget, or of a budget this run was not given.
+        assert!(!completes(&c("max-updates", 400, 3), Some(800), 1_000));
+        assert!(!completes(&c("max-updates", 400, 3), None, 1_000));
+        assert!(completes(&c("episodes", 900, 1_000), None, 1_000));
+        assert!(!completes(&c("episodes", 900, 999), None, 1_000));
+        assert!(!completes(&c("stopped", 900, 1_000), None, 1_000));
+    }
 }

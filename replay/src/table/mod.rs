@@ -39,10 +39,17 @@ pub struct TableConfig {
     /// Initial value of the running maximum priority: a transition sent without a priority
     /// enters at `max(default_priority, largest priority ever set)`.
     pub default_priority: f64,
+    /// Ceiling of every raw priority (`replay.max_priority`).
+    pub max_priority: f64,
     /// Largest |coordinate| accepted.
     pub max_abs_coord: f32,
     /// Largest batch.
     pub max_batch_size: u32,
+    /// Actor streams held at most (`replay.max_streams`; the table also caps them at
+    /// `capacity / OBS_WINDOW`, see `streams.rs`).
+    pub max_streams: u32,
+    /// Silence before a stream may give its place to a new id, in milliseconds.
+    pub stream_idle_ms: u64,
 }
 
 impl TableConfig {
@@ -63,8 +70,11 @@ impl TableConfig {
                 (cfg.rainbow.episodes * cfg.env.episode_steps as u64).max(1)
             },
             default_priority: r.default_priority,
+            max_priority: r.max_priority,
             max_abs_coord: r.max_abs_coord,
             max_batch_size: r.max_batch_size,
+            max_streams: r.max_streams,
+            stream_idle_ms: (r.stream_idle_s * 1000.0) as u64,
         }
     }
 }
@@ -106,11 +116,19 @@ pub enum RejectReason {
     /// A transition number at or below one already seen on this stream (replayed message).
     #[error("out-of-order or duplicate transition")]
     OutOfOrder,
+    /// A transition number that cannot follow the stream's (`u64::MAX`, or further ahead than
+    /// `streams::MAX_SEQ_JUMP`): refused without moving the stream.
+    #[error("transition number out of range")]
+    SequenceRange,
+    /// A new actor id while the table holds all the streams it may and none has been idle long
+    /// enough to give its place (`replay.max_streams`, `replay.stream_idle_s`).
+    #[error("too many actor streams")]
+    TooManyStreams,
 }
 
 impl RejectReason {
     /// Every reason, in the order of [`RejectReason::index`].
-    pub const ALL: [RejectReason; 11] = [
+    pub const ALL: [RejectReason; 13] = [
         RejectReason::Malformed,
         RejectReason::WireVersion,
         RejectReason::Shape,
@@ -122,6 +140,8 @@ impl RejectReason {
         RejectReason::UnknownPolicyVersion,
         RejectReason::UnknownObservation,
         RejectReason::OutOfOrder,
+        RejectReason::SequenceRange,
+        RejectReason::TooManyStreams,
     ];
     /// Position in [`RejectReason::ALL`].
     pub fn index(self) -> usize {
@@ -141,6 +161,8 @@ impl RejectReason {
             RejectReason::UnknownPolicyVersion => "unknown_policy_version",
             RejectReason::UnknownObservation => "unknown_observation",
             RejectReason::OutOfOrder => "out_of_order",
+            RejectReason::SequenceRange => "sequence_range",
+            RejectReason::TooManyStreams => "too_many_streams",
         }
     }
 }
@@ -263,14 +285,25 @@ pub struct TableCounters {
     pub updates_dropped: u64,
     /// Priority updates refused as invalid (NaN, negative, slot out of range).
     pub updates_invalid: u64,
+    /// Priority updates above `replay.max_priority`, applied at that ceiling.
+    #[serde(default)]
+    pub updates_clamped: u64,
+    /// Transitions sent with a priority above the running maximum, stored at the maximum (a
+    /// sender may lower its transition's entry priority, never raise it).
+    #[serde(default)]
+    pub priorities_clamped: u64,
     /// Items evicted (FIFO).
     pub evicted: u64,
-    /// Per actor id.
+    /// Per actor id (of the streams held: an expired stream's counters go with it).
     pub actors: HashMap<u32, ActorCounters>,
-    /// Largest raw priority ever set (by a priority update or sent with a transition); 0 before
-    /// any. A transition sent without a priority enters at the max of this and
-    /// `replay.default_priority` (PER/Rainbow: new data at the maximum priority seen so far).
-    /// Persisted in snapshots so a restored table keeps inserting at the same level.
+    /// Streams that gave their place to a new actor id after `replay.stream_idle_s` of silence.
+    #[serde(default)]
+    pub streams_expired: u64,
+    /// Largest raw priority ever set by a priority update (at most `replay.max_priority`); 0
+    /// before any. A transition enters at the max of this and `replay.default_priority`
+    /// (PER/Rainbow: new data at the maximum priority seen so far), or lower if its sender asked
+    /// for less; a priority sent with a transition never raises it. Persisted in snapshots so a
+    /// restored table keeps inserting at the same level (clamped to the ceiling on restore).
     #[serde(default)]
     pub max_priority: f64,
 }
@@ -298,7 +331,7 @@ impl Table {
             items: vec![None; cap],
             tree: SumTree::new(cap),
             obs: ObsStore::new(cfg.max_points),
-            streams: Streams::default(),
+            streams: Streams::new(Self::stream_limit(&cfg), cfg.stream_idle_ms),
             size: 0,
             counters: TableCounters { rejected: vec![0; RejectReason::ALL.len()], ..Default::default() },
             known_version: 0,
@@ -306,6 +339,17 @@ impl Table {
             sum_version: 0,
             cfg,
         }
+    }
+
+    /// Actor streams held at most: `replay.max_streams`, and no more than `capacity /
+    /// OBS_WINDOW` (at least 1), so that the observations the streams' windows pin never
+    /// outnumber the items the capacity allows.
+    pub fn stream_limit(cfg: &TableConfig) -> usize {
+        (cfg.max_streams as u64).min((cfg.capacity / wire::OBS_WINDOW).max(1)) as usize
+    }
+    /// Actor streams held now.
+    pub fn streams(&self) -> usize {
+        self.streams.len()
     }
 
     /// The config.
@@ -386,10 +430,19 @@ impl Table {
             Err(_) => return Err(self.reject(None, RejectReason::Malformed)),
         };
         let actor = h.actor_id;
+        // A new id needs room among the bounded streams (refused before it gets any counters).
+        let expire = match self.streams.room_for(actor, now_ms) {
+            Ok(e) => e,
+            Err(r) => return Err(self.reject(None, r)),
+        };
+        if let Some(old) = expire {
+            self.counters.actors.remove(&old);
+            self.counters.streams_expired += 1;
+        }
         // Stream bookkeeping first: every decodable message consumes its number.
         let counters = self.counters.actors.entry(actor).or_default();
         counters.last_seen_ms = now_ms;
-        if let Err(r) = self.streams.admit(&h, counters, &mut self.obs) {
+        if let Err(r) = self.streams.admit(&h, counters, &mut self.obs, expire, now_ms) {
             return Err(self.reject(Some(actor), r));
         }
         if h.max_points as usize != self.cfg.max_points {
@@ -420,12 +473,16 @@ impl Table {
         else {
             return Err(self.reject(Some(actor), RejectReason::UnknownObservation));
         };
+        // The server assigns the entry priority: the running maximum (PER). A sender may ask for
+        // less, never for more (a sent priority would otherwise raise the maximum for everyone).
+        let ceiling = self.insert_priority();
         let priority = if h.priority < 0.0 {
-            self.insert_priority()
+            ceiling
+        } else if h.priority as f64 > ceiling {
+            self.counters.priorities_clamped += 1;
+            ceiling
         } else {
-            let p = h.priority as f64;
-            self.counters.max_priority = self.counters.max_priority.max(p);
-            p
+            h.priority as f64
         };
         self.obs.incref(o);
         self.obs.incref(no);
@@ -491,6 +548,8 @@ impl Table {
             if !it.priority.is_finite() || it.priority < 0.0 {
                 return Err(format!("item in slot {i} has priority {}", it.priority));
             }
+            // A snapshot of an older build may hold priorities above today's ceiling.
+            let it = Item { priority: it.priority.min(t.cfg.max_priority), ..it };
             t.obs.refs[it.obs as usize] += 1;
             t.obs.refs[it.next_obs as usize] += 1;
             t.put(it);
@@ -501,8 +560,16 @@ impl Table {
             return Err(format!("{} items present, the state says {}", t.size, parts.size));
         }
         t.counters = parts.counters;
+        t.counters.max_priority = t.counters.max_priority.min(t.cfg.max_priority);
+        // Reasons added since the snapshot was written start at 0.
+        t.counters.rejected.resize(RejectReason::ALL.len(), 0);
         t.known_version = parts.known_version;
-        t.streams = Streams::from_positions(&parts.streams);
+        t.streams = Streams::from_positions(
+            &parts.streams,
+            Self::stream_limit(&t.cfg),
+            t.cfg.stream_idle_ms,
+            crate::server::now_ms(),
+        );
         Ok(t)
     }
 
@@ -656,9 +723,11 @@ impl Table {
         self.obs.f16_bytes(slot)
     }
 
-    /// Applies priority updates; returns (applied, dropped as stale, invalid).
+    /// Applies priority updates; returns (applied, dropped as stale, invalid). A priority above
+    /// `replay.max_priority` is applied at that ceiling (counted in `updates_clamped`).
     pub fn update_priorities(&mut self, updates: &[PriorityUpdate]) -> (u64, u64, u64) {
         let (mut applied, mut dropped, mut invalid) = (0, 0, 0);
+        let ceiling = self.cfg.max_priority;
         for u in updates {
             let slot = u.key.slot as usize;
             if slot >= self.items.len() || !u.priority.is_finite() || u.priority < 0.0 {
@@ -667,9 +736,13 @@ impl Table {
             }
             match &mut self.items[slot] {
                 Some(it) if it.generation == u.key.generation => {
-                    it.priority = u.priority;
-                    self.counters.max_priority = self.counters.max_priority.max(u.priority);
-                    let leaf = self.leaf(u.priority);
+                    if u.priority > ceiling {
+                        self.counters.updates_clamped += 1;
+                    }
+                    let p = u.priority.min(ceiling);
+                    it.priority = p;
+                    self.counters.max_priority = self.counters.max_priority.max(p);
+                    let leaf = self.leaf(p);
                     self.tree.set(slot, Some(leaf));
                     applied += 1;
                 }
