@@ -43,6 +43,19 @@ fn start(procs: &mut Procs, args: &[String]) -> (usize, Receiver<String>) {
     (procs.0.len() - 1, rx)
 }
 
+/// Starts `replay serve` on the run directory `rd` with `--set` overrides `sets`; returns once it
+/// is ready, with the child's index and its line receiver.
+fn serve(procs: &mut Procs, rd: &str, sets: &[String]) -> (usize, Receiver<String>) {
+    let mut args = vec!["serve".to_string(), "--run-dir".into(), rd.to_string()];
+    for s in sets {
+        args.push("--set".into());
+        args.push(s.clone());
+    }
+    let (server, out) = start(procs, &args);
+    wait_line(&out, "replay: ready", Duration::from_secs(30));
+    (server, out)
+}
+
 /// Waits for a line starting with `prefix`; returns it.
 fn wait_line(rx: &Receiver<String>, prefix: &str, within: Duration) -> String {
     let end = Instant::now() + within;
@@ -90,13 +103,7 @@ fn multi_process_sigkill_every_transition_accounted_for() {
         "replay.deadline_ms=5000".into(),
         format!("replay.service_prefix=\"{prefix}\""),
     ];
-    let mut args = vec!["serve".to_string(), "--run-dir".into(), rd.clone()];
-    for s in &sets {
-        args.push("--set".into());
-        args.push(s.clone());
-    }
-    let (server, server_out) = start(&mut procs, &args);
-    wait_line(&server_out, "replay: ready", Duration::from_secs(30));
+    let (server, server_out) = serve(&mut procs, &rd, &sets);
     let run = |extra: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
         v.insert(1, "--run-dir".into());
@@ -332,13 +339,7 @@ fn snapshot_requests_need_the_token_are_rate_limited_and_leave_inserts_running()
         "replay.snapshot_on_shutdown=false".into(),
         format!("replay.service_prefix=\"{prefix}\""),
     ];
-    let mut args = vec!["serve".to_string(), "--run-dir".into(), rd.clone()];
-    for s in &sets {
-        args.push("--set".into());
-        args.push(s.clone());
-    }
-    let (_server, server_out) = start(&mut procs, &args);
-    wait_line(&server_out, "replay: ready", Duration::from_secs(30));
+    let _server = serve(&mut procs, &rd, &sets);
     let pubargs: Vec<String> = [
         "publish",
         "--run-dir",

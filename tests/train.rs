@@ -412,7 +412,6 @@ fn learning_waits_for_learning_starts_episodes() {
 
 #[test]
 fn final_checkpoint_restores_the_weights_last_published() {
-    use common::wire::NStepTransition;
     use replay::client::{ActorClient, LearnerClient};
     use replay::transport::InProc;
     use std::sync::Arc;
@@ -427,24 +426,7 @@ fn final_checkpoint_restores_the_weights_last_published() {
     let t = InProc::new(&cfg.replay);
     let server = replay::Server::spawn(&cfg, t.clone(), None).unwrap();
     let mut actor = ActorClient::new(&t, &cfg, 0).unwrap();
-    let n = cfg.cloud.max_points;
-    let clouds: Vec<common::wire::Cloud> = (0..81)
-        .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, i as f32 * 0.05]], n))
-        .collect();
-    for i in 0..80 {
-        let tr = NStepTransition {
-            obs: &clouds[i],
-            next_obs: &clouds[i + 1],
-            action: (i % 6) as u32,
-            n_step_return: (i % 3) as f32,
-            discount: 0.81,
-            done: i % 7 == 0,
-            policy_version: 0,
-            priority: None,
-            keys: None,
-        };
-        actor.send(&tr).unwrap();
-    }
+    send_synthetic(&mut actor, cfg.cloud.max_points, 80, |i| i as f32 * 0.05);
     write_actor_state(&run, 0, 1);
     let _rng = crate::util::torch_seeded(4);
     let mut learner = learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap();
@@ -490,7 +472,6 @@ fn final_checkpoint_restores_the_weights_last_published() {
 /// checkpoint may not. `fill` makes the metrics' disk full once the learner has opened its
 /// metrics (and before it has data to train on, so every row it writes fails).
 fn full_disk_under_the_metrics(fill: impl FnOnce(&Path) + Send + 'static, mount: Option<&str>) {
-    use common::wire::NStepTransition;
     use replay::client::{ActorClient, LearnerClient};
     use replay::transport::InProc;
     use std::sync::Arc;
@@ -535,24 +516,7 @@ fn full_disk_under_the_metrics(fill: impl FnOnce(&Path) + Send + 'static, mount:
             }
             fill(&run.join("metrics"));
             let mut actor = ActorClient::new(&t, &cfg, 0).unwrap();
-            let n = cfg.cloud.max_points;
-            let clouds: Vec<common::wire::Cloud> = (0..41)
-                .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, 0.2]], n))
-                .collect();
-            for i in 0..40 {
-                let tr = NStepTransition {
-                    obs: &clouds[i],
-                    next_obs: &clouds[i + 1],
-                    action: (i % 6) as u32,
-                    n_step_return: (i % 3) as f32,
-                    discount: 0.81,
-                    done: i % 7 == 0,
-                    policy_version: 0,
-                    priority: None,
-                    keys: None,
-                };
-                actor.send(&tr).unwrap();
-            }
+            send_synthetic(&mut actor, cfg.cloud.max_points, 40, |_| 0.2);
             // The learner's deadline: it stops by its update limit long before.
             while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
                 std::thread::sleep(Duration::from_millis(20));
@@ -606,4 +570,31 @@ fn a_full_tmpfs_under_the_metrics_loses_metrics_not_training() {
         },
         Some("256k"),
     );
+}
+
+/// Sends `count` synthetic transitions of two-point clouds (`n` slots) from `actor`; `z(i)` is the
+/// second point's height in cloud `i`.
+fn send_synthetic<T: replay::transport::Transport>(
+    actor: &mut replay::client::ActorClient<T>,
+    n: usize,
+    count: usize,
+    z: impl Fn(usize) -> f32,
+) {
+    let clouds: Vec<common::wire::Cloud> = (0..=count)
+        .map(|i| common::wire::Cloud::from_points(&[[i as f32 * 0.1, 1.0, 0.5], [0.5, -1.0, z(i)]], n))
+        .collect();
+    for i in 0..count {
+        let tr = common::wire::NStepTransition {
+            obs: &clouds[i],
+            next_obs: &clouds[i + 1],
+            action: (i % 6) as u32,
+            n_step_return: (i % 3) as f32,
+            discount: 0.81,
+            done: i % 7 == 0,
+            policy_version: 0,
+            priority: None,
+            keys: None,
+        };
+        actor.send(&tr).unwrap();
+    }
 }
