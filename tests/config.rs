@@ -303,6 +303,15 @@ fn an_actor_host_reads_its_password_from_a_private_file_and_refuses_to_connect_o
     std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600)).unwrap();
     assert_eq!(t.secrets("node-a").unwrap().login, Some(("node-a".into(), "s3cret".into())));
     assert!(matches!(t.secrets("node-b"), Err(SecretError::Read { .. })), "{{host}} names each host's own file");
+    // A TLS key others may read is refused too (Zenoh reads it; we check its mode).
+    let key = dir.path().join("node-a.key");
+    std::fs::write(&key, "-----BEGIN PRIVATE KEY-----\n").unwrap();
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o644)).unwrap();
+    t.tls_key = dir.path().join("{host}.key").display().to_string();
+    assert!(matches!(t.secrets("node-a"), Err(SecretError::Exposed { field: "transport.tls_key", .. })));
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o400)).unwrap();
+    assert!(t.secrets("node-a").is_ok());
+    t.tls_key.clear();
     // The learner host's dictionary: private, well-formed.
     let mut l = Config::preset(Preset::Cpu).transport;
     l.kind = common::config::TransportKind::Zenoh;

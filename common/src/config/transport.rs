@@ -237,7 +237,8 @@ impl TransportConfig {
     /// This host's secrets: on an actor host its login (user = the host name `host`, the password
     /// from `password_file` or [`PASSWORD_ENV`]); on a learner host the users of
     /// `dictionary_file`. Refuses an actor host that connects beyond loopback without a password
-    /// unless `insecure`, and secret files that group or others may read.
+    /// unless `insecure`, and secret files (the password file, the dictionary, the TLS key) that
+    /// group or others may read.
     pub fn secrets(&self, host: &str) -> Result<Secrets, SecretError> {
         let mut s = Secrets::default();
         if self.is_actor_host() {
@@ -271,6 +272,10 @@ impl TransportConfig {
                     }
                 }
             }
+        }
+        if self.kind == TransportKind::Zenoh && !self.tls_key.is_empty() {
+            // Zenoh reads the key itself; we only refuse one that others may read.
+            read_secret("transport.tls_key", &Self::for_host(&self.tls_key, host))?;
         }
         if self.is_learner_host() && !self.dictionary_file.is_empty() {
             let field = "transport.dictionary_file";
