@@ -19,7 +19,6 @@
 
 use std::path::{Path, PathBuf};
 
-use rand::RngCore;
 use rcgen::{
     BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
     KeyUsagePurpose,
@@ -55,17 +54,6 @@ pub enum MakeSecretsError {
     },
 }
 
-fn name_ok(s: &str) -> bool {
-    !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
-}
-
-/// A random password of 32 hexadecimal digits (128 bits from the OS-seeded CSPRNG).
-pub fn random_password() -> String {
-    let mut b = [0u8; 16];
-    rand::rng().fill_bytes(&mut b);
-    b.iter().map(|x| format!("{x:02x}")).collect()
-}
-
 fn validity(p: &mut CertificateParams) {
     let years = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -90,7 +78,7 @@ pub fn make(
 ) -> Result<Vec<PathBuf>, MakeSecretsError> {
     let mut seen = std::collections::BTreeSet::new();
     for h in std::iter::once(&learner.to_string()).chain(actors) {
-        if !name_ok(h) {
+        if h.is_empty() || !common::config::transport::name_ok(h) {
             return Err(MakeSecretsError::Name(h.clone()));
         }
         if !seen.insert(h.clone()) {
@@ -148,7 +136,7 @@ pub fn make(
     }
     let mut users = String::new();
     for a in actors {
-        let pw = random_password();
+        let pw = replay::metrics::new_token(); // 128 bits from the OS-seeded CSPRNG
         users.push_str(&format!("{a}:{pw}\n"));
         write(&format!("{a}.password"), format!("{pw}\n").as_bytes(), true)?;
     }

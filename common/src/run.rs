@@ -387,30 +387,26 @@ pub fn is_plain_file_name(name: &str) -> bool {
 /// Writes `bytes` to `path` through a temporary file in the same directory, flushed to disk, and a
 /// rename, so readers see the old or the new contents, never a mix, and a crash leaves the old one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    fs::create_dir_all(dir)?;
-    write_atomic_with(
-        path,
-        |tmp| {
-            let mut f = fs::File::create(tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()
-        },
-        |e| e,
-    )
+    write_atomic_mode(path, bytes, 0o666)
 }
 
 /// [`write_atomic`] for a file only its owner may read (mode 0600 from the moment it is created,
 /// so no other user ever sees a partial or complete copy): secrets, and a run's `config.toml`.
 pub fn write_atomic_private(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    write_atomic_mode(path, bytes, 0o600)
+}
+
+/// [`write_atomic`] with the temporary file created with `mode` (less the umask).
+fn write_atomic_mode(path: &Path, bytes: &[u8], mode: u32) -> io::Result<()> {
     use std::os::unix::fs::OpenOptionsExt;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     fs::create_dir_all(dir)?;
     write_atomic_with(
         path,
         |tmp| {
+            // A stale temporary file would keep its old mode: start from none.
             let _ = fs::remove_file(tmp);
-            let mut f = fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(tmp)?;
+            let mut f = fs::OpenOptions::new().write(true).create_new(true).mode(mode).open(tmp)?;
             f.write_all(bytes)?;
             f.sync_all()
         },

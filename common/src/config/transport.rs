@@ -224,7 +224,9 @@ impl Default for TransportConfig {
     }
 }
 
-fn name_ok(s: &str) -> bool {
+/// Whether `s` is usable as a host, user, namespace or file name: ASCII letters, digits, '-',
+/// '_' and '.' only (empty allowed: callers that need a name check that apart).
+pub fn name_ok(s: &str) -> bool {
     s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
 }
 
