@@ -177,6 +177,22 @@ pub fn openmetrics(stats: &Stats) -> String {
     r.register("policy_version_lag", "Known policy version minus mean stored version", gauge(stats.policy_version_lag));
     r.register("priority_updates_dropped", "Priority updates for evicted items", counter(stats.updates_dropped));
     r.register("priority_updates_applied", "Priority updates applied", counter(stats.updates_applied));
+    r.register("priority_updates_invalid", "Priority updates refused as invalid", counter(stats.updates_invalid));
+    r.register(
+        "priority_updates_clamped",
+        "Priority updates applied at replay.max_priority",
+        counter(stats.updates_clamped),
+    );
+    r.register(
+        "priorities_clamped",
+        "Transitions sent with a priority above the running maximum, stored at the maximum",
+        counter(stats.priorities_clamped),
+    );
+    r.register(
+        "streams_expired",
+        "Idle actor streams that gave their place to a new id",
+        counter(stats.streams_expired),
+    );
     type Labels = Vec<(String, String)>;
     let rejected = Family::<Labels, Counter>::default();
     for (reason, v) in &stats.rejected {
@@ -208,6 +224,11 @@ pub fn openmetrics(stats: &Stats) -> String {
         "bridge_identity_refused",
         "Messages refused by the bridge: not signed by the host their key names",
         counter(stats.identity_refused),
+    );
+    r.register(
+        "bridge_expired_hosts",
+        "Actor hosts forgotten after transport.host_expiry_s",
+        counter(stats.expired_hosts),
     );
     let mut s = String::new();
     encode(&mut s, &r).expect("writing to a String cannot fail");

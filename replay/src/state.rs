@@ -96,6 +96,9 @@ impl ReplayState {
             updates_applied: c.updates_applied,
             updates_dropped: c.updates_dropped,
             updates_invalid: c.updates_invalid,
+            updates_clamped: c.updates_clamped,
+            priorities_clamped: c.priorities_clamped,
+            streams_expired: c.streams_expired,
             actors: c
                 .actors
                 .iter()
@@ -119,6 +122,7 @@ impl ReplayState {
             last_snapshot: None,
             hosts: Vec::new(),
             identity_refused: 0,
+            expired_hosts: 0,
         }
     }
 }

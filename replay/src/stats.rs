@@ -94,6 +94,15 @@ pub struct Stats {
     pub updates_dropped: u64,
     /// Priority updates invalid.
     pub updates_invalid: u64,
+    /// Priority updates above `replay.max_priority`, applied at that ceiling.
+    #[serde(default)]
+    pub updates_clamped: u64,
+    /// Transitions sent with a priority above the running maximum, stored at the maximum.
+    #[serde(default)]
+    pub priorities_clamped: u64,
+    /// Actor streams that gave their place to a new id after `replay.stream_idle_s` of silence.
+    #[serde(default)]
+    pub streams_expired: u64,
     /// Per actor id.
     pub actors: BTreeMap<u32, ActorStats>,
     /// Last snapshot written (path), if any.
@@ -106,6 +115,10 @@ pub struct Stats {
     /// key names ([`BridgeHosts::identity_refused`]).
     #[serde(default)]
     pub identity_refused: u64,
+    /// Actor hosts the learner host's bridge forgot after `transport.host_expiry_s` of silence
+    /// ([`BridgeHosts::expired_hosts`]).
+    #[serde(default)]
+    pub expired_hosts: u64,
 }
 
 /// One host of a run, as `replay stats` shows it.
@@ -162,6 +175,7 @@ impl Stats {
         }
         self.hosts = hosts;
         self.identity_refused = bridge.map_or(0, |b| b.identity_refused);
+        self.expired_hosts = bridge.map_or(0, |b| b.expired_hosts);
     }
 
     fn host_entry(&self, host: &str, remote: bool, ids: Vec<u32>) -> HostStats {
@@ -229,9 +243,20 @@ impl Stats {
         );
         let _ = writeln!(
             s,
-            "  priority updates   {} applied, {} dropped (evicted), {} invalid",
-            self.updates_applied, self.updates_dropped, self.updates_invalid
+            "  priority updates   {} applied, {} dropped (evicted), {} invalid, {} clamped; {} sent priorities clamped",
+            self.updates_applied,
+            self.updates_dropped,
+            self.updates_invalid,
+            self.updates_clamped,
+            self.priorities_clamped
         );
+        if self.streams_expired > 0 || self.expired_hosts > 0 {
+            let _ = writeln!(
+                s,
+                "  expired            {} idle actor streams, {} silent actor hosts",
+                self.streams_expired, self.expired_hosts
+            );
+        }
         for (id, a) in &self.actors {
             let _ = writeln!(
                 s,
