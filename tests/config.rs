@@ -455,3 +455,41 @@ fn learning_rate_schedule_is_linear_then_flat() {
     let e = Config::resolve(Preset::Cpu, None, &["rainbow.lr_end=0".into()]).unwrap_err().to_string();
     assert!(e.contains("rainbow.lr_end"), "{e}");
 }
+
+#[test]
+fn config_compatibility_names_the_first_differing_field_and_the_network_fingerprint_follows_the_network() {
+    let a = Config::default();
+    assert!(common::config::first_difference(&a.compatibility(), &a.compatibility()).is_none());
+    let mut lr = a.clone();
+    lr.rainbow.lr *= 2.0;
+    lr.actors.count += 3;
+    assert!(
+        common::config::first_difference(&a.compatibility(), &lr.compatibility()).is_none(),
+        "the learner's and the actors' own settings are no host's business"
+    );
+    assert_eq!(a.network_fingerprint(), lr.network_fingerprint());
+    let mut net = a.clone();
+    net.network.features += 1;
+    assert_eq!(
+        common::config::first_difference(&a.compatibility(), &net.compatibility()),
+        Some(("network.features".into(), a.network.features.to_string(), net.network.features.to_string()))
+    );
+    assert_ne!(a.network_fingerprint(), net.network_fingerprint());
+    let mut reward = a.clone();
+    reward.reward.labels = common::config::LabelSource::Oracle;
+    reward.env.episode_steps += 1;
+    let d = common::config::first_difference(&a.compatibility(), &reward.compatibility()).unwrap();
+    assert!(d.0 == "reward.labels" || d.0 == "env.episode_steps", "{d:?}");
+    assert_eq!(
+        a.network_fingerprint(),
+        reward.network_fingerprint(),
+        "only the network is in the weights' fingerprint"
+    );
+    // A field only one side has (a newer build's) is named too.
+    let mut extra = a.compatibility();
+    extra.push(("network.new_field".into(), "1".into()));
+    assert_eq!(
+        common::config::first_difference(&a.compatibility(), &extra),
+        Some(("network.new_field".into(), "(absent)".into(), "1".into()))
+    );
+}

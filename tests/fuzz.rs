@@ -131,7 +131,7 @@ fn valid_wire_messages() -> Vec<Vec<u8>> {
     ];
     let blob = vec![7u8; 40];
     let mut w = vec![0u8; wire::weights_len(blob.len())];
-    wire::write_weights(&mut w, 3, 100, 0.1, &blob);
+    wire::write_weights(&mut w, 3, 100, 0.1, 0x5eed, &blob);
     v.push(w);
     let pts: Vec<f32> = (0..12).map(|i| i as f32 * 0.1).collect();
     let mut r = vec![0u8; wire::inference_request_len(4)];

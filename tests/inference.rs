@@ -52,7 +52,7 @@ fn network(c: &Config, seed: i64, version: u64) -> (VarStore, nets::Network, Wei
     let vs = VarStore::new(Device::Cpu);
     let net = nets::Network::new(&(vs.root() / "net"), &c.network, 1).unwrap();
     let blob = nets::export_blob(&vs).unwrap();
-    (vs, net, Weights { version, learner_step: 0, epsilon: 0.1, blob })
+    (vs, net, Weights { version, learner_step: 0, epsilon: 0.1, network: c.network_fingerprint(), blob })
 }
 
 /// Runs the service on its own thread until the returned flag is set.

@@ -3,6 +3,7 @@
 
 mod util;
 
+mod bridge;
 mod config;
 mod discriminator;
 mod eval;

@@ -482,3 +482,37 @@ fn send_synthetic<T: transport::Transport>(
         actor.send(&tr).unwrap();
     }
 }
+
+#[test]
+fn train_an_actor_refuses_weights_of_another_network_or_a_bad_blob_and_keeps_acting_on_its_own() {
+    use std::sync::atomic::AtomicBool;
+    use transport::InProc;
+    use transport::client::LearnerClient;
+    use transport::wire::Weights;
+    let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).collect();
+    let cfg = Config::resolve(Preset::Cpu, None, &sets).unwrap();
+    let t = InProc::new(&cfg.replay);
+    let _server = replay::Server::spawn(&cfg, t.clone(), None).unwrap();
+    let (mut actor, blob) = {
+        let _g = crate::util::torch_seeded(3);
+        let actor = actor::rollout::RolloutActor::new(&cfg, 0, &t, actor::episodes::ActorState::default()).unwrap();
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let _net = nets::Network::new(&(vs.root() / "net"), &cfg.network, 1).unwrap();
+        (actor, nets::export_blob(&vs).unwrap())
+    };
+    let mut learner = LearnerClient::new(&t, &cfg).unwrap();
+    let ours = cfg.network_fingerprint();
+    let stop = AtomicBool::new(false);
+    let mut publish_and_play = |version: u64, network: u64, blob: &[u8]| {
+        let w = Weights { version, learner_step: version, epsilon: 0.0, network, blob: blob.to_vec() };
+        learner.publish_weights(&w).unwrap();
+        actor.episode(&stop).unwrap().expect("an episode");
+        (actor.policy_version(), actor.state().weights_refused)
+    };
+    assert_eq!(publish_and_play(1, ours, &blob), (1, 0));
+    // Weights of a learner whose network is configured otherwise: refused, version 1 stays.
+    assert_eq!(publish_and_play(2, ours ^ 1, &blob), (1, 1));
+    // The right fingerprint but a blob that does not import: refused too, and the actor goes on.
+    assert_eq!(publish_and_play(3, ours, &blob[..blob.len() - 8]), (1, 2));
+    assert_eq!(publish_and_play(4, ours, &blob), (4, 2), "good weights after bad ones are taken");
+}

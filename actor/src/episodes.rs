@@ -75,6 +75,20 @@ pub struct ActorState {
     /// Seconds waiting with `replay.max_in_flight` transitions unacknowledged (the rate limiter).
     #[serde(default)]
     pub window_wait_s: f64,
+    /// Weights refused (another network's fingerprint, or a blob that does not import): the
+    /// actor kept acting on the weights it had.
+    #[serde(default)]
+    pub weights_refused: u64,
+    /// Acknowledgements from the replay server refused as implausible (more than was sent).
+    #[serde(default)]
+    pub implausible_acks: u64,
+    /// Times the central inference service did not answer within `actors.inference_timeout_ms`
+    /// and the actor waited for it, backing off, instead of exiting.
+    #[serde(default)]
+    pub inference_stalls: u64,
+    /// Seconds spent in those waits.
+    #[serde(default)]
+    pub inference_stall_s: f64,
 }
 
 /// The episode log of one actor: the run's `episodes.csv`, its lock and the actor's progress file.

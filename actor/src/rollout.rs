@@ -28,7 +28,7 @@
 use common::cloud::PaddedCloud;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -119,6 +119,8 @@ pub struct RolloutActor<T: Transport> {
 /// the replay client, the weights' version and ε, and the progress.
 struct Agent<T: Transport> {
     cfg: Config,
+    /// `cfg.network_fingerprint()`: weights of another fingerprint are refused.
+    network_fingerprint: u64,
     id: u32,
     client: ActorClient<T>,
     inference: Inference<T>,
@@ -150,6 +152,7 @@ impl<T: Transport> RolloutActor<T> {
             }
         };
         let agent = Agent {
+            network_fingerprint: cfg.network_fingerprint(),
             cfg: cfg.clone(),
             id,
             client,
@@ -257,18 +260,51 @@ impl<T: Transport> Agent<T> {
         }
     }
 
+    /// Takes the newest weights when newer ones were published. Weights of a network configured
+    /// otherwise (their fingerprint) or a blob that does not import are refused, logged and
+    /// counted (`weights_refused`), and the actor keeps acting on the weights it has: one bad
+    /// publish never ends it (a restart would only read the same weights again).
     fn poll_weights(&mut self) -> Result<(), RolloutError> {
+        let ours = self.network_fingerprint;
+        let refuse = |state: &mut ActorState, version: u64, why: String| {
+            state.weights_refused += 1;
+            tracing::warn!(
+                refused = state.weights_refused,
+                "weights version {version} refused: {why}; keeping the weights it has"
+            );
+        };
         // Central inference needs only the version and ε; a local network takes the blob.
         let newest = match &self.inference {
             Inference::Local { vs, .. } => match self.client.newest_weights() {
-                Ok(Some(w)) => {
-                    nets::import_blob(vs, &w.blob)?;
-                    Ok(Some((w.version, w.epsilon)))
+                Ok(Some(w)) if w.network != ours => {
+                    let why = format!(
+                        "network fingerprint {:016x}, this actor's {ours:016x} (another network config)",
+                        w.network
+                    );
+                    refuse(&mut self.state, w.version, why);
+                    Ok(None)
                 }
+                Ok(Some(w)) => match nets::import_blob(vs, &w.blob) {
+                    Ok(()) => Ok(Some((w.version, w.epsilon))),
+                    Err(e) => {
+                        refuse(&mut self.state, w.version, e.to_string());
+                        Ok(None)
+                    }
+                },
                 Ok(None) => Ok(None),
                 Err(e) => Err(e),
             },
-            Inference::Central(_) => self.client.newest_weights_header().map(|h| h.map(|h| (h.version, h.epsilon))),
+            Inference::Central(_) => match self.client.newest_weights_header() {
+                Ok(Some(h)) if h.network != ours => {
+                    let why = format!(
+                        "network fingerprint {:016x}, this actor's {ours:016x} (another network config)",
+                        h.network
+                    );
+                    refuse(&mut self.state, h.version, why);
+                    Ok(None)
+                }
+                other => other.map(|h| h.map(|h| (h.version, h.epsilon))),
+            },
         };
         match newest {
             Ok(Some((version, epsilon))) => {
@@ -286,15 +322,44 @@ impl<T: Transport> Agent<T> {
     }
 
     /// The Q-values of `obs` and the policy version they come from; None when the inference
-    /// service has no weights yet (the step then explores, as before the first weights).
-    fn q_values(&mut self, obs: &PaddedCloud) -> Result<Option<(Vec<f32>, u64)>, RolloutError> {
-        match &mut self.inference {
-            Inference::Local { net, .. } => Ok(Some((net.q_values(&obs.points, obs.num_points)?, self.version))),
-            Inference::Central(c) => match c.q_values(&obs.points, obs.num_points) {
-                Ok(a) => Ok(Some((a.q, a.policy_version))),
-                Err(InferenceError::NoWeights) => Ok(None),
-                Err(e) => Err(e.into()),
-            },
+    /// service has no weights yet (the step then explores, as before the first weights), or
+    /// when `stop` was set while waiting for it.
+    ///
+    /// A service that does not answer (stopped, restarting, overloaded) is waited for: the
+    /// request is sent again after a pause that doubles from 100 ms up to 5 s, logged once per
+    /// stall and counted (`inference_stalls`, `inference_stall_s`), so a stop of the service
+    /// costs the actors time, never their process or the supervisor's restart budget.
+    fn q_values(&mut self, obs: &PaddedCloud, stop: &AtomicBool) -> Result<Option<(Vec<f32>, u64)>, RolloutError> {
+        let Inference::Central(c) = &mut self.inference else {
+            let Inference::Local { net, .. } = &mut self.inference else { unreachable!() };
+            return Ok(Some((net.q_values(&obs.points, obs.num_points)?, self.version)));
+        };
+        let mut backoff = common::retry::Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
+        loop {
+            let answer = match c.q_values(&obs.points, obs.num_points) {
+                Ok(a) => Some(Ok(Some((a.q, a.policy_version)))),
+                Err(InferenceError::NoWeights) => Some(Ok(None)),
+                Err(e @ (InferenceError::Timeout(_) | InferenceError::Send(_))) => {
+                    if backoff.failing_since().is_none() {
+                        self.state.inference_stalls += 1;
+                        tracing::warn!(
+                            stalls = self.state.inference_stalls,
+                            "actor {}: {e}; waiting for the inference service, backing off",
+                            self.id
+                        );
+                    }
+                    None
+                }
+                Err(e) => Some(Err(e.into())),
+            };
+            if answer.is_some() || stop.load(Ordering::Relaxed) {
+                if let Some(waited) = backoff.reset() {
+                    self.state.inference_stall_s += waited.as_secs_f64();
+                    tracing::info!("actor {}: inference waited for {:.1} s", self.id, waited.as_secs_f64());
+                }
+                return answer.unwrap_or(Ok(None));
+            }
+            backoff.sleep(stop);
         }
     }
 
@@ -345,7 +410,7 @@ impl<T: Transport> Agent<T> {
 
     /// Sends what the adder has ready; false when `stop` interrupted it.
     fn send_ready(&mut self, adder: &mut NStepAdder, stop: &AtomicBool) -> Result<bool, RolloutError> {
-        let (t0, w0) = (Instant::now(), self.client.window_wait_s());
+        let (t0, w0, a0) = (Instant::now(), self.client.window_wait_s(), self.client.implausible_acks());
         let mut all = true;
         for t in adder.ready() {
             if !self.send(&t, stop)? {
@@ -355,6 +420,7 @@ impl<T: Transport> Agent<T> {
         }
         self.state.send_s += t0.elapsed().as_secs_f64();
         self.state.window_wait_s += self.client.window_wait_s() - w0;
+        self.state.implausible_acks += self.client.implausible_acks() - a0;
         if all {
             adder.clear_ready();
         }
@@ -407,7 +473,10 @@ impl<T: Transport> Actor for Rollout<'_, T> {
         // inference service used for this observation.
         self.version = agent.version;
         let t_q = Instant::now();
-        let greedy = if self.rng.random::<f32>() < eps { None } else { agent.q_values(&self.obs)? };
+        let greedy = if self.rng.random::<f32>() < eps { None } else { agent.q_values(&self.obs, self.stop)? };
+        if self.stop.load(Ordering::Relaxed) {
+            return Ok(Act::Stop);
+        }
         self.t_env = Instant::now();
         agent.state.inference_s += (self.t_env - t_q).as_secs_f64();
         let ranking = match greedy {

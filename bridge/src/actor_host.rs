@@ -19,7 +19,7 @@ use common::config::Config;
 use transport::{Ipc, IpcRelay};
 use zenoh::Wait;
 
-use crate::envelope::{self, HostStatus, Kind};
+use crate::envelope::{self, Hello, HostStatus, Kind};
 use crate::{BridgeError, Keys, zerr};
 
 /// What the two threads of the actor-host bridge share.
@@ -41,6 +41,16 @@ struct State {
     /// Last time anything arrived from the learner host.
     heard: Option<Instant>,
     written_off: u64,
+    /// The learner host has found this host's [`Hello`] compatible (once): transitions go up
+    /// and weights come down only from then on.
+    accepted: bool,
+    /// Its latest acknowledgement says it has checked the hello (a restarted learner-host
+    /// bridge has not: the hello is sent again).
+    hello_checked: bool,
+    /// The learner host refused this host's config: the reason, naming the field.
+    refused: Option<String>,
+    /// The newest weights version received.
+    weights_version: u64,
 }
 
 impl State {
@@ -92,9 +102,10 @@ impl ActorHost {
         let sender = {
             let (shared, sender_stop, signer, up) = (shared.clone(), sender_stop.clone(), link.signer.clone(), link.up);
             let (window, timeout) = (t.window as u64, Duration::from_millis(t.link_timeout_ms));
+            let hello = Hello::of(&self.cfg).encode();
             std::thread::Builder::new()
                 .name("bridge-sender".into())
-                .spawn(move || send_loop(&shared, &up, &sender_stop, signer, window, timeout, me))
+                .spawn(move || send_loop(&shared, &up, &sender_stop, signer, &hello, window, timeout, me))
                 .expect("spawn the sender thread")
         };
 
@@ -104,7 +115,12 @@ impl ActorHost {
         tracing::info!(host = %self.host, connect = ?t.connect, "actor-host bridge running");
         let (cap, timeout) = (t.buffer, Duration::from_millis(t.link_timeout_ms));
         let mut stopping_since: Option<Instant> = None;
+        let mut refused = None;
         loop {
+            if let Some(why) = shared.0.lock().expect("state lock").refused.clone() {
+                refused = Some(why);
+                break;
+            }
             if stop.load(Ordering::Relaxed) && stopping_since.is_none() {
                 stopping_since = Some(Instant::now());
                 sender_stop.store(true, Ordering::Relaxed);
@@ -130,7 +146,10 @@ impl ActorHost {
             sender.join().expect("sender thread")?;
         }
         drop(link.subscribers);
-        Ok(summary)
+        match refused {
+            Some(why) => Err(BridgeError::Incompatible(why)),
+            None => Ok(summary),
+        }
     }
 }
 
@@ -192,15 +211,32 @@ fn receive(shared: &Shared, s: zenoh::sample::Sample, is_weights: bool, me: u64)
     let mut st = lock.lock().expect("state lock");
     st.heard = Some(Instant::now());
     match (e.kind, is_weights) {
-        (Kind::Weights, true) => st.weights = Some(e.payload.to_vec()),
+        // Weights of a learner host that has not accepted this host's config could not be used.
+        (Kind::Weights, true) if st.accepted => {
+            if let Ok(h) = transport::wire::decode_weights_header(e.payload) {
+                st.weights_version = st.weights_version.max(h.version);
+            }
+            st.weights = Some(e.payload.to_vec());
+        }
         (Kind::Acks, false) => {
             if let Some((a, table)) = envelope::decode_host_ack(e.payload) {
-                if a.incarnation == me && a.done > st.done {
-                    st.done = a.done;
-                    st.progress = Some(Instant::now());
+                if a.incarnation == me {
+                    if a.done > st.done {
+                        st.done = a.done;
+                        st.progress = Some(Instant::now());
+                    }
+                    st.hello_checked = a.hello == 1;
+                    st.accepted |= st.hello_checked;
                 }
                 st.acks = Some(table.to_vec());
             }
+        }
+        (Kind::Refused, false) => {
+            let why = String::from_utf8_lossy(e.payload).into_owned();
+            if st.refused.is_none() {
+                tracing::error!("the learner host refused this host: {why}");
+            }
+            st.refused = Some(why);
         }
         _ => {}
     }
@@ -208,19 +244,22 @@ fn receive(shared: &Shared, s: zenoh::sample::Sample, is_weights: bool, me: u64)
 }
 
 /// The sender thread: the buffer to Zenoh within the window (writing off a window that stalled
-/// past twice the link timeout), and a status heartbeat five times per link timeout; until
-/// `sender_stop` with an empty buffer.
+/// past twice the link timeout) once the learner host has accepted this host's `hello`, and a
+/// status heartbeat five times per link timeout (with the hello while the learner host has not
+/// checked it); until `sender_stop` with an empty buffer.
+#[allow(clippy::too_many_arguments)]
 fn send_loop(
     shared: &Shared,
     up: &zenoh::pubsub::Publisher<'static>,
     sender_stop: &AtomicBool,
     signer: Option<(String, Vec<u8>)>,
+    hello: &[u8],
     window: u64,
     timeout: Duration,
     me: u64,
 ) -> Result<(), BridgeError> {
     let beat = timeout / 5;
-    let (mut seq, mut status_seq, mut last_beat) = (0u64, 0u64, Instant::now() - beat);
+    let (mut seq, mut status_seq, mut hello_seq, mut last_beat) = (0u64, 0u64, 0u64, Instant::now() - beat);
     let signer = signer.as_ref().map(|(h, k)| (h.as_str(), k.as_slice()));
     loop {
         let next = {
@@ -233,7 +272,7 @@ fn send_loop(
                     st.floor = st.sent;
                     st.progress = Some(Instant::now());
                 }
-                if st.in_flight() < window && !st.buffer.is_empty() {
+                if st.accepted && st.in_flight() < window && !st.buffer.is_empty() {
                     if st.in_flight() == 0 {
                         st.progress = Some(Instant::now());
                     }
@@ -253,17 +292,29 @@ fn send_loop(
             shared.0.lock().expect("state lock").sent = seq;
         }
         if last_beat.elapsed() >= beat {
-            let status = {
+            let (status, checked) = {
                 let st = shared.0.lock().expect("state lock");
-                HostStatus { dropped: st.dropped, buffered: st.buffer.len() as u64, sent: st.sent }
+                let s = HostStatus {
+                    dropped: st.dropped,
+                    buffered: st.buffer.len() as u64,
+                    sent: st.sent,
+                    weights_version: st.weights_version,
+                };
+                (s, st.hello_checked)
             };
+            if !checked {
+                let _ = up.put(envelope::encode_signed(Kind::Hello, me, hello_seq, hello, signer)).wait();
+                hello_seq += 1;
+            }
             let _ = up
                 .put(envelope::encode_signed(Kind::Status, me, status_seq, bytemuck::bytes_of(&status), signer))
                 .wait();
             status_seq += 1;
             last_beat = Instant::now();
         }
-        if sender_stop.load(Ordering::Relaxed) && shared.0.lock().expect("state lock").buffer.is_empty() {
+        let st = shared.0.lock().expect("state lock");
+        // Stopping: done once the buffer is empty, or at once if nothing can be sent.
+        if sender_stop.load(Ordering::Relaxed) && (st.buffer.is_empty() || !st.accepted || st.refused.is_some()) {
             return Ok(());
         }
     }

@@ -200,7 +200,7 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
     let weights_pub = s.declare_publisher(keys.weights()).wait().map_err(zerr("declare weights publisher"))?;
     let blob = vec![0u8; 4 * weights_params];
     let mut w = vec![0u8; wire::weights_len(blob.len())];
-    wire::write_weights(&mut w, 1, 1, 0.05, &blob);
+    wire::write_weights(&mut w, 1, 1, 0.05, 0, &blob);
     let msg = envelope::encode(Kind::Weights, 1, 0, &w);
     let mut times = Vec::new();
     for _ in 0..15 {

@@ -69,6 +69,12 @@ pub enum Kind {
     Acks = 3,
     /// A [`HostStatus`] (actor host → learner host, with every heartbeat).
     Status = 4,
+    /// A [`Hello`] (actor host → learner host, with every heartbeat until the learner host has
+    /// checked it): the fields both hosts' configs must agree on.
+    Hello = 5,
+    /// Learner host → one actor host: its [`Hello`] does not match the learner host's config;
+    /// the payload is the reason in UTF-8, naming the first differing field.
+    Refused = 6,
 }
 
 impl Kind {
@@ -78,6 +84,8 @@ impl Kind {
             2 => Kind::Weights,
             3 => Kind::Acks,
             4 => Kind::Status,
+            5 => Kind::Hello,
+            6 => Kind::Refused,
             _ => return None,
         })
     }
@@ -241,6 +249,9 @@ pub struct HostAck {
     /// Transitions of that incarnation the learner host is done with (forwarded into the replay
     /// server, refused, or counted lost): the actor host's flow-control credit.
     pub done: u64,
+    /// 1 once this learner-host bridge has checked the host's [`Hello`] and found it compatible
+    /// (0: not heard yet; the actor host sends it again).
+    pub hello: u64,
 }
 
 /// Actor host → learner host, with every heartbeat.
@@ -253,6 +264,41 @@ pub struct HostStatus {
     pub buffered: u64,
     /// Transitions sent since the bridge started.
     pub sent: u64,
+    /// The newest weights version the host has received (0: none): the learner host publishes
+    /// the newest weights again for a host that missed them.
+    pub weights_version: u64,
+}
+
+/// Actor host → learner host: `common::config::Config::compatibility` of the actor host's
+/// config, as JSON.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Hello {
+    /// `(section.field, value as JSON)` pairs, in the config's order.
+    pub compatibility: Vec<(String, String)>,
+}
+
+impl Hello {
+    /// The message of `cfg`.
+    pub fn of(cfg: &common::config::Config) -> Hello {
+        Hello { compatibility: cfg.compatibility() }
+    }
+    /// As a payload.
+    pub fn encode(&self) -> Vec<u8> {
+        serde_json::to_vec(self).expect("a hello serializes")
+    }
+    /// From a payload (None: not a hello).
+    pub fn decode(payload: &[u8]) -> Option<Hello> {
+        serde_json::from_slice(payload).ok()
+    }
+    /// Why `theirs` (of `host`) cannot join a run of `self`: the first differing field with both
+    /// values; None when they agree.
+    pub fn refusal(&self, theirs: &Hello, host: &str) -> Option<String> {
+        common::config::first_difference(&self.compatibility, &theirs.compatibility).map(|(field, ours, t)| {
+            format!(
+                "actor host {host} is incompatible with the learner host: {field} is {t} on {host} and {ours} on the learner host (every host of a run must agree on network, scenario, sensor, cloud, reward, env, rainbow.n_step and rainbow.gamma)"
+            )
+        })
+    }
 }
 
 /// Encodes a [`HostAck`] and an acknowledgement table.
@@ -316,7 +362,7 @@ mod tests {
     #[test]
     fn host_ack_round_trips() {
         let t = [transport::wire::Ack { actor_id: 3, _pad: 0, incarnation: 9, next_seq: 11 }];
-        let p = encode_host_ack(&HostAck { incarnation: 5, done: 40 }, &t);
+        let p = encode_host_ack(&HostAck { incarnation: 5, done: 40, hello: 1 }, &t);
         let (a, table) = decode_host_ack(&p).unwrap();
         assert_eq!((a.incarnation, a.done), (5, 40));
         assert_eq!(transport::wire::decode_acks(table).unwrap(), t.to_vec());

@@ -18,15 +18,12 @@ use transport::wire;
 use transport::{ActorEnd, Transport, TransportError};
 use zenoh::Wait;
 
-use crate::envelope::{self, HostAck, HostStatus, Kind};
+use crate::envelope::{self, Hello, HostAck, HostStatus, Kind};
 use crate::{BridgeError, Keys, zerr};
 
 /// Most distinct actor hosts tracked; messages naming further hosts are refused (counted in
 /// [`BridgeHosts::unknown_hosts`]), so a stream of made-up host names cannot grow memory.
 pub const MAX_HOSTS: usize = 4096;
-
-/// Most actors one host may have (ids it may use); transitions of further ones are refused.
-pub const MAX_ACTORS_PER_HOST: usize = 4096;
 
 /// One remote host.
 #[derive(Debug, Default)]
@@ -41,6 +38,15 @@ pub(crate) struct Remote {
     /// Token bucket of the admission rate: tokens and when it was last filled.
     tokens: f64,
     filled: Option<Instant>,
+    /// When any message (admitted or refused) last came from it, or when it was restored: what
+    /// [`expire_hosts`] measures from.
+    touched: Option<Instant>,
+    /// What its [`Hello`] said: None before one was heard, else `Ok` (compatible) or the reason
+    /// it was refused (its transitions are then refused as `incompatible`, and it is sent the
+    /// reason instead of acknowledgements).
+    hello: Option<Result<(), String>>,
+    /// The newest weights version it reported having.
+    weights_version: u64,
     stats: BridgeHost,
 }
 
@@ -53,12 +59,20 @@ pub(crate) struct Inbox {
     users: Option<BTreeMap<String, Vec<u8>>>,
     /// Messages refused because they were not signed by the host their key names.
     pub(crate) identity_refused: u64,
+    /// Hosts forgotten by [`expire_hosts`].
+    expired_hosts: u64,
+    /// This host's [`Hello`]: what every actor host's must match (None: any is accepted).
+    ours: Option<Hello>,
 }
 
 impl Inbox {
     /// An inbox admitting only the hosts of `users` (name → password), their messages signed.
     pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> Inbox {
         Inbox { users: Some(users), ..Inbox::default() }
+    }
+    /// This inbox, checking every actor host's [`Hello`] against `ours`.
+    pub(crate) fn checking(self, ours: Hello) -> Inbox {
+        Inbox { ours: Some(ours), ..self }
     }
 }
 
@@ -76,6 +90,7 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     let mut inbox = inbox.lock().expect("inbox lock");
     let decoded = envelope::decode(msg);
     let inbox = &mut *inbox;
+    let ours = inbox.ours.as_ref();
     if let Some(users) = &inbox.users {
         let Some(key) = users.get(host) else {
             inbox.unknown_hosts += 1;
@@ -90,6 +105,7 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             let r = inbox.hosts.entry(host.to_string()).or_default();
             r.stats.host = host.to_string();
             r.stats.received += 1;
+            r.touched.get_or_insert_with(Instant::now);
             return refuse(r, "identity");
         }
     }
@@ -100,6 +116,7 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     let r = inbox.hosts.entry(host.to_string()).or_default();
     r.stats.host = host.to_string();
     r.stats.received += 1;
+    r.touched = Some(Instant::now());
     let e = match decoded {
         Ok(e) => e,
         Err(e) => {
@@ -119,11 +136,36 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             if e.payload.len() == std::mem::size_of::<HostStatus>() {
                 let s: HostStatus = bytemuck::pod_read_unaligned(e.payload);
                 r.stats.dropped_at_host = s.dropped;
+                r.weights_version = s.weights_version;
             } else {
                 refuse(r, "malformed");
             }
         }
+        Kind::Hello => match Hello::decode(e.payload) {
+            None => refuse(r, "malformed"),
+            Some(theirs) => {
+                let verdict = match ours.and_then(|o| o.refusal(&theirs, host)) {
+                    Some(why) => Err(why),
+                    None => Ok(()),
+                };
+                if let Err(why) = &verdict
+                    && r.hello.as_ref().is_none_or(|h| h.is_ok())
+                {
+                    tracing::error!("{why}: its transitions are refused");
+                }
+                r.hello = Some(verdict);
+            }
+        },
         Kind::Transition => {
+            if matches!(r.hello, Some(Err(_))) {
+                // Its number is seen (so nothing counts as lost later) and it is credited.
+                if e.seq >= r.next_seq && e.seq < u64::MAX {
+                    r.stats.lost = r.stats.lost.saturating_add(e.seq - r.next_seq);
+                    r.done = r.done.saturating_add(e.seq - r.next_seq + 1);
+                    r.next_seq = e.seq + 1;
+                }
+                return refuse(r, "incompatible");
+            }
             if e.seq < r.next_seq {
                 refuse(r, "out_of_order");
                 return;
@@ -156,7 +198,8 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             r.done -= 1; // counted when forwarded
             r.queue.push_back(e.payload.to_vec());
         }
-        Kind::Weights | Kind::Acks => refuse(r, "malformed"), // only the learner host sends these
+        // Only the learner host sends these.
+        Kind::Weights | Kind::Acks | Kind::Refused => refuse(r, "malformed"),
     }
 }
 
@@ -185,6 +228,7 @@ impl<T: Transport> LearnerHost<T> {
             s.forward_weights()?;
             s.forward_acks()?;
             if last_write.elapsed() >= Duration::from_secs(1) {
+                s.expire(Duration::from_secs(self.cfg.transport.host_expiry_s));
                 self.write_hosts(&s.inbox)?;
                 last_write = Instant::now();
             }
@@ -192,23 +236,22 @@ impl<T: Transport> LearnerHost<T> {
                 std::thread::sleep(Duration::from_micros(500));
             }
         }
+        // What is still queued is not forwarded by this process: refused (`stopped`) and given
+        // as credit, so the numbering a successor continues from is exact.
+        for r in s.inbox.lock().expect("inbox lock").hosts.values_mut() {
+            let n = r.queue.len() as u64;
+            if n > 0 {
+                r.queue.clear();
+                r.done += n;
+                *r.stats.refused.entry("stopped".into()).or_default() += n;
+            }
+        }
         self.write_hosts(&s.inbox)?;
         Ok(())
     }
 
     fn write_hosts(&self, inbox: &Mutex<Inbox>) -> Result<(), BridgeError> {
-        let g = inbox.lock().expect("inbox lock");
-        let mut hosts: Vec<BridgeHost> = g.hosts.values().map(|r| r.stats.clone()).collect();
-        for h in &mut hosts {
-            h.actor_ids.sort_unstable();
-            h.actor_ids.dedup();
-        }
-        let file = BridgeHosts {
-            written_unix_ms: crate::now_ms(),
-            hosts,
-            unknown_hosts: g.unknown_hosts,
-            identity_refused: g.identity_refused,
-        };
+        let file = hosts_file(&inbox.lock().expect("inbox lock"));
         let json = serde_json::to_vec_pretty(&file).expect("serializes");
         if let Some(dir) = self.hosts_file.parent() {
             std::fs::create_dir_all(dir).map_err(|source| BridgeError::Io { path: dir.to_path_buf(), source })?;
@@ -218,30 +261,77 @@ impl<T: Transport> LearnerHost<T> {
     }
 }
 
+/// What the hosts file says of `inbox`: every host's counters, and the numbering and credit a
+/// restarted bridge continues from.
+fn hosts_file(inbox: &Inbox) -> BridgeHosts {
+    let hosts = inbox
+        .hosts
+        .values()
+        .map(|r| {
+            let mut h = r.stats.clone();
+            h.actor_ids.sort_unstable();
+            h.actor_ids.dedup();
+            (h.incarnation, h.next_seq, h.done) = (r.incarnation, r.next_seq, r.done);
+            h
+        })
+        .collect();
+    BridgeHosts {
+        written_unix_ms: crate::now_ms(),
+        hosts,
+        unknown_hosts: inbox.unknown_hosts,
+        identity_refused: inbox.identity_refused,
+        expired_hosts: inbox.expired_hosts,
+    }
+}
+
+/// Forgets the hosts of `inbox` that sent nothing for `after` before `now` (and have nothing
+/// queued), with their actor ids in `ids`; their names.
+fn expire_hosts(inbox: &mut Inbox, ids: &mut IdMap, after: Duration, now: Instant) -> Vec<String> {
+    let gone: Vec<String> = inbox
+        .hosts
+        .iter()
+        .filter(|(_, r)| r.queue.is_empty() && r.touched.is_none_or(|t| now.saturating_duration_since(t) >= after))
+        .map(|(h, _)| h.clone())
+        .collect();
+    for h in &gone {
+        inbox.hosts.remove(h);
+        ids.forget(h);
+        inbox.expired_hosts += 1;
+        tracing::info!(host = %h, "actor host expired: no message for {after:?}");
+    }
+    gone
+}
+
 /// Remote actors' ids in this replay server: `(host, id on that host)` → id from
-/// [`REMOTE_ID_BASE`] up, at most [`MAX_ACTORS_PER_HOST`] per host. It survives bridge restarts
-/// (read back from the previous bridge's hosts file).
+/// [`REMOTE_ID_BASE`] up, at most `transport.max_actors_per_host` per host. It survives bridge
+/// restarts (read back from the previous bridge's hosts file).
 #[derive(Debug)]
 struct IdMap {
     ids: HashMap<(String, u32), u32>,
     next_id: u32,
     per_host: HashMap<String, usize>,
+    /// `transport.max_actors_per_host`.
+    cap: usize,
 }
 
 impl IdMap {
     /// The map the previous bridge wrote to `hosts_file` (empty when there is none), and its
-    /// per-host counters into `inbox`.
-    fn restore(hosts_file: &std::path::Path, inbox: &Mutex<Inbox>) -> IdMap {
-        let mut m = IdMap { ids: HashMap::new(), next_id: REMOTE_ID_BASE, per_host: HashMap::new() };
+    /// per-host counters, numbering and credit into `inbox`.
+    fn restore(hosts_file: &std::path::Path, inbox: &Mutex<Inbox>, cap: usize) -> IdMap {
+        let mut m = IdMap { ids: HashMap::new(), next_id: REMOTE_ID_BASE, per_host: HashMap::new(), cap };
         if let Some(prev) = BridgeHosts::read(hosts_file) {
             let mut g = inbox.lock().expect("inbox lock");
+            (g.unknown_hosts, g.identity_refused, g.expired_hosts) =
+                (prev.unknown_hosts, prev.identity_refused, prev.expired_hosts);
             for h in prev.hosts {
                 for &(local, global) in &h.actor_ids {
                     m.ids.insert((h.host.clone(), local), global);
                     *m.per_host.entry(h.host.clone()).or_default() += 1;
-                    m.next_id = m.next_id.max(global + 1);
+                    m.next_id = m.next_id.max(global.saturating_add(1));
                 }
                 let r = g.hosts.entry(h.host.clone()).or_default();
+                (r.incarnation, r.next_seq, r.done) = (h.incarnation, h.next_seq, h.done);
+                r.touched = Some(Instant::now());
                 r.stats = h;
             }
         }
@@ -249,13 +339,13 @@ impl IdMap {
     }
 
     /// The id of `host`'s actor `local` here, and whether it is new; None when the host has
-    /// [`MAX_ACTORS_PER_HOST`] actors already.
+    /// `cap` actors already (or the id range is used up).
     fn global(&mut self, host: &str, local: u32) -> Option<(u32, bool)> {
         let key = (host.to_string(), local);
         if let Some(&g) = self.ids.get(&key) {
             return Some((g, false));
         }
-        if *self.per_host.get(host).unwrap_or(&0) >= MAX_ACTORS_PER_HOST {
+        if *self.per_host.get(host).unwrap_or(&0) >= self.cap || self.next_id == u32::MAX {
             return None;
         }
         *self.per_host.entry(host.to_string()).or_default() += 1;
@@ -263,6 +353,12 @@ impl IdMap {
         self.ids.insert(key, g);
         self.next_id += 1;
         Some((g, true))
+    }
+
+    /// Drops `host`'s ids (an expired host that comes back gets new ones).
+    fn forget(&mut self, host: &str) {
+        self.ids.retain(|(h, _), _| h != host);
+        self.per_host.remove(host);
     }
 
     /// `host`'s actors: id here → id on that host.
@@ -288,6 +384,13 @@ struct Serving<T: Transport> {
     last_beat: Instant,
     weights_version: u64,
     weights_seq: u64,
+    /// The newest weights message (the replay server's, unchanged) and when it last went out.
+    weights_message: Option<Vec<u8>>,
+    weights_sent: Instant,
+    /// How long after a publish a host still reporting an older version gets it again.
+    republish_after: Duration,
+    /// Weights publishes repeated for hosts that had missed them.
+    pub(crate) republished: u64,
     acks_seq: u64,
     acks_table: Vec<wire::Ack>,
     acks_dirty: bool,
@@ -303,12 +406,15 @@ impl<T: Transport> Serving<T> {
         let host = common::run::host_name(t);
         let secrets = t.secrets(&host)?;
         let session = crate::open_session(t, &secrets, &host)?;
-        let inbox = Arc::new(Mutex::new(if t.dictionary_file.is_empty() {
-            Inbox::default()
-        } else {
-            Inbox::with_users(secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect())
-        }));
-        let ids = IdMap::restore(&bridge.hosts_file, &inbox);
+        let inbox = Arc::new(Mutex::new(
+            if t.dictionary_file.is_empty() {
+                Inbox::default()
+            } else {
+                Inbox::with_users(secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect())
+            }
+            .checking(Hello::of(&bridge.cfg)),
+        ));
+        let ids = IdMap::restore(&bridge.hosts_file, &inbox, t.max_actors_per_host);
         let (rate, depth) = (t.max_rate_per_host, (2 * t.window).max(64));
         let (cb_inbox, cb_keys) = (inbox.clone(), keys.clone());
         let sub = session
@@ -322,9 +428,12 @@ impl<T: Transport> Serving<T> {
             })
             .wait()
             .map_err(zerr("declare subscriber"))?;
+        // Never blocks on a peer: a stopped or slow actor host misses the message (its link
+        // queue is full) and every other host gets it at once; the missed version is published
+        // again when that host's status reports an older one (`forward_weights`).
         let weights_pub = session
             .declare_publisher(keys.weights())
-            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
             .wait()
             .map_err(zerr("declare weights publisher"))?;
         let end = bridge.transport.actor_end()?;
@@ -343,6 +452,10 @@ impl<T: Transport> Serving<T> {
             last_beat: Instant::now() - heartbeat,
             weights_version: 0,
             weights_seq: 0,
+            weights_message: None,
+            weights_sent: Instant::now(),
+            republish_after: Duration::from_millis(t.link_timeout_ms),
+            republished: 0,
             acks_seq: 0,
             acks_table: Vec::new(),
             acks_dirty: false,
@@ -412,21 +525,50 @@ impl<T: Transport> Serving<T> {
         Ok(busy)
     }
 
-    /// Publishes each new weights version once, to every actor host.
+    /// Forgets the hosts silent for `after` ([`expire_hosts`]) and their acknowledgement
+    /// publishers.
+    fn expire(&mut self, after: Duration) {
+        let gone = expire_hosts(&mut self.inbox.lock().expect("inbox lock"), &mut self.ids, after, Instant::now());
+        for h in gone {
+            self.ack_pubs.remove(&h);
+        }
+    }
+
+    /// Publishes each new weights version to every actor host, without waiting on any; and
+    /// publishes the newest again (at most once per link timeout) while a host that is heard
+    /// from reports an older version (it missed it: its link was full or down).
     fn forward_weights(&mut self) -> Result<(), BridgeError> {
-        let (version, seq, publisher, me) =
-            (&mut self.weights_version, &mut self.weights_seq, &self.weights_pub, self.me);
+        let (version, message) = (&mut self.weights_version, &mut self.weights_message);
+        let mut fresh = false;
         self.end.newest_weights(&mut |w| {
             if let Ok(h) = wire::decode_weights_header(w)
                 && h.version > *version
             {
                 *version = h.version;
-                if let Err(e) = publisher.put(envelope::encode(Kind::Weights, me, *seq, w)).wait() {
-                    tracing::warn!("publishing weights v{}: {e}", h.version);
-                }
-                *seq += 1;
+                *message = Some(w.to_vec());
+                fresh = true;
             }
         })?;
+        let behind = !fresh && self.weights_sent.elapsed() >= self.republish_after && {
+            let g = self.inbox.lock().expect("inbox lock");
+            let recent = |r: &Remote| r.touched.is_some_and(|t| t.elapsed() < self.republish_after * 2);
+            g.hosts.values().any(|r| {
+                r.incarnation != 0
+                    && recent(r)
+                    && !matches!(r.hello, Some(Err(_)))
+                    && r.weights_version < self.weights_version
+            })
+        };
+        if let Some(w) = &self.weights_message
+            && (fresh || behind)
+        {
+            if let Err(e) = self.weights_pub.put(envelope::encode(Kind::Weights, self.me, self.weights_seq, w)).wait() {
+                tracing::warn!("publishing weights v{}: {e}", self.weights_version);
+            }
+            self.weights_seq += 1;
+            self.weights_sent = Instant::now();
+            self.republished += behind as u64;
+        }
         Ok(())
     }
 
@@ -448,13 +590,23 @@ impl<T: Transport> Serving<T> {
             if r.incarnation == 0 {
                 continue;
             }
-            let back = self.ids.back(host);
-            let table: Vec<wire::Ack> = self
-                .acks_table
-                .iter()
-                .filter_map(|a| back.get(&a.actor_id).map(|&l| wire::Ack { actor_id: l, ..*a }))
-                .collect();
-            let payload = envelope::encode_host_ack(&HostAck { incarnation: r.incarnation, done: r.done }, &table);
+            let message = match &r.hello {
+                Some(Err(why)) => envelope::encode(Kind::Refused, self.me, self.acks_seq, why.as_bytes()),
+                hello => {
+                    let back = self.ids.back(host);
+                    let table: Vec<wire::Ack> = self
+                        .acks_table
+                        .iter()
+                        .filter_map(|a| back.get(&a.actor_id).map(|&l| wire::Ack { actor_id: l, ..*a }))
+                        .collect();
+                    let ack = HostAck {
+                        incarnation: r.incarnation,
+                        done: r.done,
+                        hello: matches!(hello, Some(Ok(()))) as u64,
+                    };
+                    envelope::encode(Kind::Acks, self.me, self.acks_seq, &envelope::encode_host_ack(&ack, &table))
+                }
+            };
             if !self.ack_pubs.contains_key(host) {
                 let p = self
                     .session
@@ -464,7 +616,7 @@ impl<T: Transport> Serving<T> {
                     .map_err(zerr(format!("declare acks publisher for {host}")))?;
                 self.ack_pubs.insert(host.clone(), p);
             }
-            let _ = self.ack_pubs[host].put(envelope::encode(Kind::Acks, self.me, self.acks_seq, &payload)).wait();
+            let _ = self.ack_pubs[host].put(message).wait();
         }
         self.acks_seq += 1;
         self.acks_dirty = false;
@@ -589,6 +741,101 @@ mod tests {
         let g = inbox.lock().unwrap();
         assert_eq!(g.hosts.len(), MAX_HOSTS);
         assert_eq!(g.unknown_hosts, 10);
+    }
+
+    /// Hands everything queued on to the (imagined) replay server, as `forward_transitions` does.
+    fn forward_all(inbox: &Mutex<Inbox>) {
+        for r in inbox.lock().unwrap().hosts.values_mut() {
+            let n = r.queue.len() as u64;
+            r.queue.clear();
+            (r.done, r.stats.forwarded) = (r.done + n, r.stats.forwarded + n);
+        }
+    }
+
+    #[test]
+    fn a_restarted_bridge_continues_each_hosts_numbering_and_credit() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("hosts.json");
+        let inbox = Mutex::new(Inbox::default());
+        for seq in 0..5 {
+            admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition(0, seq)), 1e6, 16);
+        }
+        forward_all(&inbox);
+        std::fs::write(&file, serde_json::to_vec(&hosts_file(&inbox.lock().unwrap())).unwrap()).unwrap();
+        // The bridge restarts: the same host goes on with its next number.
+        let restarted = Mutex::new(Inbox::default());
+        let _ids = IdMap::restore(&file, &restarted, 16);
+        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 5, &transition(0, 5)), 1e6, 16);
+        let g = restarted.lock().unwrap();
+        let a = &g.hosts["a"];
+        assert_eq!(a.stats.lost, 0, "what the host sent before the restart counted as lost");
+        assert_eq!((a.done, a.queue.len(), a.stats.forwarded), (5, 1, 5), "the credit did not continue");
+        drop(g);
+        // A crash loses at most what came after the last write: counted as lost, and credited.
+        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 8, &transition(0, 8)), 1e6, 16);
+        assert_eq!(restarted.lock().unwrap().hosts["a"].stats.lost, 2);
+        assert_eq!(restarted.lock().unwrap().hosts["a"].done, 7);
+    }
+
+    #[test]
+    fn hosts_silent_past_the_expiry_are_forgotten_with_their_ids() {
+        let inbox = Mutex::new(Inbox::default());
+        let mut ids = IdMap::restore(std::path::Path::new("/nonexistent/hosts.json"), &inbox, 2);
+        let t0 = Instant::now();
+        for h in ["a", "b", "c"] {
+            admit(&inbox, h, &envelope::encode(Kind::Transition, 1, 0, &transition(0, 0)), 1e6, 16);
+        }
+        forward_all(&inbox);
+        // c still has a transition queued: it is not forgotten while it does.
+        admit(&inbox, "c", &envelope::encode(Kind::Transition, 1, 1, &transition(0, 1)), 1e6, 16);
+        let (a0, _) = ids.global("a", 0).unwrap();
+        assert!(ids.global("a", 1).is_some());
+        assert_eq!(ids.global("a", 2), None, "more actors than transport.max_actors_per_host");
+        // Ten seconds later, with a 5-second expiry; b was heard from at 8 s.
+        let now = t0 + Duration::from_secs(10);
+        inbox.lock().unwrap().hosts.get_mut("b").unwrap().touched = Some(t0 + Duration::from_secs(8));
+        let gone = expire_hosts(&mut inbox.lock().unwrap(), &mut ids, Duration::from_secs(5), now);
+        assert_eq!(gone, ["a"]);
+        let g = inbox.lock().unwrap();
+        assert_eq!(g.hosts.keys().collect::<Vec<_>>(), ["b", "c"]);
+        assert_eq!(hosts_file(&g).expired_hosts, 1);
+        drop(g);
+        // a comes back: a new host, with new ids (its old streams expire in the server).
+        let (again, new) = ids.global("a", 0).unwrap();
+        assert!(new && again != a0);
+        assert!(ids.global("a", 1).is_some(), "the expired host's actors still counted against its cap");
+    }
+
+    #[test]
+    fn a_host_whose_hello_differs_is_refused_naming_the_field_and_its_transitions_are_credited() {
+        let ours = common::config::Config::default();
+        let mut theirs = ours.clone();
+        theirs.rainbow.gamma = 0.5;
+        let mut fine = ours.clone();
+        fine.rainbow.lr = 1.0; // the learner's business only
+        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&ours)));
+        let hello = |cfg: &common::config::Config| envelope::encode(Kind::Hello, 3, 0, &Hello::of(cfg).encode());
+        admit(&inbox, "odd", &hello(&theirs), 1e6, 16);
+        admit(&inbox, "ok", &hello(&fine), 1e6, 16);
+        for seq in 0..3 {
+            for h in ["odd", "ok"] {
+                admit(&inbox, h, &envelope::encode(Kind::Transition, 3, seq, &transition(0, seq)), 1e6, 16);
+            }
+        }
+        let g = inbox.lock().unwrap();
+        let why = g.hosts["odd"].hello.clone().unwrap().unwrap_err();
+        let expected = format!("rainbow.gamma is 0.5 on odd and {} on the learner host", ours.rainbow.gamma);
+        assert!(why.contains(&expected), "{why}");
+        assert_eq!(g.hosts["odd"].queue.len(), 0);
+        assert_eq!(g.hosts["odd"].done, 3, "refused transitions are credited");
+        assert_eq!(g.hosts["odd"].stats.lost, 0);
+        assert_eq!(g.hosts["ok"].hello, Some(Ok(())));
+        assert_eq!(g.hosts["ok"].queue.len(), 3);
+        drop(g);
+        assert_eq!(refused(&inbox, "odd", "incompatible"), 3);
+        // A hello that is not one.
+        admit(&inbox, "ok", &envelope::encode(Kind::Hello, 3, 1, b"{not json"), 1e6, 16);
+        assert_eq!(refused(&inbox, "ok", "malformed"), 1);
     }
 
     #[test]

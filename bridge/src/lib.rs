@@ -51,6 +51,10 @@ pub enum BridgeError {
     /// This host's secrets could not be read (or an insecure set-up was refused).
     #[error(transparent)]
     Secrets(#[from] common::config::transport::SecretError),
+    /// The learner host refused this actor host's config (the reason names the first differing
+    /// field). Restarting cannot help: the process exits with [`common::run::EXIT_INCOMPATIBLE`].
+    #[error("{0}")]
+    Incompatible(String),
     /// A run-directory file could not be written.
     #[error("writing {path}: {source}")]
     Io {

@@ -141,7 +141,15 @@ fn main() -> Result<()> {
             if t.is_actor_host() {
                 let host = common::run::host_name(t);
                 let b = bridge::actor_host::ActorHost::new(&cfg, ipc, host);
-                let s = b.run(&stop, Duration::from_secs_f64(flush_s.max(0.0)), ready).context("actor-host bridge")?;
+                let s = match b.run(&stop, Duration::from_secs_f64(flush_s.max(0.0)), ready) {
+                    Err(e @ bridge::BridgeError::Incompatible(_)) => {
+                        tracing::error!("{e}");
+                        eprintln!("bridge: {e}");
+                        dir.clear_ready("bridge");
+                        std::process::exit(common::run::EXIT_INCOMPATIBLE);
+                    }
+                    r => r.context("actor-host bridge")?,
+                };
                 tracing::info!(
                     sent = s.sent,
                     dropped = s.dropped,

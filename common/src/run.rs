@@ -192,12 +192,8 @@ impl RunDir {
         let canonical = fs::canonicalize(&self.root)
             .or_else(|_| std::path::absolute(&self.root))
             .unwrap_or_else(|_| self.root.clone());
-        // FNV-1a (64 bits) of the path's bytes; 48 of them shown.
-        let hash = canonical
-            .as_os_str()
-            .as_encoded_bytes()
-            .iter()
-            .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+        // 48 bits of the path's hash shown.
+        let hash = fnv1a64(canonical.as_os_str().as_encoded_bytes());
         format!("{}-{}-{:012x}", cfg.replay.service_prefix, name, hash >> 16)
     }
 
@@ -518,3 +514,13 @@ mod tests {
         assert!(RunDir::open(&root).is_err());
     }
 }
+
+/// FNV-1a (64 bits) of `bytes`: a stable hash for names and fingerprints (not for secrets).
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// The exit status of a process that refuses the run's configuration in a way a restart cannot
+/// mend (sysexits' `EX_CONFIG`): an actor host whose config the learner host refused. The
+/// supervisor stops the run at once, naming the process and its log, instead of restarting it.
+pub const EXIT_INCOMPATIBLE: i32 = 78;

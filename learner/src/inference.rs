@@ -76,6 +76,10 @@ pub struct InferenceService<E: InferenceServerEnd> {
     n: usize,
     max_batch: usize,
     gather: Duration,
+    /// `cfg.network_fingerprint()`: weights of another fingerprint are refused.
+    fingerprint: u64,
+    /// The newest version refused for its fingerprint (warned about once).
+    refused_version: u64,
     /// What it did so far.
     pub stats: ServiceStats,
     have_weights: bool,
@@ -104,6 +108,8 @@ impl<E: InferenceServerEnd> InferenceService<E> {
             n,
             max_batch,
             gather: Duration::from_micros(cfg.actors.inference_gather_us),
+            fingerprint: cfg.network_fingerprint(),
+            refused_version: 0,
             stats: ServiceStats::default(),
             have_weights: false,
             flat: vec![0.0; max_batch * n * 3],
@@ -117,12 +123,24 @@ impl<E: InferenceServerEnd> InferenceService<E> {
         self.device
     }
 
-    /// Takes the newest weights if newer ones were published; a blob that does not fit the
-    /// network is logged and skipped (the previous weights stay).
+    /// Takes the newest weights if newer ones were published; weights of another network config
+    /// (their fingerprint) or a blob that does not fit the network are logged and skipped (the
+    /// previous weights stay).
     fn follow_weights(&mut self) -> Result<(), InferenceServiceError> {
         let mut newest = None;
         self.end.newest_weights(&mut |m| newest = Some(wire::decode_weights(m)))?;
         match newest {
+            Some(Ok(w)) if w.network != self.fingerprint && w.version > self.refused_version => {
+                self.refused_version = w.version;
+                tracing::warn!(
+                    "weights version {}: network fingerprint {:016x}, this service's {:016x} (another network config); keeping version {}",
+                    w.version,
+                    w.network,
+                    self.fingerprint,
+                    self.stats.policy_version
+                );
+            }
+            Some(Ok(w)) if w.network != self.fingerprint => {}
             Some(Ok(w)) if !self.have_weights || w.version > self.stats.policy_version => {
                 match nets::import_blob(&self.vs, &w.blob) {
                     Ok(()) => {

@@ -287,6 +287,7 @@ impl Learner {
             version: self.counters.policy_version,
             learner_step: self.counters.updates,
             epsilon: self.epsilon(),
+            network: self.cfg.network_fingerprint(),
             blob: nets::export_blob(&self.online_vs)?,
         })
     }

@@ -325,8 +325,12 @@ fn roundtrip<T: Transport>(t: T, c: &Config) {
     }
     learner.update_priorities(&b.keys, &[0.5; 16]).unwrap();
     // Weights: newest only, and the new version becomes acceptable.
-    learner.publish_weights(&Weights { version: 1, learner_step: 1, epsilon: 0.3, blob: vec![1, 2, 3] }).unwrap();
-    learner.publish_weights(&Weights { version: 2, learner_step: 2, epsilon: 0.2, blob: vec![4; 100] }).unwrap();
+    learner
+        .publish_weights(&Weights { version: 1, learner_step: 1, epsilon: 0.3, network: 0, blob: vec![1, 2, 3] })
+        .unwrap();
+    learner
+        .publish_weights(&Weights { version: 2, learner_step: 2, epsilon: 0.2, network: 0, blob: vec![4; 100] })
+        .unwrap();
     let deadline = Instant::now() + Duration::from_secs(5);
     let w = loop {
         if let Some(w) = actor.newest_weights().unwrap()

@@ -508,7 +508,7 @@ impl<T: Transport> LearnerClient<T> {
     /// server then accepts.
     pub fn publish_weights(&mut self, w: &Weights) -> Result<(), TransportError> {
         self.end.publish_weights(wire::weights_len(w.blob.len()), &mut |b| {
-            wire::write_weights(b, w.version, w.learner_step, w.epsilon, &w.blob)
+            wire::write_weights(b, w.version, w.learner_step, w.epsilon, w.network, &w.blob)
         })?;
         self.version = self.version.max(w.version);
         Ok(())

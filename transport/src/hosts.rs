@@ -24,6 +24,9 @@ pub struct BridgeHosts {
     /// publishing as another host, or one the learner host's `transport.dictionary_file` lacks).
     #[serde(default)]
     pub identity_refused: u64,
+    /// Hosts forgotten after `transport.host_expiry_s` without a message.
+    #[serde(default)]
+    pub expired_hosts: u64,
 }
 
 /// One actor host as the learner host's bridge sees it.
@@ -45,6 +48,17 @@ pub struct BridgeHost {
     pub dropped_at_host: u64,
     /// Unix time of its last message, in milliseconds.
     pub last_seen_unix_ms: u64,
+    /// Its bridge's incarnation (0: none seen yet). This and the next two fields are what a
+    /// restarted learner-host bridge continues from, so it does not count everything the host
+    /// sent before as lost.
+    #[serde(default)]
+    pub incarnation: u64,
+    /// The next transition sequence number expected of that incarnation.
+    #[serde(default)]
+    pub next_seq: u64,
+    /// Transitions of that incarnation disposed of (forwarded, refused or lost): the host's credit.
+    #[serde(default)]
+    pub done: u64,
 }
 
 impl BridgeHosts {

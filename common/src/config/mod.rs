@@ -120,6 +120,76 @@ impl Default for Config {
     }
 }
 
+/// The sections and fields every host and process of one run must agree on: what shapes the
+/// network and its weights (`network`), and what makes a transition (`scenario`, `sensor`,
+/// `cloud`, `reward`, `env`, and the n-step return's `rainbow.n_step` and `rainbow.gamma`). An
+/// actor host whose values differ would import weights it cannot use, or feed the learner
+/// transitions of another task.
+const COMPATIBILITY: [&str; 8] =
+    ["network", "scenario", "sensor", "cloud", "reward", "env", "rainbow.n_step", "rainbow.gamma"];
+
+impl Config {
+    /// The [`COMPATIBILITY`] fields, flattened to `(section.field, value as JSON)` in a fixed
+    /// order: what two hosts compare to name the first field they differ in.
+    pub fn compatibility(&self) -> Vec<(String, String)> {
+        let all = serde_json::to_value(self).expect("a config serializes");
+        let mut out = Vec::new();
+        for key in COMPATIBILITY {
+            let v = key.split('.').fold(&all, |v, k| &v[k]);
+            flatten(key, v, &mut out);
+        }
+        out
+    }
+
+    /// A 64-bit fingerprint of the `network` section (FNV-1a of its flattened fields): carried in
+    /// every weights message, so an actor never imports weights of a network configured otherwise.
+    pub fn network_fingerprint(&self) -> u64 {
+        fingerprint(self.compatibility().iter().filter(|(k, _)| k.starts_with("network.")))
+    }
+}
+
+/// FNV-1a of `field=value;` over `fields`.
+fn fingerprint<'a>(fields: impl Iterator<Item = &'a (String, String)>) -> u64 {
+    let mut text = String::new();
+    for (k, v) in fields {
+        text.push_str(k);
+        text.push('=');
+        text.push_str(v);
+        text.push(';');
+    }
+    crate::run::fnv1a64(text.as_bytes())
+}
+
+fn flatten(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, String)>) {
+    match v {
+        serde_json::Value::Object(m) => {
+            let mut keys: Vec<&String> = m.keys().collect();
+            keys.sort();
+            for k in keys {
+                flatten(&format!("{prefix}.{k}"), &m[k], out);
+            }
+        }
+        v => out.push((prefix.to_string(), v.to_string())),
+    }
+}
+
+/// The first field where two [`Config::compatibility`] lists differ: `(field, ours, theirs)`,
+/// with `(absent)` for a field only one side has.
+pub fn first_difference(ours: &[(String, String)], theirs: &[(String, String)]) -> Option<(String, String, String)> {
+    let absent = || "(absent)".to_string();
+    let theirs_map: std::collections::BTreeMap<&str, &str> =
+        theirs.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    for (k, v) in ours {
+        match theirs_map.get(k.as_str()) {
+            Some(t) if t == v => {}
+            Some(t) => return Some((k.clone(), v.clone(), t.to_string())),
+            None => return Some((k.clone(), v.clone(), absent())),
+        }
+    }
+    let ours_keys: std::collections::BTreeSet<&str> = ours.iter().map(|(k, _)| k.as_str()).collect();
+    theirs.iter().find(|(k, _)| !ours_keys.contains(k.as_str())).map(|(k, v)| (k.clone(), absent(), v.clone()))
+}
+
 /// Where a value or an error came from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Origin {

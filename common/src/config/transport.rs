@@ -198,6 +198,15 @@ pub struct TransportConfig {
     /// counted per host (a flood from one host can neither stall the server nor crowd out the
     /// others).
     pub max_rate_per_host: f64,
+    /// Learner host: distinct actors (ids) one actor host may have; transitions of further ones
+    /// are refused and counted (`too_many_actors`), so one host cannot fill the replay server's
+    /// streams with made-up ids.
+    pub max_actors_per_host: usize,
+    /// Learner host: seconds after its last message at which an actor host is forgotten (its
+    /// queue, sequence numbers, acknowledgement publisher and actor ids), so hosts that are gone
+    /// neither hold memory nor count against the number of hosts; one that comes back later is
+    /// a new host.
+    pub host_expiry_s: u64,
 }
 
 impl Default for TransportConfig {
@@ -220,6 +229,8 @@ impl Default for TransportConfig {
             window: 256,
             link_timeout_ms: 1000,
             max_rate_per_host: 20_000.0,
+            max_actors_per_host: 256,
+            host_expiry_s: 600,
         }
     }
 }
@@ -415,5 +426,7 @@ impl TransportConfig {
         c.at_least("transport.window", self.window as u64, 1);
         c.at_least("transport.link_timeout_ms", self.link_timeout_ms, 50);
         c.positive("transport.max_rate_per_host", self.max_rate_per_host);
+        c.within("transport.max_actors_per_host", self.max_actors_per_host as f64, 1.0, 65_536.0);
+        c.at_least("transport.host_expiry_s", self.host_expiry_s, 1);
     }
 }

@@ -164,6 +164,19 @@ struct Proc {
     /// Restarted at this time, not ready again yet (the exit status that caused it).
     down: Option<(Instant, String)>,
     total_restarts: u64,
+    /// Exited; to be restarted at this time ([`restart_delay`]).
+    restart_due: Option<Instant>,
+}
+
+/// The wait before restarting a process that has been restarted `recent` times within the
+/// restart window: none for the first crash, then 1 s, doubling up to 30 s, so that a process
+/// that keeps crashing (a peer that is away for a while) does not burn its restart budget in a
+/// few seconds.
+pub fn restart_delay(recent: usize) -> Duration {
+    match recent {
+        0 => Duration::ZERO,
+        n => Duration::from_secs(1 << (n - 1).min(5)).min(Duration::from_secs(30)),
+    }
 }
 
 /// A running launch.
@@ -356,7 +369,16 @@ impl Supervisor {
         let child = spawn_child_with(&bin, &args, &self.dir.logs().join(format!("{name}.log")), &[lock_fd])
             .map_err(|source| LaunchError::Spawn { name: name.into(), source })?;
         tracing::info!("started {name} (pid {})", child.id());
-        Ok(Proc { name: name.into(), restart_args, bin, child, restarts: Vec::new(), down: None, total_restarts: 0 })
+        Ok(Proc {
+            name: name.into(),
+            restart_args,
+            bin,
+            child,
+            restarts: Vec::new(),
+            down: None,
+            total_restarts: 0,
+            restart_due: None,
+        })
     }
 
     fn wait_ready(&mut self, name: &str) -> Result<(), LaunchError> {
@@ -499,24 +521,47 @@ impl Supervisor {
                     p.down = None;
                 }
             }
-            let Ok(Some(status)) = p.child.try_wait() else { continue };
             let now = Instant::now();
-            p.restarts.retain(|t| now.duration_since(*t) < window);
-            if p.restarts.len() >= max {
-                return Err(format!(
-                    "{} exited with {status} after {} restarts within {window:?}: giving up and stopping the run (see its log {})",
+            if let Some(due) = p.restart_due {
+                if now < due {
+                    continue;
+                }
+            } else {
+                let Ok(Some(status)) = p.child.try_wait() else { continue };
+                if status.code() == Some(common::run::EXIT_INCOMPATIBLE) {
+                    return Err(format!(
+                        "{} exited with {status}: it refused the run's configuration, which a restart cannot mend; stopping the run (see its log {})",
+                        p.name,
+                        log.display()
+                    ));
+                }
+                p.restarts.retain(|t| now.duration_since(*t) < window);
+                if p.restarts.len() >= max {
+                    return Err(format!(
+                        "{} exited with {status} after {} restarts within {window:?}: giving up and stopping the run (see its log {})",
+                        p.name,
+                        p.restarts.len(),
+                        log.display()
+                    ));
+                }
+                let delay = restart_delay(p.restarts.len());
+                tracing::warn!(
+                    "{} (pid {}) exited with {status}: restarting it in {:.0} s (see {})",
                     p.name,
-                    p.restarts.len(),
+                    p.child.id(),
+                    delay.as_secs_f64(),
                     log.display()
-                ));
+                );
+                dir.clear_ready(&p.name);
+                if p.down.is_none() {
+                    p.down = Some((now, status.to_string()));
+                }
+                p.restart_due = Some(now + delay);
+                if !delay.is_zero() {
+                    continue;
+                }
             }
-            tracing::warn!(
-                "{} (pid {}) exited with {status}: restarting it (see {})",
-                p.name,
-                p.child.id(),
-                log.display()
-            );
-            dir.clear_ready(&p.name);
+            p.restart_due = None;
             // What the dead process left in shared memory goes before its successor connects.
             if let Err(e) = cleanup_shared_memory(&self.bins) {
                 tracing::warn!("shared-memory cleanup before restarting {}: {e}", p.name);
@@ -527,9 +572,6 @@ impl Supervisor {
             p.child = child;
             p.restarts.push(now);
             p.total_restarts += 1;
-            if p.down.is_none() {
-                p.down = Some((now, status.to_string()));
-            }
         }
         Ok(())
     }

@@ -33,7 +33,8 @@ use bytemuck::{Pod, Zeroable};
 
 /// Version of the byte layout below; a message of another version is rejected and counted.
 /// Version 2: a batch response carries its clouds as f16, as the replay table stores them.
-pub const WIRE_VERSION: u32 = 2;
+/// Version 3: a weights message carries the fingerprint of its network's config.
+pub const WIRE_VERSION: u32 = 3;
 /// Observations of a stream the server keeps referencable after they arrive.
 pub const OBS_WINDOW: u64 = 16;
 /// Observations a sender may reference without resending them (must stay below [`OBS_WINDOW`]).
@@ -259,8 +260,9 @@ mod tests {
     #[test]
     fn weights_checksum() {
         let mut m = vec![0u8; weights_len(3)];
-        write_weights(&mut m, 4, 10, 0.5, &[1, 2, 3]);
+        write_weights(&mut m, 4, 10, 0.5, 0xfeed, &[1, 2, 3]);
         assert_eq!(decode_weights(&m).unwrap().version, 4);
+        assert_eq!(decode_weights(&m).unwrap().network, 0xfeed);
         let last = m.len() - 1;
         m[last] ^= 1;
         assert_eq!(decode_weights(&m), Err(WireError::Checksum));

@@ -21,6 +21,10 @@ pub struct WeightsHeader {
     pub epsilon: f32,
     /// CRC32 of the blob.
     pub crc32: u32,
+    /// The fingerprint of the publishing learner's `network` config
+    /// (`common::config::Config::network_fingerprint`): an actor whose own differs refuses these
+    /// weights and keeps the ones it has.
+    pub network: u64,
 }
 
 /// Weights as the learner publishes them and actors read them.
@@ -32,6 +36,8 @@ pub struct Weights {
     pub learner_step: u64,
     /// ε of the global schedule, or negative.
     pub epsilon: f32,
+    /// The fingerprint of the network config the weights belong to (see [`WeightsHeader::network`]).
+    pub network: u64,
     /// Serialized network weights (format owned by `nets`).
     pub blob: Vec<u8>,
 }
@@ -42,8 +48,9 @@ pub fn weights_len(blob_len: usize) -> usize {
 }
 
 /// Writes a weights message into `out` (exactly [`weights_len`] bytes).
-pub fn write_weights(out: &mut [u8], version: u64, learner_step: u64, epsilon: f32, blob: &[u8]) {
+pub fn write_weights(out: &mut [u8], version: u64, learner_step: u64, epsilon: f32, network: u64, blob: &[u8]) {
     let h = WeightsHeader {
+        network,
         magic: MAGIC_WEIGHTS,
         wire_version: WIRE_VERSION,
         version,
@@ -79,5 +86,11 @@ pub fn decode_weights(msg: &[u8]) -> Result<Weights, WireError> {
     if crc32fast::hash(body) != h.crc32 {
         return Err(WireError::Checksum);
     }
-    Ok(Weights { version: h.version, learner_step: h.learner_step, epsilon: h.epsilon, blob: body.to_vec() })
+    Ok(Weights {
+        version: h.version,
+        learner_step: h.learner_step,
+        epsilon: h.epsilon,
+        network: h.network,
+        blob: body.to_vec(),
+    })
 }

@@ -1,0 +1,257 @@
+//! The bridges over loopback, with no network namespaces (so no root needed): the learner host's
+//! bridge runs on a thread of this test over the in-process transport (the test publishes the
+//! learner's weights into it), and each actor host is a real `bridge run` process (or a real
+//! `supervise` of an actor host) with a run directory, and so iceoryx2 services, of its own.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use common::config::{Config, Preset};
+use common::run::RunDir;
+use transport::client::{ActorClient, LearnerClient};
+use transport::wire::Weights;
+use transport::{InProc, Ipc};
+
+use crate::util::{Guard, TINY, bin, unique, wait_for};
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn config(extra: &[String]) -> Config {
+    let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).chain(extra.iter().cloned()).collect();
+    Config::resolve(Preset::Cpu, None, &sets).unwrap()
+}
+
+/// The learner host: its bridge on a thread of this process, listening on `127.0.0.1:port`, fed
+/// weights by [`LearnerSide::publish`] through the in-process transport.
+struct LearnerSide {
+    cfg: Config,
+    inproc: InProc,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<Result<(), bridge::BridgeError>>>,
+}
+
+impl LearnerSide {
+    fn start(dir: &Path, ns: &str, port: u16) -> LearnerSide {
+        let cfg = config(&[
+            "transport.kind=zenoh".into(),
+            format!("transport.listen=[\"tcp/127.0.0.1:{port}\"]"),
+            format!("transport.namespace={ns}"),
+            "transport.host=learner".into(),
+        ]);
+        let inproc = InProc::new(&cfg.replay);
+        let stop = Arc::new(AtomicBool::new(false));
+        let (c, t, s, hosts) = (cfg.clone(), inproc.clone(), stop.clone(), dir.join("learner-hosts.json"));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || {
+            bridge::learner_host::LearnerHost::new(&c, t, hosts).run(&s, || tx.send(()).unwrap())
+        });
+        rx.recv_timeout(Duration::from_secs(30)).expect("the learner-host bridge did not get ready");
+        LearnerSide { cfg, inproc, stop, thread: Some(thread) }
+    }
+
+    /// Publishes weights versions 1, 2, … of `bytes` bytes every `every` until `stop`; the newest
+    /// version published is in `newest`.
+    fn publish(&self, bytes: usize, every: Duration, stop: Arc<AtomicBool>, newest: Arc<AtomicU64>) -> JoinHandle<()> {
+        let mut client = LearnerClient::new(&self.inproc, &self.cfg).unwrap();
+        let network = self.cfg.network_fingerprint();
+        std::thread::spawn(move || {
+            let mut version = 0;
+            while !stop.load(Ordering::Relaxed) {
+                version += 1;
+                let blob = vec![(version % 251) as u8; bytes];
+                client
+                    .publish_weights(&Weights { version, learner_step: version, epsilon: 0.1, network, blob })
+                    .unwrap();
+                newest.store(version, Ordering::SeqCst);
+                std::thread::sleep(every);
+            }
+        })
+    }
+}
+
+impl Drop for LearnerSide {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let r = t.join().expect("learner-host bridge thread");
+            if !std::thread::panicking() {
+                r.expect("learner-host bridge");
+            }
+        }
+    }
+}
+
+/// An actor host's run directory (its own iceoryx2 services), connecting to `port` as `host`.
+fn actor_host_run(dir: &Path, ns: &str, port: u16, host: &str, extra: &[&str]) -> (PathBuf, Config) {
+    let mut sets = vec![
+        "transport.kind=zenoh".to_string(),
+        format!("transport.connect=[\"tcp/127.0.0.1:{port}\"]"),
+        format!("transport.namespace={ns}"),
+        format!("transport.host={host}"),
+    ];
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    let cfg = config(&sets);
+    let root = dir.join(host);
+    RunDir::create(&root, &cfg).unwrap();
+    (root, cfg)
+}
+
+/// Starts `bridge run` for the run at `root`, its output in `root/bridge.out`.
+fn bridge_run(root: &Path) -> Guard {
+    let out = std::fs::File::create(root.join("bridge.out")).unwrap();
+    let child = Command::new(bin("bridge"))
+        .args(["run", "--flush-s", "1", "--run-dir"])
+        .arg(root)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(out.try_clone().unwrap())
+        .stderr(out)
+        .spawn()
+        .expect("start bridge run");
+    Guard(Some(child))
+}
+
+/// What a local actor of the actor host at `root` sees: the newest weights version its bridge
+/// handed on.
+struct Observer {
+    client: ActorClient<Ipc>,
+    newest: u64,
+}
+
+impl Observer {
+    fn of(root: &Path, cfg: &Config) -> Observer {
+        let (dir, _) = RunDir::open(root).unwrap();
+        let ipc = Ipc::new(&dir.service_prefix(cfg), &cfg.replay, cfg.cloud.max_points);
+        Observer { client: ActorClient::new(&ipc, cfg, 0).unwrap(), newest: 0 }
+    }
+    fn poll(&mut self) -> u64 {
+        if let Ok(Some(h)) = self.client.newest_weights_header() {
+            self.newest = self.newest.max(h.version);
+        }
+        self.newest
+    }
+}
+
+fn signal(g: &Guard, sig: i32) {
+    let pid = g.0.as_ref().unwrap().id() as i32;
+    // SAFETY: kill(2) takes any pid and signal and touches no memory of ours; the pid is our own child's.
+    assert_eq!(unsafe { libc::kill(pid, sig) }, 0);
+}
+
+#[test]
+fn bridge_a_stopped_actor_host_never_holds_up_the_others_and_catches_up_when_it_returns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ns, port) = (unique("br-stop"), free_port());
+    let learner = LearnerSide::start(tmp.path(), &ns, port);
+    let (stop_pub, newest) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicU64::new(0)));
+    // 2 MB of weights ten times a second: a peer that stops reading fills its link's queues and
+    // socket buffers within about a second.
+    let publisher = learner.publish(2 << 20, Duration::from_millis(100), stop_pub.clone(), newest.clone());
+    let (root_a, cfg_a) = actor_host_run(tmp.path(), &ns, port, "host-a", &[]);
+    let (root_b, cfg_b) = actor_host_run(tmp.path(), &ns, port, "host-b", &[]);
+    let (a, b) = (bridge_run(&root_a), bridge_run(&root_b));
+    let log = |root: &Path| std::fs::read_to_string(root.join("bridge.out")).unwrap_or_default();
+    wait_for("both actor hosts' ready markers", Duration::from_secs(60), || {
+        crate::util::pid_of(&root_a, "bridge").is_some() && crate::util::pid_of(&root_b, "bridge").is_some()
+    });
+    let (mut seen_a, mut seen_b) = (Observer::of(&root_a, &cfg_a), Observer::of(&root_b, &cfg_b));
+    wait_for("weights on both actor hosts", Duration::from_secs(60), || seen_a.poll() > 0 && seen_b.poll() > 0);
+
+    // Host A stops (SIGSTOP: its process holds its connection and reads nothing). Host B must go
+    // on receiving every few hundred milliseconds.
+    signal(&a, libc::SIGSTOP);
+    let (start, mut last_change, mut worst) = (Instant::now(), Instant::now(), Duration::ZERO);
+    let (mut v, first) = (seen_b.poll(), seen_b.poll());
+    while start.elapsed() < Duration::from_secs(8) {
+        let now = seen_b.poll();
+        if now > v {
+            worst = worst.max(last_change.elapsed());
+            (v, last_change) = (now, Instant::now());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    worst = worst.max(last_change.elapsed());
+    eprintln!(
+        "host B while host A was stopped for 8 s: versions {first} -> {v} (published {}), longest wait {worst:?}",
+        newest.load(Ordering::SeqCst)
+    );
+    assert!(
+        worst < Duration::from_millis(2500),
+        "host B waited {worst:?} for new weights while host A was stopped (the learner host blocked on A)\n{}",
+        log(&root_b)
+    );
+    assert!(v >= first + 40, "host B got {} versions in 8 s at 10 per second", v - first);
+
+    // No more versions; A returns and must catch up to the last one (it missed it while stopped:
+    // the learner host publishes it again for a host that reports an older version).
+    stop_pub.store(true, Ordering::SeqCst);
+    publisher.join().unwrap();
+    let last = newest.load(Ordering::SeqCst);
+    signal(&a, libc::SIGCONT);
+    wait_for("host A to catch up to the last weights", Duration::from_secs(40), || seen_a.poll() == last);
+    wait_for("host B to have the last weights", Duration::from_secs(20), || seen_b.poll() == last);
+    drop((a, b));
+    drop(learner);
+}
+
+#[test]
+fn bridge_an_actor_host_with_another_network_is_refused_at_connect_naming_the_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ns, port) = (unique("br-compat"), free_port());
+    let learner = LearnerSide::start(tmp.path(), &ns, port);
+    let (stop_pub, newest) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicU64::new(0)));
+    let publisher = learner.publish(4096, Duration::from_millis(200), stop_pub.clone(), newest);
+    // The same task, but a network of 32 features where the learner host's has 16: its weights
+    // could not be imported. Supervised, as `deploy/launch.sh` runs an actor host.
+    let root = tmp.path().join("odd-host");
+    let mut args: Vec<String> = vec!["--actors".into(), "1".into(), "--run-dir".into(), root.display().to_string()];
+    for s in TINY.iter().map(|s| s.to_string()).chain([
+        "transport.kind=zenoh".into(),
+        format!("transport.connect=[\"tcp/127.0.0.1:{port}\"]"),
+        format!("transport.namespace={ns}"),
+        "transport.host=odd-host".into(),
+        "network.features=32".into(),
+    ]) {
+        args.extend(["--set".into(), s]);
+    }
+    let out = tmp.path().join("supervise.out");
+    let f = std::fs::File::create(&out).unwrap();
+    let mut child = Command::new(bin("supervise"))
+        .args(&args)
+        .args(["--no-progress", "--ready-timeout", "120", "--stop-timeout", "30"])
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(f.try_clone().unwrap())
+        .stderr(f)
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the actor host kept running: {}", std::fs::read_to_string(&out).unwrap_or_default());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let said = std::fs::read_to_string(&out).unwrap();
+    let bridge_log = std::fs::read_to_string(root.join("logs/bridge.log")).unwrap_or_default();
+    assert!(!status.success(), "{said}");
+    assert!(said.contains("refused the run's configuration"), "{said}");
+    assert!(
+        bridge_log.contains("network.features is 32 on odd-host and 16 on the learner host"),
+        "the refusal does not name the field: {bridge_log}"
+    );
+    assert!(!said.contains("restarting it"), "the refused bridge was restarted: {said}");
+    stop_pub.store(true, Ordering::SeqCst);
+    publisher.join().unwrap();
+    drop(learner);
+}
