@@ -602,3 +602,225 @@ fn faults_every_role_refuses_a_run_a_supervisor_holds() {
     }
     assert!(!run.join("ready").exists() || std::fs::read_dir(run.join("ready")).unwrap().next().is_none());
 }
+
+/// Starts `supervise` with `args` and the environment `env`, its output in `out`.
+fn supervise_env(args: &[String], env: &[(&str, &str)], out: &Path) -> Guard {
+    let f = std::fs::File::create(out).unwrap();
+    let child = Command::new(crate::util::bin("supervise"))
+        .args(args)
+        .args(["--no-progress", "--ready-timeout", "120", "--stop-timeout", "60"])
+        .envs(env.iter().copied())
+        .env("RUST_LOG", "info")
+        .stdin(std::process::Stdio::null())
+        .stdout(f.try_clone().unwrap())
+        .stderr(f)
+        .spawn()
+        .expect("start supervise");
+    Guard(Some(child))
+}
+
+/// The pid a writer paused in the middle of a write left in `dir`'s marker ([`common::run::fault_pause`]).
+fn paused_in(dir: &Path, kind: &str) -> Option<i32> {
+    std::fs::read_to_string(dir.join(format!("fault-paused-{kind}"))).ok()?.trim().parse().ok()
+}
+
+/// The partial write (temporary directory) of process `pid` in `dir`, if any.
+fn partial_of(dir: &Path, prefix: &str, pid: i32) -> Option<PathBuf> {
+    std::fs::read_dir(dir).ok()?.flatten().map(|e| e.path()).find(|p| {
+        p.file_name().unwrap().to_string_lossy().starts_with(prefix)
+            && p.to_string_lossy().ends_with(&format!("-{pid}"))
+    })
+}
+
+/// The learner and the replay server are each killed in the middle of a write (a checkpoint,
+/// a snapshot): their data files written, their manifests not yet, found by the marker the
+/// writer leaves when it pauses there, not by timing. The restarted learner resumes from the
+/// previous checkpoint and the restarted server restores the previous snapshot; the partial
+/// writes are removed; every checkpoint and snapshot left loads.
+#[test]
+fn faults_kills_inside_a_checkpoint_write_and_a_snapshot_write_lose_only_that_write() {
+    let (tmp, run, args) = new_run("midwrite");
+    let g = supervise_env(&args, &[(common::run::FAULT_PAUSE_ENV, "checkpoint,snapshot")], &tmp.path().join("out"));
+    let (ckpt_dir, snap_dir) = (run.join("checkpoints"), run.join("replay"));
+    wait_for("the learner paused inside its second checkpoint write", Duration::from_secs(240), || {
+        paused_in(&ckpt_dir, "checkpoint").is_some()
+    });
+    let learner = paused_in(&ckpt_dir, "checkpoint").unwrap();
+    let partial = partial_of(&ckpt_dir, ".tmp-ckpt-", learner).expect("the partial checkpoint");
+    assert!(!partial.join("manifest.json").exists() && partial.join("online.safetensors").exists());
+    let good = checkpoints(&run);
+    let updates = last_update(&run);
+    kill9(learner);
+    wait_for("the learner restarted", Duration::from_secs(120), || {
+        pid_of(&run, "learner").is_some_and(|p| p != learner)
+    });
+    wait_for("updates past those before the kill", Duration::from_secs(180), || last_update(&run) >= updates + 20);
+    wait_for("the partial checkpoint removed by the next write", Duration::from_secs(60), || !partial.exists());
+    assert!(checkpoints(&run).len() > good.len() || checkpoints(&run).iter().any(|c| !good.contains(c)));
+
+    wait_for("the replay server paused inside a snapshot write", Duration::from_secs(240), || {
+        paused_in(&snap_dir, "snapshot").is_some()
+    });
+    let server = paused_in(&snap_dir, "snapshot").unwrap();
+    let partial = partial_of(&snap_dir, ".tmp-snap-", server).expect("the partial snapshot");
+    assert!(!partial.join("manifest.json").exists());
+    let last = snapshots(&run)[0].clone();
+    let (_, cfg) = common::run::RunDir::open(&run).unwrap();
+    let held = snapshot_items(&cfg, &last).len();
+    kill9(server);
+    wait_for("the replay server restarted", Duration::from_secs(120), || {
+        pid_of(&run, "replay").is_some_and(|p| p != server)
+    });
+    let restored = replay_inserts(&run).expect("stats of the new server");
+    wait_for("new inserts", Duration::from_secs(120), || replay_inserts(&run).is_some_and(|i| i >= restored + 50));
+    wait_for("the partial snapshot removed by the next write", Duration::from_secs(60), || !partial.exists());
+    stop_ok(g);
+    check_run(&run);
+    let log = std::fs::read_to_string(run.join("logs/replay.log")).unwrap();
+    assert!(log.contains("restored replay snapshot"), "{log}");
+    assert!(
+        snapshot_items(&cfg, &snapshots(&run)[0]).len() >= held,
+        "the final snapshot lost what the last good one held"
+    );
+    for c in checkpoints(&run) {
+        nets::checkpoint::CheckpointStore::read_manifest(&c).unwrap_or_else(|e| panic!("{}: {e}", c.display()));
+    }
+    for s in snapshots(&run) {
+        replay::store::SnapshotStore::read_dir(&s).unwrap_or_else(|e| panic!("{}: {e}", s.display()));
+    }
+    let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap();
+    assert!(log.contains("resumed"), "the restarted learner did not resume: {log}");
+    assert_eq!((restarts_logged(&run, "learner").len(), restarts_logged(&run, "replay").len()), (1, 1));
+}
+
+/// The central inference service stopped for 20 s (SIGSTOP: alive, answering nothing) and then
+/// killed: the actors wait for it (backing off) instead of exiting, so no actor is restarted and
+/// the run goes on; the killed service is restarted by the supervisor.
+#[test]
+fn faults_an_inference_service_stopped_for_20_s_or_killed_costs_the_actors_time_not_their_process() {
+    let (tmp, run, mut args) = new_run("inference");
+    args.extend(["--set".into(), "actors.inference=central".into()]);
+    let out = tmp.path().join("out");
+    let g = supervise_env(&args, &[], &out);
+    wait_for("the inference service and both actors ready", Duration::from_secs(120), || {
+        ["inference", "actor-0", "actor-1"].iter().all(|n| pid_of(&run, n).is_some())
+    });
+    let episodes = || column(&run.join("metrics/episodes.csv"), "episode").len();
+    wait_for("4 episodes", Duration::from_secs(120), || episodes() >= 4);
+    let actors = (pid_of(&run, "actor-0").unwrap(), pid_of(&run, "actor-1").unwrap());
+    let service = pid_of(&run, "inference").unwrap();
+    // SAFETY: signals to a process of this test's run.
+    assert_eq!(unsafe { libc::kill(service, libc::SIGSTOP) }, 0);
+    std::thread::sleep(Duration::from_secs(20));
+    assert_eq!(unsafe { libc::kill(service, libc::SIGCONT) }, 0);
+    let after_stop = episodes();
+    wait_for("episodes after the stop", Duration::from_secs(120), || episodes() >= after_stop + 4);
+    assert_eq!((pid_of(&run, "actor-0").unwrap(), pid_of(&run, "actor-1").unwrap()), actors, "an actor was restarted");
+    kill9(service);
+    wait_for("the inference service restarted", Duration::from_secs(120), || {
+        pid_of(&run, "inference").is_some_and(|p| p != service)
+    });
+    let after_kill = episodes();
+    wait_for("episodes after the kill", Duration::from_secs(120), || episodes() >= after_kill + 4);
+    assert_eq!((pid_of(&run, "actor-0").unwrap(), pid_of(&run, "actor-1").unwrap()), actors, "an actor was restarted");
+    stop_ok(g);
+    check_run(&run);
+    let (dir, _) = common::run::RunDir::open(&run).unwrap();
+    let stalls: Vec<actor::episodes::ActorState> = (0..2)
+        .map(|i| serde_json::from_str(&std::fs::read_to_string(dir.actor_state_path(i)).unwrap()).unwrap())
+        .collect();
+    eprintln!(
+        "inference stopped 20 s then killed: stalls {:?}, waited {:?} s",
+        stalls.iter().map(|s| s.inference_stalls).collect::<Vec<_>>(),
+        stalls.iter().map(|s| s.inference_stall_s).collect::<Vec<_>>()
+    );
+    assert!(stalls.iter().all(|s| s.inference_stalls >= 1 && s.inference_stall_s >= 5.0), "{stalls:?}");
+    assert!(restarts_logged(&run, "actor-0").is_empty() && restarts_logged(&run, "actor-1").is_empty());
+    assert_eq!(restarts_logged(&run, "inference").len(), 1);
+}
+
+/// A learner host and an actor host on loopback (two supervisors, two run directories): the
+/// learner host's bridge and then the actor host's are SIGKILLed; each is restarted by its
+/// supervisor, the remote actors' transitions resume, and the learner host's restarted bridge
+/// continues the host's numbering (what it had counted stays counted, nothing is lost but what
+/// was in flight).
+#[test]
+fn faults_bridge_sigkill_on_either_host_is_restarted_and_the_remote_actors_resume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ns = crate::util::unique("fault-bridge");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let (run_a, run_b) = (tmp.path().join(format!("{ns}-learner")), tmp.path().join(format!("{ns}-actors")));
+    let host_args = |run: &Path, actors: usize, extra: &[String]| {
+        let mut args: Vec<String> =
+            vec!["--actors".into(), actors.to_string(), "--run-dir".into(), run.display().to_string()];
+        for s in TINY.iter().chain(FAULTS).map(|s| s.to_string()).chain(extra.iter().cloned()) {
+            args.extend(["--set".into(), s]);
+        }
+        args
+    };
+    let common = [format!("transport.namespace={ns}"), "transport.kind=zenoh".into()];
+    let mut a = vec![format!("transport.listen=[\"tcp/127.0.0.1:{port}\"]"), "transport.host=learner".into()];
+    let mut b = vec![format!("transport.connect=[\"tcp/127.0.0.1:{port}\"]"), "transport.host=actorhost".into()];
+    a.extend(common.clone());
+    b.extend(common);
+    let ga = supervise_env(&host_args(&run_a, 1, &a), &[], &tmp.path().join("a.out"));
+    wait_for("the learner host's bridge", Duration::from_secs(120), || pid_of(&run_a, "bridge").is_some());
+    let gb = supervise_env(&host_args(&run_b, 1, &b), &[], &tmp.path().join("b.out"));
+    let hosts_file = common::run::bridge_hosts_path(&run_a);
+    let remote = || {
+        transport::hosts::BridgeHosts::read(&hosts_file)
+            .and_then(|f| f.hosts.into_iter().find(|h| h.host == "actorhost"))
+            .unwrap_or_default()
+    };
+    wait_for("600 remote transitions", Duration::from_secs(240), || remote().forwarded >= 600);
+
+    // The learner host's bridge.
+    let victim = pid_of(&run_a, "bridge").unwrap();
+    let before = remote();
+    kill9(victim);
+    wait_for("the learner host's bridge restarted", Duration::from_secs(120), || {
+        pid_of(&run_a, "bridge").is_some_and(|p| p != victim)
+    });
+    wait_for("remote transitions after its restart", Duration::from_secs(120), || {
+        remote().forwarded >= before.forwarded + 200
+    });
+    let after = remote();
+    let window = common::config::TransportConfig::default().window as u64;
+    eprintln!(
+        "learner-host bridge killed after {} forwarded ({} lost): now {} forwarded, {} lost",
+        before.forwarded, before.lost, after.forwarded, after.lost
+    );
+    assert!(
+        after.lost <= before.lost + window,
+        "the restarted bridge counted {} transitions lost (the host had sent {} before): it did not continue the numbering",
+        after.lost - before.lost,
+        before.forwarded
+    );
+    assert_eq!(after.incarnation, before.incarnation, "the actor host's bridge did not change");
+
+    // The actor host's bridge.
+    let victim = pid_of(&run_b, "bridge").unwrap();
+    kill9(victim);
+    wait_for("the actor host's bridge restarted", Duration::from_secs(120), || {
+        pid_of(&run_b, "bridge").is_some_and(|p| p != victim)
+    });
+    let mid = remote();
+    wait_for("remote transitions from its successor", Duration::from_secs(120), || {
+        let r = remote();
+        r.incarnation != mid.incarnation && r.forwarded >= mid.forwarded + 200
+    });
+    assert!(
+        stop(gb).success(),
+        "actor host: {}",
+        std::fs::read_to_string(tmp.path().join("b.out")).unwrap_or_default()
+    );
+    assert!(
+        stop(ga).success(),
+        "learner host: {}",
+        std::fs::read_to_string(tmp.path().join("a.out")).unwrap_or_default()
+    );
+    assert_eq!(restarts_logged(&run_a, "bridge").len(), 1);
+    assert_eq!(restarts_logged(&run_b, "bridge").len(), 1);
+    let left = services_with_prefix(&dir_prefix(&run_b));
+    assert!(left.is_empty(), "iceoryx2 services of the actor host left: {left:?}");
+}

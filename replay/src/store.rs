@@ -128,6 +128,10 @@ impl SnapshotStore {
         f.write_all(&bytes).map_err(io(&table))?;
         f.sync_all().map_err(io(&table))?;
         drop(f);
+        if !self.list().is_empty() {
+            // Tests only: the table is written, the manifest not yet (see the function).
+            common::run::fault_pause("snapshot", &self.dir);
+        }
         let manifest = Manifest {
             format: MANIFEST_FORMAT,
             created_unix_ms: crate::state::now_ms(),
