@@ -824,3 +824,166 @@ fn faults_bridge_sigkill_on_either_host_is_restarted_and_the_remote_actors_resum
     let left = services_with_prefix(&dir_prefix(&run_b));
     assert!(left.is_empty(), "iceoryx2 services of the actor host left: {left:?}");
 }
+
+/// A running learner host (supervised: replay server, learner, one actor, the bridge listening on
+/// loopback) is sent malformed and flooding messages by a process that is not one of its own:
+/// over iceoryx2 to the replay server (random bytes and damaged transitions, transitions from
+/// thousands of made-up actors, undecodable priority updates and batch requests) and over Zenoh
+/// to the bridge (random bytes, damaged envelopes, a burst far above the host's rate, thousands of
+/// made-up host names). Everything is refused and counted, no process dies or panics, and the
+/// learner goes on training.
+#[test]
+fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_refused_and_counted() {
+    use rand::RngCore;
+    use transport::{ActorEnd, LearnerEnd, Transport};
+    use zenoh::Wait;
+    let (tmp, run, mut args) = new_run("flood");
+    let ns = crate::util::unique("flood");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    args.truncate(1); // "--actors": one actor
+    args.extend(["1".into(), "--run-dir".into(), run.display().to_string()]);
+    for s in TINY.iter().chain(FAULTS).map(|s| s.to_string()).chain([
+        format!("transport.namespace={ns}"),
+        "transport.kind=zenoh".into(),
+        format!("transport.listen=[\"tcp/127.0.0.1:{port}\"]"),
+        "transport.max_rate_per_host=500".into(),
+    ]) {
+        args.extend(["--set".into(), s]);
+    }
+    let g = supervise_env(&args, &[], &tmp.path().join("out"));
+    wait_for("the bridge and the actor", Duration::from_secs(120), || {
+        pid_of(&run, "bridge").is_some() && pid_of(&run, "actor-0").is_some()
+    });
+    wait_for("30 updates", Duration::from_secs(180), || last_update(&run) >= 30);
+    let pids: Vec<i32> = ["replay", "learner", "bridge", "actor-0"].iter().map(|n| pid_of(&run, n).unwrap()).collect();
+    let stats = || -> serde_json::Value {
+        let out =
+            Command::new(crate::util::bin("replay")).args(["stats", "--json", "--run-dir"]).arg(&run).output().unwrap();
+        serde_json::from_slice(&out.stdout).unwrap_or_default()
+    };
+    let rejected = |s: &serde_json::Value| {
+        s["rejected"].as_object().map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum::<u64>())
+    };
+    let before = stats();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(30);
+
+    // The replay server, over iceoryx2.
+    let (_, cfg) = common::run::RunDir::open(&run).unwrap();
+    let ipc = transport::Ipc::new(&dir_prefix(&run), &cfg.replay, cfg.cloud.max_points);
+    let mut end = ipc.actor_end().unwrap();
+    let cloud = PaddedCloud::from_points(&[[1.0, 2.0, 0.5]], cfg.cloud.max_points);
+    let good = |actor: u32, seq: u64| {
+        let h = transport::wire::TransitionHeader::new(
+            actor,
+            9,
+            seq,
+            seq,
+            seq + 1,
+            1,
+            0.5,
+            0.9,
+            false,
+            0,
+            None,
+            cfg.cloud.max_points as u32,
+        );
+        transport::wire::encode_transition(&h, &[(seq, &cloud), (seq + 1, &cloud)])
+    };
+    let mut send = |m: &[u8]| {
+        let _ = end.send_transition(m.len(), &mut |b| b.copy_from_slice(m), Duration::from_millis(20));
+    };
+    let mut sent_bad = 0;
+    for i in 0..300 {
+        let mut m = good(50_000 + i % 7, i as u64);
+        match i % 3 {
+            0 => rng.fill_bytes(&mut m),                   // noise
+            1 => m[rng.random_range(0..64)] ^= 0xff,       // a damaged header
+            _ => m.truncate(rng.random_range(1..m.len())), // cut short
+        }
+        send(&m);
+        sent_bad += 1;
+    }
+    let t0 = Instant::now();
+    for id in 0..1500u32 {
+        send(&good(100_000 + id, 0)); // a stream per made-up actor
+    }
+    eprintln!("flood: iceoryx2 transitions sent in {:.1} s", t0.elapsed().as_secs_f64());
+    let mut learner = ipc.learner_end().unwrap();
+    for i in 0..200 {
+        let mut junk = vec![0u8; 1 + i % 300];
+        rng.fill_bytes(&mut junk);
+        let _ = learner.send_priorities(&junk, Duration::from_millis(20));
+        let _ = learner.send_request(&junk, Duration::from_millis(20));
+    }
+
+    // The bridge, over Zenoh, from a peer that is none of the run's hosts.
+    let peer = common::config::TransportConfig {
+        kind: common::config::TransportKind::Zenoh,
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        namespace: ns.clone(),
+        ..Default::default()
+    };
+    let session = bridge::open_session(&peer, &Default::default(), "evil").unwrap();
+    let keys = bridge::Keys::new(&peer);
+    let up = session.declare_publisher(keys.up("evil")).wait().unwrap();
+    for i in 0..300u64 {
+        let mut m = bridge::envelope::encode(bridge::envelope::Kind::Transition, 7, i, &good(0, i));
+        match i % 3 {
+            0 => rng.fill_bytes(&mut m),
+            1 => *m.last_mut().unwrap() ^= 1, // CRC
+            _ => m.truncate(20),
+        }
+        up.put(m).wait().unwrap();
+    }
+    for i in 0..5000u64 {
+        up.put(bridge::envelope::encode(bridge::envelope::Kind::Transition, 7, 1000 + i, &good(0, i))).wait().unwrap();
+    }
+    let m = bridge::envelope::encode(bridge::envelope::Kind::Transition, 7, 0, &good(0, 0));
+    for h in 0..5000 {
+        session.put(keys.up(&format!("made-up-{h}")), m.clone()).wait().unwrap();
+    }
+    eprintln!("flood: everything sent after {:.1} s", t0.elapsed().as_secs_f64());
+    let hosts_file = common::run::bridge_hosts_path(&run);
+    let evil = || {
+        transport::hosts::BridgeHosts::read(&hosts_file)
+            .and_then(|f| f.hosts.into_iter().find(|h| h.host == "evil"))
+            .unwrap_or_default()
+    };
+    wait_for("the bridge's refusals counted", Duration::from_secs(60), || {
+        let e = evil();
+        ["crc", "malformed", "flood"].iter().all(|r| e.refused.get(*r).copied().unwrap_or(0) > 0)
+    });
+    wait_for("the server's refusals counted", Duration::from_secs(60), || {
+        let s = stats();
+        rejected(&s) >= rejected(&before) + sent_bad / 2 && s["malformed_messages"].as_u64().unwrap_or(0) >= 200
+    });
+    eprintln!("flood: refusals counted after {:.1} s", t0.elapsed().as_secs_f64());
+    let updates = last_update(&run);
+    // (A subscriber that never reads used to hold up every batch response for its deadline: 30
+    // updates then took about 100 s.)
+    wait_for("training to go on", Duration::from_secs(60), || last_update(&run) >= updates + 30);
+    let after = stats();
+    let e = evil();
+    let file = transport::hosts::BridgeHosts::read(&hosts_file).unwrap();
+    eprintln!(
+        "flood: server rejected {} more ({:?}), {} malformed priority/request messages, {} streams; bridge refused {:?} of host evil, {} hosts tracked, {} messages of untracked hosts",
+        rejected(&after) - rejected(&before),
+        after["rejected"],
+        after["malformed_messages"],
+        after["actors"].as_object().map_or(0, |a| a.len()),
+        e.refused,
+        file.hosts.len(),
+        file.unknown_hosts
+    );
+    assert!(file.hosts.len() <= bridge::learner_host::MAX_HOSTS);
+    assert!(file.unknown_hosts > 0, "made-up host names beyond the bound were not refused");
+    assert!(e.forwarded <= 500 * 2 + 64, "the flood got through: {e:?}");
+    let now: Vec<Option<i32>> = ["replay", "learner", "bridge", "actor-0"].iter().map(|n| pid_of(&run, n)).collect();
+    assert_eq!(now, pids.iter().map(|p| Some(*p)).collect::<Vec<_>>(), "a process of the run was restarted");
+    drop((up, session, end, learner));
+    stop_ok(g);
+    for log in ["replay", "learner", "bridge", "actor-0"] {
+        let text = std::fs::read_to_string(run.join(format!("logs/{log}.log"))).unwrap_or_default();
+        assert!(!text.contains("panicked"), "{log} panicked: {text}");
+    }
+}

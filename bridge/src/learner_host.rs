@@ -586,8 +586,11 @@ impl<T: Transport> Serving<T> {
             return Ok(());
         }
         let g = self.inbox.lock().expect("inbox lock");
+        // Only hosts heard from within a few heartbeats: one that went silent (stopped, gone, or a
+        // made-up name that sent once) costs nothing until it speaks again or expires.
+        let live = self.heartbeat * 10;
         for (host, r) in &g.hosts {
-            if r.incarnation == 0 {
+            if r.incarnation == 0 || r.touched.is_none_or(|t| t.elapsed() > live) {
                 continue;
             }
             let message = match &r.hello {

@@ -189,6 +189,11 @@ pub fn openmetrics(stats: &Stats) -> String {
         counter(stats.priorities_clamped),
     );
     r.register(
+        "malformed_messages",
+        "Priority-update and batch-request messages that did not decode",
+        counter(stats.malformed_messages),
+    );
+    r.register(
         "streams_expired",
         "Idle actor streams that gave their place to a new id",
         counter(stats.streams_expired),

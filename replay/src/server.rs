@@ -444,15 +444,19 @@ impl<E: ServerEnd> Serving<'_, E> {
     fn priorities(&mut self) -> Result<bool, ServerError> {
         let mut busy = false;
         for _ in 0..64 {
-            let table = &mut self.core.table;
+            let core = &mut self.core;
             let mut got = false;
             self.end.recv_priorities(&mut |m| {
                 got = true;
                 match wire::decode_priorities(m) {
                     Ok(u) => {
-                        table.update_priorities(&u);
+                        core.table.update_priorities(&u);
                     }
-                    Err(e) => tracing::warn!(error = %e, "malformed priority update message ignored"),
+                    Err(e) => {
+                        if core.count_malformed() {
+                            tracing::warn!(error = %e, count = core.malformed_messages, "malformed priority update message ignored");
+                        }
+                    }
                 }
             })?;
             if !got {
@@ -480,7 +484,11 @@ impl<E: ServerEnd> Serving<'_, E> {
                         self.waiting = Some(WaitingRequest { req, since: Instant::now() });
                     }
                 }
-                Err(e) => tracing::warn!(error = %e, "malformed batch request ignored"),
+                Err(e) => {
+                    if self.core.count_malformed() {
+                        tracing::warn!(error = %e, count = self.core.malformed_messages, "malformed batch request ignored");
+                    }
+                }
             }
         }
         let Some(p) = self.waiting.take() else { return Ok(busy) };

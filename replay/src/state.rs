@@ -29,6 +29,18 @@ pub struct ReplayState {
     pub sample_blocked_s: f64,
     /// Requests answered TimedOut.
     pub sample_timeouts: u64,
+    /// Priority-update and batch-request messages that did not decode (ignored), since this
+    /// process started.
+    pub malformed_messages: u64,
+}
+
+impl ReplayState {
+    /// Counts one malformed message; whether to log it (the 1st, 2nd, 4th, 8th, …: a flood of
+    /// them cannot flood the log).
+    pub fn count_malformed(&mut self) -> bool {
+        self.malformed_messages = self.malformed_messages.saturating_add(1);
+        self.malformed_messages.is_power_of_two()
+    }
 }
 
 impl ReplayState {
@@ -42,6 +54,7 @@ impl ReplayState {
             insert_blocked_s: 0.0,
             sample_blocked_s: 0.0,
             sample_timeouts: 0,
+            malformed_messages: 0,
         }
     }
 
@@ -85,6 +98,7 @@ impl ReplayState {
             insert_blocked_s: self.insert_blocked_s,
             sample_blocked_s: self.sample_blocked_s,
             sample_timeouts: self.sample_timeouts,
+            malformed_messages: self.malformed_messages,
             priority_sum: sum,
             priority_min: min,
             priority_max: max,

@@ -72,6 +72,9 @@ pub struct Stats {
     pub sample_blocked_s: f64,
     /// Batch requests answered TimedOut.
     pub sample_timeouts: u64,
+    /// Priority-update and batch-request messages that did not decode (ignored).
+    #[serde(default)]
+    pub malformed_messages: u64,
     /// Sum of priorities (after α).
     pub priority_sum: f64,
     /// Min priority (after α).
@@ -250,6 +253,13 @@ impl Stats {
             self.updates_clamped,
             self.priorities_clamped
         );
+        if self.malformed_messages > 0 {
+            let _ = writeln!(
+                s,
+                "  malformed          {} priority or batch-request messages ignored",
+                self.malformed_messages
+            );
+        }
         if self.streams_expired > 0 || self.expired_hosts > 0 {
             let _ = writeln!(
                 s,

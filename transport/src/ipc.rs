@@ -68,8 +68,12 @@ impl Ipc {
             Service::Weights | Service::Acks => {
                 b.history_size(1).subscriber_max_buffer_size(1).enable_safe_overflow(true)
             }
-            Service::BatchRequest | Service::BatchResponse => {
-                b.history_size(0).subscriber_max_buffer_size(16).enable_safe_overflow(false)
+            Service::BatchRequest => b.history_size(0).subscriber_max_buffer_size(16).enable_safe_overflow(false),
+            // The learner has one request out at a time and reads its answer at once; another
+            // subscriber that never reads (a stuck or foreign process) loses its oldest instead of
+            // holding up every answer until the deadline.
+            Service::BatchResponse => {
+                b.history_size(0).subscriber_max_buffer_size(RESPONSES_HELD).enable_safe_overflow(true)
             }
             Service::Transitions | Service::Priorities | Service::InferenceRequest => {
                 b.history_size(0).subscriber_max_buffer_size(self.depth).enable_safe_overflow(false)
@@ -113,6 +117,11 @@ impl Ipc {
                     }
                 },
             )
+        } else if service == Service::BatchResponse {
+            // Samples for a few subscribers' buffers and borrows (a batch is large: never one per
+            // possible subscriber).
+            b.backpressure_strategy(BackpressureStrategy::DiscardData)
+                .override_sample_preallocation(|v| v.min(4 * (RESPONSES_HELD + 4) + 2))
         } else {
             b.backpressure_strategy(BackpressureStrategy::DiscardData).override_sample_preallocation(|v| v.min(4))
         };
@@ -136,6 +145,9 @@ impl Ipc {
 /// cores. 256 is ~0.4 s there; the publisher preallocates this many 64-byte samples per possible
 /// subscriber.
 const RESPONSE_BUFFER: usize = 256;
+
+/// Batch responses a learner's subscriber holds: it has one request out at a time.
+const RESPONSES_HELD: usize = 2;
 
 /// The services of a run, each named `<prefix>/<suffix>`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -408,7 +420,7 @@ impl Transport for Ipc {
             acks: self.output(&node, Service::Acks, 4096, false)?,
             transitions: self.input(&node, Service::Transitions, self.depth)?,
             requests: self.input(&node, Service::BatchRequest, 16)?,
-            responses: self.output(&node, Service::BatchResponse, self.initial_response, true)?,
+            responses: self.output(&node, Service::BatchResponse, self.initial_response, false)?,
             priorities: self.input(&node, Service::Priorities, self.depth)?,
             weights: self.input(&node, Service::Weights, 1)?,
             _node: node,
@@ -428,7 +440,7 @@ impl Transport for Ipc {
         let node = self.node()?;
         Ok(IpcLearner {
             requests: self.output(&node, Service::BatchRequest, 64, true)?,
-            responses: self.input(&node, Service::BatchResponse, 16)?,
+            responses: self.input(&node, Service::BatchResponse, RESPONSES_HELD)?,
             priorities: self.output(&node, Service::Priorities, 16 + 24 * 1024, true)?,
             weights: self.output(&node, Service::Weights, 4096, false)?,
             _node: node,
