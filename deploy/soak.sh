@@ -53,6 +53,7 @@ bin=target/$([ "$profile" = dev ] && echo debug || echo release)
 [ ! -e "$run_dir/config.toml" ] || { echo "soak.sh: $run_dir already holds a run" >&2; exit 2; }
 mkdir -p "$run_dir"
 roles="actor learner replay supervisor"
+base_sets=("${sets[@]}") # the actor host's (central inference serves the learner host only)
 [ "$inference" = central ] && { sets+=(--set actors.inference=central); roles="$roles inference"; }
 remote_dir=""; remote_pid=""
 if [ "$bridge" = 1 ]; then
@@ -62,7 +63,7 @@ if [ "$bridge" = 1 ]; then
   remote_dir="$run_dir-actorhost"
   [ ! -e "$remote_dir/config.toml" ] || { echo "soak.sh: $remote_dir already holds a run" >&2; exit 2; }
   zenoh_common=(--set transport.kind=zenoh --set "transport.namespace=$ns")
-  remote_sets=("${sets[@]}" "${zenoh_common[@]}" --set "transport.connect=[\"tcp/127.0.0.1:$port\"]" --set transport.host=soak-actorhost)
+  remote_sets=("${base_sets[@]}" "${zenoh_common[@]}" --set "transport.connect=[\"tcp/127.0.0.1:$port\"]" --set transport.host=soak-actorhost)
   sets+=("${zenoh_common[@]}" --set "transport.listen=[\"tcp/127.0.0.1:$port\"]" --set transport.host=soak-learner)
   roles="$roles bridge remote-bridge"
 fi
@@ -93,8 +94,8 @@ cleanup() {
   if [ -n "$sup_pid" ] && kill -0 "$sup_pid" 2>/dev/null; then kill -TERM "$sup_pid"; wait "$sup_pid" || true; fi
 }
 # The window a bridge kill may lose on the wire, and how often the replay server snapshots.
-window=$(grep -o 'transport.window=[0-9]*' <<<"${sets[*]}" | cut -d= -f2 | tail -1); window=${window:-256}
-snapshot_s=$(grep -o 'replay.snapshot_interval_s=[0-9.]*' <<<"${sets[*]}" | cut -d= -f2 | tail -1); snapshot_s=${snapshot_s:-}
+window=$( (grep -o 'transport.window=[0-9]*' <<<"${sets[*]}" || true) | cut -d= -f2 | tail -1); window=${window:-256}
+snapshot_s=$( (grep -o 'replay.snapshot_interval_s=[0-9.]*' <<<"${sets[*]}" || true) | cut -d= -f2 | tail -1)
 replay_kills_over=0
 remote_lost() { # transitions of the actor host lost on the wire, as the learner host's bridge counts them
   python3 -c 'import json,sys; d=json.load(open(sys.argv[1])); print(sum(h.get("lost",0) for h in d.get("hosts",[])))' \
@@ -119,11 +120,11 @@ t_start=$(date +%s)
 total=$((minutes * 60))
 
 # Seeded kill plan: K moments spread over the run (none in the first or last minute), K roles.
-mapfile -t plan < <(awk -v k="$kills" -v total="$total" -v seed="$seed" -v n="$actors" 'BEGIN {
+mapfile -t plan < <(awk -v k="$kills" -v total="$total" -v seed="$seed" -v n="$actors" -v roles_list="$roles" 'BEGIN {
   srand(seed); r = split(roles_list, roles, " ");
   span = total - 120; if (span < 1) span = 1;
   for (i = 1; i <= k; i++) printf "%d %s %d\n", 60 + int(rand() * span), roles[1 + int(rand() * r)], int(rand() * n)
-}' roles_list="$roles" | sort -n)
+}' | sort -n)
 
 declare -A kills_by_role=()
 lost_total=0
