@@ -712,6 +712,7 @@ fn faults_an_inference_service_stopped_for_20_s_or_killed_costs_the_actors_time_
     // SAFETY: signals to a process of this test's run.
     assert_eq!(unsafe { libc::kill(service, libc::SIGSTOP) }, 0);
     std::thread::sleep(Duration::from_secs(20));
+    // SAFETY: as above.
     assert_eq!(unsafe { libc::kill(service, libc::SIGCONT) }, 0);
     let after_stop = episodes();
     wait_for("episodes after the stop", Duration::from_secs(120), || episodes() >= after_stop + 4);
