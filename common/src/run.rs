@@ -443,6 +443,37 @@ pub fn write_atomic_with<E>(
     done
 }
 
+/// FNV-1a (64 bits) of `bytes`: a stable hash for names and fingerprints (not for secrets).
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// The exit status of a process that refuses the run's configuration in a way a restart cannot
+/// mend (sysexits' `EX_CONFIG`): an actor host whose config the learner host refused. The
+/// supervisor stops the run at once, naming the process and its log, instead of restarting it.
+pub const EXIT_INCOMPATIBLE: i32 = 78;
+
+/// The environment variable of the fault-injection tests (`tests/faults.rs`): set to `checkpoint`,
+/// `snapshot` or both (`checkpoint,snapshot`), it makes that writer pause in the middle of a write ([`fault_pause`]) so the
+/// test can kill it there, at a known point rather than at a lucky moment. Unset in real runs.
+pub const FAULT_PAUSE_ENV: &str = "POINTSEEK_FAULT_PAUSE_IN";
+
+/// The fault-injection point of the `kind` writer (`checkpoint`, `snapshot`) writing into `dir`:
+/// when [`FAULT_PAUSE_ENV`] names `kind` and `dir` has no `fault-paused-<kind>` marker yet, writes
+/// the marker (this process's pid) and sleeps for up to 10 minutes, waiting to be killed; it
+/// pauses once per directory. A no-op otherwise.
+pub fn fault_pause(kind: &str, dir: &Path) {
+    if !std::env::var(FAULT_PAUSE_ENV).is_ok_and(|v| v.split(',').any(|k| k == kind)) {
+        return;
+    }
+    let marker = dir.join(format!("fault-paused-{kind}"));
+    if marker.exists() || write_atomic(&marker, std::process::id().to_string().as_bytes()).is_err() {
+        return;
+    }
+    tracing::warn!("{FAULT_PAUSE_ENV}={kind}: pausing in the middle of a {kind} write ({})", marker.display());
+    std::thread::sleep(std::time::Duration::from_secs(600));
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -513,35 +544,4 @@ mod tests {
         fs::write(dir.config_path(), "[rainbow]\nlr = -1\n").unwrap();
         assert!(RunDir::open(&root).is_err());
     }
-}
-
-/// FNV-1a (64 bits) of `bytes`: a stable hash for names and fingerprints (not for secrets).
-pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
-
-/// The exit status of a process that refuses the run's configuration in a way a restart cannot
-/// mend (sysexits' `EX_CONFIG`): an actor host whose config the learner host refused. The
-/// supervisor stops the run at once, naming the process and its log, instead of restarting it.
-pub const EXIT_INCOMPATIBLE: i32 = 78;
-
-/// The environment variable of the fault-injection tests (`tests/faults.rs`): set to `checkpoint`,
-/// `snapshot` or both (`checkpoint,snapshot`), it makes that writer pause in the middle of a write ([`fault_pause`]) so the
-/// test can kill it there, at a known point rather than at a lucky moment. Unset in real runs.
-pub const FAULT_PAUSE_ENV: &str = "POINTSEEK_FAULT_PAUSE_IN";
-
-/// The fault-injection point of the `kind` writer (`checkpoint`, `snapshot`) writing into `dir`:
-/// when [`FAULT_PAUSE_ENV`] names `kind` and `dir` has no `fault-paused-<kind>` marker yet, writes
-/// the marker (this process's pid) and sleeps for up to 10 minutes, waiting to be killed; it
-/// pauses once per directory. A no-op otherwise.
-pub fn fault_pause(kind: &str, dir: &Path) {
-    if !std::env::var(FAULT_PAUSE_ENV).is_ok_and(|v| v.split(',').any(|k| k == kind)) {
-        return;
-    }
-    let marker = dir.join(format!("fault-paused-{kind}"));
-    if marker.exists() || write_atomic(&marker, std::process::id().to_string().as_bytes()).is_err() {
-        return;
-    }
-    tracing::warn!("{FAULT_PAUSE_ENV}={kind}: pausing in the middle of a {kind} write ({})", marker.display());
-    std::thread::sleep(std::time::Duration::from_secs(600));
 }
