@@ -125,7 +125,7 @@ impl Default for Config {
 /// `cloud`, `reward`, `env`, and the n-step return's `rainbow.n_step` and `rainbow.gamma`). An
 /// actor host whose values differ would import weights it cannot use, or feed the learner
 /// transitions of another task.
-const COMPATIBILITY: [&str; 8] =
+pub const COMPATIBILITY: [&str; 8] =
     ["network", "scenario", "sensor", "cloud", "reward", "env", "rainbow.n_step", "rainbow.gamma"];
 
 impl Config {
