@@ -50,6 +50,7 @@ echo "soak.sh: building the $profile binaries" >&2
 cargo build --profile "$profile" --locked --workspace --bins
 bin=target/$([ "$profile" = dev ] && echo debug || echo release)
 [ -n "$run_dir" ] || run_dir="runs/soak-$(date -u +%Y%m%d-%H%M%S)"
+run_dir=${run_dir%/}
 [ ! -e "$run_dir/config.toml" ] || { echo "soak.sh: $run_dir already holds a run" >&2; exit 2; }
 mkdir -p "$run_dir"
 roles="actor learner replay supervisor"
@@ -160,8 +161,12 @@ for entry in "${plan[@]}"; do
       if [ "$role" = bridge ] || [ "$role" = remote-bridge ]; then
         sleep 5
         l=$(( $(remote_lost) - lost_before ))
-        say "  remote transitions lost on the wire across this kill: $l (window $window)"
-        [ "$l" -le "$window" ] || bridge_over=$(( ${bridge_over:-0} + 1 ))
+        # The window in flight, plus (a learner-host kill) what arrived after its last hosts.json
+        # write, once a second: up to a second of the run's inserts.
+        rate=$("$bin/replay" stats --json --run-dir "$run_dir" 2>/dev/null | awk -F'[:,]' '/"inserts_per_s"/{gsub(/ /,"",$2); print $2}')
+        allowed=$(awk -v w="$window" -v r="${rate:-0}" 'BEGIN{printf "%d", w + r + 1}')
+        say "  remote transitions lost on the wire across this kill: $l (the window and a second of inserts allow $allowed)"
+        [ "$l" -le "$allowed" ] || bridge_over=$(( ${bridge_over:-0} + 1 ))
       fi
       if [ "$role" = replay ]; then
         line=$(grep "restored replay snapshot\|starting with an EMPTY table" "$run_dir/logs/replay.log" | sed -n "$((restores_before + 1))p")
@@ -170,7 +175,8 @@ for entry in "${plan[@]}"; do
         lost=$(( ${before:-0} > restored ? ${before:-0} - restored : 0 ))
         lost_total=$((lost_total + lost))
         allowed=$(awk -v r="${rate:-0}" -v s="$snapshot_s" 'BEGIN{printf "%d", r * (s + 1) + 1}')
-        [ "$lost" -le "$allowed" ] || replay_kills_over=$((replay_kills_over + 1))
+        # (No periodic snapshots, replay.snapshot_interval_s = 0: a kill loses all, by design.)
+        if awk -v s="$snapshot_s" 'BEGIN{exit !(s > 0)}' && [ "$lost" -gt "$allowed" ]; then replay_kills_over=$((replay_kills_over + 1)); fi
         say "  replay had ${before:-?} inserts when killed; its last snapshot held $restored: $lost transitions lost (one snapshot interval at ${rate:-?}/s allows $allowed)"
       fi
       ;;
@@ -204,7 +210,7 @@ now=$(( $(date +%s) - t_start ))
 say "stopping the run"
 remote_code=0
 if [ -n "$remote_pid" ]; then
-  kill -TERM "$remote_pid"
+  kill -TERM "$remote_pid" 2>/dev/null || true # it may have ended (and been reaped) already
   set +e; wait "$remote_pid"; remote_code=$?; set -e
   remote_pid=""
 fi
@@ -234,7 +240,7 @@ check "$([ "$code" = 0 ] && echo ok)" "the final supervisor exited 0 (got $code)
 check "$([ "$replay_kills_over" = 0 ] && echo ok)" "no replay kill lost more than one snapshot interval's inserts ($replay_kills_over did)"
 if [ "$bridge" = 1 ]; then
   check "$([ "$remote_code" = 0 ] && echo ok)" "the actor host's supervisor exited 0 (got $remote_code)"
-  check "$([ "${bridge_over:-0}" = 0 ] && echo ok)" "no bridge kill lost more than the window ($window) on the wire (${bridge_over:-0} did)"
+  check "$([ "${bridge_over:-0}" = 0 ] && echo ok)" "no bridge kill lost more than the window ($window) and a second of inserts on the wire (${bridge_over:-0} did)"
 fi
 eps="$run_dir/metrics/episodes.csv"
 n=$(awk 'NR>1' "$eps" | wc -l)

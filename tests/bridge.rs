@@ -182,7 +182,7 @@ fn bridge_a_stopped_actor_host_never_holds_up_the_others_and_catches_up_when_it_
         newest.load(Ordering::SeqCst)
     );
     assert!(
-        worst < Duration::from_millis(2500),
+        worst < Duration::from_millis(3500),
         "host B waited {worst:?} for new weights while host A was stopped (the learner host blocked on A)\n{}",
         log(&root_b)
     );

@@ -677,7 +677,12 @@ fn faults_kills_inside_a_checkpoint_write_and_a_snapshot_write_lose_only_that_wr
     stop_ok(g);
     check_run(&run);
     let log = std::fs::read_to_string(run.join("logs/replay.log")).unwrap();
-    assert!(log.contains("restored replay snapshot"), "{log}");
+    // The server restored the newest complete snapshot, the one before the write it died in.
+    assert!(
+        log.lines().any(|l| l.contains("restored replay snapshot") && l.contains(&last.display().to_string())),
+        "not restored from {}: {log}",
+        last.display()
+    );
     assert!(
         snapshot_items(&cfg, &snapshots(&run)[0]).len() >= held,
         "the final snapshot lost what the last good one held"
@@ -786,13 +791,14 @@ fn faults_bridge_sigkill_on_either_host_is_restarted_and_the_remote_actors_resum
         remote().forwarded >= before.forwarded + 200
     });
     let after = remote();
-    let window = common::config::TransportConfig::default().window as u64;
     eprintln!(
         "learner-host bridge killed after {} forwarded ({} lost): now {} forwarded, {} lost",
         before.forwarded, before.lost, after.forwarded, after.lost
     );
+    // What arrived after the killed bridge's last write (once a second) counts as lost; main
+    // counted everything the host had sent before (625 of 619 here).
     assert!(
-        after.lost <= before.lost + window,
+        after.lost - before.lost < before.forwarded / 2,
         "the restarted bridge counted {} transitions lost (the host had sent {} before): it did not continue the numbering",
         after.lost - before.lost,
         before.forwarded
@@ -925,6 +931,7 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
         ..Default::default()
     };
     let session = bridge::open_session(&peer, &Default::default(), "evil").unwrap();
+    let t_zenoh = Instant::now();
     let keys = bridge::Keys::new(&peer);
     let up = session.declare_publisher(keys.up("evil")).wait().unwrap();
     for i in 0..300u64 {
@@ -939,6 +946,7 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
     for i in 0..5000u64 {
         up.put(bridge::envelope::encode(bridge::envelope::Kind::Transition, 7, 1000 + i, &good(0, i))).wait().unwrap();
     }
+    let burst_s = t_zenoh.elapsed().as_secs_f64();
     let m = bridge::envelope::encode(bridge::envelope::Kind::Transition, 7, 0, &good(0, 0));
     for h in 0..5000 {
         session.put(keys.up(&format!("made-up-{h}")), m.clone()).wait().unwrap();
@@ -978,7 +986,9 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
     );
     assert!(file.hosts.len() <= bridge::learner_host::MAX_HOSTS);
     assert!(file.unknown_hosts > 0, "made-up host names beyond the bound were not refused");
-    assert!(e.forwarded <= 500 * 2 + 64, "the flood got through: {e:?}");
+    // The token bucket: a second's burst, then 500 per second while the burst was being sent.
+    let bound = 500.0 * (burst_s + 1.0) + 64.0;
+    assert!((e.forwarded as f64) <= bound, "the flood got through ({bound:.0} allowed in {burst_s:.1} s): {e:?}");
     let now: Vec<Option<i32>> = ["replay", "learner", "bridge", "actor-0"].iter().map(|n| pid_of(&run, n)).collect();
     assert_eq!(now, pids.iter().map(|p| Some(*p)).collect::<Vec<_>>(), "a process of the run was restarted");
     drop((up, session, end, learner));

@@ -18,8 +18,9 @@
 //!   the run's inference service (`learner infer`) answers each greedy step's observation
 //!   ([`transport::inference::InferenceClient`]), and the actor reads only the weights' header (version,
 //!   ε). A greedy step's transition then carries the version the service used. No answer within
-//!   `actors.inference_timeout_ms` stops the actor with [`RolloutError::Inference`] (the supervisor
-//!   restarts it); it never acts on Q-values of another observation.
+//!   `actors.inference_timeout_ms` makes the actor wait and ask again, backing off (the service
+//!   is stalled or being restarted; counted in `inference_stalls`); it never acts on Q-values of
+//!   another observation.
 //! - **Restarts**: the actor's progress (episodes, steps, transitions) is kept in
 //!   `actors/actor-<id>.json` in the run directory, written atomically after every episode. Episode
 //!   `e` of actor `i` is seeded from `(run.seed, i, e)`, so a restarted actor continues its RNG stream

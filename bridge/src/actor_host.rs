@@ -180,7 +180,7 @@ impl Link {
         let shared: Shared = Arc::new((Mutex::new(State::default()), Condvar::new()));
         let on_weights = shared.clone();
         let weights_sub = session
-            .declare_subscriber(keys.weights())
+            .declare_subscriber(keys.weights_for(host))
             .callback(move |s| receive(&on_weights, s, true, me))
             .wait()
             .map_err(zerr("declare weights subscriber"))?;
@@ -231,13 +231,15 @@ fn receive(shared: &Shared, s: zenoh::sample::Sample, is_weights: bool, me: u64)
                 st.acks = Some(table.to_vec());
             }
         }
-        (Kind::Refused, false) => {
-            let why = String::from_utf8_lossy(e.payload).into_owned();
-            if st.refused.is_none() {
-                tracing::error!("the learner host refused this host: {why}");
+        (Kind::Refused, false) => match envelope::decode_refusal(e.payload) {
+            Some((incarnation, why)) if incarnation == me => {
+                if st.refused.is_none() {
+                    tracing::error!("the learner host refused this host: {why}");
+                }
+                st.refused = Some(why);
             }
-            st.refused = Some(why);
-        }
+            _ => {} // a predecessor's refusal, or not one
+        },
         _ => {}
     }
     cv.notify_all();

@@ -73,7 +73,8 @@ pub enum Kind {
     /// checked it): the fields both hosts' configs must agree on.
     Hello = 5,
     /// Learner host → one actor host: its [`Hello`] does not match the learner host's config;
-    /// the payload is the reason in UTF-8, naming the first differing field.
+    /// the payload is the refused incarnation (8 bytes) and the reason in UTF-8, naming the
+    /// first differing field ([`encode_refusal`]).
     Refused = 6,
 }
 
@@ -301,6 +302,20 @@ impl Hello {
     }
 }
 
+/// The payload of a [`Kind::Refused`]: the actor-host incarnation whose hello was refused
+/// (a successor with a mended config must not take it for itself), then the reason.
+pub fn encode_refusal(incarnation: u64, why: &str) -> Vec<u8> {
+    let mut v = incarnation.to_le_bytes().to_vec();
+    v.extend_from_slice(why.as_bytes());
+    v
+}
+
+/// Decodes what [`encode_refusal`] wrote: the incarnation and the reason.
+pub fn decode_refusal(payload: &[u8]) -> Option<(u64, String)> {
+    let incarnation = u64::from_le_bytes(payload.get(..8)?.try_into().ok()?);
+    Some((incarnation, String::from_utf8_lossy(&payload[8..]).into_owned()))
+}
+
 /// Encodes a [`HostAck`] and an acknowledgement table.
 pub fn encode_host_ack(ack: &HostAck, table: &[transport::wire::Ack]) -> Vec<u8> {
     let mut v = bytemuck::bytes_of(ack).to_vec();
@@ -357,6 +372,13 @@ mod tests {
         let mut forged = bytemuck::bytes_of(&h).to_vec();
         forged.extend_from_slice(b"payload");
         assert!(!decode(&forged).unwrap().signed_by("node-a", b"s3cret"));
+    }
+
+    #[test]
+    fn a_refusal_names_its_incarnation() {
+        let p = encode_refusal(42, "network.features is 32 on a and 16 on the learner host");
+        assert_eq!(decode_refusal(&p), Some((42, "network.features is 32 on a and 16 on the learner host".into())));
+        assert_eq!(decode_refusal(&p[..7]), None);
     }
 
     #[test]

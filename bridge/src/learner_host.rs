@@ -9,7 +9,7 @@
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use common::config::Config;
@@ -126,10 +126,13 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     };
     r.stats.last_seen_unix_ms = crate::now_ms();
     if e.incarnation != r.incarnation {
-        // A new bridge process on that host: its numbering starts again.
+        // A new bridge process on that host: its numbering starts again, and its config is
+        // checked again (its hello, not its predecessor's, decides).
         r.incarnation = e.incarnation;
         r.next_seq = 0;
         r.done = 0;
+        r.hello = None;
+        r.weights_version = 0;
     }
     match e.kind {
         Kind::Status => {
@@ -271,7 +274,8 @@ fn hosts_file(inbox: &Inbox) -> BridgeHosts {
             let mut h = r.stats.clone();
             h.actor_ids.sort_unstable();
             h.actor_ids.dedup();
-            (h.incarnation, h.next_seq, h.done) = (r.incarnation, r.next_seq, r.done);
+            let queued = r.queue.len() as u64;
+            (h.incarnation, h.next_seq, h.done, h.queued) = (r.incarnation, r.next_seq, r.done + queued, queued);
             h
         })
         .collect();
@@ -333,6 +337,9 @@ impl IdMap {
                 (r.incarnation, r.next_seq, r.done) = (h.incarnation, h.next_seq, h.done);
                 r.touched = Some(Instant::now());
                 r.stats = h;
+                // What the previous bridge had queued died with it (credited in `done` already).
+                r.stats.lost = r.stats.lost.saturating_add(r.stats.queued);
+                r.stats.queued = 0;
             }
         }
         m
@@ -367,6 +374,90 @@ impl IdMap {
     }
 }
 
+/// The weights sender of one actor host: a thread that publishes on the host's own key with
+/// `Block` congestion control (Zenoh delivers a large, fragmented weights message whole), so a
+/// slow or stopped host holds up only its own thread. It sends the newest message it was handed
+/// (versions handed while it was sending are skipped for the newest), and the newest again when
+/// asked to ([`HostWeights::resend`]); it ends when dropped, after the send under way.
+struct HostWeights {
+    slot: Arc<(Mutex<WeightsSlot>, Condvar)>,
+}
+
+#[derive(Default)]
+struct WeightsSlot {
+    /// The newest version handed and its message.
+    newest: Option<(u64, Arc<Vec<u8>>)>,
+    /// The version last sent, and when its send returned.
+    sent: Option<(u64, Instant)>,
+    resend: bool,
+    stop: bool,
+}
+
+impl HostWeights {
+    fn start(session: &zenoh::Session, key: String, host: &str) -> Result<HostWeights, BridgeError> {
+        let publisher = session
+            .declare_publisher(key)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(zerr(format!("declare the weights publisher of {host}")))?;
+        let slot: Arc<(Mutex<WeightsSlot>, Condvar)> = Arc::default();
+        let s = slot.clone();
+        let name = host.to_string();
+        std::thread::Builder::new()
+            .name(format!("weights-{host}"))
+            .spawn(move || {
+                loop {
+                    let (version, message) = {
+                        let (lock, cv) = &*s;
+                        let mut g = lock.lock().expect("weights slot");
+                        loop {
+                            if g.stop {
+                                return;
+                            }
+                            let sent = g.sent.map_or(0, |(v, _)| v);
+                            if let Some((v, m)) = g.newest.clone()
+                                && (v > sent || g.resend)
+                            {
+                                g.resend = false;
+                                break (v, m);
+                            }
+                            g = cv.wait(g).expect("weights slot");
+                        }
+                    };
+                    if let Err(e) = publisher.put(message.as_slice().to_vec()).wait() {
+                        tracing::warn!(host = %name, "sending weights v{version}: {e}");
+                    }
+                    s.0.lock().expect("weights slot").sent = Some((version, Instant::now()));
+                }
+            })
+            .expect("spawn a weights sender thread");
+        Ok(HostWeights { slot })
+    }
+    /// The newest version handed to it (0: none).
+    fn handed(&self) -> u64 {
+        self.slot.0.lock().expect("weights slot").newest.as_ref().map_or(0, |(v, _)| *v)
+    }
+    /// The version it last sent and when that send returned.
+    fn sent(&self) -> Option<(u64, Instant)> {
+        self.slot.0.lock().expect("weights slot").sent
+    }
+    fn hand(&self, version: u64, message: Arc<Vec<u8>>) {
+        self.slot.0.lock().expect("weights slot").newest = Some((version, message));
+        self.slot.1.notify_one();
+    }
+    fn resend(&self) {
+        self.slot.0.lock().expect("weights slot").resend = true;
+        self.slot.1.notify_one();
+    }
+}
+
+impl Drop for HostWeights {
+    fn drop(&mut self) {
+        self.slot.0.lock().expect("weights slot").stop = true;
+        self.slot.1.notify_one();
+    }
+}
+
 /// The learner host's bridge while it serves: the Zenoh session with its subscriber and
 /// publishers, the replay server's actor end, the id map and what went out last.
 struct Serving<T: Transport> {
@@ -374,7 +465,8 @@ struct Serving<T: Transport> {
     keys: Keys,
     inbox: Arc<Mutex<Inbox>>,
     _sub: zenoh::pubsub::Subscriber<()>,
-    weights_pub: zenoh::pubsub::Publisher<'static>,
+    /// Each accepted host's weights sender.
+    senders: HashMap<String, HostWeights>,
     ack_pubs: HashMap<String, zenoh::pubsub::Publisher<'static>>,
     end: T::Actor,
     /// This bridge's incarnation (the envelopes' sender).
@@ -383,11 +475,11 @@ struct Serving<T: Transport> {
     heartbeat: Duration,
     last_beat: Instant,
     weights_version: u64,
-    weights_seq: u64,
-    /// The newest weights message (the replay server's, unchanged) and when it last went out.
-    weights_message: Option<Vec<u8>>,
-    weights_sent: Instant,
-    /// How long after a publish a host still reporting an older version gets it again.
+    /// The newest weights, in their envelope (the replay server's message unchanged inside).
+    weights_message: Option<Arc<Vec<u8>>>,
+    /// When the hosts' senders were last looked over.
+    last_check: Instant,
+    /// How long after a send a host still reporting an older version gets it again.
     republish_after: Duration,
     /// Weights publishes repeated for hosts that had missed them.
     pub(crate) republished: u64,
@@ -428,14 +520,6 @@ impl<T: Transport> Serving<T> {
             })
             .wait()
             .map_err(zerr("declare subscriber"))?;
-        // Never blocks on a peer: a stopped or slow actor host misses the message (its link
-        // queue is full) and every other host gets it at once; the missed version is published
-        // again when that host's status reports an older one (`forward_weights`).
-        let weights_pub = session
-            .declare_publisher(keys.weights())
-            .congestion_control(zenoh::qos::CongestionControl::Drop)
-            .wait()
-            .map_err(zerr("declare weights publisher"))?;
         let end = bridge.transport.actor_end()?;
         let heartbeat = Duration::from_millis((t.link_timeout_ms / 5).max(10));
         Ok(Serving {
@@ -443,7 +527,7 @@ impl<T: Transport> Serving<T> {
             keys,
             inbox,
             _sub: sub,
-            weights_pub,
+            senders: HashMap::new(),
             ack_pubs: HashMap::new(),
             end,
             me: crate::incarnation(),
@@ -451,9 +535,8 @@ impl<T: Transport> Serving<T> {
             heartbeat,
             last_beat: Instant::now() - heartbeat,
             weights_version: 0,
-            weights_seq: 0,
             weights_message: None,
-            weights_sent: Instant::now(),
+            last_check: Instant::now(),
             republish_after: Duration::from_millis(t.link_timeout_ms),
             republished: 0,
             acks_seq: 0,
@@ -531,43 +614,58 @@ impl<T: Transport> Serving<T> {
         let gone = expire_hosts(&mut self.inbox.lock().expect("inbox lock"), &mut self.ids, after, Instant::now());
         for h in gone {
             self.ack_pubs.remove(&h);
+            self.senders.remove(&h);
         }
     }
 
-    /// Publishes each new weights version to every actor host, without waiting on any; and
-    /// publishes the newest again (at most once per link timeout) while a host that is heard
-    /// from reports an older version (it missed it: its link was full or down).
+    /// Hands each new weights version to the sender of every accepted host (starting one for a
+    /// host accepted since); and, every heartbeat, has a host's sender send the newest again when
+    /// the host, still heard from, reports an older version a link timeout after it was sent (it
+    /// missed it: its link went down meanwhile). Waits on no host.
     fn forward_weights(&mut self) -> Result<(), BridgeError> {
-        let (version, message) = (&mut self.weights_version, &mut self.weights_message);
-        let mut fresh = false;
+        let version = &mut self.weights_version;
+        let mut fresh = None;
         self.end.newest_weights(&mut |w| {
             if let Ok(h) = wire::decode_weights_header(w)
                 && h.version > *version
             {
                 *version = h.version;
-                *message = Some(w.to_vec());
-                fresh = true;
+                fresh = Some(w.to_vec());
             }
         })?;
-        let behind = !fresh && self.weights_sent.elapsed() >= self.republish_after && {
-            let g = self.inbox.lock().expect("inbox lock");
-            let recent = |r: &Remote| r.touched.is_some_and(|t| t.elapsed() < self.republish_after * 2);
-            g.hosts.values().any(|r| {
-                r.incarnation != 0
-                    && recent(r)
-                    && !matches!(r.hello, Some(Err(_)))
-                    && r.weights_version < self.weights_version
-            })
-        };
-        if let Some(w) = &self.weights_message
-            && (fresh || behind)
-        {
-            if let Err(e) = self.weights_pub.put(envelope::encode(Kind::Weights, self.me, self.weights_seq, w)).wait() {
-                tracing::warn!("publishing weights v{}: {e}", self.weights_version);
+        if let Some(w) = fresh {
+            self.weights_message = Some(Arc::new(envelope::encode(Kind::Weights, self.me, self.weights_version, &w)));
+        }
+        let Some(message) = self.weights_message.clone() else { return Ok(()) };
+        let handed = self.senders.values().all(|s| s.handed() == self.weights_version);
+        if handed && self.last_check.elapsed() < self.heartbeat {
+            return Ok(());
+        }
+        self.last_check = Instant::now();
+        let g = self.inbox.lock().expect("inbox lock");
+        let live = self.republish_after * 2;
+        for (host, r) in &g.hosts {
+            if !matches!(r.hello, Some(Ok(()))) {
+                self.senders.remove(host); // refused, or not checked (again) yet
+                continue;
             }
-            self.weights_seq += 1;
-            self.weights_sent = Instant::now();
-            self.republished += behind as u64;
+            let sender = match self.senders.entry(host.clone()) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    e.insert(HostWeights::start(&self.session, self.keys.weights_for(host), host)?)
+                }
+            };
+            if sender.handed() < self.weights_version {
+                sender.hand(self.weights_version, message.clone());
+            } else if let Some((sent, at)) = sender.sent()
+                && r.weights_version < sent
+                && at.elapsed() >= self.republish_after
+                && r.touched.is_some_and(|t| t.elapsed() < live)
+            {
+                sender.resend();
+                self.republished += 1;
+                tracing::debug!(host = %host, has = r.weights_version, sent, "weights sent again");
+            }
         }
         Ok(())
     }
@@ -594,7 +692,12 @@ impl<T: Transport> Serving<T> {
                 continue;
             }
             let message = match &r.hello {
-                Some(Err(why)) => envelope::encode(Kind::Refused, self.me, self.acks_seq, why.as_bytes()),
+                Some(Err(why)) => envelope::encode(
+                    Kind::Refused,
+                    self.me,
+                    self.acks_seq,
+                    &envelope::encode_refusal(r.incarnation, why),
+                ),
                 hello => {
                     let back = self.ids.back(host);
                     let table: Vec<wire::Ack> = self
@@ -778,6 +881,18 @@ mod tests {
         admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 8, &transition(0, 8)), 1e6, 16);
         assert_eq!(restarted.lock().unwrap().hosts["a"].stats.lost, 2);
         assert_eq!(restarted.lock().unwrap().hosts["a"].done, 7);
+        // Written with three transitions still queued, then killed: those are credited to
+        // the host (a successor never forwards them) and counted lost, so its window stays whole.
+        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 9, &transition(0, 9)), 1e6, 16);
+        assert_eq!(restarted.lock().unwrap().hosts["a"].queue.len(), 3); // 5, 8 and 9
+        std::fs::write(&file, serde_json::to_vec(&hosts_file(&restarted.lock().unwrap())).unwrap()).unwrap();
+        let again = Mutex::new(Inbox::default());
+        let _ids = IdMap::restore(&file, &again, 16);
+        admit(&again, "a", &envelope::encode(Kind::Transition, 5, 10, &transition(0, 10)), 1e6, 16);
+        let g = again.lock().unwrap();
+        let a = &g.hosts["a"];
+        assert_eq!((a.done, a.next_seq, a.queue.len()), (10, 11, 1), "the queued ones were not credited");
+        assert_eq!(a.stats.lost, 5);
     }
 
     #[test]
@@ -839,6 +954,14 @@ mod tests {
         // A hello that is not one.
         admit(&inbox, "ok", &envelope::encode(Kind::Hello, 3, 1, b"{not json"), 1e6, 16);
         assert_eq!(refused(&inbox, "ok", "malformed"), 1);
+        // A new incarnation of a refused host is checked again: its first message (a status)
+        // does not inherit the old verdict, and its own hello decides.
+        let status = HostStatus::default();
+        admit(&inbox, "odd", &envelope::encode(Kind::Status, 4, 0, bytemuck::bytes_of(&status)), 1e6, 16);
+        assert_eq!(inbox.lock().unwrap().hosts["odd"].hello, None);
+        let h = envelope::encode(Kind::Hello, 4, 1, &Hello::of(&fine).encode());
+        admit(&inbox, "odd", &h, 1e6, 16);
+        assert_eq!(inbox.lock().unwrap().hosts["odd"].hello, Some(Ok(())));
     }
 
     #[test]

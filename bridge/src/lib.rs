@@ -6,13 +6,15 @@
 //!   iceoryx2 relay end: their transitions in, weights and acknowledgements out) and a Zenoh peer
 //!   connected to the learner host's locators: it sends the transitions up with flow control and a
 //!   bounded buffer for a cut link, and holds the host's one subscription to the weights, which
-//!   therefore cross the network once per version per host.
+//!   therefore cross the network once per version per host (again only when the host missed
+//!   one).
 //! - On the **learner host** ([`learner_host`]) the bridge listens on the locators it is given,
 //!   checks every message ([`envelope`]: wire version, CRC, lengths), admits at most
 //!   `transport.max_rate_per_host` transitions per second from each host into a bounded queue of
 //!   its own, and feeds them to the replay server as one more iceoryx2 actor end, with the
-//!   remote actors' ids mapped above [`transport::hosts::REMOTE_ID_BASE`]. It publishes each new
-//!   weights version once and, per host, the acknowledgements and flow-control credit. Its
+//!   remote actors' ids mapped above [`transport::hosts::REMOTE_ID_BASE`]. It sends each new
+//!   weights version to every accepted host, each from a thread of its own, and, per host, the
+//!   acknowledgements and flow-control credit. Its
 //!   per-host counters go to `<run dir>/bridge/hosts.json`, which `replay stats` merges.
 //!
 //! Zenoh's scouting (multicast and gossip) is off in every session made here ([`zenoh_config`]):
@@ -90,6 +92,13 @@ pub fn zenoh_config(t: &TransportConfig, secrets: &Secrets, host: &str) -> Resul
         set("transport/auth/usrpwd/user", string(user))?;
         set("transport/auth/usrpwd/password", string(password))?;
     }
+    if t.is_learner_host() {
+        // A peer that takes nothing for half a link timeout (stopped, or its network gone) has
+        // its connection closed rather than holding up the session's other sends for Zenoh's
+        // default 5 s: it reconnects when it is back, and is sent the newest weights again.
+        let us = t.link_timeout_ms.saturating_mul(1000) / 2;
+        set("transport/link/tx/queue/congestion_control/block/wait_before_close", us.to_string())?;
+    }
     if t.is_learner_host() && !t.dictionary_file.is_empty() {
         set("transport/auth/usrpwd/dictionary_file", string(&t.dictionary_file))?;
     }
@@ -131,9 +140,14 @@ impl Keys {
     pub fn up_all(&self) -> String {
         format!("{}/up/*", self.ns)
     }
-    /// Weights, to every actor host.
+    /// A weights broadcast to every host (`bridge bench` measures one).
     pub fn weights(&self) -> String {
         format!("{}/down/weights", self.ns)
+    }
+    /// Weights, to one actor host (each host has its own key, publisher and sending thread on
+    /// the learner host, so a slow host holds up only its own).
+    pub fn weights_for(&self, host: &str) -> String {
+        format!("{}/down/weights/{host}", self.ns)
     }
     /// Acknowledgements and credit, to one actor host.
     pub fn acks(&self, host: &str) -> String {

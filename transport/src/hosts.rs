@@ -56,9 +56,15 @@ pub struct BridgeHost {
     /// The next transition sequence number expected of that incarnation.
     #[serde(default)]
     pub next_seq: u64,
-    /// Transitions of that incarnation disposed of (forwarded, refused or lost): the host's credit.
+    /// Transitions of that incarnation disposed of (forwarded, refused or lost): the host's
+    /// credit. It includes those queued at the time of writing ([`BridgeHost::queued`]): a
+    /// successor would never forward them.
     #[serde(default)]
     pub done: u64,
+    /// Transitions queued, not yet forwarded, when the file was written: lost if the bridge dies
+    /// before the next write (a successor counts them as `lost`).
+    #[serde(default)]
+    pub queued: u64,
 }
 
 impl BridgeHosts {

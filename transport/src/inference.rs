@@ -6,8 +6,8 @@
 //! client keeps only the answer to its current request: answers to other actors, and a late
 //! answer to a request it already gave up on, are skipped (counted as `stale`), so an actor never
 //! acts on Q-values computed for another observation. No answer within `actors.inference_timeout_ms`
-//! is an error ([`InferenceError::Timeout`]) that names the service: the actor fails, the
-//! supervisor restarts it, and the episode is played again from its seed.
+//! is an error ([`InferenceError::Timeout`]) that names the service; the actor then waits and
+//! asks again with a backoff (`actor::rollout`).
 
 use std::time::{Duration, Instant};
 

@@ -445,6 +445,7 @@ impl Supervisor {
             // process, a learner's exit 0 without the marker included, is a crash: it is
             // restarted (within its budget).
             if let Some(l) = self.learner.as_mut()
+                && l.restart_due.is_none()
                 && let Ok(Some(status)) = l.child.try_wait()
             {
                 match self.dir.completion() {
