@@ -16,11 +16,7 @@ use transport::client::{ActorClient, LearnerClient};
 use transport::wire::Weights;
 use transport::{InProc, Ipc};
 
-use crate::util::{Guard, TINY, bin, unique, wait_for};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
+use crate::util::{Guard, TINY, bin, free_port, supervise_env, unique, wait_for};
 
 fn config(extra: &[String]) -> Config {
     let sets: Vec<String> = TINY.iter().map(|s| s.to_string()).chain(extra.iter().cloned()).collect();
@@ -221,16 +217,7 @@ fn bridge_an_actor_host_with_another_network_is_refused_at_connect_naming_the_fi
         args.extend(["--set".into(), s]);
     }
     let out = tmp.path().join("supervise.out");
-    let f = std::fs::File::create(&out).unwrap();
-    let mut child = Command::new(bin("supervise"))
-        .args(&args)
-        .args(["--no-progress", "--ready-timeout", "120", "--stop-timeout", "30"])
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(f.try_clone().unwrap())
-        .stderr(f)
-        .spawn()
-        .unwrap();
+    let mut child = supervise_env(&args, &[], &out).0.take().unwrap();
     let deadline = Instant::now() + Duration::from_secs(90);
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {

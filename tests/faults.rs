@@ -603,22 +603,6 @@ fn faults_every_role_refuses_a_run_a_supervisor_holds() {
     assert!(!run.join("ready").exists() || std::fs::read_dir(run.join("ready")).unwrap().next().is_none());
 }
 
-/// Starts `supervise` with `args` and the environment `env`, its output in `out`.
-fn supervise_env(args: &[String], env: &[(&str, &str)], out: &Path) -> Guard {
-    let f = std::fs::File::create(out).unwrap();
-    let child = Command::new(crate::util::bin("supervise"))
-        .args(args)
-        .args(["--no-progress", "--ready-timeout", "120", "--stop-timeout", "60"])
-        .envs(env.iter().copied())
-        .env("RUST_LOG", "info")
-        .stdin(std::process::Stdio::null())
-        .stdout(f.try_clone().unwrap())
-        .stderr(f)
-        .spawn()
-        .expect("start supervise");
-    Guard(Some(child))
-}
-
 /// The pid a writer paused in the middle of a write left in `dir`'s marker ([`common::run::fault_pause`]).
 fn paused_in(dir: &Path, kind: &str) -> Option<i32> {
     std::fs::read_to_string(dir.join(format!("fault-paused-{kind}"))).ok()?.trim().parse().ok()
@@ -640,7 +624,11 @@ fn partial_of(dir: &Path, prefix: &str, pid: i32) -> Option<PathBuf> {
 #[test]
 fn faults_kills_inside_a_checkpoint_write_and_a_snapshot_write_lose_only_that_write() {
     let (tmp, run, args) = new_run("midwrite");
-    let g = supervise_env(&args, &[(common::run::FAULT_PAUSE_ENV, "checkpoint,snapshot")], &tmp.path().join("out"));
+    let g = crate::util::supervise_env(
+        &args,
+        &[(common::run::FAULT_PAUSE_ENV, "checkpoint,snapshot")],
+        &tmp.path().join("out"),
+    );
     let (ckpt_dir, snap_dir) = (run.join("checkpoints"), run.join("replay"));
     wait_for("the learner paused inside its second checkpoint write", Duration::from_secs(240), || {
         paused_in(&ckpt_dir, "checkpoint").is_some()
@@ -706,7 +694,7 @@ fn faults_an_inference_service_stopped_for_20_s_or_killed_costs_the_actors_time_
     let (tmp, run, mut args) = new_run("inference");
     args.extend(["--set".into(), "actors.inference=central".into()]);
     let out = tmp.path().join("out");
-    let g = supervise_env(&args, &[], &out);
+    let g = crate::util::supervise_env(&args, &[], &out);
     wait_for("the inference service and both actors ready", Duration::from_secs(120), || {
         ["inference", "actor-0", "actor-1"].iter().all(|n| pid_of(&run, n).is_some())
     });
@@ -754,7 +742,7 @@ fn faults_an_inference_service_stopped_for_20_s_or_killed_costs_the_actors_time_
 fn faults_bridge_sigkill_on_either_host_is_restarted_and_the_remote_actors_resume() {
     let tmp = tempfile::tempdir().unwrap();
     let ns = crate::util::unique("fault-bridge");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = crate::util::free_port();
     let (run_a, run_b) = (tmp.path().join(format!("{ns}-learner")), tmp.path().join(format!("{ns}-actors")));
     let host_args = |run: &Path, actors: usize, extra: &[String]| {
         let mut args: Vec<String> =
@@ -769,9 +757,9 @@ fn faults_bridge_sigkill_on_either_host_is_restarted_and_the_remote_actors_resum
     let mut b = vec![format!("transport.connect=[\"tcp/127.0.0.1:{port}\"]"), "transport.host=actorhost".into()];
     a.extend(common.clone());
     b.extend(common);
-    let ga = supervise_env(&host_args(&run_a, 1, &a), &[], &tmp.path().join("a.out"));
+    let ga = crate::util::supervise_env(&host_args(&run_a, 1, &a), &[], &tmp.path().join("a.out"));
     wait_for("the learner host's bridge", Duration::from_secs(120), || pid_of(&run_a, "bridge").is_some());
-    let gb = supervise_env(&host_args(&run_b, 1, &b), &[], &tmp.path().join("b.out"));
+    let gb = crate::util::supervise_env(&host_args(&run_b, 1, &b), &[], &tmp.path().join("b.out"));
     let hosts_file = common::run::bridge_hosts_path(&run_a);
     let remote = || {
         transport::hosts::BridgeHosts::read(&hosts_file)
@@ -846,7 +834,7 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
     use zenoh::Wait;
     let (tmp, run, mut args) = new_run("flood");
     let ns = crate::util::unique("flood");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = crate::util::free_port();
     args.truncate(1); // "--actors": one actor
     args.extend(["1".into(), "--run-dir".into(), run.display().to_string()]);
     for s in TINY.iter().chain(FAULTS).map(|s| s.to_string()).chain([
@@ -857,7 +845,7 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
     ]) {
         args.extend(["--set".into(), s]);
     }
-    let g = supervise_env(&args, &[], &tmp.path().join("out"));
+    let g = crate::util::supervise_env(&args, &[], &tmp.path().join("out"));
     wait_for("the bridge and the actor", Duration::from_secs(120), || {
         pid_of(&run, "bridge").is_some() && pid_of(&run, "actor-0").is_some()
     });

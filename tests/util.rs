@@ -170,3 +170,24 @@ pub fn dir_prefix(run: &Path) -> String {
     let (dir, cfg) = common::run::RunDir::open(run).unwrap();
     dir.service_prefix(&cfg)
 }
+
+/// Starts `supervise` with `args` and the environment `env`, its output in `out`.
+pub fn supervise_env(args: &[String], env: &[(&str, &str)], out: &Path) -> Guard {
+    let f = std::fs::File::create(out).unwrap();
+    let child = Command::new(bin("supervise"))
+        .args(args)
+        .args(["--no-progress", "--ready-timeout", "120", "--stop-timeout", "60"])
+        .envs(env.iter().copied())
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(f.try_clone().unwrap())
+        .stderr(f)
+        .spawn()
+        .expect("start supervise");
+    Guard(Some(child))
+}
+
+/// A free TCP port on loopback (bound and released; for a listener a test starts next).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}

@@ -267,6 +267,9 @@ impl<T: Transport> Agent<T> {
     /// publish never ends it (a restart would only read the same weights again).
     fn poll_weights(&mut self) -> Result<(), RolloutError> {
         let ours = self.network_fingerprint;
+        let other = |theirs: u64| {
+            format!("network fingerprint {theirs:016x}, this actor's {ours:016x} (another network config)")
+        };
         let refuse = |state: &mut ActorState, version: u64, why: String| {
             state.weights_refused += 1;
             tracing::warn!(
@@ -278,11 +281,7 @@ impl<T: Transport> Agent<T> {
         let newest = match &self.inference {
             Inference::Local { vs, .. } => match self.client.newest_weights() {
                 Ok(Some(w)) if w.network != ours => {
-                    let why = format!(
-                        "network fingerprint {:016x}, this actor's {ours:016x} (another network config)",
-                        w.network
-                    );
-                    refuse(&mut self.state, w.version, why);
+                    refuse(&mut self.state, w.version, other(w.network));
                     Ok(None)
                 }
                 Ok(Some(w)) => match nets::import_blob(vs, &w.blob) {
@@ -297,11 +296,7 @@ impl<T: Transport> Agent<T> {
             },
             Inference::Central(_) => match self.client.newest_weights_header() {
                 Ok(Some(h)) if h.network != ours => {
-                    let why = format!(
-                        "network fingerprint {:016x}, this actor's {ours:016x} (another network config)",
-                        h.network
-                    );
-                    refuse(&mut self.state, h.version, why);
+                    refuse(&mut self.state, h.version, other(h.network));
                     Ok(None)
                 }
                 other => other.map(|h| h.map(|h| (h.version, h.epsilon))),

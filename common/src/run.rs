@@ -458,12 +458,16 @@ pub const EXIT_INCOMPATIBLE: i32 = 78;
 /// test can kill it there, at a known point rather than at a lucky moment. Unset in real runs.
 pub const FAULT_PAUSE_ENV: &str = "POINTSEEK_FAULT_PAUSE_IN";
 
-/// The fault-injection point of the `kind` writer (`checkpoint`, `snapshot`) writing into `dir`:
-/// when [`FAULT_PAUSE_ENV`] names `kind` and `dir` has no `fault-paused-<kind>` marker yet, writes
+/// The fault-injection point of the `kind` writer (`checkpoint`, `snapshot`) writing into `dir`,
+/// whose complete writes are the directories named `<prefix><number>`: when [`FAULT_PAUSE_ENV`]
+/// names `kind`, `dir` holds a complete write already and no `fault-paused-<kind>` marker, writes
 /// the marker (this process's pid) and sleeps for up to 10 minutes, waiting to be killed; it
 /// pauses once per directory. A no-op otherwise.
-pub fn fault_pause(kind: &str, dir: &Path) {
+pub fn fault_pause(kind: &str, dir: &Path, prefix: &str) {
     if !std::env::var(FAULT_PAUSE_ENV).is_ok_and(|v| v.split(',').any(|k| k == kind)) {
+        return;
+    }
+    if numbered_dirs(dir, prefix).is_empty() {
         return;
     }
     let marker = dir.join(format!("fault-paused-{kind}"));

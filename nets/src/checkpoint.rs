@@ -219,10 +219,8 @@ impl CheckpointStore {
             f.sync_all().map_err(io(&path))?;
             files.push(FileEntry { name: name.clone(), bytes: bytes.len() as u64, crc32: crc32fast::hash(bytes) });
         }
-        if !self.list().is_empty() {
-            // Tests only: the data is written, the manifest not yet (see the function).
-            common::run::fault_pause("checkpoint", &self.dir);
-        }
+        // Tests only: the data is written, the manifest not yet (see the function).
+        common::run::fault_pause("checkpoint", &self.dir, "ckpt-");
         let manifest = Manifest {
             format: MANIFEST_FORMAT,
             updates: ckpt.updates,

@@ -128,10 +128,8 @@ impl SnapshotStore {
         f.write_all(&bytes).map_err(io(&table))?;
         f.sync_all().map_err(io(&table))?;
         drop(f);
-        if !self.list().is_empty() {
-            // Tests only: the table is written, the manifest not yet (see the function).
-            common::run::fault_pause("snapshot", &self.dir);
-        }
+        // Tests only: the table is written, the manifest not yet (see the function).
+        common::run::fault_pause("snapshot", &self.dir, "snap-");
         let manifest = Manifest {
             format: MANIFEST_FORMAT,
             created_unix_ms: crate::state::now_ms(),
