@@ -936,8 +936,14 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
     }
     let burst_s = t_zenoh.elapsed().as_secs_f64();
     let m = bridge::envelope::encode(bridge::envelope::Kind::Transition, 7, 0, &good(0, 0));
+    // Blocking, not dropping when the link's queue is full (Zenoh's default for a put): on a
+    // loaded machine dropped puts left fewer names than the bound to refuse.
     for h in 0..5000 {
-        session.put(keys.up(&format!("made-up-{h}")), m.clone()).wait().unwrap();
+        session
+            .put(keys.up(&format!("made-up-{h}")), m.clone())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap();
     }
     eprintln!("flood: everything sent after {:.1} s", t0.elapsed().as_secs_f64());
     let hosts_file = common::run::bridge_hosts_path(&run);
@@ -959,6 +965,9 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
     // (A subscriber that never reads used to hold up every batch response for its deadline: 30
     // updates then took about 100 s.)
     wait_for("training to go on", Duration::from_secs(60), || last_update(&run) >= updates + 30);
+    wait_for("made-up host names beyond the bound refused", Duration::from_secs(60), || {
+        transport::hosts::BridgeHosts::read(&hosts_file).is_some_and(|f| f.unknown_hosts > 0)
+    });
     let after = stats();
     let e = evil();
     let file = transport::hosts::BridgeHosts::read(&hosts_file).unwrap();
