@@ -126,15 +126,18 @@ pub fn bench_update(cfg: &Config, threads: &[i32], reps: usize) -> Result<Update
         tch::set_num_threads(t.max(1));
         let mut learner = Learner::new(cfg, Device::Cpu)?;
         params = learner.online_vars().trainable_variables().iter().map(|v| v.numel() as i64).sum();
-        // The first warm-up update is counted (the count does not depend on the thread count).
-        let (first, counted) = nets::flops::count(|| learner.update(&batch));
-        first?;
+        // Each update is given the next one's batch, as training does (`Learner::update_ahead`:
+        // with `learner.overlap_next` its target forward runs beside this update's backward, and
+        // the next update uses it). The second warm-up update is counted: the first also runs
+        // its own target forward (the count does not depend on the thread count).
+        learner.update_ahead(&batch, Some(&batch))?;
+        let (second, counted) = nets::flops::count(|| learner.update_ahead(&batch, Some(&batch)));
+        second?;
         flops = counted;
-        learner.update(&batch)?;
         let mut ms: Vec<f64> = (0..reps.max(1))
             .map(|_| {
                 let t0 = std::time::Instant::now();
-                learner.update(&batch).map(|_| t0.elapsed().as_secs_f64() * 1e3)
+                learner.update_ahead(&batch, Some(&batch)).map(|_| t0.elapsed().as_secs_f64() * 1e3)
             })
             .collect::<Result<_, _>>()?;
         ms.sort_by(f64::total_cmp);

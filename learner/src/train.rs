@@ -142,6 +142,8 @@ pub struct Learner {
     target: Network,
     opt: Adam,
     support: Support,
+    /// The target network's forward over the batch expected next ([`Learner::update_ahead`]).
+    ahead: Option<Ahead>,
     /// Counters a resume continues.
     pub counters: Counters,
     /// Where the run came from (the run directory's `provenance.json`, else this process's),
@@ -186,6 +188,7 @@ impl Learner {
             target,
             opt,
             support,
+            ahead: None,
             counters: Counters { seed: cfg.run.seed, ..Counters::default() },
             provenance: common::provenance::Provenance::now(cfg.preset.name(), None, &[], None),
             metric_write_failures: 0,
@@ -222,6 +225,16 @@ impl Learner {
 
     /// One Rainbow update on `batch`; copies the target network when due.
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, TrainError> {
+        self.update_ahead(batch, None)
+    }
+
+    /// [`Learner::update`] on `batch`, given the batch the next update will be on (`ahead`,
+    /// sampled before this one's priorities are sent: one update of priority lag, as Ape-X's
+    /// learner prefetches). With `learner.overlap_next`, the target network's forward over
+    /// `ahead`'s next observations runs on a second thread during this update's backward and Adam
+    /// step; the next update uses it if it is on that batch (same next observations) and the
+    /// target network has not been copied since. The result is bitwise that of [`Learner::update`].
+    pub fn update_ahead(&mut self, batch: &Batch, ahead: Option<&Batch>) -> Result<UpdateStats, TrainError> {
         let b = batch.len();
         if b == 0 {
             return Err(TrainError::Batch("empty batch".into()));
@@ -235,32 +248,129 @@ impl Learner {
         let discounts =
             Tensor::from_slice(&batch.discounts).to_device(dev) * Tensor::from_slice(&not_done).to_device(dev);
         let is_w = Tensor::from_slice(&batch.is_weights).to_device(dev);
+        let overlap = self.cfg.learner.overlap_next;
+        let target_ready =
+            self.ahead.take().filter(|a| a.next_fingerprint == next_fingerprint(batch)).map(|a| a.target_next);
 
-        // Target distribution, no gradient.
-        let target_dist = tch::no_grad(|| -> Result<Tensor, TrainError> {
-            // The two forwards over the next observations share their weight-independent work.
-            let prepared = self.online.prepare(&next)?;
-            let online_next = self.online.forward_rl_prepared(&next, false, &prepared)?.probs();
-            let target_next = self.target.forward_rl_prepared(&next, false, &prepared)?.probs();
-            let a_next = rainbow::next_actions(&self.support, &online_next, &target_next, self.cfg.rainbow.double_q);
-            let p_next = rainbow::gather_action(&target_next, &a_next);
-            Ok(self.support.project(&p_next, &rewards, &discounts))
-        })?;
-
-        let out = self.online.forward_rl(&obs, true)?;
+        // Target distribution (no gradient) and the training forward, either in this order on
+        // this thread or side by side (`learner.overlap_next`): the same values either way.
+        let (target_dist, out) = if overlap {
+            self.overlapped_forwards(&obs, &next, &rewards, &discounts, target_ready)?
+        } else {
+            let next_forwards = NextForwards { online: &self.online, target: &self.target, next: &next };
+            let (online_next, target_next) = tch::no_grad(|| next_forwards.run(true, true))?;
+            let (online_next, target_next) = (online_next.expect("asked for"), target_next.expect("asked for"));
+            let target_dist = self.target_distribution(&online_next, &target_next, &rewards, &discounts);
+            (target_dist, self.online.forward_rl(&obs, true)?)
+        };
         let log_p = rainbow::gather_action(&out.log_probs, &actions);
         let per_item = rainbow::distributional_loss(self.cfg.rainbow.loss, &log_p, &target_dist);
         let loss = rainbow::weighted_mean(&per_item, &is_w);
         self.opt.set_lr(self.cfg.rainbow.lr_at(self.counters.updates));
         self.opt.zero_grad();
-        loss.backward();
-        let grad_norm = self.opt.step();
+        // The next update's target forward beside this one's backward, unless the target network
+        // is copied at the end of this update.
+        let copy_due = (self.counters.updates + 1).is_multiple_of(self.cfg.rainbow.target_update_every);
+        let ahead = match ahead {
+            Some(a) if overlap && !copy_due && !a.is_empty() => {
+                Some((next_fingerprint(a), self.inputs(&a.next_obs, &a.next_num_points, a.len())?))
+            }
+            _ => None,
+        };
+        let grad_norm = match &ahead {
+            None => {
+                loss.backward();
+                self.opt.step()
+            }
+            Some((fingerprint, input)) => {
+                let job = SendNextForwards(NextForwards { online: &self.online, target: &self.target, next: input });
+                let opt = &mut self.opt;
+                let (target_next, grad_norm) = beside(
+                    move || {
+                        let job = job;
+                        tch::no_grad(|| job.0.run(false, true))
+                    },
+                    || {
+                        loss.backward();
+                        opt.step()
+                    },
+                );
+                match target_next {
+                    Ok((_, Some(target_next))) => {
+                        self.ahead = Some(Ahead { next_fingerprint: *fingerprint, target_next });
+                    }
+                    Ok((_, None)) => {}
+                    Err(e) => tracing::warn!("the target forward over the next batch failed (done again with it): {e}"),
+                }
+                grad_norm
+            }
+        };
         let mean_q = tch::no_grad(|| out.q.gather(1, &actions.unsqueeze(1), false).mean(Kind::Float).double_value(&[]));
         self.counters.updates += 1;
         if self.counters.updates.is_multiple_of(self.cfg.rainbow.target_update_every) {
+            self.ahead = None;
             self.target_vs.copy(&self.online_vs)?;
         }
         Ok(UpdateStats { loss: loss.double_value(&[]), mean_q, grad_norm, priorities: rainbow::priorities(&per_item) })
+    }
+
+    /// The projected target distribution of the double-Q target (no gradient) from both networks'
+    /// distributions over the next observations.
+    fn target_distribution(
+        &self,
+        online_next: &Tensor,
+        target_next: &Tensor,
+        rewards: &Tensor,
+        discounts: &Tensor,
+    ) -> Tensor {
+        tch::no_grad(|| {
+            let a_next = rainbow::next_actions(&self.support, online_next, target_next, self.cfg.rainbow.double_q);
+            let p_next = rainbow::gather_action(target_next, &a_next);
+            self.support.project(&p_next, rewards, discounts)
+        })
+    }
+
+    /// The forwards over the next observations on a second thread while this one runs the
+    /// training forward over `obs` (`learner.overlap_next`); the target network's is skipped when
+    /// `target_ready` holds it (computed during the previous update). The training forward's
+    /// buffer writes (batch-norm running statistics, spectral-norm vectors) are held back until
+    /// the other thread is done, so it reads them as a sequential update's first forwards do. A
+    /// network that samples by FPS draws from its generator in every forward: its online forward
+    /// over the next observations then stays first, on this thread.
+    fn overlapped_forwards(
+        &self,
+        obs: &Input,
+        next: &Input,
+        rewards: &Tensor,
+        discounts: &Tensor,
+        target_ready: Option<Tensor>,
+    ) -> Result<(Tensor, nets::RlOutput), TrainError> {
+        let online_first = self.online.draws_random_numbers();
+        let online_next_first = if online_first {
+            Some(tch::no_grad(|| self.online.forward_rl(next, false).map(|o| o.probs()))?)
+        } else {
+            None
+        };
+        let (online_beside, target_beside) = (!online_first, target_ready.is_none());
+        let job = SendNextForwards(NextForwards { online: &self.online, target: &self.target, next });
+        let train = || nets::layers::defer_buffer_writes(|| self.online.forward_rl(obs, true));
+        let (beside_result, (out, writes)) = if online_beside || target_beside {
+            beside(
+                move || {
+                    let job = job;
+                    tch::no_grad(|| job.0.run(online_beside, target_beside))
+                },
+                train,
+            )
+        } else {
+            (Ok((None, None)), train())
+        };
+        writes.apply();
+        let (online_next, target_next) = beside_result?;
+        let online_next = online_next.or(online_next_first).expect("the online forward ran on one of the threads");
+        let target_next = target_next.or(target_ready).expect("the target forward ran or was ready");
+        let target_dist = self.target_distribution(&online_next, &target_next, rewards, discounts);
+        Ok((target_dist, out?))
     }
 
     /// The global ε at the current episode count (negative for Ape-X per-actor ε).
@@ -326,6 +436,7 @@ impl Learner {
     pub fn restore(&mut self, ckpt: &Checkpoint) -> Result<(), TrainError> {
         ckpt.copy_group_into(&self.online_vs, "online")?;
         ckpt.copy_group_into(&self.target_vs, "target")?;
+        self.ahead = None;
         let opt = ckpt.group("optimizer").ok_or_else(|| TrainError::Restore("lacks the optimizer group".into()))?;
         let opt: Vec<(String, Tensor)> = opt.iter().map(|(k, t)| (k.clone(), t.to_device(self.device))).collect();
         self.opt.load_state(&opt).map_err(TrainError::Restore)?;
@@ -335,6 +446,74 @@ impl Learner {
         Ok(())
     }
 }
+
+/// An update's forwards over the next observations (online and target network, inference mode).
+struct NextForwards<'a> {
+    online: &'a Network,
+    target: &'a Network,
+    next: &'a Input,
+}
+
+impl NextForwards<'_> {
+    /// The online and/or the target network's distributions; both share the first stage's K-NN
+    /// when it keeps every point.
+    fn run(&self, online: bool, target: bool) -> Result<(Option<Tensor>, Option<Tensor>), TrainError> {
+        let prepared = if online && target { self.online.prepare(self.next)? } else { nets::Prepared::default() };
+        let online_next =
+            if online { Some(self.online.forward_rl_prepared(self.next, false, &prepared)?.probs()) } else { None };
+        let target_next =
+            if target { Some(self.target.forward_rl_prepared(self.next, false, &prepared)?.probs()) } else { None };
+        Ok((online_next, target_next))
+    }
+}
+
+/// The target network's distribution over the next observations of the batch the next update is
+/// expected on ([`Learner::update_ahead`]).
+struct Ahead {
+    /// [`next_fingerprint`] of that batch.
+    next_fingerprint: u64,
+    target_next: Tensor,
+}
+
+/// What the target forward over a batch's next observations depends on: their points and counts.
+fn next_fingerprint(batch: &Batch) -> u64 {
+    let words = batch.next_obs.iter().map(|x| x.to_bits()).chain(batch.next_num_points.iter().copied());
+    words.fold(0xcbf2_9ce4_8422_2325u64, |h, w| (h ^ w as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// Runs `work` on a second thread while this one runs `here`, and returns both results. The
+/// thread uses this one's libtorch thread count (OpenMP's is per thread) and, inside a
+/// [`nets::flops::count`], its FLOPs are counted into this thread's. A panic on it is resumed here.
+fn beside<A: Send, B>(work: impl FnOnce() -> A + Send, here: impl FnOnce() -> B) -> (A, B) {
+    let threads = tch::get_num_threads();
+    let counting = nets::flops::counting();
+    let ((a, flops), b) = std::thread::scope(|s| {
+        let handle = s.spawn(move || {
+            tch::set_num_threads(threads);
+            if counting { nets::flops::count(work) } else { (work(), nets::flops::Flops::default()) }
+        });
+        let b = here();
+        (handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)), b)
+    });
+    nets::flops::add_counted(flops);
+    (a, b)
+}
+
+/// [`NextForwards`] handed to the thread beside the training forward.
+struct SendNextForwards<'a>(NextForwards<'a>);
+
+// SAFETY: tch's `Tensor` is `Send` but not `Sync`, so shared references to the networks and the
+// input cannot cross threads by themselves. The other thread only reads them: inference forwards
+// under `no_grad` read weights, batch-norm and spectral-norm buffers and the input, and write only
+// tensors they create. What runs beside it never writes a tensor it reads before the join
+// (`beside` joins inside a scope, before the borrows end): the training forward
+// (`Learner::overlapped_forwards`) reads the same weights and input and records them in its
+// autograd graph (atomic reference counts), its buffer writes held back (`defer_buffer_writes`)
+// until the join; the backward and Adam beside a forward of the next batch
+// (`Learner::update_ahead`) write the online network's gradients and weights, and that thread
+// reads only the target network (its copy from the online one comes after the join). libtorch
+// allows concurrent reads of a tensor.
+unsafe impl Send for SendNextForwards<'_> {}
 
 /// The checkpoint attachment recording where it came from ([`common::provenance::Provenance`]:
 /// the run's commit, preset, overrides and budget, with the load when it was written).
@@ -458,6 +637,10 @@ struct Training<'a, T: Transport> {
     outage: Outage,
     /// Every batch is received into this one (its buffers are reused).
     batch: transport::wire::Batch,
+    /// With `learner.overlap_next`: the batch of the next update, sampled before this update's
+    /// priorities are sent ([`Learner::update_ahead`]); valid when `have_ahead`.
+    ahead: transport::wire::Batch,
+    have_ahead: bool,
 }
 
 impl<'a, T: Transport> Training<'a, T> {
@@ -498,6 +681,8 @@ impl<'a, T: Transport> Training<'a, T> {
             last_observed: now,
             outage: Outage::default(),
             batch: transport::wire::Batch::default(),
+            ahead: transport::wire::Batch::default(),
+            have_ahead: false,
             learner,
             client,
             dir,
@@ -585,7 +770,12 @@ impl<'a, T: Transport> Training<'a, T> {
     /// One batch, one Rainbow update, its priorities; weights and metrics when due.
     fn step(&mut self) -> Result<Flow, TrainError> {
         let t_sample = Instant::now();
-        let sampled = self.client.sample_into(&mut self.batch, self.cfg.rainbow.batch_size, self.wait);
+        let sampled = if std::mem::take(&mut self.have_ahead) {
+            std::mem::swap(&mut self.batch, &mut self.ahead);
+            Ok(())
+        } else {
+            self.client.sample_into(&mut self.batch, self.cfg.rainbow.batch_size, self.wait)
+        };
         self.interval.sample_s += t_sample.elapsed().as_secs_f64();
         match sampled {
             Ok(()) => self.outage.over(),
@@ -612,8 +802,17 @@ impl<'a, T: Transport> Training<'a, T> {
                 self.cfg.replay.min_size
             );
         }
+        if self.cfg.learner.overlap_next {
+            // The next update's batch now, without waiting: when the rate limiter holds it back
+            // (or the server does not answer) the next step samples as usual and reports.
+            let t_ahead = Instant::now();
+            self.have_ahead =
+                self.client.sample_into(&mut self.ahead, self.cfg.rainbow.batch_size, Duration::ZERO).is_ok();
+            self.interval.sample_s += t_ahead.elapsed().as_secs_f64();
+        }
+        let batch = &self.batch;
         let t_update = Instant::now();
-        let s = self.learner.update(batch)?;
+        let s = self.learner.update_ahead(batch, self.have_ahead.then_some(&self.ahead))?;
         if let Err(e) = self.client.update_priorities(&batch.keys, &s.priorities) {
             tracing::warn!("priority update not delivered: {e}");
         }

@@ -76,9 +76,14 @@ fn digest(name: String, t: &Tensor) -> TensorDigest {
 }
 
 /// The cpu preset with `network.name = net`, a target copy every 7 updates (so that 20 updates
-/// copy it twice) and the run's seed.
-fn config(net: &str) -> Config {
-    let sets = [format!("network.name={net}"), "rainbow.target_update_every=7".to_string()];
+/// copy it twice), the run's seed, and the next observations' forwards beside the training
+/// forward or before it (`learner.overlap_next`).
+fn config(net: &str, overlap: bool) -> Config {
+    let sets = [
+        format!("network.name={net}"),
+        "rainbow.target_update_every=7".to_string(),
+        format!("learner.overlap_next={overlap}"),
+    ];
     Config::resolve(Preset::Cpu, None, &sets).expect("config")
 }
 
@@ -99,17 +104,21 @@ fn batch(cfg: &Config, k: usize) -> transport::wire::Batch {
     b
 }
 
-fn run(net: &str) -> Fixture {
+fn run(net: &str, overlap: bool) -> Fixture {
     let _torch = crate::torch_test_lock();
     // One intra-op thread: libtorch's parallel reductions split by the thread count, so the
     // rounding (and, the update being chaotic at rounding level, the result) would otherwise
     // depend on the machine's cores. The fixtures are written with one thread too.
     tch::set_num_threads(1);
-    let cfg = config(net);
+    let cfg = config(net, overlap);
     let mut learner = Learner::new(&cfg, tch::Device::Cpu).expect("learner");
     let (mut losses, mut grad_norms, mut priorities) = (Vec::new(), Vec::new(), Vec::new());
+    let batches: Vec<_> = (0..UPDATES).map(|k| batch(&cfg, k)).collect();
     for k in 0..UPDATES {
-        let s = learner.update(&batch(&cfg, k)).expect("update");
+        // With the overlap, each update is also given the next one's batch, as training does
+        // (its target forward runs beside this update's backward).
+        let ahead = if overlap { batches.get(k + 1) } else { None };
+        let s = learner.update_ahead(&batches[k], ahead).expect("update");
         losses.push(s.loss);
         grad_norms.push(s.grad_norm);
         priorities.push(s.priorities);
@@ -181,23 +190,31 @@ fn differences(got: &Fixture, want: &Fixture) -> Vec<String> {
     out
 }
 
+/// Both orders of the forwards (`learner.overlap_next` off, then on) against the fixture.
 fn check(net: &str) {
-    let got = run(net);
     let path = fixture_path(net);
     if std::env::var_os("POINTSEEK_WRITE_FIXTURES").is_some() {
+        let got = run(net, false);
         std::fs::create_dir_all(path.parent().expect("dir")).expect("testdata dir");
         std::fs::write(&path, serde_json::to_string(&got).expect("json")).expect("write fixture");
         return;
     }
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let want: Fixture = serde_json::from_str(&text).expect("fixture parses");
-    let diffs = differences(&got, &want);
-    assert!(
-        diffs.is_empty(),
-        "{net}: 20 updates no longer give the fixture's state ({} differences):\n{}",
-        diffs.len(),
-        diffs.iter().take(40).cloned().collect::<Vec<_>>().join("\n")
-    );
+    let mut runs = Vec::new();
+    for overlap in [false, true] {
+        let got = run(net, overlap);
+        let diffs = differences(&got, &want);
+        assert!(
+            diffs.is_empty(),
+            "{net} (learner.overlap_next = {overlap}): 20 updates no longer give the fixture's state ({} differences):\n{}",
+            diffs.len(),
+            diffs.iter().take(40).cloned().collect::<Vec<_>>().join("\n")
+        );
+        runs.push(got);
+    }
+    // The overlap moves work between threads and changes no operation: bitwise the same state.
+    assert!(runs[0] == runs[1], "{net}: the overlapped update is not bitwise the sequential one");
     // The comparison can fail: the state before the last update is far from the fixture.
     let mut perturbed = want.clone();
     perturbed.tensors[0].samples[0] += (10.0 * RTOL * (perturbed.tensors[0].l2 + 1.0)) as f32;

@@ -54,6 +54,23 @@ pub fn count<R>(f: impl FnOnce() -> R) -> (R, Flops) {
     (r, counted)
 }
 
+/// Whether a [`count`] is active on this thread (a caller that runs part of its work on another
+/// thread counts it there and hands it over with [`add_counted`]).
+pub fn counting() -> bool {
+    COUNTER.with(|c| c.get().is_some())
+}
+
+/// Adds `f`, counted on another thread, to this thread's active [`count`] (nothing without one).
+pub fn add_counted(f: Flops) {
+    COUNTER.with(|c| {
+        if let Some(mut mine) = c.get() {
+            mine.forward += f.forward;
+            mine.backward += f.backward;
+            c.set(Some(mine));
+        }
+    });
+}
+
 /// Adds a product of `macs` multiply–adds whose result is `out`, with operands that require a
 /// gradient flagged in `grads`.
 fn add(macs: i64, out: &Tensor, grads: [bool; 2]) {

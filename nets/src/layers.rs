@@ -1,6 +1,8 @@
 //! Building blocks: masked batch norm, linear + batch norm + ReLU, spectrally normalised linear layer,
 //! and the (cross-)attention transformer of the decoder.
 
+use std::cell::RefCell;
+
 use tch::{Kind, Tensor, nn};
 
 use crate::flops;
@@ -42,11 +44,9 @@ impl MaskedBatchNorm {
             let mean = (&xf * &w).sum_dim_intlist(0, false, Kind::Float) / &cnt;
             let var = ((&xf - &mean).square() * &w).sum_dim_intlist(0, false, Kind::Float) / &cnt;
             tch::no_grad(|| {
-                let mut rm = self.running_mean.shallow_clone();
-                let mut rv = self.running_var.shallow_clone();
                 let m = self.momentum;
-                rm.copy_(&(&self.running_mean * (1.0 - m) + mean.detach() * m));
-                rv.copy_(&(&self.running_var * (1.0 - m) + var.detach() * m));
+                write_buffer(&self.running_mean, read_buffer(&self.running_mean) * (1.0 - m) + mean.detach() * m);
+                write_buffer(&self.running_var, read_buffer(&self.running_var) * (1.0 - m) + var.detach() * m);
             });
             (mean, var)
         } else {
@@ -119,16 +119,20 @@ impl SnLinear {
 
     /// `x [.., inp]` → `[.., out]` with the normalised weight.
     pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
-        if train {
+        let (u, v) = if train {
             tch::no_grad(|| {
                 let w = self.weight.detach();
-                let v = normalize(&w.tr().mv(&self.u));
+                let v = normalize(&w.tr().mv(&read_buffer(&self.u)));
                 let u = normalize(&w.mv(&v));
-                self.v.shallow_clone().copy_(&v);
-                self.u.shallow_clone().copy_(&u);
-            });
-        }
-        let sigma = self.u.dot(&self.weight.mv(&self.v));
+                write_buffer(&self.v, v.shallow_clone());
+                write_buffer(&self.u, u.shallow_clone());
+                (u, v)
+            })
+        } else {
+            (self.u.shallow_clone(), self.v.shallow_clone())
+        };
+        // The vectors just written (or held back by [`defer_buffer_writes`]): the same values.
+        let sigma = u.dot(&self.weight.mv(&v));
         // (x·Wᵀ)/σ rather than x·(W/σ)ᵀ: the same value and gradient without a copy of W.
         flops::matmul(x, &self.weight.tr()) / sigma + &self.bias
     }
@@ -139,6 +143,77 @@ impl SnLinear {
 /// `no_grad` keep `requires_grad`.) One op on a `[c]` tensor.
 fn grad_mode(var: &Tensor) -> bool {
     (var * 1.0).requires_grad()
+}
+
+thread_local! {
+    /// The buffer writes held back on this thread by [`defer_buffer_writes`] (`None`: write now).
+    static DEFERRED: RefCell<Option<Vec<(Tensor, Tensor)>>> = const { RefCell::new(None) };
+}
+
+/// Buffer writes of training forwards (batch-norm running statistics, spectral-norm vectors) held
+/// back by [`defer_buffer_writes`]; [`BufferWrites::apply`] makes them, in their order.
+#[derive(Debug, Default)]
+#[must_use = "the held-back writes are lost unless applied"]
+pub struct BufferWrites(Vec<(Tensor, Tensor)>);
+
+impl BufferWrites {
+    /// Copies every held-back value into its buffer, in the order the forward wrote them.
+    pub fn apply(self) {
+        tch::no_grad(|| {
+            for (dst, value) in self.0 {
+                dst.shallow_clone().copy_(&value);
+            }
+        });
+    }
+
+    /// How many writes are held.
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    /// Whether none is held.
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
+/// Runs `f` (a training forward) on this thread with its buffer writes held back: while it runs,
+/// another thread may run an inference forward of the same network, which reads the running
+/// statistics and spectral-norm vectors as they were before `f` (the order of a learner that
+/// runs the inference forward first). Within `f` a buffer written earlier reads back its new value,
+/// so the values `f` computes, and those [`BufferWrites::apply`] writes afterwards, are bitwise
+/// the ones of writing at once.
+pub fn defer_buffer_writes<R>(f: impl FnOnce() -> R) -> (R, BufferWrites) {
+    let outer = DEFERRED.with(|d| d.replace(Some(Vec::new())));
+    let r = f();
+    let held = DEFERRED.with(|d| d.replace(outer)).unwrap_or_default();
+    (r, BufferWrites(held))
+}
+
+/// Writes `value` into the buffer `dst` now, or holds it back inside [`defer_buffer_writes`].
+fn write_buffer(dst: &Tensor, value: Tensor) {
+    let now = DEFERRED.with(|d| match d.borrow_mut().as_mut() {
+        Some(held) => {
+            held.push((dst.shallow_clone(), value));
+            None
+        }
+        None => Some(value),
+    });
+    if let Some(value) = now {
+        dst.shallow_clone().copy_(&value);
+    }
+}
+
+/// The buffer `src` as this thread's forward sees it: the newest value held back for it, if any.
+fn read_buffer(src: &Tensor) -> Tensor {
+    let ptr = src.data_ptr();
+    DEFERRED
+        .with(|d| {
+            d.borrow().as_ref().and_then(|held| {
+                held.iter().rev().find(|(dst, _)| dst.data_ptr() == ptr).map(|(_, v)| v.shallow_clone())
+            })
+        })
+        .unwrap_or_else(|| src.shallow_clone())
 }
 
 fn normalize(x: &Tensor) -> Tensor {

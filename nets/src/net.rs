@@ -548,6 +548,12 @@ impl Network {
         self.n
     }
 
+    /// Whether a forward draws from the network's generator (an encoder stage samples by FPS):
+    /// then the order of its forwards decides their results.
+    pub fn draws_random_numbers(&self) -> bool {
+        self.stages.iter().any(|s| s.sampling == Sampling::Fps)
+    }
+
     /// Reseeds the FPS start-point generator.
     pub fn reseed(&self, seed: u64) {
         if let Ok(mut r) = self.rng.lock() {

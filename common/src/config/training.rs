@@ -286,6 +286,14 @@ pub struct LearnerConfig {
     pub log_every: u64,
     /// libtorch intra-op threads of the learner (0: libtorch's default).
     pub torch_threads: usize,
+    /// Run each update's two forwards over the next observations (online and target network, no
+    /// gradient: the target distribution of §5's double-Q loss) on a second thread while this one
+    /// runs the training forward over the observations. The update is bitwise the same (the
+    /// training forward's batch-norm and spectral-norm buffer writes wait until both are done;
+    /// a network that samples by FPS keeps its online forwards in order on one thread), and it
+    /// takes a second core: on the cpu preset the learner is the bottleneck while the actors wait
+    /// on the rate limiter most of the time (issue 28). cpu: on; paper: off (not measured on a GPU).
+    pub overlap_next: bool,
 }
 
 impl LearnerConfig {
@@ -297,6 +305,7 @@ impl LearnerConfig {
             keep_checkpoints: 3,
             log_every: if paper { 500 } else { 50 },
             torch_threads: if paper { 0 } else { 1 },
+            overlap_next: !paper,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
