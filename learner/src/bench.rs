@@ -118,6 +118,7 @@ pub fn synthetic_batch(cfg: &Config, b: usize, seed: u64) -> Batch {
 
 /// Times `reps` updates (after two warm-up updates) at each of `threads` on the CPU.
 pub fn bench_update(cfg: &Config, threads: &[i32], reps: usize) -> Result<UpdateBench, TrainError> {
+    crate::configure_allocator(cfg);
     let batch = synthetic_batch(cfg, cfg.rainbow.batch_size, cfg.run.seed);
     let mut rows: Vec<UpdateTiming> = Vec::new();
     let mut params = 0;

@@ -22,6 +22,47 @@ mod unchanged_maths;
 
 use serde::Serialize;
 
+/// glibc's `malloc` thresholds [`tune_allocator`] sets: blocks up to this
+/// many bytes come from the heap instead of a fresh `mmap` of their own (32 MiB, glibc's largest).
+pub const MMAP_THRESHOLD: i32 = 32 << 20;
+/// Free memory at the top of a heap that glibc keeps instead of returning it to the kernel.
+pub const TRIM_THRESHOLD: i32 = 1 << 30;
+
+/// Keeps libtorch's CPU tensors (every op's result is a fresh allocation, ~250 MB per cpu-preset
+/// update) in memory the process already has. With glibc's defaults each update's large blocks
+/// were mapped and unmapped again and, with the update on two threads (`learner.overlap_next`),
+/// the second thread's arena was trimmed after every free: `learner bench-update` took 0.8–2.5 s
+/// of its 7–9 s in the kernel, for 0.3–0.85 million page faults per 150 updates, and a 30-minute
+/// run's updates slowed by a quarter after 17 000 (docs/performance.md, "The allocator"). Fixed
+/// thresholds ([`MMAP_THRESHOLD`], [`TRIM_THRESHOLD`]) end that; the cost is that memory freed
+/// by a forward stays with the process (the learner's working set, not returned between updates).
+/// Returns whether glibc took both (always `false` on other C libraries). The processes call it
+/// through [`configure_allocator`].
+pub fn tune_allocator() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: `mallopt` only sets glibc's malloc parameters (under the allocator's own lock),
+        // and both values are within the ranges glibc documents (the mmap threshold at most
+        // 32 MiB on 64-bit systems).
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+/// `learner.tune_allocator`: [`tune_allocator`] when it is on (the learner, its benchmark and the
+/// inference service call this once they have their config).
+pub fn configure_allocator(cfg: &common::config::Config) {
+    if cfg.learner.tune_allocator && !tune_allocator() {
+        tracing::debug!("the C library's allocator is left as it is (glibc's thresholds not set)");
+    }
+}
+
 /// Version line of every pointseek binary that links libtorch: crate, tch and libtorch versions.
 pub const VERSION_LINE: &str = concat!(env!("CARGO_PKG_VERSION"), " (tch 0.27, libtorch 2.15.0)");
 

@@ -204,6 +204,7 @@ fn infer(args: InferArgs) -> Result<()> {
     let stop = common::run::stop_flag()?;
     let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
     let _lock = dir.hold_lock()?;
+    learner::configure_allocator(&cfg);
     let transport = transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
     let mut service = learner::inference::InferenceService::new(&cfg, &transport)?;
     tracing::info!(

@@ -231,9 +231,12 @@ impl Learner {
     /// [`Learner::update`] on `batch`, given the batch the next update will be on (`ahead`,
     /// sampled before this one's priorities are sent: one update of priority lag, as Ape-X's
     /// learner prefetches). With `learner.overlap_next`, the target network's forward over
-    /// `ahead`'s next observations runs on a second thread during this update's backward and Adam
-    /// step; the next update uses it if it is on that batch (same next observations) and the
-    /// target network has not been copied since. The result is bitwise that of [`Learner::update`].
+    /// `ahead`'s next observations, and the online network's first-stage K-NN of `ahead`'s
+    /// observations (when that stage keeps every point: it depends on the positions only), run on
+    /// a second thread during this update's backward and Adam step; the next update uses them if it
+    /// is on that batch (the same next observations, the same observations) and, for the target
+    /// forward, the target network has not been copied since. The result is bitwise that of
+    /// [`Learner::update`].
     pub fn update_ahead(&mut self, batch: &Batch, ahead: Option<&Batch>) -> Result<UpdateStats, TrainError> {
         let b = batch.len();
         if b == 0 {
@@ -249,13 +252,18 @@ impl Learner {
             Tensor::from_slice(&batch.discounts).to_device(dev) * Tensor::from_slice(&not_done).to_device(dev);
         let is_w = Tensor::from_slice(&batch.is_weights).to_device(dev);
         let overlap = self.cfg.learner.overlap_next;
-        let target_ready =
-            self.ahead.take().filter(|a| a.next_fingerprint == next_fingerprint(batch)).map(|a| a.target_next);
+        let (target_ready, obs_prepared) = match self.ahead.take() {
+            Some(a) => (
+                a.target_next.filter(|_| a.next_fingerprint == next_fingerprint(batch)),
+                a.obs_prepared.filter(|_| a.obs_fingerprint == obs_fingerprint(batch)),
+            ),
+            None => (None, None),
+        };
 
         // Target distribution (no gradient) and the training forward, either in this order on
         // this thread or side by side (`learner.overlap_next`): the same values either way.
         let (target_dist, out) = if overlap {
-            self.overlapped_forwards(&obs, &next, &rewards, &discounts, target_ready)?
+            self.overlapped_forwards(&obs, &next, &rewards, &discounts, target_ready, obs_prepared.unwrap_or_default())?
         } else {
             let next_forwards = NextForwards { online: &self.online, target: &self.target, next: &next };
             let (online_next, target_next) = tch::no_grad(|| next_forwards.run(true, true))?;
@@ -268,12 +276,25 @@ impl Learner {
         let loss = rainbow::weighted_mean(&per_item, &is_w);
         self.opt.set_lr(self.cfg.rainbow.lr_at(self.counters.updates));
         self.opt.zero_grad();
-        // The next update's target forward beside this one's backward, unless the target network
-        // is copied at the end of this update.
+        // The next update's weight-independent work beside this one's backward: its target
+        // forward unless the target network is copied at the end of this update, and the K-NN of
+        // its observations' first stage.
         let copy_due = (self.counters.updates + 1).is_multiple_of(self.cfg.rainbow.target_update_every);
         let ahead = match ahead {
-            Some(a) if overlap && !copy_due && !a.is_empty() => {
-                Some((next_fingerprint(a), self.inputs(&a.next_obs, &a.next_num_points, a.len())?))
+            Some(a) if overlap && !a.is_empty() => {
+                match (
+                    self.inputs(&a.next_obs, &a.next_num_points, a.len()),
+                    self.inputs(&a.obs, &a.obs_num_points, a.len()),
+                ) {
+                    (Ok(next_input), Ok(obs_input)) => {
+                        Some((next_fingerprint(a), next_input, obs_fingerprint(a), obs_input))
+                    }
+                    (Err(e), _) | (_, Err(e)) => {
+                        // Its own update reports it; this one goes on without the work ahead.
+                        tracing::warn!("the next batch does not fit the network: {e}");
+                        None
+                    }
+                }
             }
             _ => None,
         };
@@ -282,33 +303,49 @@ impl Learner {
                 loss.backward();
                 self.opt.step()
             }
-            Some((fingerprint, input)) => {
-                let job = SendNextForwards(NextForwards { online: &self.online, target: &self.target, next: input });
+            Some((next_fp, next_input, obs_fp, obs_input)) => {
+                let job = SendAhead {
+                    forwards: NextForwards { online: &self.online, target: &self.target, next: next_input },
+                    obs: obs_input,
+                    // A target network that samples by FPS draws in every forward: a forward
+                    // done ahead and then not used would shift its draws.
+                    target: !copy_due && !self.target.draws_random_numbers(),
+                };
                 let opt = &mut self.opt;
-                let (target_next, grad_norm) = beside(
+                let ((target_next, obs_prepared), grad_norm) = beside(
                     move || {
                         let job = job;
-                        tch::no_grad(|| job.0.run(false, true))
+                        tch::no_grad(|| {
+                            let target_next =
+                                if job.target { job.forwards.run(false, true).map(|(_, t)| t) } else { Ok(None) };
+                            (target_next, job.forwards.online.prepare(job.obs))
+                        })
                     },
                     || {
                         loss.backward();
                         opt.step()
                     },
                 );
-                match target_next {
-                    Ok((_, Some(target_next))) => {
-                        self.ahead = Some(Ahead { next_fingerprint: *fingerprint, target_next });
-                    }
-                    Ok((_, None)) => {}
-                    Err(e) => tracing::warn!("the target forward over the next batch failed (done again with it): {e}"),
-                }
+                let target_next = target_next
+                    .inspect_err(|e| {
+                        tracing::warn!("the target forward over the next batch failed (done again with it): {e}")
+                    })
+                    .ok()
+                    .flatten();
+                let obs_prepared = obs_prepared
+                    .inspect_err(|e| tracing::warn!("the K-NN of the next batch failed (done again with it): {e}"))
+                    .ok();
+                self.ahead =
+                    Some(Ahead { next_fingerprint: *next_fp, target_next, obs_fingerprint: *obs_fp, obs_prepared });
                 grad_norm
             }
         };
         let mean_q = tch::no_grad(|| out.q.gather(1, &actions.unsqueeze(1), false).mean(Kind::Float).double_value(&[]));
         self.counters.updates += 1;
         if self.counters.updates.is_multiple_of(self.cfg.rainbow.target_update_every) {
-            self.ahead = None;
+            if let Some(a) = &mut self.ahead {
+                a.target_next = None;
+            }
             self.target_vs.copy(&self.online_vs)?;
         }
         Ok(UpdateStats { loss: loss.double_value(&[]), mean_q, grad_norm, priorities: rainbow::priorities(&per_item) })
@@ -332,7 +369,8 @@ impl Learner {
 
     /// The forwards over the next observations on a second thread while this one runs the
     /// training forward over `obs` (`learner.overlap_next`); the target network's is skipped when
-    /// `target_ready` holds it (computed during the previous update). The training forward's
+    /// `target_ready` holds it (computed during the previous update), and the training forward
+    /// uses `obs_prepared` (its first stage's K-NN, computed then too, or nothing). The training forward's
     /// buffer writes (batch-norm running statistics, spectral-norm vectors) are held back until
     /// the other thread is done, so it reads them as a sequential update's first forwards do. A
     /// network that samples by FPS draws from its generator in every forward: its online forward
@@ -344,6 +382,7 @@ impl Learner {
         rewards: &Tensor,
         discounts: &Tensor,
         target_ready: Option<Tensor>,
+        obs_prepared: nets::Prepared,
     ) -> Result<(Tensor, nets::RlOutput), TrainError> {
         let online_first = self.online.draws_random_numbers();
         let online_next_first = if online_first {
@@ -353,7 +392,7 @@ impl Learner {
         };
         let (online_beside, target_beside) = (!online_first, target_ready.is_none());
         let job = SendNextForwards(NextForwards { online: &self.online, target: &self.target, next });
-        let train = || nets::layers::defer_buffer_writes(|| self.online.forward_rl(obs, true));
+        let train = || nets::layers::defer_buffer_writes(|| self.online.forward_rl_prepared(obs, true, &obs_prepared));
         let (beside_result, (out, writes)) = if online_beside || target_beside {
             beside(
                 move || {
@@ -365,8 +404,10 @@ impl Learner {
         } else {
             (Ok((None, None)), train())
         };
-        writes.apply();
+        // A failed forward fails the update before any buffer is written, as in the sequential
+        // order (where the forwards over the next observations come first).
         let (online_next, target_next) = beside_result?;
+        writes.apply();
         let online_next = online_next.or(online_next_first).expect("the online forward ran on one of the threads");
         let target_next = target_next.or(target_ready).expect("the target forward ran or was ready");
         let target_dist = self.target_distribution(&online_next, &target_next, rewards, discounts);
@@ -434,9 +475,9 @@ impl Learner {
 
     /// Restores networks, optimizer and counters from `ckpt`.
     pub fn restore(&mut self, ckpt: &Checkpoint) -> Result<(), TrainError> {
+        self.ahead = None;
         ckpt.copy_group_into(&self.online_vs, "online")?;
         ckpt.copy_group_into(&self.target_vs, "target")?;
-        self.ahead = None;
         let opt = ckpt.group("optimizer").ok_or_else(|| TrainError::Restore("lacks the optimizer group".into()))?;
         let opt: Vec<(String, Tensor)> = opt.iter().map(|(k, t)| (k.clone(), t.to_device(self.device))).collect();
         self.opt.load_state(&opt).map_err(TrainError::Restore)?;
@@ -467,18 +508,33 @@ impl NextForwards<'_> {
     }
 }
 
-/// The target network's distribution over the next observations of the batch the next update is
-/// expected on ([`Learner::update_ahead`]).
+/// The weight-independent work for the batch the next update is expected on, done during this
+/// one ([`Learner::update_ahead`]).
 struct Ahead {
     /// [`next_fingerprint`] of that batch.
     next_fingerprint: u64,
-    target_next: Tensor,
+    /// The target network's distributions over its next observations (none after a target copy).
+    target_next: Option<Tensor>,
+    /// [`obs_fingerprint`] of that batch.
+    obs_fingerprint: u64,
+    /// The online network's first-stage K-NN of its observations.
+    obs_prepared: Option<nets::Prepared>,
 }
 
-/// What the target forward over a batch's next observations depends on: their points and counts.
-fn next_fingerprint(batch: &Batch) -> u64 {
-    let words = batch.next_obs.iter().map(|x| x.to_bits()).chain(batch.next_num_points.iter().copied());
+/// A fingerprint of clouds (points and counts): what the work done ahead for them depends on.
+fn clouds_fingerprint(points: &[f32], counts: &[u32]) -> u64 {
+    let words = points.iter().map(|x| x.to_bits()).chain(counts.iter().copied());
     words.fold(0xcbf2_9ce4_8422_2325u64, |h, w| (h ^ w as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// [`clouds_fingerprint`] of a batch's next observations.
+fn next_fingerprint(batch: &Batch) -> u64 {
+    clouds_fingerprint(&batch.next_obs, &batch.next_num_points)
+}
+
+/// [`clouds_fingerprint`] of a batch's observations.
+fn obs_fingerprint(batch: &Batch) -> u64 {
+    clouds_fingerprint(&batch.obs, &batch.obs_num_points)
 }
 
 /// Runs `work` on a second thread while this one runs `here`, and returns both results. The
@@ -502,18 +558,30 @@ fn beside<A: Send, B>(work: impl FnOnce() -> A + Send, here: impl FnOnce() -> B)
 /// [`NextForwards`] handed to the thread beside the training forward.
 struct SendNextForwards<'a>(NextForwards<'a>);
 
+/// The next batch's work handed to the thread beside the backward: the target forward over its
+/// next observations (when `target`) and the K-NN of its observations (`Network::prepare` of the
+/// online network, which reads the input and the network's configuration, no tensor of it).
+struct SendAhead<'a> {
+    forwards: NextForwards<'a>,
+    obs: &'a Input,
+    target: bool,
+}
+
 // SAFETY: tch's `Tensor` is `Send` but not `Sync`, so shared references to the networks and the
 // input cannot cross threads by themselves. The other thread only reads them: inference forwards
 // under `no_grad` read weights, batch-norm and spectral-norm buffers and the input, and write only
-// tensors they create. What runs beside it never writes a tensor it reads before the join
-// (`beside` joins inside a scope, before the borrows end): the training forward
-// (`Learner::overlapped_forwards`) reads the same weights and input and records them in its
-// autograd graph (atomic reference counts), its buffer writes held back (`defer_buffer_writes`)
-// until the join; the backward and Adam beside a forward of the next batch
-// (`Learner::update_ahead`) write the online network's gradients and weights, and that thread
-// reads only the target network (its copy from the online one comes after the join). libtorch
-// allows concurrent reads of a tensor.
+// tensors they create. The training forward beside it (`Learner::overlapped_forwards`) never
+// writes a tensor it reads before the join (`beside` joins inside a scope, before the borrows
+// end): it reads the same weights and input and records them in its autograd graph (atomic
+// reference counts), and its buffer writes are held back (`defer_buffer_writes`) until the join.
+// libtorch allows concurrent reads of a tensor.
 unsafe impl Send for SendNextForwards<'_> {}
+
+// SAFETY: as for `SendNextForwards`. This thread reads the target network, the two inputs and the
+// online network's configuration (`Network::prepare` reads no tensor of the network). The
+// backward and Adam beside it (`Learner::update_ahead`) write the online network's gradients and
+// weights only, and the target network's copy from the online one comes after the join.
+unsafe impl Send for SendAhead<'_> {}
 
 /// The checkpoint attachment recording where it came from ([`common::provenance::Provenance`]:
 /// the run's commit, preset, overrides and budget, with the load when it was written).
@@ -806,8 +874,11 @@ impl<'a, T: Transport> Training<'a, T> {
             // The next update's batch now, without waiting: when the rate limiter holds it back
             // (or the server does not answer) the next step samples as usual and reports.
             let t_ahead = Instant::now();
-            self.have_ahead =
-                self.client.sample_into(&mut self.ahead, self.cfg.rainbow.batch_size, Duration::ZERO).is_ok();
+            let sampled = self.client.sample_into(&mut self.ahead, self.cfg.rainbow.batch_size, Duration::ZERO);
+            if let Err(e) = &sampled {
+                tracing::debug!("no batch sampled ahead: {e}");
+            }
+            self.have_ahead = sampled.is_ok();
             self.interval.sample_s += t_ahead.elapsed().as_secs_f64();
         }
         let batch = &self.batch;
@@ -938,6 +1009,7 @@ impl<'a, T: Transport> Training<'a, T> {
 /// Builds a learner for the run in `dir`, restoring its newest good checkpoint when `resume`.
 pub fn open(dir: &RunDir, cfg: &Config, resume: bool) -> Result<Learner, TrainError> {
     let dev = device(cfg)?;
+    crate::configure_allocator(cfg);
     if cfg.learner.torch_threads > 0 {
         tch::set_num_threads(cfg.learner.torch_threads as i32);
     }

@@ -2,7 +2,9 @@
 //! optimizer state and batches, 20 Rainbow updates of the cpu preset's networks (Classif-CSS+RL and
 //! EncDec-CSS+RL at cpu sizes) must give the same online and target weights, Adam moments and step,
 //! batch-norm running statistics, spectral-norm vectors, losses, gradient norms and priorities as
-//! the learner of the commit the fixtures were written with, to within 1e-4 relative.
+//! the learner of the commit the fixtures were written with, to within 1e-4 relative. Each test
+//! runs the 20 updates twice, with `learner.overlap_next` off and on (two threads; each update
+//! given the next one's batch), and the two must also be bitwise equal.
 //!
 //! The fixtures (`testdata/unchanged-maths-<net>.json`) hold, for every tensor of the learner's
 //! checkpoint groups (`online`, `target`, `optimizer`), its element count, L1 and L2 norms, sum and
@@ -78,12 +80,13 @@ fn digest(name: String, t: &Tensor) -> TensorDigest {
 /// The cpu preset with `network.name = net`, a target copy every 7 updates (so that 20 updates
 /// copy it twice), the run's seed, and the next observations' forwards beside the training
 /// forward or before it (`learner.overlap_next`).
-fn config(net: &str, overlap: bool) -> Config {
-    let sets = [
+fn config(net: &str, overlap: bool, extra: &[&str]) -> Config {
+    let mut sets = vec![
         format!("network.name={net}"),
         "rainbow.target_update_every=7".to_string(),
         format!("learner.overlap_next={overlap}"),
     ];
+    sets.extend(extra.iter().map(|s| s.to_string()));
     Config::resolve(Preset::Cpu, None, &sets).expect("config")
 }
 
@@ -105,19 +108,29 @@ fn batch(cfg: &Config, k: usize) -> transport::wire::Batch {
 }
 
 fn run(net: &str, overlap: bool) -> Fixture {
+    run_with(net, overlap, &[], 1, None)
+}
+
+/// The 20 updates of `net` (with the `extra` overrides) at `threads` intra-op threads; with the
+/// overlap, update `wrong_ahead` is handed a batch other than the next one as its ahead batch.
+fn run_with(net: &str, overlap: bool, extra: &[&str], threads: i32, wrong_ahead: Option<usize>) -> Fixture {
     let _torch = crate::torch_test_lock();
     // One intra-op thread: libtorch's parallel reductions split by the thread count, so the
     // rounding (and, the update being chaotic at rounding level, the result) would otherwise
     // depend on the machine's cores. The fixtures are written with one thread too.
-    tch::set_num_threads(1);
-    let cfg = config(net, overlap);
+    tch::set_num_threads(threads);
+    let cfg = config(net, overlap, extra);
     let mut learner = Learner::new(&cfg, tch::Device::Cpu).expect("learner");
     let (mut losses, mut grad_norms, mut priorities) = (Vec::new(), Vec::new(), Vec::new());
     let batches: Vec<_> = (0..UPDATES).map(|k| batch(&cfg, k)).collect();
     for k in 0..UPDATES {
         // With the overlap, each update is also given the next one's batch, as training does
         // (its target forward runs beside this update's backward).
-        let ahead = if overlap { batches.get(k + 1) } else { None };
+        let ahead = match overlap {
+            false => None,
+            true if wrong_ahead == Some(k) => batches.get(k + 2),
+            true => batches.get(k + 1),
+        };
         let s = learner.update_ahead(&batches[k], ahead).expect("update");
         losses.push(s.loss);
         grad_norms.push(s.grad_norm);
@@ -252,6 +265,31 @@ fn check_pinned(net: &str, test: &str) {
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{net} (pinned numerics, child process):\n{text}");
     assert!(text.contains("1 passed"), "the child ran no test:\n{text}");
+}
+
+/// The overlap where the fixtures do not reach: a network that samples by FPS (the online forward
+/// over the next observations stays first; no target forward ahead), dropout (libtorch's
+/// generator, drawn by the training forward only), two intra-op threads, and an update handed the
+/// wrong batch ahead (its work is not used). Off and on must be bitwise equal.
+fn overlap_is_bitwise_sequential_beyond_the_fixtures() {
+    let extra = ["network.dropout=0.5"];
+    for (net, threads) in [("encdec-fps-rl", 1), ("classif-css-rl", 2)] {
+        let off = run_with(net, false, &extra, threads, None);
+        let on = run_with(net, true, &extra, threads, Some(4));
+        assert!(off == on, "{net} at {threads} thread(s): the overlapped updates differ from the sequential ones");
+        assert!(off.losses.iter().all(|l| l.is_finite()) && off.losses[0] != off.losses[UPDATES - 1]);
+    }
+}
+
+#[test]
+fn overlapped_updates_are_bitwise_sequential_with_fps_dropout_two_threads_and_a_wrong_ahead_batch() {
+    if std::env::var_os(CHILD).is_some() {
+        return overlap_is_bitwise_sequential_beyond_the_fixtures();
+    }
+    check_pinned(
+        "(beyond the fixtures)",
+        "overlapped_updates_are_bitwise_sequential_with_fps_dropout_two_threads_and_a_wrong_ahead_batch",
+    );
 }
 
 #[test]

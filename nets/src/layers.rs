@@ -184,8 +184,18 @@ impl BufferWrites {
 /// so the values `f` computes, and those [`BufferWrites::apply`] writes afterwards, are bitwise
 /// the ones of writing at once.
 pub fn defer_buffer_writes<R>(f: impl FnOnce() -> R) -> (R, BufferWrites) {
-    let outer = DEFERRED.with(|d| d.replace(Some(Vec::new())));
+    /// Puts the outer state back however `f` ends (a panic must not leave this thread deferring).
+    struct Restore(Option<Option<Vec<(Tensor, Tensor)>>>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            if let Some(outer) = self.0.take() {
+                DEFERRED.with(|d| d.replace(outer));
+            }
+        }
+    }
+    let mut restore = Restore(Some(DEFERRED.with(|d| d.replace(Some(Vec::new())))));
     let r = f();
+    let outer = restore.0.take().expect("restored once");
     let held = DEFERRED.with(|d| d.replace(outer)).unwrap_or_default();
     (r, BufferWrites(held))
 }
@@ -410,5 +420,50 @@ mod tests {
             let diff = (padded.narrow(1, 0, m) - &alone).abs().max().double_value(&[]);
             assert!(diff < 1e-5, "{kind:?} cross attention in training: {diff}");
         }
+    }
+
+    /// Buffer writes held back by `defer_buffer_writes` end bitwise where writing at once ends,
+    /// also for a layer used twice in one forward (the second use reads the first's new value),
+    /// and the buffers are untouched until `apply`.
+    #[test]
+    fn deferred_buffer_writes_end_where_writing_at_once_ends() {
+        // Two copies of the same layers (copied, not re-drawn: other tests draw from libtorch's
+        // generator on their threads meanwhile).
+        let build = || {
+            let vs = nn::VarStore::new(tch::Device::Cpu);
+            let bn = MaskedBatchNorm::new(&(vs.root() / "bn"), 6);
+            let sn = SnLinear::new(&(vs.root() / "sn"), 6, 4);
+            (vs, bn, sn)
+        };
+        let x = Tensor::randn([3, 5, 6], (Kind::Float, tch::Device::Cpu));
+        let mask = Tensor::ones([3, 5], (Kind::Float, tch::Device::Cpu));
+        let forward = |bn: &MaskedBatchNorm, sn: &SnLinear| {
+            let y = bn.forward(&x, &mask, true);
+            let y = bn.forward(&(&y * 2.0 + 1.0), &mask, true);
+            let z = sn.forward(&y, true);
+            (y, sn.forward(&z.narrow(2, 0, 4).repeat([1, 1, 2]).narrow(2, 0, 6), true))
+        };
+        let bits = |vs: &nn::VarStore| -> Vec<(String, Vec<f32>)> {
+            let mut v: Vec<(String, Vec<f32>)> = vs
+                .variables()
+                .into_iter()
+                .map(|(k, t)| (k, Vec::<f32>::try_from(t.detach().reshape([-1])).unwrap()))
+                .collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let (vs_now, bn, sn) = build();
+        let (mut vs_held, bn_held, sn_held) = build();
+        vs_held.copy(&vs_now).unwrap();
+        let before = bits(&vs_held);
+        let (y_now, out_now) = forward(&bn, &sn);
+        let (bn, sn) = (bn_held, sn_held);
+        let ((y_held, out_held), writes) = defer_buffer_writes(|| forward(&bn, &sn));
+        assert_eq!(writes.len(), 8, "two batch-norm uses and two spectral-norm uses, two buffers each");
+        assert_eq!(bits(&vs_held), before, "nothing written before apply");
+        writes.apply();
+        assert_eq!(bits(&vs_held), bits(&vs_now), "the buffers end bitwise the same");
+        assert!(y_held.equal(&y_now) && out_held.equal(&out_now), "the outputs are bitwise the same");
+        assert_ne!(bits(&vs_now), before, "the forward did write its buffers");
     }
 }

@@ -592,6 +592,8 @@ impl Network {
     /// once for several forwards of networks of the same config over the same input (the learner's
     /// online and target forwards over the next observations): the K-NN of the first encoder stage
     /// when that stage keeps every point (EncDec, Segm; the Classif core samples by features).
+    /// It reads the input and the network's configuration, never a tensor of the network: the
+    /// learner runs it for the next batch beside a backward and Adam step that write the weights.
     pub fn prepare(&self, input: &Input) -> Result<Prepared, NetError> {
         let knn0 = match self.stages.first() {
             Some(s) if s.sampling == Sampling::All => {

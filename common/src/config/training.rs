@@ -286,14 +286,24 @@ pub struct LearnerConfig {
     pub log_every: u64,
     /// libtorch intra-op threads of the learner (0: libtorch's default).
     pub torch_threads: usize,
-    /// Run each update's two forwards over the next observations (online and target network, no
-    /// gradient: the target distribution of §5's double-Q loss) on a second thread while this one
-    /// runs the training forward over the observations. The update is bitwise the same (the
-    /// training forward's batch-norm and spectral-norm buffer writes wait until both are done;
-    /// a network that samples by FPS keeps its online forwards in order on one thread), and it
-    /// takes a second core: on the cpu preset the learner is the bottleneck while the actors wait
-    /// on the rate limiter most of the time (issue 28). cpu: on; paper: off (not measured on a GPU).
+    /// Two threads per update (issue 28): each update's two forwards over the next observations
+    /// (online and target network, no gradient: the target distribution of §5's double-Q loss)
+    /// run on a second thread beside the training forward, and the target network's forward over
+    /// the next batch (with its first stage's K-NN) beside the backward and Adam step. Each update
+    /// is bitwise what it is without (the training forward's batch-norm and spectral-norm buffer
+    /// writes wait until both threads are done; a network that samples by FPS keeps its forwards
+    /// in order). For the next batch's work the training loop samples that batch before it sends
+    /// this update's priorities: one update of priority lag (Ape-X's learner prefetches alike), so
+    /// a run with it trains on slightly different batches than one without. It takes a second
+    /// core, which on the cpu preset is mostly idle (the actors wait on the rate limiter). cpu: on;
+    /// paper: off (not measured on a GPU).
     pub overlap_next: bool,
+    /// Set glibc's `malloc` thresholds in the learner, its benchmark and the inference service so
+    /// that libtorch's tensors reuse memory the process has instead of mapping fresh pages for
+    /// every large one (`learner::tune_allocator`; issue 28: 1.15–1.2× on the cpu preset's update,
+    /// and without it a two-thread update slowed over a run). The memory a forward frees stays with
+    /// the process. Off: glibc's defaults. cpu and paper: on.
+    pub tune_allocator: bool,
 }
 
 impl LearnerConfig {
@@ -306,6 +316,7 @@ impl LearnerConfig {
             log_every: if paper { 500 } else { 50 },
             torch_threads: if paper { 0 } else { 1 },
             overlap_next: !paper,
+            tune_allocator: true,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {
