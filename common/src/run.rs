@@ -445,7 +445,13 @@ pub fn write_atomic_with<E>(
 
 /// FNV-1a (64 bits) of `bytes`: a stable hash for names and fingerprints (not for secrets).
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    fnv1a64_words(bytes.iter().map(|&b| b as u32))
+}
+
+/// [`fnv1a64`]'s step over 32-bit words instead of bytes (a quarter of the steps over the same
+/// data; a different hash than [`fnv1a64`] of their bytes): fingerprints of large float arrays.
+pub fn fnv1a64_words(words: impl IntoIterator<Item = u32>) -> u64 {
+    words.into_iter().fold(0xcbf2_9ce4_8422_2325u64, |h, w| (h ^ w as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
 /// The exit status of a process that refuses the run's configuration in a way a restart cannot

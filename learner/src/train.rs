@@ -280,24 +280,18 @@ impl Learner {
         // forward unless the target network is copied at the end of this update, and the K-NN of
         // its observations' first stage.
         let copy_due = (self.counters.updates + 1).is_multiple_of(self.cfg.rainbow.target_update_every);
-        let ahead = match ahead {
-            Some(a) if overlap && !a.is_empty() => {
-                match (
-                    self.inputs(&a.next_obs, &a.next_num_points, a.len()),
-                    self.inputs(&a.obs, &a.obs_num_points, a.len()),
-                ) {
-                    (Ok(next_input), Ok(obs_input)) => {
-                        Some((next_fingerprint(a), next_input, obs_fingerprint(a), obs_input))
-                    }
-                    (Err(e), _) | (_, Err(e)) => {
-                        // Its own update reports it; this one goes on without the work ahead.
-                        tracing::warn!("the next batch does not fit the network: {e}");
-                        None
-                    }
-                }
-            }
-            _ => None,
-        };
+        let ahead = ahead.filter(|a| overlap && !a.is_empty()).and_then(|a| {
+            let inputs = self.inputs(&a.next_obs, &a.next_num_points, a.len()).and_then(|next_input| {
+                Ok((
+                    next_fingerprint(a),
+                    next_input,
+                    obs_fingerprint(a),
+                    self.inputs(&a.obs, &a.obs_num_points, a.len())?,
+                ))
+            });
+            // Its own update reports it; this one goes on without the work ahead.
+            inputs.inspect_err(|e| tracing::warn!("the next batch does not fit the network: {e}")).ok()
+        });
         let grad_norm = match &ahead {
             None => {
                 loss.backward();
@@ -523,8 +517,7 @@ struct Ahead {
 
 /// A fingerprint of clouds (points and counts): what the work done ahead for them depends on.
 fn clouds_fingerprint(points: &[f32], counts: &[u32]) -> u64 {
-    let words = points.iter().map(|x| x.to_bits()).chain(counts.iter().copied());
-    words.fold(0xcbf2_9ce4_8422_2325u64, |h, w| (h ^ w as u64).wrapping_mul(0x0100_0000_01b3))
+    common::run::fnv1a64_words(points.iter().map(|x| x.to_bits()).chain(counts.iter().copied()))
 }
 
 /// [`clouds_fingerprint`] of a batch's next observations.

@@ -185,18 +185,16 @@ impl BufferWrites {
 /// the ones of writing at once.
 pub fn defer_buffer_writes<R>(f: impl FnOnce() -> R) -> (R, BufferWrites) {
     /// Puts the outer state back however `f` ends (a panic must not leave this thread deferring).
-    struct Restore(Option<Option<Vec<(Tensor, Tensor)>>>);
+    struct Restore(Option<Vec<(Tensor, Tensor)>>);
     impl Drop for Restore {
         fn drop(&mut self) {
-            if let Some(outer) = self.0.take() {
-                DEFERRED.with(|d| d.replace(outer));
-            }
+            let outer = self.0.take();
+            DEFERRED.with(|d| d.replace(outer));
         }
     }
-    let mut restore = Restore(Some(DEFERRED.with(|d| d.replace(Some(Vec::new())))));
+    let _restore = Restore(DEFERRED.with(|d| d.replace(Some(Vec::new()))));
     let r = f();
-    let outer = restore.0.take().expect("restored once");
-    let held = DEFERRED.with(|d| d.replace(outer)).unwrap_or_default();
+    let held = DEFERRED.with(|d| d.borrow_mut().take()).unwrap_or_default();
     (r, BufferWrites(held))
 }
 
