@@ -1,6 +1,7 @@
 //! Integration tests: the paired evaluation (`actor evaluate`) and the report (`report`) on a small
 //! fixture run — paired trials start identically, results do not depend on the number of worker
-//! processes, bad checkpoints are refused by name, and the Markdown's numbers are the JSON's.
+//! processes, bad checkpoints are refused by name, and the Markdown's numbers are the JSON's; and
+//! the validation curve (`actor curve`), each of whose points is a checkpoint's paired evaluation.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -459,4 +460,134 @@ fn test_seeds_need_test_and_every_use_is_logged() {
     let out = actor(&["simulate", "--episodes", "1", "--seed", &test_seed, "--test", "--test-log", &l, "--json"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(read_uses(&log).unwrap().len(), 1);
+}
+
+#[test]
+fn a_validation_curve_is_each_checkpoints_paired_evaluation_and_skips_a_corrupt_one() {
+    let (tmp, run, cfg) = fixture("curve-run", 5, &[]);
+    // Four more checkpoints with other weights, as if saved at 100..400 updates; then a corrupt one
+    // at 500 (the curve skips it, with a warning).
+    let store = nets::checkpoint::CheckpointStore::new(&run, 10);
+    for k in 1..=5u64 {
+        // The learner draws from libtorch's global generator: hold the guard so no other test sees it.
+        let l = {
+            let _g = crate::util::torch_seeded(0);
+            learner::train::Learner::new(&cfg, tch::Device::Cpu).unwrap()
+        };
+        let mut ckpt = l.checkpoint(None);
+        ckpt.updates = 100 * k;
+        // The same config (a curve refuses mixed ones), other weights: the online network scaled.
+        for (group, tensors) in ckpt.groups.iter_mut() {
+            if group == "online" {
+                for (_, t) in tensors.iter_mut() {
+                    *t = &*t * (1.0 + 0.25 * k as f64);
+                }
+            }
+        }
+        store.save(&ckpt).unwrap();
+    }
+    let bad = run.join("checkpoints/ckpt-000000000500/online.safetensors");
+    let mut bytes = std::fs::read(&bad).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&bad, bytes).unwrap();
+    let out_dir = tmp.path().join("curve");
+    let out = Command::new(crate::util::bin("actor"))
+        .args(["curve", "--trials", "3", "--seed", "9", "--points", "3", "--processes", "2", "--json", "--run-dir"])
+        .arg(&run)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("skipping checkpoint") && err.contains("ckpt-000000000500"),
+        "the corrupt one is named: {err}"
+    );
+    let curve: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(curve["checkpoints_available"], 5);
+    let points = curve["points"].as_array().unwrap();
+    let updates: Vec<u64> = points.iter().map(|p| p["updates"].as_u64().unwrap()).collect();
+    assert_eq!(updates, vec![0, 200, 400], "evenly spaced, the first and the newest intact one included");
+    // Each point is what `actor evaluate --policies rl,greedy --no-lookahead` gives its checkpoint.
+    let mut qs = Vec::new();
+    for p in points {
+        let ckpt = PathBuf::from(p["checkpoint"].as_str().unwrap());
+        let e = evaluate_json(
+            &[
+                "--trials",
+                "3",
+                "--seed",
+                "9",
+                "--policies",
+                "rl,greedy",
+                "--no-lookahead",
+                "--processes",
+                "1",
+                "--json",
+            ],
+            &[Path::new("--checkpoint"), &ckpt],
+        )
+        .unwrap();
+        let rl = &e["policies"]["rl"];
+        assert_eq!(p["mean_return"], rl["mean_return"]);
+        assert_eq!((&p["ci95_low"], &p["ci95_high"]), (&rl["ci95_low"], &rl["ci95_high"]));
+        assert_eq!(p["revisit_share"], rl["revisit_share"]);
+        assert_eq!(p["rl_vs_greedy"], e["paired"]["rl_vs_greedy"]);
+        assert_eq!(curve["oracle"]["mean_return"], e["policies"]["greedy"]["mean_return"]);
+        let saved: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(
+                out_dir.join(format!("evaluations/ckpt-{:012}.json", p["updates"].as_u64().unwrap())),
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        for k in ["policies", "paired", "diagnostics", "updates", "config_fingerprint"] {
+            assert_eq!(saved[k], e[k], "evaluations/…json: {k}");
+        }
+        qs.push(saved["diagnostics"]["mean_q_legal_moves"].as_f64().unwrap());
+    }
+    // Each point is its own checkpoint's: differently initialised networks give other Q-values.
+    assert!(qs.windows(2).all(|w| w[0] != w[1]), "{qs:?}");
+    let csv = std::fs::read_to_string(out_dir.join("validation_curve.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 4, "{csv}");
+    assert!(rows[0].starts_with("updates,mean_return,") && rows[2].starts_with("200,"), "{csv}");
+    let png = std::fs::read(out_dir.join("validation_curve.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let svg = std::fs::read_to_string(out_dir.join("validation_curve.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("greedy oracle"), "the SVG carries its legend");
+    // A test seed is refused, and so is a run without a checkpoint.
+    let out = Command::new(crate::util::bin("actor"))
+        .args(["curve", "--trials", "3", "--seed", &common::seeds::TEST_SEEDS[0].to_string(), "--run-dir"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("is a test seed"));
+    // A checkpoint that carries another config (here another run.seed) does not join the curve.
+    let mut other = cfg.clone();
+    other.run.seed = 4;
+    let l = {
+        let _g = crate::util::torch_seeded(0);
+        learner::train::Learner::new(&other, tch::Device::Cpu).unwrap()
+    };
+    let mut ckpt = l.checkpoint(None);
+    ckpt.updates = 600;
+    store.save(&ckpt).unwrap();
+    let out = Command::new(crate::util::bin("actor"))
+        .args(["curve", "--trials", "3", "--seed", "9", "--points", "3", "--processes", "1", "--run-dir"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("carry different configs") && err.contains("ckpt-000000000600"),
+        "{err}"
+    );
+    let empty = tmp.path().join("empty-run");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = Command::new(crate::util::bin("actor")).args(["curve", "--run-dir"]).arg(&empty).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("no intact checkpoint"), "{err}");
 }

@@ -1,6 +1,7 @@
 //! The report's figures, each written as PNG and SVG with plotters: the paper's Fig. 3 left
 //! (learning curves), Fig. 3 right (the paired evaluation per step), Fig. 4 (a trajectory at four
-//! moments) and Fig. 5 (the representative points FPS and CSS keep).
+//! moments) and Fig. 5 (the representative points FPS and CSS keep); and a run's validation curve
+//! (`actor curve`).
 //!
 //! Text is drawn with DejaVu Sans, embedded (`assets/DejaVuSans.ttf`, Bitstream Vera licence beside
 //! it), so a figure looks the same on any machine; axes carry their units (cells, points of reward,
@@ -245,6 +246,89 @@ impl Figure for PerStep<'_> {
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], c.stroke_width(3)));
         }
         legend_box(&mut chart, SeriesLabelPosition::UpperLeft, 18)
+    }
+}
+
+/// A run's validation curve (`actor curve`): plain greedy's mean return per checkpoint with its
+/// 95 % CI as a shaded band, against the oracle's mean on the same trials (dashed, its CI shaded).
+pub struct ValidationCurve<'a> {
+    /// The curve.
+    pub curve: &'a crate::curve::Curve,
+}
+
+impl Figure for ValidationCurve<'_> {
+    fn size(&self) -> (u32, u32) {
+        (1100, 680)
+    }
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        root.fill(&WHITE).map_err(err)?;
+        let c = self.curve;
+        let xs: Vec<f64> = c.points.iter().map(|p| p.updates as f64).collect();
+        let (x0, x1) = match (xs.first(), xs.last()) {
+            (Some(&a), Some(&b)) if b > a => (a, b),
+            (Some(&a), _) => (a - 1.0, a + 1.0),
+            _ => (0.0, 1.0),
+        };
+        let pad = (x1 - x0) * 0.03;
+        let (x0, x1) = (x0 - pad, x1 + pad);
+        let hi = c.points.iter().map(|p| p.ci95_high).chain([c.oracle.ci95_high]).fold(1.0f64, f64::max) * 1.08;
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("Validation curve: plain greedy on {} paired trials (seed {})", c.trials, c.seed),
+                (FONT, 26),
+            )
+            .margin(18)
+            .x_label_area_size(60)
+            .y_label_area_size(80)
+            .build_cartesian_2d(x0..x1, 0f64..hi)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("learner updates")
+            .y_desc("true-label return per trial (reward points)")
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style((FONT, 18))
+            .axis_desc_style((FONT, 20))
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(err)?;
+        let o = &c.oracle;
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                vec![(x0, o.ci95_low), (x1, o.ci95_low), (x1, o.ci95_high), (x0, o.ci95_high)],
+                GREEDY.mix(0.15).filled(),
+            )))
+            .map_err(err)?;
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(x0, o.mean_return), (x1, o.mean_return)],
+                10,
+                6,
+                GREEDY.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label(format!("greedy oracle: {:.1} (95% CI {:.1}–{:.1})", o.mean_return, o.ci95_low, o.ci95_high))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], GREEDY.stroke_width(2)));
+        let colour = network_colour(&c.network);
+        let mut band: Vec<(f64, f64)> = c.points.iter().map(|p| (p.updates as f64, p.ci95_high)).collect();
+        band.extend(c.points.iter().rev().map(|p| (p.updates as f64, p.ci95_low)));
+        chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2).filled()))).map_err(err)?;
+        let line: Vec<(f64, f64)> = c.points.iter().map(|p| (p.updates as f64, p.mean_return)).collect();
+        let last = c.points.last();
+        chart
+            .draw_series(LineSeries::new(line.clone(), colour.stroke_width(3)))
+            .map_err(err)?
+            .label(match last {
+                Some(p) => format!(
+                    "{} plain greedy: {:.1} at {} updates (95% CI {:.1}–{:.1})",
+                    c.network, p.mean_return, p.updates, p.ci95_low, p.ci95_high
+                ),
+                None => format!("{} plain greedy", c.network),
+            })
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], colour.stroke_width(3)));
+        chart.draw_series(line.iter().map(|&p| Circle::new(p, 4, colour.filled()))).map_err(err)?;
+        legend_box(&mut chart, SeriesLabelPosition::LowerRight, 18)
     }
 }
 

@@ -6,8 +6,9 @@
 //!   [`adder`] (the n-step assembly and the collision-free rule, a pure state machine);
 //! - [`qpolicy`]: the trained network's greedy policy and its Q diagnostics;
 //!   [`evaluate`]: the paired evaluation of a checkpoint against the greedy oracle and random
-//!   (confidence intervals, paired tests, Q diagnostics); [`report`] and [`figures`]: the paper's
-//!   figures (Fig. 3–5), Table 1 and a Markdown summary.
+//!   (confidence intervals, paired tests, Q diagnostics); [`curve`]: a run's validation curve (the
+//!   plain greedy policy at its checkpoints against the oracle); [`report`] and [`figures`]: the
+//!   paper's figures (Fig. 3–5), Table 1 and a Markdown summary.
 //!
 //! The discriminator plugs into the simulator's reward through [`sim::env::Labeler`] ([`labeler`]);
 //! [`collect`] gathers its labelled training data and [`inspect`] shows where it errs. [`evaluate`]
@@ -18,6 +19,7 @@
 
 pub mod adder;
 pub mod collect;
+pub mod curve;
 pub mod episodes;
 pub mod evaluate;
 pub mod figures;

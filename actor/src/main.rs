@@ -83,6 +83,10 @@ enum Cmd {
     /// prints one JSON line per finished trial.
     #[command(hide = true)]
     EvaluateWorker(EvaluateWorkerArgs),
+    /// A run's validation curve: the plain greedy policy of evenly spaced checkpoints, each paired
+    /// with the greedy oracle on the same validation trials (as `evaluate --policies rl,greedy
+    /// --no-lookahead`); a table, CSV, JSON, every checkpoint's evaluation and a PNG/SVG figure.
+    Curve(CurveArgs),
     /// Table 1's complexity of a config's network: parameters, their bytes, and the peak memory of
     /// one training forward+backward at the given batch (run in its own process, as `report` does).
     #[command(hide = true)]
@@ -186,6 +190,32 @@ struct EvaluateArgs {
     /// final cloud per policy as TensorBoard mesh summaries (DIR/tensorboard) here.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+}
+
+/// The arguments of `actor curve`.
+#[derive(clap::Args)]
+struct CurveArgs {
+    /// The run directory (its intact checkpoints; keep enough with `learner.keep_checkpoints`).
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Paired trials per checkpoint.
+    #[arg(long, default_value_t = 50)]
+    trials: u64,
+    /// Validation seed (test seeds are refused: a curve looks at many checkpoints).
+    #[arg(long, default_value_t = common::seeds::VALIDATION_SEEDS[0])]
+    seed: u64,
+    /// Checkpoints on the curve, at most (evenly spaced; the first and the newest always).
+    #[arg(long, default_value_t = 10)]
+    points: usize,
+    /// Worker processes per evaluation (default: the number of cores).
+    #[arg(long)]
+    processes: Option<usize>,
+    /// Output directory (default: RUN_DIR/curve-SEED).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Print the curve as JSON instead of the table.
+    #[arg(long)]
+    json: bool,
 }
 
 /// The arguments of `actor evaluate-worker`.
@@ -322,6 +352,7 @@ fn main() -> Result<()> {
         Cmd::Run(a) => run(a),
         Cmd::Evaluate(a) => evaluate(a),
         Cmd::EvaluateWorker(a) => evaluate_worker(a),
+        Cmd::Curve(a) => curve(a),
         Cmd::NetMemory(a) => net_memory(a),
         Cmd::Collect(a) => collect(a),
         Cmd::InspectDiscriminator(a) => inspect_discriminator(a),
@@ -473,6 +504,37 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&eval)?);
     } else {
         print!("{}", evaluate::table(&eval));
+    }
+    Ok(())
+}
+
+fn curve(args: CurveArgs) -> Result<()> {
+    let CurveArgs { run_dir, trials, seed, points, processes, out, json } = args;
+    let processes = processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    anyhow::ensure!(processes >= 1, "--processes must be at least 1");
+    let plan = actor::curve::CurvePlan { trials, seed, points, processes };
+    let bar = ProgressBar::new(0);
+    if !std::io::stderr().is_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} trials  {elapsed} (eta {eta})  {msg}").expect("template"),
+    );
+    let exe = std::env::current_exe().context("locating the actor binary")?;
+    let (curve, evals) = actor::curve::run(&exe, &run_dir, &plan, |k, total, r| {
+        bar.set_length(total as u64 * trials);
+        let what = if k == 0 { "oracle".to_string() } else { format!("checkpoint {k} of {}", total - 1) };
+        bar.set_message(format!("{what}: trial {} return {:.1}", r.trial, r.episode_return));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    let dir = out.unwrap_or_else(|| run_dir.join(format!("curve-{seed}")));
+    let figures = actor::curve::write(&dir, &curve, &evals)?;
+    tracing::info!(dir = %dir.display(), figure = %figures[0].display(), "wrote validation_curve.{{csv,json,png,svg}} and evaluations/");
+    if json {
+        println!("{}", serde_json::to_string_pretty(&curve)?);
+    } else {
+        print!("{}", actor::curve::table(&curve));
     }
     Ok(())
 }
