@@ -24,7 +24,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::evaluate::{self, EvalError, Evaluation, PairedSummary, Plan, PolicyKind, Source, TrialResult};
 use crate::figures::{self, FigureError};
-use nets::checkpoint::CheckpointStore;
 use sim::policy::Revisits;
 
 /// Why a curve could not be made.
@@ -158,16 +157,12 @@ pub fn spaced(n: usize, points: usize) -> Vec<usize> {
 
 /// The run's intact checkpoints, by increasing updates, and the reasons others were skipped.
 pub fn checkpoints(run_dir: &Path) -> (Vec<Source>, Vec<String>) {
-    let run_cfg = run_dir.join("config.toml");
     let mut good = Vec::new();
     let mut skipped = Vec::new();
-    for dir in CheckpointStore::new(run_dir, 1).list() {
-        match Source::checkpoint_with(&dir, Some(&run_cfg)).and_then(|s| s.verify().map(|_| s)) {
+    for checkpoint in Source::in_run(run_dir) {
+        match checkpoint {
             Ok(s) => good.push(s),
-            Err(e) => {
-                tracing::warn!("skipping checkpoint: {e}");
-                skipped.push(format!("  - {e}"));
-            }
+            Err(e) => skipped.push(format!("  - {e}")),
         }
     }
     good.sort_by_key(|s| s.updates);
@@ -223,7 +218,6 @@ pub fn run(
     let base =
         Plan { trials: plan.trials, seed: plan.seed, policies: vec![], lookahead: false, revisits: Revisits::Allow };
     let total = chosen.len() + 1;
-    let t0 = std::time::Instant::now();
     let oracle_plan = Plan { policies: vec![PolicyKind::Greedy], ..base.clone() };
     let oracle = evaluate::run_parallel(exe, None, cfg, &oracle_plan, plan.processes, |r| progress(0, total, r))?;
     let both = Plan { policies: vec![PolicyKind::Rl, PolicyKind::Greedy], ..base.clone() };
@@ -260,7 +254,6 @@ pub fn run(
     }
     let g = evals[0].policies[PolicyKind::Greedy.name()].clone();
     prov.finish();
-    tracing::debug!(seconds = t0.elapsed().as_secs_f64(), "curve evaluated");
     let curve = Curve {
         run_dir: run_dir.display().to_string(),
         seed: plan.seed,

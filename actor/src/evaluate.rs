@@ -181,23 +181,31 @@ impl Source {
     /// The newest checkpoint of the run in `run_dir` that is intact and fits its config; the ones
     /// skipped on the way are logged.
     pub fn run_dir(run_dir: &Path) -> Result<Source, EvalError> {
-        let run_cfg = run_dir.join("config.toml");
         let store = CheckpointStore::new(run_dir, 1);
-        let list = store.list();
-        if list.is_empty() {
+        if store.list().is_empty() {
             return Err(LoadError::None(store.dir().to_path_buf()).into());
         }
         let mut reasons = Vec::new();
-        for dir in list {
-            match Self::checkpoint_with(&dir, Some(&run_cfg)).and_then(|s| s.verify().map(|_| s)) {
+        for checkpoint in Self::in_run(run_dir) {
+            match checkpoint {
                 Ok(s) => return Ok(s),
-                Err(e) => {
-                    tracing::warn!("skipping checkpoint: {e}");
-                    reasons.push(format!("  - {e}"));
-                }
+                Err(e) => reasons.push(format!("  - {e}")),
             }
         }
         Err(LoadError::NoneUsable { dir: store.dir().to_path_buf(), reasons: reasons.join("\n") }.into())
+    }
+
+    /// Every checkpoint of the run in `run_dir`, newest first, each opened with the run's
+    /// `config.toml` as fallback and verified; one that fails is logged as skipped.
+    pub fn in_run(run_dir: &Path) -> impl Iterator<Item = Result<Source, EvalError>> {
+        let run_cfg = run_dir.join("config.toml");
+        CheckpointStore::new(run_dir, 1).list().into_iter().map(move |dir| {
+            let opened = Self::checkpoint_with(&dir, Some(&run_cfg)).and_then(|s| s.verify().map(|_| s));
+            if let Err(e) = &opened {
+                tracing::warn!("skipping checkpoint: {e}");
+            }
+            opened
+        })
     }
 
     /// Checks every file's CRC and the fingerprint without building the network.
