@@ -104,13 +104,26 @@ fn the_revisit_rule_takes_the_least_tried_action_of_a_repeated_state() {
     for revisits in [Revisits::Allow, Revisits::Avoid] {
         let mut policy = QPolicy::new(&net, cfg.cloud.max_points, cfg.rainbow.gamma, false, revisits);
         let (mut revisit_steps, mut steps) = (0u64, 0u64);
+        // Per split (new state, visited state): steps whose best action by Q is blocked, and the
+        // sum of max Q − best legal Q, recomputed here from the network's own Q-values.
+        let (mut blocked_top, mut margin) = ([(0.0f64, 0u64); 2], [(0.0f64, 0u64); 2]);
+        let mut obs = common::cloud::PaddedCloud::new(cfg.cloud.max_points);
         for trial in 0..6u64 {
             env.reset(common::seeds::episode_seed(77, trial));
             let mut tried: HashMap<_, [u16; 6]> = HashMap::new();
             while !env.is_over() {
                 let (k, legal) = (key(&env), env.legal_mask());
+                env.observe(&mut obs);
+                let q = net.q_values(&obs.points, obs.num_points).unwrap();
                 let t = policy.step(&mut env);
                 let n = tried.entry(k).or_default();
+                let split = n.iter().any(|&c| c > 0) as usize;
+                let top = (0..6).max_by(|&a, &b| q[a].total_cmp(&q[b]).then(b.cmp(&a))).unwrap();
+                let best_legal = (0..6).filter(|&i| legal[i]).map(|i| q[i]).fold(f32::NEG_INFINITY, f32::max);
+                blocked_top[split].0 += (!legal[top]) as u8 as f64;
+                blocked_top[split].1 += 1;
+                margin[split].0 += (q[top] - best_legal) as f64;
+                margin[split].1 += 1;
                 revisit_steps += n.iter().any(|&c| c > 0) as u64;
                 steps += 1;
                 let a = t.action.index();
@@ -127,6 +140,18 @@ fn the_revisit_rule_takes_the_least_tried_action_of_a_repeated_state() {
         }
         let d = &policy.diagnostics;
         assert_eq!(d.revisits, (revisit_steps as f64, steps), "{revisits:?}: the diagnostics count the revisits");
+        assert_eq!(d.blocked_top, blocked_top, "{revisits:?}: steps whose best action by Q is blocked");
+        for split in 0..2 {
+            assert_eq!(d.blocked_margin[split].1, margin[split].1);
+            assert!(
+                (d.blocked_margin[split].0 - margin[split].0).abs() < 1e-6 * (1.0 + margin[split].0.abs()),
+                "{revisits:?} split {split}: margin {:?} against {:?}",
+                d.blocked_margin[split],
+                margin[split]
+            );
+            assert!(margin[split].0 >= 0.0, "the best of all actions is never below the best legal one");
+        }
+        assert!(blocked_top[0].0 + blocked_top[1].0 > 0.0, "the fixture's network ranks a blocked move first somewhere");
         if revisits == Revisits::Allow {
             assert_eq!(d.loop_breaks.0, 0.0, "plain greedy never breaks a loop");
         }

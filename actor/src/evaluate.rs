@@ -568,6 +568,21 @@ pub struct Diagnostics {
     /// the plain greedy one.
     #[serde(default)]
     pub loop_breaks: f64,
+    /// Fraction of steps from a new state whose highest-Q action was blocked (the collision-free
+    /// rule took the next legal one).
+    #[serde(default)]
+    pub blocked_top_new: f64,
+    /// The same fraction over the steps from an already visited state (the cycles).
+    #[serde(default)]
+    pub blocked_top_revisited: f64,
+    /// Mean `max_a Q − max_{legal a} Q` over the steps from a new state: how far the max over
+    /// all actions, which a bootstrap target takes, lies above the value of the legal action
+    /// the collision-free policy takes.
+    #[serde(default)]
+    pub blocked_margin_new: f64,
+    /// The same mean over the steps from an already visited state.
+    #[serde(default)]
+    pub blocked_margin_revisited: f64,
 }
 
 /// A whole evaluation (what `actor evaluate --json` prints).
@@ -727,6 +742,10 @@ pub fn summarise(
             first_discounted_return: QDiagnostics::mean(d.first_discounted_return),
             revisit_steps: QDiagnostics::mean(d.revisits),
             loop_breaks: QDiagnostics::mean(d.loop_breaks),
+            blocked_top_new: QDiagnostics::mean(d.blocked_top[0]),
+            blocked_top_revisited: QDiagnostics::mean(d.blocked_top[1]),
+            blocked_margin_new: QDiagnostics::mean(d.blocked_margin[0]),
+            blocked_margin_revisited: QDiagnostics::mean(d.blocked_margin[1]),
         }
     });
     Evaluation {
@@ -937,6 +956,10 @@ pub fn table(eval: &Evaluation) -> String {
         s.push_str(&format!(
             "rl revisits ({}): {:.3} of steps from a state already visited, {:.3} changed by the rule\n",
             eval.revisits, d.revisit_steps, d.loop_breaks
+        ));
+        s.push_str(&format!(
+            "rl blocked best action: {:.3} of steps from new states (max Q above the best legal by {:.2}), {:.3} from visited ones (by {:.2})\n",
+            d.blocked_top_new, d.blocked_margin_new, d.blocked_top_revisited, d.blocked_margin_revisited
         ));
     }
     s

@@ -51,6 +51,14 @@ pub struct QDiagnostics {
     /// (sum, count) of steps where the revisit rule chose another action than the plain greedy one.
     #[serde(default)]
     pub loop_breaks: (f64, u64),
+    /// (sum, count) of steps whose highest-Q action was blocked, from a new state (`[0]`) and
+    /// from a state already visited in the trial (`[1]`).
+    #[serde(default)]
+    pub blocked_top: [(f64, u64); 2],
+    /// (sum, count) of `max_a Q − max_{legal a} Q`, the same split: how far a bootstrap's max
+    /// over all actions lies above the value of the collision-free policy that is actually run.
+    #[serde(default)]
+    pub blocked_margin: [(f64, u64); 2],
 }
 
 impl QDiagnostics {
@@ -70,7 +78,11 @@ impl QDiagnostics {
             (&mut self.first_discounted_return, &other.first_discounted_return),
             (&mut self.revisits, &other.revisits),
             (&mut self.loop_breaks, &other.loop_breaks),
-        ] {
+        ]
+        .into_iter()
+        .chain(self.blocked_top.iter_mut().zip(&other.blocked_top))
+        .chain(self.blocked_margin.iter_mut().zip(&other.blocked_margin))
+        {
             a.0 += b.0;
             a.1 += b.1;
         }
@@ -160,6 +172,12 @@ impl Policy for QPolicy<'_> {
         d.revisits.1 += 1;
         d.loop_breaks.0 += if chosen != plain { 1.0 } else { 0.0 };
         d.loop_breaks.1 += 1;
+        let split = usize::from(revisit);
+        let best_legal = (0..Action::COUNT).filter(|&i| legal[i]).map(|i| q[i]).fold(f32::NEG_INFINITY, f32::max);
+        d.blocked_top[split].0 += if legal[ranking[0]] { 0.0 } else { 1.0 };
+        d.blocked_top[split].1 += 1;
+        d.blocked_margin[split].0 += (q[ranking[0]] - best_legal) as f64;
+        d.blocked_margin[split].1 += 1;
         for (i, b) in Action::ALL.into_iter().enumerate() {
             let group = if matches!(b, Action::RotateCcw | Action::RotateCw) {
                 2
