@@ -151,7 +151,10 @@ fn the_revisit_rule_takes_the_least_tried_action_of_a_repeated_state() {
             );
             assert!(margin[split].0 >= 0.0, "the best of all actions is never below the best legal one");
         }
-        assert!(blocked_top[0].0 + blocked_top[1].0 > 0.0, "the fixture's network ranks a blocked move first somewhere");
+        assert!(
+            blocked_top[0].0 + blocked_top[1].0 > 0.0,
+            "the fixture's network ranks a blocked move first somewhere"
+        );
         if revisits == Revisits::Allow {
             assert_eq!(d.loop_breaks.0, 0.0, "plain greedy never breaks a loop");
         }
