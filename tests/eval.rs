@@ -141,15 +141,13 @@ fn the_revisit_rule_takes_the_least_tried_action_of_a_repeated_state() {
         let d = &policy.diagnostics;
         assert_eq!(d.revisits, (revisit_steps as f64, steps), "{revisits:?}: the diagnostics count the revisits");
         assert_eq!(d.blocked_top, blocked_top, "{revisits:?}: steps whose best action by Q is blocked");
-        for split in 0..2 {
-            assert_eq!(d.blocked_margin[split].1, margin[split].1);
+        for (split, (got, want)) in d.blocked_margin.iter().zip(&margin).enumerate() {
+            assert_eq!(got.1, want.1);
             assert!(
-                (d.blocked_margin[split].0 - margin[split].0).abs() < 1e-6 * (1.0 + margin[split].0.abs()),
-                "{revisits:?} split {split}: margin {:?} against {:?}",
-                d.blocked_margin[split],
-                margin[split]
+                (got.0 - want.0).abs() < 1e-6 * (1.0 + want.0.abs()),
+                "{revisits:?} split {split}: margin {got:?} against {want:?}"
             );
-            assert!(margin[split].0 >= 0.0, "the best of all actions is never below the best legal one");
+            assert!(want.0 >= 0.0, "the best of all actions is never below the best legal one");
         }
         assert!(
             blocked_top[0].0 + blocked_top[1].0 > 0.0,
