@@ -173,10 +173,10 @@ impl Policy for QPolicy<'_> {
         d.loop_breaks.0 += if chosen != plain { 1.0 } else { 0.0 };
         d.loop_breaks.1 += 1;
         let split = usize::from(revisit);
-        let best_legal = (0..Action::COUNT).filter(|&i| legal[i]).map(|i| q[i]).fold(f32::NEG_INFINITY, f32::max);
         d.blocked_top[split].0 += if legal[ranking[0]] { 0.0 } else { 1.0 };
         d.blocked_top[split].1 += 1;
-        d.blocked_margin[split].0 += (q[ranking[0]] - best_legal) as f64;
+        // `plain` is the legal action ranked first: the best legal Q.
+        d.blocked_margin[split].0 += (q[ranking[0]] - q[plain]) as f64;
         d.blocked_margin[split].1 += 1;
         for (i, b) in Action::ALL.into_iter().enumerate() {
             let group = if matches!(b, Action::RotateCcw | Action::RotateCw) {
