@@ -124,7 +124,7 @@ fn the_revisit_rule_takes_the_least_tried_action_of_a_repeated_state() {
                 blocked_top[split].1 += 1;
                 margin[split].0 += (q[top] - best_legal) as f64;
                 margin[split].1 += 1;
-                revisit_steps += n.iter().any(|&c| c > 0) as u64;
+                revisit_steps += split as u64;
                 steps += 1;
                 let a = t.action.index();
                 assert!(legal[a], "{revisits:?}: an illegal action was taken");
