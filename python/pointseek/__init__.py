@@ -18,9 +18,9 @@ from typing import Any
 
 import gymnasium
 
-from .envs import ACTIONS, PointSeekEnv, PointSeekVectorEnv
+from .envs import ACTIONS, EPISODE_STEPS, PointSeekEnv, PointSeekVectorEnv
 
-__all__ = ["ACTIONS", "PointSeekEnv", "PointSeekVectorEnv", "make", "make_vec"]
+__all__ = ["ACTIONS", "EPISODE_STEPS", "PointSeekEnv", "PointSeekVectorEnv", "make", "make_vec"]
 
 #: Registered environment ids and their scenarios.
 ENVIRONMENTS = {"pointseek/ThreeRooms-v0": "three-rooms", "pointseek/OneRoom-v0": "one-room"}
@@ -29,9 +29,12 @@ for _id, _scenario in ENVIRONMENTS.items():
     if _id not in gymnasium.registry:
         gymnasium.register(
             id=_id,
-            entry_point="pointseek.envs:PointSeekEnv",
+            # The environment ends every episode itself within env.episode_steps step calls,
+            # blocked moves included; the entry point wraps it in a TimeLimit of that length, so
+            # spec.max_episode_steps agrees with it whatever the overrides (a fixed registered
+            # limit would not: 100 beside an env.episode_steps override).
+            entry_point="pointseek.envs:registered",
             kwargs={"scenario": _scenario},
-            # The simulator ends its episodes itself (env.episode_steps), so no TimeLimit wrapper.
             max_episode_steps=None,
         )
 

@@ -10,6 +10,14 @@ episode of the same stream. Actions are the simulator's six (`ACTIONS`): the sam
 same clouds and rewards as the Rust simulator. The reward is the paper's eq. (1) counted with the
 oracle's (ground-truth) labels; the collision-free rule is the caller's to apply (the legal-move
 mask is in `info`).
+
+**Blocked moves.** A move into a wall, a target or out of the scene leaves the sensor where it is,
+pays `env.collision_reward` (0 by default), sets `info["collided"]` and counts as a step: every
+episode ends within `env.episode_steps` (100) `step` calls whatever the actions, truncated at the
+last one, so a deterministic policy that settles on a blocked move cannot hang an evaluation. By
+default (`env.collision_free = true`, the paper's collision-free exploration) a blocked move does
+not end the episode; with `overrides={"env.collision_free": False}` it terminates it, as in the
+paper's MDP. An episode of legal moves is the Rust simulator's (`actor simulate`) step for step.
 """
 
 from __future__ import annotations
@@ -22,11 +30,16 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from gymnasium.wrappers import TimeLimit
 
 from . import _pointseek
 
 #: The simulator's actions, in the order of the action space.
 ACTIONS: tuple[str, ...] = tuple(_pointseek.ACTIONS)
+
+#: `step` calls per episode under both presets (`env.episode_steps`), blocked moves included: the
+#: `max_episode_steps` the environment ids are registered with.
+EPISODE_STEPS: int = int(_pointseek.EPISODE_STEPS)
 
 
 def _set_value(key: str, value: Any) -> str:
@@ -86,6 +99,11 @@ class PointSeekEnv(gymnasium.Env):
 
     Bad arguments (an unknown key, a value of the wrong type, an unknown scenario or preset) raise
     `ValueError` naming them.
+
+    An episode lasts at most `episode_steps` (`env.episode_steps`, 100) `step` calls: a blocked
+    move (`info["collided"]`, reward `env.collision_reward` = 0) does not move the sensor but
+    counts, and the last call is truncated. `gymnasium.make` wraps it in a `TimeLimit` of the same
+    length (see `registered`), so `env.spec.max_episode_steps` is its length, overrides included.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -102,6 +120,8 @@ class PointSeekEnv(gymnasium.Env):
         self._sim = _pointseek.Simulator(str(scenario), str(preset), _overrides(overrides))
         self.render_mode = render_mode
         self.max_points = self._sim.max_points
+        #: `step` calls per episode, blocked moves included.
+        self.episode_steps = int(self._sim.episode_steps)
         self.observation_space, self.action_space = _single_spaces(self.max_points, self._sim.scene_size)
         self._started = False
 
@@ -134,6 +154,8 @@ class PointSeekEnv(gymnasium.Env):
         return self._observation(), self._info()
 
     def step(self, action):
+        """One move; a blocked one (`info["collided"]`) pays `env.collision_reward` (0), leaves the
+        sensor in place and counts against the `episode_steps` calls of the episode."""
         if not self._started:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
         if not self.action_space.contains(action):
@@ -168,13 +190,23 @@ class PointSeekEnv(gymnasium.Env):
         return self._sim.oracle_action()
 
 
+def registered(**kwargs: Any) -> gymnasium.Env:
+    """The entry point of the registered ids: a `PointSeekEnv` of `kwargs` in a `TimeLimit` of its
+    own `episode_steps`, so that `gymnasium.make(id, overrides={"env.episode_steps": n})` gives
+    `env.spec.max_episode_steps == n` (the ids register no fixed limit, which an override would
+    contradict); a smaller `max_episode_steps=` given to `make` adds its own `TimeLimit` outside."""
+    env = PointSeekEnv(**kwargs)
+    return TimeLimit(env, max_episode_steps=env.episode_steps)
+
+
 class PointSeekVectorEnv(VectorEnv):
     """`num_envs` simulators stepped together on Rust threads with the GIL released.
 
     Autoreset is Gymnasium 1.x's next-step mode: the step after an environment's episode ends
     resets it (its action is ignored; reward 0, neither terminated nor truncated). `reset(seed=s)`
     seeds environment i with `s + i`, as Gymnasium's own vector environments do, so environment i
-    plays exactly what `PointSeekEnv().reset(seed=s + i)` followed by `reset()`s would.
+    plays exactly what `PointSeekEnv().reset(seed=s + i)` followed by `reset()`s would. Episodes
+    end as `PointSeekEnv`'s: within `episode_steps` `step` calls, blocked moves included.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
@@ -192,6 +224,8 @@ class PointSeekVectorEnv(VectorEnv):
         self._sim = _pointseek.VectorSimulator(num_envs, str(scenario), str(preset), _overrides(overrides), threads)
         self.num_envs = num_envs
         self.max_points = self._sim.max_points
+        #: `step` calls per episode of each environment, blocked moves included.
+        self.episode_steps = int(self._sim.episode_steps)
         self.single_observation_space, self.single_action_space = _single_spaces(self.max_points, self._sim.scene_size)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)

@@ -8,7 +8,8 @@
 //! episode is `actor simulate --seed seed`'s first, its random and greedy policies are seeded by
 //! `seed` as there), a reset without a seed plays the stream's next episode. The reward is eq. (1)
 //! with the oracle's (ground-truth) labels: this package has no discriminator (that needs
-//! libtorch).
+//! libtorch). An episode ends within `env.episode_steps` `step` calls whatever the actions:
+//! blocked moves count (see `Core::step`).
 
 use common::cloud::PaddedCloud;
 use common::config::{Config, LabelSource, Preset};
@@ -32,6 +33,12 @@ struct Core {
     /// The observation and its labels after the last reset or step.
     obs: PaddedCloud,
     labels: Vec<u8>,
+    /// `step` calls of this episode, blocked moves included, and the episode's limit on them
+    /// (`env.episode_steps`): see [`Core::step`].
+    calls: u32,
+    episode_steps: u32,
+    /// Whether this episode ended (terminated, truncated by the simulator or by `calls`).
+    over: bool,
 }
 
 /// What one step gave: (reward, terminated, truncated, collided).
@@ -56,6 +63,7 @@ impl Core {
         cfg.scenario.name = scenario.to_string();
         let env = Env::new(sc, &cfg).map_err(|e| e.to_string())?;
         let n = cfg.cloud.max_points;
+        let episode_steps = cfg.env.episode_steps;
         let mut core = Core {
             env,
             random: RandomPolicy::new(0),
@@ -64,6 +72,9 @@ impl Core {
             episode: 0,
             obs: PaddedCloud::new(n),
             labels: Vec::new(),
+            calls: 0,
+            episode_steps,
+            over: false,
         };
         core.reset(Some(0));
         Ok(core)
@@ -82,17 +93,31 @@ impl Core {
         }
         self.env.reset(episode_seed(self.seed, self.episode));
         self.env.observe_labels(&mut self.obs, &mut self.labels);
+        (self.calls, self.over) = (0, false);
     }
 
     /// Takes action `a` (the simulator's order: [`Action::ALL`]).
+    ///
+    /// Every call counts against the episode's length, a blocked move too: the episode is
+    /// truncated at the `env.episode_steps`-th call unless it terminated before. A blocked move
+    /// (into a wall, a target or out of the scene) leaves the sensor where it is and pays
+    /// `env.collision_reward` (0 by default); under the collision-free rule (the default) it does
+    /// not end the episode, under `env.collision_free = false` (the paper's rule for a policy's
+    /// own collisions) it terminates it. Without the count a policy that keeps choosing a blocked
+    /// move would never end its episode, since the simulator counts legal steps only. An episode
+    /// of legal moves is the simulator's own, step for step.
     fn step(&mut self, a: usize) -> Result<StepOut, String> {
         let action = Action::ALL.get(a).copied().ok_or_else(|| format!("action {a}: not in 0..{}", Action::COUNT))?;
-        if self.env.is_over() {
+        if self.over || self.env.is_over() {
             return Err("step after the episode ended: call reset() first".into());
         }
         let t = self.env.step(action);
         self.env.observe_labels(&mut self.obs, &mut self.labels);
-        Ok((t.reward as f64, t.episode_over && !t.truncated, t.episode_over && t.truncated, t.collided))
+        self.calls += 1;
+        let terminated = t.episode_over && !t.truncated;
+        let truncated = !terminated && (t.truncated || self.calls >= self.episode_steps);
+        self.over = terminated || truncated;
+        Ok((t.reward as f64, terminated, truncated, t.collided))
     }
 }
 
@@ -121,6 +146,12 @@ impl Simulator {
     #[getter]
     fn max_points(&self) -> usize {
         self.core.obs.max_points()
+    }
+
+    /// `step` calls per episode, blocked moves included (`env.episode_steps`).
+    #[getter]
+    fn episode_steps(&self) -> u32 {
+        self.core.episode_steps
     }
 
     /// The scene's size in cells (x, y).
@@ -271,6 +302,12 @@ impl VectorSimulator {
         self.cores[0].obs.max_points()
     }
 
+    /// `step` calls per episode of each environment, blocked moves included (`env.episode_steps`).
+    #[getter]
+    fn episode_steps(&self) -> u32 {
+        self.cores[0].episode_steps
+    }
+
     /// The scene's size in cells (x, y).
     #[getter]
     fn scene_size(&self) -> (u32, u32) {
@@ -406,5 +443,7 @@ fn _pointseek(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Simulator>()?;
     m.add_class::<VectorSimulator>()?;
     m.add("ACTIONS", Action::ALL.iter().map(|a| format!("{a:?}")).collect::<Vec<_>>())?;
+    // Both presets' episode length: the limit `gymnasium.make` registers.
+    m.add("EPISODE_STEPS", common::config::EnvConfig::default().episode_steps)?;
     Ok(())
 }

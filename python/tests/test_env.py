@@ -37,6 +37,7 @@ def actor_bin() -> Path:
 @pytest.mark.parametrize("env_id", sorted(pointseek.ENVIRONMENTS))
 def test_check_env_passes_without_a_warning(env_id):
     env = gymnasium.make(env_id, overrides=SMALL, render_mode="rgb_array")
+    assert env.spec.max_episode_steps == SMALL["env.episode_steps"], "the TimeLimit is the episode's length"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
@@ -187,3 +188,112 @@ def test_the_example_prints_what_actor_simulate_does(tmp_path):
         args += ["--set", "reward.labels=oracle"]
         rust = json.loads(subprocess.run(args, check=True, capture_output=True, text=True, timeout=600).stdout)
         assert abs(printed[policy] - rust["mean_return"]) < 5e-3, (policy, printed[policy], rust["mean_return"])
+
+
+def blocked_action(env, info) -> tuple[int, int]:
+    """Drives `env` (just reset, `info` its reset's) forward while forward is legal: forward's
+    index and the steps taken."""
+    forward = pointseek.ACTIONS.index("Forward")
+    for steps in range(env.unwrapped.episode_steps):
+        if not info["legal_mask"][forward]:
+            return forward, steps
+        _, _, terminated, truncated, info = env.step(forward)
+        assert not (terminated or truncated)
+    pytest.fail("forward never blocked")
+
+
+@pytest.mark.parametrize("overrides", [{}, SMALL])
+def test_a_policy_that_keeps_choosing_a_blocked_move_ends_within_the_limit(overrides):
+    """Seed 3: forward is blocked after a few steps; forward for ever must still end the episode,
+    truncated at the limit's call, each blocked move paying 0 and counted."""
+    env = gymnasium.make("pointseek/ThreeRooms-v0", overrides=overrides)
+    limit = env.unwrapped.episode_steps
+    assert env.spec.max_episode_steps == limit == overrides.get("env.episode_steps", pointseek.EPISODE_STEPS)
+    obs, info = env.reset(seed=3)
+    a, calls = blocked_action(env, info)
+    assert 0 < calls < limit
+    blocked, pose = 0, None
+    while True:
+        obs, reward, terminated, truncated, info = env.step(a)
+        calls += 1
+        blocked += 1
+        assert info["collided"] and reward == 0.0
+        assert pose is None or np.array_equal(obs["pose"], pose), "a blocked move moved the sensor"
+        pose = obs["pose"]
+        if terminated or truncated:
+            break
+        assert calls < limit, f"the episode ran past its limit of {limit} calls"
+    assert truncated and not terminated and calls == limit
+    assert info["collisions"] == blocked
+    with pytest.raises(ValueError, match="reset"):
+        env.unwrapped.step(a)
+
+
+def test_a_collision_terminates_when_the_collision_free_rule_is_off():
+    env = pointseek.make(overrides={"env.collision_free": False})
+    _, info = env.reset(seed=3)
+    a, _ = blocked_action(env, info)
+    _, reward, terminated, truncated, info = env.step(a)
+    assert terminated and not truncated and info["collided"] and reward == 0.0
+
+
+def test_the_vector_env_ends_blocked_episodes_within_the_limit():
+    n = 3
+    vec = pointseek.make_vec(n, overrides=SMALL, threads=2)
+    limit = vec.episode_steps
+    assert limit == SMALL["env.episode_steps"]
+    vec.reset(seed=3)
+    # Always the same action in every env (forward): each env is blocked sooner or later, and
+    # the blocked ones keep choosing it.
+    forward = pointseek.ACTIONS.index("Forward")
+    ends = [[] for _ in range(n)]
+    length = [0] * n
+    just_ended = [False] * n
+    for _ in range(3 * (limit + 1)):
+        _, _, term, trunc, info = vec.step(np.full(n, forward))
+        for i in range(n):
+            if just_ended[i]:  # the autoreset step
+                just_ended[i] = False
+                continue
+            length[i] += 1
+            if term[i] or trunc[i]:
+                ends[i].append((length[i], bool(trunc[i]), int(info["collisions"][i])))
+                length[i], just_ended[i] = 0, True
+            assert length[i] < limit or just_ended[i], f"env {i} ran past its limit"
+    for i in range(n):
+        assert len(ends[i]) >= 2, f"env {i}: {ends[i]}"
+        assert all(steps == limit and truncated for steps, truncated, _ in ends[i]), ends[i]
+        assert any(collisions > 0 for _, _, collisions in ends[i]), "forward never blocked"
+
+
+def test_a_deterministic_evaluation_loop_finishes():
+    """Stable-Baselines3's `evaluate_policy` written out (deterministic actions, episodes counted
+    by `terminated or truncated` of the `gymnasium.make` environment) with a policy that prefers a
+    blocked move: five episodes finish within five limits of calls."""
+    env = gymnasium.make("pointseek/ThreeRooms-v0")
+    forward = pointseek.ACTIONS.index("Forward")
+    obs, _ = env.reset(seed=0)
+    returns, ret, calls = [], 0.0, 0
+    while len(returns) < 5:
+        obs, reward, terminated, truncated, _ = env.step(forward)  # deterministic: always forward
+        ret += float(reward)
+        calls += 1
+        assert calls <= 5 * env.spec.max_episode_steps, f"{len(returns)} episodes after {calls} calls"
+        if terminated or truncated:
+            returns.append(ret)
+            ret = 0.0
+            obs, _ = env.reset()
+    assert calls == 5 * env.spec.max_episode_steps
+
+
+def test_gymnasiums_limit_is_the_episodes_length_and_a_smaller_one_wins():
+    for overrides, limit in [({}, pointseek.EPISODE_STEPS), (SMALL, 30)]:
+        env = gymnasium.make("pointseek/ThreeRooms-v0", overrides=overrides)
+        assert env.spec.max_episode_steps == limit == env.unwrapped.episode_steps
+    env = gymnasium.make("pointseek/ThreeRooms-v0", overrides=SMALL, max_episode_steps=10)
+    assert env.spec.max_episode_steps == 10
+    env.reset(seed=0)
+    calls = 1
+    while not any(env.step(env.unwrapped.random_action())[2:4]):
+        calls += 1
+    assert calls == 10
