@@ -279,6 +279,7 @@ fn a_trained_discriminator_labels_the_reward_and_shows_its_errors() {
         policies: vec![PolicyKind::Greedy, PolicyKind::Random],
         lookahead: false,
         revisits: Default::default(),
+        epsilon: 0.0,
     };
     let learned = run_trials(None, &cfg, &plan, &[0, 1, 2], |_| {}).unwrap();
     let truth = run_trials(None, &o_cfg, &plan, &[0, 1, 2], |_| {}).unwrap();

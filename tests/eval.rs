@@ -61,14 +61,21 @@ fn paired_trials_start_identically_for_every_policy() {
     let (_tmp, run, cfg) = fixture("fixture-run", 5, &[]);
     let source = Source::checkpoint(&checkpoint_dir(&run)).unwrap();
     assert_eq!(source.cfg, cfg, "the checkpoint carries the run's config");
-    let plan =
-        Plan { trials: 4, seed: 77, policies: PolicyKind::ALL.to_vec(), lookahead: true, revisits: Default::default() };
+    let plan = Plan {
+        trials: 4,
+        seed: 77,
+        policies: PolicyKind::ALL.to_vec(),
+        lookahead: true,
+        revisits: Default::default(),
+        epsilon: 0.0,
+    };
     let results = evaluate::run_trials(Some(&source), &cfg, &plan, &[0, 1, 2, 3], |_| {}).unwrap();
-    assert_eq!(results.len(), 12);
+    let n = PolicyKind::ALL.len();
+    assert_eq!(results.len(), 4 * n);
     let mut env = sim::env::Env::from_config(&cfg).unwrap();
     for i in 0..4u64 {
         let of: Vec<_> = results.iter().filter(|r| r.trial == i).collect();
-        assert_eq!(of.len(), 3);
+        assert_eq!(of.len(), n);
         for r in &of {
             assert_eq!(r.start, of[0].start, "trial {i}: {:?} starts elsewhere than {:?}", r.policy, of[0].policy);
             assert_eq!(r.seed, common::seeds::episode_seed(77, i));
@@ -86,7 +93,11 @@ fn paired_trials_start_identically_for_every_policy() {
     // below the random policy's first step on the same start.
     for i in 0..4u64 {
         let first = |p: PolicyKind| results.iter().find(|r| r.trial == i && r.policy == p).unwrap().cumulative[0];
-        assert!(first(PolicyKind::Greedy) >= first(PolicyKind::Random), "trial {i}");
+        for oracle in PolicyKind::ORACLES {
+            assert!(first(oracle) >= first(PolicyKind::Random), "trial {i}: {oracle:?}");
+            // Every tie rule takes a best first step: the same first reward.
+            assert_eq!(first(oracle), first(PolicyKind::Greedy), "trial {i}: {oracle:?}");
+        }
     }
 }
 
@@ -287,7 +298,40 @@ fn results_depend_on_the_seed_only_not_on_processes() {
     let csv = std::fs::read_to_string(d1.join("trials.csv")).unwrap();
     let mut lines = csv.lines();
     assert_eq!(lines.next().unwrap().split(',').count(), 8 + 20);
-    assert_eq!(lines.count(), 15);
+    assert_eq!(lines.count(), 5 * 5, "five trials of each of the five policies");
+    // Every oracle's tie rule is recorded, and each is compared with rl and random.
+    assert_eq!(
+        a["oracle_ties"],
+        serde_json::json!({"greedy": "random", "greedy_first": "first", "greedy_authors": "authors"})
+    );
+    for (p, ties) in [("greedy", "random"), ("greedy_first", "first"), ("greedy_authors", "authors")] {
+        assert_eq!(a["policies"][p]["ties"], ties, "{p}");
+        assert_eq!(a["policies"][p]["epsilon_step_share"], 0.0, "{p}");
+        for k in [format!("rl_vs_{p}"), format!("{p}_vs_random")] {
+            assert!(a["paired"][&k]["mean_difference"].is_number(), "paired.{k}");
+        }
+    }
+    assert!(a["policies"]["rl"]["ties"].is_null() && a["policies"]["random"]["ties"].is_null());
+    assert_eq!(a["epsilon"], 0.0, "no evaluation ε unless asked (the paper's protocol)");
+    // An evaluation ε, alike for every policy: recorded, taken by every policy, and a trial's
+    // result still depends on the seed only.
+    let eps = |processes: &str| {
+        evaluate_json(
+            &["--trials", "5", "--seed", "9", "--epsilon", "0.2", "--processes", processes, "--json", "--checkpoint"],
+            &[&ckpt],
+        )
+        .unwrap()
+    };
+    let (e1, e2) = (eps("1"), eps("2"));
+    assert_eq!(e1["policies"], e2["policies"], "under ε, per-policy results differ between 1 and 2 processes");
+    assert_eq!(e1["epsilon"], 0.2);
+    for p in ["rl", "greedy", "greedy_first", "greedy_authors", "random"] {
+        let share = e1["policies"][p]["epsilon_step_share"].as_f64().unwrap();
+        assert!(share > 0.0 && share < 0.6, "{p}: {share} of its steps random at ε 0.2");
+    }
+    assert_ne!(e1["policies"]["greedy_first"]["returns"], a["policies"]["greedy_first"]["returns"]);
+    let bad = evaluate_json(&["--trials", "2", "--epsilon", "1.5", "--checkpoint"], &[&ckpt]).unwrap_err();
+    assert!(bad.contains("--epsilon") && bad.contains("1.5"), "{bad}");
     // Another seed gives other trials.
     let c = evaluate_json(&["--trials", "5", "--seed", "10", "--processes", "1", "--json", "--checkpoint"], &[&ckpt])
         .unwrap();

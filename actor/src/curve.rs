@@ -215,8 +215,14 @@ pub fn run(
     }
     let cfg = &first.cfg;
     let mut prov = common::provenance::Provenance::now(cfg.preset.name(), None, &[], None);
-    let base =
-        Plan { trials: plan.trials, seed: plan.seed, policies: vec![], lookahead: false, revisits: Revisits::Allow };
+    let base = Plan {
+        trials: plan.trials,
+        seed: plan.seed,
+        policies: vec![],
+        lookahead: false,
+        revisits: Revisits::Allow,
+        epsilon: 0.0,
+    };
     let total = chosen.len() + 1;
     let oracle_plan = Plan { policies: vec![PolicyKind::Greedy], ..base.clone() };
     let oracle = evaluate::run_parallel(exe, None, cfg, &oracle_plan, plan.processes, |r| progress(0, total, r))?;

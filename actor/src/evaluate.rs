@@ -43,7 +43,7 @@ use nets::checkpoint::{CONFIG_FILE, CheckpointStore, LoadError, network_fingerpr
 use crate::qpolicy::{QDiagnostics, QPolicy};
 use common::seeds::episode_seed;
 use sim::env::{Action, Env, EnvError};
-use sim::policy::{GreedyPolicy, Policy, RandomPolicy, Revisits};
+use sim::policy::{EpsilonPolicy, GreedyPolicy, Policy, RandomPolicy, Revisits, TieRule};
 use sim::simulate;
 
 /// The policies an evaluation can run.
@@ -54,15 +54,30 @@ pub enum PolicyKind {
     /// `--revisits avoid` (see [`Revisits`]).
     Rl,
     /// The one-step oracle: the legal action of largest immediate reward (it sees the next
-    /// observation in advance, so no real policy can be built like it).
+    /// observation in advance, so no real policy can be built like it), exact ties broken at
+    /// random ([`TieRule::Random`]).
     Greedy,
     /// Uniformly random over the legal actions.
     Random,
+    /// The one-step oracle with exact ties to the first in this project's action order
+    /// ([`TieRule::First`]).
+    #[serde(rename = "greedy_first")]
+    #[value(name = "greedy_first", alias = "greedy-first")]
+    GreedyFirst,
+    /// The one-step oracle with exact ties to the first in the authors' ICSTCC-era order, mapped
+    /// through the yaw ([`TieRule::Authors`]).
+    #[serde(rename = "greedy_authors")]
+    #[value(name = "greedy_authors", alias = "greedy-authors")]
+    GreedyAuthors,
 }
 
 impl PolicyKind {
     /// All policies, in report order.
-    pub const ALL: [PolicyKind; 3] = [PolicyKind::Rl, PolicyKind::Greedy, PolicyKind::Random];
+    pub const ALL: [PolicyKind; 5] =
+        [PolicyKind::Rl, PolicyKind::Greedy, PolicyKind::GreedyFirst, PolicyKind::GreedyAuthors, PolicyKind::Random];
+
+    /// The oracles, one per tie rule (random ties first: the stronger, the default).
+    pub const ORACLES: [PolicyKind; 3] = [PolicyKind::Greedy, PolicyKind::GreedyFirst, PolicyKind::GreedyAuthors];
 
     /// The lowercase name used in JSON, CSV and on the command line.
     pub fn name(self) -> &'static str {
@@ -70,6 +85,18 @@ impl PolicyKind {
             PolicyKind::Rl => "rl",
             PolicyKind::Greedy => "greedy",
             PolicyKind::Random => "random",
+            PolicyKind::GreedyFirst => "greedy_first",
+            PolicyKind::GreedyAuthors => "greedy_authors",
+        }
+    }
+
+    /// The oracle's tie rule (None for the other policies).
+    pub fn ties(self) -> Option<TieRule> {
+        match self {
+            PolicyKind::Greedy => Some(TieRule::Random),
+            PolicyKind::GreedyFirst => Some(TieRule::First),
+            PolicyKind::GreedyAuthors => Some(TieRule::Authors),
+            PolicyKind::Rl | PolicyKind::Random => None,
         }
     }
 
@@ -262,6 +289,9 @@ pub struct TrialResult {
     pub revisit_steps: u32,
     /// Steps where the revisit rule chose another action than plain greedy.
     pub loop_breaks: u32,
+    /// Steps the evaluation ε took (a random legal action instead of the policy's).
+    #[serde(default)]
+    pub epsilon_steps: u32,
     /// Fraction of the targets' surface voxels seen at the end.
     pub coverage: f64,
     /// Illegal actions the policy chose: for `rl`, steps whose highest-Q action was blocked (the
@@ -280,6 +310,10 @@ pub struct TrialResult {
     pub diagnostics: Option<QDiagnostics>,
 }
 
+/// Which stream of a trial seed the evaluation ε's coins come from (the policies' own streams are
+/// `1 + kind`, see [`PolicyKind::stream_seed`]).
+const EPSILON_STREAM: u64 = 100;
+
 /// Runs trial `trial` of `policy` (the network for `rl`) under `plan`'s seed and rules.
 pub fn run_trial(
     env: &mut Env,
@@ -293,11 +327,20 @@ pub fn run_trial(
     let steps = cfg.env.episode_steps as usize;
     let mut cumulative = Vec::with_capacity(steps);
     let mut record = |env: &Env| cumulative.push(env.stats().oracle_return);
+    // The evaluation ε's coins: one stream per trial, the same for every policy.
+    let coins = episode_seed(ts, EPSILON_STREAM);
+    let mut epsilon_steps = 0;
+    let mut play = |p: &mut dyn Policy, env: &mut Env, record: &mut dyn FnMut(&Env)| {
+        let mut e = EpsilonPolicy::new(p, plan.epsilon, coins);
+        let r = simulate::run_episode_with(env, &mut e, trial, ts, |env, _| record(env));
+        epsilon_steps = e.random_steps;
+        r
+    };
     let (r, diagnostics, collisions, loop_breaks) = match policy {
         PolicyKind::Rl => {
             let net = net.ok_or_else(|| EvalError::Usage("the rl policy needs a checkpoint".into()))?;
             let mut q = QPolicy::new(net, cfg.cloud.max_points, cfg.rainbow.gamma, plan.lookahead, plan.revisits);
-            let r = simulate::run_episode_with(env, &mut q, trial, ts, |env, _| record(env));
+            let r = play(&mut q, env, &mut record);
             if let Some(e) = q.error.take() {
                 return Err(e.into());
             }
@@ -305,14 +348,15 @@ pub fn run_trial(
             let breaks = q.diagnostics.loop_breaks.0 as u32;
             (r, Some(q.diagnostics), blocked, breaks)
         }
-        PolicyKind::Greedy => {
-            let mut p = GreedyPolicy::with_revisits(policy.stream_seed(ts), plan.revisits);
-            let r = simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env));
+        PolicyKind::Greedy | PolicyKind::GreedyFirst | PolicyKind::GreedyAuthors => {
+            let ties = policy.ties().expect("an oracle");
+            let mut p = GreedyPolicy::with_rules(PolicyKind::Greedy.stream_seed(ts), plan.revisits, ties);
+            let r = play(&mut p, env, &mut record);
             (r, None, 0, p.loop_breaks())
         }
         PolicyKind::Random => {
             let mut p = RandomPolicy::new(policy.stream_seed(ts));
-            (simulate::run_episode_with(env, &mut p as &mut dyn Policy, trial, ts, |env, _| record(env)), None, 0, 0)
+            (play(&mut p, env, &mut record), None, 0, 0)
         }
     };
     // The start pose is the trajectory's first; the first observation's size comes from a fresh
@@ -337,6 +381,7 @@ pub fn run_trial(
         revisits: if policy == PolicyKind::Random { Revisits::Allow } else { plan.revisits },
         revisit_steps: env.stats().revisit_steps,
         loop_breaks,
+        epsilon_steps,
         coverage: r.final_coverage,
         collisions: collisions + r.collisions,
         steps: r.steps,
@@ -361,6 +406,9 @@ pub struct Plan {
     /// What `rl` and the oracle do on returning to a state they were in before (plain greedy, the
     /// default and the headline, or revisit-free, an ablation).
     pub revisits: Revisits,
+    /// The evaluation ε, applied alike to every policy (0, the headline: none; see
+    /// [`EpsilonPolicy`]).
+    pub epsilon: f64,
 }
 
 /// Runs the trials `trials` of every policy of `plan` in this process, calling `done` after each.
@@ -432,6 +480,7 @@ pub fn run_parallel(
             cmd.arg("--no-lookahead");
         }
         cmd.args(["--revisits", plan.revisits.name()]);
+        cmd.args(["--epsilon", &plan.epsilon.to_string()]);
         cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
         let child = cmd
             .spawn()
@@ -509,6 +558,12 @@ pub struct PolicySummary {
     pub revisit_share: f64,
     /// Fraction of steps where the revisit rule changed the plain greedy choice.
     pub loop_break_share: f64,
+    /// The oracle's tie rule (`random`, `first`, `authors`; absent for the other policies).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ties: Option<String>,
+    /// Fraction of steps the evaluation ε took.
+    #[serde(default)]
+    pub epsilon_step_share: f64,
 }
 
 /// A paired comparison (`paired.<a>_vs_<b>` in the JSON).
@@ -616,6 +671,13 @@ pub struct Evaluation {
     /// The revisit rule of the rl policy and the oracle (`allow`: plain greedy, the headline;
     /// `avoid`: revisit-free, an ablation, see [`Revisits`]); each policy's own is in its summary.
     pub revisits: String,
+    /// The evaluation ε applied alike to every policy (0: none, the headline).
+    #[serde(default)]
+    pub epsilon: f64,
+    /// Each oracle's tie rule, by policy name (`greedy`: `random`; `greedy_first`: `first`;
+    /// `greedy_authors`: `authors`), for the oracles evaluated.
+    #[serde(default)]
+    pub oracle_ties: BTreeMap<String, String>,
     /// Per policy.
     pub policies: BTreeMap<String, PolicySummary>,
     /// Paired comparisons of `rl` against the others (and greedy against random).
@@ -673,6 +735,8 @@ pub fn summarise_policy(trials: &[&TrialResult]) -> PolicySummary {
         revisits: trials.first().map(|t| t.revisits).unwrap_or_default().name().to_string(),
         revisit_share: trials.iter().map(|t| t.revisit_steps as f64).sum::<f64>() / total_steps,
         loop_break_share: trials.iter().map(|t| t.loop_breaks as f64).sum::<f64>() / total_steps,
+        ties: trials.first().and_then(|t| t.policy.ties()).map(|r| r.name().to_string()),
+        epsilon_step_share: trials.iter().map(|t| t.epsilon_steps as f64).sum::<f64>() / total_steps,
         returns,
     }
 }
@@ -713,11 +777,13 @@ pub fn summarise(
         policies.insert(p.name().to_string(), summarise_policy(&mine));
     }
     let mut paired = BTreeMap::new();
-    for (a, b) in [
-        (PolicyKind::Rl, PolicyKind::Greedy),
-        (PolicyKind::Rl, PolicyKind::Random),
-        (PolicyKind::Greedy, PolicyKind::Random),
-    ] {
+    let pairs = PolicyKind::ORACLES
+        .iter()
+        .map(|&o| (PolicyKind::Rl, o))
+        .chain([(PolicyKind::Rl, PolicyKind::Random)])
+        .chain(PolicyKind::ORACLES.iter().map(|&o| (o, PolicyKind::Random)))
+        .chain([(PolicyKind::Greedy, PolicyKind::GreedyFirst), (PolicyKind::Greedy, PolicyKind::GreedyAuthors)]);
+    for (a, b) in pairs {
         if let (Some(x), Some(y)) = (policies.get(a.name()), policies.get(b.name()))
             && let Some(c) = compare(x, y)
         {
@@ -764,6 +830,12 @@ pub fn summarise(
         processes,
         seconds,
         revisits: plan.revisits.name().to_string(),
+        epsilon: plan.epsilon,
+        oracle_ties: plan
+            .policies
+            .iter()
+            .filter_map(|p| p.ties().map(|t| (p.name().to_string(), t.name().to_string())))
+            .collect(),
         policies,
         paired,
         diagnostics,
@@ -886,22 +958,25 @@ pub fn table(eval: &Evaluation) -> String {
     ));
     s.push_str(&format!(
         "{}, returns scored by {} (the agent was paid by {} labels)\n\n",
-        if eval.revisits == Revisits::Allow.name() {
-            "plain greedy (ε = 0, collision-free)".to_string()
-        } else {
-            format!("ABLATION: revisit rule '{}' for rl and the oracle alike", eval.revisits)
+        match (eval.revisits == Revisits::Allow.name(), eval.epsilon > 0.0) {
+            (true, false) => "plain greedy (ε = 0, collision-free)".to_string(),
+            (true, true) => format!("ABLATION: evaluation ε = {} for every policy alike", eval.epsilon),
+            (false, _) => format!(
+                "ABLATION: revisit rule '{}' for rl and the oracle alike, evaluation ε = {}",
+                eval.revisits, eval.epsilon
+            ),
         },
         eval.scored_by,
         eval.reward_labels
     ));
     s.push_str(&format!(
-        "{:<8} {:>9} {:>8} {:>21} {:>8} {:>8} {:>9} {:>10}\n",
+        "{:<14} {:>9} {:>8} {:>21} {:>8} {:>8} {:>9} {:>10}\n",
         "policy", "mean", "std", "95% CI of the mean", "best", "worst", "coverage", "collisions"
     ));
     for p in PolicyKind::ALL {
         if let Some(x) = eval.policies.get(p.name()) {
             s.push_str(&format!(
-                "{:<8} {:>9.2} {:>8.2} {:>21} {:>8.2} {:>8.2} {:>9.3} {:>10.2}\n",
+                "{:<14} {:>9.2} {:>8.2} {:>21} {:>8.2} {:>8.2} {:>9.3} {:>10.2}\n",
                 p.name(),
                 x.mean_return,
                 x.std_return,
@@ -918,7 +993,7 @@ pub fn table(eval: &Evaluation) -> String {
         for p in PolicyKind::ALL {
             if let Some(x) = eval.policies.get(p.name()) {
                 s.push_str(&format!(
-                    "{:<8} {:>9.2} {:>21}  gap {:+.2}\n",
+                    "{:<14} {:>9.2} {:>21}  gap {:+.2}\n",
                     p.name(),
                     x.learned_mean_return,
                     format!("[{:.2}, {:.2}]", x.learned_ci95_low, x.learned_ci95_high),

@@ -167,8 +167,11 @@ struct EvaluateArgs {
     seed: u64,
     #[command(flatten)]
     test: TestArgs,
-    /// Policies, comma-separated.
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "rl,greedy,random")]
+    /// Policies, comma-separated: `rl` (the checkpoint), the one-step oracle by tie rule —
+    /// `greedy` (ties at random), `greedy_first` (ties to the first in this project's action
+    /// order), `greedy_authors` (ties to the first in the authors' ICSTCC-era order, mapped
+    /// through the yaw) — and `random`.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "rl,greedy,greedy_first,greedy_authors,random")]
     policies: Vec<actor::evaluate::PolicyKind>,
     /// Worker processes (default: the number of cores).
     #[arg(long)]
@@ -183,6 +186,11 @@ struct EvaluateArgs {
     /// state, the one ranked first (by Q for rl, by immediate reward for the oracle).
     #[arg(long, value_enum, default_value_t = sim::policy::Revisits::Allow)]
     revisits: sim::policy::Revisits,
+    /// Evaluation ε, applied alike to every policy: at each step, with this probability, a
+    /// uniformly random legal action instead of the policy's (coins from one stream per trial,
+    /// the same for every policy). 0 (the default) is the paper's protocol; more is an ablation.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_epsilon)]
+    epsilon: f64,
     /// Print the evaluation as JSON.
     #[arg(long)]
     json: bool,
@@ -245,6 +253,15 @@ struct EvaluateWorkerArgs {
     /// See `evaluate --revisits`.
     #[arg(long, value_enum, default_value_t = sim::policy::Revisits::Allow)]
     revisits: sim::policy::Revisits,
+    /// See `evaluate --epsilon`.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_epsilon)]
+    epsilon: f64,
+}
+
+/// An evaluation ε: a number in [0, 1].
+fn parse_epsilon(s: &str) -> Result<f64, String> {
+    let e: f64 = s.parse().map_err(|_| format!("'{s}' is not a number"))?;
+    if (0.0..=1.0).contains(&e) { Ok(e) } else { Err(format!("{e} is not in [0, 1]")) }
 }
 
 /// The arguments of `actor net-memory`.
@@ -456,6 +473,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         processes,
         no_lookahead,
         revisits,
+        epsilon,
         json,
         out,
     } = args;
@@ -476,7 +494,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
             "--policies rl needs --checkpoint or --run-dir (with --config-only use --policies greedy,random)"
         );
     }
-    let plan = Plan { trials, seed, policies, lookahead: !no_lookahead, revisits };
+    let plan = Plan { trials, seed, policies, lookahead: !no_lookahead, revisits, epsilon };
     let processes = processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     anyhow::ensure!(processes >= 1, "--processes must be at least 1");
     if let Some(s) = &source {
@@ -540,8 +558,17 @@ fn curve(args: CurveArgs) -> Result<()> {
 }
 
 fn evaluate_worker(args: EvaluateWorkerArgs) -> Result<()> {
-    let EvaluateWorkerArgs { checkpoint, config_file, config_toml, seed, policies, trials, no_lookahead, revisits } =
-        args;
+    let EvaluateWorkerArgs {
+        checkpoint,
+        config_file,
+        config_toml,
+        seed,
+        policies,
+        trials,
+        no_lookahead,
+        revisits,
+        epsilon,
+    } = args;
     use actor::evaluate::{self, Plan, Source};
     tch::set_num_threads(1);
     let source = match &checkpoint {
@@ -556,7 +583,7 @@ fn evaluate_worker(args: EvaluateWorkerArgs) -> Result<()> {
             anyhow::bail!("evaluate-worker needs --checkpoint, --config-file or --config-toml")
         }
     };
-    let plan = Plan { trials: trials.len() as u64, seed, policies, lookahead: !no_lookahead, revisits };
+    let plan = Plan { trials: trials.len() as u64, seed, policies, lookahead: !no_lookahead, revisits, epsilon };
     let mut stdout = std::io::stdout().lock();
     let mut err = None;
     evaluate::run_trials(source.as_ref(), &cfg, &plan, &trials, |r| {

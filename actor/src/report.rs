@@ -162,6 +162,7 @@ pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
             policies: PolicyKind::ALL.to_vec(),
             lookahead: true,
             revisits: req.revisits,
+            epsilon: 0.0,
         };
         let (eval, results) = evaluate::evaluate(&exe, Some(&source), &source.cfg, &plan, req.processes, |_| {})
             .map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
