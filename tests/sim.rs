@@ -516,6 +516,19 @@ fn regression_fixed_seed_point_count_and_return() {
 const REGRESSION_POINTS: (usize, usize) = (316, 46);
 const REGRESSION_RETURN: f64 = 109.0;
 
+/// The sensor's benchmark as the README gives it, on the default preset (whose reward is the
+/// discriminator's): it scans, pays no reward, so it needs no discriminator.
+#[test]
+fn cli_bench_sim_runs_as_written_on_the_default_preset() {
+    let out = Command::new(util::bin("actor"))
+        .args(["bench-sim", "--poses", "2", "--rounds", "1", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(!rows.as_array().unwrap().is_empty(), "{rows}");
+}
+
 #[test]
 fn cli_simulate_json_and_bad_scenario() {
     let out = Command::new(util::bin("actor"))

@@ -70,6 +70,9 @@ pub fn bench(
         let mut cfg = cfg.clone();
         cfg.sensor.width = w;
         cfg.sensor.height = h;
+        // The benchmark scans and pays no reward: ground-truth labels, whatever labeler the
+        // config's reward names (a discriminator needs libtorch, which this crate does not link).
+        cfg.reward.labels = common::config::LabelSource::Oracle;
         let mut env = Env::new(scenario.clone(), &cfg)?;
         env.reset(12345);
         // A random walk of poses in one episode.
