@@ -242,3 +242,39 @@ fn bridge_an_actor_host_with_another_network_is_refused_at_connect_naming_the_fi
     publisher.join().unwrap();
     drop(learner);
 }
+
+/// At debug level Zenoh prints its whole session config, where the actor host's password is a
+/// plain string (`transport/auth/usrpwd/password`): the binaries' subscriber drops those events
+/// whatever `RUST_LOG` says, while Zenoh's other debug events still reach the log.
+#[test]
+fn bridge_an_actor_hosts_password_never_reaches_its_log_even_at_debug_level() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let secret = format!("never-logged-{}", unique("pw"));
+    let password = tmp.path().join("actorhost.password");
+    std::fs::write(&password, format!("{secret}\n")).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&password, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let pw = format!("transport.password_file={}", password.display());
+    let (root, _cfg) = actor_host_run(tmp.path(), &unique("pwlog"), port, "actorhost", &[&pw]);
+    let out = std::fs::File::create(root.join("bridge.out")).unwrap();
+    let child = Command::new(bin("bridge"))
+        .args(["run", "--flush-s", "1", "--run-dir"])
+        .arg(&root)
+        .env("RUST_LOG", "debug")
+        .stdin(Stdio::null())
+        .stdout(out.try_clone().unwrap())
+        .stderr(out)
+        .spawn()
+        .expect("start bridge run");
+    let g = Guard(Some(child));
+    let log = || std::fs::read_to_string(root.join("bridge.out")).unwrap_or_default();
+    // Nothing listens on the port: the session opens and keeps trying to connect.
+    wait_for("Zenoh's debug events in the bridge's log", Duration::from_secs(60), || {
+        log().lines().any(|l| l.contains("DEBUG") && l.contains("zenoh"))
+    });
+    std::thread::sleep(Duration::from_secs(1));
+    drop(g);
+    let text = log();
+    assert!(!text.contains(&secret), "the password is in the bridge's debug log:\n{text}");
+}

@@ -44,6 +44,14 @@ fn train_kill_an_actor_stop_and_resume_exactly() {
     wait_for("200 learner updates", Duration::from_secs(240), || last_update(&run) >= 200);
     let status = stop(g);
     assert!(status.success(), "supervise exited with {status}");
+    // The run's logs are its own (a secret that reached one would not be readable by others):
+    // the directory 0700, every process's log 0600.
+    use std::os::unix::fs::PermissionsExt;
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode(&run.join("logs")), 0o700);
+    for name in ["replay", "learner", "actor-0", "actor-1"] {
+        assert_eq!(mode(&run.join(format!("logs/{name}.log"))), 0o600, "logs/{name}.log");
+    }
 
     // The final checkpoint holds ≥ 200 updates and the counters.
     let (ckpt, m) = manifest(&run);

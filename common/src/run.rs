@@ -67,6 +67,7 @@ impl RunDir {
             let p = root.join(sub);
             fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
         }
+        private_dir(&dir.logs()).map_err(|source| RunDirError::Io { path: dir.logs(), source })?;
         // 0600: a run's config names where its secrets are (never the secrets themselves).
         write_atomic_private(&dir.config_path(), cfg.to_toml().as_bytes())
             .map_err(|source| RunDirError::Io { path: dir.config_path(), source })?;
@@ -80,6 +81,10 @@ impl RunDir {
         for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready", "actors"] {
             let p = root.join(sub);
             fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
+        }
+        // Best effort: a run opened by another user (to read it) cannot change the mode.
+        if let Err(e) = private_dir(&dir.logs()) {
+            tracing::warn!("{}: cannot make it private (0700): {e}", dir.logs().display());
         }
         Ok((dir, cfg))
     }
@@ -393,6 +398,16 @@ pub fn new_token() -> String {
     let mut b = [0u8; 16];
     rand::rng().fill_bytes(&mut b);
     b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+/// Makes `dir` its owner's alone (0700): the run's `logs/`, whose files may hold what a process
+/// printed of its secrets' surroundings.
+fn private_dir(dir: &Path) -> io::Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    if fs::metadata(dir)?.permissions().mode() & 0o777 == 0o700 {
+        return Ok(());
+    }
+    fs::set_permissions(dir, fs::Permissions::from_mode(0o700))
 }
 
 /// [`write_atomic`] for a file only its owner may read (mode 0600 from the moment it is created,

@@ -692,11 +692,11 @@ pub fn spawn_child(bin: &Path, args: &[String], log: &Path) -> std::io::Result<C
 /// [`spawn_child`] with extra environment variables (the supervisor names its run lock's
 /// descriptor to its children, [`common::run::RUN_LOCK_FD_ENV`]).
 pub fn spawn_child_with(bin: &Path, args: &[String], log: &Path, env: &[(&str, String)]) -> std::io::Result<Child> {
-    let out = OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(log)
-        .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", log.display())))?;
+    // 0600, an existing log too: a process's log is its own user's (issue 45 item 9).
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    let named = |e: std::io::Error| std::io::Error::new(e.kind(), format!("{}: {e}", log.display()));
+    let out = OpenOptions::new().create(true).append(true).mode(0o600).open(log).map_err(named)?;
+    out.set_permissions(std::fs::Permissions::from_mode(0o600)).map_err(named)?;
     let err = out.try_clone()?;
     let mut cmd = Command::new(bin);
     cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err).process_group(0);
