@@ -61,6 +61,8 @@ pub(crate) struct Inbox {
     pub(crate) identity_refused: u64,
     /// Hosts forgotten by [`expire_hosts`].
     expired_hosts: u64,
+    /// Messages whose envelope did not decode, under any key (see [`admit`]).
+    undecodable: u64,
     /// This host's [`Hello`]: what every actor host's must match (None: any is accepted).
     ours: Option<Hello>,
 }
@@ -85,21 +87,37 @@ fn refuse(r: &mut Remote, reason: &str) {
 /// With authentication, nothing about a host changes (not even its last-seen time) unless the
 /// message is signed with that host's password: a message under an unknown host's key, or one
 /// signed by another, is refused and counted (`identity` per host, and in
-/// [`BridgeHosts::identity_refused`]).
+/// [`BridgeHosts::identity_refused`]). A message whose envelope does not decode (bad CRC, length
+/// or wire version) cannot be held to anyone — its signature cannot even be checked — so it
+/// changes no host's state either: it neither creates a host nor counts as received nor keeps
+/// one from expiring; it is counted apart, by reason, under the key it came on
+/// (`undecodable` per host, and in [`BridgeHosts::undecodable`]).
 pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, depth: usize) {
     let mut inbox = inbox.lock().expect("inbox lock");
     let decoded = envelope::decode(msg);
     let inbox = &mut *inbox;
     let ours = inbox.ours.as_ref();
-    if let Some(users) = &inbox.users {
-        let Some(key) = users.get(host) else {
-            inbox.unknown_hosts += 1;
-            inbox.identity_refused += 1;
+    if let Some(users) = &inbox.users
+        && !users.contains_key(host)
+    {
+        inbox.unknown_hosts += 1;
+        inbox.identity_refused += 1;
+        return;
+    }
+    let e = match decoded {
+        Ok(e) => e,
+        Err(err) => {
+            inbox.undecodable += 1;
+            if let Some(r) = inbox.hosts.get_mut(host) {
+                *r.stats.undecodable.entry(err.reason().to_string()).or_default() += 1;
+            }
+            tracing::debug!(host = host.escape_debug().to_string(), "undecodable: {err}");
             return;
-        };
-        if let Ok(e) = &decoded
-            && !e.signed_by(host, key)
-        {
+        }
+    };
+    if let Some(users) = &inbox.users {
+        let key = &users[host];
+        if !e.signed_by(host, key) {
             tracing::debug!(host, "refused: not signed by the host its key names");
             inbox.identity_refused += 1;
             let r = inbox.hosts.entry(host.to_string()).or_default();
@@ -117,13 +135,6 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     r.stats.host = host.to_string();
     r.stats.received += 1;
     r.touched = Some(Instant::now());
-    let e = match decoded {
-        Ok(e) => e,
-        Err(e) => {
-            tracing::debug!(host, "refused: {e}");
-            return refuse(r, e.reason());
-        }
-    };
     r.stats.last_seen_unix_ms = crate::now_ms();
     if e.incarnation != r.incarnation {
         // A new bridge process on that host: its numbering starts again, and its config is
@@ -284,6 +295,7 @@ fn hosts_file(inbox: &Inbox) -> BridgeHosts {
         hosts,
         unknown_hosts: inbox.unknown_hosts,
         identity_refused: inbox.identity_refused,
+        undecodable: inbox.undecodable,
         expired_hosts: inbox.expired_hosts,
     }
 }
@@ -325,8 +337,8 @@ impl IdMap {
         let mut m = IdMap { ids: HashMap::new(), next_id: REMOTE_ID_BASE, per_host: HashMap::new(), cap };
         if let Some(prev) = BridgeHosts::read(hosts_file) {
             let mut g = inbox.lock().expect("inbox lock");
-            (g.unknown_hosts, g.identity_refused, g.expired_hosts) =
-                (prev.unknown_hosts, prev.identity_refused, prev.expired_hosts);
+            (g.unknown_hosts, g.identity_refused, g.expired_hosts, g.undecodable) =
+                (prev.unknown_hosts, prev.identity_refused, prev.expired_hosts, prev.undecodable);
             for h in prev.hosts {
                 for &(local, global) in &h.actor_ids {
                     m.ids.insert((h.host.clone(), local), global);
@@ -764,15 +776,62 @@ mod tests {
         admit(&inbox, "b", &envelope::encode(Kind::Transition, 6, 0, &transition(0, 0)), 1e6, 16);
         let g = inbox.lock().unwrap();
         assert_eq!(g.hosts["a"].queue.len(), 1);
-        assert_eq!(g.hosts["a"].stats.received, 6);
+        assert_eq!(g.hosts["a"].stats.received, 4, "the two undecodable envelopes are not received");
         assert_eq!(g.hosts["b"].queue.len(), 1, "another host is not affected");
+        let undecodable = &g.hosts["a"].stats.undecodable;
+        assert_eq!((undecodable.get("crc"), undecodable.get("malformed")), (Some(&1), Some(&1)));
+        assert_eq!(g.undecodable, 2);
         drop(g);
-        assert_eq!(refused(&inbox, "a", "crc"), 1);
-        assert_eq!(refused(&inbox, "a", "malformed"), 2);
+        assert_eq!(refused(&inbox, "a", "crc"), 0);
+        assert_eq!(refused(&inbox, "a", "malformed"), 1);
         assert_eq!(refused(&inbox, "a", "wire_version"), 1);
         assert_eq!(refused(&inbox, "a", "out_of_order"), 1);
         // The CRC-damaged message's number was never seen: it counts as lost when seq 2 arrives.
         assert_eq!(inbox.lock().unwrap().hosts["a"].stats.lost, 1);
+    }
+
+    /// Junk under a host's key (anyone on the network can send it; its signature cannot be
+    /// checked) changes nothing of that host: not its counters, not its last-seen time, not its
+    /// expiry; nor does it create a host. Counted apart. (Before issue 45 it bumped `received`,
+    /// `refused` and the expiry clock, so a silent host under a stream of junk never expired.)
+    #[test]
+    fn junk_under_a_hosts_key_changes_nothing_of_that_host() {
+        for users in [None, Some(BTreeMap::from([("a".to_string(), b"pw-a".to_vec())]))] {
+            let authenticated = users.is_some();
+            let inbox = Mutex::new(users.map_or_else(Inbox::default, Inbox::with_users));
+            let msg =
+                |seq: u64| envelope::encode_signed(Kind::Transition, 5, seq, &transition(0, seq), Some(("a", b"pw-a")));
+            admit(&inbox, "a", &msg(0), 1e6, 16);
+            let t0 = Instant::now();
+            let before = {
+                let mut g = inbox.lock().unwrap();
+                let r = g.hosts.get_mut("a").unwrap();
+                r.touched = Some(t0);
+                (r.stats.clone(), r.incarnation, r.next_seq, r.done)
+            };
+            let mut junk = msg(1);
+            let n = junk.len();
+            junk[n - 1] ^= 1;
+            for _ in 0..100 {
+                admit(&inbox, "a", &junk, 1e6, 16);
+                admit(&inbox, "a", &junk[..20], 1e6, 16);
+                admit(&inbox, "a", b"not even an envelope", 1e6, 16);
+                admit(&inbox, "z", &junk, 1e6, 16);
+            }
+            let mut g = inbox.lock().unwrap();
+            let r = &g.hosts["a"];
+            let mut stats = r.stats.clone();
+            assert_eq!(stats.undecodable.values().sum::<u64>(), 300, "authenticated {authenticated}");
+            stats.undecodable.clear();
+            assert_eq!((stats, r.incarnation, r.next_seq, r.done), before, "authenticated {authenticated}");
+            assert_eq!(r.touched, Some(t0));
+            assert!(!g.hosts.contains_key("z"), "junk made up a host");
+            assert_eq!(g.undecodable, if authenticated { 300 } else { 400 }, "z is unknown to the dictionary");
+            // Silent apart from the junk (and its one transition forwarded), it expires on time.
+            g.hosts.get_mut("a").unwrap().queue.clear();
+            let mut ids = IdMap { ids: HashMap::new(), next_id: REMOTE_ID_BASE, per_host: HashMap::new(), cap: 2 };
+            assert_eq!(expire_hosts(&mut g, &mut ids, Duration::from_secs(10), t0 + Duration::from_secs(10)), ["a"]);
+        }
     }
 
     #[test]

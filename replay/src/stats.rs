@@ -148,6 +148,10 @@ pub struct HostStats {
     /// Remote host: the bridge's refusals by reason.
     #[serde(default)]
     pub refused: BTreeMap<String, u64>,
+    /// Remote host: messages under its key whose envelope did not decode, by reason (anyone
+    /// could have sent them: not in `received`, `refused` or `rejected`).
+    #[serde(default)]
+    pub undecodable: BTreeMap<String, u64>,
     /// Remote host: transitions missing in the bridge's sequence numbering (lost on the wire).
     #[serde(default)]
     pub lost: u64,
@@ -170,6 +174,7 @@ impl Stats {
             let mut h = self.host_entry(&b.host, true, b.actor_ids.iter().map(|&(_, g)| g).collect());
             h.received = b.received;
             h.refused = b.refused.clone();
+            h.undecodable = b.undecodable.clone();
             h.rejected += b.refused.values().sum::<u64>();
             h.lost = b.lost;
             h.dropped_at_host = b.dropped_at_host;

@@ -27,6 +27,10 @@ pub struct BridgeHosts {
     /// Hosts forgotten after `transport.host_expiry_s` without a message.
     #[serde(default)]
     pub expired_hosts: u64,
+    /// Messages whose envelope did not decode (bad CRC, length or wire version), under any key:
+    /// they change no host's state (see [`BridgeHost::undecodable`]).
+    #[serde(default)]
+    pub undecodable: u64,
 }
 
 /// One actor host as the learner host's bridge sees it.
@@ -40,8 +44,14 @@ pub struct BridgeHost {
     pub received: u64,
     /// Transitions forwarded into the replay server.
     pub forwarded: u64,
-    /// Refusals by reason (`wire_version`, `crc`, `malformed`, `flood`, `overflow`).
+    /// Refusals by reason (`malformed`, `flood`, `overflow`, `identity`, …) of messages that
+    /// decoded.
     pub refused: BTreeMap<String, u64>,
+    /// Messages under its key whose envelope did not decode, by reason (`wire_version`, `crc`,
+    /// `malformed`): anyone could have sent them, so they are neither `received` nor refused,
+    /// and they do not keep the host from expiring.
+    #[serde(default)]
+    pub undecodable: BTreeMap<String, u64>,
     /// Transitions missing in the envelope sequence numbers.
     pub lost: u64,
     /// Transitions the host reported dropping from its buffer while the link was down.
