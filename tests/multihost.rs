@@ -150,8 +150,14 @@ fn multihost_remote_actors_train_through_zenoh_and_survive_a_cut_link() {
         )
     };
     wait_for("100 learner updates", Duration::from_secs(300), || last_update(&run_a) >= 100);
-    wait_for("remote inserts", Duration::from_secs(120), || {
-        host(&stats_in(&net.a, &run_a), true)["inserts"].as_u64() > Some(50)
+    // The host rows come from the bridge's hosts file, written about once a second, while the
+    // per-actor counters come from the replay server itself: a remote actor can have inserts
+    // before its host's row names it. Wait for the rows, not only the inserts.
+    wait_for("both remote actors in their host's row, with inserts", Duration::from_secs(120), || {
+        let s = stats_in(&net.a, &run_a);
+        let row = |remote: bool| s["hosts"].as_array().and_then(|h| h.iter().find(|h| h["remote"] == remote).cloned());
+        matches!((row(false), row(true)), (Some(l), Some(r))
+            if r["inserts"].as_u64() > Some(50) && r["actors"] == 2 && l["actors"] == 1)
     });
     let s = stats_in(&net.a, &run_a);
     let (local, remote) = (host(&s, false), host(&s, true));
