@@ -100,11 +100,16 @@ fn actor_host_run(dir: &Path, ns: &str, port: u16, host: &str, extra: &[&str]) -
 
 /// Starts `bridge run` for the run at `root`, its output in `root/bridge.out`.
 fn bridge_run(root: &Path) -> Guard {
+    bridge_run_logging(root, "info")
+}
+
+/// [`bridge_run`] with `RUST_LOG` at `level`.
+fn bridge_run_logging(root: &Path, level: &str) -> Guard {
     let out = std::fs::File::create(root.join("bridge.out")).unwrap();
     let child = Command::new(bin("bridge"))
         .args(["run", "--flush-s", "1", "--run-dir"])
         .arg(root)
-        .env("RUST_LOG", "info")
+        .env("RUST_LOG", level)
         .stdin(Stdio::null())
         .stdout(out.try_clone().unwrap())
         .stderr(out)
@@ -257,17 +262,7 @@ fn bridge_an_actor_hosts_password_never_reaches_its_log_even_at_debug_level() {
     std::fs::set_permissions(&password, std::fs::Permissions::from_mode(0o600)).unwrap();
     let pw = format!("transport.password_file={}", password.display());
     let (root, _cfg) = actor_host_run(tmp.path(), &unique("pwlog"), port, "actorhost", &[&pw]);
-    let out = std::fs::File::create(root.join("bridge.out")).unwrap();
-    let child = Command::new(bin("bridge"))
-        .args(["run", "--flush-s", "1", "--run-dir"])
-        .arg(&root)
-        .env("RUST_LOG", "debug")
-        .stdin(Stdio::null())
-        .stdout(out.try_clone().unwrap())
-        .stderr(out)
-        .spawn()
-        .expect("start bridge run");
-    let g = Guard(Some(child));
+    let g = bridge_run_logging(&root, "debug");
     let log = || std::fs::read_to_string(root.join("bridge.out")).unwrap_or_default();
     // Nothing listens on the port: the session opens and keeps trying to connect.
     wait_for("Zenoh's debug events in the bridge's log", Duration::from_secs(60), || {

@@ -953,8 +953,10 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
             .unwrap_or_default()
     };
     wait_for("the bridge's refusals counted", Duration::from_secs(60), || {
-        let e = evil();
-        ["crc", "malformed", "flood"].iter().all(|r| e.refused.get(*r).copied().unwrap_or(0) > 0)
+        // The 300 damaged envelopes are counted apart (anyone could have sent them; they came
+        // before the host's first good message, so they made no host of it), the flood refused.
+        let undecodable = transport::hosts::BridgeHosts::read(&hosts_file).map_or(0, |f| f.undecodable);
+        undecodable > 0 && evil().refused.get("flood").copied().unwrap_or(0) > 0
     });
     wait_for("the server's refusals counted", Duration::from_secs(60), || {
         let s = stats();
