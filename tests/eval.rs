@@ -471,6 +471,13 @@ fn report_writes_every_figure_and_its_numbers_are_the_jsons() {
             && line.contains(&actor::report::pval(c["wilcoxon_p"].as_f64().unwrap()))
     );
     assert!(line.ends_with(&format!("{}.", c["verdict"].as_str().unwrap())), "{line}");
+    // And against the other co-primary oracle, the authors' first-index ties.
+    assert!(
+        md.lines().any(|l| l.contains("**fixture-run**")
+            && l.contains("the authors' first-index ties")
+            && l.contains("beats")),
+        "no verdict against the authors' oracle"
+    );
     // Learning-curve table: the smoothed value by hand (returns 10 + 0.5·e).
     let returns: Vec<f64> = (0..150).map(|e| 10.0 + e as f64 * 0.5).collect();
     let smoothed = common::stats::smooth(&returns, 0.99);

@@ -190,6 +190,8 @@ fn policy_colour(name: &str) -> RGBColor {
     match name {
         "rl" => RL,
         "greedy" => GREEDY,
+        "greedy_authors" => RGBColor(200, 120, 20),
+        "greedy_first" => RGBColor(150, 90, 170),
         _ => RANDOM,
     }
 }
@@ -222,7 +224,7 @@ impl Figure for PerStep<'_> {
         let mut order = self.policies.clone();
         order.sort_by_key(|(n, _)| match *n {
             "random" => 0,
-            "greedy" => 1,
+            "greedy" | "greedy_authors" | "greedy_first" => 1,
             _ => 2,
         });
         for (name, s) in order {

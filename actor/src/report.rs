@@ -211,17 +211,17 @@ pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
         })
         .collect();
     let main = &runs[0].0.evaluation;
-    let baselines = ["greedy", "random"]
+    let baselines = ["greedy", "greedy_authors", "random"]
         .iter()
         .filter_map(|p| {
             main.policies.get(*p).map(|s| {
                 (
                     format!("{p} policy, {} trials", main.trials),
                     s.mean_return,
-                    if *p == "greedy" {
-                        plotters::style::RGBColor(20, 140, 40)
-                    } else {
-                        plotters::style::RGBColor(150, 150, 150)
+                    match *p {
+                        "greedy" => plotters::style::RGBColor(20, 140, 40),
+                        "greedy_authors" => plotters::style::RGBColor(200, 120, 20),
+                        _ => plotters::style::RGBColor(150, 150, 150),
                     },
                 )
             })
@@ -426,6 +426,9 @@ pub fn verdict(a: &str, b: &str, c: &evaluate::PairedSummary) -> String {
 fn label(p: &str) -> &str {
     match p {
         "rl" => "RL",
+        "greedy" => "greedy (random ties)",
+        "greedy_authors" => "greedy (the authors' first-index ties)",
+        "greedy_first" => "greedy (first-index ties, this project's order)",
         other => other,
     }
 }
@@ -478,7 +481,13 @@ pub fn markdown(s: &ReportSummary, req: &Request) -> String {
     ));
     m.push_str("\n## Verdict\n\n");
     for r in &s.runs {
-        for (k, a, b) in [("rl_vs_greedy", "rl", "greedy"), ("rl_vs_random", "rl", "random")] {
+        // Both co-primary oracles (random ties; the authors' first-index ties), then the rest.
+        for (k, a, b) in [
+            ("rl_vs_greedy", "rl", "greedy"),
+            ("rl_vs_greedy_authors", "rl", "greedy_authors"),
+            ("rl_vs_greedy_first", "rl", "greedy_first"),
+            ("rl_vs_random", "rl", "random"),
+        ] {
             if let Some(c) = r.evaluation.paired.get(k) {
                 m.push_str(&format!("- **{}** ({}): {}.\n", r.name, r.network, verdict(a, b, c)));
             }
