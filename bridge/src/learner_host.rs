@@ -50,7 +50,7 @@ pub(crate) struct Remote {
     stats: BridgeHost,
 }
 
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub(crate) struct Inbox {
     pub(crate) hosts: BTreeMap<String, Remote>,
     unknown_hosts: u64,
@@ -63,8 +63,12 @@ pub(crate) struct Inbox {
     expired_hosts: u64,
     /// Messages whose envelope did not decode, under any key (see [`admit`]).
     undecodable: u64,
-    /// This host's [`Hello`]: what every actor host's must match (None: any is accepted).
+    /// This host's [`Hello`]: what every actor host's must match (None: any is accepted, and
+    /// transitions need no hello first).
     ours: Option<Hello>,
+    /// The largest n-step return magnitude eq. (1) can pay under this host's config
+    /// ([`max_abs_return`]); a transition beyond it is refused (`return_bound`).
+    max_return: f64,
 }
 
 impl Inbox {
@@ -72,10 +76,45 @@ impl Inbox {
     pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> Inbox {
         Inbox { users: Some(users), ..Inbox::default() }
     }
-    /// This inbox, checking every actor host's [`Hello`] against `ours`.
+    /// This inbox, checking every actor host's [`Hello`] against `ours` (and refusing its
+    /// transitions until one passed).
     pub(crate) fn checking(self, ours: Hello) -> Inbox {
         Inbox { ours: Some(ours), ..self }
     }
+    /// This inbox, refusing transitions whose n-step return or discount `cfg` cannot produce.
+    pub(crate) fn bounding(self, cfg: &Config) -> Inbox {
+        Inbox { max_return: max_abs_return(cfg), ..self }
+    }
+}
+
+impl Default for Inbox {
+    fn default() -> Self {
+        Inbox {
+            hosts: BTreeMap::new(),
+            unknown_hosts: 0,
+            users: None,
+            identity_refused: 0,
+            expired_hosts: 0,
+            undecodable: 0,
+            ours: None,
+            max_return: f64::INFINITY,
+        }
+    }
+}
+
+/// The largest magnitude of an n-step return (`rainbow.n_step`, `rainbow.gamma`) under `cfg`: a
+/// scan adds at most one point per ray (`sensor.width · sensor.height`), each paid at most the
+/// larger reward weight of eq. (1), and a collision pays `env.collision_reward`; so one step pays
+/// at most `max(|w_T|, |w_B|) · rays + |collision_reward|` in magnitude, and n steps that times
+/// `1 + γ + … + γ^(n−1)`. (A remote host's actors run the same config: its hello is checked.)
+pub fn max_abs_return(cfg: &Config) -> f64 {
+    let r = &cfg.reward;
+    let rays = cfg.sensor.width as f64 * cfg.sensor.height as f64;
+    let step =
+        (r.target_weight.abs().max(r.background_weight.abs()) as f64) * rays + cfg.env.collision_reward.abs() as f64;
+    let g = cfg.rainbow.gamma;
+    let sum: f64 = (0..cfg.rainbow.n_step).map(|k| g.powi(k as i32)).sum();
+    step * sum.max(1.0)
 }
 
 fn refuse(r: &mut Remote, reason: &str) {
@@ -96,7 +135,7 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     let mut inbox = inbox.lock().expect("inbox lock");
     let decoded = envelope::decode(msg);
     let inbox = &mut *inbox;
-    let ours = inbox.ours.as_ref();
+    let (ours, max_return) = (inbox.ours.as_ref(), inbox.max_return);
     if let Some(users) = &inbox.users
         && !users.contains_key(host)
     {
@@ -171,14 +210,18 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             }
         },
         Kind::Transition => {
-            if matches!(r.hello, Some(Err(_))) {
+            // Until its hello has passed (none heard yet, e.g. after this bridge restarted: the
+            // actor host sends it again when an acknowledgement says so) or after it was
+            // refused, nothing of a host is trained on.
+            let unchecked = ours.is_some() && r.hello.is_none();
+            if unchecked || matches!(r.hello, Some(Err(_))) {
                 // Its number is seen (so nothing counts as lost later) and it is credited.
                 if e.seq >= r.next_seq && e.seq < u64::MAX {
                     r.stats.lost = r.stats.lost.saturating_add(e.seq - r.next_seq);
                     r.done = r.done.saturating_add(e.seq - r.next_seq + 1);
                     r.next_seq = e.seq + 1;
                 }
-                return refuse(r, "incompatible");
+                return refuse(r, if unchecked { "no_hello" } else { "incompatible" });
             }
             if e.seq < r.next_seq {
                 refuse(r, "out_of_order");
@@ -202,7 +245,15 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             }
             r.tokens -= 1.0;
             match wire::decode_transition(e.payload) {
-                Ok(_) => {}
+                Ok((h, _)) => {
+                    let (ret, discount) = (h.n_step_return as f64, h.discount as f64);
+                    if !ret.is_finite() || ret.abs() > max_return * (1.0 + 1e-6) {
+                        return refuse(r, "return_bound");
+                    }
+                    if !(0.0..=1.0).contains(&discount) {
+                        return refuse(r, "malformed");
+                    }
+                }
                 Err(wire::WireError::Version { .. }) => return refuse(r, "wire_version"),
                 Err(_) => return refuse(r, "malformed"),
             }
@@ -516,7 +567,8 @@ impl<T: Transport> Serving<T> {
             } else {
                 Inbox::with_users(secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect())
             }
-            .checking(Hello::of(&bridge.cfg)),
+            .checking(Hello::of(&bridge.cfg))
+            .bounding(&bridge.cfg),
         ));
         let ids = IdMap::restore(&bridge.hosts_file, &inbox, t.max_actors_per_host);
         let (rate, depth) = (t.max_rate_per_host, (2 * t.window).max(64));
@@ -832,6 +884,66 @@ mod tests {
             let mut ids = IdMap { ids: HashMap::new(), next_id: REMOTE_ID_BASE, per_host: HashMap::new(), cap: 2 };
             assert_eq!(expire_hosts(&mut g, &mut ids, Duration::from_secs(10), t0 + Duration::from_secs(10)), ["a"]);
         }
+    }
+
+    fn transition_returning(seq: u64, ret: f32, discount: f32) -> Vec<u8> {
+        let c = PaddedCloud::from_points(&[[1.0, 2.0, 3.0]], 8);
+        let h = wire::TransitionHeader::new(0, 9, seq, seq, seq + 1, 1, ret, discount, false, 1, None, 8);
+        wire::encode_transition(&h, &[(seq, &c), (seq + 1, &c)])
+    }
+
+    /// A checking learner host trains on nothing of a host before its hello passed: such
+    /// transitions are refused (`no_hello`) and credited, and the host's next ones get in once
+    /// its hello is heard. (On main they were queued before any hello.)
+    #[test]
+    fn transitions_before_the_hosts_hello_passed_are_refused_and_credited() {
+        let cfg = Config::preset(common::config::Preset::Cpu);
+        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&cfg)));
+        for seq in 0..3 {
+            admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition(0, seq)), 1e6, 16);
+        }
+        {
+            let g = inbox.lock().unwrap();
+            assert_eq!((g.hosts["a"].queue.len(), g.hosts["a"].done, g.hosts["a"].next_seq), (0, 3, 3));
+        }
+        assert_eq!(refused(&inbox, "a", "no_hello"), 3);
+        admit(&inbox, "a", &envelope::encode(Kind::Hello, 5, 0, &Hello::of(&cfg).encode()), 1e6, 16);
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 3, &transition(0, 3)), 1e6, 16);
+        assert_eq!(inbox.lock().unwrap().hosts["a"].queue.len(), 1, "after its hello it gets in");
+        // A bridge of another incarnation (a restart) is checked again.
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 6, 0, &transition(0, 0)), 1e6, 16);
+        assert_eq!(refused(&inbox, "a", "no_hello"), 4);
+    }
+
+    /// Returns beyond what eq. (1) can pay in n steps under the learner host's config, and
+    /// discounts outside [0, 1], are refused and counted per host; the largest legitimate return
+    /// gets in. (On main any finite return was trained on.)
+    #[test]
+    fn returns_beyond_what_eq1_can_pay_are_refused() {
+        let cfg = Config::preset(common::config::Preset::Cpu);
+        let bound = max_abs_return(&cfg);
+        // cpu: 1.25 per point, 64 × 48 rays, 3 steps of γ 0.9.
+        let rays = (cfg.sensor.width * cfg.sensor.height) as f64;
+        assert!(bound >= 1.25 * rays && bound.is_finite(), "{bound}");
+        let inbox = Mutex::new(Inbox::default().bounding(&cfg));
+        let send = |seq: u64, ret: f32, discount: f32| {
+            admit(
+                &inbox,
+                "a",
+                &envelope::encode(Kind::Transition, 5, seq, &transition_returning(seq, ret, discount)),
+                1e6,
+                16,
+            )
+        };
+        send(0, 1e9, 0.9);
+        send(1, f32::NAN, 0.9);
+        send(2, -(bound as f32) * 1.01, 0.9);
+        send(3, (bound as f32) * 0.999, 0.729);
+        send(4, 12.5, 0.0);
+        send(5, 12.5, 1.5);
+        assert_eq!(refused(&inbox, "a", "return_bound"), 3);
+        assert_eq!(refused(&inbox, "a", "malformed"), 1);
+        assert_eq!(inbox.lock().unwrap().hosts["a"].queue.len(), 2);
     }
 
     #[test]
