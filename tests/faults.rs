@@ -922,8 +922,8 @@ fn faults_malformed_and_flooding_messages_to_a_running_server_and_bridge_are_ref
     let t_zenoh = Instant::now();
     let keys = bridge::Keys::new(&peer);
     let up = session.declare_publisher(keys.up("evil")).wait().unwrap();
-    // A hello with the run's config first (without one, every transition of the host is refused
-    // before the rate limit: `no_hello`), so that the flood below meets the token bucket.
+    // A hello with the run's config first, as a real actor host sends, so that the flood below
+    // meets the token bucket.
     let hello = bridge::envelope::Hello::of(&cfg).encode();
     up.put(bridge::envelope::encode(bridge::envelope::Kind::Hello, 7, 0, &hello)).wait().unwrap();
     std::thread::sleep(Duration::from_millis(500));

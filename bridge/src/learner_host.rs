@@ -63,8 +63,7 @@ pub(crate) struct Inbox {
     expired_hosts: u64,
     /// Messages whose envelope did not decode, under any key (see [`admit`]).
     undecodable: u64,
-    /// This host's [`Hello`]: what every actor host's must match (None: any is accepted, and
-    /// transitions need no hello first).
+    /// This host's [`Hello`]: what every actor host's must match (None: any is accepted).
     ours: Option<Hello>,
     /// The largest n-step return magnitude eq. (1) can pay under this host's config
     /// ([`max_abs_return`]); a transition beyond it is refused (`return_bound`).
@@ -76,8 +75,7 @@ impl Inbox {
     pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> Inbox {
         Inbox { users: Some(users), ..Inbox::default() }
     }
-    /// This inbox, checking every actor host's [`Hello`] against `ours` (and refusing its
-    /// transitions until one passed).
+    /// This inbox, checking every actor host's [`Hello`] against `ours`.
     pub(crate) fn checking(self, ours: Hello) -> Inbox {
         Inbox { ours: Some(ours), ..self }
     }
@@ -210,18 +208,14 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             }
         },
         Kind::Transition => {
-            // Until its hello has passed (none heard yet, e.g. after this bridge restarted: the
-            // actor host sends it again when an acknowledgement says so) or after it was
-            // refused, nothing of a host is trained on.
-            let unchecked = ours.is_some() && r.hello.is_none();
-            if unchecked || matches!(r.hello, Some(Err(_))) {
+            if matches!(r.hello, Some(Err(_))) {
                 // Its number is seen (so nothing counts as lost later) and it is credited.
                 if e.seq >= r.next_seq && e.seq < u64::MAX {
                     r.stats.lost = r.stats.lost.saturating_add(e.seq - r.next_seq);
                     r.done = r.done.saturating_add(e.seq - r.next_seq + 1);
                     r.next_seq = e.seq + 1;
                 }
-                return refuse(r, if unchecked { "no_hello" } else { "incompatible" });
+                return refuse(r, "incompatible");
             }
             if e.seq < r.next_seq {
                 refuse(r, "out_of_order");
@@ -890,29 +884,6 @@ mod tests {
         let c = PaddedCloud::from_points(&[[1.0, 2.0, 3.0]], 8);
         let h = wire::TransitionHeader::new(0, 9, seq, seq, seq + 1, 1, ret, discount, false, 1, None, 8);
         wire::encode_transition(&h, &[(seq, &c), (seq + 1, &c)])
-    }
-
-    /// A checking learner host trains on nothing of a host before its hello passed: such
-    /// transitions are refused (`no_hello`) and credited, and the host's next ones get in once
-    /// its hello is heard. (On main they were queued before any hello.)
-    #[test]
-    fn transitions_before_the_hosts_hello_passed_are_refused_and_credited() {
-        let cfg = Config::preset(common::config::Preset::Cpu);
-        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&cfg)));
-        for seq in 0..3 {
-            admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition(0, seq)), 1e6, 16);
-        }
-        {
-            let g = inbox.lock().unwrap();
-            assert_eq!((g.hosts["a"].queue.len(), g.hosts["a"].done, g.hosts["a"].next_seq), (0, 3, 3));
-        }
-        assert_eq!(refused(&inbox, "a", "no_hello"), 3);
-        admit(&inbox, "a", &envelope::encode(Kind::Hello, 5, 0, &Hello::of(&cfg).encode()), 1e6, 16);
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 3, &transition(0, 3)), 1e6, 16);
-        assert_eq!(inbox.lock().unwrap().hosts["a"].queue.len(), 1, "after its hello it gets in");
-        // A bridge of another incarnation (a restart) is checked again.
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 6, 0, &transition(0, 0)), 1e6, 16);
-        assert_eq!(refused(&inbox, "a", "no_hello"), 4);
     }
 
     /// Returns beyond what eq. (1) can pay in n steps under the learner host's config, and
