@@ -20,7 +20,8 @@
 # plus the two CUDA runtime wheels libtorch_cpu.so links against (about 550 MB download). The CUDA
 # flavour installs the full wheel with its dependencies (about 3 GB). Each install goes to a staging
 # directory that is renamed into place only after it has been verified, so an interrupted download
-# is never used: the next run finds no finished install and starts again.
+# is never used: the next run finds no finished install and starts again. Every wheel is checked
+# against the SHA-256 digests pinned in deploy/torch-wheels.sha256 before it is unpacked.
 set -euo pipefail
 
 TORCH_VERSION=2.15.0
@@ -87,6 +88,25 @@ verify() {
   return 0
 }
 
+# check_digests DIR: every wheel in DIR is named in torch-wheels.sha256 with the digest it has
+digests="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)/torch-wheels.sha256"
+check_digests() {
+  local f name want have n=0 bad=""
+  [ -f "$digests" ] || { echo "the digest list $digests is missing"; return 1; }
+  for f in "$1"/*; do
+    [ -f "$f" ] || continue
+    name=$(basename "$f")
+    n=$((n + 1))
+    want=$(awk -v n="$name" '$1 !~ /^#/ && $2 == n { print $1 }' "$digests")
+    if [ -z "$want" ]; then bad="$bad"$'\n'"  refusing $name: no digest for it in $digests"; continue; fi
+    have=$(sha256sum "$f" | cut -d' ' -f1)
+    [ "$have" = "$want" ] || bad="$bad"$'\n'"  refusing $name: its sha256 is $have, $digests pins $want"
+  done
+  [ "$n" -gt 0 ] || { echo "pip downloaded no wheel"; return 1; }
+  [ -z "$bad" ] || { echo "wheels that do not match the pinned digests (nothing was installed):$bad"; return 1; }
+  log "sha256 of $n wheel(s) matches $digests"
+}
+
 emit_env() {
   local t="$1/torch"
   echo "export LIBTORCH='$t'"
@@ -139,10 +159,31 @@ else
       pkgs=(torch=="$TORCH_VERSION")
       deps=()
     fi
-    if ! python3 -m pip install --disable-pip-version-check --no-input --no-compile --target "$stage" "${deps[@]}" "${pkgs[@]}" >&2; then
-      rm -rf "$stage"
-      die "pip could not install ${pkgs[*]} (is the package index reachable?)"
+    # Download first, check every wheel against the pinned digests, and only then install from
+    # the checked files (so a wheel swapped on the index or in a mirror is never unpacked).
+    wheels="$cache/.wheels-$flavour-$$"
+    rm -rf "$cache"/.wheels-"$flavour"-* 2>/dev/null || true
+    mkdir -p "$wheels"
+    if ! python3 -m pip download --disable-pip-version-check --no-input --no-deps --only-binary=:all: -d "$wheels" "${pkgs[@]}" >&2; then
+      rm -rf "$stage" "$wheels"
+      die "pip could not download ${pkgs[*]} (is the package index reachable?)"
     fi
+    if ! why=$(check_digests "$wheels"); then
+      rm -rf "$stage" "$wheels"
+      die "$why"
+    fi
+    if [ "$flavour" = cpu ]; then
+      installed=(python3 -m pip install --disable-pip-version-check --no-input --no-compile --no-index --no-deps --target "$stage" "$wheels"/*.whl)
+    else
+      # The CUDA wheel's own dependencies (the nvidia-* runtime wheels) come from the index at
+      # the exact versions torch's metadata pins; only the torch wheel itself is digest-checked.
+      installed=(python3 -m pip install --disable-pip-version-check --no-input --no-compile --target "$stage" "$wheels"/*.whl)
+    fi
+    if ! "${installed[@]}" >&2; then
+      rm -rf "$stage" "$wheels"
+      die "pip could not install the checked wheels of ${pkgs[*]}"
+    fi
+    rm -rf "$wheels"
     if ! why=$(verify_stage() { touch "$stage/.complete"; verify "$stage"; }; verify_stage); then
       rm -rf "$stage"
       die "the installed libtorch failed verification: $why"

@@ -34,3 +34,71 @@ fn scripts_stop_only_their_own_processes_by_pid() {
     }
     assert!(bad.is_empty(), "processes stopped by name or pattern:\n{}", bad.join("\n"));
 }
+
+/// Writes a minimal, well-formed wheel of `project` (distribution name `dist`) at `version` with
+/// the platform `tag` into `dir`, as pip would accept it from a package index; returns its name.
+fn fake_wheel(dir: &Path, dist: &str, project: &str, version: &str, tag: &str) -> String {
+    let name = format!("{dist}-{version}-{tag}.whl");
+    let script = format!(
+        "import zipfile\n\
+         with zipfile.ZipFile({path:?}, 'w') as z:\n\
+         \x20   d = '{dist}-{version}.dist-info'\n\
+         \x20   z.writestr(d + '/METADATA', 'Metadata-Version: 2.1\\nName: {project}\\nVersion: {version}\\n')\n\
+         \x20   z.writestr(d + '/WHEEL', 'Wheel-Version: 1.0\\nGenerator: pointseek-test\\nRoot-Is-Purelib: false\\nTag: {tag}\\n')\n\
+         \x20   z.writestr(d + '/RECORD', '')\n\
+         \x20   z.writestr('{dist}/lib/libtorch_cpu.so', 'not a library')\n",
+        path = dir.join(&name).to_str().unwrap(),
+    );
+    let st = std::process::Command::new("python3").arg("-c").arg(&script).status().unwrap();
+    assert!(st.success(), "python3 could not write {name}");
+    name
+}
+
+/// Issue 45 item 10: `deploy/bootstrap.sh` installed the torch wheel with whatever bytes the index
+/// served. Now every wheel is checked against `deploy/torch-wheels.sha256` before it is unpacked:
+/// a wheel under a pinned name with other bytes, and a wheel whose name is not pinned at all, are
+/// both refused, nothing is installed, and the repository's `.libtorch` link is not touched. (The
+/// fake wheels come from a flat directory given to pip as its only source; no network.)
+#[test]
+fn bootstrap_refuses_a_torch_wheel_whose_digest_is_not_pinned() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let list = std::fs::read_to_string(repo.join("deploy/torch-wheels.sha256")).unwrap();
+    let tags = std::process::Command::new("python3")
+        .args(["-c", "import sys, platform; print(f'cp{sys.version_info[0]}{sys.version_info[1]}', platform.machine())"])
+        .output()
+        .unwrap();
+    let tags = String::from_utf8(tags.stdout).unwrap();
+    let (py, machine) = tags.trim().split_once(' ').unwrap();
+    let link_before = std::fs::read_link(repo.join(".libtorch")).ok();
+    for pinned in [true, false] {
+        let tmp = tempfile::tempdir().unwrap();
+        let wheels = tmp.path().join("wheels");
+        std::fs::create_dir(&wheels).unwrap();
+        let torch_tag = if pinned { format!("{py}-{py}-manylinux_2_28_{machine}") } else { "py3-none-any".to_string() };
+        let torch = fake_wheel(&wheels, "torch", "torch", "2.15.0", &torch_tag);
+        assert_eq!(list.contains(&torch), pinned, "{torch} in the digest list");
+        fake_wheel(&wheels, "nvidia_cuda_runtime", "nvidia-cuda-runtime", "13.2.86", "py3-none-any");
+        fake_wheel(&wheels, "nvidia_cuda_cupti", "nvidia-cuda-cupti", "13.2.86", "py3-none-any");
+        let cache = tmp.path().join("cache");
+        let out = std::process::Command::new(repo.join("deploy/bootstrap.sh"))
+            .arg("--cpu")
+            .env("POINTSEEK_CACHE", &cache)
+            .env_remove("POINTSEEK_TORCH")
+            .env("PIP_NO_INDEX", "1")
+            .env("PIP_FIND_LINKS", &wheels)
+            .env("PIP_NO_CACHE_DIR", "1")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "bootstrap accepted a fake wheel:\n{err}");
+        let why = if pinned { "its sha256 is" } else { "no digest for it" };
+        assert!(err.contains(&format!("refusing {torch}: {why}")), "stderr:\n{err}");
+        assert!(!err.contains("Installing collected packages"), "pip installed before the check:\n{err}");
+        let left: Vec<_> = std::fs::read_dir(&cache).unwrap().flatten().map(|e| e.file_name()).collect();
+        assert!(
+            left.iter().all(|n| n == ".lock"),
+            "the refused install left {left:?} in the cache"
+        );
+    }
+    assert_eq!(std::fs::read_link(repo.join(".libtorch")).ok(), link_before, "the .libtorch link changed");
+}
