@@ -64,7 +64,10 @@ fn bootstrap_refuses_a_torch_wheel_whose_digest_is_not_pinned() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let list = std::fs::read_to_string(repo.join("deploy/torch-wheels.sha256")).unwrap();
     let tags = std::process::Command::new("python3")
-        .args(["-c", "import sys, platform; print(f'cp{sys.version_info[0]}{sys.version_info[1]}', platform.machine())"])
+        .args([
+            "-c",
+            "import sys, platform; print(f'cp{sys.version_info[0]}{sys.version_info[1]}', platform.machine())",
+        ])
         .output()
         .unwrap();
     let tags = String::from_utf8(tags.stdout).unwrap();
@@ -95,10 +98,7 @@ fn bootstrap_refuses_a_torch_wheel_whose_digest_is_not_pinned() {
         assert!(err.contains(&format!("refusing {torch}: {why}")), "stderr:\n{err}");
         assert!(!err.contains("Installing collected packages"), "pip installed before the check:\n{err}");
         let left: Vec<_> = std::fs::read_dir(&cache).unwrap().flatten().map(|e| e.file_name()).collect();
-        assert!(
-            left.iter().all(|n| n == ".lock"),
-            "the refused install left {left:?} in the cache"
-        );
+        assert!(left.iter().all(|n| n == ".lock"), "the refused install left {left:?} in the cache");
     }
     assert_eq!(std::fs::read_link(repo.join(".libtorch")).ok(), link_before, "the .libtorch link changed");
 }
