@@ -253,9 +253,9 @@ mono=$(awk -F, 'NR>1 { if (NR>2 && $1 <= prev) bad++; prev=$1 } END { print bad+
 rows=$(awk 'NR>1' "$run_dir/metrics/learner.csv" | wc -l)
 check "$([ "$mono" = 0 ] && [ "$rows" -gt 0 ] && echo ok)" "learner.csv: update column increasing over $rows rows ($mono violations)"
 prefix=$(awk -F'"' '/^service_prefix/ {print $2}' "$run_dir/config.toml")-$(basename "$run_dir" | tr -c 'A-Za-z0-9_\n-' '_')
-# iceoryx2 names its /dev/shm segments by hash; its service descriptions (under /tmp/iceoryx2) carry
+# iceoryx2 names its /dev/shm segments by hash; its service descriptions (under /tmp/iceoryx2-<uid>, the per-user root of transport::user_root) carry
 # the names.
-services=$(grep -rl -- "$prefix" /tmp/iceoryx2/services 2>/dev/null | wc -l || true)
+services=$(grep -rl -- "$prefix" "/tmp/iceoryx2-$(id -u)/services" 2>/dev/null | wc -l || true)
 # New /dev/shm entries that no live process maps are leftovers (other runs on the machine map theirs).
 shm_new=0
 for f in $(comm -13 <(echo "$shm_before") <(ls /dev/shm 2>/dev/null | sort) | grep -v 'global_mgmt$'); do

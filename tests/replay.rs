@@ -432,3 +432,219 @@ fn snapshot_requests_need_the_token_are_rate_limited_and_leave_inserts_running()
     assert!(err.contains("HTTP 429"), "{err}");
     assert_eq!(replay::store::SnapshotStore::new(&run_dir.join("replay"), 2).list().len(), 1);
 }
+
+/// Files under `dir` (recursively) whose bytes contain `needle`.
+fn files_naming(dir: &std::path::Path, needle: &str) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else { return out };
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(files_naming(&p, needle));
+        } else if std::fs::read(&p).is_ok_and(|b| b.windows(needle.len()).any(|w| w == needle.as_bytes())) {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// Issue 45 item 7: iceoryx2's default root `/tmp/iceoryx2/` is one directory for every user of
+/// a node (0750, made by whoever came first). pointseek's services now live under the user's own
+/// root (`/tmp/iceoryx2-<uid>/`, 0700), with a per-user `/dev/shm` prefix; a root that is a link,
+/// or that belongs to someone else, is refused rather than used; one of ours that is too open
+/// is tightened.
+#[test]
+fn iceoryx2_services_live_under_the_users_own_root() {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let c = common::config::Config::resolve(common::config::Preset::Cpu, None, &[]).unwrap();
+    let prefix = format!("pointseek-test/{}", unique("root"));
+    let ipc = transport::Ipc::new(&prefix, &c.replay, c.cloud.max_points);
+    let server = transport::Transport::server_end(&ipc).unwrap();
+    let root = transport::user_root();
+    // SAFETY: geteuid has no preconditions.
+    let uid = unsafe { libc::geteuid() };
+    assert_eq!(root, std::path::PathBuf::from(format!("/tmp/iceoryx2-{uid}")));
+    let meta = std::fs::symlink_metadata(&root).unwrap();
+    assert!(meta.is_dir());
+    assert_eq!(meta.uid(), uid);
+    assert_eq!(meta.permissions().mode() & 0o777, 0o700, "{}", root.display());
+    let ours = files_naming(&root.join("services"), &prefix);
+    assert!(!ours.is_empty(), "no service record of {prefix} under {}", root.display());
+    let shared = files_naming(std::path::Path::new("/tmp/iceoryx2/services"), &prefix);
+    assert!(shared.is_empty(), "service records in the shared root: {shared:?}");
+    let shm: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("iox2_"))
+        .collect();
+    assert!(shm.iter().any(|n| n.starts_with(&format!("iox2_{uid}_"))), "no segment with this user's prefix: {shm:?}");
+    drop(server);
+
+    let tmp = tempfile::tempdir().unwrap();
+    // Ours but too open: tightened.
+    let open = tmp.path().join("open");
+    std::fs::create_dir(&open).unwrap();
+    std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o755)).unwrap();
+    transport::ensure_private_dir(&open, uid).unwrap();
+    assert_eq!(std::fs::metadata(&open).unwrap().permissions().mode() & 0o777, 0o700);
+    // A link to a directory of ours: refused.
+    let link = tmp.path().join("link");
+    std::os::unix::fs::symlink(&open, &link).unwrap();
+    let e = transport::ensure_private_dir(&link, uid).unwrap_err().to_string();
+    assert!(e.contains("not a directory") && e.contains("link"), "{e}");
+    // Somebody else's (made by another user before us): refused, and left as it was.
+    if uid == 0 {
+        let theirs = tmp.path().join("theirs");
+        std::fs::create_dir(&theirs).unwrap();
+        std::fs::set_permissions(&theirs, std::fs::Permissions::from_mode(0o777)).unwrap();
+        std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
+        let e = transport::ensure_private_dir(&theirs, uid).unwrap_err().to_string();
+        assert!(e.contains("belongs to uid 65534") && e.contains(&*theirs.to_string_lossy()), "{e}");
+        assert_eq!(std::fs::metadata(&theirs).unwrap().permissions().mode() & 0o777, 0o777);
+    } else {
+        let e = transport::ensure_private_dir(std::path::Path::new("/"), uid).unwrap_err().to_string();
+        assert!(e.contains("belongs to uid 0"), "{e}");
+    }
+}
+
+/// Resident memory of process `pid` in bytes, and its thread count.
+fn rss_and_threads(pid: u32) -> (u64, usize) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let field = |name: &str| {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(name))
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+    };
+    (field("VmRSS:") * 1024, field("Threads:") as usize)
+}
+
+/// Issue 45 item 7: the stats endpoint (tiny_http as shipped) had no read timeout, grew a header
+/// line without limit and started a thread per pending connection, so `head -c 1G /dev/zero | nc
+/// 127.0.0.1 PORT` grew the server by as much. A real `replay serve` under a bounded loopback
+/// flood for 12 s (16 connections each pushing an endless header line, reconnecting when cut;
+/// 200 connections that open and send nothing, reopened when closed) grows by less than 64 MiB,
+/// keeps its thread count, answers every scrape during the flood, and answers at once after it.
+#[test]
+fn the_stats_endpoint_survives_a_loopback_flood() {
+    use std::io::{Read, Write};
+    use std::net::TcpStream;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let run_dir = tmp.path().join(unique("replay-flood"));
+    let rd = run_dir.to_string_lossy().to_string();
+    let prefix = unique("ps-flood").replace('.', "_");
+    let mut procs = Procs(Vec::new());
+    let sets = [
+        "replay.snapshot_interval_s=0".to_string(),
+        "replay.snapshot_on_shutdown=false".into(),
+        format!("replay.service_prefix=\"{prefix}\""),
+    ];
+    let (srv, _out) = serve(&mut procs, &rd, &sets);
+    let pid = procs.0[srv].id();
+    let addr = std::fs::read_to_string(run_dir.join("replay/endpoint")).expect("endpoint").trim().to_string();
+    let scrape = |within: Duration| -> Result<Duration, String> {
+        let t = Instant::now();
+        let body = replay::metrics::http(&addr, "GET", "/metrics", within, None).map_err(|e| e.to_string())?;
+        if !body.contains("# EOF") {
+            return Err(format!("not OpenMetrics: {body:.80}"));
+        }
+        Ok(t.elapsed())
+    };
+    for _ in 0..5 {
+        scrape(Duration::from_secs(5)).expect("a scrape before the flood");
+    }
+    let (rss0, threads0) = rss_and_threads(pid);
+    let stop = Arc::new(AtomicBool::new(false));
+    let offered = Arc::new(AtomicU64::new(0));
+    let mut attackers = Vec::new();
+    let sock: std::net::SocketAddr = addr.parse().expect("endpoint address");
+    for _ in 0..16 {
+        let (stop, offered, addr) = (stop.clone(), offered.clone(), sock);
+        attackers.push(std::thread::spawn(move || {
+            let chunk = vec![b'a'; 64 * 1024];
+            while !stop.load(Ordering::SeqCst) {
+                let Ok(mut s) = TcpStream::connect_timeout(&addr, Duration::from_millis(200)) else {
+                    std::thread::sleep(Duration::from_millis(5));
+                    continue;
+                };
+                let _ = s.set_write_timeout(Some(Duration::from_millis(500)));
+                if s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nX-Flood: ").is_err() {
+                    continue;
+                }
+                // At most 64 MiB per connection, until the server cuts it or the flood ends.
+                for _ in 0..1024 {
+                    if stop.load(Ordering::SeqCst) || s.write_all(&chunk).is_err() {
+                        break;
+                    }
+                    offered.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+                }
+            }
+        }));
+    }
+    {
+        let (stop, addr) = (stop.clone(), sock);
+        attackers.push(std::thread::spawn(move || {
+            let mut held: Vec<TcpStream> = Vec::new();
+            while !stop.load(Ordering::SeqCst) {
+                // Drop the ones the server closed (a read of 0 bytes or a reset), reopen to 200.
+                held.retain_mut(|s| {
+                    let _ = s.set_nonblocking(true);
+                    let mut b = [0u8; 512];
+                    match s.read(&mut b) {
+                        // Closed (0 bytes), or answered (a timeout reply): done with it.
+                        Ok(_n) => false,
+                        Err(e) => e.kind() == std::io::ErrorKind::WouldBlock,
+                    }
+                });
+                while held.len() < 200 {
+                    match TcpStream::connect_timeout(&addr, Duration::from_millis(200)) {
+                        Ok(s) => held.push(s),
+                        Err(_) => break,
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }));
+    }
+    let flood_end = Instant::now() + Duration::from_secs(12);
+    let (mut during, mut rss_max, mut threads_max) = (Vec::new(), rss0, threads0);
+    while Instant::now() < flood_end {
+        match scrape(Duration::from_secs(30)) {
+            Ok(d) => during.push(d),
+            Err(e) => panic!("a scrape during the flood failed after {} answered: {e}", during.len()),
+        }
+        let (r, t) = rss_and_threads(pid);
+        (rss_max, threads_max) = (rss_max.max(r), threads_max.max(t));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (r, t) = rss_and_threads(pid);
+    (rss_max, threads_max) = (rss_max.max(r), threads_max.max(t));
+    stop.store(true, Ordering::SeqCst);
+    for a in attackers {
+        a.join().unwrap();
+    }
+    let after: Vec<Duration> =
+        (0..5).map(|_| scrape(Duration::from_secs(10)).expect("a scrape after the flood")).collect();
+    during.sort();
+    let ms = |d: &Duration| d.as_secs_f64() * 1e3;
+    eprintln!(
+        "flood: {:.0} MiB written by the header flood; rss {:.1} -> max {:.1} MiB; threads {threads0} -> max {threads_max}; \
+         {} scrapes during: p50 {:.1} ms, max {:.1} ms; after: max {:.1} ms",
+        offered.load(Ordering::Relaxed) as f64 / 1048576.0,
+        rss0 as f64 / 1048576.0,
+        rss_max as f64 / 1048576.0,
+        during.len(),
+        ms(&during[during.len() / 2]),
+        ms(during.last().unwrap()),
+        after.iter().map(ms).fold(0.0, f64::max),
+    );
+    assert!(!during.is_empty());
+    assert!(rss_max < rss0 + 64 * 1024 * 1024, "the server grew from {rss0} to {rss_max} bytes");
+    assert!(threads_max <= threads0 + 2, "threads {threads0} -> {threads_max}");
+    assert!(after.iter().all(|d| *d < Duration::from_secs(1)), "after the flood: {after:?}");
+}

@@ -53,6 +53,7 @@ impl Ipc {
         static QUIET: std::sync::Once = std::sync::Once::new();
         QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
         let node = NodeBuilder::new()
+            .config(user_config()?)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| err("create node", &self.prefix, e))?;
@@ -226,11 +227,78 @@ fn err(op: &'static str, service: &str, e: impl std::fmt::Debug) -> TransportErr
     TransportError::Ipc { op, service: service.to_string(), message: format!("{e:?}") }
 }
 
+/// The iceoryx2 root directory of the user this process runs as: `/tmp/iceoryx2-<uid>/`.
+///
+/// iceoryx2's default root, `/tmp/iceoryx2/`, is one directory for every user of a machine
+/// (created 0750 by whoever comes first, so the others either cannot use it or share node and
+/// service records with its owner's group), and its default `/dev/shm` prefix `iox2_` lets two
+/// users' segments of the same service name collide. Every pointseek process uses this root
+/// instead (0700, this user's own) and the prefix `iox2_<uid>_`.
+pub fn user_root() -> std::path::PathBuf {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::geteuid() };
+    std::path::PathBuf::from(format!("/tmp/iceoryx2-{uid}"))
+}
+
+/// Makes `dir` (0700) if it is missing and checks that it is a real directory (not a link)
+/// owned by `uid` that no other user can write to or list: one made by someone else (a
+/// neighbour squatting the name) is refused, not used.
+pub fn ensure_private_dir(dir: &std::path::Path, uid: u32) -> Result<(), TransportError> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let fail = |message: String| TransportError::IpcRoot { path: dir.display().to_string(), message };
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(fail(format!("cannot create it: {e}"))),
+    }
+    let meta = std::fs::symlink_metadata(dir).map_err(|e| fail(format!("cannot stat it: {e}")))?;
+    if !meta.file_type().is_dir() {
+        return Err(fail("it is not a directory (a link or a file is not used)".into()));
+    }
+    if meta.uid() != uid {
+        return Err(fail(format!(
+            "it belongs to uid {}, not to this user (uid {uid}): remove it or ask its owner",
+            meta.uid()
+        )));
+    }
+    let mode = meta.permissions().mode() & 0o777;
+    if mode & 0o077 != 0 {
+        // Ours: tighten it (a directory made by an older build or by hand).
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+            .map_err(|e| fail(format!("its mode is {mode:o} and cannot be made 0700: {e}")))?;
+    }
+    Ok(())
+}
+
+/// The iceoryx2 config every node of this process is made with: [`user_root`] and the
+/// per-user prefix; checked once per process.
+fn user_config() -> Result<&'static iceoryx2::config::Config, TransportError> {
+    static CONFIG: std::sync::OnceLock<Result<iceoryx2::config::Config, TransportError>> = std::sync::OnceLock::new();
+    CONFIG
+        .get_or_init(|| {
+            // SAFETY: geteuid has no preconditions and cannot fail.
+            let uid = unsafe { libc::geteuid() };
+            let root = user_root();
+            ensure_private_dir(&root, uid)?;
+            let bad = |message: String| TransportError::IpcRoot { path: root.display().to_string(), message };
+            let mut cfg = iceoryx2::config::Config::global_config().clone();
+            let path = iceoryx2::prelude::Path::new(format!("{}/", root.display()).as_bytes())
+                .map_err(|e| bad(format!("not an iceoryx2 path: {e:?}")))?;
+            cfg.global.set_root_path(&path);
+            cfg.global.prefix = iceoryx2::prelude::FileName::new(format!("iox2_{uid}_").as_bytes())
+                .map_err(|e| bad(format!("not an iceoryx2 file prefix: {e:?}")))?;
+            Ok(cfg)
+        })
+        .as_ref()
+        .map_err(Clone::clone)
+}
+
 /// Removes the iceoryx2 resources of dead processes (what a new node also does); returns
 /// (cleaned, failed).
 pub fn cleanup_dead_nodes() -> Result<(u64, u64), TransportError> {
     set_log_level_from_env_or(LogLevel::Error);
     let node = NodeBuilder::new()
+        .config(user_config()?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| err("create node", "-", e))?;

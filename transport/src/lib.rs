@@ -41,7 +41,8 @@ pub mod wire;
 
 pub use inproc::{InProc, InProcEnd};
 pub use ipc::{
-    Ipc, IpcActor, IpcInferenceClient, IpcInferenceServer, IpcLearner, IpcRelay, IpcServer, Service, cleanup_dead_nodes,
+    Ipc, IpcActor, IpcInferenceClient, IpcInferenceServer, IpcLearner, IpcRelay, IpcServer, Service,
+    cleanup_dead_nodes, ensure_private_dir, user_root,
 };
 
 /// Why a transport operation failed.
@@ -66,6 +67,14 @@ pub enum TransportError {
         /// The service.
         service: String,
         /// iceoryx2's error, formatted.
+        message: String,
+    },
+    /// This user's iceoryx2 root directory cannot be used (see [`user_root`]).
+    #[error("iceoryx2 root {path}: {message}")]
+    IpcRoot {
+        /// The directory.
+        path: String,
+        /// What is wrong with it.
         message: String,
     },
 }
