@@ -493,3 +493,90 @@ fn config_compatibility_names_the_first_differing_field_and_the_network_fingerpr
         Some(("network.new_field".into(), "(absent)".into(), "1".into()))
     );
 }
+
+/// Issue 45 item 5: a secret file's mode was checked, not who could have written or swapped it.
+/// Now a secret must resolve to a regular file owned by this user or root, behind links and
+/// directories of this user or root that no one else may write (sticky directories excepted);
+/// the layout Kubernetes projects a Secret in (a sticky root-owned volume, `key -> ..data/key`,
+/// `..data -> ..<timestamp>`, files root-owned 0440 with the pod's `fsGroup`) is admitted. The
+/// cases with another owner need root to make (the suite runs as root in CI); others run always.
+#[test]
+fn secret_files_must_be_owned_and_kept_by_this_user_or_root() {
+    use common::config::transport::{SecretError, check_secret_file};
+    use std::os::unix::fs::{PermissionsExt, symlink};
+    let field = "transport.password_file";
+    let dir = tempfile::tempdir().unwrap();
+    let mode = |p: &std::path::Path, m: u32| std::fs::set_permissions(p, std::fs::Permissions::from_mode(m)).unwrap();
+    // SAFETY: geteuid/getegid have no preconditions.
+    let (uid, gid) = unsafe { (libc::geteuid(), libc::getegid()) };
+    // A private file of ours in a private directory: admitted, by absolute and relative path.
+    let own = dir.path().join("own");
+    std::fs::create_dir(&own).unwrap();
+    mode(&own, 0o700);
+    let f = own.join("a.password");
+    std::fs::write(&f, "pw\n").unwrap();
+    mode(&f, 0o600);
+    check_secret_file(field, &f).unwrap();
+    // Ours but in a directory anyone may write (not sticky): swappable, refused.
+    let open = dir.path().join("open");
+    std::fs::create_dir(&open).unwrap();
+    mode(&open, 0o777);
+    let g = open.join("b.password");
+    std::fs::write(&g, "pw\n").unwrap();
+    mode(&g, 0o600);
+    let e = check_secret_file(field, &g).unwrap_err();
+    assert!(matches!(e, SecretError::Untrusted { .. }) && e.to_string().contains("writable by group or others"), "{e}");
+    // The same directory made sticky (as /tmp): others cannot replace our entries; admitted.
+    mode(&open, 0o1777);
+    check_secret_file(field, &g).unwrap();
+    // Others may read: refused as before.
+    mode(&g, 0o604);
+    assert!(matches!(check_secret_file(field, &g), Err(SecretError::Exposed { .. })));
+    mode(&g, 0o600);
+    // Kubernetes' projected Secret volume, fsGroup = our group.
+    let vol = dir.path().join("vol");
+    let stamp = vol.join("..2026_12_24_18_00_00.123456789");
+    std::fs::create_dir_all(&stamp).unwrap();
+    mode(&vol, 0o1777);
+    mode(&stamp, 0o755);
+    let key = stamp.join("node-a.password");
+    std::fs::write(&key, "pw\n").unwrap();
+    mode(&key, 0o440);
+    symlink(stamp.file_name().unwrap(), vol.join("..data")).unwrap();
+    symlink("..data/node-a.password", vol.join("node-a.password")).unwrap();
+    if uid == 0 {
+        check_secret_file(field, &vol.join("node-a.password")).unwrap();
+        // The same file with a group we are not in: its readers are people we do not know.
+        std::os::unix::fs::chown(&key, Some(0), Some(54321)).unwrap();
+        assert!(matches!(check_secret_file(field, &vol.join("node-a.password")), Err(SecretError::Exposed { .. })));
+        std::os::unix::fs::chown(&key, Some(0), Some(gid)).unwrap();
+        check_secret_file(field, &vol.join("node-a.password")).unwrap();
+        // Another unprivileged user's file (0600, so only they can write it): refused.
+        let theirs = own.join("c.password");
+        std::fs::write(&theirs, "pw\n").unwrap();
+        mode(&theirs, 0o600);
+        std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
+        let e = check_secret_file(field, &theirs).unwrap_err();
+        assert!(e.to_string().contains("it belongs to uid 65534"), "{e}");
+        // Our file in a directory another user owns (they can rename it away and put theirs).
+        let their_dir = dir.path().join("theirs");
+        std::fs::create_dir(&their_dir).unwrap();
+        mode(&their_dir, 0o755);
+        let h = their_dir.join("d.password");
+        std::fs::write(&h, "pw\n").unwrap();
+        mode(&h, 0o600);
+        std::os::unix::fs::chown(&their_dir, Some(65534), Some(65534)).unwrap();
+        let e = check_secret_file(field, &h).unwrap_err();
+        assert!(e.to_string().contains("belongs to uid 65534") && e.to_string().contains("directory"), "{e}");
+        // A link another user made, pointing at our good file: refused.
+        let l = open.join("e.password");
+        symlink(&f, &l).unwrap();
+        std::os::unix::fs::lchown(&l, Some(65534), Some(65534)).unwrap();
+        let e = check_secret_file(field, &l).unwrap_err();
+        assert!(e.to_string().contains("the link") && e.to_string().contains("65534"), "{e}");
+    } else {
+        // Not root: the projected files are ours here, group-readable: refused (only root-owned
+        // files may be group-readable).
+        assert!(matches!(check_secret_file(field, &vol.join("node-a.password")), Err(SecretError::Exposed { .. })));
+    }
+}

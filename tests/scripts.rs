@@ -102,3 +102,87 @@ fn bootstrap_refuses_a_torch_wheel_whose_digest_is_not_pinned() {
     }
     assert_eq!(std::fs::read_link(repo.join(".libtorch")).ok(), link_before, "the .libtorch link changed");
 }
+
+/// A Python that has PyYAML: the venv `deploy/check-manifests.sh` made (test.sh runs it before
+/// the tests), else the system one.
+fn python_with_yaml() -> PathBuf {
+    let cache = std::env::var_os("POINTSEEK_CACHE").map(PathBuf::from).unwrap_or_else(|| {
+        std::env::var_os("XDG_CACHE_HOME")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap()).join(".cache"))
+            .join("pointseek")
+    });
+    let venv = cache.join("venv-kubernetes-validate/bin/python");
+    if venv.exists() { venv } else { PathBuf::from("python3") }
+}
+
+/// Issue 45 items 5 and 6: the pods ran as root with a writable root file system, a
+/// service-account token and no limits, and every actor pod mounted one Secret holding every
+/// actor host's password. `deploy/k8s/check-pods.py` checks the Pod Security "restricted"
+/// profile and the project's rules; the shipped manifests, the actor hosts `actors.sh` prints
+/// and the Secrets `secrets.sh` makes pass it, and the manifests as they were (a privileged
+/// variant, and a Secret shared by two hosts) are refused with the rule each breaks.
+#[test]
+fn kubernetes_pods_are_unprivileged_and_each_holds_only_its_own_secret() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let k8s = repo.join("deploy/k8s");
+    let check = |files: &[PathBuf]| {
+        let o =
+            std::process::Command::new(python_with_yaml()).arg(k8s.join("check-pods.py")).args(files).output().unwrap();
+        (o.status.success(), String::from_utf8_lossy(&o.stdout).into_owned())
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let hosts = std::process::Command::new(k8s.join("actors.sh")).args(["--actors", "3"]).output().unwrap();
+    assert!(hosts.status.success());
+    let hosts_text = String::from_utf8(hosts.stdout).unwrap();
+    for i in 0..3 {
+        assert!(hosts_text.contains(&format!("secretName: pointseek-actor-{i},")), "host {i}:\n{hosts_text}");
+    }
+    std::fs::write(tmp.path().join("hosts.yaml"), &hosts_text).unwrap();
+    let shipped = vec![
+        k8s.join("learner.yaml"),
+        k8s.join("actors.yaml"),
+        k8s.join("networkpolicy.yaml"),
+        tmp.path().join("hosts.yaml"),
+    ];
+    let (ok, out) = check(&shipped);
+    assert!(ok, "the shipped manifests break the rules:\n{out}");
+    // The manifests as they were before: root, escalation allowed, no limits, a token.
+    let old = std::fs::read_to_string(k8s.join("actors.yaml"))
+        .unwrap()
+        .replace("allowPrivilegeEscalation: false", "allowPrivilegeEscalation: true")
+        .replace("capabilities: {drop: [ALL]}", "capabilities: {add: [SYS_ADMIN]}")
+        .replace("runAsNonRoot: true", "runAsNonRoot: false")
+        .replace("readOnlyRootFilesystem: true", "readOnlyRootFilesystem: false")
+        .replace("automountServiceAccountToken: false", "automountServiceAccountToken: true")
+        .replace("            limits: {cpu: \"8\", memory: 12Gi}\n", "")
+        .replace("- name: tmp                      # iceoryx2's per-user root (/tmp/iceoryx2-10001)\n          emptyDir: {sizeLimit: 256Mi}", "- name: tmp\n          hostPath: {path: /tmp}");
+    std::fs::write(tmp.path().join("old.yaml"), old).unwrap();
+    let (ok, out) = check(&[tmp.path().join("old.yaml")]);
+    assert!(!ok, "a privileged pod passed");
+    for rule in [
+        "allowPrivilegeEscalation: must be false",
+        "capabilities.drop: must drop ALL",
+        "capabilities.add: SYS_ADMIN may not be added",
+        "runAsNonRoot: must be true",
+        "readOnlyRootFilesystem: must be true",
+        "automountServiceAccountToken: must be false",
+        "resources.limits.cpu: a limit is required",
+        "volumes[tmp].hostPath: volume type not allowed",
+    ] {
+        assert!(out.contains(rule), "{rule} not reported:\n{out}");
+    }
+    // A Secret that gives one actor host another's password, and one with the CA key.
+    std::fs::write(
+        tmp.path().join("secrets.yaml"),
+        "apiVersion: v1\nkind: Secret\nmetadata: {name: pointseek-actor-0}\ndata:\n  ca.pem: eA==\n  \
+         pointseek-actor-0-0.pem: eA==\n  pointseek-actor-0-0.key: eA==\n  pointseek-actor-0-0.password: eA==\n  \
+         pointseek-actor-1-0.password: eA==\n---\napiVersion: v1\nkind: Secret\nmetadata: {name: pointseek-learner-secrets}\n\
+         data:\n  ca.key: eA==\n",
+    )
+    .unwrap();
+    let (ok, out) = check(&[tmp.path().join("secrets.yaml")]);
+    assert!(!ok);
+    assert!(out.contains("an actor host's Secret holds its own files only"), "{out}");
+    assert!(out.contains("the CA key must stay off the cluster"), "{out}");
+}

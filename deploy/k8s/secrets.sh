@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
-# Makes the secrets of the Kubernetes multi-host run and prints them as two Secret manifests:
+# Makes the secrets of the Kubernetes multi-host run and prints them as Secret manifests:
 # `pointseek-learner-secrets` (the CA certificate, the learner's certificate and key, the users
-# file of every actor host's password) and `pointseek-actor-secrets` (the CA certificate and each
-# actor pod's certificate, key and password, by pod name: pointseek-actors-0 … -K-1). Nothing is
-# written to the repository; the generated files go to a private temporary directory that is
-# removed afterwards, unless --keep DIR keeps them (the CA key signs further hosts).
+# file of every actor host's password) and one `pointseek-actor-<i>` per actor host i (the CA
+# certificate and that host's own certificate, key and password, named by its pod,
+# pointseek-actor-<i>-0): each actor pod mounts its own Secret only (deploy/k8s/actors.sh). The
+# CA's key never goes into the cluster: the generated files go to a private temporary directory
+# on this machine that is removed afterwards, unless --keep DIR keeps them here (the CA key
+# signs further hosts). Nothing is written to the repository.
 #
 #   deploy/k8s/secrets.sh --actors K [--bridge PATH] [--keep DIR] > secrets.yaml
-#   kubectl apply -f secrets.yaml        # then: kubectl apply -f deploy/k8s/
+#   kubectl apply -f secrets.yaml        # then: kubectl apply -f deploy/k8s/ and
+#   deploy/k8s/actors.sh --actors K | kubectl apply -f -
 #
-# K is the most actor pods the run will have (`kubectl scale statefulset/pointseek-actors` beyond
-# it needs new secrets). PATH is the `bridge` binary (default: target/release/bridge, else
-# target/debug/bridge).
+# K is the most actor hosts the run will have (more need new secrets). PATH is the `bridge`
+# binary (default: target/release/bridge, else target/debug/bridge).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 actors=""; bridge=""; keep=""
@@ -31,7 +33,7 @@ fi
 umask 077
 if [ -n "$keep" ]; then dir=$keep; else dir=$(mktemp -d); trap 'rm -rf "$dir"' EXIT; fi
 args=(make-secrets --dir "$dir/s" --learner learner --learner-name pointseek-learner)
-for i in $(seq 0 $((actors - 1))); do args+=(--actor "pointseek-actors-$i"); done
+for i in $(seq 0 $((actors - 1))); do args+=(--actor "pointseek-actor-$i-0"); done
 "$bridge" "${args[@]}" >&2
 b64() { base64 -w0 < "$1"; }
 secret() { # name, then files
@@ -40,9 +42,8 @@ secret() { # name, then files
   for f in "$@"; do printf '  %s: %s\n' "$(basename "$f")" "$(b64 "$f")"; done
 }
 secret pointseek-learner-secrets "$dir/s/ca.pem" "$dir/s/learner.pem" "$dir/s/learner.key" "$dir/s/users.txt"
-echo "---"
-files=("$dir/s/ca.pem")
 for i in $(seq 0 $((actors - 1))); do
-  h="$dir/s/pointseek-actors-$i"; files+=("$h.pem" "$h.key" "$h.password")
+  h="$dir/s/pointseek-actor-$i-0"
+  echo "---"
+  secret "pointseek-actor-$i" "$dir/s/ca.pem" "$h.pem" "$h.key" "$h.password"
 done
-secret pointseek-actor-secrets "${files[@]}"

@@ -68,6 +68,16 @@ pub enum SecretError {
         /// Its permission bits.
         mode: u32,
     },
+    /// A secret file that someone other than this user or root could have written or swapped.
+    #[error("{field} = {path}: {problem}, so another user could have written or swapped it")]
+    Untrusted {
+        /// The config field naming the file.
+        field: &'static str,
+        /// The file.
+        path: std::path::PathBuf,
+        /// Which owner or mode is wrong.
+        problem: String,
+    },
     /// A secret file is empty or malformed.
     #[error("{field} = {path}: {problem}")]
     Malformed {
@@ -105,16 +115,98 @@ impl std::fmt::Debug for Secrets {
     }
 }
 
-/// Reads a secret file, refusing one that group or others may read.
+/// Reads a secret file after [`check_secret_file`].
 fn read_secret(field: &'static str, path: &str) -> Result<String, SecretError> {
-    use std::os::unix::fs::PermissionsExt;
     let path = std::path::PathBuf::from(path);
-    let meta = std::fs::metadata(&path).map_err(|source| SecretError::Read { field, path: path.clone(), source })?;
-    let mode = meta.permissions().mode() & 0o777;
-    if mode & 0o077 != 0 {
-        return Err(SecretError::Exposed { field, path, mode });
-    }
+    check_secret_file(field, &path)?;
     std::fs::read_to_string(&path).map_err(|source| SecretError::Read { field, path, source })
+}
+
+/// Whether a file or directory owned by `uid` is one only this user or root could have made.
+fn trusted_owner(uid: u32) -> bool {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    uid == 0 || uid == unsafe { libc::geteuid() }
+}
+
+/// The groups this process is in (effective and supplementary).
+fn own_groups() -> Vec<u32> {
+    // SAFETY: getegid cannot fail; getgroups(0, null) returns the count, then fills `n` entries.
+    unsafe {
+        let mut g = vec![libc::getegid()];
+        let n = libc::getgroups(0, std::ptr::null_mut());
+        if n > 0 {
+            let mut v = vec![0 as libc::gid_t; n as usize];
+            let m = libc::getgroups(n, v.as_mut_ptr());
+            if m > 0 {
+                g.extend_from_slice(&v[..m as usize]);
+            }
+        }
+        g
+    }
+}
+
+/// Checks that a secret file can be trusted and is kept private: it resolves to a regular file
+/// owned by this user or root; no one else can read it (others: nothing; group: read only, and
+/// only for a root-owned file whose group this process is in, which is how Kubernetes projects a
+/// Secret with `fsGroup`: root-owned, 0440, behind `..data` symlinks); and no one else could
+/// have written it or swapped it: every link on the way belongs to this user or root, and every
+/// directory on the way (the given path's and the resolved one's) belongs to this user or root
+/// and is writable by no one else, unless it is sticky (as `/tmp` and Kubernetes' secret volumes
+/// are), where others cannot replace what is not theirs.
+pub fn check_secret_file(field: &'static str, path: &std::path::Path) -> Result<(), SecretError> {
+    use std::os::unix::fs::MetadataExt;
+    let read_err = |p: &std::path::Path, source| SecretError::Read { field, path: p.to_path_buf(), source };
+    let untrusted = |problem: String| SecretError::Untrusted { field, path: path.to_path_buf(), problem };
+    let abs = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        std::env::current_dir().map_err(|e| read_err(path, e))?.join(path)
+    };
+    let dir_ok = |d: &std::path::Path, m: &std::fs::Metadata| -> Result<(), SecretError> {
+        if !trusted_owner(m.uid()) {
+            return Err(untrusted(format!("the directory {} belongs to uid {}", d.display(), m.uid())));
+        }
+        if m.mode() & 0o022 != 0 && m.mode() & 0o1000 == 0 {
+            return Err(untrusted(format!(
+                "the directory {} is writable by group or others (mode {:o}, not sticky)",
+                d.display(),
+                m.mode() & 0o7777
+            )));
+        }
+        Ok(())
+    };
+    // The path as given: every link and directory on it.
+    let mut cur = std::path::PathBuf::new();
+    for c in abs.components() {
+        cur.push(c);
+        let m = std::fs::symlink_metadata(&cur).map_err(|e| read_err(&cur, e))?;
+        if m.file_type().is_symlink() {
+            if !trusted_owner(m.uid()) {
+                return Err(untrusted(format!("the link {} belongs to uid {}", cur.display(), m.uid())));
+            }
+        } else if m.is_dir() && cur != abs {
+            dir_ok(&cur, &m)?;
+        }
+    }
+    // Where it resolves to: every directory above the file, and the file itself.
+    let real = std::fs::canonicalize(&abs).map_err(|e| read_err(&abs, e))?;
+    for d in real.ancestors().skip(1) {
+        let m = std::fs::metadata(d).map_err(|e| read_err(d, e))?;
+        dir_ok(d, &m)?;
+    }
+    let m = std::fs::metadata(&real).map_err(|e| read_err(&real, e))?;
+    if !m.is_file() {
+        return Err(SecretError::Malformed { field, path: path.to_path_buf(), problem: "not a regular file".into() });
+    }
+    if !trusted_owner(m.uid()) {
+        return Err(untrusted(format!("it belongs to uid {}", m.uid())));
+    }
+    let mode = m.mode() & 0o777;
+    let group_ok = mode & 0o070 == 0 || (mode & 0o030 == 0 && m.uid() == 0 && own_groups().contains(&m.gid()));
+    if mode & 0o007 != 0 || !group_ok {
+        return Err(SecretError::Exposed { field, path: path.to_path_buf(), mode });
+    }
+    Ok(())
 }
 
 /// How the processes of a run reach each other.
