@@ -34,12 +34,19 @@ struct LearnerSide {
 
 impl LearnerSide {
     fn start(dir: &Path, ns: &str, port: u16) -> LearnerSide {
-        let cfg = config(&[
+        LearnerSide::start_with(dir, ns, port, &[])
+    }
+
+    /// [`LearnerSide::start`] with further `--set`s (a dictionary, say).
+    fn start_with(dir: &Path, ns: &str, port: u16, extra: &[String]) -> LearnerSide {
+        let mut sets = vec![
             "transport.kind=zenoh".into(),
             format!("transport.listen=[\"tcp/127.0.0.1:{port}\"]"),
             format!("transport.namespace={ns}"),
             "transport.host=learner".into(),
-        ]);
+        ];
+        sets.extend(extra.iter().cloned());
+        let cfg = config(&sets);
         let inproc = InProc::new(&cfg.replay);
         let stop = Arc::new(AtomicBool::new(false));
         let (c, t, s, hosts) = (cfg.clone(), inproc.clone(), stop.clone(), dir.join("learner-hosts.json"));
@@ -272,4 +279,89 @@ fn bridge_an_actor_hosts_password_never_reaches_its_log_even_at_debug_level() {
     drop(g);
     let text = log();
     assert!(!text.contains(&secret), "the password is in the bridge's debug log:\n{text}");
+}
+
+/// Issue 45 item 3: what the learner host sends down (weights, acknowledgements, refusals) was
+/// unsigned and trusted, so any peer an actor host has a link to (one in the path of a `tcp/`
+/// link, a Zenoh router between the hosts, or a peer it was pointed at: here a second locator in
+/// its `transport.connect`) could stop it for good with a refusal naming its incarnation, which
+/// every upward header shows. Now the learner host signs what it sends a host with that host's
+/// own password, and an actor host drops what does not verify. The rogue here holds the users
+/// file (as every Slurm task can read it) and forges refusals to host a (unsigned, signed as b, and signed with b's key under
+/// a's downward name) ten times a second for 5 s: host a keeps running and keeps getting weights.
+#[test]
+fn bridge_a_forged_refusal_from_another_host_does_not_stop_an_actor_host() {
+    use bridge::envelope::{self, Kind};
+    use zenoh::Wait;
+    let tmp = tempfile::tempdir().unwrap();
+    let (ns, port, rogue_port) = (unique("br-forge"), free_port(), free_port());
+    let users = tmp.path().join("users.txt");
+    common::run::write_atomic_private(&users, b"host-a:pw-a\nhost-b:pw-b\n").unwrap();
+    let pw = |h: &str, p: &str| {
+        let f = tmp.path().join(format!("{h}.password"));
+        common::run::write_atomic_private(&f, format!("{p}\n").as_bytes()).unwrap();
+        format!("transport.password_file={}", f.display())
+    };
+    let learner =
+        LearnerSide::start_with(tmp.path(), &ns, port, &[format!("transport.dictionary_file={}", users.display())]);
+    let (stop_pub, newest) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicU64::new(0)));
+    let publisher = learner.publish(4096, Duration::from_millis(100), stop_pub.clone(), newest);
+    // The rogue listens where host a also connects.
+    let rogue_cfg = config(&[
+        "transport.kind=zenoh".into(),
+        format!("transport.listen=[\"tcp/127.0.0.1:{rogue_port}\"]"),
+        format!("transport.namespace={ns}"),
+        "transport.host=rogue".into(),
+        format!("transport.dictionary_file={}", users.display()),
+    ]);
+    let rogue_secrets = rogue_cfg.transport.secrets("rogue").unwrap();
+    let rogue_zenoh = bridge::zenoh_config(&rogue_cfg.transport, &rogue_secrets, "rogue").unwrap();
+    let rogue = zenoh::open(rogue_zenoh).wait().unwrap();
+    let keys = bridge::Keys::new(&rogue_cfg.transport);
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _spy = rogue
+        .declare_subscriber(keys.up("host-a"))
+        .callback(move |s| {
+            if let Ok(e) = envelope::decode(&s.payload().to_bytes()) {
+                let _ = tx.send(e.incarnation);
+            }
+        })
+        .wait()
+        .unwrap();
+    let connect = format!("transport.connect=[\"tcp/127.0.0.1:{port}\", \"tcp/127.0.0.1:{rogue_port}\"]");
+    let (root_a, cfg_a) = actor_host_run(tmp.path(), &ns, port, "host-a", &[&pw("host-a", "pw-a"), &connect]);
+    let mut a = bridge_run(&root_a);
+    let log = || std::fs::read_to_string(root_a.join("bridge.out")).unwrap_or_default();
+    let mut seen = Observer::of(&root_a, &cfg_a);
+    wait_for("weights on host a", Duration::from_secs(60), || seen.poll() > 0);
+    let incarnation = rx
+        .recv_timeout(Duration::from_secs(30))
+        .unwrap_or_else(|_| panic!("host a's traffic does not reach the rogue:\n{}", log()));
+    let refusal = envelope::encode_refusal(incarnation, "network.features is 99 on host-a and 16 on the learner host");
+    let down_a = envelope::downward("host-a");
+    let forged = [
+        envelope::encode(Kind::Refused, 1, 0, &refusal),
+        envelope::encode_signed(Kind::Refused, 1, 0, &refusal, Some(("host-b", b"pw-b"))),
+        envelope::encode_signed(Kind::Refused, 1, 0, &refusal, Some((down_a.as_str(), b"pw-b"))),
+    ];
+    let before = seen.poll();
+    let until = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < until {
+        for m in &forged {
+            rogue.put(keys.acks("host-a"), m.clone()).wait().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    let alive = a.0.as_mut().unwrap().try_wait().unwrap().is_none();
+    assert!(alive, "host a's bridge stopped on a forged refusal:\n{}", log());
+    assert!(!log().contains("refused this host"), "host a believed the forged refusal:\n{}", log());
+    assert!(log().contains("did not sign for this host"), "the forged messages were not counted:\n{}", log());
+    wait_for("new weights on host a after the forging", Duration::from_secs(30), || seen.poll() > before + 5);
+    stop_pub.store(true, Ordering::SeqCst);
+    publisher.join().unwrap();
+    drop(_spy);
+    drop(rogue);
+    drop(a);
+    drop(learner);
 }

@@ -51,6 +51,8 @@ struct State {
     refused: Option<String>,
     /// The newest weights version received.
     weights_version: u64,
+    /// Messages on the learner host's keys that it did not sign for this host (dropped).
+    unverified: u64,
 }
 
 impl State {
@@ -70,6 +72,8 @@ pub struct ActorHostSummary {
     pub written_off: u64,
     /// Still buffered at exit.
     pub buffered: u64,
+    /// Messages dropped because the learner host had not signed them for this host.
+    pub unverified: u64,
 }
 
 /// The actor host's bridge.
@@ -140,6 +144,7 @@ impl ActorHost {
             dropped: st.dropped,
             written_off: st.written_off,
             buffered: st.buffer.len() as u64,
+            unverified: st.unverified,
         };
         drop(st);
         if sender.is_finished() {
@@ -177,17 +182,20 @@ impl Link {
         let session = crate::open_session(t, &secrets, host)?;
         // What this host signs its messages with: its name and password (none: unsigned).
         let signer: Option<(String, Vec<u8>)> = secrets.login.map(|(_, p)| (host.to_string(), p.into_bytes()));
+        // What the learner host signs its messages to this host with (none: unsigned accepted).
+        let verifier: Option<Arc<(String, Vec<u8>)>> =
+            signer.as_ref().map(|(h, k)| Arc::new((envelope::downward(h), k.clone())));
         let shared: Shared = Arc::new((Mutex::new(State::default()), Condvar::new()));
-        let on_weights = shared.clone();
+        let (on_weights, v) = (shared.clone(), verifier.clone());
         let weights_sub = session
             .declare_subscriber(keys.weights_for(host))
-            .callback(move |s| receive(&on_weights, s, true, me))
+            .callback(move |s| receive(&on_weights, s, true, me, v.as_deref()))
             .wait()
             .map_err(zerr("declare weights subscriber"))?;
-        let on_acks = shared.clone();
+        let (on_acks, v) = (shared.clone(), verifier);
         let acks_sub = session
             .declare_subscriber(keys.acks(host))
-            .callback(move |s| receive(&on_acks, s, false, me))
+            .callback(move |s| receive(&on_acks, s, false, me, v.as_deref()))
             .wait()
             .map_err(zerr("declare acks subscriber"))?;
         let up = session
@@ -200,14 +208,31 @@ impl Link {
 }
 
 /// A message from the learner host (weights when `is_weights`, else this host's
-/// acknowledgements with its credit), checked and kept for the relay thread.
-fn receive(shared: &Shared, s: zenoh::sample::Sample, is_weights: bool, me: u64) {
+/// acknowledgements with its credit), checked and kept for the relay thread. With a `verifier`
+/// (this host has a password), a message the learner host did not sign for this host is noise:
+/// counted (`unverified`), and nothing of this host's state changes, not even the time it last
+/// heard from the learner host.
+fn receive(shared: &Shared, s: zenoh::sample::Sample, is_weights: bool, me: u64, verifier: Option<&(String, Vec<u8>)>) {
     let bytes = s.payload().to_bytes();
     let Ok(e) = envelope::decode(&bytes) else {
         tracing::warn!("refused a message from the learner host: {:?}", envelope::decode(&bytes).err());
         return;
     };
     let (lock, cv) = &**shared;
+    if let Some((name, key)) = verifier
+        && !e.signed_by(name, key)
+    {
+        let mut st = lock.lock().expect("state lock");
+        st.unverified += 1;
+        if st.unverified.is_power_of_two() {
+            tracing::warn!(
+                unverified = st.unverified,
+                kind = ?e.kind,
+                "dropped a message on the learner host's keys that the learner host did not sign for this host"
+            );
+        }
+        return;
+    }
     let mut st = lock.lock().expect("state lock");
     st.heard = Some(Instant::now());
     match (e.kind, is_weights) {

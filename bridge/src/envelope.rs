@@ -14,6 +14,12 @@
 //! as one host cannot publish as another (nor reset that host's sequence numbers and credit).
 //! Unsigned messages (`transport.insecure` runs) carry a zero signature.
 //!
+//! The learner host is authenticated the same way, with no secret of its own: what it sends one
+//! actor host (weights, acknowledgements, a refusal) is signed with *that host's* password over
+//! [`downward`]`(host)` in place of the sender's name, so it cannot be replayed upward, nor taken
+//! from another host's stream, and a peer that does not hold the host's password (another actor
+//! host, say) cannot forge it. An actor host with a password drops whatever does not verify.
+//!
 //! ```
 //! use bridge::envelope::{decode, encode, Kind};
 //! let m = encode(Kind::Transition, 7, 3, b"payload");
@@ -157,6 +163,12 @@ pub struct Envelope<'a> {
 }
 
 const HEADER: usize = std::mem::size_of::<Header>();
+
+/// The name the learner host signs messages to `host` under: not a host name (`>` is not allowed
+/// in one), so no upward message's signature is valid for it.
+pub fn downward(host: &str) -> String {
+    format!("learner-host>{host}")
+}
 
 fn mac(host: &str, key: &[u8], header: &Header, payload: &[u8]) -> HmacSha256 {
     use hmac::{KeyInit, Mac};

@@ -71,6 +71,10 @@ pub(crate) struct Inbox {
 }
 
 impl Inbox {
+    /// `host`'s password (what messages to and from it are signed with), when the run has them.
+    pub(crate) fn password_of(&self, host: &str) -> Option<&[u8]> {
+        self.users.as_ref().and_then(|u| u.get(host)).map(Vec::as_slice)
+    }
     /// An inbox admitting only the hosts of `users` (name → password), their messages signed.
     pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> Inbox {
         Inbox { users: Some(users), ..Inbox::default() }
@@ -451,7 +455,15 @@ struct WeightsSlot {
 }
 
 impl HostWeights {
-    fn start(session: &zenoh::Session, key: String, host: &str) -> Result<HostWeights, BridgeError> {
+    /// Starts `host`'s sender, publishing on `key`; it wraps each weights payload in an envelope
+    /// from incarnation `me`, signed with the host's own password when the run has one.
+    fn start(
+        session: &zenoh::Session,
+        key: String,
+        host: &str,
+        me: u64,
+        password: Option<Vec<u8>>,
+    ) -> Result<HostWeights, BridgeError> {
         let publisher = session
             .declare_publisher(key)
             .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -460,6 +472,7 @@ impl HostWeights {
         let slot: Arc<(Mutex<WeightsSlot>, Condvar)> = Arc::default();
         let s = slot.clone();
         let name = host.to_string();
+        let down = envelope::downward(host);
         std::thread::Builder::new()
             .name(format!("weights-{host}"))
             .spawn(move || {
@@ -481,7 +494,9 @@ impl HostWeights {
                             g = cv.wait(g).expect("weights slot");
                         }
                     };
-                    if let Err(e) = publisher.put(message.as_slice().to_vec()).wait() {
+                    let signer = password.as_deref().map(|k| (down.as_str(), k));
+                    let message = envelope::encode_signed(Kind::Weights, me, version, &message, signer);
+                    if let Err(e) = publisher.put(message).wait() {
                         tracing::warn!(host = %name, "sending weights v{version}: {e}");
                     }
                     s.0.lock().expect("weights slot").sent = Some((version, Instant::now()));
@@ -532,7 +547,7 @@ struct Serving<T: Transport> {
     heartbeat: Duration,
     last_beat: Instant,
     weights_version: u64,
-    /// The newest weights, in their envelope (the replay server's message unchanged inside).
+    /// The newest weights message of the replay server (each host's sender wraps and signs it).
     weights_message: Option<Arc<Vec<u8>>>,
     /// When the hosts' senders were last looked over.
     last_check: Instant,
@@ -692,7 +707,7 @@ impl<T: Transport> Serving<T> {
             }
         })?;
         if let Some(w) = fresh {
-            self.weights_message = Some(Arc::new(envelope::encode(Kind::Weights, self.me, self.weights_version, &w)));
+            self.weights_message = Some(Arc::new(w));
         }
         let Some(message) = self.weights_message.clone() else { return Ok(()) };
         let handed = self.senders.values().all(|s| s.handed() == self.weights_version);
@@ -709,9 +724,13 @@ impl<T: Transport> Serving<T> {
             }
             let sender = match self.senders.entry(host.clone()) {
                 std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                std::collections::hash_map::Entry::Vacant(e) => {
-                    e.insert(HostWeights::start(&self.session, self.keys.weights_for(host), host)?)
-                }
+                std::collections::hash_map::Entry::Vacant(e) => e.insert(HostWeights::start(
+                    &self.session,
+                    self.keys.weights_for(host),
+                    host,
+                    self.me,
+                    g.password_of(host).map(<[u8]>::to_vec),
+                )?),
             };
             if sender.handed() < self.weights_version {
                 sender.hand(self.weights_version, message.clone());
@@ -749,12 +768,15 @@ impl<T: Transport> Serving<T> {
             if r.incarnation == 0 || r.touched.is_none_or(|t| t.elapsed() > live) {
                 continue;
             }
+            let down = envelope::downward(host);
+            let signer = g.password_of(host).map(|k| (down.as_str(), k));
             let message = match &r.hello {
-                Some(Err(why)) => envelope::encode(
+                Some(Err(why)) => envelope::encode_signed(
                     Kind::Refused,
                     self.me,
                     self.acks_seq,
                     &envelope::encode_refusal(r.incarnation, why),
+                    signer,
                 ),
                 hello => {
                     let back = self.ids.back(host);
@@ -768,7 +790,13 @@ impl<T: Transport> Serving<T> {
                         done: r.done,
                         hello: matches!(hello, Some(Ok(()))) as u64,
                     };
-                    envelope::encode(Kind::Acks, self.me, self.acks_seq, &envelope::encode_host_ack(&ack, &table))
+                    envelope::encode_signed(
+                        Kind::Acks,
+                        self.me,
+                        self.acks_seq,
+                        &envelope::encode_host_ack(&ack, &table),
+                        signer,
+                    )
                 }
             };
             if !self.ack_pubs.contains_key(host) {

@@ -155,6 +155,7 @@ fn main() -> Result<()> {
                     dropped = s.dropped,
                     written_off = s.written_off,
                     buffered = s.buffered,
+                    unverified = s.unverified,
                     "actor-host bridge stopped"
                 );
             } else if t.is_learner_host() {
