@@ -81,12 +81,21 @@ pub struct ActorHost {
     cfg: Config,
     ipc: Ipc,
     host: String,
+    /// Where its incarnations are recorded (None: ordered by time only).
+    incarnation_file: Option<std::path::PathBuf>,
 }
 
 impl ActorHost {
     /// A bridge for the actors of `ipc`'s services, named `host` to the learner host.
     pub fn new(cfg: &Config, ipc: Ipc, host: String) -> Self {
-        ActorHost { cfg: cfg.clone(), ipc, host }
+        ActorHost { cfg: cfg.clone(), ipc, host, incarnation_file: None }
+    }
+
+    /// Records this host's incarnations in `file` (see [`crate::next_incarnation`]); without
+    /// one, the time in microseconds orders them.
+    pub fn with_incarnation_file(mut self, file: std::path::PathBuf) -> Self {
+        self.incarnation_file = Some(file);
+        self
     }
 
     /// Runs until `stop` is set; then sends what is buffered for up to `flush` and returns.
@@ -99,7 +108,10 @@ impl ActorHost {
         ready: impl FnOnce(),
     ) -> Result<ActorHostSummary, BridgeError> {
         let t = &self.cfg.transport;
-        let me = crate::incarnation();
+        let me = match &self.incarnation_file {
+            Some(f) => crate::next_incarnation(f)?,
+            None => crate::now_us().max(1),
+        };
         let link = Link::open(&self.cfg, &self.host, me)?;
         let shared = link.shared.clone();
         let sender_stop = Arc::new(AtomicBool::new(false));

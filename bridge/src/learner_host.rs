@@ -47,6 +47,9 @@ pub(crate) struct Remote {
     hello: Option<Result<(), String>>,
     /// The newest weights version it reported having.
     weights_version: u64,
+    /// Next expected sequence numbers of that incarnation's status and hello messages.
+    next_status_seq: u64,
+    next_hello_seq: u64,
     stats: BridgeHost,
 }
 
@@ -119,6 +122,10 @@ pub fn max_abs_return(cfg: &Config) -> f64 {
     step * sum.max(1.0)
 }
 
+/// How far in the future (µs) a recorded incarnation must lie to be a random one of an older
+/// build rather than a time-ordered one: a day.
+const LEGACY_INCARNATION_US: u64 = 86_400_000_000;
+
 fn refuse(r: &mut Remote, reason: &str) {
     *r.stats.refused.entry(reason.to_string()).or_default() += 1;
 }
@@ -177,6 +184,13 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     r.stats.received += 1;
     r.touched = Some(Instant::now());
     r.stats.last_seen_unix_ms = crate::now_ms();
+    // Incarnations only grow (`crate::next_incarnation`): an older one is a message of a process
+    // that is gone (a captured one, replayed), refused before it can reset anything. One recorded
+    // far in the future is a random incarnation of an older build: any newer message replaces it.
+    let legacy = r.incarnation > crate::now_us().saturating_add(LEGACY_INCARNATION_US);
+    if e.incarnation < r.incarnation && !legacy {
+        return refuse(r, "stale_incarnation");
+    }
     if e.incarnation != r.incarnation {
         // A new bridge process on that host: its numbering starts again, and its config is
         // checked again (its hello, not its predecessor's, decides).
@@ -185,6 +199,20 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
         r.done = 0;
         r.hello = None;
         r.weights_version = 0;
+        r.next_status_seq = 0;
+        r.next_hello_seq = 0;
+    }
+    // Every kind is numbered: none is taken twice, nor after a later one.
+    let next = match e.kind {
+        Kind::Status => Some(&mut r.next_status_seq),
+        Kind::Hello => Some(&mut r.next_hello_seq),
+        _ => None,
+    };
+    if let Some(next) = next {
+        if e.seq < *next || e.seq == u64::MAX {
+            return refuse(r, "out_of_order");
+        }
+        *next = e.seq + 1;
     }
     match e.kind {
         Kind::Status => {
@@ -997,6 +1025,77 @@ mod tests {
         drop(g);
         admit(&inbox, "b", &signed("b", b"pw-b", 7, 0), 1e6, 16);
         assert_eq!(inbox.lock().unwrap().hosts["b"].queue.len(), 1, "b under its own name gets in");
+    }
+
+    /// Issue 45 item 2: a validly signed message of an older incarnation reset the host's
+    /// numbering, credit and hello before any freshness check, so an old captured message
+    /// followed by the host's own next one made its transitions count twice. Incarnations now
+    /// only grow, an older one is refused before it touches anything, and status and hello
+    /// messages are numbered like transitions: the replay admits nothing twice.
+    #[test]
+    fn a_replayed_message_of_an_older_incarnation_admits_nothing_twice() {
+        let users = BTreeMap::from([("a".to_string(), b"pw-a".to_vec())]);
+        let inbox = Mutex::new(Inbox::with_users(users));
+        let signed = |kind: Kind, inc: u64, seq: u64, payload: &[u8]| {
+            envelope::encode_signed(kind, inc, seq, payload, Some(("a", b"pw-a")))
+        };
+        let status = |inc: u64, seq: u64| {
+            let s = HostStatus { dropped: seq, buffered: 0, sent: 0, weights_version: 0 };
+            signed(Kind::Status, inc, seq, bytemuck::bytes_of(&s))
+        };
+        // The first process (incarnation 10): five transitions and a status, all captured.
+        let captured: Vec<Vec<u8>> =
+            (0..5).map(|q| signed(Kind::Transition, 10, q, &transition(0, q))).chain([status(10, 0)]).collect();
+        for m in &captured {
+            admit(&inbox, "a", m, 1e6, 64);
+        }
+        // It restarts as 11 and sends three.
+        for q in 0..3 {
+            admit(&inbox, "a", &signed(Kind::Transition, 11, q, &transition(0, q)), 1e6, 64);
+        }
+        admit(&inbox, "a", &status(11, 0), 1e6, 64);
+        // The captured messages of 10, replayed: refused, and nothing of 11's state moves.
+        let before = {
+            let g = inbox.lock().unwrap();
+            let a = &g.hosts["a"];
+            (a.incarnation, a.next_seq, a.done, a.next_status_seq)
+        };
+        for m in &captured {
+            admit(&inbox, "a", m, 1e6, 64);
+        }
+        {
+            let g = inbox.lock().unwrap();
+            let a = &g.hosts["a"];
+            assert_eq!((a.incarnation, a.next_seq, a.done, a.next_status_seq), before);
+        }
+        assert_eq!(refused(&inbox, "a", "stale_incarnation"), 6);
+        // 11 goes on: its next transition is taken; its own status replayed is not.
+        admit(&inbox, "a", &signed(Kind::Transition, 11, 3, &transition(0, 3)), 1e6, 64);
+        admit(&inbox, "a", &status(11, 1), 1e6, 64);
+        admit(&inbox, "a", &status(11, 0), 1e6, 64);
+        assert_eq!(refused(&inbox, "a", "out_of_order"), 1);
+        let g = inbox.lock().unwrap();
+        let a = &g.hosts["a"];
+        assert_eq!(a.queue.len(), 5 + 3 + 1, "a transition was admitted twice");
+        assert_eq!(a.stats.dropped_at_host, 1, "an old status overwrote a newer one");
+        assert_eq!((a.incarnation, a.next_seq), (11, 4));
+    }
+
+    #[test]
+    fn incarnations_grow_across_restarts_and_a_bad_record_is_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("bridge").join("incarnation");
+        let a = crate::next_incarnation(&f).unwrap();
+        let b = crate::next_incarnation(&f).unwrap();
+        assert!(b > a && a > 0);
+        assert_eq!(std::fs::read_to_string(&f).unwrap().trim(), b.to_string());
+        // A record from the future (a clock set back since): still one more.
+        std::fs::write(&f, format!("{}\n", crate::now_us() + 3_600_000_000)).unwrap();
+        let c = crate::next_incarnation(&f).unwrap();
+        assert!(c > crate::now_us() + 3_000_000_000);
+        std::fs::write(&f, "not a number\n").unwrap();
+        let e = crate::next_incarnation(&f).unwrap_err().to_string();
+        assert!(e.contains(&f.display().to_string()), "{e}");
     }
 
     #[test]

@@ -159,7 +159,32 @@ impl Keys {
     }
 }
 
-/// A random 64-bit incarnation number (never 0).
+/// Microseconds since the Unix epoch.
+pub fn now_us() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0)
+}
+
+/// The next incarnation of the bridge whose previous one is recorded in `file` (its run
+/// directory's `bridge/incarnation`): larger than every earlier one of this host, so the learner
+/// host can refuse a message of an older process (a captured one replayed) instead of taking it
+/// for a restart. It is the larger of the last one + 1 and the time in microseconds (so a lost
+/// run directory still moves on), written atomically before it is used.
+pub fn next_incarnation(file: &std::path::Path) -> Result<u64, BridgeError> {
+    let io = |source| BridgeError::Io { path: file.to_path_buf(), source };
+    let last = match std::fs::read_to_string(file) {
+        Ok(t) => t.trim().parse::<u64>().map_err(|e| io(std::io::Error::new(std::io::ErrorKind::InvalidData, e)))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(io(e)),
+    };
+    let next = last.saturating_add(1).max(now_us()).max(1);
+    if let Some(d) = file.parent() {
+        std::fs::create_dir_all(d).map_err(io)?;
+    }
+    common::run::write_atomic_private(file, format!("{next}\n").as_bytes()).map_err(io)?;
+    Ok(next)
+}
+
+/// A random 64-bit incarnation number (never 0): the learner host's own (nothing orders it).
 pub fn incarnation() -> u64 {
     use std::hash::{BuildHasher, Hasher};
     let mut h = std::collections::hash_map::RandomState::new().build_hasher();

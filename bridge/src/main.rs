@@ -140,7 +140,8 @@ fn main() -> Result<()> {
             };
             if t.is_actor_host() {
                 let host = common::run::host_name(t);
-                let b = bridge::actor_host::ActorHost::new(&cfg, ipc, host);
+                let b = bridge::actor_host::ActorHost::new(&cfg, ipc, host)
+                    .with_incarnation_file(dir.root().join("bridge").join("incarnation"));
                 let s = match b.run(&stop, Duration::from_secs_f64(flush_s.max(0.0)), ready) {
                     Err(e @ bridge::BridgeError::Incompatible(_)) => {
                         tracing::error!("{e}");
