@@ -121,8 +121,20 @@ while :; do
   [ -n "$csv" ] && updates=$(tail -1 "$csv" | cut -d, -f1 | grep -E '^[0-9]+$' || echo 0)
   [ -n "$hosts" ] && forwarded=$(python3 -c "import json,sys; print(sum(h['forwarded'] for h in json.load(open(sys.argv[1]))['hosts']))" "$hosts" 2>/dev/null || echo 0)
   if [ "$updates" -ge 100 ] && [ "$forwarded" -ge 100 ]; then
-    echo "selftest: passed: $updates learner updates, $forwarded transitions forwarded from the actor-host array task" >&2
+    echo "selftest: $updates learner updates, $forwarded transitions forwarded from the actor-host array task" >&2
     squeue -h -o '%i %j %T' >&2
+    # Secrets: no CA key on the shared disk, and the actor task took its own files off it.
+    keys=$(find "$work/shared" -name ca.key 2>/dev/null | wc -l)
+    left=$(find "$work/shared" -path '*/secrets-*/actor-*' -name '*.password' 2>/dev/null | wc -l)
+    [ "$keys" = 0 ] || { echo "selftest: failed: a CA key is on the shared disk" >&2; exit 1; }
+    [ "$left" = 0 ] || { echo "selftest: failed: the actor host's password is still on the shared disk" >&2; exit 1; }
+    # Cancelled, both jobs remove what they made there.
+    scancel --quiet --full --user=root 2>/dev/null || true
+    for _ in $(seq 60); do [ -z "$(squeue -h 2>/dev/null)" ] && break; sleep 1; done
+    sleep 2
+    rest=$(ls -d "$work"/shared/secrets-* "$work"/shared/*.locator 2>/dev/null || true)
+    [ -z "$rest" ] || { echo "selftest: failed: left on the shared disk after the jobs ended: $rest" >&2; exit 1; }
+    echo "selftest: passed (no CA key shared, the actor host's secrets taken off the shared disk, nothing left after scancel)" >&2
     exit 0
   fi
   if [ "$(date +%s)" -ge "$deadline" ]; then

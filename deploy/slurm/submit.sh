@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Submits a multi-host pointseek run to Slurm: one learner-host job, then K actor hosts as an array
-# job that starts after it (each task finds the learner through PS_SHARED/learner.locator).
+# job that starts after it (each task finds the learner through PS_SHARED/learner-<job>.locator).
 #
 #   PS_SHARED=/shared/pointseek deploy/slurm/submit.sh --hosts K [--actors-per-host N]
 #       [--learner-actors M] [-- launch.sh arguments for every host, e.g. --preset paper]
@@ -23,10 +23,9 @@ done
 : "${PS_SHARED:?set PS_SHARED to a directory every node sees}"
 command -v sbatch >/dev/null || { echo "submit.sh: sbatch not found (is this a Slurm login node?)" >&2; exit 1; }
 export PS_SHARED PS_ARGS="$*"
-rm -f "$PS_SHARED/learner.locator"
 learner=$(PS_ACTORS=$learner_actors PS_HOSTS=$hosts sbatch --parsable --export=ALL --output="$PS_SHARED/pointseek-learner-%j.out" \
   deploy/slurm/learner.sbatch)
-actors=$(PS_ACTORS=$per_host sbatch --parsable --export=ALL --array=0-$((hosts - 1)) \
+actors=$(PS_ACTORS=$per_host PS_LEARNER_JOB=$learner sbatch --parsable --export=ALL --array=0-$((hosts - 1)) \
   --output="$PS_SHARED/pointseek-actors-%A-%a.out" \
   --dependency="after:$learner" deploy/slurm/actor-hosts.sbatch)
 echo "learner job $learner, actor-host array job $actors ($hosts hosts × $per_host actors)"
