@@ -240,14 +240,18 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             }
         },
         Kind::Transition => {
-            if matches!(r.hello, Some(Err(_))) {
-                // Its number is seen (so nothing counts as lost later) and it is credited.
+            // (An inbox that checks no config, `ours` None, needs no hello.)
+            if matches!(r.hello, Some(Err(_))) || (ours.is_some() && r.hello.is_none()) {
+                // Refused until its config is checked: incompatible, or no hello of this
+                // incarnation yet (a real sender waits for the check; only a crafted one, or a
+                // learner-host bridge restarted before it recorded the check, sees this). Its
+                // number is seen (so nothing counts as lost later) and it is credited.
                 if e.seq >= r.next_seq && e.seq < u64::MAX {
                     r.stats.lost = r.stats.lost.saturating_add(e.seq - r.next_seq);
                     r.done = r.done.saturating_add(e.seq - r.next_seq + 1);
                     r.next_seq = e.seq + 1;
                 }
-                return refuse(r, "incompatible");
+                return refuse(r, if r.hello.is_some() { "incompatible" } else { "no_hello" });
             }
             if e.seq < r.next_seq {
                 refuse(r, "out_of_order");
@@ -364,6 +368,7 @@ fn hosts_file(inbox: &Inbox) -> BridgeHosts {
             h.actor_ids.dedup();
             let queued = r.queue.len() as u64;
             (h.incarnation, h.next_seq, h.done, h.queued) = (r.incarnation, r.next_seq, r.done + queued, queued);
+            h.hello_ok = matches!(r.hello, Some(Ok(())));
             h
         })
         .collect();
@@ -424,6 +429,9 @@ impl IdMap {
                 }
                 let r = g.hosts.entry(h.host.clone()).or_default();
                 (r.incarnation, r.next_seq, r.done) = (h.incarnation, h.next_seq, h.done);
+                if h.hello_ok {
+                    r.hello = Some(Ok(()));
+                }
                 r.touched = Some(Instant::now());
                 r.stats = h;
                 // What the previous bridge had queued died with it (credited in `done` already).
@@ -1231,6 +1239,41 @@ mod tests {
         let h = envelope::encode(Kind::Hello, 4, 1, &Hello::of(&fine).encode());
         admit(&inbox, "odd", &h, 1e6, 16);
         assert_eq!(inbox.lock().unwrap().hosts["odd"].hello, Some(Ok(())));
+    }
+
+    /// Issue 45 item 8: transitions were accepted before the host's hello had been checked. Now
+    /// a learner host that checks configs refuses them (`no_hello`, credited so the window moves)
+    /// until the hello of that incarnation passes; the verdict is kept in the hosts file, so a
+    /// restarted learner-host bridge goes on admitting a checked host at once, and a new
+    /// incarnation is refused again until its own hello.
+    #[test]
+    fn transitions_before_the_hosts_hello_are_refused_and_a_checked_host_survives_a_restart() {
+        let cfg = common::config::Config::default();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("hosts.json");
+        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&cfg)));
+        let t = |inc: u64, seq: u64| envelope::encode(Kind::Transition, inc, seq, &transition(0, seq));
+        for seq in 0..3 {
+            admit(&inbox, "a", &t(5, seq), 1e6, 16);
+        }
+        assert_eq!(refused(&inbox, "a", "no_hello"), 3);
+        {
+            let g = inbox.lock().unwrap();
+            assert_eq!((g.hosts["a"].queue.len(), g.hosts["a"].done), (0, 3), "refused, and credited");
+        }
+        admit(&inbox, "a", &envelope::encode(Kind::Hello, 5, 0, &Hello::of(&cfg).encode()), 1e6, 16);
+        admit(&inbox, "a", &t(5, 3), 1e6, 16);
+        assert_eq!(inbox.lock().unwrap().hosts["a"].queue.len(), 1);
+        forward_all(&inbox);
+        std::fs::write(&file, serde_json::to_vec(&hosts_file(&inbox.lock().unwrap())).unwrap()).unwrap();
+        // Restarted: the same incarnation goes on without a new hello.
+        let restarted = Mutex::new(Inbox::default().checking(Hello::of(&cfg)));
+        let _ids = IdMap::restore(&file, &restarted, 16);
+        admit(&restarted, "a", &t(5, 4), 1e6, 16);
+        assert_eq!(restarted.lock().unwrap().hosts["a"].queue.len(), 1, "a checked host was refused after a restart");
+        // A new incarnation: refused until its own hello.
+        admit(&restarted, "a", &t(6, 0), 1e6, 16);
+        assert_eq!(refused(&restarted, "a", "no_hello"), 4);
     }
 
     #[test]

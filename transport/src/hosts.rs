@@ -75,6 +75,10 @@ pub struct BridgeHost {
     /// before the next write (a successor counts them as `lost`).
     #[serde(default)]
     pub queued: u64,
+    /// The learner host found that incarnation's hello compatible: a restarted learner-host
+    /// bridge goes on admitting its transitions without waiting for a new hello.
+    #[serde(default)]
+    pub hello_ok: bool,
 }
 
 impl BridgeHosts {
