@@ -1,5 +1,6 @@
-//! `transport`: how pointseek's processes talk (ARCHITECTURE.md, wire formats). The actors, the
-//! learner, the inference service and the bridge link this crate, not the replay server.
+//! `transport`: how pointseek's processes talk (ARCHITECTURE.md, wire formats). Every process of a
+//! run links this crate: the replay server, the actors, the learner, the inference service and
+//! the bridge.
 //!
 //! - [`wire`]: the messages' byte layouts, one module per message, every decoder checking what it
 //!   reads;

@@ -2,7 +2,7 @@
 //!
 //! These are plain Rust structs plus a byte layout: every message is a flat little-endian byte
 //! string made of [`bytemuck::Pod`] headers and arrays, so a transport can write it straight into
-//! shared memory (iceoryx2 `[u8]` slices, see the `replay` crate) or any byte stream
+//! shared memory (iceoryx2 `[u8]` slices, this crate's `Ipc` transport) or any byte stream
 //! without another serialization step. Readers never trust a message: every decoder checks the
 //! magic, the [`WIRE_VERSION`], every length, and returns a [`WireError`] naming what is wrong.
 //!
