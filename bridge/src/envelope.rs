@@ -307,6 +307,8 @@ impl Hello {
     /// values; None when they agree.
     pub fn refusal(&self, theirs: &Hello, host: &str) -> Option<String> {
         common::config::first_difference(&self.compatibility, &theirs.compatibility).map(|(field, ours, t)| {
+            // The field, its value there and the name come from the peer: escaped and cut.
+            let (field, t, host) = (crate::shown(&field, 80), crate::shown(&t, 200), crate::shown(host, 80));
             format!(
                 "actor host {host} is incompatible with the learner host: {field} is {t} on {host} and {ours} on the learner host (every host of a run must agree on network, scenario, sensor, cloud, reward, env, rainbow.n_step and rainbow.gamma)"
             )

@@ -159,14 +159,14 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             if let Some(r) = inbox.hosts.get_mut(host) {
                 *r.stats.undecodable.entry(err.reason().to_string()).or_default() += 1;
             }
-            tracing::debug!(host = host.escape_debug().to_string(), "undecodable: {err}");
+            tracing::debug!(host = crate::shown(host, 80), "undecodable: {err}");
             return;
         }
     };
     if let Some(users) = &inbox.users {
         let key = &users[host];
         if !e.signed_by(host, key) {
-            tracing::debug!(host, "refused: not signed by the host its key names");
+            tracing::debug!(host = crate::shown(host, 80), "refused: not signed by the host its key names");
             inbox.identity_refused += 1;
             let r = inbox.hosts.entry(host.to_string()).or_default();
             r.stats.host = host.to_string();
@@ -395,7 +395,7 @@ fn expire_hosts(inbox: &mut Inbox, ids: &mut IdMap, after: Duration, now: Instan
         inbox.hosts.remove(h);
         ids.forget(h);
         inbox.expired_hosts += 1;
-        tracing::info!(host = %h, "actor host expired: no message for {after:?}");
+        tracing::info!(host = crate::shown(h, 80), "actor host expired: no message for {after:?}");
     }
     gone
 }
@@ -1274,6 +1274,28 @@ mod tests {
         // A new incarnation: refused until its own hello.
         admit(&restarted, "a", &t(6, 0), 1e6, 16);
         assert_eq!(refused(&restarted, "a", "no_hello"), 4);
+    }
+
+    /// Issue 45 item 1 (its log part): the refusal of a hello quoted the peer's value and name
+    /// as sent, so a hello could write newlines and escape sequences, or megabytes, into the
+    /// learner host's log and the refusal it sends back. Both are now escaped and cut.
+    #[test]
+    fn a_hellos_refusal_shows_the_peers_strings_escaped_and_cut() {
+        let ours = common::config::Config::default();
+        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&ours)));
+        let mut theirs = Hello::of(&ours);
+        let evil = format!("0.5\n2026-12-24T00:00:00Z ERROR forged line \u{1b}[31m{}\u{202e}", "x".repeat(100_000));
+        for (k, v) in theirs.compatibility.iter_mut() {
+            if k == "rainbow.gamma" {
+                *v = evil.clone();
+            }
+        }
+        admit(&inbox, "odd", &envelope::encode(Kind::Hello, 3, 0, &theirs.encode()), 1e6, 16);
+        let why = inbox.lock().unwrap().hosts["odd"].hello.clone().unwrap().unwrap_err();
+        assert!(why.contains("rainbow.gamma is 0.5\\u{a}2026"), "{why:.300}");
+        assert!(!why.contains('\n') && !why.contains('\u{1b}') && !why.contains('\u{202e}'), "{why:.300}");
+        assert!(why.len() < 1_000, "the refusal is {} bytes", why.len());
+        assert!(why.contains("more characters"), "{why:.300}");
     }
 
     #[test]

@@ -159,6 +159,32 @@ impl Keys {
     }
 }
 
+/// `s` as it may go into a log or a message when a peer chose it: escaped (no newline, escape
+/// sequence or other control character reaches the log) and cut to `max` characters, with what
+/// was cut said.
+pub fn shown(s: &str, max: usize) -> String {
+    let escaped: String = s
+        .chars()
+        .flat_map(|c| {
+            let hidden = c.is_control()
+                || matches!(c, '\u{200B}'..='\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2066}'..='\u{2069}');
+            let mut v: Vec<char> = Vec::new();
+            if hidden {
+                v.extend(c.escape_unicode())
+            } else {
+                v.push(c)
+            }
+            v
+        })
+        .collect();
+    let n = escaped.chars().count();
+    if n <= max {
+        return escaped;
+    }
+    let head: String = escaped.chars().take(max).collect();
+    format!("{head}… ({} more characters)", n - max)
+}
+
 /// Microseconds since the Unix epoch.
 pub fn now_us() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0)
