@@ -365,3 +365,56 @@ fn bridge_a_forged_refusal_from_another_host_does_not_stop_an_actor_host() {
     drop(a);
     drop(learner);
 }
+
+/// Issue 45 item 1, the size bound: the learner host's Zenoh session took messages up to Zenoh's
+/// 1 GiB default, each copied whole before any check. Now it reassembles nothing larger than the
+/// largest legitimate upward message (`max_upward_message`: two full clouds in an envelope, at
+/// least 1 MiB): a 16 MiB message from a peer is dropped by Zenoh and never reaches the inbox,
+/// while the peer's next, normal message does.
+#[test]
+fn bridge_the_learner_host_drops_a_message_larger_than_any_host_sends() {
+    use bridge::envelope::{self, HostStatus, Kind};
+    use zenoh::Wait;
+    let tmp = tempfile::tempdir().unwrap();
+    let (ns, port) = (unique("br-big"), free_port());
+    let learner = LearnerSide::start(tmp.path(), &ns, port);
+    let bound = bridge::learner_host::max_upward_message(&learner.cfg);
+    assert!(bound < 16 << 20, "the bound {bound} is not below the test's message");
+    let (_root, peer_cfg) = actor_host_run(tmp.path(), &ns, port, "big", &[]);
+    let peer = zenoh::open(bridge::zenoh_config(&peer_cfg.transport, &bridge::Secrets::default(), "big").unwrap())
+        .wait()
+        .unwrap();
+    let keys = bridge::Keys::new(&peer_cfg.transport);
+    let hosts_file = tmp.path().join("learner-hosts.json");
+    let received = || {
+        transport::hosts::BridgeHosts::read(&hosts_file)
+            .and_then(|f| f.hosts.into_iter().find(|h| h.host == "big"))
+            .map(|h| (h.received, h.refused.values().sum::<u64>()))
+    };
+    // Until the link is up, what is published goes nowhere: send small statuses until one counts.
+    let status = |seq: u64| {
+        let s = HostStatus { dropped: 0, buffered: 0, sent: 0, weights_version: 0 };
+        envelope::encode(Kind::Status, 1, seq, bytemuck::bytes_of(&s))
+    };
+    let mut seq = 0;
+    wait_for("the peer's first status at the learner host", Duration::from_secs(30), || {
+        peer.put(keys.up("big"), status(seq)).wait().unwrap();
+        seq += 1;
+        std::thread::sleep(Duration::from_millis(200));
+        received().is_some_and(|(r, _)| r > 0)
+    });
+    std::thread::sleep(Duration::from_millis(1500));
+    let (before, refused_before) = received().unwrap();
+    let huge = envelope::encode(Kind::Status, 1, seq, &vec![7u8; 16 << 20]);
+    peer.put(keys.up("big"), huge).wait().unwrap();
+    peer.put(keys.up("big"), status(seq + 1)).wait().unwrap();
+    wait_for("the status after the huge message", Duration::from_secs(30), || {
+        received().is_some_and(|(r, _)| r > before)
+    });
+    std::thread::sleep(Duration::from_millis(1500));
+    let (after, refused_after) = received().unwrap();
+    assert_eq!(after, before + 1, "the 16 MiB message reached the inbox");
+    assert_eq!(refused_after, refused_before, "the 16 MiB message reached the inbox (refused there)");
+    drop(peer);
+    drop(learner);
+}

@@ -126,6 +126,15 @@ pub fn max_abs_return(cfg: &Config) -> f64 {
 /// build rather than a time-ordered one: a day.
 const LEGACY_INCARNATION_US: u64 = 86_400_000_000;
 
+/// The largest message an actor host legitimately sends the learner host, in bytes, with room
+/// to spare: an envelope around a transition of two full clouds (`cloud.max_points` each), or a
+/// hello or status (a few kilobytes), and never under 1 MiB.
+pub fn max_upward_message(cfg: &Config) -> usize {
+    let m = cfg.cloud.max_points as u32;
+    let transition = wire::transition_len(&[m, m]) + std::mem::size_of::<envelope::Header>();
+    (2 * transition).max(1 << 20)
+}
+
 fn refuse(r: &mut Remote, reason: &str) {
     *r.stats.refused.entry(reason.to_string()).or_default() += 1;
 }
@@ -605,7 +614,13 @@ impl<T: Transport> Serving<T> {
         let keys = Keys::new(t);
         let host = common::run::host_name(t);
         let secrets = t.secrets(&host)?;
-        let session = crate::open_session(t, &secrets, &host)?;
+        let mut zc = crate::zenoh_config(t, &secrets, &host)?;
+        // Nothing an actor host may send is larger than this: Zenoh drops a bigger message while
+        // reassembling it, before it is copied for us (its default is 1 GiB).
+        let bound = max_upward_message(&bridge.cfg);
+        zc.insert_json5("transport/link/rx/max_message_size", &bound.to_string())
+            .map_err(crate::zerr("config transport/link/rx/max_message_size"))?;
+        let session = zenoh::open(zc).wait().map_err(crate::zerr("open session"))?;
         let inbox = Arc::new(Mutex::new(
             if t.dictionary_file.is_empty() {
                 Inbox::default()
