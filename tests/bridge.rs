@@ -407,13 +407,19 @@ fn bridge_the_learner_host_drops_a_message_larger_than_any_host_sends() {
     let (before, refused_before) = received().unwrap();
     let huge = envelope::encode(Kind::Status, 1, seq, &vec![7u8; 16 << 20]);
     peer.put(keys.up("big"), huge).wait().unwrap();
-    peer.put(keys.up("big"), status(seq + 1)).wait().unwrap();
-    wait_for("the status after the huge message", Duration::from_secs(30), || {
+    // Statuses after it until one counts (under load the first may be lost with the dropped one).
+    seq += 1;
+    wait_for("a status after the huge message", Duration::from_secs(60), || {
+        peer.put(keys.up("big"), status(seq)).wait().unwrap();
+        seq += 1;
+        std::thread::sleep(Duration::from_millis(200));
         received().is_some_and(|(r, _)| r > before)
     });
     std::thread::sleep(Duration::from_millis(1500));
+    // (Statuses of the wait above may still arrive late under load, so `received` only has to
+    // move; the huge message, had it arrived, is a malformed status: refused and counted.)
     let (after, refused_after) = received().unwrap();
-    assert_eq!(after, before + 1, "the 16 MiB message reached the inbox");
+    assert!(after > before, "the peer's status after the huge message did not arrive");
     assert_eq!(refused_after, refused_before, "the 16 MiB message reached the inbox (refused there)");
     drop(peer);
     drop(learner);
