@@ -424,3 +424,268 @@ fn bridge_the_learner_host_drops_a_message_larger_than_any_host_sends() {
     drop(peer);
     drop(learner);
 }
+
+/// VmRSS of process `pid` in bytes.
+fn rss_of(pid: i32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+/// Issue 45 item 1: one authenticated host could stall the learner host's bridge for the others.
+/// Every message was copied, CRC- and HMAC-checked under the one inbox lock before any size or
+/// rate check; status and hello had no rate, nor had new incarnations (each resets the host and
+/// has full weights sent again); and any host could subscribe to every host's weights and, by
+/// not reading them, hold up their sends until Zenoh closed its link, again and again.
+///
+/// Here the learner host is a real `bridge run` (authenticated, over this run directory's
+/// iceoryx2 services: this test is its replay server and its learner, publishing 2 MB weights
+/// ten times a second). Host a sends transitions at 200 per second and stamps each; host b
+/// (logged in with its own valid password, signing what it sends) for 20 s sends messages as
+/// large as Zenoh lets through, status and hello messages 1 000 per second each with a new
+/// incarnation every tenth, and subscribes to everything under the run's downward keys with a
+/// callback that never returns (so it stops reading). Host a's admission latency (its publish to
+/// the replay server's receive) must keep a p99 under 100 ms, it must keep getting weights, and
+/// the bridge's RSS must grow by less than 64 MiB.
+///
+/// On the code before (9e23f45): host a's p99 was 894 ms, 1 112 of its ~3 900 transitions got in
+/// during the flood, and 29 of 200 weights versions reached it (longest wait 1.0 s). After:
+/// p99 3.3 ms, all of them, 199 versions, longest wait 107 ms.
+#[test]
+fn bridge_a_flooding_host_slows_neither_another_hosts_transitions_nor_its_weights() {
+    use bridge::envelope::{self, Hello, HostStatus, Kind};
+    use common::cloud::PaddedCloud;
+    use transport::{ServerEnd, Transport, wire};
+    use zenoh::Wait;
+    let tmp = tempfile::tempdir().unwrap();
+    let (ns, port) = (unique("br-flood"), free_port());
+    let users = tmp.path().join("users.txt");
+    common::run::write_atomic_private(&users, b"host-a:pw-a\nhost-b:pw-b\n").unwrap();
+    let cfg = config(&[
+        "transport.kind=zenoh".into(),
+        format!("transport.listen=[\"tcp/127.0.0.1:{port}\"]"),
+        format!("transport.namespace={ns}"),
+        "transport.host=learner".into(),
+        format!("transport.dictionary_file={}", users.display()),
+    ]);
+    let root = tmp.path().join("learner");
+    RunDir::create(&root, &cfg).unwrap();
+    let (dir, _) = RunDir::open(&root).unwrap();
+    let ipc = Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+    let mut server = ipc.server_end().unwrap();
+    let bridge = bridge_run(&root);
+    let log = || std::fs::read_to_string(root.join("bridge.out")).unwrap_or_default();
+    wait_for("the learner-host bridge's ready marker", Duration::from_secs(60), || {
+        crate::util::pid_of(&root, "bridge").is_some()
+    });
+    let pid = bridge.0.as_ref().unwrap().id() as i32;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    // The learner: 2 MB of weights ten times a second.
+    let network = cfg.network_fingerprint();
+    let weights = {
+        let (stop, ipc, cfg) = (stop.clone(), ipc.clone(), cfg.clone());
+        std::thread::spawn(move || {
+            let mut learner = LearnerClient::new(&ipc, &cfg).unwrap();
+            let mut version = 0;
+            while !stop.load(Ordering::Relaxed) {
+                version += 1;
+                let blob = vec![(version % 251) as u8; 2 << 20];
+                learner
+                    .publish_weights(&Weights { version, learner_step: version, epsilon: 0.1, network, blob })
+                    .unwrap();
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
+    let peer = |host: &str, pw: &str| {
+        let f = tmp.path().join(format!("{host}.password"));
+        common::run::write_atomic_private(&f, format!("{pw}\n").as_bytes()).unwrap();
+        let c = config(&[
+            "transport.kind=zenoh".into(),
+            format!("transport.connect=[\"tcp/127.0.0.1:{port}\"]"),
+            format!("transport.namespace={ns}"),
+            format!("transport.host={host}"),
+            format!("transport.password_file={}", f.display()),
+        ]);
+        let secrets = c.transport.secrets(host).unwrap();
+        zenoh::open(bridge::zenoh_config(&c.transport, &secrets, host).unwrap()).wait().unwrap()
+    };
+    let keys = bridge::Keys::new(&cfg.transport);
+    let hello = Hello::of(&cfg).encode();
+
+    // Host a: a hello and a status every 200 ms (as a bridge does), a transition every 5 ms,
+    // each stamped with when it was published; and the times its weights arrive.
+    let a = peer("host-a", "pw-a");
+    let a_weights = Arc::new(std::sync::Mutex::new(Vec::<Instant>::new()));
+    let aw = a_weights.clone();
+    let _a_sub = a
+        .declare_subscriber(keys.weights_for("host-a"))
+        .callback(move |_| aw.lock().unwrap().push(Instant::now()))
+        .wait()
+        .unwrap();
+    let sent_at = Arc::new(std::sync::Mutex::new(Vec::<Instant>::new()));
+    let a_thread = {
+        let (stop, sent_at, keys, hello) = (stop.clone(), sent_at.clone(), keys.clone(), hello.clone());
+        std::thread::spawn(move || {
+            let up = a.declare_publisher(keys.up("host-a")).wait().unwrap();
+            let signer = Some(("host-a", &b"pw-a"[..]));
+            let cloud = PaddedCloud::from_points(&[[1.0, 2.0, 3.0]; 64], 64);
+            let (me, mut seq, mut beat, mut last_beat) =
+                (bridge::now_us(), 0u64, 0u64, Instant::now() - Duration::from_secs(1));
+            while !stop.load(Ordering::Relaxed) {
+                if last_beat.elapsed() >= Duration::from_millis(200) {
+                    let s = HostStatus { dropped: 0, buffered: 0, sent: seq, weights_version: 0 };
+                    up.put(envelope::encode_signed(Kind::Hello, me, beat, &hello, signer)).wait().unwrap();
+                    up.put(envelope::encode_signed(Kind::Status, me, beat, bytemuck::bytes_of(&s), signer))
+                        .wait()
+                        .unwrap();
+                    (beat, last_beat) = (beat + 1, Instant::now());
+                }
+                let h = wire::TransitionHeader::new(0, 1, seq, 2 * seq, 2 * seq + 1, 1, 0.5, 0.9, false, 1, None, 64);
+                let m = wire::encode_transition(&h, &[(2 * seq, &cloud), (2 * seq + 1, &cloud)]);
+                let m = envelope::encode_signed(Kind::Transition, me, seq, &m, signer);
+                sent_at.lock().unwrap().push(Instant::now());
+                up.put(m).wait().unwrap();
+                seq += 1;
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            drop(up);
+            a
+        })
+    };
+    // The replay server's side: when each of a's transitions arrives, and how long after it left.
+    let mut arrivals: Vec<(Instant, Duration)> = Vec::new();
+    let mut receive_for = |d: Duration, arrivals: &mut Vec<(Instant, Duration)>| {
+        let until = Instant::now() + d;
+        while Instant::now() < until {
+            let mut got = None;
+            if server.recv_transition(&mut |m| got = wire::decode_transition(m).ok().map(|(h, _)| h.seq)).unwrap() {
+                let now = Instant::now();
+                let seq = got.expect("a transition from the bridge decodes") as usize;
+                let at = sent_at.lock().unwrap()[seq];
+                arrivals.push((now, now - at));
+            } else {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+    };
+    wait_for("host a's first transition at the replay server", Duration::from_secs(60), || {
+        receive_for(Duration::from_millis(200), &mut arrivals);
+        !arrivals.is_empty()
+    });
+    receive_for(Duration::from_secs(3), &mut arrivals);
+    let quiet: Vec<Duration> = arrivals.iter().map(|a| a.1).collect();
+    let rss_before = rss_of(pid);
+
+    // Host b floods for 20 s.
+    let b = Arc::new(peer("host-b", "pw-b"));
+    let release = Arc::new(AtomicBool::new(false));
+    let hold = release.clone();
+    let _b_sub = b
+        .declare_subscriber(format!("{ns}/down/**"))
+        .callback(move |_| {
+            while !hold.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        })
+        .wait()
+        .unwrap();
+    let flood_start = Instant::now();
+    let flood_for = Duration::from_secs(20);
+    let bound = bridge::learner_host::max_upward_message(&cfg);
+    let signer_b = Some(("host-b", &b"pw-b"[..]));
+    let large = {
+        let b = b.clone();
+        let big = envelope::encode_signed(Kind::Transition, bridge::now_us(), 0, &vec![7u8; bound - 4096], signer_b);
+        std::thread::spawn(move || {
+            let up = b.declare_publisher(keys.up("host-b")).wait().unwrap();
+            let mut n = 0u64;
+            while flood_start.elapsed() < flood_for {
+                up.put(big.clone()).wait().unwrap();
+                n += 1;
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            n
+        })
+    };
+    let chatter = {
+        let (b, keys) = (b.clone(), bridge::Keys::new(&cfg.transport));
+        std::thread::spawn(move || {
+            let up = b.declare_publisher(keys.up("host-b")).wait().unwrap();
+            let (mut inc, mut seq, mut n) = (bridge::now_us(), 0u64, 0u64);
+            let s = HostStatus::default();
+            while flood_start.elapsed() < flood_for {
+                // 1 000 of each kind per second: a millisecond's worth at a time.
+                let due = (flood_start.elapsed().as_secs_f64() * 1000.0) as u64;
+                while n < due {
+                    if n % 10 == 0 {
+                        (inc, seq) = (inc + 1, 0);
+                    }
+                    up.put(envelope::encode_signed(Kind::Hello, inc, seq, &hello, signer_b)).wait().unwrap();
+                    up.put(envelope::encode_signed(Kind::Status, inc, seq, bytemuck::bytes_of(&s), signer_b))
+                        .wait()
+                        .unwrap();
+                    (seq, n) = (seq + 1, n + 1);
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            n
+        })
+    };
+    let mut rss_max = rss_before;
+    let mark = arrivals.len();
+    while flood_start.elapsed() < flood_for {
+        receive_for(Duration::from_millis(200), &mut arrivals);
+        rss_max = rss_max.max(rss_of(pid));
+    }
+    let (large_sent, chatter_sent) = (large.join().unwrap(), chatter.join().unwrap());
+    let flooded: Vec<Duration> = arrivals[mark..].iter().map(|a| a.1).collect();
+    let weights_seen: Vec<Instant> = a_weights.lock().unwrap().iter().copied().filter(|t| *t >= flood_start).collect();
+    release.store(true, Ordering::SeqCst);
+    stop.store(true, Ordering::SeqCst);
+    let a = a_thread.join().unwrap();
+    weights.join().unwrap();
+
+    let p99 = |v: &[Duration]| {
+        let mut v = v.to_vec();
+        v.sort();
+        v[(v.len() * 99 / 100).min(v.len() - 1)]
+    };
+    let mut gaps: Vec<Duration> = weights_seen.windows(2).map(|w| w[1] - w[0]).collect();
+    gaps.push(weights_seen.first().map_or(flood_for, |t| *t - flood_start));
+    let worst_gap = gaps.iter().max().copied().unwrap_or(flood_for);
+    let hosts = transport::hosts::BridgeHosts::read(&common::run::bridge_hosts_path(&root));
+    let refused_b = hosts
+        .as_ref()
+        .and_then(|f| f.hosts.iter().find(|h| h.host == "host-b"))
+        .map(|h| h.refused.clone())
+        .unwrap_or_default();
+    let grown = rss_max.saturating_sub(rss_before) as f64 / (1 << 20) as f64;
+    eprintln!(
+        "host a: {} transitions before the flood, p99 {:?}; {} during it, p99 {:?}, max {:?}; its weights during \
+         the flood: {} arrivals, longest wait {worst_gap:?}; host b sent {large_sent} messages of {bound} bytes and \
+         {chatter_sent} each of hello and status; its refusals {refused_b:?}; bridge RSS {:.1} -> {:.1} MiB",
+        quiet.len(),
+        p99(&quiet),
+        flooded.len(),
+        p99(&flooded),
+        flooded.iter().max().unwrap(),
+        weights_seen.len(),
+        rss_before as f64 / (1 << 20) as f64,
+        rss_max as f64 / (1 << 20) as f64,
+    );
+    assert!(flooded.len() >= 2000, "host a got {} transitions in through 20 s of flood\n{}", flooded.len(), log());
+    assert!(p99(&flooded) < Duration::from_millis(100), "host a's p99 admission latency under the flood");
+    // 200 versions were published during the flood.
+    assert!(weights_seen.len() >= 100, "host a got {} weights messages during the flood", weights_seen.len());
+    assert!(worst_gap < Duration::from_secs(1), "host a waited {worst_gap:?} for weights during the flood");
+    assert!(grown < 64.0, "the bridge grew by {grown:.1} MiB");
+    for why in ["oversized", "control_flood", "incarnation_rate"] {
+        assert!(refused_b.get(why).is_some_and(|&n| n > 0), "host b's {why} was not refused: {refused_b:?}");
+    }
+    drop((a, b, _a_sub, _b_sub));
+    drop(bridge);
+}

@@ -18,7 +18,8 @@ use transport::wire;
 use zenoh::Wait;
 
 use crate::envelope::{self, Kind};
-use crate::learner_host::{Inbox, admit};
+use crate::gate::Limits;
+use crate::learner_host::{Door, Inbox, admit};
 use crate::{BridgeError, Keys, zerr};
 
 /// What `bridge bench --json` prints.
@@ -134,7 +135,9 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
     let keys = Keys { ns: ns.clone() };
     // Signed and checked as in a secure run (the signature's cost is part of the figures).
     let users = [(BENCH_SIGNER.0.to_string(), BENCH_SIGNER.1.to_vec())].into();
-    let inbox = Arc::new(Mutex::new(Inbox::with_users(users)));
+    // No limit of the gate's stops what the bench measures.
+    let unlimited = Limits { rate: 1e9, control_rate: 1e9, depth: 1 << 20, max_transition: usize::MAX };
+    let inbox = Arc::new(Door::new(Inbox::with_users(users), unlimited));
     let admitted = Arc::new(AtomicU64::new(0));
     let (cb_inbox, cb_keys) = (inbox.clone(), keys.clone());
     let (first, last) = (Arc::new(Mutex::new(None::<Instant>)), Arc::new(Mutex::new(None::<Instant>)));
@@ -146,7 +149,7 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
             f2.lock().expect("lock").get_or_insert(now);
             *l2.lock().expect("lock") = Some(now);
             if let Some(h) = cb_keys.host_of(smp.key_expr().as_str()) {
-                admit(&cb_inbox, h, &smp.payload().to_bytes(), 1e9, 1 << 20);
+                admit(&cb_inbox, h, &smp.payload().to_bytes());
             }
         })
         .wait()

@@ -1,7 +1,8 @@
 //! The learner host's bridge: remote transitions in (checked, rate-limited, queued per host),
 //! into the replay server as one iceoryx2 actor end; weights and per-host acknowledgements out.
 //!
-//! Nothing here waits on a remote host: Zenoh's callback only checks a message and appends it to
+//! Nothing here waits on a remote host: Zenoh's callback only checks a message (its size and rate
+//! per host first, [`crate::gate`], then its CRC and signature, under no lock) and appends it to
 //! that host's bounded queue (refusing and counting what does not fit), and the forwarding loop
 //! hands queued transitions to the replay server round-robin over hosts with a short deadline,
 //! so a flood from one host costs that host its own refusals and nobody else anything.
@@ -9,7 +10,7 @@
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, LockResult, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use common::config::Config;
@@ -19,11 +20,17 @@ use transport::{ActorEnd, Transport, TransportError};
 use zenoh::Wait;
 
 use crate::envelope::{self, Hello, HostAck, HostStatus, Kind};
+pub use crate::gate::MAX_HOSTS;
+use crate::gate::{Bucket, Gate, Limits};
 use crate::{BridgeError, Keys, zerr};
 
-/// Most distinct actor hosts tracked; messages naming further hosts are refused (counted in
-/// [`BridgeHosts::unknown_hosts`]), so a stream of made-up host names cannot grow memory.
-pub const MAX_HOSTS: usize = 4096;
+/// New incarnations (bridge processes) taken from one host per second, in bursts of
+/// [`INCARNATION_BURST`]: each resets the host's numbering and has its config checked and full
+/// weights sent again, so a host that restarts (or claims to) in a loop is refused
+/// (`incarnation_rate`) between them. A real restart takes seconds.
+pub const INCARNATION_RATE: f64 = 0.1;
+/// See [`INCARNATION_RATE`].
+pub const INCARNATION_BURST: f64 = 4.0;
 
 /// One remote host.
 #[derive(Debug, Default)]
@@ -35,9 +42,8 @@ pub(crate) struct Remote {
     /// Transitions of that incarnation disposed of (forwarded, refused or lost).
     done: u64,
     pub(crate) queue: VecDeque<Vec<u8>>,
-    /// Token bucket of the admission rate: tokens and when it was last filled.
-    tokens: f64,
-    filled: Option<Instant>,
+    /// New incarnations taken ([`INCARNATION_RATE`]).
+    incarnations: Bucket,
     /// When any message (admitted or refused) last came from it, or when it was restored: what
     /// [`expire_hosts`] measures from.
     touched: Option<Instant>,
@@ -56,7 +62,6 @@ pub(crate) struct Remote {
 #[derive(Debug)]
 pub(crate) struct Inbox {
     pub(crate) hosts: BTreeMap<String, Remote>,
-    unknown_hosts: u64,
     /// Every actor host's password (`transport.dictionary_file`): when set, only these hosts are
     /// admitted and each message must be signed by the host its key names.
     users: Option<BTreeMap<String, Vec<u8>>>,
@@ -96,7 +101,6 @@ impl Default for Inbox {
     fn default() -> Self {
         Inbox {
             hosts: BTreeMap::new(),
-            unknown_hosts: 0,
             users: None,
             identity_refused: 0,
             expired_hosts: 0,
@@ -139,28 +143,99 @@ fn refuse(r: &mut Remote, reason: &str) {
     *r.stats.refused.entry(reason.to_string()).or_default() += 1;
 }
 
+/// Where messages from actor hosts come in: the per-host [`Gate`] (size and rate, before anything
+/// that costs in proportion to a message, and under no lock another host takes), then the
+/// envelope's CRC and signature (under no lock), then the [`Inbox`] (what a message may change,
+/// under one lock held for a few field updates).
+pub(crate) struct Door {
+    gate: Gate,
+    /// The inbox's passwords, read without its lock.
+    users: Option<Arc<BTreeMap<String, Vec<u8>>>>,
+    inbox: Mutex<Inbox>,
+}
+
+impl Door {
+    /// The door of `inbox`, holding each host to `limits`.
+    pub(crate) fn new(inbox: Inbox, limits: Limits) -> Door {
+        let users = inbox.users.clone().map(Arc::new);
+        let gate = Gate::new(limits, inbox.users.as_ref().map(|u| u.keys().cloned().collect()));
+        Door { gate, users, inbox: Mutex::new(inbox) }
+    }
+    /// The inbox.
+    pub(crate) fn lock(&self) -> LockResult<MutexGuard<'_, Inbox>> {
+        self.inbox.lock()
+    }
+    /// Adds what the gate refused since the last call to the hosts' counters (a host only the
+    /// gate has seen gets a row, its first sighting now).
+    pub(crate) fn settle(&self) {
+        let refused = self.gate.take_refused();
+        if refused.is_empty() {
+            return;
+        }
+        let mut g = self.lock().expect("inbox lock");
+        for (host, counts) in refused {
+            if !g.hosts.contains_key(&host) && g.hosts.len() >= MAX_HOSTS {
+                continue;
+            }
+            let r = g.hosts.entry(host.clone()).or_default();
+            r.stats.host = host;
+            r.touched.get_or_insert_with(Instant::now);
+            for (why, n) in counts {
+                *r.stats.refused.entry(why.to_string()).or_default() += n;
+            }
+        }
+    }
+    /// What the hosts file says now ([`hosts_file`]), with the gate's refusals settled.
+    pub(crate) fn hosts_file(&self) -> BridgeHosts {
+        self.settle();
+        hosts_file(&self.lock().expect("inbox lock"), self.gate.unknown())
+    }
+}
+
 /// Checks one message from `host` and queues it; runs on Zenoh's callback thread, never blocks.
 ///
-/// With authentication, nothing about a host changes (not even its last-seen time) unless the
-/// message is signed with that host's password: a message under an unknown host's key, or one
-/// signed by another, is refused and counted (`identity` per host, and in
-/// [`BridgeHosts::identity_refused`]). A message whose envelope does not decode (bad CRC, length
+/// The [`Gate`] comes first: a message over its kind's size, or beyond its host's rate, is
+/// refused and counted there, unread; so is one under a name no host has. With authentication,
+/// nothing about a host changes (not even its last-seen time) unless the
+/// message is signed with that host's password: a message signed by another is refused and
+/// counted (`identity` per host, and in [`BridgeHosts::identity_refused`]). A message whose
+/// envelope does not decode (bad CRC, length
 /// or wire version) cannot be held to anyone — its signature cannot even be checked — so it
 /// changes no host's state either: it neither creates a host nor counts as received nor keeps
 /// one from expiring; it is counted apart, by reason, under the key it came on
 /// (`undecodable` per host, and in [`BridgeHosts::undecodable`]).
-pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, depth: usize) {
-    let mut inbox = inbox.lock().expect("inbox lock");
+pub(crate) fn admit(door: &Door, host: &str, msg: &[u8]) {
+    if door.gate.pass(host, msg, msg.len()).is_ok() {
+        admit_passed(door, host, msg);
+    }
+}
+
+/// [`admit`] of a Zenoh payload: the gate sees its length and first bytes before it is copied
+/// out of Zenoh's buffers (a large message arrives in fragments, and would be copied whole).
+pub(crate) fn admit_payload(door: &Door, host: &str, payload: &zenoh::bytes::ZBytes) {
+    let first = payload.slices().next().unwrap_or_default();
+    let passed = if first.len() >= 12 {
+        door.gate.pass(host, first, payload.len())
+    } else {
+        let whole = payload.to_bytes();
+        door.gate.pass(host, &whole, whole.len())
+    };
+    if passed.is_ok() {
+        admit_passed(door, host, &payload.to_bytes());
+    }
+}
+
+/// [`admit`] after the gate.
+fn admit_passed(door: &Door, host: &str, msg: &[u8]) {
     let decoded = envelope::decode(msg);
+    let signed = match (&door.users, &decoded) {
+        (Some(users), Ok(e)) => e.signed_by(host, &users[host]),
+        _ => true,
+    };
+    let depth = door.gate.limits().depth;
+    let mut inbox = door.inbox.lock().expect("inbox lock");
     let inbox = &mut *inbox;
     let (ours, max_return) = (inbox.ours.as_ref(), inbox.max_return);
-    if let Some(users) = &inbox.users
-        && !users.contains_key(host)
-    {
-        inbox.unknown_hosts += 1;
-        inbox.identity_refused += 1;
-        return;
-    }
     let e = match decoded {
         Ok(e) => e,
         Err(err) => {
@@ -172,20 +247,17 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             return;
         }
     };
-    if let Some(users) = &inbox.users {
-        let key = &users[host];
-        if !e.signed_by(host, key) {
-            tracing::debug!(host = crate::shown(host, 80), "refused: not signed by the host its key names");
-            inbox.identity_refused += 1;
-            let r = inbox.hosts.entry(host.to_string()).or_default();
-            r.stats.host = host.to_string();
-            r.stats.received += 1;
-            r.touched.get_or_insert_with(Instant::now);
-            return refuse(r, "identity");
-        }
+    if !signed {
+        tracing::debug!(host = crate::shown(host, 80), "refused: not signed by the host its key names");
+        inbox.identity_refused += 1;
+        let r = inbox.hosts.entry(host.to_string()).or_default();
+        r.stats.host = host.to_string();
+        r.stats.received += 1;
+        r.touched.get_or_insert_with(Instant::now);
+        return refuse(r, "identity");
     }
     if !inbox.hosts.contains_key(host) && inbox.hosts.len() >= MAX_HOSTS {
-        inbox.unknown_hosts += 1;
+        door.gate.count_unknown(1);
         return;
     }
     let r = inbox.hosts.entry(host.to_string()).or_default();
@@ -202,7 +274,10 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
     }
     if e.incarnation != r.incarnation {
         // A new bridge process on that host: its numbering starts again, and its config is
-        // checked again (its hello, not its predecessor's, decides).
+        // checked again (its hello, not its predecessor's, decides); at most so often.
+        if !r.incarnations.take(INCARNATION_RATE, INCARNATION_BURST, Instant::now()) {
+            return refuse(r, "incarnation_rate");
+        }
         r.incarnation = e.incarnation;
         r.next_seq = 0;
         r.done = 0;
@@ -274,15 +349,6 @@ pub(crate) fn admit(inbox: &Mutex<Inbox>, host: &str, msg: &[u8], rate: f64, dep
             r.stats.lost = r.stats.lost.saturating_add(lost);
             r.done = r.done.saturating_add(lost + 1);
             r.next_seq = e.seq + 1;
-            // Token bucket: `rate` per second, bursts of one second's worth.
-            let now = Instant::now();
-            let dt = r.filled.map_or(1.0, |t| now.duration_since(t).as_secs_f64());
-            r.tokens = (r.tokens + dt * rate).min(rate.max(1.0));
-            r.filled = Some(now);
-            if r.tokens < 1.0 {
-                return refuse(r, "flood");
-            }
-            r.tokens -= 1.0;
             match wire::decode_transition(e.payload) {
                 Ok((h, _)) => {
                     let (ret, discount) = (h.n_step_return as f64, h.discount as f64);
@@ -354,8 +420,8 @@ impl<T: Transport> LearnerHost<T> {
         Ok(())
     }
 
-    fn write_hosts(&self, inbox: &Mutex<Inbox>) -> Result<(), BridgeError> {
-        let file = hosts_file(&inbox.lock().expect("inbox lock"));
+    fn write_hosts(&self, door: &Door) -> Result<(), BridgeError> {
+        let file = door.hosts_file();
         let json = serde_json::to_vec_pretty(&file).expect("serializes");
         if let Some(dir) = self.hosts_file.parent() {
             std::fs::create_dir_all(dir).map_err(|source| BridgeError::Io { path: dir.to_path_buf(), source })?;
@@ -365,9 +431,9 @@ impl<T: Transport> LearnerHost<T> {
     }
 }
 
-/// What the hosts file says of `inbox`: every host's counters, and the numbering and credit a
-/// restarted bridge continues from.
-fn hosts_file(inbox: &Inbox) -> BridgeHosts {
+/// What the hosts file says of `inbox` (and `unknown_hosts` messages under names no host has):
+/// every host's counters, and the numbering and credit a restarted bridge continues from.
+fn hosts_file(inbox: &Inbox, unknown_hosts: u64) -> BridgeHosts {
     let hosts = inbox
         .hosts
         .values()
@@ -384,7 +450,7 @@ fn hosts_file(inbox: &Inbox) -> BridgeHosts {
     BridgeHosts {
         written_unix_ms: crate::now_ms(),
         hosts,
-        unknown_hosts: inbox.unknown_hosts,
+        unknown_hosts,
         identity_refused: inbox.identity_refused,
         undecodable: inbox.undecodable,
         expired_hosts: inbox.expired_hosts,
@@ -424,12 +490,13 @@ struct IdMap {
 impl IdMap {
     /// The map the previous bridge wrote to `hosts_file` (empty when there is none), and its
     /// per-host counters, numbering and credit into `inbox`.
-    fn restore(hosts_file: &std::path::Path, inbox: &Mutex<Inbox>, cap: usize) -> IdMap {
+    fn restore(hosts_file: &std::path::Path, door: &Door, cap: usize) -> IdMap {
         let mut m = IdMap { ids: HashMap::new(), next_id: REMOTE_ID_BASE, per_host: HashMap::new(), cap };
         if let Some(prev) = BridgeHosts::read(hosts_file) {
-            let mut g = inbox.lock().expect("inbox lock");
-            (g.unknown_hosts, g.identity_refused, g.expired_hosts, g.undecodable) =
-                (prev.unknown_hosts, prev.identity_refused, prev.expired_hosts, prev.undecodable);
+            door.gate.count_unknown(prev.unknown_hosts);
+            let mut g = door.lock().expect("inbox lock");
+            (g.identity_refused, g.expired_hosts, g.undecodable) =
+                (prev.identity_refused, prev.expired_hosts, prev.undecodable);
             for h in prev.hosts {
                 for &(local, global) in &h.actor_ids {
                     m.ids.insert((h.host.clone(), local), global);
@@ -580,7 +647,7 @@ impl Drop for HostWeights {
 struct Serving<T: Transport> {
     session: zenoh::Session,
     keys: Keys,
-    inbox: Arc<Mutex<Inbox>>,
+    inbox: Arc<Door>,
     _sub: zenoh::pubsub::Subscriber<()>,
     /// Each accepted host's weights sender.
     senders: HashMap<String, HostWeights>,
@@ -621,7 +688,7 @@ impl<T: Transport> Serving<T> {
         zc.insert_json5("transport/link/rx/max_message_size", &bound.to_string())
             .map_err(crate::zerr("config transport/link/rx/max_message_size"))?;
         let session = zenoh::open(zc).wait().map_err(crate::zerr("open session"))?;
-        let inbox = Arc::new(Mutex::new(
+        let inbox = Arc::new(Door::new(
             if t.dictionary_file.is_empty() {
                 Inbox::default()
             } else {
@@ -629,17 +696,17 @@ impl<T: Transport> Serving<T> {
             }
             .checking(Hello::of(&bridge.cfg))
             .bounding(&bridge.cfg),
+            Limits::of(&bridge.cfg),
         ));
         let ids = IdMap::restore(&bridge.hosts_file, &inbox, t.max_actors_per_host);
-        let (rate, depth) = (t.max_rate_per_host, (2 * t.window).max(64));
         let (cb_inbox, cb_keys) = (inbox.clone(), keys.clone());
         let sub = session
             .declare_subscriber(keys.up_all())
             .callback(move |s: zenoh::sample::Sample| {
                 let key = s.key_expr().as_str();
                 match cb_keys.host_of(key) {
-                    Some(host) => admit(&cb_inbox, host, &s.payload().to_bytes(), rate, depth),
-                    None => cb_inbox.lock().expect("inbox lock").unknown_hosts += 1,
+                    Some(host) => admit_payload(&cb_inbox, host, s.payload()),
+                    None => cb_inbox.gate.count_unknown(1),
                 }
             })
             .wait()
@@ -735,7 +802,9 @@ impl<T: Transport> Serving<T> {
     /// Forgets the hosts silent for `after` ([`expire_hosts`]) and their acknowledgement
     /// publishers.
     fn expire(&mut self, after: Duration) {
-        let gone = expire_hosts(&mut self.inbox.lock().expect("inbox lock"), &mut self.ids, after, Instant::now());
+        let now = Instant::now();
+        let gone = expire_hosts(&mut self.inbox.lock().expect("inbox lock"), &mut self.ids, after, now);
+        self.inbox.gate.forget(&gone, after, now);
         for h in gone {
             self.ack_pubs.remove(&h);
             self.senders.remove(&h);
@@ -873,32 +942,38 @@ mod tests {
     use super::*;
     use common::cloud::PaddedCloud;
 
+    /// Limits of `rate` transitions per second and queues of `depth`, nothing else held back.
+    fn lim(rate: f64, depth: usize) -> Limits {
+        Limits { rate, control_rate: 1e6, depth, max_transition: 1 << 20 }
+    }
+
     fn transition(actor: u32, seq: u64) -> Vec<u8> {
         let c = PaddedCloud::from_points(&[[1.0, 2.0, 3.0]], 8);
         let h = wire::TransitionHeader::new(actor, 9, seq, seq, seq + 1, 1, 0.5, 0.9, false, 1, None, 8);
         wire::encode_transition(&h, &[(seq, &c), (seq + 1, &c)])
     }
 
-    fn refused(inbox: &Mutex<Inbox>, host: &str, reason: &str) -> u64 {
+    fn refused(inbox: &Door, host: &str, reason: &str) -> u64 {
+        inbox.settle();
         inbox.lock().unwrap().hosts[host].stats.refused.get(reason).copied().unwrap_or(0)
     }
 
     #[test]
     fn bad_messages_are_refused_and_counted_per_host() {
-        let inbox = Mutex::new(Inbox::default());
+        let inbox = Door::new(Inbox::default(), lim(1e6, 16));
         let good = envelope::encode(Kind::Transition, 5, 0, &transition(0, 0));
-        admit(&inbox, "a", &good, 1e6, 16);
+        admit(&inbox, "a", &good);
         let mut crc = envelope::encode(Kind::Transition, 5, 1, &transition(0, 1));
         let n = crc.len();
         crc[n - 1] ^= 1;
-        admit(&inbox, "a", &crc, 1e6, 16);
-        admit(&inbox, "a", &crc[..20], 1e6, 16);
+        admit(&inbox, "a", &crc);
+        admit(&inbox, "a", &crc[..20]);
         let mut version = transition(0, 2);
         version[4] = 99; // the inner message speaks another wire version
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 2, &version), 1e6, 16);
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 3, b"not a transition"), 1e6, 16);
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 0, &transition(0, 0)), 1e6, 16); // replayed
-        admit(&inbox, "b", &envelope::encode(Kind::Transition, 6, 0, &transition(0, 0)), 1e6, 16);
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 2, &version));
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 3, b"not a transition"));
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, 0, &transition(0, 0))); // replayed
+        admit(&inbox, "b", &envelope::encode(Kind::Transition, 6, 0, &transition(0, 0)));
         let g = inbox.lock().unwrap();
         assert_eq!(g.hosts["a"].queue.len(), 1);
         assert_eq!(g.hosts["a"].stats.received, 4, "the two undecodable envelopes are not received");
@@ -923,10 +998,10 @@ mod tests {
     fn junk_under_a_hosts_key_changes_nothing_of_that_host() {
         for users in [None, Some(BTreeMap::from([("a".to_string(), b"pw-a".to_vec())]))] {
             let authenticated = users.is_some();
-            let inbox = Mutex::new(users.map_or_else(Inbox::default, Inbox::with_users));
+            let inbox = Door::new(users.map_or_else(Inbox::default, Inbox::with_users), lim(1e6, 16));
             let msg =
                 |seq: u64| envelope::encode_signed(Kind::Transition, 5, seq, &transition(0, seq), Some(("a", b"pw-a")));
-            admit(&inbox, "a", &msg(0), 1e6, 16);
+            admit(&inbox, "a", &msg(0));
             let t0 = Instant::now();
             let before = {
                 let mut g = inbox.lock().unwrap();
@@ -938,10 +1013,10 @@ mod tests {
             let n = junk.len();
             junk[n - 1] ^= 1;
             for _ in 0..100 {
-                admit(&inbox, "a", &junk, 1e6, 16);
-                admit(&inbox, "a", &junk[..20], 1e6, 16);
-                admit(&inbox, "a", b"not even an envelope", 1e6, 16);
-                admit(&inbox, "z", &junk, 1e6, 16);
+                admit(&inbox, "a", &junk);
+                admit(&inbox, "a", &junk[..20]);
+                admit(&inbox, "a", b"not even an envelope");
+                admit(&inbox, "z", &junk);
             }
             let mut g = inbox.lock().unwrap();
             let r = &g.hosts["a"];
@@ -975,15 +1050,9 @@ mod tests {
         // cpu: 1.25 per point, 64 × 48 rays, 3 steps of γ 0.9.
         let rays = (cfg.sensor.width * cfg.sensor.height) as f64;
         assert!(bound >= 1.25 * rays && bound.is_finite(), "{bound}");
-        let inbox = Mutex::new(Inbox::default().bounding(&cfg));
+        let inbox = Door::new(Inbox::default().bounding(&cfg), lim(1e6, 16));
         let send = |seq: u64, ret: f32, discount: f32| {
-            admit(
-                &inbox,
-                "a",
-                &envelope::encode(Kind::Transition, 5, seq, &transition_returning(seq, ret, discount)),
-                1e6,
-                16,
-            )
+            admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition_returning(seq, ret, discount)))
         };
         send(0, 1e9, 0.9);
         send(1, f32::NAN, 0.9);
@@ -998,17 +1067,17 @@ mod tests {
 
     #[test]
     fn a_flood_is_cut_to_the_rate_and_the_queue_is_bounded() {
-        let inbox = Mutex::new(Inbox::default());
+        let inbox = Door::new(Inbox::default(), lim(100.0, 1000));
         for seq in 0..500 {
-            admit(&inbox, "flood", &envelope::encode(Kind::Transition, 1, seq, &transition(0, seq)), 100.0, 1000);
+            admit(&inbox, "flood", &envelope::encode(Kind::Transition, 1, seq, &transition(0, seq)));
         }
         // One second's burst (100) is admitted at once, the rest refused as a flood.
         let queued = inbox.lock().unwrap().hosts["flood"].queue.len() as u64;
         assert!((100..=110).contains(&queued), "{queued}");
         assert_eq!(refused(&inbox, "flood", "flood"), 500 - queued);
-        let inbox = Mutex::new(Inbox::default());
+        let inbox = Door::new(Inbox::default(), lim(1e6, 16));
         for seq in 0..50 {
-            admit(&inbox, "slow", &envelope::encode(Kind::Transition, 1, seq, &transition(0, seq)), 1e6, 16);
+            admit(&inbox, "slow", &envelope::encode(Kind::Transition, 1, seq, &transition(0, seq)));
         }
         assert_eq!(inbox.lock().unwrap().hosts["slow"].queue.len(), 16);
         assert_eq!(refused(&inbox, "slow", "overflow"), 34);
@@ -1020,12 +1089,12 @@ mod tests {
     fn a_host_signing_as_another_is_refused_and_changes_nothing_of_that_host() {
         let users: BTreeMap<String, Vec<u8>> =
             [("a".to_string(), b"pw-a".to_vec()), ("b".to_string(), b"pw-b".to_vec())].into();
-        let inbox = Mutex::new(Inbox::with_users(users));
+        let inbox = Door::new(Inbox::with_users(users), lim(1e6, 16));
         let signed = |host: &str, key: &[u8], inc: u64, seq: u64| {
             envelope::encode_signed(Kind::Transition, inc, seq, &transition(0, seq), Some((host, key)))
         };
         for seq in 0..3 {
-            admit(&inbox, "a", &signed("a", b"pw-a", 5, seq), 1e6, 16);
+            admit(&inbox, "a", &signed("a", b"pw-a", 5, seq));
         }
         let before = {
             let g = inbox.lock().unwrap();
@@ -1033,20 +1102,21 @@ mod tests {
         };
         // b (authenticated as b) publishes under a's key: signed with its own password, with a's
         // name, and unsigned; a new incarnation would reset a's numbering and credit.
-        admit(&inbox, "a", &signed("b", b"pw-b", 99, 0), 1e6, 16);
-        admit(&inbox, "a", &signed("a", b"pw-b", 99, 0), 1e6, 16);
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 99, 0, &transition(0, 0)), 1e6, 16);
+        admit(&inbox, "a", &signed("b", b"pw-b", 99, 0));
+        admit(&inbox, "a", &signed("a", b"pw-b", 99, 0));
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 99, 0, &transition(0, 0)));
         // And under a host the dictionary does not know.
-        admit(&inbox, "c", &signed("c", b"pw-b", 1, 0), 1e6, 16);
+        admit(&inbox, "c", &signed("c", b"pw-b", 1, 0));
         let g = inbox.lock().unwrap();
         let a = &g.hosts["a"];
         assert_eq!((a.incarnation, a.next_seq, a.done, a.stats.last_seen_unix_ms), before);
         assert_eq!(a.queue.len(), 3);
         assert_eq!(a.stats.refused.get("identity"), Some(&3));
-        assert_eq!(g.identity_refused, 4);
+        assert_eq!(g.identity_refused, 3);
+        assert_eq!(inbox.gate.unknown(), 1, "c is no host of the dictionary");
         assert!(!g.hosts.contains_key("c"));
         drop(g);
-        admit(&inbox, "b", &signed("b", b"pw-b", 7, 0), 1e6, 16);
+        admit(&inbox, "b", &signed("b", b"pw-b", 7, 0));
         assert_eq!(inbox.lock().unwrap().hosts["b"].queue.len(), 1, "b under its own name gets in");
     }
 
@@ -1058,7 +1128,7 @@ mod tests {
     #[test]
     fn a_replayed_message_of_an_older_incarnation_admits_nothing_twice() {
         let users = BTreeMap::from([("a".to_string(), b"pw-a".to_vec())]);
-        let inbox = Mutex::new(Inbox::with_users(users));
+        let inbox = Door::new(Inbox::with_users(users), lim(1e6, 64));
         let signed = |kind: Kind, inc: u64, seq: u64, payload: &[u8]| {
             envelope::encode_signed(kind, inc, seq, payload, Some(("a", b"pw-a")))
         };
@@ -1070,13 +1140,13 @@ mod tests {
         let captured: Vec<Vec<u8>> =
             (0..5).map(|q| signed(Kind::Transition, 10, q, &transition(0, q))).chain([status(10, 0)]).collect();
         for m in &captured {
-            admit(&inbox, "a", m, 1e6, 64);
+            admit(&inbox, "a", m);
         }
         // It restarts as 11 and sends three.
         for q in 0..3 {
-            admit(&inbox, "a", &signed(Kind::Transition, 11, q, &transition(0, q)), 1e6, 64);
+            admit(&inbox, "a", &signed(Kind::Transition, 11, q, &transition(0, q)));
         }
-        admit(&inbox, "a", &status(11, 0), 1e6, 64);
+        admit(&inbox, "a", &status(11, 0));
         // The captured messages of 10, replayed: refused, and nothing of 11's state moves.
         let before = {
             let g = inbox.lock().unwrap();
@@ -1084,7 +1154,7 @@ mod tests {
             (a.incarnation, a.next_seq, a.done, a.next_status_seq)
         };
         for m in &captured {
-            admit(&inbox, "a", m, 1e6, 64);
+            admit(&inbox, "a", m);
         }
         {
             let g = inbox.lock().unwrap();
@@ -1093,15 +1163,37 @@ mod tests {
         }
         assert_eq!(refused(&inbox, "a", "stale_incarnation"), 6);
         // 11 goes on: its next transition is taken; its own status replayed is not.
-        admit(&inbox, "a", &signed(Kind::Transition, 11, 3, &transition(0, 3)), 1e6, 64);
-        admit(&inbox, "a", &status(11, 1), 1e6, 64);
-        admit(&inbox, "a", &status(11, 0), 1e6, 64);
+        admit(&inbox, "a", &signed(Kind::Transition, 11, 3, &transition(0, 3)));
+        admit(&inbox, "a", &status(11, 1));
+        admit(&inbox, "a", &status(11, 0));
         assert_eq!(refused(&inbox, "a", "out_of_order"), 1);
         let g = inbox.lock().unwrap();
         let a = &g.hosts["a"];
         assert_eq!(a.queue.len(), 5 + 3 + 1, "a transition was admitted twice");
         assert_eq!(a.stats.dropped_at_host, 1, "an old status overwrote a newer one");
         assert_eq!((a.incarnation, a.next_seq), (11, 4));
+    }
+
+    /// Issue 45 item 1: each new incarnation resets a host's numbering and has its config checked
+    /// and full weights sent again, and nothing limited how often; status and hello messages had
+    /// no rate at all. Now a host's incarnations are taken [`INCARNATION_BURST`] at once and then
+    /// one per 1 / [`INCARNATION_RATE`] seconds, and its control messages at the gate's rate.
+    #[test]
+    fn a_host_restarting_in_a_loop_or_chattering_is_held_to_a_rate() {
+        let inbox = Door::new(Inbox::default(), Limits { control_rate: 50.0, ..lim(1e6, 16) });
+        let status =
+            |inc: u64, seq: u64| envelope::encode(Kind::Status, inc, seq, bytemuck::bytes_of(&HostStatus::default()));
+        for inc in 1..=20 {
+            admit(&inbox, "a", &status(inc, 0));
+        }
+        assert_eq!(refused(&inbox, "a", "incarnation_rate"), 20 - INCARNATION_BURST as u64);
+        assert_eq!(inbox.lock().unwrap().hosts["a"].incarnation, INCARNATION_BURST as u64);
+        for seq in 1..=200 {
+            admit(&inbox, "b", &status(1, seq));
+        }
+        let taken = inbox.lock().unwrap().hosts["b"].stats.received;
+        assert!((50..=52).contains(&taken), "{taken} of 200 statuses at once were read");
+        assert_eq!(refused(&inbox, "b", "control_flood"), 200 - taken);
     }
 
     #[test]
@@ -1123,26 +1215,26 @@ mod tests {
 
     #[test]
     fn a_crafted_last_sequence_number_is_refused_without_overflow() {
-        let inbox = Mutex::new(Inbox::default());
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX - 1, &transition(0, 0)), 1e6, 16);
-        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX, &transition(0, 0)), 1e6, 16);
+        let inbox = Door::new(Inbox::default(), lim(1e6, 16));
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX - 1, &transition(0, 0)));
+        admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX, &transition(0, 0)));
         assert_eq!(refused(&inbox, "a", "malformed"), 1);
     }
 
     #[test]
     fn made_up_host_names_cannot_grow_memory() {
-        let inbox = Mutex::new(Inbox::default());
+        let inbox = Door::new(Inbox::default(), lim(1e6, 4));
         let m = envelope::encode(Kind::Transition, 1, 0, &transition(0, 0));
         for i in 0..MAX_HOSTS + 10 {
-            admit(&inbox, &format!("h{i}"), &m, 1e6, 4);
+            admit(&inbox, &format!("h{i}"), &m);
         }
         let g = inbox.lock().unwrap();
         assert_eq!(g.hosts.len(), MAX_HOSTS);
-        assert_eq!(g.unknown_hosts, 10);
+        assert_eq!(inbox.gate.unknown(), 10);
     }
 
     /// Hands everything queued on to the (imagined) replay server, as `forward_transitions` does.
-    fn forward_all(inbox: &Mutex<Inbox>) {
+    fn forward_all(inbox: &Door) {
         for r in inbox.lock().unwrap().hosts.values_mut() {
             let n = r.queue.len() as u64;
             r.queue.clear();
@@ -1154,33 +1246,33 @@ mod tests {
     fn a_restarted_bridge_continues_each_hosts_numbering_and_credit() {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("hosts.json");
-        let inbox = Mutex::new(Inbox::default());
+        let inbox = Door::new(Inbox::default(), lim(1e6, 16));
         for seq in 0..5 {
-            admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition(0, seq)), 1e6, 16);
+            admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition(0, seq)));
         }
         forward_all(&inbox);
-        std::fs::write(&file, serde_json::to_vec(&hosts_file(&inbox.lock().unwrap())).unwrap()).unwrap();
+        std::fs::write(&file, serde_json::to_vec(&inbox.hosts_file()).unwrap()).unwrap();
         // The bridge restarts: the same host goes on with its next number.
-        let restarted = Mutex::new(Inbox::default());
+        let restarted = Door::new(Inbox::default(), lim(1e6, 16));
         let _ids = IdMap::restore(&file, &restarted, 16);
-        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 5, &transition(0, 5)), 1e6, 16);
+        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 5, &transition(0, 5)));
         let g = restarted.lock().unwrap();
         let a = &g.hosts["a"];
         assert_eq!(a.stats.lost, 0, "what the host sent before the restart counted as lost");
         assert_eq!((a.done, a.queue.len(), a.stats.forwarded), (5, 1, 5), "the credit did not continue");
         drop(g);
         // A crash loses at most what came after the last write: counted as lost, and credited.
-        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 8, &transition(0, 8)), 1e6, 16);
+        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 8, &transition(0, 8)));
         assert_eq!(restarted.lock().unwrap().hosts["a"].stats.lost, 2);
         assert_eq!(restarted.lock().unwrap().hosts["a"].done, 7);
         // Written with three transitions still queued, then killed: those are credited to
         // the host (a successor never forwards them) and counted lost, so its window stays whole.
-        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 9, &transition(0, 9)), 1e6, 16);
+        admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 9, &transition(0, 9)));
         assert_eq!(restarted.lock().unwrap().hosts["a"].queue.len(), 3); // 5, 8 and 9
-        std::fs::write(&file, serde_json::to_vec(&hosts_file(&restarted.lock().unwrap())).unwrap()).unwrap();
-        let again = Mutex::new(Inbox::default());
+        std::fs::write(&file, serde_json::to_vec(&restarted.hosts_file()).unwrap()).unwrap();
+        let again = Door::new(Inbox::default(), lim(1e6, 16));
         let _ids = IdMap::restore(&file, &again, 16);
-        admit(&again, "a", &envelope::encode(Kind::Transition, 5, 10, &transition(0, 10)), 1e6, 16);
+        admit(&again, "a", &envelope::encode(Kind::Transition, 5, 10, &transition(0, 10)));
         let g = again.lock().unwrap();
         let a = &g.hosts["a"];
         assert_eq!((a.done, a.next_seq, a.queue.len()), (10, 11, 1), "the queued ones were not credited");
@@ -1189,15 +1281,15 @@ mod tests {
 
     #[test]
     fn hosts_silent_past_the_expiry_are_forgotten_with_their_ids() {
-        let inbox = Mutex::new(Inbox::default());
+        let inbox = Door::new(Inbox::default(), lim(1e6, 16));
         let mut ids = IdMap::restore(std::path::Path::new("/nonexistent/hosts.json"), &inbox, 2);
         let t0 = Instant::now();
         for h in ["a", "b", "c"] {
-            admit(&inbox, h, &envelope::encode(Kind::Transition, 1, 0, &transition(0, 0)), 1e6, 16);
+            admit(&inbox, h, &envelope::encode(Kind::Transition, 1, 0, &transition(0, 0)));
         }
         forward_all(&inbox);
         // c still has a transition queued: it is not forgotten while it does.
-        admit(&inbox, "c", &envelope::encode(Kind::Transition, 1, 1, &transition(0, 1)), 1e6, 16);
+        admit(&inbox, "c", &envelope::encode(Kind::Transition, 1, 1, &transition(0, 1)));
         let (a0, _) = ids.global("a", 0).unwrap();
         assert!(ids.global("a", 1).is_some());
         assert_eq!(ids.global("a", 2), None, "more actors than transport.max_actors_per_host");
@@ -1208,7 +1300,7 @@ mod tests {
         assert_eq!(gone, ["a"]);
         let g = inbox.lock().unwrap();
         assert_eq!(g.hosts.keys().collect::<Vec<_>>(), ["b", "c"]);
-        assert_eq!(hosts_file(&g).expired_hosts, 1);
+        assert_eq!(hosts_file(&g, 0).expired_hosts, 1);
         drop(g);
         // a comes back: a new host, with new ids (its old streams expire in the server).
         let (again, new) = ids.global("a", 0).unwrap();
@@ -1223,13 +1315,13 @@ mod tests {
         theirs.rainbow.gamma = 0.5;
         let mut fine = ours.clone();
         fine.rainbow.lr = 1.0; // the learner's business only
-        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&ours)));
+        let inbox = Door::new(Inbox::default().checking(Hello::of(&ours)), lim(1e6, 16));
         let hello = |cfg: &common::config::Config| envelope::encode(Kind::Hello, 3, 0, &Hello::of(cfg).encode());
-        admit(&inbox, "odd", &hello(&theirs), 1e6, 16);
-        admit(&inbox, "ok", &hello(&fine), 1e6, 16);
+        admit(&inbox, "odd", &hello(&theirs));
+        admit(&inbox, "ok", &hello(&fine));
         for seq in 0..3 {
             for h in ["odd", "ok"] {
-                admit(&inbox, h, &envelope::encode(Kind::Transition, 3, seq, &transition(0, seq)), 1e6, 16);
+                admit(&inbox, h, &envelope::encode(Kind::Transition, 3, seq, &transition(0, seq)));
             }
         }
         let g = inbox.lock().unwrap();
@@ -1244,15 +1336,15 @@ mod tests {
         drop(g);
         assert_eq!(refused(&inbox, "odd", "incompatible"), 3);
         // A hello that is not one.
-        admit(&inbox, "ok", &envelope::encode(Kind::Hello, 3, 1, b"{not json"), 1e6, 16);
+        admit(&inbox, "ok", &envelope::encode(Kind::Hello, 3, 1, b"{not json"));
         assert_eq!(refused(&inbox, "ok", "malformed"), 1);
         // A new incarnation of a refused host is checked again: its first message (a status)
         // does not inherit the old verdict, and its own hello decides.
         let status = HostStatus::default();
-        admit(&inbox, "odd", &envelope::encode(Kind::Status, 4, 0, bytemuck::bytes_of(&status)), 1e6, 16);
+        admit(&inbox, "odd", &envelope::encode(Kind::Status, 4, 0, bytemuck::bytes_of(&status)));
         assert_eq!(inbox.lock().unwrap().hosts["odd"].hello, None);
         let h = envelope::encode(Kind::Hello, 4, 1, &Hello::of(&fine).encode());
-        admit(&inbox, "odd", &h, 1e6, 16);
+        admit(&inbox, "odd", &h);
         assert_eq!(inbox.lock().unwrap().hosts["odd"].hello, Some(Ok(())));
     }
 
@@ -1266,28 +1358,28 @@ mod tests {
         let cfg = common::config::Config::default();
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("hosts.json");
-        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&cfg)));
+        let inbox = Door::new(Inbox::default().checking(Hello::of(&cfg)), lim(1e6, 16));
         let t = |inc: u64, seq: u64| envelope::encode(Kind::Transition, inc, seq, &transition(0, seq));
         for seq in 0..3 {
-            admit(&inbox, "a", &t(5, seq), 1e6, 16);
+            admit(&inbox, "a", &t(5, seq));
         }
         assert_eq!(refused(&inbox, "a", "no_hello"), 3);
         {
             let g = inbox.lock().unwrap();
             assert_eq!((g.hosts["a"].queue.len(), g.hosts["a"].done), (0, 3), "refused, and credited");
         }
-        admit(&inbox, "a", &envelope::encode(Kind::Hello, 5, 0, &Hello::of(&cfg).encode()), 1e6, 16);
-        admit(&inbox, "a", &t(5, 3), 1e6, 16);
+        admit(&inbox, "a", &envelope::encode(Kind::Hello, 5, 0, &Hello::of(&cfg).encode()));
+        admit(&inbox, "a", &t(5, 3));
         assert_eq!(inbox.lock().unwrap().hosts["a"].queue.len(), 1);
         forward_all(&inbox);
-        std::fs::write(&file, serde_json::to_vec(&hosts_file(&inbox.lock().unwrap())).unwrap()).unwrap();
+        std::fs::write(&file, serde_json::to_vec(&inbox.hosts_file()).unwrap()).unwrap();
         // Restarted: the same incarnation goes on without a new hello.
-        let restarted = Mutex::new(Inbox::default().checking(Hello::of(&cfg)));
+        let restarted = Door::new(Inbox::default().checking(Hello::of(&cfg)), lim(1e6, 16));
         let _ids = IdMap::restore(&file, &restarted, 16);
-        admit(&restarted, "a", &t(5, 4), 1e6, 16);
+        admit(&restarted, "a", &t(5, 4));
         assert_eq!(restarted.lock().unwrap().hosts["a"].queue.len(), 1, "a checked host was refused after a restart");
         // A new incarnation: refused until its own hello.
-        admit(&restarted, "a", &t(6, 0), 1e6, 16);
+        admit(&restarted, "a", &t(6, 0));
         assert_eq!(refused(&restarted, "a", "no_hello"), 4);
     }
 
@@ -1297,20 +1389,30 @@ mod tests {
     #[test]
     fn a_hellos_refusal_shows_the_peers_strings_escaped_and_cut() {
         let ours = common::config::Config::default();
-        let inbox = Mutex::new(Inbox::default().checking(Hello::of(&ours)));
+        let inbox = Door::new(Inbox::default().checking(Hello::of(&ours)), lim(1e6, 16));
         let mut theirs = Hello::of(&ours);
-        let evil = format!("0.5\n2026-12-24T00:00:00Z ERROR forged line \u{1b}[31m{}\u{202e}", "x".repeat(100_000));
+        let evil = format!("0.5\n2026-12-24T00:00:00Z ERROR forged line \u{1b}[31m{}\u{202e}", "x".repeat(40_000));
         for (k, v) in theirs.compatibility.iter_mut() {
             if k == "rainbow.gamma" {
                 *v = evil.clone();
             }
         }
-        admit(&inbox, "odd", &envelope::encode(Kind::Hello, 3, 0, &theirs.encode()), 1e6, 16);
+        admit(&inbox, "odd", &envelope::encode(Kind::Hello, 3, 0, &theirs.encode()));
         let why = inbox.lock().unwrap().hosts["odd"].hello.clone().unwrap().unwrap_err();
         assert!(why.contains("rainbow.gamma is 0.5\\u{a}2026"), "{why:.300}");
         assert!(!why.contains('\n') && !why.contains('\u{1b}') && !why.contains('\u{202e}'), "{why:.300}");
         assert!(why.len() < 1_000, "the refusal is {} bytes", why.len());
         assert!(why.contains("more characters"), "{why:.300}");
+        // A hello larger than any config's is not read at all: the gate refuses it by size.
+        let huge = format!("{evil}{}", "x".repeat(crate::gate::MAX_HELLO));
+        for (k, v) in theirs.compatibility.iter_mut() {
+            if k == "rainbow.gamma" {
+                v.clone_from(&huge);
+            }
+        }
+        admit(&inbox, "big", &envelope::encode(Kind::Hello, 3, 0, &theirs.encode()));
+        assert_eq!(refused(&inbox, "big", "oversized"), 1);
+        assert_eq!(inbox.lock().unwrap().hosts["big"].hello, None);
     }
 
     #[test]

@@ -30,6 +30,7 @@
 pub mod actor_host;
 pub mod bench;
 pub mod envelope;
+pub mod gate;
 pub mod learner_host;
 pub mod secrets;
 
@@ -101,6 +102,7 @@ pub fn zenoh_config(t: &TransportConfig, secrets: &Secrets, host: &str) -> Resul
     }
     if t.is_learner_host() && !t.dictionary_file.is_empty() {
         set("transport/auth/usrpwd/dictionary_file", string(&t.dictionary_file))?;
+        set("access_control", access_control(&Keys::new(t), secrets.users.keys()).to_string())?;
     }
     if !t.tls_ca.is_empty() {
         let (cert, key) = (TransportConfig::for_host(&t.tls_cert, host), TransportConfig::for_host(&t.tls_key, host));
@@ -113,6 +115,40 @@ pub fn zenoh_config(t: &TransportConfig, secrets: &Secrets, host: &str) -> Resul
         set("transport/link/tls/verify_name_on_connect", "true".into())?;
     }
     Ok(c)
+}
+
+/// The learner host's Zenoh access control when actor hosts log in (one user per host, its
+/// name): everything is refused but, for each user `h`, its puts under its own upward key
+/// ([`Keys::up`]) and its subscriptions to its own weights and acknowledgements, which are the
+/// only keys sent to it. So a host cannot publish under another's key (spending that host's
+/// budget at the [`gate`], before the signature check could tell them apart), nor receive
+/// another's weights (and, by not reading them, hold up that host's sends until Zenoh closes its
+/// link, again and again).
+pub fn access_control<'a>(keys: &Keys, users: impl IntoIterator<Item = &'a String>) -> serde_json::Value {
+    use serde_json::json;
+    let mut rules = vec![json!({
+        "id": "learner-subscribes-up",
+        "messages": ["declare_subscriber"],
+        "flows": ["egress"],
+        "permission": "allow",
+        "key_exprs": [keys.up_all()],
+    })];
+    let (mut subjects, mut policies) = (Vec::new(), Vec::new());
+    for (i, user) in users.into_iter().enumerate() {
+        let down = [keys.weights_for(user), keys.acks(user)];
+        rules.push(json!({"id": format!("up-{i}"), "messages": ["put"], "flows": ["ingress"],
+            "permission": "allow", "key_exprs": [keys.up(user)]}));
+        rules.push(json!({"id": format!("subscribe-{i}"), "messages": ["declare_subscriber"],
+            "flows": ["ingress"], "permission": "allow", "key_exprs": down}));
+        rules.push(json!({"id": format!("down-{i}"), "messages": ["put"], "flows": ["egress"],
+            "permission": "allow", "key_exprs": down}));
+        subjects.push(json!({"id": format!("host-{i}"), "usernames": [user]}));
+        policies.push(json!({
+            "rules": ["learner-subscribes-up", format!("up-{i}"), format!("subscribe-{i}"), format!("down-{i}")],
+            "subjects": [format!("host-{i}")],
+        }));
+    }
+    json!({"enabled": true, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies})
 }
 
 /// Opens a Zenoh session for `t` as `host` with its `secrets`.
@@ -297,7 +333,8 @@ mod tests {
             dictionary_file: dict.display().to_string(),
             ..TransportConfig::default()
         };
-        let key = format!("auth-test-{}/x", std::process::id());
+        // (The learner host's access control lets a host publish only under its own key.)
+        let key = Keys::new(&learner).up("actorhost");
         let (_server, got) = listening(&learner, &key);
         let peer = TransportConfig {
             kind: TransportKind::Zenoh,
@@ -332,7 +369,7 @@ mod tests {
                 ..TransportConfig::default()
             },
         );
-        let key = format!("tls-test-{}/x", std::process::id());
+        let key = Keys::new(&learner).up("actorhost");
         let (_server, got) = listening(&learner, &key);
         let peer = |d: &std::path::Path| {
             tls(
@@ -368,75 +405,92 @@ mod tests {
         );
     }
 
+    /// host-b logs in as itself (Zenoh lets it: its password is right) and publishes under
+    /// host-a's key, signing with its own password; then host-a publishes as itself. Two layers
+    /// stop it, each seen alone: the learner host's access control (Zenoh drops b's messages
+    /// under a's key before any callback: none arrives), and, with access control off, the
+    /// signature check (they arrive, and are refused and counted as `identity`).
     #[test]
     fn an_authenticated_host_publishing_as_another_is_refused_and_counted() {
         let dir = tempfile::tempdir().unwrap();
         let dict = dir.path().join("users.txt");
         common::run::write_atomic_private(&dict, b"host-a:pw-a\nhost-b:pw-b\n").unwrap();
-        let locator = format!("tcp/127.0.0.1:{}", free_port());
-        let ns = format!("ident-{}", std::process::id());
-        let learner = TransportConfig {
-            kind: TransportKind::Zenoh,
-            listen: vec![locator.clone()],
-            dictionary_file: dict.display().to_string(),
-            namespace: ns.clone(),
-            ..TransportConfig::default()
-        };
-        let secrets = learner.secrets("learner").unwrap();
-        let server = open_session(&learner, &secrets, "learner").unwrap();
-        let users = secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect();
-        let inbox = Arc::new(std::sync::Mutex::new(learner_host::Inbox::with_users(users)));
-        let keys = Keys::new(&learner);
-        let (cb_inbox, cb_keys) = (inbox.clone(), keys.clone());
-        server
-            .declare_subscriber(keys.up_all())
-            .callback(move |s| {
-                if let Some(h) = cb_keys.host_of(s.key_expr().as_str()) {
-                    learner_host::admit(&cb_inbox, h, &s.payload().to_bytes(), 1e6, 64);
-                }
-            })
-            .background()
-            .wait()
-            .unwrap();
-        // host-b logs in as itself (Zenoh lets it: its password is right) and publishes under
-        // host-a's key, signing with its own password, then host-a publishes as itself.
-        let peer = TransportConfig {
-            kind: TransportKind::Zenoh,
-            connect: vec![locator],
-            namespace: ns,
-            ..TransportConfig::default()
-        };
-        let c = common::cloud::PaddedCloud::from_points(&[[1.0, 2.0, 3.0]], 8);
-        let h = transport::wire::TransitionHeader::new(0, 9, 0, 0, 1, 1, 0.5, 0.9, false, 1, None, 8);
-        let transition = transport::wire::encode_transition(&h, &[(0, &c), (1, &c)]);
-        let send = |host: &str, pw: &str, as_host: &str, until: &dyn Fn() -> bool| {
-            let s = open_session(&peer, &login(host, pw), host).unwrap();
-            let p = s.declare_publisher(keys.up(as_host)).wait().unwrap();
-            let start = Instant::now();
-            let mut seq = 0;
-            while start.elapsed() < Duration::from_secs(20) && !until() {
-                let m = envelope::encode_signed(
-                    envelope::Kind::Transition,
-                    77,
-                    seq,
-                    &transition,
-                    Some((host, pw.as_bytes())),
-                );
-                p.put(m).wait().unwrap();
-                seq += 1;
-                std::thread::sleep(Duration::from_millis(50));
+        for access_control in [true, false] {
+            let locator = format!("tcp/127.0.0.1:{}", free_port());
+            let ns = format!("ident-{}-{access_control}", std::process::id());
+            let learner = TransportConfig {
+                kind: TransportKind::Zenoh,
+                listen: vec![locator.clone()],
+                dictionary_file: dict.display().to_string(),
+                namespace: ns.clone(),
+                ..TransportConfig::default()
+            };
+            let secrets = learner.secrets("learner").unwrap();
+            let mut zc = zenoh_config(&learner, &secrets, "learner").unwrap();
+            if !access_control {
+                zc.insert_json5("access_control/enabled", "false").unwrap();
             }
-        };
-        let refused = || inbox.lock().unwrap().identity_refused;
-        send("host-b", "pw-b", "host-a", &|| refused() >= 3);
-        assert!(refused() >= 3, "the impersonation was not counted");
-        assert!(
-            inbox.lock().unwrap().hosts.get("host-a").is_none_or(|r| r.queue.is_empty()),
-            "host-b got in as host-a"
-        );
-        let queued = || inbox.lock().unwrap().hosts.get("host-a").map_or(0, |r| r.queue.len());
-        send("host-a", "pw-a", "host-a", &|| queued() > 0);
-        assert!(queued() > 0, "host-a under its own name was refused");
+            let server = zenoh::open(zc).wait().unwrap();
+            let users = secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect();
+            let limits = gate::Limits::of(&Default::default());
+            let inbox = Arc::new(learner_host::Door::new(learner_host::Inbox::with_users(users), limits));
+            let keys = Keys::new(&learner);
+            let arrived = Arc::new(AtomicU64::new(0));
+            let (cb_inbox, cb_keys, cb_arrived) = (inbox.clone(), keys.clone(), arrived.clone());
+            server
+                .declare_subscriber(keys.up_all())
+                .callback(move |s| {
+                    if let Some(h) = cb_keys.host_of(s.key_expr().as_str()) {
+                        cb_arrived.fetch_add(1, Ordering::SeqCst);
+                        learner_host::admit(&cb_inbox, h, &s.payload().to_bytes());
+                    }
+                })
+                .background()
+                .wait()
+                .unwrap();
+            let peer = TransportConfig {
+                kind: TransportKind::Zenoh,
+                connect: vec![locator],
+                namespace: ns,
+                ..TransportConfig::default()
+            };
+            let c = common::cloud::PaddedCloud::from_points(&[[1.0, 2.0, 3.0]], 8);
+            let h = transport::wire::TransitionHeader::new(0, 9, 0, 0, 1, 1, 0.5, 0.9, false, 1, None, 8);
+            let transition = transport::wire::encode_transition(&h, &[(0, &c), (1, &c)]);
+            let send = |host: &str, pw: &str, as_host: &str, for_at_most: Duration, until: &dyn Fn() -> bool| {
+                let s = open_session(&peer, &login(host, pw), host).unwrap();
+                let p = s.declare_publisher(keys.up(as_host)).wait().unwrap();
+                let start = Instant::now();
+                let mut seq = 0;
+                while start.elapsed() < for_at_most && !until() {
+                    let m = envelope::encode_signed(
+                        envelope::Kind::Transition,
+                        77,
+                        seq,
+                        &transition,
+                        Some((host, pw.as_bytes())),
+                    );
+                    p.put(m).wait().unwrap();
+                    seq += 1;
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            };
+            let refused = || inbox.lock().unwrap().identity_refused;
+            if access_control {
+                send("host-b", "pw-b", "host-a", Duration::from_secs(4), &|| false);
+                assert_eq!(arrived.load(Ordering::SeqCst), 0, "Zenoh let host-b publish under host-a's key");
+            } else {
+                send("host-b", "pw-b", "host-a", Duration::from_secs(20), &|| refused() >= 3);
+                assert!(refused() >= 3, "the impersonation was not counted");
+            }
+            assert!(
+                inbox.lock().unwrap().hosts.get("host-a").is_none_or(|r| r.queue.is_empty()),
+                "host-b got in as host-a (access control {access_control})"
+            );
+            let queued = || inbox.lock().unwrap().hosts.get("host-a").map_or(0, |r| r.queue.len());
+            send("host-a", "pw-a", "host-a", Duration::from_secs(20), &|| queued() > 0);
+            assert!(queued() > 0, "host-a under its own name was refused (access control {access_control})");
+        }
     }
 
     #[test]
