@@ -12,7 +12,6 @@
 //! println!("{info}");
 //! ```
 
-pub mod adam;
 pub mod bench;
 pub mod inference;
 pub mod rainbow;
@@ -62,9 +61,6 @@ pub fn configure_allocator(cfg: &common::config::Config) {
         tracing::debug!("the C library's allocator is left as it is (glibc's thresholds not set)");
     }
 }
-
-/// Version line of every pointseek binary that links libtorch: crate, tch and libtorch versions.
-pub const VERSION_LINE: &str = concat!(env!("CARGO_PKG_VERSION"), " (tch 0.27, libtorch 2.15.0)");
 
 /// What libtorch this process runs on.
 #[derive(Debug, Clone, Serialize)]

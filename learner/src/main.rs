@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use common::config::ConfigArgs;
 
 #[derive(Parser)]
-#[command(name = "learner", version = learner::VERSION_LINE, about = "pointseek learner: Rainbow updates, checkpoints, weight broadcast")]
+#[command(name = "learner", version = nets::VERSION_LINE, about = "pointseek learner: Rainbow updates, checkpoints, weight broadcast")]
 struct Cli {
     #[command(flatten)]
     log: common::logging::LogArgs,

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn::VarStore};
 
-use common::config::{self, Config, EpsilonMode};
+use common::config::{Config, EpsilonMode};
 use common::metrics::{CsvLog, EventWriter};
 use common::retry::Backoff;
 use common::run::RunDir;
@@ -25,9 +25,9 @@ use transport::Transport;
 use transport::client::{LearnerClient, LearnerSampleError};
 use transport::wire::{Batch, Weights};
 
-use crate::adam::{Adam, AdamConfig};
 use crate::rainbow::{self, Support};
 use nets::checkpoint::{Checkpoint, CheckpointStore, GroupError, LoadError, network_fingerprint};
+use nets::optim::{Adam, AdamConfig};
 
 /// Columns of `metrics/learner.csv`.
 pub const LEARNER_COLUMNS: &[&str] = &[
@@ -86,8 +86,8 @@ pub enum TrainError {
         source: std::io::Error,
     },
     /// CUDA was asked for and is not usable.
-    #[error("learner.device = \"cuda\" but CUDA is not available (learner info tells more)")]
-    NoCuda,
+    #[error("{0} (learner info tells more)")]
+    NoCuda(#[from] nets::optim::NoCuda),
 }
 
 /// Counters that a resume continues.
@@ -122,14 +122,9 @@ pub struct UpdateStats {
     pub priorities: Vec<f64>,
 }
 
-/// The compute device for `cfg`.
+/// The compute device for `cfg` ([`nets::optim::device`]).
 pub fn device(cfg: &Config) -> Result<Device, TrainError> {
-    match cfg.learner.device {
-        config::Device::Cpu => Ok(Device::Cpu),
-        config::Device::Auto => Ok(Device::cuda_if_available()),
-        config::Device::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
-        config::Device::Cuda => Err(TrainError::NoCuda),
-    }
+    Ok(nets::optim::device(cfg)?)
 }
 
 /// Online and target networks, the optimizer and the counters.

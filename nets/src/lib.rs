@@ -3,7 +3,8 @@
 //! the `Core-Repres+Tail` networks ([`net`]: EncDec/Classif/Segm cores, RL and supervised tails),
 //! variable save/load and the weights blob for broadcasting ([`weights`]), the FLOP count of a forward
 //! from its matrix products ([`flops`]), and the parameter count and
-//! micro-benchmarks behind `learner params` and `learner bench-net` ([`bench`](mod@bench)); and the files both
+//! micro-benchmarks behind `learner params` and `learner bench-net` ([`bench`](mod@bench)); the optimizer
+//! and the choice of device ([`optim`]); and the files both
 //! sides read: checkpoints ([`checkpoint`]: the learner writes and resumes them, `actor evaluate`
 //! loads a network from them) and the discriminator's labelled shards and inference model
 //! ([`discriminator`]: `actor collect` writes shards, the learner trains on them, the actors'
@@ -36,10 +37,23 @@ pub mod flops;
 pub mod layers;
 pub mod net;
 pub mod ops;
+pub mod optim;
 pub mod weights;
 
 pub use net::{Input, Network, Output, Prepared, RlOutput, Sampling};
 pub use weights::{ParamCount, export_blob, import_blob, load_safetensors, param_count, save_safetensors};
+
+/// Version line of every pointseek binary that links libtorch: crate, tch and libtorch versions.
+pub const VERSION_LINE: &str = concat!(env!("CARGO_PKG_VERSION"), " (tch 0.27, libtorch 2.15.0)");
+
+/// Serialises the unit tests that seed or draw from libtorch's one global CPU generator: run on
+/// parallel threads, a test's draws would otherwise depend on the interleaving (a flaky
+/// bit-identity assertion).
+#[cfg(test)]
+pub(crate) fn torch_test_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// Errors of the network crate.
 #[derive(Debug, thiserror::Error)]

@@ -42,8 +42,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor, nn::VarStore};
 
-use learner::adam::{Adam, AdamConfig};
 use nets::checkpoint::{Checkpoint, CheckpointStore, GroupError, LoadError, SaveError};
+use nets::optim::{Adam, AdamConfig};
 
 /// What a supervised trainer supplies to [`fit`].
 pub trait Trainable {

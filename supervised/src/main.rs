@@ -6,7 +6,7 @@ use clap::{Args, Parser, Subcommand};
 use common::config::ConfigArgs;
 
 #[derive(Parser)]
-#[command(name = "supervised", version = learner::VERSION_LINE, about = "pointseek supervised training: the paper's benchmarks and the discriminator")]
+#[command(name = "supervised", version = nets::VERSION_LINE, about = "pointseek supervised training: the paper's benchmarks and the discriminator")]
 struct Cli {
     #[command(flatten)]
     log: common::logging::LogArgs,

@@ -26,7 +26,7 @@ use tch::{Device, Reduction, Tensor, nn};
 use super::data::{Augment, Dataset, SupervisedBatch, Task, make_batch};
 use super::metrics::{ClassifAccumulator, SegmAccumulator};
 use crate::fit::{self, EpochRecord, FitConfig, FitError, Trainable};
-use learner::adam::AdamConfig;
+use nets::optim::AdamConfig;
 
 /// Everything `supervised train` is asked.
 #[derive(Debug, Clone)]
@@ -267,7 +267,7 @@ pub fn run(
         Task::Classification => cfg.network.classes = data.classes,
         Task::Segmentation => cfg.network.part_types = data.part_types,
     }
-    let device = learner::train::device(&cfg).map_err(|e| SupervisedError::Config(e.to_string()))?;
+    let device = nets::optim::device(&cfg).map_err(|e| SupervisedError::Config(e.to_string()))?;
     let points = cfg.network.stage_points.first().copied().unwrap_or(0);
     let vs = nn::VarStore::new(device);
     tch::manual_seed(opts.seed as i64);

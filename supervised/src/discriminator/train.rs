@@ -35,10 +35,10 @@ use tch::{Device, Reduction, Tensor, nn};
 
 use super::metrics::{Confusion, METRIC_NAMES};
 use crate::fit::{self, EpochRecord, FitConfig, FitError, Trainable};
-use learner::adam::AdamConfig;
 use nets::checkpoint::CONFIG_FILE;
 use nets::discriminator::shards::{Clouds, Collection, ShardError, data_fingerprint, fingerprint_difference};
 use nets::discriminator::{fingerprint, predictions};
+use nets::optim::AdamConfig;
 
 /// The discriminator's network name in the paper.
 pub const DISCRIMINATOR_NET: NetworkName =
@@ -306,7 +306,7 @@ pub fn run(
         100.0 * tp as f64 / p.max(1) as f64,
         opts.class_weights
     );
-    let device = learner::train::device(&cfg).map_err(|e| DiscriminatorError::Config(e.to_string()))?;
+    let device = nets::optim::device(&cfg).map_err(|e| DiscriminatorError::Config(e.to_string()))?;
     let vs = nn::VarStore::new(device);
     tch::manual_seed(opts.seed as i64);
     let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, opts.seed)

@@ -1,8 +1,25 @@
-//! Adam with gradient-norm clipping, whose state (moments and step count) is plain tensors, so that a
+//! The optimizer beside the layers it trains, and the device a process trains on: Adam with gradient-norm clipping, whose state (moments and step count) is plain tensors, so that a
 //! checkpoint holds it and a resume continues bit for bit. (tch's `nn::Adam` keeps its state inside
 //! libtorch, out of reach of our checkpoints.)
 
-use tch::{Kind, Tensor, nn::VarStore};
+use common::config::{self, Config};
+use tch::{Device, Kind, Tensor, nn::VarStore};
+
+/// `learner.device = "cuda"` on a machine where libtorch sees no CUDA device.
+#[derive(Debug, thiserror::Error)]
+#[error("learner.device = \"cuda\" but CUDA is not available")]
+pub struct NoCuda;
+
+/// The device `learner.device` names (`auto`: CUDA when libtorch sees one, else the CPU); the
+/// learner, the supervised trainers and the inference service train or run on it.
+pub fn device(cfg: &Config) -> Result<Device, NoCuda> {
+    match cfg.learner.device {
+        config::Device::Cpu => Ok(Device::Cpu),
+        config::Device::Auto => Ok(Device::cuda_if_available()),
+        config::Device::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        config::Device::Cuda => Err(NoCuda),
+    }
+}
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
