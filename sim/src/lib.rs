@@ -40,3 +40,5 @@ pub mod scenario;
 pub mod scene;
 pub mod sensor;
 pub mod simulate;
+#[cfg(test)]
+mod tests;
