@@ -1,0 +1,553 @@
+//! The learner host's bridge: remote transitions in (checked, rate-limited, queued per host),
+//! into the replay server as one iceoryx2 actor end; weights and per-host acknowledgements out.
+//!
+//! Nothing here waits on a remote host: Zenoh's callback only checks a message (its size and rate
+//! per host first, [`crate::gate`], then its CRC and signature, under no lock) and appends it to
+//! that host's bounded queue (refusing and counting what does not fit), and the forwarding loop
+//! hands queued transitions to the replay server round-robin over hosts with a short deadline,
+//! so a flood from one host costs that host its own refusals and nobody else anything.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, LockResult, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use common::config::Config;
+use transport::Transport;
+use transport::hosts::{BridgeHost, BridgeHosts, REMOTE_ID_BASE};
+use transport::wire;
+
+use crate::BridgeError;
+use crate::envelope::{self, Hello, HostStatus, Kind};
+pub use crate::gate::MAX_HOSTS;
+use crate::gate::{Bucket, Gate, Limits};
+
+/// New incarnations (bridge processes) taken from one host per second, in bursts of
+/// [`INCARNATION_BURST`]: each resets the host's numbering and has its config checked and full
+/// weights sent again, so a host that restarts (or claims to) in a loop is refused
+/// (`incarnation_rate`) between them. A real restart takes seconds.
+pub const INCARNATION_RATE: f64 = 0.1;
+/// See [`INCARNATION_RATE`].
+pub const INCARNATION_BURST: f64 = 4.0;
+
+/// One remote host.
+#[derive(Debug, Default)]
+pub(crate) struct Remote {
+    /// Its bridge's incarnation (sequence numbers restart with it).
+    incarnation: u64,
+    /// Next expected transition sequence number of that incarnation.
+    next_seq: u64,
+    /// Transitions of that incarnation disposed of (forwarded, refused or lost).
+    done: u64,
+    pub(crate) queue: VecDeque<Vec<u8>>,
+    /// New incarnations taken ([`INCARNATION_RATE`]).
+    incarnations: Bucket,
+    /// When any message (admitted or refused) last came from it, or when it was restored: what
+    /// [`expire_hosts`] measures from.
+    touched: Option<Instant>,
+    /// What its [`Hello`] said: None before one was heard, else `Ok` (compatible) or the reason
+    /// it was refused (its transitions are then refused as `incompatible`, and it is sent the
+    /// reason instead of acknowledgements).
+    hello: Option<Result<(), String>>,
+    /// The newest weights version it reported having.
+    weights_version: u64,
+    /// Next expected sequence numbers of that incarnation's status and hello messages.
+    next_status_seq: u64,
+    next_hello_seq: u64,
+    stats: BridgeHost,
+}
+
+#[derive(Debug)]
+pub(crate) struct Inbox {
+    pub(crate) hosts: BTreeMap<String, Remote>,
+    /// Every actor host's password (`transport.dictionary_file`): when set, only these hosts are
+    /// admitted and each message must be signed by the host its key names.
+    users: Option<BTreeMap<String, Vec<u8>>>,
+    /// Messages refused because they were not signed by the host their key names.
+    pub(crate) identity_refused: u64,
+    /// Hosts forgotten by [`expire_hosts`].
+    expired_hosts: u64,
+    /// Messages whose envelope did not decode, under any key (see [`admit`]).
+    undecodable: u64,
+    /// This host's [`Hello`]: what every actor host's must match (None: any is accepted).
+    ours: Option<Hello>,
+    /// The largest n-step return magnitude eq. (1) can pay under this host's config
+    /// ([`max_abs_return`]); a transition beyond it is refused (`return_bound`).
+    max_return: f64,
+}
+
+impl Inbox {
+    /// `host`'s password (what messages to and from it are signed with), when the run has them.
+    pub(crate) fn password_of(&self, host: &str) -> Option<&[u8]> {
+        self.users.as_ref().and_then(|u| u.get(host)).map(Vec::as_slice)
+    }
+    /// An inbox admitting only the hosts of `users` (name → password), their messages signed.
+    pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> Inbox {
+        Inbox { users: Some(users), ..Inbox::default() }
+    }
+    /// This inbox, checking every actor host's [`Hello`] against `ours`.
+    pub(crate) fn checking(self, ours: Hello) -> Inbox {
+        Inbox { ours: Some(ours), ..self }
+    }
+    /// This inbox, refusing transitions whose n-step return or discount `cfg` cannot produce.
+    pub(crate) fn bounding(self, cfg: &Config) -> Inbox {
+        Inbox { max_return: max_abs_return(cfg), ..self }
+    }
+}
+
+impl Default for Inbox {
+    fn default() -> Self {
+        Inbox {
+            hosts: BTreeMap::new(),
+            users: None,
+            identity_refused: 0,
+            expired_hosts: 0,
+            undecodable: 0,
+            ours: None,
+            max_return: f64::INFINITY,
+        }
+    }
+}
+
+/// The largest magnitude of an n-step return (`rainbow.n_step`, `rainbow.gamma`) under `cfg`: a
+/// scan adds at most one point per ray (`sensor.width · sensor.height`), each paid at most the
+/// larger reward weight of eq. (1), and a collision pays `env.collision_reward`; so one step pays
+/// at most `max(|w_T|, |w_B|) · rays + |collision_reward|` in magnitude, and n steps that times
+/// `1 + γ + … + γ^(n−1)`. (A remote host's actors run the same config: its hello is checked.)
+pub fn max_abs_return(cfg: &Config) -> f64 {
+    let r = &cfg.reward;
+    let rays = cfg.sensor.width as f64 * cfg.sensor.height as f64;
+    let step =
+        (r.target_weight.abs().max(r.background_weight.abs()) as f64) * rays + cfg.env.collision_reward.abs() as f64;
+    let g = cfg.rainbow.gamma;
+    let sum: f64 = (0..cfg.rainbow.n_step).map(|k| g.powi(k as i32)).sum();
+    step * sum.max(1.0)
+}
+
+/// How far in the future (µs) a recorded incarnation must lie to be a random one of an older
+/// build rather than a time-ordered one: a day.
+const LEGACY_INCARNATION_US: u64 = 86_400_000_000;
+
+/// The largest message an actor host legitimately sends the learner host, in bytes, with room
+/// to spare: an envelope around a transition of two full clouds (`cloud.max_points` each), or a
+/// hello or status (a few kilobytes), and never under 1 MiB.
+pub fn max_upward_message(cfg: &Config) -> usize {
+    let m = cfg.cloud.max_points as u32;
+    let transition = wire::transition_len(&[m, m]) + std::mem::size_of::<envelope::Header>();
+    (2 * transition).max(1 << 20)
+}
+
+fn refuse(r: &mut Remote, reason: &str) {
+    *r.stats.refused.entry(reason.to_string()).or_default() += 1;
+}
+
+/// Where messages from actor hosts come in: the per-host [`Gate`] (size and rate, before anything
+/// that costs in proportion to a message, and under no lock another host takes), then the
+/// envelope's CRC and signature (under no lock), then the [`Inbox`] (what a message may change,
+/// under one lock held for a few field updates).
+pub(crate) struct Door {
+    gate: Gate,
+    /// The inbox's passwords, read without its lock.
+    users: Option<Arc<BTreeMap<String, Vec<u8>>>>,
+    inbox: Mutex<Inbox>,
+}
+
+impl Door {
+    /// The door of `inbox`, holding each host to `limits`.
+    pub(crate) fn new(inbox: Inbox, limits: Limits) -> Door {
+        let users = inbox.users.clone().map(Arc::new);
+        let gate = Gate::new(limits, inbox.users.as_ref().map(|u| u.keys().cloned().collect()));
+        Door { gate, users, inbox: Mutex::new(inbox) }
+    }
+    /// The inbox.
+    pub(crate) fn lock(&self) -> LockResult<MutexGuard<'_, Inbox>> {
+        self.inbox.lock()
+    }
+    /// Adds what the gate refused since the last call to the hosts' counters (a host only the
+    /// gate has seen gets a row, its first sighting now).
+    pub(crate) fn settle(&self) {
+        let refused = self.gate.take_refused();
+        if refused.is_empty() {
+            return;
+        }
+        let mut g = self.lock().expect("inbox lock");
+        for (host, counts) in refused {
+            if !g.hosts.contains_key(&host) && g.hosts.len() >= MAX_HOSTS {
+                continue;
+            }
+            let r = g.hosts.entry(host.clone()).or_default();
+            r.stats.host = host;
+            r.touched.get_or_insert_with(Instant::now);
+            for (why, n) in counts {
+                *r.stats.refused.entry(why.to_string()).or_default() += n;
+            }
+        }
+    }
+    /// What the hosts file says now ([`hosts_file`]), with the gate's refusals settled.
+    pub(crate) fn hosts_file(&self) -> BridgeHosts {
+        self.settle();
+        hosts_file(&self.lock().expect("inbox lock"), self.gate.unknown())
+    }
+}
+
+/// Checks one message from `host` and queues it; runs on Zenoh's callback thread, never blocks.
+///
+/// The [`Gate`] comes first: a message over its kind's size, or beyond its host's rate, is
+/// refused and counted there, unread; so is one under a name no host has. With authentication,
+/// nothing about a host changes (not even its last-seen time) unless the
+/// message is signed with that host's password: a message signed by another is refused and
+/// counted (`identity` per host, and in [`BridgeHosts::identity_refused`]). A message whose
+/// envelope does not decode (bad CRC, length
+/// or wire version) cannot be held to anyone — its signature cannot even be checked — so it
+/// changes no host's state either: it neither creates a host nor counts as received nor keeps
+/// one from expiring; it is counted apart, by reason, under the key it came on
+/// (`undecodable` per host, and in [`BridgeHosts::undecodable`]).
+pub(crate) fn admit(door: &Door, host: &str, msg: &[u8]) {
+    if door.gate.pass(host, msg, msg.len()).is_ok() {
+        admit_passed(door, host, msg);
+    }
+}
+
+/// [`admit`] of a Zenoh payload: the gate sees its length and first bytes before it is copied
+/// out of Zenoh's buffers (a large message arrives in fragments, and would be copied whole).
+pub(crate) fn admit_payload(door: &Door, host: &str, payload: &zenoh::bytes::ZBytes) {
+    let first = payload.slices().next().unwrap_or_default();
+    let passed = if first.len() >= 12 {
+        door.gate.pass(host, first, payload.len())
+    } else {
+        let whole = payload.to_bytes();
+        door.gate.pass(host, &whole, whole.len())
+    };
+    if passed.is_ok() {
+        admit_passed(door, host, &payload.to_bytes());
+    }
+}
+
+/// [`admit`] after the gate.
+fn admit_passed(door: &Door, host: &str, msg: &[u8]) {
+    let decoded = envelope::decode(msg);
+    let signed = match (&door.users, &decoded) {
+        (Some(users), Ok(e)) => e.signed_by(host, &users[host]),
+        _ => true,
+    };
+    let depth = door.gate.limits().depth;
+    let mut inbox = door.inbox.lock().expect("inbox lock");
+    let inbox = &mut *inbox;
+    let (ours, max_return) = (inbox.ours.as_ref(), inbox.max_return);
+    let e = match decoded {
+        Ok(e) => e,
+        Err(err) => {
+            inbox.undecodable += 1;
+            if let Some(r) = inbox.hosts.get_mut(host) {
+                *r.stats.undecodable.entry(err.reason().to_string()).or_default() += 1;
+            }
+            tracing::debug!(host = crate::shown(host, 80), "undecodable: {err}");
+            return;
+        }
+    };
+    if !signed {
+        tracing::debug!(host = crate::shown(host, 80), "refused: not signed by the host its key names");
+        inbox.identity_refused += 1;
+        let r = inbox.hosts.entry(host.to_string()).or_default();
+        r.stats.host = host.to_string();
+        r.stats.received += 1;
+        r.touched.get_or_insert_with(Instant::now);
+        return refuse(r, "identity");
+    }
+    if !inbox.hosts.contains_key(host) && inbox.hosts.len() >= MAX_HOSTS {
+        door.gate.count_unknown(1);
+        return;
+    }
+    let r = inbox.hosts.entry(host.to_string()).or_default();
+    r.stats.host = host.to_string();
+    r.stats.received += 1;
+    r.touched = Some(Instant::now());
+    r.stats.last_seen_unix_ms = crate::now_ms();
+    // Incarnations only grow (`crate::next_incarnation`): an older one is a message of a process
+    // that is gone (a captured one, replayed), refused before it can reset anything. One recorded
+    // far in the future is a random incarnation of an older build: any newer message replaces it.
+    let legacy = r.incarnation > crate::now_us().saturating_add(LEGACY_INCARNATION_US);
+    if e.incarnation < r.incarnation && !legacy {
+        return refuse(r, "stale_incarnation");
+    }
+    if e.incarnation != r.incarnation {
+        // A new bridge process on that host: its numbering starts again, and its config is
+        // checked again (its hello, not its predecessor's, decides); at most so often.
+        if !r.incarnations.take(INCARNATION_RATE, INCARNATION_BURST, Instant::now()) {
+            return refuse(r, "incarnation_rate");
+        }
+        r.incarnation = e.incarnation;
+        r.next_seq = 0;
+        r.done = 0;
+        r.hello = None;
+        r.weights_version = 0;
+        r.next_status_seq = 0;
+        r.next_hello_seq = 0;
+    }
+    // Every kind is numbered: none is taken twice, nor after a later one.
+    let next = match e.kind {
+        Kind::Status => Some(&mut r.next_status_seq),
+        Kind::Hello => Some(&mut r.next_hello_seq),
+        _ => None,
+    };
+    if let Some(next) = next {
+        if e.seq < *next || e.seq == u64::MAX {
+            return refuse(r, "out_of_order");
+        }
+        *next = e.seq + 1;
+    }
+    match e.kind {
+        Kind::Status => {
+            if e.payload.len() == std::mem::size_of::<HostStatus>() {
+                let s: HostStatus = bytemuck::pod_read_unaligned(e.payload);
+                r.stats.dropped_at_host = s.dropped;
+                r.weights_version = s.weights_version;
+            } else {
+                refuse(r, "malformed");
+            }
+        }
+        Kind::Hello => match Hello::decode(e.payload) {
+            None => refuse(r, "malformed"),
+            Some(theirs) => {
+                let verdict = match ours.and_then(|o| o.refusal(&theirs, host)) {
+                    Some(why) => Err(why),
+                    None => Ok(()),
+                };
+                if let Err(why) = &verdict
+                    && r.hello.as_ref().is_none_or(|h| h.is_ok())
+                {
+                    tracing::error!("{why}: its transitions are refused");
+                }
+                r.hello = Some(verdict);
+            }
+        },
+        Kind::Transition => {
+            // (An inbox that checks no config, `ours` None, needs no hello.)
+            if matches!(r.hello, Some(Err(_))) || (ours.is_some() && r.hello.is_none()) {
+                // Refused until its config is checked: incompatible, or no hello of this
+                // incarnation yet (a real sender waits for the check; only a crafted one, or a
+                // learner-host bridge restarted before it recorded the check, sees this). Its
+                // number is seen (so nothing counts as lost later) and it is credited.
+                if e.seq >= r.next_seq && e.seq < u64::MAX {
+                    r.stats.lost = r.stats.lost.saturating_add(e.seq - r.next_seq);
+                    r.done = r.done.saturating_add(e.seq - r.next_seq + 1);
+                    r.next_seq = e.seq + 1;
+                }
+                return refuse(r, if r.hello.is_some() { "incompatible" } else { "no_hello" });
+            }
+            if e.seq < r.next_seq {
+                refuse(r, "out_of_order");
+                return;
+            }
+            if e.seq == u64::MAX {
+                // No successor number: a crafted message (a real sender never gets there).
+                return refuse(r, "malformed");
+            }
+            let lost = e.seq - r.next_seq;
+            r.stats.lost = r.stats.lost.saturating_add(lost);
+            r.done = r.done.saturating_add(lost + 1);
+            r.next_seq = e.seq + 1;
+            match wire::decode_transition(e.payload) {
+                Ok((h, _)) => {
+                    let (ret, discount) = (h.n_step_return as f64, h.discount as f64);
+                    if !ret.is_finite() || ret.abs() > max_return * (1.0 + 1e-6) {
+                        return refuse(r, "return_bound");
+                    }
+                    if !(0.0..=1.0).contains(&discount) {
+                        return refuse(r, "malformed");
+                    }
+                }
+                Err(wire::WireError::Version { .. }) => return refuse(r, "wire_version"),
+                Err(_) => return refuse(r, "malformed"),
+            }
+            if r.queue.len() >= depth {
+                return refuse(r, "overflow");
+            }
+            r.done -= 1; // counted when forwarded
+            r.queue.push_back(e.payload.to_vec());
+        }
+        // Only the learner host sends these.
+        Kind::Weights | Kind::Acks | Kind::Refused => refuse(r, "malformed"),
+    }
+}
+
+/// The learner host's bridge.
+pub struct LearnerHost<T: Transport> {
+    cfg: Config,
+    transport: T,
+    hosts_file: PathBuf,
+}
+
+impl<T: Transport> LearnerHost<T> {
+    /// A bridge feeding `transport`'s replay server; per-host counters go to `hosts_file`.
+    pub fn new(cfg: &Config, transport: T, hosts_file: PathBuf) -> Self {
+        LearnerHost { cfg: cfg.clone(), transport, hosts_file }
+    }
+
+    /// Runs until `stop` is set. `ready` is called once the Zenoh session listens and the local
+    /// end exists.
+    pub fn run(&self, stop: &AtomicBool, ready: impl FnOnce()) -> Result<(), BridgeError> {
+        let mut s = Serving::open(self)?;
+        ready();
+        tracing::info!(listen = ?self.cfg.transport.listen, "learner-host bridge listening");
+        let mut last_write = Instant::now();
+        while !stop.load(Ordering::Relaxed) {
+            let busy = s.forward_transitions()?;
+            s.forward_weights()?;
+            s.forward_acks()?;
+            if last_write.elapsed() >= Duration::from_secs(1) {
+                s.expire(Duration::from_secs(self.cfg.transport.host_expiry_s));
+                self.write_hosts(&s.inbox)?;
+                last_write = Instant::now();
+            }
+            if !busy {
+                std::thread::sleep(Duration::from_micros(500));
+            }
+        }
+        // What is still queued is not forwarded by this process: refused (`stopped`) and given
+        // as credit, so the numbering a successor continues from is exact.
+        for r in s.inbox.lock().expect("inbox lock").hosts.values_mut() {
+            let n = r.queue.len() as u64;
+            if n > 0 {
+                r.queue.clear();
+                r.done += n;
+                *r.stats.refused.entry("stopped".into()).or_default() += n;
+            }
+        }
+        self.write_hosts(&s.inbox)?;
+        Ok(())
+    }
+
+    fn write_hosts(&self, door: &Door) -> Result<(), BridgeError> {
+        let file = door.hosts_file();
+        let json = serde_json::to_vec_pretty(&file).expect("serializes");
+        if let Some(dir) = self.hosts_file.parent() {
+            std::fs::create_dir_all(dir).map_err(|source| BridgeError::Io { path: dir.to_path_buf(), source })?;
+        }
+        common::run::write_atomic(&self.hosts_file, &json)
+            .map_err(|source| BridgeError::Io { path: self.hosts_file.clone(), source })
+    }
+}
+
+/// What the hosts file says of `inbox` (and `unknown_hosts` messages under names no host has):
+/// every host's counters, and the numbering and credit a restarted bridge continues from.
+fn hosts_file(inbox: &Inbox, unknown_hosts: u64) -> BridgeHosts {
+    let hosts = inbox
+        .hosts
+        .values()
+        .map(|r| {
+            let mut h = r.stats.clone();
+            h.actor_ids.sort_unstable();
+            h.actor_ids.dedup();
+            let queued = r.queue.len() as u64;
+            (h.incarnation, h.next_seq, h.done, h.queued) = (r.incarnation, r.next_seq, r.done + queued, queued);
+            h.hello_ok = matches!(r.hello, Some(Ok(())));
+            h
+        })
+        .collect();
+    BridgeHosts {
+        written_unix_ms: crate::now_ms(),
+        hosts,
+        unknown_hosts,
+        identity_refused: inbox.identity_refused,
+        undecodable: inbox.undecodable,
+        expired_hosts: inbox.expired_hosts,
+    }
+}
+
+/// Forgets the hosts of `inbox` that sent nothing for `after` before `now` (and have nothing
+/// queued), with their actor ids in `ids`; their names.
+fn expire_hosts(inbox: &mut Inbox, ids: &mut IdMap, after: Duration, now: Instant) -> Vec<String> {
+    let gone: Vec<String> = inbox
+        .hosts
+        .iter()
+        .filter(|(_, r)| r.queue.is_empty() && r.touched.is_none_or(|t| now.saturating_duration_since(t) >= after))
+        .map(|(h, _)| h.clone())
+        .collect();
+    for h in &gone {
+        inbox.hosts.remove(h);
+        ids.forget(h);
+        inbox.expired_hosts += 1;
+        tracing::info!(host = crate::shown(h, 80), "actor host expired: no message for {after:?}");
+    }
+    gone
+}
+
+/// Remote actors' ids in this replay server: `(host, id on that host)` → id from
+/// [`REMOTE_ID_BASE`] up, at most `transport.max_actors_per_host` per host. It survives bridge
+/// restarts (read back from the previous bridge's hosts file).
+#[derive(Debug)]
+struct IdMap {
+    ids: HashMap<(String, u32), u32>,
+    next_id: u32,
+    per_host: HashMap<String, usize>,
+    /// `transport.max_actors_per_host`.
+    cap: usize,
+}
+
+impl IdMap {
+    /// The map the previous bridge wrote to `hosts_file` (empty when there is none), and its
+    /// per-host counters, numbering and credit into `inbox`.
+    fn restore(hosts_file: &std::path::Path, door: &Door, cap: usize) -> IdMap {
+        let mut m = IdMap { ids: HashMap::new(), next_id: REMOTE_ID_BASE, per_host: HashMap::new(), cap };
+        if let Some(prev) = BridgeHosts::read(hosts_file) {
+            door.gate.count_unknown(prev.unknown_hosts);
+            let mut g = door.lock().expect("inbox lock");
+            (g.identity_refused, g.expired_hosts, g.undecodable) =
+                (prev.identity_refused, prev.expired_hosts, prev.undecodable);
+            for h in prev.hosts {
+                for &(local, global) in &h.actor_ids {
+                    m.ids.insert((h.host.clone(), local), global);
+                    *m.per_host.entry(h.host.clone()).or_default() += 1;
+                    m.next_id = m.next_id.max(global.saturating_add(1));
+                }
+                let r = g.hosts.entry(h.host.clone()).or_default();
+                (r.incarnation, r.next_seq, r.done) = (h.incarnation, h.next_seq, h.done);
+                if h.hello_ok {
+                    r.hello = Some(Ok(()));
+                }
+                r.touched = Some(Instant::now());
+                r.stats = h;
+                // What the previous bridge had queued died with it (credited in `done` already).
+                r.stats.lost = r.stats.lost.saturating_add(r.stats.queued);
+                r.stats.queued = 0;
+            }
+        }
+        m
+    }
+
+    /// The id of `host`'s actor `local` here, and whether it is new; None when the host has
+    /// `cap` actors already (or the id range is used up).
+    fn global(&mut self, host: &str, local: u32) -> Option<(u32, bool)> {
+        let key = (host.to_string(), local);
+        if let Some(&g) = self.ids.get(&key) {
+            return Some((g, false));
+        }
+        if *self.per_host.get(host).unwrap_or(&0) >= self.cap || self.next_id == u32::MAX {
+            return None;
+        }
+        *self.per_host.entry(host.to_string()).or_default() += 1;
+        let g = self.next_id;
+        self.ids.insert(key, g);
+        self.next_id += 1;
+        Some((g, true))
+    }
+
+    /// Drops `host`'s ids (an expired host that comes back gets new ones).
+    fn forget(&mut self, host: &str) {
+        self.ids.retain(|(h, _), _| h != host);
+        self.per_host.remove(host);
+    }
+
+    /// `host`'s actors: id here → id on that host.
+    fn back(&self, host: &str) -> HashMap<u32, u32> {
+        self.ids.iter().filter(|((h, _), _)| h == host).map(|((_, l), g)| (*g, *l)).collect()
+    }
+}
+
+mod serving;
+#[cfg(test)]
+mod tests;
+
+use serving::Serving;
