@@ -1,0 +1,121 @@
+//! The Rainbow learner (paper §4–5; ARCHITECTURE.md, steps 8–11): distributional C51 with the categorical projection,
+//! dueling, double-Q targets from a target network, n-step returns (assembled by the actors),
+//! importance-sampling weights and priorities from the replay server, the paper's L2 loss or the
+//! cross-entropy, Adam with gradient-norm clipping, target copies every N updates.
+//!
+//! [`Learner`] holds the networks and the optimizer and performs one update on a [`Batch`];
+//! [`run`] drives it against a replay server through a [`LearnerClient`]: sample, update, send
+//! priorities, publish versioned weights (with the global ε) every `learner.publish_every`
+//! updates, write metrics, checkpoint every `learner.checkpoint_minutes` and at shutdown.
+
+use serde::{Deserialize, Serialize};
+use tch::Device;
+
+use common::config::Config;
+use nets::checkpoint::{GroupError, LoadError};
+use transport::client::LearnerSampleError;
+
+mod overlap;
+mod training;
+mod update;
+
+pub use training::{PROVENANCE_FILE, RunLimits, open, published_path, run};
+pub use update::Learner;
+
+/// Columns of `metrics/learner.csv`.
+pub const LEARNER_COLUMNS: &[&str] = &[
+    "update",
+    "loss",
+    "mean_q",
+    "grad_norm",
+    "updates_per_second",
+    "env_steps_per_second",
+    "samples_per_insert",
+    "epsilon",
+    "episodes",
+    "policy_version",
+    "wall_seconds",
+    "sample_ms",
+    "update_ms",
+    "lr",
+];
+
+/// Why training stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A network could not be built or run.
+    #[error(transparent)]
+    Net(#[from] nets::NetError),
+    /// libtorch failed.
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+    /// Sampling from the replay server failed in a way a retry does not mend.
+    #[error("sampling a batch from the replay server")]
+    Sample(#[source] LearnerSampleError),
+    /// The batch does not fit the network.
+    #[error("bad batch: {0}")]
+    Batch(String),
+    /// A checkpoint could not be written.
+    #[error(transparent)]
+    Save(#[from] nets::checkpoint::SaveError),
+    /// `--resume` found no usable checkpoint.
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    /// A checkpoint's network group does not fit the networks.
+    #[error("checkpoint")]
+    RestoreGroup(#[from] GroupError),
+    /// A checkpoint's optimizer state does not fit the optimizer.
+    #[error("checkpoint {0}")]
+    Restore(String),
+    /// A checkpoint's training state (counters) does not parse.
+    #[error("checkpoint state")]
+    RestoreState(#[source] serde_json::Error),
+    /// Run-directory or metrics I/O on `path`.
+    #[error("{path}")]
+    Io {
+        /// The file or directory.
+        path: std::path::PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// CUDA was asked for and is not usable.
+    #[error("{0} (learner info tells more)")]
+    NoCuda(#[from] nets::optim::NoCuda),
+}
+
+/// Counters that a resume continues.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Learner updates done.
+    pub updates: u64,
+    /// Newest published policy version.
+    pub policy_version: u64,
+    /// Episodes finished by all actors (the ε schedule's position).
+    pub episodes: u64,
+    /// Environment steps by all actors.
+    pub env_steps: u64,
+    /// Transitions sent by all actors.
+    pub transitions: u64,
+    /// Seconds trained over all sessions of the run.
+    pub wall_seconds: f64,
+    /// Master seed.
+    pub seed: u64,
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UpdateStats {
+    /// Batch loss (IS-weighted mean).
+    pub loss: f64,
+    /// Mean Q of the taken actions.
+    pub mean_q: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// New priorities of the batch's items.
+    pub priorities: Vec<f64>,
+}
+
+/// The compute device for `cfg` ([`nets::optim::device`]).
+pub fn device(cfg: &Config) -> Result<Device, TrainError> {
+    Ok(nets::optim::device(cfg)?)
+}
