@@ -2,7 +2,7 @@
 //! per host and per kind, before anything that costs in proportion to the message (the CRC, the
 //! signature, a copy into a queue) and under no lock another host's messages take.
 //!
-//! A host's messages pass its own [`Lane`] (a token bucket for transitions at
+//! A host's messages pass its own lane (a token bucket for transitions at
 //! `transport.max_rate_per_host`, one for control messages (status, hello) at a few times the
 //! heartbeat rate, and the largest size each kind can legitimately have); the lanes live in a map
 //! that is only read once a host has one, so two hosts' messages contend on nothing but their own

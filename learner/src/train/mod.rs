@@ -3,8 +3,8 @@
 //! importance-sampling weights and priorities from the replay server, the paper's L2 loss or the
 //! cross-entropy, Adam with gradient-norm clipping, target copies every N updates.
 //!
-//! [`Learner`] holds the networks and the optimizer and performs one update on a [`Batch`];
-//! [`run`] drives it against a replay server through a [`LearnerClient`]: sample, update, send
+//! [`Learner`] holds the networks and the optimizer and performs one update on a [`Batch`](transport::wire::Batch);
+//! [`run`] drives it against a replay server through a [`LearnerClient`](transport::client::LearnerClient): sample, update, send
 //! priorities, publish versioned weights (with the global ε) every `learner.publish_every`
 //! updates, write metrics, checkpoint every `learner.checkpoint_minutes` and at shutdown.
 
