@@ -135,7 +135,7 @@ struct Observer {
 impl Observer {
     fn of(root: &Path, cfg: &Config) -> Observer {
         let (dir, _) = RunDir::open(root).unwrap();
-        let ipc = Ipc::new(&dir.service_prefix(cfg), &cfg.replay, cfg.cloud.max_points);
+        let ipc = Ipc::of_run(&dir, cfg);
         Observer { client: ActorClient::new(&ipc, cfg, 0).unwrap(), newest: 0 }
     }
     fn poll(&mut self) -> u64 {
@@ -473,7 +473,7 @@ fn bridge_a_flooding_host_slows_neither_another_hosts_transitions_nor_its_weight
     let root = tmp.path().join("learner");
     RunDir::create(&root, &cfg).unwrap();
     let (dir, _) = RunDir::open(&root).unwrap();
-    let ipc = Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+    let ipc = Ipc::of_run(&dir, &cfg);
     let mut server = ipc.server_end().unwrap();
     let bridge = bridge_run(&root);
     let log = || std::fs::read_to_string(root.join("bridge.out")).unwrap_or_default();

@@ -449,7 +449,7 @@ fn run(args: RunArgs) -> Result<()> {
     );
     let mut state = actor::episodes::load_state(&dir, id)?;
     state.starts += 1;
-    let transport = transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+    let transport = transport::Ipc::of_run(&dir, &cfg);
     let mut a = actor::rollout::RolloutActor::new(&cfg, id, &transport, state)?;
     let name = format!("actor-{id}");
     dir.mark_ready(&name)?;

@@ -146,7 +146,7 @@ fn run(run_dir: PathBuf, flush_s: f64) -> Result<()> {
     // Like every process of a run: refused while a supervisor it is not a child of holds it.
     let _lock = dir.hold_lock()?;
     let t = &cfg.transport;
-    let ipc = transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+    let ipc = transport::Ipc::of_run(&dir, &cfg);
     let ready = || {
         if let Err(e) = dir.mark_ready("bridge") {
             tracing::error!("writing the ready marker: {e}");

@@ -192,7 +192,7 @@ fn train(args: TrainArgs) -> Result<()> {
     let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
     let _lock = dir.hold_lock()?;
     let mut learner = learner::train::open(&dir, &cfg, resume)?;
-    let transport = transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+    let transport = transport::Ipc::of_run(&dir, &cfg);
     let mut client = transport::client::LearnerClient::new(&transport, &cfg)?;
     let limits = learner::train::RunLimits { max_updates };
     learner::train::run(&mut learner, &mut client, &dir, &stop, &limits)?;
@@ -205,7 +205,7 @@ fn infer(args: InferArgs) -> Result<()> {
     let (dir, cfg) = common::run::RunDir::open(&run_dir)?;
     let _lock = dir.hold_lock()?;
     learner::configure_allocator(&cfg);
-    let transport = transport::Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, cfg.cloud.max_points);
+    let transport = transport::Ipc::of_run(&dir, &cfg);
     let mut service = learner::inference::InferenceService::new(&cfg, &transport)?;
     tracing::info!(
         device = ?service.device(),

@@ -50,7 +50,7 @@ impl RunArgs {
 }
 
 fn transport(dir: &RunDir, cfg: &Config) -> Ipc {
-    Ipc::new(&dir.service_prefix(cfg), &cfg.replay, cfg.cloud.max_points)
+    Ipc::of_run(dir, cfg)
 }
 
 #[derive(Subcommand)]

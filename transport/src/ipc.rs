@@ -33,6 +33,11 @@ pub struct Ipc {
 }
 
 impl Ipc {
+    /// The services of the run in `dir` under its config `cfg`: what every process of a run opens.
+    pub fn of_run(dir: &common::run::RunDir, cfg: &common::config::Config) -> Self {
+        Ipc::new(&dir.service_prefix(cfg), &cfg.replay, cfg.cloud.max_points)
+    }
+
     /// Services named `<prefix>/transitions` etc.; `max_points` sizes the transition payload.
     pub fn new(prefix: &str, cfg: &ReplayConfig, max_points: usize) -> Self {
         Ipc {
