@@ -213,13 +213,11 @@ pub(crate) fn admit(door: &Door, host: &str, msg: &[u8]) {
 /// out of Zenoh's buffers (a large message arrives in fragments, and would be copied whole).
 pub(crate) fn admit_payload(door: &Door, host: &str, payload: &zenoh::bytes::ZBytes) {
     let first = payload.slices().next().unwrap_or_default();
-    let passed = if first.len() >= 12 {
-        door.gate.pass(host, first, payload.len())
-    } else {
-        let whole = payload.to_bytes();
-        door.gate.pass(host, &whole, whole.len())
-    };
-    if passed.is_ok() {
+    if first.len() < 12 {
+        // Too short a first fragment to read the kind from: copied once, then as any message.
+        return admit(door, host, &payload.to_bytes());
+    }
+    if door.gate.pass(host, first, payload.len()).is_ok() {
         admit_passed(door, host, &payload.to_bytes());
     }
 }
