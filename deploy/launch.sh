@@ -13,7 +13,8 @@
 #   deploy/launch.sh --role actor-host --connect tcp/<learner host>:7447 --actors N ...
 #
 # It installs libtorch when needed (deploy/bootstrap.sh), builds the release binaries when they are
-# missing or stale, validates the config, then starts the processes.
+# missing or stale, validates the config, then starts the processes. With POINTSEEK_BIN_DIR=DIR set
+# it builds nothing and runs the binaries already in DIR (a packaged install; the README's test).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -61,9 +62,15 @@ if [ -n "$config" ] && [ ! -f "$config" ]; then echo "launch.sh: config file '$c
 if [ -n "$resume" ] && [ ! -d "$resume" ]; then echo "launch.sh: run directory '$resume' does not exist" >&2; exit 2; fi
 
 deploy/bootstrap.sh "${flavour[@]}"
-command -v cargo >/dev/null 2>&1 || { echo "launch.sh: cargo is not installed (https://rustup.rs)" >&2; exit 1; }
-echo "launch.sh: building release binaries (first time: several minutes)" >&2
-cargo build --release --locked --workspace --bins
+bins=${POINTSEEK_BIN_DIR:-}
+if [ -n "$bins" ]; then
+  [ -x "$bins/supervise" ] || { echo "launch.sh: POINTSEEK_BIN_DIR='$bins' holds no supervise binary" >&2; exit 2; }
+else
+  command -v cargo >/dev/null 2>&1 || { echo "launch.sh: cargo is not installed (https://rustup.rs)" >&2; exit 1; }
+  echo "launch.sh: building release binaries (first time: several minutes)" >&2
+  cargo build --release --locked --workspace --bins
+  bins=target/release
+fi
 
 args=()
 if [ -n "$resume" ]; then
@@ -81,4 +88,4 @@ fi
 [ -n "$duration" ] && args+=(--duration "$duration")
 [ -n "$max_episodes" ] && args+=(--max-episodes "$max_episodes")
 [ -n "$max_updates" ] && args+=(--max-updates "$max_updates")
-exec target/release/supervise "${args[@]}"
+exec "$bins/supervise" "${args[@]}"

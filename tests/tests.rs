@@ -12,6 +12,7 @@ mod fuzz;
 mod inference;
 mod multihost;
 mod nets;
+mod readme;
 mod replay;
 mod scripts;
 mod sim;

@@ -119,7 +119,11 @@ impl Actor for Sampler {
 }
 
 fn collect(cfg: &Config, states: usize, seed: u64) -> Result<Vec<Sample>, ProbeError> {
-    let mut env = Env::from_config(cfg)?;
+    // The probe's targets are the simulator's one-step returns, the oracle's own: ground-truth
+    // labels, whatever labeler the config's reward names (this crate loads no discriminator).
+    let mut cfg = cfg.clone();
+    cfg.reward.labels = common::config::LabelSource::Oracle;
+    let mut env = Env::from_config(&cfg)?;
     let mut sampler = Sampler { rng: ChaCha8Rng::seed_from_u64(seed), states, out: Vec::with_capacity(states) };
     let mut episode = 0;
     while sampler.out.len() < states {

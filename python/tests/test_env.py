@@ -297,3 +297,19 @@ def test_gymnasiums_limit_is_the_episodes_length_and_a_smaller_one_wins():
     while not any(env.step(env.unwrapped.random_action())[2:4]):
         calls += 1
     assert calls == 10
+
+
+def test_the_readmes_python_lines_run_as_written(tmp_path, monkeypatch):
+    """Issue 46 item 8: the README's Python block runs as written (its `my-scene.toml` is a copy of
+    a shipped scene in the working directory), so the next drift of the API fails here."""
+    readme = (REPO / "README.md").read_text()
+    blocks = readme.split("```python\n")[1:]
+    assert len(blocks) == 1, "the README has one Python block"
+    code = blocks[0].split("```", 1)[0]
+    assert "my-scene.toml" in code
+    (tmp_path / "my-scene.toml").write_text((REPO / "sim" / "scenarios" / "one-room.toml").read_text())
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["env"].unwrapped is not None and scope["vec"].num_envs == 8
+    assert np.isfinite(scope["reward"])
