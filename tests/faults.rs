@@ -75,8 +75,8 @@ fn snapshots(run: &Path) -> Vec<PathBuf> {
 }
 
 fn snapshot_items(cfg: &common::config::Config, dir: &Path) -> Vec<replay::store::ItemSummary> {
-    let (_, core) = replay::store::SnapshotStore::load_dir(dir, cfg).unwrap_or_else(|e| panic!("{e}"));
-    replay::store::items(&core)
+    let (_, state) = replay::store::SnapshotStore::load_dir(dir, cfg).unwrap_or_else(|e| panic!("{e}"));
+    replay::store::items(&state)
 }
 
 /// The checks every fault run ends with.
@@ -417,21 +417,21 @@ fn faults_full_disk_never_replaces_a_good_checkpoint_or_snapshot() {
     }
     actor.flush(Duration::from_secs(10)).unwrap();
     let store = replay::store::SnapshotStore::new(&disk.join("replay"), 3);
-    let core = server.stop().unwrap();
-    let first = store.save(&core, &cfg).unwrap();
-    let server = replay::Server::spawn_with_core(&cfg, t.clone(), core, None).unwrap();
+    let state = server.stop().unwrap();
+    let first = store.save(&state, &cfg).unwrap();
+    let server = replay::Server::spawn_with_state(&cfg, t.clone(), state, None).unwrap();
     for i in 100..5100 {
         send(&mut actor, 2 * i);
     }
     actor.flush(Duration::from_secs(30)).unwrap();
     drop(actor);
-    let core = server.stop().unwrap();
-    let err = store.save(&core, &cfg).unwrap_err().to_string();
+    let state = server.stop().unwrap();
+    let err = store.save(&state, &cfg).unwrap_err().to_string();
     assert!(err.contains(&disk.display().to_string()) && err.contains("No space left"), "{err}");
     assert_eq!(store.list(), vec![first.clone()]);
     assert!(no_tmp(store.dir()), "a partial snapshot was left in {}", store.dir().display());
     let loaded = store.load_latest(&cfg).unwrap();
-    assert_eq!(loaded.core.unwrap().table.len(), 100);
+    assert_eq!(loaded.state.unwrap().table.len(), 100);
     std::fs::remove_dir_all(store.dir()).unwrap();
 
     // Learner: a small checkpoint fits, a 4 MB one does not.

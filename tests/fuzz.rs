@@ -56,7 +56,7 @@ where
             let _ = tx.send((r.map_err(|e| e.to_string()), tried.into_inner()));
         })
         .expect("spawn a fuzz thread");
-    // Generous for 2 shared cores in a debug build; the targets take well under a second each.
+    // Generous for 2 shared states in a debug build; the targets take well under a second each.
     let (r, tried) = rx.recv_timeout(Duration::from_secs(120)).unwrap_or_else(|_| panic!("fuzz {name}: hung"));
     worker.join().expect("fuzz thread");
     if let Err(e) = r {
@@ -359,14 +359,14 @@ fn fuzz_scenario_and_config_toml() {
 fn fuzz_snapshot_manifest_and_table_file() {
     use replay::store::SnapshotStore;
     let c = replay_cfg();
-    let mut core = replay::state::ReplayState::new(&c);
+    let mut state = replay::state::ReplayState::new(&c);
     let (a, b) = (cloud(3, 8, 1.0), cloud(5, 8, 1.0));
     for i in 0..6u64 {
         let h = TransitionHeader::new(1, 1, i, i, i + 1, 1, 0.5, 0.9, false, 0, None, 8);
-        core.table.insert_message(&wire::encode_transition(&h, &[(i, &a), (i + 1, &b)]), 0).unwrap();
+        state.table.insert_message(&wire::encode_transition(&h, &[(i, &a), (i + 1, &b)]), 0).unwrap();
     }
     let dir = tempfile::tempdir().unwrap();
-    let snap = SnapshotStore::new(&dir.path().join("replay"), 1).save(&core, &c).unwrap();
+    let snap = SnapshotStore::new(&dir.path().join("replay"), 1).save(&state, &c).unwrap();
     let manifest = std::fs::read_to_string(snap.join("manifest.json")).unwrap();
     let table = std::fs::read(snap.join(replay::store::TABLE_FILE)).unwrap();
     // The table file's bytes, mutated, through the decoder (the manifest's checksum bypassed).

@@ -27,16 +27,13 @@ pub const MMAP_THRESHOLD: i32 = 32 << 20;
 /// Free memory at the top of a heap that glibc keeps instead of returning it to the kernel.
 pub const TRIM_THRESHOLD: i32 = 1 << 30;
 
-/// Keeps libtorch's CPU tensors (every op's result is a fresh allocation, ~250 MB per cpu-preset
-/// update) in memory the process already has. With glibc's defaults each update's large blocks
-/// were mapped and unmapped again and, with the update on two threads (`learner.overlap_next`),
-/// the second thread's arena was trimmed after every free: `learner bench-update` took 0.8–2.5 s
-/// of its 7–9 s in the kernel, for 0.3–0.85 million page faults per 150 updates, and a 30-minute
-/// run's updates slowed by a quarter after 17 000 (docs/performance.md, "The allocator"). Fixed
-/// thresholds ([`MMAP_THRESHOLD`], [`TRIM_THRESHOLD`]) end that; the cost is that memory freed
-/// by a forward stays with the process (the learner's working set, not returned between updates).
-/// Returns whether glibc took both (always `false` on other C libraries). The processes call it
-/// through [`configure_allocator`].
+/// Keeps libtorch's CPU tensors (every op's result is a fresh allocation) in memory the process
+/// already has: with glibc's defaults each update's large blocks are mapped and unmapped again and
+/// a second thread's arena is trimmed after every free, so pages are faulted in over and over.
+/// Fixed thresholds ([`MMAP_THRESHOLD`], [`TRIM_THRESHOLD`]) end that; it changes no value, and
+/// the cost is that memory freed by a forward stays with the process. Why and what it measured:
+/// `docs/performance.md`, "The allocator". Returns whether glibc took both (always `false` on
+/// other C libraries). The processes call it through [`configure_allocator`].
 pub fn tune_allocator() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {

@@ -10,10 +10,9 @@
 //! checkpoint groups (`online`, `target`, `optimizer`), its element count, L1 and L2 norms, sum and
 //! up to [`SAMPLES`] elements at a fixed stride, and every update's loss, gradient norm and
 //! priorities. They are written by running this test with `POINTSEEK_WRITE_FIXTURES=1` on a commit
-//! whose maths is the reference (only ever before a speed change, never to make a failing test pass).
-//! They were written on c8884ac (the base maths: 2dcdc22, the commit before the first speed
-//! change, plus this test) with one thread and [`PINNED`] numerics, on an AMD EPYC (AVX2) machine;
-//! the head of the speed changes wrote byte-identical files there.
+//! whose maths is the reference (only ever before a speed change, never to make a failing test pass),
+//! with one thread and [`PINNED`] numerics; which commit and machine wrote them is in
+//! `docs/performance.md` ("Unchanged maths").
 //!
 //! **Pinned numerics.** The update is chaotic at rounding level, so the fixtures reproduce only
 //! where every floating-point operation is the same: one thread, and the same instruction set in

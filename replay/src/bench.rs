@@ -228,10 +228,10 @@ fn sampling(root: &std::path::Path, points: usize, items: u64, rows: &mut Vec<La
     let cfg = config(points, items)?;
     let dir = RunDir::create(&root.join(format!("smp{items}")), &cfg)?;
     let t = Ipc::new(&dir.service_prefix(&cfg), &cfg.replay, points);
-    let mut core = ReplayState::new(&cfg);
-    core.table.fill_synthetic(items, 4096, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
-    core.limiter.on_insert(items);
-    let server = Server::spawn_with_core(&cfg, t.clone(), core, None)?;
+    let mut state = ReplayState::new(&cfg);
+    state.table.fill_synthetic(items, 4096, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+    state.limiter.on_insert(items);
+    let server = Server::spawn_with_state(&cfg, t.clone(), state, None)?;
     let mut l = LearnerClient::new(&t, &cfg)?;
     // As the learner does: one batch whose buffers every sample reuses.
     let mut b = transport::wire::Batch::default();
@@ -251,7 +251,7 @@ fn sampling(root: &std::path::Path, points: usize, items: u64, rows: &mut Vec<La
     // Priority updates: 512 per message, as fast as the server applies them.
     let keys = l.sample(512, Duration::from_secs(5))?.keys;
     let before = server.stats();
-    let base = before.updates_applied + before.updates_dropped;
+    let base = before.counts.updates_applied + before.counts.updates_dropped;
     let msgs = 4000u64;
     let t0 = Instant::now();
     let mut pr = vec![0.0f64; 512];
@@ -265,7 +265,7 @@ fn sampling(root: &std::path::Path, points: usize, items: u64, rows: &mut Vec<La
     let give_up = Instant::now() + Duration::from_secs(60);
     loop {
         let s = server.stats();
-        if s.updates_applied + s.updates_dropped >= want {
+        if s.counts.updates_applied + s.counts.updates_dropped >= want {
             break;
         }
         if Instant::now() > give_up {

@@ -231,15 +231,15 @@ fn serve(run: &RunArgs, restore: bool, keep_rate_limiter: bool) -> Result<()> {
     }
     tracing::info!("replay server shutting down");
     dir.clear_ready("replay");
-    let core = server.stop().context("stopping the replay server")?;
-    let c = core.table.counters();
+    let state = server.stop().context("stopping the replay server")?;
+    let c = state.table.counters();
     println!(
         "replay: stopped size={} inserts={} rejected={} sampled={} updates_dropped={}",
-        core.table.len(),
+        state.table.len(),
         c.inserts,
-        core.table.rejected_total(),
+        state.table.rejected_total(),
         c.sampled,
-        c.updates_dropped
+        c.counts.updates_dropped
     );
     let _ = std::fs::remove_file(endpoint_path(dir.root()));
     Ok(())

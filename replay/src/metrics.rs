@@ -293,18 +293,22 @@ pub fn openmetrics(stats: &Stats) -> String {
     r.register("priority_max", "Max priority after alpha", gauge(stats.priority_max));
     r.register("mean_item_age", "Mean item age in inserts", gauge(stats.mean_item_age));
     r.register("policy_version_lag", "Known policy version minus mean stored version", gauge(stats.policy_version_lag));
-    r.register("priority_updates_dropped", "Priority updates for evicted items", counter(stats.updates_dropped));
-    r.register("priority_updates_applied", "Priority updates applied", counter(stats.updates_applied));
-    r.register("priority_updates_invalid", "Priority updates refused as invalid", counter(stats.updates_invalid));
+    r.register("priority_updates_dropped", "Priority updates for evicted items", counter(stats.counts.updates_dropped));
+    r.register("priority_updates_applied", "Priority updates applied", counter(stats.counts.updates_applied));
+    r.register(
+        "priority_updates_invalid",
+        "Priority updates refused as invalid",
+        counter(stats.counts.updates_invalid),
+    );
     r.register(
         "priority_updates_clamped",
         "Priority updates applied at replay.max_priority",
-        counter(stats.updates_clamped),
+        counter(stats.counts.updates_clamped),
     );
     r.register(
         "priorities_clamped",
         "Transitions sent with a priority above the running maximum, stored at the maximum",
-        counter(stats.priorities_clamped),
+        counter(stats.counts.priorities_clamped),
     );
     r.register(
         "malformed_messages",
@@ -314,7 +318,7 @@ pub fn openmetrics(stats: &Stats) -> String {
     r.register(
         "streams_expired",
         "Idle actor streams that gave their place to a new id",
-        counter(stats.streams_expired),
+        counter(stats.counts.streams_expired),
     );
     type Labels = Vec<(String, String)>;
     let rejected = Family::<Labels, Counter>::default();

@@ -152,27 +152,27 @@ impl Server {
         transport: T,
         snapshot: Option<SnapshotOptions>,
     ) -> Result<Server, ServerError> {
-        Self::spawn_with_core(cfg, transport, ReplayState::new(cfg), snapshot)
+        Self::spawn_with_state(cfg, transport, ReplayState::new(cfg), snapshot)
     }
 
-    /// [`Server::spawn`] starting from a given core (benchmarks fill one directly).
-    pub fn spawn_with_core<T: Transport>(
+    /// [`Server::spawn`] starting from a given state (benchmarks fill one directly).
+    pub fn spawn_with_state<T: Transport>(
         cfg: &Config,
         transport: T,
-        mut core: ReplayState,
+        mut state: ReplayState,
         snapshot: Option<SnapshotOptions>,
     ) -> Result<Server, ServerError> {
         if let Some(s) = snapshot.as_ref().filter(|s| s.restore) {
             let loaded = s.store().load_latest(cfg)?;
-            match (loaded.core, loaded.from) {
+            match (loaded.state, loaded.from) {
                 (Some(c), Some(from)) => {
-                    core = c;
+                    state = c;
                     if cfg.replay.reset_rate_limiter_on_restore {
-                        let size = core.table.len();
-                        core.limiter.reset(size);
+                        let size = state.table.len();
+                        state.limiter.reset(size);
                     }
-                    let c = core.table.counters();
-                    tracing::info!(path = %from.display(), size = core.table.len(), inserts = c.inserts, refused = loaded.refused.len(), "restored replay snapshot");
+                    let c = state.table.counters();
+                    tracing::info!(path = %from.display(), size = state.table.len(), inserts = c.inserts, refused = loaded.refused.len(), "restored replay snapshot");
                 }
                 _ if loaded.refused.is_empty() => tracing::warn!(
                     "no replay snapshot in {}: starting with an EMPTY table (the server was stopped before its first snapshot)",
@@ -203,7 +203,7 @@ impl Server {
                         return Err(ServerError::Transport(e));
                     }
                 };
-                serve(core, end, &cfg, &transport.describe(), &sh, snapshot)
+                serve(state, end, &cfg, &transport.describe(), &sh, snapshot)
             })
             .expect("spawn server thread");
         match ready_rx.recv() {
@@ -226,7 +226,7 @@ impl Server {
         self.shared.stats()
     }
 
-    /// Stops the server (writing the shutdown snapshot if configured) and returns its core.
+    /// Stops the server (writing the shutdown snapshot if configured) and returns its state.
     pub fn stop(mut self) -> Result<ReplayState, ServerError> {
         self.shared.request_stop();
         self.thread.take().expect("thread").join().map_err(|_| ServerError::Panicked)?
@@ -333,9 +333,9 @@ impl Inbox {
     }
 }
 
-/// Serves until `shared` is told to stop; returns the core.
+/// Serves until `shared` is told to stop; returns the state.
 pub fn serve<E: ServerEnd>(
-    core: ReplayState,
+    state: ReplayState,
     end: E,
     cfg: &Config,
     transport: &str,
@@ -343,11 +343,11 @@ pub fn serve<E: ServerEnd>(
     snapshot: Option<SnapshotOptions>,
 ) -> Result<ReplayState, ServerError> {
     let now = Instant::now();
-    let c = core.table.counters();
+    let c = state.table.counters();
     let last_counts = (now, c.inserts, c.sampled);
     Serving {
         periodic: Periodic::new(snapshot.as_ref()),
-        core,
+        state,
         end,
         cfg,
         transport,
@@ -375,7 +375,7 @@ pub fn serve<E: ServerEnd>(
 /// priority updates, batch requests, receiving transitions, inserting them, acknowledgements,
 /// snapshots, stats, idling; and the drain at shutdown.
 struct Serving<'a, E: ServerEnd> {
-    core: ReplayState,
+    state: ReplayState,
     end: E,
     cfg: &'a Config,
     transport: &'a str,
@@ -412,7 +412,7 @@ impl<E: ServerEnd> Serving<'_, E> {
     fn run(mut self) -> Result<ReplayState, ServerError> {
         // Announce this server: a client that saw another server's acknowledgements learns from the
         // change of publisher that its unacknowledged transitions are gone (see `ActorClient`).
-        self.end.publish_acks(&wire::encode_acks(&self.core.table.acks()))?;
+        self.end.publish_acks(&wire::encode_acks(&self.state.table.acks()))?;
         let mut last_round = Instant::now();
         while !self.shared.stop.load(Ordering::SeqCst) {
             let now = Instant::now();
@@ -425,7 +425,7 @@ impl<E: ServerEnd> Serving<'_, E> {
             busy |= self.insert_round(dt)?;
             self.publish_acks()?;
             self.snapshot_requests();
-            self.periodic.tick(&self.core, self.cfg, &mut self.last_snapshot);
+            self.periodic.tick(&self.state, self.cfg, &mut self.last_snapshot);
             self.publish_stats();
             self.idle(busy);
         }
@@ -435,7 +435,7 @@ impl<E: ServerEnd> Serving<'_, E> {
     /// The newest published weights version: transitions acted with it are not from the future.
     fn follow_weights(&mut self) -> Result<(), ServerError> {
         if let Some(v) = self.end.newest_weights_version()? {
-            self.core.table.set_known_version(v);
+            self.state.table.set_known_version(v);
         }
         Ok(())
     }
@@ -444,17 +444,17 @@ impl<E: ServerEnd> Serving<'_, E> {
     fn priorities(&mut self) -> Result<bool, ServerError> {
         let mut busy = false;
         for _ in 0..64 {
-            let core = &mut self.core;
+            let state = &mut self.state;
             let mut got = false;
             self.end.recv_priorities(&mut |m| {
                 got = true;
                 match wire::decode_priorities(m) {
                     Ok(u) => {
-                        core.table.update_priorities(&u);
+                        state.table.update_priorities(&u);
                     }
                     Err(e) => {
-                        if core.count_malformed() {
-                            tracing::warn!(error = %e, count = core.malformed_messages, "malformed priority update message ignored");
+                        if state.count_malformed() {
+                            tracing::warn!(error = %e, count = state.malformed_messages, "malformed priority update message ignored");
                         }
                     }
                 }
@@ -477,7 +477,7 @@ impl<E: ServerEnd> Serving<'_, E> {
             busy = true;
             match BatchRequest::decode(&m) {
                 Ok(req) => {
-                    self.core.table.set_known_version(req.learner_version);
+                    self.state.table.set_known_version(req.learner_version);
                     if req.batch_size == 0 || req.batch_size > self.cfg.replay.max_batch_size {
                         self.respond(req.request_id, BatchStatus::BadRequest, &wire::Batch::default());
                     } else {
@@ -485,30 +485,31 @@ impl<E: ServerEnd> Serving<'_, E> {
                     }
                 }
                 Err(e) => {
-                    if self.core.count_malformed() {
-                        tracing::warn!(error = %e, count = self.core.malformed_messages, "malformed batch request ignored");
+                    if self.state.count_malformed() {
+                        tracing::warn!(error = %e, count = self.state.malformed_messages, "malformed batch request ignored");
                     }
                 }
             }
         }
         let Some(p) = self.waiting.take() else { return Ok(busy) };
         let b = p.req.batch_size as u64;
-        if self.core.limiter.can_sample(b, self.core.table.len()) {
-            match self.core.table.sample_slots_into(&mut self.batch, &mut self.slots, b as usize, &mut self.core.rng) {
+        if self.state.limiter.can_sample(b, self.state.table.len()) {
+            match self.state.table.sample_slots_into(&mut self.batch, &mut self.slots, b as usize, &mut self.state.rng)
+            {
                 Ok(()) => {
-                    self.core.limiter.on_sample(b);
-                    let clouds = Some((&self.core.table, &self.slots[..]));
+                    self.state.limiter.on_sample(b);
+                    let clouds = Some((&self.state.table, &self.slots[..]));
                     respond(&mut self.end, p.req.request_id, BatchStatus::Ok, &self.batch, clouds, self.deadline);
                 }
                 Err(_) => self.respond(p.req.request_id, BatchStatus::BadRequest, &wire::Batch::default()),
             }
             busy = true;
         } else if p.since.elapsed() >= Duration::from_millis(p.req.deadline_ms as u64) {
-            self.core.sample_timeouts += 1;
+            self.state.sample_timeouts += 1;
             self.respond(p.req.request_id, BatchStatus::TimedOut, &wire::Batch::default());
             busy = true;
         } else {
-            self.core.sample_blocked_s += dt;
+            self.state.sample_blocked_s += dt;
             self.waiting = Some(p);
         }
         Ok(busy)
@@ -525,7 +526,7 @@ impl<E: ServerEnd> Serving<'_, E> {
     fn receive(&mut self) -> Result<bool, ServerError> {
         let mut busy = false;
         let cap = (self.cfg.replay.queue_depth as usize * 4).max(1024);
-        let Serving { end, core, inbox, unacked, last_acks, ack_every, .. } = self;
+        let Serving { end, state, inbox, unacked, last_acks, ack_every, .. } = self;
         while inbox.len < cap {
             let got = end.recv_transition(&mut |m| match wire::decode_transition(m) {
                 // Nothing queued and the limiter allows it: store straight from the transport's
@@ -533,16 +534,16 @@ impl<E: ServerEnd> Serving<'_, E> {
                 // one from a version the server has not seen yet waits for a look at the weights.
                 Ok((h, obs))
                     if inbox.len == 0
-                        && core.limiter.can_insert(1)
-                        && h.policy_version <= core.table.known_version() =>
+                        && state.limiter.can_insert(1)
+                        && h.policy_version <= state.table.known_version() =>
                 {
-                    let _ = core.insert_decoded(Ok((h, obs)));
+                    let _ = state.insert_decoded(Ok((h, obs)));
                     *unacked += 1;
                 }
                 Ok((h, _)) => inbox.push(h.actor_id, m.to_vec()),
                 // Not decodable: rejected and counted at once (no rate limit applies).
                 Err(e) => {
-                    let _ = core.insert_decoded(Err(e));
+                    let _ = state.insert_decoded(Err(e));
                     *unacked += 1;
                 }
             })?;
@@ -551,7 +552,7 @@ impl<E: ServerEnd> Serving<'_, E> {
             }
             busy = true;
             if *unacked >= *ack_every {
-                publish_acks(end, &core.table, unacked, last_acks)?;
+                publish_acks(end, &state.table, unacked, last_acks)?;
             }
         }
         Ok(busy)
@@ -561,8 +562,8 @@ impl<E: ServerEnd> Serving<'_, E> {
     fn insert_round(&mut self, dt: f64) -> Result<bool, ServerError> {
         let mut inserted = 0;
         while inserted < 256 && self.inbox.len > 0 {
-            if !self.core.limiter.can_insert(1) {
-                self.core.insert_blocked_s += dt;
+            if !self.state.limiter.can_insert(1) {
+                self.state.insert_blocked_s += dt;
                 break;
             }
             let m = self.inbox.pop().expect("inbox not empty");
@@ -579,11 +580,11 @@ impl<E: ServerEnd> Serving<'_, E> {
     fn insert(&mut self, m: &[u8]) -> Result<(), ServerError> {
         let decoded = wire::decode_transition(m);
         if let Ok((h, _)) = &decoded
-            && h.policy_version > self.core.table.known_version()
+            && h.policy_version > self.state.table.known_version()
         {
             self.follow_weights()?;
         }
-        let _ = self.core.insert_decoded(decoded);
+        let _ = self.state.insert_decoded(decoded);
         Ok(())
     }
 
@@ -591,7 +592,7 @@ impl<E: ServerEnd> Serving<'_, E> {
     /// once after half an actor's window (`replay.max_in_flight / 2` transitions) was handled.
     fn publish_acks(&mut self) -> Result<(), ServerError> {
         if self.unacked > 0 && (self.unacked >= self.ack_every || self.last_acks.elapsed() >= ACK_INTERVAL) {
-            publish_acks(&mut self.end, &self.core.table, &mut self.unacked, &mut self.last_acks)?;
+            publish_acks(&mut self.end, &self.state.table, &mut self.unacked, &mut self.last_acks)?;
         }
         Ok(())
     }
@@ -608,7 +609,7 @@ impl<E: ServerEnd> Serving<'_, E> {
             let _ = tx.send(Err("this server has no snapshot directory".to_string()));
             return;
         }
-        self.periodic.start(&self.core, self.cfg, Some(tx));
+        self.periodic.start(&self.state, self.cfg, Some(tx));
     }
 
     /// Publishes the stats every 100 ms (rates measured over ≥ 1 s).
@@ -617,13 +618,13 @@ impl<E: ServerEnd> Serving<'_, E> {
             return;
         }
         self.last_stats = Instant::now();
-        let c = self.core.table.counters();
+        let c = self.state.table.counters();
         let el = self.last_counts.0.elapsed().as_secs_f64();
         if el >= 1.0 {
             self.rates = ((c.inserts - self.last_counts.1) as f64 / el, (c.sampled - self.last_counts.2) as f64 / el);
             self.last_counts = (Instant::now(), c.inserts, c.sampled);
         }
-        let mut s = self.core.stats(self.transport, self.start.elapsed().as_secs_f64());
+        let mut s = self.state.stats(self.transport, self.start.elapsed().as_secs_f64());
         s.inserts_per_s = self.rates.0;
         s.samples_per_s = self.rates.1;
         s.last_snapshot = self.last_snapshot.clone();
@@ -653,8 +654,8 @@ impl<E: ServerEnd> Serving<'_, E> {
             }
             self.insert(&msg.expect("received"))?;
         }
-        self.end.publish_acks(&wire::encode_acks(&self.core.table.acks()))?;
-        let table = &mut self.core.table;
+        self.end.publish_acks(&wire::encode_acks(&self.state.table.acks()))?;
+        let table = &mut self.state.table;
         while Instant::now() < drain_until
             && self.end.recv_priorities(&mut |m| {
                 if let Ok(u) = wire::decode_priorities(m) {
@@ -667,14 +668,14 @@ impl<E: ServerEnd> Serving<'_, E> {
         }
         self.periodic.wait(&mut self.last_snapshot);
         if let Some(s) = self.snapshot.as_ref().filter(|s| s.on_shutdown) {
-            let p = s.store().save(&self.core, self.cfg)?;
-            tracing::info!(path = %p.display(), size = self.core.table.len(), inserts = self.core.table.counters().inserts, "wrote replay snapshot on shutdown");
+            let p = s.store().save(&self.state, self.cfg)?;
+            tracing::info!(path = %p.display(), size = self.state.table.len(), inserts = self.state.table.counters().inserts, "wrote replay snapshot on shutdown");
             self.last_snapshot = Some(p.display().to_string());
         }
-        let mut s = self.core.stats(self.transport, self.start.elapsed().as_secs_f64());
+        let mut s = self.state.stats(self.transport, self.start.elapsed().as_secs_f64());
         s.last_snapshot = self.last_snapshot.take();
         *self.shared.stats.lock().expect("stats lock") = s;
-        Ok(self.core)
+        Ok(self.state)
     }
 }
 
@@ -709,25 +710,25 @@ impl Periodic {
         }
     }
 
-    fn tick(&mut self, core: &ReplayState, cfg: &Config, last: &mut Option<String>) {
+    fn tick(&mut self, state: &ReplayState, cfg: &Config, last: &mut Option<String>) {
         if self.writer.as_ref().is_some_and(|w| w.handle.is_finished()) {
             self.wait(last);
         }
         if self.interval.is_none() || self.writer.is_some() || Instant::now() < self.next {
             return;
         }
-        self.start(core, cfg, None);
+        self.start(state, cfg, None);
     }
 
-    /// Starts a background write of `core` (answering `requester` when it ends); false when no
+    /// Starts a background write of `state` (answering `requester` when it ends); false when no
     /// store is configured, a write is in flight, or the thread cannot start.
-    fn start(&mut self, core: &ReplayState, cfg: &Config, requester: Option<Responder>) -> bool {
+    fn start(&mut self, state: &ReplayState, cfg: &Config, requester: Option<Responder>) -> bool {
         let Some(store) = &self.store else { return false };
         if self.writer.is_some() {
             return false;
         }
         let t = Instant::now();
-        let copy = core.clone();
+        let copy = state.clone();
         let copy_ms = t.elapsed().as_secs_f64() * 1e3;
         let (store, cfg) = (store.clone(), cfg.clone());
         let w = std::thread::Builder::new().name("replay-snapshot".into()).spawn(move || {

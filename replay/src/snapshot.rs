@@ -110,18 +110,20 @@ struct State {
     streams: Vec<(u32, u64, u64)>,
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SnapshotError + '_ {
+/// Maps an I/O error on `path` to [`SnapshotError::Io`] (for `map_err`).
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SnapshotError + '_ {
     move |source| SnapshotError::Io { path: path.to_path_buf(), source }
 }
 
-fn corrupt(path: &Path, message: impl std::fmt::Display) -> SnapshotError {
+/// A [`SnapshotError::Corrupt`] naming `path`.
+pub(crate) fn corrupt(path: &Path, message: impl std::fmt::Display) -> SnapshotError {
     SnapshotError::Corrupt { path: path.to_path_buf(), message: message.to_string() }
 }
 
-/// Serializes `core` into the bytes of a snapshot file (`path` only names it in errors).
-pub fn encode(core: &ReplayState, cfg: &Config, path: &Path) -> Result<Vec<u8>, SnapshotError> {
-    let t = core.table.to_parts();
-    let cap = core.table.config().capacity as usize;
+/// Serializes `state` into the bytes of a snapshot file (`path` only names it in errors).
+pub fn encode(state: &ReplayState, cfg: &Config, path: &Path) -> Result<Vec<u8>, SnapshotError> {
+    let t = state.table.to_parts();
+    let cap = state.table.config().capacity as usize;
     let mut occ = vec![0u8; cap];
     let mut generation = vec![0u64; cap];
     let mut obs = vec![0u32; cap];
@@ -149,7 +151,7 @@ pub fn encode(core: &ReplayState, cfg: &Config, path: &Path) -> Result<Vec<u8>, 
         }
     }
     let slots = t.obs_num_points.len();
-    let n = core.table.config().max_points;
+    let n = state.table.config().max_points;
     let points: &[u8] = bytemuck::cast_slice(t.points);
     let tensors: Vec<(&str, Dtype, Vec<usize>, &[u8])> = vec![
         ("points", Dtype::F16, vec![slots, n, 3], points),
@@ -176,24 +178,24 @@ pub fn encode(core: &ReplayState, cfg: &Config, path: &Path) -> Result<Vec<u8>, 
             TensorView::new(*dt, shape.clone(), data).map_err(|e| corrupt(path, format!("{name}: {e}")))?,
         ));
     }
-    let state = State {
+    let saved = State {
         counters: t.counters.clone(),
-        limiter: core.limiter.clone(),
+        limiter: state.limiter.clone(),
         known_version: t.known_version,
         size: t.size,
-        rng_seed: core.rng.get_seed().to_vec(),
-        rng_stream: core.rng.get_stream(),
-        rng_word_pos: core.rng.get_word_pos().to_string(),
-        insert_blocked_s: core.insert_blocked_s,
-        sample_blocked_s: core.sample_blocked_s,
-        sample_timeouts: core.sample_timeouts,
+        rng_seed: state.rng.get_seed().to_vec(),
+        rng_stream: state.rng.get_stream(),
+        rng_word_pos: state.rng.get_word_pos().to_string(),
+        insert_blocked_s: state.insert_blocked_s,
+        sample_blocked_s: state.sample_blocked_s,
+        sample_timeouts: state.sample_timeouts,
         streams: t.streams.clone(),
     };
     let meta: HashMap<String, String> = [
         ("format".to_string(), FORMAT.to_string()),
         ("compat".to_string(), serde_json::to_string(&Compat::of(cfg)).expect("json")),
-        ("table_config".to_string(), serde_json::to_string(core.table.config()).expect("json")),
-        ("state".to_string(), serde_json::to_string(&state).expect("json")),
+        ("table_config".to_string(), serde_json::to_string(state.table.config()).expect("json")),
+        ("state".to_string(), serde_json::to_string(&saved).expect("json")),
         ("crc32".to_string(), crc.finalize().to_string()),
     ]
     .into_iter()
@@ -203,9 +205,9 @@ pub fn encode(core: &ReplayState, cfg: &Config, path: &Path) -> Result<Vec<u8>, 
     Ok(bytes)
 }
 
-/// Writes `core` to `path` atomically.
-pub fn write(core: &ReplayState, cfg: &Config, path: &Path) -> Result<(), SnapshotError> {
-    let bytes = encode(core, cfg, path)?;
+/// Writes `state` to `path` atomically.
+pub fn write(state: &ReplayState, cfg: &Config, path: &Path) -> Result<(), SnapshotError> {
+    let bytes = encode(state, cfg, path)?;
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     // A full disk or an I/O error, or a file that does not read back and verify: the previous
@@ -279,7 +281,7 @@ fn vec_of<T: bytemuck::Pod>(
     Ok(v)
 }
 
-/// Restores a core from `path`, refusing a snapshot from an incompatible config. Sampling
+/// Restores a state from `path`, refusing a snapshot from an incompatible config. Sampling
 /// parameters (α, β schedule, prioritized) come from `cfg`; the rate limiter's counters from the
 /// snapshot (the server resets them unless configured otherwise).
 pub fn restore(path: &Path, cfg: &Config) -> Result<ReplayState, SnapshotError> {
@@ -298,11 +300,11 @@ pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<ReplayState, Sn
     if !diff.is_empty() {
         return Err(SnapshotError::Incompatible { path: path.to_path_buf(), diff });
     }
-    let state: State = serde_json::from_str(get("state")?).map_err(|e| corrupt(path, format!("state: {e}")))?;
+    let saved: State = serde_json::from_str(get("state")?).map_err(|e| corrupt(path, format!("state: {e}")))?;
     let tcfg = TableConfig::from_config(cfg);
     let cap = tcfg.capacity as usize;
     let n = tcfg.max_points;
-    let mut core = ReplayState::new(cfg);
+    let mut state = ReplayState::new(cfg);
     let npts = st.tensor("obs_num_points").map_err(|e| corrupt(path, e))?.shape().first().copied().unwrap_or(0);
     let points: Vec<u16> = vec_of(&st, "points", npts * n * 3, path)?;
     let obs_num_points: Vec<u32> = vec_of(&st, "obs_num_points", npts, path)?;
@@ -337,26 +339,26 @@ pub fn decode(bytes: &[u8], path: &Path, cfg: &Config) -> Result<ReplayState, Sn
         points: points.into_iter().map(f16::from_bits).collect(),
         obs_num_points,
         items,
-        counters: state.counters,
-        known_version: state.known_version,
-        size: state.size,
-        streams: state.streams,
+        counters: saved.counters,
+        known_version: saved.known_version,
+        size: saved.size,
+        streams: saved.streams,
     };
     let table = Table::from_parts(tcfg, parts).map_err(|m| corrupt(path, m))?;
-    let seed: [u8; 32] = state.rng_seed.as_slice().try_into().map_err(|_| corrupt(path, "rng seed length"))?;
+    let seed: [u8; 32] = saved.rng_seed.as_slice().try_into().map_err(|_| corrupt(path, "rng seed length"))?;
     let mut rng = ChaCha8Rng::from_seed(seed);
-    rng.set_stream(state.rng_stream);
-    rng.set_word_pos(state.rng_word_pos.parse().map_err(|_| corrupt(path, "rng word position"))?);
-    core.table = table;
-    core.limiter = RateLimiter {
+    rng.set_stream(saved.rng_stream);
+    rng.set_word_pos(saved.rng_word_pos.parse().map_err(|_| corrupt(path, "rng word position"))?);
+    state.table = table;
+    state.limiter = RateLimiter {
         samples_per_insert: cfg.replay.samples_per_insert,
         min_size: cfg.replay.min_size,
         error_buffer: cfg.replay.error_buffer,
-        ..state.limiter
+        ..saved.limiter
     };
-    core.rng = rng;
-    core.insert_blocked_s = state.insert_blocked_s;
-    core.sample_blocked_s = state.sample_blocked_s;
-    core.sample_timeouts = state.sample_timeouts;
-    Ok(core)
+    state.rng = rng;
+    state.insert_blocked_s = saved.insert_blocked_s;
+    state.sample_blocked_s = saved.sample_blocked_s;
+    state.sample_timeouts = saved.sample_timeouts;
+    Ok(state)
 }

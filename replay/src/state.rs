@@ -44,7 +44,7 @@ impl ReplayState {
 }
 
 impl ReplayState {
-    /// An empty core for `cfg` (RNG seeded from `run.seed`).
+    /// An empty state for `cfg` (RNG seeded from `run.seed`).
     pub fn new(cfg: &Config) -> Self {
         let r = &cfg.replay;
         ReplayState {
@@ -107,12 +107,7 @@ impl ReplayState {
             policy_version: t.known_version(),
             policy_version_lag: t.mean_version_lag(),
             rejected: RejectReason::ALL.iter().map(|r| (r.name().to_string(), c.rejected[r.index()])).collect(),
-            updates_applied: c.updates_applied,
-            updates_dropped: c.updates_dropped,
-            updates_invalid: c.updates_invalid,
-            updates_clamped: c.updates_clamped,
-            priorities_clamped: c.priorities_clamped,
-            streams_expired: c.streams_expired,
+            counts: c.counts,
             actors: c
                 .actors
                 .iter()

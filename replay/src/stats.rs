@@ -6,6 +6,8 @@ use std::fmt::Write;
 use serde::{Deserialize, Serialize};
 use transport::hosts::{BridgeHosts, REMOTE_ID_BASE};
 
+use crate::table::Counts;
+
 /// A per-actor policy-version lag above this many versions is flagged `STALE WEIGHTS` by
 /// `replay stats` (actors take new weights every `actors.weight_poll_steps` steps, so a healthy
 /// lag stays within a few versions).
@@ -91,21 +93,9 @@ pub struct Stats {
     pub policy_version_lag: f64,
     /// Rejected transitions by reason.
     pub rejected: BTreeMap<String, u64>,
-    /// Priority updates applied.
-    pub updates_applied: u64,
-    /// Priority updates dropped (item evicted).
-    pub updates_dropped: u64,
-    /// Priority updates invalid.
-    pub updates_invalid: u64,
-    /// Priority updates above `replay.max_priority`, applied at that ceiling.
-    #[serde(default)]
-    pub updates_clamped: u64,
-    /// Transitions sent with a priority above the running maximum, stored at the maximum.
-    #[serde(default)]
-    pub priorities_clamped: u64,
-    /// Actor streams that gave their place to a new id after `replay.stream_idle_s` of silence.
-    #[serde(default)]
-    pub streams_expired: u64,
+    /// The table's priority-update and stream counters (flattened: the JSON keeps their names).
+    #[serde(flatten)]
+    pub counts: Counts,
     /// Per actor id.
     pub actors: BTreeMap<u32, ActorStats>,
     /// Last snapshot written (path), if any.
@@ -252,11 +242,11 @@ impl Stats {
         let _ = writeln!(
             s,
             "  priority updates   {} applied, {} dropped (evicted), {} invalid, {} clamped; {} sent priorities clamped",
-            self.updates_applied,
-            self.updates_dropped,
-            self.updates_invalid,
-            self.updates_clamped,
-            self.priorities_clamped
+            self.counts.updates_applied,
+            self.counts.updates_dropped,
+            self.counts.updates_invalid,
+            self.counts.updates_clamped,
+            self.counts.priorities_clamped
         );
         if self.malformed_messages > 0 {
             let _ = writeln!(
@@ -265,11 +255,11 @@ impl Stats {
                 self.malformed_messages
             );
         }
-        if self.streams_expired > 0 || self.expired_hosts > 0 {
+        if self.counts.streams_expired > 0 || self.expired_hosts > 0 {
             let _ = writeln!(
                 s,
                 "  expired            {} idle actor streams, {} silent actor hosts",
-                self.streams_expired, self.expired_hosts
+                self.counts.streams_expired, self.expired_hosts
             );
         }
         for (id, a) in &self.actors {

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use common::config::Config;
 use serde::{Deserialize, Serialize};
 
-use crate::snapshot::{self, SnapshotError};
+use crate::snapshot::{self, SnapshotError, corrupt, io};
 use crate::state::ReplayState;
 
 /// Format version of a snapshot's `manifest.json`.
@@ -51,8 +51,8 @@ pub struct Manifest {
 /// What [`SnapshotStore::load_latest`] found.
 #[derive(Debug)]
 pub struct Loaded {
-    /// The restored core, or None when there is no usable snapshot (start empty).
-    pub core: Option<ReplayState>,
+    /// The restored state, or None when there is no usable snapshot (start empty).
+    pub state: Option<ReplayState>,
     /// The snapshot it came from.
     pub from: Option<PathBuf>,
     /// Snapshots refused on the way (newer than the one used), with the reason.
@@ -64,14 +64,6 @@ pub struct Loaded {
 pub struct SnapshotStore {
     dir: PathBuf,
     keep: usize,
-}
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SnapshotError + '_ {
-    move |source| SnapshotError::Io { path: path.to_path_buf(), source }
-}
-
-fn corrupt(path: &Path, message: impl std::fmt::Display) -> SnapshotError {
-    SnapshotError::Corrupt { path: path.to_path_buf(), message: message.to_string() }
 }
 
 impl SnapshotStore {
@@ -97,13 +89,13 @@ impl SnapshotStore {
             .map_or(1, |n| n + 1)
     }
 
-    /// Writes `core` as a new snapshot and prunes old ones; returns its directory.
-    pub fn save(&self, core: &ReplayState, cfg: &Config) -> Result<PathBuf, SnapshotError> {
+    /// Writes `state` as a new snapshot and prunes old ones; returns its directory.
+    pub fn save(&self, state: &ReplayState, cfg: &Config) -> Result<PathBuf, SnapshotError> {
         common::run::remove_stale_temporaries(&self.dir, ".tmp-snap-");
         let seq = self.next_sequence();
         let final_dir = self.dir.join(format!("snap-{seq:08}"));
         let tmp = self.dir.join(format!(".tmp-snap-{seq:08}-{}", std::process::id()));
-        let r = self.write_into(core, cfg, &tmp, &final_dir);
+        let r = self.write_into(state, cfg, &tmp, &final_dir);
         if r.is_err() {
             // Whatever failed (full disk, I/O error, bad read-back), nothing half written stays.
             let _ = fs::remove_dir_all(&tmp);
@@ -118,12 +110,12 @@ impl SnapshotStore {
         Ok(final_dir)
     }
 
-    fn write_into(&self, core: &ReplayState, cfg: &Config, tmp: &Path, final_dir: &Path) -> Result<(), SnapshotError> {
+    fn write_into(&self, state: &ReplayState, cfg: &Config, tmp: &Path, final_dir: &Path) -> Result<(), SnapshotError> {
         fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
         let _ = fs::remove_dir_all(tmp);
         fs::create_dir_all(tmp).map_err(io(tmp))?;
         let table = tmp.join(TABLE_FILE);
-        let bytes = snapshot::encode(core, cfg, &final_dir.join(TABLE_FILE))?;
+        let bytes = snapshot::encode(state, cfg, &final_dir.join(TABLE_FILE))?;
         let mut f = fs::File::create(&table).map_err(io(&table))?;
         f.write_all(&bytes).map_err(io(&table))?;
         f.sync_all().map_err(io(&table))?;
@@ -133,8 +125,8 @@ impl SnapshotStore {
         let manifest = Manifest {
             format: MANIFEST_FORMAT,
             created_unix_ms: crate::state::now_ms(),
-            inserts: core.table.counters().inserts,
-            size: core.table.len(),
+            inserts: state.table.counters().inserts,
+            size: state.table.len(),
             file: TABLE_FILE.into(),
             bytes: bytes.len() as u64,
             crc32: crc32fast::hash(&bytes),
@@ -178,31 +170,31 @@ impl SnapshotStore {
     /// Reads, verifies and decodes the snapshot in `dir`.
     pub fn load_dir(dir: &Path, cfg: &Config) -> Result<(Manifest, ReplayState), SnapshotError> {
         let (m, bytes) = Self::read_dir(dir)?;
-        let core = snapshot::decode(&bytes, &dir.join(&m.file), cfg)?;
-        if core.table.counters().inserts != m.inserts || core.table.len() != m.size {
+        let state = snapshot::decode(&bytes, &dir.join(&m.file), cfg)?;
+        if state.table.counters().inserts != m.inserts || state.table.len() != m.size {
             return Err(corrupt(
                 dir,
                 format!(
                     "table has {} inserts and {} items, the manifest says {} and {}",
-                    core.table.counters().inserts,
-                    core.table.len(),
+                    state.table.counters().inserts,
+                    state.table.len(),
                     m.inserts,
                     m.size
                 ),
             ));
         }
-        Ok((m, core))
+        Ok((m, state))
     }
 
     /// The newest snapshot that verifies and fits `cfg`. Refused ones are reported; with none at
-    /// all, or only corrupt ones, the result holds no core (start empty). A snapshot written by an
+    /// all, or only corrupt ones, the result holds no state (start empty). A snapshot written by an
     /// incompatible config is an error when no good one remains (the config is what is wrong).
     pub fn load_latest(&self, cfg: &Config) -> Result<Loaded, SnapshotError> {
         let mut refused = Vec::new();
         for dir in self.list() {
             match Self::load_dir(&dir, cfg) {
-                Ok((_, core)) => {
-                    return Ok(Loaded { core: Some(core), from: Some(dir), refused });
+                Ok((_, state)) => {
+                    return Ok(Loaded { state: Some(state), from: Some(dir), refused });
                 }
                 Err(e) => {
                     tracing::warn!("refusing replay snapshot {}: {e}", dir.display());
@@ -213,8 +205,8 @@ impl SnapshotStore {
         let legacy = self.dir.join(LEGACY_FILE);
         if legacy.exists() {
             match snapshot::restore(&legacy, cfg) {
-                Ok(core) => {
-                    return Ok(Loaded { core: Some(core), from: Some(legacy), refused });
+                Ok(state) => {
+                    return Ok(Loaded { state: Some(state), from: Some(legacy), refused });
                 }
                 Err(e) => {
                     tracing::warn!("refusing replay snapshot {}: {e}", legacy.display());
@@ -225,7 +217,7 @@ impl SnapshotStore {
         if let Some(i) = refused.iter().position(|e| matches!(e, SnapshotError::Incompatible { .. })) {
             return Err(refused.swap_remove(i));
         }
-        Ok(Loaded { core: None, from: None, refused })
+        Ok(Loaded { state: None, from: None, refused })
     }
 }
 
@@ -244,9 +236,9 @@ pub struct ItemSummary {
     pub policy_version: u64,
 }
 
-/// The items of `core`'s table, by generation.
-pub fn items(core: &ReplayState) -> Vec<ItemSummary> {
-    let mut v: Vec<ItemSummary> = core
+/// The items of `state`'s table, by generation.
+pub fn items(state: &ReplayState) -> Vec<ItemSummary> {
+    let mut v: Vec<ItemSummary> = state
         .table
         .items
         .iter()

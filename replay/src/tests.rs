@@ -90,32 +90,34 @@ fn new_transitions_enter_at_the_running_max_priority_and_it_survives_a_snapshot(
     c.replay.default_priority = 1.0;
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("replay/snapshot.safetensors");
-    let mut core = ReplayState::new(&c);
+    let mut state = ReplayState::new(&c);
     // Before any update: the configured initial maximum.
-    let k0 = push(&mut core.table, 0, None);
-    let k1 = push(&mut core.table, 1, None);
-    assert_eq!(core.table.priority(k0), Some(1.0));
-    assert_eq!(core.table.insert_priority(), 1.0);
+    let k0 = push(&mut state.table, 0, None);
+    let k1 = push(&mut state.table, 1, None);
+    assert_eq!(state.table.priority(k0), Some(1.0));
+    assert_eq!(state.table.insert_priority(), 1.0);
     // The learner raises one priority to 3.5 and lowers another: fresh data now enters at 3.5.
-    core.table
+    state
+        .table
         .update_priorities(&[PriorityUpdate { key: k0, priority: 3.5 }, PriorityUpdate { key: k1, priority: 0.2 }]);
-    let k2 = push(&mut core.table, 2, None);
-    assert_eq!(core.table.priority(k2), Some(3.5));
+    let k2 = push(&mut state.table, 2, None);
+    assert_eq!(state.table.priority(k2), Some(3.5));
     // Lowering every priority again does not lower the running maximum (PER: max over all i < t).
-    core.table
+    state
+        .table
         .update_priorities(&[PriorityUpdate { key: k0, priority: 0.5 }, PriorityUpdate { key: k2, priority: 0.5 }]);
-    let k3 = push(&mut core.table, 3, None);
-    assert_eq!(core.table.priority(k3), Some(3.5));
+    let k3 = push(&mut state.table, 3, None);
+    assert_eq!(state.table.priority(k3), Some(3.5));
     // A priority sent with a transition may lower its entry priority, not raise it (nor the max).
-    let k4 = push(&mut core.table, 4, Some(6.0));
-    assert_eq!(core.table.priority(k4), Some(3.5));
-    assert_eq!(core.table.counters().priorities_clamped, 1);
-    let k5 = push(&mut core.table, 5, Some(0.25));
-    assert_eq!(core.table.priority(k5), Some(0.25));
-    assert_eq!(core.table.insert_priority(), 3.5);
-    core.table.update_priorities(&[PriorityUpdate { key: k5, priority: 6.0 }]);
+    let k4 = push(&mut state.table, 4, Some(6.0));
+    assert_eq!(state.table.priority(k4), Some(3.5));
+    assert_eq!(state.table.counters().counts.priorities_clamped, 1);
+    let k5 = push(&mut state.table, 5, Some(0.25));
+    assert_eq!(state.table.priority(k5), Some(0.25));
+    assert_eq!(state.table.insert_priority(), 3.5);
+    state.table.update_priorities(&[PriorityUpdate { key: k5, priority: 6.0 }]);
     // The maximum is part of the snapshot: a restored table inserts at the same level.
-    crate::snapshot::write(&core, &c, &path).unwrap();
+    crate::snapshot::write(&state, &c, &path).unwrap();
     let mut back = crate::snapshot::restore(&path, &c).unwrap();
     assert_eq!(back.table.insert_priority(), 6.0);
     let k6 = push_obs(&mut back.table, 6, None, true);
@@ -130,24 +132,24 @@ fn sent_priorities_cannot_raise_the_running_maximum_and_updates_are_capped() {
     let mut c = cfg(16);
     c.replay.default_priority = 1.0;
     c.replay.max_priority = 50.0;
-    let mut core = ReplayState::new(&c);
+    let mut state = ReplayState::new(&c);
     // A poisoned transition asks for an enormous (finite) priority: stored at the running max.
-    let k0 = push(&mut core.table, 0, Some(1e30));
-    assert_eq!(core.table.priority(k0), Some(1.0));
-    assert_eq!(core.table.insert_priority(), 1.0);
-    let k1 = push(&mut core.table, 1, None);
-    assert_eq!(core.table.priority(k1), Some(1.0));
+    let k0 = push(&mut state.table, 0, Some(1e30));
+    assert_eq!(state.table.priority(k0), Some(1.0));
+    assert_eq!(state.table.insert_priority(), 1.0);
+    let k1 = push(&mut state.table, 1, None);
+    assert_eq!(state.table.priority(k1), Some(1.0));
     // A priority update above the ceiling is applied at the ceiling, and counted.
-    let (applied, _, invalid) = core.table.update_priorities(&[PriorityUpdate { key: k1, priority: f32::MAX as f64 }]);
+    let (applied, _, invalid) = state.table.update_priorities(&[PriorityUpdate { key: k1, priority: f32::MAX as f64 }]);
     assert_eq!((applied, invalid), (1, 0));
-    assert_eq!(core.table.priority(k1), Some(50.0));
-    assert_eq!(core.table.insert_priority(), 50.0);
-    assert_eq!(core.table.counters().updates_clamped, 1);
-    assert_eq!(core.table.counters().priorities_clamped, 1);
+    assert_eq!(state.table.priority(k1), Some(50.0));
+    assert_eq!(state.table.insert_priority(), 50.0);
+    assert_eq!(state.table.counters().counts.updates_clamped, 1);
+    assert_eq!(state.table.counters().counts.priorities_clamped, 1);
     // A snapshot written under a higher ceiling restores under today's.
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("snap.safetensors");
-    crate::snapshot::write(&core, &c, &path).unwrap();
+    crate::snapshot::write(&state, &c, &path).unwrap();
     let mut lower = c.clone();
     lower.replay.max_priority = 10.0;
     let back = crate::snapshot::restore(&path, &lower).unwrap();
@@ -239,7 +241,7 @@ fn stale_priority_updates_are_dropped_and_counted() {
     assert_eq!(before, 1.0);
     assert_eq!(t.priority(slot_occupant), Some(5.0));
     assert_eq!(t.priority(old), None);
-    assert_eq!(t.counters().updates_dropped, 1);
+    assert_eq!(t.counters().counts.updates_dropped, 1);
 }
 
 #[test]
@@ -261,20 +263,20 @@ fn snapshot_restore_gives_identical_sampling() {
     c.replay.samples_per_insert = 2.0;
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("replay/snapshot.safetensors");
-    let mut core = ReplayState::new(&c);
-    core.table = filled_table(&c, 50, |i| (i % 7) as f32 + 0.5);
-    core.table.update_priorities(&[PriorityUpdate {
+    let mut state = ReplayState::new(&c);
+    state.table = filled_table(&c, 50, |i| (i % 7) as f32 + 0.5);
+    state.table.update_priorities(&[PriorityUpdate {
         key: ItemKey { generation: 45, slot: 45 % 32, _pad: 0 },
         priority: 9.0,
     }]);
-    core.limiter.on_insert(50);
-    crate::snapshot::write(&core, &c, &path).unwrap();
+    state.limiter.on_insert(50);
+    crate::snapshot::write(&state, &c, &path).unwrap();
     let mut back = crate::snapshot::restore(&path, &c).unwrap();
-    assert_eq!(back.table.len(), core.table.len());
-    assert_eq!(back.table.counters(), core.table.counters());
-    assert_eq!(back.limiter, core.limiter);
+    assert_eq!(back.table.len(), state.table.len());
+    assert_eq!(back.table.counters(), state.table.counters());
+    assert_eq!(back.limiter, state.limiter);
     for _ in 0..5 {
-        let a = core.table.sample(16, &mut core.rng).unwrap();
+        let a = state.table.sample(16, &mut state.rng).unwrap();
         let b = back.table.sample(16, &mut back.rng).unwrap();
         assert_eq!(a, b);
     }
@@ -346,13 +348,13 @@ fn roundtrip<T: Transport>(t: T, c: &Config) {
     let mut t2 = tr(&clouds[20], &clouds[23], None);
     t2.policy_version = 2;
     actor.send(&t2).unwrap();
-    let core = server.stop().unwrap();
-    assert_eq!(core.table.len(), 21);
-    assert_eq!(core.table.rejected_total(), 0);
+    let state = server.stop().unwrap();
+    assert_eq!(state.table.len(), 21);
+    assert_eq!(state.table.rejected_total(), 0);
     // 20 transitions over 23 + 1 observations, each sent once.
-    assert_eq!(core.table.observations(), 24);
-    assert_eq!(core.table.counters().updates_applied, 16);
-    assert_eq!(core.table.counters().actors[&3].inserts, 21);
+    assert_eq!(state.table.observations(), 24);
+    assert_eq!(state.table.counters().counts.updates_applied, 16);
+    assert_eq!(state.table.counters().actors[&3].inserts, 21);
 }
 
 /// Transitions that name their observations by key (as the adder's do): each observation is sent
@@ -379,11 +381,11 @@ fn keyed_observations_are_sent_once<T: Transport>(t: T, c: &Config) {
         assert_eq!(&b.obs[i * n..(i + 1) * n], &f16_rounded(&clouds[o]), "obs of item {g}");
         assert_eq!(&b.next_obs[i * n..(i + 1) * n], &f16_rounded(&clouds[no]), "next obs of item {g}");
     }
-    let core = server.stop().unwrap();
-    assert_eq!(core.table.len(), 21);
-    assert_eq!(core.table.rejected_total(), 0);
+    let state = server.stop().unwrap();
+    assert_eq!(state.table.len(), 21);
+    assert_eq!(state.table.rejected_total(), 0);
     // Observations 0..23 once each, and observation 25 once for the transition to itself.
-    assert_eq!(core.table.observations(), 24);
+    assert_eq!(state.table.observations(), 24);
 }
 
 fn validation<T: Transport>(t: T, c: &Config) {
@@ -438,9 +440,9 @@ fn validation<T: Transport>(t: T, c: &Config) {
         assert!(Instant::now() < deadline);
         std::thread::sleep(Duration::from_millis(5));
     }
-    let core = server.stop().unwrap();
-    assert_eq!(core.table.len(), 2, "only the two good transitions are stored");
-    let r = &core.table.counters().rejected;
+    let state = server.stop().unwrap();
+    assert_eq!(state.table.len(), 2, "only the two good transitions are stored");
+    let r = &state.table.counters().rejected;
     let mut want = vec![0u64; RejectReason::ALL.len()];
     for (reason, _) in &bad {
         want[reason.index()] += 1;
@@ -522,8 +524,8 @@ fn restart_is_a_new_stream<T: Transport>(t: T, c: &Config) {
     for i in 0..3 {
         a.send(&tr(&clouds[i], &clouds[i + 1], None)).unwrap();
     }
-    let core = server.stop().unwrap();
-    let ac = &core.table.counters().actors[&5];
+    let state = server.stop().unwrap();
+    let ac = &state.table.counters().actors[&5];
     assert_eq!((ac.inserts, ac.restarts, ac.gaps, ac.rejected), (7, 1, 0, 0));
 }
 
@@ -610,7 +612,7 @@ fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one(
     assert_eq!(list.len(), 2, "{list:?}");
     assert_eq!(std::fs::read_dir(&sdir).unwrap().count(), 2);
     let loaded = store.load_latest(&c).unwrap();
-    assert_eq!(loaded.core.as_ref().unwrap().table.len(), 10);
+    assert_eq!(loaded.state.as_ref().unwrap().table.len(), 10);
     assert_eq!(loaded.from.as_ref(), Some(&list[0]));
     // A corrupt newest snapshot is refused by name and the previous one is used.
     let older = inserts_of(&list[1]);
@@ -621,14 +623,14 @@ fn periodic_snapshots_keep_the_last_k_and_restore_falls_back_past_a_corrupt_one(
     std::fs::write(&f, bytes).unwrap();
     let loaded = store.load_latest(&c).unwrap();
     assert_eq!(loaded.from.as_ref(), Some(&list[1]));
-    assert_eq!(loaded.core.unwrap().table.counters().inserts, older);
+    assert_eq!(loaded.state.unwrap().table.counters().inserts, older);
     assert_eq!(loaded.refused.len(), 1);
     let why = loaded.refused[0].to_string();
     assert!(why.contains(&f.display().to_string()) && why.contains("checksum"), "{why}");
     // A truncated manifest of the other one too: nothing usable, start empty, both reported.
     std::fs::write(list[1].join("manifest.json"), "{").unwrap();
     let loaded = store.load_latest(&c).unwrap();
-    assert!(loaded.core.is_none() && loaded.refused.len() == 2);
+    assert!(loaded.state.is_none() && loaded.refused.len() == 2);
     // An incompatible config is an error naming the field, not an empty start.
     let mut other = c.clone();
     other.replay.capacity = 128;
@@ -680,7 +682,7 @@ fn a_flood_of_actor_ids_is_bounded_by_the_capacity_and_idle_streams_give_their_p
     // A stream silent for `stream_idle_s` gives its place to a new id; the others stay.
     assert_eq!(first_of(&mut t, 7, 10_999), Err(RejectReason::TooManyStreams));
     first_of(&mut t, 7, 11_000).expect("the stream silent longest gave its place");
-    assert_eq!((t.streams(), t.counters().streams_expired), (4, 1));
+    assert_eq!((t.streams(), t.counters().counts.streams_expired), (4, 1));
     assert!(t.counters().actors.contains_key(&7));
     assert!(t.observations() <= bound);
 }
@@ -694,20 +696,20 @@ fn a_snapshot_that_does_not_decode_fails_its_write_and_the_previous_one_stays() 
     let c = cfg(16);
     let dir = tempfile::tempdir().unwrap();
     let store = SnapshotStore::new(&dir.path().join("replay"), 1);
-    let mut core = ReplayState::new(&c);
+    let mut state = ReplayState::new(&c);
     for i in 0..5 {
-        push(&mut core.table, i, None);
+        push(&mut state.table, i, None);
     }
-    let good = store.save(&core, &c).unwrap();
+    let good = store.save(&state, &c).unwrap();
     let restores_the_good_one = |store: &SnapshotStore| {
         assert_eq!(store.list(), vec![good.clone()], "the previous snapshot stays, nothing else");
         let loaded = store.load_latest(&c).unwrap();
         assert_eq!(loaded.from.as_deref(), Some(good.as_path()));
-        assert_eq!(loaded.core.expect("restored").table.len(), 5);
+        assert_eq!(loaded.state.expect("restored").table.len(), 5);
     };
     // State that encodes but does not decode (JSON writes a non-finite number as null).
     let mut bad = ReplayState::new(&c);
-    bad.table = core.table.clone();
+    bad.table = state.table.clone();
     bad.insert_blocked_s = f64::INFINITY;
     let e = store.save(&bad, &c).expect_err("a snapshot no restore can read must not be written");
     assert!(e.to_string().contains("read-back"), "{e}");
@@ -726,9 +728,9 @@ fn a_snapshot_that_does_not_decode_fails_its_write_and_the_previous_one_stays() 
         policy_version: u64::MAX,
     };
     for a in 0..320_000u32 {
-        core.table.counters.actors.insert(4_000_000_000 - a, huge.clone());
+        state.table.counters.actors.insert(4_000_000_000 - a, huge.clone());
     }
-    let e = store.save(&core, &c).expect_err("a header past the limit must not be written");
+    let e = store.save(&state, &c).expect_err("a header past the limit must not be written");
     assert!(e.to_string().contains("header too large"), "{e}");
     restores_the_good_one(&store);
 }
@@ -784,9 +786,9 @@ fn a_snapshot_manifest_naming_a_file_elsewhere_is_refused() {
     use crate::store::SnapshotStore;
     let c = cfg(16);
     let dir = tempfile::tempdir().unwrap();
-    let mut core = ReplayState::new(&c);
-    push(&mut core.table, 0, None);
-    let snap = SnapshotStore::new(&dir.path().join("replay"), 1).save(&core, &c).unwrap();
+    let mut state = ReplayState::new(&c);
+    push(&mut state.table, 0, None);
+    let snap = SnapshotStore::new(&dir.path().join("replay"), 1).save(&state, &c).unwrap();
     std::fs::copy(snap.join(crate::store::TABLE_FILE), dir.path().join("elsewhere")).unwrap();
     let m = std::fs::read_to_string(snap.join("manifest.json")).unwrap();
     for name in ["../../elsewhere", "/etc/hostname", "..", ""] {

@@ -268,17 +268,10 @@ pub struct ActorCounters {
     pub policy_version: u64,
 }
 
-/// Counters of the table (persisted in snapshots).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct TableCounters {
-    /// Transitions stored, ever (= next generation).
-    pub inserts: u64,
-    /// Transitions rejected, by [`RejectReason::index`].
-    pub rejected: Vec<u64>,
-    /// Items sampled, ever.
-    pub sampled: u64,
-    /// Batches served.
-    pub batches: u64,
+/// The table's counters that [`crate::stats::Stats`] reports as they are (flattened into both, so
+/// the snapshot's and the stats' JSON keep the plain field names).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counts {
     /// Priority updates applied.
     pub updates_applied: u64,
     /// Priority updates dropped because their item was evicted (generation mismatch).
@@ -292,13 +285,29 @@ pub struct TableCounters {
     /// sender may lower its transition's entry priority, never raise it).
     #[serde(default)]
     pub priorities_clamped: u64,
+    /// Streams that gave their place to a new actor id after `replay.stream_idle_s` of silence.
+    #[serde(default)]
+    pub streams_expired: u64,
+}
+
+/// Counters of the table (persisted in snapshots).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TableCounters {
+    /// Transitions stored, ever (= next generation).
+    pub inserts: u64,
+    /// Transitions rejected, by [`RejectReason::index`].
+    pub rejected: Vec<u64>,
+    /// Items sampled, ever.
+    pub sampled: u64,
+    /// Batches served.
+    pub batches: u64,
+    /// The priority-update counters, reported by the stats under the same names.
+    #[serde(flatten)]
+    pub counts: Counts,
     /// Items evicted (FIFO).
     pub evicted: u64,
     /// Per actor id (of the streams held: an expired stream's counters go with it).
     pub actors: HashMap<u32, ActorCounters>,
-    /// Streams that gave their place to a new actor id after `replay.stream_idle_s` of silence.
-    #[serde(default)]
-    pub streams_expired: u64,
     /// Largest raw priority ever set by a priority update (at most `replay.max_priority`); 0
     /// before any. A transition enters at the max of this and `replay.default_priority`
     /// (PER/Rainbow: new data at the maximum priority seen so far), or lower if its sender asked
@@ -437,7 +446,7 @@ impl Table {
         };
         if let Some(old) = expire {
             self.counters.actors.remove(&old);
-            self.counters.streams_expired += 1;
+            self.counters.counts.streams_expired += 1;
         }
         // Stream bookkeeping first: every decodable message consumes its number.
         let counters = self.counters.actors.entry(actor).or_default();
@@ -479,7 +488,7 @@ impl Table {
         let priority = if h.priority < 0.0 {
             ceiling
         } else if h.priority as f64 > ceiling {
-            self.counters.priorities_clamped += 1;
+            self.counters.counts.priorities_clamped += 1;
             ceiling
         } else {
             h.priority as f64
@@ -737,7 +746,7 @@ impl Table {
             match &mut self.items[slot] {
                 Some(it) if it.generation == u.key.generation => {
                     if u.priority > ceiling {
-                        self.counters.updates_clamped += 1;
+                        self.counters.counts.updates_clamped += 1;
                     }
                     let p = u.priority.min(ceiling);
                     it.priority = p;
@@ -749,9 +758,9 @@ impl Table {
                 _ => dropped += 1,
             }
         }
-        self.counters.updates_applied += applied;
-        self.counters.updates_dropped += dropped;
-        self.counters.updates_invalid += invalid;
+        self.counters.counts.updates_applied += applied;
+        self.counters.counts.updates_dropped += dropped;
+        self.counters.counts.updates_invalid += invalid;
         (applied, dropped, invalid)
     }
 
