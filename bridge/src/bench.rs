@@ -19,7 +19,7 @@ use zenoh::Wait;
 
 use crate::envelope::{self, Kind};
 use crate::gate::Limits;
-use crate::learner_host::{Door, Inbox, admit};
+use crate::learner_host::{Door, HostBook, admit};
 use crate::{BridgeError, Keys, zerr};
 
 /// What `bridge bench --json` prints.
@@ -137,7 +137,7 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
     let users = [(BENCH_SIGNER.0.to_string(), BENCH_SIGNER.1.to_vec())].into();
     // No limit of the gate's stops what the bench measures.
     let unlimited = Limits { rate: 1e9, control_rate: 1e9, depth: 1 << 20, max_transition: usize::MAX };
-    let inbox = Arc::new(Door::new(Inbox::with_users(users), unlimited));
+    let inbox = Arc::new(Door::new(HostBook::with_users(users), unlimited));
     let admitted = Arc::new(AtomicU64::new(0));
     let (cb_inbox, cb_keys) = (inbox.clone(), keys.clone());
     let (first, last) = (Arc::new(Mutex::new(None::<Instant>)), Arc::new(Mutex::new(None::<Instant>)));

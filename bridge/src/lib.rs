@@ -433,7 +433,7 @@ mod tests {
             let server = zenoh::open(zc).wait().unwrap();
             let users = secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect();
             let limits = gate::Limits::of(&Default::default());
-            let inbox = Arc::new(learner_host::Door::new(learner_host::Inbox::with_users(users), limits));
+            let inbox = Arc::new(learner_host::Door::new(learner_host::HostBook::with_users(users), limits));
             let keys = Keys::new(&learner);
             let arrived = Arc::new(AtomicU64::new(0));
             let (cb_inbox, cb_keys, cb_arrived) = (inbox.clone(), keys.clone(), arrived.clone());

@@ -59,7 +59,7 @@ pub(crate) struct Remote {
 }
 
 #[derive(Debug)]
-pub(crate) struct Inbox {
+pub(crate) struct HostBook {
     pub(crate) hosts: BTreeMap<String, Remote>,
     /// Every actor host's password (`transport.dictionary_file`): when set, only these hosts are
     /// admitted and each message must be signed by the host its key names.
@@ -77,28 +77,28 @@ pub(crate) struct Inbox {
     max_return: f64,
 }
 
-impl Inbox {
+impl HostBook {
     /// `host`'s password (what messages to and from it are signed with), when the run has them.
     pub(crate) fn password_of(&self, host: &str) -> Option<&[u8]> {
         self.users.as_ref().and_then(|u| u.get(host)).map(Vec::as_slice)
     }
     /// An inbox admitting only the hosts of `users` (name → password), their messages signed.
-    pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> Inbox {
-        Inbox { users: Some(users), ..Inbox::default() }
+    pub(crate) fn with_users(users: BTreeMap<String, Vec<u8>>) -> HostBook {
+        HostBook { users: Some(users), ..HostBook::default() }
     }
     /// This inbox, checking every actor host's [`Hello`] against `ours`.
-    pub(crate) fn checking(self, ours: Hello) -> Inbox {
-        Inbox { ours: Some(ours), ..self }
+    pub(crate) fn checking(self, ours: Hello) -> HostBook {
+        HostBook { ours: Some(ours), ..self }
     }
     /// This inbox, refusing transitions whose n-step return or discount `cfg` cannot produce.
-    pub(crate) fn bounding(self, cfg: &Config) -> Inbox {
-        Inbox { max_return: max_abs_return(cfg), ..self }
+    pub(crate) fn bounding(self, cfg: &Config) -> HostBook {
+        HostBook { max_return: max_abs_return(cfg), ..self }
     }
 }
 
-impl Default for Inbox {
+impl Default for HostBook {
     fn default() -> Self {
-        Inbox {
+        HostBook {
             hosts: BTreeMap::new(),
             users: None,
             identity_refused: 0,
@@ -144,24 +144,24 @@ fn refuse(r: &mut Remote, reason: &str) {
 
 /// Where messages from actor hosts come in: the per-host [`Gate`] (size and rate, before anything
 /// that costs in proportion to a message, and under no lock another host takes), then the
-/// envelope's CRC and signature (under no lock), then the [`Inbox`] (what a message may change,
+/// envelope's CRC and signature (under no lock), then the [`HostBook`] (what a message may change,
 /// under one lock held for a few field updates).
 pub(crate) struct Door {
     gate: Gate,
     /// The inbox's passwords, read without its lock.
     users: Option<Arc<BTreeMap<String, Vec<u8>>>>,
-    inbox: Mutex<Inbox>,
+    inbox: Mutex<HostBook>,
 }
 
 impl Door {
     /// The door of `inbox`, holding each host to `limits`.
-    pub(crate) fn new(inbox: Inbox, limits: Limits) -> Door {
+    pub(crate) fn new(inbox: HostBook, limits: Limits) -> Door {
         let users = inbox.users.clone().map(Arc::new);
         let gate = Gate::new(limits, inbox.users.as_ref().map(|u| u.keys().cloned().collect()));
         Door { gate, users, inbox: Mutex::new(inbox) }
     }
     /// The inbox.
-    pub(crate) fn lock(&self) -> LockResult<MutexGuard<'_, Inbox>> {
+    pub(crate) fn lock(&self) -> LockResult<MutexGuard<'_, HostBook>> {
         self.inbox.lock()
     }
     /// Adds what the gate refused since the last call to the hosts' counters (a host only the
@@ -386,7 +386,7 @@ impl<T: Transport> LearnerHost<T> {
     /// Runs until `stop` is set. `ready` is called once the Zenoh session listens and the local
     /// end exists.
     pub fn run(&self, stop: &AtomicBool, ready: impl FnOnce()) -> Result<(), BridgeError> {
-        let mut s = Serving::open(self)?;
+        let mut s = Relay::open(self)?;
         ready();
         tracing::info!(listen = ?self.cfg.transport.listen, "learner-host bridge listening");
         let mut last_write = Instant::now();
@@ -430,7 +430,7 @@ impl<T: Transport> LearnerHost<T> {
 
 /// What the hosts file says of `inbox` (and `unknown_hosts` messages under names no host has):
 /// every host's counters, and the numbering and credit a restarted bridge continues from.
-fn hosts_file(inbox: &Inbox, unknown_hosts: u64) -> BridgeHosts {
+fn hosts_file(inbox: &HostBook, unknown_hosts: u64) -> BridgeHosts {
     let hosts = inbox
         .hosts
         .values()
@@ -456,7 +456,7 @@ fn hosts_file(inbox: &Inbox, unknown_hosts: u64) -> BridgeHosts {
 
 /// Forgets the hosts of `inbox` that sent nothing for `after` before `now` (and have nothing
 /// queued), with their actor ids in `ids`; their names.
-fn expire_hosts(inbox: &mut Inbox, ids: &mut IdMap, after: Duration, now: Instant) -> Vec<String> {
+fn expire_hosts(inbox: &mut HostBook, ids: &mut IdMap, after: Duration, now: Instant) -> Vec<String> {
     let gone: Vec<String> = inbox
         .hosts
         .iter()
@@ -544,8 +544,8 @@ impl IdMap {
     }
 }
 
-mod serving;
+mod relay;
 #[cfg(test)]
 mod tests;
 
-use serving::Serving;
+use relay::Relay;

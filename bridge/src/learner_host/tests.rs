@@ -22,7 +22,7 @@ fn refused(inbox: &Door, host: &str, reason: &str) -> u64 {
 
 #[test]
 fn bad_messages_are_refused_and_counted_per_host() {
-    let inbox = Door::new(Inbox::default(), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default(), lim(1e6, 16));
     let good = envelope::encode(Kind::Transition, 5, 0, &transition(0, 0));
     admit(&inbox, "a", &good);
     let mut crc = envelope::encode(Kind::Transition, 5, 1, &transition(0, 1));
@@ -60,7 +60,7 @@ fn bad_messages_are_refused_and_counted_per_host() {
 fn junk_under_a_hosts_key_changes_nothing_of_that_host() {
     for users in [None, Some(BTreeMap::from([("a".to_string(), b"pw-a".to_vec())]))] {
         let authenticated = users.is_some();
-        let inbox = Door::new(users.map_or_else(Inbox::default, Inbox::with_users), lim(1e6, 16));
+        let inbox = Door::new(users.map_or_else(HostBook::default, HostBook::with_users), lim(1e6, 16));
         let msg =
             |seq: u64| envelope::encode_signed(Kind::Transition, 5, seq, &transition(0, seq), Some(("a", b"pw-a")));
         admit(&inbox, "a", &msg(0));
@@ -112,7 +112,7 @@ fn returns_beyond_what_eq1_can_pay_are_refused() {
     // cpu: 1.25 per point, 64 × 48 rays, 3 steps of γ 0.9.
     let rays = (cfg.sensor.width * cfg.sensor.height) as f64;
     assert!(bound >= 1.25 * rays && bound.is_finite(), "{bound}");
-    let inbox = Door::new(Inbox::default().bounding(&cfg), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default().bounding(&cfg), lim(1e6, 16));
     let send = |seq: u64, ret: f32, discount: f32| {
         admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition_returning(seq, ret, discount)))
     };
@@ -129,7 +129,7 @@ fn returns_beyond_what_eq1_can_pay_are_refused() {
 
 #[test]
 fn a_flood_is_cut_to_the_rate_and_the_queue_is_bounded() {
-    let inbox = Door::new(Inbox::default(), lim(100.0, 1000));
+    let inbox = Door::new(HostBook::default(), lim(100.0, 1000));
     for seq in 0..500 {
         admit(&inbox, "flood", &envelope::encode(Kind::Transition, 1, seq, &transition(0, seq)));
     }
@@ -137,7 +137,7 @@ fn a_flood_is_cut_to_the_rate_and_the_queue_is_bounded() {
     let queued = inbox.lock().unwrap().hosts["flood"].queue.len() as u64;
     assert!((100..=110).contains(&queued), "{queued}");
     assert_eq!(refused(&inbox, "flood", "flood"), 500 - queued);
-    let inbox = Door::new(Inbox::default(), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default(), lim(1e6, 16));
     for seq in 0..50 {
         admit(&inbox, "slow", &envelope::encode(Kind::Transition, 1, seq, &transition(0, seq)));
     }
@@ -151,7 +151,7 @@ fn a_flood_is_cut_to_the_rate_and_the_queue_is_bounded() {
 fn a_host_signing_as_another_is_refused_and_changes_nothing_of_that_host() {
     let users: BTreeMap<String, Vec<u8>> =
         [("a".to_string(), b"pw-a".to_vec()), ("b".to_string(), b"pw-b".to_vec())].into();
-    let inbox = Door::new(Inbox::with_users(users), lim(1e6, 16));
+    let inbox = Door::new(HostBook::with_users(users), lim(1e6, 16));
     let signed = |host: &str, key: &[u8], inc: u64, seq: u64| {
         envelope::encode_signed(Kind::Transition, inc, seq, &transition(0, seq), Some((host, key)))
     };
@@ -190,7 +190,7 @@ fn a_host_signing_as_another_is_refused_and_changes_nothing_of_that_host() {
 #[test]
 fn a_replayed_message_of_an_older_incarnation_admits_nothing_twice() {
     let users = BTreeMap::from([("a".to_string(), b"pw-a".to_vec())]);
-    let inbox = Door::new(Inbox::with_users(users), lim(1e6, 64));
+    let inbox = Door::new(HostBook::with_users(users), lim(1e6, 64));
     let signed = |kind: Kind, inc: u64, seq: u64, payload: &[u8]| {
         envelope::encode_signed(kind, inc, seq, payload, Some(("a", b"pw-a")))
     };
@@ -242,7 +242,7 @@ fn a_replayed_message_of_an_older_incarnation_admits_nothing_twice() {
 /// one per 1 / [`INCARNATION_RATE`] seconds, and its control messages at the gate's rate.
 #[test]
 fn a_host_restarting_in_a_loop_or_chattering_is_held_to_a_rate() {
-    let inbox = Door::new(Inbox::default(), Limits { control_rate: 50.0, ..lim(1e6, 16) });
+    let inbox = Door::new(HostBook::default(), Limits { control_rate: 50.0, ..lim(1e6, 16) });
     let status =
         |inc: u64, seq: u64| envelope::encode(Kind::Status, inc, seq, bytemuck::bytes_of(&HostStatus::default()));
     for inc in 1..=20 {
@@ -277,7 +277,7 @@ fn incarnations_grow_across_restarts_and_a_bad_record_is_refused_by_name() {
 
 #[test]
 fn a_crafted_last_sequence_number_is_refused_without_overflow() {
-    let inbox = Door::new(Inbox::default(), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default(), lim(1e6, 16));
     admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX - 1, &transition(0, 0)));
     admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, u64::MAX, &transition(0, 0)));
     assert_eq!(refused(&inbox, "a", "malformed"), 1);
@@ -285,7 +285,7 @@ fn a_crafted_last_sequence_number_is_refused_without_overflow() {
 
 #[test]
 fn made_up_host_names_cannot_grow_memory() {
-    let inbox = Door::new(Inbox::default(), lim(1e6, 4));
+    let inbox = Door::new(HostBook::default(), lim(1e6, 4));
     let m = envelope::encode(Kind::Transition, 1, 0, &transition(0, 0));
     for i in 0..MAX_HOSTS + 10 {
         admit(&inbox, &format!("h{i}"), &m);
@@ -308,14 +308,14 @@ fn forward_all(inbox: &Door) {
 fn a_restarted_bridge_continues_each_hosts_numbering_and_credit() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("hosts.json");
-    let inbox = Door::new(Inbox::default(), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default(), lim(1e6, 16));
     for seq in 0..5 {
         admit(&inbox, "a", &envelope::encode(Kind::Transition, 5, seq, &transition(0, seq)));
     }
     forward_all(&inbox);
     std::fs::write(&file, serde_json::to_vec(&inbox.hosts_file()).unwrap()).unwrap();
     // The bridge restarts: the same host goes on with its next number.
-    let restarted = Door::new(Inbox::default(), lim(1e6, 16));
+    let restarted = Door::new(HostBook::default(), lim(1e6, 16));
     let _ids = IdMap::restore(&file, &restarted, 16);
     admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 5, &transition(0, 5)));
     let g = restarted.lock().unwrap();
@@ -332,7 +332,7 @@ fn a_restarted_bridge_continues_each_hosts_numbering_and_credit() {
     admit(&restarted, "a", &envelope::encode(Kind::Transition, 5, 9, &transition(0, 9)));
     assert_eq!(restarted.lock().unwrap().hosts["a"].queue.len(), 3); // 5, 8 and 9
     std::fs::write(&file, serde_json::to_vec(&restarted.hosts_file()).unwrap()).unwrap();
-    let again = Door::new(Inbox::default(), lim(1e6, 16));
+    let again = Door::new(HostBook::default(), lim(1e6, 16));
     let _ids = IdMap::restore(&file, &again, 16);
     admit(&again, "a", &envelope::encode(Kind::Transition, 5, 10, &transition(0, 10)));
     let g = again.lock().unwrap();
@@ -343,7 +343,7 @@ fn a_restarted_bridge_continues_each_hosts_numbering_and_credit() {
 
 #[test]
 fn hosts_silent_past_the_expiry_are_forgotten_with_their_ids() {
-    let inbox = Door::new(Inbox::default(), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default(), lim(1e6, 16));
     let mut ids = IdMap::restore(std::path::Path::new("/nonexistent/hosts.json"), &inbox, 2);
     let t0 = Instant::now();
     for h in ["a", "b", "c"] {
@@ -377,7 +377,7 @@ fn a_host_whose_hello_differs_is_refused_naming_the_field_and_its_transitions_ar
     theirs.rainbow.gamma = 0.5;
     let mut fine = ours.clone();
     fine.rainbow.lr = 1.0; // the learner's business only
-    let inbox = Door::new(Inbox::default().checking(Hello::of(&ours)), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default().checking(Hello::of(&ours)), lim(1e6, 16));
     let hello = |cfg: &common::config::Config| envelope::encode(Kind::Hello, 3, 0, &Hello::of(cfg).encode());
     admit(&inbox, "odd", &hello(&theirs));
     admit(&inbox, "ok", &hello(&fine));
@@ -420,7 +420,7 @@ fn transitions_before_the_hosts_hello_are_refused_and_a_checked_host_survives_a_
     let cfg = common::config::Config::default();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("hosts.json");
-    let inbox = Door::new(Inbox::default().checking(Hello::of(&cfg)), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default().checking(Hello::of(&cfg)), lim(1e6, 16));
     let t = |inc: u64, seq: u64| envelope::encode(Kind::Transition, inc, seq, &transition(0, seq));
     for seq in 0..3 {
         admit(&inbox, "a", &t(5, seq));
@@ -436,7 +436,7 @@ fn transitions_before_the_hosts_hello_are_refused_and_a_checked_host_survives_a_
     forward_all(&inbox);
     std::fs::write(&file, serde_json::to_vec(&inbox.hosts_file()).unwrap()).unwrap();
     // Restarted: the same incarnation goes on without a new hello.
-    let restarted = Door::new(Inbox::default().checking(Hello::of(&cfg)), lim(1e6, 16));
+    let restarted = Door::new(HostBook::default().checking(Hello::of(&cfg)), lim(1e6, 16));
     let _ids = IdMap::restore(&file, &restarted, 16);
     admit(&restarted, "a", &t(5, 4));
     assert_eq!(restarted.lock().unwrap().hosts["a"].queue.len(), 1, "a checked host was refused after a restart");
@@ -451,7 +451,7 @@ fn transitions_before_the_hosts_hello_are_refused_and_a_checked_host_survives_a_
 #[test]
 fn a_hellos_refusal_shows_the_peers_strings_escaped_and_cut() {
     let ours = common::config::Config::default();
-    let inbox = Door::new(Inbox::default().checking(Hello::of(&ours)), lim(1e6, 16));
+    let inbox = Door::new(HostBook::default().checking(Hello::of(&ours)), lim(1e6, 16));
     let mut theirs = Hello::of(&ours);
     let evil = format!("0.5\n2026-12-24T00:00:00Z ERROR forged line \u{1b}[31m{}\u{202e}", "x".repeat(40_000));
     for (k, v) in theirs.compatibility.iter_mut() {

@@ -1,4 +1,4 @@
-//! The learner host's bridge while it serves ([`Serving`]): the Zenoh session with its
+//! The learner host's bridge while it serves ([`Relay`]): the Zenoh session with its
 //! subscriber (every message through [`super::admit_payload`]), the forwarding of queued
 //! transitions to the replay server, and the weights ([`HostWeights`], a sending thread per host)
 //! and acknowledgements going down.
@@ -11,7 +11,7 @@ use transport::wire;
 use transport::{ActorEnd, Transport, TransportError};
 use zenoh::Wait;
 
-use super::{Door, IdMap, Inbox, LearnerHost, admit_payload, expire_hosts, max_upward_message};
+use super::{Door, HostBook, IdMap, LearnerHost, admit_payload, expire_hosts, max_upward_message};
 use crate::envelope::{self, Hello, HostAck, Kind};
 use crate::gate::Limits;
 use crate::{BridgeError, Keys, zerr};
@@ -113,7 +113,7 @@ impl Drop for HostWeights {
 
 /// The learner host's bridge while it serves: the Zenoh session with its subscriber and
 /// publishers, the replay server's actor end, the id map and what went out last.
-pub(super) struct Serving<T: Transport> {
+pub(super) struct Relay<T: Transport> {
     session: zenoh::Session,
     keys: Keys,
     pub(super) inbox: Arc<Door>,
@@ -141,7 +141,7 @@ pub(super) struct Serving<T: Transport> {
     acks_dirty: bool,
 }
 
-impl<T: Transport> Serving<T> {
+impl<T: Transport> Relay<T> {
     /// Opens the Zenoh session (listening), subscribes to every host's transitions and status
     /// (checked and queued per host by [`admit`]), declares the weights publisher and makes the
     /// replay server's actor end.
@@ -159,9 +159,9 @@ impl<T: Transport> Serving<T> {
         let session = zenoh::open(zc).wait().map_err(crate::zerr("open session"))?;
         let inbox = Arc::new(Door::new(
             if t.dictionary_file.is_empty() {
-                Inbox::default()
+                HostBook::default()
             } else {
-                Inbox::with_users(secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect())
+                HostBook::with_users(secrets.users.iter().map(|(u, p)| (u.clone(), p.clone().into_bytes())).collect())
             }
             .checking(Hello::of(&bridge.cfg))
             .bounding(&bridge.cfg),
@@ -182,7 +182,7 @@ impl<T: Transport> Serving<T> {
             .map_err(zerr("declare subscriber"))?;
         let end = bridge.transport.actor_end()?;
         let heartbeat = Duration::from_millis((t.link_timeout_ms / 5).max(10));
-        Ok(Serving {
+        Ok(Relay {
             session,
             keys,
             inbox,
