@@ -145,54 +145,81 @@ pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
     let mut runs = Vec::new();
     let mut sources = Vec::new();
     for dir in std::iter::once(&req.run_dir).chain(&req.compare) {
-        let bad = |message: String| ReportError::Run { run: dir.clone(), message };
-        let cfg = Config::from_toml_file(&dir.join("config.toml")).map_err(|e| bad(e.to_string()))?;
-        let episodes = dir.join("metrics").join("episodes.csv");
-        let returns = common::metrics::read_column(&episodes, "return")
-            .map_err(|e| bad(format!("{}: {e}", episodes.display())))?;
-        if returns.is_empty() {
-            return Err(bad(format!("{} has no episodes yet", episodes.display())));
-        }
-        let source = Source::run_dir(dir).map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
-        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
-        tracing::info!(run = %dir.display(), checkpoint = %source.checkpoint.display(), trials = req.trials, "evaluating");
-        let plan = Plan {
-            trials: req.trials,
-            seed: req.seed,
-            policies: PolicyKind::ALL.to_vec(),
-            lookahead: true,
-            revisits: req.revisits,
-            epsilon: 0.0,
-        };
-        let (eval, results) = evaluate::evaluate(&exe, Some(&source), &source.cfg, &plan, req.processes, |_| {})
-            .map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
-        let rel = format!("evaluation/{name}");
-        evaluate::write_outputs(&out.join(&rel), &eval, &results)
-            .map_err(|source| ReportError::Eval { run: dir.clone(), source })?;
-        let smoothed = common::stats::smooth(&returns, 0.99);
-        let tail = &returns[returns.len().saturating_sub(100)..];
-        runs.push((
-            RunEntry {
-                run_dir: dir.display().to_string(),
-                name,
-                network: cfg.network.name.to_string(),
-                seed: cfg.run.seed,
-                episodes: returns.len(),
-                final_smoothed_return: *smoothed.last().expect("non-empty"),
-                last100_mean_return: common::stats::mean(tail),
-                evaluation: eval,
-                evaluation_json: format!("{rel}/evaluation.json"),
-            },
-            smoothed,
-        ));
+        let (entry, smoothed, source) = evaluate_run(req, dir, &exe, &out)?;
+        runs.push((entry, smoothed));
         sources.push(source);
     }
-    let mut figs = Vec::new();
-    let rel = |p: &Path| p.strip_prefix(&out).unwrap_or(p).display().to_string();
+    let mut figs = fig3(&runs, &out)?;
+    let (more, counts) = fig4_fig5(req, &sources[0], &out)?;
+    figs.extend(more);
+    let summary = ReportSummary {
+        runs: runs.into_iter().map(|(r, _)| r).collect(),
+        table1: table1(&exe, &sources)?,
+        figures: figs.iter().map(|p| p.strip_prefix(&out).unwrap_or(p).display().to_string()).collect(),
+        representatives: counts,
+    };
+    let json = serde_json::to_string_pretty(&summary).expect("summary serializes");
+    let p = out.join("report.json");
+    common::run::write_atomic(&p, json.as_bytes()).map_err(io(&p))?;
+    let p = out.join("report.md");
+    common::run::write_atomic(&p, markdown(&summary, req).as_bytes()).map_err(io(&p))?;
+    Ok((out, summary))
+}
 
-    // Fig. 3 left: one hue per network, one shade per seed (in seed order within a network).
+/// Evaluates one run of the report (its newest good checkpoint) and writes its evaluation under
+/// `out/evaluation/<name>`; its row, its smoothed learning curve and its checkpoint.
+fn evaluate_run(
+    req: &Request,
+    dir: &Path,
+    exe: &Path,
+    out: &Path,
+) -> Result<(RunEntry, Vec<f64>, Source), ReportError> {
+    let bad = |message: String| ReportError::Run { run: dir.to_path_buf(), message };
+    let cfg = Config::from_toml_file(&dir.join("config.toml")).map_err(|e| bad(e.to_string()))?;
+    let episodes = dir.join("metrics").join("episodes.csv");
+    let returns =
+        common::metrics::read_column(&episodes, "return").map_err(|e| bad(format!("{}: {e}", episodes.display())))?;
+    if returns.is_empty() {
+        return Err(bad(format!("{} has no episodes yet", episodes.display())));
+    }
+    let source = Source::run_dir(dir).map_err(|source| ReportError::Eval { run: dir.to_path_buf(), source })?;
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    tracing::info!(run = %dir.display(), checkpoint = %source.checkpoint.display(), trials = req.trials, "evaluating");
+    let plan = Plan {
+        trials: req.trials,
+        seed: req.seed,
+        policies: PolicyKind::ALL.to_vec(),
+        lookahead: true,
+        revisits: req.revisits,
+        epsilon: 0.0,
+    };
+    let (eval, results) = evaluate::evaluate(exe, Some(&source), &source.cfg, &plan, req.processes, |_| {})
+        .map_err(|source| ReportError::Eval { run: dir.to_path_buf(), source })?;
+    let rel = format!("evaluation/{name}");
+    evaluate::write_outputs(&out.join(&rel), &eval, &results)
+        .map_err(|source| ReportError::Eval { run: dir.to_path_buf(), source })?;
+    let smoothed = common::stats::smooth(&returns, 0.99);
+    let tail = &returns[returns.len().saturating_sub(100)..];
+    let entry = RunEntry {
+        run_dir: dir.display().to_string(),
+        name,
+        network: cfg.network.name.to_string(),
+        seed: cfg.run.seed,
+        episodes: returns.len(),
+        final_smoothed_return: *smoothed.last().expect("non-empty"),
+        last100_mean_return: common::stats::mean(tail),
+        evaluation: eval,
+        evaluation_json: format!("{rel}/evaluation.json"),
+    };
+    Ok((entry, smoothed, source))
+}
+
+/// Fig. 3: the learning curves (left; one hue per network, one shade per seed) and the main
+/// checkpoint's per-step returns against the baselines (right); the files written.
+fn fig3(runs: &[(RunEntry, Vec<f64>)], out: &Path) -> Result<Vec<PathBuf>, ReportError> {
+    let mut figs = Vec::new();
     let mut seeds: BTreeMap<String, Vec<u64>> = BTreeMap::new();
-    for (r, _) in &runs {
+    for (r, _) in runs {
         seeds.entry(r.network.clone()).or_default().push(r.seed);
     }
     for v in seeds.values_mut() {
@@ -230,7 +257,7 @@ pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
     for p in
         figures::save(&figures::LearningCurves { runs: curves, baselines }, &out.join("fig3_left_learning_curves"))?
     {
-        figs.push(rel(&p));
+        figs.push(p);
     }
     // Fig. 3 right.
     let per_step = figures::PerStep {
@@ -238,10 +265,15 @@ pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
         trials: main.trials,
     };
     for p in figures::save(&per_step, &out.join("fig3_right_per_step"))? {
-        figs.push(rel(&p));
+        figs.push(p);
     }
-    // Fig. 4 and 5 from trial 0 of the main checkpoint.
-    let source = &sources[0];
+    Ok(figs)
+}
+
+/// Fig. 4 (the trajectory of trial 0 of the main checkpoint) and Fig. 5 (its network's
+/// representatives on the greedy oracle's mid-episode cloud); the files written and Fig. 5's counts.
+fn fig4_fig5(req: &Request, source: &Source, out: &Path) -> Result<(Vec<PathBuf>, KeptCounts), ReportError> {
+    let mut figs = Vec::new();
     let cfg = &source.cfg;
     let (_vs, net) = source.load().map_err(|e| ReportError::Eval { run: req.run_dir.clone(), source: e })?;
     let mut env = crate::labeler::env_from_config(cfg)?;
@@ -267,7 +299,7 @@ pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
     }
     let traj = figures::Trajectory { moments, fov_deg: cfg.sensor.fov_h_deg, range: cfg.sensor.range_max };
     for p in figures::save(&traj, &out.join("fig4_trajectory"))? {
-        figs.push(rel(&p));
+        figs.push(p);
     }
     // Fig. 5 needs a cloud with targets in it: the greedy oracle's at mid-episode of trial 0 (the
     // same cloud for every checkpoint; the CSS features are the trained network's).
@@ -292,32 +324,25 @@ pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
         for p in
             figures::save(&figures::Sampling { env: half.clone(), input, panels }, &out.join("fig5_representatives"))?
         {
-            figs.push(rel(&p));
+            figs.push(p);
         }
     }
-    // Table 1, one row per distinct network configuration.
+    Ok((figs, counts))
+}
+
+/// Table 1, one row per distinct network configuration among the runs.
+fn table1(exe: &Path, sources: &[Source]) -> Result<Vec<nets::bench::Complexity>, ReportError> {
     let mut table1: Vec<nets::bench::Complexity> = Vec::new();
     let mut seen = Vec::new();
-    for s in &sources {
+    for s in sources {
         let key = toml::to_string(&s.cfg.network).unwrap_or_default();
         if seen.contains(&key) {
             continue;
         }
         seen.push(key);
-        table1.push(measure_complexity(&exe, s)?);
+        table1.push(measure_complexity(exe, s)?);
     }
-    let summary = ReportSummary {
-        runs: runs.into_iter().map(|(r, _)| r).collect(),
-        table1,
-        figures: figs,
-        representatives: counts,
-    };
-    let json = serde_json::to_string_pretty(&summary).expect("summary serializes");
-    let p = out.join("report.json");
-    common::run::write_atomic(&p, json.as_bytes()).map_err(io(&p))?;
-    let p = out.join("report.md");
-    common::run::write_atomic(&p, markdown(&summary, req).as_bytes()).map_err(io(&p))?;
-    Ok((out, summary))
+    Ok(table1)
 }
 
 /// Per panel of Fig. 5: its title, the points kept and how many of them lie on targets.
