@@ -477,6 +477,23 @@ fn run_cells(r: &RunEntry) -> Vec<String> {
 /// The Markdown summary.
 pub fn markdown(s: &ReportSummary, req: &Request) -> String {
     let mut m = String::new();
+    md_header(&mut m, s);
+    md_verdict(&mut m, s);
+    md_returns(&mut m, s);
+    md_figures(&mut m, s);
+    md_complexity(&mut m, s);
+    m.push_str(&format!(
+        "Made by `report --run-dir {}{} --trials {} --seed {}`.\n",
+        req.run_dir.display(),
+        req.compare.iter().map(|c| format!(" --compare {}", c.display())).collect::<String>(),
+        req.trials,
+        req.seed
+    ));
+    m
+}
+
+/// The title, the protocol of the evaluation and the runs compared.
+fn md_header(m: &mut String, s: &ReportSummary) {
     let main = &s.runs[0];
     let e = &main.evaluation;
     m.push_str(&format!("# Report: {}\n\n", main.name));
@@ -504,6 +521,11 @@ pub fn markdown(s: &ReportSummary, req: &Request) -> String {
             row
         }),
     ));
+}
+
+/// Each run against both co-primary oracles (random ties; the authors' first-index ties), the
+/// project's first-index oracle and the random policy, and RL's variance against greedy's.
+fn md_verdict(m: &mut String, s: &ReportSummary) {
     m.push_str("\n## Verdict\n\n");
     for r in &s.runs {
         // Both co-primary oracles (random ties; the authors' first-index ties), then the rest.
@@ -532,6 +554,10 @@ pub fn markdown(s: &ReportSummary, req: &Request) -> String {
             ));
         }
     }
+}
+
+/// Per run, every policy's returns, and the agent's actions and Q diagnostics.
+fn md_returns(m: &mut String, s: &ReportSummary) {
     m.push_str("\n## Returns per policy\n\n");
     for r in &s.runs {
         m.push_str(&format!("**{}** (`{}`)\n\n", r.name, r.evaluation_json));
@@ -569,6 +595,12 @@ pub fn markdown(s: &ReportSummary, req: &Request) -> String {
             ));
         }
     }
+}
+
+/// Figs. 3–5 with what they show.
+fn md_figures(m: &mut String, s: &ReportSummary) {
+    let main = &s.runs[0];
+    let e = &main.evaluation;
     m.push_str("## Learning (Fig. 3 left)\n\n![Fig. 3 left](fig3_left_learning_curves.png)\n\n");
     m.push_str(
         "Smoothed as in the paper: C̄₀ = C₀, C̄ₜ₊₁ = 0.99·C̄ₜ + 0.01·Cₜ₊₁, episodes in the order they finished.\n\n",
@@ -594,6 +626,10 @@ pub fn markdown(s: &ReportSummary, req: &Request) -> String {
         ));
         m.push('\n');
     }
+}
+
+/// Table 1.
+fn md_complexity(m: &mut String, s: &ReportSummary) {
     m.push_str("## Complexity (Table 1)\n\n");
     let mib = |b: u64| num(b as f64 / (1024.0 * 1024.0));
     m.push_str(&table(
@@ -609,12 +645,4 @@ pub fn markdown(s: &ReportSummary, req: &Request) -> String {
         }),
     ));
     m.push_str("\nMemory is the peak resident memory of one CPU forward+backward above what the process held before it (the paper's GPU memory, less the parameters).\n\n");
-    m.push_str(&format!(
-        "Made by `report --run-dir {}{} --trials {} --seed {}`.\n",
-        req.run_dir.display(),
-        req.compare.iter().map(|c| format!(" --compare {}", c.display())).collect::<String>(),
-        req.trials,
-        req.seed
-    ));
-    m
 }
