@@ -314,6 +314,28 @@ impl Scenario {
                 format!("must be in (0, {MAX_HEIGHT}] cells, got {}", raw.wall_height),
             ));
         }
+        let walls = Self::walls(&raw, src)?;
+        let targets = Self::target_groups(&raw, src)?;
+        let start_cells = Self::start_cells(&raw, src)?;
+        let sc = Scenario {
+            name: raw.name,
+            description: raw.description,
+            size: raw.size,
+            floor: raw.floor,
+            walls,
+            targets,
+            start_cells,
+            source: src.to_string(),
+        };
+        sc.validate_layout()?;
+        Ok(sc)
+    }
+
+    /// The scene's wall boxes, each inside the scene with a valid height.
+    fn walls(raw: &RawScenario, src: &str) -> Result<Vec<Wall>, ScenarioError> {
+        let invalid =
+            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let [sx, sy] = raw.size;
         let mut walls = Vec::new();
         for (i, w) in raw.walls.iter().enumerate() {
             let height = w.height.unwrap_or(raw.wall_height);
@@ -338,6 +360,15 @@ impl Scenario {
             }
             walls.push(Wall { from: w.from, to: w.to, height });
         }
+        Ok(walls)
+    }
+
+    /// The target (and distractor) groups: each fixed at listed cells or placed at random in a range
+    /// that keeps its footprint inside the scene.
+    fn target_groups(raw: &RawScenario, src: &str) -> Result<Vec<TargetGroup>, ScenarioError> {
+        let invalid =
+            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let [sx, sy] = raw.size;
         let mut targets = Vec::new();
         for (i, t) in raw.targets.iter().enumerate() {
             if !(t.width.is_finite() && t.width > 0.0 && t.width <= 16.0) {
@@ -393,7 +424,15 @@ impl Scenario {
                 is_target: t.target,
             });
         }
-        let start_cells = match &raw.start {
+        Ok(targets)
+    }
+
+    /// The cells the agent may start in (the whole scene when the file names none).
+    fn start_cells(raw: &RawScenario, src: &str) -> Result<[[u32; 2]; 2], ScenarioError> {
+        let invalid =
+            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let [sx, sy] = raw.size;
+        Ok(match &raw.start {
             Some(s) => {
                 for a in 0..2 {
                     let lim = raw.size[a];
@@ -407,19 +446,7 @@ impl Scenario {
                 s.cells
             }
             None => [[0, sx - 1], [0, sy - 1]],
-        };
-        let sc = Scenario {
-            name: raw.name,
-            description: raw.description,
-            size: raw.size,
-            floor: raw.floor,
-            walls,
-            targets,
-            start_cells,
-            source: src.to_string(),
-        };
-        sc.validate_layout()?;
-        Ok(sc)
+        })
     }
 
     /// Whether a wall box contains the centre of cell (x, y).
