@@ -281,11 +281,10 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     // Training, as the README's first lines start it; while it runs, its stats and metrics.
     let l = lines.take("deploy/launch.sh --actors 8");
     let main =
-        Shell::start(t, &small(&l, &[("--actors 8", &format!("--actors 8 --run-dir {runs}main --duration 25"))]));
+        Shell::start(t, &small(&l, &[("--actors 8", &format!("--actors 8 --run-dir {runs}main --duration 30"))]));
+    // The replay server starts first; its stats and metrics are asked for at once, well inside
+    // the run's duration (which counts from the supervisor's start, however slow the rest is).
     wait_for("the replay server's endpoint", secs(180), || t.join("runs/main/replay/endpoint").exists());
-    wait_for("an episode row", secs(180), || {
-        std::fs::read_to_string(t.join("runs/main/metrics/episodes.csv")).is_ok_and(|s| s.lines().count() > 1)
-    });
     let l = lines.take("target/release/replay stats --run-dir runs/NAME [--json] [--watch]");
     let plain = run(t, &small(&l, &[("runs/NAME", "runs/main"), (" [--json] [--watch]", "")]), 60);
     assert!(plain.contains("size"), "{plain}");
@@ -299,6 +298,8 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     assert!(metrics.contains("# EOF"), "OpenMetrics text ends with # EOF: {metrics}");
     lines.take("tensorboard --logdir runs/NAME/metrics"); // a server: python/tests reads the event files with TensorBoard's own reader
     main.ok(secs(240));
+    let rows = std::fs::read_to_string(t.join("runs/main/metrics/episodes.csv")).unwrap_or_default();
+    assert!(rows.lines().count() > 1, "the run trained: episodes.csv has rows\n{rows}");
 
     lines.take("deploy/test.sh"); // this test runs inside it
     let l = lines.take("deploy/launch.sh --actors 2 --duration 1800");
