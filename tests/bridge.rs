@@ -459,6 +459,7 @@ fn bridge_a_flooding_host_slows_neither_another_hosts_transitions_nor_its_weight
     use common::cloud::PaddedCloud;
     use transport::{ServerEnd, Transport, wire};
     use zenoh::Wait;
+    let _alone = crate::util::machine_to_itself();
     let tmp = tempfile::tempdir().unwrap();
     let (ns, port) = (unique("br-flood"), free_port());
     let users = tmp.path().join("users.txt");

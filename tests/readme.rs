@@ -213,6 +213,7 @@ const TABLE_RUNS: &[(&str, Option<&[&str]>)] = &[
 /// and runs, small, on the default preset.
 #[test]
 fn readme_command_table_names_real_subcommands_and_flags_and_each_runs() {
+    let _machine = crate::util::machine_to_itself();
     let text = readme();
     let with_subcommands = ["actor", "learner", "replay", "bridge", "supervised"];
     let tmp = tempfile::tempdir().unwrap();
@@ -271,6 +272,7 @@ fn readme_command_table_names_real_subcommands_and_flags_and_each_runs() {
 /// preset (the paper preset where the line says so), in the README's order of use.
 #[test]
 fn readme_command_lines_run_as_written_on_the_default_preset() {
+    let _machine = crate::util::machine_to_itself();
     let tmp = tempfile::tempdir().unwrap();
     let t = tmp.path();
     let td = t.display().to_string();

@@ -40,6 +40,16 @@ pub fn torch_seeded(seed: i64) -> std::sync::MutexGuard<'static, ()> {
     g
 }
 
+/// Held by the tests that load the whole machine (the README's commands start 8-actor and
+/// paper-preset runs, and the benchmarks of its table) and by the test whose assertions are about
+/// latency (the bridge under a flood), so that the two kinds never run side by side: beside the
+/// README's paper-preset run the flood test's p99 once went from ~5 ms to 300 ms.
+pub fn machine_to_itself() -> std::sync::MutexGuard<'static, ()> {
+    static MACHINE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    // A test that panicked while holding the guard does not make the others fail.
+    MACHINE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A problem small enough to train 200+ updates in well under a minute on 2 cores.
 pub const TINY: &[&str] = &[
     "sensor.width=16",
