@@ -6,6 +6,7 @@
 #                    [--max-episodes E] [--cuda]
 #                    [--role single|learner-host|actor-host] [--listen LOCATOR] [--connect LOCATOR]
 #                    [--host NAME]
+#   POINTSEEK_BIN_DIR=DIR: run the binaries in DIR and build nothing (default: build target/release)
 #
 # Several hosts (Zenoh between hosts, iceoryx2 on each): the learner host runs
 #   deploy/launch.sh --role learner-host --listen tcp/<its address>:7447 --actors N ...
@@ -13,13 +14,13 @@
 #   deploy/launch.sh --role actor-host --connect tcp/<learner host>:7447 --actors N ...
 #
 # It installs libtorch when needed (deploy/bootstrap.sh), builds the release binaries when they are
-# missing or stale, validates the config, then starts the processes. With POINTSEEK_BIN_DIR=DIR set
-# it builds nothing and runs the binaries already in DIR (a packaged install; the README's test).
+# missing or stale (unless POINTSEEK_BIN_DIR names prebuilt ones: a packaged install, the README's
+# test), validates the config, then starts the processes.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 role=single; listen=""; connect=""; host=""; actors=""; preset=cpu; config=""; sets=(); run_dir=""; resume=""; duration=""; max_episodes=""; max_updates=""; flavour=()
-usage() { sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'; }
 need() { [ $# -ge 2 ] && [ -n "$2" ] || { echo "launch.sh: $1 needs a value" >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
   case "$1" in

@@ -345,9 +345,12 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
         vec![("10.0.0.1:7447", at.as_str()), ("--actors 16", "--actors 2"), ("runs/big-actors", big_actors.as_str())];
     subs.extend(secrets.iter().map(|(a, b)| (*a, b.as_str())));
     let actor_host = Shell::start(t, &small(&l, &subs));
-    let stats = format!("{} stats --run-dir {td}/runs/big --json", bin("replay").display());
     wait_for("node-a's transitions in the learner host's replay", secs(180), || {
-        let out = Command::new("bash").arg("-c").arg(&stats).output().unwrap();
+        let out = Command::new(bin("replay"))
+            .args(["stats", "--json", "--run-dir"])
+            .arg(t.join("runs/big"))
+            .output()
+            .unwrap();
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
         v["hosts"]
             .as_array()
@@ -393,12 +396,12 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     assert!(std::fs::read_to_string(t.join("table.md")).unwrap().contains("classif-css-classif"));
 
     // The discriminator: a little data, one epoch, then a run that uses it.
-    for (l, seed) in [
-        ("target/release/actor collect --episodes 400 --steps 100 --seed 1 --out data/disc-train", 1),
-        ("target/release/actor collect --episodes 400 --steps 100 --seed 2 --out data/disc-val", 2),
+    for (l, out) in [
+        ("target/release/actor collect --episodes 400 --steps 100 --seed 1 --out data/disc-train", "data/disc-train"),
+        ("target/release/actor collect --episodes 400 --steps 100 --seed 2 --out data/disc-val", "data/disc-val"),
     ] {
         run(t, &small(&lines.take(l), &[("--episodes 400 --steps 100", "--episodes 4 --steps 40")]), 300);
-        assert!(t.join(format!("data/disc-{}/manifest.json", if seed == 1 { "train" } else { "val" })).exists());
+        assert!(t.join(out).join("manifest.json").exists());
     }
     let l = lines.take(
         "target/release/supervised train-discriminator --data data/disc-train --val data/disc-val --out runs/discriminator \

@@ -253,6 +253,11 @@ pub const MAX_HEIGHT: f32 = 1024.0;
 /// The four moves on the grid, in world directions: +x, +y, −x, −y.
 pub const DIRS: [[i32; 2]; 4] = [[1, 0], [0, 1], [-1, 0], [0, -1]];
 
+/// A [`ScenarioError::Invalid`] of the scenario `src`, from the field and what is wrong with it.
+fn invalid_in(src: &str) -> impl Fn(String, String) -> ScenarioError + '_ {
+    move |field, message| ScenarioError::Invalid { source_name: src.to_string(), field, message }
+}
+
 impl Scenario {
     /// A built-in scenario by name (`three-rooms`, `one-room`).
     pub fn builtin(name: &str) -> Result<Scenario, ScenarioError> {
@@ -299,8 +304,7 @@ impl Scenario {
     }
 
     fn from_raw(raw: RawScenario, src: &str) -> Result<Scenario, ScenarioError> {
-        let invalid =
-            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let invalid = invalid_in(src);
         if raw.name.trim().is_empty() {
             return Err(invalid("name".into(), "must not be empty".into()));
         }
@@ -333,8 +337,7 @@ impl Scenario {
 
     /// The scene's wall boxes, each inside the scene with a valid height.
     fn walls(raw: &RawScenario, src: &str) -> Result<Vec<Wall>, ScenarioError> {
-        let invalid =
-            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let invalid = invalid_in(src);
         let [sx, sy] = raw.size;
         let mut walls = Vec::new();
         for (i, w) in raw.walls.iter().enumerate() {
@@ -366,8 +369,7 @@ impl Scenario {
     /// The target (and distractor) groups: each fixed at listed cells or placed at random in a range
     /// that keeps its footprint inside the scene.
     fn target_groups(raw: &RawScenario, src: &str) -> Result<Vec<TargetGroup>, ScenarioError> {
-        let invalid =
-            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let invalid = invalid_in(src);
         let [sx, sy] = raw.size;
         let mut targets = Vec::new();
         for (i, t) in raw.targets.iter().enumerate() {
@@ -429,8 +431,7 @@ impl Scenario {
 
     /// The cells the agent may start in (the whole scene when the file names none).
     fn start_cells(raw: &RawScenario, src: &str) -> Result<[[u32; 2]; 2], ScenarioError> {
-        let invalid =
-            |field: String, message: String| ScenarioError::Invalid { source_name: src.to_string(), field, message };
+        let invalid = invalid_in(src);
         let [sx, sy] = raw.size;
         Ok(match &raw.start {
             Some(s) => {
