@@ -644,7 +644,11 @@ fn faults_kills_inside_a_checkpoint_write_and_a_snapshot_write_lose_only_that_wr
     });
     wait_for("updates past those before the kill", Duration::from_secs(180), || last_update(&run) >= updates + 20);
     wait_for("the partial checkpoint removed by the next write", Duration::from_secs(60), || !partial.exists());
-    assert!(checkpoints(&run).len() > good.len() || checkpoints(&run).iter().any(|c| !good.contains(c)));
+    // The next write removes the partial before it writes its own files, so wait for it to end.
+    wait_for("a checkpoint written after the restart", Duration::from_secs(120), || {
+        let now = checkpoints(&run);
+        now.len() > good.len() || now.iter().any(|c| !good.contains(c))
+    });
 
     wait_for("the replay server paused inside a snapshot write", Duration::from_secs(240), || {
         paused_in(&snap_dir, "snapshot").is_some()
