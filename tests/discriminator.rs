@@ -272,7 +272,7 @@ fn a_trained_discriminator_labels_the_reward_and_shows_its_errors() {
     // Evaluation scores every policy by the true-label return, and the oracle maximises the
     // true one-step reward: under the learned reward it plays exactly as under oracle labels,
     // while its learned-label return (what it would be paid) is reported beside.
-    use actor::evaluate::{Plan, PolicyKind, run_trials};
+    use eval::evaluate::{Plan, PolicyKind, run_trials};
     let plan = Plan {
         trials: 3,
         seed: 41,

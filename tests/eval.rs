@@ -6,9 +6,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use actor::evaluate::{self, Plan, PolicyKind, Source};
 use common::config::{Config, Preset};
 use common::metrics::CsvLog;
+use eval::evaluate::{self, Plan, PolicyKind, Source};
 
 /// A run directory with the tiny config, one checkpoint of a freshly initialised (seeded) learner,
 /// and an episodes.csv of `episodes` rows with returns rising from 10 (a fixture: the numbers only
@@ -457,18 +457,18 @@ fn report_writes_every_figure_and_its_numbers_are_the_jsons() {
         .find(|l| l.contains("**fixture-run**") && l.contains("greedy") && l.contains("beats"))
         .expect("verdict line");
     let d = c["mean_difference"].as_f64().unwrap().abs();
-    assert!(line.contains(&actor::report::num(d)), "{line}");
+    assert!(line.contains(&eval::report::num(d)), "{line}");
     assert!(
         line.contains(&format!(
             "[{}, {}]",
-            actor::report::num(c["ci95_low"].as_f64().unwrap()),
-            actor::report::num(c["ci95_high"].as_f64().unwrap())
+            eval::report::num(c["ci95_low"].as_f64().unwrap()),
+            eval::report::num(c["ci95_high"].as_f64().unwrap())
         )),
         "{line}"
     );
     assert!(
-        line.contains(&actor::report::pval(c["t_test_p"].as_f64().unwrap()))
-            && line.contains(&actor::report::pval(c["wilcoxon_p"].as_f64().unwrap()))
+        line.contains(&eval::report::pval(c["t_test_p"].as_f64().unwrap()))
+            && line.contains(&eval::report::pval(c["wilcoxon_p"].as_f64().unwrap()))
     );
     assert!(line.ends_with(&format!("{}.", c["verdict"].as_str().unwrap())), "{line}");
     // And against the other co-primary oracle, the authors' first-index ties.

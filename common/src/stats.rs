@@ -248,9 +248,31 @@ pub fn smooth(returns: &[f64], alpha: f64) -> Vec<f64> {
     out
 }
 
+/// The trailing mean over `window` values (over all of them while fewer have come).
+pub fn trailing_mean(values: &[f64], window: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(values.len());
+    let mut sum = 0.0;
+    for (i, &r) in values.iter().enumerate() {
+        sum += r;
+        if i >= window {
+            sum -= values[i - window];
+        }
+        out.push(sum / (i + 1).min(window) as f64);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn smoothing_and_trailing_mean_by_hand() {
+        let r = [10.0, 20.0, 30.0];
+        assert_eq!(smooth(&r, 0.5), vec![10.0, 15.0, 22.5]);
+        assert_eq!(trailing_mean(&r, 2), vec![10.0, 15.0, 25.0]);
+        assert!(trailing_mean(&[], 100).is_empty());
+    }
 
     fn close(a: f64, b: f64, tol: f64) -> bool {
         (a - b).abs() <= tol * b.abs().max(1e-300)

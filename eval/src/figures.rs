@@ -118,10 +118,20 @@ pub struct RunCurve {
     pub colour: RGBColor,
     /// The smoothed return per episode.
     pub smoothed: Vec<f64>,
+    /// The raw return per episode, drawn as faint dots under the line (empty: none; with no
+    /// `smoothed` line the dots carry the legend's label).
+    pub points: Vec<f64>,
 }
 
-/// Fig. 3 left: smoothed learning curves, with the baselines' mean returns as horizontal lines.
+/// The paper's caption of Fig. 3 left, the default title of [`LearningCurves`].
+pub const LEARNING_CURVES_TITLE: &str = "Learning curves, smoothed as in the paper: S ← 0.99·S + 0.01·return";
+
+/// Learning curves against the baselines' mean returns (horizontal lines): `report`'s Fig. 3 left
+/// (one smoothed curve per run) and `plot`'s curve of one run (its returns, their 0.99 EMA and
+/// trailing mean).
 pub struct LearningCurves {
+    /// The caption.
+    pub title: String,
     /// The runs.
     pub runs: Vec<RunCurve>,
     /// (label, mean return, colour) of the baselines.
@@ -135,11 +145,12 @@ impl Figure for LearningCurves {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
         root.fill(&WHITE).map_err(err)?;
         let n = self.runs.iter().map(|r| r.smoothed.len()).max().unwrap_or(1).max(2) as f64;
-        let ys = self.runs.iter().flat_map(|r| r.smoothed.iter().copied()).chain(self.baselines.iter().map(|b| b.1));
+        let ys = self.runs.iter().flat_map(|r| r.smoothed.iter().chain(&r.points).copied());
+        let ys = ys.chain(self.baselines.iter().map(|b| b.1));
         let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
         let (lo, hi) = if lo.is_finite() { (lo.min(0.0), hi * 1.08 + 1.0) } else { (0.0, 1.0) };
         let mut chart = ChartBuilder::on(root)
-            .caption("Learning curves, smoothed as in the paper: S ← 0.99·S + 0.01·return", (FONT, 26))
+            .caption(&self.title, (FONT, 26))
             .margin(18)
             .x_label_area_size(60)
             .y_label_area_size(80)
@@ -162,7 +173,15 @@ impl Figure for LearningCurves {
                 .label(format!("{label} (mean {mean:.1})"))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 28, y)], c.stroke_width(2)));
         }
-        for r in &self.runs {
+        for r in self.runs.iter().filter(|r| !r.points.is_empty()) {
+            let c = lighten(r.colour, 0.6);
+            chart
+                .draw_series(r.points.iter().enumerate().map(|(i, y)| Circle::new((i as f64 + 1.0, *y), 2, c.filled())))
+                .map_err(err)?
+                .label(if r.smoothed.is_empty() { r.label.clone() } else { format!("{}: returns", r.label) })
+                .legend(move |(x, y)| Circle::new((x + 14, y), 3, c.filled()));
+        }
+        for r in self.runs.iter().filter(|r| !r.smoothed.is_empty()) {
             let c = r.colour;
             chart
                 .draw_series(LineSeries::new(
@@ -186,7 +205,9 @@ pub struct PerStep<'a> {
     pub trials: u64,
 }
 
-fn policy_colour(name: &str) -> RGBColor {
+/// The colour of a policy in every figure: `rl` blue, the oracles green and their tie-rule
+/// variants orange and purple, anything else (random) grey.
+pub fn policy_colour(name: &str) -> RGBColor {
     match name {
         "rl" => RL,
         "greedy" => GREEDY,

@@ -17,8 +17,8 @@ use common::cloud::LABEL_TARGET;
 use parry3d::math::Vec3;
 use serde::Serialize;
 
-use crate::collect::POLICY_SALT;
-use crate::labeler::DiscriminatorLabeler;
+use actor::collect::POLICY_SALT;
+use actor::labeler::DiscriminatorLabeler;
 use common::seeds::episode_seed;
 use sim::agent::{Act, Actor, Flow, run_episode};
 use sim::env::{Env, Step};

@@ -26,7 +26,7 @@ use common::config::Config;
 
 use crate::evaluate::{self, EvalError, Evaluation, Plan, PolicyKind, Source};
 use crate::figures::{self, FigureError, RunCurve};
-use crate::qpolicy::QPolicy;
+use actor::qpolicy::QPolicy;
 use sim::env::Env;
 use sim::simulate;
 
@@ -234,6 +234,7 @@ fn fig3(runs: &[(RunEntry, Vec<f64>)], out: &Path) -> Result<Vec<PathBuf>, Repor
                 label: format!("{} seed {} ({})", r.network, r.seed, r.name),
                 colour: figures::lighten(figures::network_colour(&r.network), 0.45 * shade.min(2) as f64),
                 smoothed: smoothed.clone(),
+                points: Vec::new(),
             }
         })
         .collect();
@@ -241,22 +242,15 @@ fn fig3(runs: &[(RunEntry, Vec<f64>)], out: &Path) -> Result<Vec<PathBuf>, Repor
     let baselines = ["greedy", "greedy_authors", "random"]
         .iter()
         .filter_map(|p| {
-            main.policies.get(*p).map(|s| {
-                (
-                    format!("{p} policy, {} trials", main.trials),
-                    s.mean_return,
-                    match *p {
-                        "greedy" => plotters::style::RGBColor(20, 140, 40),
-                        "greedy_authors" => plotters::style::RGBColor(200, 120, 20),
-                        _ => plotters::style::RGBColor(150, 150, 150),
-                    },
-                )
-            })
+            main.policies
+                .get(*p)
+                .map(|s| (format!("{p} policy, {} trials", main.trials), s.mean_return, figures::policy_colour(p)))
         })
         .collect();
-    for p in
-        figures::save(&figures::LearningCurves { runs: curves, baselines }, &out.join("fig3_left_learning_curves"))?
-    {
+    for p in figures::save(
+        &figures::LearningCurves { title: figures::LEARNING_CURVES_TITLE.into(), runs: curves, baselines },
+        &out.join("fig3_left_learning_curves"),
+    )? {
         figs.push(p);
     }
     // Fig. 3 right.
@@ -276,7 +270,7 @@ fn fig4_fig5(req: &Request, source: &Source, out: &Path) -> Result<(Vec<PathBuf>
     let mut figs = Vec::new();
     let cfg = &source.cfg;
     let (_vs, net) = source.load().map_err(|e| ReportError::Eval { run: req.run_dir.clone(), source: e })?;
-    let mut env = crate::labeler::env_from_config(cfg)?;
+    let mut env = actor::labeler::env_from_config(cfg)?;
     let steps = cfg.env.episode_steps;
     let marks: Vec<u32> = (1..=4).map(|k| (steps * k / 4).max(1)).collect();
     let mut moments = Vec::new();

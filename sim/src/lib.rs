@@ -42,3 +42,5 @@ pub mod sensor;
 pub mod simulate;
 #[cfg(test)]
 mod tests;
+#[cfg(feature = "draw")]
+mod top_view;

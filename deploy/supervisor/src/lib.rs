@@ -33,7 +33,6 @@
 //! std::process::exit(code);
 //! ```
 
-pub mod curve;
 pub mod episode_events;
 pub mod lock;
 pub mod progress;

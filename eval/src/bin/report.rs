@@ -1,5 +1,5 @@
 //! `report`: the paper's figures and a Markdown summary of one or more runs (see
-//! [`actor::report`]).
+//! [`eval::report`]).
 
 use std::path::PathBuf;
 
@@ -57,7 +57,7 @@ fn main() -> Result<()> {
         common::seeds::check_and_log("report", cli.seed, cli.test, cli.trials, None, Some(dir), None)?;
     }
     let processes = cli.processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    let req = actor::report::Request {
+    let req = eval::report::Request {
         run_dir: cli.run_dir,
         compare: cli.compare,
         trials: cli.trials,
@@ -67,10 +67,10 @@ fn main() -> Result<()> {
         bin_dir,
         revisits: cli.revisits,
     };
-    let (dir, summary) = actor::report::report(&req)?;
+    let (dir, summary) = eval::report::report(&req)?;
     for r in &summary.runs {
         if let Some(c) = r.evaluation.paired.get("rl_vs_greedy") {
-            println!("{}: {}", r.name, actor::report::verdict("rl", "greedy", c));
+            println!("{}: {}", r.name, eval::report::verdict("rl", "greedy", c));
         }
     }
     println!("report: {}", dir.join("report.md").display());

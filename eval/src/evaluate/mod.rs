@@ -12,7 +12,7 @@
 //!   random policy draw from streams seeded by that trial seed alone, so a trial's result depends on
 //!   `--seed` and `i` only, never on how trials are spread over processes.
 //! - **One episode loop**: every policy runs through [`sim::simulate::run_episode_with`], the loop
-//!   of the baselines; the checkpoint acts through [`QPolicy`](crate::qpolicy::QPolicy): plain greedy by default (the legal
+//!   of the baselines; the checkpoint acts through [`QPolicy`](actor::qpolicy::QPolicy): plain greedy by default (the legal
 //!   action of largest Q, the paper's protocol). The revisit rule ([`Revisits::Avoid`](sim::policy::Revisits::Avoid): of the
 //!   legal actions least tried from a state the trial was in before, the best) is an ablation, and
 //!   the oracle gets the same rule on its own ranking whenever the rl policy does.

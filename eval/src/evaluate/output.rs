@@ -64,7 +64,7 @@ pub fn write_final_clouds(
         let path = path.to_path_buf();
         move |source| EvalError::Io { path, source }
     };
-    let mut env = crate::labeler::env_from_config(cfg)?;
+    let mut env = actor::labeler::env_from_config(cfg)?;
     let loaded = match source {
         Some(s) if plan.policies.contains(&PolicyKind::Rl) => Some(s.load()?),
         _ => None,

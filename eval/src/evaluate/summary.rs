@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use common::config::Config;
 use common::stats;
 
-use crate::qpolicy::QDiagnostics;
+use actor::qpolicy::QDiagnostics;
 use sim::env::Action;
 use sim::policy::Revisits;
 

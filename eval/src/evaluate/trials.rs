@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use common::config::Config;
 
-use crate::qpolicy::{QDiagnostics, QPolicy};
+use actor::qpolicy::{QDiagnostics, QPolicy};
 use common::seeds::episode_seed;
 use sim::env::Env;
 use sim::policy::{EpsilonPolicy, GreedyPolicy, Policy, RandomPolicy, Revisits};
@@ -186,7 +186,7 @@ pub fn run_trials(
         (false, _) => None,
     };
     let net = loaded.as_ref().map(|(_, n)| n);
-    let mut env = crate::labeler::env_from_config(cfg)?;
+    let mut env = actor::labeler::env_from_config(cfg)?;
     let mut out = Vec::new();
     for &i in trials {
         for &p in &plan.policies {
@@ -249,7 +249,7 @@ pub fn run_parallel(
         children.push(child);
     }
     let mut results = Vec::new();
-    crate::workers::stream_json_lines(
+    actor::workers::stream_json_lines(
         children,
         |_, r: TrialResult| {
             done(&r);

@@ -163,7 +163,7 @@ pub(crate) struct EvaluateArgs {
     /// order), `greedy_authors` (ties to the first in the authors' ICSTCC-era order, mapped
     /// through the yaw) — and `random`.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "rl,greedy,greedy_first,greedy_authors,random")]
-    pub(crate) policies: Vec<actor::evaluate::PolicyKind>,
+    pub(crate) policies: Vec<eval::evaluate::PolicyKind>,
     /// Worker processes (default: the number of cores).
     #[arg(long)]
     pub(crate) processes: Option<usize>,
@@ -234,7 +234,7 @@ pub(crate) struct EvaluateWorkerArgs {
     pub(crate) seed: u64,
     /// Policies.
     #[arg(long, value_enum, value_delimiter = ',')]
-    pub(crate) policies: Vec<actor::evaluate::PolicyKind>,
+    pub(crate) policies: Vec<eval::evaluate::PolicyKind>,
     /// Trial indices, comma-separated.
     #[arg(long, value_delimiter = ',')]
     pub(crate) trials: Vec<u64>,

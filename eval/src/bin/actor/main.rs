@@ -135,7 +135,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         json,
         out,
     } = args;
-    use actor::evaluate::{self, Plan, PolicyKind, Source};
+    use eval::evaluate::{self, Plan, PolicyKind, Source};
     test.check("actor evaluate", seed, trials, (run_dir.as_deref(), checkpoint.as_deref()))?;
     let source = match (&checkpoint, &run_dir) {
         (Some(c), _) => Some(Source::checkpoint(c)?),
@@ -188,7 +188,7 @@ fn curve(args: CurveArgs) -> Result<()> {
     let CurveArgs { run_dir, trials, seed, points, processes, out, json } = args;
     let processes = processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     anyhow::ensure!(processes >= 1, "--processes must be at least 1");
-    let plan = actor::curve::CurvePlan { trials, seed, points, processes };
+    let plan = eval::curve::CurvePlan { trials, seed, points, processes };
     let bar = ProgressBar::new(0);
     if !std::io::stderr().is_terminal() {
         bar.set_draw_target(ProgressDrawTarget::hidden());
@@ -197,7 +197,7 @@ fn curve(args: CurveArgs) -> Result<()> {
         ProgressStyle::with_template("{bar:40} {pos}/{len} trials  {elapsed} (eta {eta})  {msg}").expect("template"),
     );
     let exe = std::env::current_exe().context("locating the actor binary")?;
-    let (curve, evals) = actor::curve::run(&exe, &run_dir, &plan, |k, total, r| {
+    let (curve, evals) = eval::curve::run(&exe, &run_dir, &plan, |k, total, r| {
         bar.set_length(total as u64 * trials);
         let what = if k == 0 { "oracle".to_string() } else { format!("checkpoint {k} of {}", total - 1) };
         bar.set_message(format!("{what}: trial {} return {:.1}", r.trial, r.episode_return));
@@ -205,12 +205,12 @@ fn curve(args: CurveArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     let dir = out.unwrap_or_else(|| run_dir.join(format!("curve-{seed}")));
-    let figures = actor::curve::write(&dir, &curve, &evals)?;
+    let figures = eval::curve::write(&dir, &curve, &evals)?;
     tracing::info!(dir = %dir.display(), figure = %figures[0].display(), "wrote validation_curve.{{csv,json,png,svg}} and evaluations/");
     if json {
         println!("{}", serde_json::to_string_pretty(&curve)?);
     } else {
-        print!("{}", actor::curve::table(&curve));
+        print!("{}", eval::curve::table(&curve));
     }
     Ok(())
 }
@@ -227,7 +227,7 @@ fn evaluate_worker(args: EvaluateWorkerArgs) -> Result<()> {
         revisits,
         epsilon,
     } = args;
-    use actor::evaluate::{self, Plan, Source};
+    use eval::evaluate::{self, Plan, Source};
     tch::set_num_threads(1);
     let source = match &checkpoint {
         Some(c) => Some(Source::checkpoint_with(c, config_file.as_deref())?),
@@ -339,12 +339,12 @@ fn inspect_discriminator(args: InspectDiscriminatorArgs) -> Result<()> {
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})").expect("template"),
     );
-    let r = actor::inspect::inspect(&mut env, &disc, episodes, seed, save_ply.as_deref(), |e| bar.set_position(e))?;
+    let r = eval::inspect::inspect(&mut env, &disc, episodes, seed, save_ply.as_deref(), |e| bar.set_position(e))?;
     bar.finish_and_clear();
     if json {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
-        print!("{}", actor::inspect::table(&r));
+        print!("{}", eval::inspect::table(&r));
     }
     Ok(())
 }
