@@ -293,165 +293,255 @@ pub fn fit(
         .iter()
         .position(|m| *m == best_metric)
         .ok_or_else(|| FitError::Config(format!("best metric {best_metric} is not among {names:?}")))?;
-    let batches = n / cfg.batch_size;
-    let total_steps = (batches * cfg.epochs) as u64;
     let store = CheckpointStore::new(run_dir, cfg.keep);
-    let best_store = CheckpointStore::new(&run_dir.join("best"), 1);
     let mut opt = Adam::new(vs, cfg.adam);
-    let mut state = FitState::default();
-    if !store.list().is_empty() {
-        if !resume {
-            return Err(FitError::Exists(run_dir.to_path_buf()));
+    let state = restore(&store, vs, &mut opt, fingerprint, resume, run_dir)?;
+    let mut f = Fitting {
+        batches: n / cfg.batch_size,
+        total_steps: ((n / cfg.batch_size) * cfg.epochs) as u64,
+        best_store: CheckpointStore::new(&run_dir.join("best"), 1),
+        sinks: Sinks {
+            events: common::metrics::EventWriter::create(&run_dir.join("tensorboard"), "supervised")
+                .map_err(|e| tracing::warn!("no TensorBoard events: {e}"))
+                .ok(),
+            csv: run_dir.join("metrics").join("epochs.csv"),
+        },
+        // The checkpoint written last in this session (or the one resumed from) and its step.
+        last: store.list().into_iter().next().map(|d| (state.steps, d)),
+        session_steps: 0,
+        n,
+        names,
+        best_idx,
+        task,
+        vs,
+        cfg,
+        fingerprint,
+        store,
+        opt,
+        state,
+    };
+    while f.state.epoch < cfg.epochs {
+        if let Some(stopped) = f.train_epoch(stop)? {
+            return Ok(stopped);
         }
-        let (ckpt, skipped) = store.load_latest(fingerprint)?;
-        for s in &skipped {
-            tracing::warn!("refused checkpoint: {s}");
-        }
-        let dir = store.dir().join(format!("ckpt-{:012}", ckpt.updates));
-        ckpt.copy_group_into(vs, "net").map_err(|source| FitError::RestoreGroup { dir: dir.clone(), source })?;
-        let opt_state = ckpt.group("optimizer").ok_or_else(|| FitError::Restore {
-            dir: dir.clone(),
-            message: "lacks the tensor group 'optimizer'".into(),
-        })?;
-        opt.load_state(opt_state).map_err(|message| FitError::Restore { dir: dir.clone(), message })?;
-        state = serde_json::from_value(ckpt.state.clone())
-            .map_err(|e| FitError::Restore { dir: dir.clone(), message: format!("training state: {e}") })?;
-        tracing::info!(
-            epoch = state.epoch + 1,
-            batch = state.next_batch,
-            steps = state.steps,
-            "resumed from {}",
-            dir.display()
-        );
-    } else if resume {
-        tracing::info!("--resume: no checkpoint yet in {}, starting fresh", store.dir().display());
+        let (rec, improved) = f.end_epoch()?;
+        on_epoch(&rec, improved);
     }
-    let mut sinks = Sinks {
-        events: common::metrics::EventWriter::create(&run_dir.join("tensorboard"), "supervised")
-            .map_err(|e| tracing::warn!("no TensorBoard events: {e}"))
-            .ok(),
-        csv: run_dir.join("metrics").join("epochs.csv"),
-    };
-    let checkpoint = |state: &FitState, opt: &Adam| Checkpoint {
-        updates: state.steps,
-        groups: vec![
-            ("net".into(), vars_of(vs)),
-            ("optimizer".into(), opt.state().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect()),
-        ],
-        fingerprint: fingerprint.clone(),
-        state: serde_json::to_value(state).expect("state serializes"),
-        replay_snapshot: None,
-        attachments: cfg.attachments.clone(),
-    };
-    // The checkpoint written last in this session (or the one resumed from) and its step.
-    let mut last: Option<(u64, PathBuf)> = store.list().into_iter().next().map(|d| (state.steps, d));
-    let mut session_steps = 0u64;
-    while state.epoch < cfg.epochs {
-        let epoch = state.epoch;
-        let mut order: Vec<usize> = (0..n).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(cfg.seed, epoch as u64, u64::MAX)));
-        let bar = if cfg.progress {
-            ProgressBar::new(batches as u64)
+    Ok(FitOutcome { completed: true, state: f.state, last_checkpoint: f.last.map(|l| l.1) })
+}
+
+/// The state `fit` starts from: the newest good checkpoint of `store` restored into `vs` and
+/// `opt` (with `resume`), or a fresh one (an empty directory; refused without `resume` otherwise).
+fn restore(
+    store: &CheckpointStore,
+    vs: &VarStore,
+    opt: &mut Adam,
+    fingerprint: &BTreeMap<String, String>,
+    resume: bool,
+    run_dir: &Path,
+) -> Result<FitState, FitError> {
+    if store.list().is_empty() {
+        if resume {
+            tracing::info!("--resume: no checkpoint yet in {}, starting fresh", store.dir().display());
+        }
+        return Ok(FitState::default());
+    }
+    if !resume {
+        return Err(FitError::Exists(run_dir.to_path_buf()));
+    }
+    let (ckpt, skipped) = store.load_latest(fingerprint)?;
+    for s in &skipped {
+        tracing::warn!("refused checkpoint: {s}");
+    }
+    let dir = store.dir().join(format!("ckpt-{:012}", ckpt.updates));
+    ckpt.copy_group_into(vs, "net").map_err(|source| FitError::RestoreGroup { dir: dir.clone(), source })?;
+    let opt_state = ckpt
+        .group("optimizer")
+        .ok_or_else(|| FitError::Restore { dir: dir.clone(), message: "lacks the tensor group 'optimizer'".into() })?;
+    opt.load_state(opt_state).map_err(|message| FitError::Restore { dir: dir.clone(), message })?;
+    let state: FitState = serde_json::from_value(ckpt.state.clone())
+        .map_err(|e| FitError::Restore { dir: dir.clone(), message: format!("training state: {e}") })?;
+    tracing::info!(
+        epoch = state.epoch + 1,
+        batch = state.next_batch,
+        steps = state.steps,
+        "resumed from {}",
+        dir.display()
+    );
+    Ok(state)
+}
+
+/// One `fit` in progress: what it trains, where it writes, and its state.
+struct Fitting<'a> {
+    task: &'a mut dyn Trainable,
+    vs: &'a VarStore,
+    cfg: &'a FitConfig,
+    fingerprint: &'a BTreeMap<String, String>,
+    /// Training examples, and whole batches of them per epoch.
+    n: usize,
+    batches: usize,
+    total_steps: u64,
+    names: Vec<String>,
+    best_idx: usize,
+    store: CheckpointStore,
+    best_store: CheckpointStore,
+    opt: Adam,
+    state: FitState,
+    sinks: Sinks,
+    last: Option<(u64, PathBuf)>,
+    session_steps: u64,
+}
+
+impl Fitting<'_> {
+    fn checkpoint(&self) -> Checkpoint {
+        Checkpoint {
+            updates: self.state.steps,
+            groups: vec![
+                ("net".into(), vars_of(self.vs)),
+                (
+                    "optimizer".into(),
+                    self.opt.state().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect(),
+                ),
+            ],
+            fingerprint: self.fingerprint.clone(),
+            state: serde_json::to_value(&self.state).expect("state serializes"),
+            replay_snapshot: None,
+            attachments: self.cfg.attachments.clone(),
+        }
+    }
+
+    fn progress_bar(&self) -> ProgressBar {
+        let batches = self.batches as u64;
+        let bar = if self.cfg.progress {
+            ProgressBar::new(batches)
         } else {
-            ProgressBar::with_draw_target(Some(batches as u64), ProgressDrawTarget::hidden())
+            ProgressBar::with_draw_target(Some(batches), ProgressDrawTarget::hidden())
         };
         bar.set_style(
             ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} batches, {msg} ({elapsed} < {eta})")
                 .expect("valid template")
                 .progress_chars("=> "),
         );
-        bar.set_prefix(format!("epoch {}/{}", epoch + 1, cfg.epochs));
-        bar.set_position(state.next_batch as u64);
-        let mut loss_sum = f64::from_bits(state.loss_sum_bits);
+        bar.set_prefix(format!("epoch {}/{}", self.state.epoch + 1, self.cfg.epochs));
+        bar.set_position(self.state.next_batch as u64);
+        bar
+    }
+
+    /// Trains the rest of the current epoch's batches; on a stop (the flag, or the session's
+    /// step budget) checkpoints and returns the outcome instead.
+    fn train_epoch(&mut self, stop: &AtomicBool) -> Result<Option<FitOutcome>, FitError> {
+        let (cfg, epoch) = (self.cfg, self.state.epoch);
+        let mut order: Vec<usize> = (0..self.n).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(cfg.seed, epoch as u64, u64::MAX)));
+        let bar = self.progress_bar();
+        let mut loss_sum = f64::from_bits(self.state.loss_sum_bits);
         let started = Instant::now();
-        let seconds_before = state.epoch_seconds;
-        let mut lr = cosine_lr(cfg.adam.lr, cfg.lr_end, state.steps, total_steps);
-        while state.next_batch < batches {
-            let stop_now = stop.load(Ordering::SeqCst) || cfg.stop_after_steps.is_some_and(|s| session_steps >= s);
-            if stop_now {
+        let seconds_before = self.state.epoch_seconds;
+        while self.state.next_batch < self.batches {
+            if stop.load(Ordering::SeqCst) || cfg.stop_after_steps.is_some_and(|s| self.session_steps >= s) {
                 bar.abandon_with_message("stopped");
-                state.loss_sum_bits = loss_sum.to_bits();
-                state.epoch_seconds = seconds_before + started.elapsed().as_secs_f64();
-                let p = match &last {
-                    Some((steps, dir)) if *steps == state.steps => dir.clone(),
-                    _ => store.save(&checkpoint(&state, &opt))?,
-                };
-                tracing::info!(
-                    epoch = epoch + 1,
-                    batch = state.next_batch,
-                    steps = state.steps,
-                    "stopped: checkpoint {}",
-                    p.display()
-                );
-                return Ok(FitOutcome { completed: false, state, last_checkpoint: Some(p) });
+                self.state.loss_sum_bits = loss_sum.to_bits();
+                self.state.epoch_seconds = seconds_before + started.elapsed().as_secs_f64();
+                return self.stopped().map(Some);
             }
-            let b = state.next_batch;
-            let idx = &order[b * cfg.batch_size..(b + 1) * cfg.batch_size];
-            let s = derive_seed(cfg.seed, epoch as u64, b as u64);
-            tch::manual_seed(s as i64);
-            task.reseed(s);
-            let mut rng = ChaCha8Rng::seed_from_u64(s);
-            lr = cosine_lr(cfg.adam.lr, cfg.lr_end, state.steps, total_steps);
-            opt.set_lr(lr);
-            let loss = task.train_loss(idx, &mut rng)?;
-            opt.zero_grad();
-            loss.f_backward()?;
-            opt.step();
-            let l = loss.f_double_value(&[])?;
-            if !l.is_finite() {
-                return Err(FitError::NonFinite { epoch: epoch + 1, batch: b, loss: l });
-            }
+            let b = self.state.next_batch;
+            let l = self.train_batch(&order[b * cfg.batch_size..(b + 1) * cfg.batch_size])?;
             loss_sum += l;
-            state.steps += 1;
-            state.next_batch += 1;
-            session_steps += 1;
-            sinks.scalar("train/loss", state.steps as i64, l);
-            bar.set_message(format!("loss {:.4}", loss_sum / state.next_batch as f64));
+            bar.set_message(format!("loss {:.4}", loss_sum / self.state.next_batch as f64));
             bar.inc(1);
         }
         bar.finish_and_clear();
-        let train_seconds = seconds_before + started.elapsed().as_secs_f64();
+        self.state.loss_sum_bits = loss_sum.to_bits();
+        self.state.epoch_seconds = seconds_before + started.elapsed().as_secs_f64();
+        Ok(None)
+    }
+
+    /// One optimizer step on the examples `idx` (batch `state.next_batch`); its loss.
+    fn train_batch(&mut self, idx: &[usize]) -> Result<f64, FitError> {
+        let (cfg, epoch, b) = (self.cfg, self.state.epoch, self.state.next_batch);
+        let s = derive_seed(cfg.seed, epoch as u64, b as u64);
+        tch::manual_seed(s as i64);
+        self.task.reseed(s);
+        let mut rng = ChaCha8Rng::seed_from_u64(s);
+        self.opt.set_lr(cosine_lr(cfg.adam.lr, cfg.lr_end, self.state.steps, self.total_steps));
+        let loss = self.task.train_loss(idx, &mut rng)?;
+        self.opt.zero_grad();
+        loss.f_backward()?;
+        self.opt.step();
+        let l = loss.f_double_value(&[])?;
+        if !l.is_finite() {
+            return Err(FitError::NonFinite { epoch: epoch + 1, batch: b, loss: l });
+        }
+        self.state.steps += 1;
+        self.state.next_batch += 1;
+        self.session_steps += 1;
+        self.sinks.scalar("train/loss", self.state.steps as i64, l);
+        Ok(l)
+    }
+
+    /// The outcome of a stop mid-epoch: a checkpoint of where it stopped (unless the last one is).
+    fn stopped(&mut self) -> Result<FitOutcome, FitError> {
+        let p = match &self.last {
+            Some((steps, dir)) if *steps == self.state.steps => dir.clone(),
+            _ => self.store.save(&self.checkpoint())?,
+        };
+        let s = &self.state;
+        tracing::info!(
+            epoch = s.epoch + 1,
+            batch = s.next_batch,
+            steps = s.steps,
+            "stopped: checkpoint {}",
+            p.display()
+        );
+        Ok(FitOutcome { completed: false, state: self.state.clone(), last_checkpoint: Some(p) })
+    }
+
+    /// Evaluates the finished epoch, records it, checkpoints (and the best one), writes its row
+    /// and events; the record and whether it improved on the best.
+    fn end_epoch(&mut self) -> Result<(EpochRecord, bool), FitError> {
+        let (cfg, epoch) = (self.cfg, self.state.epoch);
+        // The rate the epoch's last batch used.
+        let lr = cosine_lr(cfg.adam.lr, cfg.lr_end, self.state.steps.saturating_sub(1), self.total_steps);
+        let train_seconds = self.state.epoch_seconds;
         let eval_started = Instant::now();
         let es = derive_seed(cfg.seed, epoch as u64, u64::MAX - 1);
         tch::manual_seed(es as i64);
-        task.reseed(es);
-        let values = task.evaluate()?;
-        let eval_seconds = eval_started.elapsed().as_secs_f64();
+        self.task.reseed(es);
+        let values = self.task.evaluate()?;
         let rec = EpochRecord {
             epoch: epoch + 1,
-            train_loss: loss_sum / batches as f64,
-            metrics: names.iter().cloned().zip(values.iter().copied()).collect(),
+            train_loss: f64::from_bits(self.state.loss_sum_bits) / self.batches as f64,
+            metrics: self.names.iter().cloned().zip(values.iter().copied()).collect(),
             train_seconds,
-            eval_seconds,
+            eval_seconds: eval_started.elapsed().as_secs_f64(),
             lr,
         };
-        let score = values[best_idx];
-        let improved = state.best.is_none_or(|(_, b)| score > b);
-        state.history.push(rec.clone());
-        state.epoch += 1;
-        state.next_batch = 0;
-        state.loss_sum_bits = 0f64.to_bits();
-        state.epoch_seconds = 0.0;
+        let score = values[self.best_idx];
+        let improved = self.state.best.is_none_or(|(_, b)| score > b);
+        self.state.history.push(rec.clone());
+        self.state.epoch += 1;
+        self.state.next_batch = 0;
+        self.state.loss_sum_bits = 0f64.to_bits();
+        self.state.epoch_seconds = 0.0;
         if improved {
-            state.best = Some((epoch + 1, score));
-            best_store.save(&checkpoint(&state, &opt))?;
+            self.state.best = Some((epoch + 1, score));
+            self.best_store.save(&self.checkpoint())?;
         }
-        let p = store.save(&checkpoint(&state, &opt))?;
-        last = Some((state.steps, p));
-        write_csv(&sinks.csv, &names, &state.history)?;
+        let p = self.store.save(&self.checkpoint())?;
+        self.last = Some((self.state.steps, p));
+        write_csv(&self.sinks.csv, &self.names, &self.state.history)?;
         let step = (epoch + 1) as i64;
-        sinks.scalar("epoch/train_loss", step, rec.train_loss);
-        sinks.scalar("train/lr", step, lr);
-        sinks.scalar("time/train_seconds", step, train_seconds);
+        self.sinks.scalar("epoch/train_loss", step, rec.train_loss);
+        self.sinks.scalar("train/lr", step, lr);
+        self.sinks.scalar("time/train_seconds", step, train_seconds);
         for (k, v) in &rec.metrics {
-            sinks.scalar(&format!("test/{k}"), step, *v);
+            self.sinks.scalar(&format!("test/{k}"), step, *v);
         }
-        if let Some(w) = sinks.events.as_mut() {
+        if let Some(w) = self.sinks.events.as_mut() {
             let _ = w.flush();
         }
-        on_epoch(&rec, improved);
+        Ok((rec, improved))
     }
-    Ok(FitOutcome { completed: true, state, last_checkpoint: last.map(|l| l.1) })
 }
 
 #[cfg(test)]
