@@ -259,41 +259,7 @@ pub fn run(
     }
     let cfg = discriminator_config(cfg, opts.net);
     let want = data_fingerprint(&cfg);
-    let load = |dir: &std::path::Path, flag: &str| -> Result<Collection, DiscriminatorError> {
-        let bar = if opts.session.progress { indicatif::ProgressBar::new(0) } else { indicatif::ProgressBar::hidden() };
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("reading {prefix} [{bar:30}] {pos}/{len} shards ({elapsed})")
-                .expect("valid template")
-                .progress_chars("=> "),
-        );
-        bar.set_prefix(flag.to_string());
-        let c = Collection::open(dir, |done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        })?;
-        bar.finish_and_clear();
-        if let Some((field, diff)) = fingerprint_difference(&c.manifest.fingerprint, &want) {
-            return Err(DiscriminatorError::Config(format!(
-                "{flag} {}: collected with {field} different from this config ({diff}, collection != config): pass the --preset/--config/--set the collection used",
-                dir.display()
-            )));
-        }
-        tracing::info!("{flag} {}: {}", dir.display(), c.describe());
-        Ok(c)
-    };
-    let mut train = load(&opts.data, "--data")?;
-    let mut val = load(&opts.val, "--val")?;
-    if opts.stride > 1 || opts.val_stride > 1 {
-        train.clouds = train.clouds.every_kth_step(opts.stride);
-        val.clouds = val.clouds.every_kth_step(opts.val_stride);
-        tracing::info!(
-            train = train.clouds.count(),
-            val = val.clouds.count(),
-            "clouds after every {}-th (training) and {}-th (validation) step",
-            opts.stride.max(1),
-            opts.val_stride.max(1)
-        );
-    }
+    let (train, val) = load_data(opts, &want)?;
     if train.clouds.count() == 0 || val.clouds.count() == 0 {
         return Err(DiscriminatorError::Config("--data and --val must each hold at least one cloud".into()));
     }
@@ -335,7 +301,72 @@ pub fn run(
         stop_after_steps: opts.session.stop_after_steps,
         attachments: vec![(CONFIG_FILE.to_string(), cfg.to_toml().into_bytes())],
     };
-    let mut fp = fingerprint(&cfg);
+    let fp = run_fingerprint(&cfg, opts, &train, &val);
+    let started = Instant::now();
+    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.session.resume, stop, on_epoch)?;
+    if !outcome.completed {
+        return Ok(None);
+    }
+    tracing::debug!(wall = started.elapsed().as_secs_f64(), "this session");
+    let result = summarise(&outcome.state, opts, (&train, &val), weights, params);
+    let path = opts.out.join("result.json");
+    let json = serde_json::to_string_pretty(&result).expect("result serializes");
+    common::run::write_atomic(&path, json.as_bytes()).map_err(|source| DiscriminatorError::Io { path, source })?;
+    Ok(Some(result))
+}
+
+/// The training and validation collections of `opts`, each checked against the config's data
+/// fingerprint `want`, thinned to every `stride`-th step.
+fn load_data(
+    opts: &DiscriminatorOptions,
+    want: &BTreeMap<String, String>,
+) -> Result<(Collection, Collection), DiscriminatorError> {
+    let load = |dir: &std::path::Path, flag: &str| -> Result<Collection, DiscriminatorError> {
+        let bar = if opts.session.progress { indicatif::ProgressBar::new(0) } else { indicatif::ProgressBar::hidden() };
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("reading {prefix} [{bar:30}] {pos}/{len} shards ({elapsed})")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(flag.to_string());
+        let c = Collection::open(dir, |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        })?;
+        bar.finish_and_clear();
+        if let Some((field, diff)) = fingerprint_difference(&c.manifest.fingerprint, want) {
+            return Err(DiscriminatorError::Config(format!(
+                "{flag} {}: collected with {field} different from this config ({diff}, collection != config): pass the --preset/--config/--set the collection used",
+                dir.display()
+            )));
+        }
+        tracing::info!("{flag} {}: {}", dir.display(), c.describe());
+        Ok(c)
+    };
+    let mut train = load(&opts.data, "--data")?;
+    let mut val = load(&opts.val, "--val")?;
+    if opts.stride > 1 || opts.val_stride > 1 {
+        train.clouds = train.clouds.every_kth_step(opts.stride);
+        val.clouds = val.clouds.every_kth_step(opts.val_stride);
+        tracing::info!(
+            train = train.clouds.count(),
+            val = val.clouds.count(),
+            "clouds after every {}-th (training) and {}-th (validation) step",
+            opts.stride.max(1),
+            opts.val_stride.max(1)
+        );
+    }
+    Ok((train, val))
+}
+
+/// The fingerprint of a discriminator training: the network's, the data's and the training's.
+fn run_fingerprint(
+    cfg: &Config,
+    opts: &DiscriminatorOptions,
+    train: &Collection,
+    val: &Collection,
+) -> BTreeMap<String, String> {
+    let mut fp = fingerprint(cfg);
     fp.insert("data".into(), train.describe());
     fp.insert("val".into(), val.describe());
     fp.insert(
@@ -351,32 +382,39 @@ pub fn run(
             opts.val_stride.max(1)
         ),
     );
-    let started = Instant::now();
-    let outcome = fit::fit(&mut task, &vs, &fcfg, &opts.out, &fp, opts.session.resume, stop, on_epoch)?;
-    if !outcome.completed {
-        return Ok(None);
-    }
-    let h = &outcome.state.history;
-    let best_epoch = outcome.state.best.map(|b| b.0).unwrap_or(0);
+    fp
+}
+
+/// The result of a finished training on `data` (training, validation) from its state: the best
+/// epoch's metrics and checkpoint, the last epoch's, the time spent.
+fn summarise(
+    state: &fit::FitState,
+    opts: &DiscriminatorOptions,
+    (train, val): (&Collection, &Collection),
+    class_weights: [f64; 2],
+    params: u64,
+) -> DiscriminatorResult {
+    let (tp, p) = (train.clouds.target_points(), train.clouds.real_points());
+    let h = &state.history;
+    let best_epoch = state.best.map(|b| b.0).unwrap_or(0);
     let best = h.iter().find(|r| r.epoch == best_epoch).map(|r| r.metrics.clone()).unwrap_or_default();
-    let last = h.last().map(|r| r.metrics.clone()).unwrap_or_default();
     let get = |k: &str| best.get(k).copied().unwrap_or(f64::NAN);
-    let best_dir =
-        nets::checkpoint::CheckpointStore::new(&opts.out.join("best"), 1).list().into_iter().next().unwrap_or_default();
-    let seconds: f64 = h.iter().map(|r| r.train_seconds + r.eval_seconds).sum();
-    tracing::debug!(wall = started.elapsed().as_secs_f64(), "this session");
-    let result = DiscriminatorResult {
+    DiscriminatorResult {
         val_accuracy: get("accuracy"),
         target_iou: get("target_iou"),
         background_iou: get("background_iou"),
         wrong_points_per_cloud: get("wrong_points_per_cloud"),
         epochs: h.len(),
-        seconds,
+        seconds: h.iter().map(|r| r.train_seconds + r.eval_seconds).sum(),
         best_epoch,
         best: best.clone(),
-        last,
-        class_weights: weights,
-        checkpoint: best_dir,
+        last: h.last().map(|r| r.metrics.clone()).unwrap_or_default(),
+        class_weights,
+        checkpoint: nets::checkpoint::CheckpointStore::new(&opts.out.join("best"), 1)
+            .list()
+            .into_iter()
+            .next()
+            .unwrap_or_default(),
         net: opts.net.to_string(),
         params,
         train_clouds: train.clouds.count(),
@@ -384,9 +422,5 @@ pub fn run(
         strides: [opts.stride.max(1), opts.val_stride.max(1)],
         train_target_fraction: tp as f64 / p.max(1) as f64,
         threads: tch::get_num_threads(),
-    };
-    let path = opts.out.join("result.json");
-    let json = serde_json::to_string_pretty(&result).expect("result serializes");
-    common::run::write_atomic(&path, json.as_bytes()).map_err(|source| DiscriminatorError::Io { path, source })?;
-    Ok(Some(result))
+    }
 }
