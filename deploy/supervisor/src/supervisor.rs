@@ -61,58 +61,15 @@ impl Supervisor {
     /// Creates (or opens, on resume) the run directory and starts every process.
     pub fn start(opts: Options) -> Result<Supervisor, LaunchError> {
         let stop = common::run::stop_flag().expect("register SIGINT/SIGTERM handlers");
-        let (dir, cfg, resuming, run_lock) = match &opts.resume {
-            Some(root) => {
-                // Locked before anything else is read or written: a run in use is not touched.
-                let run_lock = lock::RunLock::acquire(root, Duration::from_secs(60))?;
-                let (dir, cfg) = RunDir::open(root)?;
-                if opts.actors > cfg.actors.count {
-                    return Err(LaunchError::TooManyActors {
-                        asked: opts.actors,
-                        count: cfg.actors.count,
-                        run: root.clone(),
-                    });
-                }
-                (dir, cfg, true, run_lock)
-            }
-            None => {
-                let mut cfg = opts.config.resolve()?;
-                cfg.actors.count = opts.actors;
-                let root = match &opts.run_dir {
-                    Some(r) => r.clone(),
-                    None => {
-                        let name = if cfg.run.name.is_empty() { timestamp_name() } else { cfg.run.name.clone() };
-                        Path::new(&cfg.run.root).join(name)
-                    }
-                };
-                // A multi-host set-up that would be open, or secrets that cannot be read, are refused
-                // before anything is written.
-                if cfg.transport.kind == common::config::TransportKind::Zenoh {
-                    cfg.transport.secrets(&common::run::host_name(&cfg.transport))?;
-                }
-                let run_lock = lock::RunLock::acquire(&root, Duration::ZERO)?;
-                (RunDir::create(&root, &cfg)?, cfg, false, run_lock)
-            }
-        };
+        let (dir, cfg, resuming, run_lock) = open_run(&opts)?;
         let bins = match &opts.bin_dir {
             Some(b) => b.clone(),
             None => std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).unwrap_or_default(),
         };
-        let multi_host = cfg.transport.kind == common::config::TransportKind::Zenoh;
-        if multi_host && resuming {
+        if cfg.transport.kind == common::config::TransportKind::Zenoh && resuming {
             cfg.transport.secrets(&common::run::host_name(&cfg.transport))?;
         }
-        let actor_host = cfg.transport.is_actor_host();
-        let needed: &[&str] = match (multi_host, actor_host) {
-            (_, true) => &["actor", "bridge"],
-            (true, false) => &["replay", "learner", "actor", "bridge"],
-            (false, _) => &["replay", "learner", "actor"],
-        };
-        for &b in needed {
-            if !bins.join(b).exists() {
-                return Err(LaunchError::MissingBinary(bins.join(b)));
-            }
-        }
+        check_binaries(&bins, &cfg)?;
         // Leftovers of a crashed earlier run (dead iceoryx2 nodes) are removed before we start.
         if let Err(e) = cleanup_shared_memory(&bins) {
             tracing::warn!("shared-memory cleanup before the start: {e}");
@@ -120,33 +77,7 @@ impl Supervisor {
         for name in ["replay", "learner", "inference", "bridge"] {
             dir.clear_ready(name);
         }
-        let central = !actor_host && cfg.actors.inference == common::config::InferenceMode::Central;
-        let run_dir = dir.root().display().to_string();
-        let provenance = {
-            let c = &opts.config;
-            let fresh =
-                common::provenance::Provenance::now(cfg.preset.name(), c.config.as_deref(), &c.set, opts.max_updates);
-            let mut p = match (resuming, common::provenance::Provenance::read(&dir.provenance_path())) {
-                (true, Some(mut old)) => {
-                    // A resume keeps how the run was started; the code it runs now may differ.
-                    if old.git != fresh.git {
-                        tracing::warn!(
-                            "resuming a run started at commit {} (dirty: {}) with commit {} (dirty: {})",
-                            old.git.commit,
-                            old.git.dirty,
-                            fresh.git.commit,
-                            fresh.git.dirty
-                        );
-                    }
-                    old.max_updates = opts.max_updates.or(old.max_updates);
-                    old.ended_unix = None;
-                    old
-                }
-                _ => fresh,
-            };
-            p.load.sample();
-            p
-        };
+        let provenance = provenance_of(&opts, &dir, &cfg, resuming);
         provenance
             .write(&dir.provenance_path())
             .map_err(|source| common::run::RunDirError::Io { path: dir.provenance_path(), source })?;
@@ -165,15 +96,26 @@ impl Supervisor {
             provenance,
             run_lock,
         };
+        let run_dir = sup.dir.root().display().to_string();
         tracing::info!("run directory: {run_dir}");
         eprintln!("run directory: {run_dir}");
         eprintln!("watch it with: target/release/replay stats --run-dir {run_dir} --watch");
         eprintln!(
             "               tensorboard --logdir {run_dir}/metrics   (or target/release/plot --run-dir {run_dir})"
         );
+        sup.start_processes(resuming)?;
+        Ok(sup)
+    }
+
+    /// Starts the run's processes in order, each ready before the next: the replay server and
+    /// the learner (not on an actor host), the inference service (central inference), the bridge
+    /// (multi-host), the actors. On a resume the server restores and the learner resumes.
+    fn start_processes(&mut self, resuming: bool) -> Result<(), LaunchError> {
+        let run_dir = self.dir.root().display().to_string();
+        let actor_host = self.cfg.transport.is_actor_host();
         let replay_args = vec!["serve".to_string(), "--run-dir".into(), run_dir.clone()];
         let mut learner_args = vec!["train".to_string(), "--run-dir".into(), run_dir.clone()];
-        if let Some(n) = sup.opts.max_updates {
+        if let Some(n) = self.opts.max_updates {
             learner_args.extend(["--max-updates".into(), n.to_string()]);
         }
         let with = |mut v: Vec<String>, flag: &str| {
@@ -185,35 +127,31 @@ impl Supervisor {
         let (replay_first, learner_first) =
             if resuming { (replay_restart.clone(), learner_restart.clone()) } else { (replay_args, learner_args) };
         if !actor_host {
-            let replay = sup.spawn("replay", "replay", replay_first, replay_restart)?;
-            sup.replay = Some(replay);
-            sup.wait_ready("replay")?;
+            self.replay = Some(self.spawn("replay", "replay", replay_first, replay_restart)?);
+            self.wait_ready("replay")?;
             // A marker left by an earlier session (an earlier budget) says nothing about this one.
-            sup.dir.clear_complete();
-            let learner = sup.spawn("learner", "learner", learner_first, learner_restart)?;
-            sup.learner = Some(learner);
-            sup.wait_ready("learner")?;
+            self.dir.clear_complete();
+            self.learner = Some(self.spawn("learner", "learner", learner_first, learner_restart)?);
+            self.wait_ready("learner")?;
         }
-        if central {
+        if !actor_host && self.cfg.actors.inference == common::config::InferenceMode::Central {
             let args = vec!["infer".to_string(), "--run-dir".into(), run_dir.clone()];
-            let inference = sup.spawn("inference", "learner", args.clone(), args)?;
-            sup.inference = Some(inference);
-            sup.wait_ready("inference")?;
+            self.inference = Some(self.spawn("inference", "learner", args.clone(), args)?);
+            self.wait_ready("inference")?;
         }
-        if multi_host {
+        if self.cfg.transport.kind == common::config::TransportKind::Zenoh {
             // Learner host: remote transitions in, weights out. Actor host: the local end of the
             // actors, connected to the learner host (ARCHITECTURE.md, "Several hosts").
             let args = vec!["run".to_string(), "--run-dir".into(), run_dir.clone()];
-            let bridge = sup.spawn("bridge", "bridge", args.clone(), args)?;
-            sup.bridge = Some(bridge);
-            sup.wait_ready("bridge")?;
+            self.bridge = Some(self.spawn("bridge", "bridge", args.clone(), args)?);
+            self.wait_ready("bridge")?;
         }
-        for i in 0..sup.opts.actors {
+        for i in 0..self.opts.actors {
             let args = vec!["run".into(), "--run-dir".into(), run_dir.clone(), "--id".into(), i.to_string()];
-            let a = sup.spawn(&format!("actor-{i}"), "actor", args.clone(), args)?;
-            sup.actors.push(a);
+            let a = self.spawn(&format!("actor-{i}"), "actor", args.clone(), args)?;
+            self.actors.push(a);
         }
-        Ok(sup)
+        Ok(())
     }
 
     /// The run directory.
@@ -492,4 +430,76 @@ fn stop_all(procs: &mut [Proc], timeout: Duration) {
             }
         }
     }
+}
+
+/// The run directory of `opts`, locked before anything in it is read or written: the one to
+/// resume (`--resume`; its actor count bounds `--actors`), or a new one created from the resolved
+/// config. Also whether it is a resume.
+fn open_run(opts: &Options) -> Result<(RunDir, Config, bool, lock::RunLock), LaunchError> {
+    if let Some(root) = &opts.resume {
+        // Locked before anything else is read or written: a run in use is not touched.
+        let run_lock = lock::RunLock::acquire(root, Duration::from_secs(60))?;
+        let (dir, cfg) = RunDir::open(root)?;
+        if opts.actors > cfg.actors.count {
+            return Err(LaunchError::TooManyActors { asked: opts.actors, count: cfg.actors.count, run: root.clone() });
+        }
+        return Ok((dir, cfg, true, run_lock));
+    }
+    let mut cfg = opts.config.resolve()?;
+    cfg.actors.count = opts.actors;
+    let root = match &opts.run_dir {
+        Some(r) => r.clone(),
+        None => {
+            let name = if cfg.run.name.is_empty() { timestamp_name() } else { cfg.run.name.clone() };
+            Path::new(&cfg.run.root).join(name)
+        }
+    };
+    // A multi-host set-up that would be open, or secrets that cannot be read, are refused
+    // before anything is written.
+    if cfg.transport.kind == common::config::TransportKind::Zenoh {
+        cfg.transport.secrets(&common::run::host_name(&cfg.transport))?;
+    }
+    let run_lock = lock::RunLock::acquire(&root, Duration::ZERO)?;
+    Ok((RunDir::create(&root, &cfg)?, cfg, false, run_lock))
+}
+
+/// Refuses a start whose binaries (those this host's processes need) are not in `bins`.
+fn check_binaries(bins: &Path, cfg: &Config) -> Result<(), LaunchError> {
+    let multi_host = cfg.transport.kind == common::config::TransportKind::Zenoh;
+    let needed: &[&str] = match (multi_host, cfg.transport.is_actor_host()) {
+        (_, true) => &["actor", "bridge"],
+        (true, false) => &["replay", "learner", "actor", "bridge"],
+        (false, _) => &["replay", "learner", "actor"],
+    };
+    match needed.iter().map(|b| bins.join(b)).find(|b| !b.exists()) {
+        Some(missing) => Err(LaunchError::MissingBinary(missing)),
+        None => Ok(()),
+    }
+}
+
+/// The run's provenance for this session: a new one, or on a resume the run's own (how it was
+/// started), with a warning when the code differs; the load sampled now.
+fn provenance_of(opts: &Options, dir: &RunDir, cfg: &Config, resuming: bool) -> common::provenance::Provenance {
+    let c = &opts.config;
+    let fresh = common::provenance::Provenance::now(cfg.preset.name(), c.config.as_deref(), &c.set, opts.max_updates);
+    let mut p = match (resuming, common::provenance::Provenance::read(&dir.provenance_path())) {
+        (true, Some(mut old)) => {
+            // A resume keeps how the run was started; the code it runs now may differ.
+            if old.git != fresh.git {
+                tracing::warn!(
+                    "resuming a run started at commit {} (dirty: {}) with commit {} (dirty: {})",
+                    old.git.commit,
+                    old.git.dirty,
+                    fresh.git.commit,
+                    fresh.git.dirty
+                );
+            }
+            old.max_updates = opts.max_updates.or(old.max_updates);
+            old.ended_unix = None;
+            old
+        }
+        _ => fresh,
+    };
+    p.load.sample();
+    p
 }
