@@ -262,111 +262,144 @@ fn admit_passed(door: &Door, host: &str, msg: &[u8]) {
     r.stats.received += 1;
     r.touched = Some(Instant::now());
     r.stats.last_seen_unix_ms = crate::now_ms();
-    // Incarnations only grow (`crate::next_incarnation`): an older one is a message of a process
-    // that is gone (a captured one, replayed), refused before it can reset anything. One recorded
-    // far in the future is a random incarnation of an older build: any newer message replaces it.
-    let legacy = r.incarnation > crate::now_us().saturating_add(LEGACY_INCARNATION_US);
-    if e.incarnation < r.incarnation && !legacy {
-        return refuse(r, "stale_incarnation");
+    let admitted = r.take_incarnation(e.incarnation).and_then(|()| r.take_seq(e.kind, e.seq)).and_then(|()| {
+        match e.kind {
+            Kind::Status => r.admit_status(e.payload),
+            Kind::Hello => r.admit_hello(e.payload, ours, host),
+            Kind::Transition => r.admit_transition(&e, ours.is_some(), max_return, depth),
+            // Only the learner host sends these.
+            Kind::Weights | Kind::Acks | Kind::Refused => Err("malformed"),
+        }
+    });
+    if let Err(why) = admitted {
+        refuse(r, why);
     }
-    if e.incarnation != r.incarnation {
-        // A new bridge process on that host: its numbering starts again, and its config is
-        // checked again (its hello, not its predecessor's, decides); at most so often.
-        if !r.incarnations.take(INCARNATION_RATE, INCARNATION_BURST, Instant::now()) {
-            return refuse(r, "incarnation_rate");
+}
+
+/// What a signed message from a host may change of its [`Remote`], one kind at a time; each
+/// `Err` is the reason it was refused (counted by [`refuse`]).
+impl Remote {
+    /// Takes the message's bridge incarnation. Incarnations only grow (`crate::next_incarnation`):
+    /// an older one is a message of a process that is gone (a captured one, replayed), refused
+    /// before it can reset anything. One recorded far in the future is a random incarnation of an
+    /// older build: any newer message replaces it. A new one (a new bridge process on that host)
+    /// starts its numbering again and has its config checked again (its hello, not its
+    /// predecessor's, decides); at most so often.
+    fn take_incarnation(&mut self, incarnation: u64) -> Result<(), &'static str> {
+        let legacy = self.incarnation > crate::now_us().saturating_add(LEGACY_INCARNATION_US);
+        if incarnation < self.incarnation && !legacy {
+            return Err("stale_incarnation");
         }
-        r.incarnation = e.incarnation;
-        r.next_seq = 0;
-        r.done = 0;
-        r.hello = None;
-        r.weights_version = 0;
-        r.next_status_seq = 0;
-        r.next_hello_seq = 0;
+        if incarnation != self.incarnation {
+            if !self.incarnations.take(INCARNATION_RATE, INCARNATION_BURST, Instant::now()) {
+                return Err("incarnation_rate");
+            }
+            self.incarnation = incarnation;
+            self.next_seq = 0;
+            self.done = 0;
+            self.hello = None;
+            self.weights_version = 0;
+            self.next_status_seq = 0;
+            self.next_hello_seq = 0;
+        }
+        Ok(())
     }
-    // Every kind is numbered: none is taken twice, nor after a later one.
-    let next = match e.kind {
-        Kind::Status => Some(&mut r.next_status_seq),
-        Kind::Hello => Some(&mut r.next_hello_seq),
-        _ => None,
-    };
-    if let Some(next) = next {
-        if e.seq < *next || e.seq == u64::MAX {
-            return refuse(r, "out_of_order");
+
+    /// Every kind is numbered: none is taken twice, nor after a later one (transitions are
+    /// numbered in [`Remote::admit_transition`], which credits the gaps).
+    fn take_seq(&mut self, kind: Kind, seq: u64) -> Result<(), &'static str> {
+        let next = match kind {
+            Kind::Status => &mut self.next_status_seq,
+            Kind::Hello => &mut self.next_hello_seq,
+            _ => return Ok(()),
+        };
+        if seq < *next || seq == u64::MAX {
+            return Err("out_of_order");
         }
-        *next = e.seq + 1;
+        *next = seq + 1;
+        Ok(())
     }
-    match e.kind {
-        Kind::Status => {
-            if e.payload.len() == std::mem::size_of::<HostStatus>() {
-                let s: HostStatus = bytemuck::pod_read_unaligned(e.payload);
-                r.stats.dropped_at_host = s.dropped;
-                r.weights_version = s.weights_version;
-            } else {
-                refuse(r, "malformed");
-            }
+
+    /// A status: what the host dropped and the newest weights it has.
+    fn admit_status(&mut self, payload: &[u8]) -> Result<(), &'static str> {
+        if payload.len() != std::mem::size_of::<HostStatus>() {
+            return Err("malformed");
         }
-        Kind::Hello => match Hello::decode(e.payload) {
-            None => refuse(r, "malformed"),
-            Some(theirs) => {
-                let verdict = match ours.and_then(|o| o.refusal(&theirs, host)) {
-                    Some(why) => Err(why),
-                    None => Ok(()),
-                };
-                if let Err(why) = &verdict
-                    && r.hello.as_ref().is_none_or(|h| h.is_ok())
-                {
-                    tracing::error!("{why}: its transitions are refused");
-                }
-                r.hello = Some(verdict);
-            }
-        },
-        Kind::Transition => {
-            // (An inbox that checks no config, `ours` None, needs no hello.)
-            if matches!(r.hello, Some(Err(_))) || (ours.is_some() && r.hello.is_none()) {
-                // Refused until its config is checked: incompatible, or no hello of this
-                // incarnation yet (a real sender waits for the check; only a crafted one, or a
-                // learner-host bridge restarted before it recorded the check, sees this). Its
-                // number is seen (so nothing counts as lost later) and it is credited.
-                if e.seq >= r.next_seq && e.seq < u64::MAX {
-                    r.stats.lost = r.stats.lost.saturating_add(e.seq - r.next_seq);
-                    r.done = r.done.saturating_add(e.seq - r.next_seq + 1);
-                    r.next_seq = e.seq + 1;
-                }
-                return refuse(r, if r.hello.is_some() { "incompatible" } else { "no_hello" });
-            }
-            if e.seq < r.next_seq {
-                refuse(r, "out_of_order");
-                return;
-            }
-            if e.seq == u64::MAX {
-                // No successor number: a crafted message (a real sender never gets there).
-                return refuse(r, "malformed");
-            }
-            let lost = e.seq - r.next_seq;
-            r.stats.lost = r.stats.lost.saturating_add(lost);
-            r.done = r.done.saturating_add(lost + 1);
-            r.next_seq = e.seq + 1;
-            match wire::decode_transition(e.payload) {
-                Ok((h, _)) => {
-                    let (ret, discount) = (h.n_step_return as f64, h.discount as f64);
-                    if !ret.is_finite() || ret.abs() > max_return * (1.0 + 1e-6) {
-                        return refuse(r, "return_bound");
-                    }
-                    if !(0.0..=1.0).contains(&discount) {
-                        return refuse(r, "malformed");
-                    }
-                }
-                Err(wire::WireError::Version { .. }) => return refuse(r, "wire_version"),
-                Err(_) => return refuse(r, "malformed"),
-            }
-            if r.queue.len() >= depth {
-                return refuse(r, "overflow");
-            }
-            r.done -= 1; // counted when forwarded
-            r.queue.push_back(e.payload.to_vec());
+        let s: HostStatus = bytemuck::pod_read_unaligned(payload);
+        self.stats.dropped_at_host = s.dropped;
+        self.weights_version = s.weights_version;
+        Ok(())
+    }
+
+    /// A hello: its config checked against `ours` (logged once when it turns incompatible).
+    fn admit_hello(&mut self, payload: &[u8], ours: Option<&Hello>, host: &str) -> Result<(), &'static str> {
+        let theirs = Hello::decode(payload).ok_or("malformed")?;
+        let verdict = match ours.and_then(|o| o.refusal(&theirs, host)) {
+            Some(why) => Err(why),
+            None => Ok(()),
+        };
+        if let Err(why) = &verdict
+            && self.hello.as_ref().is_none_or(|h| h.is_ok())
+        {
+            tracing::error!("{why}: its transitions are refused");
         }
-        // Only the learner host sends these.
-        Kind::Weights | Kind::Acks | Kind::Refused => refuse(r, "malformed"),
+        self.hello = Some(verdict);
+        Ok(())
+    }
+
+    /// A transition: queued for the local replay server when its host's config was checked
+    /// (`checks_config`: a hello is needed), its number is new, its return and discount are in
+    /// bounds and the host's queue (`depth`) has room.
+    fn admit_transition(
+        &mut self,
+        e: &envelope::Envelope<'_>,
+        checks_config: bool,
+        max_return: f64,
+        depth: usize,
+    ) -> Result<(), &'static str> {
+        // (An inbox that checks no config needs no hello.)
+        if matches!(self.hello, Some(Err(_))) || (checks_config && self.hello.is_none()) {
+            // Refused until its config is checked: incompatible, or no hello of this
+            // incarnation yet (a real sender waits for the check; only a crafted one, or a
+            // learner-host bridge restarted before it recorded the check, sees this). Its
+            // number is seen (so nothing counts as lost later) and it is credited.
+            if e.seq >= self.next_seq && e.seq < u64::MAX {
+                self.stats.lost = self.stats.lost.saturating_add(e.seq - self.next_seq);
+                self.done = self.done.saturating_add(e.seq - self.next_seq + 1);
+                self.next_seq = e.seq + 1;
+            }
+            return Err(if self.hello.is_some() { "incompatible" } else { "no_hello" });
+        }
+        if e.seq < self.next_seq {
+            return Err("out_of_order");
+        }
+        if e.seq == u64::MAX {
+            // No successor number: a crafted message (a real sender never gets there).
+            return Err("malformed");
+        }
+        let lost = e.seq - self.next_seq;
+        self.stats.lost = self.stats.lost.saturating_add(lost);
+        self.done = self.done.saturating_add(lost + 1);
+        self.next_seq = e.seq + 1;
+        match wire::decode_transition(e.payload) {
+            Ok((h, _)) => {
+                let (ret, discount) = (h.n_step_return as f64, h.discount as f64);
+                if !ret.is_finite() || ret.abs() > max_return * (1.0 + 1e-6) {
+                    return Err("return_bound");
+                }
+                if !(0.0..=1.0).contains(&discount) {
+                    return Err("malformed");
+                }
+            }
+            Err(wire::WireError::Version { .. }) => return Err("wire_version"),
+            Err(_) => return Err("malformed"),
+        }
+        if self.queue.len() >= depth {
+            return Err("overflow");
+        }
+        self.done -= 1; // counted when forwarded
+        self.queue.push_back(e.payload.to_vec());
+        Ok(())
     }
 }
 
