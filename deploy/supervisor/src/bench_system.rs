@@ -217,6 +217,35 @@ fn snapshot(run: &Path, bins: &Path, actors: usize) -> Result<Snapshot> {
 fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport> {
     let name = if mode == Mode::Central { "central" } else { "local" };
     let run = root.join(format!("bench-system-{name}-{}", std::process::id()));
+    let args = supervise_args(cli, &run, name);
+    let log = std::fs::File::create(root.join(format!("bench-system-{name}.log")))?;
+    let mut child = Command::new(bins.join("supervise"))
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .context("starting supervise")?;
+    wait_up(&mut child, &run, cli.actors, root)?;
+    std::thread::sleep(Duration::from_secs(cli.warmup));
+    let a = snapshot(&run, bins, cli.actors)?;
+    std::thread::sleep(Duration::from_secs(cli.seconds));
+    let b = snapshot(&run, bins, cli.actors)?;
+    // The figures hold only if the run was up for the whole window, each role the same process.
+    let died = child.try_wait()?;
+    // SAFETY: kill(2) takes any pid and signal and touches no memory of ours; the pid is our own child's (it may have exited: then the call fails harmlessly).
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let st = child.wait()?;
+    let log = root.join(format!("bench-system-{name}.log"));
+    check_unbroken(&a, &b, died, &run, &log, name)?;
+    if !st.success() {
+        tracing::warn!("supervise exited with {st} after the measurement (see {})", log.display());
+    }
+    Ok(mode_report(&a, &b, mode, name, cli.actors))
+}
+
+/// The supervisor's arguments for the measured run of `name` inference in `run`.
+fn supervise_args(cli: &Cli, run: &Path, name: &str) -> Vec<String> {
     let mut args: Vec<String> = vec![
         "--preset".into(),
         cli.preset.clone(),
@@ -236,17 +265,14 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
         args.push("--set".into());
         args.push(s.clone());
     }
-    let log = std::fs::File::create(root.join(format!("bench-system-{name}.log")))?;
-    let mut child = Command::new(bins.join("supervise"))
-        .args(&args)
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log)
-        .spawn()
-        .context("starting supervise")?;
+    args
+}
+
+/// Waits (at most 300 s) until the learner and every actor of `run` are ready.
+fn wait_up(child: &mut std::process::Child, run: &Path, actors: usize, root: &Path) -> Result<()> {
     let started = Instant::now();
     let ready = |n: &str| run.join("ready").join(n).exists();
-    while !(ready("learner") && (0..cli.actors).all(|i| ready(&format!("actor-{i}")))) {
+    while !(ready("learner") && (0..actors).all(|i| ready(&format!("actor-{i}")))) {
         if let Some(st) = child.try_wait()? {
             bail!("supervise exited with {st} before the run was up (see {})", root.display());
         }
@@ -256,16 +282,19 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
         }
         std::thread::sleep(Duration::from_millis(200));
     }
-    std::thread::sleep(Duration::from_secs(cli.warmup));
-    let a = snapshot(&run, bins, cli.actors)?;
-    std::thread::sleep(Duration::from_secs(cli.seconds));
-    let b = snapshot(&run, bins, cli.actors)?;
-    // The figures hold only if the run was up for the whole window, each role the same process.
-    let died = child.try_wait()?;
-    // SAFETY: kill(2) takes any pid and signal and touches no memory of ours; the pid is our own child's (it may have exited: then the call fails harmlessly).
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let st = child.wait()?;
-    let log = root.join(format!("bench-system-{name}.log"));
+    Ok(())
+}
+
+/// Refuses the window's figures unless the run was up for all of it, each role the same
+/// process in both snapshots; the error names what broke and ends the logs that say why.
+fn check_unbroken(
+    a: &Snapshot,
+    b: &Snapshot,
+    died: Option<std::process::ExitStatus>,
+    run: &Path,
+    log: &Path,
+    name: &str,
+) -> Result<()> {
     let mut broken: Vec<String> = a
         .pids
         .iter()
@@ -279,7 +308,7 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
         broken.insert(0, format!("supervise exited with {st}"));
     }
     if !broken.is_empty() {
-        let mut why = format!("the end of the supervisor's log ({}):\n{}", log.display(), log_tail(&log, 8));
+        let mut why = format!("the end of the supervisor's log ({}):\n{}", log.display(), log_tail(log, 8));
         for role in a.pids.keys().filter(|r| b.pids.get(*r) != a.pids.get(*r)) {
             let l = run.join("logs").join(format!("{role}.log"));
             why.push_str(&format!("\nthe end of {}:\n{}", l.display(), log_tail(&l, 4)));
@@ -290,11 +319,13 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
             broken.join("; ")
         );
     }
-    if !st.success() {
-        tracing::warn!("supervise exited with {st} after the measurement (see {})", log.display());
-    }
+    Ok(())
+}
+
+/// The figures of the window between snapshots `a` and `b` of a `mode` run with `actors` actors.
+fn mode_report(a: &Snapshot, b: &Snapshot, mode: Mode, name: &str, actors: usize) -> ModeReport {
     let wall = b.at.expect("set").duration_since(a.at.expect("set")).as_secs_f64();
-    let n = cli.actors as f64;
+    let n = actors as f64;
     let cpu = |role: &str| -> (f64, usize) {
         let keys: Vec<&String> = b.cpu.keys().filter(|k| *k == role || k.starts_with(&format!("{role}-"))).collect();
         let total: f64 = keys.iter().map(|k| b.cpu[*k] - a.cpu.get(*k).copied().unwrap_or(b.cpu[*k])).sum();
@@ -336,7 +367,7 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
         roles.push(share("inference", (y.2 - x.2) / wall, 0.0, 0.0));
     }
     let inserts = b.inserts.saturating_sub(a.inserts);
-    Ok(ModeReport {
+    ModeReport {
         inference: name.into(),
         seconds: wall,
         env_steps_per_second: db.env_steps.saturating_sub(da.env_steps) as f64 / wall,
@@ -349,7 +380,7 @@ fn measure(cli: &Cli, bins: &Path, root: &Path, mode: Mode) -> Result<ModeReport
         },
         inference_mean_batch: mean_batch,
         roles,
-    })
+    }
 }
 
 fn main() -> Result<()> {
