@@ -155,22 +155,7 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
         .wait()
         .map_err(zerr("declare subscriber"))?;
     // The forwarding loop's part: empty the queues (as the iceoryx2 hand-off would).
-    let drain = {
-        let (inbox, admitted) = (inbox.clone(), admitted.clone());
-        std::thread::spawn(move || {
-            let t = Instant::now();
-            while t.elapsed() < Duration::from_secs_f64(seconds * 4.0 + 60.0) {
-                let n: usize = inbox.lock().expect("lock").hosts.values_mut().map(|r| r.queue.drain(..).count()).sum();
-                admitted.fetch_add(n as u64, Ordering::Relaxed);
-                if n == 0 {
-                    std::thread::sleep(Duration::from_micros(200));
-                }
-                if admitted.load(Ordering::Relaxed) == u64::MAX {
-                    break;
-                }
-            }
-        })
-    };
+    let drain = drain_queues(inbox.clone(), admitted.clone(), seconds);
     // Size the run: ~`seconds` at ~60 k/s would be too many for slow machines; send in one go.
     let count = ((seconds * 40_000.0) as u64).max(1000);
     let cpu0 = cpu_seconds();
@@ -190,7 +175,57 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
         (Some(a), Some(b)) => b.duration_since(a).as_secs_f64().max(1e-6),
         _ => f64::NAN,
     };
-    // Weights: publish, time until the sender's echo arrives.
+    let (mut times, weights_wire_bytes) = weights_round_trips(&s, &ns, &keys, weights_params)?;
+    times.sort_by(f64::total_cmp);
+    let _ = child.kill();
+    let _ = child.wait();
+    admitted.store(u64::MAX, Ordering::Relaxed);
+    let _ = drain.join();
+    let tb = sample_transition(points, 0).len();
+    let (sign_us, verify_us) = signature_costs(points);
+    Ok(Report {
+        verify_us_per_transition: verify_us,
+        sign_us_per_transition: sign_us,
+        points,
+        transitions: count,
+        admitted: n,
+        transition_bytes: tb,
+        wire_bytes_per_transition: tb + std::mem::size_of::<envelope::Header>(),
+        transitions_per_second: n as f64 / span,
+        megabytes_per_second: n as f64 * tb as f64 / span / 1e6,
+        learner_host_cpu_us_per_transition: cpu / n.max(1) as f64 * 1e6,
+        weights_wire_bytes,
+        weights_params,
+        weights_ms: times.get(times.len() / 2).copied().unwrap_or(f64::NAN),
+    })
+}
+
+/// The forwarding loop's part: empties the queues (as the iceoryx2 hand-off would), counting
+/// into `admitted`, until it is set to `u64::MAX` or a deadline past the benchmark's passes.
+fn drain_queues(inbox: Arc<Door>, admitted: Arc<AtomicU64>, seconds: f64) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs_f64(seconds * 4.0 + 60.0) {
+            let n: usize = inbox.lock().expect("lock").hosts.values_mut().map(|r| r.queue.drain(..).count()).sum();
+            admitted.fetch_add(n as u64, Ordering::Relaxed);
+            if n == 0 {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            if admitted.load(Ordering::Relaxed) == u64::MAX {
+                break;
+            }
+        }
+    })
+}
+
+/// Weights of `weights_params` parameters published 15 times on session `s`, each timed until
+/// the sender's echo arrives: the times in ms (those that arrived), and the message's size.
+fn weights_round_trips(
+    s: &zenoh::Session,
+    ns: &str,
+    keys: &Keys,
+    weights_params: usize,
+) -> Result<(Vec<f64>, usize), BridgeError> {
     let echoes = Arc::new(AtomicU64::new(0));
     let e2 = echoes.clone();
     let _echo = s
@@ -218,46 +253,28 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    times.sort_by(f64::total_cmp);
-    let _ = child.kill();
-    let _ = child.wait();
-    admitted.store(u64::MAX, Ordering::Relaxed);
-    let _ = drain.join();
-    let tb = sample_transition(points, 0).len();
-    // The signature's share: sign and check the same messages in-process.
-    let (sign_us, verify_us) = {
-        let msgs: Vec<Vec<u8>> = (0..64).map(|i| sample_transition(points, i)).collect();
-        let n = 2000u64;
-        let t = Instant::now();
-        let signed: Vec<Vec<u8>> = (0..n)
-            .map(|i| envelope::encode_signed(Kind::Transition, 1, i, &msgs[(i % 64) as usize], Some(BENCH_SIGNER)))
-            .collect();
-        let sign = t.elapsed().as_secs_f64() * 1e6 / n as f64;
-        let t = Instant::now();
-        let ok = signed
-            .iter()
-            .filter(|m| envelope::decode(m).is_ok_and(|e| e.signed_by(BENCH_SIGNER.0, BENCH_SIGNER.1)))
-            .count();
-        let decode_and_verify = t.elapsed().as_secs_f64() * 1e6 / n as f64;
-        let t = Instant::now();
-        let decoded = signed.iter().filter(|m| envelope::decode(m).is_ok()).count();
-        let decode = t.elapsed().as_secs_f64() * 1e6 / n as f64;
-        assert_eq!((ok, decoded), (n as usize, n as usize), "every signed message verifies");
-        (sign, (decode_and_verify - decode).max(0.0))
-    };
-    Ok(Report {
-        verify_us_per_transition: verify_us,
-        sign_us_per_transition: sign_us,
-        points,
-        transitions: count,
-        admitted: n,
-        transition_bytes: tb,
-        wire_bytes_per_transition: tb + std::mem::size_of::<envelope::Header>(),
-        transitions_per_second: n as f64 / span,
-        megabytes_per_second: n as f64 * tb as f64 / span / 1e6,
-        learner_host_cpu_us_per_transition: cpu / n.max(1) as f64 * 1e6,
-        weights_wire_bytes: msg.len(),
-        weights_params,
-        weights_ms: times.get(times.len() / 2).copied().unwrap_or(f64::NAN),
-    })
+    Ok((times, msg.len()))
+}
+
+/// The signature's share: the same messages signed and checked in-process, µs per transition
+/// (sign, verify beyond decoding).
+fn signature_costs(points: usize) -> (f64, f64) {
+    let msgs: Vec<Vec<u8>> = (0..64).map(|i| sample_transition(points, i)).collect();
+    let n = 2000u64;
+    let t = Instant::now();
+    let signed: Vec<Vec<u8>> = (0..n)
+        .map(|i| envelope::encode_signed(Kind::Transition, 1, i, &msgs[(i % 64) as usize], Some(BENCH_SIGNER)))
+        .collect();
+    let sign = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    let t = Instant::now();
+    let ok = signed
+        .iter()
+        .filter(|m| envelope::decode(m).is_ok_and(|e| e.signed_by(BENCH_SIGNER.0, BENCH_SIGNER.1)))
+        .count();
+    let decode_and_verify = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    let t = Instant::now();
+    let decoded = signed.iter().filter(|m| envelope::decode(m).is_ok()).count();
+    let decode = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    assert_eq!((ok, decoded), (n as usize, n as usize), "every signed message verifies");
+    (sign, (decode_and_verify - decode).max(0.0))
 }
