@@ -77,96 +77,12 @@ pub fn bench(
         env.reset(12345);
         // A random walk of poses in one episode.
         let mut rng = ChaCha8Rng::seed_from_u64(99);
-        let mut walk: Vec<Pose> = vec![env.pose()];
-        let mut walker = env.clone();
-        while walk.len() < poses {
-            if walker.is_over() {
-                break;
-            }
-            let legal = walker.legal_actions();
-            walker.step(legal[rng.random_range(0..legal.len())]);
-            walk.push(walker.pose());
-        }
+        let walk = random_walk(&env, poses, &mut rng);
         let sensor = DepthSensor::new(&cfg.sensor);
-        let scene = env.scene().clone();
-        let mh = cfg.sensor.mount_height;
-        // Precomputed world rays for the ceiling.
-        let rays: Vec<Vec<Ray>> = walk
-            .iter()
-            .map(|p| {
-                let o = Vec3::from_array(p.sensor_position(mh));
-                sensor.directions().iter().map(|&d| Ray::new(o, DepthSensor::rotate(d, p.yaw))).collect()
-            })
-            .collect();
-        let rmax = cfg.sensor.range_max;
-        let mut pts = Vec::new();
-        let mut labels = Vec::new();
         let total_rays = (walk.len() * sensor.rays()) as f64;
-        // Per pose, the fastest of `rounds` interleaved sensor/ceiling timings (thread CPU time),
-        // so that bursts of load from other processes hit neither side alone.
-        let mut best_sensor = vec![f64::INFINITY; walk.len()];
-        let mut best_ceiling = vec![f64::INFINITY; walk.len()];
-        let shape = CompositeShapeRef(&scene.compound);
-        let mut returns = 0usize;
-        for _ in 0..rounds {
-            returns = 0;
-            for (i, p) in walk.iter().enumerate() {
-                pts.clear();
-                labels.clear();
-                let t = thread_cpu_seconds();
-                returns += sensor.scan(&scene, Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut pts, &mut labels);
-                black_box(&pts);
-                best_sensor[i] = best_sensor[i].min(thread_cpu_seconds() - t);
-                let t = thread_cpu_seconds();
-                let mut acc = 0.0f32;
-                for r in &rays[i] {
-                    if let Some((_, toi)) = shape.cast_local_ray(r, rmax, true) {
-                        acc += toi;
-                    }
-                }
-                black_box(acc);
-                best_ceiling[i] = best_ceiling[i].min(thread_cpu_seconds() - t);
-            }
-        }
-        let best_sensor: f64 = best_sensor.iter().sum();
-        let best_ceiling: f64 = best_ceiling.iter().sum();
-        // Voxel filter: accumulate the walk's scans into one cloud, as an episode does.
-        let scans: Vec<(Vec<[f32; 3]>, Vec<u8>)> = walk
-            .iter()
-            .map(|p| {
-                let (mut a, mut b) = (Vec::new(), Vec::new());
-                sensor.scan(&scene, Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut a, &mut b);
-                (a, b)
-            })
-            .collect();
-        let mut best_voxel = f64::INFINITY;
-        for _ in 0..rounds {
-            let mut cloud = VoxelCloud::new(cfg.cloud.voxel);
-            let t = thread_cpu_seconds();
-            for (a, b) in &scans {
-                cloud.extend(a, b);
-            }
-            black_box(cloud.len());
-            best_voxel = best_voxel.min(thread_cpu_seconds() - t);
-        }
-        // Whole steps (resets, one per `env.episode_steps` steps, are not timed).
-        let mut steps = 0u64;
-        let mut seed = 0u64;
-        let mut timed = 0.0f64;
-        env.reset(seed);
-        while timed < 0.5 || steps < 30 {
-            if env.is_over() {
-                seed += 1;
-                env.reset(seed);
-            }
-            let legal = env.legal_actions();
-            let a = legal[rng.random_range(0..legal.len())];
-            let t = thread_cpu_seconds();
-            black_box(env.step(a));
-            timed += thread_cpu_seconds() - t;
-            steps += 1;
-        }
-        let steps_per_second = steps as f64 / timed;
+        let (best_sensor, best_ceiling, returns) = time_scans(&env, &cfg, &sensor, &walk, rounds);
+        let best_voxel = time_voxel_filter(&env, &cfg, &sensor, &walk, rounds);
+        let steps_per_second = time_steps(&mut env, &mut rng);
         let sensor_ns = best_sensor * 1e9 / total_rays;
         let ceiling_ns = best_ceiling * 1e9 / total_rays;
         rows.push(BenchRow {
@@ -181,6 +97,106 @@ pub fn bench(
         });
     }
     Ok(rows)
+}
+
+/// Up to `poses` poses of a random legal walk from `env`'s start, in one episode.
+fn random_walk(env: &Env, poses: usize, rng: &mut ChaCha8Rng) -> Vec<Pose> {
+    let mut walk: Vec<Pose> = vec![env.pose()];
+    let mut walker = env.clone();
+    while walk.len() < poses && !walker.is_over() {
+        let legal = walker.legal_actions();
+        walker.step(legal[rng.random_range(0..legal.len())]);
+        walk.push(walker.pose());
+    }
+    walk
+}
+
+/// Per pose of `walk`, the fastest of `rounds` interleaved timings (thread CPU time) of the
+/// sensor's scan and of the ceiling (parry's ray cast of the same rays, precomputed), so that
+/// bursts of load from other processes hit neither side alone: their sums over the walk, and
+/// the returns of the last round.
+fn time_scans(env: &Env, cfg: &Config, sensor: &DepthSensor, walk: &[Pose], rounds: usize) -> (f64, f64, usize) {
+    let scene = env.scene();
+    let mh = cfg.sensor.mount_height;
+    let rays: Vec<Vec<Ray>> = walk
+        .iter()
+        .map(|p| {
+            let o = Vec3::from_array(p.sensor_position(mh));
+            sensor.directions().iter().map(|&d| Ray::new(o, DepthSensor::rotate(d, p.yaw))).collect()
+        })
+        .collect();
+    let rmax = cfg.sensor.range_max;
+    let (mut pts, mut labels) = (Vec::new(), Vec::new());
+    let mut best_sensor = vec![f64::INFINITY; walk.len()];
+    let mut best_ceiling = vec![f64::INFINITY; walk.len()];
+    let shape = CompositeShapeRef(&scene.compound);
+    let mut returns = 0usize;
+    for _ in 0..rounds {
+        returns = 0;
+        for (i, p) in walk.iter().enumerate() {
+            pts.clear();
+            labels.clear();
+            let t = thread_cpu_seconds();
+            returns += sensor.scan(scene, Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut pts, &mut labels);
+            black_box(&pts);
+            best_sensor[i] = best_sensor[i].min(thread_cpu_seconds() - t);
+            let t = thread_cpu_seconds();
+            let mut acc = 0.0f32;
+            for r in &rays[i] {
+                if let Some((_, toi)) = shape.cast_local_ray(r, rmax, true) {
+                    acc += toi;
+                }
+            }
+            black_box(acc);
+            best_ceiling[i] = best_ceiling[i].min(thread_cpu_seconds() - t);
+        }
+    }
+    (best_sensor.iter().sum(), best_ceiling.iter().sum(), returns)
+}
+
+/// The voxel filter: the walk's scans accumulated into one cloud, as an episode does; the
+/// fastest of `rounds` (thread CPU seconds).
+fn time_voxel_filter(env: &Env, cfg: &Config, sensor: &DepthSensor, walk: &[Pose], rounds: usize) -> f64 {
+    let mh = cfg.sensor.mount_height;
+    let scans: Vec<(Vec<[f32; 3]>, Vec<u8>)> = walk
+        .iter()
+        .map(|p| {
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            sensor.scan(env.scene(), Vec3::from_array(p.sensor_position(mh)), p.yaw, &mut a, &mut b);
+            (a, b)
+        })
+        .collect();
+    let mut best_voxel = f64::INFINITY;
+    for _ in 0..rounds {
+        let mut cloud = VoxelCloud::new(cfg.cloud.voxel);
+        let t = thread_cpu_seconds();
+        for (a, b) in &scans {
+            cloud.extend(a, b);
+        }
+        black_box(cloud.len());
+        best_voxel = best_voxel.min(thread_cpu_seconds() - t);
+    }
+    best_voxel
+}
+
+/// Whole `Env::step` calls per second of thread CPU time, random legal actions, at least 30
+/// steps and 0.5 s (resets, one per episode, are not timed).
+fn time_steps(env: &mut Env, rng: &mut ChaCha8Rng) -> f64 {
+    let (mut steps, mut seed, mut timed) = (0u64, 0u64, 0.0f64);
+    env.reset(seed);
+    while timed < 0.5 || steps < 30 {
+        if env.is_over() {
+            seed += 1;
+            env.reset(seed);
+        }
+        let legal = env.legal_actions();
+        let a = legal[rng.random_range(0..legal.len())];
+        let t = thread_cpu_seconds();
+        black_box(env.step(a));
+        timed += thread_cpu_seconds() - t;
+        steps += 1;
+    }
+    steps as f64 / timed
 }
 
 /// The rows as an aligned text table.
