@@ -170,7 +170,7 @@ pub fn collect_shard(dir: &Path, m: &Manifest, index: u32) -> Result<ShardEntry,
 
 /// Opens (or starts) the collection in `dir`: the manifest to continue and the shards to collect.
 pub fn prepare(dir: &Path, fresh: Manifest) -> Result<(Manifest, Vec<u32>), CollectError> {
-    std::fs::create_dir_all(dir).map_err(|source| ShardError::Io { path: dir.to_path_buf(), source })?;
+    std::fs::create_dir_all(dir).map_err(common::error::at::<ShardError>(dir))?;
     let mut m = if dir.join(shards::MANIFEST).exists() {
         let old = shards::read_manifest(dir)?;
         let differs = |field: &str, theirs: String, ours: String| {
@@ -307,7 +307,7 @@ pub fn worker(dir: &Path, shard_list: &[u32], out: &mut impl Write) -> Result<()
         let e = collect_shard(dir, &m, i)?;
         writeln!(out, "{}", serde_json::to_string(&e).expect("entry serializes"))
             .and_then(|_| out.flush())
-            .map_err(|source| ShardError::Io { path: PathBuf::from("<stdout>"), source })?;
+            .map_err(common::error::at::<ShardError>(Path::new("<stdout>")))?;
     }
     Ok(())
 }

@@ -34,14 +34,9 @@ pub const EPISODE_COLUMNS: &[&str] = &[
 /// Why the episode log could not be opened, or a progress file read.
 #[derive(Debug, thiserror::Error)]
 pub enum EpisodeLogError {
-    /// Run-directory I/O on `path`.
-    #[error("{path}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// The actor's progress file does not parse.
     #[error("actor progress file {path}")]
     State {
@@ -109,10 +104,7 @@ impl EpisodeLog {
         let csv_path = dir.metrics().join("episodes.csv");
         let lock_path = dir.metrics().join("episodes.lock");
         let state_path = state_path(dir, id);
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| EpisodeLogError::Io { path, source }
-        };
+        let io = |path: &Path| common::error::at::<EpisodeLogError>(path);
         let lock = EpisodeLock::open(dir).map_err(io(&lock_path))?;
         {
             let _held = lock.hold().map_err(io(&lock_path))?;
@@ -142,10 +134,7 @@ impl EpisodeLog {
         fields: &[String],
         state: &ActorState,
     ) -> Result<Vec<(PathBuf, std::io::Error)>, EpisodeLogError> {
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| EpisodeLogError::Io { path, source }
-        };
+        let io = |path: &Path| common::error::at::<EpisodeLogError>(path);
         let _held = self.lock.hold().map_err(io(&self.lock_path))?;
         let episode = last_episode_number(&self.csv_path).map_err(io(&self.csv_path))?.map_or(0, |e| e + 1);
         let mut row = vec![episode.to_string()];
@@ -251,6 +240,6 @@ pub fn load_state(dir: &RunDir, id: u32) -> Result<ActorState, EpisodeLogError> 
     match std::fs::read_to_string(&p) {
         Ok(s) => serde_json::from_str(&s).map_err(|source| EpisodeLogError::State { path: p, source }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(ActorState::default()),
-        Err(source) => Err(EpisodeLogError::Io { path: p, source }),
+        Err(source) => Err(common::error::PathIo::new(p, source).into()),
     }
 }

@@ -7,6 +7,7 @@
 //! `replay bench` measures).
 
 use common::cloud::PaddedCloud;
+use common::error::IoAt;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -125,10 +126,8 @@ pub fn send(connect: &str, ns: &str, count: u64, points: usize) -> Result<(), Br
 
 /// Runs the benchmark; `exe` is this binary (the sender is started as `exe bench-send …`).
 pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: usize) -> Result<Report, BridgeError> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .map_err(|source| BridgeError::Io { path: "127.0.0.1:0".into(), source })?;
+    let port =
+        std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).at("127.0.0.1:0")?;
     let locator = format!("tcp/127.0.0.1:{port}");
     let ns = format!("pointseek-bench-{}", std::process::id());
     let s = session(Some(locator.clone()), None)?;
@@ -164,7 +163,7 @@ pub fn run(exe: &std::path::Path, seconds: f64, points: usize, weights_params: u
         .args(["--points", &points.to_string()])
         .stdin(Stdio::null())
         .spawn()
-        .map_err(|source| BridgeError::Io { path: exe.to_path_buf(), source })?;
+        .at(exe)?;
     let deadline = Instant::now() + Duration::from_secs_f64(seconds * 10.0 + 60.0);
     while admitted.load(Ordering::Relaxed) < count && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(5));

@@ -58,14 +58,9 @@ pub enum BridgeError {
     /// field). Restarting cannot help: the process exits with [`common::run::EXIT_INCOMPATIBLE`].
     #[error("{0}")]
     Incompatible(String),
-    /// A run-directory file could not be written.
-    #[error("writing {path}: {source}")]
-    Io {
-        /// The file.
-        path: std::path::PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 pub(crate) fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> BridgeError {
@@ -232,7 +227,7 @@ pub fn now_us() -> u64 {
 /// for a restart. It is the larger of the last one + 1 and the time in microseconds (so a lost
 /// run directory still moves on), written atomically before it is used.
 pub fn next_incarnation(file: &std::path::Path) -> Result<u64, BridgeError> {
-    let io = |source| BridgeError::Io { path: file.to_path_buf(), source };
+    let io = |e| BridgeError::from(common::error::PathIo::new(file, e));
     let last = match std::fs::read_to_string(file) {
         Ok(t) => t.trim().parse::<u64>().map_err(|e| io(std::io::Error::new(std::io::ErrorKind::InvalidData, e)))?,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,

@@ -17,6 +17,7 @@
 //! that already holds a CA is refused (nothing is overwritten); files are written atomically,
 //! secret ones created 0600.
 
+use common::error::IoAt;
 use std::path::{Path, PathBuf};
 
 use rcgen::{
@@ -44,14 +45,9 @@ pub enum MakeSecretsError {
         /// rcgen's error.
         source: rcgen::Error,
     },
-    /// A file could not be written.
-    #[error("writing {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 fn validity(p: &mut CertificateParams) {
@@ -88,7 +84,7 @@ pub fn make(
     if dir.join("ca.pem").exists() {
         return Err(MakeSecretsError::Exists(dir.to_path_buf()));
     }
-    std::fs::create_dir_all(dir).map_err(|source| MakeSecretsError::Io { path: dir.to_path_buf(), source })?;
+    std::fs::create_dir_all(dir).at(dir)?;
     let mut written = Vec::new();
     let mut write = |name: &str, bytes: &[u8], private: bool| -> Result<(), MakeSecretsError> {
         let path = dir.join(name);
@@ -97,7 +93,7 @@ pub fn make(
         } else {
             common::run::write_atomic(&path, bytes)
         };
-        r.map_err(|source| MakeSecretsError::Io { path: path.clone(), source })?;
+        r.at(&path)?;
         written.push(path);
         Ok(())
     };

@@ -4,6 +4,7 @@
 //!   `--set key=value` overrides, validation naming the field and its origin);
 //! - [`action`]: the six actions and their network indices (the one action count);
 //! - [`cloud`]: point-cloud operations on plain arrays (voxel filter, agent frame, padding);
+//! - [`error`]: the one I/O error, with the file it happened on ([`error::PathIo`]);
 //! - [`f16`](mod@f16): f16 ⇄ f32 conversion of whole slices (the replay store's and batches' clouds);
 //! - [`metrics`]: CSV and TensorBoard event files of a run directory;
 //! - [`run`]: the run directory layout, ready markers, atomic writes, the stop flag;
@@ -24,6 +25,7 @@
 pub mod action;
 pub mod cloud;
 pub mod config;
+pub mod error;
 pub mod f16;
 pub mod logging;
 pub mod metrics;

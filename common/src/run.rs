@@ -12,6 +12,7 @@
 //!   actors/            `actor-<id>.json`: each actor's progress, kept across restarts
 //! ```
 
+use crate::error::IoAt;
 use std::fs;
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
@@ -21,14 +22,9 @@ use crate::config::{Config, ConfigError};
 /// Errors opening or creating a run directory.
 #[derive(Debug, thiserror::Error)]
 pub enum RunDirError {
-    /// File-system error.
-    #[error("run directory {path}: {source}")]
-    Io {
-        /// The path involved.
-        path: PathBuf,
-        /// The error.
-        source: io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] crate::error::PathIo),
     /// The run directory's config.toml is unreadable or invalid.
     #[error(transparent)]
     Config(#[from] ConfigError),
@@ -65,12 +61,11 @@ impl RunDir {
         }
         for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready", "actors"] {
             let p = root.join(sub);
-            fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
+            fs::create_dir_all(&p).at(p)?;
         }
-        private_dir(&dir.logs()).map_err(|source| RunDirError::Io { path: dir.logs(), source })?;
+        private_dir(&dir.logs()).at(dir.logs())?;
         // 0600: a run's config names where its secrets are (never the secrets themselves).
-        write_atomic_private(&dir.config_path(), cfg.to_toml().as_bytes())
-            .map_err(|source| RunDirError::Io { path: dir.config_path(), source })?;
+        write_atomic_private(&dir.config_path(), cfg.to_toml().as_bytes()).at(dir.config_path())?;
         Ok(dir)
     }
 
@@ -80,7 +75,7 @@ impl RunDir {
         let cfg = Config::from_toml_file(&dir.config_path())?;
         for sub in ["checkpoints", "replay", "metrics", "logs", "figures", "ready", "actors"] {
             let p = root.join(sub);
-            fs::create_dir_all(&p).map_err(|source| RunDirError::Io { path: p, source })?;
+            fs::create_dir_all(&p).at(p)?;
         }
         // Best effort: a run opened by another user (to read it) cannot change the mode.
         if let Err(e) = private_dir(&dir.logs()) {
@@ -220,12 +215,11 @@ impl RunDir {
     /// the lock file and the pid it holds.
     pub fn hold_lock(&self) -> Result<RunLockGuard, RunLockError> {
         let path = self.lock_path();
-        let io = |source| RunLockError::Io { path: path.clone(), source };
         if inherited_lock_is(&path) {
             return Ok(RunLockGuard { _file: None });
         }
         let mut file =
-            fs::OpenOptions::new().create(true).truncate(false).read(true).write(true).open(&path).map_err(io)?;
+            fs::OpenOptions::new().create(true).truncate(false).read(true).write(true).open(&path).at(&path)?;
         match file.try_lock_shared() {
             Ok(()) => Ok(RunLockGuard { _file: Some(file) }),
             Err(fs::TryLockError::WouldBlock) => {
@@ -233,7 +227,7 @@ impl RunDir {
                 let _ = io::Read::read_to_string(&mut file, &mut text);
                 Err(RunLockError::InUse { lock: path, holder: text.trim().to_string() })
             }
-            Err(fs::TryLockError::Error(e)) => Err(io(e)),
+            Err(fs::TryLockError::Error(e)) => Err(crate::error::PathIo::new(path, e).into()),
         }
     }
 }
@@ -265,14 +259,9 @@ pub struct RunLockGuard {
 /// Why [`RunDir::hold_lock`] refused.
 #[derive(Debug, thiserror::Error)]
 pub enum RunLockError {
-    /// The lock file cannot be opened or locked.
-    #[error("run lock {path}: {source}")]
-    Io {
-        /// The lock file.
-        path: PathBuf,
-        /// The error.
-        source: io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] crate::error::PathIo),
     /// A supervisor holds the run, and this process is not one of its children.
     #[error(
         "the run is in use by a supervisor (lock {lock}, pid {holder}): start its processes through that supervisor, or stop it first"

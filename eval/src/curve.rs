@@ -60,14 +60,9 @@ pub enum CurveError {
     /// Bad arguments (a test seed, fewer than 2 trials or points).
     #[error("{0}")]
     Usage(String),
-    /// Writing an output failed.
-    #[error("cannot write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 /// What to evaluate.
@@ -346,10 +341,7 @@ pub fn table(curve: &Curve) -> String {
 
 /// Writes the curve's files into `dir` (see the module doc); returns the figure's paths.
 pub fn write(dir: &Path, curve: &Curve, evals: &[Evaluation]) -> Result<Vec<PathBuf>, CurveError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| CurveError::Io { path, source }
-    };
+    let io = |path: &Path| common::error::at::<CurveError>(path);
     let each = dir.join("evaluations");
     std::fs::create_dir_all(&each).map_err(io(&each))?;
     for e in evals {

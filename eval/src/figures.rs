@@ -42,14 +42,9 @@ pub enum FigureError {
         /// plotters' message.
         message: String,
     },
-    /// Renaming the finished file into place failed.
-    #[error("cannot write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 /// A figure that can be drawn on any plotters backend.
@@ -76,7 +71,7 @@ pub fn save(fig: &impl Figure, stem: &Path) -> Result<Vec<PathBuf>, FigureError>
             };
             drawn.map_err(|message| FigureError::Draw { path: path.clone(), message })
         };
-        common::run::write_atomic_with(&path, draw, |source| FigureError::Io { path: path.clone(), source })?;
+        common::run::write_atomic_with(&path, draw, common::error::at(&path))?;
         out.push(path);
     }
     Ok(out)

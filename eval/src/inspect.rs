@@ -182,7 +182,7 @@ pub fn inspect(
         final_wrong.push(i.wrong);
         let last = &i.last;
         if let Some(dir) = save_ply {
-            std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+            std::fs::create_dir_all(dir).map_err(common::error::at::<OutputError>(dir))?;
             let path = dir.join(format!("episode-{e:04}-errors.ply"));
             simulate::write_atomic(&path, error_ply(env, last).as_bytes())?;
             ply.push(path);

@@ -66,14 +66,9 @@ pub enum ReportError {
         /// What went wrong.
         message: String,
     },
-    /// Writing an output failed.
-    #[error("cannot write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 /// What to report on.
@@ -136,10 +131,7 @@ pub struct ReportSummary {
 /// Makes the report; returns its directory and summary.
 pub fn report(req: &Request) -> Result<(PathBuf, ReportSummary), ReportError> {
     let out = req.out.clone().unwrap_or_else(|| req.run_dir.join("report"));
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| ReportError::Io { path, source }
-    };
+    let io = |path: &Path| common::error::at::<ReportError>(path);
     std::fs::create_dir_all(&out).map_err(io(&out))?;
     let exe = req.bin_dir.join("actor");
     let mut runs = Vec::new();

@@ -85,14 +85,9 @@ pub const CONFIG_FILE: &str = "config.toml";
 /// Why a checkpoint could not be written.
 #[derive(Debug, thiserror::Error)]
 pub enum SaveError {
-    /// File-system error.
-    #[error("writing checkpoint in {dir}: {source}")]
-    Io {
-        /// The checkpoint directory.
-        dir: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// libtorch could not serialize a tensor group.
     #[error("writing tensor group {group} in {dir}: {message}")]
     Tensor {
@@ -186,10 +181,7 @@ impl CheckpointStore {
 
     /// Writes `ckpt` atomically and prunes old checkpoints; returns its directory.
     pub fn save(&self, ckpt: &Checkpoint) -> Result<PathBuf, SaveError> {
-        let io = |dir: &Path| {
-            let dir = dir.to_path_buf();
-            move |source| SaveError::Io { dir, source }
-        };
+        let io = |dir: &Path| common::error::at::<SaveError>(dir);
         fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
         let final_dir = self.dir.join(format!("ckpt-{:012}", ckpt.updates));
         common::run::remove_stale_temporaries(&self.dir, ".tmp-ckpt-");

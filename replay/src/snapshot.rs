@@ -21,20 +21,16 @@ use serde::{Deserialize, Serialize};
 use crate::limiter::RateLimiter;
 use crate::state::ReplayState;
 use crate::table::{Item, OwnedTableParts, Table, TableConfig, TableCounters};
+use common::error::IoAt;
 
 const FORMAT: &str = "pointseek-replay-snapshot-v1";
 
 /// Why a snapshot could not be written or restored.
 #[derive(Debug, thiserror::Error)]
 pub enum SnapshotError {
-    /// File system error.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// The file is not a valid snapshot (not safetensors, missing tensor, bad checksum).
     #[error("{path} is not a valid replay snapshot: {message}")]
     Corrupt {
@@ -108,11 +104,6 @@ struct State {
     /// actor sent after the snapshot shows as the gap it is (`missing`), not as everything before.
     #[serde(default)]
     streams: Vec<(u32, u64, u64)>,
-}
-
-/// Maps an I/O error on `path` to [`SnapshotError::Io`] (for `map_err`).
-pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SnapshotError + '_ {
-    move |source| SnapshotError::Io { path: path.to_path_buf(), source }
 }
 
 /// A [`SnapshotError::Corrupt`] naming `path`.
@@ -209,7 +200,7 @@ pub fn encode(state: &ReplayState, cfg: &Config, path: &Path) -> Result<Vec<u8>,
 pub fn write(state: &ReplayState, cfg: &Config, path: &Path) -> Result<(), SnapshotError> {
     let bytes = encode(state, cfg, path)?;
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    std::fs::create_dir_all(dir).at(dir)?;
     // A full disk or an I/O error, or a file that does not read back and verify: the previous
     // snapshot stays and no partial file is left.
     let write_and_verify = |tmp: &Path| {
@@ -218,12 +209,12 @@ pub fn write(state: &ReplayState, cfg: &Config, path: &Path) -> Result<(), Snaps
                 f.write_all(&bytes)?;
                 f.sync_all()
             })
-            .map_err(io(tmp))?;
-        let back = std::fs::read(tmp).map_err(io(tmp))?;
+            .at(tmp)?;
+        let back = std::fs::read(tmp).at(tmp)?;
         // Decoded in full, as a restore would: not only checksummed.
         decode(&back, tmp, cfg).map(|_| ())
     };
-    common::run::write_atomic_with(path, write_and_verify, io(path))?;
+    common::run::write_atomic_with(path, write_and_verify, common::error::at(path))?;
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
@@ -285,7 +276,7 @@ fn vec_of<T: bytemuck::Pod>(
 /// parameters (α, β schedule, prioritized) come from `cfg`; the rate limiter's counters from the
 /// snapshot (the server resets them unless configured otherwise).
 pub fn restore(path: &Path, cfg: &Config) -> Result<ReplayState, SnapshotError> {
-    let bytes = std::fs::read(path).map_err(io(path))?;
+    let bytes = std::fs::read(path).at(path)?;
     decode(&bytes, path, cfg)
 }
 

@@ -19,8 +19,9 @@ use std::path::{Path, PathBuf};
 use common::config::Config;
 use serde::{Deserialize, Serialize};
 
-use crate::snapshot::{self, SnapshotError, corrupt, io};
+use crate::snapshot::{self, SnapshotError, corrupt};
 use crate::state::ReplayState;
+use common::error::IoAt;
 
 /// Format version of a snapshot's `manifest.json`.
 pub const MANIFEST_FORMAT: u32 = 1;
@@ -111,14 +112,14 @@ impl SnapshotStore {
     }
 
     fn write_into(&self, state: &ReplayState, cfg: &Config, tmp: &Path, final_dir: &Path) -> Result<(), SnapshotError> {
-        fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
+        fs::create_dir_all(&self.dir).at(&self.dir)?;
         let _ = fs::remove_dir_all(tmp);
-        fs::create_dir_all(tmp).map_err(io(tmp))?;
+        fs::create_dir_all(tmp).at(tmp)?;
         let table = tmp.join(TABLE_FILE);
         let bytes = snapshot::encode(state, cfg, &final_dir.join(TABLE_FILE))?;
-        let mut f = fs::File::create(&table).map_err(io(&table))?;
-        f.write_all(&bytes).map_err(io(&table))?;
-        f.sync_all().map_err(io(&table))?;
+        let mut f = fs::File::create(&table).at(&table)?;
+        f.write_all(&bytes).at(&table)?;
+        f.sync_all().at(&table)?;
         drop(f);
         // Tests only: the table is written, the manifest not yet (see the function).
         common::run::fault_pause("snapshot", &self.dir, "snap-");
@@ -133,16 +134,15 @@ impl SnapshotStore {
         };
         drop(bytes);
         let mpath = tmp.join("manifest.json");
-        let mut f = fs::File::create(&mpath).map_err(io(&mpath))?;
-        f.write_all(serde_json::to_string_pretty(&manifest).expect("manifest serializes").as_bytes())
-            .map_err(io(&mpath))?;
-        f.sync_all().map_err(io(&mpath))?;
+        let mut f = fs::File::create(&mpath).at(&mpath)?;
+        f.write_all(serde_json::to_string_pretty(&manifest).expect("manifest serializes").as_bytes()).at(&mpath)?;
+        f.sync_all().at(&mpath)?;
         drop(f);
         // Read back what is on disk and decode it in full, as a restore would, before it can
         // replace anything: a file that verifies byte for byte can still be one no restore reads
         // (e.g. a header beyond safetensors' limit of 100 MB, which restored as an empty table).
         Self::load_dir(tmp, cfg).map_err(|e| corrupt(tmp, format!("read-back after writing failed: {e}")))?;
-        fs::rename(tmp, final_dir).map_err(io(final_dir))
+        fs::rename(tmp, final_dir).map_err(common::error::at(final_dir))
     }
 
     /// Reads and verifies the manifest and table file of the snapshot in `dir` (no decoding).

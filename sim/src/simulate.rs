@@ -1,6 +1,7 @@
 //! Running episodes with a baseline policy, their summary, and the PLY / PNG outputs (the PNG
 //! top view with the `draw` feature: `save_png`, `render_rgb`).
 
+use common::error::IoAt;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -88,14 +89,9 @@ pub struct SimulationSummary {
 /// Why writing an output failed.
 #[derive(Debug, thiserror::Error)]
 pub enum OutputError {
-    /// File-system error.
-    #[error("cannot write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// The plotting library failed.
     #[error("cannot draw {path}: {message}")]
     Draw {
@@ -212,7 +208,7 @@ pub fn run(
 
 /// Writes `bytes` to `path` atomically (a temporary file in the same folder, then a rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OutputError> {
-    common::run::write_atomic(path, bytes).map_err(|source| OutputError::Io { path: path.to_path_buf(), source })
+    common::run::write_atomic(path, bytes).map_err(common::error::at(path))
 }
 
 /// The final cloud as ASCII PLY (world frame), targets red and background grey.
@@ -235,7 +231,7 @@ pub fn ply(env: &Env) -> String {
 
 /// Writes the final cloud of `env` as `DIR/episode-NNNN.ply`.
 pub fn save_ply(env: &Env, dir: &Path, episode: u64) -> Result<PathBuf, OutputError> {
-    std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+    std::fs::create_dir_all(dir).at(dir)?;
     let path = dir.join(format!("episode-{episode:04}.ply"));
     write_atomic(&path, ply(env).as_bytes())?;
     Ok(path)

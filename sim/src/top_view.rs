@@ -3,6 +3,7 @@
 //! ([`render_rgb`], the Python environment's `render()`). The run's own processes (the rollout
 //! actor) build `sim` without it.
 
+use common::error::IoAt;
 use std::path::{Path, PathBuf};
 
 use common::cloud::LABEL_TARGET;
@@ -23,13 +24,13 @@ fn height_colour(z: f32, top: f32) -> RGBColor {
 /// Draws a top-down picture of `env`'s scene, its trajectory and its cloud coloured by height
 /// (blue low → red high); target points are drawn larger. No text (no font backend).
 pub fn save_png(env: &Env, dir: &Path, episode: u64) -> Result<PathBuf, OutputError> {
-    std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+    std::fs::create_dir_all(dir).at(dir)?;
     let path = dir.join(format!("episode-{episode:04}.png"));
     // The temporary file keeps the extension last: plotters picks the image format from it.
     common::run::write_atomic_with(
         &path,
         |tmp| draw_png(env, tmp).map_err(|message| OutputError::Draw { path: path.clone(), message }),
-        |source| OutputError::Io { path: path.clone(), source },
+        common::error::at(&path),
     )?;
     Ok(path)
 }

@@ -178,14 +178,9 @@ pub enum FitError {
         /// What does not fit.
         message: String,
     },
-    /// A metrics file could not be written.
-    #[error("writing {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// Bad hyper-parameters or data for the loop.
     #[error("{0}")]
     Config(String),
@@ -259,7 +254,7 @@ fn write_csv(path: &Path, names: &[String], history: &[EpochRecord]) -> Result<(
         }
         s.push_str(&format!(",{:.3},{:.3},{}\n", r.train_seconds, r.eval_seconds, r.lr));
     }
-    common::run::write_atomic(path, s.as_bytes()).map_err(|source| FitError::Io { path: path.to_path_buf(), source })
+    common::run::write_atomic(path, s.as_bytes()).map_err(common::error::at(path))
 }
 
 /// Trains `task`, whose network lives in `vs`, in `run_dir`. With `resume`, continues from the

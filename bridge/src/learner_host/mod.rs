@@ -7,6 +7,7 @@
 //! hands queued transitions to the replay server round-robin over hosts with a short deadline,
 //! so a flood from one host costs that host its own refusals and nobody else anything.
 
+use common::error::IoAt;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -454,10 +455,9 @@ impl<T: Transport> LearnerHost<T> {
         let file = door.hosts_file();
         let json = serde_json::to_vec_pretty(&file).expect("serializes");
         if let Some(dir) = self.hosts_file.parent() {
-            std::fs::create_dir_all(dir).map_err(|source| BridgeError::Io { path: dir.to_path_buf(), source })?;
+            std::fs::create_dir_all(dir).at(dir)?;
         }
-        common::run::write_atomic(&self.hosts_file, &json)
-            .map_err(|source| BridgeError::Io { path: self.hosts_file.clone(), source })
+        common::run::write_atomic(&self.hosts_file, &json).map_err(common::error::at(&self.hosts_file))
     }
 }
 

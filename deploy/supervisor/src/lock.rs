@@ -16,14 +16,9 @@ use std::time::{Duration, Instant};
 /// Why the run directory could not be locked.
 #[derive(Debug, thiserror::Error)]
 pub enum LockError {
-    /// The directory or its lock file cannot be created or opened.
-    #[error("run directory {path}: {source}")]
-    Io {
-        /// The path.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// Another supervisor is running on this directory.
     #[error(
         "run directory {dir} is in use by the supervisor with pid {pid} (lock {lock}); stop it first (kill -TERM {pid}) or pick another run directory"
@@ -76,10 +71,7 @@ impl RunLock {
     /// its pid. When it is gone but its children still hold the lock: waits up to `orphans` for
     /// them to stop.
     pub fn acquire(dir: &Path, orphans: Duration) -> Result<RunLock, LockError> {
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| LockError::Io { path, source }
-        };
+        let io = |path: &Path| common::error::at::<LockError>(path);
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let path = Self::path(dir);
         let mut file =
@@ -91,7 +83,7 @@ impl RunLock {
                 Ok(()) => break,
                 Err(std::fs::TryLockError::WouldBlock) => {}
                 Err(std::fs::TryLockError::Error(e)) => {
-                    return Err(LockError::Io { path, source: e });
+                    return Err(common::error::PathIo::new(path, e).into());
                 }
             }
             let mut text = String::new();

@@ -80,7 +80,7 @@ impl Supervisor {
         let provenance = provenance_of(&opts, &dir, &cfg, resuming);
         provenance
             .write(&dir.provenance_path())
-            .map_err(|source| common::run::RunDirError::Io { path: dir.provenance_path(), source })?;
+            .map_err(common::error::at::<common::run::RunDirError>(&dir.provenance_path()))?;
         let mut sup = Supervisor {
             opts,
             dir,

@@ -152,14 +152,9 @@ pub enum EvalError {
     /// Bad arguments.
     #[error("{0}")]
     Usage(String),
-    /// Writing an output failed.
-    #[error("cannot write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 /// What is evaluated: a checkpoint directory and the config it was trained with.

@@ -10,10 +10,7 @@ use super::{EvalError, Evaluation, Plan, PolicyKind, Source, TrialResult, run_tr
 /// Writes `DIR/trials.csv` (one row per policy and trial: return, coverage, collisions, then the
 /// cumulative reward after each step) and `DIR/evaluation.json`.
 pub fn write_outputs(dir: &Path, eval: &Evaluation, results: &[TrialResult]) -> Result<(), EvalError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| EvalError::Io { path, source }
-    };
+    let io = |path: &Path| common::error::at::<EvalError>(path);
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let steps = eval.episode_steps as usize;
     let mut csv = String::from("policy,trial,seed,return,coverage,collisions,steps,target_points");
@@ -60,10 +57,7 @@ pub fn write_final_clouds(
     plan: &Plan,
 ) -> Result<PathBuf, EvalError> {
     let tb = dir.join("tensorboard");
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| EvalError::Io { path, source }
-    };
+    let io = |path: &Path| common::error::at::<EvalError>(path);
     let mut env = actor::labeler::env_from_config(cfg)?;
     let loaded = match source {
         Some(s) if plan.policies.contains(&PolicyKind::Rl) => Some(s.load()?),

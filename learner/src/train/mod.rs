@@ -70,14 +70,9 @@ pub enum TrainError {
     /// A checkpoint's training state (counters) does not parse.
     #[error("checkpoint state")]
     RestoreState(#[source] serde_json::Error),
-    /// Run-directory or metrics I/O on `path`.
-    #[error("{path}")]
-    Io {
-        /// The file or directory.
-        path: std::path::PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// CUDA was asked for and is not usable.
     #[error("{0} (learner info tells more)")]
     NoCuda(#[from] nets::optim::NoCuda),

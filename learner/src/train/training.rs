@@ -1,7 +1,6 @@
 //! The training loop ([`run`]): sample, update, send priorities, publish weights, write metrics,
 //! checkpoint; opening and resuming a learner ([`open`]).
 
-use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -17,6 +16,7 @@ use nets::checkpoint::{CheckpointStore, LoadError, network_fingerprint};
 
 use super::update::Learner;
 use super::*;
+use common::error::IoAt;
 
 /// The checkpoint attachment recording where it came from ([`common::provenance::Provenance`]:
 /// the run's commit, preset, overrides and budget, with the load when it was written).
@@ -43,7 +43,7 @@ pub fn run<T: Transport>(
     dir.clear_complete();
     let mut t = Training::open(learner, client, dir, stop)?;
     t.publish()?;
-    dir.mark_ready("learner").map_err(io(&dir.root().join("ready")))?;
+    dir.mark_ready("learner").at(dir.root().join("ready"))?;
     tracing::info!(updates = t.learner.counters.updates, version = t.learner.counters.policy_version, "learner ready");
     if !t.started {
         t.learner.observe_actors(dir);
@@ -80,16 +80,10 @@ pub fn run<T: Transport>(
             episodes,
             checkpoint: ckpt.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         };
-        dir.mark_complete(&c).map_err(io(&dir.complete_path()))?;
+        dir.mark_complete(&c).at(dir.complete_path())?;
         tracing::info!(updates, "wrote the completion marker {}", dir.complete_path().display());
     }
     Ok(())
-}
-
-/// `TrainError::Io` for `path`.
-pub(super) fn io(path: &Path) -> impl Fn(std::io::Error) -> TrainError + use<> {
-    let path = path.to_path_buf();
-    move |source| TrainError::Io { path: path.clone(), source }
 }
 
 /// What the loop does after one phase.
@@ -164,13 +158,13 @@ impl<'a, T: Transport> Training<'a, T> {
                 csv_path.display(),
                 learner.counters.updates
             ),
-            Err(e) => return Err(io(&csv_path)(e)),
+            Err(e) => return Err(common::error::PathIo::new(&csv_path, e).into()),
         }
-        let csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).map_err(io(&csv_path))?;
+        let csv = CsvLog::open(&csv_path, LEARNER_COLUMNS).at(&csv_path)?;
         let metrics_dir = dir.metrics();
-        let mut events = EventWriter::create(&metrics_dir, "learner").map_err(io(&metrics_dir))?;
+        let mut events = EventWriter::create(&metrics_dir, "learner").at(&metrics_dir)?;
         // TensorBoard then purges the steps after this one that an earlier session wrote.
-        events.session_start(learner.counters.updates as i64).map_err(io(&metrics_dir))?;
+        events.session_start(learner.counters.updates as i64).at(&metrics_dir)?;
         let now = Instant::now();
         Ok(Training {
             store: CheckpointStore::new(dir.root(), cfg.learner.keep_checkpoints),

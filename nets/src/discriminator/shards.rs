@@ -19,6 +19,7 @@
 //! CRC-32) and its contents against the manifest (tensor names, types, shapes, labels 0/1, zero
 //! padding): a corrupt shard is refused by name, never used.
 
+use common::error::IoAt;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -328,15 +329,9 @@ pub enum ShardError {
         /// Shards expected.
         total: u32,
     },
-    /// A file could not be written or read.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 /// Reads and checks `DIR/manifest.json`.
@@ -369,7 +364,7 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, ShardError> {
 pub fn write_manifest(dir: &Path, m: &Manifest) -> Result<(), ShardError> {
     let path = dir.join(MANIFEST);
     let json = serde_json::to_string_pretty(m).expect("manifest serializes");
-    common::run::write_atomic(&path, json.as_bytes()).map_err(|source| ShardError::Io { path, source })
+    common::run::write_atomic(&path, json.as_bytes()).map_err(common::error::at(&path))
 }
 
 /// Writes shard `index` of `clouds` into `dir` atomically and returns its manifest entry.
@@ -383,7 +378,7 @@ pub fn write_shard(
     let file = shard_file(index);
     let path = dir.join(&file);
     let bytes = clouds.to_safetensors();
-    common::run::write_atomic(&path, &bytes).map_err(|source| ShardError::Io { path, source })?;
+    common::run::write_atomic(&path, &bytes).at(path)?;
     Ok(ShardEntry {
         index,
         file,

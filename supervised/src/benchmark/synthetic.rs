@@ -42,14 +42,9 @@ pub struct GenConfig {
 /// Why generation failed.
 #[derive(Debug, thiserror::Error)]
 pub enum GenError {
-    /// A file could not be written.
-    #[error("writing {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
     /// HDF5 could not write a file.
     #[error("writing {path}: {source}")]
     Hdf5 {
@@ -446,10 +441,7 @@ pub fn generate(out: &Path, cfg: &GenConfig, mut progress: impl FnMut(usize, usi
     if cfg.points == 0 {
         return Err(GenError::Config("--points must be at least 1".into()));
     }
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| GenError::Io { path, source }
-    };
+    let io = |path: &Path| common::error::at::<GenError>(path);
     std::fs::create_dir_all(out).map_err(io(out))?;
     let names: Vec<String> = match cfg.task {
         Task::Classification => CLASS_NAMES.iter().map(|s| s.to_string()).collect(),
@@ -540,11 +532,9 @@ pub fn write_h5(
             }
             f.flush().map_err(h5)?;
         }
-        std::fs::File::open(tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(|source| GenError::Io { path: tmp.to_path_buf(), source })
+        std::fs::File::open(tmp).and_then(|f| f.sync_all()).map_err(common::error::at(tmp))
     };
-    common::run::write_atomic_with(path, write, |source| GenError::Io { path: path.to_path_buf(), source })
+    common::run::write_atomic_with(path, write, common::error::at(path))
 }
 
 #[cfg(test)]

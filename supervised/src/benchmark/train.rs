@@ -14,6 +14,7 @@
 //! Metrics are computed on the `stage_points[0]` points the test clouds are subsampled to (a fixed
 //! subset per cloud).
 
+use common::error::IoAt;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -112,14 +113,9 @@ pub enum SupervisedError {
     /// The training loop failed.
     #[error(transparent)]
     Fit(#[from] FitError),
-    /// A result file could not be written.
-    #[error("writing {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 struct SupTask<'a> {
@@ -283,10 +279,9 @@ pub fn run(
         }
         Tensor::from_slice(&m).reshape([data.classes as i64, data.part_types as i64]).to_device(device)
     });
-    std::fs::create_dir_all(&opts.out).map_err(|source| SupervisedError::Io { path: opts.out.clone(), source })?;
+    std::fs::create_dir_all(&opts.out).at(&opts.out)?;
     let cfg_path = opts.out.join("config.toml");
-    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes())
-        .map_err(|source| SupervisedError::Io { path: cfg_path, source })?;
+    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes()).at(cfg_path)?;
     let mut task = SupTask {
         net,
         data: &data,
@@ -343,11 +338,10 @@ pub fn run(
     };
     let path = opts.out.join("result.json");
     let json = serde_json::to_string_pretty(&result).expect("result serializes");
-    common::run::write_atomic(&path, json.as_bytes())
-        .map_err(|source| SupervisedError::Io { path: path.clone(), source })?;
+    common::run::write_atomic(&path, json.as_bytes()).at(&path)?;
     let md = super::table::markdown(std::slice::from_ref(&result));
     let path = opts.out.join("table.md");
-    common::run::write_atomic(&path, md.as_bytes()).map_err(|source| SupervisedError::Io { path, source })?;
+    common::run::write_atomic(&path, md.as_bytes()).at(path)?;
     Ok(Some(result))
 }
 

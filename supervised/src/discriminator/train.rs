@@ -23,6 +23,7 @@
 //!   trained with, plus `result.json`. `reward.discriminator` names this run directory (its best
 //!   checkpoint is used) or one checkpoint directory.
 
+use common::error::IoAt;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -156,15 +157,9 @@ pub enum DiscriminatorError {
     /// The training loop failed.
     #[error(transparent)]
     Fit(#[from] FitError),
-    /// A result file could not be written.
-    #[error("writing {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// An I/O error, with its file.
+    #[error(transparent)]
+    Io(#[from] common::error::PathIo),
 }
 
 struct Task<'a> {
@@ -278,10 +273,9 @@ pub fn run(
     let net = nets::Network::new(&(vs.root() / "net"), &cfg.network, opts.seed)
         .map_err(|e| DiscriminatorError::Config(format!("network {}: {e}", opts.net)))?;
     let params = nets::param_count(&vs).params;
-    std::fs::create_dir_all(&opts.out).map_err(|source| DiscriminatorError::Io { path: opts.out.clone(), source })?;
+    std::fs::create_dir_all(&opts.out).at(&opts.out)?;
     let cfg_path = opts.out.join(CONFIG_FILE);
-    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes())
-        .map_err(|source| DiscriminatorError::Io { path: cfg_path, source })?;
+    common::run::write_atomic(&cfg_path, cfg.to_toml().as_bytes()).at(cfg_path)?;
     let mut task = Task {
         net,
         train: &train.clouds,
@@ -311,7 +305,7 @@ pub fn run(
     let result = summarise(&outcome.state, opts, (&train, &val), weights, params);
     let path = opts.out.join("result.json");
     let json = serde_json::to_string_pretty(&result).expect("result serializes");
-    common::run::write_atomic(&path, json.as_bytes()).map_err(|source| DiscriminatorError::Io { path, source })?;
+    common::run::write_atomic(&path, json.as_bytes()).at(path)?;
     Ok(Some(result))
 }
 
