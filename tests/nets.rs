@@ -499,3 +499,67 @@ fn pooled_tail_ignores_point_order_and_flattened_encdec_tail_does_not() {
         }
     }
 }
+
+/// `‖a − b‖ / ‖b‖` over all entries, in f64.
+fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
+    let (a, b) = (a.to_kind(Kind::Double), b.to_kind(Kind::Double));
+    (&a - &b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-300)
+}
+
+/// The networks compute in f64 once their variables are (`VarStore::double`): the reference a
+/// faster update is checked against (issue 44). The same weights on the same clouds, f32 and f64:
+/// the same representative points (CSS, FPS and K-NN choose alike on these clouds), outputs within
+/// f32 rounding in eval and training mode (batch statistics, spectral norm's power step), and the
+/// gradients of a loss through every variable within f32 rounding too.
+#[test]
+fn an_f64_copy_computes_the_same_function_to_f32_rounding() {
+    let _rng = crate::util::torch_seeded(21);
+    for name in ["classif-css-rl", "encdec-css-rl", "encdec-fps-rl"] {
+        let cfg = tiny(name);
+        let input = clouds(&[32, 23], 32, 5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Network::new(&(vs.root() / "online"), &cfg, 7).unwrap();
+        let mut vs64 = nn::VarStore::new(Device::Cpu);
+        let net64 = Network::new(&(vs64.root() / "online"), &cfg, 7).unwrap();
+        vs64.copy(&vs).unwrap();
+        vs64.double();
+        assert_eq!((net.kind(), net64.kind()), (Kind::Float, Kind::Double), "{name}");
+        net.reseed(1);
+        net64.reseed(1);
+        let (reps, reps64) = (net.representatives(&input, None).unwrap(), net64.representatives(&input, None).unwrap());
+        for ((p, m), (p64, m64)) in reps.iter().zip(&reps64) {
+            assert_eq!(to_vec_f(m), to_vec_f(m64), "{name}: representative masks");
+            assert!(max_abs_diff(&p.to_kind(Kind::Double), p64) < 1e-6, "{name}: other representative points");
+        }
+        for train in [false, true] {
+            net.reseed(1);
+            net64.reseed(1);
+            let a = net.forward_rl(&input, train).unwrap();
+            let b = net64.forward_rl(&input, train).unwrap();
+            assert_eq!((a.q.kind(), b.q.kind()), (Kind::Float, Kind::Double), "{name}");
+            let (lp, q) = (rel_err(&a.log_probs, &b.log_probs), rel_err(&a.q, &b.q));
+            assert!(
+                lp < 1e-5 && q < 1e-5,
+                "{name} (train {train}): log-probs {lp:.2e}, Q {q:.2e} from the f64 reference"
+            );
+            if train {
+                let loss = |o: &nets::RlOutput| o.q.square().mean(o.q.kind()) + o.log_probs.mean(o.q.kind());
+                loss(&a).backward();
+                loss(&b).backward();
+                let grads64: std::collections::BTreeMap<String, Tensor> = vs64.variables().into_iter().collect();
+                let norm = |t: &Tensor| t.grad().norm().double_value(&[]);
+                // A bias right before a batch norm has a gradient of 0 but for rounding: errors are
+                // measured against the larger of its own norm and 1 % of the largest one.
+                let floor = 1e-2 * grads64.values().filter(|t| t.grad().defined()).map(norm).fold(0.0, f64::max);
+                for (var, t) in vs.variables() {
+                    let (g, g64) = (t.grad(), grads64[&var].grad());
+                    if g.defined() {
+                        let diff = (g.to_kind(Kind::Double) - &g64).norm().double_value(&[]);
+                        let e = diff / norm(&grads64[&var]).max(floor);
+                        assert!(e < 1e-4, "{name}: the gradient of {var} is {e:.2e} from the f64 reference");
+                    }
+                }
+            }
+        }
+    }
+}

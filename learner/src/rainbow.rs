@@ -34,7 +34,7 @@ impl Support {
 
     /// Expected values `[.., A]` of probabilities `[.., A, N]`.
     pub fn q_values(&self, probs: &Tensor) -> Tensor {
-        (probs * &self.z).sum_dim_intlist(-1, false, Kind::Float)
+        (probs * &self.z).sum_dim_intlist(-1, false, probs.kind())
     }
 
     /// Projects the distribution of `r + d·Z` (Z ~ `next_probs` `[B, N]` on this support) back onto
@@ -48,11 +48,11 @@ impl Support {
         let lower = pos.floor().clamp(0.0, (n - 1) as f64);
         let upper = pos.ceil().clamp(0.0, (n - 1) as f64);
         // When pos is an exact atom, lower == upper: all mass goes to it.
-        let same = lower.eq_tensor(&upper).to_kind(Kind::Float);
+        let same = lower.eq_tensor(&upper).to_kind(next_probs.kind());
         let w_lower = (&upper - &pos) + &same;
         let w_upper = &pos - &lower;
         let offset = (Tensor::arange(b, (Kind::Int64, next_probs.device())) * n).unsqueeze(1);
-        let target = Tensor::zeros([b * n], (Kind::Float, next_probs.device()));
+        let target = Tensor::zeros([b * n], (next_probs.kind(), next_probs.device()));
         let li = (lower.to_kind(Kind::Int64) + &offset).view([-1]);
         let ui = (upper.to_kind(Kind::Int64) + &offset).view([-1]);
         let target = target.index_add(0, &li, &(next_probs * w_lower).view([-1]));
@@ -84,14 +84,14 @@ pub fn gather_action(probs: &Tensor, actions: &Tensor) -> Tensor {
 /// taken actions and the projected target distribution `[B, N]` (no gradient through the target).
 pub fn distributional_loss(kind: LossKind, log_probs: &Tensor, target: &Tensor) -> Tensor {
     match kind {
-        LossKind::CrossEntropy => -(target * log_probs).sum_dim_intlist(-1, false, Kind::Float),
-        LossKind::L2 => (log_probs.exp() - target).square().sum_dim_intlist(-1, false, Kind::Float),
+        LossKind::CrossEntropy => -(target * log_probs).sum_dim_intlist(-1, false, log_probs.kind()),
+        LossKind::L2 => (log_probs.exp() - target).square().sum_dim_intlist(-1, false, log_probs.kind()),
     }
 }
 
 /// The batch loss: per-transition losses weighted by importance-sampling weights `[B]`, averaged.
 pub fn weighted_mean(per_item: &Tensor, is_weights: &Tensor) -> Tensor {
-    (per_item * is_weights).mean(Kind::Float)
+    (per_item * is_weights).mean(per_item.kind())
 }
 
 /// New priorities from per-transition losses: `loss + ε` so that no item's priority is zero.

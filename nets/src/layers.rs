@@ -39,10 +39,11 @@ impl MaskedBatchNorm {
         let c = *x.size().last().expect("non-scalar");
         let (mean, var) = if train {
             let xf = x.reshape([-1, c]);
-            let w = mask.reshape([-1, 1]).to_kind(Kind::Float);
-            let cnt = w.sum(Kind::Float).clamp_min(1.0);
-            let mean = (&xf * &w).sum_dim_intlist(0, false, Kind::Float) / &cnt;
-            let var = ((&xf - &mean).square() * &w).sum_dim_intlist(0, false, Kind::Float) / &cnt;
+            let kind = x.kind();
+            let w = mask.reshape([-1, 1]).to_kind(kind);
+            let cnt = w.sum(kind).clamp_min(1.0);
+            let mean = (&xf * &w).sum_dim_intlist(0, false, kind) / &cnt;
+            let var = ((&xf - &mean).square() * &w).sum_dim_intlist(0, false, kind) / &cnt;
             tch::no_grad(|| {
                 let m = self.momentum;
                 write_buffer(&self.running_mean, read_buffer(&self.running_mean) * (1.0 - m) + mean.detach() * m);
@@ -77,6 +78,11 @@ impl Lbr {
     /// `inp` → `out` features under `p`.
     pub fn new(p: &nn::Path, inp: i64, out: i64) -> Self {
         Lbr { lin: nn::linear(p / "lin", inp, out, Default::default()), bn: MaskedBatchNorm::new(&(p / "bn"), out) }
+    }
+
+    /// The kind of its weights.
+    pub fn kind(&self) -> Kind {
+        self.lin.ws.kind()
     }
 
     /// `x [..., inp]`, `mask` over the leading dims.
@@ -290,7 +296,7 @@ impl Transformer {
                 let energy =
                     flops::matmul(&flops::linear(xq, &self.q), &flops::linear(kv, k).transpose(1, 2)) * self.scale;
                 let energy = energy.masked_fill(&kvmask.unsqueeze(1).eq(0.0), -1e9);
-                flops::matmul(&energy.softmax(-1, Kind::Float), &v)
+                flops::matmul(&energy.softmax(-1, energy.kind()), &v)
             }
         };
         let off = self.trans.forward(&(xq - r), qmask, train);
@@ -307,9 +313,10 @@ impl Transformer {
 /// with `jmask` 0 get no mass), then L1 normalisation over i (rows with `imask` 0 are zeroed
 /// first, so they neither receive weight nor enter the sums): `A / (1e-9 + Σ_i A)`.
 pub fn offset_attention(energy: &Tensor, imask: &Tensor, jmask: &Tensor) -> Tensor {
-    let att = energy.masked_fill(&jmask.unsqueeze(1).eq(0.0), -1e9).softmax(-1, Kind::Float);
-    let att = att * imask.unsqueeze(-1).to_kind(Kind::Float);
-    &att / (att.sum_dim_intlist(1, true, Kind::Float) + 1e-9)
+    let kind = energy.kind();
+    let att = energy.masked_fill(&jmask.unsqueeze(1).eq(0.0), -1e9).softmax(-1, kind);
+    let att = att * imask.unsqueeze(-1).to_kind(kind);
+    &att / (att.sum_dim_intlist(1, true, kind) + 1e-9)
 }
 
 #[cfg(test)]

@@ -47,8 +47,8 @@ pub fn gather_mask(mask: &Tensor, idx: &Tensor) -> Tensor {
 
 /// Squared Euclidean distances `[B, m, v]` between `q [B, m, 3]` and `p [B, v, 3]`.
 pub fn sq_dists(q: &Tensor, p: &Tensor) -> Tensor {
-    let qq = q.square().sum_dim_intlist(-1, true, Kind::Float);
-    let pp = p.square().sum_dim_intlist(-1, false, Kind::Float).unsqueeze(1);
+    let qq = q.square().sum_dim_intlist(-1, true, q.kind());
+    let pp = p.square().sum_dim_intlist(-1, false, p.kind()).unsqueeze(1);
     (qq + pp - flops::matmul(q, &p.transpose(1, 2)) * 2.0).clamp_min(0.0)
 }
 
@@ -63,7 +63,7 @@ pub fn knn(q: &Tensor, p: &Tensor, mask: &Tensor, self_idx: &Tensor, k: i64) -> 
     // |q|² is constant per query row and does not change the ranking: rank by |p|² − 2 q·p, with a
     // huge penalty on padded columns, in one batched matmul.
     let pen = (mask.ones_like() - mask) * PAD_PENALTY;
-    let pp = (p.square().sum_dim_intlist(-1, false, Kind::Float) + pen).unsqueeze(1);
+    let pp = (p.square().sum_dim_intlist(-1, false, p.kind()) + pen).unsqueeze(1);
     let d = flops::baddbmm(&pp, q, &p.transpose(1, 2), 1.0, -2.0);
     let (vals, idx) = smallest_k(&d, k);
     idx.where_self(&vals.lt(PAD_PENALTY / 2.0), &self_idx.unsqueeze(-1))
@@ -238,13 +238,13 @@ pub fn fps_from(points: &Tensor, mask: &Tensor, m: i64, start: &Tensor) -> Resul
         let real = mask.gt(0.5);
         // Working distance: +inf for unselected real points, −1 for padding (never a maximum while a
         // real point is left), −0.5 once selected (below any unselected real point, even a duplicate).
-        let mut dist = Tensor::full([b, v], f64::INFINITY, (Kind::Float, dev)).masked_fill(&real.logical_not(), -1.0);
+        let mut dist = Tensor::full([b, v], f64::INFINITY, (points.kind(), dev)).masked_fill(&real.logical_not(), -1.0);
         let mut cur = start.to_kind(Kind::Int64);
         let mut picks = Vec::with_capacity(m as usize);
         for _ in 0..m {
             picks.push(cur.shallow_clone());
             let pc = gather_rows(points, &cur.unsqueeze(1)); // [B, 1, 3]
-            let d = (points - pc).square().sum_dim_intlist(-1, false, Kind::Float); // [B, v]
+            let d = (points - pc).square().sum_dim_intlist(-1, false, points.kind()); // [B, v]
             // Padding stays at −1 and selected points at −0.5 under the running minimum.
             dist = dist.minimum(&d).scatter_value(1, &cur.unsqueeze(1), -0.5);
             // argmax returns the first maximal index (documented by PyTorch): ties → lowest index.
@@ -256,7 +256,7 @@ pub fn fps_from(points: &Tensor, mask: &Tensor, m: i64, start: &Tensor) -> Resul
         let valid = slot.lt_tensor(&count);
         let first = idx.narrow(1, 0, 1).expand([b, m], false);
         let idx = idx.where_self(&valid, &first);
-        Ok(Selection { idx, mask: valid.to_kind(Kind::Float) })
+        Ok(Selection { idx, mask: valid.to_kind(points.kind()) })
     })
 }
 
@@ -272,8 +272,9 @@ pub fn fps<R: Rng + ?Sized>(points: &Tensor, mask: &Tensor, m: i64, rng: &mut R)
 /// form ([`css_scores_pairwise`]) by linearity of the dot product, in O(v·u) instead of O(v²·u).
 pub fn css_scores(features: &Tensor, mask: &Tensor) -> Tensor {
     let f = unit_rows(features, mask);
-    let total = f.sum_dim_intlist(1, true, Kind::Float); // [B, 1, u]
-    (f * total).sum_dim_intlist(-1, false, Kind::Float).masked_fill(&mask.eq(0.0), f64::INFINITY)
+    let kind = f.kind();
+    let total = f.sum_dim_intlist(1, true, kind); // [B, 1, u]
+    (f * total).sum_dim_intlist(-1, false, kind).masked_fill(&mask.eq(0.0), f64::INFINITY)
 }
 
 /// The pairwise form of [`css_scores`] as the paper writes it: the full `[B, v, v]` cosine-similarity
@@ -281,11 +282,11 @@ pub fn css_scores(features: &Tensor, mask: &Tensor) -> Tensor {
 pub fn css_scores_pairwise(features: &Tensor, mask: &Tensor) -> Tensor {
     let f = unit_rows(features, mask);
     let s = flops::matmul(&f, &f.transpose(1, 2));
-    s.sum_dim_intlist(-1, false, Kind::Float).masked_fill(&mask.eq(0.0), f64::INFINITY)
+    s.sum_dim_intlist(-1, false, s.kind()).masked_fill(&mask.eq(0.0), f64::INFINITY)
 }
 
 fn unit_rows(features: &Tensor, mask: &Tensor) -> Tensor {
-    let norm = features.square().sum_dim_intlist(-1, true, Kind::Float).sqrt().clamp_min(1e-12);
+    let norm = features.square().sum_dim_intlist(-1, true, features.kind()).sqrt().clamp_min(1e-12);
     features / norm * mask.unsqueeze(-1)
 }
 
@@ -317,7 +318,7 @@ fn css_with(
         let (vals, idx) = c.f_topk(m, -1, false, true)?;
         let valid = vals.isinf().logical_not();
         let first = idx.narrow(1, 0, 1).expand([b, m], false);
-        Ok(Selection { idx: idx.where_self(&valid, &first), mask: valid.to_kind(Kind::Float) })
+        Ok(Selection { idx: idx.where_self(&valid, &first), mask: valid.to_kind(features.kind()) })
     })
 }
 

@@ -3,7 +3,7 @@
 //! libtorch, out of reach of our checkpoints.)
 
 use common::config::{self, Config};
-use tch::{Device, Kind, Tensor, nn::VarStore};
+use tch::{Device, Tensor, nn::VarStore};
 
 /// `learner.device = "cuda"` on a machine where libtorch sees no CUDA device.
 #[derive(Debug, thiserror::Error)]
@@ -90,7 +90,7 @@ impl Adam {
             .collect();
         let norm = grads
             .iter()
-            .map(|g| g.to_kind(Kind::Float).square().sum(Kind::Float))
+            .map(|g| g.square().sum(g.kind()))
             .fold(
                 Tensor::from(0f32).to_device(self.params.first().map(|p| p.device()).unwrap_or(tch::Device::Cpu)),
                 |a, b| a + b,
@@ -148,7 +148,7 @@ impl Adam {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::{Device, nn, nn::Module};
+    use tch::{Device, Kind, nn, nn::Module};
 
     #[test]
     fn first_step_moves_by_lr_and_reports_the_unclipped_norm() {

@@ -164,6 +164,13 @@ impl Network {
         Self::with_name(p, cfg, cfg.name, seed)
     }
 
+    /// The floating-point type the network computes in: its weights' (f32 as built; f64 after
+    /// `VarStore::double`, the reference a faster update is checked against). Inputs are
+    /// converted to it.
+    pub fn kind(&self) -> Kind {
+        self.embed0.kind()
+    }
+
     /// Builds `name` (overriding `cfg.name`) with `cfg`'s sizes.
     pub fn with_name(p: &nn::Path, cfg: &NetworkConfig, name: NetworkName, seed: u64) -> Result<Self, NetError> {
         let sp: Vec<i64> = cfg.stage_points.iter().map(|&x| x as i64).collect();
@@ -309,8 +316,8 @@ impl Network {
         sampling: Option<Sampling>,
     ) -> Result<Vec<(Tensor, Tensor)>, NetError> {
         tch::no_grad(|| {
-            let mask = input.mask.f_to_kind(Kind::Float)?;
-            let pts = input.points.f_to_kind(Kind::Float)? * mask.unsqueeze(-1);
+            let mask = input.mask.f_to_kind(self.kind())?;
+            let pts = input.points.f_to_kind(self.kind())? * mask.unsqueeze(-1);
             let f0 = self.embed1.forward(&self.embed0.forward(&pts, &mask, false), &mask, false) * mask.unsqueeze(-1);
             let mut lv = Level { points: pts, features: f0, mask };
             let mut out = Vec::new();
@@ -354,8 +361,8 @@ impl Network {
             )));
         }
         ops::check_shape("mask", &input.mask.size(), &[b, n])?;
-        let mask = input.mask.f_to_kind(Kind::Float)?;
-        let pts = input.points.f_to_kind(Kind::Float)? * mask.unsqueeze(-1);
+        let mask = input.mask.f_to_kind(self.kind())?;
+        let pts = input.points.f_to_kind(self.kind())? * mask.unsqueeze(-1);
         Ok((pts, mask))
     }
 
@@ -417,8 +424,8 @@ impl Network {
                     // Each input point takes the features of its nearest real output point.
                     let (b, n) = (input.points.size()[0], self.n);
                     let self_idx = Tensor::zeros([b, n], (Kind::Int64, y.device()));
-                    let nn1 = ops::knn(&input.points.to_kind(Kind::Float), &pos, &m, &self_idx, 1).squeeze_dim(-1);
-                    (ops::gather_rows(&y, &nn1), input.mask.to_kind(Kind::Float))
+                    let nn1 = ops::knn(&input.points.to_kind(y.kind()), &pos, &m, &self_idx, 1).squeeze_dim(-1);
+                    (ops::gather_rows(&y, &nn1), input.mask.to_kind(y.kind()))
                 };
                 Output::Segm(t.forward(&y, &m, train) * m.unsqueeze(-1))
             }

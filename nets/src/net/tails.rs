@@ -76,13 +76,13 @@ impl RlTail {
     pub(super) fn forward(&self, y: &Tensor, mask: &Tensor, pos: &Tensor, train: bool) -> RlOutput {
         let b = y.size()[0];
         let m = mask.unsqueeze(-1);
-        let y = if self.positions { Tensor::cat(&[y, &pos.to_kind(Kind::Float)], -1) } else { y.shallow_clone() };
+        let y = if self.positions { Tensor::cat(&[y, &pos.to_kind(y.kind())], -1) } else { y.shallow_clone() };
         let x = match &self.pool {
             Some(point0) => {
                 // Masked max and mean over the real points (a cloud without points gives -1e4 maxima).
                 let h = flops::linear(&y, point0).relu();
-                let real = m.sum_dim_intlist(1, false, Kind::Float).clamp_min(1.0);
-                let mean = (&h * &m).sum_dim_intlist(1, false, Kind::Float) / real;
+                let real = m.sum_dim_intlist(1, false, h.kind()).clamp_min(1.0);
+                let mean = (&h * &m).sum_dim_intlist(1, false, h.kind()) / real;
                 let max = h.masked_fill(&m.eq(0.0), f64::NEG_INFINITY).amax(1, false).clamp_min(-1e4);
                 Tensor::cat(&[max, mean], 1)
             }
@@ -90,9 +90,10 @@ impl RlTail {
         };
         let value = flops::linear(&self.v0.forward(&x, train).relu(), &self.v1).reshape([b, 1, self.atoms]);
         let adv = flops::linear(&self.a0.forward(&x, train).relu(), &self.a1).reshape([b, self.actions, self.atoms]);
-        let advantage = &adv - adv.mean_dim(1, true, Kind::Float);
-        let log_probs = (&value + &advantage).log_softmax(-1, Kind::Float);
-        let q = (log_probs.exp() * &self.support).sum_dim_intlist(-1, false, Kind::Float);
+        let kind = adv.kind();
+        let advantage = &adv - adv.mean_dim(1, true, kind);
+        let log_probs = (&value + &advantage).log_softmax(-1, kind);
+        let q = (log_probs.exp() * self.support.to_kind(kind)).sum_dim_intlist(-1, false, kind);
         RlOutput { log_probs, q, value, advantage }
     }
 }
