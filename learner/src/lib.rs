@@ -15,6 +15,8 @@
 pub mod bench;
 pub mod inference;
 pub mod rainbow;
+#[cfg(test)]
+mod reference;
 pub mod train;
 #[cfg(test)]
 mod unchanged_maths;

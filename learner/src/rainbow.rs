@@ -27,6 +27,12 @@ impl Support {
         Support { z: Tensor::linspace(v_min, v_max, atoms, (Kind::Float, device)), v_min, v_max, atoms }
     }
 
+    /// The same support in `kind` (its atoms computed in it).
+    pub fn to_kind(&self, kind: Kind) -> Support {
+        let z = Tensor::linspace(self.v_min, self.v_max, self.atoms, (kind, self.z.device()));
+        Support { z, ..*self }
+    }
+
     /// Spacing Δz between atoms.
     pub fn delta(&self) -> f64 {
         (self.v_max - self.v_min) / (self.atoms - 1) as f64

@@ -57,6 +57,13 @@ impl Adam {
         Adam { cfg, names, params, m, v, step: 0 }
     }
 
+    /// Converts the moments to `kind` (the parameters follow their `VarStore`: `VarStore::double`).
+    pub fn set_kind(&mut self, kind: tch::Kind) {
+        for t in self.m.iter_mut().chain(self.v.iter_mut()) {
+            *t = t.to_kind(kind);
+        }
+    }
+
     /// Sets the learning rate of the next steps (a schedule's current value).
     pub fn set_lr(&mut self, lr: f64) {
         self.cfg.lr = lr;

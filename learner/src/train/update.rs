@@ -78,6 +78,17 @@ impl Learner {
         })
     }
 
+    /// The learner in f64: both networks, the optimizer's moments, the support and every batch
+    /// (converted as it comes). The reference a faster update is checked against
+    /// (`learner/src/reference.rs`), not for training: several times slower.
+    pub fn to_double(&mut self) {
+        self.online_vs.double();
+        self.target_vs.double();
+        self.opt.set_kind(Kind::Double);
+        self.support = self.support.to_kind(Kind::Double);
+        self.ahead = None;
+    }
+
     /// The online network's variables.
     pub fn online_vars(&self) -> &VarStore {
         &self.online_vs
@@ -124,15 +135,16 @@ impl Learner {
         if b == 0 {
             return Err(TrainError::Batch("empty batch".into()));
         }
-        let dev = self.device;
+        let (dev, kind) = (self.device, self.online.kind());
         let obs = self.inputs(&batch.obs, &batch.obs_num_points, b)?;
         let next = self.inputs(&batch.next_obs, &batch.next_num_points, b)?;
         let actions = Tensor::from_slice(&batch.actions.iter().map(|&a| a as i64).collect::<Vec<_>>()).to_device(dev);
-        let rewards = Tensor::from_slice(&batch.returns).to_device(dev);
+        let rewards = Tensor::from_slice(&batch.returns).to_device(dev).to_kind(kind);
         let not_done: Vec<f32> = batch.dones.iter().map(|&d| if d { 0.0 } else { 1.0 }).collect();
-        let discounts =
-            Tensor::from_slice(&batch.discounts).to_device(dev) * Tensor::from_slice(&not_done).to_device(dev);
-        let is_w = Tensor::from_slice(&batch.is_weights).to_device(dev);
+        let discounts = (Tensor::from_slice(&batch.discounts).to_device(dev)
+            * Tensor::from_slice(&not_done).to_device(dev))
+        .to_kind(kind);
+        let is_w = Tensor::from_slice(&batch.is_weights).to_device(dev).to_kind(kind);
         let overlap = self.cfg.learner.overlap_next;
         let (target_ready, obs_prepared) = match self.ahead.take() {
             Some(a) => (
