@@ -446,9 +446,11 @@ fn rss_of(pid: i32) -> u64 {
 /// (logged in with its own valid password, signing what it sends) for 20 s sends messages as
 /// large as Zenoh lets through, status and hello messages 1 000 per second each with a new
 /// incarnation every tenth, and subscribes to everything under the run's downward keys with a
-/// callback that never returns (so it stops reading). Host a's admission latency (its publish to
-/// the replay server's receive) must keep a p99 under 100 ms, it must keep getting weights (at
-/// least half the versions published), and the bridge's RSS must grow by less than 64 MiB.
+/// callback that never returns (so it stops reading). At least three quarters of what host a
+/// sends during the flood must get in, with a p99 admission latency (its publish to the replay
+/// server's receive) under 1 s (printed: 3-5 ms on a quiet machine), it must keep getting
+/// weights (at least half the versions published), and the bridge's RSS must grow by less than
+/// 64 MiB.
 ///
 /// On the code before (9e23f45): host a's p99 was 894 ms, 1 112 of its ~3 900 transitions got in
 /// during the flood, and 29 of 200 weights versions reached it (longest wait 1.0 s). After:
@@ -678,8 +680,19 @@ fn bridge_a_flooding_host_slows_neither_another_hosts_transitions_nor_its_weight
         rss_before as f64 / (1 << 20) as f64,
         rss_max as f64 / (1 << 20) as f64,
     );
-    assert!(flooded.len() >= 2000, "host a got {} transitions in through 20 s of flood\n{}", flooded.len(), log());
-    assert!(p99(&flooded) < Duration::from_millis(100), "host a's p99 admission latency under the flood");
+    // What the flood must not do is keep a's transitions out (the code before let 1 112 of ~3 900
+    // in) or hold them up for long. The latency itself is the machine's as much as the bridge's:
+    // beside a training run on the 2 cores a's p99 went from 3-5 ms to 309 ms with every
+    // transition admitted, so it is bounded loosely (a stall takes seconds), and printed.
+    let sent_during =
+        sent_at.lock().unwrap().iter().filter(|t| **t >= flood_start && **t - flood_start < flood_for).count();
+    assert!(
+        flooded.len() * 4 >= sent_during * 3,
+        "host a got {} of its {sent_during} transitions in through 20 s of flood\n{}",
+        flooded.len(),
+        log()
+    );
+    assert!(p99(&flooded) < Duration::from_secs(1), "host a's p99 admission latency under the flood");
     // 200 versions were published during the flood (29 reached a on the old code). The longest
     // wait is printed, not bounded: on a loaded machine this process itself (a's receiver beside
     // b's senders and other tests) can fall half a link timeout behind, and Zenoh then closes
