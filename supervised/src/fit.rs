@@ -291,9 +291,10 @@ pub fn fit(
     let store = CheckpointStore::new(run_dir, cfg.keep);
     let mut opt = Adam::new(vs, cfg.adam);
     let state = restore(&store, vs, &mut opt, fingerprint, resume, run_dir)?;
+    let batches = n / cfg.batch_size;
     let mut f = Fitting {
-        batches: n / cfg.batch_size,
-        total_steps: ((n / cfg.batch_size) * cfg.epochs) as u64,
+        batches,
+        total_steps: (batches * cfg.epochs) as u64,
         best_store: CheckpointStore::new(&run_dir.join("best"), 1),
         sinks: Sinks {
             events: common::metrics::EventWriter::create(&run_dir.join("tensorboard"), "supervised")
@@ -372,9 +373,11 @@ struct Fitting<'a> {
     vs: &'a VarStore,
     cfg: &'a FitConfig,
     fingerprint: &'a BTreeMap<String, String>,
-    /// Training examples, and whole batches of them per epoch.
+    /// Training examples.
     n: usize,
+    /// Whole batches of them per epoch.
     batches: usize,
+    /// Batches over all epochs (the cosine schedule's length).
     total_steps: u64,
     names: Vec<String>,
     best_idx: usize,
