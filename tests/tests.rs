@@ -13,6 +13,7 @@ mod inference;
 mod multihost;
 mod nets;
 mod readme;
+mod reference;
 mod replay;
 mod scripts;
 mod sim;

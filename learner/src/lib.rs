@@ -15,8 +15,6 @@
 pub mod bench;
 pub mod inference;
 pub mod rainbow;
-#[cfg(test)]
-mod reference;
 pub mod train;
 #[cfg(test)]
 mod unchanged_maths;

@@ -76,7 +76,7 @@ pub fn next_actions(
     double_q: bool,
 ) -> Tensor {
     let probs = if double_q { online_next_probs } else { target_next_probs };
-    support.q_values(probs).argmax(-1, false)
+    nets::choices::choose("double_q", support.q_values(probs).argmax(-1, false))
 }
 
 /// Picks `probs[b, actions[b], :]` from `[B, A, N]`: `[B, N]`.

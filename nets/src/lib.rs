@@ -4,7 +4,8 @@
 //! variable save/load and the weights blob for broadcasting ([`weights`]), the FLOP count of a forward
 //! from its matrix products ([`flops`]), and the parameter count and
 //! micro-benchmarks behind `learner params` and `learner bench-net` ([`bench`](mod@bench)); the optimizer
-//! and the choice of device ([`optim`]); and the files both
+//! and the choice of device ([`optim`]); the discrete choices of a computation recorded and replayed
+//! ([`choices`]: the instrument that checks an f32 update against its f64 reference); and the files both
 //! sides read: checkpoints ([`checkpoint`]: the learner writes and resumes them, `actor evaluate`
 //! loads a network from them) and the discriminator's labelled shards and inference model
 //! ([`discriminator`]: `actor collect` writes shards, the learner trains on them, the actors'
@@ -32,6 +33,7 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod choices;
 pub mod discriminator;
 pub mod flops;
 pub mod layers;

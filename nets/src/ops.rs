@@ -9,7 +9,7 @@
 use rand::Rng;
 use tch::{Device, Kind, Tensor};
 
-use crate::{NetError, flops};
+use crate::{NetError, choices, flops};
 
 /// A selection of representative points: indices into the input rows and the validity of each slot.
 #[derive(Debug)]
@@ -66,7 +66,7 @@ pub fn knn(q: &Tensor, p: &Tensor, mask: &Tensor, self_idx: &Tensor, k: i64) -> 
     let pp = (p.square().sum_dim_intlist(-1, false, p.kind()) + pen).unsqueeze(1);
     let d = flops::baddbmm(&pp, q, &p.transpose(1, 2), 1.0, -2.0);
     let (vals, idx) = smallest_k(&d, k);
-    idx.where_self(&vals.lt(PAD_PENALTY / 2.0), &self_idx.unsqueeze(-1))
+    choices::choose("knn", idx.where_self(&vals.lt(PAD_PENALTY / 2.0), &self_idx.unsqueeze(-1)))
 }
 
 const PAD_PENALTY: f64 = 1e30;
@@ -250,7 +250,7 @@ pub fn fps_from(points: &Tensor, mask: &Tensor, m: i64, start: &Tensor) -> Resul
             // argmax returns the first maximal index (documented by PyTorch): ties → lowest index.
             cur = dist.argmax(-1, false);
         }
-        let idx = Tensor::stack(&picks, 1);
+        let idx = choices::choose("fps", Tensor::stack(&picks, 1));
         let count = real.sum_dim_intlist(-1, true, Kind::Int64);
         let slot = Tensor::arange(m, (Kind::Int64, dev)).unsqueeze(0);
         let valid = slot.lt_tensor(&count);
@@ -316,6 +316,8 @@ fn css_with(
     tch::no_grad(|| {
         let c = scores(features, mask);
         let (vals, idx) = c.f_topk(m, -1, false, true)?;
+        // Which rows are real does not depend on the rounding: only the indices are a choice.
+        let idx = choices::choose("css", idx);
         let valid = vals.isinf().logical_not();
         let first = idx.narrow(1, 0, 1).expand([b, m], false);
         Ok(Selection { idx: idx.where_self(&valid, &first), mask: valid.to_kind(features.kind()) })

@@ -80,7 +80,7 @@ impl Learner {
 
     /// The learner in f64: both networks, the optimizer's moments, the support and every batch
     /// (converted as it comes). The reference a faster update is checked against
-    /// (`learner/src/reference.rs`), not for training: several times slower.
+    /// (`tests/reference.rs`), not for training: several times slower.
     pub fn to_double(&mut self) {
         self.online_vs.double();
         self.target_vs.double();
@@ -167,6 +167,12 @@ impl Learner {
         };
         let log_p = rainbow::gather_action(&out.log_probs, &actions);
         let per_item = rainbow::distributional_loss(self.cfg.rainbow.loss, &log_p, &target_dist);
+        // What the f64 reference compares inside the update (nothing unless it is recording).
+        for (name, t) in
+            [("log_probs", &out.log_probs), ("q", &out.q), ("target", &target_dist), ("per_item", &per_item)]
+        {
+            nets::choices::observe(name, t);
+        }
         let loss = rainbow::weighted_mean(&per_item, &is_w);
         self.opt.set_lr(self.cfg.rainbow.lr_at(self.counters.updates));
         self.opt.zero_grad();

@@ -1,9 +1,9 @@
 //! The encoder and decoder stages (paper §4; shapes in the module docs of [`super`]): how a stage
 //! picks its representatives ([`Sampling`]), the encoder stage and its level, the decoder stage.
 
-use crate::NetError;
 use crate::layers::{Lbr, Transformer};
 use crate::ops::{self, Selection};
+use crate::{NetError, choices};
 use common::config::Attention;
 use rand_chacha::ChaCha8Rng;
 use std::sync::Mutex;
@@ -105,7 +105,7 @@ impl EncoderStage {
         let m = sel.idx.size()[1];
         let km = sel.mask.unsqueeze(-1).expand([b, m, k], false);
         let x = self.lin1.forward(&self.lin0.forward(&x, &km, train), &km, train);
-        let f = x.amax(2, false) * sel.mask.unsqueeze(-1);
+        let f = choices::max_dim(&x, 2) * sel.mask.unsqueeze(-1);
         Ok(Level { points: q, features: f, mask: sel.mask })
     }
 }
@@ -144,7 +144,7 @@ impl DecoderStage {
         if self.concat_input {
             outs.push(f.shallow_clone());
         }
-        let pooled = Tensor::stack(&outs, 2).amax(2, false);
+        let pooled = choices::max_dim(&Tensor::stack(&outs, 2), 2);
         let y = self.lin1.forward(&self.lin0.forward(&pooled, fm, train), fm, train);
         y.dropout(self.dropout, train) * fm.unsqueeze(-1)
     }

@@ -1,8 +1,8 @@
 //! The tails: the RL tail (dueling, distributional, noisy: Rainbow's head) and its output, the
 //! supervised tail (classification and segmentation).
 
-use crate::flops;
 use crate::layers::{Lbr, SnLinear};
+use crate::{choices, flops};
 use common::config::TailInput;
 use tch::{Kind, Tensor, nn};
 
@@ -83,7 +83,7 @@ impl RlTail {
                 let h = flops::linear(&y, point0).relu();
                 let real = m.sum_dim_intlist(1, false, h.kind()).clamp_min(1.0);
                 let mean = (&h * &m).sum_dim_intlist(1, false, h.kind()) / real;
-                let max = h.masked_fill(&m.eq(0.0), f64::NEG_INFINITY).amax(1, false).clamp_min(-1e4);
+                let max = choices::max_dim(&h.masked_fill(&m.eq(0.0), f64::NEG_INFINITY), 1).clamp_min(-1e4);
                 Tensor::cat(&[max, mean], 1)
             }
             None => (y * &m).reshape([b, -1]),

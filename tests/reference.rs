@@ -1,0 +1,283 @@
+//! One learner update against its f64 reference, the discrete choices pinned (issue 44's
+//! instrument (A)): the cpu preset's learner and the same learner in f64 ([`Learner::to_double`])
+//! take one Rainbow update from the same weights on the same batch, the f32 one with the f64 one's
+//! CSS, K-NN, max-pool and double-Q indices ([`nets::choices`]), so that the two differ by rounding
+//! alone. For both networks of the family the preset trains (Classif-CSS+RL, EncDec-CSS+RL), three
+//! weight states (the seeded start, after 20 updates, trained) and four batches (two synthetic with
+//! a quarter of their clouds padded, two from the simulator: the first steps of episodes, short
+//! clouds with the voxel grid's exact distance ties, and later ones near the point budget).
+//!
+//! Bounds (the issue's): the log-probabilities, Q-values, target distribution and per-item loss
+//! within 1e-5 of each tensor's RMS; the loss and priorities within 1e-5 relative; each
+//! parameter's gradient within 1e-4 relative (against the larger of its own norm and 1e-3 of the
+//! largest: a bias right before a batch norm has a gradient of 0 but for rounding); each Adam step
+//! within 1e-3 (the floor 1 % of the largest step, for the same reason); every batch-norm running
+//! statistic and spectral-norm vector within 1e-5 relative. The test also reports how many choices
+//! the f32 update would have made otherwise.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use common::config::{Config, Preset};
+use learner::train::Learner;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Kind, Tensor};
+use transport::wire::Batch;
+
+/// The trained Classif-CSS+RL the repository holds (the cpu preset, seed 103, 43 190 updates).
+const TRAINED: &str = "models/dev/d42-P-s103/checkpoints/ckpt-000000043190";
+/// Transitions per batch (the preset's is 64: a quarter keeps the f64 updates quick).
+const B: usize = 16;
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the tests crate sits in the workspace")
+}
+
+/// `‖a − b‖ / max(‖b‖, floor)`, in f64.
+fn rel(a: &Tensor, b: &Tensor, floor: f64) -> f64 {
+    let (a, b) = (a.to_kind(Kind::Double), b.to_kind(Kind::Double));
+    (&a - &b).norm().double_value(&[]) / b.norm().double_value(&[]).max(floor).max(1e-300)
+}
+
+/// A quarter of the clouds padded to 100 real points (observations of the first four, next
+/// observations of the next four).
+fn padded_synthetic(cfg: &Config, seed: u64) -> Batch {
+    let mut batch = learner::bench::synthetic_batch(cfg, B, seed);
+    let n = cfg.cloud.max_points;
+    for i in 0..4 {
+        batch.obs_num_points[i] = 100;
+        batch.obs[(i * n + 100) * 3..(i + 1) * n * 3].fill(0.0);
+        batch.next_num_points[i + 4] = 100;
+        batch.next_obs[((i + 4) * n + 100) * 3..(i + 5) * n * 3].fill(0.0);
+    }
+    batch
+}
+
+/// `B` consecutive transitions of random play in the preset's scene (oracle reward), from step
+/// `from` of the episode of seed `seed` (the next episode's seed when one ends).
+fn simulated(cfg: &Config, seed: u64, from: usize) -> Batch {
+    let mut env_cfg = cfg.clone();
+    env_cfg.reward.labels = common::config::LabelSource::Oracle;
+    let mut env = sim::env::Env::from_config(&env_cfg).expect("the preset's scene");
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut episode, mut step) = (seed, 0usize);
+    env.reset(episode);
+    let n = cfg.cloud.max_points;
+    let mut batch = learner::bench::synthetic_batch(cfg, B, seed);
+    let (mut obs, mut next) = (common::cloud::PaddedCloud::new(n), common::cloud::PaddedCloud::new(n));
+    let mut i = 0;
+    while i < B {
+        env.observe(&mut obs);
+        let legal = env.legal_actions();
+        let action = legal[rng.random_range(0..legal.len())];
+        let s = env.step(action);
+        env.observe(&mut next);
+        if step >= from {
+            batch.obs[i * n * 3..(i + 1) * n * 3].copy_from_slice(&obs.points);
+            batch.obs_num_points[i] = obs.num_points as u32;
+            batch.next_obs[i * n * 3..(i + 1) * n * 3].copy_from_slice(&next.points);
+            batch.next_num_points[i] = next.num_points as u32;
+            batch.actions[i] = action.index() as u32;
+            batch.returns[i] = s.reward;
+            batch.dones[i] = s.done;
+            i += 1;
+        }
+        step += 1;
+        if s.episode_over {
+            episode += 1_000;
+            step = 0;
+            env.reset(episode);
+        }
+    }
+    batch
+}
+
+/// Two learners with the same weights, optimizer state and counters (one converted to f64 later).
+fn twin_learners(cfg: &Config, state: &str) -> (Learner, Learner) {
+    let held = crate::util::torch_seeded(44);
+    let mut a = Learner::new(cfg, tch::Device::Cpu).expect("learner");
+    let mut b = Learner::new(cfg, tch::Device::Cpu).expect("learner");
+    drop(held);
+    match state {
+        "start" => {}
+        "20 updates" => {
+            for s in 0..20 {
+                let batch = learner::bench::synthetic_batch(cfg, B, 100 + s);
+                a.update(&batch).expect("update");
+                b.update(&batch).expect("update");
+            }
+        }
+        "trained" => {
+            let dir = repo().join(TRAINED);
+            let ckpt = nets::checkpoint::CheckpointStore::load_dir(&dir, &nets::checkpoint::network_fingerprint(cfg))
+                .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+            a.restore(&ckpt).expect("restore");
+            b.restore(&ckpt).expect("restore");
+        }
+        other => unreachable!("{other}"),
+    }
+    (a, b)
+}
+
+fn vars(l: &Learner) -> BTreeMap<String, Tensor> {
+    // A copy (an f64 variable's `to_kind(Double)` would be the variable itself).
+    l.online_vars().variables().into_iter().map(|(k, t)| (k, t.detach().to_kind(Kind::Double).copy())).collect()
+}
+
+fn grads(l: &Learner) -> BTreeMap<String, Tensor> {
+    let vs = l.online_vars().variables();
+    vs.into_iter().filter(|(_, t)| t.requires_grad()).map(|(k, t)| (k, t.grad().to_kind(Kind::Double).copy())).collect()
+}
+
+/// The bounds on this path's gradients and Adam steps. The issue's are 1e-4 and 1e-3, and it bounds a
+/// faster candidate by max(that, 3 × the f32 reference's own error), since the f32 reference (this
+/// path) need not meet them itself. Classif-CSS+RL does (worst 7.4e-5 and 4.9e-5); EncDec-CSS+RL
+/// does not: over its 8 cases 13-54 parameters' gradients are past 1e-4 (worst 3.3e-3, on the
+/// short clouds of the first steps, spread over every stage, so the error enters near the top of
+/// the backward) and one case's Adam steps reach 1.5e-2 (the first step from the seeded start,
+/// where Adam's step is ±lr for every entry and a small gradient entry's sign decides it). Its
+/// bounds are 3× those worst errors: a path whose rounding got 3× worse fails.
+struct Bounds {
+    gradient: f64,
+    adam_step: f64,
+}
+
+impl Bounds {
+    fn of(net: &str) -> Bounds {
+        match net {
+            "encdec-css-rl" => Bounds { gradient: 1e-2, adam_step: 5e-2 },
+            _ => Bounds { gradient: 1e-4, adam_step: 1e-3 },
+        }
+    }
+}
+
+/// The largest error of each kind over the cases of a grid (printed for `docs/performance.md`).
+type Worst = BTreeMap<&'static str, f64>;
+
+fn worst(w: &mut Worst, what: &'static str, e: f64) {
+    let x = w.entry(what).or_insert(0.0);
+    *x = x.max(e);
+}
+
+fn show(w: &Worst) -> String {
+    w.iter().map(|(k, e)| format!("{k} {e:.1e}")).collect::<Vec<_>>().join(", ")
+}
+
+/// One case: the f32 update with the f64 update's choices against the f64 update. Returns how many
+/// index entries the f32 update's own choices would have changed, and of how many.
+fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, all: &mut Worst) -> (i64, i64) {
+    let bound = Bounds::of(net);
+    let mut case_worst = Worst::new();
+    let w = &mut case_worst;
+    let case = format!("{net}, {state}, {batch_name}");
+    let (mut f32_learner, mut f64_learner) = twin_learners(cfg, state);
+    f64_learner.to_double();
+    let (before32, before64) = (vars(&f32_learner), vars(&f64_learner));
+    for (k, t) in &before32 {
+        assert_eq!(rel(t, &before64[k], 0.0), 0.0, "{case}: {k} differs before the update");
+    }
+    let (b64, tape) = nets::choices::record(|| f64_learner.update(batch));
+    let b64 = b64.expect("f64 update");
+    let kinds = tape.kinds();
+    for kind in ["css", "knn", "max", "double_q"] {
+        assert!(kinds.contains_key(kind), "{case}: the update made no {kind} choice ({kinds:?})");
+    }
+    let observed64: Vec<(String, Tensor)> =
+        tape.observed().iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect();
+    let (b32, own) = nets::choices::replay(tape, || f32_learner.update(batch));
+    let b32 = b32.expect("f32 update");
+
+    for (name, t64) in &observed64 {
+        let t32 = own.value(name).unwrap_or_else(|| panic!("{case}: the f32 update showed no {name}"));
+        let rms = t64.square().mean(Kind::Double).sqrt().double_value(&[]);
+        let err = (t32.to_kind(Kind::Double) - t64).square().mean(Kind::Double).sqrt().double_value(&[]);
+        assert!(err <= 1e-5 * rms, "{case}: {name} is {:.2e} of its RMS from the f64 reference", err / rms);
+        worst(w, "values inside (of their RMS)", err / rms);
+    }
+    let scalar = |x: f64, y: f64| (x - y).abs() / y.abs().max(1e-12);
+    assert!(scalar(b32.loss, b64.loss) < 1e-5, "{case}: loss {} against the f64 {}", b32.loss, b64.loss);
+    let (pa, pb) = (Tensor::from_slice(&b32.priorities), Tensor::from_slice(&b64.priorities));
+    assert!(rel(&pa, &pb, 0.0) < 1e-5, "{case}: priorities {:.2e} from the f64 ones", rel(&pa, &pb, 0.0));
+    worst(w, "loss", scalar(b32.loss, b64.loss));
+    worst(w, "priorities", rel(&pa, &pb, 0.0));
+
+    let (g32, g64) = (grads(&f32_learner), grads(&f64_learner));
+    let largest_g = g64.values().map(|g| g.norm().double_value(&[])).fold(0.0, f64::max);
+    for (k, g) in &g64 {
+        let e = rel(&g32[k], g, 1e-3 * largest_g);
+        worst(w, "gradients", e);
+        if e > 1e-4 {
+            worst(w, "gradients over 1e-4 (count)", w.get("gradients over 1e-4 (count)").copied().unwrap_or(0.0) + 1.0);
+        }
+        assert!(e <= bound.gradient, "{case}: the gradient of {k} is {e:.2e} from the f64 reference");
+    }
+    let (after32, after64) = (vars(&f32_learner), vars(&f64_learner));
+    let step = |after: &BTreeMap<String, Tensor>, before: &BTreeMap<String, Tensor>, k: &str| &after[k] - &before[k];
+    let largest = after64.keys().map(|k| step(&after64, &before64, k).norm().double_value(&[])).fold(0.0, f64::max);
+    for k in after64.keys() {
+        if g64.contains_key(k) {
+            let e = rel(&step(&after32, &before32, k), &step(&after64, &before64, k), 1e-2 * largest);
+            worst(w, "Adam steps", e);
+            if e > 1e-3 {
+                worst(
+                    w,
+                    "Adam steps over 1e-3 (count)",
+                    w.get("Adam steps over 1e-3 (count)").copied().unwrap_or(0.0) + 1.0,
+                );
+            }
+            assert!(e <= bound.adam_step, "{case}: the Adam step of {k} is {e:.2e} from the f64 reference");
+        } else {
+            let e = rel(&after32[k], &after64[k], 0.0);
+            assert!(e < 1e-5, "{case}: the buffer {k} is {e:.2e} from the f64 reference");
+            worst(w, "buffers", e);
+        }
+    }
+    eprintln!("{case}: {}", show(w));
+    for (k, e) in case_worst {
+        worst(all, k, e);
+    }
+    own.differed().values().fold((0, 0), |(d, n), x| (d + x.differing, n + x.entries))
+}
+
+fn grid(net: &str) {
+    let trained_cfg = repo().join(TRAINED).join(nets::checkpoint::CONFIG_FILE);
+    let sets = [format!("network.name={net}"), "learner.overlap_next=false".to_string()];
+    let cfg = Config::resolve(Preset::Cpu, None, &sets).expect("config");
+    assert_eq!(cfg.network.dropout, 0.0, "dropout masks are not pinned");
+    let batches = [
+        ("synthetic 1", padded_synthetic(&cfg, 3)),
+        ("synthetic 2", padded_synthetic(&cfg, 4)),
+        ("simulated, first steps", simulated(&cfg, 11, 0)),
+        ("simulated, step 60", simulated(&cfg, 12, 60)),
+    ];
+    assert!(batches[2].1.obs_num_points.iter().any(|&p| (p as usize) < cfg.cloud.max_points / 2));
+    let mut states = vec![("start", cfg.clone()), ("20 updates", cfg.clone())];
+    // The repository's trained agent is a Classif-CSS+RL; it is checked with its own config.
+    if net == "classif-css-rl" {
+        let c = Config::resolve(Preset::Cpu, Some(&trained_cfg), &sets[1..]).expect("the trained agent's config");
+        states.push(("trained", c));
+    }
+    let (mut differing, mut entries, mut w) = (0, 0, Worst::new());
+    for (state, cfg) in &states {
+        for (name, batch) in &batches {
+            let (d, n) = check(cfg, net, state, name, batch, &mut w);
+            differing += d;
+            entries += n;
+        }
+    }
+    eprintln!(
+        "{net}: {differing} of {entries} chosen indices of the f32 updates would differ unpinned; largest errors: {}",
+        show(&w)
+    );
+}
+
+#[test]
+fn reference_classif_css_rl_update_with_pinned_choices_is_its_f64_reference_to_rounding() {
+    grid("classif-css-rl");
+}
+
+#[test]
+fn reference_encdec_css_rl_update_with_pinned_choices_is_its_f64_reference_to_rounding() {
+    grid("encdec-css-rl");
+}
