@@ -93,31 +93,32 @@ fn simulated(cfg: &Config, seed: u64, from: usize) -> Batch {
     batch
 }
 
-/// Two learners with the same weights, optimizer state and counters (one converted to f64 later).
-fn twin_learners(cfg: &Config, state: &str) -> (Learner, Learner) {
+/// Learners with the same weights, optimizer state and counters (the first converted to f64 later).
+fn learners(cfg: &Config, state: &str, count: usize) -> Vec<Learner> {
     let held = crate::util::torch_seeded(44);
-    let mut a = Learner::new(cfg, tch::Device::Cpu).expect("learner");
-    let mut b = Learner::new(cfg, tch::Device::Cpu).expect("learner");
+    let mut ls: Vec<Learner> = (0..count).map(|_| Learner::new(cfg, tch::Device::Cpu).expect("learner")).collect();
     drop(held);
     match state {
         "start" => {}
         "20 updates" => {
             for s in 0..20 {
                 let batch = learner::bench::synthetic_batch(cfg, B, 100 + s);
-                a.update(&batch).expect("update");
-                b.update(&batch).expect("update");
+                for l in &mut ls {
+                    l.update(&batch).expect("update");
+                }
             }
         }
         "trained" => {
             let dir = repo().join(TRAINED);
             let ckpt = nets::checkpoint::CheckpointStore::load_dir(&dir, &nets::checkpoint::network_fingerprint(cfg))
                 .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
-            a.restore(&ckpt).expect("restore");
-            b.restore(&ckpt).expect("restore");
+            for l in &mut ls {
+                l.restore(&ckpt).expect("restore");
+            }
         }
         other => unreachable!("{other}"),
     }
-    (a, b)
+    ls
 }
 
 fn vars(l: &Learner) -> BTreeMap<String, Tensor> {
@@ -130,14 +131,14 @@ fn grads(l: &Learner) -> BTreeMap<String, Tensor> {
     vs.into_iter().filter(|(_, t)| t.requires_grad()).map(|(k, t)| (k, t.grad().to_kind(Kind::Double).copy())).collect()
 }
 
-/// The bounds on this path's gradients and Adam steps. The are 1e-4 and 1e-3, and it bounds a
-/// faster candidate by max(that, 3 × the f32 reference's own error), since the f32 reference (this
-/// path) need not meet them itself. Classif-CSS+RL does (worst 7.4e-5 and 4.9e-5); EncDec-CSS+RL
-/// does not: over its 8 cases 13-54 parameters' gradients are past 1e-4 (worst 3.3e-3, on the
-/// short clouds of the first steps, spread over every stage, so the error enters near the top of
-/// the backward) and one case's Adam steps reach 1.5e-2 (the first step from the seeded start,
-/// where Adam's step is ±lr for every entry and a small gradient entry's sign decides it). Its
-/// bounds are 3× those worst errors: a path whose rounding got 3× worse fails.
+/// The bounds on today's f32 path's gradients and Adam steps. The are 1e-4 and 1e-3, and it
+/// bounds a faster candidate by max(that, 3 × the f32 reference's own error), since the f32
+/// reference (this path) need not meet them itself. Classif-CSS+RL does (worst 7.4e-5 and 4.9e-5);
+/// EncDec-CSS+RL does not: over its 8 cases 13-54 parameters' gradients are past 1e-4 (worst
+/// 3.3e-3, on the short clouds of the first steps, spread over every stage, so the error enters near
+/// the top of the backward) and one case's Adam steps reach 1.5e-2 (the first step from the seeded
+/// start, where Adam's step is ±lr for every entry and a small gradient entry's sign decides it).
+/// Its bounds are 3× those worst errors: a path whose rounding got 3× worse fails.
 struct Bounds {
     gradient: f64,
     adam_step: f64,
@@ -153,10 +154,10 @@ impl Bounds {
 }
 
 /// The largest error of each kind over the cases of a grid (printed for `docs/performance.md`).
-type Worst = BTreeMap<&'static str, f64>;
+type Worst = BTreeMap<String, f64>;
 
-fn worst(w: &mut Worst, what: &'static str, e: f64) {
-    let x = w.entry(what).or_insert(0.0);
+fn worst(w: &mut Worst, what: &str, e: f64) {
+    let x = w.entry(what.to_string()).or_insert(0.0);
     *x = x.max(e);
 }
 
@@ -164,80 +165,125 @@ fn show(w: &Worst) -> String {
     w.iter().map(|(k, e)| format!("{k} {e:.1e}")).collect::<Vec<_>>().join(", ")
 }
 
-/// One case: the f32 update with the f64 update's choices against the f64 update. Returns how many
-/// index entries the f32 update's own choices would have changed, and of how many.
+/// What one f32 update is from the f64 one: the values inside (of their RMS), the loss and the
+/// priorities (relative), and per variable the gradient, the Adam step and the buffers.
+#[derive(Default)]
+struct Errors {
+    inside: BTreeMap<String, f64>,
+    loss: f64,
+    priorities: f64,
+    gradients: BTreeMap<String, f64>,
+    steps: BTreeMap<String, f64>,
+    buffers: BTreeMap<String, f64>,
+}
+
+/// The f64 update's results, to measure f32 updates against.
+struct Reference {
+    stats: learner::train::UpdateStats,
+    observed: Vec<(String, Tensor)>,
+    before: BTreeMap<String, Tensor>,
+    after: BTreeMap<String, Tensor>,
+    grads: BTreeMap<String, Tensor>,
+}
+
+/// Runs `l`'s update on `batch` with the reference's choices (`tape`) and measures it; with how
+/// many index entries its own choices differed, and of how many.
+fn measure(l: &mut Learner, batch: &Batch, tape: nets::choices::Tape, r: &Reference) -> (Errors, i64, i64) {
+    let before = vars(l);
+    for (k, t) in &before {
+        assert_eq!(rel(t, &r.before[k], 0.0), 0.0, "{k} differs before the update");
+    }
+    let (stats, own) = nets::choices::replay(tape, || l.update(batch));
+    let stats = stats.expect("f32 update");
+    let mut e = Errors::default();
+    for (name, t64) in &r.observed {
+        let t32 = own.value(name).unwrap_or_else(|| panic!("the f32 update showed no {name}"));
+        let rms = t64.square().mean(Kind::Double).sqrt().double_value(&[]);
+        let err = (t32.to_kind(Kind::Double) - t64).square().mean(Kind::Double).sqrt().double_value(&[]);
+        e.inside.insert(name.clone(), err / rms);
+    }
+    e.loss = (stats.loss - r.stats.loss).abs() / r.stats.loss.abs().max(1e-12);
+    e.priorities = rel(&Tensor::from_slice(&stats.priorities), &Tensor::from_slice(&r.stats.priorities), 0.0);
+    let g32 = grads(l);
+    let largest_g = r.grads.values().map(|g| g.norm().double_value(&[])).fold(0.0, f64::max);
+    for (k, g) in &r.grads {
+        e.gradients.insert(k.clone(), rel(&g32[k], g, 1e-3 * largest_g));
+    }
+    let after = vars(l);
+    let step = |after: &BTreeMap<String, Tensor>, before: &BTreeMap<String, Tensor>, k: &str| &after[k] - &before[k];
+    let largest = r.after.keys().map(|k| step(&r.after, &r.before, k).norm().double_value(&[])).fold(0.0, f64::max);
+    for k in r.after.keys() {
+        if r.grads.contains_key(k) {
+            e.steps.insert(k.clone(), rel(&step(&after, &before, k), &step(&r.after, &r.before, k), 1e-2 * largest));
+        } else {
+            e.buffers.insert(k.clone(), rel(&after[k], &r.after[k], 0.0));
+        }
+    }
+    let (d, n) = own.differed().values().fold((0, 0), |(d, n), x| (d + x.differing, n + x.entries));
+    (e, d, n)
+}
+
+/// The bounds every path keeps: the 1e-5 on values inside, loss, priorities and buffers.
+fn check_common(case: &str, e: &Errors, w: &mut Worst, label: &str) {
+    for (name, x) in &e.inside {
+        assert!(*x <= 1e-5, "{case}: {label}: {name} is {x:.2e} of its RMS from the f64 reference");
+        worst(w, &format!("{label} inside"), *x);
+    }
+    assert!(e.loss < 1e-5, "{case}: {label}: the loss is {:.2e} from the f64 reference", e.loss);
+    assert!(e.priorities < 1e-5, "{case}: {label}: the priorities are {:.2e} from the f64 ones", e.priorities);
+    worst(w, &format!("{label} loss"), e.loss);
+    worst(w, &format!("{label} priorities"), e.priorities);
+    for (k, x) in &e.buffers {
+        assert!(*x < 1e-5, "{case}: {label}: the buffer {k} is {x:.2e} from the f64 reference");
+        worst(w, &format!("{label} buffers"), *x);
+    }
+}
+
+/// One case: today's f32 update with the f64 update's choices, against the f64 update. Returns how
+/// many index entries the f32 update's own choices would have changed, and of how many. A faster
+/// candidate is measured the same way, on a third learner of [`learners`] and a clone of the tape,
+/// and bounded per variable by max(the bound, 3 × today's own error) for gradients and Adam
+/// steps, by [`check_common`]'s for the rest (the packed batch norm of `docs/performance.md` was
+/// rejected so).
 fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, all: &mut Worst) -> (i64, i64) {
     let bound = Bounds::of(net);
-    let mut case_worst = Worst::new();
-    let w = &mut case_worst;
     let case = format!("{net}, {state}, {batch_name}");
-    let (mut f32_learner, mut f64_learner) = twin_learners(cfg, state);
+    let mut w = Worst::new();
+    let mut ls = learners(cfg, state, 2);
+    let mut f64_learner = ls.remove(0);
     f64_learner.to_double();
-    let (before32, before64) = (vars(&f32_learner), vars(&f64_learner));
-    for (k, t) in &before32 {
-        assert_eq!(rel(t, &before64[k], 0.0), 0.0, "{case}: {k} differs before the update");
-    }
-    let (b64, tape) = nets::choices::record(|| f64_learner.update(batch));
-    let b64 = b64.expect("f64 update");
+    let before = vars(&f64_learner);
+    let (stats, tape) = nets::choices::record(|| f64_learner.update(batch));
     let kinds = tape.kinds();
     for kind in ["css", "knn", "max", "double_q"] {
         assert!(kinds.contains_key(kind), "{case}: the update made no {kind} choice ({kinds:?})");
     }
-    let observed64: Vec<(String, Tensor)> =
-        tape.observed().iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect();
-    let (b32, own) = nets::choices::replay(tape, || f32_learner.update(batch));
-    let b32 = b32.expect("f32 update");
-
-    for (name, t64) in &observed64 {
-        let t32 = own.value(name).unwrap_or_else(|| panic!("{case}: the f32 update showed no {name}"));
-        let rms = t64.square().mean(Kind::Double).sqrt().double_value(&[]);
-        let err = (t32.to_kind(Kind::Double) - t64).square().mean(Kind::Double).sqrt().double_value(&[]);
-        assert!(err <= 1e-5 * rms, "{case}: {name} is {:.2e} of its RMS from the f64 reference", err / rms);
-        worst(w, "values inside (of their RMS)", err / rms);
-    }
-    let scalar = |x: f64, y: f64| (x - y).abs() / y.abs().max(1e-12);
-    assert!(scalar(b32.loss, b64.loss) < 1e-5, "{case}: loss {} against the f64 {}", b32.loss, b64.loss);
-    let (pa, pb) = (Tensor::from_slice(&b32.priorities), Tensor::from_slice(&b64.priorities));
-    assert!(rel(&pa, &pb, 0.0) < 1e-5, "{case}: priorities {:.2e} from the f64 ones", rel(&pa, &pb, 0.0));
-    worst(w, "loss", scalar(b32.loss, b64.loss));
-    worst(w, "priorities", rel(&pa, &pb, 0.0));
-
-    let (g32, g64) = (grads(&f32_learner), grads(&f64_learner));
-    let largest_g = g64.values().map(|g| g.norm().double_value(&[])).fold(0.0, f64::max);
-    for (k, g) in &g64 {
-        let e = rel(&g32[k], g, 1e-3 * largest_g);
-        worst(w, "gradients", e);
-        if e > 1e-4 {
-            worst(w, "gradients over 1e-4 (count)", w.get("gradients over 1e-4 (count)").copied().unwrap_or(0.0) + 1.0);
-        }
-        assert!(e <= bound.gradient, "{case}: the gradient of {k} is {e:.2e} from the f64 reference");
-    }
-    let (after32, after64) = (vars(&f32_learner), vars(&f64_learner));
-    let step = |after: &BTreeMap<String, Tensor>, before: &BTreeMap<String, Tensor>, k: &str| &after[k] - &before[k];
-    let largest = after64.keys().map(|k| step(&after64, &before64, k).norm().double_value(&[])).fold(0.0, f64::max);
-    for k in after64.keys() {
-        if g64.contains_key(k) {
-            let e = rel(&step(&after32, &before32, k), &step(&after64, &before64, k), 1e-2 * largest);
-            worst(w, "Adam steps", e);
-            if e > 1e-3 {
-                worst(
-                    w,
-                    "Adam steps over 1e-3 (count)",
-                    w.get("Adam steps over 1e-3 (count)").copied().unwrap_or(0.0) + 1.0,
-                );
-            }
-            assert!(e <= bound.adam_step, "{case}: the Adam step of {k} is {e:.2e} from the f64 reference");
-        } else {
-            let e = rel(&after32[k], &after64[k], 0.0);
-            assert!(e < 1e-5, "{case}: the buffer {k} is {e:.2e} from the f64 reference");
-            worst(w, "buffers", e);
+    let r = Reference {
+        stats: stats.expect("f64 update"),
+        observed: tape.observed().iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(),
+        before,
+        after: vars(&f64_learner),
+        grads: grads(&f64_learner),
+    };
+    let mut today = ls.remove(0);
+    let (own, differing, entries) = measure(&mut today, batch, tape, &r);
+    check_common(&case, &own, &mut w, "f32");
+    for (k, x) in &own.gradients {
+        assert!(*x <= bound.gradient, "{case}: the gradient of {k} is {x:.2e} from the f64 reference");
+        worst(&mut w, "f32 gradients", *x);
+        if *x > 1e-4 {
+            *w.entry("f32 gradients over 1e-4 (count)".into()).or_insert(0.0) += 1.0;
         }
     }
-    eprintln!("{case}: {}", show(w));
-    for (k, e) in case_worst {
-        worst(all, k, e);
+    for (k, x) in &own.steps {
+        assert!(*x <= bound.adam_step, "{case}: the Adam step of {k} is {x:.2e} from the f64 reference");
+        worst(&mut w, "f32 Adam steps", *x);
     }
-    own.differed().values().fold((0, 0), |(d, n), x| (d + x.differing, n + x.entries))
+    eprintln!("{case}: {}", show(&w));
+    for (k, e) in w {
+        worst(all, &k, e);
+    }
+    (differing, entries)
 }
 
 fn grid(net: &str) {

@@ -48,6 +48,17 @@ pub struct Differed {
     pub differing: i64,
 }
 
+impl Clone for Tape {
+    /// The same choices and values (the tensors shared: nothing writes to them).
+    fn clone(&self) -> Tape {
+        Tape {
+            choices: self.choices.iter().map(|(k, t)| (*k, t.shallow_clone())).collect(),
+            observed: self.observed.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(),
+            differed: self.differed.clone(),
+        }
+    }
+}
+
 impl Tape {
     /// How many choices the tape holds.
     pub fn len(&self) -> usize {
