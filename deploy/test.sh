@@ -24,8 +24,17 @@ cargo fmt --all --check || { echo "test.sh: run 'cargo fmt --all'" >&2; exit 1; 
 export RUSTC_WORKSPACE_WRAPPER="$(command -v clippy-driver)"
 export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
 [ -x "$RUSTC_WORKSPACE_WRAPPER" ] || { echo "test.sh: clippy is not installed (rustup component add clippy)" >&2; exit 1; }
+# The API docs: rustdoc needs every dependency's metadata from cargo's check mode, which the build
+# does not make, so on a fresh target `cargo doc` compiles ~450 crates again (minutes of CPU). It
+# runs beside the build and the tests at the lowest CPU priority, in a target directory of its own
+# (no lock shared with them), so it takes the cycles they leave idle; its result is awaited at the end.
+target=${CARGO_TARGET_DIR:-target}
+mkdir -p "$target"
+RUSTDOCFLAGS="-D warnings" CARGO_TARGET_DIR="$target/doc-check" nice -n 19 env -u RUSTC_WORKSPACE_WRAPPER -u CLIPPY_ARGS \
+  cargo doc --workspace --no-deps --locked --quiet > "$target/doc-check.log" 2>&1 &
+doc_pid=$!
+trap 'kill "$doc_pid" 2>/dev/null || true' EXIT
 cargo build --workspace --bins --tests --locked
-RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --locked --quiet
 cache=${POINTSEEK_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointseek}
 machete="$cache/tools/bin/cargo-machete"
 if [ ! -x "$machete" ]; then
@@ -48,10 +57,15 @@ fi
 # environment, then its tests against the binaries built above. maturin builds the extension with
 # the dev profile here, so it reuses this build's compiled dependencies (a user's install is a
 # release build).
-target=${CARGO_TARGET_DIR:-target}
 venv="$target/python-test-venv"
 rm -rf "$venv"
 python3 -m venv "$venv"
 MATURIN_PEP517_ARGS="--profile dev" "$venv/bin/pip" install --quiet --disable-pip-version-check "./python[test]"
 POINTSEEK_BIN_DIR="$target/debug" "$venv/bin/python" -m pytest -q -p no:cacheprovider python/tests
+if ! wait "$doc_pid"; then
+  cat "$target/doc-check.log" >&2
+  echo "test.sh: the API docs do not build without warnings (cargo doc --workspace --no-deps)" >&2
+  exit 1
+fi
+trap - EXIT
 echo "test.sh: all tests passed in $(( $(date +%s) - start )) s"
