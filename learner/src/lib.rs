@@ -13,6 +13,7 @@
 //! ```
 
 pub mod bench;
+pub mod chaos;
 pub mod inference;
 pub mod rainbow;
 pub mod train;

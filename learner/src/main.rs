@@ -34,6 +34,36 @@ enum Cmd {
     /// Time forward and forward+backward of each RL variant (cpu and paper presets, batch 16 and 1)
     /// and FPS vs CSS at the paper's sizes, on this machine's CPU.
     BenchNet(BenchNetArgs),
+    /// The chaos envelope of the update (issue 44's instrument B): per batch stream, how far a
+    /// run from a start perturbed by half an f32 ulp (rounding only) and a candidate config drift
+    /// from the reference; weight distance, loss gap, greedy agreement and Q RMSE.
+    Chaos(ChaosArgs),
+}
+
+/// The arguments of `learner chaos`.
+#[derive(clap::Args)]
+struct ChaosArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Batch streams.
+    #[arg(long, default_value_t = 8)]
+    streams: u64,
+    /// Updates at which the runs are compared (comma-separated, ascending; the last is the run's length).
+    #[arg(long, value_delimiter = ',', default_values_t = [20, 50, 100, 200])]
+    at: Vec<u64>,
+    /// Transitions per batch.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Held-out observations for the greedy-action and Q comparisons.
+    #[arg(long, default_value_t = 64)]
+    held_out: usize,
+    /// The candidate: the config with this override too (repeatable, e.g. `--candidate
+    /// learner.some_lever=true`). Without one, only the rounding envelope is measured.
+    #[arg(long = "candidate", value_name = "KEY=VALUE")]
+    candidate: Vec<String>,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 /// The arguments of `learner info`.
@@ -140,6 +170,7 @@ fn main() -> Result<()> {
         Cmd::Infer(a) => infer(a),
         Cmd::BenchUpdate(a) => bench_update(a),
         Cmd::BenchNet(a) => bench_net(a),
+        Cmd::Chaos(a) => chaos(a),
     }
 }
 
@@ -223,6 +254,62 @@ fn infer(args: InferArgs) -> Result<()> {
         mean_batch = s.mean_batch(),
         "inference service stopped"
     );
+    Ok(())
+}
+
+fn chaos(args: ChaosArgs) -> Result<()> {
+    use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+    use std::io::IsTerminal;
+    let ChaosArgs { config, streams, at, batch, held_out, candidate, json } = args;
+    let cfg = config.resolve()?;
+    let cand_cfg = if candidate.is_empty() {
+        None
+    } else {
+        let mut sets = config.set.clone();
+        sets.extend(candidate.iter().cloned());
+        Some(common::config::Config::resolve(config.preset, config.config.as_deref(), &sets)?)
+    };
+    let spec = learner::chaos::ChaosSpec { streams, checkpoints: at, batch, held_out };
+    let runs = streams * if cand_cfg.is_some() { 3 } else { 2 };
+    let bar = ProgressBar::new(runs);
+    if !std::io::stderr().is_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} runs  {elapsed} (eta {eta})").expect("template"));
+    let r = learner::chaos::chaos(&cfg, cand_cfg.as_ref().map(|c| (c, candidate.clone())), &spec, || bar.inc(1))?;
+    bar.finish_and_clear();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    println!("{}: {} streams, batch {}, {} held-out observations", r.net, r.streams, r.batch, r.held_out);
+    let table = |label: &str, rows: &[learner::chaos::CheckpointDrift]| {
+        println!("{label}");
+        println!(
+            "{:>8} {:>14} {:>14} {:>12} {:>12} {:>10}",
+            "updates", "weights (med)", "weights (max)", "loss gap", "greedy agr.", "Q RMSE"
+        );
+        for c in rows {
+            println!(
+                "{:>8} {:>14.3e} {:>14.3e} {:>12.3e} {:>12.3} {:>10.3e}",
+                c.updates,
+                c.median_weight_distance,
+                c.max_weight_distance,
+                c.median_loss_gap,
+                c.median_greedy_agreement,
+                c.median_q_rmse
+            );
+        }
+    };
+    table("R' (its start perturbed by half an ulp) against R, medians over streams but the max column:", &r.rounding);
+    if let Some(sets) = &r.candidate {
+        table(&format!("the candidate ({}) against R:", sets.join(" ")), &r.candidate_drift);
+        let pass = r.candidate_passes.unwrap_or(false);
+        println!(
+            "candidate {}: median weight distance <= 1.5x R''s and max <= 2x R''s at every checkpoint",
+            if pass { "passes" } else { "FAILS" }
+        );
+    }
     Ok(())
 }
 

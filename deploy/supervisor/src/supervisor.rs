@@ -190,7 +190,13 @@ impl Supervisor {
             .expect("spawned");
             if let Ok(Some(status)) = proc.child.try_wait() {
                 self.shutdown();
-                return Err(LaunchError::NotReady { name: name.into(), why: format!("exited with {status}"), log });
+                // A bridge can be refused by the learner host before it is ready as well as after.
+                let why = if status.code() == Some(common::run::EXIT_INCOMPATIBLE) {
+                    format!("exited with {status}: it refused the run's configuration, which a restart cannot mend")
+                } else {
+                    format!("exited with {status}")
+                };
+                return Err(LaunchError::NotReady { name: name.into(), why, log });
             }
             if self.dir.ready_path(name).exists() {
                 tracing::info!("{name} is ready");

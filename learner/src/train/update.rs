@@ -99,7 +99,7 @@ impl Learner {
         &self.target_vs
     }
 
-    pub(super) fn inputs(&self, points: &[f32], counts: &[u32], b: usize) -> Result<Input, TrainError> {
+    pub(crate) fn inputs(&self, points: &[f32], counts: &[u32], b: usize) -> Result<Input, TrainError> {
         let n = self.cfg.cloud.max_points;
         if points.len() != b * n * 3 || counts.len() != b {
             return Err(TrainError::Batch(format!(
