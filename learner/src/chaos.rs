@@ -79,7 +79,7 @@ pub struct CheckpointDrift {
 pub struct ChaosReport {
     /// The network.
     pub net: String,
-    /// Streams, batch and held-out sizes.
+    /// Batch streams.
     pub streams: u64,
     /// Transitions per batch.
     pub batch: usize,

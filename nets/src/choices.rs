@@ -184,12 +184,11 @@ pub fn choose(what: &'static str, own: Tensor) -> Tensor {
 /// the one picked; equal up to rounding wherever the tied entries are the same function of the
 /// inputs, as the repeated filler neighbours of a short cloud are).
 pub fn max_dim(x: &Tensor, dim: i64) -> Tensor {
-    if !active() {
-        return x.amax(dim, false);
-    }
-    let own = tch::no_grad(|| x.argmax(dim, true));
-    let replaying = ACTIVE.with(|a| matches!(&*a.borrow(), Some(Mode::Replay { .. })));
-    let idx = choose("max", own);
+    let replaying = match ACTIVE.with(|a| a.borrow().as_ref().map(|m| matches!(m, Mode::Replay { .. }))) {
+        None => return x.amax(dim, false),
+        Some(r) => r,
+    };
+    let idx = choose("max", tch::no_grad(|| x.argmax(dim, true)));
     if replaying { x.gather(dim, &idx, false).squeeze_dim(dim) } else { x.amax(dim, false) }
 }
 
