@@ -9,8 +9,19 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 start=$(date +%s)
+# Each step's wall time and the CPU time of the processes it waited for, printed as it ends, so a
+# slow run says where its time went (docs/performance.md tracks the fresh-clone budget).
+tick=$(getconf CLK_TCK) step_start=$start step_cpu=0
+step_done() {
+  local now cpu
+  now=$(date +%s)
+  cpu=$(awk -v t="$tick" '{ print int(($16 + $17) / t) }' "/proc/$$/stat")
+  echo "test.sh: $1 took $(( now - step_start )) s ($(( cpu - step_cpu )) s of CPU)"
+  step_start=$now step_cpu=$cpu
+}
 command -v cargo >/dev/null 2>&1 || { echo "test.sh: cargo is not installed (https://rustup.rs)" >&2; exit 1; }
 deploy/bootstrap.sh --cpu
+step_done "libtorch (bootstrap)"
 # The habits CI keeps: the tree is rustfmt-clean (rustfmt.toml); clippy finds nothing, tests
 # included, and every public item is documented (`missing_docs`, every `unsafe` block has its
 # SAFETY comment: [workspace.lints]); the API docs build without a warning; no dependency is
@@ -35,6 +46,7 @@ RUSTDOCFLAGS="-D warnings" CARGO_TARGET_DIR="$target/doc-check" nice -n 19 env -
 doc_pid=$!
 trap 'kill "$doc_pid" 2>/dev/null || true' EXIT
 cargo build --workspace --bins --tests --locked
+step_done "the build"
 cache=${POINTSEEK_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointseek}
 machete="$cache/tools/bin/cargo-machete"
 if [ ! -x "$machete" ]; then
@@ -44,6 +56,7 @@ if [ ! -x "$machete" ]; then
 fi
 "$machete" || { echo "test.sh: cargo machete found unused dependencies" >&2; exit 1; }
 deploy/check-manifests.sh
+step_done "dependency and manifest checks"
 # Tests that need root (network namespaces, tmpfs mounts) are #[ignore]d, so an ordinary user sees
 # them reported as ignored, never as passed; as root they run with the rest.
 include=()
@@ -53,6 +66,7 @@ if printf '%s\n' "$@" | grep -qx -- '--'; then
 else
   cargo test --workspace --locked "$@" -- "${include[@]}"
 fi
+step_done "the Rust tests"
 # The Python package (python/): `pip install ./python` as a user runs it, into a fresh virtual
 # environment, then its tests against the binaries built above. maturin builds the extension with
 # the dev profile here, so it reuses this build's compiled dependencies (a user's install is a
@@ -62,10 +76,12 @@ rm -rf "$venv"
 python3 -m venv "$venv"
 MATURIN_PEP517_ARGS="--profile dev" "$venv/bin/pip" install --quiet --disable-pip-version-check "./python[test]"
 POINTSEEK_BIN_DIR="$target/debug" "$venv/bin/python" -m pytest -q -p no:cacheprovider python/tests
+step_done "the Python package"
 if ! wait "$doc_pid"; then
   cat "$target/doc-check.log" >&2
   echo "test.sh: the API docs do not build without warnings (cargo doc --workspace --no-deps)" >&2
   exit 1
 fi
 trap - EXIT
+step_done "waiting for the API docs (their CPU counted here)"
 echo "test.sh: all tests passed in $(( $(date +%s) - start )) s"
