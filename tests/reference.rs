@@ -202,8 +202,8 @@ fn measure(l: &mut Learner, batch: &Batch, tape: nets::choices::Tape, r: &Refere
         let err = (t32.to_kind(Kind::Double) - t64).square().mean(Kind::Double).sqrt().double_value(&[]);
         e.inside.insert(name.clone(), err / rms);
     }
-    e.loss = (stats.loss - r.stats.loss).abs() / r.stats.loss.abs().max(1e-12);
-    e.priorities = rel(&Tensor::from_slice(&stats.priorities), &Tensor::from_slice(&r.stats.priorities), 0.0);
+    e.loss = (stats.loss() - r.stats.loss()).abs() / r.stats.loss().abs().max(1e-12);
+    e.priorities = rel(&stats.priorities, &r.stats.priorities, 0.0);
     let g32 = grads(l);
     let largest_g = r.grads.values().map(|g| g.norm().double_value(&[])).fold(0.0, f64::max);
     for (k, g) in &r.grads {

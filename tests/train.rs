@@ -178,7 +178,7 @@ fn learner_overfits_a_fixed_tiny_replay() {
         batch.policy_versions.push(0);
         batch.actor_ids.push(0);
     }
-    let losses: Vec<f64> = (0..300).map(|_| l.update(&batch).unwrap().loss).collect();
+    let losses: Vec<f64> = (0..300).map(|_| l.update(&batch).unwrap().loss()).collect();
     let first: f64 = losses[..20].iter().sum::<f64>() / 20.0;
     let last: f64 = losses[280..].iter().sum::<f64>() / 20.0;
     assert!(last < first * 0.3, "loss {first:.4} -> {last:.4}");

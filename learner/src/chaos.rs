@@ -157,7 +157,7 @@ fn run(
                 0,
             );
             let q = Tensor::from_slice2(&l.q_values(&obs)?).to_kind(Kind::Double);
-            out.push(Snapshot { weights, loss: stats.loss, q });
+            out.push(Snapshot { weights, loss: stats.loss(), q });
         }
     }
     Ok(out)

@@ -100,10 +100,10 @@ pub fn weighted_mean(per_item: &Tensor, is_weights: &Tensor) -> Tensor {
     (per_item * is_weights).mean(per_item.kind())
 }
 
-/// New priorities from per-transition losses: `loss + ε` so that no item's priority is zero.
-pub fn priorities(per_item: &Tensor) -> Vec<f64> {
-    let p = per_item.detach().to_kind(Kind::Double).clamp_min(0.0) + 1e-6;
-    Vec::<f64>::try_from(p.to_device(tch::Device::Cpu)).expect("1-d priorities")
+/// New priorities from per-transition losses, in f64 on their device: `loss + ε` so that no item's
+/// priority is zero.
+pub fn priorities(per_item: &Tensor) -> Tensor {
+    per_item.detach().to_kind(Kind::Double).clamp_min(0.0) + 1e-6
 }
 
 #[cfg(test)]
@@ -189,7 +189,7 @@ mod tests {
         assert!((l2 - expect).abs() < 1e-6, "{l2} vs {expect}");
         let w = weighted_mean(&t(&[1.0, 3.0]), &t(&[0.5, 1.0])).double_value(&[]);
         assert!((w - 1.75).abs() < 1e-6);
-        let pr = priorities(&t(&[0.0, 2.0]));
+        let pr = Vec::<f64>::try_from(priorities(&t(&[0.0, 2.0]))).unwrap();
         assert!(pr[0] > 0.0 && (pr[1] - 2.0).abs() < 1e-5);
     }
 

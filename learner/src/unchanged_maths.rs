@@ -131,9 +131,9 @@ fn run_with(net: &str, overlap: bool, extra: &[&str], threads: i32, wrong_ahead:
             true => batches.get(k + 1),
         };
         let s = learner.update_ahead(&batches[k], ahead).expect("update");
-        losses.push(s.loss);
-        grad_norms.push(s.grad_norm);
-        priorities.push(s.priorities);
+        losses.push(s.loss());
+        grad_norms.push(s.grad_norm());
+        priorities.push(s.priorities());
     }
     let ckpt = learner.checkpoint(None);
     let tensors =

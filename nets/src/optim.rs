@@ -84,8 +84,11 @@ impl Adam {
         }
     }
 
-    /// Clips the gradients and takes one Adam step; returns the gradient norm before clipping.
-    pub fn step(&mut self) -> f64 {
+    /// Clips the gradients and takes one Adam step; returns the gradient norm before clipping, a
+    /// 0-d tensor on the parameters' device. Nothing here reads a value back to the host (a device
+    /// synchronisation): the clip decision is a `where` on the device, so the step can be queued
+    /// (or captured) whole; the caller reads the norm when it needs it.
+    pub fn step(&mut self) -> Tensor {
         let _guard = tch::no_grad_guard();
         let grads: Vec<Tensor> = self
             .params
@@ -102,18 +105,24 @@ impl Adam {
                 Tensor::from(0f32).to_device(self.params.first().map(|p| p.device()).unwrap_or(tch::Device::Cpu)),
                 |a, b| a + b,
             )
-            .sqrt()
-            .double_value(&[]);
+            .sqrt();
+        // The scale in f64 from the norm in f64, as the host computed it: `c / (norm + 1e-6)` when
+        // the norm exceeds `c`, else exactly 1 (multiplying a gradient by it rounds as multiplying
+        // by the same f64 scalar did).
         let scale = match self.cfg.clip_norm {
-            Some(c) if norm > c => c / (norm + 1e-6),
-            _ => 1.0,
+            Some(c) => {
+                let n = norm.to_kind(tch::Kind::Double);
+                let clipped = n.ones_like() * c / (&n + 1e-6);
+                clipped.where_self(&n.gt(c), &n.ones_like())
+            }
+            None => Tensor::from(1f64).to_device(norm.device()),
         };
         self.step += 1;
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let bc1 = 1.0 - b1.powi(self.step as i32);
         let bc2 = 1.0 - b2.powi(self.step as i32);
         for (((p, m), v), g) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v).zip(&grads) {
-            let g = g * scale;
+            let g = g * &scale;
             let _ = m.g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
             let _ = v.g_mul_scalar_(b2).g_add_(&(g.square() * (1.0 - b2)));
             let denom = (&*v / bc2).sqrt() + self.cfg.eps;
@@ -157,6 +166,45 @@ mod tests {
     use super::*;
     use tch::{Device, Kind, nn, nn::Module};
 
+    /// The clip decision and scale on the device give bit for bit the step the host computed
+    /// (the norm read as f64, `c / (norm + 1e-6)` when it exceeds `c`, the gradient multiplied by
+    /// that f64 scalar), clipped and not, including a norm within 1e-6 above `c`.
+    #[test]
+    fn the_clip_on_the_device_rounds_as_the_host_did() {
+        let _torch = crate::torch_test_lock();
+        tch::manual_seed(7);
+        let g0 = Tensor::randn([37], (Kind::Float, Device::Cpu));
+        let n0 = g0.square().sum(Kind::Float).sqrt().double_value(&[]);
+        let cs = (1..=64).map(|k| n0 * k as f64 / 67.0).chain([n0 - 5e-7, n0 * 2.0]);
+        for c in cs {
+            let vs = VarStore::new(Device::Cpu);
+            let x = vs.root().var_copy("x", &(Tensor::randn([37], (Kind::Float, Device::Cpu)) * 0.1));
+            let start = x.detach().copy();
+            let cfg = AdamConfig { lr: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: Some(c) };
+            let mut opt = Adam::new(&vs, cfg);
+            opt.zero_grad();
+            (&x * &g0).sum(Kind::Float).backward();
+            let norm = opt.step();
+            // The host's step, as this optimizer computed it before the clip moved to the device.
+            let host_norm = x.grad().square().sum(Kind::Float).sqrt().double_value(&[]);
+            let scale = if host_norm > c { c / (host_norm + 1e-6) } else { 1.0 };
+            let g = x.grad() * scale;
+            let m = (&g * (1.0 - 0.9)).zeros_like() * 0.9 + &g * (1.0 - 0.9);
+            let v = (g.square() * (1.0 - 0.999)).zeros_like() * 0.999 + g.square() * (1.0 - 0.999);
+            let denom = (&v / (1.0 - 0.999f64)).sqrt() + 1e-8;
+            let want = &start - (&m / (1.0 - 0.9f64)) / denom * 0.01;
+            assert_eq!(norm.double_value(&[]), host_norm);
+            let (got, want): (Vec<f32>, Vec<f32>) = (Vec::try_from(&x).unwrap(), Vec::try_from(&want).unwrap());
+            let bits = |v: &[f32]| v.iter().map(|e| e.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "clip {c} against the norm {host_norm}: parameters");
+            // The first step moves each entry by about lr whatever the scale; the moments hold it.
+            for (ours, host, what) in [(&opt.m[0], &m, "first moment"), (&opt.v[0], &v, "second moment")] {
+                let (a, b): (Vec<f32>, Vec<f32>) = (Vec::try_from(ours).unwrap(), Vec::try_from(host).unwrap());
+                assert_eq!(bits(&a), bits(&b), "clip {c} against the norm {host_norm}: {what}");
+            }
+        }
+    }
+
     #[test]
     fn first_step_moves_by_lr_and_reports_the_unclipped_norm() {
         let _torch = crate::torch_test_lock();
@@ -167,7 +215,7 @@ mod tests {
         let loss = (&x - 3.0).square().sum(Kind::Float);
         opt.zero_grad();
         loss.backward();
-        let norm = opt.step();
+        let norm = opt.step().double_value(&[]);
         assert!((norm - 12.0).abs() < 1e-4, "the reported norm is the unclipped one, got {norm}");
         // Adam's first step moves each coordinate by lr·sign(g), clipped or not (scale-invariant).
         let v: Vec<f32> = Vec::try_from(&x).unwrap();
@@ -203,7 +251,7 @@ mod tests {
             let target = xs.sum_dim_intlist(1, true, Kind::Float).sin().repeat([1, 2]);
             ours.zero_grad();
             (ours_net.forward(&xs) - &target).square().mean(Kind::Float).backward();
-            ours.step();
+            let _ = ours.step();
             torch.zero_grad();
             (torch_net.forward(&xs) - &target).square().mean(Kind::Float).backward();
             if let Some(c) = clip {
@@ -244,7 +292,7 @@ mod tests {
             for _ in 0..steps {
                 opt.zero_grad();
                 net.forward(&xs).square().mean(Kind::Float).backward();
-                opt.step();
+                let _ = opt.step();
             }
         };
         tch::manual_seed(7);

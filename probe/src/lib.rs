@@ -230,7 +230,7 @@ pub fn probe(
         let items: Vec<(&Sample, usize)> =
             pairs.choose_multiple(&mut rng, cfg.rainbow.batch_size).map(|&(s, a)| (&train[s], a)).collect();
         let st = learner.update(&batch(cfg, &items, bonus))?;
-        loss += st.loss;
+        loss += st.loss();
         k += 1;
         if u % every == 0 || u == updates {
             let q = q_values(cfg, &learner, &test)?;

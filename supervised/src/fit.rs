@@ -465,7 +465,7 @@ impl Fitting<'_> {
         let loss = self.task.train_loss(idx, &mut rng)?;
         self.opt.zero_grad();
         loss.f_backward()?;
-        self.opt.step();
+        let _ = self.opt.step();
         let l = loss.f_double_value(&[])?;
         if !l.is_finite() {
             return Err(FitError::NonFinite { epoch: epoch + 1, batch: b, loss: l });

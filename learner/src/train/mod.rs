@@ -9,7 +9,7 @@
 //! updates, write metrics, checkpoint every `learner.checkpoint_minutes` and at shutdown.
 
 use serde::{Deserialize, Serialize};
-use tch::Device;
+use tch::{Device, Tensor};
 
 use common::config::Config;
 use nets::checkpoint::{GroupError, LoadError};
@@ -97,17 +97,49 @@ pub struct Counters {
     pub seed: u64,
 }
 
-/// What one update measured.
-#[derive(Debug, Clone, PartialEq)]
+/// What one update measured, as tensors on the learner's device. The update reads none of them
+/// back to the host (each read is a device synchronisation; on a GPU it stalls the queue, and it
+/// would keep a CUDA graph from capturing the update): the caller reads what it needs when it
+/// needs it — the training loop the priorities after each update, the means once per log interval
+/// ([`UpdateStats::scalars`] summed on the device).
+#[derive(Debug)]
 pub struct UpdateStats {
-    /// Batch loss (IS-weighted mean).
-    pub loss: f64,
-    /// Mean Q of the taken actions.
-    pub mean_q: f64,
-    /// Gradient norm before clipping.
-    pub grad_norm: f64,
-    /// New priorities of the batch's items.
-    pub priorities: Vec<f64>,
+    /// Batch loss (IS-weighted mean), 0-d.
+    pub loss: Tensor,
+    /// Mean Q of the taken actions, 0-d.
+    pub mean_q: Tensor,
+    /// Gradient norm before clipping, 0-d.
+    pub grad_norm: Tensor,
+    /// New priorities of the batch's items, `[B]` in f64.
+    pub priorities: Tensor,
+}
+
+impl UpdateStats {
+    /// The loss, read to the host.
+    pub fn loss(&self) -> f64 {
+        self.loss.double_value(&[])
+    }
+
+    /// The mean Q of the taken actions, read to the host.
+    pub fn mean_q(&self) -> f64 {
+        self.mean_q.double_value(&[])
+    }
+
+    /// The gradient norm before clipping, read to the host.
+    pub fn grad_norm(&self) -> f64 {
+        self.grad_norm.double_value(&[])
+    }
+
+    /// The batch's new priorities, read to the host (the replay server's message).
+    pub fn priorities(&self) -> Vec<f64> {
+        Vec::<f64>::try_from(self.priorities.to_device(Device::Cpu)).expect("1-d f64 priorities")
+    }
+
+    /// `[loss, mean Q, gradient norm]` in f64 on the device, for sums over many updates.
+    pub fn scalars(&self) -> Tensor {
+        let f64 = |t: &Tensor| t.to_kind(tch::Kind::Double);
+        Tensor::stack(&[f64(&self.loss), f64(&self.mean_q), f64(&self.grad_norm)], 0)
+    }
 }
 
 /// The compute device for `cfg` ([`nets::optim::device`]).

@@ -98,9 +98,9 @@ pub(super) enum Flow {
 /// Means over a logging interval.
 #[derive(Debug, Default)]
 pub(super) struct Interval {
-    pub(super) loss: f64,
-    pub(super) mean_q: f64,
-    pub(super) grad_norm: f64,
+    /// The sum of each update's `[loss, mean Q, gradient norm]` in f64, kept on the learner's
+    /// device and read once, when the interval is logged (none before its first update).
+    pub(super) sums: Option<Tensor>,
     pub(super) updates: u64,
     /// Seconds spent waiting for batches (including rate-limited waits) and updating.
     pub(super) sample_s: f64,
@@ -313,14 +313,17 @@ impl<'a, T: Transport> Training<'a, T> {
         let batch = &self.batch;
         let t_update = Instant::now();
         let s = self.learner.update_ahead(batch, self.have_ahead.then_some(&self.ahead))?;
-        if let Err(e) = self.client.update_priorities(&batch.keys, &s.priorities) {
+        // The one read to the host per update (the update itself reads nothing back).
+        if let Err(e) = self.client.update_priorities(&batch.keys, &s.priorities()) {
             tracing::warn!("priority update not delivered: {e}");
         }
         let i = &mut self.interval;
         i.update_s += t_update.elapsed().as_secs_f64();
-        i.loss += s.loss;
-        i.mean_q += s.mean_q;
-        i.grad_norm += s.grad_norm;
+        let scalars = s.scalars();
+        i.sums = Some(match i.sums.take() {
+            Some(sum) => sum + scalars,
+            None => scalars,
+        });
         i.updates += 1;
         let u = self.learner.counters.updates;
         if u.is_multiple_of(self.cfg.learner.publish_every) {
@@ -356,7 +359,11 @@ impl<'a, T: Transport> Training<'a, T> {
         let sps = c.env_steps.saturating_sub(self.interval_start.2) as f64 / dt;
         let spi = (u * self.cfg.rainbow.batch_size as u64) as f64 / c.transitions.max(1) as f64;
         let wall = self.wall_before + self.session_start.elapsed().as_secs_f64();
-        let (loss, q, g) = (i.loss / n, i.mean_q / n, i.grad_norm / n);
+        let sums = i.sums.as_ref().map(|t| Vec::<f64>::try_from(t.to_device(tch::Device::Cpu)).expect("3 sums"));
+        let [loss, q, g] = match sums.as_deref() {
+            Some(&[l, q, g]) => [l / n, q / n, g / n],
+            _ => [f64::NAN; 3],
+        };
         // Metrics may be lost (a full disk, say), training may not: a failed write is logged and
         // counted, and the loop goes on.
         let row = self.csv.row(&[

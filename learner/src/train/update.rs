@@ -234,7 +234,7 @@ impl Learner {
                 grad_norm
             }
         };
-        let mean_q = tch::no_grad(|| out.q.gather(1, &actions.unsqueeze(1), false).mean(Kind::Float).double_value(&[]));
+        let mean_q = tch::no_grad(|| out.q.gather(1, &actions.unsqueeze(1), false).mean(Kind::Float));
         self.counters.updates += 1;
         if self.counters.updates.is_multiple_of(self.cfg.rainbow.target_update_every) {
             if let Some(a) = &mut self.ahead {
@@ -242,7 +242,7 @@ impl Learner {
             }
             self.target_vs.copy(&self.online_vs)?;
         }
-        Ok(UpdateStats { loss: loss.double_value(&[]), mean_q, grad_norm, priorities: rainbow::priorities(&per_item) })
+        Ok(UpdateStats { loss: loss.detach(), mean_q, grad_norm, priorities: rainbow::priorities(&per_item) })
     }
 
     /// The projected target distribution of the double-Q target (no gradient) from both networks'
