@@ -27,25 +27,21 @@ step_done "libtorch (bootstrap)"
 # SAFETY comment: [workspace.lints]); the API docs build without a warning; no dependency is
 # declared and unused (cargo machete).
 cargo fmt --all --check || { echo "test.sh: run 'cargo fmt --all'" >&2; exit 1; }
-# One build serves the lints and the tests: the workspace's own crates are compiled by clippy's
-# driver (clippy's lints, warnings denied), so the binaries and test binaries clippy checked are
-# the ones the process tests start, and the dependencies are compiled once, not once for clippy
-# and once for the tests. The same environment for `cargo test` below keeps that build fresh.
-# (Plain `cargo clippy --workspace --all-targets -- -D warnings` is the same check by hand.)
-export RUSTC_WORKSPACE_WRAPPER="$(command -v clippy-driver)"
+# One build serves the lints, the API docs and the tests: the workspace's own crates are compiled by
+# deploy/check-crate.sh (clippy's driver: clippy's lints, warnings denied; then rustdoc on each
+# library and binary from the metadata the build has just made, warnings denied), so the binaries
+# and test binaries clippy checked are the ones the process tests start, and the dependencies are
+# compiled once, not once for clippy, once for `cargo doc` (in check mode) and once for the tests.
+# The same environment for `cargo test` below keeps that build fresh. (By hand, the same checks are
+# `cargo clippy --workspace --all-targets -- -D warnings` and
+# `RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps`.)
+export POINTSEEK_CLIPPY_DRIVER="$(command -v clippy-driver)"
+[ -x "$POINTSEEK_CLIPPY_DRIVER" ] || { echo "test.sh: clippy is not installed (rustup component add clippy)" >&2; exit 1; }
+export RUSTC_WORKSPACE_WRAPPER="$PWD/deploy/check-crate.sh"
 export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
-[ -x "$RUSTC_WORKSPACE_WRAPPER" ] || { echo "test.sh: clippy is not installed (rustup component add clippy)" >&2; exit 1; }
-# The API docs: rustdoc needs every dependency's metadata from cargo's check mode, which the build
-# does not make, so on a fresh target `cargo doc` compiles ~450 crates again (minutes of CPU). It
-# runs beside the build and the tests at the lowest CPU priority, in a target directory of its own
-# (no lock shared with them), so it takes the cycles they leave idle; its result is awaited at the end.
 target=${CARGO_TARGET_DIR:-target}
-mkdir -p "$target"
-RUSTDOCFLAGS="-D warnings" CARGO_TARGET_DIR="$target/doc-check" nice -n 19 env -u RUSTC_WORKSPACE_WRAPPER -u CLIPPY_ARGS \
-  cargo doc --workspace --no-deps --locked --quiet > "$target/doc-check.log" 2>&1 &
-doc_pid=$!
-trap 'kill "$doc_pid" 2>/dev/null || true' EXIT
-cargo build --workspace --bins --tests --locked
+# --timings: target/cargo-timings/ says which crates a slow build spent its time on.
+cargo build --workspace --bins --tests --locked --timings
 step_done "the build"
 cache=${POINTSEEK_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/pointseek}
 machete="$cache/tools/bin/cargo-machete"
@@ -77,11 +73,4 @@ python3 -m venv "$venv"
 MATURIN_PEP517_ARGS="--profile dev" "$venv/bin/pip" install --quiet --disable-pip-version-check "./python[test]"
 POINTSEEK_BIN_DIR="$target/debug" "$venv/bin/python" -m pytest -q -p no:cacheprovider python/tests
 step_done "the Python package"
-if ! wait "$doc_pid"; then
-  cat "$target/doc-check.log" >&2
-  echo "test.sh: the API docs do not build without warnings (cargo doc --workspace --no-deps)" >&2
-  exit 1
-fi
-trap - EXIT
-step_done "waiting for the API docs (their CPU counted here)"
 echo "test.sh: all tests passed in $(( $(date +%s) - start )) s"

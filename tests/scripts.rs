@@ -186,3 +186,72 @@ fn kubernetes_pods_are_unprivileged_and_each_holds_only_its_own_secret() {
     assert!(out.contains("an actor host's Secret holds its own files only"), "{out}");
     assert!(out.contains("the CA key must stay off the cluster"), "{out}");
 }
+
+/// `deploy/check-crate.sh`, test.sh's compiler wrapper, lints with clippy and checks the API docs
+/// of a workspace crate: on a two-crate workspace (a library with a binary, and a second library
+/// that depends on it, so the docs are built from the build's own dependency metadata), a broken
+/// intra-doc link in either crate fails the build naming the crate, a clippy lint fails it, and a
+/// clean workspace builds with each crate's docs written.
+#[test]
+fn check_crate_wrapper_fails_a_build_on_a_broken_doc_link_or_a_lint() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").canonicalize().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let ws = tmp.path();
+    let write = |rel: &str, text: &str| {
+        let p = ws.join(rel);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, text).unwrap();
+    };
+    write("Cargo.toml", "[workspace]\nmembers = [\"a\", \"b\"]\nresolver = \"3\"\n");
+    write("a/Cargo.toml", "[package]\nname = \"a\"\nversion = \"0.1.0\"\nedition = \"2024\"\n");
+    write(
+        "b/Cargo.toml",
+        "[package]\nname = \"b\"\nversion = \"0.1.0\"\nedition = \"2024\"\n[dependencies]\na = { path = \"../a\" }\n",
+    );
+    let clean_a = "//! Crate a: see [`one`].\n\n/// One.\npub fn one() -> u32 {\n    1\n}\n";
+    let clean_b = "//! Crate b: uses [`a::one`].\n\n/// Two.\npub fn two() -> u32 {\n    a::one() + 1\n}\n";
+    write("a/src/lib.rs", clean_a);
+    // A binary named as its package's library is not documented (`cargo doc` skips it: the two
+    // would write the same directory), so its broken link fails nothing; another binary is.
+    write("a/src/main.rs", "//! The binary: prints [`a::nothing`].\nfn main() {\n    println!(\"{}\", a::one());\n}\n");
+    write("b/src/bin/tool.rs", "//! A tool: prints [`b::two`].\nfn main() {\n    println!(\"{}\", b::two());\n}\n");
+    write("b/src/lib.rs", clean_b);
+    let build = || {
+        let out = std::process::Command::new("cargo")
+            .args(["build", "--workspace", "--offline", "--quiet"])
+            .current_dir(ws)
+            .env("CARGO_TARGET_DIR", ws.join("target"))
+            .env("RUSTC_WORKSPACE_WRAPPER", repo.join("deploy/check-crate.sh"))
+            .env("CLIPPY_ARGS", "-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__")
+            .output()
+            .unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (ok, err) = build();
+    assert!(ok, "a clean workspace builds:\n{err}");
+    let docs = ws.join("target/debug/crate-docs");
+    let mut written: Vec<String> = std::fs::read_dir(&docs)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().split('-').next().unwrap().to_string())
+        .collect();
+    written.sort();
+    assert_eq!(written, ["a", "b", "tool"], "the docs of both libraries and the tool in {}", docs.display());
+    write("b/src/bin/tool.rs", "//! A tool: prints [`b::three`].\nfn main() {}\n");
+    let (ok, err) = build();
+    assert!(!ok && err.contains("the API docs of crate tool"), "a binary's docs are checked:\n{err}");
+    write("b/src/bin/tool.rs", "//! A tool.\nfn main() {}\n");
+    write("b/src/lib.rs", &clean_b.replace("[`a::one`]", "[`a::none`]"));
+    let (ok, err) = build();
+    assert!(!ok && err.contains("unresolved link") && err.contains("the API docs of crate b"), "{err}");
+    write("b/src/lib.rs", clean_b);
+    write("a/src/lib.rs", &clean_a.replace("see [`one`]", "see [`One`]"));
+    let (ok, err) = build();
+    assert!(!ok && err.contains("the API docs of crate a"), "{err}");
+    write("a/src/lib.rs", &clean_a.replace("    1\n", "    let x = 1;\n    x\n"));
+    let (ok, err) = build();
+    assert!(!ok && err.contains("let_and_return"), "clippy's lints, warnings denied:\n{err}");
+    write("a/src/lib.rs", clean_a);
+    let (ok, err) = build();
+    assert!(ok, "clean again:\n{err}");
+}
