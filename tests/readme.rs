@@ -1,12 +1,14 @@
 //! Issue 46 item 8: the README's commands run as written on the default preset.
 //!
-//! Two checks. The command table's synopses name real subcommands and flags (each flag appears in
-//! its subcommand's `--help`), and each runs with a small budget. Every command line of the README's shell blocks is run, in the
-//! README's order, from a fresh working directory, with a small budget: the test names each line
-//! exactly as the README writes it and says what it changes to make it small (a `--duration`, a
-//! few trials, one epoch; loopback instead of the README's example address). A README line the
-//! test does not know, or a change that no longer matches its line, fails here, so the next drift
-//! fails CI. (The README's Python block runs in `python/tests/test_env.py`.)
+//! The command table's synopses name real subcommands and flags (each flag appears in its
+//! subcommand's `--help`), and each runs with a small budget. Every command line of the README's
+//! shell blocks is run from a fresh working directory, with a small budget, by one of the tests of
+//! [`PARTS`] (training and evaluation, the paper preset, several hosts, the benchmarks and the
+//! discriminator), which run beside each other: each names its lines exactly as the README writes
+//! them and says what it changes to make them small (a `--duration`, a few trials, one epoch;
+//! loopback instead of the README's example address). A README line no part runs, or a change
+//! that no longer matches its line, fails here, so the next drift fails CI. (The README's Python
+//! block runs in `python/tests/test_env.py`.)
 
 use std::collections::BTreeSet;
 use std::os::unix::process::CommandExt;
@@ -53,20 +55,41 @@ fn command_lines(readme: &str) -> Vec<String> {
     out
 }
 
-/// The README's lines, each to be taken once by the test.
+/// The README's command lines one test runs: each must be a line of the README, and the test must
+/// run each of them (checked when it drops). Together the tests' parts run every line of the
+/// README (`readme_every_command_line_is_run_by_a_test`).
 struct Lines {
-    left: BTreeSet<String>,
+    part: &'static str,
+    left: BTreeSet<&'static str>,
 }
 
 impl Lines {
-    /// The line the README writes exactly as `text` (panics when the README no longer has it).
+    /// The part `part` of [`PARTS`]; each of its lines must be in the README as written.
+    fn of(part: &'static str) -> Lines {
+        let readme: BTreeSet<String> = command_lines(&readme()).into_iter().collect();
+        let (_, lines) = PARTS.iter().find(|(p, _)| *p == part).expect("a part of PARTS");
+        for l in *lines {
+            assert!(
+                readme.contains(*l),
+                "the README no longer has the command line\n  {l}\nupdate tests/readme.rs to what it says now; its lines are:\n  {}",
+                readme.iter().cloned().collect::<Vec<_>>().join("\n  ")
+            );
+        }
+        Lines { part, left: lines.iter().copied().collect() }
+    }
+
+    /// The line the README writes exactly as `text`, once.
     fn take(&mut self, text: &str) -> String {
-        assert!(
-            self.left.remove(text),
-            "the README no longer has the command line\n  {text}\nupdate tests/readme.rs to what it says now; its lines are:\n  {}",
-            self.left.iter().cloned().collect::<Vec<_>>().join("\n  ")
-        );
+        assert!(self.left.remove(text), "`{text}` is not a line of part {} in PARTS, or taken twice", self.part);
         text.to_string()
+    }
+}
+
+impl Drop for Lines {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            assert!(self.left.is_empty(), "part {} of PARTS does not run its lines {:?}", self.part, self.left);
+        }
     }
 }
 
@@ -88,6 +111,7 @@ struct Shell {
     line: String,
     /// Its standard output and standard error.
     logs: [PathBuf; 2],
+    started: Instant,
 }
 
 impl Shell {
@@ -107,7 +131,7 @@ impl Shell {
             .process_group(0)
             .spawn()
             .unwrap();
-        Shell { child: Some(child), line: line.to_string(), logs }
+        Shell { child: Some(child), line: line.to_string(), logs, started: Instant::now() }
     }
 
     /// Its standard output, then its standard error.
@@ -131,6 +155,8 @@ impl Shell {
         let end = Instant::now() + deadline;
         loop {
             if let Some(st) = c.try_wait().unwrap() {
+                // Where the test's time goes (shown with --nocapture).
+                eprintln!("readme: {:.1} s: {}", self.started.elapsed().as_secs_f64(), self.line);
                 return (st.success(), if st.success() { self.stdout() } else { self.output() });
             }
             if Instant::now() > end {
@@ -213,7 +239,7 @@ const TABLE_RUNS: &[(&str, Option<&[&str]>)] = &[
 /// and runs, small, on the default preset.
 #[test]
 fn readme_command_table_names_real_subcommands_and_flags_and_each_runs() {
-    let _machine = crate::util::machine_to_itself();
+    let _machine = crate::util::machine_in_use();
     let text = readme();
     let with_subcommands = ["actor", "learner", "replay", "bridge", "supervised"];
     let tmp = tempfile::tempdir().unwrap();
@@ -247,6 +273,7 @@ fn readme_command_table_names_real_subcommands_and_flags_and_each_runs() {
             panic!("the README's table has `{synopsis}`: say in tests/readme.rs TABLE_RUNS how to run it small")
         };
         if let Some(args) = how {
+            let t0 = Instant::now();
             let out = Command::new(bin(program))
                 .args(&sub)
                 .args(*args)
@@ -261,6 +288,7 @@ fn readme_command_table_names_real_subcommands_and_flags_and_each_runs() {
                 args.join(" "),
                 String::from_utf8_lossy(&out.stderr)
             );
+            eprintln!("readme: {:.1} s: {name} {}", t0.elapsed().as_secs_f64(), args.join(" "));
         }
         seen.insert(name);
     }
@@ -268,19 +296,96 @@ fn readme_command_table_names_real_subcommands_and_flags_and_each_runs() {
     assert!(stale.is_empty(), "TABLE_RUNS names commands the README's table no longer has: {stale:?}");
 }
 
-/// Every shell command line of the README, run as written with a small budget on the default
-/// preset (the paper preset where the line says so), in the README's order of use.
+/// The README's shell command lines, by the test that runs them (each line as written, with a small
+/// budget, on the default preset or the preset the line names), in the README's order of use
+/// within a test. The parts are independent (each in a directory of its own), so they share the
+/// machine with each other.
+const PARTS: &[(&str, &[&str])] = &[
+    (
+        "training",
+        &[
+            "deploy/launch.sh --actors 8",
+            "target/release/replay stats --run-dir runs/NAME [--json] [--watch]",
+            "curl http://127.0.0.1:PORT/metrics",
+            "tensorboard --logdir runs/NAME/metrics",
+            "deploy/test.sh",
+            "deploy/launch.sh --actors 2 --duration 1800",
+            "deploy/launch.sh --resume runs/20261214-220000",
+            "target/release/plot --run-dir runs/NAME",
+            "target/release/actor evaluate --run-dir runs/NAME",
+            "target/release/actor evaluate --checkpoint models/NAME --json --out DIR",
+            "target/release/report --run-dir runs/A --compare runs/B --compare runs/C",
+            "target/release/actor curve --run-dir runs/NAME --points 12",
+            "pip install ./python",
+        ],
+    ),
+    ("paper", &["deploy/launch.sh --preset paper --actors 8"]),
+    (
+        "hosts",
+        &[
+            "target/release/bridge make-secrets --dir secrets --learner learner --learner-name 10.0.0.1 --actor node-a --actor node-b",
+            "deploy/launch.sh --role learner-host --listen tls/10.0.0.1:7447 --host learner --actors 2 --run-dir runs/big \
+             --set transport.tls_ca=secrets/ca.pem --set 'transport.tls_cert=secrets/{host}.pem' \
+             --set 'transport.tls_key=secrets/{host}.key' --set transport.dictionary_file=secrets/users.txt",
+            "deploy/launch.sh --role actor-host --connect tls/10.0.0.1:7447 --host node-a --actors 16 --run-dir runs/big-actors \
+             --set transport.tls_ca=secrets/ca.pem --set 'transport.tls_cert=secrets/{host}.pem' \
+             --set 'transport.tls_key=secrets/{host}.key' --set 'transport.password_file=secrets/{host}.password'",
+        ],
+    ),
+    (
+        "benchmarks",
+        &[
+            "target/release/supervised gen-dataset --task classification --out data/prim-cls --per-class 100 --seed 1",
+            "target/release/supervised gen-dataset --task segmentation --out data/prim-seg --per-class 100 --seed 1",
+            "target/release/supervised train --task classification --net classif-css-classif --data data/prim-cls --out runs/cls-css --epochs 15 --json",
+            "target/release/supervised train --task segmentation --net encdec-css-segm --data data/prim-seg --out runs/seg-encdec --epochs 10",
+            "target/release/supervised table runs/*/result.json --out table.md",
+            "target/release/actor collect --episodes 400 --steps 100 --seed 1 --out data/disc-train",
+            "target/release/actor collect --episodes 400 --steps 100 --seed 2 --out data/disc-val",
+            "target/release/supervised train-discriminator --data data/disc-train --val data/disc-val --out runs/discriminator \
+             --epochs 6 --stride 4 --val-stride 4 --threads 1 --json",
+            "target/release/actor inspect-discriminator --checkpoint runs/discriminator --episodes 10 --save-ply runs/discriminator/ply",
+            "deploy/launch.sh --actors 2 --set reward.labels=discriminator --set reward.discriminator=$PWD/runs/discriminator",
+            "target/release/learner config --preset paper --print",
+            "target/release/learner config --set rainbow.lr=-1",
+        ],
+    ),
+];
+
+/// The parts together run every shell command line of the README, each once.
 #[test]
-fn readme_command_lines_run_as_written_on_the_default_preset() {
-    let _machine = crate::util::machine_to_itself();
+fn readme_every_command_line_is_run_by_a_test() {
+    let readme: BTreeSet<String> = command_lines(&readme()).into_iter().collect();
+    let mut run = BTreeSet::new();
+    for (part, lines) in PARTS {
+        for l in *lines {
+            assert!(run.insert(l.to_string()), "`{l}` is in two parts (the second: {part})");
+        }
+    }
+    let missing: Vec<_> = readme.difference(&run).collect();
+    assert!(
+        missing.is_empty(),
+        "README command lines no test runs: add them to PARTS in tests/readme.rs:\n{missing:#?}"
+    );
+    let stale: Vec<_> = run.difference(&readme).collect();
+    assert!(stale.is_empty(), "PARTS has lines the README no longer has: {stale:#?}");
+}
+
+fn secs(n: u64) -> Duration {
+    Duration::from_secs(n)
+}
+
+/// Training as the README's first lines start it, its stats and metrics while it runs, the other
+/// runs of its section (a laptop run, a resume), then the evaluation of those runs.
+#[test]
+fn readme_training_and_evaluation_lines_run_as_written() {
+    let _machine = crate::util::machine_in_use();
     let tmp = tempfile::tempdir().unwrap();
     let t = tmp.path();
     let td = t.display().to_string();
-    let mut lines = Lines { left: command_lines(&readme()).into_iter().collect() };
+    let mut lines = Lines::of("training");
     let runs = format!("{td}/runs/");
-    let secs = |n| Duration::from_secs(n);
 
-    // Training, as the README's first lines start it; while it runs, its stats and metrics.
     let l = lines.take("deploy/launch.sh --actors 8");
     let main =
         Shell::start(t, &small(&l, &[("--actors 8", &format!("--actors 8 --run-dir {runs}main --duration 30"))]));
@@ -306,9 +411,6 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     lines.take("deploy/test.sh"); // this test runs inside it
     let l = lines.take("deploy/launch.sh --actors 2 --duration 1800");
     run(t, &small(&l, &[("--duration 1800", &format!("--duration 15 --run-dir {runs}laptop"))]), 240);
-    let l = lines.take("deploy/launch.sh --preset paper --actors 8");
-    run(t, &small(&l, &[("--actors 8", &format!("--actors 8 --run-dir {runs}paper --duration 5"))]), 300);
-    std::fs::remove_dir_all(t.join("runs/paper")).unwrap(); // its replay snapshot is 2.5 GB
     let before = crate::util::last_update(&t.join("runs/main"));
     let l = lines.take("deploy/launch.sh --resume runs/20261214-220000");
     run(t, &small(&l, &[("runs/20261214-220000", &format!("{runs}main --duration 15"))]), 240);
@@ -318,7 +420,46 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     run(t, &small(&l, &[("runs/NAME", "runs/main --baseline-episodes 2")]), 300);
     assert!(t.join("runs/main/figures/learning_curve.svg").exists());
 
-    // Several hosts, on loopback instead of the README's 10.0.0.1, two remote actors instead of 16.
+    let l = lines.take("target/release/actor evaluate --run-dir runs/NAME");
+    let out = run(t, &small(&l, &[("runs/NAME", "runs/main --trials 2")]), 300);
+    assert!(out.contains("greedy"), "{out}");
+    let l = lines.take("target/release/actor evaluate --checkpoint models/NAME --json --out DIR");
+    let shipped = repo().join("models/dev/d42-P-s103/checkpoints/ckpt-000000043190");
+    let out = run(t, &small(&l, &[("models/NAME", &shipped.display().to_string()), ("DIR", "eval --trials 2")]), 300);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert!(v["policies"]["rl"]["mean_return"].is_f64(), "{v}");
+    std::process::Command::new("cp").args(["-a", "runs/main", "runs/other"]).current_dir(t).status().unwrap();
+    let l = lines.take("target/release/report --run-dir runs/A --compare runs/B --compare runs/C");
+    run(t, &small(&l, &[("runs/A", "runs/main"), ("runs/B", "runs/laptop"), ("runs/C", "runs/other --trials 2")]), 600);
+    assert!(t.join("runs/main/report/report.md").exists());
+    let l = lines.take("target/release/actor curve --run-dir runs/NAME --points 12");
+    run(t, &small(&l, &[("runs/NAME", "runs/main --trials 2")]), 300);
+    lines.take("pip install ./python"); // deploy/test.sh installs the package so and runs python/tests
+}
+
+/// The paper preset's launch line, for a few seconds.
+#[test]
+fn readme_paper_preset_line_runs_as_written() {
+    let _machine = crate::util::machine_in_use();
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let mut lines = Lines::of("paper");
+    let l = lines.take("deploy/launch.sh --preset paper --actors 8");
+    let run_dir = t.join("runs/paper");
+    run(t, &small(&l, &[("--actors 8", &format!("--actors 8 --run-dir {} --duration 5", run_dir.display()))]), 300);
+    assert!(run_dir.join("config.toml").exists());
+    std::fs::remove_dir_all(run_dir).unwrap(); // its replay snapshot is 2.5 GB
+}
+
+/// Several hosts, on loopback instead of the README's 10.0.0.1, two remote actors instead of 16.
+#[test]
+fn readme_several_hosts_lines_run_as_written() {
+    let _machine = crate::util::machine_in_use();
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let td = t.display().to_string();
+    let mut lines = Lines::of("hosts");
+    let runs = format!("{td}/runs/");
     let l = lines.take(
         "target/release/bridge make-secrets --dir secrets --learner learner --learner-name 10.0.0.1 --actor node-a --actor node-b",
     );
@@ -358,25 +499,18 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     });
     drop(actor_host);
     drop(learner_host);
+}
 
-    // Evaluation.
-    let l = lines.take("target/release/actor evaluate --run-dir runs/NAME");
-    let out = run(t, &small(&l, &[("runs/NAME", "runs/main --trials 2")]), 300);
-    assert!(out.contains("greedy"), "{out}");
-    let l = lines.take("target/release/actor evaluate --checkpoint models/NAME --json --out DIR");
-    let shipped = repo().join("models/dev/d42-P-s103/checkpoints/ckpt-000000043190");
-    let out = run(t, &small(&l, &[("models/NAME", &shipped.display().to_string()), ("DIR", "eval --trials 2")]), 300);
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
-    assert!(v["policies"]["rl"]["mean_return"].is_f64(), "{v}");
-    std::process::Command::new("cp").args(["-a", "runs/main", "runs/other"]).current_dir(t).status().unwrap();
-    let l = lines.take("target/release/report --run-dir runs/A --compare runs/B --compare runs/C");
-    run(t, &small(&l, &[("runs/A", "runs/main"), ("runs/B", "runs/laptop"), ("runs/C", "runs/other --trials 2")]), 600);
-    assert!(t.join("runs/main/report/report.md").exists());
-    let l = lines.take("target/release/actor curve --run-dir runs/NAME --points 12");
-    run(t, &small(&l, &[("runs/NAME", "runs/main --trials 2")]), 300);
-    lines.take("pip install ./python"); // deploy/test.sh installs the package so and runs python/tests
-
-    // The supervised benchmarks, one epoch each.
+/// The supervised benchmarks (one epoch each), the discriminator (a little data, one epoch, then a
+/// run that uses it) and the config tool.
+#[test]
+fn readme_benchmark_discriminator_and_config_lines_run_as_written() {
+    let _machine = crate::util::machine_in_use();
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let td = t.display().to_string();
+    let mut lines = Lines::of("benchmarks");
+    let runs = format!("{td}/runs/");
     for l in [
         "target/release/supervised gen-dataset --task classification --out data/prim-cls --per-class 100 --seed 1",
         "target/release/supervised gen-dataset --task segmentation --out data/prim-seg --per-class 100 --seed 1",
@@ -395,7 +529,6 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     run(t, &small(&l, &[]), 60);
     assert!(std::fs::read_to_string(t.join("table.md")).unwrap().contains("classif-css-classif"));
 
-    // The discriminator: a little data, one epoch, then a run that uses it.
     for (l, out) in [
         ("target/release/actor collect --episodes 400 --steps 100 --seed 1 --out data/disc-train", "data/disc-train"),
         ("target/release/actor collect --episodes 400 --steps 100 --seed 2 --out data/disc-val", "data/disc-val"),
@@ -416,16 +549,9 @@ fn readme_command_lines_run_as_written_on_the_default_preset() {
     run(t, &small(&l, &[("--actors 2", &format!("--actors 2 --run-dir {runs}disc --duration 15"))]), 240);
     assert!(std::fs::read_to_string(t.join("runs/disc/metrics/episodes.csv")).unwrap().lines().count() > 1);
 
-    // The config tool.
     let l = lines.take("target/release/learner config --preset paper --print");
     assert!(run(t, &small(&l, &[]), 60).contains("[rainbow]"));
     let l = lines.take("target/release/learner config --set rainbow.lr=-1");
     let (ok, out) = Shell::start(t, &small(&l, &[])).finish(secs(60));
     assert!(!ok && out.contains("rainbow.lr: must be > 0"), "an invalid config is refused, naming the field:\n{out}");
-
-    assert!(
-        lines.left.is_empty(),
-        "README command lines this test does not run: add them to tests/readme.rs:\n{:?}",
-        lines.left
-    );
 }

@@ -40,14 +40,24 @@ pub fn torch_seeded(seed: i64) -> std::sync::MutexGuard<'static, ()> {
     g
 }
 
-/// Held by the tests that load the whole machine (the README's commands start 8-actor and
-/// paper-preset runs, and the benchmarks of its table) and by the test whose assertions are about
-/// latency (the bridge under a flood), so that the two kinds never run side by side: beside the
-/// README's paper-preset run the flood test's p99 once went from ~5 ms to 300 ms.
-pub fn machine_to_itself() -> std::sync::MutexGuard<'static, ()> {
-    static MACHINE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+/// The machine as the tests that load it share it, and as the test about latency needs it alone.
+///
+/// The README's commands start 8-actor and paper-preset runs and its table's benchmarks: those
+/// tests take [`machine_in_use`] (shared: they may run beside each other and the rest); the test
+/// whose assertions are about latency (the bridge under a flood) takes [`machine_to_itself`]
+/// (exclusive), so that the two kinds never run side by side: beside the README's paper-preset run
+/// the flood test's p99 once went from ~5 ms to 300 ms.
+static MACHINE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+/// Shared with the other tests that load the machine; never beside [`machine_to_itself`].
+pub fn machine_in_use() -> std::sync::RwLockReadGuard<'static, ()> {
     // A test that panicked while holding the guard does not make the others fail.
-    MACHINE.lock().unwrap_or_else(|e| e.into_inner())
+    MACHINE.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// No test that loads the machine ([`machine_in_use`]) runs while this is held.
+pub fn machine_to_itself() -> std::sync::RwLockWriteGuard<'static, ()> {
+    MACHINE.write().unwrap_or_else(|e| e.into_inner())
 }
 
 /// A problem small enough to train 200+ updates in well under a minute on 2 cores.
