@@ -21,9 +21,8 @@ while [ $# -gt 0 ]; do
     --crate-name) name=$2; doc+=("$1" "$2"); shift ;;
     --crate-type) type=$2; doc+=("$1" "$2"); shift ;;
     --extern) externs+="${2%%=*} "; doc+=("$1" "$2"); shift ;;
-    --edition=* | --cfg | --check-cfg | -L | -W | -D | -A | -F | --cap-lints)
-      if [[ $1 == --edition=* ]]; then doc+=("$1"); else doc+=("$1" "$2"); shift; fi ;;
-    --warn=* | --deny=* | --allow=* | --forbid=*) doc+=("$1") ;;
+    --cfg | --check-cfg | -L | -W | -D | -A | -F | --cap-lints) doc+=("$1" "$2"); shift ;;
+    --edition=* | --warn=* | --deny=* | --allow=* | --forbid=*) doc+=("$1") ;;
     --out-dir) out=$2; shift ;;
     -C) [[ $2 == metadata=* ]] && meta=${2#metadata=}; shift ;;
     --error-format=* | --json=* | --emit=* | -C* | --diagnostic-width=*) ;;

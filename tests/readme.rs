@@ -93,6 +93,26 @@ impl Drop for Lines {
     }
 }
 
+/// What a test of one part of [`PARTS`] works in: its lines, a fresh working directory, and the
+/// machine, shared with the other tests that load it (released last).
+struct Part {
+    lines: Lines,
+    dir: tempfile::TempDir,
+    _machine: std::sync::RwLockReadGuard<'static, ()>,
+}
+
+impl Part {
+    fn new(name: &'static str) -> Part {
+        let _machine = crate::util::machine_in_use();
+        Part { lines: Lines::of(name), dir: tempfile::tempdir().unwrap(), _machine }
+    }
+
+    /// `<dir>/runs/`, where the part's runs go.
+    fn runs(&self) -> String {
+        format!("{}/runs/", self.dir.path().display())
+    }
+}
+
 /// `line` as this test runs it: the README's `target/release/` binaries are the ones built beside
 /// this test, `deploy/` is the repository's, then each `(from, to)` of `small` (each must match).
 fn small(line: &str, subs: &[(&str, &str)]) -> String {
@@ -379,12 +399,9 @@ fn secs(n: u64) -> Duration {
 /// runs of its section (a laptop run, a resume), then the evaluation of those runs.
 #[test]
 fn readme_training_and_evaluation_lines_run_as_written() {
-    let _machine = crate::util::machine_in_use();
-    let tmp = tempfile::tempdir().unwrap();
-    let t = tmp.path();
-    let td = t.display().to_string();
-    let mut lines = Lines::of("training");
-    let runs = format!("{td}/runs/");
+    let mut part = Part::new("training");
+    let (t, runs) = (part.dir.path(), part.runs());
+    let lines = &mut part.lines;
 
     let l = lines.take("deploy/launch.sh --actors 8");
     let main =
@@ -440,32 +457,28 @@ fn readme_training_and_evaluation_lines_run_as_written() {
 /// The paper preset's launch line, for a few seconds.
 #[test]
 fn readme_paper_preset_line_runs_as_written() {
-    let _machine = crate::util::machine_in_use();
-    let tmp = tempfile::tempdir().unwrap();
-    let t = tmp.path();
-    let mut lines = Lines::of("paper");
+    let mut part = Part::new("paper");
+    let t = part.dir.path();
+    let lines = &mut part.lines;
     let l = lines.take("deploy/launch.sh --preset paper --actors 8");
     let run_dir = t.join("runs/paper");
     run(t, &small(&l, &[("--actors 8", &format!("--actors 8 --run-dir {} --duration 5", run_dir.display()))]), 300);
     assert!(run_dir.join("config.toml").exists());
-    std::fs::remove_dir_all(run_dir).unwrap(); // its replay snapshot is 2.5 GB
+    std::fs::remove_dir_all(run_dir).unwrap(); // its final checkpoint is 2.5 GB
 }
 
 /// Several hosts, on loopback instead of the README's 10.0.0.1, two remote actors instead of 16.
 #[test]
 fn readme_several_hosts_lines_run_as_written() {
-    let _machine = crate::util::machine_in_use();
-    let tmp = tempfile::tempdir().unwrap();
-    let t = tmp.path();
-    let td = t.display().to_string();
-    let mut lines = Lines::of("hosts");
-    let runs = format!("{td}/runs/");
+    let mut part = Part::new("hosts");
+    let (t, runs) = (part.dir.path(), part.runs());
+    let lines = &mut part.lines;
     let l = lines.take(
         "target/release/bridge make-secrets --dir secrets --learner learner --learner-name 10.0.0.1 --actor node-a --actor node-b",
     );
     run(t, &small(&l, &[("10.0.0.1", "127.0.0.1")]), 60);
     let at = format!("127.0.0.1:{}", free_port());
-    let secrets = [("secrets/", format!("{td}/secrets/"))];
+    let secrets = [("secrets/", format!("{}/secrets/", t.display()))];
     let l = lines.take(
         "deploy/launch.sh --role learner-host --listen tls/10.0.0.1:7447 --host learner --actors 2 --run-dir runs/big \
          --set transport.tls_ca=secrets/ca.pem --set 'transport.tls_cert=secrets/{host}.pem' \
@@ -505,12 +518,9 @@ fn readme_several_hosts_lines_run_as_written() {
 /// run that uses it) and the config tool.
 #[test]
 fn readme_benchmark_discriminator_and_config_lines_run_as_written() {
-    let _machine = crate::util::machine_in_use();
-    let tmp = tempfile::tempdir().unwrap();
-    let t = tmp.path();
-    let td = t.display().to_string();
-    let mut lines = Lines::of("benchmarks");
-    let runs = format!("{td}/runs/");
+    let mut part = Part::new("benchmarks");
+    let (t, runs) = (part.dir.path(), part.runs());
+    let lines = &mut part.lines;
     for l in [
         "target/release/supervised gen-dataset --task classification --out data/prim-cls --per-class 100 --seed 1",
         "target/release/supervised gen-dataset --task segmentation --out data/prim-seg --per-class 100 --seed 1",
