@@ -4,7 +4,9 @@
 //! directory into the binaries' rpath so that they run without `LD_LIBRARY_PATH`. When the libtorch
 //! in use has CUDA support, `libtorch_cuda.so` is linked with `--no-as-needed`: otherwise the linker
 //! drops it (nothing references it by symbol) and `tch::Cuda::is_available()` is false on a GPU box.
-fn main() {
+/// The rpath (and CUDA link) lines; `pub` for `nets/build.rs`, which runs it as a module before
+/// compiling nets' kernels.
+pub fn main() {
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
         // Resolve the repository's `.libtorch` link so binaries keep working if it is re-pointed.

@@ -563,3 +563,51 @@ fn an_f64_copy_computes_the_same_function_to_f32_rounding() {
         }
     }
 }
+
+/// The fused batch norm (`nets::kernels`) is the composite one's function, not an approximation of
+/// it: its f64 twin against the composite form in f64, through whole networks in training mode (every
+/// training batch norm of the encoder, decoder and tails), on padded clouds. Outputs and every
+/// gradient agree to f64 rounding, so what separates the f32 kernel from the composite f32 form is
+/// rounding alone (`tests/reference.rs` measures how much).
+#[test]
+fn the_fused_batch_norm_is_the_composite_function_through_each_network() {
+    use nets::kernels::{BatchNormPath, with_batch_norm_path};
+    let _rng = crate::util::torch_seeded(23);
+    let cpu = Config::preset(Preset::Cpu).network;
+    for (name, cfg, counts, n) in [
+        ("classif-css-rl", tiny("classif-css-rl"), vec![32, 23], 32),
+        ("encdec-css-rl", tiny("encdec-css-rl"), vec![32, 23], 32),
+        ("encdec-css-rl, cpu sizes", NetworkConfig { name: "encdec-css-rl".parse().unwrap(), ..cpu.clone() }, vec![512, 300, 100, 37], 512),
+    ] {
+        let input = clouds(&counts, n, 5);
+        let mut vs = [nn::VarStore::new(Device::Cpu), nn::VarStore::new(Device::Cpu)];
+        let nets: Vec<Network> = vs.iter().map(|v| Network::new(&(v.root() / "online"), &cfg, 7).unwrap()).collect();
+        let (a, b) = vs.split_at_mut(1);
+        b[0].copy(&a[0]).unwrap();
+        for v in &mut vs {
+            v.double();
+        }
+        let run = |i: usize, path: BatchNormPath| {
+            nets[i].reseed(1);
+            let out = with_batch_norm_path(path, || nets[i].forward_rl(&input, true)).unwrap();
+            let k = out.q.kind();
+            (out.q.square().mean(k) + out.log_probs.mean(k)).backward();
+            out
+        };
+        let (fused, composite) = (run(0, BatchNormPath::FusedF64Too), run(1, BatchNormPath::Composite));
+        let (lp, q) = (rel_err(&fused.log_probs, &composite.log_probs), rel_err(&fused.q, &composite.q));
+        assert!(lp < 1e-12 && q < 1e-12, "{name}: log-probs {lp:.2e}, Q {q:.2e} from the composite form");
+        let grads: Vec<std::collections::BTreeMap<String, Tensor>> =
+            vs.iter().map(|v| v.variables().into_iter().filter(|(_, t)| t.requires_grad()).map(|(k, t)| (k, t.grad())).collect()).collect();
+        let floor = 1e-3 * grads[1].values().map(|g| g.norm().double_value(&[])).fold(0.0, f64::max);
+        let mut worst = (0.0, String::new());
+        for (var, g) in &grads[1] {
+            let e = (&grads[0][var] - g).norm().double_value(&[]) / g.norm().double_value(&[]).max(floor);
+            if e > worst.0 {
+                worst = (e, var.clone());
+            }
+        }
+        eprintln!("{name}: worst gradient {:.2e} ({})", worst.0, worst.1);
+        assert!(worst.0 < 1e-9, "{name}: the gradient of {} is {:.2e} from the composite form", worst.1, worst.0);
+    }
+}

@@ -1,9 +1,10 @@
 //! One learner update against its f64 reference, the discrete choices pinned (issue 44's
 //! instrument (A)): the cpu preset's learner and the same learner in f64 ([`Learner::to_double`])
 //! take one Rainbow update from the same weights on the same batch, the f32 one with the f64 one's
-//! CSS, K-NN, max-pool and double-Q indices ([`nets::choices`]), so that the two differ by rounding
-//! alone. For both networks of the family the preset trains (Classif-CSS+RL, EncDec-CSS+RL), three
-//! weight states (the seeded start, after 20 updates, trained) and four batches (two synthetic with
+//! CSS, K-NN, max-pool, ReLU and double-Q choices ([`nets::choices`]), so that the two differ by
+//! rounding alone. Today's path (the composite batch norm, `learner.fused_batch_norm = false`) and
+//! the candidate (the fused batch norm) are both measured against the f64 update. For both networks
+//! of the family the preset trains (Classif-CSS+RL, EncDec-CSS+RL), three weight states (the seeded start, after 20 updates, trained) and four batches (two synthetic with
 //! a quarter of their clouds padded, two from the simulator: the first steps of episodes, short
 //! clouds with the voxel grid's exact distance ties, and later ones near the point budget).
 //!
@@ -12,8 +13,11 @@
 //! parameter's gradient within 1e-4 relative (against the larger of its own norm and 1e-3 of the
 //! largest: a bias right before a batch norm has a gradient of 0 but for rounding); each Adam step
 //! within 1e-3 (the floor 1 % of the largest step, for the same reason); every batch-norm running
-//! statistic and spectral-norm vector within 1e-5 relative. The test also reports how many choices
-//! the f32 update would have made otherwise.
+//! statistic and spectral-norm vector within 1e-5 relative (EncDec-CSS+RL's f32 path needs wider
+//! gradient and Adam-step bounds: [`Bounds`]). The candidate keeps the same bounds on values, loss,
+//! priorities and buffers, and on each gradient and Adam step max(the issue's bound, 3 × today's
+//! error on that variable in the same case). The test also reports how many choices the f32 update
+//! would have made otherwise.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -134,11 +138,10 @@ fn grads(l: &Learner) -> BTreeMap<String, Tensor> {
 /// The bounds on today's f32 path's gradients and Adam steps. The issue's are 1e-4 and 1e-3, and it
 /// bounds a faster candidate by max(that, 3 × the f32 reference's own error), since the f32
 /// reference (this path) need not meet them itself. Classif-CSS+RL does (worst 7.4e-5 and 4.9e-5);
-/// EncDec-CSS+RL does not: over its 8 cases 13-54 parameters' gradients are past 1e-4 (worst
-/// 3.3e-3, on the short clouds of the first steps, spread over every stage, so the error enters near
-/// the top of the backward) and one case's Adam steps reach 1.5e-2 (the first step from the seeded
-/// start, where Adam's step is ±lr for every entry and a small gradient entry's sign decides it).
-/// Its bounds are 3× those worst errors: a path whose rounding got 3× worse fails.
+/// EncDec-CSS+RL does not quite: over its 8 cases up to 41 parameters' gradients are past 1e-4
+/// (worst 4.9e-4) and its Adam steps reach 9.8e-4. (Before the ReLUs were pinned, a flipped ReLU or
+/// two per update gave 3.3e-3 and 1.5e-2.) Its bounds are 3× those worst errors: a path whose
+/// rounding got 3× worse fails.
 struct Bounds {
     gradient: f64,
     adam_step: f64,
@@ -147,7 +150,7 @@ struct Bounds {
 impl Bounds {
     fn of(net: &str) -> Bounds {
         match net {
-            "encdec-css-rl" => Bounds { gradient: 1e-2, adam_step: 5e-2 },
+            "encdec-css-rl" => Bounds { gradient: 1.5e-3, adam_step: 3e-3 },
             _ => Bounds { gradient: 1e-4, adam_step: 1e-3 },
         }
     }
@@ -177,6 +180,9 @@ struct Errors {
     buffers: BTreeMap<String, f64>,
 }
 
+/// Per kind of choice, how many entries an update's own choices differed from the tape's, of how many.
+type Differing = BTreeMap<&'static str, (i64, i64)>;
+
 /// The f64 update's results, to measure f32 updates against.
 struct Reference {
     stats: learner::train::UpdateStats,
@@ -187,8 +193,8 @@ struct Reference {
 }
 
 /// Runs `l`'s update on `batch` with the reference's choices (`tape`) and measures it; with how
-/// many index entries its own choices differed, and of how many.
-fn measure(l: &mut Learner, batch: &Batch, tape: nets::choices::Tape, r: &Reference) -> (Errors, i64, i64) {
+/// many entries of each kind of choice its own choices differed, and of how many.
+fn measure(l: &mut Learner, batch: &Batch, tape: nets::choices::Tape, r: &Reference) -> (Errors, Differing) {
     let before = vars(l);
     for (k, t) in &before {
         assert_eq!(rel(t, &r.before[k], 0.0), 0.0, "{k} differs before the update");
@@ -219,8 +225,7 @@ fn measure(l: &mut Learner, batch: &Batch, tape: nets::choices::Tape, r: &Refere
             e.buffers.insert(k.clone(), rel(&after[k], &r.after[k], 0.0));
         }
     }
-    let (d, n) = own.differed().values().fold((0, 0), |(d, n), x| (d + x.differing, n + x.entries));
-    (e, d, n)
+    (e, own.differed().iter().map(|(k, x)| (*k, (x.differing, x.entries))).collect())
 }
 
 /// The bounds every path keeps: the issue's 1e-5 on values inside, loss, priorities and buffers.
@@ -239,23 +244,23 @@ fn check_common(case: &str, e: &Errors, w: &mut Worst, label: &str) {
     }
 }
 
-/// One case: today's f32 update with the f64 update's choices, against the f64 update. Returns how
-/// many index entries the f32 update's own choices would have changed, and of how many. A faster
-/// candidate is measured the same way, on a third learner of [`learners`] and a clone of the tape,
-/// and bounded per variable by max(the issue's bound, 3 × today's own error) for gradients and Adam
-/// steps, by [`check_common`]'s for the rest (the packed batch norm of `docs/performance.md` was
-/// rejected so).
-fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, all: &mut Worst) -> (i64, i64) {
+/// One case: today's f32 update (the composite batch norm) with the f64 update's choices, against
+/// the f64 update; then the candidate, the fused batch norm (`learner.fused_batch_norm`), on a third
+/// learner from the same state with a clone of the tape, bounded per variable by max(the issue's
+/// bound, 3 × today's own error) for gradients and Adam steps and by [`check_common`]'s for the rest
+/// (the packed batch norm of `docs/performance.md` was rejected so). Returns, per kind of choice,
+/// how many entries today's update's own choices would have changed, and of how many.
+fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, all: &mut Worst) -> Differing {
     let bound = Bounds::of(net);
     let case = format!("{net}, {state}, {batch_name}");
     let mut w = Worst::new();
-    let mut ls = learners(cfg, state, 2);
+    let mut ls = learners(cfg, state, 3);
     let mut f64_learner = ls.remove(0);
     f64_learner.to_double();
     let before = vars(&f64_learner);
     let (stats, tape) = nets::choices::record(|| f64_learner.update(batch));
     let kinds = tape.kinds();
-    for kind in ["css", "knn", "max", "double_q"] {
+    for kind in ["css", "knn", "max", "relu", "double_q"] {
         assert!(kinds.contains_key(kind), "{case}: the update made no {kind} choice ({kinds:?})");
     }
     let r = Reference {
@@ -266,7 +271,7 @@ fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, 
         grads: grads(&f64_learner),
     };
     let mut today = ls.remove(0);
-    let (own, differing, entries) = measure(&mut today, batch, tape, &r);
+    let (own, differing) = measure(&mut today, batch, tape.clone(), &r);
     check_common(&case, &own, &mut w, "f32");
     for (k, x) in &own.gradients {
         assert!(*x <= bound.gradient, "{case}: the gradient of {k} is {x:.2e} from the f64 reference");
@@ -279,16 +284,34 @@ fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, 
         assert!(*x <= bound.adam_step, "{case}: the Adam step of {k} is {x:.2e} from the f64 reference");
         worst(&mut w, "f32 Adam steps", *x);
     }
+    // The candidate: the fused batch norm (`learner.fused_batch_norm`), from the same state.
+    let mut fused = ls.remove(0);
+    fused.set_fused_batch_norm(true);
+    let (cand, _) = measure(&mut fused, batch, tape, &r);
+    check_common(&case, &cand, &mut w, "fused");
+    for (k, x) in &cand.gradients {
+        let limit = (3.0 * own.gradients[k]).max(1e-4);
+        assert!(*x <= limit, "{case}: fused: the gradient of {k} is {x:.2e} from f64 (today's path {:.2e})", own.gradients[k]);
+        worst(&mut w, "fused gradients", *x);
+        worst(&mut w, "fused gradients / bound", *x / limit);
+    }
+    for (k, x) in &cand.steps {
+        let limit = (3.0 * own.steps[k]).max(1e-3);
+        assert!(*x <= limit, "{case}: fused: the Adam step of {k} is {x:.2e} from f64 (today's path {:.2e})", own.steps[k]);
+        worst(&mut w, "fused Adam steps", *x);
+    }
     eprintln!("{case}: {}", show(&w));
     for (k, e) in w {
         worst(all, &k, e);
     }
-    (differing, entries)
+    differing
 }
 
 fn grid(net: &str) {
     let trained_cfg = repo().join(TRAINED).join(nets::checkpoint::CONFIG_FILE);
-    let sets = [format!("network.name={net}"), "learner.overlap_next=false".to_string()];
+    // Today's path is the composite batch norm; the fused one is the candidate ([`check`]).
+    let sets =
+        [format!("network.name={net}"), "learner.overlap_next=false".into(), "learner.fused_batch_norm=false".into()];
     let cfg = Config::resolve(Preset::Cpu, None, &sets).expect("config");
     assert_eq!(cfg.network.dropout, 0.0, "dropout masks are not pinned");
     let batches = [
@@ -304,16 +327,18 @@ fn grid(net: &str) {
         let c = Config::resolve(Preset::Cpu, Some(&trained_cfg), &sets[1..]).expect("the trained agent's config");
         states.push(("trained", c));
     }
-    let (mut differing, mut entries, mut w) = (0, 0, Worst::new());
+    let (mut differing, mut w) = (Differing::new(), Worst::new());
     for (state, cfg) in &states {
         for (name, batch) in &batches {
-            let (d, n) = check(cfg, net, state, name, batch, &mut w);
-            differing += d;
-            entries += n;
+            for (k, (d, n)) in check(cfg, net, state, name, batch, &mut w) {
+                let x = differing.entry(k).or_default();
+                *x = (x.0 + d, x.1 + n);
+            }
         }
     }
     eprintln!(
-        "{net}: {differing} of {entries} chosen indices of the f32 updates would differ unpinned; largest errors: {}",
+        "{net}: entries of the f32 updates' choices that would differ unpinned (of how many), by kind: {}; largest errors: {}",
+        differing.iter().map(|(k, (d, n))| format!("{k} {d} of {n}")).collect::<Vec<_>>().join(", "),
         show(&w)
     );
 }

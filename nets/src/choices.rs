@@ -5,7 +5,8 @@
 //! A choice is an index tensor a computation derives from values and then follows without a
 //! gradient: the CSS and FPS selections and the K-NN neighbours ([`crate::ops`]), the argmax of
 //! every max-pool ([`max_dim`]: over a point's neighbours, over a decoder's blocks, over a cloud's
-//! points in the RL tail) and the double-Q argmax of the learner. Near a tie, f32 and f64 can pick
+//! points in the RL tail), which entries of each training-mode ReLU pass ([`relu`]) and the
+//! double-Q argmax of the learner. Near a tie, f32 and f64 can pick
 //! differently, and one different pick changes everything downstream by far more than rounding.
 //!
 //! Off (the default, on every thread) each choice is the one computed and nothing is kept: the
@@ -190,6 +191,18 @@ pub fn max_dim(x: &Tensor, dim: i64) -> Tensor {
     };
     let idx = choose("max", tch::no_grad(|| x.argmax(dim, true)));
     if replaying { x.gather(dim, &idx, false).squeeze_dim(dim) } else { x.amax(dim, false) }
+}
+
+/// `x.relu()` with which entries pass a choice (a ReLU is a max with 0: near 0, f32 and f64 can
+/// open it differently, and a flipped entry sends or stops a whole gradient): off and while
+/// recording, `relu` itself; in a replay, `x` times the tape's mask of open entries.
+pub fn relu(x: &Tensor) -> Tensor {
+    let replaying = match ACTIVE.with(|a| a.borrow().as_ref().map(|m| matches!(m, Mode::Replay { .. }))) {
+        None => return x.relu(),
+        Some(r) => r,
+    };
+    let open = choose("relu", tch::no_grad(|| x.gt(0.0)));
+    if replaying { x * open.to_kind(x.kind()) } else { x.relu() }
 }
 
 /// Shows `value` under `name` to an active recording or replay (a detached copy); nothing otherwise.

@@ -5,7 +5,7 @@ use std::cell::RefCell;
 
 use tch::{Kind, Tensor, nn};
 
-use crate::flops;
+use crate::{choices, flops, kernels};
 
 /// Batch norm over the last (feature) dimension whose statistics skip padded rows.
 ///
@@ -36,6 +36,9 @@ impl MaskedBatchNorm {
     /// `x [..., c]`, `mask` with `x`'s leading shape (1 = real row). In training, normalises with the
     /// batch statistics of real rows and updates the running statistics; otherwise uses the running ones.
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Tensor {
+        if train && kernels::fused_batch_norm_applies(x) {
+            return self.fused(x, mask, false);
+        }
         let c = *x.size().last().expect("non-scalar");
         let (mean, var) = if train {
             let xf = x.reshape([-1, c]);
@@ -64,6 +67,28 @@ impl MaskedBatchNorm {
         };
         (x - mean) * (var + self.eps).rsqrt() * &self.weight + &self.bias
     }
+
+    /// The training forward by the fused kernel ([`kernels::masked_batch_norm`]), a ReLU after it
+    /// when `relu`; the running statistics updated as the composite form updates them.
+    fn fused(&self, x: &Tensor, mask: &Tensor, relu: bool) -> Tensor {
+        let shape = x.size();
+        let c = *shape.last().expect("non-scalar");
+        let (y, mean, var) = kernels::masked_batch_norm(
+            &x.reshape([-1, c]),
+            &mask.reshape([-1]),
+            &self.weight,
+            &self.bias,
+            self.eps,
+            relu,
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        tch::no_grad(|| {
+            let m = self.momentum;
+            write_buffer(&self.running_mean, read_buffer(&self.running_mean) * (1.0 - m) + mean * m);
+            write_buffer(&self.running_var, read_buffer(&self.running_var) * (1.0 - m) + var * m);
+        });
+        y.reshape(shape)
+    }
 }
 
 /// Linear layer + masked batch norm + ReLU (every linear layer of the encoder and decoder).
@@ -87,8 +112,19 @@ impl Lbr {
 
     /// `x [..., inp]`, `mask` over the leading dims.
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Tensor {
-        let mut y = self.bn.forward(&flops::linear(x, &self.lin), mask, train);
-        if train || grad_mode(&self.lin.ws) {
+        let z = flops::linear(x, &self.lin);
+        if train && kernels::fused_batch_norm_applies(&z) {
+            // The kernel's own ReLU is bitwise `relu` after it; a replay of choices pins the ReLU.
+            if choices::active() {
+                return choices::relu(&self.bn.fused(&z, mask, false));
+            }
+            return self.bn.fused(&z, mask, true);
+        }
+        let mut y = self.bn.forward(&z, mask, train);
+        if train {
+            return choices::relu(&y);
+        }
+        if grad_mode(&self.lin.ws) {
             return y.relu();
         }
         let _ = y.relu_();

@@ -36,6 +36,7 @@ pub mod checkpoint;
 pub mod choices;
 pub mod discriminator;
 pub mod flops;
+pub mod kernels;
 pub mod layers;
 pub mod net;
 pub mod ops;

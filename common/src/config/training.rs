@@ -304,6 +304,12 @@ pub struct LearnerConfig {
     /// and without it a two-thread update slowed over a run). The memory a forward frees stays with
     /// the process. Off: glibc's defaults. cpu and paper: on.
     pub tune_allocator: bool,
+    /// The training forward's batch norms (with the ReLU after them) by `nets`' fused kernel
+    /// (`nets::kernels`, issue 44: two passes each way, sums in f64) where it applies, f32 on the
+    /// CPU; elsewhere, or off, the composite form of libtorch ops. Not the same rounding, the same
+    /// function: checked against the f64 reference (`tests/reference.rs`) and by `learner chaos`.
+    /// cpu and paper: on (the paper preset on a GPU takes the composite form).
+    pub fused_batch_norm: bool,
 }
 
 impl LearnerConfig {
@@ -317,6 +323,7 @@ impl LearnerConfig {
             torch_threads: if paper { 0 } else { 1 },
             overlap_next: !paper,
             tune_allocator: true,
+            fused_batch_norm: true,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {

@@ -89,6 +89,12 @@ impl Learner {
         self.ahead = None;
     }
 
+    /// Switches `learner.fused_batch_norm` for the updates from now on: the same function either
+    /// way, so the tests and benchmarks that compare the two forms do it on one learner's state.
+    pub fn set_fused_batch_norm(&mut self, fused: bool) {
+        self.cfg.learner.fused_batch_norm = fused;
+    }
+
     /// The online network's variables.
     pub fn online_vars(&self) -> &VarStore {
         &self.online_vs
@@ -131,6 +137,16 @@ impl Learner {
     /// forward, the target network has not been copied since. The result is bitwise that of
     /// [`Learner::update`].
     pub fn update_ahead(&mut self, batch: &Batch, ahead: Option<&Batch>) -> Result<UpdateStats, TrainError> {
+        let path = if self.cfg.learner.fused_batch_norm {
+            nets::kernels::BatchNormPath::Fused
+        } else {
+            nets::kernels::BatchNormPath::Composite
+        };
+        nets::kernels::with_batch_norm_path(path, || self.update_on_path(batch, ahead))
+    }
+
+    /// [`Learner::update_ahead`] with this thread's batch-norm path set.
+    fn update_on_path(&mut self, batch: &Batch, ahead: Option<&Batch>) -> Result<UpdateStats, TrainError> {
         let b = batch.len();
         if b == 0 {
             return Err(TrainError::Batch("empty batch".into()));

@@ -80,7 +80,7 @@ impl RlTail {
         let x = match &self.pool {
             Some(point0) => {
                 // Masked max and mean over the real points (a cloud without points gives -1e4 maxima).
-                let h = flops::linear(&y, point0).relu();
+                let h = choices::relu(&flops::linear(&y, point0));
                 let real = m.sum_dim_intlist(1, false, h.kind()).clamp_min(1.0);
                 let mean = (&h * &m).sum_dim_intlist(1, false, h.kind()) / real;
                 let max = choices::max_dim(&h.masked_fill(&m.eq(0.0), f64::NEG_INFINITY), 1).clamp_min(-1e4);
@@ -88,8 +88,8 @@ impl RlTail {
             }
             None => (y * &m).reshape([b, -1]),
         };
-        let value = flops::linear(&self.v0.forward(&x, train).relu(), &self.v1).reshape([b, 1, self.atoms]);
-        let adv = flops::linear(&self.a0.forward(&x, train).relu(), &self.a1).reshape([b, self.actions, self.atoms]);
+        let value = flops::linear(&choices::relu(&self.v0.forward(&x, train)), &self.v1).reshape([b, 1, self.atoms]);
+        let adv = flops::linear(&choices::relu(&self.a0.forward(&x, train)), &self.a1).reshape([b, self.actions, self.atoms]);
         let kind = adv.kind();
         let advantage = &adv - adv.mean_dim(1, true, kind);
         let log_probs = (&value + &advantage).log_softmax(-1, kind);
