@@ -564,14 +564,16 @@ fn an_f64_copy_computes_the_same_function_to_f32_rounding() {
     }
 }
 
-/// The fused batch norm (`nets::kernels`) is the composite one's function, not an approximation of
-/// it: its f64 twin against the composite form in f64, through whole networks in training mode (every
-/// training batch norm of the encoder, decoder and tails), on padded clouds. Outputs and every
+/// The levers of `nets::kernels` (the fused batch norm, the encoder's first layer gathered) compute
+/// the function of the composite forms, not an approximation of it: the kernel's f64 twin with the
+/// product gathered, against the composite batch norm with the inputs gathered, in f64, through
+/// whole networks in training mode (every training batch norm of the encoder, decoder and tails,
+/// every encoder stage), on padded clouds. Outputs and every
 /// gradient agree to f64 rounding, so what separates the f32 kernel from the composite f32 form is
 /// rounding alone (`tests/reference.rs` measures how much).
 #[test]
-fn the_fused_batch_norm_is_the_composite_function_through_each_network() {
-    use nets::kernels::{BatchNormPath, with_batch_norm_path};
+fn the_levers_compute_the_composite_function_through_each_network() {
+    use nets::kernels::{BatchNormPath, with_batch_norm_path, with_gather_product};
     let _rng = crate::util::torch_seeded(23);
     let cpu = Config::preset(Preset::Cpu).network;
     for (name, cfg, counts, n) in [
@@ -589,7 +591,9 @@ fn the_fused_batch_norm_is_the_composite_function_through_each_network() {
         }
         let run = |i: usize, path: BatchNormPath| {
             nets[i].reseed(1);
-            let out = with_batch_norm_path(path, || nets[i].forward_rl(&input, true)).unwrap();
+            let gather = path != BatchNormPath::Composite;
+            let out = with_batch_norm_path(path, || with_gather_product(gather, || nets[i].forward_rl(&input, true)))
+                .unwrap();
             let k = out.q.kind();
             (out.q.square().mean(k) + out.log_probs.mean(k)).backward();
             out

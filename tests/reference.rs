@@ -2,8 +2,9 @@
 //! instrument (A)): the cpu preset's learner and the same learner in f64 ([`Learner::to_double`])
 //! take one Rainbow update from the same weights on the same batch, the f32 one with the f64 one's
 //! CSS, K-NN, max-pool, ReLU and double-Q choices ([`nets::choices`]), so that the two differ by
-//! rounding alone. Today's path (the composite batch norm, `learner.fused_batch_norm = false`) and
-//! the candidate (the fused batch norm) are both measured against the f64 update. For both networks
+//! rounding alone. Today's path (`learner.fused_batch_norm = false`, `learner.gather_product = false`) and
+//! the candidate (the levers: the fused batch norm, the first encoder layer gathered) are both
+//! measured against the f64 update. For both networks
 //! of the family the preset trains (Classif-CSS+RL, EncDec-CSS+RL), three weight states (the seeded start, after 20 updates, trained) and four batches (two synthetic with
 //! a quarter of their clouds padded, two from the simulator: the first steps of episodes, short
 //! clouds with the voxel grid's exact distance ties, and later ones near the point budget).
@@ -245,7 +246,8 @@ fn check_common(case: &str, e: &Errors, w: &mut Worst, label: &str) {
 }
 
 /// One case: today's f32 update (the composite batch norm) with the f64 update's choices, against
-/// the f64 update; then the candidate, the fused batch norm (`learner.fused_batch_norm`), on a third
+/// the f64 update; then the candidate, the levers on (`learner.fused_batch_norm`,
+/// `learner.gather_product`), on a third
 /// learner from the same state with a clone of the tape, bounded per variable by max(the issue's
 /// bound, 3 × today's own error) for gradients and Adam steps and by [`check_common`]'s for the rest
 /// (the packed batch norm of `docs/performance.md` was rejected so). Returns, per kind of choice,
@@ -284,21 +286,21 @@ fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, 
         assert!(*x <= bound.adam_step, "{case}: the Adam step of {k} is {x:.2e} from the f64 reference");
         worst(&mut w, "f32 Adam steps", *x);
     }
-    // The candidate: the fused batch norm (`learner.fused_batch_norm`), from the same state.
+    // The candidate: the levers (`learner.fused_batch_norm`, `learner.gather_product`), from the same state.
     let mut fused = ls.remove(0);
-    fused.set_fused_batch_norm(true);
+    fused.set_levers(true, true);
     let (cand, _) = measure(&mut fused, batch, tape, &r);
-    check_common(&case, &cand, &mut w, "fused");
+    check_common(&case, &cand, &mut w, "candidate");
     for (k, x) in &cand.gradients {
         let limit = (3.0 * own.gradients[k]).max(1e-4);
-        assert!(*x <= limit, "{case}: fused: the gradient of {k} is {x:.2e} from f64 (today's path {:.2e})", own.gradients[k]);
-        worst(&mut w, "fused gradients", *x);
-        worst(&mut w, "fused gradients / bound", *x / limit);
+        assert!(*x <= limit, "{case}: candidate: the gradient of {k} is {x:.2e} from f64 (today's path {:.2e})", own.gradients[k]);
+        worst(&mut w, "candidate gradients", *x);
+        worst(&mut w, "candidate gradients / bound", *x / limit);
     }
     for (k, x) in &cand.steps {
         let limit = (3.0 * own.steps[k]).max(1e-3);
-        assert!(*x <= limit, "{case}: fused: the Adam step of {k} is {x:.2e} from f64 (today's path {:.2e})", own.steps[k]);
-        worst(&mut w, "fused Adam steps", *x);
+        assert!(*x <= limit, "{case}: candidate: the Adam step of {k} is {x:.2e} from f64 (today's path {:.2e})", own.steps[k]);
+        worst(&mut w, "candidate Adam steps", *x);
     }
     eprintln!("{case}: {}", show(&w));
     for (k, e) in w {
@@ -311,7 +313,7 @@ fn grid(net: &str) {
     let trained_cfg = repo().join(TRAINED).join(nets::checkpoint::CONFIG_FILE);
     // Today's path is the composite batch norm; the fused one is the candidate ([`check`]).
     let sets =
-        [format!("network.name={net}"), "learner.overlap_next=false".into(), "learner.fused_batch_norm=false".into()];
+        [format!("network.name={net}"), "learner.overlap_next=false".into(), "learner.fused_batch_norm=false".into(), "learner.gather_product=false".into()];
     let cfg = Config::resolve(Preset::Cpu, None, &sets).expect("config");
     assert_eq!(cfg.network.dropout, 0.0, "dropout masks are not pinned");
     let batches = [

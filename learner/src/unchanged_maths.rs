@@ -78,15 +78,17 @@ fn digest(name: String, t: &Tensor) -> TensorDigest {
 
 /// The cpu preset with `network.name = net`, a target copy every 7 updates (so that 20 updates
 /// copy it twice), the run's seed, the next observations' forwards beside the training forward or
-/// before it (`learner.overlap_next`), and the composite batch norm: the fused one
-/// (`learner.fused_batch_norm`) rounds otherwise, so it is checked against the f64 reference
-/// (`tests/reference.rs`) instead, and what stays bitwise stays checked here.
+/// before it (`learner.overlap_next`), and the composite batch norm and the inputs gathered: the
+/// levers `learner.fused_batch_norm` and `learner.gather_product` round otherwise, so they are
+/// checked against the f64 reference (`tests/reference.rs`) instead, and what stays bitwise stays
+/// checked here.
 fn config(net: &str, overlap: bool, extra: &[&str]) -> Config {
     let mut sets = vec![
         format!("network.name={net}"),
         "rainbow.target_update_every=7".to_string(),
         format!("learner.overlap_next={overlap}"),
         "learner.fused_batch_norm=false".to_string(),
+        "learner.gather_product=false".to_string(),
     ];
     sets.extend(extra.iter().map(|s| s.to_string()));
     Config::resolve(Preset::Cpu, None, &sets).expect("config")

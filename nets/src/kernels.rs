@@ -71,6 +71,36 @@ pub fn with_composite<R>(f: impl FnOnce() -> R) -> R {
     with_batch_norm_path(BatchNormPath::Composite, f)
 }
 
+thread_local! {
+    static GATHER_PRODUCT: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Whether this thread's encoder stages apply their first linear layer before the K-NN gather
+/// ([`with_gather_product`]).
+pub fn gather_product() -> bool {
+    GATHER_PRODUCT.with(Cell::get)
+}
+
+/// Runs `f` with this thread's concatenate-and-halve encoder stages (Classif, Segm) gathering the
+/// product (`on`) or the inputs, then restores the previous setting (also on a panic). Such a
+/// stage's first layer is linear in `[F_j − F_i, F_i]`, so `W·[F_j − F_i, F_i] + b = (W_a F)_j +
+/// ((W_b − W_a) F_i + b)`: the product is taken over the level's `v` points and gathered, instead
+/// of over the `m·K ≥ v` neighbourhood rows, and the `[B, m, K, 2u]` input is never built. The same
+/// function; other rounding. (EncDec's stages, on `F_j − F_i` alone, would compute `(W F)_j −
+/// (W F)_i`, which cancels where neighbours are alike: it failed the f64 instrument, 2.8e-4 against
+/// a bound of 2.8e-4 on one gradient, and they keep their inputs gathered.) Off by default: the
+/// learner turns it on with `learner.gather_product`.
+pub fn with_gather_product<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            GATHER_PRODUCT.with(|p| p.set(self.0));
+        }
+    }
+    let _restore = Restore(GATHER_PRODUCT.with(|p| p.replace(on)));
+    f()
+}
+
 /// Whether the fused batch norm takes `x` (of kind and device as given) on this thread.
 pub fn fused_batch_norm_applies(x: &Tensor) -> bool {
     x.device() == Device::Cpu

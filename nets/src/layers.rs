@@ -110,17 +110,27 @@ impl Lbr {
         self.lin.ws.kind()
     }
 
+    /// The linear layer.
+    pub fn linear(&self) -> &nn::Linear {
+        &self.lin
+    }
+
     /// `x [..., inp]`, `mask` over the leading dims.
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Tensor {
-        let z = flops::linear(x, &self.lin);
-        if train && kernels::fused_batch_norm_applies(&z) {
+        self.normalise(&flops::linear(x, &self.lin), mask, train)
+    }
+
+    /// The batch norm and ReLU of [`Lbr::forward`] on `z`, the linear layer's output (computed
+    /// otherwise, e.g. gathered: `EncoderStage`).
+    pub fn normalise(&self, z: &Tensor, mask: &Tensor, train: bool) -> Tensor {
+        if train && kernels::fused_batch_norm_applies(z) {
             // The kernel's own ReLU is bitwise `relu` after it; a replay of choices pins the ReLU.
             if choices::active() {
-                return choices::relu(&self.bn.fused(&z, mask, false));
+                return choices::relu(&self.bn.fused(z, mask, false));
             }
-            return self.bn.fused(&z, mask, true);
+            return self.bn.fused(z, mask, true);
         }
-        let mut y = self.bn.forward(&z, mask, train);
+        let mut y = self.bn.forward(z, mask, train);
         if train {
             return choices::relu(&y);
         }

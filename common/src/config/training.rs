@@ -310,6 +310,11 @@ pub struct LearnerConfig {
     /// function: checked against the f64 reference (`tests/reference.rs`) and by `learner chaos`.
     /// cpu and paper: on (the paper preset on a GPU takes the composite form).
     pub fused_batch_norm: bool,
+    /// The first linear layer of each concatenate-and-halve encoder stage (Classif and Segm cores)
+    /// applied before the K-NN gather in the learner's update (`nets::kernels::with_gather_product`,
+    /// issue 44): the product over a level's points, gathered, instead of over every neighbourhood
+    /// row. The same function, other rounding (checked as `fused_batch_norm` is). cpu and paper: on.
+    pub gather_product: bool,
 }
 
 impl LearnerConfig {
@@ -324,6 +329,7 @@ impl LearnerConfig {
             overlap_next: !paper,
             tune_allocator: true,
             fused_batch_norm: true,
+            gather_product: true,
         }
     }
     pub(super) fn check(&self, c: &mut Checker) {

@@ -89,10 +89,12 @@ impl Learner {
         self.ahead = None;
     }
 
-    /// Switches `learner.fused_batch_norm` for the updates from now on: the same function either
-    /// way, so the tests and benchmarks that compare the two forms do it on one learner's state.
-    pub fn set_fused_batch_norm(&mut self, fused: bool) {
-        self.cfg.learner.fused_batch_norm = fused;
+    /// Switches `learner.fused_batch_norm` and `learner.gather_product` for the updates from now
+    /// on: the same function either way, so the tests that compare the forms do it on one learner's
+    /// state.
+    pub fn set_levers(&mut self, fused_batch_norm: bool, gather_product: bool) {
+        self.cfg.learner.fused_batch_norm = fused_batch_norm;
+        self.cfg.learner.gather_product = gather_product;
     }
 
     /// The online network's variables.
@@ -142,10 +144,13 @@ impl Learner {
         } else {
             nets::kernels::BatchNormPath::Composite
         };
-        nets::kernels::with_batch_norm_path(path, || self.update_on_path(batch, ahead))
+        let gather = self.cfg.learner.gather_product;
+        nets::kernels::with_batch_norm_path(path, || {
+            nets::kernels::with_gather_product(gather, || self.update_on_path(batch, ahead))
+        })
     }
 
-    /// [`Learner::update_ahead`] with this thread's batch-norm path set.
+    /// [`Learner::update_ahead`] with this thread's batch-norm path and gathering set.
     fn update_on_path(&mut self, batch: &Batch, ahead: Option<&Batch>) -> Result<UpdateStats, TrainError> {
         let b = batch.len();
         if b == 0 {

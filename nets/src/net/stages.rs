@@ -1,6 +1,7 @@
 //! The encoder and decoder stages (paper §4; shapes in the module docs of [`super`]): how a stage
 //! picks its representatives ([`Sampling`]), the encoder stage and its level, the decoder stage.
 
+use crate::{flops, kernels};
 use crate::layers::{Lbr, Transformer};
 use crate::ops::{self, Selection};
 use crate::{NetError, choices};
@@ -67,6 +68,21 @@ impl EncoderStage {
         Ok(tch::no_grad(|| ops::knn(&q, &lv.points, &lv.mask, &idx, self.knn)))
     }
 
+    /// `lin0`'s linear output over the neighbourhoods `nb [B, m, K]` of the representatives `idx
+    /// [B, m]` of a concatenate-and-halve stage, the product taken over the level's `features [B, v,
+    /// u]` and gathered ([`kernels::with_gather_product`]): `[B, m, K, u_out]`. (A stage on `F_j −
+    /// F_i` alone keeps its inputs gathered: `(W F)_j − (W F)_i` cancels where neighbours are alike,
+    /// and failed the f64 instrument.)
+    fn first_layer_gathered(&self, features: &Tensor, idx: &Tensor, nb: &Tensor) -> Tensor {
+        let lin = self.lin0.linear();
+        let u = *features.size().last().expect("[B, v, u]");
+        let (wa, wb) = (lin.ws.narrow(1, 0, u), lin.ws.narrow(1, u, u));
+        let bias = lin.bs.as_ref().expect("the encoder's linear layers have a bias");
+        let p = flops::matmul(features, &wa.transpose(0, 1));
+        let own = flops::matmul(&ops::gather_rows(features, idx), &(&wb - &wa).transpose(0, 1)) + bias;
+        ops::gather_neighbours(&p, nb) + own.unsqueeze(2)
+    }
+
     /// [`EncoderStage::forward`] with the representatives picked by `sampling` instead of the
     /// stage's own (for comparing FPS and CSS on the same weights and cloud).
     pub(super) fn forward_with(
@@ -96,15 +112,20 @@ impl EncoderStage {
             _ => ops::knn(&q, &lv.points, &lv.mask, &sel.idx, self.knn),
         };
         let k = nb.size()[2];
-        let fi = ops::gather_rows(&lv.features, &sel.idx); // [B, m, u]
-        let fj = ops::gather_neighbours(&lv.features, &nb); // [B, m, K, u]
-        let mut x = &fj - fi.unsqueeze(2);
-        if self.concat {
-            x = Tensor::cat(&[x, fi.unsqueeze(2).expand_as(&fj)], -1);
-        }
         let m = sel.idx.size()[1];
         let km = sel.mask.unsqueeze(-1).expand([b, m, k], false);
-        let x = self.lin1.forward(&self.lin0.forward(&x, &km, train), &km, train);
+        let z0 = if self.concat && kernels::gather_product() {
+            self.first_layer_gathered(&lv.features, &sel.idx, &nb)
+        } else {
+            let fi = ops::gather_rows(&lv.features, &sel.idx); // [B, m, u]
+            let fj = ops::gather_neighbours(&lv.features, &nb); // [B, m, K, u]
+            let mut x = &fj - fi.unsqueeze(2);
+            if self.concat {
+                x = Tensor::cat(&[x, fi.unsqueeze(2).expand_as(&fj)], -1);
+            }
+            flops::linear(&x, self.lin0.linear())
+        };
+        let x = self.lin1.forward(&self.lin0.normalise(&z0, &km, train), &km, train);
         let f = choices::max_dim(&x, 2) * sel.mask.unsqueeze(-1);
         Ok(Level { points: q, features: f, mask: sel.mask })
     }
