@@ -13,11 +13,12 @@ fn main() {
     println!("cargo:rerun-if-changed={source}");
     println!("cargo:rerun-if-env-changed=LIBTORCH_INCLUDE");
     println!("cargo:rerun-if-env-changed=LIBTORCH_CXX11_ABI");
-    let lib = std::env::var("DEP_TCH_LIBTORCH_LIB").expect("torch-sys reports where libtorch is (DEP_TCH_LIBTORCH_LIB)");
+    let lib =
+        std::env::var("DEP_TCH_LIBTORCH_LIB").expect("torch-sys reports where libtorch is (DEP_TCH_LIBTORCH_LIB)");
     // torch-sys's own rule: LIBTORCH_INCLUDE, else the directory above the library's.
-    let root = std::env::var("LIBTORCH_INCLUDE").map(PathBuf::from).unwrap_or_else(|_| {
-        PathBuf::from(&lib).parent().expect("libtorch's lib directory has a parent").to_path_buf()
-    });
+    let root = std::env::var("LIBTORCH_INCLUDE")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from(&lib).parent().expect("libtorch's lib directory has a parent").to_path_buf());
     let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".to_string());
     cc::Build::new()
         .cpp(true)

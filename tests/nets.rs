@@ -579,7 +579,12 @@ fn the_levers_compute_the_composite_function_through_each_network() {
     for (name, cfg, counts, n) in [
         ("classif-css-rl", tiny("classif-css-rl"), vec![32, 23], 32),
         ("encdec-css-rl", tiny("encdec-css-rl"), vec![32, 23], 32),
-        ("encdec-css-rl, cpu sizes", NetworkConfig { name: "encdec-css-rl".parse().unwrap(), ..cpu.clone() }, vec![512, 300, 100, 37], 512),
+        (
+            "encdec-css-rl, cpu sizes",
+            NetworkConfig { name: "encdec-css-rl".parse().unwrap(), ..cpu.clone() },
+            vec![512, 300, 100, 37],
+            512,
+        ),
     ] {
         let input = clouds(&counts, n, 5);
         let mut vs = [nn::VarStore::new(Device::Cpu), nn::VarStore::new(Device::Cpu)];
@@ -601,8 +606,10 @@ fn the_levers_compute_the_composite_function_through_each_network() {
         let (fused, composite) = (run(0, BatchNormPath::FusedF64Too), run(1, BatchNormPath::Composite));
         let (lp, q) = (rel_err(&fused.log_probs, &composite.log_probs), rel_err(&fused.q, &composite.q));
         assert!(lp < 1e-12 && q < 1e-12, "{name}: log-probs {lp:.2e}, Q {q:.2e} from the composite form");
-        let grads: Vec<std::collections::BTreeMap<String, Tensor>> =
-            vs.iter().map(|v| v.variables().into_iter().filter(|(_, t)| t.requires_grad()).map(|(k, t)| (k, t.grad())).collect()).collect();
+        let grads: Vec<std::collections::BTreeMap<String, Tensor>> = vs
+            .iter()
+            .map(|v| v.variables().into_iter().filter(|(_, t)| t.requires_grad()).map(|(k, t)| (k, t.grad())).collect())
+            .collect();
         let floor = 1e-3 * grads[1].values().map(|g| g.norm().double_value(&[])).fold(0.0, f64::max);
         let mut worst = (0.0, String::new());
         for (var, g) in &grads[1] {

@@ -293,13 +293,21 @@ fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, 
     check_common(&case, &cand, &mut w, "candidate");
     for (k, x) in &cand.gradients {
         let limit = (3.0 * own.gradients[k]).max(1e-4);
-        assert!(*x <= limit, "{case}: candidate: the gradient of {k} is {x:.2e} from f64 (today's path {:.2e})", own.gradients[k]);
+        assert!(
+            *x <= limit,
+            "{case}: candidate: the gradient of {k} is {x:.2e} from f64 (today's path {:.2e})",
+            own.gradients[k]
+        );
         worst(&mut w, "candidate gradients", *x);
         worst(&mut w, "candidate gradients / bound", *x / limit);
     }
     for (k, x) in &cand.steps {
         let limit = (3.0 * own.steps[k]).max(1e-3);
-        assert!(*x <= limit, "{case}: candidate: the Adam step of {k} is {x:.2e} from f64 (today's path {:.2e})", own.steps[k]);
+        assert!(
+            *x <= limit,
+            "{case}: candidate: the Adam step of {k} is {x:.2e} from f64 (today's path {:.2e})",
+            own.steps[k]
+        );
         worst(&mut w, "candidate Adam steps", *x);
     }
     eprintln!("{case}: {}", show(&w));
@@ -312,8 +320,12 @@ fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, 
 fn grid(net: &str) {
     let trained_cfg = repo().join(TRAINED).join(nets::checkpoint::CONFIG_FILE);
     // Today's path is the composite batch norm; the fused one is the candidate ([`check`]).
-    let sets =
-        [format!("network.name={net}"), "learner.overlap_next=false".into(), "learner.fused_batch_norm=false".into(), "learner.gather_product=false".into()];
+    let sets = [
+        format!("network.name={net}"),
+        "learner.overlap_next=false".into(),
+        "learner.fused_batch_norm=false".into(),
+        "learner.gather_product=false".into(),
+    ];
     let cfg = Config::resolve(Preset::Cpu, None, &sets).expect("config");
     assert_eq!(cfg.network.dropout, 0.0, "dropout masks are not pinned");
     let batches = [

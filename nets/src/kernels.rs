@@ -205,7 +205,9 @@ mod tests {
             if real_every > 0 {
                 assert!(max_rel(&var, &var64) < 1e-5, "{case}: var {:.2e}", max_rel(&var, &var64));
             }
-            for (name, g32, g64) in [("x", x32.grad(), x.grad()), ("w", w32.grad(), w.grad()), ("b", b32.grad(), b.grad())] {
+            for (name, g32, g64) in
+                [("x", x32.grad(), x.grad()), ("w", w32.grad(), w.grad()), ("b", b32.grad(), b.grad())]
+            {
                 let e = max_rel(&g32, &g64);
                 assert!(e < 1e-4, "{case}: the gradient of {name} is {e:.2e} from the f64 composite one");
             }
@@ -249,4 +251,3 @@ mod tests {
         assert_eq!(batch_norm_path(), BatchNormPath::Fused);
     }
 }
-

@@ -1,10 +1,10 @@
 //! The encoder and decoder stages (paper §4; shapes in the module docs of [`super`]): how a stage
 //! picks its representatives ([`Sampling`]), the encoder stage and its level, the decoder stage.
 
-use crate::{flops, kernels};
 use crate::layers::{Lbr, Transformer};
 use crate::ops::{self, Selection};
 use crate::{NetError, choices};
+use crate::{flops, kernels};
 use common::config::Attention;
 use rand_chacha::ChaCha8Rng;
 use std::sync::Mutex;

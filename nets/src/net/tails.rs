@@ -89,7 +89,8 @@ impl RlTail {
             None => (y * &m).reshape([b, -1]),
         };
         let value = flops::linear(&choices::relu(&self.v0.forward(&x, train)), &self.v1).reshape([b, 1, self.atoms]);
-        let adv = flops::linear(&choices::relu(&self.a0.forward(&x, train)), &self.a1).reshape([b, self.actions, self.atoms]);
+        let adv =
+            flops::linear(&choices::relu(&self.a0.forward(&x, train)), &self.a1).reshape([b, self.actions, self.atoms]);
         let kind = adv.kind();
         let advantage = &adv - adv.mean_dim(1, true, kind);
         let log_probs = (&value + &advantage).log_softmax(-1, kind);
