@@ -2,8 +2,9 @@
 //!
 //! One so far: the training-mode masked batch norm (+ ReLU) as a single autograd function
 //! (`nets/csrc/masked_batch_norm.cpp`, compiled by `nets/build.rs` against libtorch's headers): two
-//! passes over the activations forward and two backward, sums in f64, where the composite form of
-//! [`crate::layers::MaskedBatchNorm`] makes ~10 autograd nodes forward and sums in f32. It covers f32
+//! passes over the activations forward and two backward, its sums in f32 over 16 rows and in f64
+//! above that, where the composite form of [`crate::layers::MaskedBatchNorm`] makes ~10 autograd
+//! nodes forward and sums in f32. It covers f32
 //! tensors on the CPU, on every thread unless told otherwise (the learner follows
 //! `learner.fused_batch_norm`; supervised and discriminator training take the default); every
 //! other case (f64, the reference; CUDA) takes the composite form, and [`with_composite`] forces
