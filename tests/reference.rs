@@ -291,24 +291,20 @@ fn check(cfg: &Config, net: &str, state: &str, batch_name: &str, batch: &Batch, 
     fused.set_levers(true, true);
     let (cand, _) = measure(&mut fused, batch, tape, &r);
     check_common(&case, &cand, &mut w, "candidate");
-    for (k, x) in &cand.gradients {
-        let limit = (3.0 * own.gradients[k]).max(1e-4);
-        assert!(
-            *x <= limit,
-            "{case}: candidate: the gradient of {k} is {x:.2e} from f64 (today's path {:.2e})",
-            own.gradients[k]
-        );
-        worst(&mut w, "candidate gradients", *x);
-        worst(&mut w, "candidate gradients / bound", *x / limit);
-    }
-    for (k, x) in &cand.steps {
-        let limit = (3.0 * own.steps[k]).max(1e-3);
-        assert!(
-            *x <= limit,
-            "{case}: candidate: the Adam step of {k} is {x:.2e} from f64 (today's path {:.2e})",
-            own.steps[k]
-        );
-        worst(&mut w, "candidate Adam steps", *x);
+    // Per variable: max(the bound, 3 × today's error on it).
+    for (what, errors, today, floor) in
+        [("gradient", &cand.gradients, &own.gradients, 1e-4), ("Adam step", &cand.steps, &own.steps, 1e-3)]
+    {
+        for (k, x) in errors {
+            let limit = (3.0 * today[k]).max(floor);
+            assert!(
+                *x <= limit,
+                "{case}: candidate: the {what} of {k} is {x:.2e} from f64 (today's path {:.2e})",
+                today[k]
+            );
+            worst(&mut w, &format!("candidate {what}s"), *x);
+            worst(&mut w, &format!("candidate {what}s / bound"), *x / limit);
+        }
     }
     eprintln!("{case}: {}", show(&w));
     for (k, e) in w {

@@ -7,13 +7,14 @@
 //! nodes forward and sums in f32. It covers f32
 //! tensors on the CPU, on every thread unless told otherwise (the learner follows
 //! `learner.fused_batch_norm`; supervised and discriminator training take the default); every
-//! other case (f64, the reference; CUDA) takes the composite form, and [`with_composite`] forces
-//! that form on the CPU too. The kernel has an f64 twin
+//! other case (f64, the reference; CUDA) takes the composite form, and [`with_batch_norm_path`]
+//! with [`BatchNormPath::Composite`] forces that form on the CPU too. The kernel has an f64 twin
 //! ([`BatchNormPath::FusedF64Too`]) so that the tests can check it is the composite function at f64
 //! precision, through whole networks.
 
 use std::cell::Cell;
 use std::ffi::{CStr, c_char, c_int};
+use std::thread::LocalKey;
 
 use tch::{Device, Kind, Tensor};
 use torch_sys::C_tensor;
@@ -57,19 +58,20 @@ pub fn batch_norm_path() -> BatchNormPath {
 
 /// Runs `f` with this thread's batch norms on `path`, then restores the previous one (also on a panic).
 pub fn with_batch_norm_path<R>(path: BatchNormPath, f: impl FnOnce() -> R) -> R {
-    struct Restore(BatchNormPath);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            PATH.with(|p| p.set(self.0));
-        }
-    }
-    let _restore = Restore(PATH.with(|p| p.replace(path)));
-    f()
+    with_set(&PATH, path, f)
 }
 
-/// [`with_batch_norm_path`] with [`BatchNormPath::Composite`].
-pub fn with_composite<R>(f: impl FnOnce() -> R) -> R {
-    with_batch_norm_path(BatchNormPath::Composite, f)
+/// Runs `f` with the thread-local `key` set to `value`, then restores the previous value (also on a
+/// panic).
+fn with_set<T: Copy + 'static, R>(key: &'static LocalKey<Cell<T>>, value: T, f: impl FnOnce() -> R) -> R {
+    struct Restore<T: Copy + 'static>(&'static LocalKey<Cell<T>>, T);
+    impl<T: Copy + 'static> Drop for Restore<T> {
+        fn drop(&mut self) {
+            self.0.with(|c| c.set(self.1));
+        }
+    }
+    let _restore = Restore(key, key.with(|c| c.replace(value)));
+    f()
 }
 
 thread_local! {
@@ -92,14 +94,7 @@ pub fn gather_product() -> bool {
 /// a bound of 2.8e-4 on one gradient, and they keep their inputs gathered.) Off by default: the
 /// learner turns it on with `learner.gather_product`.
 pub fn with_gather_product<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            GATHER_PRODUCT.with(|p| p.set(self.0));
-        }
-    }
-    let _restore = Restore(GATHER_PRODUCT.with(|p| p.replace(on)));
-    f()
+    with_set(&GATHER_PRODUCT, on, f)
 }
 
 /// Whether the fused batch norm takes `x` (of kind and device as given) on this thread.
@@ -248,7 +243,7 @@ mod tests {
         assert!(err.to_string().contains("f32 (or f64) CPU tensor"), "{err}");
         assert!(!fused_batch_norm_applies(&x));
         assert!(with_batch_norm_path(BatchNormPath::FusedF64Too, || fused_batch_norm_applies(&x)));
-        assert_eq!(with_composite(batch_norm_path), BatchNormPath::Composite);
+        assert_eq!(with_batch_norm_path(BatchNormPath::Composite, batch_norm_path), BatchNormPath::Composite);
         assert_eq!(batch_norm_path(), BatchNormPath::Fused);
     }
 }
